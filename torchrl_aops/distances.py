@@ -132,7 +132,7 @@ def as_distance_matrix(distances, *, name: str = "distances") -> torch.Tensor:
     if bool((d < 0).any()):
         i, j = (d < 0).nonzero()[0].tolist()
         raise ValueError(f"Expected `{name}` to be non-negative, got {d[i, j].item():.4g} at ({i}, {j}).")
-    tol = 1e-8 * max(1.0, float(d.abs().max()))
+    tol = 1e-6 * max(1.0, float(d.abs().max()))
     asym = (d - d.T).abs()
     if bool((asym > tol).any()):
         i, j = divmod(int(asym.argmax()), d.shape[0])

@@ -1,0 +1,215 @@
+"""Reproduce the A-OPS paper's cartpole_swingup experiment (its Figure 14) on the released data.
+
+Each experiment samples `K` (50) of the 76 released policies with
+`random.seed(805 + i)` / `numpy.random.seed(805 + i)` exactly as the authors'
+notebook does (`random.sample` over the policies, then sorted by name); a
+rollout of policy k draws one of its 5000 recorded returns at random; the
+simple regret after each rollout is `max true mean - true mean of the
+recommendation`. Every method sees the same return draws (common random
+numbers). Prints mean regret ± standard error at the budgets of the paper's
+table for the 8 ablations (GP or Ind x UCB or uniform x with or without OPE)
+and OPE alone, the median time of one `observe` + `suggest` step, and saves
+the curves as JSON and PNG.
+
+    python benchmarks/paper_cartpole.py                       # the full run, 100 experiments
+    python benchmarks/paper_cartpole.py --experiments 10 --steps 25   # a quick look
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # small matrices: threads only contend
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import random
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_aops import ActivePolicySelector, action_distances
+
+DEFAULT_DATA = (
+    Path(__file__).resolve().parents[1].parent
+    / "shared"
+    / "data"
+    / "active_ops_cartpole_swingup"
+    / "cartpole_swingup.npz"
+)
+BUDGETS = (1, 5, 10, 25, 50, 100)
+# The authors' TensorFlow code on seeds 805-904 (regret, un-normalised).
+REFERENCE = {
+    "A-OPS (GP+UCB+OPE)": (3.17, 3.10, 3.03, 1.39, 0.65, 0.18),
+    "GP+Uniform+OPE": (1.33, 4.49, 4.04, 3.36, 2.62, 1.58),
+    "Ind+UCB+OPE": (2.40, 2.16, 2.01, 1.99, 1.99, 1.29),
+    "Ind+Uniform+OPE": (7.35, 6.55, 6.36, 5.54, 4.39, 2.79),
+}
+METHODS = {
+    # name: (model, acquisition, use_ope)
+    "A-OPS (GP+UCB+OPE)": ("gp", "ucb", True),
+    "GP+Uniform+OPE": ("gp", "uniform", True),
+    "Ind+UCB+OPE": ("independent", "ucb", True),
+    "Ind+Uniform+OPE": ("independent", "uniform", True),
+    "GP+UCB": ("gp", "ucb", False),
+    "GP+Uniform": ("gp", "uniform", False),
+    "Ind+UCB": ("independent", "ucb", False),
+    "Ind+Uniform": ("independent", "uniform", False),
+}
+
+
+def load(path: Path):
+    data = np.load(path)
+    return {k: data[k] for k in data.files}
+
+
+def sample_policies(names: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """The authors' subset: `random.sample` of (name, ope) items, then sorted by name."""
+    np.random.seed(seed)
+    random.seed(seed)
+    items = list(zip(names.tolist(), range(len(names))))
+    chosen = random.sample(items, k=k)
+    return np.array([i for _, i in sorted(chosen)])
+
+
+def run_method(model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw):
+    sel = ActivePolicySelector(
+        dist, ope=ope if use_ope else None, model=model, acquisition=acquisition, seed=seed, **kw
+    )
+    used = np.zeros(len(true_mean), dtype=int)
+    regrets, times = [], []
+    best = true_mean.max()
+    k = sel.suggest()
+    for _ in range(steps):
+        r = float(returns[k, draws[k, used[k]]])
+        used[k] += 1
+        t0 = time.perf_counter()
+        sel.observe(k, r)
+        k = sel.suggest()
+        times.append(time.perf_counter() - t0)
+        regrets.append(best - true_mean[sel.recommend()])
+    return regrets, times
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--experiments", type=int, default=100)
+    p.add_argument("--seed-offset", type=int, default=805)
+    p.add_argument("--num-policies", "-K", type=int, default=50)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--methods", default="all", help="comma-separated method names, or 'all'")
+    p.add_argument("--noise", default="homoscedastic", choices=["heteroscedastic", "homoscedastic"])
+    p.add_argument("--tie-noise", action="store_true")
+    p.add_argument("--prior-mean", default=None, choices=["pessimistic", "constant"])
+    p.add_argument("--refit-max-iter", type=int, default=None)
+    p.add_argument("--priors", default=None, help="GPPriors overrides as a Python dict literal")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--no-plot", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+
+    if not args.data.exists():
+        raise SystemExit(f"error: data file {args.data} not found; pass --data PATH.")
+    data = load(args.data)
+    names, fqe, all_returns, actions = data["policy_names"], data["fqe"], data["returns"], data["actions"]
+    all_true = all_returns.mean(1)
+    gap = float(all_true.max() - all_true.min())
+    methods = list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
+    kw = {"noise": args.noise, "tie_noise": args.tie_noise}
+    if args.prior_mean:
+        kw["prior_mean"] = args.prior_mean
+    if args.priors:
+        import ast
+
+        from torchrl_aops import GPPriors
+
+        kw["priors"] = GPPriors(**ast.literal_eval(args.priors))
+    if args.refit_max_iter is not None:
+        kw["refit_max_iter"] = args.refit_max_iter
+    curves = {m: [] for m in methods}
+    curves["OPE alone"] = []
+    step_times = {m: [] for m in methods}
+    t_start = time.time()
+    for i in range(args.experiments):
+        seed = args.seed_offset + i
+        idx = sample_policies(names, args.num_policies, seed)
+        returns = all_returns[idx]
+        true_mean = all_true[idx]
+        dist = action_distances(actions[idx])
+        ope = fqe[idx].astype(np.float64)
+        rng = np.random.default_rng(seed)
+        draws = rng.integers(0, returns.shape[1], size=(len(idx), args.steps))
+        curves["OPE alone"].append([float(true_mean.max() - true_mean[np.argmax(ope)])] * args.steps)
+        for m in methods:
+            model, acquisition, use_ope = METHODS[m]
+            reg, times = run_method(
+                model, acquisition, use_ope, dist, ope, returns, draws, true_mean, args.steps, seed, **kw
+            )
+            curves[m].append(reg)
+            step_times[m].extend(times)
+        if (i + 1) % max(1, args.experiments // 10) == 0:
+            print(f"  {i + 1}/{args.experiments} experiments, {time.time() - t_start:.0f} s", flush=True)
+
+    budgets = [b for b in BUDGETS if b <= args.steps]
+    summary = {}
+    header = f"{'method':24s}" + "".join(f"{b:>14d}" for b in budgets)
+    print(f"\nSimple regret (mean ± s.e. over {args.experiments} experiments, K={args.num_policies}, "
+          f"seeds {args.seed_offset}-{args.seed_offset + args.experiments - 1}; best-worst gap {gap:.2f})")
+    print(header)
+    for m, c in curves.items():
+        arr = np.asarray(c)
+        mean = arr.mean(0)
+        se = arr.std(0, ddof=1) / np.sqrt(len(arr)) if len(arr) > 1 else np.zeros_like(mean)
+        summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
+        print(f"{m:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
+        if m in REFERENCE and args.num_policies == 50 and args.seed_offset == 805:
+            ref = REFERENCE[m]
+            print(f"{'  reference (TF code)':24s}" + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets))
+    print("\nMedian time of one observe + suggest step (one thread):")
+    for m, t in step_times.items():
+        if t:
+            print(f"  {m:24s} {1000 * statistics.median(t):7.2f} ms")
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = f"paper_cartpole_K{args.num_policies}_s{args.seed_offset}_n{args.experiments}"
+    (args.out / f"{stem}.json").write_text(
+        json.dumps(
+            {
+                "args": {k: str(v) for k, v in vars(args).items()},
+                "budgets": budgets,
+                "gap": gap,
+                "regret": summary,
+                "median_step_ms": {m: 1000 * statistics.median(t) for m, t in step_times.items() if t},
+            },
+            indent=1,
+        )
+    )
+    if not args.no_plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        x = np.arange(1, args.steps + 1)
+        for m, s in summary.items():
+            mean, se = np.asarray(s["mean"]), np.asarray(s["se"])
+            style = "-" if "UCB" in m else ("--" if "Uniform" in m else ":")
+            ax.plot(x, mean, style, label=m, lw=1.5 if m.startswith("A-OPS") else 1)
+            ax.fill_between(x, mean - se, mean + se, alpha=0.15)
+        ax.set_xlabel("online rollouts")
+        ax.set_ylabel("simple regret")
+        ax.set_title(f"cartpole_swingup, K={args.num_policies}, {args.experiments} experiments")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        fig.savefig(args.out / f"{stem}.png", dpi=120)
+        print(f"\nSaved {args.out / stem}.json and .png")
+    return summary
+
+
+if __name__ == "__main__":
+    main()

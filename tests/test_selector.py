@@ -1,0 +1,209 @@
+"""The public `ActivePolicySelector` contract."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_problem
+
+from torchrl_aops import ActivePolicySelector
+
+ACQUISITIONS = ["ucb", "uniform", "ei", "thompson", "epsilon_greedy"]
+
+
+def _selector(k=6, seed=0, **kw):
+    d, ope, _ = random_problem(k, seed)
+    return ActivePolicySelector(d, ope=ope[0], seed=seed, **kw), d, ope[0]
+
+
+def _run(sel, steps, seed=0):
+    g = np.random.default_rng(seed)
+    out = []
+    for _ in range(steps):
+        k = sel.suggest()
+        out.append(k)
+        sel.observe(k, float(g.normal(k, 1.0)))
+    return out
+
+
+@pytest.mark.parametrize("model", ["gp", "independent"])
+@pytest.mark.parametrize("acquisition", ACQUISITIONS)
+def test_contract(model, acquisition):
+    sel, _, _ = _selector(model=model, acquisition=acquisition)
+    k = sel.suggest()
+    assert isinstance(k, int) and 0 <= k < 6
+    sel.observe(k, 12.5)
+    best = sel.recommend()
+    assert isinstance(best, int) and 0 <= best < 6
+    mean, std = sel.posterior()
+    assert mean.shape == (6,) and std.shape == (6,)
+    assert torch.isfinite(mean).all() and (std >= 0).all()
+    assert best == int(mean.argmax())
+
+
+def test_recommendation_follows_the_data():
+    d = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0], [2.0, 1.0, 0.0]])
+    sel = ActivePolicySelector(d, ope=[5.0, 5.0, 5.0])
+    for _ in range(10):
+        sel.observe(2, 20.0 + np.random.default_rng(0).normal())
+        sel.observe(0, 1.0)
+    assert sel.recommend() == 2
+
+
+def test_determinism_and_state_dict_round_trip():
+    a, _, _ = _selector(k=8, seed=3)
+    b, _, _ = _selector(k=8, seed=3)
+    assert _run(a, 12) == _run(b, 12)
+    sd = copy.deepcopy(a.state_dict())
+    c, _, _ = _selector(k=8, seed=99)
+    c.load_state_dict(sd)
+    future_a = _run(a, 10, seed=5)
+    future_c = _run(c, 10, seed=5)
+    assert future_a == future_c
+    torch.testing.assert_close(a.posterior()[0], c.posterior()[0], rtol=0, atol=0)
+
+
+def test_state_dict_survives_torch_save(tmp_path):
+    a, _, _ = _selector(k=5, seed=1, acquisition="thompson")
+    _run(a, 6)
+    torch.save(a.state_dict(), tmp_path / "sel.pt")
+    b, _, _ = _selector(k=5, seed=7)
+    b.load_state_dict(torch.load(tmp_path / "sel.pt", weights_only=False))
+    assert _run(a, 5, seed=2) == _run(b, 5, seed=2)
+
+
+def test_no_ope_first_suggestions_are_uniform():
+    d, _, _ = random_problem(40, 0)
+    picks = set()
+    for seed in range(6):
+        sel = ActivePolicySelector(d, ope=None, seed=seed)
+        for _ in range(5):
+            k = sel.suggest()
+            picks.add(k)
+            sel.observe(k, 1.0)
+    assert len(picks) > 15  # UCB on an empty posterior would always pick the same ties
+
+
+def test_batch_suggestions_spread_out():
+    sel, _, _ = _selector(k=10, seed=2)
+    batch = sel.suggest(4)
+    assert len(batch) == 4 and all(0 <= k < 10 for k in batch)
+    assert len(set(batch)) > 1
+    with pytest.raises(ValueError, match="positive"):
+        sel.suggest(0)
+
+
+def test_names_and_add_policy():
+    d = torch.tensor([[0.0, 0.5], [0.5, 0.0]])
+    sel = ActivePolicySelector(d, ope=[1.0, 2.0], names=["a", "b"])
+    sel.observe("b", 3.0)
+    k = sel.add_policy([0.4, 0.6], ope=2.5, name="c")
+    assert k == 2 and sel.num_policies == 3 and sel.names == ["a", "b", "c"]
+    sel.observe("c", 4.0)
+    mean, _ = sel.posterior()
+    assert mean.shape == (3,)
+    assert sel.counts.tolist() == [0, 1, 1]
+    with pytest.raises(ValueError, match="already used"):
+        sel.add_policy([0.1, 0.1, 0.1], name="a")
+    with pytest.raises(ValueError, match="length 3"):
+        sel.add_policy([0.1, 0.1])
+
+
+def test_from_fingerprints():
+    acts = torch.randn(4, 30, 2, generator=torch.Generator().manual_seed(0))
+    sel = ActivePolicySelector.from_fingerprints(acts, ope=[1.0, 2.0, 3.0, 4.0])
+    assert sel.num_policies == 4
+    assert float(sel.distances[0, 1]) == pytest.approx(float((acts[0] - acts[1]).norm(dim=-1).mean()), rel=1e-6)
+    discrete = ActivePolicySelector.from_fingerprints(torch.tensor([[0, 1, 1], [0, 1, 0]]))
+    assert float(discrete.distances[0, 1]) == pytest.approx(1 / 3)
+
+
+def test_probability_best_and_expected_regret_do_not_change_suggestions():
+    a, _, _ = _selector(k=6, seed=4)
+    b, _, _ = _selector(k=6, seed=4)
+    _run(a, 5)
+    _run(b, 5)
+    pb = a.probability_best()
+    assert pb.shape == (6,) and float(pb.sum()) == pytest.approx(1.0)
+    assert a.expected_regret() >= 0.0
+    assert _run(a, 5, seed=1) == _run(b, 5, seed=1)
+
+
+@pytest.mark.parametrize(
+    "value,exc,match",
+    [
+        (float("nan"), ValueError, "finite"),
+        (float("inf"), ValueError, "finite"),
+        ("3", TypeError, "real number"),
+        (torch.tensor([1.0, 2.0]), ValueError, "one return"),
+    ],
+)
+def test_bad_returns_change_nothing(value, exc, match):
+    sel, _, _ = _selector()
+    sel.observe(0, 1.0)
+    before = sel.state_dict()
+    with pytest.raises(exc, match=match):
+        sel.observe(1, value)
+    assert sel.history == before["history"] and sel.counts.tolist() == [1, 0, 0, 0, 0, 0]
+
+
+@pytest.mark.parametrize("policy,exc", [(6, ValueError), (-1, ValueError), (1.5, TypeError), ("zz", ValueError)])
+def test_bad_policy_index(policy, exc):
+    sel, _, _ = _selector()
+    with pytest.raises(exc, match="policy"):
+        sel.observe(policy, 1.0)
+    assert sel.history == []
+
+
+def test_bad_constructor_arguments():
+    d, ope, _ = random_problem(3, 0)
+    with pytest.raises(ValueError, match="square"):
+        ActivePolicySelector(np.zeros((2, 3)))
+    with pytest.raises(ValueError, match="symmetric"):
+        ActivePolicySelector(np.array([[0.0, 1.0], [2.0, 0.0]]))
+    with pytest.raises(ValueError, match="non-negative"):
+        ActivePolicySelector(np.array([[0.0, -1.0], [-1.0, 0.0]]))
+    with pytest.raises(ValueError, match=r"`ope` of shape \(3,\)"):
+        ActivePolicySelector(d, ope=[1.0, 2.0])
+    with pytest.raises(ValueError, match="model"):
+        ActivePolicySelector(d, model="forest")
+    with pytest.raises(ValueError, match="acquisition"):
+        ActivePolicySelector(d, acquisition="greedy")
+    with pytest.raises(ValueError, match="names"):
+        ActivePolicySelector(d, names=["a", "a", "b"])
+    with pytest.raises(ValueError, match="ope_stderr"):
+        ActivePolicySelector(d, ope=ope[0], ope_stderr=[1.0, 1.0])
+
+
+def test_several_ope_sources_and_known_stderr():
+    d, ope, _ = random_problem(5, 1, sources=2)
+    ope[1, 3] = float("nan")
+    sel = ActivePolicySelector(d, ope=ope, ope_stderr=torch.full_like(ope, 0.5))
+    sel.observe(0, 10.0)
+    mean, std = sel.posterior()
+    assert torch.isfinite(mean).all() and torch.isfinite(std).all()
+    assert len(sel.model.hyperparameters()["ope_noise"]) == 2
+
+
+def test_selection_on_paper_data_beats_ope_alone(paper_data):
+    """Ten experiments on the released policies: A-OPS after 30 rollouts beats the FQE arg-max."""
+    from torchrl_aops import action_distances
+
+    true = paper_data["returns"].mean(1)
+    regret_aops, regret_ope = [], []
+    for i in range(10):
+        g = np.random.default_rng(100 + i)
+        idx = np.sort(g.choice(76, 20, replace=False))
+        sel = ActivePolicySelector(
+            action_distances(paper_data["actions"][idx]), ope=paper_data["fqe"][idx], seed=i
+        )
+        for _ in range(30):
+            k = sel.suggest()
+            sel.observe(k, float(paper_data["returns"][idx[k], g.integers(5000)]))
+        t = true[idx]
+        regret_aops.append(t.max() - t[sel.recommend()])
+        regret_ope.append(t.max() - t[np.argmax(paper_data["fqe"][idx])])
+    assert np.mean(regret_aops) < 0.5 * np.mean(regret_ope)

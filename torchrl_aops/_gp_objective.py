@@ -1,0 +1,190 @@
+"""Fast MAP objective of :class:`torchrl_aops.gp.PolicyGP` with analytic gradients.
+
+The refit after every observation is the hot path of a selection loop. Autograd
+through ~100 small tensor operations costs ~2 ms per evaluation at K=50, so the
+log posterior and its gradient are written out here in NumPy/SciPy (one
+Cholesky, one inverse, a few matrix products). `PolicyGP.log_posterior` (autograd)
+is the reference implementation this one is tested against.
+
+Gradients use the identities of a GP with per-observation noise `v_j`:
+`∂ log p / ∂K = ½(ααᵀ - W)` with `W = (K + Λ⁻¹)⁻¹` and `α = W (y - m)`, and
+`∂ log p / ∂v_j = ½[((x_j - μ̂)² + σ̂²) / v_j² - 1 / v_j]` with `μ̂, σ̂²` the
+posterior mean and variance of the observed policy, summed over the
+observations that share a noise parameter through the sufficient statistics.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, lapack
+from scipy.special import gammaln
+
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+@dataclass
+class ObjectiveData:
+    """Everything constant during one fit, in standardised units."""
+
+    distances: np.ndarray  # (K, K)
+    nu: float  # kernel smoothness, 0.5 / 1.5 / 2.5 / inf
+    ope: np.ndarray  # (M, K), 0 where missing
+    mask: np.ndarray  # (M, K) float, 1 where present
+    known_var: np.ndarray  # (M, K) known OPE variances (0 if none)
+    count: np.ndarray  # (K,)
+    rbar: np.ndarray  # (K,)
+    m2: np.ndarray  # (K,)
+    hetero_alpha: float | None  # shape of the per-policy variance prior, None = homoscedastic
+    tie: bool
+    learn_ope: bool  # learn the OPE noise (else fixed tiny excess over known variances)
+    fit_ope: bool
+    fit_ret: bool
+    # priors: (alpha, beta) of inverse gammas; mean prior std
+    p_out: tuple[float, float]
+    p_len: tuple[float, float]
+    p_bias: tuple[float, float]
+    p_ope: tuple[float, float]
+    p_ret: tuple[float, float]
+    mean_std: float
+
+
+def _shape(nu: float, r: np.ndarray):
+    """Kernel of scaled distance r and its derivative w.r.t. log length-scale."""
+    if nu == 0.5:
+        e = np.exp(-r)
+        return e, e * r
+    if nu == 1.5:
+        z = math.sqrt(3.0) * r
+        e = np.exp(-z)
+        return (1.0 + z) * e, z * z * e
+    if nu == 2.5:
+        z = math.sqrt(5.0) * r
+        e = np.exp(-z)
+        return (1.0 + z + z * z / 3.0) * e, (z * z / 3.0) * (1.0 + z) * e
+    e = np.exp(-0.5 * r * r)
+    return e, r * r * e
+
+
+def _ig_logpdf_and_dlog(x: np.ndarray, ab: tuple[float, float]):
+    a, b = ab
+    lp = a * math.log(b) - gammaln(a) - (a + 1.0) * np.log(x) - b / x
+    return lp, -(a + 1.0) + b / x
+
+
+def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
+    """Map the flat optimisation vector to named hyper-parameters."""
+    p = dict(fixed)
+    i = 0
+    p["mean"] = theta[i]
+    p["outputscale"] = math.exp(theta[i + 1])
+    p["lengthscale"] = math.exp(theta[i + 2])
+    p["bias"] = math.exp(theta[i + 3])
+    i += 4
+    m = data.ope.shape[0]
+    if data.fit_ope:
+        p["ope_noise"] = np.exp(theta[i : i + m])
+        i += m
+    if data.fit_ret:
+        p["return_noise"] = math.exp(theta[i])
+        i += 1
+    return p
+
+
+def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
+    """Negative log posterior and its gradient w.r.t. `theta`."""
+    p = unpack(theta, data, fixed)
+    mean, s2k, ell, bias = p["mean"], p["outputscale"], p["lengthscale"], p["bias"]
+    s2r = float(p["return_noise"])
+    rho = np.asarray(p["ope_noise"], dtype=np.float64)
+    if data.tie:
+        rho = np.full(data.ope.shape[0], s2r)
+    k_n = data.count.shape[0]
+    e, de = _shape(data.nu, data.distances / ell)
+    kmat = s2k * e + bias
+    excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+    ope_var = data.known_var + excess[:, None]
+    n = data.count
+    nu_dof = np.maximum(n - 1.0, 0.0)
+    if data.hetero_alpha is not None:
+        a = data.hetero_alpha
+        dv = a / (a + 0.5 * nu_dof)
+        ret_var = (a * s2r + 0.5 * data.m2) / (a + 0.5 * nu_dof)
+    else:
+        dv = np.ones(k_n)
+        ret_var = np.full(k_n, s2r)
+    prec_ope = data.mask / ope_var
+    prec = prec_ope.sum(0) + n / ret_var
+    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
+    seen = prec > 0
+    y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
+    sq = np.sqrt(prec)
+    b = sq[:, None] * kmat * sq[None, :]
+    b[np.diag_indices(k_n)] += 1.0
+    try:
+        cf = cho_factor(b, lower=True, check_finite=False)
+    except np.linalg.LinAlgError:
+        return math.inf, np.zeros_like(theta)
+    av = sq * (y - mean)
+    c = cho_solve(cf, av, check_finite=False)
+    q = (prec_ope * (data.ope - y) ** 2).sum(0) + (data.m2 + n * (data.rbar - y) ** 2) / ret_var
+    num_obs = data.mask.sum() + n.sum()
+    logv = (data.mask * np.log(ope_var)).sum() + (n * np.log(ret_var)).sum()
+    lml = (
+        -0.5 * float(av @ c)
+        - float(np.log(np.diag(cf[0])).sum())
+        - 0.5 * num_obs * _LOG_2PI
+        - 0.5 * logv
+        - 0.5 * float(q.sum())
+    )
+    lp = -0.5 * (mean / data.mean_std) ** 2 - math.log(data.mean_std) - 0.5 * _LOG_2PI
+    lo, g_out = _ig_logpdf_and_dlog(np.array(s2k), data.p_out)
+    ll, g_len = _ig_logpdf_and_dlog(np.array(ell), data.p_len)
+    lb, g_bias = _ig_logpdf_and_dlog(np.array(bias), data.p_bias)
+    lp += float(lo + ll + lb)
+    if data.fit_ope:
+        lr, g_rho = _ig_logpdf_and_dlog(rho, data.p_ope)
+        lp += float(lr.sum())
+    if data.fit_ret:
+        ls, g_s2r = _ig_logpdf_and_dlog(np.array(s2r), data.p_ret)
+        lp += float(ls)
+    seen_ret = n > 0
+    if data.hetero_alpha is not None and seen_ret.any():
+        a = data.hetero_alpha
+        bb = a * s2r
+        rv = ret_var[seen_ret]
+        lp += float((a * math.log(bb) - gammaln(a) - (a + 1.0) * np.log(rv) - bb / rv).sum())
+    f = -(lml + lp)
+    if not want_grad:
+        return f, None
+    alpha = sq * c
+    binv = lapack.dpotri(cf[0], lower=1)[0]
+    binv = np.tril(binv) + np.tril(binv, -1).T
+    w = sq[:, None] * binv * sq[None, :]
+    g_k = 0.5 * (np.outer(alpha, alpha) - w)
+    kw = kmat @ w
+    post_mean = mean + kmat @ alpha
+    post_var = np.maximum(np.diag(kmat) - np.einsum("ij,ij->i", kw, kmat), 0.0)
+    grad = [
+        float(alpha.sum()) - mean / data.mean_std**2,
+        float((g_k * e).sum()) * s2k + float(g_out),
+        float((g_k * de).sum()) * s2k + float(g_len),
+        float(g_k.sum()) * bias + float(g_bias),
+    ]
+    g_vope = 0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
+    if data.fit_ope:
+        grad.extend((rho * g_vope.sum(1) + g_rho).tolist())
+    if data.fit_ret:
+        scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
+        g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
+        d_s2r = float((g_vret * dv).sum())
+        if data.tie:
+            d_s2r += float(g_vope.sum())
+        if data.hetero_alpha is not None and seen_ret.any():
+            a = data.hetero_alpha
+            rv, dvs = ret_var[seen_ret], dv[seen_ret]
+            d_s2r += float((a / s2r - (a + 1.0) / rv * dvs - a / rv + a * s2r / rv**2 * dvs).sum())
+        grad.append(d_s2r * s2r + float(g_s2r))
+    return f, -np.asarray(grad)

@@ -1,0 +1,116 @@
+"""Per-policy return variances by empirical Bayes (heteroscedastic noise).
+
+Returns of different policies are not equally noisy: on the released
+cartpole_swingup set the per-policy standard deviation of the episodic return
+ranges from 0.02 to 8.8, and the best policies are the steadiest. One shared
+noise variance (the paper's model) makes a policy's mean look as uncertain
+after ten steady returns as after ten erratic ones.
+
+Each policy's variance gets an inverse-gamma prior `v_k ~ IG(alpha, beta)`
+shared by all policies; `(alpha, beta)` are fitted by maximising the marginal
+likelihood of the within-policy scatters `S_k` (with `nu_k = n_k - 1` degrees
+of freedom, the mean's own degree going to the GP),
+
+    log p(S_k | alpha, beta) = alpha log beta - log Γ(alpha) + log Γ(alpha + nu_k/2)
+                               - (alpha + nu_k/2) log(beta + S_k/2) + const,
+
+under weak log-normal hyper-priors, and each policy uses the posterior
+expected precision, `1/v_k = (alpha + nu_k/2) / (beta + S_k/2)`. A policy
+observed once keeps the prior's `beta/alpha`; a steady policy earns a small
+variance after a few returns; the hyper-priors keep a handful of repeats from
+producing an absurd `alpha`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import math
+
+import numpy as np
+import torch
+from scipy.optimize import minimize_scalar
+from scipy.special import gammaln
+
+__all__ = ["VariancePrior", "fit_variance_prior", "policy_variances"]
+
+
+@dataclass(frozen=True)
+class VariancePrior:
+    """The shared `IG(alpha, beta)` prior of the per-policy return variances."""
+
+    alpha: float
+    beta: float
+
+    @property
+    def typical(self) -> float:
+        """`beta / alpha`: the variance assigned to a policy with one return."""
+        return self.beta / self.alpha
+
+
+def policy_variances(count: torch.Tensor, m2: torch.Tensor, prior: VariancePrior) -> torch.Tensor:
+    """`(K,)` plug-in return variances `(beta + S_k/2) / (alpha + nu_k/2)`."""
+    nu = (count - 1.0).clamp_min(0.0)
+    return (prior.beta + 0.5 * m2) / (prior.alpha + 0.5 * nu)
+
+
+def fit_variance_prior(
+    count: torch.Tensor,
+    m2: torch.Tensor,
+    typical: float,
+    *,
+    alpha_mode: float = 1.0,
+    alpha_spread: float = 1.0,
+    init: float | None = None,
+    max_iter: int = 50,
+) -> VariancePrior:
+    """Empirical-Bayes fit of the shape `alpha` of the shared variance prior.
+
+    The prior's typical variance `beta / alpha` is the model's shared return
+    noise `typical` (fitted by the GP's marginal likelihood, which also sees
+    how far returns fall from the OPE estimates and from similar policies); the
+    shape, i.e. how much policies differ in noise, is fitted here from the
+    within-policy scatter.
+
+    Args:
+        count: `(K,)` returns per policy.
+        m2: `(K,)` sum of squared deviations of each policy's returns.
+        typical: `beta / alpha`, the variance of a policy observed once.
+        alpha_mode: centre of the log-normal hyper-prior on `alpha`.
+        alpha_spread: its standard deviation in log space.
+        init: warm start for `alpha`.
+        max_iter: iterations of the bounded scalar search.
+
+    Returns:
+        The fitted :class:`VariancePrior`.
+
+    Examples:
+        >>> import torch
+        >>> count = torch.tensor([5.0, 5.0, 5.0, 5.0])
+        >>> steady = fit_variance_prior(count, torch.tensor([4.0, 4.1, 3.9, 4.0]), typical=1.0)
+        >>> spread = fit_variance_prior(count, torch.tensor([0.01, 30.0, 0.1, 8.0]), typical=1.0)
+        >>> steady.alpha > spread.alpha
+        True
+    """
+    nu = (count - 1.0).clamp_min(0.0).double().numpy()
+    s = m2.double().clamp_min(0.0).numpy()
+    keep = nu > 0
+    alpha0 = alpha_mode if init is None else init
+    if not keep.any():
+        return VariancePrior(alpha0, alpha0 * typical)
+    half, s = 0.5 * nu[keep], s[keep]
+    m = max(float(typical), 1e-12)
+    la0 = math.log(alpha_mode)
+
+    def negative_log_posterior(log_a: float) -> float:
+        a = math.exp(log_a)
+        b = a * m
+        ll = (a * math.log(b) - gammaln(a) + gammaln(a + half) - (a + half) * np.log(b + 0.5 * s)).sum()
+        return -(ll - 0.5 * ((log_a - la0) / alpha_spread) ** 2)
+
+    res = minimize_scalar(
+        negative_log_posterior, bounds=(math.log(1e-2), math.log(1e3)), method="bounded",
+        options={"xatol": 1e-4, "maxiter": max_iter},
+    )
+    a = math.exp(float(res.x))
+    return VariancePrior(a, a * m)

@@ -1,0 +1,62 @@
+"""Priors for MAP fitting of the hyper-parameters (GPyTorch has no inverse gamma)."""
+
+from __future__ import annotations
+
+import torch
+from gpytorch.priors import Prior
+from gpytorch.priors.utils import _bufferize_attributes
+from torch.distributions import InverseGamma
+from torch.nn import Module as TModule
+
+__all__ = ["InverseGammaPrior"]
+
+
+class InverseGammaPrior(Prior, InverseGamma):
+    """Inverse gamma prior over a positive hyper-parameter (a variance or a length-scale).
+
+    `pdf(x) = beta^alpha / Gamma(alpha) * x^(-alpha - 1) * exp(-beta / x)`. Its
+    density vanishes at zero faster than any power, which is what keeps a noise
+    variance from collapsing to zero when each policy has a single OPE value.
+    Its mode is `beta / (alpha + 1)`.
+
+    Args:
+        concentration: the shape `alpha > 0`.
+        rate: the scale `beta > 0`.
+
+    Examples:
+        >>> p = InverseGammaPrior(2.0, 3.0)
+        >>> float(p.mode)
+        1.0
+        >>> round(float(p.log_prob(torch.tensor(1.0))), 4)
+        -0.8028
+    """
+
+    def __init__(self, concentration, rate, validate_args=False, transform=None):
+        TModule.__init__(self)
+        concentration = torch.as_tensor(concentration, dtype=torch.get_default_dtype())
+        rate = torch.as_tensor(rate, dtype=torch.get_default_dtype())
+        if not bool((concentration > 0).all()) or not bool((rate > 0).all()):
+            raise ValueError(
+                "Expected positive `concentration` and `rate` for InverseGammaPrior, "
+                f"got {concentration.tolist()} and {rate.tolist()}."
+            )
+        InverseGamma.__init__(self, concentration, rate, validate_args=validate_args)
+        _bufferize_attributes(self, ("concentration", "rate"))
+        self._transform = transform
+
+    @classmethod
+    def from_mode(cls, mode: float, concentration: float) -> InverseGammaPrior:
+        """The prior with the given shape whose mode is `mode`."""
+        return cls(concentration, mode * (concentration + 1.0))
+
+    def log_prob(self, x):
+        x = self.transform(x)
+        a = self.concentration.to(x)
+        b = self.rate.to(x)
+        return a * b.log() - torch.lgamma(a) - (a + 1.0) * x.log() - b / x
+
+    def expand(self, batch_shape):
+        batch_shape = torch.Size(batch_shape)
+        return InverseGammaPrior(
+            self.concentration.expand(batch_shape), self.rate.expand(batch_shape)
+        )
