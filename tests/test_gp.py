@@ -37,7 +37,8 @@ def _set_hypers(gp, seed):
 def _dense(gp, obs, ope, returns, stderr=None):
     """Posterior and log-likelihood treating every OPE value and return as its own observation."""
     centre, scale = obs.location_scale()
-    ope_var, ret_var = gp.noise_variances(obs)
+    with torch.no_grad():
+        ope_var, ret_var = gp.noise_variances(obs)
     idx, val, var = [], [], []
     for m in range(ope.shape[0]):
         for k in range(ope.shape[1]):

@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, lapack
+from scipy.linalg import cho_factor, cho_solve, lapack, solve_triangular
 from scipy.special import gammaln
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -188,3 +188,56 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
             d_s2r += float((a / s2r - (a + 1.0) / rv * dvs - a / rv + a * s2r / rv**2 * dvs).sum())
         grad.append(d_s2r * s2r + float(g_s2r))
     return f, -np.asarray(grad)
+
+
+def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):
+    """Posterior mean `(K,)`, variance `(K,)` and a covariance thunk, standardised units."""
+    p = unpack(theta, data, fixed)
+    mean, s2k, ell, bias = p["mean"], p["outputscale"], p["lengthscale"], p["bias"]
+    s2r = float(p["return_noise"])
+    rho = np.asarray(p["ope_noise"], dtype=np.float64)
+    if data.tie:
+        rho = np.full(data.ope.shape[0], s2r)
+    k_n = data.count.shape[0]
+    kmat = s2k * _shape(data.nu, data.distances / ell)[0] + bias
+    excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+    ope_var = data.known_var + excess[:, None]
+    n = data.count
+    nu_dof = np.maximum(n - 1.0, 0.0)
+    if data.hetero_alpha is not None:
+        a = data.hetero_alpha
+        ret_var = (a * s2r + 0.5 * data.m2) / (a + 0.5 * nu_dof)
+    else:
+        ret_var = np.full(k_n, s2r)
+    prec_ope = data.mask / ope_var
+    prec = prec_ope.sum(0) + n / ret_var
+    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
+    seen = prec > 0
+    y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
+    sq = np.sqrt(prec)
+    scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
+    for attempt in range(6):
+        kj = kmat if attempt == 0 else kmat + jitter * 100.0 ** (attempt - 1) * scale_diag * np.eye(k_n)
+        b = sq[:, None] * kj * sq[None, :]
+        b[np.diag_indices(k_n)] += 1.0
+        try:
+            chol = cho_factor(b, lower=True, check_finite=False)[0]
+            break
+        except np.linalg.LinAlgError:
+            continue
+    else:
+        raise np.linalg.LinAlgError(
+            "Cholesky of the GP system failed even with jitter; the distance matrix may be far "
+            "from a valid metric for this kernel (try kernel='matern12')."
+        )
+    kmat = kj
+    c = cho_solve((chol, True), sq * (y - mean), check_finite=False)
+    post_mean = mean + kmat @ (sq * c)
+    v = solve_triangular(chol, sq[:, None] * kmat, lower=True, check_finite=False)
+    var = np.maximum(np.diag(kmat) - np.einsum("ij,ij->j", v, v), 0.0)
+
+    def covariance() -> np.ndarray:
+        cov = kmat - v.T @ v
+        return 0.5 * (cov + cov.T)
+
+    return post_mean, var, covariance

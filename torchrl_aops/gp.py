@@ -38,6 +38,7 @@ from gpytorch.means import ConstantMean
 from gpytorch.priors import NormalPrior
 
 from ._gp_objective import ObjectiveData, evaluate, unpack
+from ._gp_objective import posterior as _posterior
 from .noise import fit_variance_prior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
 from .observations import PolicyObservations
@@ -209,6 +210,13 @@ class PolicyGP(gpytorch.Module):
         with torch.no_grad():
             raw.copy_(constraint.inverse_transform(v))
 
+    @staticmethod
+    def _set_raw(module, name: str, value: float) -> None:
+        raw = getattr(module, name)
+        constraint = getattr(module, f"{name}_constraint")
+        with torch.no_grad():
+            raw.copy_(constraint.inverse_transform(torch.full_like(raw, float(value))))
+
     def reset_hyperparameters(self, scale: float = 1.0) -> None:
         """The paper's initial values: length-scale = median distance, noise 1000, offset 0.
 
@@ -377,19 +385,19 @@ class PolicyGP(gpytorch.Module):
 
     def posterior(self, obs: PolicyObservations) -> PolicyPosterior:
         """Posterior over the K policy values, in the observations' units."""
-        with torch.no_grad():
-            centre, scale, prec, y, _, _, _, _ = self._terms(obs)
-            kmat = self.covariance()
-            sq = prec.sqrt()
-            chol, kmat = self._cholesky_b(kmat, sq)
-            m0 = self.mean_module.constant
-            a = sq * (y - m0)
-            c = torch.cholesky_solve(a.unsqueeze(-1), chol).squeeze(-1)
-            mean = m0 + kmat @ (sq * c)
-            v = torch.linalg.solve_triangular(chol, sq.unsqueeze(-1) * kmat, upper=False)
-            cov = kmat - v.T @ v
-            cov = 0.5 * (cov + cov.T)
-            return PolicyPosterior(mean=centre + scale * mean, covariance=scale**2 * cov)
+        centre, scale = obs.location_scale()
+        data, _ = self._objective_data(obs)
+        theta, fixed = self._theta(data)
+        mean, var, cov_fn = _posterior(theta, data, fixed, self.jitter)
+
+        def covariance() -> torch.Tensor:
+            return torch.from_numpy(cov_fn()) * scale**2
+
+        return PolicyPosterior(
+            centre + scale * torch.from_numpy(mean),
+            variance=scale**2 * torch.from_numpy(var),
+            covariance_fn=covariance,
+        )
 
     # ------------------------------------------------------------------ fitting
     def _objective_data(self, obs: PolicyObservations) -> tuple[ObjectiveData, float]:
@@ -441,11 +449,12 @@ class PolicyGP(gpytorch.Module):
 
     def _write_theta(self, theta: np.ndarray, data: ObjectiveData, fixed: dict) -> None:
         p = unpack(theta, data, fixed)
+        scale_kernel, bias_kernel = self.covar_module.kernels
         with torch.no_grad():
             self.mean_module.constant.fill_(float(p["mean"]))
-            self.covar_module.kernels[0].outputscale = torch.tensor(p["outputscale"], dtype=torch.float64)
-            self.distance_kernel.lengthscale = torch.tensor(p["lengthscale"], dtype=torch.float64)
-            self.covar_module.kernels[1].constant = torch.tensor(p["bias"], dtype=torch.float64)
+        self._set_raw(scale_kernel, "raw_outputscale", p["outputscale"])
+        self._set_raw(self.distance_kernel, "raw_lengthscale", p["lengthscale"])
+        self._set_raw(bias_kernel, "raw_constant", p["bias"])
         if data.fit_ope:
             rho = torch.as_tensor(np.asarray(p["ope_noise"]), dtype=torch.float64)
             full = self.ope_noise.detach().clone()

@@ -2,24 +2,44 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
 
 import torch
 
 __all__ = ["PolicyPosterior"]
 
 
-@dataclass(frozen=True)
 class PolicyPosterior:
     """Joint Gaussian belief over the policy values `mu`.
 
-    Attributes:
+    Args:
         mean: `(K,)` posterior mean.
-        covariance: `(K, K)` posterior covariance (diagonal for independent models).
+        covariance: `(K, K)` posterior covariance, or None with `covariance_fn`.
+        variance: `(K,)` its diagonal, if known without the full matrix.
+        covariance_fn: computes the covariance on first use (the GP's full
+            covariance costs an extra `O(K^3)` product that UCB never needs).
     """
 
-    mean: torch.Tensor
-    covariance: torch.Tensor
+    def __init__(
+        self,
+        mean: torch.Tensor,
+        covariance: torch.Tensor | None = None,
+        *,
+        variance: torch.Tensor | None = None,
+        covariance_fn: Callable[[], torch.Tensor] | None = None,
+    ):
+        if covariance is None and (covariance_fn is None or variance is None):
+            raise ValueError("PolicyPosterior needs `covariance`, or `variance` and `covariance_fn`.")
+        self.mean = mean
+        self._covariance = covariance
+        self._variance = variance
+        self._covariance_fn = covariance_fn
+
+    @property
+    def covariance(self) -> torch.Tensor:
+        if self._covariance is None:
+            self._covariance = self._covariance_fn()
+        return self._covariance
 
     @property
     def num_policies(self) -> int:
@@ -27,6 +47,8 @@ class PolicyPosterior:
 
     @property
     def variance(self) -> torch.Tensor:
+        if self._variance is not None:
+            return self._variance.clamp_min(0.0)
         return self.covariance.diagonal().clamp_min(0.0)
 
     @property

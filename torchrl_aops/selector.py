@@ -80,6 +80,10 @@ class ActivePolicySelector:
         initial_random: without OPE, the first suggestions that are uniform.
         refit_max_iter: L-BFGS iterations of the warm-started MAP refit after
             each observation (the first fit runs to convergence).
+        refit_every: refit the hyper-parameters every this many observations
+            (the posterior itself is always updated). None: every observation
+            up to 100 policies, every `K // 100` beyond, which keeps a step at
+            K=1000 near 100 ms.
         prior_mean: `"pessimistic"` (GP prior mean at the lowest observed
             value; default) or `"constant"` (fitted, the paper).
         priors: GP hyper-parameter priors, see :class:`torchrl_aops.gp.GPPriors`.
@@ -115,6 +119,7 @@ class ActivePolicySelector:
         epsilon: float = 0.1,
         initial_random: int = 5,
         refit_max_iter: int = 10,
+        refit_every: int | None = None,
         priors: GPPriors | None = None,
         prior_mean: Literal["pessimistic", "constant"] = "pessimistic",
         independent_prior: tuple[float, float] = (1.0, 1000.0),
@@ -159,6 +164,7 @@ class ActivePolicySelector:
             "epsilon": float(epsilon),
             "initial_random": int(initial_random),
             "refit_max_iter": int(refit_max_iter),
+            "refit_every": None if refit_every is None else int(refit_every),
             "prior_mean": prior_mean,
             "independent_prior": tuple(float(v) for v in independent_prior),
         }
@@ -304,11 +310,12 @@ class ActivePolicySelector:
         if not self._dirty:
             return
         if isinstance(self._model, PolicyGP):
+            every = self.config.get("refit_every") or max(1, self.num_policies // 100)
             if not self._fitted:
                 _, scale = self._obs.location_scale()
                 self._model.reset_hyperparameters(scale)
                 self._model.fit(self._obs, max_iter=200)
-            else:
+            elif len(self._history) <= 10 or len(self._history) % every == 0:
                 self._model.fit(self._obs, max_iter=self.config["refit_max_iter"])
         self._fitted = True
         self._dirty = False

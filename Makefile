@@ -1,0 +1,29 @@
+# Set-up and everyday commands. Each target works on a fresh machine on its own.
+PYTHON ?= python3
+VENV   ?= .venv
+PY      = $(VENV)/bin/python
+# The CPU build of torch: a plain `torch` requirement can pull a multi-GB CUDA build.
+TORCH  ?= torch==2.13.0
+
+.PHONY: venv demo test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q "$(TORCH)"
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+venv: $(VENV)/.installed
+
+demo: venv  ## the main job on an embedded default
+	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.demo
+
+test: venv  ## the whole test suite
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+
+bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)
+	$(PY) benchmarks/paper_cartpole.py
+
+clean:
+	rm -rf $(VENV) .pytest_cache
