@@ -8,8 +8,18 @@ returns of the rollouts chosen by an acquisition function.
 
 
 from .acquisition import expected_improvement as expected_improvement
+from .checkpoints import Candidate as Candidate
+from .checkpoints import CandidateSet as CandidateSet
+from .checkpoints import CheckpointSkippedWarning as CheckpointSkippedWarning
+from .checkpoints import ScanResult as ScanResult
+from .checkpoints import SkippedCheckpoint as SkippedCheckpoint
+from .checkpoints import policy_weights_hash as policy_weights_hash
+from .checkpoints import resolve_factory as resolve_factory
 from .acquisition import upper_confidence_bound as upper_confidence_bound
 from .distances import action_distances as action_distances
+from .fqe import FQE as FQE
+from .fqe import FQEDivergenceWarning as FQEDivergenceWarning
+from .fqe import FQEResult as FQEResult
 from .gp import GPPriors as GPPriors
 from .gp import PolicyGP as PolicyGP
 from .independent import IndependentModel as IndependentModel
@@ -17,11 +27,35 @@ from .kernels import PolicyDistanceKernel as PolicyDistanceKernel
 from .observations import PolicyObservations as PolicyObservations
 from .posterior import PolicyPosterior as PolicyPosterior
 from .priors import InverseGammaPrior as InverseGammaPrior
+from .rollouts import EpisodeResult as EpisodeResult
+from .rollouts import RolloutRunner as RolloutRunner
+from .rollouts import discounted_return as discounted_return
 from .selector import ActivePolicySelector as ActivePolicySelector
+from .store import Observation as Observation
+from .store import SelectionStore as SelectionStore
+from .store import StateCorruptError as StateCorruptError
+from .store import StateLockedError as StateLockedError
 
 __all__ = sorted(
     [
         "ActivePolicySelector",
+        "Candidate",
+        "CandidateSet",
+        "CheckpointSkippedWarning",
+        "EpisodeResult",
+        "FQE",
+        "FQEDivergenceWarning",
+        "FQEResult",
+        "Observation",
+        "RolloutRunner",
+        "ScanResult",
+        "SelectionStore",
+        "SkippedCheckpoint",
+        "StateCorruptError",
+        "StateLockedError",
+        "discounted_return",
+        "policy_weights_hash",
+        "resolve_factory",
         "GPPriors",
         "IndependentModel",
         "InverseGammaPrior",
