@@ -71,12 +71,14 @@ def sample_policies(names: np.ndarray, k: int, seed: int) -> np.ndarray:
     """The authors' subset: `random.sample` of (name, ope) items, then sorted by name."""
     np.random.seed(seed)
     random.seed(seed)
-    items = list(zip(names.tolist(), range(len(names))))
+    items = list(zip(names.tolist(), range(len(names)), strict=True))
     chosen = random.sample(items, k=k)
     return np.array([i for _, i in sorted(chosen)])
 
 
-def run_method(model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw):
+def run_method(
+    model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw
+):
     sel = ActivePolicySelector(
         dist, ope=ope if use_ope else None, model=model, acquisition=acquisition, seed=seed, **kw
     )
@@ -96,7 +98,9 @@ def run_method(model, acquisition, use_ope, dist, ope, returns, draws, true_mean
 
 
 def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--data", type=Path, default=DEFAULT_DATA)
     p.add_argument("--experiments", type=int, default=100)
     p.add_argument("--seed-offset", type=int, default=805)
@@ -116,10 +120,17 @@ def main(argv=None):
     if not args.data.exists():
         raise SystemExit(f"error: data file {args.data} not found; pass --data PATH.")
     data = load(args.data)
-    names, fqe, all_returns, actions = data["policy_names"], data["fqe"], data["returns"], data["actions"]
+    names, fqe, all_returns, actions = (
+        data["policy_names"],
+        data["fqe"],
+        data["returns"],
+        data["actions"],
+    )
     all_true = all_returns.mean(1)
     gap = float(all_true.max() - all_true.min())
-    methods = list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
+    methods = (
+        list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
+    )
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
     if args.prior_mean:
         kw["prior_mean"] = args.prior_mean
@@ -144,22 +155,39 @@ def main(argv=None):
         ope = fqe[idx].astype(np.float64)
         rng = np.random.default_rng(seed)
         draws = rng.integers(0, returns.shape[1], size=(len(idx), args.steps))
-        curves["OPE alone"].append([float(true_mean.max() - true_mean[np.argmax(ope)])] * args.steps)
+        curves["OPE alone"].append(
+            [float(true_mean.max() - true_mean[np.argmax(ope)])] * args.steps
+        )
         for m in methods:
             model, acquisition, use_ope = METHODS[m]
             reg, times = run_method(
-                model, acquisition, use_ope, dist, ope, returns, draws, true_mean, args.steps, seed, **kw
+                model,
+                acquisition,
+                use_ope,
+                dist,
+                ope,
+                returns,
+                draws,
+                true_mean,
+                args.steps,
+                seed,
+                **kw,
             )
             curves[m].append(reg)
             step_times[m].extend(times)
         if (i + 1) % max(1, args.experiments // 10) == 0:
-            print(f"  {i + 1}/{args.experiments} experiments, {time.time() - t_start:.0f} s", flush=True)
+            print(
+                f"  {i + 1}/{args.experiments} experiments, {time.time() - t_start:.0f} s",
+                flush=True,
+            )
 
     budgets = [b for b in BUDGETS if b <= args.steps]
     summary = {}
     header = f"{'method':24s}" + "".join(f"{b:>14d}" for b in budgets)
-    print(f"\nSimple regret (mean ± s.e. over {args.experiments} experiments, K={args.num_policies}, "
-          f"seeds {args.seed_offset}-{args.seed_offset + args.experiments - 1}; best-worst gap {gap:.2f})")
+    print(
+        f"\nSimple regret (mean ± s.e. over {args.experiments} experiments, K={args.num_policies}, "
+        f"seeds {args.seed_offset}-{args.seed_offset + args.experiments - 1}; best-worst gap {gap:.2f})"
+    )
     print(header)
     for m, c in curves.items():
         arr = np.asarray(c)
@@ -169,7 +197,10 @@ def main(argv=None):
         print(f"{m:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
         if m in REFERENCE and args.num_policies == 50 and args.seed_offset == 805:
             ref = REFERENCE[m]
-            print(f"{'  reference (TF code)':24s}" + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets))
+            print(
+                f"{'  reference (TF code)':24s}"
+                + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets)
+            )
     print("\nMedian time of one observe + suggest step (one thread):")
     for m, t in step_times.items():
         if t:
@@ -183,7 +214,9 @@ def main(argv=None):
                 "budgets": budgets,
                 "gap": gap,
                 "regret": summary,
-                "median_step_ms": {m: 1000 * statistics.median(t) for m, t in step_times.items() if t},
+                "median_step_ms": {
+                    m: 1000 * statistics.median(t) for m, t in step_times.items() if t
+                },
             },
             indent=1,
         )

@@ -1,6 +1,6 @@
 """Median time of one `observe` + `suggest` step of the selector, on one thread.
 
-    python benchmarks/step_time.py --policies 50 1000 --steps 60
+python benchmarks/step_time.py --policies 50 1000 --steps 60
 """
 
 from __future__ import annotations

@@ -14,7 +14,11 @@ import torch
 torch.set_num_threads(1)
 
 SHARED_DATA = (
-    Path(__file__).resolve().parents[1].parent / "shared" / "data" / "active_ops_cartpole_swingup" / "cartpole_swingup.npz"
+    Path(__file__).resolve().parents[1].parent
+    / "shared"
+    / "data"
+    / "active_ops_cartpole_swingup"
+    / "cartpole_swingup.npz"
 )
 
 
@@ -22,7 +26,9 @@ SHARED_DATA = (
 def paper_data():
     """The released cartpole_swingup policy set, from ../shared, or skip."""
     if not SHARED_DATA.exists():
-        pytest.skip(f"shared A-OPS data not found at {SHARED_DATA} (it lives beside the repository in ../shared)")
+        pytest.skip(
+            f"shared A-OPS data not found at {SHARED_DATA} (it lives beside the repository in ../shared)"
+        )
     d = np.load(SHARED_DATA)
     return {k: d[k] for k in d.files}
 
@@ -35,4 +41,4 @@ def random_problem(k: int, seed: int, num_returns: int = 20, sources: int = 1):
     ope = torch.randn(sources, k, generator=g, dtype=torch.float64) * 3 + 10
     idx = torch.randint(0, k, (num_returns,), generator=g).tolist()
     vals = (torch.randn(num_returns, generator=g, dtype=torch.float64) * 2 + 9).tolist()
-    return d, ope, list(zip(idx, vals))
+    return d, ope, list(zip(idx, vals, strict=True))

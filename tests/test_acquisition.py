@@ -13,13 +13,19 @@ from torchrl_aops.posterior import PolicyPosterior
 
 def _post(mean, var, cov=None):
     mean = torch.tensor(mean, dtype=torch.float64)
-    c = torch.diag(torch.tensor(var, dtype=torch.float64)) if cov is None else torch.tensor(cov, dtype=torch.float64)
+    c = (
+        torch.diag(torch.tensor(var, dtype=torch.float64))
+        if cov is None
+        else torch.tensor(cov, dtype=torch.float64)
+    )
     return PolicyPosterior(mean, c)
 
 
 def test_ucb_by_hand():
     p = _post([1.0, 0.5, 0.0], [0.0, 0.04, 1.0])
-    torch.testing.assert_close(acq.upper_confidence_bound(p, 5.0), torch.tensor([1.0, 1.5, 5.0], dtype=torch.float64))
+    torch.testing.assert_close(
+        acq.upper_confidence_bound(p, 5.0), torch.tensor([1.0, 1.5, 5.0], dtype=torch.float64)
+    )
     assert acq.select(acq.upper_confidence_bound(p, 0.0)) == 0
     assert acq.select(acq.upper_confidence_bound(p, 5.0)) == 2
 
@@ -67,4 +73,6 @@ def test_probability_best_by_hand():
     pb = p.probability_best(20000, torch.Generator().manual_seed(1))
     assert float(pb[0]) == pytest.approx(0.5, abs=0.02) and float(pb[2]) == 0.0
     # E[max(a, b) - a] for iid N(0,1) is 1/sqrt(pi)
-    assert p.expected_regret(0, 40000, torch.Generator().manual_seed(2)) == pytest.approx(1 / math.sqrt(math.pi), abs=0.02)
+    assert p.expected_regret(0, 40000, torch.Generator().manual_seed(2)) == pytest.approx(
+        1 / math.sqrt(math.pi), abs=0.02
+    )

@@ -29,7 +29,9 @@ def test_hamming_for_integer_actions_and_scale():
 
 def test_chunking_does_not_change_the_result():
     a = torch.randn(9, 5, 3, generator=torch.Generator().manual_seed(0))
-    torch.testing.assert_close(action_distances(a, chunk_size=2), action_distances(a, chunk_size=64))
+    torch.testing.assert_close(
+        action_distances(a, chunk_size=2), action_distances(a, chunk_size=64)
+    )
 
 
 @pytest.mark.parametrize(

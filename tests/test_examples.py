@@ -16,7 +16,9 @@ FAST = ["quickstart.py"]
 @pytest.mark.parametrize("name", FAST)
 def test_example_runs(name):
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
-    out = subprocess.run([sys.executable, str(EXAMPLES / name)], capture_output=True, text=True, env=env, timeout=300)
+    out = subprocess.run(
+        [sys.executable, str(EXAMPLES / name)], capture_output=True, text=True, env=env, timeout=300
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "deploy policy" in out.stdout
 
@@ -24,8 +26,21 @@ def test_example_runs(name):
 def test_demo_prints_a_table():
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1")
     out = subprocess.run(
-        [sys.executable, "-m", "torchrl_aops.demo", "--experiments", "2", "--policies", "12", "--budget", "10"],
-        capture_output=True, text=True, env=env, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "torchrl_aops.demo",
+            "--experiments",
+            "2",
+            "--policies",
+            "12",
+            "--budget",
+            "10",
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "A-OPS (GP+UCB+OPE)" in out.stdout and "OPE alone" in out.stdout

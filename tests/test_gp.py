@@ -88,7 +88,9 @@ def test_posterior_without_any_observation_is_the_prior():
     with torch.no_grad():
         prior = gp.covariance()
     torch.testing.assert_close(post.covariance, prior)
-    torch.testing.assert_close(post.mean, torch.full((4,), float(gp.mean_module.constant), dtype=torch.float64))
+    torch.testing.assert_close(
+        post.mean, torch.full((4,), float(gp.mean_module.constant), dtype=torch.float64)
+    )
 
 
 @pytest.mark.parametrize("tie", [False, True])
@@ -105,7 +107,10 @@ def test_analytic_objective_matches_autograd(tie, noise):
     eps = 1e-6
     num = np.array(
         [
-            (evaluate(theta + eps * e, data, fixed, False)[0] - evaluate(theta - eps * e, data, fixed, False)[0])
+            (
+                evaluate(theta + eps * e, data, fixed, False)[0]
+                - evaluate(theta - eps * e, data, fixed, False)[0]
+            )
             / (2 * eps)
             for e in np.eye(len(theta))
         ]

@@ -17,7 +17,10 @@ from torchrl_aops.priors import InverseGammaPrior
     [
         ("matern12", lambda r: math.exp(-r)),
         ("matern32", lambda r: (1 + math.sqrt(3) * r) * math.exp(-math.sqrt(3) * r)),
-        ("matern52", lambda r: (1 + math.sqrt(5) * r + 5 * r * r / 3) * math.exp(-math.sqrt(5) * r)),
+        (
+            "matern52",
+            lambda r: (1 + math.sqrt(5) * r + 5 * r * r / 3) * math.exp(-math.sqrt(5) * r),
+        ),
         ("rbf", lambda r: math.exp(-0.5 * r * r)),
     ],
 )
@@ -50,7 +53,9 @@ def test_inverse_gamma_prior_matches_torch_and_mode():
     p = InverseGammaPrior.from_mode(0.5, 3.0)
     assert float(p.mode) == pytest.approx(0.5)
     x = torch.tensor([0.1, 1.0, 5.0])
-    torch.testing.assert_close(p.log_prob(x), torch.distributions.InverseGamma(3.0, 2.0).log_prob(x))
+    torch.testing.assert_close(
+        p.log_prob(x), torch.distributions.InverseGamma(3.0, 2.0).log_prob(x)
+    )
     with pytest.raises(ValueError, match="concentration"):
         InverseGammaPrior(-1.0, 1.0)
 

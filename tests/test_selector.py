@@ -116,7 +116,9 @@ def test_from_fingerprints():
     acts = torch.randn(4, 30, 2, generator=torch.Generator().manual_seed(0))
     sel = ActivePolicySelector.from_fingerprints(acts, ope=[1.0, 2.0, 3.0, 4.0])
     assert sel.num_policies == 4
-    assert float(sel.distances[0, 1]) == pytest.approx(float((acts[0] - acts[1]).norm(dim=-1).mean()), rel=1e-6)
+    assert float(sel.distances[0, 1]) == pytest.approx(
+        float((acts[0] - acts[1]).norm(dim=-1).mean()), rel=1e-6
+    )
     discrete = ActivePolicySelector.from_fingerprints(torch.tensor([[0, 1, 1], [0, 1, 0]]))
     assert float(discrete.distances[0, 1]) == pytest.approx(1 / 3)
 
@@ -150,7 +152,9 @@ def test_bad_returns_change_nothing(value, exc, match):
     assert sel.history == before["history"] and sel.counts.tolist() == [1, 0, 0, 0, 0, 0]
 
 
-@pytest.mark.parametrize("policy,exc", [(6, ValueError), (-1, ValueError), (1.5, TypeError), ("zz", ValueError)])
+@pytest.mark.parametrize(
+    "policy,exc", [(6, ValueError), (-1, ValueError), (1.5, TypeError), ("zz", ValueError)]
+)
 def test_bad_policy_index(policy, exc):
     sel, _, _ = _selector()
     with pytest.raises(exc, match="policy"):

@@ -8,6 +8,7 @@ returns of the rollouts chosen by an acquisition function.
 
 
 from .acquisition import expected_improvement as expected_improvement
+from .acquisition import upper_confidence_bound as upper_confidence_bound
 from .checkpoints import Candidate as Candidate
 from .checkpoints import CandidateSet as CandidateSet
 from .checkpoints import CheckpointSkippedWarning as CheckpointSkippedWarning
@@ -15,7 +16,6 @@ from .checkpoints import ScanResult as ScanResult
 from .checkpoints import SkippedCheckpoint as SkippedCheckpoint
 from .checkpoints import policy_weights_hash as policy_weights_hash
 from .checkpoints import resolve_factory as resolve_factory
-from .acquisition import upper_confidence_bound as upper_confidence_bound
 from .distances import action_distances as action_distances
 from .fqe import FQE as FQE
 from .fqe import FQEDivergenceWarning as FQEDivergenceWarning

@@ -173,7 +173,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         float((g_k * de).sum()) * s2k + float(g_len),
         float(g_k.sum()) * bias + float(g_bias),
     ]
-    g_vope = 0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
+    g_vope = (
+        0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
+    )
     if data.fit_ope:
         grad.extend((rho * g_vope.sum(1) + g_rho).tolist())
     if data.fit_ret:
@@ -217,7 +219,11 @@ def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float
     sq = np.sqrt(prec)
     scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
     for attempt in range(6):
-        kj = kmat if attempt == 0 else kmat + jitter * 100.0 ** (attempt - 1) * scale_diag * np.eye(k_n)
+        kj = (
+            kmat
+            if attempt == 0
+            else kmat + jitter * 100.0 ** (attempt - 1) * scale_diag * np.eye(k_n)
+        )
         b = sq[:, None] * kj * sq[None, :]
         b[np.diag_indices(k_n)] += 1.0
         try:

@@ -50,7 +50,9 @@ def expected_improvement(posterior: PolicyPosterior, best: float | None = None) 
     diff = mean - incumbent
     safe = std.clamp_min(1e-300)
     z = diff / safe
-    normal = torch.distributions.Normal(torch.zeros((), dtype=mean.dtype), torch.ones((), dtype=mean.dtype))
+    normal = torch.distributions.Normal(
+        torch.zeros((), dtype=mean.dtype), torch.ones((), dtype=mean.dtype)
+    )
     ei = diff * normal.cdf(z) + std * torch.exp(-0.5 * z.square()) / math.sqrt(2 * math.pi)
     return torch.where(std > 0, ei, diff.clamp_min(0.0))
 

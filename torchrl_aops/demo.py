@@ -1,6 +1,6 @@
 """A short selection benchmark on the built-in synthetic policy set (no data needed).
 
-    python -m torchrl_aops.demo --experiments 10 --policies 30 --budget 30
+python -m torchrl_aops.demo --experiments 10 --policies 30 --budget 30
 """
 
 from __future__ import annotations
@@ -22,7 +22,9 @@ METHODS = {
 }
 
 
-def run(experiments: int = 10, policies: int = 30, budget: int = 30, seed: int = 0) -> dict[str, np.ndarray]:
+def run(
+    experiments: int = 10, policies: int = 30, budget: int = 30, seed: int = 0
+) -> dict[str, np.ndarray]:
     """Normalised simple regret `(experiments, budget)` of each method, and of OPE alone."""
     out: dict[str, list] = {m: [] for m in METHODS}
     out["OPE alone"] = []

@@ -28,7 +28,9 @@ def _as_tensor(x, name: str) -> torch.Tensor:
         try:
             return torch.as_tensor(np.asarray(x))
         except (TypeError, ValueError) as err:
-            raise TypeError(f"Expected `{name}` to be a tensor or array, got {type(x).__name__}.") from err
+            raise TypeError(
+                f"Expected `{name}` to be a tensor or array, got {type(x).__name__}."
+            ) from err
     raise TypeError(f"Expected `{name}` to be a tensor or array, got {type(x).__name__}.")
 
 
@@ -123,15 +125,21 @@ def as_distance_matrix(distances, *, name: str = "distances") -> torch.Tensor:
     """
     d = _as_tensor(distances, name)
     if d.ndim != 2 or d.shape[0] != d.shape[1]:
-        raise ValueError(f"Expected `{name}` to be a square (K, K) matrix, got shape {tuple(d.shape)}.")
+        raise ValueError(
+            f"Expected `{name}` to be a square (K, K) matrix, got shape {tuple(d.shape)}."
+        )
     if d.shape[0] == 0:
-        raise ValueError(f"Expected `{name}` to hold at least one policy, got shape {tuple(d.shape)}.")
+        raise ValueError(
+            f"Expected `{name}` to hold at least one policy, got shape {tuple(d.shape)}."
+        )
     d = d.to(torch.float64)
     if not bool(torch.isfinite(d).all()):
         raise ValueError(f"Expected `{name}` to be finite, got nan or inf entries.")
     if bool((d < 0).any()):
         i, j = (d < 0).nonzero()[0].tolist()
-        raise ValueError(f"Expected `{name}` to be non-negative, got {d[i, j].item():.4g} at ({i}, {j}).")
+        raise ValueError(
+            f"Expected `{name}` to be non-negative, got {d[i, j].item():.4g} at ({i}, {j})."
+        )
     tol = 1e-6 * max(1.0, float(d.abs().max()))
     asym = (d - d.T).abs()
     if bool((asym > tol).any()):
@@ -141,7 +149,9 @@ def as_distance_matrix(distances, *, name: str = "distances") -> torch.Tensor:
             f"but {d[j, i].item():.6g} at ({j}, {i})."
         )
     if bool((d.diagonal().abs() > tol).any()):
-        raise ValueError(f"Expected `{name}` to have a zero diagonal, got {d.diagonal().max().item():.4g}.")
+        raise ValueError(
+            f"Expected `{name}` to have a zero diagonal, got {d.diagonal().max().item():.4g}."
+        )
     d = 0.5 * (d + d.T)
     d.fill_diagonal_(0.0)
     return d

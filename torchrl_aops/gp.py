@@ -32,15 +32,15 @@ from typing import Literal
 import gpytorch
 import numpy as np
 import torch
-from scipy.optimize import minimize
 from gpytorch.constraints import GreaterThan
 from gpytorch.means import ConstantMean
 from gpytorch.priors import NormalPrior
+from scipy.optimize import minimize
 
 from ._gp_objective import ObjectiveData, evaluate, unpack
 from ._gp_objective import posterior as _posterior
-from .noise import fit_variance_prior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
+from .noise import fit_variance_prior
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 from .priors import InverseGammaPrior
@@ -143,7 +143,9 @@ class PolicyGP(gpytorch.Module):
             raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
         self.mean_kind = mean
         if noise not in ("heteroscedastic", "homoscedastic"):
-            raise ValueError(f"Expected `noise` in ('heteroscedastic', 'homoscedastic'), got {noise!r}.")
+            raise ValueError(
+                f"Expected `noise` in ('heteroscedastic', 'homoscedastic'), got {noise!r}."
+            )
         self.priors = priors if priors is not None else GPPriors()
         self.noise = "homoscedastic" if tie_noise else noise
         self.tie_noise = bool(tie_noise)
@@ -157,7 +159,9 @@ class PolicyGP(gpytorch.Module):
         self.covar_module = policy_kernel(
             base.distances,
             kernel,
-            lengthscale_prior=InverseGammaPrior.from_mode(p.lengthscale[0] * median, p.lengthscale[1]),
+            lengthscale_prior=InverseGammaPrior.from_mode(
+                p.lengthscale[0] * median, p.lengthscale[1]
+            ),
             outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
             bias_prior=InverseGammaPrior.from_mode(*p.bias),
         )
@@ -228,7 +232,9 @@ class PolicyGP(gpytorch.Module):
         with torch.no_grad():
             self.distance_kernel.lengthscale = median
             self.covar_module.kernels[0].outputscale = 1.0
-            self.covar_module.kernels[1].constant = torch.tensor(10.0 / scale**2, dtype=torch.float64)
+            self.covar_module.kernels[1].constant = torch.tensor(
+                10.0 / scale**2, dtype=torch.float64
+            )
             self.mean_module.constant.zero_()
         self._set("raw_ope_noise", noise)
         self._set("raw_return_noise", noise)
@@ -252,9 +258,9 @@ class PolicyGP(gpytorch.Module):
         k.set_distances(distances)
         median = _median_distance(k.distances)
         p = self.priors
-        k.lengthscale_prior = InverseGammaPrior.from_mode(p.lengthscale[0] * median, p.lengthscale[1]).to(
-            torch.float64
-        )
+        k.lengthscale_prior = InverseGammaPrior.from_mode(
+            p.lengthscale[0] * median, p.lengthscale[1]
+        ).to(torch.float64)
         self._prior_cache = None
 
     # ------------------------------------------------------------------ the math
@@ -438,7 +444,12 @@ class PolicyGP(gpytorch.Module):
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
         h = self.hyperparameters()
-        theta = [h["mean"], math.log(h["outputscale"]), math.log(h["lengthscale"]), math.log(h["bias"])]
+        theta = [
+            h["mean"],
+            math.log(h["outputscale"]),
+            math.log(h["lengthscale"]),
+            math.log(h["bias"]),
+        ]
         m = data.ope.shape[0]
         if data.fit_ope:
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
@@ -472,7 +483,9 @@ class PolicyGP(gpytorch.Module):
             return 0.0
         return (float(vals.min()) - centre) / scale
 
-    def fit(self, obs: PolicyObservations, *, max_iter: int = 100, tolerance: float = 1e-6) -> float:
+    def fit(
+        self, obs: PolicyObservations, *, max_iter: int = 100, tolerance: float = 1e-6
+    ) -> float:
         """MAP fit of the hyper-parameters (L-BFGS-B), warm-started from their current values.
 
         The return-noise spread across policies (heteroscedastic noise) is
@@ -494,7 +507,12 @@ class PolicyGP(gpytorch.Module):
             mean_bounds = (m_fix, m_fix)
         else:
             mean_bounds = (-20.0, 20.0)
-        bounds = [mean_bounds, (lo_n, hi_n), (math.log(1e-3 * median), math.log(1e3 * median)), (lo_n, hi_n)]
+        bounds = [
+            mean_bounds,
+            (lo_n, hi_n),
+            (math.log(1e-3 * median), math.log(1e3 * median)),
+            (lo_n, hi_n),
+        ]
         bounds += [(lo_n, hi_n)] * (len(theta0) - 4)
         theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
         f0 = evaluate(theta0, data, fixed, want_grad=False)[0]

@@ -72,7 +72,9 @@ class IndependentModel:
         ope_m2 = (have * (ope0 - ope_mean).square()).sum(0)
         n = obs.count
         t = t_ope + n
-        mean = torch.where(t > 0, (t_ope * ope_mean + n * obs.mean) / t.clamp_min(1), torch.zeros_like(t))
+        mean = torch.where(
+            t > 0, (t_ope * ope_mean + n * obs.mean) / t.clamp_min(1), torch.zeros_like(t)
+        )
         # Chan et al.'s merge of two groups' scatter.
         scatter = ope_m2 + obs.m2 + t_ope * n / t.clamp_min(1) * (obs.mean - ope_mean).square()
         return t, mean, scatter

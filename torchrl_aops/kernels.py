@@ -52,7 +52,9 @@ class PolicyDistanceKernel(Kernel):
         super().__init__(**kwargs)
         self.kernel_name = kernel
         self.nu = _NU[kernel]
-        self.register_buffer("distances", as_distance_matrix(distances).to(torch.get_default_dtype()))
+        self.register_buffer(
+            "distances", as_distance_matrix(distances).to(torch.get_default_dtype())
+        )
 
     @property
     def num_policies(self) -> int:

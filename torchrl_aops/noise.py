@@ -23,9 +23,8 @@ producing an absurd `alpha`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -105,11 +104,15 @@ def fit_variance_prior(
     def negative_log_posterior(log_a: float) -> float:
         a = math.exp(log_a)
         b = a * m
-        ll = (a * math.log(b) - gammaln(a) + gammaln(a + half) - (a + half) * np.log(b + 0.5 * s)).sum()
+        ll = (
+            a * math.log(b) - gammaln(a) + gammaln(a + half) - (a + half) * np.log(b + 0.5 * s)
+        ).sum()
         return -(ll - 0.5 * ((log_a - la0) / alpha_spread) ** 2)
 
     res = minimize_scalar(
-        negative_log_posterior, bounds=(math.log(1e-2), math.log(1e3)), method="bounded",
+        negative_log_posterior,
+        bounds=(math.log(1e-2), math.log(1e3)),
+        method="bounded",
         options={"xatol": 1e-4, "maxiter": max_iter},
     )
     a = math.exp(float(res.x))

@@ -74,8 +74,14 @@ class PolicyObservations:
         """Append one policy with OPE values `(M,)` (nan for none) and no returns."""
         self.ope = torch.cat([self.ope, ope_column.reshape(-1, 1).to(self.ope)], dim=1)
         if self.ope_stderr is not None:
-            col = stderr_column if stderr_column is not None else torch.full_like(ope_column, float("nan"))
-            self.ope_stderr = torch.cat([self.ope_stderr, col.reshape(-1, 1).to(self.ope_stderr)], 1)
+            col = (
+                stderr_column
+                if stderr_column is not None
+                else torch.full_like(ope_column, float("nan"))
+            )
+            self.ope_stderr = torch.cat(
+                [self.ope_stderr, col.reshape(-1, 1).to(self.ope_stderr)], 1
+            )
         z = torch.zeros(1, dtype=torch.float64)
         self.count = torch.cat([self.count, z])
         self.mean = torch.cat([self.mean, z])

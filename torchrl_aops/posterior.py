@@ -29,7 +29,9 @@ class PolicyPosterior:
         covariance_fn: Callable[[], torch.Tensor] | None = None,
     ):
         if covariance is None and (covariance_fn is None or variance is None):
-            raise ValueError("PolicyPosterior needs `covariance`, or `variance` and `covariance_fn`.")
+            raise ValueError(
+                "PolicyPosterior needs `covariance`, or `variance` and `covariance_fn`."
+            )
         self.mean = mean
         self._covariance = covariance
         self._variance = variance

@@ -31,7 +31,9 @@ def _vector(x, name: str, length: int | None) -> torch.Tensor:
         try:
             t = torch.as_tensor(np.asarray(x, dtype=np.float64))
         except (TypeError, ValueError) as err:
-            raise TypeError(f"Expected `{name}` to be a tensor or array of numbers, got {type(x).__name__}.") from err
+            raise TypeError(
+                f"Expected `{name}` to be a tensor or array of numbers, got {type(x).__name__}."
+            ) from err
     return t
 
 
@@ -254,12 +256,20 @@ class ActivePolicySelector:
             try:
                 return self._names.index(policy)
             except ValueError:
-                raise ValueError(f"Unknown policy name {policy!r}; known names: {self._names[:10]}...") from None
-        if isinstance(policy, (bool, np.bool_)) or not isinstance(policy, (numbers.Integral, torch.Tensor)):
-            raise TypeError(f"Expected `policy` to be an int index or a name, got {type(policy).__name__}.")
+                raise ValueError(
+                    f"Unknown policy name {policy!r}; known names: {self._names[:10]}..."
+                ) from None
+        if isinstance(policy, (bool, np.bool_)) or not isinstance(
+            policy, (numbers.Integral, torch.Tensor)
+        ):
+            raise TypeError(
+                f"Expected `policy` to be an int index or a name, got {type(policy).__name__}."
+            )
         if isinstance(policy, torch.Tensor):
             if policy.numel() != 1 or policy.is_floating_point():
-                raise TypeError(f"Expected `policy` to be an integer scalar, got tensor {policy!r}.")
+                raise TypeError(
+                    f"Expected `policy` to be an integer scalar, got tensor {policy!r}."
+                )
             policy = int(policy)
         policy = int(policy)
         if not 0 <= policy < self.num_policies:
@@ -277,7 +287,9 @@ class ActivePolicySelector:
         k = self.index(policy)
         if isinstance(value, torch.Tensor):
             if value.numel() != 1:
-                raise ValueError(f"Expected one return for `value`, got a tensor of shape {tuple(value.shape)}.")
+                raise ValueError(
+                    f"Expected one return for `value`, got a tensor of shape {tuple(value.shape)}."
+                )
             value = value.item()
         if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
             raise TypeError(f"Expected `value` to be a real number, got {type(value).__name__}.")
@@ -296,14 +308,18 @@ class ActivePolicySelector:
         """Record several returns; all are validated before any is recorded."""
         policies, values = list(policies), list(values)
         if len(policies) != len(values):
-            raise ValueError(f"Expected as many `values` as `policies`, got {len(values)} and {len(policies)}.")
+            raise ValueError(
+                f"Expected as many `values` as `policies`, got {len(values)} and {len(policies)}."
+            )
         probe = ActivePolicySelector.__new__(ActivePolicySelector)
         probe._names, probe._distances = self._names, self._distances
-        for p, v in zip(policies, values):
+        for p, v in zip(policies, values, strict=True):
             probe.index(p)
             if not (isinstance(v, numbers.Real) and math.isfinite(float(v))):
-                raise ValueError(f"Expected finite returns in `values`, got {v!r} for policy {p!r}.")
-        for p, v in zip(policies, values):
+                raise ValueError(
+                    f"Expected finite returns in `values`, got {v!r} for policy {p!r}."
+                )
+        for p, v in zip(policies, values, strict=True):
             self.observe(p, v)
 
     def _refit(self) -> None:
@@ -436,7 +452,9 @@ class ActivePolicySelector:
         row = _vector(distances, "distances", k).flatten()
         if row.numel() == k + 1:
             if abs(float(row[-1])) > 1e-8:
-                raise ValueError(f"Expected the last entry of `distances` (self-distance) to be 0, got {float(row[-1])}.")
+                raise ValueError(
+                    f"Expected the last entry of `distances` (self-distance) to be 0, got {float(row[-1])}."
+                )
             row = row[:k]
         if row.numel() != k:
             raise ValueError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
@@ -447,7 +465,9 @@ class ActivePolicySelector:
             col = torch.full((m,), float("nan"), dtype=torch.float64)
         else:
             if m == 0:
-                raise ValueError("This selector was built without OPE; pass `ope=None` for new policies.")
+                raise ValueError(
+                    "This selector was built without OPE; pass `ope=None` for new policies."
+                )
             col = _vector(ope, "ope", m).flatten()
             if col.numel() != m or bool(torch.isinf(col).any()):
                 raise ValueError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
@@ -457,7 +477,9 @@ class ActivePolicySelector:
                 raise ValueError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
             err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
             if err_col.numel() != m or bool((err_col < 0).any()):
-                raise ValueError(f"Expected `ope_stderr` with {m} value(s) >= 0, got {err_col.tolist()}.")
+                raise ValueError(
+                    f"Expected `ope_stderr` with {m} value(s) >= 0, got {err_col.tolist()}."
+                )
         name = str(k) if name is None else name
         if not isinstance(name, str):
             raise TypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
@@ -511,7 +533,9 @@ class ActivePolicySelector:
         self._names = list(state["names"])
         stderr = state["ope_stderr"]
         self._obs = PolicyObservations.empty(
-            self._distances.shape[0], ope=state["ope"].clone(), ope_stderr=None if stderr is None else stderr.clone()
+            self._distances.shape[0],
+            ope=state["ope"].clone(),
+            ope_stderr=None if stderr is None else stderr.clone(),
         )
         self._history = []
         for k, v in state["history"]:
