@@ -110,8 +110,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     nu_dof = np.maximum(n - 1.0, 0.0)
     if data.hetero_alpha is not None:
         a = data.hetero_alpha
-        dv = a / (a + 0.5 * nu_dof)
-        ret_var = (a * s2r + 0.5 * data.m2) / (a + 0.5 * nu_dof)
+        den = np.maximum(a + 0.5 * nu_dof - 1.0, a)
+        dv = a / den
+        ret_var = (a * s2r + 0.5 * data.m2) / den
     else:
         dv = np.ones(k_n)
         ret_var = np.full(k_n, s2r)
@@ -208,7 +209,7 @@ def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float
     nu_dof = np.maximum(n - 1.0, 0.0)
     if data.hetero_alpha is not None:
         a = data.hetero_alpha
-        ret_var = (a * s2r + 0.5 * data.m2) / (a + 0.5 * nu_dof)
+        ret_var = (a * s2r + 0.5 * data.m2) / np.maximum(a + 0.5 * nu_dof - 1.0, a)
     else:
         ret_var = np.full(k_n, s2r)
     prec_ope = data.mask / ope_var

@@ -289,8 +289,11 @@ class PolicyGP(gpytorch.Module):
             ope_var = known + (ope_var if self.learn_ope_noise else 1e-6)
         if self.noise == "heteroscedastic":
             a = self.variance_alpha
-            ret_var = (a * self.return_noise + 0.5 * obs.m2 / scale**2) / (
-                a + 0.5 * (obs.count - 1.0).clamp_min(0.0)
+            dof = (obs.count - 1.0).clamp_min(0.0)
+            # Variance of the Student-t marginal of the returns (moment matched), not the
+            # plug-in 1/E[1/v]: a few lucky returns of an erratic policy stay uncertain.
+            ret_var = (a * self.return_noise + 0.5 * obs.m2 / scale**2) / torch.maximum(
+                a + 0.5 * dof - 1.0, a
             )
         else:
             ret_var = self.return_noise.expand(k)

@@ -1,0 +1,87 @@
+"""Shared fixtures of the pipeline, CLI, hook and report tests: tiny CartPole policies and data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+
+FAST_FQE = {
+    "num_steps": 150,
+    "hidden_sizes": (16,),
+    "num_bootstrap": 2,
+    "min_steps": 50,
+    "lstd_every": 50,
+    "batch_size": 128,
+}
+
+
+def make_policy() -> nn.Module:
+    """A small Q-value actor for CartPole-v1 (one-hot actions)."""
+    from torchrl.data import OneHot
+    from torchrl.modules import QValueActor
+
+    net = nn.Sequential(nn.Linear(4, 8), nn.Tanh(), nn.Linear(8, 2))
+    return QValueActor(net, in_keys=["observation"], spec=OneHot(2))
+
+
+def make_env():
+    """CartPole-v1 with episode starts marked (`is_init`), as FQE needs in the data."""
+    from torchrl.envs import GymEnv, InitTracker, TransformedEnv
+
+    return TransformedEnv(GymEnv("CartPole-v1"), InitTracker())
+
+
+def write_checkpoints(directory: Path, num: int = 4, seed: int = 0) -> list[nn.Module]:
+    """`num` TorchRL checkpoints of random policies via `CheckpointRotation`."""
+    from torchrl.checkpoint import Checkpoint, CheckpointRotation
+
+    torch.manual_seed(seed)
+    rotation = CheckpointRotation(directory, keep_last=num + 5)
+    policies = []
+    for i in range(num):
+        policy = make_policy()
+        with torch.no_grad():  # make the candidates clearly different
+            policy.module[0].module[-1].bias.add_(torch.tensor([i - num / 2.0, 0.0]))
+        rotation.save(Checkpoint(policy=policy), step=(i + 1) * 100)
+        policies.append(policy)
+    return policies
+
+
+def write_dataset(directory: Path, frames: int = 400, seed: int = 0):
+    """A random-policy CartPole dataset dumped with `rb.dumps(directory)`; returns the buffer."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs.utils import RandomPolicy
+
+    env = make_env()
+    env.set_seed(seed)
+    data = env.rollout(
+        frames, RandomPolicy(env.action_spec), auto_reset=True, break_when_any_done=False
+    )
+    rb = ReplayBuffer(storage=LazyTensorStorage(frames))
+    rb.extend(data.reshape(-1))
+    rb.dumps(directory)
+    env.close()
+    return rb
+
+
+def slow_env():
+    """CartPole-v1 whose steps take 4 ms longer, so a run can be killed mid-way."""
+    import time
+
+    from torchrl.envs import GymEnv
+
+    class _SlowCartPole(GymEnv):
+        def _step(self, tensordict):
+            time.sleep(0.004)
+            return super()._step(tensordict)
+
+    return _SlowCartPole("CartPole-v1")
+
+
+def write_corrupt_checkpoint(directory: Path) -> None:
+    """A checkpoint directory whose manifest is not JSON."""
+    bad = directory / "checkpoint-000000099999"
+    bad.mkdir(parents=True)
+    (bad / "manifest.json").write_text("{not json")
