@@ -17,6 +17,7 @@ from .checkpoints import SkippedCheckpoint as SkippedCheckpoint
 from .checkpoints import policy_weights_hash as policy_weights_hash
 from .checkpoints import resolve_factory as resolve_factory
 from .distances import action_distances as action_distances
+from .fingerprint import PolicyFingerprint as PolicyFingerprint
 from .fqe import FQE as FQE
 from .fqe import FQEDivergenceWarning as FQEDivergenceWarning
 from .fqe import FQEResult as FQEResult
@@ -25,8 +26,11 @@ from .gp import PolicyGP as PolicyGP
 from .independent import IndependentModel as IndependentModel
 from .kernels import PolicyDistanceKernel as PolicyDistanceKernel
 from .observations import PolicyObservations as PolicyObservations
+from .pipeline import SelectionResult as SelectionResult
+from .pipeline import select_checkpoints as select_checkpoints
 from .posterior import PolicyPosterior as PolicyPosterior
 from .priors import InverseGammaPrior as InverseGammaPrior
+from .report import write_report as write_report
 from .rollouts import EpisodeResult as EpisodeResult
 from .rollouts import RolloutRunner as RolloutRunner
 from .rollouts import discounted_return as discounted_return
@@ -60,6 +64,10 @@ __all__ = sorted(
         "IndependentModel",
         "InverseGammaPrior",
         "PolicyDistanceKernel",
+        "PolicyFingerprint",
+        "SelectionResult",
+        "select_checkpoints",
+        "write_report",
         "PolicyGP",
         "PolicyObservations",
         "PolicyPosterior",
