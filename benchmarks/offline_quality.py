@@ -1,0 +1,150 @@
+"""Offline quality of FQE on the ground-truth zoos, and the cost of fingerprinting.
+
+For each zoo (built on first use into the cache, see ``benchmarks/build_zoo.py``)
+this fits ``FQE(policies, gamma=0.99)`` on the zoo's offline dataset and
+compares its values with the true discounted values:
+
+- Spearman rank correlation (targets: >= 0.8),
+- normalised regret@1: ``(best true - true of FQE's top pick) / (best - worst)`` (target <= 0.1),
+- normalised MAE: ``mean |FQE - true| / (best - worst)``,
+
+and times ``PolicyFingerprint(num_states=1000)`` on the K policies. Run::
+
+    python benchmarks/offline_quality.py [--zoo cartpole_v1] [--fast]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+import torch
+from torchrl_aops.integrations.zoo import ZOO_NAMES, get_zoo
+
+from torchrl_aops.fingerprint import PolicyFingerprint
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 1..n with ties given their average rank."""
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    for v in np.unique(x):
+        tie = x == v
+        ranks[tie] = ranks[tie].mean()
+    return ranks
+
+
+def spearman(x, y) -> float:
+    """Spearman rank correlation of two 1-d arrays (nan if one of them is constant)."""
+    rx, ry = _ranks(np.asarray(x, float)), _ranks(np.asarray(y, float))
+    if rx.std() == 0 or ry.std() == 0:
+        return float("nan")
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def quality(estimate, truth) -> dict[str, float]:
+    """Spearman, normalised regret@1 and normalised MAE of `estimate` against `truth`."""
+    est, tru = np.asarray(estimate, float), np.asarray(truth, float)
+    width = tru.max() - tru.min()
+    ok = np.isfinite(est)
+    pick = int(np.nanargmax(np.where(ok, est, -np.inf)))
+    return {
+        "spearman": spearman(est[ok], tru[ok]),
+        "regret@1": float((tru.max() - tru[pick]) / width),
+        "nmae": float(np.abs(est[ok] - tru[ok]).mean() / width),
+        "pick": pick,
+    }
+
+
+def fingerprint_cost(zoo, num_states: int = 1000) -> dict[str, float]:
+    fp = PolicyFingerprint(num_states=num_states, seed=0)
+    t0 = time.perf_counter()
+    fp.fit(zoo.dataset)
+    t1 = time.perf_counter()
+    actions = fp(zoo.policies)
+    t2 = time.perf_counter()
+    d = fp.distances(actions)
+    t3 = time.perf_counter()
+    return {
+        "fit_s": t1 - t0,
+        "actions_s": t2 - t1,
+        "distances_s": t3 - t2,
+        "num_states": actions.shape[1],
+        "mean_distance": float(d[~torch.eye(len(d), dtype=torch.bool)].mean()),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--zoo", choices=[*ZOO_NAMES, "all"], default="all")
+    parser.add_argument(
+        "--fast", action="store_true", help="use tiny zoos (a smoke test, not a benchmark)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="zoo seed")
+    parser.add_argument("--fqe-seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument(
+        "--fqe-steps", type=int, default=None, help="FQE num_steps (default: FQE's own default)"
+    )
+    parser.add_argument("--fqe-bootstrap", type=int, default=None, help="FQE num_bootstrap")
+    parser.add_argument("--no-early-stopping", action="store_true", help="FQE early_stopping=False")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from torchrl_aops.fqe import FQE
+
+    rows = []
+    for name in ZOO_NAMES if args.zoo == "all" else (args.zoo,):
+        t = time.perf_counter()
+        zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
+        t_zoo = time.perf_counter() - t
+        truth = zoo.true_values.numpy()
+        t = time.perf_counter()
+        options = {}
+        if args.fqe_steps is not None:
+            options["num_steps"] = args.fqe_steps
+            options["min_steps"] = min(1000, args.fqe_steps)
+        if args.fqe_bootstrap is not None:
+            options["num_bootstrap"] = args.fqe_bootstrap
+        if args.no_early_stopping:
+            options["early_stopping"] = False
+        fqe = FQE(zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed, progress=False, **options)
+        result = fqe.fit(zoo.dataset)
+        t_fqe = time.perf_counter() - t
+        q = quality(result.value.numpy(), truth)
+        fc = fingerprint_cost(zoo)
+        rows.append((name, q, fc))
+        print(f"\n== {name}: K={len(zoo.policies)}, dataset {len(zoo.dataset)} transitions ==")
+        print(f"zoo ready in {t_zoo:.1f}s (build times in zoo.json: {zoo.info['timings']})")
+        print(
+            f"true values {truth.min():.3f}..{truth.max():.3f}, "
+            f"max stderr {zoo.true_stderr.max():.4f} over {int(zoo.n_episodes.min())} episodes"
+        )
+        print(
+            f"FQE {options or 'defaults'} fit in {t_fqe:.1f}s, "
+            f"steps {result.num_steps.min().item()}..{result.num_steps.max().item()}"
+        )
+        for i, n in enumerate(zoo.policy_names):
+            print(
+                f"  {n:<22} true {truth[i]:8.3f} ± {zoo.true_stderr[i]:.3f}   "
+                f"FQE {result.value[i]:8.3f} ± {result.stderr[i]:.3f}"
+            )
+        print(
+            f"spearman {q['spearman']:.3f} (target >= 0.8)  regret@1 {q['regret@1']:.3f} "
+            f"(target <= 0.1)  nMAE {q['nmae']:.3f}  FQE pick {zoo.policy_names[q['pick']]}"
+        )
+        print(
+            f"fingerprint: {len(zoo.policies)} policies x {fc['num_states']} states in "
+            f"{fc['actions_s']:.3f}s (fit {fc['fit_s']:.3f}s, distances {fc['distances_s']:.3f}s)"
+        )
+    print("\nzoo                 spearman  regret@1  nMAE   fingerprint_s")
+    for name, q, fc in rows:
+        print(
+            f"{name:<18} {q['spearman']:9.3f} {q['regret@1']:9.3f} {q['nmae']:6.3f} "
+            f"{fc['actions_s']:10.3f}"
+        )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,316 @@
+"""Training loops, behaviour data and ground-truth rollouts for the policy zoos.
+
+Private helpers of :mod:`torchrl_aops.integrations.zoo`: a short TD3 run
+(dm-control cartpole swingup) and a short DQN run (gymnasium CartPole-v1),
+both with TorchRL losses and collectors, a behaviour dataset collected with
+TorchRL rollouts, and the true discounted value of every candidate measured
+with the raw simulators stepped in lockstep (one batched policy call per step).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.envs import EnvBase, ExplorationType, set_exploration_type
+
+StateDict = dict[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Budget of one zoo build (see ``zoo._BUILD_CONFIGS``)."""
+
+    seeds: int  # independent training runs
+    total_frames: int  # env steps per run
+    init_random_frames: int
+    frames_per_batch: int
+    updates_per_batch: int
+    snapshot_every: int  # frames between saved snapshots (a candidate each)
+    batch_size: int
+    lr: float
+    hidden: tuple[int, ...]
+    max_steps: int  # episode length cap (the task's own limit in full builds)
+    dataset_episodes: int
+    eval_episodes: int
+
+
+def _snapshot(module: torch.nn.Module) -> StateDict:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _collector(env_fn, policy, cfg: TrainConfig):
+    from torchrl.collectors import Collector
+
+    return Collector(
+        env_fn,
+        policy,
+        frames_per_batch=cfg.frames_per_batch,
+        total_frames=cfg.total_frames,
+        init_random_frames=cfg.init_random_frames,
+        auto_register_policy_transforms=False,
+    )
+
+
+def _buffer(capacity: int, batch_size: int):
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    return ReplayBuffer(storage=LazyTensorStorage(capacity), batch_size=batch_size)
+
+
+def train_td3(
+    env_fn: Callable[[], EnvBase],
+    make_actor: Callable[[], TensorDictModuleBase],
+    make_qnet: Callable[[], TensorDictModuleBase],
+    cfg: TrainConfig,
+    *,
+    seed: int,
+) -> list[tuple[int, StateDict]]:
+    """Short TD3 run (`torchrl.objectives.TD3Loss`); returns `(frames, actor state)` pairs."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import AdditiveGaussianModule
+    from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
+
+    torch.manual_seed(seed)
+    env = env_fn()
+    env.set_seed(seed)
+    actor, qnet = make_actor(), make_qnet()
+    with torch.no_grad():
+        qnet(actor(env.fake_tensordict()))
+    explore = TensorDictSequential(
+        actor,
+        AdditiveGaussianModule(
+            env.action_spec, sigma_init=0.2, sigma_end=0.2, annealing_num_steps=1
+        ),
+    )
+    loss = TD3Loss(
+        actor,
+        qnet,
+        action_spec=env.action_spec,
+        delay_actor=True,
+        delay_qvalue=True,
+        policy_noise=0.2,
+        noise_clip=0.5,
+    )
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=0.99)
+    updater = SoftUpdate(loss, tau=0.005)
+    opt_actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=cfg.lr)
+    opt_q = torch.optim.Adam(loss.qvalue_network_params.values(True, True), lr=cfg.lr)
+    rb = _buffer(cfg.total_frames, cfg.batch_size)
+    snapshots = [(0, _snapshot(actor))]
+    frames, n_updates = 0, 0
+    collector = _collector(lambda: env, explore, cfg)
+    for batch in collector:
+        frames += batch.numel()
+        rb.extend(batch.reshape(-1).exclude("collector"))
+        if frames >= cfg.init_random_frames:
+            for _ in range(cfg.updates_per_batch):
+                sample = rb.sample()
+                q_loss, _ = loss.value_loss(sample)
+                opt_q.zero_grad()
+                q_loss.backward()
+                opt_q.step()
+                n_updates += 1
+                if n_updates % 2 == 0:  # TD3's delayed policy update
+                    a_loss, _ = loss.actor_loss(sample)
+                    opt_actor.zero_grad()
+                    a_loss.backward()
+                    opt_actor.step()
+                    updater.step()
+        if frames % cfg.snapshot_every == 0:
+            snapshots.append((frames, _snapshot(actor)))
+    collector.shutdown()
+    return snapshots
+
+
+def train_dqn(
+    env_fn: Callable[[], EnvBase],
+    make_qnet: Callable[[], TensorDictModuleBase],
+    cfg: TrainConfig,
+    *,
+    seed: int,
+) -> list[tuple[int, StateDict]]:
+    """Short DQN run (`torchrl.objectives.DQNLoss`); returns `(frames, Q-net state)` pairs."""
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import EGreedyModule
+    from torchrl.objectives import DQNLoss, SoftUpdate
+
+    torch.manual_seed(seed)
+    env = env_fn()
+    env.set_seed(seed)
+    qnet = make_qnet()
+    greedy = EGreedyModule(
+        env.action_spec,
+        eps_init=1.0,
+        eps_end=0.05,
+        annealing_num_steps=max(1, cfg.total_frames // 2),
+    )
+    explore = TensorDictSequential(qnet, greedy)
+    loss = DQNLoss(qnet, action_space=env.action_spec, delay_value=True, double_dqn=True)
+    loss.make_value_estimator(gamma=0.99)
+    updater = SoftUpdate(loss, eps=0.99)
+    opt = torch.optim.Adam(loss.parameters(), lr=cfg.lr)
+    rb = _buffer(cfg.total_frames, cfg.batch_size)
+    snapshots = [(0, _snapshot(qnet))]
+    frames = 0
+    collector = _collector(lambda: env, explore, cfg)
+    for batch in collector:
+        frames += batch.numel()
+        greedy.step(batch.numel())
+        rb.extend(batch.reshape(-1).exclude("collector"))
+        if frames >= cfg.init_random_frames:
+            for _ in range(cfg.updates_per_batch):
+                out = loss(rb.sample())
+                opt.zero_grad()
+                out["loss"].backward()
+                opt.step()
+                updater.step()
+        if frames % cfg.snapshot_every == 0:
+            snapshots.append((frames, _snapshot(qnet)))
+    collector.shutdown()
+    return snapshots
+
+
+_DATASET_KEYS = (
+    "observation",
+    "action",
+    "step_count",
+    "is_init",
+    "done",
+    "terminated",
+    "truncated",
+    ("next", "observation"),
+    ("next", "reward"),
+    ("next", "done"),
+    ("next", "terminated"),
+    ("next", "truncated"),
+    ("next", "step_count"),
+    ("next", "is_init"),
+)
+
+
+def collect_dataset(
+    env: EnvBase,
+    behaviours: Sequence[Callable[[TensorDictBase], TensorDictBase]],
+    *,
+    episodes: int,
+    max_steps: int,
+    seed: int,
+):
+    """Roll out `episodes` episodes, each with a randomly drawn behaviour, into a replay buffer."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    gen = torch.Generator().manual_seed(seed)
+    env.set_seed(seed)
+    chunks = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(episodes):
+            b = behaviours[int(torch.randint(len(behaviours), (1,), generator=gen))]
+            td = env.rollout(max_steps, b, break_when_any_done=True)
+            keys = [k for k in _DATASET_KEYS if k in td.keys(True)]
+            chunks.append(td.select(*keys))
+    data = torch.cat(chunks, 0)
+    rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    rb.extend(data)
+    return rb
+
+
+def _policy_actions(policy: TensorDictModuleBase, obs: torch.Tensor) -> torch.Tensor:
+    td = TensorDict(observation=obs, batch_size=obs.shape[:1])
+    return policy(td).get("action")
+
+
+def true_values_dmc(
+    policies: Sequence[TensorDictModuleBase],
+    *,
+    episodes: int,
+    max_steps: int,
+    gamma: float,
+    seed: int,
+) -> np.ndarray:
+    """Discounted returns `(K, episodes)` of each policy on raw dm-control cartpole swingup.
+
+    Every policy runs on its own `episodes` raw `dm_control` environments, all
+    stepped in lockstep, so each step is one batched call per policy. The
+    observation is `concat(position, velocity)` in float32, as
+    `CatTensors` + `DoubleToFloat` give through TorchRL.
+    """
+    from dm_control import suite
+
+    k = len(policies)
+    envs = [
+        [
+            suite.load("cartpole", "swingup", task_kwargs={"random": seed + 1000 * i + e})
+            for e in range(episodes)
+        ]
+        for i in range(k)
+    ]
+    steps = [[env.reset() for env in row] for row in envs]
+    returns = np.zeros((k, episodes))
+    alive = np.ones((k, episodes), dtype=bool)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in range(max_steps):
+            disc = gamma**t
+            for i, policy in enumerate(policies):
+                obs = np.stack(
+                    [
+                        np.concatenate([ts.observation["position"], ts.observation["velocity"]])
+                        for ts in steps[i]
+                    ]
+                )
+                act = _policy_actions(policy, torch.as_tensor(obs, dtype=torch.float32)).numpy()
+                for e, env in enumerate(envs[i]):
+                    if not alive[i, e]:
+                        continue
+                    ts = env.step(act[e].astype(np.float64))
+                    steps[i][e] = ts
+                    returns[i, e] += disc * float(ts.reward or 0.0)
+                    if ts.last():
+                        alive[i, e] = False
+            if not alive.any():
+                break
+    return returns
+
+
+def true_values_gym(
+    policies: Sequence[TensorDictModuleBase],
+    *,
+    episodes: int,
+    max_steps: int,
+    gamma: float,
+    seed: int,
+) -> np.ndarray:
+    """Discounted returns `(K, episodes)` of each policy on gymnasium's vectorised CartPole-v1."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    k = len(policies)
+    venv = CartPoleVectorEnv(num_envs=k * episodes, max_episode_steps=max_steps)
+    obs, _ = venv.reset(seed=seed)
+    returns = np.zeros(k * episodes)
+    alive = np.ones(k * episodes, dtype=bool)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for t in range(max_steps):
+            o = torch.as_tensor(obs, dtype=torch.float32).reshape(k, episodes, -1)
+            act = torch.cat(
+                [_policy_actions(p, o[i]).reshape(episodes) for i, p in enumerate(policies)]
+            )
+            obs, rew, term, trunc, _ = venv.step(act.numpy().astype(np.int64))
+            returns += np.where(alive, gamma**t * rew, 0.0)
+            alive &= ~(term | trunc)
+            if not alive.any():
+                break
+    venv.close()
+    return returns.reshape(k, episodes)
+
+
+def summarise(returns: np.ndarray) -> tuple[list[float], list[float]]:
+    """Mean and standard error over episodes, per policy."""
+    n = returns.shape[1]
+    mean = returns.mean(1)
+    se = returns.std(1, ddof=1) / math.sqrt(n) if n > 1 else np.zeros_like(mean)
+    return mean.tolist(), se.tolist()

@@ -1,0 +1,527 @@
+"""Policy zoos with ground truth: real trained policies, an offline dataset, true values.
+
+Two zoos, built with TorchRL and the real simulators:
+
+- ``"cartpole_swingup"``: dm-control cartpole swingup (continuous, 1000-step
+  episodes) through :class:`torchrl.envs.DMControlEnv` + ``CatTensors`` +
+  ``DoubleToFloat``. Candidates are snapshots of short TD3 runs
+  (:class:`torchrl.objectives.TD3Loss`) from two seeds.
+- ``"cartpole_v1"``: gymnasium ``CartPole-v1`` (discrete, 500-step episodes)
+  through :class:`torchrl.envs.GymEnv`. Candidates are snapshots of short DQN
+  runs (:class:`torchrl.objectives.DQNLoss`, double DQN) from two seeds.
+
+The offline dataset of each zoo comes from a behaviour policy that is none of
+the candidates: every episode draws one snapshot (the untrained one included)
+and perturbs it (Gaussian action noise or uniform actions for swingup,
+epsilon-greedy for CartPole). The true value of each candidate is its mean
+discounted return (``gamma=0.99``) from the initial state over online
+episodes run in the raw simulator, with its standard error.
+
+A zoo directory holds::
+
+    zoo.json             # name, build settings and timings, one config per policy
+    true_values.json     # per policy: mean, stderr, n_episodes (and gamma)
+    dataset/             # ReplayBuffer.dumps(): the offline transitions
+    policies/<name>.pt   # each policy's state dict; make_policy(config) rebuilds it
+
+Requires the ``envs`` extra (``dm-control``, ``mujoco``, ``gymnasium``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from . import _zoo_training as _t
+
+ZooName = Literal["cartpole_swingup", "cartpole_v1"]
+ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
+CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
+GAMMA = 0.99
+_FORMAT_VERSION = 1
+
+__all__ = [
+    "CACHE_ENV_VAR",
+    "ZOO_NAMES",
+    "Zoo",
+    "build_zoo",
+    "default_zoo_dir",
+    "get_zoo",
+    "load_zoo",
+    "make_env",
+    "make_policy",
+]
+
+_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4}
+_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500}
+
+_BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
+    ("cartpole_swingup", False): _t.TrainConfig(
+        seeds=2,
+        total_frames=18_000,
+        init_random_frames=2_000,
+        frames_per_batch=500,
+        updates_per_batch=250,
+        snapshot_every=1_500,
+        batch_size=256,
+        lr=1e-3,
+        hidden=(64, 64),
+        max_steps=1000,
+        dataset_episodes=20,
+        eval_episodes=5,
+    ),
+    ("cartpole_swingup", True): _t.TrainConfig(
+        seeds=1,
+        total_frames=300,
+        init_random_frames=100,
+        frames_per_batch=50,
+        updates_per_batch=5,
+        snapshot_every=50,
+        batch_size=32,
+        lr=1e-3,
+        hidden=(16, 16),
+        max_steps=50,
+        dataset_episodes=2,
+        eval_episodes=2,
+    ),
+    ("cartpole_v1", False): _t.TrainConfig(
+        seeds=2,
+        total_frames=24_000,
+        init_random_frames=1_000,
+        frames_per_batch=100,
+        updates_per_batch=50,
+        snapshot_every=2_000,
+        batch_size=128,
+        lr=1e-3,
+        hidden=(64, 64),
+        max_steps=500,
+        dataset_episodes=300,
+        eval_episodes=100,
+    ),
+    ("cartpole_v1", True): _t.TrainConfig(
+        seeds=1,
+        total_frames=400,
+        init_random_frames=100,
+        frames_per_batch=50,
+        updates_per_batch=5,
+        snapshot_every=100,
+        batch_size=32,
+        lr=1e-3,
+        hidden=(16, 16),
+        max_steps=50,
+        dataset_episodes=3,
+        eval_episodes=3,
+    ),
+}
+
+
+def _check_name(name: str) -> str:
+    if name not in ZOO_NAMES:
+        raise ValueError(f"Expected `name` in {ZOO_NAMES}, got {name!r}.")
+    return name
+
+
+def default_zoo_dir(name: str) -> Path:
+    """Cache directory of a zoo: ``$TORCHRL_AOPS_CACHE/zoo/<name>``.
+
+    Without the variable: ``~/.cache/torchrl_aops/zoo/<name>``.
+    """
+    _check_name(name)
+    root = os.environ.get(CACHE_ENV_VAR)
+    base = Path(root).expanduser() if root else Path.home() / ".cache" / "torchrl_aops"
+    return base / "zoo" / name
+
+
+def make_env(name: str, *, seed: int = 0, max_steps: int | None = None):
+    """The TorchRL environment of a zoo, with ``observation``, ``step_count`` and ``is_init`` keys.
+
+    Args:
+        name: one of :data:`ZOO_NAMES`.
+        seed: environment seed.
+        max_steps: cap on the episode length (a ``StepCounter`` truncation);
+            ``None`` keeps the task's own limit (1000 steps for swingup, 500
+            for CartPole-v1).
+
+    Returns:
+        A :class:`torchrl.envs.TransformedEnv`.
+    """
+    from torchrl.envs import (
+        CatTensors,
+        Compose,
+        DMControlEnv,
+        DoubleToFloat,
+        GymEnv,
+        InitTracker,
+        StepCounter,
+        TransformedEnv,
+    )
+
+    _check_name(name)
+    if name == "cartpole_swingup":
+        base = DMControlEnv("cartpole", "swingup")
+        transform = Compose(
+            CatTensors(["position", "velocity"], "observation"),
+            DoubleToFloat(),
+            StepCounter(max_steps),
+            InitTracker(),
+        )
+    else:
+        base = GymEnv("CartPole-v1", categorical_action_encoding=True)
+        transform = Compose(StepCounter(max_steps), InitTracker())
+    env = TransformedEnv(base, transform)
+    env.set_seed(seed)
+    return env
+
+
+def make_policy(config: dict[str, Any]) -> TensorDictModuleBase:
+    """Rebuild a zoo policy module (untrained weights) from its config in ``zoo.json``.
+
+    Args:
+        config: ``{"type": "td3_actor", "obs_dim", "action_dim", "hidden"}``
+            (a deterministic tanh MLP writing ``"action"`` in `[-1, 1]`) or
+            ``{"type": "dqn_qvalue", "obs_dim", "n_actions", "hidden"}`` (a
+            :class:`torchrl.modules.QValueActor` writing the greedy integer
+            ``"action"`` and ``"action_value"``).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> p = make_policy({"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": [8]})
+        >>> p(TensorDict(observation=torch.zeros(3, 5), batch_size=[3]))["action"].shape
+        torch.Size([3, 1])
+    """
+    from tensordict.nn import TensorDictModule
+    from torchrl.data import Categorical
+    from torchrl.modules import MLP, QValueActor
+
+    kind = config.get("type")
+    hidden = list(config.get("hidden", (64, 64)))
+    if kind == "td3_actor":
+        mlp = MLP(
+            in_features=config["obs_dim"], out_features=config["action_dim"], num_cells=hidden
+        )
+        return TensorDictModule(
+            nn.Sequential(mlp, nn.Tanh()), in_keys=["observation"], out_keys=["action"]
+        )
+    if kind == "dqn_qvalue":
+        mlp = MLP(in_features=config["obs_dim"], out_features=config["n_actions"], num_cells=hidden)
+        return QValueActor(mlp, in_keys=["observation"], spec=Categorical(config["n_actions"]))
+    raise ValueError(
+        f"Expected `config['type']` in ('td3_actor', 'dqn_qvalue'), got {kind!r}; "
+        "pass a policy config read from a zoo's zoo.json."
+    )
+
+
+def _qnet_for_td3(obs_dim: int, action_dim: int, hidden) -> TensorDictModuleBase:
+    from torchrl.modules import MLP, ValueOperator
+
+    mlp = MLP(in_features=obs_dim + action_dim, out_features=1, num_cells=list(hidden))
+    return ValueOperator(mlp, in_keys=["observation", "action"])
+
+
+@dataclass
+class Zoo:
+    """A loaded policy zoo.
+
+    Attributes:
+        name: the zoo's name.
+        dataset: the offline transitions, a :class:`torchrl.data.ReplayBuffer`.
+        policies: the `K` candidate policy modules (read ``"observation"``,
+            write ``"action"``).
+        policy_names: `K` names (``"seed<r>_frames<n>"``).
+        true_values: `(K,)` float64 mean discounted return (``gamma``).
+        true_stderr: `(K,)` float64 standard error of ``true_values``.
+        n_episodes: `(K,)` int64 online episodes behind each true value.
+        gamma: the discount.
+        path: the directory the zoo was loaded from.
+        info: the rest of ``zoo.json`` (build settings, timings, versions).
+    """
+
+    name: str
+    dataset: Any
+    policies: list[TensorDictModuleBase]
+    policy_names: list[str]
+    true_values: torch.Tensor
+    true_stderr: torch.Tensor
+    n_episodes: torch.Tensor
+    gamma: float
+    path: Path
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def make_env(self, *, seed: int = 0):
+        """The zoo's TorchRL environment (episode cap as in the build)."""
+        cap = self.info.get("train_config", {}).get("max_steps")
+        return make_env(
+            self.name, seed=seed, max_steps=None if cap == _TASK_STEPS[self.name] else cap
+        )
+
+
+def _policy_config(name: str, hidden) -> dict[str, Any]:
+    if name == "cartpole_swingup":
+        return {"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": list(hidden)}
+    return {"type": "dqn_qvalue", "obs_dim": 4, "n_actions": 2, "hidden": list(hidden)}
+
+
+def _behaviours(name: str, snapshots, cfg: _t.TrainConfig, seed: int, env) -> list[Callable]:
+    """Perturbed snapshots: the behaviour mixture that writes the offline dataset."""
+    gen = torch.Generator().manual_seed(seed + 7)
+    config = _policy_config(name, cfg.hidden)
+    out: list[Callable[[TensorDictBase], TensorDictBase]] = []
+    for _, state in snapshots:
+        p = make_policy(config)
+        p.load_state_dict(state)
+        if name == "cartpole_swingup":
+            for sigma in (0.3, 0.6):
+                out.append(_gaussian_behaviour(p, sigma, gen))
+        else:
+            for eps in (0.1, 0.3):
+                out.append(_egreedy_behaviour(p, eps, gen))
+    spec = env.action_spec
+    out.append(lambda td: td.set("action", spec.rand(td.batch_size)))
+    return out
+
+
+def _gaussian_behaviour(policy, sigma: float, gen: torch.Generator):
+    def act(td: TensorDictBase) -> TensorDictBase:
+        a = policy(td).get("action")
+        return td.set("action", (a + sigma * torch.randn(a.shape, generator=gen)).clamp(-1.0, 1.0))
+
+    return act
+
+
+def _egreedy_behaviour(policy, eps: float, gen: torch.Generator):
+    def act(td: TensorDictBase) -> TensorDictBase:
+        a = policy(td).get("action")
+        flip = torch.rand(a.shape, generator=gen) < eps
+        rand = torch.randint(2, a.shape, generator=gen, dtype=a.dtype)
+        return td.set("action", torch.where(flip, rand, a))
+
+    return act
+
+
+def build_zoo(
+    name: str,
+    out_dir: str | os.PathLike | None = None,
+    *,
+    seed: int = 0,
+    fast: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> Zoo:
+    """Train the candidates, collect the dataset, measure true values and save the zoo.
+
+    Args:
+        name: one of :data:`ZOO_NAMES`.
+        out_dir: where to write the zoo; default :func:`default_zoo_dir`. An
+            existing zoo there is replaced; the write is atomic (a temporary
+            sibling directory renamed at the end).
+        seed: seeds the training runs (``seed``, ``seed + 1``, …), the dataset
+            and the evaluation episodes.
+        fast: a tiny build (seconds, few candidates, 50-step episodes) for tests.
+        log: optional callback receiving one line per stage.
+
+    Returns:
+        The built :class:`Zoo`, loaded back from ``out_dir``.
+    """
+    _check_name(name)
+    cfg = _BUILD_CONFIGS[(name, bool(fast))]
+    out = Path(out_dir) if out_dir is not None else default_zoo_dir(name)
+    say = log or (lambda msg: None)
+    cap = None if cfg.max_steps == _TASK_STEPS[name] else cfg.max_steps
+    env_fn = lambda: make_env(name, seed=seed, max_steps=cap)  # noqa: E731
+    pconfig = _policy_config(name, cfg.hidden)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+
+    runs = []
+    for r in range(cfg.seeds):
+        t = time.perf_counter()
+        if name == "cartpole_swingup":
+            snaps = _t.train_td3(
+                env_fn,
+                lambda: make_policy(pconfig),
+                lambda: _qnet_for_td3(5, 1, cfg.hidden),
+                cfg,
+                seed=seed + r,
+            )
+        else:
+            snaps = _t.train_dqn(env_fn, lambda: make_policy(pconfig), cfg, seed=seed + r)
+        runs.append(snaps)
+        say(
+            f"{name}: trained run {r} ({cfg.total_frames} frames) in {time.perf_counter() - t:.1f}s"
+        )
+    timings["train_s"] = time.perf_counter() - t0
+
+    # candidates: every trained snapshot (frame 0, the untrained net, only feeds the behaviour)
+    names, states = [], []
+    for r, snaps in enumerate(runs):
+        for frames, state in snaps:
+            if frames > 0:
+                names.append(f"seed{r}_frames{frames:06d}")
+                states.append(state)
+    policies = []
+    for state in states:
+        p = make_policy(pconfig)
+        p.load_state_dict(state)
+        policies.append(p)
+
+    t = time.perf_counter()
+    env = env_fn()
+    behaviours = _behaviours(name, [s for snaps in runs for s in snaps], cfg, seed, env)
+    dataset = _t.collect_dataset(
+        env, behaviours, episodes=cfg.dataset_episodes, max_steps=cfg.max_steps, seed=seed + 100
+    )
+    env.close()
+    timings["dataset_s"] = time.perf_counter() - t
+    say(f"{name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s")
+
+    t = time.perf_counter()
+    evaluate = _t.true_values_dmc if name == "cartpole_swingup" else _t.true_values_gym
+    returns = evaluate(
+        policies,
+        episodes=cfg.eval_episodes,
+        max_steps=cfg.max_steps,
+        gamma=GAMMA,
+        seed=seed + 10_000,
+    )
+    mean, se = _t.summarise(returns)
+    timings["true_values_s"] = time.perf_counter() - t
+    say(
+        f"{name}: true values of {len(policies)} policies in {timings['true_values_s']:.1f}s "
+        f"(range {min(mean):.2f}..{max(mean):.2f}, max stderr {max(se):.3f})"
+    )
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        dataset.dumps(tmp / "dataset")
+        (tmp / "policies").mkdir()
+        entries = []
+        for pname, state in zip(names, states, strict=True):
+            torch.save(state, tmp / "policies" / f"{pname}.pt")
+            entries.append({"name": pname, "file": f"policies/{pname}.pt", "config": pconfig})
+        timings["total_s"] = time.perf_counter() - t0
+        meta = {
+            "format_version": _FORMAT_VERSION,
+            "name": name,
+            "gamma": GAMMA,
+            "seed": seed,
+            "fast": bool(fast),
+            "train_config": asdict(cfg),
+            "dataset": {"dir": "dataset", "size": len(dataset)},
+            "policies": entries,
+            "timings": timings,
+            "versions": _versions(),
+        }
+        (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
+        tv = {
+            "gamma": GAMMA,
+            "policies": [
+                {"name": n, "mean": m, "stderr": s, "n_episodes": int(returns.shape[1])}
+                for n, m, s in zip(names, mean, se, strict=True)
+            ],
+        }
+        (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    say(f"{name}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_zoo(name, out)
+
+
+def _versions() -> dict[str, str]:
+    import tensordict
+    import torchrl
+
+    return {
+        "torch": torch.__version__,
+        "torchrl": torchrl.__version__,
+        "tensordict": tensordict.__version__,
+    }
+
+
+def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
+    """Load a zoo saved by :func:`build_zoo`.
+
+    Args:
+        name: one of :data:`ZOO_NAMES`; must match the saved zoo.
+        dir: the zoo directory; default :func:`default_zoo_dir`.
+
+    Raises:
+        FileNotFoundError: no zoo at ``dir`` (build it with :func:`build_zoo`).
+        ValueError: the zoo at ``dir`` is another zoo or another format.
+    """
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    _check_name(name)
+    path = Path(dir) if dir is not None else default_zoo_dir(name)
+    meta_file = path / "zoo.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(
+            f"No zoo at {str(path)!r} (missing zoo.json); build it with build_zoo({name!r}, ...)."
+        )
+    meta = json.loads(meta_file.read_text())
+    if meta.get("name") != name or meta.get("format_version") != _FORMAT_VERSION:
+        raise ValueError(
+            f"Expected zoo {name!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
+            f"{meta.get('name')!r} (format {meta.get('format_version')}); "
+            "rebuild it with build_zoo."
+        )
+    rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
+    rb.loads(path / meta["dataset"]["dir"])
+    policies = []
+    for entry in meta["policies"]:
+        p = make_policy(entry["config"])
+        p.load_state_dict(torch.load(path / entry["file"], weights_only=True))
+        policies.append(p.eval())
+    tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
+    names = [e["name"] for e in meta["policies"]]
+    return Zoo(
+        name=name,
+        dataset=rb,
+        policies=policies,
+        policy_names=names,
+        true_values=torch.tensor([tv[n]["mean"] for n in names], dtype=torch.float64),
+        true_stderr=torch.tensor([tv[n]["stderr"] for n in names], dtype=torch.float64),
+        n_episodes=torch.tensor([tv[n]["n_episodes"] for n in names], dtype=torch.int64),
+        gamma=float(meta["gamma"]),
+        path=path,
+        info=meta,
+    )
+
+
+def get_zoo(
+    name: str,
+    dir: str | os.PathLike | None = None,
+    *,
+    seed: int = 0,
+    fast: bool = False,
+    rebuild: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> Zoo:
+    """Load the zoo from ``dir`` (default cache), building it first if it is missing.
+
+    A cached zoo built with another seed or other build settings (``fast``, or
+    a newer version of this module's budgets) is rebuilt.
+    """
+    path = Path(dir) if dir is not None else default_zoo_dir(name)
+    if not rebuild and (path / "zoo.json").is_file():
+        zoo = load_zoo(name, path)
+        cfg = json.loads(json.dumps(asdict(_BUILD_CONFIGS[(name, bool(fast))])))
+        if zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg:
+            return zoo
+    return build_zoo(name, path, seed=seed, fast=fast, log=log)
