@@ -110,6 +110,7 @@ def main(argv=None):
     p.add_argument("--noise", default="homoscedastic", choices=["heteroscedastic", "homoscedastic"])
     p.add_argument("--tie-noise", action="store_true")
     p.add_argument("--prior-mean", default=None, choices=["pessimistic", "constant"])
+    p.add_argument("--sqrt-beta", type=float, default=None, help="UCB exploration weight (5)")
     p.add_argument("--refit-max-iter", type=int, default=None)
     p.add_argument("--priors", default=None, help="GPPriors overrides as a Python dict literal")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
@@ -132,6 +133,8 @@ def main(argv=None):
         list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
     )
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
+    if args.sqrt_beta is not None:
+        kw["sqrt_beta"] = args.sqrt_beta
     if args.prior_mean:
         kw["prior_mean"] = args.prior_mean
     if args.priors:

@@ -93,23 +93,40 @@ def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
     return p
 
 
-def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
-    """Negative log posterior and its gradient w.r.t. `theta`."""
+@dataclass
+class _System:
+    """The pieces of the GP system shared by the objective and the posterior."""
+
+    p: dict
+    e: np.ndarray  # kernel shape of the scaled distances
+    de: np.ndarray  # its derivative w.r.t. log length-scale
+    kmat: np.ndarray
+    rho: np.ndarray
+    ope_var: np.ndarray
+    ret_var: np.ndarray
+    dv: np.ndarray  # d ret_var / d sigma_r^2
+    prec_ope: np.ndarray
+    prec: np.ndarray
+    y: np.ndarray
+    sq: np.ndarray
+
+
+def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     p = unpack(theta, data, fixed)
-    mean, s2k, ell, bias = p["mean"], p["outputscale"], p["lengthscale"], p["bias"]
     s2r = float(p["return_noise"])
     rho = np.asarray(p["ope_noise"], dtype=np.float64)
     if data.tie:
         rho = np.full(data.ope.shape[0], s2r)
     k_n = data.count.shape[0]
-    e, de = _shape(data.nu, data.distances / ell)
-    kmat = s2k * e + bias
+    e, de = _shape(data.nu, data.distances / p["lengthscale"])
+    kmat = p["outputscale"] * e + p["bias"]
     excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
     ope_var = data.known_var + excess[:, None]
     n = data.count
     nu_dof = np.maximum(n - 1.0, 0.0)
     if data.hetero_alpha is not None:
         a = data.hetero_alpha
+        # Student-t (moment-matched) variance of the returns, see PolicyGP._noise_variances.
         den = np.maximum(a + 0.5 * nu_dof - 1.0, a)
         dv = a / den
         ret_var = (a * s2r + 0.5 * data.m2) / den
@@ -121,7 +138,27 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
-    sq = np.sqrt(prec)
+    return _System(p, e, de, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec))
+
+
+def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
+    """Negative log posterior and its gradient w.r.t. `theta`."""
+    st = _system(theta, data, fixed)
+    p = st.p
+    mean, s2k, ell, bias = p["mean"], p["outputscale"], p["lengthscale"], p["bias"]
+    s2r = float(p["return_noise"])
+    e, de, kmat, rho, ope_var, ret_var, dv = (
+        st.e,
+        st.de,
+        st.kmat,
+        st.rho,
+        st.ope_var,
+        st.ret_var,
+        st.dv,
+    )
+    prec_ope, y, sq = st.prec_ope, st.y, st.sq
+    n = data.count
+    k_n = n.shape[0]
     b = sq[:, None] * kmat * sq[None, :]
     b[np.diag_indices(k_n)] += 1.0
     try:
@@ -195,29 +232,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
 
 def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):
     """Posterior mean `(K,)`, variance `(K,)` and a covariance thunk, standardised units."""
-    p = unpack(theta, data, fixed)
-    mean, s2k, ell, bias = p["mean"], p["outputscale"], p["lengthscale"], p["bias"]
-    s2r = float(p["return_noise"])
-    rho = np.asarray(p["ope_noise"], dtype=np.float64)
-    if data.tie:
-        rho = np.full(data.ope.shape[0], s2r)
-    k_n = data.count.shape[0]
-    kmat = s2k * _shape(data.nu, data.distances / ell)[0] + bias
-    excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
-    ope_var = data.known_var + excess[:, None]
-    n = data.count
-    nu_dof = np.maximum(n - 1.0, 0.0)
-    if data.hetero_alpha is not None:
-        a = data.hetero_alpha
-        ret_var = (a * s2r + 0.5 * data.m2) / np.maximum(a + 0.5 * nu_dof - 1.0, a)
-    else:
-        ret_var = np.full(k_n, s2r)
-    prec_ope = data.mask / ope_var
-    prec = prec_ope.sum(0) + n / ret_var
-    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
-    seen = prec > 0
-    y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
-    sq = np.sqrt(prec)
+    st = _system(theta, data, fixed)
+    mean, kmat, y, sq = st.p["mean"], st.kmat, st.y, st.sq
+    k_n = kmat.shape[0]
     scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
     for attempt in range(6):
         kj = (
