@@ -16,8 +16,8 @@ $(VENV)/.installed: pyproject.toml
 
 venv: $(VENV)/.installed
 
-demo: venv  ## the main job on an embedded default
-	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.demo
+demo: venv  ## the main job: A-OPS end to end on a dm-control cartpole swingup policy zoo (built and cached on first run)
+	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.integrations.main_job
 
 test: venv  ## the whole test suite
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
