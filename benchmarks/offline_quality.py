@@ -104,7 +104,6 @@ def main(argv: list[str] | None = None) -> None:
         options = {}
         if args.fqe_steps is not None:
             options["num_steps"] = args.fqe_steps
-            options["min_steps"] = min(1000, args.fqe_steps)
         if args.fqe_bootstrap is not None:
             options["num_bootstrap"] = args.fqe_bootstrap
         if args.no_early_stopping:

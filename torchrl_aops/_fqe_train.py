@@ -186,7 +186,9 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
 
     def td_targets(params, idx, sl=None):
         with torch.no_grad():
-            q_next = q_policy(params, next_obs[idx], nxt[:, idx], sl)
+            # A next value outside what the rewards allow is an extrapolation error:
+            # clipping it keeps overestimates from compounding through the bootstrap.
+            q_next = q_policy(params, next_obs[idx], nxt[:, idx], sl).clamp(lo * c, hi * c)
             return reward[idx] + gamma * notterm[idx] * q_next
 
     def features(params, x):
@@ -293,8 +295,6 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
     steps = [fqe.num_steps] * k
     reason = ["trained for all num_steps"] * k
     diverged = [None] * k
-    best = [float("inf")] * k
-    wait = [0] * k
     td_rms = torch.full((k,), float("nan"))
 
     def freeze(i, step, why):
@@ -305,31 +305,43 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
         for f, p in zip(final, params, strict=True):
             f[sl] = p.detach()[sl]
 
+    history = [[] for _ in range(k)]  # initial-state value (normalised) at each evaluation
+    tol_n = fqe.early_stopping_tol * width * c
+    min_steps = fqe._min_steps()
+
+    def init_values(prm):
+        with torch.no_grad():
+            return torch.cat([
+                q_policy(prm, s0[j:j + _CHUNK], ini[:, j:j + _CHUNK])
+                for j in range(0, len(s0), _CHUNK)
+            ], -1).double().mean(-1).view(k, b)
+
     def evaluate(step):
         with torch.no_grad():
-            q = q_data(params, val_idx)
-            delta = td_targets(target, val_idx) - q
-            msq = delta.square().mean(-1).view(k, b)
-            qmean = q.mean(-1).view(k, b)
+            v0 = init_values(params).mean(-1)
+            if n_val > 0:
+                q = q_data(params, val_idx)
+                delta = td_targets(target, val_idx) - q
+                msq = delta.square().mean(-1).view(k, b)
+                qmean = q.mean(-1).view(k, b)
         for i in range(k):
             if not active[i]:
                 continue
-            bad = ~torch.isfinite(msq[i]) | ~torch.isfinite(qmean[i])
-            bad |= (qmean[i] < lo_n) | (qmean[i] > hi_n)
-            if bad.any():
-                diverged[i] = (
-                    f"held-out mean Q {qmean[i].max().item() / c:.4g} (or nan) left the "
-                    f"possible range [{lo:.4g}, {hi:.4g}] at step {step}")
-                freeze(i, step, "diverged")
-                continue
-            val = float(msq[i].mean())
-            td_rms[i] = val ** 0.5 / c
-            if val < best[i] * (1 - fqe.early_stopping_tol):
-                best[i], wait[i] = val, 0
-            else:
-                wait[i] += 1
-                if fqe.early_stopping and wait[i] >= fqe.patience and step >= fqe.min_steps:
-                    freeze(i, step, "early stopped on a held-out TD-error plateau")
+            if n_val > 0:
+                bad = ~torch.isfinite(msq[i]) | ~torch.isfinite(qmean[i])
+                bad |= (qmean[i] < lo_n) | (qmean[i] > hi_n)
+                if bad.any():
+                    diverged[i] = (
+                        f"held-out mean Q {qmean[i].max().item() / c:.4g} (or nan) left the "
+                        f"possible range [{lo:.4g}, {hi:.4g}] at step {step}")
+                    freeze(i, step, "diverged")
+                    continue
+                td_rms[i] = float(msq[i].mean()) ** 0.5 / c
+            history[i].append(float(v0[i]))
+            last = history[i][-(fqe.patience + 1):]
+            if (fqe.early_stopping and step >= min_steps and len(last) == fqe.patience + 1
+                    and max(last) - min(last) <= tol_n):
+                freeze(i, step, "early stopped: initial-state value converged")
 
     hard = fqe.target_update == "hard"
     block = fqe.critics_per_block or c_total
@@ -360,8 +372,7 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
                         dst[-2].copy_(w_new)
                         dst[-1].copy_(b_new)
             if (step + 1) % fqe.eval_every == 0 or step + 1 == fqe.num_steps:
-                if n_val > 0:
-                    evaluate(step + 1)
+                evaluate(step + 1)
                 advance(fqe.eval_every, f"{sum(active)}/{k} policies training")
                 if not any(active):
                     break
@@ -371,12 +382,7 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
 
     if fqe.lstd_every:
         final[-2], final[-1] = lstd_head(final, lstd_idx, lstd_w)
-    with torch.no_grad():
-        vals = torch.cat([
-            q_policy(final, s0[j:j + _CHUNK], ini[:, j:j + _CHUNK])
-            for j in range(0, len(s0), _CHUNK)
-        ], -1)  # (C, S)
-        member = (vals.double().mean(-1) / c).view(k, b).cpu()
+    member = (init_values(final) / c).cpu()
     value, stderr = member.mean(-1), member.std(-1) if b > 1 else torch.full((k,), float("nan"))
     flags = torch.zeros(k, dtype=torch.bool)
     messages = []

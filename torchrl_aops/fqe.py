@@ -139,13 +139,22 @@ class FQE:
             spec or the one-hot width.
         holdout_fraction: fraction of transitions held out for the TD-error
             early-stopping criterion and divergence checks.
-        early_stopping: stop a policy's training when its held-out TD error
-            has not improved by a relative `early_stopping_tol` for
-            `patience` evaluations (not before `min_steps`).
+        early_stopping: stop a policy's training when its value estimate
+            (mean over members of the initial-state value) has converged: it
+            moved by at most `early_stopping_tol` times the width of the value
+            range (`(max(r) - min(r)) / (1 - gamma)`) over the last `patience`
+            evaluations, and at least `min_steps` steps have run. (A held-out
+            TD-error plateau is reached long before values have propagated
+            over the `1 / (1 - gamma)` horizon, so it is not used.)
         eval_every: steps between held-out evaluations.
         patience: evaluations without improvement before stopping.
-        early_stopping_tol: relative improvement that counts.
-        min_steps: no early stopping before this many steps.
+        early_stopping_tol: largest change of the value, relative to the value
+            range's width, that counts as converged.
+        min_steps: no early stopping before this many steps; None ties it to
+            the time the target network needs to propagate values over the
+            effective horizon: `1 / (tau * (1 - gamma))` steps for soft
+            updates, `hard_update_period / (1 - gamma)` for hard ones (at most
+            `num_steps`).
         divergence_slack: a value is flagged as diverged when outside the
             range the rewards allow (`[min(r), max(r)] / (1 - gamma)`, widened
             to include 0 when the data has terminations) by more than this
@@ -157,8 +166,12 @@ class FQE:
             all Bellman backups of the head at once, so values reach the full
             `1 / (1 - gamma)` horizon in a few thousand steps where soft
             target updates alone need about `1 / (tau * (1 - gamma))` steps
-            per e-fold. 0 turns it off (plain FQE). A critic whose solution
-            is not finite or leaves the value range keeps its head.
+            per e-fold. 0 (the default) turns it off (plain FQE): on the
+            cartpole zoos the off-policy solve extrapolated to initial-state
+            values outside `[0, max(r) / (1 - gamma)]` and lowered the rank
+            correlation (swingup 0.88 -> 0.57 with it every 500 steps). A
+            critic whose solution is not finite or leaves the value range on
+            the data keeps its head.
         lstd_samples: training transitions used by each least-squares solve.
         lstd_ridge: ridge regularisation of the solve, relative to the mean
             squared feature.
@@ -226,16 +239,16 @@ class FQE:
         policies: Sequence,
         gamma: float = 0.99,
         *,
-        num_steps: int = 2000,
+        num_steps: int = 3000,
         batch_size: int = 256,
         lr: float = 1e-3,
         hidden_sizes: Sequence[int] = (64, 64),
-        tau: float = 0.005,
+        tau: float = 0.05,
         target_update: Literal["soft", "hard"] = "soft",
         hard_update_period: int = 200,
         loss: Literal["huber", "l2"] = "huber",
         huber_delta: float = 1.0,
-        num_bootstrap: int = 5,
+        num_bootstrap: int = 3,
         bootstrap_weights: Literal["poisson", "exponential"] = "poisson",
         stochastic: bool | Sequence[bool] = False,
         num_action_samples: int = 4,
@@ -245,10 +258,10 @@ class FQE:
         early_stopping: bool = True,
         eval_every: int = 100,
         patience: int = 5,
-        early_stopping_tol: float = 1e-2,
-        min_steps: int = 1000,
+        early_stopping_tol: float = 5e-3,
+        min_steps: int | None = None,
         divergence_slack: float = 0.25,
-        lstd_every: int = 500,
+        lstd_every: int = 0,
         lstd_samples: int = 4096,
         lstd_ridge: float = 1e-3,
         normalize_observations: bool = True,
@@ -417,6 +430,12 @@ class FQE:
                 f"{self.stochastic!r}."
             )
         return flags
+
+    def _min_steps(self) -> int:
+        if self.min_steps is not None:
+            return int(self.min_steps)
+        per_backup = 1.0 / self.tau if self.target_update == "soft" else self.hard_update_period
+        return min(self.num_steps, int(round(per_backup / (1.0 - self.gamma))))
 
     def _show_progress(self) -> bool:
         if self.progress is None:
