@@ -61,7 +61,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--transitions", type=int, default=50_000)
     parser.add_argument("--batch-size", type=int, default=256)
-    parser.add_argument("--num-bootstrap", type=int, default=5)
+    parser.add_argument("--num-bootstrap", type=int, default=None,
+                        help="critics per policy (default: FQE's)")
     parser.add_argument("--hidden", type=int, nargs="+", default=None,
                         help="hidden sizes (default: FQE's)")
     parser.add_argument("--threads", type=int, nargs="+", default=[1, 0],
@@ -72,13 +73,15 @@ def main() -> None:
     default_threads = torch.get_num_threads()
     data = make_data(args.transitions)
     policies = make_policies(args.policies)
-    kw = dict(num_steps=args.steps, batch_size=args.batch_size, num_bootstrap=args.num_bootstrap,
-              early_stopping=False, progress=False)
+    kw = dict(num_steps=args.steps, batch_size=args.batch_size, early_stopping=False,
+              progress=False)
+    if args.num_bootstrap:
+        kw["num_bootstrap"] = args.num_bootstrap
     if args.hidden:
         kw["hidden_sizes"] = tuple(args.hidden)
     cfg = FQE(policies[:1], **kw)
     print(f"K={args.policies} transitions={args.transitions} steps={args.steps} "
-          f"batch={args.batch_size} B={args.num_bootstrap} hidden={cfg.hidden_sizes} "
+          f"batch={args.batch_size} B={cfg.num_bootstrap} hidden={cfg.hidden_sizes} "
           f"lstd_every={cfg.lstd_every}")
     for threads in args.threads:
         torch.set_num_threads(threads or default_threads)

@@ -72,14 +72,17 @@ def critic_forward(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Ten
     h = x
     num_layers = len(params) // 2
     for i in range(num_layers):
-        w, b = params[2 * i], params[2 * i + 1]
-        if h.dim() == 2:
-            h = torch.matmul(h, w) + b
-        else:
-            h = torch.baddbmm(b, h, w)
+        h = _affine(h, params[2 * i], params[2 * i + 1])
         if i < num_layers - 1:
-            h = torch.relu(h)
+            h = h.relu_()  # in place: the affine map's backward does not need its output
     return h
+
+
+def _affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """`h @ w + b` for `C` stacked layers in one fused `baddbmm` (shared `h` is broadcast)."""
+    if h.dim() == 2:
+        h = h.expand(w.shape[0], *h.shape)
+    return torch.baddbmm(b, h, w)
 
 
 def critic_features(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
@@ -87,6 +90,5 @@ def critic_features(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Te
     h = x
     num_hidden = len(params) // 2 - 1
     for i in range(num_hidden):
-        w, b = params[2 * i], params[2 * i + 1]
-        h = torch.relu(torch.matmul(h, w) + b if h.dim() == 2 else torch.baddbmm(b, h, w))
+        h = _affine(h, params[2 * i], params[2 * i + 1]).relu_()
     return h

@@ -175,20 +175,26 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
         q = critic_forward(params, obs[idx])  # (C, n, A)
         return q.gather(-1, act[idx].view(1, -1, 1).expand(q.shape[0], -1, 1))[..., 0]
 
-    def q_policy(params, states, pol_acts, sl=None):
-        """E_{a ~ pi} Q(s, a): states `(n, D)`, pol_acts `(K, n, M, A)` or `(K, n, A)`."""
-        sel = select(pol_acts, sl)
+    def q_policy(params, states, pol_acts, sl=None, sel=None):
+        """E_{a ~ pi} Q(s, a): states `(n, D)`, pol_acts `(K, n, M, A)` or `(K, n, A)`.
+
+        `sel`, if given, is the critics' own actions, `select(pol_acts, sl)`.
+        """
+        if sel is None:
+            sel = select(pol_acts, sl)
         if kind == "continuous":
             cc, nn_, m, _ = sel.shape
             x = torch.cat([states[None, :, None, :].expand(cc, nn_, m, -1), sel], -1)
             return critic_forward(params, x.reshape(cc, nn_ * m, -1)).reshape(cc, nn_, m).mean(-1)
         return (critic_forward(params, states) * sel).sum(-1)
 
-    def td_targets(params, idx, sl=None):
+    def td_targets(params, idx, sl=None, sel=None, states=None):
         with torch.no_grad():
             # A next value outside what the rewards allow is an extrapolation error:
             # clipping it keeps overestimates from compounding through the bootstrap.
-            q_next = q_policy(params, next_obs[idx], nxt[:, idx], sl).clamp(lo * c, hi * c)
+            states = next_obs[idx] if states is None else states
+            pol = None if sel is not None else nxt[:, idx]
+            q_next = q_policy(params, states, pol, sl, sel).clamp(lo * c, hi * c)
             return reward[idx] + gamma * notterm[idx] * q_next
 
     def features(params, x):
@@ -279,12 +285,21 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
 
     level = float(reward.mean()) / (1 - gamma)
     params, names = _init_params(fqe, in_dim, out_dim, k, level, init_from, init_index, device)
-    params = [p.requires_grad_() for p in params]
-    target = [p.detach().clone() for p in params]
+    target = [p.clone() for p in params]
+    # Blocks of critics keep activations cache-sized; each critic's gradient is its own
+    # either way, so results do not depend on the block size. Each block's parameters are
+    # leaf views of the full `(C, ...)` tensors, so a block's backward writes its own
+    # gradients directly (no slice-backward scatter into full-size zero gradients) and
+    # the optimizer's in-place updates land in `params`.
+    block = fqe.critics_per_block or c_total
+    blocks = [slice(c0, min(c0 + block, c_total)) for c0 in range(0, c_total, block)]
+    leaves = [[p[sl].requires_grad_() for p in params] for sl in blocks]
+    target_blocks = [[t[sl] for t in target] for sl in blocks]
+    flat_leaves = [p for blk in leaves for p in blk]
     try:  # one fused kernel for all parameters; falls back where unsupported
-        opt = torch.optim.Adam(params, lr=fqe.lr, fused=True)
+        opt = torch.optim.Adam(flat_leaves, lr=fqe.lr, fused=True)
     except (RuntimeError, TypeError):
-        opt = torch.optim.Adam(params, lr=fqe.lr, foreach=True)
+        opt = torch.optim.Adam(flat_leaves, lr=fqe.lr, foreach=True)
     final = [p.detach().clone() for p in params]
 
     lo, hi = _value_range(trans.reward, trans.terminated, gamma)
@@ -344,27 +359,24 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
                 freeze(i, step, "early stopped: initial-state value converged")
 
     hard = fqe.target_update == "hard"
-    block = fqe.critics_per_block or c_total
     with _progress(fqe._show_progress(), fqe.num_steps) as advance:
         for step in range(fqe.num_steps):
             idx = train_idx[batch_pos[step]]
             w = boot[:, batch_pos[step]].repeat(k, 1)  # (C, batch), member j's weights
             opt.zero_grad(set_to_none=True)
-            # Blocks of critics keep activations cache-sized; each critic's gradient is
-            # its own either way, so results do not depend on the block size.
-            for c0 in range(0, c_total, block):
-                sl = slice(c0, min(c0 + block, c_total))
-                y = td_targets([t[sl] for t in target], idx, sl)
-                delta = q_data([p[sl] for p in params], idx) - y
+            # Gathered once per step, shared by the blocks: each critic's next actions.
+            nxt_c, nobs = expand_k(nxt[:, idx]), next_obs[idx]
+            for sl, blk, tgt in zip(blocks, leaves, target_blocks, strict=True):
+                y = td_targets(tgt, idx, sl, sel=nxt_c[sl], states=nobs)
+                delta = q_data(blk, idx) - y
                 (w[sl] * elementwise_loss(delta)).mean(-1).sum().backward()
             opt.step()
             with torch.no_grad():
-                online = [p.detach() for p in params]
                 if hard:
                     if (step + 1) % fqe.hard_update_period == 0:
-                        torch._foreach_copy_(target, online)
+                        torch._foreach_copy_(target, params)
                 else:
-                    torch._foreach_lerp_(target, online, fqe.tau)
+                    torch._foreach_lerp_(target, params, fqe.tau)
             if fqe.lstd_every and (step + 1) % fqe.lstd_every == 0 and step + 1 < fqe.num_steps:
                 w_new, b_new = lstd_head(params, lstd_idx, lstd_w)
                 with torch.no_grad():
