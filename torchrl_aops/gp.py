@@ -77,7 +77,7 @@ class GPPriors:
     bias: tuple[float, float] = (0.1, 2.0)
     lengthscale: tuple[float, float] = (1.0, 2.0)
     ope_noise: tuple[float, float] = (0.5, 5.0)
-    return_noise: tuple[float, float] = (0.5, 1.0)
+    return_noise: tuple[float, float] = (0.1, 0.5)
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
