@@ -38,6 +38,15 @@ class TrainConfig:
     max_steps: int  # episode length cap (the task's own limit in full builds)
     dataset_episodes: int
     eval_episodes: int
+    # behaviour mixture of the offline dataset (see ``zoo._behaviours``): every
+    # snapshot perturbed at each of these noise levels (Gaussian action noise
+    # sigma for swingup, epsilon-greedy epsilon for CartPole), snapshot j of a
+    # run drawn with weight ``1 + stage_bias * j / (J - 1)`` (later, better
+    # snapshots more often, so that the states good policies visit are covered),
+    # and uniformly random actions drawn with probability ``random_fraction``.
+    behaviour_noise: tuple[float, ...] = (0.3, 0.6)
+    stage_bias: float = 0.0
+    random_fraction: float = 0.0
 
 
 def _snapshot(module: torch.nn.Module) -> StateDict:
@@ -194,6 +203,13 @@ _DATASET_KEYS = (
 )
 
 
+def _draw(probs: torch.Tensor, gen: torch.Generator) -> int:
+    """One behaviour index (uniform draws keep the stream of the unweighted collector)."""
+    if bool((probs == probs[0]).all()):
+        return int(torch.randint(len(probs), (1,), generator=gen))
+    return int(torch.multinomial(probs, 1, generator=gen))
+
+
 def collect_dataset(
     env: EnvBase,
     behaviours: Sequence[Callable[[TensorDictBase], TensorDictBase]],
@@ -201,19 +217,105 @@ def collect_dataset(
     episodes: int,
     max_steps: int,
     seed: int,
+    weights: Sequence[float] | None = None,
 ):
-    """Roll out `episodes` episodes, each with a randomly drawn behaviour, into a replay buffer."""
+    """Roll out `episodes` episodes, each with a randomly drawn behaviour, into a replay buffer.
+
+    `weights` (default uniform) are the relative probabilities of the behaviours.
+    """
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     gen = torch.Generator().manual_seed(seed)
+    probs = torch.as_tensor(
+        [1.0] * len(behaviours) if weights is None else list(weights), dtype=torch.float64
+    )
     env.set_seed(seed)
     chunks = []
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(episodes):
-            b = behaviours[int(torch.randint(len(behaviours), (1,), generator=gen))]
+            b = behaviours[_draw(probs, gen)]
             td = env.rollout(max_steps, b, break_when_any_done=True)
             keys = [k for k in _DATASET_KEYS if k in td.keys(True)]
             chunks.append(td.select(*keys))
+    data = torch.cat(chunks, 0)
+    rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
+    rb.extend(data)
+    return rb
+
+
+def collect_dataset_dmc(
+    behaviours: Sequence[Callable[[TensorDictBase], TensorDictBase]],
+    *,
+    episodes: int,
+    max_steps: int,
+    seed: int,
+    weights: Sequence[float] | None = None,
+):
+    """:func:`collect_dataset` for cartpole swingup on the raw dm-control simulator.
+
+    The same transitions (keys, dtypes, shapes) as a TorchRL rollout of
+    ``make_env("cartpole_swingup")`` (``CatTensors`` + ``DoubleToFloat`` +
+    ``StepCounter`` + ``InitTracker``), several times faster because it skips
+    TorchRL's per-step env machinery; episode ``e`` runs on the task seeded
+    ``seed + e``.
+    """
+    from dm_control import suite
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    gen = torch.Generator().manual_seed(seed)
+    probs = torch.as_tensor(
+        [1.0] * len(behaviours) if weights is None else list(weights), dtype=torch.float64
+    )
+
+    def flat(ts) -> np.ndarray:
+        return np.concatenate([ts.observation["position"], ts.observation["velocity"]])
+
+    chunks = []
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for e in range(episodes):
+            b = behaviours[_draw(probs, gen)]
+            env = suite.load("cartpole", "swingup", task_kwargs={"random": seed + e})
+            ts = env.reset()
+            obs, acts, rews, last = [flat(ts)], [], [], False
+            for _ in range(max_steps):
+                o = torch.as_tensor(obs[-1], dtype=torch.float32).unsqueeze(0)
+                a = b(TensorDict(observation=o, batch_size=[1])).get("action")[0]
+                acts.append(a)
+                ts = env.step(a.numpy().astype(np.float64))
+                obs.append(flat(ts))
+                rews.append(float(ts.reward or 0.0))
+                if ts.last():
+                    last = True
+                    break
+            n = len(acts)
+            o = torch.as_tensor(np.stack(obs), dtype=torch.float32)
+            steps = torch.arange(n + 1).unsqueeze(-1)
+            false = torch.zeros(n, 1, dtype=torch.bool)
+            trunc = false.clone()
+            trunc[-1] = last or n == max_steps  # time limit (dm-control's or the cap)
+            init = false.clone()
+            init[0] = True
+            chunks.append(
+                TensorDict(
+                    {
+                        "observation": o[:-1],
+                        "action": torch.stack(acts),
+                        "step_count": steps[:-1],
+                        "is_init": init,
+                        "done": false.clone(),
+                        "terminated": false.clone(),
+                        "truncated": false.clone(),
+                        ("next", "observation"): o[1:],
+                        ("next", "reward"): torch.tensor(rews, dtype=torch.float32).unsqueeze(-1),
+                        ("next", "done"): trunc.clone(),
+                        ("next", "terminated"): false.clone(),
+                        ("next", "truncated"): trunc,
+                        ("next", "step_count"): steps[1:],
+                        ("next", "is_init"): false.clone(),
+                    },
+                    batch_size=[n],
+                )
+            )
     data = torch.cat(chunks, 0)
     rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
     rb.extend(data)

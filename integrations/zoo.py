@@ -13,9 +13,13 @@ Two zoos, built with TorchRL and the real simulators:
 The offline dataset of each zoo comes from a behaviour policy that is none of
 the candidates: every episode draws one snapshot (the untrained one included)
 and perturbs it (Gaussian action noise or uniform actions for swingup,
-epsilon-greedy for CartPole). The true value of each candidate is its mean
-discounted return (``gamma=0.99``) from the initial state over online
-episodes run in the raw simulator, with its standard error.
+epsilon-greedy for CartPole). For swingup the mixture favours later snapshots
+(``stage_bias``) at three noise levels over 100 episodes (collected on the raw
+simulator), so that the fast swing-ups and upright states of the good
+candidates are covered; see ``TrainConfig.behaviour_noise``. The true value
+of each candidate is its mean discounted return (``gamma=0.99``) from the
+initial state over online episodes run in the raw simulator, with its
+standard error.
 
 A zoo directory holds::
 
@@ -79,8 +83,10 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         lr=1e-3,
         hidden=(64, 64),
         max_steps=1000,
-        dataset_episodes=20,
+        dataset_episodes=100,
         eval_episodes=5,
+        behaviour_noise=(0.05, 0.2, 0.5),
+        stage_bias=3.0,
     ),
     ("cartpole_swingup", True): _t.TrainConfig(
         seeds=1,
@@ -109,6 +115,7 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         max_steps=500,
         dataset_episodes=300,
         eval_episodes=100,
+        behaviour_noise=(0.1, 0.3),  # epsilon-greedy epsilons
     ),
     ("cartpole_v1", True): _t.TrainConfig(
         seeds=1,
@@ -123,6 +130,7 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         max_steps=50,
         dataset_episodes=3,
         eval_episodes=3,
+        behaviour_noise=(0.1, 0.3),  # epsilon-greedy epsilons
     ),
 }
 
@@ -274,23 +282,46 @@ def _policy_config(name: str, hidden) -> dict[str, Any]:
     return {"type": "dqn_qvalue", "obs_dim": 4, "n_actions": 2, "hidden": list(hidden)}
 
 
-def _behaviours(name: str, snapshots, cfg: _t.TrainConfig, seed: int, env) -> list[Callable]:
-    """Perturbed snapshots: the behaviour mixture that writes the offline dataset."""
+def _behaviours(
+    name: str, runs, cfg: _t.TrainConfig, seed: int, env
+) -> tuple[list[Callable], list[float]]:
+    """Perturbed snapshots: the behaviour mixture that writes the offline dataset.
+
+    Every snapshot of every run (the untrained one included) is perturbed at
+    each of ``cfg.behaviour_noise`` (Gaussian action noise for swingup,
+    epsilon-greedy for CartPole); snapshot ``j`` of a run of ``J`` gets weight
+    ``1 + cfg.stage_bias * j / (J - 1)``, shared among its noise levels, so that
+    later snapshots (which reach the upright / long-balancing states) are drawn
+    more often. Uniformly random actions take ``cfg.random_fraction`` of the
+    probability (at least one uniform share when it is 0). No behaviour is a
+    candidate: every one of them is perturbed.
+
+    Returns:
+        The behaviours and their relative probabilities.
+    """
     gen = torch.Generator().manual_seed(seed + 7)
     config = _policy_config(name, cfg.hidden)
     out: list[Callable[[TensorDictBase], TensorDictBase]] = []
-    for _, state in snapshots:
-        p = make_policy(config)
-        p.load_state_dict(state)
-        if name == "cartpole_swingup":
-            for sigma in (0.3, 0.6):
-                out.append(_gaussian_behaviour(p, sigma, gen))
-        else:
-            for eps in (0.1, 0.3):
-                out.append(_egreedy_behaviour(p, eps, gen))
+    weights: list[float] = []
+    for snapshots in runs:
+        n = len(snapshots)
+        for j, (_, state) in enumerate(snapshots):
+            p = make_policy(config)
+            p.load_state_dict(state)
+            w = (1.0 + cfg.stage_bias * j / max(1, n - 1)) / len(cfg.behaviour_noise)
+            for noise in cfg.behaviour_noise:
+                if name == "cartpole_swingup":
+                    out.append(_gaussian_behaviour(p, noise, gen))
+                else:
+                    out.append(_egreedy_behaviour(p, noise, gen))
+                weights.append(w)
     spec = env.action_spec
     out.append(lambda td: td.set("action", spec.rand(td.batch_size)))
-    return out
+    if cfg.random_fraction > 0:
+        weights.append(cfg.random_fraction / (1.0 - cfg.random_fraction) * sum(weights))
+    else:
+        weights.append(min(weights) if weights else 1.0)
+    return out, weights
 
 
 def _gaussian_behaviour(policy, sigma: float, gen: torch.Generator):
@@ -378,10 +409,24 @@ def build_zoo(
 
     t = time.perf_counter()
     env = env_fn()
-    behaviours = _behaviours(name, [s for snaps in runs for s in snaps], cfg, seed, env)
-    dataset = _t.collect_dataset(
-        env, behaviours, episodes=cfg.dataset_episodes, max_steps=cfg.max_steps, seed=seed + 100
-    )
+    behaviours, weights = _behaviours(name, runs, cfg, seed, env)
+    if name == "cartpole_swingup":  # the raw simulator: same transitions, ~2x faster
+        dataset = _t.collect_dataset_dmc(
+            behaviours,
+            episodes=cfg.dataset_episodes,
+            max_steps=cfg.max_steps,
+            seed=seed + 100,
+            weights=weights,
+        )
+    else:
+        dataset = _t.collect_dataset(
+            env,
+            behaviours,
+            episodes=cfg.dataset_episodes,
+            max_steps=cfg.max_steps,
+            seed=seed + 100,
+            weights=weights,
+        )
     env.close()
     timings["dataset_s"] = time.perf_counter() - t
     say(f"{name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s")

@@ -134,3 +134,32 @@ def test_get_zoo_loads_instead_of_rebuilding(built, monkeypatch):
     monkeypatch.setattr(zoo_mod, "build_zoo", fail)
     zoo = zoo_mod.get_zoo(built.name, built.path, fast=True)
     assert zoo.policy_names == built.policy_names
+
+
+@pytest.mark.parametrize("name", zoo_mod.ZOO_NAMES)
+def test_behaviour_mixture_weights(name):
+    """Every snapshot at every noise level, later snapshots weighted up, a random share."""
+    import dataclasses
+
+    cfg = dataclasses.replace(
+        zoo_mod._BUILD_CONFIGS[(name, True)],
+        behaviour_noise=(0.1, 0.5),
+        stage_bias=2.0,
+        random_fraction=0.2,
+    )
+    config = zoo_mod._policy_config(name, cfg.hidden)
+    runs = [[(f, zoo_mod.make_policy(config).state_dict()) for f in (0, 50, 100)]] * 2
+    env = zoo_mod.make_env(name, max_steps=5)
+    behaviours, weights = zoo_mod._behaviours(name, runs, cfg, 0, env)
+    assert len(behaviours) == len(weights) == 2 * 3 * 2 + 1
+    w = np.asarray(weights)
+    np.testing.assert_allclose(w[-1] / w.sum(), 0.2)
+    np.testing.assert_allclose(w[[0, 2, 4]], [0.5, 1.0, 1.5])  # 1 + 2 j / 2, halved per noise
+    td = env.reset()
+    for b in behaviours:
+        assert env.action_spec.is_in(b(td.clone())["action"])
+    data = _zoo_training.collect_dataset(
+        env, behaviours, episodes=3, max_steps=5, seed=0, weights=weights
+    )
+    assert int(data.storage[: len(data)]["is_init"].sum()) == 3
+    env.close()
