@@ -167,6 +167,7 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 
 def run_main_job(
     *,
+    noise: str = "heteroscedastic",
     budget: int = 12,
     out: str | os.PathLike = "aops_main_job",
     seed: int = 0,
@@ -179,6 +180,8 @@ def run_main_job(
     """Build or load the zoo, run the pipeline on its checkpoints, compare with the truth.
 
     Keyword Args:
+        noise: the selector's return-noise model, `"heteroscedastic"` (default here:
+            swingup returns are near-deterministic per policy) or `"homoscedastic"`.
         budget: online episodes of A-OPS (and of the uniform baseline).
         out: output directory (checkpoints, selection state and report, summary).
         seed: seed of the selection (FQE, fingerprints, episodes, uniform order).
@@ -249,6 +252,11 @@ def run_main_job(
         max_steps=cap,
         true_values=true_values,
         fqe_kwargs=_FAST_FQE if fast else None,
+        # Swingup episodes from the fixed start are near-deterministic (true-value stderr <= 0.39
+        # over 5 episodes) while policies differ: per-policy return noise is the right model.
+        # With one shared noise, ten returns of 19.3 on a policy FQE put at 9.2 left the posterior
+        # mean at 10.3 (the shared noise grew to explain the gap).
+        selector_kwargs={"noise": noise},
     )
     timings["select_s"] = time.perf_counter() - t
     for key in ("fqe_s", "fingerprint_s", "rollouts_s"):
@@ -383,6 +391,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--out", default="aops_main_job", help="output directory")
     p.add_argument("--seed", type=int, default=0, help="selection seed")
+    p.add_argument(
+        "--noise",
+        default="heteroscedastic",
+        choices=["heteroscedastic", "homoscedastic"],
+        help="return-noise model of the GP (heteroscedastic: swingup is near-deterministic)",
+    )
     p.add_argument("--fast", action="store_true", help="tiny zoo and 50-step episodes (tests)")
     p.add_argument("--zoo-dir", default=None, help="zoo directory (default: the cache)")
     p.add_argument("--workers", type=int, default=1, help="parallel A-OPS episodes")
@@ -394,6 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error(f"--budget must be a positive integer, got {args.budget}")
     torch.set_num_threads(args.threads)
     result = run_main_job(
+        noise=args.noise,
         budget=args.budget,
         out=args.out,
         seed=args.seed,
