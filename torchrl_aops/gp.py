@@ -207,19 +207,14 @@ class PolicyGP(gpytorch.Module):
     def return_noise(self) -> torch.Tensor:
         return self.raw_return_noise_constraint.transform(self.raw_return_noise)
 
-    def _set(self, name: str, value: float | torch.Tensor) -> None:
-        constraint = getattr(self, f"{name}_constraint")
-        raw = getattr(self, name)
+    def _set(self, name: str, value: float | torch.Tensor, module=None) -> None:
+        """Set the constrained value of raw parameter `name` of `module` (default: the GP)."""
+        module = self if module is None else module
+        constraint = getattr(module, f"{name}_constraint")
+        raw = getattr(module, name)
         v = torch.as_tensor(value, dtype=raw.dtype).expand_as(raw)
         with torch.no_grad():
             raw.copy_(constraint.inverse_transform(v))
-
-    @staticmethod
-    def _set_raw(module, name: str, value: float) -> None:
-        raw = getattr(module, name)
-        constraint = getattr(module, f"{name}_constraint")
-        with torch.no_grad():
-            raw.copy_(constraint.inverse_transform(torch.full_like(raw, float(value))))
 
     def reset_hyperparameters(self, scale: float = 1.0) -> None:
         """The paper's initial values: length-scale = median distance, noise 1000, offset 0.
@@ -466,9 +461,9 @@ class PolicyGP(gpytorch.Module):
         scale_kernel, bias_kernel = self.covar_module.kernels
         with torch.no_grad():
             self.mean_module.constant.fill_(float(p["mean"]))
-        self._set_raw(scale_kernel, "raw_outputscale", p["outputscale"])
-        self._set_raw(self.distance_kernel, "raw_lengthscale", p["lengthscale"])
-        self._set_raw(bias_kernel, "raw_constant", p["bias"])
+        self._set("raw_outputscale", p["outputscale"], scale_kernel)
+        self._set("raw_lengthscale", p["lengthscale"], self.distance_kernel)
+        self._set("raw_constant", p["bias"], bias_kernel)
         if data.fit_ope:
             rho = torch.as_tensor(np.asarray(p["ope_noise"]), dtype=torch.float64)
             full = self.ope_noise.detach().clone()

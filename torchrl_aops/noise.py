@@ -7,18 +7,19 @@ noise variance (the paper's model) makes a policy's mean look as uncertain
 after ten steady returns as after ten erratic ones.
 
 Each policy's variance gets an inverse-gamma prior `v_k ~ IG(alpha, beta)`
-shared by all policies; `(alpha, beta)` are fitted by maximising the marginal
-likelihood of the within-policy scatters `S_k` (with `nu_k = n_k - 1` degrees
-of freedom, the mean's own degree going to the GP),
+shared by all policies, with `beta / alpha` the GP's shared return noise
+`sigma_r^2`; the shape `alpha` (how much policies differ in noise) is fitted
+here by maximising the marginal likelihood of the within-policy scatters `S_k`
+(with `nu_k = n_k - 1` degrees of freedom, the mean's own degree going to the GP),
 
     log p(S_k | alpha, beta) = alpha log beta - log Γ(alpha) + log Γ(alpha + nu_k/2)
                                - (alpha + nu_k/2) log(beta + S_k/2) + const,
 
-under weak log-normal hyper-priors, and each policy uses the posterior
-expected precision, `1/v_k = (alpha + nu_k/2) / (beta + S_k/2)`. A policy
-observed once keeps the prior's `beta/alpha`; a steady policy earns a small
-variance after a few returns; the hyper-priors keep a handful of repeats from
-producing an absurd `alpha`.
+under a weak log-normal hyper-prior. :class:`torchrl_aops.gp.PolicyGP` then gives
+each policy the variance of its returns' Student-t marginal,
+`(beta + S_k/2) / max(alpha + nu_k/2 - 1, alpha)`: a policy observed once
+keeps `beta/alpha`, a steady policy earns a small variance after a few
+returns, and two or three lucky returns of an erratic policy do not.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.special import gammaln
 
-__all__ = ["VariancePrior", "fit_variance_prior", "policy_variances"]
+__all__ = ["VariancePrior", "fit_variance_prior"]
 
 
 @dataclass(frozen=True)
@@ -45,12 +46,6 @@ class VariancePrior:
     def typical(self) -> float:
         """`beta / alpha`: the variance assigned to a policy with one return."""
         return self.beta / self.alpha
-
-
-def policy_variances(count: torch.Tensor, m2: torch.Tensor, prior: VariancePrior) -> torch.Tensor:
-    """`(K,)` plug-in return variances `(beta + S_k/2) / (alpha + nu_k/2)`."""
-    nu = (count - 1.0).clamp_min(0.0)
-    return (prior.beta + 0.5 * m2) / (prior.alpha + 0.5 * nu)
 
 
 def fit_variance_prior(

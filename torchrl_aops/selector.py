@@ -311,10 +311,8 @@ class ActivePolicySelector:
             raise ValueError(
                 f"Expected as many `values` as `policies`, got {len(values)} and {len(policies)}."
             )
-        probe = ActivePolicySelector.__new__(ActivePolicySelector)
-        probe._names, probe._distances = self._names, self._distances
         for p, v in zip(policies, values, strict=True):
-            probe.index(p)
+            self.index(p)  # validates without recording
             if not (isinstance(v, numbers.Real) and math.isfinite(float(v))):
                 raise ValueError(
                     f"Expected finite returns in `values`, got {v!r} for policy {p!r}."
