@@ -120,6 +120,24 @@ def test_evaluator_thread_backend_agrees_with_rollout_and_run_many():
         ]
 
 
+def test_run_many_draws_requests_only_when_a_worker_is_free():
+    policies = [pendulum_policy(k) for k in range(3)]
+    seen, drawn_after = [], []
+
+    def requests():
+        for i in range(6):
+            drawn_after.append(len(seen))  # results the caller had when request i was drawn
+            yield policies[i % 3], i
+
+    with RolloutRunner(env_factory("gymnasium:Pendulum-v1"), max_steps=20, num_workers=2) as r:
+        for i, res in r.run_many(requests()):
+            seen.append(i)
+            assert res.seed == i
+    assert sorted(seen) == list(range(6))
+    # two start at once; every later request waits for one more finished episode
+    assert drawn_after == [0, 0, 1, 2, 3, 4]
+
+
 @pytest.mark.slow
 def test_evaluator_process_backend_is_seeded():
     factory = env_factory("gymnasium:Pendulum-v1")

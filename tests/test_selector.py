@@ -96,6 +96,23 @@ def test_batch_suggestions_spread_out():
         sel.suggest(0)
 
 
+def test_pending_conditions_like_a_batch():
+    sel, _, _ = _selector(k=10, seed=2)
+    for _ in range(3):
+        sel.observe(sel.suggest(), 1.0)
+    state = sel.state_dict()
+    first, second = sel.suggest(2)
+    other, _, _ = _selector(k=10, seed=2)
+    other.load_state_dict(state)
+    # A worker freed while `first` still runs gets what a batch of two would give it.
+    assert other.suggest(pending=[first]) == second
+    assert other.suggest(pending=[other.names[first]]) == second
+    with pytest.raises(TypeError, match="`pending` to be a sequence"):
+        other.suggest(pending=first)
+    with pytest.raises(ValueError, match=r"`pending`: Expected `policy` in \[0, 10\), got 99"):
+        other.suggest(pending=[99])
+
+
 def test_names_and_add_policy():
     d = torch.tensor([[0.0, 0.5], [0.5, 0.0]])
     sel = ActivePolicySelector(d, ope=[1.0, 2.0], names=["a", "b"])

@@ -8,8 +8,9 @@
    on states of the offline dataset; both are cached in `out_dir` under the
    candidate ids, so a rerun or a resumed run does not recompute them;
 3. run the active loop: the selector suggests policies, a
-   :class:`~torchrl_aops.rollouts.RolloutRunner` plays their episodes (a batch
-   of `workers` at a time), every return is written to a
+   :class:`~torchrl_aops.rollouts.RolloutRunner` plays their episodes (up to
+   `workers` at a time; a worker that finishes gets its next policy at once,
+   chosen with the still-running ones as pending), every return is written to a
    :class:`~torchrl_aops.store.SelectionStore` before the next step, and a
    snapshot of the selector is saved next to it;
 4. write `report.json` and `report.png` (:func:`torchrl_aops.report.write_report`).
@@ -246,7 +247,8 @@ def select_checkpoints(
         stop_when_confident: stop once the recommended candidate's posterior
             probability of being the best reaches this value.
         resume: continue the run recorded in `out_dir` (raising `budget` is allowed).
-        workers: episodes run in parallel (`selector.suggest(workers)`).
+        workers: episodes run in parallel; each freed worker is refilled with
+            `selector.suggest(pending=<the running policies>)`.
         progress: show progress bars (rich).
         fqe_kwargs: extra arguments of :class:`torchrl_aops.fqe.FQE`.
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
@@ -349,23 +351,31 @@ def select_checkpoints(
         runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
-                while len(store) < budget and not stopped:
-                    n = min(workers, budget - len(store))
-                    picks = selector.suggest(n)
-                    seeds = [int(seed) * 100_003 + s for s in store.reserve_seeds(n)]
-                    jobs = [(policies[k], s) for k, s in zip(picks, seeds, strict=True)]
-                    for i, res in runner.run_many(jobs):
-                        k = picks[i]
-                        store.record(
-                            ids[k],
-                            res.discounted_return,
-                            seed=res.seed,
-                            observation_id=f"episode-{res.seed}",
-                            info=res.to_dict(),
-                        )
-                        selector.observe(k, res.discounted_return)
-                        save_snapshot(out, store, selector)
-                        advance(f"rollouts (best: {selector.recommend()})")
+                running: dict[int, int] = {}  # request position -> policy index
+
+                def requests():
+                    # Drawn by the runner whenever a worker is free, after the
+                    # returns that freed it have been observed below.
+                    drawn = 0
+                    while not stopped and len(store) + len(running) < budget:
+                        k = selector.suggest(pending=list(running.values()))
+                        (s,) = store.reserve_seeds(1)
+                        running[drawn] = k
+                        drawn += 1
+                        yield policies[k], int(seed) * 100_003 + s
+
+                for i, res in runner.run_many(requests()):
+                    k = running.pop(i)
+                    store.record(
+                        ids[k],
+                        res.discounted_return,
+                        seed=res.seed,
+                        observation_id=f"episode-{res.seed}",
+                        info=res.to_dict(),
+                    )
+                    selector.observe(k, res.discounted_return)
+                    save_snapshot(out, store, selector)
+                    advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
         finally:
             runner.close()

@@ -23,7 +23,7 @@ import math
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -396,31 +396,49 @@ class RolloutRunner:
     ) -> Iterator[tuple[int, EpisodeResult]]:
         """Run `(policy, seed)` requests on `num_workers` workers.
 
+        Requests are drawn lazily: at most `num_workers` run at a time and the
+        next one is drawn only when a worker is free, after the caller has
+        received the result that freed it. A generator of requests can
+        therefore choose each next policy from everything observed so far
+        (:func:`torchrl_aops.select_checkpoints` refills a worker this way as
+        soon as its episode ends).
+
         Args:
             requests: `(policy, seed)` pairs, e.g. the policies of
-                `selector.suggest(n)` with seeds from `SelectionStore.reserve_seeds(n)`.
+                `selector.suggest(n)` with seeds from `SelectionStore.reserve_seeds(n)`,
+                or a generator of them.
 
         Yields:
             `(i, result)` as each episode completes, `i` being the position of
             the request in `requests`; completion order may differ from it.
         """
-        jobs: Sequence[tuple[Callable, int]] = [(p, _check_seed(s)) for p, s in requests]
+        source = iter(requests)
         if self.num_workers == 1:
-            for i, (policy, seed) in enumerate(jobs):
-                yield i, self._run_on_worker(policy, seed)
+            for i, (policy, seed) in enumerate(source):
+                yield i, self._run_on_worker(policy, _check_seed(seed))
             return
         if self._executor is None:
             self._executor = ThreadPoolExecutor(self.num_workers, thread_name_prefix="aops-rollout")
-        futures: dict[Future, int] = {
-            self._executor.submit(self._run_on_worker, policy, seed): i
-            for i, (policy, seed) in enumerate(jobs)
-        }
+        futures: dict[Future, int] = {}
+
+        def submit_next() -> Future | None:
+            try:
+                policy, seed = next(source)
+            except StopIteration:
+                return None
+            fut = self._executor.submit(self._run_on_worker, policy, _check_seed(seed))
+            futures[fut] = len(futures)
+            return fut
+
         try:
-            pending = set(futures)
+            pending = {f for f in (submit_next() for _ in range(self.num_workers)) if f}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in sorted(done, key=futures.__getitem__):
                     yield futures[fut], fut.result()
+                    nxt = submit_next()
+                    if nxt is not None:
+                        pending.add(nxt)
         finally:
             for fut in futures:
                 fut.cancel()

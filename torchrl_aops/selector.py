@@ -380,7 +380,9 @@ class ActivePolicySelector:
             and len(self._history) + num_pending < self.config["initial_random"]
         )
 
-    def suggest(self, n: int | None = None) -> int | list[int]:
+    def suggest(
+        self, n: int | None = None, *, pending: Sequence[int | str] = ()
+    ) -> int | list[int]:
         """The next policy to roll out, or a batch of `n` for parallel rollouts.
 
         Without OPE the first `initial_random` suggestions are uniform (the
@@ -392,24 +394,50 @@ class ActivePolicySelector:
 
         Args:
             n: batch size; None returns a single int.
+            pending: policies (indices or names) whose rollouts are running and
+                not yet observed, e.g. on other workers. The suggestion
+                conditions on them the same way, so a worker that frees up
+                early can be refilled without waiting for the others.
+
+        Examples:
+            >>> sel = ActivePolicySelector([[0.0, 1.0], [1.0, 0.0]], ope=[1.0, 2.0], seed=0)
+            >>> first = sel.suggest()
+            >>> isinstance(sel.suggest(pending=[first]), int)
+            True
         """
+        if isinstance(pending, (str, numbers.Integral, torch.Tensor)):
+            raise TypeError(
+                f"Expected `pending` to be a sequence of policies, got {type(pending).__name__}."
+            )
+        running = []
+        for p in pending:
+            try:
+                running.append(self.index(p))
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"Bad entry {p!r} in `pending`: {err}") from None
         if n is None:
-            return self._suggest_batch(1)[0]
+            return self._suggest_batch(1, running)[0]
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
             raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
-        return self._suggest_batch(int(n))
+        return self._suggest_batch(int(n), running)
 
-    def _suggest_batch(self, n: int) -> list[int]:
+    def _suggest_batch(self, n: int, pending: Sequence[int] = ()) -> list[int]:
         post = self._current_posterior()
         out: list[int] = []
         fantasy = None
+        believe = self.config["acquisition"] not in ("uniform", "thompson")
+        if pending and believe:
+            fantasy = self._obs.clone()
+            for k in pending:
+                fantasy.add_return(k, float(post.mean[k]))
+            post = self._model.posterior(fantasy)
         for i in range(n):
-            if self._random_phase(i):
+            if self._random_phase(len(pending) + i):
                 out.append(int(torch.randint(self.num_policies, (1,), generator=self._generator)))
                 continue
             k = acq.select(self._scores(post), self._generator)
             out.append(k)
-            if i + 1 < n and self.config["acquisition"] not in ("uniform", "thompson"):
+            if i + 1 < n and believe:
                 if fantasy is None:
                     fantasy = self._obs.clone()
                 fantasy.add_return(k, float(post.mean[k]))
