@@ -159,9 +159,8 @@ def _observations(out: Path) -> list[dict]:
 def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     out = tmp_path / "out"
     budget = 40
-    args = _select_args(
-        inputs, out, budget=budget, env=str(ROOT / "tests" / "aops_helpers.py") + ":slow_env"
-    )
+    slow = str(ROOT / "tests" / "aops_helpers.py") + ":slow_env"
+    args = _select_args(inputs, out, budget=budget, env=slow)
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     proc = subprocess.Popen(
         [sys.executable, "-c", "from torchrl_aops.cli import main; main()", *args],
@@ -191,7 +190,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     # The snapshot the resume starts from reflects every return but possibly the last one.
     snap = torch.load(out / "selector.pt", weights_only=False)
     assert len(before) - 1 <= snap["observations"] <= len(before)
-    res = _invoke(_select_args(inputs, out, budget=budget, extra=["--resume"]))
+    res = _invoke(_select_args(inputs, out, budget=budget, env=slow, extra=["--resume"]))
     assert res.exit_code == 0, res.output
     after = _observations(out)
     assert len(after) == budget

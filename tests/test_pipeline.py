@@ -97,6 +97,10 @@ def test_refuses_to_overwrite_or_change_settings(inputs, tmp_path):
         _select(inputs, out, budget=1)
     with pytest.raises(ValueError, match="Expected `gamma` of the resumed run to be 0.9"):
         _select(inputs, out, budget=1, gamma=0.5, resume=True)
+    with pytest.raises(ValueError, match="Expected `env` of the resumed run to be 'gymnasium:Cart"):
+        _select(inputs, out, budget=1, env="gymnasium:Acrobot-v1", resume=True)
+    with pytest.raises(ValueError, match="Expected `selector_kwargs` of the resumed run"):
+        _select(inputs, out, budget=1, selector_kwargs={"sqrt_beta": 3.0}, resume=True)
 
 
 @pytest.mark.parametrize(

@@ -25,6 +25,7 @@ returns, none lost or counted twice.
 
 from __future__ import annotations
 
+import json
 import os
 import time
 import warnings
@@ -292,8 +293,11 @@ def select_checkpoints(
     store = SelectionStore(state_path)
     try:
         old = store.config
-        for name in ("gamma", "seed", "num_states"):
-            if name in old and old[name] != config[name]:
+        names = ["gamma", "seed", "num_states", "selector_kwargs"]
+        if not config["env"].startswith("<") and not str(old.get("env", "")).startswith("<"):
+            names.append("env")  # names and "module:function" strings, not factories' reprs
+        for name in names:
+            if name in old and old[name] != json.loads(json.dumps(config[name])):
                 raise ValueError(
                     f"Expected `{name}` of the resumed run to be {old[name]!r} as recorded in "
                     f"{str(state_path)!r}, got {config[name]!r}; use the same value or a new "
