@@ -189,7 +189,8 @@ def main(argv=None):
     header = f"{'method':24s}" + "".join(f"{b:>14d}" for b in budgets)
     print(
         f"\nSimple regret (mean ± s.e. over {args.experiments} experiments, K={args.num_policies}, "
-        f"seeds {args.seed_offset}-{args.seed_offset + args.experiments - 1}; best-worst gap {gap:.2f})"
+        f"seeds {args.seed_offset}-{args.seed_offset + args.experiments - 1}; "
+        f"best-worst gap {gap:.2f})"
     )
     print(header)
     for m, c in curves.items():

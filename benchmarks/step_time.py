@@ -46,7 +46,8 @@ def main(argv=None):
                 times.append(time.perf_counter() - t0)
         print(
             f"K={k:5d}: first fit + suggest {1000 * first:8.1f} ms; observe + suggest "
-            f"median {1000 * statistics.median(times):7.2f} ms, p90 {1000 * np.percentile(times, 90):7.2f} ms"
+            f"median {1000 * statistics.median(times):7.2f} ms, "
+            f"p90 {1000 * np.percentile(times, 90):7.2f} ms"
         )
 
 

@@ -27,7 +27,8 @@ def paper_data():
     """The released cartpole_swingup policy set, from ../shared, or skip."""
     if not SHARED_DATA.exists():
         pytest.skip(
-            f"shared A-OPS data not found at {SHARED_DATA} (it lives beside the repository in ../shared)"
+            f"shared A-OPS data not found at {SHARED_DATA} "
+            "(it lives beside the repository in ../shared)"
         )
     d = np.load(SHARED_DATA)
     return {k: d[k] for k in d.files}

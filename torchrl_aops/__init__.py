@@ -6,7 +6,6 @@ take on states from the offline data, combines off-policy estimates with the
 returns of the rollouts chosen by an acquisition function.
 """
 
-
 from .acquisition import expected_improvement as expected_improvement
 from .acquisition import upper_confidence_bound as upper_confidence_bound
 from .checkpoints import Candidate as Candidate

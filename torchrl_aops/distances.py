@@ -77,7 +77,8 @@ def action_distances(
         )
     if a.shape[0] == 0 or a.shape[1] == 0:
         raise ValueError(
-            f"Expected `actions` with at least one policy and one state, got shape {tuple(a.shape)}."
+            "Expected `actions` with at least one policy and one state, got shape "
+            f"{tuple(a.shape)}."
         )
     discrete = not (a.is_floating_point() or a.is_complex())
     if metric == "auto":

@@ -118,7 +118,8 @@ class PolicyGP(gpytorch.Module):
         >>> import torch
         >>> from torchrl_aops.observations import PolicyObservations
         >>> d = torch.tensor([[0.0, 0.1, 1.0], [0.1, 0.0, 1.0], [1.0, 1.0, 0.0]])
-        >>> obs = PolicyObservations.empty(3, ope=torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64))
+        >>> ope = torch.tensor([[1.0, 2.0, 0.0]], dtype=torch.float64)
+        >>> obs = PolicyObservations.empty(3, ope=ope)
         >>> gp = PolicyGP(d, num_ope_sources=1)
         >>> _ = gp.fit(obs)
         >>> gp.posterior(obs).mean.shape

@@ -43,7 +43,8 @@ def _ope_matrix(ope, k: int, name: str) -> torch.Tensor:
         t = t.unsqueeze(0)
     if t.ndim != 2 or t.shape[1] != k:
         raise ValueError(
-            f"Expected `{name}` of shape ({k},) or (M, {k}) for {k} policies, got shape {tuple(t.shape)}."
+            f"Expected `{name}` of shape ({k},) or (M, {k}) for {k} policies, got shape "
+            f"{tuple(t.shape)}."
         )
     if bool(torch.isinf(t).any()):
         raise ValueError(f"Expected `{name}` to be finite (nan marks a missing estimate), got inf.")
@@ -479,7 +480,8 @@ class ActivePolicySelector:
         if row.numel() == k + 1:
             if abs(float(row[-1])) > 1e-8:
                 raise ValueError(
-                    f"Expected the last entry of `distances` (self-distance) to be 0, got {float(row[-1])}."
+                    "Expected the last entry of `distances` (self-distance) to be 0, got "
+                    f"{float(row[-1])}."
                 )
             row = row[:k]
         if row.numel() != k:
