@@ -107,7 +107,10 @@ def main(argv=None):
     p.add_argument("--num-policies", "-K", type=int, default=50)
     p.add_argument("--steps", type=int, default=100)
     p.add_argument("--methods", default="all", help="comma-separated method names, or 'all'")
-    p.add_argument("--noise", default="homoscedastic", choices=["heteroscedastic", "homoscedastic"])
+    p.add_argument(
+        "--noise", default="pooled", choices=["pooled", "heteroscedastic", "homoscedastic"]
+    )
+    p.add_argument("--variance-bandwidth", type=float, default=None)
     p.add_argument("--tie-noise", action="store_true")
     p.add_argument("--prior-mean", default=None, choices=["pessimistic", "constant"])
     p.add_argument("--sqrt-beta", type=float, default=None, help="UCB exploration weight (5)")
@@ -133,6 +136,8 @@ def main(argv=None):
         list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
     )
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
+    if args.variance_bandwidth is not None:
+        kw["variance_bandwidth"] = args.variance_bandwidth
     if args.sqrt_beta is not None:
         kw["sqrt_beta"] = args.sqrt_beta
     if args.prior_mean:

@@ -394,7 +394,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument(
         "--noise",
         default="heteroscedastic",
-        choices=["heteroscedastic", "homoscedastic"],
+        choices=["heteroscedastic", "pooled", "homoscedastic"],
         help="return-noise model of the GP (heteroscedastic: swingup is near-deterministic)",
     )
     p.add_argument("--fast", action="store_true", help="tiny zoo and 50-step episodes (tests)")

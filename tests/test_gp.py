@@ -64,7 +64,7 @@ def _dense(gp, obs, ope, returns, stderr=None):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic"])
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
 @pytest.mark.parametrize("kernel", ["matern12", "matern32", "matern52", "rbf"])
 def test_posterior_equals_dense_gp(seed, noise, kernel):
     d, ope, returns = random_problem(6, seed, num_returns=15, sources=2)
@@ -94,7 +94,7 @@ def test_posterior_without_any_observation_is_the_prior():
 
 
 @pytest.mark.parametrize("tie", [False, True])
-@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic"])
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
 def test_analytic_objective_matches_autograd(tie, noise):
     d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
     obs = _observations(ope, returns)
@@ -172,5 +172,7 @@ def test_gp_rejects_bad_options():
         PolicyGP(d, noise="loud")
     with pytest.raises(ValueError, match="mean"):
         PolicyGP(d, mean="median")
+    with pytest.raises(ValueError, match="Expected a positive `variance_bandwidth`, got 0"):
+        PolicyGP(d, noise="pooled", variance_bandwidth=0)
     with pytest.raises(ValueError, match="kernel"):
         PolicyGP(d, kernel="cosine")

@@ -49,6 +49,8 @@ class ObjectiveData:
     p_ope: tuple[float, float]
     p_ret: tuple[float, float]
     mean_std: float
+    # (K,) pooled return variances (noise="pooled"); nan where the shared sigma_r^2 applies
+    pooled_var: np.ndarray | None = None
 
 
 def _shape(nu: float, r: np.ndarray):
@@ -124,7 +126,11 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     ope_var = data.known_var + excess[:, None]
     n = data.count
     nu_dof = np.maximum(n - 1.0, 0.0)
-    if data.hetero_alpha is not None:
+    if data.pooled_var is not None:
+        shared = np.isnan(data.pooled_var)
+        dv = shared.astype(np.float64)
+        ret_var = np.where(shared, s2r, data.pooled_var)
+    elif data.hetero_alpha is not None:
         a = data.hetero_alpha
         # Student-t (moment-matched) variance of the returns, see PolicyGP._noise_variances.
         den = np.maximum(a + 0.5 * nu_dof - 1.0, a)

@@ -3,8 +3,10 @@
 Latent values `mu ~ GP(m, k)` over the K policies with `k` a kernel of the
 policy-distance matrix (:mod:`torchrl_aops.kernels`). Observations are OPE
 estimates `rho_mk ~ N(mu_k, sigma_rho_m^2 [+ stderr_mk^2])` and episodic returns
-`r_k^i ~ N(mu_k, sigma_r^2)` (the paper) or `N(mu_k, v_k)` with a per-policy
-variance `v_k` shrunk towards `sigma_r^2` (``noise="heteroscedastic"``).
+`r_k^i ~ N(mu_k, sigma_r^2)` (the paper), `N(mu_k, v_k)` with `v_k` the
+within-policy scatter pooled over similar policies (``noise="pooled"``), or
+`N(mu_k, v_k)` with a per-policy variance shrunk towards `sigma_r^2`
+(``noise="heteroscedastic"``).
 
 All observations of one policy combine into one Gaussian "pseudo-observation"
 `y_k` of precision `lambda_k` (the paper's equation), so the posterior and the
@@ -40,14 +42,14 @@ from scipy.optimize import minimize
 from ._gp_objective import ObjectiveData, evaluate, unpack
 from ._gp_objective import posterior as _posterior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
-from .noise import fit_variance_prior
+from .noise import fit_variance_prior, pooled_variances
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 from .priors import InverseGammaPrior
 
 __all__ = ["GPPriors", "PolicyGP"]
 
-NoiseModel = Literal["heteroscedastic", "homoscedastic"]
+NoiseModel = Literal["heteroscedastic", "homoscedastic", "pooled"]
 MeanModel = Literal["pessimistic", "constant"]
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -100,8 +102,13 @@ class PolicyGP(gpytorch.Module):
         kernel: `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`.
         num_ope_sources: number `M` of OPE sources (rows of the OPE array).
         noise: `"heteroscedastic"` (default: each policy's return variance is
-            estimated, shrunk towards a shared `sigma_r^2`) or
+            estimated, shrunk towards a shared `sigma_r^2`), `"pooled"` (each
+            policy's return variance is the scatter of its own and similar
+            policies' returns, :func:`torchrl_aops.noise.pooled_variances`;
+            `sigma_r^2` where there is no nearby scatter yet) or
             `"homoscedastic"` (the paper: one `sigma_r^2`).
+        variance_bandwidth: with `noise="pooled"`, the distance scale of the
+            pooling weights as a fraction of the median policy distance.
         tie_noise: share one noise variance between OPE and returns (the
             authors' released code); implies homoscedastic noise.
         learn_ope_noise: with known OPE standard errors, also learn an excess
@@ -138,15 +145,22 @@ class PolicyGP(gpytorch.Module):
         priors: GPPriors | None = None,
         mean: MeanModel = "pessimistic",
         jitter: float = 1e-8,
+        variance_bandwidth: float = 0.25,
     ):
         super().__init__()
         if mean not in ("pessimistic", "constant"):
             raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
         self.mean_kind = mean
-        if noise not in ("heteroscedastic", "homoscedastic"):
+        if noise not in ("heteroscedastic", "homoscedastic", "pooled"):
             raise ValueError(
-                f"Expected `noise` in ('heteroscedastic', 'homoscedastic'), got {noise!r}."
+                "Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), "
+                f"got {noise!r}."
             )
+        if isinstance(variance_bandwidth, bool) or not float(variance_bandwidth) > 0:
+            raise ValueError(
+                f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
+            )
+        self.variance_bandwidth = float(variance_bandwidth)
         self.priors = priors if priors is not None else GPPriors()
         self.noise = "homoscedastic" if tie_noise else noise
         self.tie_noise = bool(tie_noise)
@@ -283,7 +297,10 @@ class PolicyGP(gpytorch.Module):
         if obs.ope_stderr is not None:
             known = (obs.ope_stderr / scale).square().nan_to_num(0.0)
             ope_var = known + (ope_var if self.learn_ope_noise else 1e-6)
-        if self.noise == "heteroscedastic":
+        if self.noise == "pooled":
+            pooled = torch.from_numpy(self._pooled(obs, scale))
+            ret_var = torch.where(pooled.isnan(), self.return_noise, pooled)
+        elif self.noise == "heteroscedastic":
             a = self.variance_alpha
             dof = (obs.count - 1.0).clamp_min(0.0)
             # Variance of the Student-t marginal of the returns (moment matched), not the
@@ -294,6 +311,16 @@ class PolicyGP(gpytorch.Module):
         else:
             ret_var = self.return_noise.expand(k)
         return ope_var, ret_var
+
+    def _pooled(self, obs: PolicyObservations, scale: float) -> np.ndarray:
+        """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
+        d = self.distance_kernel.distances
+        return pooled_variances(
+            d.numpy(),
+            obs.count.numpy(),
+            (obs.m2 / scale**2).numpy(),
+            bandwidth=self.variance_bandwidth * _median_distance(d),
+        )
 
     def fit_noise(self, obs: PolicyObservations) -> None:
         """Empirical-Bayes fit of how much return noise differs between policies."""
@@ -438,6 +465,7 @@ class PolicyGP(gpytorch.Module):
             p_ope=(p.ope_noise[1], p.ope_noise[0] * (p.ope_noise[1] + 1.0)),
             p_ret=(p.return_noise[1], p.return_noise[0] * (p.return_noise[1] + 1.0)),
             mean_std=p.mean_std,
+            pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
         )
         return data, _median_distance(kern.distances)
 

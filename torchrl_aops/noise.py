@@ -1,4 +1,5 @@
-"""Per-policy return variances by empirical Bayes (heteroscedastic noise).
+"""Per-policy return variances: kernel pooling (``noise="pooled"``) and empirical Bayes
+(``noise="heteroscedastic"``).
 
 Returns of different policies are not equally noisy: on the released
 cartpole_swingup set the per-policy standard deviation of the episodic return
@@ -32,7 +33,7 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.special import gammaln
 
-__all__ = ["VariancePrior", "fit_variance_prior"]
+__all__ = ["VariancePrior", "fit_variance_prior", "pooled_variances"]
 
 
 @dataclass(frozen=True)
@@ -112,3 +113,59 @@ def fit_variance_prior(
     )
     a = math.exp(float(res.x))
     return VariancePrior(a, a * m)
+
+
+def pooled_variances(
+    distances: np.ndarray,
+    count: np.ndarray,
+    m2: np.ndarray,
+    *,
+    bandwidth: float,
+    min_dof: float = 1.0,
+    floor: float = 1e-6,
+) -> np.ndarray:
+    """Each policy's return variance pooled over similar policies (``noise="pooled"``).
+
+    `v_k = sum_j w_kj S_j / sum_j w_kj nu_j` with `w_kj = exp(-d_kj / bandwidth)`
+    (`w_kk = 1`), `S_j` the within-policy sum of squared deviations and
+    `nu_j = n_j - 1` its degrees of freedom: a kernel (Nadaraya-Watson) estimate
+    of the variance of similar policies' returns.
+
+    Pooling the scatters themselves, not their logarithms or a per-policy
+    posterior, keeps the estimate unbiased when returns are heavy-tailed: an
+    erratic policy that fails one episode in five usually shows two or three
+    steady returns, whose small sample variance a per-policy estimate would
+    trust, while the scatter of its similar (equally erratic) policies still
+    carries their failures. Policies that really are steady and unlike the
+    erratic ones keep their small variance.
+
+    Args:
+        distances: `(K, K)` policy distances.
+        count: `(K,)` returns per policy.
+        m2: `(K,)` within-policy sums of squared deviations.
+        bandwidth: distance scale of the weights (the GP uses a fraction of the
+            median distance).
+        min_dof: the weighted degrees of freedom a policy needs; below it its
+            entry is nan (the caller then uses the shared return noise).
+        floor: the smallest variance returned (identical returns give 0).
+
+    Returns:
+        `(K,)` variances, nan where there is too little nearby scatter.
+
+    Examples:
+        >>> import numpy as np
+        >>> d = np.array([[0.0, 0.1, 5.0], [0.1, 0.0, 5.0], [5.0, 5.0, 0.0]])
+        >>> v = pooled_variances(d, np.array([3, 3, 1]), np.array([0.0, 8.0, 0.0]), bandwidth=0.1)
+        >>> np.round(v, 3)  # policy 0's two steady returns borrow policy 1's scatter
+        array([1.076, 2.924,   nan])
+    """
+    if not bandwidth > 0:
+        raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
+    d = np.asarray(distances, dtype=np.float64)
+    dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
+    s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
+    w = np.exp(-d / bandwidth)
+    np.fill_diagonal(w, 1.0)
+    den = w @ dof
+    v = np.maximum((w @ s) / np.maximum(den, 1e-300), floor)
+    return np.where(den >= min_dof, v, np.nan)

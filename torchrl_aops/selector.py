@@ -74,9 +74,15 @@ class ActivePolicySelector:
         seed: seed of the selector's random choices.
         kernel: GP kernel of the distances: `"matern12"` (the paper),
             `"matern32"`, `"matern52"`, `"rbf"`.
-        noise: `"homoscedastic"` (one return variance, the paper; default) or
+        noise: `"pooled"` (default: each policy's return variance is the
+            scatter of its own and similar policies' returns, pooled with
+            weights `exp(-d / (variance_bandwidth * median distance))`; the
+            shared, fitted variance until there is nearby scatter),
+            `"homoscedastic"` (one return variance, the paper) or
             `"heteroscedastic"` (per-policy return variances shrunk to a
             shared one by empirical Bayes).
+        variance_bandwidth: pooling distance of `noise="pooled"`, as a
+            fraction of the median policy distance.
         tie_noise: one noise variance for OPE and returns (the released code).
         sqrt_beta: UCB exploration weight (5 in the paper).
         epsilon: exploration rate of `"epsilon_greedy"`.
@@ -116,7 +122,8 @@ class ActivePolicySelector:
         acquisition: acq.AcquisitionName = "ucb",
         seed: int = 0,
         kernel: KernelName = "matern12",
-        noise: NoiseModel = "homoscedastic",
+        noise: NoiseModel = "pooled",
+        variance_bandwidth: float = 0.25,
         tie_noise: bool = False,
         sqrt_beta: float = 5.0,
         epsilon: float = 0.1,
@@ -140,6 +147,12 @@ class ActivePolicySelector:
             raise TypeError(f"Expected `seed` to be an int, got {type(seed).__name__}.")
         if not (isinstance(sqrt_beta, numbers.Real) and sqrt_beta >= 0):
             raise ValueError(f"Expected `sqrt_beta` >= 0, got {sqrt_beta!r}.")
+        if isinstance(variance_bandwidth, bool) or not (
+            isinstance(variance_bandwidth, numbers.Real) and variance_bandwidth > 0
+        ):
+            raise ValueError(
+                f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
+            )
         if not (isinstance(epsilon, numbers.Real) and 0 <= epsilon <= 1):
             raise ValueError(f"Expected `epsilon` in [0, 1], got {epsilon!r}.")
         ope_t = None if ope is None else _ope_matrix(ope, k, "ope")
@@ -162,6 +175,7 @@ class ActivePolicySelector:
             "seed": int(seed),
             "kernel": kernel,
             "noise": noise,
+            "variance_bandwidth": float(variance_bandwidth),
             "tie_noise": bool(tie_noise),
             "sqrt_beta": float(sqrt_beta),
             "epsilon": float(epsilon),
@@ -201,6 +215,7 @@ class ActivePolicySelector:
             kernel=c["kernel"],
             num_ope_sources=self._obs.num_sources,
             noise=c["noise"],
+            variance_bandwidth=c.get("variance_bandwidth", 0.25),
             tie_noise=c["tie_noise"],
             priors=self._priors,
             mean=c["prior_mean"],

@@ -1,0 +1,86 @@
+"""Per-policy return variances: kernel pooling and the empirical-Bayes variance prior."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchrl_aops import ActivePolicySelector
+from torchrl_aops.gp import PolicyGP
+from torchrl_aops.noise import pooled_variances
+from torchrl_aops.observations import PolicyObservations
+
+
+def test_pooled_variances_by_hand():
+    d = np.array(
+        [[0.0, 0.2, 3.0, 3.0], [0.2, 0.0, 3.0, 3.0], [3.0, 3.0, 0.0, 0.5], [3.0, 3.0, 0.5, 0.0]]
+    )
+    count = np.array([3, 5, 1, 0])
+    m2 = np.array([0.02, 40.0, 0.0, 0.0])
+    v = pooled_variances(d, count, m2, bandwidth=0.5)
+    w = np.exp(-d / 0.5)
+    np.fill_diagonal(w, 1.0)
+    dof = np.array([2.0, 4.0, 0.0, 0.0])
+    expect = (w @ m2) / (w @ dof)
+    np.testing.assert_allclose(v[:2], expect[:2], rtol=1e-12)
+    # policies 2 and 3 have no scatter of their own and only far-away scatter: nan
+    assert (w @ dof)[2] < 1 and np.isnan(v[2]) and np.isnan(v[3])
+    assert math.isclose(
+        pooled_variances(d, count, m2, bandwidth=0.5, min_dof=0.0)[2], expect[2], rel_tol=1e-12
+    )
+    with pytest.raises(ValueError, match="Expected a positive `bandwidth`, got -1"):
+        pooled_variances(d, count, m2, bandwidth=-1.0)
+
+
+def test_lucky_returns_of_an_erratic_family_stay_uncertain():
+    """Three steady returns of a policy whose similar policies fail now and then."""
+    rng = np.random.default_rng(0)
+    k = 6  # policies 0-4: one erratic family; policy 5: a steady policy far from them
+    d = np.full((k, k), 2.0)
+    d[:5, :5] = 0.1
+    np.fill_diagonal(d, 0.0)
+    returns = {0: [31.7, 31.8, 31.75]}  # lucky: no failure yet
+    for j in range(1, 5):
+        returns[j] = list(np.where(rng.random(6) < 0.3, 18.0, 31.8) + rng.normal(0, 0.1, 6))
+    returns[5] = [31.0, 31.02, 30.98]
+    obs = PolicyObservations.empty(k)
+    for j, rs in returns.items():
+        for r in rs:
+            obs.add_return(j, float(r))
+    v = pooled_variances(d, obs.count.numpy(), obs.m2.numpy(), bandwidth=0.1)
+    own = obs.m2.numpy() / np.maximum(obs.count.numpy() - 1, 1)
+    assert own[0] < 0.01 and v[0] > 100 * own[0]  # borrows its family's failures
+    assert v[5] == pytest.approx(own[5], rel=1e-2)  # the steady, distant policy keeps its own
+    gp = PolicyGP(torch.as_tensor(d), noise="pooled", variance_bandwidth=1.0)
+    _, ret_var = gp.noise_variances(obs)
+    assert float(ret_var[0]) > 100 * float(ret_var[5])
+
+
+def test_pooled_gp_uses_the_shared_variance_where_nothing_is_pooled():
+    d = torch.tensor([[0.0, 5.0], [5.0, 0.0]], dtype=torch.float64)
+    obs = PolicyObservations.empty(2)
+    obs.add_return(0, 1.0)
+    obs.add_return(0, 2.0)
+    obs.add_return(1, 3.0)
+    gp = PolicyGP(d, noise="pooled", variance_bandwidth=0.1)
+    gp._set("raw_return_noise", 0.7)
+    _, ret_var = gp.noise_variances(obs)
+    _, scale = obs.location_scale()
+    assert float(ret_var[0]) == pytest.approx(0.5 / scale**2)  # its own scatter, standardised
+    assert float(ret_var[1]) == pytest.approx(0.7)  # the shared sigma_r^2
+
+
+def test_selector_validates_the_bandwidth_and_keeps_it_in_its_state():
+    d = [[0.0, 1.0], [1.0, 0.0]]
+    with pytest.raises(ValueError, match="Expected a positive `variance_bandwidth`, got -0.5"):
+        ActivePolicySelector(d, ope=[1.0, 2.0], variance_bandwidth=-0.5)
+    sel = ActivePolicySelector(d, ope=[1.0, 2.0], variance_bandwidth=0.5)
+    for k, r in ((0, 1.0), (0, 1.5), (1, 2.0)):
+        sel.observe(k, r)
+    other = ActivePolicySelector(d, ope=[1.0, 2.0])
+    other.load_state_dict(sel.state_dict())
+    assert other.config["variance_bandwidth"] == 0.5
+    torch.testing.assert_close(other.posterior()[0], sel.posterior()[0])
