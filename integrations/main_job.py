@@ -167,7 +167,7 @@ def _fmt(x: float | None, digits: int = 2) -> str:
 
 def run_main_job(
     *,
-    noise: str = "heteroscedastic",
+    noise: str = "pooled",
     budget: int = 12,
     out: str | os.PathLike = "aops_main_job",
     seed: int = 0,
@@ -180,8 +180,8 @@ def run_main_job(
     """Build or load the zoo, run the pipeline on its checkpoints, compare with the truth.
 
     Keyword Args:
-        noise: the selector's return-noise model, `"heteroscedastic"` (default here:
-            swingup returns are near-deterministic per policy) or `"homoscedastic"`.
+        noise: the selector's return-noise model: `"pooled"` (the package default),
+            `"heteroscedastic"` or `"homoscedastic"`.
         budget: online episodes of A-OPS (and of the uniform baseline).
         out: output directory (checkpoints, selection state and report, summary).
         seed: seed of the selection (FQE, fingerprints, episodes, uniform order).
@@ -253,7 +253,7 @@ def run_main_job(
         true_values=true_values,
         fqe_kwargs=_FAST_FQE if fast else None,
         # Swingup episodes from the fixed start are near-deterministic (true-value stderr <= 0.39
-        # over 5 episodes) while policies differ: per-policy return noise is the right model.
+        # over 5 episodes): a per-policy return noise ("pooled", "heteroscedastic") sees that.
         # With one shared noise, ten returns of 19.3 on a policy FQE put at 9.2 left the posterior
         # mean at 10.3 (the shared noise grew to explain the gap).
         selector_kwargs={"noise": noise},
@@ -393,9 +393,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="selection seed")
     p.add_argument(
         "--noise",
-        default="heteroscedastic",
-        choices=["heteroscedastic", "pooled", "homoscedastic"],
-        help="return-noise model of the GP (heteroscedastic: swingup is near-deterministic)",
+        default="pooled",
+        choices=["pooled", "heteroscedastic", "homoscedastic"],
+        help="return-noise model of the GP (default: pooled, the package default)",
     )
     p.add_argument("--fast", action="store_true", help="tiny zoo and 50-step episodes (tests)")
     p.add_argument("--zoo-dir", default=None, help="zoo directory (default: the cache)")
