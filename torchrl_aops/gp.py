@@ -42,7 +42,7 @@ from scipy.optimize import minimize
 from ._gp_objective import ObjectiveData, evaluate, unpack
 from ._gp_objective import posterior as _posterior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
-from .noise import fit_variance_prior, pooled_variances
+from .noise import fit_variance_prior, pooled_variances, pooling_weights
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 from .priors import InverseGammaPrior
@@ -200,6 +200,7 @@ class PolicyGP(gpytorch.Module):
         # Shape alpha of the per-policy return-variance prior (heteroscedastic noise).
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
+        self._pool_weights = None  # (bandwidth, (K, K) weights) of noise="pooled"
         self.to(torch.float64)
         self.reset_hyperparameters()
 
@@ -272,6 +273,7 @@ class PolicyGP(gpytorch.Module):
             p.lengthscale[0] * median, p.lengthscale[1]
         ).to(torch.float64)
         self._prior_cache = None
+        self._pool_weights = None
 
     # ------------------------------------------------------------------ the math
     def covariance(self) -> torch.Tensor:
@@ -314,12 +316,17 @@ class PolicyGP(gpytorch.Module):
 
     def _pooled(self, obs: PolicyObservations, scale: float) -> np.ndarray:
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
-        d = self.distance_kernel.distances
+        if self._pool_weights is None:
+            d = self.distance_kernel.distances
+            bandwidth = self.variance_bandwidth * _median_distance(d)
+            self._pool_weights = (bandwidth, pooling_weights(d.numpy(), bandwidth))
+        bandwidth, weights = self._pool_weights
         return pooled_variances(
-            d.numpy(),
+            None,
             obs.count.numpy(),
             (obs.m2 / scale**2).numpy(),
-            bandwidth=self.variance_bandwidth * _median_distance(d),
+            bandwidth=bandwidth,
+            weights=weights,
         )
 
     def fit_noise(self, obs: PolicyObservations) -> None:

@@ -33,7 +33,7 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.special import gammaln
 
-__all__ = ["VariancePrior", "fit_variance_prior", "pooled_variances"]
+__all__ = ["VariancePrior", "fit_variance_prior", "pooled_variances", "pooling_weights"]
 
 
 @dataclass(frozen=True)
@@ -115,14 +115,22 @@ def fit_variance_prior(
     return VariancePrior(a, a * m)
 
 
+def pooling_weights(distances: np.ndarray, bandwidth: float) -> np.ndarray:
+    """`(K, K)` weights `exp(-d / bandwidth)` of :func:`pooled_variances` (1 on the diagonal)."""
+    w = np.exp(-np.asarray(distances, dtype=np.float64) / bandwidth)
+    np.fill_diagonal(w, 1.0)
+    return w
+
+
 def pooled_variances(
-    distances: np.ndarray,
+    distances: np.ndarray | None,
     count: np.ndarray,
     m2: np.ndarray,
     *,
     bandwidth: float,
     min_dof: float = 1.0,
     floor: float = 1e-6,
+    weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each policy's return variance pooled over similar policies (``noise="pooled"``).
 
@@ -140,7 +148,7 @@ def pooled_variances(
     erratic ones keep their small variance.
 
     Args:
-        distances: `(K, K)` policy distances.
+        distances: `(K, K)` policy distances (unused when `weights` is given).
         count: `(K,)` returns per policy.
         m2: `(K,)` within-policy sums of squared deviations.
         bandwidth: distance scale of the weights (the GP uses a fraction of the
@@ -148,6 +156,8 @@ def pooled_variances(
         min_dof: the weighted degrees of freedom a policy needs; below it its
             entry is nan (the caller then uses the shared return noise).
         floor: the smallest variance returned (identical returns give 0).
+        weights: the `(K, K)` weights, if already computed for these
+            distances and bandwidth (they are then not recomputed).
 
     Returns:
         `(K,)` variances, nan where there is too little nearby scatter.
@@ -161,11 +171,9 @@ def pooled_variances(
     """
     if not bandwidth > 0:
         raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
-    d = np.asarray(distances, dtype=np.float64)
     dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
     s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
-    w = np.exp(-d / bandwidth)
-    np.fill_diagonal(w, 1.0)
+    w = pooling_weights(distances, bandwidth) if weights is None else weights
     den = w @ dof
     v = np.maximum((w @ s) / np.maximum(den, 1e-300), floor)
     return np.where(den >= min_dof, v, np.nan)
