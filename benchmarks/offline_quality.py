@@ -76,6 +76,22 @@ def fingerprint_cost(zoo, num_states: int = 1000) -> dict[str, float]:
     }
 
 
+def _parse_options(items: list[str]) -> dict:
+    """`["lr=3e-4", "loss=l2"]` -> `{"lr": 3e-4, "loss": "l2"}` (literals where they parse)."""
+    import ast
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"Expected --fqe-option KEY=VALUE, got {item!r}.")
+        try:
+            out[key.strip()] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key.strip()] = value
+    return out
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--zoo", choices=[*ZOO_NAMES, "all"], default="all")
@@ -90,6 +106,14 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--fqe-bootstrap", type=int, default=None, help="FQE num_bootstrap")
     parser.add_argument("--no-early-stopping", action="store_true", help="FQE early_stopping=False")
+    parser.add_argument(
+        "--fqe-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other FQE keyword argument (VALUE parsed as a Python literal, else a string); "
+        "repeatable, e.g. --fqe-option lr=3e-4 --fqe-option hidden_sizes=(128,128)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     from torchrl_aops.fqe import FQE
@@ -108,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
             options["num_bootstrap"] = args.fqe_bootstrap
         if args.no_early_stopping:
             options["early_stopping"] = False
+        options.update(_parse_options(args.fqe_option))
         fqe = FQE(zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed, progress=False, **options)
         result = fqe.fit(zoo.dataset)
         t_fqe = time.perf_counter() - t

@@ -35,9 +35,7 @@ def _next(key: NestedKey) -> tuple:
 
 
 def _keys_present(td: TensorDictBase) -> list:
-    return sorted(
-        (k for k in td.keys(include_nested=True, leaves_only=True)), key=lambda k: str(k)
-    )
+    return sorted((k for k in td.keys(include_nested=True, leaves_only=True)), key=lambda k: str(k))
 
 
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = "") -> torch.Tensor:
@@ -132,15 +130,11 @@ def as_transitions(data, keys) -> Transitions:
             f"Expected finite rewards, got {bad} non-finite values; drop those transitions."
         )
     if not torch.isfinite(obs).all() or not torch.isfinite(next_obs).all():
-        raise ValueError(
-            "Expected finite observations, got nan or inf; drop those transitions."
-        )
+        raise ValueError("Expected finite observations, got nan or inf; drop those transitions.")
     return Transitions(td, obs, next_obs, action, reward, terminated.reshape(n).bool())
 
 
-def find_initial_states(
-    trans: Transitions, keys, initial_states
-) -> tuple[TensorDictBase, str]:
+def find_initial_states(trans: Transitions, keys, initial_states) -> tuple[TensorDictBase, str]:
     """The TensorDict of initial states (root-level entries) and where it came from."""
     td = trans.td
     if initial_states is not None:
@@ -217,8 +211,10 @@ def infer_action_space(
             kind = "one-hot"
         elif action.is_floating_point():
             kind = "continuous"
-        elif action.dim() >= 2 and action.shape[-1] > 1 and bool(
-            ((action == 0) | (action == 1)).all() and (action.sum(-1) == 1).all()
+        elif (
+            action.dim() >= 2
+            and action.shape[-1] > 1
+            and bool(((action == 0) | (action == 1)).all() and (action.sum(-1) == 1).all())
         ):
             kind = "one-hot"
         else:

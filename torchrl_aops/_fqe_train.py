@@ -51,7 +51,10 @@ def _normalization(fqe, trans, data_act, kind, init_from) -> TensorDictBase:
     r_max = float(trans.reward.abs().max())
     c = (1 - fqe.gamma) / r_max if fqe.normalize_rewards and r_max > 0 else 1.0
     return TensorDict(
-        obs_loc=loc, obs_scale=scale, act_loc=a_loc, act_scale=a_scale,
+        obs_loc=loc,
+        obs_scale=scale,
+        act_loc=a_loc,
+        act_scale=a_scale,
         reward_scale=torch.tensor(c, dtype=torch.float64),
     )
 
@@ -60,13 +63,15 @@ def _init_params(fqe, in_dim, out_dim, k, level, init_from, init_index, device):
     b = fqe.num_bootstrap
     names = param_names(len(fqe.hidden_sizes) + 1)
     members = [
-        init_member_params(in_dim, fqe.hidden_sizes, out_dim, seed=_seed(fqe.seed, _INIT, j),
-                           output_bias=level)
+        init_member_params(
+            in_dim, fqe.hidden_sizes, out_dim, seed=_seed(fqe.seed, _INIT, j), output_bias=level
+        )
         for j in range(b)
     ]
     # (K, B, ...): the same initial critic for member j of every policy.
-    params = {n: torch.stack([m[n] for m in members], 0).expand(k, *([-1] * 3)).clone()
-              for n in names}
+    params = {
+        n: torch.stack([m[n] for m in members], 0).expand(k, *([-1] * 3)).clone() for n in names
+    }
     if init_from is not None:
         prev = init_from["critic"]
         k_prev = prev.batch_size[0]
@@ -117,8 +122,9 @@ def _progress(show: bool, total: int):
         yield lambda n, msg="": bar.update(task, advance=n, description=f"FQE {msg}")
 
 
-def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_obs, *,
-                init_from, init_index) -> FQEResult:
+def fit_batched(
+    fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_obs, *, init_from, init_index
+) -> FQEResult:
     """Train all `K * B` critics together; see :meth:`torchrl_aops.fqe.FQE.fit`."""
     if isinstance(init_from, FQEResult):
         init_from = init_from.state_dict()
@@ -227,13 +233,14 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
         """
         with torch.no_grad():
             dim = ((fqe.hidden_sizes[-1] if fqe.hidden_sizes else in_dim) + 1) * (
-                1 if kind == "continuous" else n_act)
+                1 if kind == "continuous" else n_act
+            )
             a_mat = torch.zeros(c_total, dim, dim, device=device)
             rhs = torch.zeros(c_total, dim, device=device)
             gram = torch.zeros(c_total, device=device)
             total = lstd_idx.shape[0]
             for j in range(0, total, _LSTD_CHUNK):  # accumulate to bound memory
-                idx, wj = lstd_idx[j:j + _LSTD_CHUNK], lstd_w[:, j:j + _LSTD_CHUNK] / total
+                idx, wj = lstd_idx[j : j + _LSTD_CHUNK], lstd_w[:, j : j + _LSTD_CHUNK] / total
                 phi, phi2 = lstd_features(params, idx)
                 wphi = phi * wj.unsqueeze(-1)
                 a_mat += torch.einsum("cni,cnj->cij", wphi, phi - gamma * notterm[idx, None] * phi2)
@@ -257,7 +264,8 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
         if fqe.loss == "l2":
             return 0.5 * delta.square()
         return torch.nn.functional.huber_loss(
-            delta, torch.zeros_like(delta), reduction="none", delta=fqe.huber_delta)
+            delta, torch.zeros_like(delta), reduction="none", delta=fqe.huber_delta
+        )
 
     # ----------------------------------------------------------- random streams
     g = torch.Generator().manual_seed(_seed(fqe.seed, _SPLIT))
@@ -326,10 +334,18 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
 
     def init_values(prm):
         with torch.no_grad():
-            return torch.cat([
-                q_policy(prm, s0[j:j + _CHUNK], ini[:, j:j + _CHUNK])
-                for j in range(0, len(s0), _CHUNK)
-            ], -1).double().mean(-1).view(k, b)
+            return (
+                torch.cat(
+                    [
+                        q_policy(prm, s0[j : j + _CHUNK], ini[:, j : j + _CHUNK])
+                        for j in range(0, len(s0), _CHUNK)
+                    ],
+                    -1,
+                )
+                .double()
+                .mean(-1)
+                .view(k, b)
+            )
 
     def evaluate(step):
         with torch.no_grad():
@@ -348,14 +364,19 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
                 if bad.any():
                     diverged[i] = (
                         f"held-out mean Q {qmean[i].max().item() / c:.4g} (or nan) left the "
-                        f"possible range [{lo:.4g}, {hi:.4g}] at step {step}")
+                        f"possible range [{lo:.4g}, {hi:.4g}] at step {step}"
+                    )
                     freeze(i, step, "diverged")
                     continue
                 td_rms[i] = float(msq[i].mean()) ** 0.5 / c
             history[i].append(float(v0[i]))
-            last = history[i][-(fqe.patience + 1):]
-            if (fqe.early_stopping and step >= min_steps and len(last) == fqe.patience + 1
-                    and max(last) - min(last) <= tol_n):
+            last = history[i][-(fqe.patience + 1) :]
+            if (
+                fqe.early_stopping
+                and step >= min_steps
+                and len(last) == fqe.patience + 1
+                and max(last) - min(last) <= tol_n
+            ):
                 freeze(i, step, "early stopped: initial-state value converged")
 
     hard = fqe.target_update == "hard"
@@ -400,21 +421,24 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
     messages = []
     for i in range(k):
         m = member[i]
-        if diverged[i] is None and (
-                ~torch.isfinite(m) | (m * c < lo_n) | (m * c > hi_n)).any():
-            diverged[i] = (f"initial-state value {m.max().item():.4g} (or nan) is outside the "
-                           f"possible range [{lo:.4g}, {hi:.4g}]")
+        if diverged[i] is None and (~torch.isfinite(m) | (m * c < lo_n) | (m * c > hi_n)).any():
+            diverged[i] = (
+                f"initial-state value {m.max().item():.4g} (or nan) is outside the "
+                f"possible range [{lo:.4g}, {hi:.4g}]"
+            )
         if diverged[i] is not None:
             flags[i] = True
             value[i] = stderr[i] = float("nan")
             messages.append(
                 f"policy {i}: diverged, {diverged[i]} (slack {fqe.divergence_slack:.0%}); value "
                 "set to nan. Try a lower `lr`, a smaller `tau` or `target_update='hard'`, or "
-                "more data covering this policy's actions.")
+                "more data covering this policy's actions."
+            )
         else:
             messages.append(
                 f"policy {i}: value {value[i].item():.4g} +- {stderr[i].item():.2g} after "
-                f"{steps[i]} steps ({reason[i]}).")
+                f"{steps[i]} steps ({reason[i]})."
+            )
     if flags.any():
         bad = flags.nonzero().flatten().tolist()
         warnings.warn(
@@ -424,14 +448,22 @@ def fit_batched(fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_ob
             stacklevel=3,
         )
     critic = TensorDict(
-        {n_: f.detach().reshape(k, b, *f.shape[1:]).cpu() for n_, f in zip(names, final,
-                                                                           strict=True)},
+        {
+            n_: f.detach().reshape(k, b, *f.shape[1:]).cpu()
+            for n_, f in zip(names, final, strict=True)
+        },
         batch_size=[k, b],
     )
     return FQEResult(
-        value=value.float(), stderr=stderr.float(), diverged=flags, messages=messages,
-        member_values=member.float(), num_steps=torch.tensor(steps), td_error=td_rms,
-        critic=critic, normalization=norm.cpu(),
+        value=value.float(),
+        stderr=stderr.float(),
+        diverged=flags,
+        messages=messages,
+        member_values=member.float(),
+        num_steps=torch.tensor(steps),
+        td_error=td_rms,
+        critic=critic,
+        normalization=norm.cpu(),
     )
 
 

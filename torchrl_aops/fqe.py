@@ -111,7 +111,13 @@ class FQE:
         lr: Adam learning rate.
         hidden_sizes: hidden layer widths of every critic MLP.
         tau: Polyak factor of the soft target update
-            (`target <- (1 - tau) target + tau online`).
+            (`target <- (1 - tau) target + tau online`). Values propagate
+            over the `1 / (1 - gamma)` horizon in about `1 / (tau (1 - gamma))`
+            steps per e-fold: with 0.05 (and 3000 steps) CartPole-v1 values
+            stayed near their initial upper bound `max(r) / (1 - gamma)` and
+            the zoo's top pick was wrong; 0.2 with 6000 steps and (128, 128)
+            critics met Spearman >= 0.8 and regret@1 0 on both cartpole zoos
+            (`benchmarks/offline_quality.py`, FQE seeds 0 and 1).
         target_update: `"soft"` (every step, `tau`) or `"hard"` (copy every
             `hard_update_period` steps).
         hard_update_period: steps between hard target copies.
@@ -239,11 +245,11 @@ class FQE:
         policies: Sequence,
         gamma: float = 0.99,
         *,
-        num_steps: int = 3000,
+        num_steps: int = 6000,
         batch_size: int = 256,
         lr: float = 1e-3,
-        hidden_sizes: Sequence[int] = (64, 64),
-        tau: float = 0.05,
+        hidden_sizes: Sequence[int] = (128, 128),
+        tau: float = 0.2,
         target_update: Literal["soft", "hard"] = "soft",
         hard_update_period: int = 200,
         loss: Literal["huber", "l2"] = "huber",
@@ -275,9 +281,12 @@ class FQE:
         if not 0.0 <= gamma < 1.0:
             raise ValueError(f"Expected `gamma` in [0, 1), got {gamma}.")
         for name, v, lo in (
-            ("num_steps", num_steps, 1), ("batch_size", batch_size, 1),
-            ("num_bootstrap", num_bootstrap, 1), ("num_action_samples", num_action_samples, 1),
-            ("eval_every", eval_every, 1), ("patience", patience, 1),
+            ("num_steps", num_steps, 1),
+            ("batch_size", batch_size, 1),
+            ("num_bootstrap", num_bootstrap, 1),
+            ("num_action_samples", num_action_samples, 1),
+            ("eval_every", eval_every, 1),
+            ("patience", patience, 1),
             ("hard_update_period", hard_update_period, 1),
         ):
             if not isinstance(v, int) or v < lo:
@@ -313,10 +322,12 @@ class FQE:
         self.normalize_observations = normalize_observations
         self.normalize_rewards = normalize_rewards
         if critics_per_block is not None and (
-                not isinstance(critics_per_block, int) or critics_per_block < 1):
+            not isinstance(critics_per_block, int) or critics_per_block < 1
+        ):
             raise ValueError(
                 f"Expected `critics_per_block` to be None or an integer >= 1, got "
-                f"{critics_per_block!r}.")
+                f"{critics_per_block!r}."
+            )
         self.critics_per_block = critics_per_block
         self.seed = int(seed)
         self.device = None if device is None else torch.device(device)
@@ -337,8 +348,11 @@ class FQE:
                 raise ValueError(
                     f"{key!r} is not an accepted tensordict key; accepted keys are {list(fields)}."
                 )
-            setattr(self._tensor_keys, key, getattr(self.default_keys(), key) if value is None
-                    else value)
+            setattr(
+                self._tensor_keys,
+                key,
+                getattr(self.default_keys(), key) if value is None else value,
+            )
 
     def add_policy(self, policy) -> int:
         """Append a policy to evaluate; returns its index.
@@ -395,14 +409,19 @@ class FQE:
         acts_next, acts_init = [], []
         for k, policy in enumerate(self.policies):
             common = dict(
-                key=keys.action, kind=kind, num_actions=n_act,
-                data_action_shape=trans.action.shape[1:], stochastic=stochastic[k],
+                key=keys.action,
+                kind=kind,
+                num_actions=n_act,
+                data_action_shape=trans.action.shape[1:],
+                stochastic=stochastic[k],
                 num_samples=self.num_action_samples,
             )
-            acts_next.append(policy_actions(
-                policy, k, next_td, seed=_seed(self.seed, _SAMPLE_NEXT), **common))
-            acts_init.append(policy_actions(
-                policy, k, init_td, seed=_seed(self.seed, _SAMPLE_INIT), **common))
+            acts_next.append(
+                policy_actions(policy, k, next_td, seed=_seed(self.seed, _SAMPLE_NEXT), **common)
+            )
+            acts_init.append(
+                policy_actions(policy, k, init_td, seed=_seed(self.seed, _SAMPLE_INIT), **common)
+            )
         data_act = (
             trans.action.reshape(trans.action.shape[0], -1).float()
             if kind == "continuous"
@@ -415,8 +434,16 @@ class FQE:
                 f"shape {tuple(init_obs.shape)}."
             )
         return fit_batched(
-            self, trans, data_act, kind, n_act, acts_next, acts_init, init_obs,
-            init_from=init_from, init_index=init_index,
+            self,
+            trans,
+            data_act,
+            kind,
+            n_act,
+            acts_next,
+            acts_init,
+            init_obs,
+            init_from=init_from,
+            init_index=init_index,
         )
 
     def _stochastic_flags(self) -> list[bool]:
