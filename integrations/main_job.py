@@ -254,8 +254,8 @@ def run_main_job(
         fqe_kwargs=_FAST_FQE if fast else None,
         # Swingup episodes from the fixed start are near-deterministic (true-value stderr <= 0.39
         # over 5 episodes): a per-policy return noise ("pooled", "heteroscedastic") sees that.
-        # With one shared noise, ten returns of 19.3 on a policy FQE put at 9.2 left the posterior
-        # mean at 10.3 (the shared noise grew to explain the gap).
+        # With one shared noise (and the earlier FQE defaults), ten returns of 19.3 on a policy
+        # FQE put at 9.2 left the posterior mean at 10.3 (the shared noise grew to explain it).
         selector_kwargs={"noise": noise},
     )
     timings["select_s"] = time.perf_counter() - t
