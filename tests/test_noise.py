@@ -24,8 +24,13 @@ def test_pooled_variances_by_hand():
     w = np.exp(-d / 0.5)
     np.fill_diagonal(w, 1.0)
     dof = np.array([2.0, 4.0, 0.0, 0.0])
-    expect = (w @ m2) / (w @ dof)
-    np.testing.assert_allclose(v[:2], expect[:2], rtol=1e-12)
+    expect = (w @ m2) / (w @ dof)  # own and similar policies' scatter
+    others = w - np.eye(4)
+    floor = (others @ m2) / (others @ dof)  # without each policy's own returns
+    assert (others @ dof)[:2].min() >= 1
+    np.testing.assert_allclose(v[:2], np.maximum(expect, floor)[:2], rtol=1e-12)
+    # policy 0's two steady returns do not make it steadier than policy 1, its only neighbour
+    assert v[0] == pytest.approx(40.0 / 4.0, rel=1e-12) and v[1] == pytest.approx(expect[1])
     # policies 2 and 3 have no scatter of their own and only far-away scatter: nan
     assert (w @ dof)[2] < 1 and np.isnan(v[2]) and np.isnan(v[3])
     assert math.isclose(
