@@ -254,7 +254,7 @@ def collect_dataset_dmc(
     """:func:`collect_dataset` for cartpole swingup on the raw dm-control simulator.
 
     The same transitions (keys, dtypes, shapes) as a TorchRL rollout of
-    ``make_env("cartpole_swingup")`` (``CatTensors`` + ``DoubleToFloat`` +
+    ``make_zoo_env("cartpole_swingup")`` (``CatTensors`` + ``DoubleToFloat`` +
     ``StepCounter`` + ``InitTracker``), several times faster because it skips
     TorchRL's per-step env machinery; episode ``e`` runs on the task seeded
     ``seed + e``.

@@ -80,9 +80,9 @@ class ZooEnv:
     max_steps: int | None = None
 
     def __call__(self) -> Any:
-        from .zoo import make_env
+        from .zoo import make_zoo_env
 
-        return make_env(self.name, seed=self.seed, max_steps=self.max_steps)
+        return make_zoo_env(self.name, seed=self.seed, max_steps=self.max_steps)
 
 
 def _say(msg: str, t0: float) -> None:

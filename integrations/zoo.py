@@ -64,7 +64,7 @@ __all__ = [
     "default_zoo_dir",
     "get_zoo",
     "load_zoo",
-    "make_env",
+    "make_zoo_env",
     "make_policy",
 ]
 
@@ -152,7 +152,7 @@ def default_zoo_dir(name: str) -> Path:
     return base / "zoo" / name
 
 
-def make_env(name: str, *, seed: int = 0, max_steps: int | None = None):
+def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     """The TorchRL environment of a zoo, with ``observation``, ``step_count`` and ``is_init`` keys.
 
     Args:
@@ -271,7 +271,7 @@ class Zoo:
     def make_env(self, *, seed: int = 0):
         """The zoo's TorchRL environment (episode cap as in the build)."""
         cap = self.info.get("train_config", {}).get("max_steps")
-        return make_env(
+        return make_zoo_env(
             self.name, seed=seed, max_steps=None if cap == _TASK_STEPS[self.name] else cap
         )
 
@@ -370,7 +370,7 @@ def build_zoo(
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(name)
     say = log or (lambda msg: None)
     cap = None if cfg.max_steps == _TASK_STEPS[name] else cfg.max_steps
-    env_fn = lambda: make_env(name, seed=seed, max_steps=cap)  # noqa: E731
+    env_fn = lambda: make_zoo_env(name, seed=seed, max_steps=cap)  # noqa: E731
     pconfig = _policy_config(name, cfg.hidden)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()

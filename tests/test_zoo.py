@@ -149,7 +149,7 @@ def test_behaviour_mixture_weights(name):
     )
     config = zoo_mod._policy_config(name, cfg.hidden)
     runs = [[(f, zoo_mod.make_policy(config).state_dict()) for f in (0, 50, 100)]] * 2
-    env = zoo_mod.make_env(name, max_steps=5)
+    env = zoo_mod.make_zoo_env(name, max_steps=5)
     behaviours, weights = zoo_mod._behaviours(name, runs, cfg, 0, env)
     assert len(behaviours) == len(weights) == 2 * 3 * 2 + 1
     w = np.asarray(weights)
