@@ -402,11 +402,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1, help="parallel A-OPS episodes")
     p.add_argument("--no-uniform", action="store_true", help="skip the uniform baseline")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch threads (default: torch's, one per core; batched FQE uses them all)",
+    )
     args = p.parse_args(argv)
     if args.budget < 1:
         p.error(f"--budget must be a positive integer, got {args.budget}")
-    torch.set_num_threads(args.threads)
+    if args.threads is not None:
+        if args.threads < 1:
+            p.error(f"--threads must be a positive integer, got {args.threads}")
+        torch.set_num_threads(args.threads)
     result = run_main_job(
         noise=args.noise,
         budget=args.budget,
