@@ -10,7 +10,7 @@ import torch
 
 from torchrl_aops import ActivePolicySelector
 from torchrl_aops.gp import PolicyGP
-from torchrl_aops.noise import pooled_variances
+from torchrl_aops.noise import pooled_variances, pooling_weights
 from torchrl_aops.observations import PolicyObservations
 
 
@@ -20,7 +20,7 @@ def test_pooled_variances_by_hand():
     )
     count = np.array([3, 5, 1, 0])
     m2 = np.array([0.02, 40.0, 0.0, 0.0])
-    v = pooled_variances(d, count, m2, bandwidth=0.5)
+    v = pooled_variances(pooling_weights(d, 0.5), count, m2)
     w = np.exp(-d / 0.5)
     np.fill_diagonal(w, 1.0)
     dof = np.array([2.0, 4.0, 0.0, 0.0])
@@ -34,10 +34,12 @@ def test_pooled_variances_by_hand():
     # policies 2 and 3 have no scatter of their own and only far-away scatter: nan
     assert (w @ dof)[2] < 1 and np.isnan(v[2]) and np.isnan(v[3])
     assert math.isclose(
-        pooled_variances(d, count, m2, bandwidth=0.5, min_dof=0.0)[2], expect[2], rel_tol=1e-12
+        pooled_variances(pooling_weights(d, 0.5), count, m2, min_dof=0.0)[2],
+        expect[2],
+        rel_tol=1e-12,
     )
     with pytest.raises(ValueError, match="Expected a positive `bandwidth`, got -1"):
-        pooled_variances(d, count, m2, bandwidth=-1.0)
+        pooling_weights(d, -1.0)
 
 
 def test_lucky_returns_of_an_erratic_family_stay_uncertain():
@@ -55,7 +57,7 @@ def test_lucky_returns_of_an_erratic_family_stay_uncertain():
     for j, rs in returns.items():
         for r in rs:
             obs.add_return(j, float(r))
-    v = pooled_variances(d, obs.count.numpy(), obs.m2.numpy(), bandwidth=0.1)
+    v = pooled_variances(pooling_weights(d, 0.1), obs.count.numpy(), obs.m2.numpy())
     own = obs.m2.numpy() / np.maximum(obs.count.numpy() - 1, 1)
     assert own[0] < 0.01 and v[0] > 100 * own[0]  # borrows its family's failures
     assert v[5] == pytest.approx(own[5], rel=1e-2)  # the steady, distant policy keeps its own

@@ -200,7 +200,7 @@ class PolicyGP(gpytorch.Module):
         # Shape alpha of the per-policy return-variance prior (heteroscedastic noise).
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
-        self._pool_weights = None  # (bandwidth, (K, K) weights) of noise="pooled"
+        self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
         self.to(torch.float64)
         self.reset_hyperparameters()
 
@@ -319,15 +319,8 @@ class PolicyGP(gpytorch.Module):
         if self._pool_weights is None:
             d = self.distance_kernel.distances
             bandwidth = self.variance_bandwidth * _median_distance(d)
-            self._pool_weights = (bandwidth, pooling_weights(d.numpy(), bandwidth))
-        bandwidth, weights = self._pool_weights
-        return pooled_variances(
-            None,
-            obs.count.numpy(),
-            (obs.m2 / scale**2).numpy(),
-            bandwidth=bandwidth,
-            weights=weights,
-        )
+            self._pool_weights = pooling_weights(d.numpy(), bandwidth)
+        return pooled_variances(self._pool_weights, obs.count.numpy(), (obs.m2 / scale**2).numpy())
 
     def fit_noise(self, obs: PolicyObservations) -> None:
         """Empirical-Bayes fit of how much return noise differs between policies."""

@@ -117,30 +117,30 @@ def fit_variance_prior(
 
 def pooling_weights(distances: np.ndarray, bandwidth: float) -> np.ndarray:
     """`(K, K)` weights `exp(-d / bandwidth)` of :func:`pooled_variances` (1 on the diagonal)."""
+    if not bandwidth > 0:
+        raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
     w = np.exp(-np.asarray(distances, dtype=np.float64) / bandwidth)
     np.fill_diagonal(w, 1.0)
     return w
 
 
 def pooled_variances(
-    distances: np.ndarray | None,
+    weights: np.ndarray,
     count: np.ndarray,
     m2: np.ndarray,
     *,
-    bandwidth: float,
     min_dof: float = 1.0,
     floor: float = 1e-6,
-    weights: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each policy's return variance pooled over similar policies (``noise="pooled"``).
 
     `v_k = sum_j w_kj S_j / sum_j w_kj nu_j` with `w_kj = exp(-d_kj / bandwidth)`
-    (`w_kk = 1`), `S_j` the within-policy sum of squared deviations and
-    `nu_j = n_j - 1` its degrees of freedom: a kernel (Nadaraya-Watson) estimate
-    of the variance of similar policies' returns. A policy's own returns can
-    raise its variance above that of the others around it, not lower it:
-    where the others carry at least `min_dof` weighted degrees of freedom,
-    `v_k` is at least their pooled variance (the sums without `j = k`).
+    (`w_kk = 1`, :func:`pooling_weights`), `S_j` the within-policy sum of
+    squared deviations and `nu_j = n_j - 1` its degrees of freedom: a kernel
+    (Nadaraya-Watson) estimate of the variance of similar policies' returns. A
+    policy's own returns can raise its variance above that of the others around
+    it, not lower it: where the others carry at least `min_dof` weighted degrees
+    of freedom, `v_k` is at least their pooled variance (the sums without `j = k`).
 
     Pooling the scatters themselves, not their logarithms or a per-policy
     posterior, keeps the estimate unbiased when returns are heavy-tailed: an
@@ -153,16 +153,13 @@ def pooled_variances(
     rollouts (0.67 to 0.49) and cut it from 0.17 to 0.03 at 100.
 
     Args:
-        distances: `(K, K)` policy distances (unused when `weights` is given).
+        weights: `(K, K)` weights from :func:`pooling_weights` (the GP uses a
+            bandwidth of a fraction of the median distance).
         count: `(K,)` returns per policy.
         m2: `(K,)` within-policy sums of squared deviations.
-        bandwidth: distance scale of the weights (the GP uses a fraction of the
-            median distance).
         min_dof: the weighted degrees of freedom a policy needs; below it its
             entry is nan (the caller then uses the shared return noise).
         floor: the smallest variance returned (identical returns give 0).
-        weights: the `(K, K)` weights, if already computed for these
-            distances and bandwidth (they are then not recomputed).
 
     Returns:
         `(K,)` variances, nan where there is too little nearby scatter.
@@ -170,16 +167,14 @@ def pooled_variances(
     Examples:
         >>> import numpy as np
         >>> d = np.array([[0.0, 0.1, 5.0], [0.1, 0.0, 5.0], [5.0, 5.0, 0.0]])
-        >>> v = pooled_variances(d, np.array([3, 3, 1]), np.array([0.0, 8.0, 0.0]), bandwidth=0.2)
+        >>> w = pooling_weights(d, bandwidth=0.2)
+        >>> v = pooled_variances(w, np.array([3, 3, 1]), np.array([0.0, 8.0, 0.0]))
         >>> np.round(v, 3)  # policy 0's steady returns do not make it steadier than policy 1
         array([4.  , 2.49,  nan])
     """
-    if not bandwidth > 0:
-        raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
     dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
     s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
-    w = pooling_weights(distances, bandwidth) if weights is None else weights
-    den, num = w @ dof, w @ s
+    den, num = weights @ dof, weights @ s
     # The same without each policy's own returns (w_kk = 1 on the diagonal).
     den_others, num_others = den - dof, num - s
     v = num / np.maximum(den, 1e-300)

@@ -439,25 +439,29 @@ class ActivePolicySelector:
 
     def _suggest_batch(self, n: int, pending: Sequence[int] = ()) -> list[int]:
         post = self._current_posterior()
-        out: list[int] = []
-        fantasy = None
         believe = self.config["acquisition"] not in ("uniform", "thompson")
-        if pending and believe:
-            fantasy = self._obs.clone()
-            for k in pending:
+        fantasy = None
+
+        def believed(post, ks):
+            # Condition on `ks` as if their posterior means had been observed.
+            nonlocal fantasy
+            if not (believe and ks):
+                return post
+            fantasy = self._obs.clone() if fantasy is None else fantasy
+            for k in ks:
                 fantasy.add_return(k, float(post.mean[k]))
-            post = self._model.posterior(fantasy)
+            return self._model.posterior(fantasy)
+
+        post = believed(post, list(pending))
+        out: list[int] = []
         for i in range(n):
             if self._random_phase(len(pending) + i):
                 out.append(int(torch.randint(self.num_policies, (1,), generator=self._generator)))
                 continue
             k = acq.select(self._scores(post), self._generator)
             out.append(k)
-            if i + 1 < n and believe:
-                if fantasy is None:
-                    fantasy = self._obs.clone()
-                fantasy.add_return(k, float(post.mean[k]))
-                post = self._model.posterior(fantasy)
+            if i + 1 < n:
+                post = believed(post, [k])
         return out
 
     # ------------------------------------------------------------------ beyond the paper
