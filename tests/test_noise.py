@@ -20,7 +20,7 @@ def test_pooled_variances_by_hand():
     )
     count = np.array([3, 5, 1, 0])
     m2 = np.array([0.02, 40.0, 0.0, 0.0])
-    v = pooled_variances(pooling_weights(d, 0.5), count, m2)
+    plug_in = pooled_variances(pooling_weights(d, 0.5), count, m2, max_inflation=1.0)
     w = np.exp(-d / 0.5)
     np.fill_diagonal(w, 1.0)
     dof = np.array([2.0, 4.0, 0.0, 0.0])
@@ -28,18 +28,29 @@ def test_pooled_variances_by_hand():
     others = w - np.eye(4)
     floor = (others @ m2) / (others @ dof)  # without each policy's own returns
     assert (others @ dof)[:2].min() >= 1
-    np.testing.assert_allclose(v[:2], np.maximum(expect, floor)[:2], rtol=1e-12)
+    np.testing.assert_allclose(plug_in[:2], np.maximum(expect, floor)[:2], rtol=1e-12)
     # policy 0's two steady returns do not make it steadier than policy 1, its only neighbour
-    assert v[0] == pytest.approx(40.0 / 4.0, rel=1e-12) and v[1] == pytest.approx(expect[1])
+    assert plug_in[0] == pytest.approx(40.0 / 4.0, rel=1e-12)
+    assert plug_in[1] == pytest.approx(expect[1])
     # policies 2 and 3 have no scatter of their own and only far-away scatter: nan
-    assert (w @ dof)[2] < 1 and np.isnan(v[2]) and np.isnan(v[3])
+    assert (w @ dof)[2] < 1 and np.isnan(plug_in[2]) and np.isnan(plug_in[3])
     assert math.isclose(
-        pooled_variances(pooling_weights(d, 0.5), count, m2, min_dof=0.0)[2],
+        pooled_variances(pooling_weights(d, 0.5), count, m2, min_dof=0.0, max_inflation=1.0)[2],
         expect[2],
         rel_tol=1e-12,
     )
+    # The Student-t variance of the pooled estimate: nu / (nu - 2), nu its weighted dof.
+    nu = w @ dof
+    factor = nu[:2] / (nu[:2] - 2)
+    assert 1.5 < factor[1] < factor[0] < 2.0
+    v = pooled_variances(pooling_weights(d, 0.5), count, m2)  # max_inflation=2 by default
+    np.testing.assert_allclose(v[:2], plug_in[:2] * factor, rtol=1e-12)
+    capped = pooled_variances(pooling_weights(d, 0.5), count, m2, max_inflation=1.5)
+    np.testing.assert_allclose(capped[:2], 1.5 * plug_in[:2], rtol=1e-12)
     with pytest.raises(ValueError, match="Expected a positive `bandwidth`, got -1"):
         pooling_weights(d, -1.0)
+    with pytest.raises(ValueError, match="Expected `max_inflation` >= 1, got 0.5"):
+        pooled_variances(w, count, m2, max_inflation=0.5)
 
 
 def test_lucky_returns_of_an_erratic_family_stay_uncertain():
@@ -57,7 +68,9 @@ def test_lucky_returns_of_an_erratic_family_stay_uncertain():
     for j, rs in returns.items():
         for r in rs:
             obs.add_return(j, float(r))
-    v = pooled_variances(pooling_weights(d, 0.1), obs.count.numpy(), obs.m2.numpy())
+    v = pooled_variances(
+        pooling_weights(d, 0.1), obs.count.numpy(), obs.m2.numpy(), max_inflation=1.0
+    )
     own = obs.m2.numpy() / np.maximum(obs.count.numpy() - 1, 1)
     assert own[0] < 0.01 and v[0] > 100 * own[0]  # borrows its family's failures
     assert v[5] == pytest.approx(own[5], rel=1e-2)  # the steady, distant policy keeps its own
@@ -76,7 +89,8 @@ def test_pooled_gp_uses_the_shared_variance_where_nothing_is_pooled():
     gp._set("raw_return_noise", 0.7)
     _, ret_var = gp.noise_variances(obs)
     _, scale = obs.location_scale()
-    assert float(ret_var[0]) == pytest.approx(0.5 / scale**2)  # its own scatter, standardised
+    # its own scatter (one dof), standardised, times the capped Student-t factor 2
+    assert float(ret_var[0]) == pytest.approx(2 * 0.5 / scale**2)
     assert float(ret_var[1]) == pytest.approx(0.7)  # the shared sigma_r^2
 
 

@@ -131,6 +131,7 @@ def pooled_variances(
     *,
     min_dof: float = 1.0,
     floor: float = 1e-6,
+    max_inflation: float = 2.0,
 ) -> np.ndarray:
     """Each policy's return variance pooled over similar policies (``noise="pooled"``).
 
@@ -152,6 +153,14 @@ def pooled_variances(
     policies the floor at the others' variance halved A-OPS regret at 50
     rollouts (0.67 to 0.49) and cut it from 0.17 to 0.03 at 100.
 
+    The estimate rests on `nu = sum_j w_kj nu_j` weighted degrees of freedom,
+    often only a few. Treating it as the scale of a scaled-inverse-chi^2
+    posterior, the returns' marginal is a Student-t whose variance is
+    `v_k nu / (nu - 2)`: that moment-matched variance is returned, the factor
+    capped at `max_inflation` (which it reaches for `nu <= 4` at the default 2;
+    1 turns it off). The same rule as the heteroscedastic model's; it keeps
+    estimates from three or four returns from being taken at face value.
+
     Args:
         weights: `(K, K)` weights from :func:`pooling_weights` (the GP uses a
             bandwidth of a fraction of the median distance).
@@ -160,6 +169,7 @@ def pooled_variances(
         min_dof: the weighted degrees of freedom a policy needs; below it its
             entry is nan (the caller then uses the shared return noise).
         floor: the smallest variance returned (identical returns give 0).
+        max_inflation: largest Student-t factor `nu / (nu - 2)` applied.
 
     Returns:
         `(K,)` variances, nan where there is too little nearby scatter.
@@ -170,8 +180,13 @@ def pooled_variances(
         >>> w = pooling_weights(d, bandwidth=0.2)
         >>> v = pooled_variances(w, np.array([3, 3, 1]), np.array([0.0, 8.0, 0.0]))
         >>> np.round(v, 3)  # policy 0's steady returns do not make it steadier than policy 1
+        array([8.  , 4.98,  nan])
+        >>> np.round(pooled_variances(w, np.array([3, 3, 1]), np.array([0.0, 8.0, 0.0]),
+        ...                           max_inflation=1.0), 3)  # the plug-in estimates
         array([4.  , 2.49,  nan])
     """
+    if not max_inflation >= 1.0:
+        raise ValueError(f"Expected `max_inflation` >= 1, got {max_inflation}.")
     dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
     s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
     den, num = weights @ dof, weights @ s
@@ -180,4 +195,6 @@ def pooled_variances(
     v = num / np.maximum(den, 1e-300)
     others = num_others / np.maximum(den_others, 1e-300)
     v = np.where(den_others >= min_dof, np.maximum(v, others), v)
+    inflation = np.where(den > 2.0, den / np.maximum(den - 2.0, 1e-300), np.inf)
+    v = v * np.minimum(inflation, max_inflation)
     return np.where(den >= min_dof, np.maximum(v, floor), np.nan)
