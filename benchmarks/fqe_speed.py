@@ -76,9 +76,6 @@ def main() -> None:
         default=[1, 0],
         help="thread counts to measure; 0 means torch's default",
     )
-    parser.add_argument(
-        "--precision", choices=["float32", "bfloat16"], default=None, help="default: FQE's"
-    )
     parser.add_argument("--skip-single", action="store_true", help="only time the batched fit")
     args = parser.parse_args()
 
@@ -92,13 +89,11 @@ def main() -> None:
         kw["num_bootstrap"] = args.num_bootstrap
     if args.hidden:
         kw["hidden_sizes"] = tuple(args.hidden)
-    if args.precision:
-        kw["precision"] = args.precision
     cfg = FQE(policies[:1], **kw)
     print(
         f"K={args.policies} transitions={args.transitions} steps={args.steps} "
         f"batch={args.batch_size} B={cfg.num_bootstrap} hidden={cfg.hidden_sizes} "
-        f"lstd_every={cfg.lstd_every} precision={cfg.precision}"
+        f"lstd_every={cfg.lstd_every}"
     )
     for threads in args.threads:
         torch.set_num_threads(threads or default_threads)

@@ -184,24 +184,6 @@ def test_continuous_stochastic_averages_sampled_actions():
     assert (np.abs(result.value.numpy() - deterministic) > 0.2).all()
 
 
-def test_bfloat16_training_matches_closed_form_and_float32():
-    """bfloat16 hidden-layer products in training: same closed-form tolerance as float32."""
-    gamma = 0.8
-    policies = [linear_policy(k) for k in KAPPAS]
-    f32 = FQE(policies, gamma=gamma, **FAST).fit(lqr_data(), initial_states=S0)
-    bf16 = FQE(policies, gamma=gamma, precision="bfloat16", **FAST).fit(
-        lqr_data(), initial_states=S0
-    )
-    expected = np.array([lqr_value(k, gamma, S0) for k in KAPPAS])
-    np.testing.assert_allclose(bf16.value.numpy(), expected, atol=0.15)
-    # The rounding changes the SGD path (so the numbers differ) but not what it converges to.
-    assert not torch.equal(bf16.value, f32.value)
-    np.testing.assert_allclose(bf16.value.numpy(), f32.value.numpy(), atol=0.1)
-    assert bf16.critic["weight_0"].dtype == torch.float32  # parameters stay float32
-    with pytest.raises(ValueError, match=r"`precision` in \('float32', 'bfloat16'\), got 'fp16'"):
-        FQE(policies, precision="fp16")
-
-
 # --------------------------------------------------------------------------- batching & seeds
 def test_batched_equals_separate_runs_and_is_repeatable():
     kw = dict(

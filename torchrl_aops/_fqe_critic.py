@@ -57,9 +57,7 @@ def init_member_params(
     return params
 
 
-def critic_forward(
-    params: Sequence[torch.Tensor], x: torch.Tensor, hidden_dtype: torch.dtype | None = None
-) -> torch.Tensor:
+def critic_forward(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:
     """Evaluate `C` stacked ReLU MLPs.
 
     Args:
@@ -67,10 +65,6 @@ def critic_forward(
             `(C, fan_in, fan_out)` and `bias_i` of shape `(C, 1, fan_out)`.
         x: inputs, either shared by all critics, `(n, in_features)`, or one set
             per critic, `(C, n, in_features)`.
-        hidden_dtype: dtype of the hidden layers' products (e.g.
-            `torch.bfloat16`; parameters are cast on the fly, so gradients
-            reach them in their own dtype); None keeps the parameters' dtype.
-            The output layer always runs in the parameters' dtype.
 
     Returns:
         `(C, n, out_features)` outputs.
@@ -78,22 +72,17 @@ def critic_forward(
     h = x
     num_layers = len(params) // 2
     for i in range(num_layers):
-        last = i == num_layers - 1
-        h = _affine(h, params[2 * i], params[2 * i + 1], None if last else hidden_dtype)
-        if not last:
+        h = _affine(h, params[2 * i], params[2 * i + 1])
+        if i < num_layers - 1:
             h = h.relu_()  # in place: the affine map's backward does not need its output
     return h
 
 
-def _affine(
-    h: torch.Tensor, w: torch.Tensor, b: torch.Tensor, dtype: torch.dtype | None = None
-) -> torch.Tensor:
+def _affine(h: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """`h @ w + b` for `C` stacked layers in one fused `baddbmm` (shared `h` is broadcast)."""
-    dtype = w.dtype if dtype is None else dtype
-    h = h.to(dtype)  # before broadcasting, so a shared input is cast once
     if h.dim() == 2:
         h = h.expand(w.shape[0], *h.shape)
-    return torch.baddbmm(b.to(dtype), h, w.to(dtype))
+    return torch.baddbmm(b, h, w)
 
 
 def critic_features(params: Sequence[torch.Tensor], x: torch.Tensor) -> torch.Tensor:

@@ -175,34 +175,32 @@ def fit_batched(
     def select(pol_acts, sl):  # (K, n, ...) -> (critics in sl, n, ...)
         return expand_k(pol_acts) if sl is None else pol_acts[pol_of[sl]]
 
-    def q_data(params, idx, hd=None):
+    def q_data(params, idx):
         if kind == "continuous":
-            return critic_forward(params, torch.cat([obs[idx], act[idx]], -1), hd)[..., 0]
-        q = critic_forward(params, obs[idx], hd)  # (C, n, A)
+            return critic_forward(params, torch.cat([obs[idx], act[idx]], -1))[..., 0]
+        q = critic_forward(params, obs[idx])  # (C, n, A)
         return q.gather(-1, act[idx].view(1, -1, 1).expand(q.shape[0], -1, 1))[..., 0]
 
-    def q_policy(params, states, pol_acts, sl=None, sel=None, hd=None):
+    def q_policy(params, states, pol_acts, sl=None, sel=None):
         """E_{a ~ pi} Q(s, a): states `(n, D)`, pol_acts `(K, n, M, A)` or `(K, n, A)`.
 
-        `sel`, if given, is the critics' own actions, `select(pol_acts, sl)`; `hd`
-        the hidden layers' dtype (None: the parameters').
+        `sel`, if given, is the critics' own actions, `select(pol_acts, sl)`.
         """
         if sel is None:
             sel = select(pol_acts, sl)
         if kind == "continuous":
             cc, nn_, m, _ = sel.shape
             x = torch.cat([states[None, :, None, :].expand(cc, nn_, m, -1), sel], -1)
-            q = critic_forward(params, x.reshape(cc, nn_ * m, -1), hd)
-            return q.reshape(cc, nn_, m).mean(-1)
-        return (critic_forward(params, states, hd) * sel).sum(-1)
+            return critic_forward(params, x.reshape(cc, nn_ * m, -1)).reshape(cc, nn_, m).mean(-1)
+        return (critic_forward(params, states) * sel).sum(-1)
 
-    def td_targets(params, idx, sl=None, sel=None, states=None, hd=None):
+    def td_targets(params, idx, sl=None, sel=None, states=None):
         with torch.no_grad():
             # A next value outside what the rewards allow is an extrapolation error:
             # clipping it keeps overestimates from compounding through the bootstrap.
             states = next_obs[idx] if states is None else states
             pol = None if sel is not None else nxt[:, idx]
-            q_next = q_policy(params, states, pol, sl, sel, hd).clamp(lo * c, hi * c)
+            q_next = q_policy(params, states, pol, sl, sel).clamp(lo * c, hi * c)
             return reward[idx] + gamma * notterm[idx] * q_next
 
     def features(params, x):
@@ -382,8 +380,6 @@ def fit_batched(
                 freeze(i, step, "early stopped: initial-state value converged")
 
     hard = fqe.target_update == "hard"
-    # Training products of the hidden layers in bfloat16 if asked; evaluations stay float32.
-    hidden_dtype = torch.bfloat16 if fqe.precision == "bfloat16" else None
     with _progress(fqe._show_progress(), fqe.num_steps) as advance:
         for step in range(fqe.num_steps):
             idx = train_idx[batch_pos[step]]
@@ -392,8 +388,8 @@ def fit_batched(
             # Gathered once per step, shared by the blocks: each critic's next actions.
             nxt_c, nobs = expand_k(nxt[:, idx]), next_obs[idx]
             for sl, blk, tgt in zip(blocks, leaves, target_blocks, strict=True):
-                y = td_targets(tgt, idx, sl, sel=nxt_c[sl], states=nobs, hd=hidden_dtype)
-                delta = q_data(blk, idx, hidden_dtype) - y
+                y = td_targets(tgt, idx, sl, sel=nxt_c[sl], states=nobs)
+                delta = q_data(blk, idx) - y
                 (w[sl] * elementwise_loss(delta)).mean(-1).sum().backward()
             opt.step()
             with torch.no_grad():

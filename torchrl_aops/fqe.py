@@ -190,9 +190,6 @@ class FQE:
             Blocks of ~20 keep activations in CPU cache (measured ~1.3x faster
             than one block of 100 on 2 cores); None uses one block. Results
             depend on it only through float rounding (~1e-6 relative).
-        precision: `"float32"`, or `"bfloat16"` for the hidden layers' matrix
-            products during training (parameters, optimizer state, the output
-            layer, targets' arithmetic and every evaluation stay float32).
         seed: seed of every random stream (split, minibatches, bootstrap
             weights, critic initialisation, action sampling).
         device: where the critics train (default: the data's device).
@@ -276,7 +273,6 @@ class FQE:
         normalize_observations: bool = True,
         normalize_rewards: bool = True,
         critics_per_block: int | None = 20,
-        precision: Literal["float32", "bfloat16"] = "float32",
         seed: int = 0,
         device: torch.device | str | None = None,
         progress: bool | None = None,
@@ -333,11 +329,6 @@ class FQE:
                 f"{critics_per_block!r}."
             )
         self.critics_per_block = critics_per_block
-        if precision not in ("float32", "bfloat16"):
-            raise ValueError(
-                f"Expected `precision` in ('float32', 'bfloat16'), got {precision!r}."
-            )
-        self.precision = precision
         self.seed = int(seed)
         self.device = None if device is None else torch.device(device)
         self.progress = progress
