@@ -187,8 +187,9 @@ class FQE:
             values lie in `[-1, 1]`.
         critics_per_block: critics per forward/backward block within a step
             (all blocks share the minibatch; one optimizer step per step).
-            Blocks of ~20 keep activations in CPU cache (measured ~1.3x faster
-            than one block of 100 on 2 cores); None uses one block. Results
+            Blocks of ~20 keep activations in CPU cache (measured 1.2-1.35x
+            faster than one block of 60 width-128 critics, and than blocks of
+            10, on one thread); None uses one block. Results
             depend on it only through float rounding (~1e-6 relative).
         seed: seed of every random stream (split, minibatches, bootstrap
             weights, critic initialisation, action sampling).
