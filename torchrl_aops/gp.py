@@ -101,12 +101,13 @@ class PolicyGP(gpytorch.Module):
         distances: `(K, K)` policy-distance matrix.
         kernel: `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`.
         num_ope_sources: number `M` of OPE sources (rows of the OPE array).
-        noise: `"heteroscedastic"` (default: each policy's return variance is
-            estimated, shrunk towards a shared `sigma_r^2`), `"pooled"` (each
+        noise: `"pooled"` (default, as in :class:`ActivePolicySelector`: each
             policy's return variance is the scatter of its own and similar
             policies' returns, :func:`torchrl_aops.noise.pooled_variances`;
-            `sigma_r^2` where there is no nearby scatter yet) or
-            `"homoscedastic"` (the paper: one `sigma_r^2`).
+            `sigma_r^2` where there is no nearby scatter yet),
+            `"heteroscedastic"` (each policy's return variance estimated and
+            shrunk towards a shared `sigma_r^2`) or `"homoscedastic"` (the
+            paper: one `sigma_r^2`).
         variance_bandwidth: with `noise="pooled"`, the distance scale of the
             pooling weights as a fraction of the median policy distance.
         tie_noise: share one noise variance between OPE and returns (the
@@ -139,7 +140,7 @@ class PolicyGP(gpytorch.Module):
         *,
         kernel: KernelName = "matern12",
         num_ope_sources: int = 0,
-        noise: NoiseModel = "heteroscedastic",
+        noise: NoiseModel = "pooled",
         tie_noise: bool = False,
         learn_ope_noise: bool = True,
         priors: GPPriors | None = None,
