@@ -65,7 +65,7 @@ def _dense(gp, obs, ope, returns, stderr=None):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
-@pytest.mark.parametrize("kernel", ["matern12", "matern32", "matern52", "rbf"])
+@pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "matern32", "matern52", "rbf"])
 def test_posterior_equals_dense_gp(seed, noise, kernel):
     d, ope, returns = random_problem(6, seed, num_returns=15, sources=2)
     ope[1, 2] = float("nan")

@@ -22,6 +22,13 @@ from torchrl_aops.priors import InverseGammaPrior
             lambda r: (1 + math.sqrt(5) * r + 5 * r * r / 3) * math.exp(-math.sqrt(5) * r),
         ),
         ("rbf", lambda r: math.exp(-0.5 * r * r)),
+        (
+            "matern12+52",
+            lambda r: (
+                0.2 * math.exp(-r)
+                + 0.8 * (1 + math.sqrt(5) * r + 5 * r * r / 3) * math.exp(-math.sqrt(5) * r)
+            ),
+        ),
     ],
 )
 def test_kernel_values_by_hand(name, fn):
@@ -39,7 +46,7 @@ def test_kernel_values_by_hand(name, fn):
 
 def test_policy_kernel_is_scaled_plus_constant():
     d = torch.tensor([[0.0, 1.0], [1.0, 0.0]])
-    kern = policy_kernel(d)
+    kern = policy_kernel(d, "matern12")
     assert isinstance(kern.kernels[0], ScaleKernel) and isinstance(kern.kernels[1], ConstantKernel)
     kern.kernels[0].outputscale = 2.0
     kern.kernels[0].base_kernel.lengthscale = 1.0

@@ -30,7 +30,7 @@ class ObjectiveData:
     """Everything constant during one fit, in standardised units."""
 
     distances: np.ndarray  # (K, K)
-    nu: float  # kernel smoothness, 0.5 / 1.5 / 2.5 / inf
+    components: tuple[tuple[float, float], ...]  # kernel: (smoothness, weight) pairs
     ope: np.ndarray  # (M, K), 0 where missing
     mask: np.ndarray  # (M, K) float, 1 where present
     known_var: np.ndarray  # (M, K) known OPE variances (0 if none)
@@ -53,8 +53,17 @@ class ObjectiveData:
     pooled_var: np.ndarray | None = None
 
 
-def _shape(nu: float, r: np.ndarray):
-    """Kernel of scaled distance r and its derivative w.r.t. log length-scale."""
+def _shape(components, r: np.ndarray):
+    """Kernel `sum_c w_c k_c(r)` of scaled distance r and its derivative w.r.t. log length-scale."""
+    e, de = 0.0, 0.0
+    for nu, w in components:
+        ec, dc = _matern(nu, r)
+        e, de = e + w * ec, de + w * dc
+    return e, de
+
+
+def _matern(nu: float, r: np.ndarray):
+    """Matérn kernel of smoothness nu (inf: RBF) and its derivative w.r.t. log length-scale."""
     if nu == 0.5:
         e = np.exp(-r)
         return e, e * r
@@ -120,7 +129,7 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     if data.tie:
         rho = np.full(data.ope.shape[0], s2r)
     k_n = data.count.shape[0]
-    e, de = _shape(data.nu, data.distances / p["lengthscale"])
+    e, de = _shape(data.components, data.distances / p["lengthscale"])
     kmat = p["outputscale"] * e + p["bias"]
     excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
     ope_var = data.known_var + excess[:, None]

@@ -99,7 +99,8 @@ class PolicyGP(gpytorch.Module):
 
     Args:
         distances: `(K, K)` policy-distance matrix.
-        kernel: `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`.
+        kernel: `"matern12+52"` (default: `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2`),
+            `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`.
         num_ope_sources: number `M` of OPE sources (rows of the OPE array).
         noise: `"pooled"` (default, as in :class:`ActivePolicySelector`: each
             policy's return variance is the scatter of its own and similar
@@ -138,7 +139,7 @@ class PolicyGP(gpytorch.Module):
         self,
         distances,
         *,
-        kernel: KernelName = "matern12",
+        kernel: KernelName = "matern12+52",
         num_ope_sources: int = 0,
         noise: NoiseModel = "pooled",
         tie_noise: bool = False,
@@ -448,7 +449,7 @@ class PolicyGP(gpytorch.Module):
         fit_ret = self.tie_noise and m > 0 or obs.num_returns > 0
         data = ObjectiveData(
             distances=kern.distances.numpy(),
-            nu=kern.nu,
+            components=kern.components,
             ope=np.nan_to_num(ope),
             mask=mask,
             known_var=known,

@@ -72,7 +72,8 @@ class ActivePolicySelector:
         acquisition: `"ucb"`, `"uniform"`, `"ei"`, `"thompson"` or
             `"epsilon_greedy"`.
         seed: seed of the selector's random choices.
-        kernel: GP kernel of the distances: `"matern12"` (the paper),
+        kernel: GP kernel of the distances: `"matern12+52"` (default,
+            `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2`), `"matern12"` (the paper),
             `"matern32"`, `"matern52"`, `"rbf"`.
         noise: `"pooled"` (default: each policy's return variance is the
             scatter of its own and similar policies' returns, pooled with
@@ -123,7 +124,7 @@ class ActivePolicySelector:
         model: ModelName = "gp",
         acquisition: acq.AcquisitionName = "ucb",
         seed: int = 0,
-        kernel: KernelName = "matern12",
+        kernel: KernelName = "matern12+52",
         noise: NoiseModel = "pooled",
         variance_bandwidth: float = 0.25,
         tie_noise: bool = False,
