@@ -55,10 +55,14 @@ class ObjectiveData:
 
 def _shape(components, r: np.ndarray):
     """Kernel `sum_c w_c k_c(r)` of scaled distance r and its derivative w.r.t. log length-scale."""
-    e, de = 0.0, 0.0
-    for nu, w in components:
+    (nu, w), *rest = components
+    e, de = _matern(nu, r)
+    if w != 1.0:  # a single kernel (weight 1) costs no extra pass over the (K, K) matrix
+        e, de = w * e, w * de
+    for nu, w in rest:
         ec, dc = _matern(nu, r)
-        e, de = e + w * ec, de + w * dc
+        e += w * ec
+        de += w * dc
     return e, de
 
 
