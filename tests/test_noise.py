@@ -76,7 +76,28 @@ def test_lucky_returns_of_an_erratic_family_stay_uncertain():
     assert v[5] == pytest.approx(own[5], rel=1e-2)  # the steady, distant policy keeps its own
     gp = PolicyGP(torch.as_tensor(d), noise="pooled", variance_bandwidth=1.0)
     _, ret_var = gp.noise_variances(obs)
-    assert float(ret_var[0]) > 100 * float(ret_var[5])
+    assert float(ret_var[0].detach()) > 100 * float(ret_var[5].detach())
+
+
+def test_far_policies_scatter_does_not_swamp_an_isolated_steady_policy():
+    """Many erratic policies, each far away, against one policy's two close returns."""
+    k = 41  # policy 0: steady and isolated; 1-40: erratic, 7 bandwidths from policy 0
+    d = np.full((k, k), 0.5)
+    d[0, 1:] = d[1:, 0] = 7.0
+    np.fill_diagonal(d, 0.0)
+    count = np.full(k, 3)
+    m2 = np.full(k, 50.0)  # variance 25 each
+    m2[0] = 2e-4  # two returns 0.01 either side of their mean, plus one on it
+    near = pooled_variances(pooling_weights(d, 1.0), count, m2, max_inflation=1.0)
+    leaky = pooled_variances(pooling_weights(d, 1.0, cutoff=np.inf), count, m2, max_inflation=1.0)
+    assert near[0] == pytest.approx(1e-4, rel=1e-9)  # its own variance only
+    # without the cutoff, 40 weights of exp(-7) carry 0.07 dof and all the scatter
+    assert leaky[0] > 1e3 * near[0]
+    np.testing.assert_allclose(near[1:], leaky[1:], rtol=1e-3)  # the family is unchanged
+    w = pooling_weights(d, 1.0, cutoff=7.0)  # at the cutoff itself a weight is kept
+    assert w[0, 1] == pytest.approx(math.exp(-7.0))
+    with pytest.raises(ValueError, match="Expected a positive `cutoff`, got 0"):
+        pooling_weights(d, 1.0, cutoff=0)
 
 
 def test_pooled_gp_uses_the_shared_variance_where_nothing_is_pooled():

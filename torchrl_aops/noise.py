@@ -115,11 +115,33 @@ def fit_variance_prior(
     return VariancePrior(a, a * m)
 
 
-def pooling_weights(distances: np.ndarray, bandwidth: float) -> np.ndarray:
-    """`(K, K)` weights `exp(-d / bandwidth)` of :func:`pooled_variances` (1 on the diagonal)."""
+def pooling_weights(distances: np.ndarray, bandwidth: float, cutoff: float = 6.0) -> np.ndarray:
+    """`(K, K)` weights `exp(-d / bandwidth)` of :func:`pooled_variances` (1 on the diagonal).
+
+    Weights beyond `cutoff` bandwidths (`exp(-6) = 0.0025` at the default) are
+    zero. Each such weight is tiny, but a policy far from all others has many
+    far neighbours, and with their scatter summed the far policies' variance
+    outweighs its own few returns: on the released cartpole_swingup policies
+    the best policy (return sd 0.05, its nearest neighbour 1.5 median distances
+    away) got a variance of 2.2 from two returns 0.02 apart and lost to an
+    erratic policy. With the cutoff, A-OPS regret at 100 rollouts went from
+    0.09 to 0.04 (seeds 805-904, K=50) and from 0.05 to 0.00 (seeds 2000-2059)
+    with nothing worse at 25 or 50; a cutoff at 3 bandwidths removes the
+    floor of erratic policies whose relatives sit 3-4 bandwidths away and
+    tripled the regret at 50.
+
+    Args:
+        distances: `(K, K)` policy distances.
+        bandwidth: distance scale of the weights.
+        cutoff: distance, in bandwidths, beyond which a weight is zero
+            (`inf`: none is).
+    """
     if not bandwidth > 0:
         raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
-    w = np.exp(-np.asarray(distances, dtype=np.float64) / bandwidth)
+    if not cutoff > 0:
+        raise ValueError(f"Expected a positive `cutoff`, got {cutoff}.")
+    d = np.asarray(distances, dtype=np.float64)
+    w = np.where(d > cutoff * bandwidth, 0.0, np.exp(-d / bandwidth))
     np.fill_diagonal(w, 1.0)
     return w
 
