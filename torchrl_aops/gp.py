@@ -67,7 +67,13 @@ class GPPriors:
         outputscale: (mode, alpha) of the kernel variance `sigma_k^2`.
         bias: (mode, alpha) of the constant (bias) kernel variance.
         lengthscale: (mode relative to the median distance, alpha).
-        ope_noise: (mode, alpha) of each OPE source's noise variance.
+        ope_noise: (mode, alpha) of each OPE source's noise variance. Mode 1
+            (in units of the spread of the observed values): on the released
+            cartpole_swingup policies FQE's squared error is 0.35 of the OPE
+            variance over all 76 but 0.66 over its top 10, where the choice is
+            made (FQE overestimates the policies it ranks highest); mode 0.5,
+            fitted to about 0.3, gave 3.21 / 3.10 regret at 1 / 5 rollouts
+            against 2.78 / 2.83 (seeds 805-904, K=50).
         return_noise: (mode, alpha) of the return noise variance `sigma_r^2`.
         mean_std: standard deviation of the Normal prior on the constant mean.
         variance_alpha: (mode, log-space spread) of the hyper-prior on the
@@ -78,7 +84,7 @@ class GPPriors:
     outputscale: tuple[float, float] = (0.5, 2.0)
     bias: tuple[float, float] = (0.1, 2.0)
     lengthscale: tuple[float, float] = (1.0, 2.0)
-    ope_noise: tuple[float, float] = (0.5, 5.0)
+    ope_noise: tuple[float, float] = (1.0, 5.0)
     return_noise: tuple[float, float] = (0.1, 0.5)
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
