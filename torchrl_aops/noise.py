@@ -159,7 +159,7 @@ def pooled_variances(
     """Each policy's return variance pooled over similar policies (``noise="pooled"``).
 
     `v_k = sum_j w_kj S_j / sum_j w_kj nu_j` with `w_kj = exp(-d_kj / bandwidth)`
-    (`w_kk = 1`, :func:`pooling_weights`), `S_j` the within-policy sum of
+    (`w_kk = 1`, zero beyond a cutoff, :func:`pooling_weights`), `S_j` the within-policy sum of
     squared deviations and `nu_j = n_j - 1` its degrees of freedom: a kernel
     (Nadaraya-Watson) estimate of the variance of similar policies' returns. A
     policy's own returns can raise its variance above that of the others around

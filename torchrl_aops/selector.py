@@ -77,10 +77,10 @@ class ActivePolicySelector:
             `"matern32"`, `"matern52"`, `"rbf"`.
         noise: `"pooled"` (default: each policy's return variance is the
             scatter of its own and similar policies' returns, pooled with
-            weights `exp(-d / (variance_bandwidth * median distance))` and
-            widened to the Student-t variance of an estimate with that few
-            degrees of freedom; the shared, fitted variance until there is
-            nearby scatter),
+            weights `exp(-d / (variance_bandwidth * median distance))`, zero
+            beyond 6 such bandwidths, and widened to the Student-t variance
+            of an estimate with that few degrees of freedom; the shared,
+            fitted variance until there is nearby scatter),
             `"homoscedastic"` (one return variance, the paper) or
             `"heteroscedastic"` (per-policy return variances shrunk to a
             shared one by empirical Bayes).
