@@ -120,6 +120,15 @@ def main(argv=None):
     p.add_argument("--no-plot", action="store_true")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    methods = (
+        list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
+    )
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(
+            f"--methods: unknown {unknown}; expected 'all' or comma-separated names from "
+            f"{list(METHODS)} (OPE alone is always reported)"
+        )
 
     if not args.data.exists():
         raise SystemExit(f"error: data file {args.data} not found; pass --data PATH.")
@@ -132,9 +141,6 @@ def main(argv=None):
     )
     all_true = all_returns.mean(1)
     gap = float(all_true.max() - all_true.min())
-    methods = (
-        list(METHODS) if args.methods == "all" else [m.strip() for m in args.methods.split(",")]
-    )
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
     if args.variance_bandwidth is not None:
         kw["variance_bandwidth"] = args.variance_bandwidth

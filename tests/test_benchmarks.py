@@ -1,0 +1,49 @@
+"""The paper benchmark's command line on a tiny run of the released data."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import SHARED_DATA
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_cartpole.py"
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("paper_cartpole", BENCH)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_tiny_run_writes_the_regret_of_each_method(paper_data, tmp_path):
+    summary = _bench().main(
+        [
+            "--data", str(SHARED_DATA), "--experiments", "2", "--steps", "5",
+            "--methods", "A-OPS (GP+UCB+OPE),Ind+UCB+OPE", "--no-plot", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    assert set(summary) == {"A-OPS (GP+UCB+OPE)", "Ind+UCB+OPE", "OPE alone"}
+    saved = json.loads((tmp_path / "paper_cartpole_K50_s805_n2.json").read_text())
+    true = paper_data["returns"].mean(1)
+    gap = float(true.max() - true.min())
+    assert saved["gap"] == pytest.approx(gap, rel=1e-6)
+    for m, s in saved["regret"].items():
+        mean = np.asarray(s["mean"])
+        assert mean.shape == (5,), m
+        assert (mean >= 0).all() and (mean <= gap).all(), m
+    # OPE alone does not learn from rollouts: the same regret after every one.
+    ope_alone = np.asarray(saved["regret"]["OPE alone"]["mean"])
+    assert np.allclose(ope_alone, ope_alone[0])
+
+
+def test_unknown_method_names_the_argument(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        _bench().main(["--methods", "A-OPS", "--experiments", "1", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--methods" in err and "'A-OPS'" in err and "A-OPS (GP+UCB+OPE)" in err
