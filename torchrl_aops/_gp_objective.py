@@ -19,7 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, lapack, solve_triangular
+from scipy.linalg import lapack, solve_triangular
 from scipy.special import gammaln
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -180,18 +180,19 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     k_n = n.shape[0]
     b = sq[:, None] * kmat * sq[None, :]
     b[np.diag_indices(k_n)] += 1.0
-    try:
-        cf = cho_factor(b, lower=True, check_finite=False)
-    except np.linalg.LinAlgError:
+    # LAPACK directly: scipy's cho_factor / cho_solve wrappers cost more than the
+    # factorisation itself at K=50, and this runs ~10 times per observation.
+    chol, info = lapack.dpotrf(b, lower=1, clean=0, overwrite_a=1)
+    if info != 0:
         return math.inf, np.zeros_like(theta)
     av = sq * (y - mean)
-    c = cho_solve(cf, av, check_finite=False)
+    c = lapack.dpotrs(chol, av, lower=1)[0]
     q = (prec_ope * (data.ope - y) ** 2).sum(0) + (data.m2 + n * (data.rbar - y) ** 2) / ret_var
     num_obs = data.mask.sum() + n.sum()
     logv = (data.mask * np.log(ope_var)).sum() + (n * np.log(ret_var)).sum()
     lml = (
         -0.5 * float(av @ c)
-        - float(np.log(np.diag(cf[0])).sum())
+        - float(np.log(np.diag(chol)).sum())
         - 0.5 * num_obs * _LOG_2PI
         - 0.5 * logv
         - 0.5 * float(q.sum())
@@ -217,7 +218,7 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     if not want_grad:
         return f, None
     alpha = sq * c
-    binv = lapack.dpotri(cf[0], lower=1)[0]
+    binv = lapack.dpotri(chol, lower=1)[0]
     binv = np.tril(binv) + np.tril(binv, -1).T
     w = sq[:, None] * binv * sq[None, :]
     g_k = 0.5 * (np.outer(alpha, alpha) - w)
@@ -263,18 +264,16 @@ def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float
         )
         b = sq[:, None] * kj * sq[None, :]
         b[np.diag_indices(k_n)] += 1.0
-        try:
-            chol = cho_factor(b, lower=True, check_finite=False)[0]
+        chol, info = lapack.dpotrf(b, lower=1, clean=1, overwrite_a=1)
+        if info == 0:
             break
-        except np.linalg.LinAlgError:
-            continue
     else:
         raise np.linalg.LinAlgError(
             "Cholesky of the GP system failed even with jitter; the distance matrix may be far "
             "from a valid metric for this kernel (try kernel='matern12')."
         )
     kmat = kj
-    c = cho_solve((chol, True), sq * (y - mean), check_finite=False)
+    c = lapack.dpotrs(chol, sq * (y - mean), lower=1)[0]
     post_mean = mean + kmat @ (sq * c)
     v = solve_triangular(chol, sq[:, None] * kmat, lower=True, check_finite=False)
     var = np.maximum(np.diag(kmat) - np.einsum("ij,ij->j", v, v), 0.0)

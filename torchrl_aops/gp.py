@@ -209,6 +209,7 @@ class PolicyGP(gpytorch.Module):
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
+        self._median = median  # median off-diagonal distance, cached (set_distances renews it)
         self.to(torch.float64)
         self.reset_hyperparameters()
 
@@ -245,8 +246,7 @@ class PolicyGP(gpytorch.Module):
 
         `scale` converts the raw-unit noise of 1000 to standardised units.
         """
-        d = self.distance_kernel.distances
-        median = _median_distance(d)
+        median = self._median
         noise = min(max(1000.0 / scale**2, 1e-3), 1e3)
         with torch.no_grad():
             self.distance_kernel.lengthscale = median
@@ -275,13 +275,21 @@ class PolicyGP(gpytorch.Module):
         """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior."""
         k = self.distance_kernel
         k.set_distances(distances)
-        median = _median_distance(k.distances)
+        median = self._median = _median_distance(k.distances)
         p = self.priors
         k.lengthscale_prior = InverseGammaPrior.from_mode(
             p.lengthscale[0] * median, p.lengthscale[1]
         ).to(torch.float64)
         self._prior_cache = None
         self._pool_weights = None
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Load parameters and buffers (the distances too); caches derived from them are renewed."""
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._median = _median_distance(self.distance_kernel.distances)
+        self._pool_weights = None
+        self._prior_cache = None
+        return out
 
     # ------------------------------------------------------------------ the math
     def covariance(self) -> torch.Tensor:
@@ -326,7 +334,7 @@ class PolicyGP(gpytorch.Module):
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
         if self._pool_weights is None:
             d = self.distance_kernel.distances
-            bandwidth = self.variance_bandwidth * _median_distance(d)
+            bandwidth = self.variance_bandwidth * self._median
             self._pool_weights = pooling_weights(d.numpy(), bandwidth)
         return pooled_variances(self._pool_weights, obs.count.numpy(), (obs.m2 / scale**2).numpy())
 
@@ -475,7 +483,7 @@ class PolicyGP(gpytorch.Module):
             mean_std=p.mean_std,
             pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
         )
-        return data, _median_distance(kern.distances)
+        return data, self._median
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
         h = self.hyperparameters()
@@ -519,13 +527,30 @@ class PolicyGP(gpytorch.Module):
         return (float(vals.min()) - centre) / scale
 
     def fit(
-        self, obs: PolicyObservations, *, max_iter: int = 100, tolerance: float = 1e-6
+        self,
+        obs: PolicyObservations,
+        *,
+        max_iter: int = 100,
+        tolerance: float = 1e-6,
+        ftol: float = 1e-5,
     ) -> float:
         """MAP fit of the hyper-parameters (L-BFGS-B), warm-started from their current values.
 
         The return-noise spread across policies (heteroscedastic noise) is
         fitted first by empirical Bayes, then the kernel, mean and noise
         hyper-parameters by maximising the log posterior.
+
+        Args:
+            obs: everything observed.
+            max_iter: L-BFGS-B iterations at most.
+            tolerance: projected-gradient tolerance (`gtol`).
+            ftol: relative change of the log posterior at which the search stops.
+                At 1e-5 (about 1e-3 on a log posterior of ~100) a warm-started
+                refit takes a median 4 objective evaluations instead of 8 at
+                scipy's 2.2e-9, and selection regret on the released
+                cartpole_swingup policies was the same (K=50, seeds 805-904:
+                2.78 / 2.83 / 2.31 / 0.74 / 0.25 / 0.03 at 1-100 rollouts,
+                against 0.24 at 50 with the tight tolerance).
 
         Returns:
             The final log posterior (NaN when there is nothing to fit).
@@ -558,7 +583,7 @@ class PolicyGP(gpytorch.Module):
             jac=True,
             method="L-BFGS-B",
             bounds=bounds,
-            options={"maxiter": max_iter, "gtol": tolerance, "maxcor": 10},
+            options={"maxiter": max_iter, "gtol": tolerance, "ftol": ftol, "maxcor": 10},
         )
         theta = res.x if np.isfinite(res.fun) and res.fun <= f0 else theta0
         self._write_theta(theta, data, fixed)
