@@ -166,6 +166,21 @@ def test_duplicate_policies_and_single_policy():
     assert float(one.posterior(o1).mean[0]) == pytest.approx(5.0, abs=1.0)
 
 
+def test_load_state_dict_renews_what_was_derived_from_the_distances():
+    d_a, ope, returns = random_problem(6, 1)
+    d_b, _, _ = random_problem(6, 2)
+    obs = _observations(ope, returns + [(0, 9.0), (0, 9.5), (1, 7.0), (1, 8.0)])
+    gp_b = PolicyGP(d_b, num_ope_sources=1)
+    gp_b.fit(obs)
+    gp_a = PolicyGP(d_a, num_ope_sources=1)
+    gp_a.fit(obs)  # builds gp_a's pooling weights and caches from d_a
+    gp_a.load_state_dict(gp_b.state_dict())
+    assert torch.equal(gp_a.distance_kernel.distances, gp_b.distance_kernel.distances)
+    pa, pb = gp_a.posterior(obs), gp_b.posterior(obs)
+    assert torch.equal(pa.mean, pb.mean) and torch.equal(pa.variance, pb.variance)
+    assert gp_a.fit(obs) == pytest.approx(gp_b.fit(obs), rel=1e-12)
+
+
 def test_gp_rejects_bad_options():
     d, _, _ = random_problem(3, 0)
     with pytest.raises(ValueError, match="noise"):

@@ -273,8 +273,18 @@ class PolicyGP(gpytorch.Module):
 
     def set_distances(self, distances) -> None:
         """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior."""
+        self.distance_kernel.set_distances(distances)
+        self._distances_changed()
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        """Load parameters and buffers, the distances too, and renew what derives from them."""
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._distances_changed()
+        return out
+
+    def _distances_changed(self) -> None:
+        """Re-centre the length-scale prior and drop the caches built from the distances."""
         k = self.distance_kernel
-        k.set_distances(distances)
         median = self._median = _median_distance(k.distances)
         p = self.priors
         k.lengthscale_prior = InverseGammaPrior.from_mode(
@@ -282,14 +292,6 @@ class PolicyGP(gpytorch.Module):
         ).to(torch.float64)
         self._prior_cache = None
         self._pool_weights = None
-
-    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
-        """Load parameters and buffers (the distances too); caches derived from them are renewed."""
-        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
-        self._median = _median_distance(self.distance_kernel.distances)
-        self._pool_weights = None
-        self._prior_cache = None
-        return out
 
     # ------------------------------------------------------------------ the math
     def covariance(self) -> torch.Tensor:
@@ -532,7 +534,7 @@ class PolicyGP(gpytorch.Module):
         *,
         max_iter: int = 100,
         tolerance: float = 1e-6,
-        ftol: float = 1e-5,
+        ftol: float = 1e-6,
     ) -> float:
         """MAP fit of the hyper-parameters (L-BFGS-B), warm-started from their current values.
 
@@ -545,12 +547,11 @@ class PolicyGP(gpytorch.Module):
             max_iter: L-BFGS-B iterations at most.
             tolerance: projected-gradient tolerance (`gtol`).
             ftol: relative change of the log posterior at which the search stops.
-                At 1e-5 (about 1e-3 on a log posterior of ~100) a warm-started
-                refit takes a median 4 objective evaluations instead of 8 at
-                scipy's 2.2e-9, and selection regret on the released
-                cartpole_swingup policies was the same (K=50, seeds 805-904:
-                2.78 / 2.83 / 2.31 / 0.74 / 0.25 / 0.03 at 1-100 rollouts,
-                against 0.24 at 50 with the tight tolerance).
+                At 1e-6 (about 1e-4 on a log posterior of ~100) a warm-started
+                refit takes a median 6 objective evaluations instead of 8 at
+                scipy's 2.2e-9. At 1e-5 it took 4, but the refit after the
+                first return stopped short: regret after one rollout on all 76
+                released cartpole_swingup policies went from 1.64 to 2.12.
 
         Returns:
             The final log posterior (NaN when there is nothing to fit).
