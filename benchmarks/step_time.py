@@ -27,12 +27,15 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=60)
     p.add_argument("--warmup", type=int, default=10)
     p.add_argument("--acquisition", default="ucb")
+    p.add_argument("--kernel", default="matern12+52", help="the selector's kernel")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     for k in args.policies:
         ps = make_policy_set(k, num_states=100, seed=0)
         d = action_distances(ps.actions)
-        sel = ActivePolicySelector(d, ope=ps.ope, acquisition=args.acquisition, seed=0)
+        sel = ActivePolicySelector(
+            d, ope=ps.ope, acquisition=args.acquisition, kernel=args.kernel, seed=0
+        )
         rng = np.random.default_rng(0)
         t0 = time.perf_counter()
         a = sel.suggest()
