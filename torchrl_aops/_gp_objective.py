@@ -181,7 +181,7 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     b = sq[:, None] * kmat * sq[None, :]
     b[np.diag_indices(k_n)] += 1.0
     # LAPACK directly: scipy's cho_factor / cho_solve wrappers cost more than the
-    # factorisation itself at K=50, and this runs ~10 times per observation.
+    # factorisation itself at K=50, and this runs about six times per observation.
     chol, info = lapack.dpotrf(b, lower=1, clean=0, overwrite_a=1)
     if info != 0:
         return math.inf, np.zeros_like(theta)
