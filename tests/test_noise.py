@@ -74,7 +74,7 @@ def test_lucky_returns_of_an_erratic_family_stay_uncertain():
     own = obs.m2.numpy() / np.maximum(obs.count.numpy() - 1, 1)
     assert own[0] < 0.01 and v[0] > 100 * own[0]  # borrows its family's failures
     assert v[5] == pytest.approx(own[5], rel=1e-2)  # the steady, distant policy keeps its own
-    gp = PolicyGP(torch.as_tensor(d), noise="pooled", variance_bandwidth=1.0)
+    gp = PolicyGP(torch.as_tensor(d), noise="pooled")  # bandwidth 0.2 x mean distance: 0.15
     _, ret_var = gp.noise_variances(obs)
     assert float(ret_var[0].detach()) > 100 * float(ret_var[5].detach())
 
@@ -126,3 +126,34 @@ def test_selector_validates_the_bandwidth_and_keeps_it_in_its_state():
     other.load_state_dict(sel.state_dict())
     assert other.config["variance_bandwidth"] == 0.5
     torch.testing.assert_close(other.posterior()[0], sel.posterior()[0])
+
+
+def test_gp_pools_at_a_fraction_of_the_mean_distance():
+    """The bandwidth scale is the mean distance, not the median, which jumps with clusters."""
+    k = 9  # one family of 8 close policies and an outsider: the median is a within-family distance
+    d = np.full((k, k), 0.25)
+    d[8, :] = d[:, 8] = 1.0
+    np.fill_diagonal(d, 0.0)
+    off = d[np.triu_indices(k, 1)]
+    assert np.median(off) == 0.25 and off.mean() == pytest.approx(0.4167, abs=1e-4)
+    rng = np.random.default_rng(1)
+    obs = PolicyObservations.empty(k)
+    for j in range(k):
+        for r in rng.normal(10.0, 1.0 + j, size=3):
+            obs.add_return(j, float(r))
+    gp = PolicyGP(torch.as_tensor(d), noise="pooled", variance_bandwidth=0.5)
+    _, ret_var = gp.noise_variances(obs)
+    _, scale = obs.location_scale()
+    expect = pooled_variances(
+        pooling_weights(d, 0.5 * off.mean()), obs.count.numpy(), obs.m2.numpy() / scale**2
+    )
+    np.testing.assert_allclose(ret_var.detach().numpy(), expect, rtol=1e-12)
+    at_median = pooled_variances(
+        pooling_weights(d, 0.5 * np.median(off)), obs.count.numpy(), obs.m2.numpy() / scale**2
+    )
+    assert np.abs(at_median - expect).max() > 1e-3 * expect.max()
+    # the state-dict round trip renews the scale with the distances
+    other = PolicyGP(torch.as_tensor(d * 2.0), noise="pooled", variance_bandwidth=0.5)
+    other.load_state_dict(gp.state_dict())
+    np.testing.assert_allclose(other.noise_variances(obs)[1].detach().numpy(), expect, rtol=1e-12)
+    assert ActivePolicySelector(d, ope=np.zeros(k)).config["variance_bandwidth"] == 0.2

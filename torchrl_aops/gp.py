@@ -90,14 +90,22 @@ class GPPriors:
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
 
-def _median_distance(d: torch.Tensor) -> float:
+def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
+    """The positive distances between distinct policies (upper triangle)."""
     k = d.shape[0]
-    if k < 2:
-        return 1.0
     iu = torch.triu_indices(k, k, 1)
     off = d[iu[0], iu[1]]
-    off = off[off > 0]
+    return off[off > 0]
+
+
+def _median_distance(d: torch.Tensor) -> float:
+    off = _off_diagonal(d)
     return float(off.median()) if off.numel() else 1.0
+
+
+def _mean_distance(d: torch.Tensor) -> float:
+    off = _off_diagonal(d)
+    return float(off.double().mean()) if off.numel() else 1.0
 
 
 class PolicyGP(gpytorch.Module):
@@ -116,7 +124,10 @@ class PolicyGP(gpytorch.Module):
             shrunk towards a shared `sigma_r^2`) or `"homoscedastic"` (the
             paper: one `sigma_r^2`).
         variance_bandwidth: with `noise="pooled"`, the distance scale of the
-            pooling weights as a fraction of the median policy distance.
+            pooling weights as a fraction of the mean policy distance (not the
+            median: policies come in families, and the median of a clustered
+            set of distances jumps between the within- and between-family
+            distances from one candidate set to the next).
         tie_noise: share one noise variance between OPE and returns (the
             authors' released code); implies homoscedastic noise.
         learn_ope_noise: with known OPE standard errors, also learn an excess
@@ -153,7 +164,7 @@ class PolicyGP(gpytorch.Module):
         priors: GPPriors | None = None,
         mean: MeanModel = "pessimistic",
         jitter: float = 1e-8,
-        variance_bandwidth: float = 0.25,
+        variance_bandwidth: float = 0.2,
     ):
         super().__init__()
         if mean not in ("pessimistic", "constant"):
@@ -209,7 +220,10 @@ class PolicyGP(gpytorch.Module):
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
-        self._median = median  # median off-diagonal distance, cached (set_distances renews it)
+        # Off-diagonal median (length-scale) and mean (pooling) distances, cached;
+        # set_distances and load_state_dict renew them.
+        self._median = median
+        self._mean_distance = _mean_distance(base.distances)
         self.to(torch.float64)
         self.reset_hyperparameters()
 
@@ -286,6 +300,7 @@ class PolicyGP(gpytorch.Module):
         """Re-centre the length-scale prior and drop the caches built from the distances."""
         k = self.distance_kernel
         median = self._median = _median_distance(k.distances)
+        self._mean_distance = _mean_distance(k.distances)
         p = self.priors
         k.lengthscale_prior = InverseGammaPrior.from_mode(
             p.lengthscale[0] * median, p.lengthscale[1]
@@ -336,7 +351,7 @@ class PolicyGP(gpytorch.Module):
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
         if self._pool_weights is None:
             d = self.distance_kernel.distances
-            bandwidth = self.variance_bandwidth * self._median
+            bandwidth = self.variance_bandwidth * self._mean_distance
             self._pool_weights = pooling_weights(d.numpy(), bandwidth)
         return pooled_variances(self._pool_weights, obs.count.numpy(), (obs.m2 / scale**2).numpy())
 

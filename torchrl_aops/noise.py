@@ -190,7 +190,7 @@ def pooled_variances(
 
     Args:
         weights: `(K, K)` weights from :func:`pooling_weights` (the GP uses a
-            bandwidth of a fraction of the median distance).
+            bandwidth of a fraction of the mean policy distance).
         count: `(K,)` returns per policy.
         m2: `(K,)` within-policy sums of squared deviations.
         min_dof: the weighted degrees of freedom a policy needs; below it its

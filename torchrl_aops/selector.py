@@ -77,7 +77,7 @@ class ActivePolicySelector:
             `"matern32"`, `"matern52"`, `"rbf"`.
         noise: `"pooled"` (default: each policy's return variance is the
             scatter of its own and similar policies' returns, pooled with
-            weights `exp(-d / (variance_bandwidth * median distance))`, zero
+            weights `exp(-d / (variance_bandwidth * mean distance))`, zero
             beyond 6 such bandwidths, and widened to the Student-t variance
             of an estimate with that few degrees of freedom; the shared,
             fitted variance until there is nearby scatter),
@@ -85,7 +85,7 @@ class ActivePolicySelector:
             `"heteroscedastic"` (per-policy return variances shrunk to a
             shared one by empirical Bayes).
         variance_bandwidth: pooling distance of `noise="pooled"`, as a
-            fraction of the median policy distance.
+            fraction of the mean policy distance.
         tie_noise: one noise variance for OPE and returns (the released code).
         sqrt_beta: UCB exploration weight (5 in the paper).
         epsilon: exploration rate of `"epsilon_greedy"`.
@@ -126,7 +126,7 @@ class ActivePolicySelector:
         seed: int = 0,
         kernel: KernelName = "matern12+52",
         noise: NoiseModel = "pooled",
-        variance_bandwidth: float = 0.25,
+        variance_bandwidth: float = 0.2,
         tie_noise: bool = False,
         sqrt_beta: float = 5.0,
         epsilon: float = 0.1,
@@ -218,7 +218,7 @@ class ActivePolicySelector:
             kernel=c["kernel"],
             num_ope_sources=self._obs.num_sources,
             noise=c["noise"],
-            variance_bandwidth=c.get("variance_bandwidth", 0.25),
+            variance_bandwidth=c.get("variance_bandwidth", 0.2),
             tie_noise=c["tie_noise"],
             priors=self._priors,
             mean=c["prior_mean"],
