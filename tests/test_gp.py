@@ -191,3 +191,12 @@ def test_gp_rejects_bad_options():
         PolicyGP(d, noise="pooled", variance_bandwidth=0)
     with pytest.raises(ValueError, match="kernel"):
         PolicyGP(d, kernel="cosine")
+
+
+def test_distances_are_kept_at_full_precision():
+    """The kernel is built at torch's default dtype; the GP keeps the float64 distances given."""
+    d = np.array([[0.0, 0.1, 0.3], [0.1, 0.0, 0.7], [0.3, 0.7, 0.0]])
+    gp = PolicyGP(torch.as_tensor(d))
+    assert gp.distance_kernel.distances.dtype == torch.float64
+    np.testing.assert_array_equal(gp.distance_kernel.distances.numpy(), d)
+    assert gp._mean_distance == pytest.approx((0.1 + 0.3 + 0.7) / 3, rel=1e-15)

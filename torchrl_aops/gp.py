@@ -225,6 +225,8 @@ class PolicyGP(gpytorch.Module):
         self._median = median
         self._mean_distance = _mean_distance(base.distances)
         self.to(torch.float64)
+        # The kernel was built at the default dtype: put the distances back at full precision.
+        self.set_distances(distances)
         self.reset_hyperparameters()
 
     # ------------------------------------------------------------------ parameters
