@@ -8,8 +8,9 @@ simple regret after each rollout is `max true mean - true mean of the
 recommendation`. Every method sees the same return draws (common random
 numbers). Prints mean regret ± standard error at the budgets of the paper's
 table for the 8 ablations (GP or Ind x UCB or uniform x with or without OPE)
-and OPE alone, the median time of one `observe` + `suggest` step, and saves
-the curves as JSON and PNG.
+and OPE alone, A-OPS minus the best other method at each budget paired over
+the experiments (the paper's ordering, with its standard error), the median
+time of one `observe` + `suggest` step, and saves the curves as JSON and PNG.
 
     python benchmarks/paper_cartpole.py                       # the full run, 100 experiments
     python benchmarks/paper_cartpole.py --experiments 10 --steps 25   # a quick look
@@ -49,6 +50,7 @@ REFERENCE = {
     "Ind+UCB+OPE": (2.40, 2.16, 2.01, 1.99, 1.99, 1.29),
     "Ind+Uniform+OPE": (7.35, 6.55, 6.36, 5.54, 4.39, 2.79),
 }
+AOPS = "A-OPS (GP+UCB+OPE)"
 METHODS = {
     # name: (model, acquisition, use_ope)
     "A-OPS (GP+UCB+OPE)": ("gp", "ucb", True),
@@ -95,6 +97,35 @@ def run_method(
         times.append(time.perf_counter() - t0)
         regrets.append(best - true_mean[sel.recommend()])
     return regrets, times
+
+
+def paired_against_best_other(curves: dict, budgets: list[int], method=AOPS) -> list[dict]:
+    """At each budget, `method` minus the method with the lowest mean regret among the others.
+
+    The paper's ordering is a statement about means over the same experiments (every method
+    sees the same return draws), so the paired difference and its standard error say whether
+    it holds beyond noise; also the experiments where each missed the best policy.
+    """
+    if method not in curves or len(curves) < 2:
+        return []
+    a = np.asarray(curves[method])
+    rows = []
+    for b in budgets:
+        col = {m: np.asarray(c)[:, b - 1] for m, c in curves.items() if m != method}
+        other = min(col, key=lambda m: col[m].mean())
+        d = a[:, b - 1] - col[other]
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+        rows.append(
+            {
+                "budget": b,
+                "against": other,
+                "diff": float(d.mean()),
+                "se": se,
+                "aops_missed": int((a[:, b - 1] > 0).sum()),
+                "other_missed": int((col[other] > 0).sum()),
+            }
+        )
+    return rows
 
 
 def main(argv=None):
@@ -216,6 +247,17 @@ def main(argv=None):
                 f"{'  reference (TF code)':24s}"
                 + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets)
             )
+    paired = paired_against_best_other(curves, budgets)
+    if paired:
+        print(
+            "\nA-OPS minus the best other method at each budget, paired over the experiments "
+            "(negative: A-OPS ahead; missed: experiments without the best policy)"
+        )
+        for b, row in zip(budgets, paired, strict=True):
+            print(
+                f"  {b:4d} rollouts: {row['diff']:+7.3f} ±{row['se']:6.3f} against "
+                f"{row['against']} (missed {row['aops_missed']} / {row['other_missed']})"
+            )
     print("\nMedian time of one observe + suggest step (one thread):")
     for m, t in step_times.items():
         if t:
@@ -229,6 +271,7 @@ def main(argv=None):
                 "budgets": budgets,
                 "gap": gap,
                 "regret": summary,
+                "paired_against_best_other": paired,
                 "median_step_ms": {
                     m: 1000 * statistics.median(t) for m, t in step_times.items() if t
                 },

@@ -36,6 +36,19 @@ def test_tiny_run_writes_the_regret_of_each_method(paper_data, tmp_path):
         mean = np.asarray(s["mean"])
         assert mean.shape == (5,), m
         assert (mean >= 0).all() and (mean <= gap).all(), m
+    # The paired comparison: against the better of the others at each budget, and its mean
+    # difference is the difference of the two means.
+    paired = saved["paired_against_best_other"]
+    assert [row["budget"] for row in paired] == [1, 5]
+    for row in paired:
+        b, other = row["budget"], row["against"]
+        means = {
+            m: s["mean"][b - 1] for m, s in saved["regret"].items() if m != "A-OPS (GP+UCB+OPE)"
+        }
+        assert other == min(means, key=means.get)
+        aops = saved["regret"]["A-OPS (GP+UCB+OPE)"]["mean"][b - 1]
+        assert row["diff"] == pytest.approx(aops - means[other], abs=1e-12)
+        assert 0 <= row["aops_missed"] <= 2 and 0 <= row["other_missed"] <= 2
     # OPE alone does not learn from rollouts: the same regret after every one.
     ope_alone = np.asarray(saved["regret"]["OPE alone"]["mean"])
     assert np.allclose(ope_alone, ope_alone[0])
