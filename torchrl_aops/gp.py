@@ -220,12 +220,10 @@ class PolicyGP(gpytorch.Module):
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
-        # Off-diagonal median (length-scale) and mean (pooling) distances, cached;
-        # set_distances and load_state_dict renew them.
-        self._median = median
-        self._mean_distance = _mean_distance(base.distances)
         self.to(torch.float64)
-        # The kernel was built at the default dtype: put the distances back at full precision.
+        # The kernel was built at the default dtype: set the distances at full precision, which
+        # also caches their median (length-scale) and mean (pooling distance) and re-centres
+        # the length-scale prior (set_distances and load_state_dict renew them the same way).
         self.set_distances(distances)
         self.reset_hyperparameters()
 
