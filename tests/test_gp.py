@@ -200,3 +200,19 @@ def test_distances_are_kept_at_full_precision():
     assert gp.distance_kernel.distances.dtype == torch.float64
     np.testing.assert_array_equal(gp.distance_kernel.distances.numpy(), d)
     assert gp._mean_distance == pytest.approx((0.1 + 0.3 + 0.7) / 3, rel=1e-15)
+
+
+def test_log_posterior_uses_the_renewed_lengthscale_prior():
+    """After new distances (add_policy, load_state_dict) both objectives see the new prior."""
+    d, ope, returns = random_problem(6, 4, num_returns=20)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1, mean="constant")
+    _set_hypers(gp, 2)
+    gp.set_distances(torch.as_tensor(d) * 3.0)  # median x 3: a different length-scale prior
+    prior = dict((name, p) for name, _, p, _, _ in gp.named_priors())
+    registered = prior["covar_module.kernels.0.base_kernel.lengthscale_prior"]
+    assert registered is gp.distance_kernel.lengthscale_prior
+    data, _ = gp._objective_data(obs)
+    theta, fixed = gp._theta(data)
+    f, _ = evaluate(theta, data, fixed, False)
+    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)

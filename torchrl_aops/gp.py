@@ -302,9 +302,15 @@ class PolicyGP(gpytorch.Module):
         median = self._median = _median_distance(k.distances)
         self._mean_distance = _mean_distance(k.distances)
         p = self.priors
-        k.lengthscale_prior = InverseGammaPrior.from_mode(
-            p.lengthscale[0] * median, p.lengthscale[1]
-        ).to(torch.float64)
+        prior = InverseGammaPrior.from_mode(p.lengthscale[0] * median, p.lengthscale[1])
+        # Registered again, not just assigned: GPyTorch's `named_priors` (and so `log_prior`)
+        # reads the registry, which a plain attribute assignment leaves holding the old prior.
+        k.register_prior(
+            "lengthscale_prior",
+            prior.to(torch.float64),
+            k._lengthscale_param,
+            k._lengthscale_closure,
+        )
         self._prior_cache = None
         self._pool_weights = None
 
