@@ -90,6 +90,10 @@ class GPPriors:
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
 
+# Pooling distance of noise="pooled", as a fraction of the mean policy distance.
+DEFAULT_VARIANCE_BANDWIDTH = 0.2
+
+
 def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
     """The positive distances between distinct policies (upper triangle)."""
     k = d.shape[0]
@@ -164,7 +168,7 @@ class PolicyGP(gpytorch.Module):
         priors: GPPriors | None = None,
         mean: MeanModel = "pessimistic",
         jitter: float = 1e-8,
-        variance_bandwidth: float = 0.2,
+        variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
     ):
         super().__init__()
         if mean not in ("pessimistic", "constant"):
@@ -189,13 +193,11 @@ class PolicyGP(gpytorch.Module):
         p = self.priors
         with torch.no_grad():
             base = PolicyDistanceKernel(distances, kernel)
-        median = _median_distance(base.distances)
         self.covar_module = policy_kernel(
             base.distances,
             kernel,
-            lengthscale_prior=InverseGammaPrior.from_mode(
-                p.lengthscale[0] * median, p.lengthscale[1]
-            ),
+            # re-centred on the median distance by set_distances below
+            lengthscale_prior=InverseGammaPrior.from_mode(*p.lengthscale),
             outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
             bias_prior=InverseGammaPrior.from_mode(*p.bias),
         )

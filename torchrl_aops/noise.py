@@ -126,7 +126,9 @@ def pooling_weights(distances: np.ndarray, bandwidth: float, cutoff: float = 6.0
     away) got a variance of 2.2 from two returns 0.02 apart and lost to an
     erratic policy. With the cutoff, A-OPS regret at 100 rollouts went from
     0.09 to 0.04 (seeds 805-904, K=50) and from 0.05 to 0.00 (seeds 2000-2059)
-    with nothing worse at 25 or 50 (measured with the OPE-noise prior at 0.5).
+    with nothing worse at 25 or 50 (measured with the OPE-noise prior at 0.5 and
+    the bandwidth then a fraction of the median distance; with the mean distance
+    any cutoff from 4 to 7 bandwidths gives the same regret).
     A cutoff at 3 bandwidths removes the floor of erratic policies whose
     relatives sit 3-4 bandwidths away and tripled the regret at 50; 4 was
     better on some seed sets and worse at K=20.

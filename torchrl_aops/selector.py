@@ -12,7 +12,7 @@ import torch
 
 from . import acquisition as acq
 from .distances import action_distances, as_distance_matrix
-from .gp import GPPriors, NoiseModel, PolicyGP
+from .gp import DEFAULT_VARIANCE_BANDWIDTH, GPPriors, NoiseModel, PolicyGP
 from .independent import IndependentModel
 from .kernels import KernelName
 from .observations import PolicyObservations
@@ -126,7 +126,7 @@ class ActivePolicySelector:
         seed: int = 0,
         kernel: KernelName = "matern12+52",
         noise: NoiseModel = "pooled",
-        variance_bandwidth: float = 0.2,
+        variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
         tie_noise: bool = False,
         sqrt_beta: float = 5.0,
         epsilon: float = 0.1,
@@ -218,7 +218,7 @@ class ActivePolicySelector:
             kernel=c["kernel"],
             num_ope_sources=self._obs.num_sources,
             noise=c["noise"],
-            variance_bandwidth=c.get("variance_bandwidth", 0.2),
+            variance_bandwidth=c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH),
             tie_noise=c["tie_noise"],
             priors=self._priors,
             mean=c["prior_mean"],
