@@ -11,9 +11,13 @@ table for the 8 ablations (GP or Ind x UCB or uniform x with or without OPE)
 and OPE alone, A-OPS minus the best other method at each budget paired over
 the experiments (the paper's ordering, with its standard error), the median
 time of one `observe` + `suggest` step, and saves the curves as JSON and PNG.
+With `--released` it also replays the authors' released recipe on the same
+experiments (`reference_aops.py`), so the issue's reference can be compared on
+any seed set or K, not only the one the authors' numbers come from.
 
     python benchmarks/paper_cartpole.py                       # the full run, 100 experiments
     python benchmarks/paper_cartpole.py --experiments 10 --steps 25   # a quick look
+    python benchmarks/paper_cartpole.py --seed-offset 5000 --experiments 60 --released
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ REFERENCE = {
     "Ind+Uniform+OPE": (7.35, 6.55, 6.36, 5.54, 4.39, 2.79),
 }
 AOPS = "A-OPS (GP+UCB+OPE)"
+RELEASED = "released recipe (replay)"
 METHODS = {
     # name: (model, acquisition, use_ope)
     "A-OPS (GP+UCB+OPE)": ("gp", "ucb", True),
@@ -128,6 +133,34 @@ def paired_against_best_other(curves: dict, budgets: list[int], method=AOPS) -> 
     return rows
 
 
+def released_rows(args, aops_curves, budgets, summary) -> list[dict]:
+    """Replay the released recipe on the same experiments; print and return A-OPS minus it."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from reference_aops import experiments, run_released
+
+    ex = experiments(load(args.data), args.num_policies, args.seed_offset, args.experiments,
+                     args.steps)  # fmt: skip
+    reg = run_released(
+        ex["distances"], ex["ope"], ex["returns"], ex["draws"], ex["true_mean"], args.steps,
+        seed=args.seed_offset, dtype=torch.float32,
+    )  # fmt: skip
+    mean = reg.mean(0)
+    se = reg.std(0, ddof=1) / np.sqrt(len(reg)) if len(reg) > 1 else np.zeros_like(mean)
+    summary[RELEASED] = {"mean": mean.tolist(), "se": se.tolist()}
+    print(f"{RELEASED:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
+    a = np.asarray(aops_curves)
+    rows = []
+    print("\nA-OPS minus the released recipe (replay), paired over the experiments:")
+    for b in budgets:
+        d = a[:, b - 1] - reg[:, b - 1]
+        s = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else 0.0
+        rows.append({"budget": b, "diff": float(d.mean()), "se": s})
+        print(f"  {b:4d} rollouts: {d.mean():+7.3f} ±{s:6.3f}")
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -147,6 +180,12 @@ def main(argv=None):
     p.add_argument("--sqrt-beta", type=float, default=None, help="UCB exploration weight (5)")
     p.add_argument("--refit-max-iter", type=int, default=None)
     p.add_argument("--priors", default=None, help="GPPriors overrides as a Python dict literal")
+    p.add_argument(
+        "--released",
+        action="store_true",
+        help="also replay the authors' released A-OPS recipe on the same experiments "
+        "(benchmarks/reference_aops.py; about 10 min per 100 experiments of 50 policies)",
+    )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true")
     args = p.parse_args(argv)
@@ -248,6 +287,9 @@ def main(argv=None):
                 + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets)
             )
     paired = paired_against_best_other(curves, budgets)
+    released = []
+    if args.released and AOPS in curves:
+        released = released_rows(args, curves[AOPS], budgets, summary)
     if paired:
         print(
             "\nA-OPS minus the best other method at each budget, paired over the experiments "
@@ -272,6 +314,7 @@ def main(argv=None):
                 "gap": gap,
                 "regret": summary,
                 "paired_against_best_other": paired,
+                "paired_against_released": released,
                 "median_step_ms": {
                     m: 1000 * statistics.median(t) for m, t in step_times.items() if t
                 },

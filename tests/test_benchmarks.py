@@ -54,6 +54,23 @@ def test_tiny_run_writes_the_regret_of_each_method(paper_data, tmp_path):
     assert np.allclose(ope_alone, ope_alone[0])
 
 
+def test_released_replay_runs_on_the_same_experiments(paper_data, tmp_path):
+    _bench().main(
+        [
+            "--data", str(SHARED_DATA), "--experiments", "2", "--steps", "3", "--released",
+            "--methods", "A-OPS (GP+UCB+OPE)", "--no-plot", "--out", str(tmp_path),
+        ]
+    )  # fmt: skip
+    saved = json.loads((tmp_path / "paper_cartpole_K50_s805_n2.json").read_text())
+    released = saved["regret"]["released recipe (replay)"]["mean"]
+    aops = saved["regret"]["A-OPS (GP+UCB+OPE)"]["mean"]
+    rows = saved["paired_against_released"]
+    assert [r["budget"] for r in rows] == [1]
+    assert rows[0]["diff"] == pytest.approx(aops[0] - released[0], abs=1e-9)
+    # The replay is no ablation: the ordering check ignores it.
+    assert all(r["against"] != "released recipe (replay)" for r in saved["paired_against_best_other"])
+
+
 def test_unknown_method_names_the_argument(tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         _bench().main(["--methods", "A-OPS", "--experiments", "1", "--out", str(tmp_path)])
