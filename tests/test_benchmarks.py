@@ -68,7 +68,8 @@ def test_released_replay_runs_on_the_same_experiments(paper_data, tmp_path):
     assert [r["budget"] for r in rows] == [1]
     assert rows[0]["diff"] == pytest.approx(aops[0] - released[0], abs=1e-9)
     # The replay is no ablation: the ordering check ignores it.
-    assert all(r["against"] != "released recipe (replay)" for r in saved["paired_against_best_other"])
+    against = {r["against"] for r in saved["paired_against_best_other"]}
+    assert "released recipe (replay)" not in against
 
 
 def test_unknown_method_names_the_argument(tmp_path, capsys):
