@@ -83,6 +83,49 @@ def sample_policies(names: np.ndarray, k: int, seed: int) -> np.ndarray:
     return np.array([i for _, i in sorted(chosen)])
 
 
+def experiments(data, num_policies: int, seed_offset: int, n: int, steps: int) -> dict:
+    """The benchmark's experiments, stacked over `n`: subsets, distances, OPE, return draws.
+
+    Experiment `i` samples with seed `seed_offset + i`; the j-th rollout of policy k draws
+    `returns[i, k, draws[i, k, j]]`, the same for every method (common random numbers).
+    """
+    names, fqe, all_returns, actions = (
+        data["policy_names"],
+        data["fqe"],
+        data["returns"],
+        data["actions"],
+    )
+    all_true = all_returns.mean(1)
+    out = {"distances": [], "ope": [], "returns": [], "draws": [], "true_mean": []}
+    for i in range(n):
+        seed = seed_offset + i
+        idx = sample_policies(names, num_policies, seed)
+        rng = np.random.default_rng(seed)
+        out["draws"].append(rng.integers(0, all_returns.shape[1], size=(len(idx), steps)))
+        out["distances"].append(action_distances(actions[idx]).double().numpy())
+        out["ope"].append(fqe[idx].astype(np.float64))
+        out["returns"].append(all_returns[idx])
+        out["true_mean"].append(all_true[idx])
+    return {key: np.stack(v) for key, v in out.items()}
+
+
+def add_experiment_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that define the experiments (shared with `reference_aops.py`)."""
+    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
+    p.add_argument("--experiments", type=int, default=100)
+    p.add_argument("--seed-offset", type=int, default=805)
+    p.add_argument("--num-policies", "-K", type=int, default=50)
+    p.add_argument("--steps", type=int, default=100)
+
+
+def mean_se(curves) -> tuple[np.ndarray, np.ndarray]:
+    """Mean regret curve and its standard error over the experiments (rows)."""
+    arr = np.asarray(curves)
+    mean = arr.mean(0)
+    se = arr.std(0, ddof=1) / np.sqrt(len(arr)) if len(arr) > 1 else np.zeros_like(mean)
+    return mean, se
+
+
 def run_method(
     model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw
 ):
@@ -138,7 +181,7 @@ def released_rows(args, aops_curves, budgets, summary) -> list[dict]:
     import sys
 
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from reference_aops import experiments, run_released
+    from reference_aops import run_released
 
     ex = experiments(load(args.data), args.num_policies, args.seed_offset, args.experiments,
                      args.steps)  # fmt: skip
@@ -146,8 +189,7 @@ def released_rows(args, aops_curves, budgets, summary) -> list[dict]:
         ex["distances"], ex["ope"], ex["returns"], ex["draws"], ex["true_mean"], args.steps,
         seed=args.seed_offset, dtype=torch.float32,
     )  # fmt: skip
-    mean = reg.mean(0)
-    se = reg.std(0, ddof=1) / np.sqrt(len(reg)) if len(reg) > 1 else np.zeros_like(mean)
+    mean, se = mean_se(reg)
     summary[RELEASED] = {"mean": mean.tolist(), "se": se.tolist()}
     print(f"{RELEASED:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
     a = np.asarray(aops_curves)
@@ -165,11 +207,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--experiments", type=int, default=100)
-    p.add_argument("--seed-offset", type=int, default=805)
-    p.add_argument("--num-policies", "-K", type=int, default=50)
-    p.add_argument("--steps", type=int, default=100)
+    add_experiment_arguments(p)
     p.add_argument("--methods", default="all", help="comma-separated method names, or 'all'")
     p.add_argument(
         "--noise", default="pooled", choices=["pooled", "heteroscedastic", "homoscedastic"]
@@ -203,13 +241,7 @@ def main(argv=None):
     if not args.data.exists():
         raise SystemExit(f"error: data file {args.data} not found; pass --data PATH.")
     data = load(args.data)
-    names, fqe, all_returns, actions = (
-        data["policy_names"],
-        data["fqe"],
-        data["returns"],
-        data["actions"],
-    )
-    all_true = all_returns.mean(1)
+    all_true = data["returns"].mean(1)
     gap = float(all_true.max() - all_true.min())
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
     if args.variance_bandwidth is not None:
@@ -226,19 +258,14 @@ def main(argv=None):
         kw["priors"] = GPPriors(**ast.literal_eval(args.priors))
     if args.refit_max_iter is not None:
         kw["refit_max_iter"] = args.refit_max_iter
+    ex = experiments(data, args.num_policies, args.seed_offset, args.experiments, args.steps)
     curves = {m: [] for m in methods}
     curves["OPE alone"] = []
     step_times = {m: [] for m in methods}
     t_start = time.time()
     for i in range(args.experiments):
         seed = args.seed_offset + i
-        idx = sample_policies(names, args.num_policies, seed)
-        returns = all_returns[idx]
-        true_mean = all_true[idx]
-        dist = action_distances(actions[idx])
-        ope = fqe[idx].astype(np.float64)
-        rng = np.random.default_rng(seed)
-        draws = rng.integers(0, returns.shape[1], size=(len(idx), args.steps))
+        true_mean, ope = ex["true_mean"][i], ex["ope"][i]
         curves["OPE alone"].append(
             [float(true_mean.max() - true_mean[np.argmax(ope)])] * args.steps
         )
@@ -248,10 +275,10 @@ def main(argv=None):
                 model,
                 acquisition,
                 use_ope,
-                dist,
+                ex["distances"][i],
                 ope,
-                returns,
-                draws,
+                ex["returns"][i],
+                ex["draws"][i],
                 true_mean,
                 args.steps,
                 seed,
@@ -275,9 +302,7 @@ def main(argv=None):
     )
     print(header)
     for m, c in curves.items():
-        arr = np.asarray(c)
-        mean = arr.mean(0)
-        se = arr.std(0, ddof=1) / np.sqrt(len(arr)) if len(arr) > 1 else np.zeros_like(mean)
+        mean, se = mean_se(c)
         summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
         print(f"{m:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
         if m in REFERENCE and args.num_policies == 50 and args.seed_offset == 805:

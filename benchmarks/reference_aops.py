@@ -45,9 +45,14 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_cartpole import BUDGETS, DEFAULT_DATA, REFERENCE, load, sample_policies  # noqa: E402
-
-from torchrl_aops import action_distances  # noqa: E402
+from paper_cartpole import (  # noqa: E402
+    BUDGETS,
+    REFERENCE,
+    add_experiment_arguments,
+    experiments,
+    load,
+    mean_se,
+)
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -237,37 +242,11 @@ def run_released(
     return regrets
 
 
-def experiments(data, num_policies, seed_offset, n, steps):
-    """The benchmark's experiments, stacked: the same subsets and return draws as paper_cartpole."""
-    names, fqe, all_returns, actions = (
-        data["policy_names"],
-        data["fqe"],
-        data["returns"],
-        data["actions"],
-    )
-    all_true = all_returns.mean(1)
-    out = {"distances": [], "ope": [], "returns": [], "draws": [], "true_mean": []}
-    for i in range(n):
-        seed = seed_offset + i
-        idx = sample_policies(names, num_policies, seed)
-        rng = np.random.default_rng(seed)
-        out["draws"].append(rng.integers(0, all_returns.shape[1], size=(len(idx), steps)))
-        out["distances"].append(action_distances(actions[idx]).double().numpy())
-        out["ope"].append(fqe[idx].astype(np.float64))
-        out["returns"].append(all_returns[idx])
-        out["true_mean"].append(all_true[idx])
-    return {key: np.stack(v) for key, v in out.items()}
-
-
 def main(argv=None):
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    p.add_argument("--data", type=Path, default=DEFAULT_DATA)
-    p.add_argument("--experiments", type=int, default=100)
-    p.add_argument("--seed-offset", type=int, default=805)
-    p.add_argument("--num-policies", "-K", type=int, default=50)
-    p.add_argument("--steps", type=int, default=100)
+    add_experiment_arguments(p)
     p.add_argument("--adam-steps", type=int, default=1000)
     p.add_argument(
         "--dtype", default="float32", choices=["float32", "float64"],
@@ -296,8 +275,7 @@ def main(argv=None):
             acquisition=acq, seed=args.seed_offset, adam_steps=args.adam_steps,
             dtype=getattr(torch, args.dtype),
         )  # fmt: skip
-        mean = reg.mean(0)
-        se = reg.std(0, ddof=1) / np.sqrt(len(reg)) if len(reg) > 1 else np.zeros_like(mean)
+        mean, se = mean_se(reg)
         m = names[acq]
         summary[m] = {
             "mean": mean.tolist(),
