@@ -222,7 +222,7 @@ def main(argv=None):
         "--released",
         action="store_true",
         help="also replay the authors' released A-OPS recipe on the same experiments "
-        "(benchmarks/reference_aops.py; about 10 min per 100 experiments of 50 policies)",
+        "(benchmarks/reference_aops.py; about 7.5 min per 100 experiments of 50 policies)",
     )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true")

@@ -17,12 +17,13 @@ parameters is the same as one per experiment):
   the distance matrix (its zero diagonal included), `b = 10`, `v = 1000`, and
   moved by 1000 Adam steps at learning rate 0.001 each time the model is
   queried after a new observation (lazily, as the released code does: A-OPS
-  refits when it recommends after a rollout, GP+Uniform likewise);
+  refits on the OPE values before its first suggestion and after each rollout
+  when it recommends, GP+Uniform only after each rollout);
 - UCB `mean + 5 std` of the latent value, ties broken at random;
   recommendation the arg-max of the posterior mean.
 
-On seeds 805-904 it gives regrets within the standard error of the
-authors' numbers (see `main`), then the same comparison runs anywhere.
+On seeds 805-904 it gives regrets within 1.4 standard errors of the authors'
+numbers at every budget (README), so the same comparison can run anywhere.
 
     python benchmarks/reference_aops.py --experiments 100 --seed-offset 805
 """
@@ -65,6 +66,8 @@ class ReleasedGP:
         ope: `(B, K)` OPE values, each entered as one observation of its policy.
         adam_steps: Adam steps per refit (the released notebook: 1000).
         lr: Adam learning rate (0.001).
+        dtype: float64 (default, for exact checks) or float32 (the released code's,
+            which the command line uses).
     """
 
     def __init__(
@@ -218,6 +221,8 @@ def run_released(
         draws: `(B, K, >= steps)` indices into them (the i-th rollout of policy k of
         experiment b is `returns[b, k, draws[b, k, i]]`); true_mean: `(B, K)`.
     """
+    if acquisition not in ("ucb", "uniform"):
+        raise ValueError(f"Expected `acquisition` 'ucb' or 'uniform', got {acquisition!r}.")
     gp = ReleasedGP(torch.as_tensor(distances), torch.as_tensor(ope), **gp_kw)
     rng = np.random.default_rng(seed)
     b, k = true_mean.shape
@@ -255,6 +260,9 @@ def main(argv=None):
     p.add_argument("--methods", default="ucb,uniform", help="ucb (A-OPS) and/or uniform")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
+    methods = [m.strip() for m in args.methods.split(",")]
+    if not methods or any(m not in ("ucb", "uniform") for m in methods):
+        p.error(f"--methods: expected 'ucb', 'uniform' or 'ucb,uniform', got {args.methods!r}")
     torch.set_num_threads(1)
     if not args.data.exists():
         raise SystemExit(f"error: data file {args.data} not found; pass --data PATH.")
@@ -268,7 +276,7 @@ def main(argv=None):
     )
     print(f"{'method':24s}" + "".join(f"{b:>14d}" for b in budgets))
     summary = {}
-    for acq in args.methods.split(","):
+    for acq in methods:
         t0 = time.time()
         reg = run_released(
             ex["distances"], ex["ope"], ex["returns"], ex["draws"], ex["true_mean"], args.steps,

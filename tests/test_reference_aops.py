@@ -112,3 +112,15 @@ def test_tiny_run_on_the_released_data(ref, paper_data, tmp_path):
         assert curves.shape == (2, 3)
         assert (curves >= 0).all() and (curves <= gap).all()
         np.testing.assert_allclose(curves.mean(0), s["mean"], atol=1e-3)
+
+
+def test_unknown_methods_and_acquisitions_name_the_argument(ref, tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        ref.main(["--methods", "thompson", "--experiments", "1", "--out", str(tmp_path)])
+    assert e.value.code == 2
+    assert "--methods" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="acquisition"):
+        ref.run_released(
+            np.zeros((1, 2, 2)), np.zeros((1, 2)), np.zeros((1, 2, 3)),
+            np.zeros((1, 2, 3), dtype=int), np.zeros((1, 2)), 1, acquisition="ei",
+        )  # fmt: skip
