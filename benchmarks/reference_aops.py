@@ -100,6 +100,7 @@ class ReleasedGP:
         self.lr = lr
         self.adam_steps = adam_steps
         self.stale = True
+        self._posterior = None  # cached until the next observation
 
     def add(self, arm: torch.Tensor, value: torch.Tensor) -> None:
         """One observation per experiment: `arm` `(B,)` long, `value` `(B,)`."""
@@ -110,6 +111,7 @@ class ReleasedGP:
         self.sq_mean[rows, arm] += (value.square() - self.sq_mean[rows, arm]) / n
         self.n[rows, arm] = n
         self.stale = True
+        self._posterior = None
 
     def _kernel(self, th):
         var, ls, bias = th["log_var"].exp(), th["log_len"].exp(), th["log_bias"].exp()
@@ -123,27 +125,14 @@ class ReleasedGP:
         return chol
 
     def log_marginal(self, th) -> torch.Tensor:
-        """`(B,)` log marginal likelihoods of everything observed."""
-        noise = th["log_noise"].exp()[:, None]
-        k = self.n.shape[1]
-        o_mean = self.mean - th["offset"][:, None]
-        o_var = noise / self.n
-        spread = (self.sq_mean - self.mean.square()).clamp_min(0.0)
-        total = self.n.sum(1)
-        extra = -0.5 * (self.n / noise * spread).sum(1)
-        extra = extra - 0.5 * (
-            LOG_2PI * (total - k) + noise[:, 0].log() * total - o_var.log().sum(1)
-        )
-        chol = self._chol(self._kernel(th) + torch.diag_embed(o_var))
-        a = torch.linalg.solve_triangular(chol, o_mean[..., None], upper=False)[..., 0]
-        logdet = chol.diagonal(dim1=-2, dim2=-1).log().sum(1)
-        return extra - 0.5 * LOG_2PI * k - logdet - 0.5 * a.square().sum(1)
+        """`(B,)` log marginal likelihoods of everything observed (differentiable in `th`)."""
+        return self.value_and_grad(th)[0]
 
     def value_and_grad(self, th) -> tuple[torch.Tensor, dict]:
         """`(B,)` log marginal likelihoods and their analytic gradients in `theta`.
 
         `dL = 0.5 tr((a a^T - K^-1) dK) + d(extra)` with `a = K^-1 (ybar - c)`; the
-        same numbers as autograd through `log_marginal` (tested), three times faster.
+        same numbers as autograd through the value (tested), about twice as fast.
         """
         noise = th["log_noise"].exp()
         var, ls, bias = th["log_var"].exp(), th["log_len"].exp(), th["log_bias"].exp()
@@ -198,6 +187,8 @@ class ReleasedGP:
     def posterior(self) -> tuple[torch.Tensor, torch.Tensor]:
         """`(B, K)` posterior mean and standard deviation of the latent values (refits first)."""
         self.refit()
+        if self._posterior is not None:
+            return self._posterior
         th = self.theta
         noise = th["log_noise"].exp()[:, None]
         kxx = self._kernel(th)
@@ -208,7 +199,8 @@ class ReleasedGP:
         a2 = torch.linalg.solve_triangular(chol, kxx, upper=False)
         mean = (a2.transpose(-1, -2) @ a)[..., 0] + th["offset"][:, None]
         var = kxx.diagonal(dim1=-2, dim2=-1) - a2.square().sum(1)
-        return mean, var.clamp_min(0.0).sqrt()
+        self._posterior = (mean, var.clamp_min(0.0).sqrt())
+        return self._posterior
 
 
 def run_released(
