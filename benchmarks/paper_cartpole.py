@@ -190,7 +190,7 @@ def released_rows(args, aops_curves, budgets, summary) -> list[dict]:
         seed=args.seed_offset, dtype=torch.float32,
     )  # fmt: skip
     mean, se = mean_se(reg)
-    summary[RELEASED] = {"mean": mean.tolist(), "se": se.tolist()}
+    summary[RELEASED] = {"mean": mean.tolist(), "se": se.tolist(), "curves": reg.round(4).tolist()}
     print(f"{RELEASED:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
     a = np.asarray(aops_curves)
     rows = []
@@ -303,7 +303,11 @@ def main(argv=None):
     print(header)
     for m, c in curves.items():
         mean, se = mean_se(c)
-        summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
+        summary[m] = {
+            "mean": mean.tolist(),
+            "se": se.tolist(),
+            "curves": np.asarray(c).round(4).tolist(),  # per experiment, for identification_bound
+        }
         print(f"{m:24s}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
         if m in REFERENCE and args.num_policies == 50 and args.seed_offset == 805:
             ref = REFERENCE[m]
