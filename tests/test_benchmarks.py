@@ -2,22 +2,15 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "paper_cartpole.py"
+from conftest import SHARED_DATA, load_benchmark
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("paper_cartpole", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("paper_cartpole")
 
 
 def test_tiny_run_writes_the_regret_of_each_method(paper_data, tmp_path):

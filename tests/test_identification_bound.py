@@ -2,29 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import SHARED_DATA
-
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-
-
-def _load(name):
-    sys.path.insert(0, str(BENCHMARKS))
-    spec = importlib.util.spec_from_file_location(name, BENCHMARKS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from conftest import SHARED_DATA, load_benchmark
 
 
 @pytest.fixture(scope="module")
 def bound():
-    return _load("identification_bound")
+    return load_benchmark("identification_bound")
 
 
 def _two_policies(sd: float, n: int = 5000):
@@ -69,7 +56,7 @@ def test_oracle_rejects_bad_arguments(bound):
 
 
 def test_splits_saved_curves_by_the_kind_of_best_policy(paper_data, bound, tmp_path):
-    _load("paper_cartpole").main(
+    load_benchmark("paper_cartpole").main(
         [
             "--data", str(SHARED_DATA), "--experiments", "4", "--steps", "5", "-K", "20",
             "--methods", "Ind+UCB+OPE", "--no-plot", "--out", str(tmp_path),
@@ -96,7 +83,7 @@ def test_splits_saved_curves_by_the_kind_of_best_policy(paper_data, bound, tmp_p
     assert out["oracle"]["uniform"][1]["all"] == [0.0, 0.0]
     assert all(0 <= v <= true.max() - true.min() for v in out["oracle"]["halving"][2]["all"])
     # The steady flag is the best policy's return spread.
-    sample = _load("paper_cartpole").sample_policies
+    sample = load_benchmark("paper_cartpole").sample_policies
     for i in range(4):
         idx = sample(paper_data["policy_names"], 20, 805 + i)
         assert steady[i] == (sd[idx][np.argmax(true[idx])] < 1.0)

@@ -2,25 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from conftest import SHARED_DATA
-
-BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "reference_aops.py"
+from conftest import SHARED_DATA, load_benchmark
 
 
 @pytest.fixture(scope="module")
 def ref():
-    spec = importlib.util.spec_from_file_location("reference_aops", BENCH)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_benchmark("reference_aops")
 
 
 def _problem(ref, seed, b=3, k=5, returns=4):
