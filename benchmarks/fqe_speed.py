@@ -19,7 +19,7 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 
-from torchrl_aops.fqe import FQE
+from torchrl_aops.offline.fqe import FQE
 
 
 def make_data(n: int, seed: int = 0) -> TensorDict:

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torchrl_aops.integrations.zoo import ZOO_NAMES, get_zoo
 
-from torchrl_aops.fingerprint import PolicyFingerprint
+from torchrl_aops.offline.fingerprint import PolicyFingerprint
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> None:
     )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    from torchrl_aops.fqe import FQE
+    from torchrl_aops.offline.fqe import FQE
 
     rows = []
     for name in ZOO_NAMES if args.zoo == "all" else (args.zoo,):

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from torchrl_aops import ActivePolicySelector, action_distances
-from torchrl_aops.synthetic import make_policy_set
+from torchrl_aops.selection.synthetic import make_policy_set
 
 
 def main(argv=None):

@@ -36,7 +36,7 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 
 from torchrl_aops import FQE, ActivePolicySelector, RolloutRunner
-from torchrl_aops.fingerprint import PolicyFingerprint
+from torchrl_aops.offline.fingerprint import PolicyFingerprint
 
 
 @dataclass

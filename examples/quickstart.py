@@ -2,7 +2,7 @@
 
 import numpy as np
 from torchrl_aops import ActivePolicySelector
-from torchrl_aops.synthetic import make_policy_set
+from torchrl_aops.selection.synthetic import make_policy_set
 
 ps = make_policy_set(30, seed=0)        # actions (K, S, A), OPE (K,), a simulator
 sel = ActivePolicySelector.from_fingerprints(ps.actions, ope=ps.ope, seed=0)

@@ -29,7 +29,7 @@ from torchrl.modules import MLP, EGreedyModule, QValueActor
 from torchrl.objectives import DQNLoss, SoftUpdate
 from torchrl.trainers import ReplayBufferTrainer, Trainer
 
-from torchrl_aops.hook import ActivePolicySelectorHook
+from torchrl_aops.workflow.hook import ActivePolicySelectorHook
 
 
 @dataclass

@@ -10,8 +10,8 @@ Runs the real pipeline end to end on data that ships with nothing but code:
    run (about 5 minutes on 2 cores) and cached under ``$TORCHRL_AOPS_CACHE``;
 2. the snapshots written as ``torchrl.checkpoint.Checkpoint(policy=...)``
    directories, ``OUT/checkpoints/seed<r>/checkpoint-<frames>``, which
-   :class:`~torchrl_aops.checkpoints.CandidateSet` discovers;
-3. :func:`torchrl_aops.pipeline.select_checkpoints`: FQE and fingerprints
+   :class:`~torchrl_aops.workflow.checkpoints.CandidateSet` discovers;
+3. :func:`torchrl_aops.workflow.pipeline.select_checkpoints`: FQE and fingerprints
    (cached in ``OUT/selection``), then A-OPS with real 1000-step simulator
    episodes, then ``OUT/selection/report.json`` and ``report.png``;
 4. a comparison with the true values: the regret of A-OPS, of OPE alone (the
@@ -132,7 +132,7 @@ def uniform_baseline(
         The index of the best mean return (`None` when `budget` is 0) and the
         returns of each policy.
     """
-    from torchrl_aops.rollouts import RolloutRunner
+    from torchrl_aops.workflow.rollouts import RolloutRunner
 
     order = torch.randperm(len(policies), generator=torch.Generator().manual_seed(seed)).tolist()
     returns: list[list[float]] = [[] for _ in policies]
@@ -194,7 +194,7 @@ def run_main_job(
     Returns:
         A :class:`MainJobResult`.
     """
-    from torchrl_aops.pipeline import select_checkpoints
+    from torchrl_aops.workflow.pipeline import select_checkpoints
 
     from .zoo import get_zoo, make_policy
 
@@ -228,7 +228,7 @@ def run_main_job(
     env_factory = ZooEnv(ZOO_NAME, seed=seed, max_steps=None if cap == task_steps else cap)
 
     # Candidate order is the pipeline's; map it back to the zoo by checkpoint path.
-    from torchrl_aops.pipeline import load_candidates
+    from torchrl_aops.workflow.pipeline import load_candidates
 
     cands, _ = load_candidates(ckpt_dir, policy_factory)
     order = [rel_to_zoo[c.path] for c in cands.present]

@@ -29,7 +29,7 @@ def test_demo_prints_a_table():
         [
             sys.executable,
             "-m",
-            "torchrl_aops.demo",
+            "torchrl_aops.selection.demo",
             "--experiments",
             "2",
             "--policies",

@@ -6,38 +6,39 @@ take on states from the offline data, combines off-policy estimates with the
 returns of the rollouts chosen by an acquisition function.
 """
 
-from .acquisition import expected_improvement as expected_improvement
-from .acquisition import upper_confidence_bound as upper_confidence_bound
-from .checkpoints import Candidate as Candidate
-from .checkpoints import CandidateSet as CandidateSet
-from .checkpoints import CheckpointSkippedWarning as CheckpointSkippedWarning
-from .checkpoints import ScanResult as ScanResult
-from .checkpoints import SkippedCheckpoint as SkippedCheckpoint
-from .checkpoints import policy_weights_hash as policy_weights_hash
-from .checkpoints import resolve_factory as resolve_factory
-from .distances import action_distances as action_distances
-from .fingerprint import PolicyFingerprint as PolicyFingerprint
-from .fqe import FQE as FQE
-from .fqe import FQEDivergenceWarning as FQEDivergenceWarning
-from .fqe import FQEResult as FQEResult
-from .gp import GPPriors as GPPriors
-from .gp import PolicyGP as PolicyGP
-from .independent import IndependentModel as IndependentModel
-from .kernels import PolicyDistanceKernel as PolicyDistanceKernel
-from .observations import PolicyObservations as PolicyObservations
-from .pipeline import SelectionResult as SelectionResult
-from .pipeline import select_checkpoints as select_checkpoints
-from .posterior import PolicyPosterior as PolicyPosterior
-from .priors import InverseGammaPrior as InverseGammaPrior
-from .report import write_report as write_report
-from .rollouts import EpisodeResult as EpisodeResult
-from .rollouts import RolloutRunner as RolloutRunner
-from .rollouts import discounted_return as discounted_return
-from .selector import ActivePolicySelector as ActivePolicySelector
-from .store import Observation as Observation
-from .store import SelectionStore as SelectionStore
-from .store import StateCorruptError as StateCorruptError
-from .store import StateLockedError as StateLockedError
+from . import _compat
+from .offline.fingerprint import PolicyFingerprint as PolicyFingerprint
+from .offline.fqe import FQE as FQE
+from .offline.fqe import FQEDivergenceWarning as FQEDivergenceWarning
+from .offline.fqe import FQEResult as FQEResult
+from .selection.acquisition import expected_improvement as expected_improvement
+from .selection.acquisition import upper_confidence_bound as upper_confidence_bound
+from .selection.distances import action_distances as action_distances
+from .selection.models.gp import GPPriors as GPPriors
+from .selection.models.gp import PolicyGP as PolicyGP
+from .selection.models.independent import IndependentModel as IndependentModel
+from .selection.models.kernels import PolicyDistanceKernel as PolicyDistanceKernel
+from .selection.models.priors import InverseGammaPrior as InverseGammaPrior
+from .selection.observations import PolicyObservations as PolicyObservations
+from .selection.posterior import PolicyPosterior as PolicyPosterior
+from .selection.selector import ActivePolicySelector as ActivePolicySelector
+from .workflow.checkpoints import Candidate as Candidate
+from .workflow.checkpoints import CandidateSet as CandidateSet
+from .workflow.checkpoints import CheckpointSkippedWarning as CheckpointSkippedWarning
+from .workflow.checkpoints import ScanResult as ScanResult
+from .workflow.checkpoints import SkippedCheckpoint as SkippedCheckpoint
+from .workflow.checkpoints import policy_weights_hash as policy_weights_hash
+from .workflow.checkpoints import resolve_factory as resolve_factory
+from .workflow.pipeline import SelectionResult as SelectionResult
+from .workflow.pipeline import select_checkpoints as select_checkpoints
+from .workflow.report import write_report as write_report
+from .workflow.rollouts import EpisodeResult as EpisodeResult
+from .workflow.rollouts import RolloutRunner as RolloutRunner
+from .workflow.rollouts import discounted_return as discounted_return
+from .workflow.store import Observation as Observation
+from .workflow.store import SelectionStore as SelectionStore
+from .workflow.store import StateCorruptError as StateCorruptError
+from .workflow.store import StateLockedError as StateLockedError
 
 __all__ = sorted(
     [
@@ -76,4 +77,6 @@ __all__ = sorted(
     ]
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0.dev0"
+
+_compat.install()

@@ -1,0 +1,78 @@
+"""Acquisition functions against hand-worked posteriors."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from torchrl_aops import acquisition as acq
+from torchrl_aops.selection.posterior import PolicyPosterior
+
+
+def _post(mean, var, cov=None):
+    mean = torch.tensor(mean, dtype=torch.float64)
+    c = (
+        torch.diag(torch.tensor(var, dtype=torch.float64))
+        if cov is None
+        else torch.tensor(cov, dtype=torch.float64)
+    )
+    return PolicyPosterior(mean, c)
+
+
+def test_ucb_by_hand():
+    p = _post([1.0, 0.5, 0.0], [0.0, 0.04, 1.0])
+    torch.testing.assert_close(
+        acq.upper_confidence_bound(p, 5.0), torch.tensor([1.0, 1.5, 5.0], dtype=torch.float64)
+    )
+    assert acq.select(acq.upper_confidence_bound(p, 0.0)) == 0
+    assert acq.select(acq.upper_confidence_bound(p, 5.0)) == 2
+
+
+def test_expected_improvement_by_hand():
+    # incumbent 1.0; policy 1 has mean 0 and std 2: EI = -1*Phi(-0.5) + 2*phi(-0.5)
+    p = _post([1.0, 0.0], [0.0, 4.0])
+    ei = acq.expected_improvement(p)
+    phi = math.exp(-0.125) / math.sqrt(2 * math.pi)
+    cdf = 0.5 * (1 + math.erf(-0.5 / math.sqrt(2)))
+    assert float(ei[1]) == pytest.approx(-1.0 * cdf + 2.0 * phi, rel=1e-10)
+    assert float(ei[0]) == 0.0
+
+
+def test_thompson_samples_follow_the_joint_posterior():
+    cov = [[1.0, 0.9], [0.9, 1.0]]
+    p = _post([0.0, 0.3], [1.0, 1.0], cov)
+    g = torch.Generator().manual_seed(0)
+    s = p.sample(20000, g)
+    assert float(torch.corrcoef(s.T)[0, 1]) == pytest.approx(0.9, abs=0.02)
+    wins = sum(acq.select(acq.thompson(p, g), g) == 1 for _ in range(2000)) / 2000
+    # P(mu_1 > mu_0) = Phi(0.3 / sqrt(2 - 1.8))
+    expected = 0.5 * (1 + math.erf(0.3 / math.sqrt(0.2) / math.sqrt(2)))
+    assert wins == pytest.approx(expected, abs=0.04)
+
+
+def test_epsilon_greedy_and_uniform():
+    p = _post([0.0, 1.0, 0.5], [1.0, 1.0, 1.0])
+    g = torch.Generator().manual_seed(0)
+    picks = [acq.select(acq.epsilon_greedy(p, 0.0, g), g) for _ in range(50)]
+    assert set(picks) == {1}
+    picks = [acq.select(acq.uniform(p, g), g) for _ in range(600)]
+    counts = [picks.count(i) for i in range(3)]
+    assert min(counts) > 150
+
+
+def test_select_breaks_ties_at_random():
+    g = torch.Generator().manual_seed(0)
+    picks = {acq.select(torch.tensor([1.0, 1.0, 0.0]), g) for _ in range(50)}
+    assert picks == {0, 1}
+
+
+def test_probability_best_by_hand():
+    p = _post([0.0, 0.0, -10.0], [1.0, 1.0, 1e-6])
+    pb = p.probability_best(20000, torch.Generator().manual_seed(1))
+    assert float(pb[0]) == pytest.approx(0.5, abs=0.02) and float(pb[2]) == 0.0
+    # E[max(a, b) - a] for iid N(0,1) is 1/sqrt(pi)
+    assert p.expected_regret(0, 40000, torch.Generator().manual_seed(2)) == pytest.approx(
+        1 / math.sqrt(math.pi), abs=0.02
+    )

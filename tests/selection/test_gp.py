@@ -1,0 +1,218 @@
+"""The GP posterior and likelihood against a dense GP over every single observation."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import random_problem
+
+from torchrl_aops.selection.models._gp_objective import evaluate
+from torchrl_aops.selection.models.gp import GPPriors, PolicyGP
+from torchrl_aops.selection.observations import PolicyObservations
+
+
+def _observations(ope, returns, stderr=None):
+    obs = PolicyObservations.empty(ope.shape[1], ope=ope.clone(), ope_stderr=stderr)
+    for k, v in returns:
+        obs.add_return(k, v)
+    return obs
+
+
+def _set_hypers(gp, seed):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(8, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        gp.mean_module.constant.fill_(float(u[0] - 0.5))
+        gp.covar_module.kernels[0].outputscale = 0.5 + u[1]
+        gp.distance_kernel.lengthscale = 0.5 + u[2]
+        gp.covar_module.kernels[1].constant = 0.05 + u[3]
+        gp.variance_alpha.fill_(0.5 + float(u[4]))
+    gp._set("raw_ope_noise", 0.2 + u[5 : 5 + gp.raw_ope_noise.numel()])
+    gp._set("raw_return_noise", 0.3 + float(u[7]))
+
+
+def _dense(gp, obs, ope, returns, stderr=None):
+    """Posterior and log-likelihood treating every OPE value and return as its own observation."""
+    centre, scale = obs.location_scale()
+    with torch.no_grad():
+        ope_var, ret_var = gp.noise_variances(obs)
+    idx, val, var = [], [], []
+    for m in range(ope.shape[0]):
+        for k in range(ope.shape[1]):
+            if not math.isnan(float(ope[m, k])):
+                idx.append(k)
+                val.append((float(ope[m, k]) - centre) / scale)
+                var.append(float(ope_var[m, k]))
+    for k, v in returns:
+        idx.append(k)
+        val.append((v - centre) / scale)
+        var.append(float(ret_var[k]))
+    idx = torch.tensor(idx)
+    val = torch.tensor(val, dtype=torch.float64)
+    with torch.no_grad():
+        kf = gp.covariance()
+        m0 = float(gp.mean_module.constant)
+    c = kf[idx][:, idx] + torch.diag(torch.tensor(var, dtype=torch.float64))
+    lml = torch.distributions.MultivariateNormal(torch.full_like(val, m0), c).log_prob(val)
+    ks = kf[:, idx]
+    mean = m0 + ks @ torch.linalg.solve(c, val - m0)
+    cov = kf - ks @ torch.linalg.solve(c, ks.T)
+    return centre + scale * mean, scale**2 * cov, float(lml)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
+@pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "matern32", "matern52", "rbf"])
+def test_posterior_equals_dense_gp(seed, noise, kernel):
+    d, ope, returns = random_problem(6, seed, num_returns=15, sources=2)
+    ope[1, 2] = float("nan")
+    stderr = torch.full_like(ope, 0.7) if seed == 2 else None
+    obs = _observations(ope, returns, stderr)
+    gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel)
+    _set_hypers(gp, seed)
+    mean, cov, lml = _dense(gp, obs, ope, returns, stderr)
+    post = gp.posterior(obs)
+    torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
+    assert float(gp.log_marginal_likelihood(obs)) == pytest.approx(lml, rel=1e-8)
+
+
+def test_posterior_without_any_observation_is_the_prior():
+    d, _, _ = random_problem(4, 0)
+    obs = PolicyObservations.empty(4)
+    gp = PolicyGP(d)
+    post = gp.posterior(obs)
+    with torch.no_grad():
+        prior = gp.covariance()
+    torch.testing.assert_close(post.covariance, prior)
+    torch.testing.assert_close(
+        post.mean, torch.full((4,), float(gp.mean_module.constant), dtype=torch.float64)
+    )
+
+
+@pytest.mark.parametrize("tie", [False, True])
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
+def test_analytic_objective_matches_autograd(tie, noise):
+    d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant")
+    _set_hypers(gp, 3)
+    data, _ = gp._objective_data(obs)
+    theta, fixed = gp._theta(data)
+    f, grad = evaluate(theta, data, fixed)
+    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)
+    eps = 1e-6
+    num = np.array(
+        [
+            (
+                evaluate(theta + eps * e, data, fixed, False)[0]
+                - evaluate(theta - eps * e, data, fixed, False)[0]
+            )
+            / (2 * eps)
+            for e in np.eye(len(theta))
+        ]
+    )
+    np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("mean", ["pessimistic", "constant"])
+def test_map_fit_raises_log_posterior(mean):
+    d, ope, returns = random_problem(8, 4, num_returns=30)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1, mean=mean)
+    _, scale = obs.location_scale()
+    gp.reset_hyperparameters(scale)
+    before = float(gp.log_posterior(obs))
+    after = gp.fit(obs)
+    assert after > before + 1.0
+    assert float(gp.log_posterior(obs)) == pytest.approx(after, rel=1e-8)
+
+
+def test_ope_noise_does_not_collapse_with_one_ope_value_per_policy(paper_data):
+    ope = torch.tensor(paper_data["fqe"][:40], dtype=torch.float64).unsqueeze(0)
+    from torchrl_aops import action_distances
+
+    d = action_distances(paper_data["actions"][:40])
+    obs = PolicyObservations.empty(40, ope=ope)
+    gp = PolicyGP(d, num_ope_sources=1)
+    _, scale = obs.location_scale()
+    gp.reset_hyperparameters(scale)
+    gp.fit(obs, max_iter=200)
+    assert gp.hyperparameters()["ope_noise"][0] > 0.1  # standardised units
+    no_prior = PolicyGP(d, num_ope_sources=1, priors=GPPriors(ope_noise=(1e-4, 1e-3)))
+    no_prior.reset_hyperparameters(scale)
+    no_prior.fit(obs, max_iter=200)
+    assert no_prior.hyperparameters()["ope_noise"][0] < gp.hyperparameters()["ope_noise"][0]
+
+
+def test_duplicate_policies_and_single_policy():
+    d = torch.zeros(3, 3, dtype=torch.float64)  # three identical policies
+    obs = PolicyObservations.empty(3, ope=torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64))
+    obs.add_return(0, 2.5)
+    gp = PolicyGP(d, num_ope_sources=1)
+    gp.fit(obs)
+    post = gp.posterior(obs)
+    assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
+    # Identical policies share one value.
+    assert float(post.mean.max() - post.mean.min()) < 1e-6
+    one = PolicyGP(torch.zeros(1, 1), num_ope_sources=0)
+    o1 = PolicyObservations.empty(1)
+    o1.add_return(0, 4.0)
+    o1.add_return(0, 6.0)
+    one.fit(o1)
+    assert float(one.posterior(o1).mean[0]) == pytest.approx(5.0, abs=1.0)
+
+
+def test_load_state_dict_renews_what_was_derived_from_the_distances():
+    d_a, ope, returns = random_problem(6, 1)
+    d_b, _, _ = random_problem(6, 2)
+    obs = _observations(ope, returns + [(0, 9.0), (0, 9.5), (1, 7.0), (1, 8.0)])
+    gp_b = PolicyGP(d_b, num_ope_sources=1)
+    gp_b.fit(obs)
+    gp_a = PolicyGP(d_a, num_ope_sources=1)
+    gp_a.fit(obs)  # builds gp_a's pooling weights and caches from d_a
+    gp_a.load_state_dict(gp_b.state_dict())
+    assert torch.equal(gp_a.distance_kernel.distances, gp_b.distance_kernel.distances)
+    pa, pb = gp_a.posterior(obs), gp_b.posterior(obs)
+    assert torch.equal(pa.mean, pb.mean) and torch.equal(pa.variance, pb.variance)
+    assert gp_a.fit(obs) == pytest.approx(gp_b.fit(obs), rel=1e-12)
+
+
+def test_gp_rejects_bad_options():
+    d, _, _ = random_problem(3, 0)
+    with pytest.raises(ValueError, match="noise"):
+        PolicyGP(d, noise="loud")
+    with pytest.raises(ValueError, match="mean"):
+        PolicyGP(d, mean="median")
+    with pytest.raises(ValueError, match="Expected a positive `variance_bandwidth`, got 0"):
+        PolicyGP(d, noise="pooled", variance_bandwidth=0)
+    with pytest.raises(ValueError, match="kernel"):
+        PolicyGP(d, kernel="cosine")
+
+
+def test_distances_are_kept_at_full_precision():
+    """The kernel is built at torch's default dtype; the GP keeps the float64 distances given."""
+    d = np.array([[0.0, 0.1, 0.3], [0.1, 0.0, 0.7], [0.3, 0.7, 0.0]])
+    gp = PolicyGP(torch.as_tensor(d))
+    assert gp.distance_kernel.distances.dtype == torch.float64
+    np.testing.assert_array_equal(gp.distance_kernel.distances.numpy(), d)
+    assert gp._mean_distance == pytest.approx((0.1 + 0.3 + 0.7) / 3, rel=1e-15)
+
+
+def test_log_posterior_uses_the_renewed_lengthscale_prior():
+    """After new distances (add_policy, load_state_dict) both objectives see the new prior."""
+    d, ope, returns = random_problem(6, 4, num_returns=20)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1, mean="constant")
+    _set_hypers(gp, 2)
+    gp.set_distances(torch.as_tensor(d) * 3.0)  # median x 3: a different length-scale prior
+    prior = dict((name, p) for name, _, p, _, _ in gp.named_priors())
+    registered = prior["covar_module.kernels.0.base_kernel.lengthscale_prior"]
+    assert registered is gp.distance_kernel.lengthscale_prior
+    data, _ = gp._objective_data(obs)
+    theta, fixed = gp._theta(data)
+    f, _ = evaluate(theta, data, fixed, False)
+    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)

@@ -1,0 +1,201 @@
+"""The torchrl-aops CLI through typer's CliRunner, and a real SIGKILL + --resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from aops_helpers import write_checkpoints, write_corrupt_checkpoint, write_dataset
+from typer.testing import CliRunner
+
+from torchrl_aops.workflow.cli import app
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[2]
+FACTORY = str(ROOT / "tests" / "aops_helpers.py") + ":make_policy"
+FQE_OPTS = [
+    "--fqe-option",
+    "num_steps=150",
+    "--fqe-option",
+    "hidden_sizes=[16]",
+    "--fqe-option",
+    "num_bootstrap=2",
+    "--fqe-option",
+    "min_steps=50",
+]
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("inputs")
+    write_checkpoints(root / "ckpt", num=4)
+    write_corrupt_checkpoint(root / "ckpt")
+    write_dataset(root / "data", frames=300)
+    return root
+
+
+def _select_args(inputs, out, budget=5, env="gymnasium:CartPole-v1", extra=()):
+    return [
+        "select",
+        str(inputs / "ckpt"),
+        "--policy-factory",
+        FACTORY,
+        "--env",
+        env,
+        "--dataset",
+        str(inputs / "data"),
+        "--budget",
+        str(budget),
+        "--out",
+        str(out),
+        "--gamma",
+        "0.9",
+        "--num-states",
+        "50",
+        "--max-steps",
+        "25",
+        "--no-progress",
+        *FQE_OPTS,
+        *extra,
+    ]
+
+
+def _invoke(args):
+    return CliRunner().invoke(app, args)
+
+
+def test_select_writes_report_and_prints_path(inputs, tmp_path):
+    out = tmp_path / "out"
+    res = _invoke(_select_args(inputs, out, budget=5))
+    assert res.exit_code == 0, res.output
+    path = Path(res.stdout.strip().splitlines()[-1])
+    assert path.is_dir() and path.parent == inputs / "ckpt"
+    assert "skipped: checkpoint-000000099999" in res.stderr
+    report = json.loads((out / "report.json").read_text())
+    assert report["num_candidates"] == 4 and report["num_rollouts"] == 5
+    assert sum(c["num_rollouts"] for c in report["candidates"]) == 5
+    assert (out / "report.png").stat().st_size > 1000
+    assert str(inputs / "ckpt" / report["recommendation"]["path"]) == str(path)
+
+    # CI gate: no new rollouts (same budget), exit 1 below the threshold, 0 above.
+    high = _invoke(_select_args(inputs, out, budget=5, extra=["--resume", "--fail-below", "1e9"]))
+    assert high.exit_code == 1 and "FAIL: recommended checkpoint's posterior mean" in high.stderr
+    low = _invoke(_select_args(inputs, out, budget=5, extra=["--resume", "--fail-below", "-1e9"]))
+    assert low.exit_code == 0, low.output
+
+    rep = _invoke(["report", str(out)])
+    assert rep.exit_code == 0 and rep.stdout.strip() == str(path)
+
+
+def test_fqe_and_fingerprint_commands(inputs, tmp_path):
+    common = [
+        str(inputs / "ckpt"),
+        "--policy-factory",
+        FACTORY,
+        "--dataset",
+        str(inputs / "data"),
+        "--out",
+        str(tmp_path),
+    ]
+    res = _invoke(["fqe", *common, "--gamma", "0.9", *FQE_OPTS])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.strip().splitlines()
+    assert len(lines) == 4 and all(len(line.split("\t")) == 3 for line in lines)
+    assert (tmp_path / "fqe.json").is_file()
+    res = _invoke(["fingerprint", *common, "--num-states", "40"])
+    assert res.exit_code == 0, res.output
+    d = json.loads((tmp_path / "distances.json").read_text())
+    assert len(d["ids"]) == 4 and len(d["distances"]) == 4
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (["--env", "bogus"], "Invalid value for '--env'"),
+        (["--policy-factory", "no_such_module:fn"], "Invalid value for '--policy-factory'"),
+        (["--stop-when-confident", "2"], "expected a probability in (0, 1]"),
+        (["--gamma", "1.5"], "expected a discount in [0, 1)"),
+        (["--fqe-option", "oops"], "expected KEY=VALUE"),
+        (["--fqe-option", "no_such_option=1"], "Error: "),
+    ],
+)
+def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
+    args = _select_args(inputs, tmp_path / "out", budget=1)
+    flag = change[0]
+    if flag in args and flag != "--fqe-option":
+        i = args.index(flag)
+        args[i : i + 2] = change
+    else:
+        args += change
+    res = _invoke(args)
+    assert res.exit_code == 2
+    assert message in res.output
+    assert "Traceback" not in res.output
+    assert sum(line.startswith("Error") for line in res.output.splitlines()) == 1
+
+
+def test_missing_checkpoint_dir_and_report_without_run(inputs, tmp_path):
+    res = _invoke(
+        _select_args(inputs, tmp_path / "out", budget=1)[:1]
+        + [str(tmp_path / "nope")]
+        + _select_args(inputs, tmp_path / "out", budget=1)[2:]
+    )
+    assert res.exit_code == 2 and res.stderr.startswith("Error: Expected `checkpoint_dir`")
+    res = _invoke(["report", str(tmp_path / "empty")])
+    assert res.exit_code == 2 and "run `select` first" in res.stderr
+
+
+def _observations(out: Path) -> list[dict]:
+    return json.loads((out / "state.json").read_text())["observations"]
+
+
+def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
+    out = tmp_path / "out"
+    budget = 40
+    slow = str(ROOT / "tests" / "aops_helpers.py") + ":slow_env"
+    args = _select_args(inputs, out, budget=budget, env=slow)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from torchrl_aops.workflow.cli import main; main()", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            try:
+                if len(_observations(out)) >= 3:
+                    break
+            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+                pass
+            assert proc.poll() is None, "the run ended before it could be killed"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    before = _observations(out)
+    assert 3 <= len(before) < budget
+    # The snapshot the resume starts from reflects every return but possibly the last one.
+    snap = torch.load(out / "selector.pt", weights_only=False)
+    assert len(before) - 1 <= snap["observations"] <= len(before)
+    res = _invoke(_select_args(inputs, out, budget=budget, env=slow, extra=["--resume"]))
+    assert res.exit_code == 0, res.output
+    after = _observations(out)
+    assert len(after) == budget
+    assert after[: len(before)] == before  # nothing recorded before the kill was lost or changed
+    assert len({o["id"] for o in after}) == budget and len({o["seed"] for o in after}) == budget
+    report = json.loads((out / "report.json").read_text())
+    assert report["num_rollouts"] == budget
+    assert sum(len(c["returns"]) for c in report["candidates"]) == budget

@@ -1,0 +1,159 @@
+"""ActivePolicySelectorHook inside a real torchrl Trainer on CartPole."""
+
+from __future__ import annotations
+
+import copy
+
+import pytest
+import torch
+from aops_helpers import FAST_FQE, make_env, make_policy, write_dataset
+
+from torchrl_aops.workflow.hook import ActivePolicySelectorHook, Recommendation
+
+torch.set_num_threads(1)
+pytestmark = pytest.mark.filterwarnings(
+    "ignore:The 'optimizer' hook stage:FutureWarning"  # torchrl Trainer(optimizer=...) itself
+)
+
+
+def _trainer(policy, total_frames=300, **kwargs):
+    from torchrl.collectors import Collector
+    from torchrl.objectives import DQNLoss
+    from torchrl.trainers import Trainer
+
+    collector = Collector(
+        make_env,
+        policy,
+        frames_per_batch=50,
+        total_frames=total_frames,
+        auto_register_policy_transforms=False,
+    )
+    loss = DQNLoss(policy, action_space="one-hot", delay_value=False)
+    loss.make_value_estimator(gamma=0.99)  # built up front so that checkpoints round-trip
+    return Trainer(
+        collector=collector,
+        total_frames=total_frames,
+        frame_skip=1,
+        optim_steps_per_batch=1,
+        loss_module=loss,
+        optimizer=torch.optim.Adam(loss.parameters(), lr=1e-3),
+        progress_bar=False,
+        **kwargs,
+    )
+
+
+def _hook(rb, policy, **kwargs):
+    return ActivePolicySelectorHook(
+        {"seed": 0},
+        make_env,
+        rb,
+        every=2,
+        policy_getter=lambda trainer: policy,
+        episodes_per_round=2,
+        gamma=0.9,
+        max_steps=25,
+        num_states=50,
+        fqe_kwargs=FAST_FQE,
+        **kwargs,
+    )
+
+
+@pytest.fixture(scope="module")
+def rb(tmp_path_factory):
+    return write_dataset(tmp_path_factory.mktemp("data"), frames=300)
+
+
+def test_hook_in_trainer(rb):
+    torch.manual_seed(0)
+    policy = make_policy()
+    trainer = _trainer(policy)
+    hook = _hook(rb, policy)
+    hook.register(trainer)
+    assert trainer._modules["aops"] is hook
+    trainer.train()
+    # 300 frames / 50 per batch = 6 calls, a snapshot every 2 calls.
+    assert hook.selector.num_policies == 3
+    assert len(hook.selector.history) == 6
+    logged = trainer._log_dict
+    assert logged["aops/num_candidates"] == [1.0, 2.0, 3.0]
+    assert 0 <= logged["aops/recommended"][-1] < 3
+    rec = hook.recommendation()
+    assert isinstance(rec, Recommendation)
+    assert rec.frames in (100, 200, 300) and rec.name == f"frames-{rec.frames}"
+    # The snapshots are copies: training did not change them afterwards.
+    assert rec.policy is not policy
+    assert 0.0 <= rec.probability_best <= 1.0
+    hook.close()
+
+
+def test_state_dict_roundtrip_through_trainer_state(rb):
+    torch.manual_seed(1)
+    policy = make_policy()
+    hook = _hook(rb, policy)
+    for frames in (10, 20):
+        hook.step(copy.deepcopy(policy), frames=frames)
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.5)
+    state = copy.deepcopy(hook.state_dict())
+    other = _hook(rb, policy)
+    other.load_state_dict(state)
+    other.step(policy, frames=30)  # rebuilds the snapshots, then adds a third
+    hook.step(policy, frames=30)
+    assert other.selector.names == hook.selector.names == ["frames-10", "frames-20", "frames-30"]
+    torch.testing.assert_close(other.selector.posterior()[0], hook.selector.posterior()[0])
+    for a, b in zip(other.snapshots, hook.snapshots, strict=True):
+        for pa, pb in zip(a.parameters(), b.parameters(), strict=True):
+            torch.testing.assert_close(pa, pb)
+    hook.close()
+    other.close()
+
+
+def test_hook_validates_arguments(rb):
+    with pytest.raises(ValueError, match="`every`"):
+        ActivePolicySelectorHook({}, make_env, rb, every=0)
+    with pytest.raises(ValueError, match="`dest`"):
+        ActivePolicySelectorHook({}, make_env, rb, every=1, dest="nowhere")
+    hook = ActivePolicySelectorHook({}, make_env, rb, every=1)
+    assert hook.recommendation() is None and hook.logs() == {}
+    with pytest.raises(ValueError, match="version"):
+        hook.load_state_dict({"version": -1})
+
+
+def test_state_survives_a_trainer_checkpoint(rb, tmp_path):
+    from torchrl.checkpoint import Checkpoint, CheckpointRotation
+
+    torch.manual_seed(2)
+    policy = make_policy()
+    trainer = _trainer(
+        policy,
+        total_frames=200,
+        checkpoint=Checkpoint(),
+        checkpoint_rotation=CheckpointRotation(tmp_path / "ck", keep_last=2),
+        save_trainer_interval=100,
+    )
+    hook = _hook(rb, policy)
+    hook.register(trainer)
+    trainer.train()
+    last = sorted((tmp_path / "ck").iterdir())[-1]
+    assert "trainer_module.aops" in Checkpoint.manifest(last)["components"]
+
+    policy2 = make_policy()
+    trainer2 = _trainer(
+        policy2,
+        total_frames=200,
+        checkpoint=Checkpoint(),
+        checkpoint_rotation=CheckpointRotation(tmp_path / "ck2", keep_last=2),
+    )
+    hook2 = _hook(rb, policy2)
+    hook2.register(trainer2)
+    trainer2.load_from_file(last)
+    assert hook2.selector.names == hook.selector.names == ["frames-100", "frames-200"]
+    torch.testing.assert_close(hook2.selector.posterior()[0], hook.selector.posterior()[0])
+    rec, rec2 = hook.recommendation(), hook2.recommendation()
+    assert rec2.index == rec.index
+    for a, b in zip(rec.policy.parameters(), rec2.policy.parameters(), strict=True):
+        torch.testing.assert_close(a, b)
+    logs = hook2.step(policy2, frames=300)  # warm-started FQE from the restored critic
+    assert logs["aops/num_candidates"] == 3.0
+    hook.close()
+    hook2.close()

@@ -1,0 +1,72 @@
+"""Old module paths (`torchrl_aops.selector`, `torchrl_aops.fqe`, ...) kept for one release.
+
+Version 0.2 moved the modules into the three wings (`selection/`, `offline/`,
+`workflow/`). `import torchrl_aops.fqe` still works: it returns the module at
+its new place (the same object, so patching it patches the real one) and emits
+a `DeprecationWarning` naming the new path. The aliases go in 0.3.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.abc
+import importlib.util
+import sys
+import warnings
+
+MOVED: dict[str, str] = {
+    "acquisition": "selection.acquisition",
+    "checkpoints": "workflow.checkpoints",
+    "cli": "workflow.cli",
+    "demo": "selection.demo",
+    "distances": "selection.distances",
+    "fingerprint": "offline.fingerprint",
+    "fqe": "offline.fqe",
+    "gp": "selection.models.gp",
+    "hook": "workflow.hook",
+    "independent": "selection.models.independent",
+    "kernels": "selection.models.kernels",
+    "noise": "selection.models.noise",
+    "observations": "selection.observations",
+    "pipeline": "workflow.pipeline",
+    "posterior": "selection.posterior",
+    "priors": "selection.models.priors",
+    "report": "workflow.report",
+    "rollouts": "workflow.rollouts",
+    "selector": "selection.selector",
+    "store": "workflow.store",
+    "synthetic": "selection.synthetic",
+}
+_PACKAGE = __name__.rpartition(".")[0]
+
+
+class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Resolves `torchrl_aops.<old>` to the module at its new path."""
+
+    def find_spec(self, fullname, path=None, target=None):
+        prefix, _, leaf = fullname.rpartition(".")
+        if prefix != _PACKAGE or leaf not in MOVED:
+            return None
+        return importlib.util.spec_from_loader(fullname, self)
+
+    def create_module(self, spec):
+        leaf = spec.name.rpartition(".")[2]
+        new = f"{_PACKAGE}.{MOVED[leaf]}"
+        warnings.warn(
+            f"`{spec.name}` moved to `{new}` in torchrl_aops 0.2; the old path goes in 0.3 "
+            f"(import the names from `{_PACKAGE}` or `{new}`).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        module = importlib.import_module(new)
+        sys.modules[spec.name] = module
+        return module
+
+    def exec_module(self, module):
+        return None  # already executed at its new path
+
+
+def install() -> None:
+    """Add the finder once (idempotent)."""
+    if not any(isinstance(f, _MovedModuleFinder) for f in sys.meta_path):
+        sys.meta_path.append(_MovedModuleFinder())

@@ -1,0 +1,124 @@
+"""GPyTorch kernels over a finite set of policies, from a policy-distance matrix."""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import torch
+from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
+from gpytorch.priors import Prior
+
+from ..distances import as_distance_matrix
+
+__all__ = ["COMPONENTS", "KernelName", "PolicyDistanceKernel", "matern_shape", "policy_kernel"]
+
+KernelName = Literal["matern12+52", "matern12", "matern32", "matern52", "rbf"]
+# Each kernel as a weighted sum of Matérn shapes: (smoothness nu, weight) pairs (inf: RBF).
+COMPONENTS: dict[str, tuple[tuple[float, float], ...]] = {
+    "matern12+52": ((0.5, 0.2), (2.5, 0.8)),
+    "matern12": ((0.5, 1.0),),
+    "matern32": ((1.5, 1.0),),
+    "matern52": ((2.5, 1.0),),
+    "rbf": ((math.inf, 1.0),),
+}
+
+
+def matern_shape(nu: float, scaled: torch.Tensor) -> torch.Tensor:
+    """Matérn kernel of smoothness `nu` (0.5, 1.5, 2.5; inf: RBF) of `distance / lengthscale`."""
+    if nu == 0.5:
+        return torch.exp(-scaled)
+    if nu == 1.5:
+        z = math.sqrt(3.0) * scaled
+        return (1.0 + z) * torch.exp(-z)
+    if nu == 2.5:
+        z = math.sqrt(5.0) * scaled
+        return (1.0 + z + z.square() / 3.0) * torch.exp(-z)
+    return torch.exp(-0.5 * scaled.square())
+
+
+class PolicyDistanceKernel(Kernel):
+    """Stationary kernel of a precomputed distance between policies.
+
+    Inputs are policy indices as floats of shape `(n, 1)`; the kernel looks up
+    `d = distances[i, j] / lengthscale` and returns `exp(-d)` (Matérn 1/2, the
+    A-OPS choice), `(1 + √3 d) exp(-√3 d)` (Matérn 3/2),
+    `(1 + √5 d + 5/3 d²) exp(-√5 d)` (Matérn 5/2), `exp(-d² / 2)` (RBF), or
+    `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2` (`"matern12+52"`, the package's
+    default: smooth at the scale of the length-scale, with the rough component
+    keeping close-by policies apart). The mean Euclidean distance between
+    action fingerprints is a metric of negative type, so Matérn 1/2 of it is
+    positive semi-definite for every length-scale; the others need not be,
+    which the model's jitter absorbs.
+
+    Args:
+        distances: `(K, K)` symmetric non-negative distance matrix.
+        kernel: one of `"matern12+52"`, `"matern12"`, `"matern32"`,
+            `"matern52"`, `"rbf"`.
+        **kwargs: passed to :class:`gpytorch.kernels.Kernel`
+            (`lengthscale_prior`, `lengthscale_constraint`, ...).
+
+    Examples:
+        >>> import torch
+        >>> k = PolicyDistanceKernel(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), "matern12")
+        >>> k.lengthscale = 1.0
+        >>> x = torch.arange(2.0).unsqueeze(-1)
+        >>> k(x).to_dense().detach()
+        tensor([[1.0000, 0.3679],
+                [0.3679, 1.0000]])
+    """
+
+    has_lengthscale = True
+
+    def __init__(self, distances, kernel: KernelName = "matern12+52", **kwargs):
+        if kernel not in COMPONENTS:
+            raise ValueError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
+        super().__init__(**kwargs)
+        self.kernel_name = kernel
+        self.components = COMPONENTS[kernel]
+        self.register_buffer(
+            "distances", as_distance_matrix(distances).to(torch.get_default_dtype())
+        )
+
+    @property
+    def num_policies(self) -> int:
+        return self.distances.shape[0]
+
+    def set_distances(self, distances) -> None:
+        """Replace the distance matrix (for instance when a policy is added)."""
+        d = as_distance_matrix(distances)
+        self.distances = d.to(device=self.distances.device, dtype=self.distances.dtype)
+
+    def shape_function(self, scaled: torch.Tensor) -> torch.Tensor:
+        """The kernel as a function of `distance / lengthscale`."""
+        return sum(w * matern_shape(nu, scaled) for nu, w in self.components)
+
+    def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params):
+        if last_dim_is_batch:
+            raise NotImplementedError("PolicyDistanceKernel does not support last_dim_is_batch.")
+        i1 = x1[..., 0].long()
+        i2 = x2[..., 0].long()
+        d = self.distances.to(self.lengthscale.dtype)
+        ls = self.lengthscale.squeeze(-1)
+        if diag:
+            return self.shape_function(d[i1, i2] / ls)
+        return self.shape_function(d[i1.unsqueeze(-1), i2.unsqueeze(-2)] / ls.unsqueeze(-1))
+
+
+def policy_kernel(
+    distances,
+    kernel: KernelName = "matern12+52",
+    *,
+    lengthscale_prior: Prior | None = None,
+    outputscale_prior: Prior | None = None,
+    bias_prior: Prior | None = None,
+) -> Kernel:
+    """The A-OPS covariance: `sigma_k^2 * k(d / l) + bias`, as GPyTorch kernels.
+
+    Returns `ScaleKernel(PolicyDistanceKernel) + ConstantKernel`, the constant
+    (bias) kernel carrying its own trainable variance as in the authors' code.
+    """
+    base = PolicyDistanceKernel(distances, kernel, lengthscale_prior=lengthscale_prior)
+    return ScaleKernel(base, outputscale_prior=outputscale_prior) + ConstantKernel(
+        constant_prior=bias_prior
+    )

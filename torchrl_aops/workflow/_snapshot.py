@@ -1,0 +1,102 @@
+"""Selector persistence of a selection run: snapshots next to the observation log."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..selection.selector import ActivePolicySelector
+from ._cache import atomic_torch_save
+from .store import SelectionStore
+
+SNAPSHOT_FILE = "selector.pt"
+
+
+def _clean_stderr(ope: torch.Tensor, stderr: torch.Tensor) -> torch.Tensor | None:
+    stderr = torch.where(torch.isnan(ope), torch.zeros_like(stderr), stderr)
+    return None if bool(torch.isnan(stderr).any()) else stderr
+
+
+def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySelector) -> None:
+    obs = store.observations
+    atomic_torch_save(
+        {
+            "observations": len(obs),
+            "last_observation_id": obs[-1].id if obs else None,
+            "state_dict": selector.state_dict(),
+        },
+        out_dir / SNAPSHOT_FILE,
+    )
+
+
+def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | None:
+    """The saved snapshot if the log still holds every return it reflects, else `None`."""
+    path = out_dir / SNAPSHOT_FILE
+    if not path.is_file():
+        return None
+    snap = torch.load(path, weights_only=False)  # our own file: holds the GP priors object
+    obs = store.observations
+    n = int(snap["observations"])
+    in_log = n <= len(obs) and (obs[n - 1].id if n else None) == snap["last_observation_id"]
+    return snap if in_log else None
+
+
+def open_selector(
+    out_dir: Path, store: SelectionStore, selector_kwargs: Mapping[str, Any], seed: int
+) -> ActivePolicySelector:
+    """The selector of the store's candidates and returns, restored from the last snapshot.
+
+    The snapshot (when valid) restores the selector exactly, including its
+    warm-started hyper-parameters; candidates added to the store after it are
+    added with `add_policy`, and only returns recorded after it are replayed.
+    """
+    records = list(store.candidates)
+    distances = store.distances
+    ids = [r["id"] for r in records]
+    snap = _read_snapshot(out_dir, store)
+    k0 = len(records)
+    if snap is not None:
+        names = list(snap["state_dict"]["names"])
+        if names == ids[: len(names)]:
+            k0 = len(names)
+        else:
+            snap = None
+    selector = build_selector(records[:k0], distances[:k0, :k0], selector_kwargs, seed)
+    start = 0
+    if snap is not None:
+        selector.load_state_dict(snap["state_dict"])
+        start = int(snap["observations"])
+    has_ope = selector.observations.num_sources > 0
+    has_err = selector.observations.ope_stderr is not None
+    for j in range(k0, len(records)):
+        ope, err = records[j].get("ope"), records[j].get("ope_stderr")
+        selector.add_policy(
+            distances[j, :j],
+            ope=[float("nan") if ope is None else ope] if has_ope else None,
+            ope_stderr=[0.0 if err is None or ope is None else err] if has_err else None,
+            name=ids[j],
+        )
+    store.replay(selector, start=start)
+    return selector
+
+
+def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:
+    ope = torch.tensor(
+        [float("nan") if r.get("ope") is None else r["ope"] for r in records], dtype=torch.float64
+    )
+    stderr = torch.tensor(
+        [float("nan") if r.get("ope_stderr") is None else r["ope_stderr"] for r in records],
+        dtype=torch.float64,
+    )
+    has_ope = not bool(torch.isnan(ope).all())
+    return ActivePolicySelector(
+        distances,
+        ope if has_ope else None,
+        ope_stderr=_clean_stderr(ope, stderr) if has_ope else None,
+        names=[r["id"] for r in records],
+        seed=seed,
+        **dict(selector_kwargs),
+    )

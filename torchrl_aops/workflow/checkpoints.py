@@ -1,0 +1,618 @@
+"""Candidate policies discovered in a directory of TorchRL checkpoints.
+
+A-OPS chooses among the checkpoints a training run left behind. This module
+finds them where TorchRL writes them and loads only the policy weights:
+
+- `torchrl.checkpoint` directories and archives (`Checkpoint.save`,
+  `CheckpointRotation`: `checkpoint-<step>/manifest.json` + components);
+  only the `policy` component is read;
+- legacy trainer files (`Trainer(save_trainer_file=...)` with the `torch`
+  backend): a `torch.save` dict whose `loss_module` entry holds the actor
+  weights under a prefix such as `actor_network_params.`;
+- plain policy `state_dict` files (`*.pt`, `*.pth`).
+
+Each candidate has a stable identity, `"<relative path>@<step>:<hash>"`, where
+the hash is a SHA-256 of the policy weights as loaded, so a re-scan adds only
+new checkpoints, a checkpoint that rotation deleted is kept in the history
+as `"missing"`, and a file overwritten with new weights becomes a new
+candidate. Files that cannot be read or do not fit the policy are skipped with
+a :class:`CheckpointSkippedWarning` naming the file and the reason.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import hashlib
+import os
+import re
+import warnings
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import nn
+
+from .factories import resolve_factory
+
+__all__ = [
+    "Candidate",
+    "CandidateSet",
+    "CheckpointSkippedWarning",
+    "ScanResult",
+    "SkippedCheckpoint",
+    "policy_weights_hash",
+    "resolve_factory",
+]
+
+CandidateKind = Literal["torchrl", "trainer", "state_dict"]
+CandidateStatus = Literal["present", "missing"]
+
+_HASH_CHARS = 12
+# Keys under which a legacy trainer file or a user dict keeps the policy weights.
+_NESTED_POLICY_KEYS = ("policy", "policy_state_dict", "actor", "state_dict", "model_state_dict")
+_LEGACY_PREFIXES = ("actor_network_params.", "policy.", "actor_network.", "actor.")
+_TRAILING_STEP = re.compile(r"(\d+)$")
+
+
+class CheckpointSkippedWarning(UserWarning):
+    """A checkpoint was skipped because it is corrupt or does not fit the policy."""
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One candidate policy: where its weights live and what they are.
+
+    Attributes:
+        id: stable identity `"<path>@<step>:<hash>"` (`"<path>:<hash>"` when
+            the step is unknown).
+        path: checkpoint path relative to the scanned directory, POSIX style.
+        step: training step (frames) of the checkpoint, or `None` if unknown.
+        weights_hash: SHA-256 hex digest of the policy weights, see
+            :func:`policy_weights_hash`.
+        kind: `"torchrl"` (`torchrl.checkpoint`), `"trainer"` (legacy trainer
+            file) or `"state_dict"` (plain policy state dict).
+        status: `"present"`, or `"missing"` once the checkpoint is gone from
+            disk (for instance deleted by `CheckpointRotation`).
+        source_key: where the weights sit inside the file: the component name
+            for `"torchrl"`, the key prefix for `"trainer"`, the dict key or
+            `""` for `"state_dict"`.
+    """
+
+    id: str
+    path: str
+    step: int | None
+    weights_hash: str
+    kind: CandidateKind
+    status: CandidateStatus = "present"
+    source_key: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible record of this candidate."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, record: Mapping[str, Any]) -> Candidate:
+        """Inverse of :meth:`to_dict`."""
+        return cls(**{k: record[k] for k in cls.__dataclass_fields__ if k in record})
+
+
+@dataclass(frozen=True)
+class SkippedCheckpoint:
+    """A checkpoint that could not be used, and why."""
+
+    path: str
+    reason: str
+
+    def __str__(self) -> str:
+        return f"{self.path}: {self.reason}"
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """What changed in a :meth:`CandidateSet.scan`.
+
+    Attributes:
+        added: candidates seen for the first time, in index order.
+        removed: candidates that were present and are now missing.
+        restored: candidates that were missing and are back on disk.
+        skipped: checkpoints newly found unusable in this scan (a file that
+            stays broken is reported once, until it changes).
+    """
+
+    added: tuple[Candidate, ...] = ()
+    removed: tuple[Candidate, ...] = ()
+    restored: tuple[Candidate, ...] = ()
+    skipped: tuple[SkippedCheckpoint, ...] = ()
+
+    @property
+    def changed(self) -> bool:
+        """Whether the set of present candidates changed."""
+        return bool(self.added or self.removed or self.restored)
+
+
+class _Skip(Exception):
+    """Internal: this checkpoint is unusable for the stated reason."""
+
+
+def policy_weights_hash(state_dict: Mapping[str, torch.Tensor]) -> str:
+    """SHA-256 of a state dict: keys, dtypes, shapes and raw bytes, in key order.
+
+    Args:
+        state_dict: mapping from parameter name to tensor.
+
+    Returns:
+        The 64-character hex digest; equal weights give equal digests whatever
+        the file format they came from.
+
+    Examples:
+        >>> import torch
+        >>> a = policy_weights_hash({"w": torch.zeros(2)})
+        >>> a == policy_weights_hash({"w": torch.zeros(2)})
+        True
+        >>> a == policy_weights_hash({"w": torch.ones(2)})
+        False
+    """
+    digest = hashlib.sha256()
+    for key in sorted(state_dict):
+        value = state_dict[key]
+        if not isinstance(value, torch.Tensor):
+            continue
+        tensor = value.detach().to("cpu").contiguous().reshape(-1)
+        digest.update(key.encode())
+        digest.update(f"|{tensor.dtype}|{tuple(value.shape)}|".encode())
+        digest.update(bytes(tensor.view(torch.uint8).numpy()))
+    return digest.hexdigest()
+
+
+def _is_tensor_state_dict(obj: Any) -> bool:
+    return (
+        isinstance(obj, Mapping)
+        and len(obj) > 0
+        and all(isinstance(k, str) for k in obj)
+        and all(isinstance(v, torch.Tensor) for v in obj.values())
+    )
+
+
+def _short(err: BaseException, limit: int = 300) -> str:
+    text = " ".join(str(err).split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+class CandidateSet:
+    """Candidate policies found in a checkpoint directory, with their history.
+
+    Indices are positions in the history: a new checkpoint gets the next
+    index, and a missing one keeps its index, so they line up with the
+    policies of an `ActivePolicySelector` grown by `add_policy`.
+
+    Args:
+        directory: directory to scan (recursively).
+        policy_factory: `() -> nn.Module` building a fresh policy with the
+            architecture of the checkpoints; called for every load.
+
+    Keyword Args:
+        policy_component: name of the policy component in `torchrl.checkpoint`
+            manifests.
+        patterns: file-name globs of `torch.save` files to consider.
+        legacy_prefix: key prefix of the policy weights inside a legacy trainer
+            file's `loss_module` state dict; `None` tries
+            `actor_network_params.` and a few others, then any prefix that
+            covers every key of the policy.
+        weights_only: passed to `torch.load`; keep `True` unless you trust the
+            files and they hold pickled objects.
+        scan: scan once at construction.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from torch import nn
+        >>> from torchrl.checkpoint import Checkpoint, CheckpointRotation
+        >>> make = lambda: nn.Linear(2, 1)
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     rotation = CheckpointRotation(d, keep_last=2)
+        ...     for step in (10, 20):
+        ...         _ = rotation.save(Checkpoint(policy=make()), step=step)
+        ...     cands = CandidateSet(d, make)
+        ...     [c.step for c in cands]
+        [10, 20]
+    """
+
+    def __init__(
+        self,
+        directory: str | os.PathLike,
+        policy_factory: Callable[[], nn.Module] | str,
+        *,
+        policy_component: str = "policy",
+        patterns: Sequence[str] = ("*.pt", "*.pth"),
+        legacy_prefix: str | None = None,
+        weights_only: bool = True,
+        scan: bool = True,
+    ) -> None:
+        if isinstance(policy_factory, str):
+            policy_factory = resolve_factory(policy_factory)
+        if not callable(policy_factory):
+            raise TypeError(
+                "Expected `policy_factory` to be a callable returning a fresh policy "
+                f"(or a 'module:function' string), got {type(policy_factory).__name__}."
+            )
+        if isinstance(patterns, str):
+            raise TypeError(
+                f"Expected `patterns` to be a sequence of globs, got the string {patterns!r}."
+            )
+        self.directory = Path(directory).expanduser().absolute()
+        self.policy_factory = policy_factory
+        self.policy_component = policy_component
+        self.patterns = tuple(patterns)
+        self.legacy_prefix = legacy_prefix
+        self.weights_only = weights_only
+        self._candidates: list[Candidate] = []
+        self._index: dict[str, int] = {}
+        # relative path -> (fingerprint, candidate id or None when skipped)
+        self._seen: dict[str, tuple[Any, str | None]] = {}
+        self._skipped: dict[str, SkippedCheckpoint] = {}
+        if scan:
+            self.scan()
+
+    # ------------------------------------------------------------------ access
+
+    @property
+    def candidates(self) -> tuple[Candidate, ...]:
+        """Every candidate ever seen, present or missing, in index order."""
+        return tuple(self._candidates)
+
+    @property
+    def present(self) -> tuple[Candidate, ...]:
+        """Candidates whose checkpoint is on disk as of the last scan."""
+        return tuple(c for c in self._candidates if c.status == "present")
+
+    @property
+    def ids(self) -> list[str]:
+        """Candidate ids in index order."""
+        return [c.id for c in self._candidates]
+
+    @property
+    def skipped(self) -> tuple[SkippedCheckpoint, ...]:
+        """Checkpoints currently on disk that could not be used."""
+        return tuple(self._skipped.values())
+
+    def __len__(self) -> int:
+        return len(self._candidates)
+
+    def __iter__(self) -> Iterator[Candidate]:
+        return iter(tuple(self._candidates))
+
+    def __getitem__(self, key: int | str) -> Candidate:
+        return self._candidates[self.index(key)]
+
+    def __contains__(self, key: object) -> bool:
+        return key in self._index
+
+    def index(self, key: int | str | Candidate) -> int:
+        """Index of a candidate given its index, id or :class:`Candidate`."""
+        if isinstance(key, Candidate):
+            key = key.id
+        if isinstance(key, bool) or not isinstance(key, (int, str)):
+            raise TypeError(f"Expected a candidate index or id, got {type(key).__name__}.")
+        if isinstance(key, str):
+            if key not in self._index:
+                raise KeyError(
+                    f"No candidate with id {key!r}; known ids: "
+                    f"{self.ids[:5]}{'...' if len(self) > 5 else ''}."
+                )
+            return self._index[key]
+        if not -len(self) <= key < len(self):
+            raise IndexError(f"Expected a candidate index in [0, {len(self)}), got {key}.")
+        return key % len(self)
+
+    # -------------------------------------------------------------------- scan
+
+    def scan(self) -> ScanResult:
+        """Look at the directory again and update the candidates.
+
+        Only new or changed checkpoints are loaded; checkpoints already known
+        by their fingerprint (manifest id, or file size and mtime) are not.
+
+        Returns:
+            A :class:`ScanResult` with the added, removed (now missing),
+            restored and newly skipped checkpoints.
+
+        Raises:
+            NotADirectoryError: `directory` exists and is not a directory.
+        """
+        if self.directory.exists() and not self.directory.is_dir():
+            raise NotADirectoryError(
+                f"Expected `directory` to be a directory, got the file {self.directory}."
+            )
+        found = dict(self._discover())  # rel path -> (abs path, kind)
+        added: list[Candidate] = []
+        restored: list[Candidate] = []
+        skipped: list[SkippedCheckpoint] = []
+        present_ids: set[str] = set()
+        for rel, (path, kind) in found.items():
+            try:
+                fingerprint = self._fingerprint(path, kind)
+            except OSError:
+                continue  # vanished between listing and reading (rotation)
+            previous = self._seen.get(rel)
+            if previous is not None and previous[0] == fingerprint:
+                if previous[1] is not None:
+                    present_ids.add(previous[1])
+                continue
+            self._skipped.pop(rel, None)
+            try:
+                candidate = self._inspect(rel, path, kind)
+            except _Skip as skip:
+                if not path.exists():
+                    self._seen.pop(rel, None)
+                    continue  # deleted while we read it: not corrupt
+                record = SkippedCheckpoint(rel, str(skip))
+                self._seen[rel] = (fingerprint, None)
+                self._skipped[rel] = record
+                skipped.append(record)
+                warnings.warn(
+                    f"Skipping checkpoint {record}", CheckpointSkippedWarning, stacklevel=2
+                )
+                continue
+            self._seen[rel] = (fingerprint, candidate.id)
+            present_ids.add(candidate.id)
+            if candidate.id not in self._index:
+                self._index[candidate.id] = len(self._candidates)
+                self._candidates.append(candidate)
+                added.append(candidate)
+        for rel in list(self._seen):
+            if rel not in found:
+                del self._seen[rel]
+                self._skipped.pop(rel, None)
+        removed: list[Candidate] = []
+        for i, cand in enumerate(self._candidates):
+            if cand.id in present_ids and cand.status == "missing":
+                self._candidates[i] = replace(cand, status="present")
+                restored.append(self._candidates[i])
+            elif cand.id not in present_ids and cand.status == "present":
+                self._candidates[i] = replace(cand, status="missing")
+                removed.append(self._candidates[i])
+        return ScanResult(tuple(added), tuple(removed), tuple(restored), tuple(skipped))
+
+    def _discover(self) -> Iterator[tuple[str, tuple[Path, CandidateKind | Literal["file"]]]]:
+        if not self.directory.is_dir():
+            return
+        for root, dirnames, filenames in os.walk(self.directory):
+            root_path = Path(root)
+            # Hidden entries are TorchRL's staging dirs and rotation tombstones.
+            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
+            keep = []
+            for d in dirnames:
+                if (root_path / d / "manifest.json").is_file():
+                    yield (
+                        (root_path / d).relative_to(self.directory).as_posix(),
+                        (root_path / d, "torchrl"),
+                    )
+                else:
+                    keep.append(d)
+            dirnames[:] = keep
+            for name in sorted(filenames):
+                if name.startswith("."):
+                    continue
+                path = root_path / name
+                rel = path.relative_to(self.directory).as_posix()
+                if name.endswith(".torchrl"):
+                    yield rel, (path, "torchrl")
+                elif any(fnmatch.fnmatch(name, p) for p in self.patterns):
+                    yield rel, (path, "file")
+
+    @staticmethod
+    def _fingerprint(path: Path, kind: str) -> Any:
+        if kind == "torchrl" and path.is_dir():
+            manifest = path / "manifest.json"
+            st = manifest.stat()
+            return ("manifest", st.st_size, st.st_mtime_ns, st.st_ino)
+        st = path.stat()
+        return ("file", st.st_size, st.st_mtime_ns, st.st_ino)
+
+    def _inspect(self, rel: str, path: Path, kind: str) -> Candidate:
+        policy, found_kind, source_key, step = self._load_into_fresh(path, kind)
+        digest = policy_weights_hash(policy.state_dict())
+        if step is None:
+            match = _TRAILING_STEP.search(Path(rel).name.split(".")[0])
+            step = int(match.group(1)) if match else None
+        tag = digest[:_HASH_CHARS]
+        cid = f"{rel}@{step}:{tag}" if step is not None else f"{rel}:{tag}"
+        return Candidate(cid, rel, step, digest, found_kind, "present", source_key)
+
+    # -------------------------------------------------------------------- load
+
+    def _fresh_policy(self) -> nn.Module:
+        policy = self.policy_factory()
+        if not (
+            callable(getattr(policy, "state_dict", None))
+            and callable(getattr(policy, "load_state_dict", None))
+        ):
+            raise TypeError(
+                "Expected `policy_factory` to return a module with `state_dict`/`load_state_dict`, "
+                f"got {type(policy).__name__}."
+            )
+        return policy
+
+    def _load_into_fresh(
+        self, path: Path, kind: str
+    ) -> tuple[nn.Module, CandidateKind, str, int | None]:
+        policy = self._fresh_policy()
+        if kind == "torchrl":
+            step = self._load_torchrl(policy, path)
+            return policy, "torchrl", self.policy_component, step
+        return (policy, *self._load_file(policy, path))
+
+    def _load_torchrl(self, policy: nn.Module, path: Path) -> int | None:
+        from torchrl.checkpoint import Checkpoint, CheckpointError
+
+        try:
+            manifest = Checkpoint.manifest(path)
+        except (CheckpointError, OSError, TypeError, ValueError) as err:
+            cause = err.__cause__
+            raise _Skip(f"invalid torchrl checkpoint manifest ({_short(cause or err)})") from err
+        components = sorted(manifest["components"])
+        if self.policy_component not in components:
+            raise _Skip(
+                f"no {self.policy_component!r} component in the checkpoint (components: "
+                f"{components}); "
+                "pass `policy_component=` with the right name"
+            )
+        try:
+            result = Checkpoint(**{self.policy_component: policy}).load(
+                path, components=[self.policy_component], strict="ignore"
+            )
+        except Exception as err:  # corrupt payloads raise from many layers
+            raise _Skip(
+                f"could not load the {self.policy_component!r} component ({_short(err)})"
+            ) from err
+        if self.policy_component in result.incompatible:
+            raise _Skip(
+                f"could not load the {self.policy_component!r} component into the policy built by "
+                f"`policy_factory` ({_short(result.incompatible[self.policy_component])})"
+            )
+        name = path.name.removesuffix(".torchrl")
+        match = re.fullmatch(r".+-(\d+)", name)
+        if match:
+            return int(match.group(1))
+        metadata = manifest.get("metadata") or {}
+        for key in ("step", "collected_frames"):
+            if isinstance(metadata.get(key), int):
+                return metadata[key]
+        return None
+
+    def _load_file(self, policy: nn.Module, path: Path) -> tuple[CandidateKind, str, int | None]:
+        try:
+            obj = torch.load(path, map_location="cpu", weights_only=self.weights_only)
+        except Exception as err:
+            hint = (
+                "; it holds pickled objects: pass `weights_only=False` only if you trust it"
+                if self.weights_only and "weights_only" in str(err)
+                else ""
+            )
+            raise _Skip(f"torch.load failed ({_short(err, 200)}){hint}") from err
+        kind: CandidateKind = "state_dict"
+        key = ""
+        step = None
+        if _is_tensor_state_dict(obj):
+            state = obj
+        elif isinstance(obj, Mapping) and isinstance(obj.get("loss_module"), Mapping):
+            kind = "trainer"
+            key = self._legacy_prefix(policy, obj["loss_module"])
+            state = {k[len(key) :]: v for k, v in obj["loss_module"].items() if k.startswith(key)}
+            counters = obj.get("state")
+            if isinstance(counters, Mapping) and isinstance(counters.get("collected_frames"), int):
+                step = counters["collected_frames"]
+        elif isinstance(obj, Mapping) and any(
+            _is_tensor_state_dict(obj.get(k)) for k in _NESTED_POLICY_KEYS
+        ):
+            key = next(k for k in _NESTED_POLICY_KEYS if _is_tensor_state_dict(obj.get(k)))
+            state = obj[key]
+            for step_key in ("step", "collected_frames"):
+                if isinstance(obj.get(step_key), int):
+                    step = obj[step_key]
+                    break
+        else:
+            what = (
+                f"dict with keys {sorted(map(str, obj))[:8]}"
+                if isinstance(obj, Mapping)
+                else type(obj).__name__
+            )
+            raise _Skip(
+                f"not a policy state dict nor a trainer file (got a {what}); expected tensors by "
+                "parameter "
+                f"name, a `loss_module` entry, or one of {list(_NESTED_POLICY_KEYS)}"
+            )
+        try:
+            policy.load_state_dict(state)
+        except Exception as err:
+            raise _Skip(
+                f"state dict does not fit the policy built by `policy_factory` ({_short(err)})"
+            ) from err
+        return kind, key, step
+
+    def _legacy_prefix(self, policy: nn.Module, loss_state: Mapping[str, Any]) -> str:
+        wanted = list(policy.state_dict())
+        keys = set(loss_state)
+        if self.legacy_prefix is not None:
+            prefixes = [self.legacy_prefix]
+        else:
+            prefixes = list(_LEGACY_PREFIXES)
+            if wanted:
+                first = wanted[0]
+                prefixes += sorted(
+                    k[: -len(first)] for k in keys if k.endswith(first) and k != first
+                )
+        for prefix in prefixes:
+            if wanted and all(prefix + k in keys for k in wanted):
+                return prefix
+        tried = (
+            repr(self.legacy_prefix)
+            if self.legacy_prefix is not None
+            else f"any of {list(_LEGACY_PREFIXES)}"
+        )
+        raise _Skip(
+            f"trainer file has no policy weights under prefix {tried} matching the policy's keys "
+            f"{wanted[:3]}; pass `legacy_prefix=`"
+        )
+
+    def load(self, key: int | str | Candidate) -> nn.Module:
+        """Build a policy with `policy_factory` and load a candidate's weights into it.
+
+        Args:
+            key: candidate index, id or :class:`Candidate`.
+
+        Returns:
+            The fresh policy with the candidate's weights.
+
+        Raises:
+            FileNotFoundError: the checkpoint is missing (deleted by rotation?).
+            ValueError: the checkpoint no longer holds the weights it had when
+                scanned (hash mismatch), or became unreadable.
+        """
+        cand = self[self.index(key)]
+        path = self.directory / cand.path
+        if not path.exists():
+            raise FileNotFoundError(
+                f"Checkpoint of candidate {cand.id!r} is missing at {path}; it was probably "
+                "deleted by "
+                "checkpoint rotation. Raise `keep_last` or pick a present candidate."
+            )
+        kind = "torchrl" if cand.kind == "torchrl" else "file"
+        try:
+            policy, *_ = self._load_into_fresh(path, kind)
+        except _Skip as err:
+            raise ValueError(f"Could not load candidate {cand.id!r} from {path}: {err}.") from err
+        digest = policy_weights_hash(policy.state_dict())
+        if digest != cand.weights_hash:
+            raise ValueError(
+                f"Checkpoint {path} changed since it was scanned: expected weights hash "
+                f"{cand.weights_hash[:_HASH_CHARS]}, got {digest[:_HASH_CHARS]}. Call `scan()` "
+                "again."
+            )
+        return policy
+
+    # ------------------------------------------------------------------- state
+
+    def state_dict(self) -> dict[str, Any]:
+        """JSON-compatible history of candidates (not the weights)."""
+        return {
+            "directory": str(self.directory),
+            "candidates": [c.to_dict() for c in self._candidates],
+        }
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        """Restore the candidate history; call :meth:`scan` afterwards to refresh statuses."""
+        records = state_dict.get("candidates")
+        if not isinstance(records, list):
+            raise ValueError(
+                f"Expected `state_dict['candidates']` to be a list, got {type(records).__name__}."
+            )
+        candidates = [Candidate.from_dict(r) for r in records]
+        ids = [c.id for c in candidates]
+        if len(set(ids)) != len(ids):
+            raise ValueError("Expected unique candidate ids in `state_dict`, got duplicates.")
+        self._candidates = candidates
+        self._index = {c.id: i for i, c in enumerate(candidates)}
+        self._seen = {}
+        self._skipped = {}

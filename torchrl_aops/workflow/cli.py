@@ -1,0 +1,280 @@
+"""`torchrl-aops`: pick the checkpoint to deploy from the command line.
+
+A thin Typer layer over :mod:`torchrl_aops.workflow.pipeline` and
+:mod:`torchrl_aops.workflow.report`; every command's docstring is its help. Needs the
+`cli` extra (`pip install torchrl_aops[cli]`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from . import pipeline
+
+__all__ = ["app", "main"]
+
+app = typer.Typer(
+    name="torchrl-aops",
+    help="Active offline policy selection: pick the best checkpoint with few online rollouts.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode=None,
+)
+
+_LIBRARY_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, RuntimeError)
+
+
+def _fail(err: BaseException) -> typer.Exit:
+    message = err.args[0] if isinstance(err, KeyError) and err.args else err
+    typer.echo(f"Error: {' '.join(str(message).split())}", err=True)
+    return typer.Exit(2)
+
+
+def _fqe_options(values: list[str] | None) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in values or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(
+                f"expected KEY=VALUE (e.g. num_steps=1000), got {item!r}", param_hint="--fqe-option"
+            )
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def _probability(value: float | None) -> float | None:
+    if value is not None and not 0.0 < value <= 1.0:
+        raise typer.BadParameter(f"expected a probability in (0, 1], got {value}")
+    return value
+
+
+def _gamma(value: float) -> float:
+    if not 0.0 <= value < 1.0:
+        raise typer.BadParameter(f"expected a discount in [0, 1), got {value}")
+    return value
+
+
+def _env(value: str) -> str:
+    try:
+        pipeline.resolve_env(value)
+    except (ValueError, TypeError) as err:
+        raise typer.BadParameter(" ".join(str(err).split())) from None
+    return value
+
+
+def _factory(value: str) -> str:
+    from .checkpoints import resolve_factory
+
+    try:
+        resolve_factory(value)
+    except (ValueError, TypeError) as err:
+        raise typer.BadParameter(" ".join(str(err).split())) from None
+    return value
+
+
+CheckpointDir = typer.Argument(..., help="Directory of TorchRL checkpoints (scanned recursively).")
+PolicyFactory = typer.Option(
+    ...,
+    "--policy-factory",
+    callback=_factory,
+    help="'module:function' (or 'file.py:function') building a fresh policy of the checkpoints.",
+)
+Dataset = typer.Option(
+    ..., "--dataset", help="Replay buffer directory written by `rb.dumps(dir)` (offline data)."
+)
+Out = typer.Option(..., "--out", help="Output directory: state, caches, report.json, report.png.")
+Gamma = typer.Option(0.99, "--gamma", callback=_gamma, help="Discount of FQE and of the returns.")
+Seed = typer.Option(
+    0, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
+)
+ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
+FqeOption = typer.Option(
+    None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
+)
+
+
+@app.command()
+def select(
+    checkpoint_dir: Path = CheckpointDir,
+    policy_factory: str = PolicyFactory,
+    env: str = typer.Option(
+        ...,
+        "--env",
+        callback=_env,
+        help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
+    ),
+    dataset: Path = Dataset,
+    budget: int = typer.Option(100, "--budget", min=0, help="Online episodes to spend in total."),
+    out: Path = Out,
+    resume: bool = typer.Option(False, "--resume", help="Continue the run recorded in --out."),
+    stop_when_confident: float | None = typer.Option(
+        None,
+        "--stop-when-confident",
+        callback=_probability,
+        help="Stop once P(recommended is best) reaches this probability.",
+    ),
+    fail_below: float | None = typer.Option(
+        None,
+        "--fail-below",
+        help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
+    ),
+    workers: int = typer.Option(1, "--workers", min=1, help="Episodes run in parallel."),
+    gamma: float = Gamma,
+    seed: int = Seed,
+    num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
+    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Cap on episode length."),
+    fqe_option: list[str] | None = FqeOption,
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+) -> None:
+    """Pick the checkpoint to deploy: FQE + fingerprints, then active online rollouts.
+
+    Prints the path of the recommended checkpoint on stdout (the summary goes
+    to stderr) and writes OUT/report.json and OUT/report.png. With
+    --fail-below, exits with code 1 when the recommendation's posterior mean
+    is below the threshold.
+    """
+    fqe_kwargs = _fqe_options(fqe_option)
+    try:
+        result = pipeline.select_checkpoints(
+            checkpoint_dir,
+            policy_factory=policy_factory,
+            env=env,
+            dataset=dataset,
+            budget=budget,
+            out_dir=out,
+            gamma=gamma,
+            seed=seed,
+            num_states=num_states,
+            stop_when_confident=stop_when_confident,
+            resume=resume,
+            workers=workers,
+            progress=progress,
+            fqe_kwargs=fqe_kwargs,
+            max_steps=max_steps,
+        )
+    except _LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    for line in result.skipped:
+        typer.echo(f"skipped: {line}", err=True)
+    typer.echo(
+        f"recommended {result.recommended} (posterior mean {result.posterior_mean:.4g} "
+        f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
+        f"{result.num_rollouts} rollouts{' (stopped: confident)' if result.stopped_early else ''}; "
+        f"report: {result.report_path}",
+        err=True,
+    )
+    typer.echo(str(result.recommended_path))
+    if fail_below is not None and result.posterior_mean < fail_below:
+        typer.echo(
+            f"FAIL: recommended checkpoint's posterior mean {result.posterior_mean:.4g} is below "
+            f"--fail-below {fail_below:g}.",
+            err=True,
+        )
+        raise typer.Exit(1)
+
+
+def _policies(checkpoint_dir: Path, policy_factory: str):
+    cands, skipped = pipeline.load_candidates(checkpoint_dir, policy_factory)
+    for line in skipped:
+        typer.echo(f"skipped: {line}", err=True)
+    ids = [c.id for c in cands.present]
+    return ids, [cands.load(c) for c in ids]
+
+
+@app.command()
+def fqe(
+    checkpoint_dir: Path = CheckpointDir,
+    policy_factory: str = PolicyFactory,
+    dataset: Path = Dataset,
+    out: Path = Out,
+    gamma: float = Gamma,
+    seed: int = Seed,
+    fqe_option: list[str] | None = FqeOption,
+) -> None:
+    """Estimate every checkpoint's value offline with FQE (cached in OUT/fqe.json).
+
+    Prints one line per checkpoint: its id, value and standard error.
+    """
+    fqe_kwargs = _fqe_options(fqe_option)
+    try:
+        ids, policies = _policies(checkpoint_dir, policy_factory)
+        values, errs = pipeline.compute_fqe(
+            ids,
+            policies,
+            dataset,
+            out,
+            gamma=gamma,
+            seed=seed,
+            fqe_kwargs=fqe_kwargs,
+            progress=sys.stderr.isatty(),
+        )
+    except _LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    for cid, v, e in zip(ids, values.tolist(), errs.tolist(), strict=True):
+        typer.echo(f"{cid}\t{v:.6g}\t{e:.3g}")
+
+
+@app.command()
+def fingerprint(
+    checkpoint_dir: Path = CheckpointDir,
+    policy_factory: str = PolicyFactory,
+    dataset: Path = Dataset,
+    out: Path = Out,
+    num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
+    seed: int = Seed,
+) -> None:
+    """Fingerprint every checkpoint's actions on offline states (cached in OUT/fingerprints.pt).
+
+    Writes the `(K, K)` distance matrix to OUT/distances.json and prints its size.
+    """
+    try:
+        ids, policies = _policies(checkpoint_dir, policy_factory)
+        d = pipeline.compute_fingerprints(
+            ids, policies, dataset, out, num_states=num_states, seed=seed
+        )
+    except _LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    path = Path(out) / "distances.json"
+    path.write_text(json.dumps({"ids": ids, "distances": d.tolist()}, indent=1) + "\n")
+    typer.echo(f"{len(ids)} candidates; distances written to {path}")
+
+
+@app.command()
+def report(
+    out: Path = ReportOut,
+) -> None:
+    """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
+
+    Prints the path of the recommended checkpoint.
+    """
+    from .report import write_report
+
+    try:
+        selector, records = pipeline.load_selector(out)
+        path = write_report(selector, out, candidates=records)
+    except _LIBRARY_ERRORS as err:
+        raise _fail(err) from None
+    rec = records[selector.recommend()]
+    data = json.loads(path.read_text())
+    typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
+    root = json.loads((Path(out) / pipeline.STATE_FILE).read_text())["config"].get("checkpoint_dir")
+    typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])
+
+
+def main() -> None:
+    """Console entry point `torchrl-aops`."""
+    app()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

@@ -1,0 +1,353 @@
+"""A TorchRL `Trainer` hook that keeps choosing which snapshot of the policy to deploy.
+
+Every `every` calls, :class:`ActivePolicySelectorHook` copies the current
+policy, adds it as a candidate of an
+:class:`~torchrl_aops.selection.selector.ActivePolicySelector` (its action fingerprint
+gives its distances to the earlier snapshots, FQE on the replay buffer its
+OPE value, warm-started from the previous snapshot's critic), spends a few
+evaluation episodes on the candidates the selector suggests, and logs
+`aops/...` scalars. Its state (snapshots, selector, fingerprint states) is
+part of the trainer's checkpoint.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.trainers import TrainerHookBase
+
+from ..selection.distances import action_distances
+from ..selection.selector import ActivePolicySelector
+from .rollouts import RolloutRunner
+
+__all__ = ["ActivePolicySelectorHook", "Recommendation"]
+
+_STATE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Recommendation:
+    """The snapshot to deploy.
+
+    Attributes:
+        index: candidate index (snapshot order).
+        name: candidate name, `"frames-<collected frames>"`.
+        frames: collected frames when the snapshot was taken.
+        posterior_mean: posterior mean of its value.
+        probability_best: posterior probability that it is the best snapshot.
+        policy: the snapshot itself (a deep copy of the policy).
+    """
+
+    index: int
+    name: str
+    frames: int
+    posterior_mean: float
+    probability_best: float
+    policy: nn.Module
+
+
+def _fqe_state(result: Any) -> dict[str, Any]:
+    td = result.state_dict() if hasattr(result, "state_dict") else result
+    return {
+        "critic": td["critic"].to_dict(),
+        "critic_batch": list(td["critic"].batch_size),
+        "normalization": td["normalization"].to_dict(),
+    }
+
+
+def _default_policy_getter(trainer: Any) -> nn.Module:
+    loss = getattr(trainer, "loss_module", None)
+    for attr in ("actor_network", "value_network", "policy"):
+        module = getattr(loss, attr, None)
+        if isinstance(module, nn.Module):
+            return module
+    raise ValueError(
+        "Could not find the policy on `trainer.loss_module` (tried actor_network, value_network, "
+        "policy); pass `policy_getter=lambda trainer: my_policy` to ActivePolicySelectorHook."
+    )
+
+
+class ActivePolicySelectorHook(TrainerHookBase):
+    """Snapshot the policy during training and select the snapshot to deploy with A-OPS.
+
+    Args:
+        selector_config: keyword arguments of :class:`ActivePolicySelector`
+            (`model`, `acquisition`, `seed`, `sqrt_beta`, ...).
+        env_factory: zero-argument env factory (or env name) for evaluation episodes.
+        replay_buffer: offline data for FQE and fingerprints (the trainer's
+            replay buffer works; it needs `is_init` or `step_count` entries
+            for FQE's initial states).
+
+    Keyword Args:
+        every: take a snapshot every `every` calls of the hook.
+        policy_getter: `trainer -> policy`; default: the loss module's
+            `actor_network` or `value_network`.
+        episodes_per_round: evaluation episodes spent after each snapshot.
+        gamma: discount of FQE and of the episode returns.
+        max_steps: cap on evaluation episode length.
+        num_states: states per fingerprint.
+        fqe_kwargs: extra arguments of :class:`torchrl_aops.offline.fqe.FQE`; `None`
+            disables FQE (the selector then runs without OPE).
+        dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
+            `"post_optim"`.
+        seed: seed of the evaluation episodes and fingerprint states.
+    """
+
+    def __init__(
+        self,
+        selector_config: Mapping[str, Any] | None,
+        env_factory: Callable[[], Any] | str,
+        replay_buffer: Any,
+        *,
+        every: int,
+        policy_getter: Callable[[Any], nn.Module] | None = None,
+        episodes_per_round: int = 2,
+        gamma: float = 0.99,
+        max_steps: int | None = None,
+        num_states: int = 1000,
+        fqe_kwargs: Mapping[str, Any] | None = {},  # noqa: B006 - read only
+        dest: str = "post_steps_log",
+        seed: int = 0,
+    ) -> None:
+        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+            raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
+        if (
+            isinstance(episodes_per_round, bool)
+            or not isinstance(episodes_per_round, int)
+            or episodes_per_round < 0
+        ):
+            raise ValueError(
+                "Expected `episodes_per_round` to be a non-negative int, got "
+                f"{episodes_per_round!r}."
+            )
+        if dest not in ("post_steps_log", "post_optim"):
+            raise ValueError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
+        self.selector_config = dict(selector_config or {})
+        self.env_factory = env_factory
+        self.replay_buffer = replay_buffer
+        self.every = every
+        self.policy_getter = policy_getter or _default_policy_getter
+        self.episodes_per_round = episodes_per_round
+        self.gamma = float(gamma)
+        self.max_steps = max_steps
+        self.num_states = num_states
+        self.fqe_kwargs = None if fqe_kwargs is None else dict(fqe_kwargs)
+        self.dest = dest
+        self.seed = int(seed)
+        self.selector: ActivePolicySelector | None = None
+        self.snapshots: list[nn.Module] = []
+        self._frames: list[int] = []
+        self._actions: list[torch.Tensor] = []
+        self._pending_policies: list[dict[str, torch.Tensor]] | None = None
+        self._fingerprint = None
+        self._fqe_result = None
+        self._runner: RolloutRunner | None = None
+        self._trainer: Any = None
+        self._calls = 0
+        self._next_seed = 0
+
+    # ------------------------------------------------------------ trainer API
+
+    def register(self, trainer: Any, name: str = "aops") -> None:
+        """Register as module `name` (checkpointed) and as a `dest` op of `trainer`."""
+        self._trainer = trainer
+        trainer.register_module(name, self)
+        trainer.register_op(self.dest, self)
+
+    def __call__(self, *batch: Any) -> dict[str, float] | None:
+        self._calls += 1
+        if self._calls % self.every:
+            return None
+        return self.step()
+
+    def step(self, policy: nn.Module | None = None, frames: int | None = None) -> dict[str, float]:
+        """Snapshot `policy` (default: the trainer's), add it, run the round; returns the logs."""
+        if policy is None:
+            if self._trainer is None:
+                raise ValueError("Pass `policy`, or register the hook in a trainer first.")
+            policy = self.policy_getter(self._trainer)
+        if frames is None:
+            frames = int(getattr(self._trainer, "collected_frames", self._calls))
+        self._restore_policies(policy)
+        self._add(copy.deepcopy(policy).eval(), frames)
+        self._evaluate()
+        return self.logs()
+
+    def logs(self) -> dict[str, float]:
+        """The `aops/...` scalars of the current state."""
+        if self.selector is None:
+            return {}
+        rec = self.recommendation()
+        return {
+            "aops/recommended": float(rec.index),
+            "aops/recommended_frames": float(rec.frames),
+            "aops/posterior_mean": rec.posterior_mean,
+            "aops/probability_best": rec.probability_best,
+            "aops/num_candidates": float(self.selector.num_policies),
+            "aops/num_rollouts": float(len(self.selector.history)),
+        }
+
+    def recommendation(self) -> Recommendation | None:
+        """The snapshot to deploy now (the posterior-mean arg-max), or `None` before the first."""
+        if self.selector is None or not self.snapshots:
+            return None
+        k = self.selector.recommend()
+        mean, _ = self.selector.posterior()
+        return Recommendation(
+            index=k,
+            name=self.selector.names[k],
+            frames=self._frames[k],
+            posterior_mean=float(mean[k]),
+            probability_best=float(self.selector.probability_best()[k]),
+            policy=self.snapshots[k],
+        )
+
+    # ---------------------------------------------------------------- rounds
+
+    def _ope(self, policy: nn.Module) -> tuple[float, float]:
+        if self.fqe_kwargs is None:
+            return math.nan, 0.0
+        from ..offline.fqe import FQE
+
+        kwargs = {"progress": False, "seed": self.seed, **self.fqe_kwargs}
+        fqe = FQE([policy], gamma=self.gamma, **kwargs)
+        init = (
+            {} if self._fqe_result is None else {"init_from": self._fqe_result, "init_index": [0]}
+        )
+        result = fqe.fit(self.replay_buffer, **init)
+        # Keep only the last critic: the next snapshot warm-starts from it.
+        self._fqe_result = result
+        value, err = float(result.value[0]), float(result.stderr[0])
+        if not math.isfinite(value):
+            return math.nan, 0.0
+        return value, err if math.isfinite(err) else 0.0
+
+    def _add(self, policy: nn.Module, frames: int) -> None:
+        from ..offline.fingerprint import PolicyFingerprint
+
+        if self._fingerprint is None:
+            self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)
+            self._fingerprint.fit(self.replay_buffer)
+        actions = self._fingerprint([policy])[0]
+        value, err = self._ope(policy)
+        name = f"frames-{frames}"
+        if self.selector is not None and name in self.selector.names:
+            name = f"{name}-{len(self.snapshots)}"
+        if self.selector is None:
+            self.selector = ActivePolicySelector(
+                torch.zeros(1, 1, dtype=torch.float64),
+                ope=[value],
+                ope_stderr=[err],
+                names=[name],
+                **self.selector_config,
+            )
+        else:
+            stacked = torch.stack([*self._actions, actions])
+            row = action_distances(stacked)[-1, :-1]
+            self.selector.add_policy(row, ope=[value], ope_stderr=[err], name=name)
+        self.snapshots.append(policy)
+        self._frames.append(frames)
+        self._actions.append(actions)
+
+    def _evaluate(self) -> None:
+        if self.episodes_per_round == 0:
+            return
+        if self._runner is None:
+            self._runner = RolloutRunner(
+                self.env_factory, gamma=self.gamma, max_steps=self.max_steps
+            )
+        for _ in range(self.episodes_per_round):
+            k = self.selector.suggest()
+            result = self._runner.run(self.snapshots[k], seed=self.seed * 100_003 + self._next_seed)
+            self._next_seed += 1
+            self.selector.observe(k, result.discounted_return)
+
+    def close(self) -> None:
+        """Close the evaluation environment."""
+        if self._runner is not None:
+            self._runner.close()
+            self._runner = None
+
+    # ----------------------------------------------------------------- state
+
+    def state_dict(self) -> dict[str, Any]:
+        """Snapshots' weights, selector state, fingerprints and counters."""
+        policies = self._pending_policies
+        if policies is None:
+            policies = [
+                {k: v.detach().clone() for k, v in p.state_dict().items()} for p in self.snapshots
+            ]
+        return {
+            "version": _STATE_VERSION,
+            "calls": self._calls,
+            "next_seed": self._next_seed,
+            "frames": list(self._frames),
+            "policies": policies,
+            "actions": [a.clone() for a in self._actions],
+            "selector": None if self.selector is None else self.selector.state_dict(),
+            "fingerprint": None
+            if self._fingerprint is None
+            else self._fingerprint.get_extra_state(),
+            "fqe": None if self._fqe_result is None else _fqe_state(self._fqe_result),
+        }
+
+    def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
+        """Restore :meth:`state_dict`; snapshots are rebuilt on the policy of the trainer."""
+        if not isinstance(state_dict, Mapping) or state_dict.get("version") != _STATE_VERSION:
+            got = (
+                state_dict.get("version")
+                if isinstance(state_dict, Mapping)
+                else type(state_dict).__name__
+            )
+            raise ValueError(
+                f"Expected an ActivePolicySelectorHook state_dict of version {_STATE_VERSION}, "
+                f"got {got!r}."
+            )
+        from ..offline.fingerprint import PolicyFingerprint
+
+        self._calls = int(state_dict["calls"])
+        self._next_seed = int(state_dict["next_seed"])
+        self._frames = [int(f) for f in state_dict["frames"]]
+        self._actions = [a.clone() for a in state_dict["actions"]]
+        self.selector = None
+        if state_dict["selector"] is not None:
+            k = len(self._frames)
+            self.selector = ActivePolicySelector(
+                torch.zeros(k, k, dtype=torch.float64), **self.selector_config
+            )
+            self.selector.load_state_dict(state_dict["selector"])
+        self._fingerprint = None
+        if state_dict["fingerprint"] is not None:
+            self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)
+            self._fingerprint.set_extra_state(state_dict["fingerprint"])
+        fqe = state_dict["fqe"]
+        self._fqe_result = None
+        if fqe is not None:  # plain dicts: checkpoint adapters do not keep batch sizes
+            self._fqe_result = TensorDict(
+                critic=TensorDict(fqe["critic"], batch_size=[int(b) for b in fqe["critic_batch"]]),
+                normalization=TensorDict(fqe["normalization"]),
+            )
+        self.snapshots = []
+        self._pending_policies = list(state_dict["policies"])
+        if self._trainer is not None:
+            try:
+                self._restore_policies(self.policy_getter(self._trainer))
+            except ValueError:
+                pass
+
+    def _restore_policies(self, template: nn.Module) -> None:
+        if self._pending_policies is None:
+            return
+        self.snapshots = []
+        for weights in self._pending_policies:
+            p = copy.deepcopy(template).eval()
+            p.load_state_dict(weights)
+            self.snapshots.append(p)
+        self._pending_policies = None

@@ -1,0 +1,230 @@
+"""The selection report: `report.json` (every number) and `report.png` (the paper's plot).
+
+The plot follows the qualitative figure of A-OPS (Konyushova et al., 2021):
+for each candidate, its OPE estimate, the returns observed online, and the
+posterior mean with one standard deviation; the recommendation is marked.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["report_data", "write_report"]
+
+FORMAT = "torchrl_aops.workflow.report"
+FORMAT_VERSION = 1
+
+
+def _finite(x: float) -> float | None:
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def _record(candidate: Any) -> dict[str, Any]:
+    if candidate is None:
+        return {}
+    if hasattr(candidate, "to_dict"):
+        return dict(candidate.to_dict())
+    return dict(candidate)
+
+
+def report_data(
+    selector: Any,
+    *,
+    candidates: Sequence[Any] | None = None,
+    timings: Mapping[str, float] | None = None,
+    true_values: Sequence[float] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The JSON-compatible content of `report.json` (see :func:`write_report`).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])
+        >>> sel.observe(1, 2.5)
+        >>> data = report_data(sel)
+        >>> data["num_candidates"], data["num_rollouts"], data["candidates"][1]["returns"]
+        (2, 1, [2.5])
+    """
+    k_total = selector.num_policies
+    if candidates is not None and len(candidates) != k_total:
+        raise ValueError(
+            f"Expected one `candidates` record per policy ({k_total}), got {len(candidates)}."
+        )
+    if true_values is not None and len(true_values) != k_total:
+        raise ValueError(f"Expected {k_total} `true_values`, got {len(true_values)}.")
+    obs = selector.observations
+    ope = obs.ope  # (M, K)
+    stderr = obs.ope_stderr
+    mean, std = selector.posterior()
+    pbest = selector.probability_best()
+    returns: list[list[float]] = [[] for _ in range(k_total)]
+    for k, v in selector.history:
+        returns[k].append(float(v))
+    rec = selector.recommend()
+    rows = []
+    for k in range(k_total):
+        info = _record(candidates[k]) if candidates is not None else {}
+        ope_k = [_finite(v) for v in ope[:, k].tolist()]
+        err_k = None if stderr is None else [_finite(v) for v in stderr[:, k].tolist()]
+        row = {
+            "index": k,
+            "name": selector.names[k],
+            "path": info.get("path"),
+            "step": info.get("step"),
+            "ope": ope_k[0] if len(ope_k) == 1 else (ope_k or None),
+            "ope_stderr": (err_k[0] if len(err_k) == 1 else err_k) if err_k is not None else None,
+            "posterior_mean": float(mean[k]),
+            "posterior_std": float(std[k]),
+            "probability_best": float(pbest[k]),
+            "num_rollouts": len(returns[k]),
+            "returns": returns[k],
+            "mean_return": sum(returns[k]) / len(returns[k]) if returns[k] else None,
+        }
+        if true_values is not None:
+            row["true_value"] = float(true_values[k])
+        rows.append(row)
+    recommendation = {
+        key: rows[rec][key]
+        for key in (
+            "index",
+            "name",
+            "path",
+            "step",
+            "posterior_mean",
+            "posterior_std",
+            "probability_best",
+        )
+    }
+    recommendation["expected_regret"] = float(selector.expected_regret())
+    if true_values is not None:
+        best = max(float(v) for v in true_values)
+        recommendation["regret"] = best - float(true_values[rec])
+    return {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "num_candidates": k_total,
+        "num_rollouts": len(selector.history),
+        "recommendation": recommendation,
+        "candidates": rows,
+        "timings": {str(k): float(v) for k, v in (timings or {}).items()},
+        "metadata": dict(metadata or {}),
+    }
+
+
+def _plot(data: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure  # no pyplot: no global figure state
+
+    rows = data["candidates"]
+    k_total = len(rows)
+    xs = list(range(k_total))
+    fig = Figure(figsize=(max(6.0, 0.45 * k_total + 2), 4.2), dpi=110)
+    ax = fig.subplots()
+    mean = [r["posterior_mean"] for r in rows]
+    std = [r["posterior_std"] for r in rows]
+    ax.errorbar(
+        xs, mean, yerr=std, fmt="o", color="tab:blue", capsize=3, label="posterior mean ± std"
+    )
+    ope_x = [x for x, r in zip(xs, rows, strict=True) if isinstance(r["ope"], (int, float))]
+    if ope_x:
+        ope_y = [rows[x]["ope"] for x in ope_x]
+        err = [
+            rows[x]["ope_stderr"] if isinstance(rows[x]["ope_stderr"], (int, float)) else 0.0
+            for x in ope_x
+        ]
+        ax.errorbar(
+            [x - 0.2 for x in ope_x],
+            ope_y,
+            yerr=err,
+            fmt="s",
+            color="tab:gray",
+            capsize=2,
+            markersize=4,
+            label="OPE (FQE) ± stderr",
+        )
+    ret_x = [x + 0.2 for x, r in zip(xs, rows, strict=True) for _ in r["returns"]]
+    ret_y = [v for r in rows for v in r["returns"]]
+    if ret_y:
+        ax.scatter(ret_x, ret_y, s=10, color="tab:orange", alpha=0.7, label="observed returns")
+    if any("true_value" in r for r in rows):
+        ax.scatter(
+            xs,
+            [r.get("true_value", float("nan")) for r in rows],
+            marker="_",
+            s=200,
+            color="black",
+            label="true value",
+        )
+    rec = data["recommendation"]["index"]
+    ax.axvspan(rec - 0.45, rec + 0.45, color="tab:green", alpha=0.15, label="recommended")
+    ax.set_xlabel("candidate")
+    ax.set_ylabel("discounted return")
+    ax.set_title(f"A-OPS: {data['num_rollouts']} rollouts over {k_total} candidates")
+    ax.set_xticks(xs)
+    if k_total <= 30:
+        labels = [str(r["step"]) if r.get("step") is not None else str(r["index"]) for r in rows]
+        ax.set_xticklabels(labels, rotation=60 if k_total > 10 else 0, fontsize=8)
+    ax.legend(fontsize=8, loc="best")
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def write_report(
+    selector: Any,
+    out_dir: str | os.PathLike,
+    *,
+    candidates: Sequence[Any] | None = None,
+    timings: Mapping[str, float] | None = None,
+    true_values: Sequence[float] | None = None,
+    metadata: Mapping[str, Any] | None = None,
+    plot: bool = True,
+) -> Path:
+    """Write `out_dir/report.json` and (with matplotlib) `out_dir/report.png`.
+
+    Args:
+        selector: an :class:`~torchrl_aops.ActivePolicySelector` with its returns observed.
+        out_dir: output directory (created if needed).
+
+    Keyword Args:
+        candidates: one record per policy (a `checkpoints.Candidate` or a
+            mapping with `path`, `step`), for paths and steps in the report.
+        timings: seconds per stage, copied to the report.
+        true_values: known values of the candidates (benchmarks), for regret.
+        metadata: extra JSON-compatible fields under `"metadata"`.
+        plot: also write `report.png`.
+
+    Returns:
+        The path of `report.json`. Per candidate it holds the OPE value and
+        error, posterior mean and std, probability of being best, number of
+        rollouts and their returns; plus the recommendation and timings.
+
+    Examples:
+        >>> import json, tempfile, torch
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     path = write_report(sel, d, plot=False)
+        ...     json.loads(path.read_text())["num_candidates"]
+        2
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    data = report_data(
+        selector, candidates=candidates, timings=timings, true_values=true_values, metadata=metadata
+    )
+    path = out / "report.json"
+    tmp = out / ".report.json.tmp"
+    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+    if plot:
+        _plot(data, out / "report.png")
+    return path

@@ -1,0 +1,460 @@
+"""Online episodes through TorchRL, scored by their discounted return.
+
+The selector learns from one number per episode: the discounted episodic
+return `sum_t gamma**t * r_t` of a candidate policy acting deterministically
+(`ExplorationType.DETERMINISTIC`), from an initial state fixed by the episode
+seed. :class:`RolloutRunner` runs such episodes either with `env.rollout`
+(`backend="rollout"`, the simple case) or through
+`torchrl.collectors.Evaluator` (`backend="evaluator"`, thread or process
+workers), and :meth:`RolloutRunner.run_many` runs a batch of
+`(policy, seed)` requests on `num_workers` workers, yielding each result as
+it completes, so n workers can serve the n suggestions of
+`selector.suggest(n)`.
+
+Environments come from a zero-argument factory, or from a name such as
+`"gymnasium:CartPole-v1"` resolved by
+:func:`torchrl_aops.workflow.factories.resolve_env` (this module imports no simulator).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from .factories import resolve_env
+
+__all__ = ["EpisodeResult", "RolloutRunner", "discounted_return"]
+
+Backend = Literal["rollout", "evaluator"]
+EvaluatorBackend = Literal["thread", "process"]
+NestedKey = str | tuple[str, ...]
+
+_UNBOUNDED_STEPS = 2**62  # env.rollout needs a bound; episodes end by done
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Outcome of one episode.
+
+    Attributes:
+        discounted_return: `sum_t gamma**t * r_t`, what the selector observes.
+        undiscounted_return: `sum_t r_t`.
+        length: number of steps.
+        seed: the episode seed.
+        wall_time: seconds the episode took, policy and environment included.
+        truncated: `True` if the episode was cut by `max_steps` or by the
+            environment's time limit rather than by termination.
+    """
+
+    discounted_return: float
+    undiscounted_return: float
+    length: int
+    seed: int
+    wall_time: float
+    truncated: bool = False
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-compatible record (for `SelectionStore.record(info=...)`)."""
+        return dict(self.__dict__)
+
+
+def discounted_return(rewards: torch.Tensor, gamma: float) -> float:
+    """Discounted sum of one episode's rewards, in float64.
+
+    Args:
+        rewards: `(T,)` or `(T, 1)` rewards in time order.
+        gamma: discount in `[0, 1]`.
+
+    Returns:
+        `sum_t gamma**t * rewards[t]`.
+
+    Examples:
+        >>> import torch
+        >>> discounted_return(torch.tensor([1.0, 1.0, 1.0]), 0.5)
+        1.75
+    """
+    r = rewards.detach().to(torch.float64).reshape(rewards.shape[0], -1).sum(-1)
+    discounts = torch.full_like(r, float(gamma)).pow(torch.arange(r.shape[0], dtype=torch.float64))
+    return float((discounts * r).sum())
+
+
+def _check_gamma(gamma: float) -> float:
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
+        raise ValueError(f"Expected `gamma` in [0, 1], got {gamma!r}.")
+    return float(gamma)
+
+
+def _check_seed(seed: Any) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
+    return seed
+
+
+def _episode_stats(
+    traj: TensorDictBase, gamma: float, reward_key: NestedKey
+) -> tuple[float, float, int, bool]:
+    rewards = traj.get(reward_key)
+    length = int(rewards.shape[0])
+    truncated_flags = traj.get(("next", "truncated"), None)
+    terminated_flags = traj.get(("next", "terminated"), None)
+    truncated = True
+    if terminated_flags is not None and length:
+        truncated = not bool(terminated_flags[-1].any())
+    elif truncated_flags is not None and length:
+        truncated = bool(truncated_flags[-1].any())
+    undiscounted = float(rewards.detach().to(torch.float64).sum())
+    return discounted_return(rewards, gamma), undiscounted, length, truncated
+
+
+class _RolloutWorker:
+    """One environment; episodes by `env.rollout`."""
+
+    def __init__(self, env_factory: Callable[[], Any], runner: RolloutRunner) -> None:
+        self.env = env_factory()
+        self.runner = runner
+
+    def run(self, policy: Callable, seed: int) -> EpisodeResult:
+        from torchrl.envs.utils import set_exploration_type
+
+        r = self.runner
+        start = time.perf_counter()
+        self.env.set_seed(seed)
+        with set_exploration_type(r.exploration_type), torch.no_grad():
+            traj = self.env.rollout(
+                r.max_steps if r.max_steps is not None else _UNBOUNDED_STEPS,
+                policy,
+                auto_reset=True,
+                break_when_any_done=True,
+            )
+        disc, undisc, length, truncated = _episode_stats(traj, r.gamma, r.reward_key)
+        return EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+
+    def close(self) -> None:
+        if not getattr(self.env, "is_closed", True):
+            self.env.close()
+
+
+class _ClonePolicy:
+    """Picklable `policy_factory` for `Evaluator`: a deep copy of a template policy."""
+
+    def __init__(self, template: nn.Module) -> None:
+        self.template = template
+
+    def __call__(self, *args: Any, **kwargs: Any) -> nn.Module:
+        return copy.deepcopy(self.template)
+
+
+class _EvaluatorWorker:
+    """One `torchrl.collectors.Evaluator` collecting one trajectory per request.
+
+    Per-episode returns come from `metrics_fn`, which sees the padded
+    `(1, T)` trajectory batch with its `("collector", "mask")`.
+    """
+
+    def __init__(
+        self, env_factory: Callable[[], Any], runner: RolloutRunner, template: nn.Module
+    ) -> None:
+        from torchrl.collectors import Evaluator
+
+        self.runner = runner
+        self.signature = _structure(template)
+        self._episodes: list[tuple[float, float, int, bool]] = []
+        common = dict(
+            num_trajectories=1,
+            max_steps=runner.max_steps,
+            exploration_type=runner.exploration_type,
+            metrics_fn=self._metrics,
+            reward_keys=runner.reward_key,
+            dump_video=False,
+            # Explicit, to keep the padded layout `_metrics` reads and silence
+            # torchrl 0.14's FutureWarnings about changing defaults.
+            collector_kwargs={"traj_format": "padded", "auto_register_policy_transforms": False},
+        )
+        if runner.evaluator_backend == "process":
+            from torchrl.weight_update import MultiProcessWeightSyncScheme
+
+            self.env = None
+            self.evaluator = Evaluator(
+                env_factory,
+                policy_factory=_ClonePolicy(template),
+                backend="process",
+                weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
+                **common,
+            )
+        else:
+            self.env = env_factory()
+            self.evaluator = Evaluator(
+                self.env, copy.deepcopy(template), backend="thread", **common
+            )
+        # The collector resets the env when it is built; build it now so that
+        # the seed set before each episode is not consumed by that reset.
+        # (Evaluator has no public hook for this in torchrl 0.14.)
+        self.evaluator._backend._ensure_collector()
+
+    def _metrics(self, batch: TensorDictBase) -> dict[str, float]:
+        mask = batch.get(("collector", "mask"), None)
+        for i in range(batch.shape[0]):
+            traj = batch[i]
+            if mask is not None:
+                m = mask[i].reshape(-1)
+                traj = traj[: int(m.sum())]
+            self._episodes.append(_episode_stats(traj, self.runner.gamma, self.runner.reward_key))
+        return {}
+
+    def _seed(self, seed: int) -> None:
+        if self.env is not None:
+            self.env.set_seed(seed)
+        else:  # the env lives in the collector's worker process
+            self.evaluator._backend._collector.set_seed(seed, static_seed=True)
+
+    def run(self, policy: nn.Module, seed: int) -> EpisodeResult:
+        start = time.perf_counter()
+        self._episodes.clear()
+        self._seed(seed)
+        self.evaluator.evaluate(policy)
+        if len(self._episodes) != 1:
+            raise RuntimeError(
+                "Expected the Evaluator to collect exactly one episode, got "
+                f"{len(self._episodes)}; "
+                "check that the environment reports `done`."
+            )
+        disc, undisc, length, truncated = self._episodes[0]
+        return EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+
+    def close(self) -> None:
+        self.evaluator.shutdown()
+        if self.env is not None and not getattr(self.env, "is_closed", True):
+            self.env.close()
+
+
+def _structure(policy: Any) -> tuple:
+    if not isinstance(policy, nn.Module):
+        return ()
+    return tuple((k, tuple(v.shape), v.dtype) for k, v in policy.state_dict().items())
+
+
+class RolloutRunner:
+    """Run deterministic episodes of candidate policies and score them.
+
+    Args:
+        env_factory: zero-argument callable returning a TorchRL env, or an
+            env name such as `"gymnasium:CartPole-v1"` or
+            `"dm_control:cartpole/swingup"` (see
+            :func:`torchrl_aops.workflow.factories.resolve_env`).
+
+    Keyword Args:
+        gamma: discount of the returns fed to the selector.
+        max_steps: cap on episode length; `None` runs until the env says
+            done (it must end episodes by itself, e.g. with a time limit).
+        backend: `"rollout"` (`env.rollout` in the calling thread, or in a
+            thread per worker) or `"evaluator"` (`torchrl.collectors.Evaluator`).
+        evaluator_backend: `Evaluator` backend, `"thread"` or `"process"`
+            (one child process per worker; `env_factory` must be picklable).
+        num_workers: parallel workers of :meth:`run_many`, each with its own env.
+        exploration_type: exploration mode of the policy during episodes.
+        reward_key: where the reward is in the trajectory.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.envs import GymEnv
+        >>> from torchrl.envs.utils import RandomPolicy
+        >>> runner = RolloutRunner(lambda: GymEnv("CartPole-v1"), gamma=0.9, max_steps=5)
+        >>> env = GymEnv("CartPole-v1")
+        >>> result = runner.run(RandomPolicy(env.action_spec), seed=0)
+        >>> result.length, round(result.discounted_return, 4)  # five rewards of 1
+        (5, 4.0951)
+        >>> runner.close()
+    """
+
+    def __init__(
+        self,
+        env_factory: Callable[[], Any] | str,
+        *,
+        gamma: float = 0.99,
+        max_steps: int | None = None,
+        backend: Backend = "rollout",
+        evaluator_backend: EvaluatorBackend = "thread",
+        num_workers: int = 1,
+        exploration_type: Any = None,
+        reward_key: NestedKey = ("next", "reward"),
+    ) -> None:
+        from torchrl.envs.utils import ExplorationType
+
+        if isinstance(env_factory, str):
+            env_factory = resolve_env(env_factory)
+        if not callable(env_factory):
+            raise TypeError(
+                "Expected `env_factory` to be a zero-argument callable returning an env, or an "
+                "env name "
+                f"like 'gymnasium:CartPole-v1', got {type(env_factory).__name__}."
+            )
+        if backend not in ("rollout", "evaluator"):
+            raise ValueError(f"Expected `backend` to be 'rollout' or 'evaluator', got {backend!r}.")
+        if evaluator_backend not in ("thread", "process"):
+            raise ValueError(
+                "Expected `evaluator_backend` to be 'thread' or 'process', got "
+                f"{evaluator_backend!r}."
+            )
+        if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
+            raise ValueError(f"Expected `num_workers` to be a positive int, got {num_workers!r}.")
+        if max_steps is not None and (
+            isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1
+        ):
+            raise ValueError(
+                f"Expected `max_steps` to be a positive int or None, got {max_steps!r}."
+            )
+        self.env_factory = env_factory
+        self.gamma = _check_gamma(gamma)
+        self.max_steps = max_steps
+        self.backend = backend
+        self.evaluator_backend = evaluator_backend
+        self.num_workers = num_workers
+        self.exploration_type = (
+            ExplorationType.DETERMINISTIC if exploration_type is None else exploration_type
+        )
+        self.reward_key = reward_key
+        self._idle: queue.SimpleQueue = queue.SimpleQueue()
+        self._workers: list[Any] = []
+        self._create_lock = threading.Lock()
+        self._executor: ThreadPoolExecutor | None = None
+        self._closed = False
+
+    # ---------------------------------------------------------------- workers
+
+    def _new_worker(self, policy: Any) -> Any:
+        if self.backend == "rollout":
+            return _RolloutWorker(self.env_factory, self)
+        if not isinstance(policy, nn.Module):
+            raise TypeError(
+                "Expected `policy` to be an nn.Module for backend='evaluator' (its weights are "
+                "sent to the "
+                f"Evaluator), got {type(policy).__name__}."
+            )
+        return _EvaluatorWorker(self.env_factory, self, policy)
+
+    def _acquire(self, policy: Any) -> Any:
+        if self._closed:
+            raise ValueError("This RolloutRunner is closed; create a new one.")
+        try:
+            return self._idle.get_nowait()
+        except queue.Empty:
+            pass
+        with self._create_lock:
+            if len(self._workers) < self.num_workers:
+                worker = self._new_worker(policy)
+                self._workers.append(worker)
+                return worker
+        return self._idle.get()
+
+    def _run_on_worker(self, policy: Any, seed: int) -> EpisodeResult:
+        worker = self._acquire(policy)
+        try:
+            if isinstance(worker, _EvaluatorWorker) and worker.signature != _structure(policy):
+                raise ValueError(
+                    "Expected every policy run with backend='evaluator' to share one "
+                    "architecture (the "
+                    "Evaluator receives weights only); got a policy whose state dict differs "
+                    "from the first."
+                )
+            result = worker.run(policy, seed)
+        finally:
+            self._idle.put(worker)
+        if not math.isfinite(result.discounted_return):
+            raise ValueError(
+                f"Expected a finite return, got {result.discounted_return} for seed {seed}; "
+                "check the environment's reward."
+            )
+        return result
+
+    # -------------------------------------------------------------------- API
+
+    def run(self, policy: Callable, seed: int) -> EpisodeResult:
+        """Run one deterministic episode of `policy` from the state set by `seed`.
+
+        Args:
+            policy: a TorchRL policy (`TensorDictModule`, actor...).
+            seed: non-negative episode seed (`env.set_seed(seed)` before the reset).
+
+        Returns:
+            The :class:`EpisodeResult`.
+        """
+        return self._run_on_worker(policy, _check_seed(seed))
+
+    def run_many(
+        self, requests: Iterable[tuple[Callable, int]]
+    ) -> Iterator[tuple[int, EpisodeResult]]:
+        """Run `(policy, seed)` requests on `num_workers` workers.
+
+        Requests are drawn lazily: at most `num_workers` run at a time and the
+        next one is drawn only when a worker is free, after the caller has
+        received the result that freed it. A generator of requests can
+        therefore choose each next policy from everything observed so far
+        (:func:`torchrl_aops.select_checkpoints` refills a worker this way as
+        soon as its episode ends).
+
+        Args:
+            requests: `(policy, seed)` pairs, e.g. the policies of
+                `selector.suggest(n)` with seeds from `SelectionStore.reserve_seeds(n)`,
+                or a generator of them.
+
+        Yields:
+            `(i, result)` as each episode completes, `i` being the position of
+            the request in `requests`; completion order may differ from it.
+        """
+        source = iter(requests)
+        if self.num_workers == 1:
+            for i, (policy, seed) in enumerate(source):
+                yield i, self._run_on_worker(policy, _check_seed(seed))
+            return
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(self.num_workers, thread_name_prefix="aops-rollout")
+        futures: dict[Future, int] = {}
+
+        def submit_next() -> Future | None:
+            try:
+                policy, seed = next(source)
+            except StopIteration:
+                return None
+            fut = self._executor.submit(self._run_on_worker, policy, _check_seed(seed))
+            futures[fut] = len(futures)
+            return fut
+
+        try:
+            pending = {f for f in (submit_next() for _ in range(self.num_workers)) if f}
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in sorted(done, key=futures.__getitem__):
+                    yield futures[fut], fut.result()
+                    nxt = submit_next()
+                    if nxt is not None:
+                        pending.add(nxt)
+        finally:
+            for fut in futures:
+                fut.cancel()
+
+    def close(self) -> None:
+        """Shut the workers and their environments down."""
+        self._closed = True
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+        for worker in self._workers:
+            worker.close()
+        self._workers.clear()
+
+    def __enter__(self) -> RolloutRunner:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
