@@ -34,7 +34,7 @@ export PYTHONPATH="$EXAMPLES_DIR${PYTHONPATH:+:$PYTHONPATH}"
 export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" OPENBLAS_NUM_THREADS="${OPENBLAS_NUM_THREADS:-1}"
 
 resume=()
-if [[ -f "$OUT/state.json" ]]; then
+if [[ -f "$OUT/state.db" || -f "$OUT/state.json" ]]; then
     resume=(--resume)
 fi
 

@@ -14,6 +14,7 @@ pytest.importorskip("dm_control")
 
 from torchrl_aops.integrations import main_job  # noqa: E402
 from torchrl_aops.integrations import zoo as zoo_mod  # noqa: E402
+from torchrl_aops.workflow.store import read_state  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -50,7 +51,7 @@ def test_prints_the_comparison_and_writes_the_report(first_run):
         frames = int(row["path"].rsplit("-", 1)[1])
         assert cand["name"].endswith(f"_frames{frames:06d}")
     assert sum(len(c["uniform_returns"]) for c in summary["candidates"]) == 5
-    state = json.loads((out / "selection" / "state.json").read_text())
+    state = read_state(out / "selection" / "state.db")
     assert state["config"]["env"] == "ZooEnv(name='cartpole_swingup', seed=0, max_steps=50)"
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -16,6 +17,7 @@ from aops_helpers import write_checkpoints, write_corrupt_checkpoint, write_data
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
+from torchrl_aops.workflow.store import StateCorruptError, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -153,7 +155,7 @@ def test_missing_checkpoint_dir_and_report_without_run(inputs, tmp_path):
 
 
 def _observations(out: Path) -> list[dict]:
-    return json.loads((out / "state.json").read_text())["observations"]
+    return read_state(out / "state.db")["observations"]
 
 
 def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
@@ -175,7 +177,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
             try:
                 if len(_observations(out)) >= 3:
                     break
-            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            except (FileNotFoundError, sqlite3.Error, StateCorruptError):
                 pass
             assert proc.poll() is None, "the run ended before it could be killed"
             time.sleep(0.05)

@@ -71,7 +71,7 @@ def test_select_end_to_end_then_resume_reuses_caches(inputs, tmp_path, monkeypat
     monkeypatch.setattr(fqe_module.FQE, "fit", boom)
     more = _select(inputs, out, budget=9, resume=True)
     assert more.num_rollouts == 9
-    with SelectionStore(out / "state.json") as store:
+    with SelectionStore(out / "state.db") as store:
         obs = store.observations
     assert len(obs) == 9 and len({o.id for o in obs}) == 9 and len({o.seed for o in obs}) == 9
 
@@ -79,7 +79,7 @@ def test_select_end_to_end_then_resume_reuses_caches(inputs, tmp_path, monkeypat
 def test_batch_mode_with_two_workers(inputs, tmp_path):
     result = _select(inputs, tmp_path / "out", budget=5, workers=2)
     assert result.num_rollouts == 5
-    with SelectionStore(tmp_path / "out" / "state.json") as store:
+    with SelectionStore(tmp_path / "out" / "state.db") as store:
         assert len({o.seed for o in store.observations}) == 5
 
 

@@ -1,10 +1,13 @@
-"""Tests for torchrl_aops.workflow.store: atomic, locked, resumable selection state."""
+"""Tests for torchrl_aops.workflow.store: durable, locked, resumable selection state."""
 
 from __future__ import annotations
 
 import json
 import os
+import re
+import shutil
 import signal
+import sqlite3
 import subprocess
 import sys
 import textwrap
@@ -18,11 +21,13 @@ from torchrl_aops.workflow.store import (
     SelectionStore,
     StateCorruptError,
     StateLockedError,
+    read_state,
 )
 
 torch.set_num_threads(1)
 
-REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+REPO = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 
 
 class RecordingSelector:
@@ -40,12 +45,11 @@ def child_env():
 
 
 def raw_ids(path):
-    with open(path, encoding="utf-8") as f:
-        return [o["id"] for o in json.load(f)["observations"]]
+    return [o["id"] for o in read_state(path)["observations"]]
 
 
 def test_record_resume_and_replay(tmp_path):
-    path = tmp_path / "run" / "state.json"
+    path = tmp_path / "run" / "state.db"
     with SelectionStore(path, config={"gamma": 0.99, "selector": {"model": "gp"}}) as store:
         assert store.add_candidates(
             [{"id": "a", "path": "ckpt-a", "ope": 1.5, "ope_stderr": 0.1}, {"id": "b"}]
@@ -54,9 +58,13 @@ def test_record_resume_and_replay(tmp_path):
         o1 = store.record("a", 10.0, seed=0, info={"length": 200})
         o2 = store.record(1, -3.25, seed=1)
         assert isinstance(o1, Observation) and o1.index == 0 and o2.candidate == "b"
-    with open(path, encoding="utf-8") as f:
-        text = f.read()
-    assert '"gamma": 0.99' in text and "\n" in text  # human-readable JSON
+    # a closed state is one self-contained file plus its distances, readable without the store
+    files = sorted(p.name for p in path.parent.iterdir() if not p.name.endswith(".lock"))
+    assert len(files) == 2 and files[0] == "state.db", files
+    assert re.fullmatch(r"state\.db\.distances\.[0-9a-f]{16}\.npy", files[1]), files
+    raw = read_state(path)
+    assert raw["config"] == {"gamma": 0.99, "selector": {"model": "gp"}}
+    assert [o["value"] for o in raw["observations"]] == [10.0, -3.25]
 
     with SelectionStore(path) as store:
         assert [(o.id, o.candidate, o.value, o.seed) for o in store.observations] == [
@@ -79,7 +87,7 @@ def test_record_resume_and_replay(tmp_path):
 
 
 def test_dedupe_by_observation_id(tmp_path):
-    path = tmp_path / "state.json"
+    path = tmp_path / "state.db"
     with SelectionStore(path) as store:
         store.add_candidates([{"id": "a"}, {"id": "b"}])
         first = store.record("a", 1.0, seed=5, observation_id="ep-0")
@@ -90,47 +98,138 @@ def test_dedupe_by_observation_id(tmp_path):
         ):
             store.record("b", 1.0, seed=5, observation_id="ep-0")
     assert raw_ids(path) == ["ep-0"]
-    # a hand-edited file with a duplicate is read with the first occurrence only
-    state = json.loads(path.read_text())
+    # the database itself refuses a second row with one id
+    with sqlite3.connect(path) as conn, pytest.raises(sqlite3.IntegrityError, match="UNIQUE"):
+        conn.execute(
+            "INSERT INTO observations (id, candidate, idx, value, seed, timestamp, info) "
+            "VALUES ('ep-0', 'a', 0, 99.0, 5, 'now', '{}')"
+        )
+    # a hand-edited version-1 JSON file with a duplicate is migrated with the first only
+    legacy = tmp_path / "old.json"
+    state = json.loads(open(os.path.join(DATA, "state_v1.json"), encoding="utf-8").read())
     state["observations"].append(dict(state["observations"][0], value=99.0))
-    path.write_text(json.dumps(state))
-    with SelectionStore(path) as store:
-        assert [(o.id, o.value) for o in store.observations] == [("ep-0", 1.0)]
+    legacy.write_text(json.dumps(state))
+    with SelectionStore(legacy) as store:
+        assert [o.value for o in store.observations] == [10.0, 21.5, 3.25]
 
 
-def test_write_is_atomic_and_fsynced(tmp_path, monkeypatch):
-    path = tmp_path / "state.json"
+def test_write_is_durable_and_a_failed_write_changes_nothing(tmp_path):
+    path = tmp_path / "state.db"
     store = SelectionStore(path)
     store.add_candidates([{"id": "a"}])
     store.record("a", 1.0, observation_id="ok")
-    before = path.read_bytes()
-    synced = []
-    real_fsync = os.fsync
-    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
-
-    def crash(src, dst):
-        raise OSError("disk pulled")
-
-    monkeypatch.setattr(os, "replace", crash)
-    with pytest.raises(OSError, match="disk pulled"):
-        store.record("a", 2.0, observation_id="lost")
-    assert path.read_bytes() == before  # the old state is intact
-    assert "lost" not in store and len(store) == 1  # and memory agrees with disk
-    assert synced  # the temporary file was fsynced before the rename
-    assert list(tmp_path.glob(".state.json.*.tmp")) == []
-    monkeypatch.undo()
+    # every commit is fsynced through the write-ahead log
+    assert store._conn.execute("PRAGMA journal_mode").fetchone() == ("wal",)
+    assert store._conn.execute("PRAGMA synchronous").fetchone() == (2,)  # FULL
+    # a full disk: SQLite refuses to grow the file past its current size
+    pages = store._conn.execute("PRAGMA page_count").fetchone()[0]
+    store._conn.execute(f"PRAGMA max_page_count = {pages}")
+    with pytest.raises(sqlite3.OperationalError, match="full"):
+        for i in range(10_000):  # until the page in use is full
+            store.record("a", 2.0, observation_id=f"fill-{i}", info={"pad": "x" * 500})
+    n = len(store)
+    assert raw_ids(path) == [o.id for o in store.observations]  # memory agrees with disk
+    with pytest.raises(sqlite3.OperationalError, match="full"):
+        store.update_config(big="y" * 100_000)
+    assert "big" not in store.config and "big" not in read_state(path)["config"]
+    store._conn.execute("PRAGMA max_page_count = 1073741823")
     store.record("a", 2.0, observation_id="second")
-    assert raw_ids(path) == ["ok", "second"]
+    assert raw_ids(path)[n:] == ["second"] and len(store) == n + 1
     store.close()
     # a temporary file left by a killed writer is cleaned up on open
-    (tmp_path / ".state.json.abc.tmp").write_text("{partial")
+    (tmp_path / ".state.db.abc.tmp").write_text("{partial")
+    (tmp_path / "state.db.distances.0123456789abcdef.npy").write_bytes(b"orphan")
     with SelectionStore(path) as reopened:
-        assert len(reopened) == 2
-    assert list(tmp_path.glob(".state.json.*.tmp")) == []
+        assert len(reopened) == n + 1
+    assert list(tmp_path.glob(".state.db.*.tmp")) == []
+    assert list(tmp_path.glob("state.db.distances.*")) == []  # not referenced: removed
+
+
+def test_records_never_rewrite_the_distances_or_the_log(tmp_path):
+    """What one record writes does not grow with K or with the log (the O(1) property)."""
+    path = tmp_path / "state.db"
+    k = 300
+    with SelectionStore(path) as store:
+        store.add_candidates([{"id": f"pi{i}", "ope": float(i)} for i in range(k)])
+        d = torch.rand(k, k, dtype=torch.float64)
+        store.set_distances(d)
+        (dist_file,) = tmp_path.glob("state.db.distances.*.npy")
+        before = dist_file.stat()
+        wal = tmp_path / "state.db-wal"
+        sizes = []
+        for i in range(400):
+            start = wal.stat().st_size
+            store.reserve_seeds(1)
+            store.record(i % k, float(i), seed=i, observation_id=f"ep-{i}")
+            sizes.append(wal.stat().st_size - start)
+        after = dist_file.stat()
+        assert (after.st_mtime_ns, after.st_ino) == (before.st_mtime_ns, before.st_ino)
+        # the log grows by whole pages per commit (or restarts at a checkpoint), never by a
+        # rewrite of the state: no commit appends more than a few pages
+        page = store._conn.execute("PRAGMA page_size").fetchone()[0]
+        assert max(sizes) <= 8 * (page + 24), max(sizes)
+        assert torch.equal(store.distances, d)
+    with SelectionStore(path) as store:
+        assert torch.equal(store.distances, d) and len(store) == 400
+    # a distances file changed behind the store's back is refused, not silently used
+    dist_file.write_bytes(dist_file.read_bytes()[:-8] + b"\x00" * 8)
+    with SelectionStore(path) as store, pytest.raises(StateCorruptError, match="other content"):
+        store.distances
+
+
+def test_migrates_a_version_1_json_state(tmp_path):
+    """A state.json written by torchrl_aops 0.1 (tests/workflow/data/state_v1.json)."""
+    src = os.path.join(DATA, "state_v1.json")
+    legacy = json.loads(open(src, encoding="utf-8").read())
+
+    def check(store):
+        assert store.candidate_ids == ["step-100", "step-200", "step-300"]
+        assert [c["ope"] for c in store.candidates] == [12.5, 20.0, None]
+        assert torch.equal(
+            store.distances, torch.tensor(legacy["distances"], dtype=torch.float64)
+        )
+        assert [(o.id, o.index, o.value, o.seed, o.info["length"]) for o in store.observations] == [
+            ("episode-0", 0, 10.0, 0, 100),
+            ("episode-1", 1, 21.5, 1, 101),
+            ("episode-2", 2, 3.25, 2, 102),
+        ]
+        assert [o.timestamp for o in store.observations] == [
+            o["timestamp"] for o in legacy["observations"]
+        ]
+        assert store.config == {"gamma": 0.99, "seed": 0, "selector_kwargs": {}}
+        assert torch.equal(store.selector_state["w"], torch.arange(4.0).reshape(2, 2))
+        assert store.reserve_seeds(1) == [4]  # the reserved but unrecorded seed 3 stays used
+
+    # 1. in place: the JSON path becomes the database, the JSON is kept next to it
+    in_place = tmp_path / "a" / "state.json"
+    in_place.parent.mkdir()
+    shutil.copy(src, in_place)
+    assert read_state(in_place)["observations"][2]["value"] == 3.25  # readable before
+    with SelectionStore(in_place) as store:
+        check(store)
+    assert json.loads((tmp_path / "a" / "state.json.v1.bak").read_text()) == legacy
+    with SelectionStore(in_place) as store:
+        assert len(store) == 3 and store.reserve_seeds(1) == [5]
+    # 2. into a new database; the JSON is renamed so that nothing resumes from it
+    old = tmp_path / "b" / "state.json"
+    old.parent.mkdir()
+    shutil.copy(src, old)
+    with SelectionStore(tmp_path / "b" / "state.db", migrate_from=old) as store:
+        check(store)
+    assert not old.exists() and (tmp_path / "b" / "state.json.migrated").is_file()
+    # a migration refused by the old file's lock changes nothing
+    shutil.copy(src, tmp_path / "c.json")
+    holder = SelectionStore(tmp_path / "c.json")  # migrates c.json in place, holds its lock
+    try:
+        with pytest.raises(StateLockedError, match=r"c\.json is locked"):
+            SelectionStore(tmp_path / "c.db", migrate_from=tmp_path / "c.json")
+        assert not (tmp_path / "c.db").exists()
+    finally:
+        holder.close()
 
 
 def test_lock_contention_from_a_second_process(tmp_path):
-    path = tmp_path / "state.json"
+    path = tmp_path / "state.db"
     script = textwrap.dedent(
         f"""
         import sys
@@ -151,7 +250,7 @@ def test_lock_contention_from_a_second_process(tmp_path):
     assert f"LOCKED {os.getpid()}" in out.stdout
     assert str(path) in out.stdout and f"locked by process {os.getpid()}" in out.stdout
     # same process, second handle: refused too (flock is per open file)
-    with pytest.raises(StateLockedError, match=rf"state\.json is locked by process {os.getpid()}"):
+    with pytest.raises(StateLockedError, match=rf"state\.db is locked by process {os.getpid()}"):
         SelectionStore(path)
     store.close()
     out = subprocess.run(
@@ -175,7 +274,7 @@ print("DONE", flush=True)
 
 
 def test_sigkill_mid_run_loses_nothing_and_counts_nothing_twice(tmp_path):
-    path = tmp_path / "state.json"
+    path = tmp_path / "state.db"
     child = tmp_path / "child.py"
     child.write_text(CHILD)
     proc = subprocess.Popen(
@@ -198,7 +297,7 @@ def test_sigkill_mid_run_loses_nothing_and_counts_nothing_twice(tmp_path):
     assert len(printed) == 40, proc.stderr.read()
     printed += [line.strip() for line in proc.stdout.read().splitlines()]  # lines still in the pipe
 
-    ids = raw_ids(path)  # the file is whole JSON: no torn write
+    ids = raw_ids(path)  # read without the store, log left by the killed writer included
     assert len(ids) == len(set(ids))
     assert set(printed) <= set(ids)
     assert ids == [f"ep-{i}" for i in range(len(ids))]  # in order, none lost in between
@@ -225,7 +324,7 @@ def test_sigkill_mid_run_loses_nothing_and_counts_nothing_twice(tmp_path):
 
 
 def test_seeds_selector_snapshot_and_errors(tmp_path):
-    path = tmp_path / "state.json"
+    path = tmp_path / "state.db"
     with SelectionStore(path) as store:
         assert store.reserve_seeds(3) == [0, 1, 2]
         store.add_candidates([{"id": "a"}])
@@ -262,23 +361,28 @@ def test_seeds_selector_snapshot_and_errors(tmp_path):
 
     bad = tmp_path / "bad.json"
     bad.write_text("{torn")
-    with pytest.raises(StateCorruptError, match="is not valid JSON"):
+    with pytest.raises(StateCorruptError, match="neither a SQLite selection state nor valid JSON"):
         SelectionStore(bad)
     bad.write_text(json.dumps({"format": "other"}))
     with pytest.raises(
         StateCorruptError, match="Expected .* format 'torchrl_aops.selection_state'"
     ):
         SelectionStore(bad)
+    other = tmp_path / "other.db"
+    sqlite3.connect(other).execute("CREATE TABLE t (x)").connection.close()
+    with pytest.raises(StateCorruptError, match="without a readable selection state"):
+        SelectionStore(other)
     # a failed open releases the lock
     bad.write_text("{torn")
     with pytest.raises(StateCorruptError):
         SelectionStore(bad)
 
 
+
 def test_real_selector_replay_and_snapshot(tmp_path):
     selector = pytest.importorskip("torchrl_aops.selection.selector")
     d = torch.tensor([[0.0, 0.3, 1.0], [0.3, 0.0, 0.8], [1.0, 0.8, 0.0]], dtype=torch.float64)
-    path = tmp_path / "state.json"
+    path = tmp_path / "state.db"
     with SelectionStore(path) as store:
         store.add_candidates(
             [{"id": n, "ope": v} for n, v in zip("abc", (1.0, 2.0, 0.5), strict=True)]

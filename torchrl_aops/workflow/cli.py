@@ -258,6 +258,7 @@ def report(
     Prints the path of the recommended checkpoint.
     """
     from .report import write_report
+    from .store import read_state
 
     try:
         selector, records = pipeline.load_selector(out)
@@ -267,7 +268,7 @@ def report(
     rec = records[selector.recommend()]
     data = json.loads(path.read_text())
     typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
-    root = json.loads((Path(out) / pipeline.STATE_FILE).read_text())["config"].get("checkpoint_dir")
+    root = read_state(Path(out) / pipeline.STATE_FILE)["config"].get("checkpoint_dir")
     typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])
 
 

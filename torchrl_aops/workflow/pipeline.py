@@ -60,7 +60,17 @@ __all__ = [
     "select_checkpoints",
 ]
 
-STATE_FILE = "state.json"
+STATE_FILE = "state.db"
+LEGACY_STATE_FILE = "state.json"  # torchrl_aops 0.1; migrated to STATE_FILE on resume
+
+
+def _has_state(out: Path) -> bool:
+    return (out / STATE_FILE).is_file() or (out / LEGACY_STATE_FILE).is_file()
+
+
+def _open_store(out: Path) -> SelectionStore:
+    """The run's store, migrating a 0.1 `state.json` into `state.db` the first time."""
+    return SelectionStore(out / STATE_FILE, migrate_from=out / LEGACY_STATE_FILE)
 
 
 @dataclass
@@ -137,11 +147,11 @@ def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, lis
         ValueError: `out_dir` holds no selection state.
     """
     out = Path(out_dir)
-    if not (out / STATE_FILE).is_file():
+    if not _has_state(out):
         raise ValueError(
             f"Expected a selection state at {str(out / STATE_FILE)!r}; run `select` first."
         )
-    with SelectionStore(out / STATE_FILE) as store:
+    with _open_store(out) as store:
         records = list(store.candidates)
         distances = store.distances
         if distances is None:
@@ -244,7 +254,7 @@ def select_checkpoints(
         raise ValueError(f"Expected `stop_when_confident` in (0, 1], got {stop_when_confident!r}.")
     out = Path(out_dir).expanduser().absolute()
     state_path = out / STATE_FILE
-    if state_path.exists() and not resume:
+    if _has_state(out) and not resume:
         raise ValueError(
             f"Output directory {str(out)!r} already holds a selection run; pass resume=True "
             "(--resume) to continue it or choose another output directory."
@@ -260,7 +270,7 @@ def select_checkpoints(
         "env": env if isinstance(env, str) else repr(env),
         "selector_kwargs": dict(selector_kwargs or {}),
     }
-    store = SelectionStore(state_path)
+    store = _open_store(out)
     try:
         old = store.config
         names = ["gamma", "seed", "num_states", "selector_kwargs"]

@@ -1,38 +1,56 @@
-"""Selection state that survives crashes: an atomically rewritten JSON file.
+"""Selection state that survives crashes: a SQLite log, one row per change.
 
 Online episodes are the expensive part of A-OPS, so not one return may be lost
-or counted twice when a run is killed. :class:`SelectionStore` keeps the whole
-selection state in one human-readable JSON file:
+or counted twice when a run is killed. :class:`SelectionStore` keeps the
+selection state in one SQLite database (stdlib :mod:`sqlite3`, write-ahead log
+mode, `synchronous=FULL`):
 
-- the candidates (ids, paths, OPE values and their standard errors),
-- the optional `(K, K)` policy distances,
+- the candidates (ids, paths, OPE values and their standard errors), one row each,
 - the configuration (hyper-parameters, selector keyword arguments),
 - the observation log: every episodic return with its candidate, episode
-  seed, UTC timestamp and a unique observation id,
-- an optional snapshot of the selector's `state_dict`.
+  seed, UTC timestamp and a unique observation id (`INSERT OR IGNORE` on the id),
+- the episode-seed counter and an optional snapshot of the selector's `state_dict`.
 
-The file is rewritten after every change by writing a temporary file in the
-same directory, `fsync`-ing it and `os.replace`-ing it over the old one, so a
-reader sees either the old or the new state, never a torn one. The
-observation log is the source of truth: a selector is rebuilt by replaying it
-(:meth:`SelectionStore.replay`), and an observation id recorded twice (a
-worker retrying after a crash) is stored once.
+The `(K, K)` policy distances live in their own file next to it
+(`<file>.distances.npy`, written once per candidate set, checked by its
+SHA-256 on reading). Every mutating call is one committed transaction, fsynced
+before it returns, whose cost does not grow with the number of candidates or
+of logged returns: recording the 10,000th return at K=1000 costs what the
+first did (`benchmarks/store_write.py`). The observation log is the source of
+truth: a selector is rebuilt by replaying it (:meth:`SelectionStore.replay`),
+and an observation id recorded twice (a worker retrying after a crash) is
+stored once.
 
-One process at a time owns a state file: the store holds an exclusive
+A JSON state file written by torchrl_aops 0.1 (format version 1) is migrated
+on opening: pass it as `path` (it is converted in place, the JSON kept as
+`<file>.v1.bak`) or as `migrate_from` of a new database (it is renamed
+`<file>.migrated`). :func:`read_state` reads either kind without taking the
+lock, e.g. to inspect a running selection.
+
+One process at a time owns a state: the store holds an exclusive
 `fcntl.flock` on `<file>.lock` for its whole life and a second process gets a
 :class:`StateLockedError` naming the file and the PID holding it. The kernel
-drops the lock when the holder dies, even by `SIGKILL`. `flock` is advisory
-and may not work across machines on network file systems.
+drops the lock when the holder dies, even by `SIGKILL`.
+
+Network file systems: keep the state on a disk local to the process that
+writes it. `flock` is advisory and, on NFS, either emulated with POSIX locks
+or local to one client, and SQLite's write-ahead log needs shared memory that
+all its users map on one host; neither the lock nor the log's durability holds
+for two machines writing one file over NFS, SMB or a FUSE mount. In a cluster
+run only the driver writes the state (workers return results to it), so the
+output directory belongs on the driver's local disk.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
+import io
 import json
 import math
 import os
 import socket
-import tempfile
+import sqlite3
 import threading
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -44,10 +62,26 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["Observation", "SelectionStore", "StateCorruptError", "StateLockedError"]
+from ._cache import atomic_write_bytes
+
+__all__ = ["Observation", "SelectionStore", "StateCorruptError", "StateLockedError", "read_state"]
 
 FORMAT = "torchrl_aops.selection_state"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+_LEGACY_VERSION = 1
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS candidates (
+    idx INTEGER PRIMARY KEY, id TEXT NOT NULL UNIQUE, record TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS observations (
+    seq INTEGER PRIMARY KEY, id TEXT NOT NULL UNIQUE, candidate TEXT NOT NULL,
+    idx INTEGER NOT NULL, value REAL NOT NULL, seed INTEGER, timestamp TEXT NOT NULL,
+    info TEXT NOT NULL
+);
+"""
 
 
 class StateLockedError(RuntimeError):
@@ -161,110 +195,386 @@ def _optional_float(value: Any, name: str) -> float | None:
     return out
 
 
+def _dumps(value: Any) -> str:
+    return json.dumps(value, separators=(",", ":"))
+
+
+def _is_sqlite(path: Path) -> bool:
+    with path.open("rb") as f:
+        return f.read(len(_SQLITE_MAGIC)) == _SQLITE_MAGIC
+
+
+def _read_legacy(path: Path) -> dict[str, Any]:
+    """A JSON state of format version 1, its log deduplicated by id (first kept)."""
+    try:
+        with path.open(encoding="utf-8") as f:
+            state = json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise StateCorruptError(
+            f"Selection state {path} is neither a SQLite selection state nor valid JSON ({err}); "
+            "it was edited or written by another tool. Restore it from a copy or start a new "
+            "state file."
+        ) from err
+    if not isinstance(state, dict) or state.get("format") != FORMAT:
+        raise StateCorruptError(
+            f"Expected {path} to be a selection state with format {FORMAT!r}, "
+            f"got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}."
+        )
+    if state.get("version") != _LEGACY_VERSION:
+        raise StateCorruptError(
+            f"Expected a JSON selection state of version {_LEGACY_VERSION} in {path}, got "
+            f"{state.get('version')!r}; upgrade torchrl_aops."
+        )
+    seen: set[str] = set()
+    observations = []
+    for record in state.get("observations", []):
+        if record["id"] not in seen:
+            seen.add(record["id"])
+            observations.append(record)
+    state["observations"] = observations
+    return state
+
+
+def _flock(lock_path: Path, target: Path) -> int:
+    """Take the exclusive lock of `target` on `lock_path`; its file descriptor."""
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        try:
+            text = os.pread(fd, 4096, 0).decode(errors="replace")
+        finally:
+            os.close(fd)
+        pid, holder = None, ""
+        try:
+            info = json.loads(text)
+            pid, holder = int(info["pid"]), str(info.get("host", ""))
+        except (ValueError, KeyError, TypeError):
+            pass
+        raise StateLockedError(target, pid, holder) from None
+    os.ftruncate(fd, 0)
+    os.pwrite(
+        fd,
+        json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}).encode(),
+        0,
+    )
+    os.fsync(fd)
+    return fd
+
+
+def _unlock(fd: int) -> None:
+    try:
+        os.ftruncate(fd, 0)
+        fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
+
+
+def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
+    conn = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=30.0)
+    if not create:
+        tables = {n for (n,) in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        if not {"meta", "candidates", "observations"} <= tables:
+            conn.close()
+            raise StateCorruptError(
+                f"Selection state {path} is a SQLite file without a readable selection state "
+                f"(tables: {sorted(tables)}); restore it from a copy or start a new state file."
+            )
+    conn.execute("PRAGMA journal_mode=WAL")
+    conn.execute("PRAGMA synchronous=FULL")  # fsync the log at every commit
+    conn.executescript(_SCHEMA)
+    return conn
+
+
+def _fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _distances_bytes(distances: torch.Tensor) -> bytes:
+    buf = io.BytesIO()
+    np.save(buf, distances.numpy(), allow_pickle=False)
+    return buf.getvalue()
+
+
+def _observation(row: Sequence[Any]) -> Observation:
+    oid, cand, idx, value, seed, ts, info = row
+    return Observation(oid, cand, int(idx), float(value), seed, ts, json.loads(info))
+
+
+_OBS_COLUMNS = "id, candidate, idx, value, seed, timestamp, info"
+
+
+def _read_db(conn: sqlite3.Connection, path: Path) -> dict[str, Any]:
+    """Everything but the distances, from an open database."""
+    try:
+        meta = {k: json.loads(v) for k, v in conn.execute("SELECT key, value FROM meta")}
+    except sqlite3.DatabaseError as err:
+        raise StateCorruptError(
+            f"Selection state {path} is a SQLite file without a readable selection state ({err}); "
+            "restore it from a copy or start a new state file."
+        ) from err
+    if meta.get("format") != FORMAT:
+        raise StateCorruptError(
+            f"Expected {path} to be a selection state with format {FORMAT!r}, "
+            f"got {meta.get('format')!r}."
+        )
+    if meta.get("version") != FORMAT_VERSION:
+        raise StateCorruptError(
+            f"Expected selection state version {FORMAT_VERSION} in {path}, got "
+            f"{meta.get('version')!r}; upgrade torchrl_aops."
+        )
+    candidates = [json.loads(r) for (r,) in conn.execute("SELECT record FROM candidates ORDER BY idx")]
+    observations = [
+        _observation(row)
+        for row in conn.execute(f"SELECT {_OBS_COLUMNS} FROM observations ORDER BY seq")
+    ]
+    return {**meta, "candidates": candidates, "observations": observations}
+
+
+def _load_distances(path: Path, info: Mapping[str, Any] | None) -> torch.Tensor | None:
+    if info is None:
+        return None
+    file = path.with_name(info["file"])
+    try:
+        data = file.read_bytes()
+    except FileNotFoundError:
+        raise StateCorruptError(
+            f"The distances of selection state {path} should be in {file}, which is missing; "
+            "restore it or compute the distances again (`set_distances`)."
+        ) from None
+    if hashlib.sha256(data).hexdigest() != info["sha256"]:
+        raise StateCorruptError(
+            f"Expected {file} to hold the distances recorded in {path} (sha256 "
+            f"{info['sha256'][:12]}...), got a file with other content; restore it or compute "
+            "the distances again."
+        )
+    array = np.load(io.BytesIO(data), allow_pickle=False)
+    return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64))
+
+
+def read_state(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a selection state without taking its lock (e.g. while a run writes it).
+
+    Args:
+        path: a state database, or a JSON state of format version 1.
+
+    Returns:
+        A dict with `"config"`, `"candidates"`, `"next_seed"`, `"selector_state"`
+        (JSON-compatible, tensors encoded as by the store), `"observations"`
+        (a list of :class:`Observation` dicts, in log order) and `"distances"`
+        (a `(K, K)` float64 tensor, or `None`).
+
+    Raises:
+        FileNotFoundError: `path` does not exist.
+        StateCorruptError: it is not a selection state.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     with SelectionStore(f"{d}/state.db") as store:
+        ...         _ = store.add_candidates([{"id": "a"}])
+        ...         _ = store.record("a", 1.0, seed=0, observation_id="ep-0")
+        ...         live = read_state(f"{d}/state.db")  # while the store is open
+        ...     [o["id"] for o in live["observations"]]
+        ['ep-0']
+    """
+    path = Path(path).expanduser().absolute()
+    if not path.is_file():
+        raise FileNotFoundError(f"Expected a selection state at {str(path)!r}; there is none.")
+    if not _is_sqlite(path):
+        state = _read_legacy(path)
+        d = state.get("distances")
+        state["distances"] = None if d is None else torch.tensor(d, dtype=torch.float64)
+        return state
+    try:
+        conn = sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True, timeout=30.0)
+        conn.execute("SELECT 1 FROM sqlite_master").fetchall()
+    except sqlite3.OperationalError:
+        # A read-only connection cannot recover the write-ahead log left by a
+        # killed writer; a plain one can (and only reads here).
+        conn = sqlite3.connect(path, timeout=30.0)
+    try:
+        state = _read_db(conn, path)
+    finally:
+        conn.close()
+    state["observations"] = [o.to_dict() for o in state["observations"]]
+    state["distances"] = _load_distances(path, state.pop("distances_file", None))
+    return state
+
+
 class SelectionStore:
     """Crash-safe, single-owner storage of a selection run.
 
     Opening the store takes the lock; close it (or use it as a context
-    manager) to release it. Every mutating method has written the new state
-    to disk when it returns.
+    manager) to release it. Every mutating method has committed the change
+    to disk when it returns; a call that raises changes nothing.
 
     Args:
-        path: the JSON state file; created (with its directory) if missing.
+        path: the state database (e.g. `out/state.db`); created (with its
+            directory) if missing. A JSON state of version 1 at this path is
+            migrated in place (the JSON is kept as `<path>.v1.bak`).
 
     Keyword Args:
-        config: configuration to record in a new state file; for an existing
-            file it is merged over the stored configuration.
+        config: configuration to record in a new state; for an existing one
+            it is merged over the stored configuration.
+        migrate_from: a JSON state of version 1 to import when `path` does
+            not exist yet; it is renamed `<migrate_from>.migrated` afterwards
+            so that no later run resumes from it.
 
     Raises:
-        StateLockedError: another process holds the state.
+        StateLockedError: another process holds the state (or `migrate_from`).
         StateCorruptError: the file is not a selection state.
 
     Examples:
         >>> import tempfile
         >>> with tempfile.TemporaryDirectory() as d:
-        ...     with SelectionStore(f"{d}/state.json", config={"gamma": 0.99}) as store:
+        ...     with SelectionStore(f"{d}/state.db", config={"gamma": 0.99}) as store:
         ...         _ = store.add_candidates([{"id": "a", "ope": 1.0}, {"id": "b"}])
         ...         obs = store.record("b", 12.5, seed=3, observation_id="ep-1")
         ...         again = store.record("b", 12.5, seed=3, observation_id="ep-1")  # retry
-        ...     with SelectionStore(f"{d}/state.json") as store:
+        ...     with SelectionStore(f"{d}/state.db") as store:
         ...         [(o.candidate, o.value, o.seed) for o in store.observations]
         [('b', 12.5, 3)]
     """
 
-    def __init__(self, path: str | os.PathLike, *, config: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        config: Mapping[str, Any] | None = None,
+        migrate_from: str | os.PathLike | None = None,
+    ) -> None:
         self.path = Path(path).expanduser().absolute()
         self.lock_path = self.path.with_name(self.path.name + ".lock")
         self._mutex = threading.RLock()
         self._lock_fd: int | None = None
+        self._conn: sqlite3.Connection | None = None
+        self._distances: torch.Tensor | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._acquire_lock()
+        self._lock_fd = _flock(self.lock_path, self.path)
         try:
             self._remove_stale_temporaries()
-            if self.path.exists():
-                self._state = self._read()
+            created = False
+            if self.path.exists() and not _is_sqlite(self.path):
+                self._migrate(_read_legacy(self.path), source=None)
+            elif not self.path.exists() and migrate_from is not None and Path(migrate_from).exists():
+                source = Path(migrate_from).expanduser().absolute()
+                fd = _flock(source.with_name(source.name + ".lock"), source)
+                try:
+                    self._migrate(_read_legacy(source), source=source)
+                finally:
+                    _unlock(fd)
             else:
-                now = _now()
-                self._state = {
-                    "format": FORMAT,
-                    "version": FORMAT_VERSION,
-                    "created_at": now,
-                    "updated_at": now,
-                    "revision": 0,
-                    "config": {},
-                    "candidates": [],
-                    "distances": None,
-                    "next_seed": 0,
-                    "observations": [],
-                    "selector_state": None,
-                }
-            self._rebuild_indices()
-            if config is not None or not self.path.exists():
-                self._state["config"].update(_encode(dict(config or {})))
-                self._write()
+                created = not self.path.exists()
+            self._conn = _connect(self.path, create=created)
+            if created:
+                self._initialise(self._conn, {"created_at": _now()})
+            self._load()
+            if config is not None:
+                self.update_config(**dict(config))
         except BaseException:
             self.close()
             raise
 
     # ------------------------------------------------------------- lifecycle
 
-    def _acquire_lock(self) -> None:
-        fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            try:
-                text = os.pread(fd, 4096, 0).decode(errors="replace")
-            finally:
-                os.close(fd)
-            pid, holder = None, ""
-            try:
-                info = json.loads(text)
-                pid, holder = int(info["pid"]), str(info.get("host", ""))
-            except (ValueError, KeyError, TypeError):
-                pass
-            raise StateLockedError(self.path, pid, holder) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(
-            fd,
-            json.dumps(
-                {"pid": os.getpid(), "host": socket.gethostname(), "since": _now()}
-            ).encode(),
-            0,
+    @staticmethod
+    def _initialise(conn: sqlite3.Connection, meta: Mapping[str, Any]) -> None:
+        base = {
+            "format": FORMAT,
+            "version": FORMAT_VERSION,
+            "config": {},
+            "next_seed": 0,
+            "selector_state": None,
+            "distances_file": None,
+        }
+        conn.execute("BEGIN IMMEDIATE")
+        conn.executemany(
+            "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)",
+            [(k, _dumps(v)) for k, v in {**base, **meta}.items()],
         )
-        os.fsync(fd)
-        self._lock_fd = fd
+        conn.execute("COMMIT")
+
+    def _migrate(self, legacy: dict[str, Any], *, source: Path | None) -> None:
+        """Write `legacy` (a version-1 JSON state) as a database at `self.path`, atomically."""
+        tmp = self.path.with_name(f".{self.path.name}.{uuid.uuid4().hex[:8]}.migrate.tmp")
+        try:
+            conn = sqlite3.connect(tmp, isolation_level=None)
+            try:
+                conn.executescript(_SCHEMA)
+                meta = {
+                    "created_at": legacy.get("created_at", _now()),
+                    "config": legacy.get("config", {}),
+                    "next_seed": int(legacy.get("next_seed", 0)),
+                    "selector_state": legacy.get("selector_state"),
+                    "migrated_from": {"version": _LEGACY_VERSION, "at": _now()},
+                }
+                d = legacy.get("distances")
+                if d is not None:
+                    meta["distances_file"] = self._write_distances(
+                        torch.tensor(d, dtype=torch.float64)
+                    )
+                self._initialise(conn, meta)
+                conn.execute("BEGIN IMMEDIATE")
+                conn.executemany(
+                    "INSERT INTO candidates (idx, id, record) VALUES (?, ?, ?)",
+                    [(i, c["id"], _dumps(c)) for i, c in enumerate(legacy.get("candidates", []))],
+                )
+                conn.executemany(
+                    f"INSERT INTO observations ({_OBS_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                    [
+                        (
+                            o["id"],
+                            o["candidate"],
+                            o["index"],
+                            o["value"],
+                            o.get("seed"),
+                            o["timestamp"],
+                            _dumps(o.get("info", {})),
+                        )
+                        for o in legacy["observations"]
+                    ],
+                )
+                conn.execute("COMMIT")
+            finally:
+                conn.close()
+            with tmp.open("rb") as f:
+                os.fsync(f.fileno())
+            json_file = self.path if source is None else source
+            kept = json_file.with_name(json_file.name + (".v1.bak" if source is None else ".migrated"))
+            if source is None:
+                kept.unlink(missing_ok=True)
+                os.link(self.path, kept)  # the JSON stays readable under its new name
+                os.replace(tmp, self.path)
+            else:
+                os.replace(tmp, self.path)
+                os.replace(source, kept)
+            _fsync_dir(self.path.parent)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     def close(self) -> None:
         """Release the lock; the store cannot be used afterwards."""
         with self._mutex:
-            if self._lock_fd is None:
-                return
-            try:
-                os.ftruncate(self._lock_fd, 0)
-                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
-            finally:
-                os.close(self._lock_fd)
-                self._lock_fd = None
+            if self._conn is not None:
+                try:
+                    # Fold the write-ahead log into the file: a closed state is one
+                    # self-contained file that can be copied or read anywhere.
+                    self._conn.execute("PRAGMA journal_mode=DELETE")
+                except sqlite3.Error:
+                    pass  # a reader holds the file; the log stays next to it
+                finally:
+                    self._conn.close()
+                    self._conn = None
+            if self._lock_fd is not None:
+                try:
+                    _unlock(self._lock_fd)
+                finally:
+                    self._lock_fd = None
 
     @property
     def closed(self) -> bool:
@@ -283,9 +593,10 @@ class SelectionStore:
         except Exception:
             pass
 
-    def _check_open(self) -> None:
-        if self._lock_fd is None:
+    def _check_open(self) -> sqlite3.Connection:
+        if self._lock_fd is None or self._conn is None:
             raise ValueError(f"The store for {self.path} is closed; open a new SelectionStore.")
+        return self._conn
 
     # -------------------------------------------------------------------- I/O
 
@@ -294,78 +605,62 @@ class SelectionStore:
         for stale in self.path.parent.glob(f".{self.path.name}.*.tmp"):
             stale.unlink(missing_ok=True)
 
-    def _read(self) -> dict[str, Any]:
-        try:
-            with self.path.open(encoding="utf-8") as f:
-                state = json.load(f)
-        except (json.JSONDecodeError, UnicodeDecodeError) as err:
-            raise StateCorruptError(
-                f"Selection state {self.path} is not valid JSON ({err}); it was edited or "
-                "written by "
-                "another tool. Restore it from a copy or start a new state file."
-            ) from err
-        if not isinstance(state, dict) or state.get("format") != FORMAT:
-            raise StateCorruptError(
-                f"Expected {self.path} to be a selection state with format {FORMAT!r}, "
-                f"got {state.get('format') if isinstance(state, dict) else type(state).__name__!r}."
-            )
-        if state.get("version") != FORMAT_VERSION:
-            raise StateCorruptError(
-                f"Expected selection state version {FORMAT_VERSION} in {self.path}, got "
-                f"{state.get('version')!r}; "
-                "upgrade torchrl_aops."
-            )
-        # Dedupe defensively (the writer never stores an id twice): keep the first.
-        seen: set[str] = set()
-        observations = []
-        for record in state.get("observations", []):
-            if record["id"] not in seen:
-                seen.add(record["id"])
-                observations.append(record)
-        state["observations"] = observations
-        return state
+    def _load(self) -> None:
+        state = _read_db(self._check_open(), self.path)
+        self._config: dict[str, Any] = state.get("config", {})
+        self._next_seed = int(state.get("next_seed", 0))
+        self._selector_state = state.get("selector_state")
+        self._distances_file: dict[str, Any] | None = state.get("distances_file")
+        self._candidates: list[dict[str, Any]] = state["candidates"]
+        self._observations: list[Observation] = state["observations"]
+        self._cand_index = {c["id"]: i for i, c in enumerate(self._candidates)}
+        self._obs_index = {o.id: i for i, o in enumerate(self._observations)}
+        # Distance files of earlier candidate sets, or of a writer killed before its commit.
+        current = None if self._distances_file is None else self._distances_file["file"]
+        for old in self.path.parent.glob(f"{self.path.name}.distances.*.npy"):
+            if old.name != current:
+                old.unlink(missing_ok=True)
 
-    def _write(self) -> None:
-        self._state["revision"] = int(self._state.get("revision", 0)) + 1
-        self._state["updated_at"] = _now()
-        payload = json.dumps(self._state, indent=1, sort_keys=False) + "\n"
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
-        )
+    def _commit(self, statements: Sequence[tuple[str, Sequence[Any]]]) -> sqlite3.Cursor:
+        """Run `statements` in one transaction, durable on return; the last cursor."""
+        conn = self._check_open()
+        conn.execute("BEGIN IMMEDIATE")
         try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(payload)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
+            cursor = None
+            for sql, params in statements:
+                cursor = conn.execute(sql, params)
+            conn.execute("COMMIT")
         except BaseException:
-            Path(tmp).unlink(missing_ok=True)
+            if conn.in_transaction:
+                conn.execute("ROLLBACK")
             raise
-        dir_fd = os.open(self.path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)  # make the rename itself durable
-        finally:
-            os.close(dir_fd)
+        return cursor
 
-    def _rebuild_indices(self) -> None:
-        self._cand_index = {c["id"]: i for i, c in enumerate(self._state["candidates"])}
-        self._obs_index = {o["id"]: i for i, o in enumerate(self._state["observations"])}
+    def _set_meta(self, key: str, value: Any) -> tuple[str, Sequence[Any]]:
+        return "INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, _dumps(value))
+
+    def _write_distances(self, distances: torch.Tensor) -> dict[str, Any]:
+        data = _distances_bytes(distances)
+        digest = hashlib.sha256(data).hexdigest()
+        name = f"{self.path.name}.distances.{digest[:16]}.npy"
+        atomic_write_bytes(self.path.with_name(name), data)
+        return {"file": name, "sha256": digest, "shape": list(distances.shape)}
 
     # ------------------------------------------------------------ candidates
 
     @property
     def candidates(self) -> tuple[dict[str, Any], ...]:
         """Candidate records in index order (copies)."""
-        return tuple(dict(c) for c in self._state["candidates"])
+        return tuple(dict(c) for c in self._candidates)
 
     @property
     def candidate_ids(self) -> list[str]:
         """Candidate ids in index order."""
-        return [c["id"] for c in self._state["candidates"]]
+        return [c["id"] for c in self._candidates]
 
     def index(self, candidate: int | str) -> int:
         """Index of a candidate given its id or index."""
-        n = len(self._state["candidates"])
+        n = len(self._candidates)
         if isinstance(candidate, str):
             if candidate not in self._cand_index:
                 raise KeyError(
@@ -394,7 +689,8 @@ class SelectionStore:
         """
         with self._mutex:
             self._check_open()
-            added = []
+            changed: dict[str, dict[str, Any]] = {}  # id -> full new record
+            added: list[str] = []
             for record in records:
                 rec = dict(record.to_dict() if hasattr(record, "to_dict") else record)
                 cid = rec.get("id")
@@ -407,15 +703,29 @@ class SelectionStore:
                     if key in rec:
                         rec[key] = _optional_float(rec[key], f"{key} of candidate {cid!r}")
                 rec = _encode(rec)
-                if cid in self._cand_index:
-                    self._state["candidates"][self._cand_index[cid]].update(rec)
+                if cid in changed:
+                    changed[cid].update(rec)
+                elif cid in self._cand_index:
+                    changed[cid] = {**self._candidates[self._cand_index[cid]], **rec}
                 else:
-                    rec.setdefault("ope", None)
-                    rec.setdefault("ope_stderr", None)
-                    self._cand_index[cid] = len(self._state["candidates"])
-                    self._state["candidates"].append(rec)
+                    changed[cid] = {"ope": None, "ope_stderr": None, **rec}
                     added.append(cid)
-            self._write()
+            new_index = {cid: len(self._candidates) + i for i, cid in enumerate(added)}
+            self._commit(
+                [
+                    (
+                        "INSERT OR REPLACE INTO candidates (idx, id, record) VALUES (?, ?, ?)",
+                        (self._cand_index.get(cid, new_index.get(cid)), cid, _dumps(rec)),
+                    )
+                    for cid, rec in changed.items()
+                ]
+            )
+            for cid, rec in changed.items():
+                if cid in self._cand_index:
+                    self._candidates[self._cand_index[cid]] = rec
+            for cid in added:
+                self._cand_index[cid] = len(self._candidates)
+                self._candidates.append(changed[cid])
             return added
 
     def set_ope(
@@ -424,46 +734,61 @@ class SelectionStore:
         """Record the off-policy estimate of a candidate and its standard error."""
         with self._mutex:
             self._check_open()
-            rec = self._state["candidates"][self.index(candidate)]
-            rec["ope"] = _optional_float(value, "value")
-            rec["ope_stderr"] = _optional_float(stderr, "stderr")
-            self._write()
+            idx = self.index(candidate)
+            rec = {
+                **self._candidates[idx],
+                "ope": _optional_float(value, "value"),
+                "ope_stderr": _optional_float(stderr, "stderr"),
+            }
+            self._commit([("UPDATE candidates SET record = ? WHERE idx = ?", (_dumps(rec), idx))])
+            self._candidates[idx] = rec
 
     @property
     def distances(self) -> torch.Tensor | None:
         """The stored `(K, K)` float64 distance matrix, or `None`."""
-        d = self._state["distances"]
-        return None if d is None else torch.tensor(d, dtype=torch.float64)
+        with self._mutex:
+            if self._distances is None and self._distances_file is not None:
+                self._distances = _load_distances(self.path, self._distances_file)
+            return None if self._distances is None else self._distances.clone()
 
     def set_distances(
         self, distances: torch.Tensor | np.ndarray | Sequence[Sequence[float]]
     ) -> None:
-        """Store the `(K, K)` distances between the candidates, in index order."""
+        """Store the `(K, K)` distances between the candidates, in index order.
+
+        They go to their own file (`<path>.distances.<sha256>.npy`), written
+        once, which the database then points to.
+        """
         with self._mutex:
             self._check_open()
             d = torch.as_tensor(np.asarray(distances, dtype=np.float64))
-            k = len(self._state["candidates"])
+            k = len(self._candidates)
             if d.shape != (k, k):
                 raise ValueError(
                     f"Expected `distances` of shape ({k}, {k}) for {k} candidates, got "
                     f"{tuple(d.shape)}."
                 )
-            self._state["distances"] = d.tolist()
-            self._write()
+            info = self._write_distances(d)
+            self._commit([self._set_meta("distances_file", info)])
+            old = self._distances_file
+            self._distances_file, self._distances = info, d.clone()
+            if old is not None and old["file"] != info["file"]:
+                self.path.with_name(old["file"]).unlink(missing_ok=True)
 
     # ---------------------------------------------------------------- config
 
     @property
     def config(self) -> dict[str, Any]:
         """Recorded configuration (a decoded copy)."""
-        return _decode(json.loads(json.dumps(self._state["config"])))
+        return _decode(json.loads(json.dumps(self._config)))
 
     def update_config(self, **values: Any) -> None:
         """Merge `values` into the recorded configuration."""
         with self._mutex:
             self._check_open()
-            self._state["config"].update(_encode(values))
-            self._write()
+            config = {**self._config, **_encode(values)}
+            self._commit([self._set_meta("config", config)])
+            self._config = config
 
     def reserve_seeds(self, n: int = 1) -> list[int]:
         """Hand out `n` episode seeds never handed out before by this state.
@@ -475,9 +800,9 @@ class SelectionStore:
             raise ValueError(f"Expected `n` to be a positive integer, got {n!r}.")
         with self._mutex:
             self._check_open()
-            start = int(self._state.get("next_seed", 0))
-            self._state["next_seed"] = start + n
-            self._write()
+            start = self._next_seed
+            self._commit([self._set_meta("next_seed", start + n)])
+            self._next_seed = start + n
             return list(range(start, start + n))
 
     # ---------------------------------------------------------- observations
@@ -485,10 +810,10 @@ class SelectionStore:
     @property
     def observations(self) -> tuple[Observation, ...]:
         """The observation log, in the order it was recorded."""
-        return tuple(Observation(**o) for o in self._state["observations"])
+        return tuple(self._observations)
 
     def __len__(self) -> int:
-        return len(self._state["observations"])
+        return len(self._observations)
 
     def __contains__(self, observation_id: object) -> bool:
         return observation_id in self._obs_index
@@ -502,7 +827,7 @@ class SelectionStore:
         observation_id: str | None = None,
         info: Mapping[str, Any] | None = None,
     ) -> Observation:
-        """Append one episodic return to the log and write the state to disk.
+        """Append one episodic return to the log, durably.
 
         Args:
             candidate: id or index of the candidate that ran the episode.
@@ -522,7 +847,7 @@ class SelectionStore:
         with self._mutex:
             self._check_open()
             idx = self.index(candidate)
-            cid = self._state["candidates"][idx]["id"]
+            cid = self._candidates[idx]["id"]
             val = float(value.item() if isinstance(value, torch.Tensor) else value)
             if not math.isfinite(val):
                 raise ValueError(
@@ -536,26 +861,36 @@ class SelectionStore:
             seed = None if seed is None else int(seed)
             oid = uuid.uuid4().hex if observation_id is None else str(observation_id)
             if oid in self._obs_index:
-                existing = Observation(**self._state["observations"][self._obs_index[oid]])
-                if (existing.candidate, existing.value, existing.seed) != (cid, val, seed):
-                    raise ValueError(
-                        f"Observation id {oid!r} is already recorded for candidate "
-                        f"{existing.candidate!r} "
-                        f"with value {existing.value} and seed {existing.seed}, got candidate "
-                        f"{cid!r}, value "
-                        f"{val}, seed {seed}; observation ids must be unique per episode."
-                    )
-                return existing
+                return self._same_as_logged(self._observations[self._obs_index[oid]], cid, val, seed)
             obs = Observation(oid, cid, idx, val, seed, _now(), _encode(dict(info or {})))
-            self._state["observations"].append(obs.to_dict())
-            self._obs_index[oid] = len(self._state["observations"]) - 1
-            try:
-                self._write()
-            except BaseException:
-                self._state["observations"].pop()
-                del self._obs_index[oid]
-                raise
+            cursor = self._commit(
+                [
+                    (
+                        f"INSERT OR IGNORE INTO observations ({_OBS_COLUMNS}) "
+                        "VALUES (?, ?, ?, ?, ?, ?, ?)",
+                        (oid, cid, idx, val, seed, obs.timestamp, _dumps(obs.info)),
+                    )
+                ]
+            )
+            if cursor.rowcount == 0:  # in the file but not in memory: cannot happen to an owner
+                row = self._conn.execute(
+                    f"SELECT {_OBS_COLUMNS} FROM observations WHERE id = ?", (oid,)
+                ).fetchone()
+                return self._same_as_logged(_observation(row), cid, val, seed)
+            self._obs_index[oid] = len(self._observations)
+            self._observations.append(obs)
             return obs
+
+    @staticmethod
+    def _same_as_logged(existing: Observation, cid: str, val: float, seed: int | None) -> Observation:
+        if (existing.candidate, existing.value, existing.seed) != (cid, val, seed):
+            raise ValueError(
+                f"Observation id {existing.id!r} is already recorded for candidate "
+                f"{existing.candidate!r} with value {existing.value} and seed {existing.seed}, "
+                f"got candidate {cid!r}, value {val}, seed {seed}; observation ids must be "
+                "unique per episode."
+            )
+        return existing
 
     def replay(self, selector: Any, *, start: int = 0) -> int:
         """Feed the logged returns to `selector.observe(index, value)`, in order.
@@ -568,9 +903,9 @@ class SelectionStore:
         Returns:
             The number of observations replayed.
         """
-        records = self._state["observations"][start:]
+        records = self._observations[start:]
         for record in records:
-            selector.observe(record["index"], record["value"])
+            selector.observe(record.index, record.value)
         return len(records)
 
     # ------------------------------------------------------- selector state
@@ -583,22 +918,23 @@ class SelectionStore:
         """
         with self._mutex:
             self._check_open()
-            obs = self._state["observations"]
-            self._state["selector_state"] = {
+            obs = self._observations
+            snap = {
                 "observations": len(obs),
-                "last_observation_id": obs[-1]["id"] if obs else None,
+                "last_observation_id": obs[-1].id if obs else None,
                 "state_dict": _encode(state_dict),
             }
-            self._write()
+            self._commit([self._set_meta("selector_state", snap)])
+            self._selector_state = snap
 
     @property
     def selector_state(self) -> dict[str, Any] | None:
         """The last selector snapshot, decoded, if it is in sync with the log; else `None`."""
-        snap = self._state.get("selector_state")
+        snap = self._selector_state
         if snap is None:
             return None
-        obs = self._state["observations"]
+        obs = self._observations
         in_sync = snap["observations"] == len(obs) and snap["last_observation_id"] == (
-            obs[-1]["id"] if obs else None
+            obs[-1].id if obs else None
         )
         return _decode(snap["state_dict"]) if in_sync else None
