@@ -58,7 +58,7 @@ def bench_new(directory: Path, k: int, n: int, seed: int) -> dict:
         t = time.perf_counter()
         store.set_distances(dist)
         distances_s = time.perf_counter() - t
-        for i in range(n):
+        for _ in range(n):
             t = time.perf_counter()
             (s,) = store.reserve_seeds(1)
             t1 = time.perf_counter()

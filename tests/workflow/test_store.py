@@ -174,7 +174,7 @@ def test_records_never_rewrite_the_distances_or_the_log(tmp_path):
     # a distances file changed behind the store's back is refused, not silently used
     dist_file.write_bytes(dist_file.read_bytes()[:-8] + b"\x00" * 8)
     with SelectionStore(path) as store, pytest.raises(StateCorruptError, match="other content"):
-        store.distances
+        _ = store.distances
 
 
 def test_migrates_a_version_1_json_state(tmp_path):
@@ -185,9 +185,7 @@ def test_migrates_a_version_1_json_state(tmp_path):
     def check(store):
         assert store.candidate_ids == ["step-100", "step-200", "step-300"]
         assert [c["ope"] for c in store.candidates] == [12.5, 20.0, None]
-        assert torch.equal(
-            store.distances, torch.tensor(legacy["distances"], dtype=torch.float64)
-        )
+        assert torch.equal(store.distances, torch.tensor(legacy["distances"], dtype=torch.float64))
         assert [(o.id, o.index, o.value, o.seed, o.info["length"]) for o in store.observations] == [
             ("episode-0", 0, 10.0, 0, 100),
             ("episode-1", 1, 21.5, 1, 101),
@@ -376,7 +374,6 @@ def test_seeds_selector_snapshot_and_errors(tmp_path):
     bad.write_text("{torn")
     with pytest.raises(StateCorruptError):
         SelectionStore(bad)
-
 
 
 def test_real_selector_replay_and_snapshot(tmp_path):

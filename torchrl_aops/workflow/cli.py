@@ -58,6 +58,22 @@ def _probability(value: float | None) -> float | None:
     return value
 
 
+def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
+    if value not in choices:
+        raise typer.BadParameter(f"expected one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _backend_args(backend: str, address: str | None, episode_timeout: float | None) -> dict:
+    options = {k: v for k, v in (("address", address), ("episode_timeout", episode_timeout)) if v}
+    if options and backend != "ray":
+        raise typer.BadParameter(
+            f"{' and '.join('--' + k.replace('_', '-') for k in options)} need --backend ray",
+            param_hint="--backend",
+        )
+    return {"backend": backend, "backend_options": options or None}
+
+
 def _gamma(value: float) -> float:
     if not 0.0 <= value < 1.0:
         raise typer.BadParameter(f"expected a discount in [0, 1), got {value}")
@@ -129,6 +145,24 @@ def select(
         help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
     ),
     workers: int = typer.Option(1, "--workers", min=1, help="Episodes run in parallel."),
+    backend: str = typer.Option(
+        "thread",
+        "--backend",
+        callback=lambda v: _choice(v, ("thread", "process", "ray"), "--backend"),
+        help="Where episodes run: thread, process or ray (Ray actors; the `ray` extra).",
+    ),
+    address: str | None = typer.Option(
+        None,
+        "--address",
+        help="--backend ray: 'auto' (the cluster of `ray start --head`) or HOST:PORT; "
+        "default: a local Ray started for this run.",
+    ),
+    episode_timeout: float | None = typer.Option(
+        None,
+        "--episode-timeout",
+        min=0.001,
+        help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
+    ),
     gamma: float = Gamma,
     seed: int = Seed,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
@@ -161,6 +195,7 @@ def select(
             progress=progress,
             fqe_kwargs=fqe_kwargs,
             max_steps=max_steps,
+            **_backend_args(backend, address, episode_timeout),
         )
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None

@@ -207,6 +207,8 @@ def select_checkpoints(
     selector_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     true_values: Sequence[float] | None = None,
+    backend: str = "thread",
+    backend_options: Mapping[str, Any] | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -235,6 +237,13 @@ def select_checkpoints(
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
         max_steps: cap on episode length (`None`: until the env is done).
         true_values: known values of the candidates, for the report's regret.
+        backend: where episodes run: `"thread"` (`env.rollout` in threads of
+            this process), `"process"` (`torchrl.collectors.Evaluator`
+            child processes) or `"ray"` (Ray actors, the `ray` extra; see
+            :class:`torchrl_aops.integrations.ray.RayRolloutBackend`). Every
+            backend refills a worker as soon as its episode ends.
+        backend_options: options of the `"ray"` backend (`address`,
+            `episode_timeout`, ...).
 
     Returns:
         A :class:`SelectionResult`.
@@ -332,7 +341,7 @@ def select_checkpoints(
 
         t = time.perf_counter()
         stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
+        runner = _runner(env, env_factory, backend, backend_options, gamma, max_steps, workers)
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
                 running: dict[int, int] = {}  # request position -> policy index
@@ -387,6 +396,7 @@ def select_checkpoints(
             "checkpoint_dir": str(Path(checkpoint_dir).absolute()),
             "stop_when_confident": stop_when_confident,
             "workers": workers,
+            "backend": backend,
         },
     )
     k = selector.recommend()
@@ -406,6 +416,32 @@ def select_checkpoints(
         timings=timings,
         selector=selector,
     )
+
+
+_BACKENDS = ("thread", "process", "ray")
+
+
+def _runner(env, env_factory, backend, backend_options, gamma, max_steps, workers) -> RolloutRunner:
+    if backend not in _BACKENDS:
+        raise ValueError(f"Expected `backend` to be one of {_BACKENDS}, got {backend!r}.")
+    if backend_options and backend != "ray":
+        raise ValueError(
+            f"Expected no `backend_options` for backend={backend!r}, got {sorted(backend_options)}."
+        )
+    common = dict(gamma=gamma, max_steps=max_steps, num_workers=workers)
+    if backend == "process":
+        return RolloutRunner(
+            env_factory, backend="evaluator", evaluator_backend="process", **common
+        )
+    if backend == "ray":
+        # An env name travels as a string: each Ray worker resolves it itself.
+        return RolloutRunner(
+            env if isinstance(env, str) else env_factory,
+            backend="ray",
+            backend_options=dict(backend_options or {}),
+            **common,
+        )
+    return RolloutRunner(env_factory, **common)
 
 
 def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:

@@ -14,6 +14,12 @@ it completes, so n workers can serve the n suggestions of
 Environments come from a zero-argument factory, or from a name such as
 `"gymnasium:CartPole-v1"` resolved by
 :func:`torchrl_aops.workflow.factories.resolve_env` (this module imports no simulator).
+
+Other backends plug in by name through the entry-point group
+`torchrl_aops.rollout_backends` (this package registers `"ray"`, Ray actors
+from :mod:`torchrl_aops.integrations.ray`, behind the `ray` extra), or as an
+object: anything with `run_many(runner, requests)` and `close()` (see
+:class:`RolloutBackend`). This module imports none of them.
 """
 
 from __future__ import annotations
@@ -26,7 +32,8 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any, Literal
+from importlib.metadata import entry_points
+from typing import Any, Literal, Protocol, runtime_checkable
 
 import torch
 from tensordict import TensorDictBase
@@ -34,9 +41,18 @@ from torch import nn
 
 from .factories import resolve_env
 
-__all__ = ["EpisodeResult", "RolloutRunner", "discounted_return"]
+__all__ = [
+    "BACKEND_ENTRY_POINT_GROUP",
+    "EpisodeResult",
+    "RolloutBackend",
+    "RolloutRunner",
+    "discounted_return",
+    "rollout_backends",
+]
 
-Backend = Literal["rollout", "evaluator"]
+BACKEND_ENTRY_POINT_GROUP = "torchrl_aops.rollout_backends"
+
+Backend = Literal["rollout", "evaluator"] | str
 EvaluatorBackend = Literal["thread", "process"]
 NestedKey = str | tuple[str, ...]
 
@@ -115,6 +131,53 @@ def _episode_stats(
         truncated = bool(truncated_flags[-1].any())
     undiscounted = float(rewards.detach().to(torch.float64).sum())
     return discounted_return(rewards, gamma), undiscounted, length, truncated
+
+
+@runtime_checkable
+class RolloutBackend(Protocol):
+    """Where the episodes of :meth:`RolloutRunner.run_many` run, when not in this process.
+
+    A backend receives the runner (its `env_spec`, `gamma`, `max_steps`,
+    `exploration_type`, `reward_key` and `num_workers` say what to run) and
+    the request iterator, and yields `(position, EpisodeResult)` as episodes
+    finish. It must draw the next request only when a worker is free and
+    after the caller has received the result that freed it (so the caller
+    chooses each next policy from every return observed so far), and must
+    yield each position exactly once, retrying a failed worker's episode with
+    the same seed.
+    """
+
+    def run_many(
+        self, runner: RolloutRunner, requests: Iterator[tuple[Callable, int]]
+    ) -> Iterator[tuple[int, EpisodeResult]]:
+        """Run the requests; yield `(position, result)` as each one completes."""
+        ...
+
+    def close(self) -> None:
+        """Release the workers."""
+        ...
+
+
+def rollout_backends() -> dict[str, Any]:
+    """The backends registered under `torchrl_aops.rollout_backends`, by lower-cased name."""
+    return {ep.name.lower(): ep for ep in entry_points(group=BACKEND_ENTRY_POINT_GROUP)}
+
+
+def _plugin_backend(name: str, runner: RolloutRunner, options: dict[str, Any]) -> RolloutBackend:
+    registered = rollout_backends()
+    if name.lower() not in registered:
+        names = ", ".join(repr(n) for n in ("rollout", "evaluator", *sorted(registered)))
+        raise ValueError(
+            f"Expected `backend` to be one of {names} or a backend object, got {name!r}."
+        )
+    try:
+        factory = registered[name.lower()].load()
+    except ImportError as err:
+        raise ValueError(
+            f"Rollout backend {name!r} needs a package that is not installed ({err}); install "
+            f"it with `pip install torchrl_aops[{name.lower()}]`."
+        ) from err
+    return factory(runner, **options)
 
 
 class _RolloutWorker:
@@ -264,6 +327,13 @@ class RolloutRunner:
         num_workers: parallel workers of :meth:`run_many`, each with its own env.
         exploration_type: exploration mode of the policy during episodes.
         reward_key: where the reward is in the trajectory.
+        backend_options: keyword arguments of a plugin backend's factory
+            (for `backend="ray"`: `address`, `episode_timeout`, ... see
+            :class:`torchrl_aops.integrations.ray.RayRolloutBackend`).
+
+    `backend` may also be a registered plugin name such as `"ray"` (workers
+    elsewhere; `env_factory` is then best given as an env name, which each
+    worker resolves itself) or a :class:`RolloutBackend` object.
 
     Examples:
         >>> import torch
@@ -283,14 +353,16 @@ class RolloutRunner:
         *,
         gamma: float = 0.99,
         max_steps: int | None = None,
-        backend: Backend = "rollout",
+        backend: Backend | RolloutBackend = "rollout",
         evaluator_backend: EvaluatorBackend = "thread",
         num_workers: int = 1,
         exploration_type: Any = None,
         reward_key: NestedKey = ("next", "reward"),
+        backend_options: dict[str, Any] | None = None,
     ) -> None:
         from torchrl.envs.utils import ExplorationType
 
+        self.env_spec: Callable[[], Any] | str = env_factory
         if isinstance(env_factory, str):
             env_factory = resolve_env(env_factory)
         if not callable(env_factory):
@@ -299,8 +371,22 @@ class RolloutRunner:
                 "env name "
                 f"like 'gymnasium:CartPole-v1', got {type(env_factory).__name__}."
             )
-        if backend not in ("rollout", "evaluator"):
-            raise ValueError(f"Expected `backend` to be 'rollout' or 'evaluator', got {backend!r}.")
+        plugin = None
+        if not isinstance(backend, str):
+            if not isinstance(backend, RolloutBackend):
+                raise TypeError(
+                    "Expected `backend` to be a name ('rollout', 'evaluator', 'ray', ...) or an "
+                    f"object with run_many(runner, requests) and close(), got "
+                    f"{type(backend).__name__}."
+                )
+            plugin = backend
+        elif backend not in ("rollout", "evaluator"):
+            plugin = backend  # resolved below, once the runner's settings are set
+        elif backend_options:
+            raise ValueError(
+                f"Expected no `backend_options` for backend={backend!r}, got "
+                f"{sorted(backend_options)}."
+            )
         if evaluator_backend not in ("thread", "process"):
             raise ValueError(
                 "Expected `evaluator_backend` to be 'thread' or 'process', got "
@@ -324,6 +410,11 @@ class RolloutRunner:
             ExplorationType.DETERMINISTIC if exploration_type is None else exploration_type
         )
         self.reward_key = reward_key
+        self._plugin: RolloutBackend | None = None
+        if isinstance(plugin, str):
+            self._plugin = _plugin_backend(plugin, self, dict(backend_options or {}))
+        elif plugin is not None:
+            self._plugin = plugin
         self._idle: queue.SimpleQueue = queue.SimpleQueue()
         self._workers: list[Any] = []
         self._create_lock = threading.Lock()
@@ -379,6 +470,19 @@ class RolloutRunner:
 
     # -------------------------------------------------------------------- API
 
+    def start(self) -> None:
+        """Build the environments of all `num_workers` workers now, not at their first episode.
+
+        For `backend="rollout"` only (the others build theirs from the first policy).
+        """
+        if self.backend != "rollout" or self._plugin is not None:
+            raise ValueError(f"Expected backend='rollout' for `start`, got {self.backend!r}.")
+        with self._create_lock:
+            while len(self._workers) < self.num_workers:
+                worker = self._new_worker(None)
+                self._workers.append(worker)
+                self._idle.put(worker)
+
     def run(self, policy: Callable, seed: int) -> EpisodeResult:
         """Run one deterministic episode of `policy` from the state set by `seed`.
 
@@ -389,6 +493,9 @@ class RolloutRunner:
         Returns:
             The :class:`EpisodeResult`.
         """
+        if self._plugin is not None:
+            ((_, result),) = self.run_many([(policy, seed)])
+            return result
         return self._run_on_worker(policy, _check_seed(seed))
 
     def run_many(
@@ -412,6 +519,18 @@ class RolloutRunner:
             `(i, result)` as each episode completes, `i` being the position of
             the request in `requests`; completion order may differ from it.
         """
+        if self._closed:
+            raise ValueError("This RolloutRunner is closed; create a new one.")
+        if self._plugin is not None:
+            checked = ((policy, _check_seed(seed)) for policy, seed in requests)
+            for i, result in self._plugin.run_many(self, checked):
+                if not math.isfinite(result.discounted_return):
+                    raise ValueError(
+                        f"Expected a finite return, got {result.discounted_return} for seed "
+                        f"{result.seed}; check the environment's reward."
+                    )
+                yield i, result
+            return
         source = iter(requests)
         if self.num_workers == 1:
             for i, (policy, seed) in enumerate(source):
@@ -446,6 +565,8 @@ class RolloutRunner:
     def close(self) -> None:
         """Shut the workers and their environments down."""
         self._closed = True
+        if self._plugin is not None:
+            self._plugin.close()
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None

@@ -327,7 +327,9 @@ def _read_db(conn: sqlite3.Connection, path: Path) -> dict[str, Any]:
             f"Expected selection state version {FORMAT_VERSION} in {path}, got "
             f"{meta.get('version')!r}; upgrade torchrl_aops."
         )
-    candidates = [json.loads(r) for (r,) in conn.execute("SELECT record FROM candidates ORDER BY idx")]
+    candidates = [
+        json.loads(r) for (r,) in conn.execute("SELECT record FROM candidates ORDER BY idx")
+    ]
     observations = [
         _observation(row)
         for row in conn.execute(f"SELECT {_OBS_COLUMNS} FROM observations ORDER BY seq")
@@ -461,7 +463,9 @@ class SelectionStore:
             created = False
             if self.path.exists() and not _is_sqlite(self.path):
                 self._migrate(_read_legacy(self.path), source=None)
-            elif not self.path.exists() and migrate_from is not None and Path(migrate_from).exists():
+            elif (
+                not self.path.exists() and migrate_from is not None and Path(migrate_from).exists()
+            ):
                 source = Path(migrate_from).expanduser().absolute()
                 fd = _flock(source.with_name(source.name + ".lock"), source)
                 try:
@@ -545,7 +549,9 @@ class SelectionStore:
             with tmp.open("rb") as f:
                 os.fsync(f.fileno())
             json_file = self.path if source is None else source
-            kept = json_file.with_name(json_file.name + (".v1.bak" if source is None else ".migrated"))
+            kept = json_file.with_name(
+                json_file.name + (".v1.bak" if source is None else ".migrated")
+            )
             if source is None:
                 kept.unlink(missing_ok=True)
                 os.link(self.path, kept)  # the JSON stays readable under its new name
@@ -861,7 +867,9 @@ class SelectionStore:
             seed = None if seed is None else int(seed)
             oid = uuid.uuid4().hex if observation_id is None else str(observation_id)
             if oid in self._obs_index:
-                return self._same_as_logged(self._observations[self._obs_index[oid]], cid, val, seed)
+                return self._same_as_logged(
+                    self._observations[self._obs_index[oid]], cid, val, seed
+                )
             obs = Observation(oid, cid, idx, val, seed, _now(), _encode(dict(info or {})))
             cursor = self._commit(
                 [
@@ -882,7 +890,9 @@ class SelectionStore:
             return obs
 
     @staticmethod
-    def _same_as_logged(existing: Observation, cid: str, val: float, seed: int | None) -> Observation:
+    def _same_as_logged(
+        existing: Observation, cid: str, val: float, seed: int | None
+    ) -> Observation:
         if (existing.candidate, existing.value, existing.seed) != (cid, val, seed):
             raise ValueError(
                 f"Observation id {existing.id!r} is already recorded for candidate "

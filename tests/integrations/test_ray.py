@@ -1,0 +1,162 @@
+"""Tests for torchrl_aops.integrations.ray on a real local Ray cluster and real CartPole episodes."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs import GymEnv
+from torchrl.modules import OneHotCategorical, ProbabilisticActor
+
+from torchrl_aops.workflow.rollouts import RolloutRunner
+
+ray = pytest.importorskip("ray", reason="the `ray` extra is not installed")
+
+torch.set_num_threads(1)
+ENV = "gymnasium:CartPole-v1"
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def actor(seed: int) -> ProbabilisticActor:
+    torch.manual_seed(seed)
+    spec = GymEnv("CartPole-v1").action_spec
+    logits = TensorDictModule(nn.Linear(4, 2), in_keys=["observation"], out_keys=["logits"])
+    return ProbabilisticActor(
+        logits, in_keys=["logits"], out_keys=["action"], distribution_class=OneHotCategorical, spec=spec
+    )
+
+
+def local_returns(policies, requests):
+    with RolloutRunner(ENV, gamma=0.99, max_steps=200) as runner:
+        return [runner.run(policies[k], seed).discounted_return for k, seed in requests]
+
+
+def test_ray_returns_equal_local_returns_and_policies_ship_once(cluster):
+    policies = [actor(i) for i in range(3)]
+    requests = [(k % 3, 10 + k) for k in range(8)]
+    expected = local_returns(policies, requests)
+    with RolloutRunner(ENV, gamma=0.99, max_steps=200, num_workers=2, backend="ray") as runner:
+        got = dict(runner.run_many((policies[k], s) for k, s in requests))
+        stats = runner._plugin.worker_stats()
+        single = runner.run(policies[0], 10)
+    assert [got[i].discounted_return for i in range(len(requests))] == expected
+    assert [got[i].seed for i in range(len(requests))] == [s for _, s in requests]
+    assert single.discounted_return == expected[0]
+    assert sum(s["episodes"] for s in stats) == len(requests)
+    assert len({s["pid"] for s in stats}) == 2  # two actor processes
+    assert all(s["policies_fetched"] <= 3 for s in stats)  # once per candidate and actor
+
+
+def test_a_free_worker_is_refilled_before_a_slow_episode_ends(cluster):
+    policy = actor(0)
+    consumed = []
+    drawn_after = []  # results received when each request was drawn
+
+    def requests():
+        for j, seed in enumerate([100, 1, 2, 3, 4, 5]):
+            drawn_after.append(len(consumed))
+            yield policy, seed
+            assert j < 6
+
+    runner = RolloutRunner(
+        ENV,
+        max_steps=50,
+        num_workers=2,
+        backend="ray",
+        backend_options={"delays": {100: 6.0}},
+    )
+    try:
+        for i, res in runner.run_many(requests()):
+            consumed.append((i, res.seed))
+    finally:
+        runner.close()
+    # request 0 (slow) was running while the other worker went through the rest
+    assert [seed for _, seed in consumed][-1] == 100
+    assert sorted(i for i, _ in consumed) == list(range(6))
+    # each request past the first two was drawn right after one more result arrived
+    assert drawn_after == [0, 0, 1, 2, 3, 4]
+
+
+def test_killed_and_hung_workers_rerun_their_episode_with_the_same_seed(cluster):
+    policies = [actor(i) for i in range(2)]
+    requests = [(k % 2, 40 + k) for k in range(8)]
+    expected = local_returns(policies, requests)
+    runner = RolloutRunner(
+        ENV,
+        gamma=0.99,
+        max_steps=200,
+        num_workers=2,
+        backend="ray",
+        # seed 43 hangs on its first attempt (60 s): the timeout retries it; 44 is slow only
+        backend_options={"episode_timeout": 4.0, "delays": {43: 60.0, 44: 2.0}},
+    )
+    backend = runner._plugin
+    got = {}
+    killed = []
+    try:
+        for i, res in runner.run_many((policies[k], s) for k, s in requests):
+            assert i not in got  # each episode is reported once
+            got[i] = res
+            if not killed:
+                # kill a worker mid-run: whatever it runs is re-queued
+                victim = backend.actors[0]
+                ray.kill(victim, no_restart=True)
+                killed.append(victim)
+    finally:
+        runner.close()
+    assert sorted(got) == list(range(len(requests)))
+    assert [got[i].discounted_return for i in range(len(requests))] == expected
+    assert 43 in backend.retried_seeds and 44 not in backend.retried_seeds
+    assert backend.restarts == len(backend.retried_seeds) == 2  # the killed one and the hung one
+
+
+def test_a_failing_env_is_an_error_not_a_retry(cluster):
+    runner = RolloutRunner(ENV, max_steps=5, num_workers=1, backend="ray")
+    try:
+        with pytest.raises(ValueError, match="Expected `seed` to be a non-negative int"):
+            list(runner.run_many([(actor(0), -1)]))
+        with pytest.raises(ValueError, match="Expected `episode_timeout` to be positive"):
+            RolloutRunner(ENV, backend="ray", backend_options={"episode_timeout": 0})
+    finally:
+        runner.close()
+    with pytest.raises(ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator'"):
+        RolloutRunner(ENV, backend="slurm")
+
+
+def test_threads_backend_refills_the_same_way():
+    """The local thread backend draws the next request when a worker frees, too."""
+    policy = actor(0)
+    consumed, drawn_after = [], []
+    slow = threading.Event()
+
+    class SlowFirst:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, td):
+            if not slow.is_set():
+                slow.set()
+                time.sleep(3.0)
+            return self.inner(td)
+
+    def requests():
+        yield SlowFirst(policy), 100
+        for seed in range(1, 6):
+            drawn_after.append(len(consumed))
+            yield policy, seed
+
+    with RolloutRunner(ENV, max_steps=50, num_workers=2) as runner:
+        for i, res in runner.run_many(requests()):
+            consumed.append((i, res.seed))
+    assert consumed[-1] == (0, 100)
+    assert drawn_after == [0, 1, 2, 3, 4]
