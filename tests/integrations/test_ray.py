@@ -1,4 +1,4 @@
-"""Tests for torchrl_aops.integrations.ray on a real local Ray cluster and real CartPole episodes."""
+"""Tests for torchrl_aops.integrations.ray: a real local Ray cluster, real CartPole episodes."""
 
 from __future__ import annotations
 
@@ -32,7 +32,11 @@ def actor(seed: int) -> ProbabilisticActor:
     spec = GymEnv("CartPole-v1").action_spec
     logits = TensorDictModule(nn.Linear(4, 2), in_keys=["observation"], out_keys=["logits"])
     return ProbabilisticActor(
-        logits, in_keys=["logits"], out_keys=["action"], distribution_class=OneHotCategorical, spec=spec
+        logits,
+        in_keys=["logits"],
+        out_keys=["action"],
+        distribution_class=OneHotCategorical,
+        spec=spec,
     )
 
 
@@ -160,3 +164,69 @@ def test_threads_backend_refills_the_same_way():
             consumed.append((i, res.seed))
     assert consumed[-1] == (0, 100)
     assert drawn_after == [0, 1, 2, 3, 4]
+
+
+@pytest.mark.slow
+def test_cli_on_ray_driver_killed_then_resumed_loses_nothing(cluster, tmp_path):
+    """`select --backend ray --address ...` killed by SIGKILL, resumed: every episode once."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from aops_helpers import write_checkpoints, write_dataset
+    from typer.testing import CliRunner
+
+    from torchrl_aops.workflow.cli import app
+    from torchrl_aops.workflow.store import StateCorruptError, read_state
+
+    root = Path(__file__).resolve().parents[2]
+    write_checkpoints(tmp_path / "ckpt", num=4)
+    write_dataset(tmp_path / "data", frames=300)
+    out, budget = tmp_path / "out", 16
+
+    def args(extra):
+        return [
+            "select", str(tmp_path / "ckpt"),
+            "--policy-factory", str(root / "tests" / "aops_helpers.py") + ":make_policy",
+            "--env", str(root / "tests" / "aops_helpers.py") + ":slow_env",
+            "--dataset", str(tmp_path / "data"), "--budget", str(budget), "--out", str(out),
+            "--gamma", "0.9", "--num-states", "50", "--max-steps", "25", "--no-progress",
+            "--fqe-option", "num_steps=100", "--fqe-option", "hidden_sizes=[16]",
+            "--fqe-option", "num_bootstrap=2", "--fqe-option", "min_steps=50",
+            "--backend", "ray", "--workers", "2", *extra,
+        ]  # fmt: skip
+
+    address = ray.get_runtime_context().gcs_address
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "from torchrl_aops.workflow.cli import main; main()"]
+        + args(["--address", address]),
+        cwd=root,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+    )
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline:
+            try:
+                if len(read_state(out / "state.db")["observations"]) >= 3:
+                    break
+            except (FileNotFoundError, StateCorruptError, KeyError):
+                pass
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    before = read_state(out / "state.db")["observations"]
+    assert 3 <= len(before) < budget
+    res = CliRunner().invoke(app, args(["--resume"]))
+    assert res.exit_code == 0, res.output
+    after = read_state(out / "state.db")["observations"]
+    assert len(after) == budget and after[: len(before)] == before
+    assert len({o["id"] for o in after}) == budget and len({o["seed"] for o in after}) == budget
