@@ -11,6 +11,8 @@ on the others), then run `torchrl-aops select ... --backend ray --address auto
 
 from __future__ import annotations
 
+from .fqe import fit_fqe_sharded as fit_fqe_sharded
+from .fqe import shard_slices as shard_slices
 from .rollouts import RayRolloutBackend as RayRolloutBackend
 
-__all__ = ["RayRolloutBackend"]
+__all__ = ["RayRolloutBackend", "fit_fqe_sharded", "shard_slices"]
