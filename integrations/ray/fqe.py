@@ -30,7 +30,9 @@ from torchrl_aops.offline.fqe import FQE, FQEResult
 __all__ = ["fit_fqe_sharded", "shard_slices"]
 
 
-def shard_slices(k: int, *, shards: int | None = None, shard_size: int | None = None) -> list[slice]:
+def shard_slices(
+    k: int, *, shards: int | None = None, shard_size: int | None = None
+) -> list[slice]:
     """Contiguous slices of `range(k)`: `shards` of near-equal size, or of `shard_size` each.
 
     Examples:

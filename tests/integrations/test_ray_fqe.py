@@ -7,8 +7,8 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
-
 from torchrl_aops.integrations.ray.fqe import fit_fqe_sharded, shard_slices
+
 from torchrl_aops.offline.fqe import FQE
 
 torch.set_num_threads(1)

@@ -80,6 +80,9 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     path = Path(res.stdout.strip().splitlines()[-1])
     assert path.is_dir() and path.parent == inputs / "ckpt"
     assert "skipped: checkpoint-000000099999" in res.stderr
+    table = [line for line in res.stderr.splitlines() if line[:2] in ("  ", "* ")]
+    assert table[0].split()[:3] == ["candidate", "posterior", "P(best)"]
+    assert len(table) == 1 + 4 and sum(line.startswith("* ") for line in table) == 1
     report = json.loads((out / "report.json").read_text())
     assert report["num_candidates"] == 4 and report["num_rollouts"] == 5
     assert sum(c["num_rollouts"] for c in report["candidates"]) == 5
@@ -92,8 +95,9 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     low = _invoke(_select_args(inputs, out, budget=5, extra=["--resume", "--fail-below", "-1e9"]))
     assert low.exit_code == 0, low.output
 
-    rep = _invoke(["report", str(out)])
+    rep = _invoke(["report", str(out), "--top", "1"])
     assert rep.exit_code == 0 and rep.stdout.strip() == str(path)
+    assert "others: posterior mean" in rep.stderr  # the rest, in one line
 
 
 def test_fqe_and_fingerprint_commands(inputs, tmp_path):

@@ -70,3 +70,33 @@ def test_report_checks_lengths(tmp_path):
         write_report(sel, tmp_path, candidates=[{}])
     with pytest.raises(ValueError, match="3 `true_values`"):
         write_report(sel, tmp_path, true_values=[1.0])
+
+
+def test_report_at_sweep_scale_shows_the_top_and_the_rest(tmp_path):
+    """Many candidates: the plot and table show the top ones; report.json keeps all."""
+    from torchrl_aops.workflow.report import summary_table, top_candidates
+
+    k = 400
+    x = torch.linspace(0, 1, k, dtype=torch.float64).unsqueeze(-1)
+    true = torch.sin(6 * x.squeeze(-1))
+    sel = ActivePolicySelector(torch.cdist(x, x), ope=true + 0.1, seed=0)
+    for i in (10, 50, 120, 390, 50):
+        sel.observe(i, float(true[i]))
+    path = write_report(sel, tmp_path, max_candidates_plotted=40)
+    data = json.loads(path.read_text())
+    assert len(data["candidates"]) == k and data["candidates"][50]["num_rollouts"] == 2
+    png = (tmp_path / "report.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    width, height = int.from_bytes(png[16:20], "big"), int.from_bytes(png[20:24], "big")
+    assert width < 3000 and height < 1000, (width, height)  # not one bar per candidate
+    shown = top_candidates(data, 10)
+    rows = data["candidates"]
+    by_mean = sorted(range(k), key=lambda i: -rows[i]["posterior_mean"])[:10]
+    by_pbest = sorted(range(k), key=lambda i: -rows[i]["probability_best"])[:10]
+    assert set(shown) == set(by_mean) | set(by_pbest) | {data["recommendation"]["index"]}
+    table = summary_table(data, top=10).splitlines()
+    assert len(table) == 1 + len(shown) + 1
+    assert [line[:2] for line in table[1:-1]].count("* ") == 1  # the recommendation, marked
+    others = k - len(shown)
+    assert table[-1].strip().startswith(f"... {others} others: posterior mean")
+    assert f"rollouts {5 - sum(rows[i]['num_rollouts'] for i in shown)}" in table[-1]

@@ -114,6 +114,21 @@ Seed = typer.Option(
     0, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
 )
 ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
+Top = typer.Option(
+    10,
+    "--top",
+    min=0,
+    help="Candidates listed by posterior mean and by P(best) (the rest in one line); 0: none.",
+)
+
+
+def _print_table(report_path: Path, top: int) -> None:
+    from .report import summary_table
+
+    if top:
+        typer.echo(summary_table(json.loads(Path(report_path).read_text()), top=top), err=True)
+
+
 FqeOption = typer.Option(
     None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
 )
@@ -169,6 +184,7 @@ def select(
     max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Cap on episode length."),
     fqe_option: list[str] | None = FqeOption,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+    top: int = Top,
 ) -> None:
     """Pick the checkpoint to deploy: FQE + fingerprints, then active online rollouts.
 
@@ -201,6 +217,7 @@ def select(
         raise _fail(err) from None
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
+    _print_table(result.report_path, top)
     typer.echo(
         f"recommended {result.recommended} (posterior mean {result.posterior_mean:.4g} "
         f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
@@ -287,6 +304,7 @@ def fingerprint(
 @app.command()
 def report(
     out: Path = ReportOut,
+    top: int = Top,
 ) -> None:
     """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
 
@@ -302,6 +320,7 @@ def report(
         raise _fail(err) from None
     rec = records[selector.recommend()]
     data = json.loads(path.read_text())
+    _print_table(path, top)
     typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
     root = read_state(Path(out) / pipeline.STATE_FILE)["config"].get("checkpoint_dir")
     typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])

@@ -3,6 +3,13 @@
 The plot follows the qualitative figure of A-OPS (Konyushova et al., 2021):
 for each candidate, its OPE estimate, the returns observed online, and the
 posterior mean with one standard deviation; the recommendation is marked.
+
+A sweep of hundreds or thousands of checkpoints does not fit in one row of
+error bars: above `max_candidates_plotted` candidates the plot shows the top
+candidates (by posterior mean and by probability of being the best) and,
+beside them, the distribution of everyone's posterior mean and OPE value;
+:func:`summary_table` prints the same top rows and a line for the rest.
+`report.json` keeps every candidate either way.
 """
 
 from __future__ import annotations
@@ -14,7 +21,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-__all__ = ["report_data", "write_report"]
+__all__ = ["report_data", "summary_table", "top_candidates", "write_report"]
 
 FORMAT = "torchrl_aops.workflow.report"
 FORMAT_VERSION = 1
@@ -31,6 +38,71 @@ def _record(candidate: Any) -> dict[str, Any]:
     if hasattr(candidate, "to_dict"):
         return dict(candidate.to_dict())
     return dict(candidate)
+
+
+def top_candidates(data: Mapping[str, Any], top: int = 10) -> list[int]:
+    """Indices of the `top` best candidates by posterior mean and by P(best), merged.
+
+    The union, ordered by posterior mean (best first); the recommendation is
+    always in it.
+
+    Examples:
+        >>> rows = [{"index": i, "posterior_mean": m, "probability_best": p}
+        ...         for i, (m, p) in enumerate([(1.0, 0.1), (3.0, 0.2), (2.0, 0.7)])]
+        >>> top_candidates({"candidates": rows, "recommendation": {"index": 1}}, top=1)
+        [1, 2]
+    """
+    rows = data["candidates"]
+    by_mean = sorted(range(len(rows)), key=lambda i: -rows[i]["posterior_mean"])[:top]
+    by_pbest = sorted(range(len(rows)), key=lambda i: -rows[i]["probability_best"])[:top]
+    chosen = set(by_mean) | set(by_pbest) | {int(data["recommendation"]["index"])}
+    return sorted(chosen, key=lambda i: -rows[i]["posterior_mean"])
+
+
+def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
+    """A text table of the top candidates (see :func:`top_candidates`) and a line for the rest.
+
+    Args:
+        data: the content of `report.json` (:func:`report_data`).
+        top: candidates taken by posterior mean and by probability of being best.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> x = torch.linspace(0, 1, 50).unsqueeze(-1)
+        >>> sel = ActivePolicySelector(torch.cdist(x, x), ope=torch.linspace(0, 1, 50), seed=0)
+        >>> lines = summary_table(report_data(sel), top=2).splitlines()
+        >>> len(lines) <= 1 + 5 + 1, lines[-1].split()[2]  # header, top rows, the rest
+        (True, 'others:')
+    """
+    rows = data["candidates"]
+    shown = top_candidates(data, top)
+    rec = int(data["recommendation"]["index"])
+    name_w = max([9] + [len(str(rows[i]["name"])) for i in shown])
+    lines = [
+        f"{'':2}{'candidate':<{name_w}}  {'posterior':>17}  {'P(best)':>7}  {'OPE':>9}  "
+        f"{'rollouts':>8}  {'mean return':>11}"
+    ]
+    for i in shown:
+        r = rows[i]
+        ope = r["ope"] if isinstance(r["ope"], (int, float)) else None
+        mean_ret = r["mean_return"]
+        lines.append(
+            f"{'*' if i == rec else ' ':2}{str(r['name']):<{name_w}}  "
+            f"{r['posterior_mean']:>9.4g} ± {r['posterior_std']:<6.3g}  "
+            f"{r['probability_best']:>7.3f}  {'-' if ope is None else f'{ope:.4g}':>9}  "
+            f"{r['num_rollouts']:>8d}  {'-' if mean_ret is None else f'{mean_ret:.4g}':>11}"
+        )
+    rest = [rows[i] for i in range(len(rows)) if i not in set(shown)]
+    if rest:
+        means = sorted(r["posterior_mean"] for r in rest)
+        lines.append(
+            f"{'':2}... {len(rest)} others: posterior mean {means[0]:.4g} .. "
+            f"{means[len(means) // 2]:.4g} (median) .. {means[-1]:.4g}, P(best) "
+            f"{sum(r['probability_best'] for r in rest):.3f} in all, rollouts "
+            f"{sum(r['num_rollouts'] for r in rest)}"
+        )
+    return "\n".join(lines)
 
 
 def report_data(
@@ -118,17 +190,57 @@ def report_data(
     }
 
 
-def _plot(data: dict[str, Any], path: Path) -> None:
+MAX_CANDIDATES_PLOTTED = 40
+
+
+def _plot(
+    data: dict[str, Any], path: Path, *, max_candidates: int = MAX_CANDIDATES_PLOTTED
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure  # no pyplot: no global figure state
 
-    rows = data["candidates"]
+    every = data["candidates"]
+    if len(every) <= max_candidates:
+        fig = Figure(figsize=(max(6.0, 0.45 * len(every) + 2), 4.2), dpi=110)
+        _plot_candidates(fig.subplots(), data, list(range(len(every))))
+    else:
+        shown = top_candidates(data, max(1, max_candidates // 4))
+        fig = Figure(figsize=(max(9.0, 0.45 * len(shown) + 6), 4.6), dpi=110)
+        ax, hist = fig.subplots(1, 2, gridspec_kw={"width_ratios": [max(3, len(shown) // 3), 2]})
+        _plot_candidates(ax, data, shown)
+        ax.set_title(
+            f"A-OPS: top {len(shown)} of {len(every)} candidates (by posterior mean and "
+            f"P(best)), {data['num_rollouts']} rollouts",
+            fontsize=9,
+        )
+        means = [r["posterior_mean"] for r in every]
+        hist.hist(means, bins=40, color="tab:blue", alpha=0.6, label="posterior mean")
+        opes = [r["ope"] for r in every if isinstance(r["ope"], (int, float))]
+        if opes:
+            hist.hist(opes, bins=40, color="tab:gray", alpha=0.5, label="OPE (FQE)")
+        for i in shown:
+            hist.axvline(every[i]["posterior_mean"], color="tab:blue", lw=0.5, alpha=0.6)
+        hist.axvline(
+            every[data["recommendation"]["index"]]["posterior_mean"],
+            color="tab:green",
+            lw=2,
+            label="recommended",
+        )
+        hist.set_xlabel("discounted return")
+        hist.set_ylabel("candidates")
+        hist.set_title(f"all {len(every)} candidates", fontsize=9)
+        hist.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path)
+
+
+def _plot_candidates(ax: Any, data: dict[str, Any], shown: list[int]) -> None:
+    """Error bars of the candidates `shown` (indices into `data["candidates"]`), in that order."""
+    rows = [data["candidates"][i] for i in shown]
     k_total = len(rows)
     xs = list(range(k_total))
-    fig = Figure(figsize=(max(6.0, 0.45 * k_total + 2), 4.2), dpi=110)
-    ax = fig.subplots()
     mean = [r["posterior_mean"] for r in rows]
     std = [r["posterior_std"] for r in rows]
     ax.errorbar(
@@ -164,18 +276,16 @@ def _plot(data: dict[str, Any], path: Path) -> None:
             color="black",
             label="true value",
         )
-    rec = data["recommendation"]["index"]
+    rec = shown.index(data["recommendation"]["index"])
     ax.axvspan(rec - 0.45, rec + 0.45, color="tab:green", alpha=0.15, label="recommended")
     ax.set_xlabel("candidate")
     ax.set_ylabel("discounted return")
     ax.set_title(f"A-OPS: {data['num_rollouts']} rollouts over {k_total} candidates")
     ax.set_xticks(xs)
-    if k_total <= 30:
+    if k_total <= MAX_CANDIDATES_PLOTTED:
         labels = [str(r["step"]) if r.get("step") is not None else str(r["index"]) for r in rows]
         ax.set_xticklabels(labels, rotation=60 if k_total > 10 else 0, fontsize=8)
     ax.legend(fontsize=8, loc="best")
-    fig.tight_layout()
-    fig.savefig(path)
 
 
 def write_report(
@@ -187,6 +297,7 @@ def write_report(
     true_values: Sequence[float] | None = None,
     metadata: Mapping[str, Any] | None = None,
     plot: bool = True,
+    max_candidates_plotted: int = MAX_CANDIDATES_PLOTTED,
 ) -> Path:
     """Write `out_dir/report.json` and (with matplotlib) `out_dir/report.png`.
 
@@ -201,6 +312,8 @@ def write_report(
         true_values: known values of the candidates (benchmarks), for regret.
         metadata: extra JSON-compatible fields under `"metadata"`.
         plot: also write `report.png`.
+        max_candidates_plotted: above this many candidates the plot shows
+            the top ones and the distribution of all (`report.json` keeps all).
 
     Returns:
         The path of `report.json`. Per candidate it holds the OPE value and
@@ -226,5 +339,5 @@ def write_report(
     tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
     os.replace(tmp, path)
     if plot:
-        _plot(data, out / "report.png")
+        _plot(data, out / "report.png", max_candidates=max_candidates_plotted)
     return path
