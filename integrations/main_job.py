@@ -132,17 +132,31 @@ def uniform_baseline(
         The index of the best mean return (`None` when `budget` is 0) and the
         returns of each policy.
     """
+    from torchrl_aops.workflow.loop import episode_seed, run_episodes
     from torchrl_aops.workflow.rollouts import RolloutRunner
 
     order = torch.randperm(len(policies), generator=torch.Generator().manual_seed(seed)).tolist()
     returns: list[list[float]] = [[] for _ in policies]
+    count = {"chosen": 0, "seeded": 0, "done": 0}
+
+    def choose(pending: list[int]) -> int:
+        count["chosen"] += 1
+        return order[(count["chosen"] - 1) % len(order)]
+
+    def next_seed() -> int:
+        count["seeded"] += 1
+        return _UNIFORM_SEED_OFFSET + episode_seed(seed, count["seeded"] - 1)
+
+    def record(k: int, res: Any) -> None:
+        returns[k].append(res.discounted_return)
+        count["done"] += 1
+        if log is not None and (count["done"] % 5 == 0 or count["done"] == budget):
+            log(f"uniform: {count['done']}/{budget} episodes")
+
     with RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps) as runner:
-        for n in range(budget):
-            k = order[n % len(order)]
-            res = runner.run(policies[k], seed=_UNIFORM_SEED_OFFSET + seed * 100_003 + n)
-            returns[k].append(res.discounted_return)
-            if log is not None and ((n + 1) % 5 == 0 or n + 1 == budget):
-                log(f"uniform: {n + 1}/{budget} episodes")
+        run_episodes(
+            runner, policies, budget=budget, choose=choose, next_seed=next_seed, record=record
+        )
     means = [sum(r) / len(r) if r else float("-inf") for r in returns]
     best = max(range(len(means)), key=means.__getitem__) if budget else None
     return best, returns

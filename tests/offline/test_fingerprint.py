@@ -12,7 +12,8 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-from torchrl_aops.offline.fingerprint import PolicyFingerprint, parameter_hash
+from torchrl_aops.offline.fingerprint import PolicyFingerprint
+from torchrl_aops.offline.weights import policy_weights_hash
 
 
 def _linear_policy(in_dim: int, out_dim: int, seed: int) -> TensorDictModule:
@@ -137,8 +138,8 @@ def test_cache_computes_one_new_row_per_new_checkpoint():
 
 def test_parameter_hash_tracks_weights():
     a, b = _linear_policy(3, 2, 0), _linear_policy(3, 2, 0)
-    assert parameter_hash(a) == parameter_hash(b)
-    assert parameter_hash(a) != parameter_hash(_linear_policy(3, 2, 1))
+    assert policy_weights_hash(a) == policy_weights_hash(b)
+    assert policy_weights_hash(a) != policy_weights_hash(_linear_policy(3, 2, 1))
 
 
 def test_state_dict_round_trip_keeps_states(tmp_path):

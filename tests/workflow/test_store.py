@@ -224,20 +224,12 @@ def test_sigkill_mid_run_loses_nothing_and_counts_nothing_twice(tmp_path):
         assert len(sel.calls) == n_before + 20
 
 
-def test_seeds_selector_snapshot_and_errors(tmp_path):
+def test_seeds_and_errors(tmp_path):
     path = tmp_path / "state.json"
     with SelectionStore(path) as store:
         assert store.reserve_seeds(3) == [0, 1, 2]
         store.add_candidates([{"id": "a"}])
-        assert store.selector_state is None
-        store.save_selector_state({"w": torch.arange(4.0).reshape(2, 2), "step": 1})
-        snap = store.selector_state
-        assert (
-            torch.equal(snap["w"], torch.arange(4.0).reshape(2, 2))
-            and snap["w"].dtype == torch.float32
-        )
         store.record("a", 1.0)
-        assert store.selector_state is None  # stale once the log moved on
         with pytest.raises(
             ValueError, match="Expected `value` to be finite, got nan for candidate 'a'"
         ):
@@ -275,7 +267,7 @@ def test_seeds_selector_snapshot_and_errors(tmp_path):
         SelectionStore(bad)
 
 
-def test_real_selector_replay_and_snapshot(tmp_path):
+def test_real_selector_replay(tmp_path):
     selector = pytest.importorskip("torchrl_aops.selection.selector")
     d = torch.tensor([[0.0, 0.3, 1.0], [0.3, 0.0, 0.8], [1.0, 0.8, 0.0]], dtype=torch.float64)
     path = tmp_path / "state.json"
@@ -289,7 +281,6 @@ def test_real_selector_replay_and_snapshot(tmp_path):
             k = live.suggest()
             store.record(k, value, seed=seed)
             live.observe(k, value)
-        store.save_selector_state(live.state_dict())
     with SelectionStore(path) as store:
         ope = [c["ope"] for c in store.candidates]
         replayed = selector.ActivePolicySelector(
@@ -297,9 +288,3 @@ def test_real_selector_replay_and_snapshot(tmp_path):
         )
         assert store.replay(replayed) == 4
         assert replayed.history == live.history
-        restored = selector.ActivePolicySelector(
-            store.distances, ope=ope, names=store.candidate_ids
-        )
-        restored.load_state_dict(store.selector_state)
-        for a, b in zip(restored.posterior(), live.posterior(), strict=True):
-            torch.testing.assert_close(a, b)

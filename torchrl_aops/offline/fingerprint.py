@@ -12,7 +12,7 @@ policy's action on each sampled (or visited) state under ``"fingerprint"``.
 
 from __future__ import annotations
 
-import hashlib
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any, Literal, NamedTuple
@@ -24,6 +24,7 @@ from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.transforms import Transform
 
 from ..selection.distances import Metric, action_distances
+from .weights import policy_weights_hash
 
 __all__ = ["FingerprintCacheInfo", "PolicyFingerprint", "parameter_hash"]
 
@@ -47,22 +48,13 @@ class _MissingKeyError(KeyError):
 
 
 def parameter_hash(module: torch.nn.Module) -> str:
-    """SHA-1 of a module's class, structure, parameter and buffer values.
-
-    Two modules with the same architecture and weights hash equal; any change
-    of a weight changes the hash.
-    """
-    h = hashlib.sha1()
-    h.update(type(module).__qualname__.encode())
-    h.update(repr(module).encode())
-    for name, t in module.state_dict().items():
-        if not isinstance(t, torch.Tensor):
-            h.update(f"{name}={t!r}".encode())
-            continue
-        t = t.detach().cpu().reshape(-1).contiguous()
-        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
+    """Deprecated: use :func:`torchrl_aops.offline.weights.policy_weights_hash` (goes in 0.3)."""
+    warnings.warn(
+        "`parameter_hash` is deprecated; use `torchrl_aops.offline.weights.policy_weights_hash`.",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return policy_weights_hash(module)
 
 
 def _stored_data(data) -> TensorDictBase:
@@ -103,7 +95,8 @@ class PolicyFingerprint(Transform):
     Policies run under ``set_exploration_type(ExplorationType.DETERMINISTIC)``
     and ``torch.no_grad()`` on batches of `batch_size` states. The actions of
     each policy on the fitted states are cached under a hash of its class,
-    structure and weights (:func:`parameter_hash`), so fingerprinting one new
+    structure and weights
+    (:func:`~torchrl_aops.offline.weights.policy_weights_hash`), so fingerprinting one new
     checkpoint next to `K` known ones runs one policy, not `K + 1`
     (:meth:`cache_info`). Refitting clears the cache.
 
@@ -334,7 +327,7 @@ class PolicyFingerprint(Transform):
         states = self._check_fitted()
         rows = []
         for i, p in enumerate(self._check_policies(policies)):
-            key = parameter_hash(p) if isinstance(p, torch.nn.Module) else None
+            key = policy_weights_hash(p) if isinstance(p, torch.nn.Module) else None
             if key is not None and key in self._cache:
                 self._hits += 1
                 self._cache.move_to_end(key)

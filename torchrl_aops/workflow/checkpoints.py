@@ -22,7 +22,6 @@ a :class:`CheckpointSkippedWarning` naming the file and the reason.
 from __future__ import annotations
 
 import fnmatch
-import hashlib
 import os
 import re
 import warnings
@@ -34,6 +33,7 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from ..offline.weights import policy_weights_hash
 from .factories import resolve_factory
 
 __all__ = [
@@ -134,36 +134,6 @@ class ScanResult:
 
 class _Skip(Exception):
     """Internal: this checkpoint is unusable for the stated reason."""
-
-
-def policy_weights_hash(state_dict: Mapping[str, torch.Tensor]) -> str:
-    """SHA-256 of a state dict: keys, dtypes, shapes and raw bytes, in key order.
-
-    Args:
-        state_dict: mapping from parameter name to tensor.
-
-    Returns:
-        The 64-character hex digest; equal weights give equal digests whatever
-        the file format they came from.
-
-    Examples:
-        >>> import torch
-        >>> a = policy_weights_hash({"w": torch.zeros(2)})
-        >>> a == policy_weights_hash({"w": torch.zeros(2)})
-        True
-        >>> a == policy_weights_hash({"w": torch.ones(2)})
-        False
-    """
-    digest = hashlib.sha256()
-    for key in sorted(state_dict):
-        value = state_dict[key]
-        if not isinstance(value, torch.Tensor):
-            continue
-        tensor = value.detach().to("cpu").contiguous().reshape(-1)
-        digest.update(key.encode())
-        digest.update(f"|{tensor.dtype}|{tuple(value.shape)}|".encode())
-        digest.update(bytes(tensor.view(torch.uint8).numpy()))
-    return digest.hexdigest()
 
 
 def _is_tensor_state_dict(obj: Any) -> bool:

@@ -25,6 +25,7 @@ from torchrl.trainers import TrainerHookBase
 
 from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
+from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
@@ -263,11 +264,19 @@ class ActivePolicySelectorHook(TrainerHookBase):
             self._runner = RolloutRunner(
                 self.env_factory, gamma=self.gamma, max_steps=self.max_steps
             )
-        for _ in range(self.episodes_per_round):
-            k = self.selector.suggest()
-            result = self._runner.run(self.snapshots[k], seed=self.seed * 100_003 + self._next_seed)
+
+        def next_seed() -> int:
             self._next_seed += 1
-            self.selector.observe(k, result.discounted_return)
+            return episode_seed(self.seed, self._next_seed - 1)
+
+        run_episodes(
+            self._runner,
+            self.snapshots,
+            budget=self.episodes_per_round,
+            choose=lambda pending: self.selector.suggest(pending=pending),
+            next_seed=next_seed,
+            record=lambda k, result: self.selector.observe(k, result.discounted_return),
+        )
 
     def close(self) -> None:
         """Close the evaluation environment."""

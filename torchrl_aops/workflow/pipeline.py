@@ -46,6 +46,7 @@ from ._cache import (
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .factories import resolve_env
+from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
 from .store import SelectionStore
 
@@ -325,21 +326,9 @@ def select_checkpoints(
         runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
-                running: dict[int, int] = {}  # request position -> policy index
 
-                def requests():
-                    # Drawn by the runner whenever a worker is free, after the
-                    # returns that freed it have been observed below.
-                    drawn = 0
-                    while not stopped and len(store) + len(running) < budget:
-                        k = selector.suggest(pending=list(running.values()))
-                        (s,) = store.reserve_seeds(1)
-                        running[drawn] = k
-                        drawn += 1
-                        yield policies[k], int(seed) * 100_003 + s
-
-                for i, res in runner.run_many(requests()):
-                    k = running.pop(i)
+                def record(k: int, res) -> None:
+                    nonlocal stopped
                     store.record(
                         ids[k],
                         res.discounted_return,
@@ -351,6 +340,17 @@ def select_checkpoints(
                     save_snapshot(out, store, selector)
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
+
+                run_episodes(
+                    runner,
+                    policies,
+                    budget=budget,
+                    done=len(store),
+                    choose=lambda pending: selector.suggest(pending=pending),
+                    next_seed=lambda: episode_seed(seed, store.reserve_seeds(1)[0]),
+                    record=record,
+                    stop=lambda: stopped,
+                )
         finally:
             runner.close()
         timings["rollouts_s"] = time.perf_counter() - t

@@ -7,12 +7,15 @@ posterior mean with one standard deviation; the recommendation is marked.
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from .files import atomic_write_bytes, atomic_write_text
 
 __all__ = ["report_data", "write_report"]
 
@@ -175,7 +178,9 @@ def _plot(data: dict[str, Any], path: Path) -> None:
         ax.set_xticklabels(labels, rotation=60 if k_total > 10 else 0, fontsize=8)
     ax.legend(fontsize=8, loc="best")
     fig.tight_layout()
-    fig.savefig(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def write_report(
@@ -222,9 +227,7 @@ def write_report(
         selector, candidates=candidates, timings=timings, true_values=true_values, metadata=metadata
     )
     path = out / "report.json"
-    tmp = out / ".report.json.tmp"
-    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1, default=str) + "\n")
     if plot:
         _plot(data, out / "report.png")
     return path

@@ -32,6 +32,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from ..offline.weights import weights_signature
 from .factories import resolve_env
 
 __all__ = ["EpisodeResult", "RolloutRunner", "discounted_return"]
@@ -239,9 +240,7 @@ class _EvaluatorWorker:
 
 
 def _structure(policy: Any) -> tuple:
-    if not isinstance(policy, nn.Module):
-        return ()
-    return tuple((k, tuple(v.shape), v.dtype) for k, v in policy.state_dict().items())
+    return weights_signature(policy) if isinstance(policy, nn.Module) else ()
 
 
 class RolloutRunner:

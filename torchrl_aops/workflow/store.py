@@ -8,12 +8,12 @@ selection state in one human-readable JSON file:
 - the optional `(K, K)` policy distances,
 - the configuration (hyper-parameters, selector keyword arguments),
 - the observation log: every episodic return with its candidate, episode
-  seed, UTC timestamp and a unique observation id,
-- an optional snapshot of the selector's `state_dict`.
+  seed, UTC timestamp and a unique observation id.
 
-The file is rewritten after every change by writing a temporary file in the
-same directory, `fsync`-ing it and `os.replace`-ing it over the old one, so a
-reader sees either the old or the new state, never a torn one. The
+The selector's own snapshot is a separate file (`selector.pt`, see
+:mod:`torchrl_aops.workflow.pipeline`). The file is rewritten after every change
+through :func:`torchrl_aops.workflow.files.atomic_write_bytes`, so a reader sees
+either the old or the new state, never a torn one. The
 observation log is the source of truth: a selector is rebuilt by replaying it
 (:meth:`SelectionStore.replay`), and an observation id recorded twice (a
 worker retrying after a crash) is stored once.
@@ -32,7 +32,6 @@ import json
 import math
 import os
 import socket
-import tempfile
 import threading
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -43,6 +42,8 @@ from typing import Any
 
 import numpy as np
 import torch
+
+from .files import atomic_write_text
 
 __all__ = ["Observation", "SelectionStore", "StateCorruptError", "StateLockedError"]
 
@@ -215,7 +216,6 @@ class SelectionStore:
                     "distances": None,
                     "next_seed": 0,
                     "observations": [],
-                    "selector_state": None,
                 }
             self._rebuild_indices()
             if config is not None or not self.path.exists():
@@ -329,23 +329,7 @@ class SelectionStore:
         self._state["revision"] = int(self._state.get("revision", 0)) + 1
         self._state["updated_at"] = _now()
         payload = json.dumps(self._state, indent=1, sort_keys=False) + "\n"
-        fd, tmp = tempfile.mkstemp(
-            dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp"
-        )
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(payload)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, self.path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-        dir_fd = os.open(self.path.parent, os.O_RDONLY)
-        try:
-            os.fsync(dir_fd)  # make the rename itself durable
-        finally:
-            os.close(dir_fd)
+        atomic_write_text(self.path, payload)
 
     def _rebuild_indices(self) -> None:
         self._cand_index = {c["id"]: i for i, c in enumerate(self._state["candidates"])}
@@ -574,31 +558,3 @@ class SelectionStore:
         return len(records)
 
     # ------------------------------------------------------- selector state
-
-    def save_selector_state(self, state_dict: Mapping[str, Any]) -> None:
-        """Snapshot a selector's `state_dict` (tensors are stored as lists).
-
-        The snapshot remembers how many observations it reflects; the log,
-        not the snapshot, is what :meth:`replay` uses.
-        """
-        with self._mutex:
-            self._check_open()
-            obs = self._state["observations"]
-            self._state["selector_state"] = {
-                "observations": len(obs),
-                "last_observation_id": obs[-1]["id"] if obs else None,
-                "state_dict": _encode(state_dict),
-            }
-            self._write()
-
-    @property
-    def selector_state(self) -> dict[str, Any] | None:
-        """The last selector snapshot, decoded, if it is in sync with the log; else `None`."""
-        snap = self._state.get("selector_state")
-        if snap is None:
-            return None
-        obs = self._state["observations"]
-        in_sync = snap["observations"] == len(obs) and snap["last_observation_id"] == (
-            obs[-1]["id"] if obs else None
-        )
-        return _decode(snap["state_dict"]) if in_sync else None
