@@ -5,7 +5,7 @@ either steady (return standard deviation below `--steady-sd`, e.g. the 31.02
 policy with sd 0.05) or erratic (sd 3-5, with a rival within about one return
 point). When it is erratic, no selector can tell it from its rivals in a few
 dozen rollouts. This script measures that limit on the benchmark's own
-experiments (`paper_cartpole.experiments`):
+experiments (`paper_experiments.experiments`):
 
 - an oracle that is *told* which `m` policies are the best `m` and spends the
   budget on them alone, split evenly (`b // m` returns each) or by sequential
@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_cartpole import BUDGETS, add_experiment_arguments, experiments, load  # noqa: E402
+from paper_experiments import BUDGETS, add_experiment_arguments, experiments, load  # noqa: E402
 
 ALLOCATIONS = {
     "uniform": "the budget split evenly over them",

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from paper_cartpole import (  # noqa: E402
+from paper_experiments import (  # noqa: E402
     BUDGETS,
     REFERENCE,
     add_experiment_arguments,

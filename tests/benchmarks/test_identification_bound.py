@@ -83,7 +83,7 @@ def test_splits_saved_curves_by_the_kind_of_best_policy(paper_data, bound, tmp_p
     assert out["oracle"]["uniform"][1]["all"] == [0.0, 0.0]
     assert all(0 <= v <= true.max() - true.min() for v in out["oracle"]["halving"][2]["all"])
     # The steady flag is the best policy's return spread.
-    sample = load_benchmark("paper_cartpole").sample_policies
+    sample = load_benchmark("paper_experiments").sample_policies
     for i in range(4):
         idx = sample(paper_data["policy_names"], 20, 805 + i)
         assert steady[i] == (sd[idx][np.argmax(true[idx])] < 1.0)

@@ -8,17 +8,18 @@ import warnings
 import torch
 from tensordict import TensorDict, TensorDictBase
 
-from ._fqe_critic import critic_features, critic_forward, init_member_params, param_names
-from .fqe import (
+from ._fqe_config import (
     _BATCHES,
     _BOOT,
     _INIT,
     _LSTD,
     _SPLIT,
+    FQEConfig,
     FQEDivergenceWarning,
     FQEResult,
     _seed,
 )
+from ._fqe_critic import critic_features, critic_forward, init_member_params, param_names
 
 __all__ = ["fit_batched"]
 
@@ -33,15 +34,15 @@ def _stack_samples(acts, name: str) -> torch.Tensor:
     return torch.stack([a.samples.expand(-1, m, -1) for a in acts], 0)
 
 
-def _normalization(fqe, trans, data_act, kind, init_from) -> TensorDictBase:
+def _normalization(cfg, trans, data_act, kind, init_from) -> TensorDictBase:
     if init_from is not None:
         return init_from["normalization"].clone()
     obs = torch.cat([trans.obs, trans.next_obs], 0)
     loc, scale = obs.mean(0), obs.std(0) if obs.shape[0] > 1 else torch.ones(obs.shape[1])
-    if not fqe.normalize_observations:
+    if not cfg.normalize_observations:
         loc, scale = torch.zeros_like(loc), torch.ones_like(scale)
     scale = torch.where(scale > 1e-6, scale, torch.ones_like(scale))
-    if kind == "continuous" and fqe.normalize_observations:
+    if kind == "continuous" and cfg.normalize_observations:
         a_loc = data_act.mean(0)
         a_scale = data_act.std(0) if data_act.shape[0] > 1 else torch.ones(data_act.shape[1])
         a_scale = torch.where(a_scale > 1e-6, a_scale, torch.ones_like(a_scale))
@@ -49,7 +50,7 @@ def _normalization(fqe, trans, data_act, kind, init_from) -> TensorDictBase:
         width = data_act.shape[1] if kind == "continuous" else 0
         a_loc, a_scale = torch.zeros(width), torch.ones(width)
     r_max = float(trans.reward.abs().max())
-    c = (1 - fqe.gamma) / r_max if fqe.normalize_rewards and r_max > 0 else 1.0
+    c = (1 - cfg.gamma) / r_max if cfg.normalize_rewards and r_max > 0 else 1.0
     return TensorDict(
         obs_loc=loc,
         obs_scale=scale,
@@ -59,12 +60,12 @@ def _normalization(fqe, trans, data_act, kind, init_from) -> TensorDictBase:
     )
 
 
-def _init_params(fqe, in_dim, out_dim, k, level, init_from, init_index, device):
-    b = fqe.num_bootstrap
-    names = param_names(len(fqe.hidden_sizes) + 1)
+def _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device):
+    b = cfg.num_bootstrap
+    names = param_names(len(cfg.hidden_sizes) + 1)
     members = [
         init_member_params(
-            in_dim, fqe.hidden_sizes, out_dim, seed=_seed(fqe.seed, _INIT, j), output_bias=level
+            in_dim, cfg.hidden_sizes, out_dim, seed=_seed(cfg.seed, _INIT, j), output_bias=level
         )
         for j in range(b)
     ]
@@ -123,7 +124,17 @@ def _progress(show: bool, total: int):
 
 
 def fit_batched(
-    fqe, trans, data_act, kind, n_act, acts_next, acts_init, init_obs, *, init_from, init_index
+    cfg: FQEConfig,
+    trans,
+    data_act,
+    kind,
+    n_act,
+    acts_next,
+    acts_init,
+    init_obs,
+    *,
+    init_from,
+    init_index,
 ) -> FQEResult:
     """Train all `K * B` critics together; see :meth:`torchrl_aops.offline.fqe.FQE.fit`."""
     if isinstance(init_from, FQEResult):
@@ -133,10 +144,10 @@ def fit_batched(
             "Expected `init_from` to be an FQEResult or its state_dict(), got "
             f"{type(init_from).__name__}."
         )
-    k, b, gamma = len(fqe.policies), fqe.num_bootstrap, fqe.gamma
+    k, b, gamma = len(acts_next), cfg.num_bootstrap, cfg.gamma
     c_total = k * b
-    device = fqe.device or trans.obs.device
-    norm = _normalization(fqe, trans, data_act, kind, init_from)
+    device = cfg.device or trans.obs.device
+    norm = _normalization(cfg, trans, data_act, kind, init_from)
     if norm["obs_loc"].shape[0] != trans.obs.shape[1]:
         raise ValueError(
             f"Expected `init_from` normalisation for {trans.obs.shape[1]} observation features,"
@@ -232,7 +243,7 @@ def fit_batched(
         value range keep their head. Returns the new last-layer weight and bias.
         """
         with torch.no_grad():
-            dim = ((fqe.hidden_sizes[-1] if fqe.hidden_sizes else in_dim) + 1) * (
+            dim = ((cfg.hidden_sizes[-1] if cfg.hidden_sizes else in_dim) + 1) * (
                 1 if kind == "continuous" else n_act
             )
             a_mat = torch.zeros(c_total, dim, dim, device=device)
@@ -247,7 +258,7 @@ def fit_batched(
                 rhs += torch.einsum("cni,n->ci", wphi, reward[idx])
                 gram += torch.einsum("cni,cni->c", wphi, phi) / dim
             eye = torch.eye(dim, device=device)
-            a_mat = a_mat + (fqe.lstd_ridge * gram.clamp_min(1e-8))[:, None, None] * eye
+            a_mat = a_mat + (cfg.lstd_ridge * gram.clamp_min(1e-8))[:, None, None] * eye
             theta, info = torch.linalg.solve_ex(a_mat.double(), rhs.double())
             theta = theta.float()
             phi, _ = lstd_features(params, lstd_idx[:_LSTD_CHUNK])
@@ -261,61 +272,61 @@ def fit_batched(
             return w_new, b_new
 
     def elementwise_loss(delta):
-        if fqe.loss == "l2":
+        if cfg.loss == "l2":
             return 0.5 * delta.square()
         return torch.nn.functional.huber_loss(
-            delta, torch.zeros_like(delta), reduction="none", delta=fqe.huber_delta
+            delta, torch.zeros_like(delta), reduction="none", delta=cfg.huber_delta
         )
 
     # ----------------------------------------------------------- random streams
-    g = torch.Generator().manual_seed(_seed(fqe.seed, _SPLIT))
+    g = torch.Generator().manual_seed(_seed(cfg.seed, _SPLIT))
     perm = torch.randperm(n, generator=g)
-    n_val = int(round(fqe.holdout_fraction * n)) if n >= 20 else 0
+    n_val = int(round(cfg.holdout_fraction * n)) if n >= 20 else 0
     val_idx, train_idx = perm[:n_val][:_MAX_HELDOUT].to(device), perm[n_val:].to(device)
     n_train = train_idx.shape[0]
-    g = torch.Generator().manual_seed(_seed(fqe.seed, _BATCHES))
-    batch_pos = torch.randint(n_train, (fqe.num_steps, fqe.batch_size), generator=g).to(device)
+    g = torch.Generator().manual_seed(_seed(cfg.seed, _BATCHES))
+    batch_pos = torch.randint(n_train, (cfg.num_steps, cfg.batch_size), generator=g).to(device)
     if b == 1:
         boot = torch.ones(1, n_train)
     else:
         boot = torch.empty(b, n_train)
         for j in range(b):
-            gj = torch.Generator().manual_seed(_seed(fqe.seed, _BOOT, j))
-            if fqe.bootstrap_weights == "poisson":
+            gj = torch.Generator().manual_seed(_seed(cfg.seed, _BOOT, j))
+            if cfg.bootstrap_weights == "poisson":
                 boot[j] = torch.poisson(torch.ones(n_train), generator=gj)
             else:
                 boot[j] = torch.empty(n_train).exponential_(generator=gj)
     boot = boot.to(device)
 
-    g = torch.Generator().manual_seed(_seed(fqe.seed, _LSTD))
-    lstd_pos = torch.randperm(n_train, generator=g)[: fqe.lstd_samples].to(device)
+    g = torch.Generator().manual_seed(_seed(cfg.seed, _LSTD))
+    lstd_pos = torch.randperm(n_train, generator=g)[: cfg.lstd_samples].to(device)
     lstd_idx, lstd_w = train_idx[lstd_pos], boot[:, lstd_pos].repeat(k, 1)
 
     level = float(reward.mean()) / (1 - gamma)
-    params, names = _init_params(fqe, in_dim, out_dim, k, level, init_from, init_index, device)
+    params, names = _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device)
     target = [p.clone() for p in params]
     # Blocks of critics keep activations cache-sized; each critic's gradient is its own
     # either way, so results do not depend on the block size. Each block's parameters are
     # leaf views of the full `(C, ...)` tensors, so a block's backward writes its own
     # gradients directly (no slice-backward scatter into full-size zero gradients) and
     # the optimizer's in-place updates land in `params`.
-    block = fqe.critics_per_block or c_total
+    block = cfg.critics_per_block or c_total
     blocks = [slice(c0, min(c0 + block, c_total)) for c0 in range(0, c_total, block)]
     leaves = [[p[sl].requires_grad_() for p in params] for sl in blocks]
     target_blocks = [[t[sl] for t in target] for sl in blocks]
     flat_leaves = [p for blk in leaves for p in blk]
     try:  # one fused kernel for all parameters; falls back where unsupported
-        opt = torch.optim.Adam(flat_leaves, lr=fqe.lr, fused=True)
+        opt = torch.optim.Adam(flat_leaves, lr=cfg.lr, fused=True)
     except (RuntimeError, TypeError):
-        opt = torch.optim.Adam(flat_leaves, lr=fqe.lr, foreach=True)
+        opt = torch.optim.Adam(flat_leaves, lr=cfg.lr, foreach=True)
     final = [p.detach().clone() for p in params]
 
     lo, hi = _value_range(trans.reward, trans.terminated, gamma)
     width = (hi - lo) if hi > lo else max(abs(hi), 1.0)
-    lo_n, hi_n = (lo - fqe.divergence_slack * width) * c, (hi + fqe.divergence_slack * width) * c
+    lo_n, hi_n = (lo - cfg.divergence_slack * width) * c, (hi + cfg.divergence_slack * width) * c
 
     active = [True] * k
-    steps = [fqe.num_steps] * k
+    steps = [cfg.num_steps] * k
     reason = ["trained for all num_steps"] * k
     diverged = [None] * k
     td_rms = torch.full((k,), float("nan"))
@@ -329,8 +340,8 @@ def fit_batched(
             f[sl] = p.detach()[sl]
 
     history = [[] for _ in range(k)]  # initial-state value (normalised) at each evaluation
-    tol_n = fqe.early_stopping_tol * width * c
-    min_steps = fqe._min_steps()
+    tol_n = cfg.early_stopping_tol * width * c
+    min_steps = cfg.min_steps
 
     def init_values(prm):
         with torch.no_grad():
@@ -370,18 +381,18 @@ def fit_batched(
                     continue
                 td_rms[i] = float(msq[i].mean()) ** 0.5 / c
             history[i].append(float(v0[i]))
-            last = history[i][-(fqe.patience + 1) :]
+            last = history[i][-(cfg.patience + 1) :]
             if (
-                fqe.early_stopping
+                cfg.early_stopping
                 and step >= min_steps
-                and len(last) == fqe.patience + 1
+                and len(last) == cfg.patience + 1
                 and max(last) - min(last) <= tol_n
             ):
                 freeze(i, step, "early stopped: initial-state value converged")
 
-    hard = fqe.target_update == "hard"
-    with _progress(fqe._show_progress(), fqe.num_steps) as advance:
-        for step in range(fqe.num_steps):
+    hard = cfg.target_update == "hard"
+    with _progress(cfg.progress, cfg.num_steps) as advance:
+        for step in range(cfg.num_steps):
             idx = train_idx[batch_pos[step]]
             w = boot[:, batch_pos[step]].repeat(k, 1)  # (C, batch), member j's weights
             opt.zero_grad(set_to_none=True)
@@ -394,26 +405,26 @@ def fit_batched(
             opt.step()
             with torch.no_grad():
                 if hard:
-                    if (step + 1) % fqe.hard_update_period == 0:
+                    if (step + 1) % cfg.hard_update_period == 0:
                         torch._foreach_copy_(target, params)
                 else:
-                    torch._foreach_lerp_(target, params, fqe.tau)
-            if fqe.lstd_every and (step + 1) % fqe.lstd_every == 0 and step + 1 < fqe.num_steps:
+                    torch._foreach_lerp_(target, params, cfg.tau)
+            if cfg.lstd_every and (step + 1) % cfg.lstd_every == 0 and step + 1 < cfg.num_steps:
                 w_new, b_new = lstd_head(params, lstd_idx, lstd_w)
                 with torch.no_grad():
                     for dst in (params, target):
                         dst[-2].copy_(w_new)
                         dst[-1].copy_(b_new)
-            if (step + 1) % fqe.eval_every == 0 or step + 1 == fqe.num_steps:
+            if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.num_steps:
                 evaluate(step + 1)
-                advance(fqe.eval_every, f"{sum(active)}/{k} policies training")
+                advance(cfg.eval_every, f"{sum(active)}/{k} policies training")
                 if not any(active):
                     break
     for i in range(k):
         if active[i]:
-            freeze(i, fqe.num_steps, reason[i])
+            freeze(i, cfg.num_steps, reason[i])
 
-    if fqe.lstd_every:
+    if cfg.lstd_every:
         final[-2], final[-1] = lstd_head(final, lstd_idx, lstd_w)
     member = (init_values(final) / c).cpu()
     value, stderr = member.mean(-1), member.std(-1) if b > 1 else torch.full((k,), float("nan"))
@@ -430,7 +441,7 @@ def fit_batched(
             flags[i] = True
             value[i] = stderr[i] = float("nan")
             messages.append(
-                f"policy {i}: diverged, {diverged[i]} (slack {fqe.divergence_slack:.0%}); value "
+                f"policy {i}: diverged, {diverged[i]} (slack {cfg.divergence_slack:.0%}); value "
                 "set to nan. Try a lower `lr`, a smaller `tau` or `target_update='hard'`, or "
                 "more data covering this policy's actions."
             )

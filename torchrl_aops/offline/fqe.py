@@ -22,14 +22,21 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
-import numpy as np
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ._fqe_config import (
+    _SAMPLE_INIT,
+    _SAMPLE_NEXT,
+    FQEConfig,
+    FQEDivergenceWarning,
+    FQEResult,
+    _seed,
+)
 from ._fqe_data import (
     ActionSpace,
     action_index,
@@ -40,61 +47,6 @@ from ._fqe_data import (
 )
 
 __all__ = ["FQE", "FQEDivergenceWarning", "FQEResult"]
-
-
-class FQEDivergenceWarning(RuntimeWarning):
-    """FQE diverged for some policies; their `value` is nan (see `FQEResult.messages`)."""
-
-
-def _seed(*parts: int) -> int:
-    return int(np.random.SeedSequence([int(p) for p in parts]).generate_state(1)[0])
-
-
-# Stream tags for _seed(seed, tag, ...): changing one never shifts another.
-_SPLIT, _BATCHES, _BOOT, _INIT, _SAMPLE_NEXT, _SAMPLE_INIT, _LSTD = range(7)
-
-
-@dataclass
-class FQEResult:
-    """Value estimates of `K` policies from :meth:`FQE.fit`.
-
-    Attributes:
-        value: `(K,)` estimated expected discounted return from the initial
-            states, the mean over the bootstrap members; nan where diverged.
-        stderr: `(K,)` standard deviation over the `B` bootstrap members of
-            their value estimates (unbiased, `B - 1` in the denominator). Each
-            member trains on a Poisson(1) (or exponential) reweighting of the
-            transitions from its own initialisation, so this measures the
-            spread due to finite data and critic training noise, an estimate
-            of the standard error of `value`; it does not include FQE's bias
-            (function approximation, too few Bellman backups). nan when
-            `B == 1` or diverged.
-        diverged: `(K,)` bool, True where the critic produced nan/inf or a
-            value outside the range the rewards allow.
-        messages: `K` human-readable lines, one per policy.
-        member_values: `(K, B)` value estimate of every bootstrap member.
-        num_steps: `(K,)` gradient steps each policy's critics were trained
-            for (fewer than asked when early stopping or divergence hit).
-        td_error: `(K,)` root-mean-square held-out TD error in reward units at
-            the last evaluation (nan without a held-out set).
-        critic: `[K, B]` TensorDict of the critics' parameters (normalised
-            inputs and rewards; see `normalization`), for warm starts.
-        normalization: TensorDict of the input and reward normalisation.
-    """
-
-    value: torch.Tensor
-    stderr: torch.Tensor
-    diverged: torch.Tensor
-    messages: list[str]
-    member_values: torch.Tensor
-    num_steps: torch.Tensor
-    td_error: torch.Tensor
-    critic: TensorDictBase = field(repr=False)
-    normalization: TensorDictBase = field(repr=False)
-
-    def state_dict(self) -> TensorDictBase:
-        """Critic parameters and normalisation, accepted by `fit(init_from=...)`."""
-        return TensorDict(critic=self.critic, normalization=self.normalization)
 
 
 class FQE:
@@ -435,7 +387,7 @@ class FQE:
                 f"shape {tuple(init_obs.shape)}."
             )
         return fit_batched(
-            self,
+            self.config(),
             trans,
             data_act,
             kind,
@@ -459,13 +411,40 @@ class FQE:
             )
         return flags
 
-    def _min_steps(self) -> int:
+    def config(self) -> FQEConfig:
+        """The training settings as one frozen :class:`FQEConfig` (what the batched fit reads)."""
         if self.min_steps is not None:
-            return int(self.min_steps)
-        per_backup = 1.0 / self.tau if self.target_update == "soft" else self.hard_update_period
-        return min(self.num_steps, int(round(per_backup / (1.0 - self.gamma))))
-
-    def _show_progress(self) -> bool:
-        if self.progress is None:
-            return sys.stderr.isatty()
-        return bool(self.progress)
+            min_steps = int(self.min_steps)
+        else:
+            per_backup = 1.0 / self.tau if self.target_update == "soft" else self.hard_update_period
+            min_steps = min(self.num_steps, int(round(per_backup / (1.0 - self.gamma))))
+        return FQEConfig(
+            gamma=self.gamma,
+            num_steps=self.num_steps,
+            batch_size=self.batch_size,
+            lr=self.lr,
+            hidden_sizes=self.hidden_sizes,
+            tau=self.tau,
+            target_update=self.target_update,
+            hard_update_period=self.hard_update_period,
+            loss=self.loss,
+            huber_delta=self.huber_delta,
+            num_bootstrap=self.num_bootstrap,
+            bootstrap_weights=self.bootstrap_weights,
+            holdout_fraction=self.holdout_fraction,
+            early_stopping=self.early_stopping,
+            eval_every=self.eval_every,
+            patience=self.patience,
+            early_stopping_tol=self.early_stopping_tol,
+            min_steps=min_steps,
+            divergence_slack=self.divergence_slack,
+            lstd_every=self.lstd_every,
+            lstd_samples=self.lstd_samples,
+            lstd_ridge=self.lstd_ridge,
+            normalize_observations=self.normalize_observations,
+            normalize_rewards=self.normalize_rewards,
+            critics_per_block=self.critics_per_block,
+            seed=self.seed,
+            device=self.device,
+            progress=sys.stderr.isatty() if self.progress is None else bool(self.progress),
+        )
