@@ -12,10 +12,11 @@ imported only when an env is built.
 from __future__ import annotations
 
 import functools
+import warnings
 from collections.abc import Callable
 from typing import Any
 
-__all__ = ["env_factory", "make_env", "parse_env_name"]
+__all__ = ["build_env", "env_factory", "make_env", "parse_env_name"]
 
 _GYM = ("gymnasium", "gym")
 _DMC = ("dm_control", "dmc")
@@ -65,7 +66,7 @@ def parse_env_name(name: str) -> tuple[str, tuple[str, ...]]:
     )
 
 
-def make_env(name: str, **kwargs: Any):
+def build_env(name: str, **kwargs: Any):
     """Build the TorchRL env named by `name` (see :func:`parse_env_name`).
 
     Args:
@@ -77,7 +78,7 @@ def make_env(name: str, **kwargs: Any):
         `TransformedEnv` with a single float32 `"observation"`.
 
     Examples:
-        >>> env = make_env("gymnasium:CartPole-v1")
+        >>> env = build_env("gymnasium:CartPole-v1")
         >>> env.observation_spec["observation"].shape
         torch.Size([4])
     """
@@ -102,7 +103,7 @@ def make_env(name: str, **kwargs: Any):
 
 
 def env_factory(name: str, **kwargs: Any) -> Callable[[], Any]:
-    """A picklable zero-argument factory for :func:`make_env` (usable by process workers).
+    """A picklable zero-argument factory for :func:`build_env` (usable by process workers).
 
     Examples:
         >>> factory = env_factory("gymnasium:Pendulum-v1")
@@ -110,4 +111,15 @@ def env_factory(name: str, **kwargs: Any) -> Callable[[], Any]:
         torch.Size([1])
     """
     parse_env_name(name)  # fail early on a bad name
-    return functools.partial(make_env, name, **kwargs)
+    return functools.partial(build_env, name, **kwargs)
+
+
+def make_env(name: str, **kwargs: Any):
+    """Deprecated name of :func:`build_env` (goes in 0.3; `make_env` means a zero-argument
+    env factory elsewhere in TorchRL code and in this package's examples)."""
+    warnings.warn(
+        "`torchrl_aops.integrations.envs.make_env` is now `build_env`.",
+        DeprecationWarning,
+        stacklevel=2,
+    )
+    return build_env(name, **kwargs)

@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
-from torchrl_aops.integrations.envs import env_factory, make_env, parse_env_name
+from torchrl_aops.integrations.envs import build_env, env_factory, parse_env_name
 
 from torchrl_aops.workflow.rollouts import EpisodeResult, RolloutRunner, discounted_return
 
@@ -45,7 +45,7 @@ def hand_discounted(rewards, gamma):
 
 
 def reference_rollout(name, policy, seed, max_steps):
-    env = make_env(name)
+    env = build_env(name)
     env.set_seed(seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         return env.rollout(max_steps, policy, break_when_any_done=True)
@@ -193,7 +193,7 @@ def test_env_names():
         parse_env_name("dm_control:cartpole")
     with pytest.raises(ValueError, match="Expected the env library to be one of"):
         env_factory("atari:Pong")
-    env = make_env("dm_control:cartpole/swingup")
+    env = build_env("dm_control:cartpole/swingup")
     obs = env.observation_spec["observation"]
     assert obs.shape == (5,) and obs.dtype == torch.float32
     td = env.rollout(3)

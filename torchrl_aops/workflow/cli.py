@@ -15,6 +15,8 @@ from typing import Any
 import typer
 
 from . import pipeline
+from ._cache import compute_fingerprints, compute_fqe
+from .factories import resolve_env
 
 __all__ = ["app", "main"]
 
@@ -66,7 +68,7 @@ def _gamma(value: float) -> float:
 
 def _env(value: str) -> str:
     try:
-        pipeline.resolve_env(value)
+        resolve_env(value)
     except (ValueError, TypeError) as err:
         raise typer.BadParameter(" ".join(str(err).split())) from None
     return value
@@ -208,7 +210,7 @@ def fqe(
     fqe_kwargs = _fqe_options(fqe_option)
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory)
-        values, errs = pipeline.compute_fqe(
+        values, errs = compute_fqe(
             ids,
             policies,
             dataset,
@@ -239,9 +241,7 @@ def fingerprint(
     """
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory)
-        d = pipeline.compute_fingerprints(
-            ids, policies, dataset, out, num_states=num_states, seed=seed
-        )
+        d = compute_fingerprints(ids, policies, dataset, out, num_states=num_states, seed=seed)
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
     path = Path(out) / "distances.json"
@@ -260,15 +260,12 @@ def report(
     from .report import write_report
 
     try:
-        selector, records = pipeline.load_selector(out)
-        path = write_report(selector, out, candidates=records)
+        run = pipeline.load_run(out)
+        path = write_report(run.selector, out, candidates=run.candidates)
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
-    rec = records[selector.recommend()]
-    data = json.loads(path.read_text())
-    typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
-    root = json.loads((Path(out) / pipeline.STATE_FILE).read_text())["config"].get("checkpoint_dir")
-    typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])
+    typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
+    typer.echo(run.recommended_path())
 
 
 def main() -> None:

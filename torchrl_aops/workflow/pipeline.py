@@ -41,7 +41,6 @@ from ..selection.selector import ActivePolicySelector
 from ._cache import (
     compute_fingerprints,
     compute_fqe,
-    load_dataset,
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
@@ -51,13 +50,11 @@ from .rollouts import RolloutRunner
 from .store import SelectionStore
 
 __all__ = [
+    "LoadedRun",
     "SelectionResult",
-    "compute_fingerprints",
-    "compute_fqe",
     "load_candidates",
-    "load_dataset",
+    "load_run",
     "load_selector",
-    "resolve_env",
     "select_checkpoints",
 ]
 
@@ -128,14 +125,32 @@ def load_candidates(
     return cands, skipped
 
 
-def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, list[dict[str, Any]]]:
-    """Rebuild the selector of a finished or interrupted run from `out_dir`.
+@dataclass
+class LoadedRun:
+    """A finished or interrupted run read back from its output directory (:func:`load_run`).
 
-    Returns:
-        The selector (snapshot plus newer returns) and the candidate records of the store.
+    Attributes:
+        selector: the selector (last snapshot plus the returns recorded after it).
+        candidates: the store's candidate records (`id`, `path`, `ope`, ...), in selector order.
+        config: the run's recorded settings (`checkpoint_dir`, `gamma`, `seed`, `budget`, ...).
+    """
+
+    selector: ActivePolicySelector
+    candidates: list[dict[str, Any]]
+    config: dict[str, Any]
+
+    def recommended_path(self) -> str:
+        """The recommended checkpoint's absolute path (its id when the run recorded no path)."""
+        rec = self.candidates[self.selector.recommend()]
+        root = self.config.get("checkpoint_dir")
+        return str(Path(root) / rec["path"]) if root and rec.get("path") else str(rec["id"])
+
+
+def load_run(out_dir: str | os.PathLike) -> LoadedRun:
+    """Read back the run recorded in `out_dir`.
 
     Raises:
-        ValueError: `out_dir` holds no selection state.
+        ValueError: `out_dir` holds no selection state, or one without distances yet.
     """
     out = Path(out_dir)
     if not (out / STATE_FILE).is_file():
@@ -144,8 +159,7 @@ def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, lis
         )
     with SelectionStore(out / STATE_FILE) as store:
         records = list(store.candidates)
-        distances = store.distances
-        if distances is None:
+        if store.distances is None:
             raise ValueError(
                 f"The selection state in {str(out)!r} has no distances yet; run `select` first."
             )
@@ -153,7 +167,13 @@ def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, lis
         selector = open_selector(
             out, store, config.get("selector_kwargs", {}), config.get("seed", 0)
         )
-    return selector, records
+    return LoadedRun(selector=selector, candidates=records, config=config)
+
+
+def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, list[dict[str, Any]]]:
+    """The selector and candidate records of the run in `out_dir` (see :func:`load_run`)."""
+    run = load_run(out_dir)
+    return run.selector, run.candidates
 
 
 @contextmanager
