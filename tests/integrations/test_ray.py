@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
@@ -135,35 +134,6 @@ def test_a_failing_env_is_an_error_not_a_retry(cluster):
         runner.close()
     with pytest.raises(ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator'"):
         RolloutRunner(ENV, backend="slurm")
-
-
-def test_threads_backend_refills_the_same_way():
-    """The local thread backend draws the next request when a worker frees, too."""
-    policy = actor(0)
-    consumed, drawn_after = [], []
-    slow = threading.Event()
-
-    class SlowFirst:
-        def __init__(self, inner):
-            self.inner = inner
-
-        def __call__(self, td):
-            if not slow.is_set():
-                slow.set()
-                time.sleep(3.0)
-            return self.inner(td)
-
-    def requests():
-        yield SlowFirst(policy), 100
-        for seed in range(1, 6):
-            drawn_after.append(len(consumed))
-            yield policy, seed
-
-    with RolloutRunner(ENV, max_steps=50, num_workers=2) as runner:
-        for i, res in runner.run_many(requests()):
-            consumed.append((i, res.seed))
-    assert consumed[-1] == (0, 100)
-    assert drawn_after == [0, 1, 2, 3, 4]
 
 
 @pytest.mark.slow

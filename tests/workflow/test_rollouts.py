@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
-from torchrl_aops.integrations.envs import env_factory, make_env, parse_env_name
+from torchrl_aops.integrations.envs import build_env, env_factory, parse_env_name
 
 from torchrl_aops.workflow.rollouts import EpisodeResult, RolloutRunner, discounted_return
 
@@ -45,7 +45,7 @@ def hand_discounted(rewards, gamma):
 
 
 def reference_rollout(name, policy, seed, max_steps):
-    env = make_env(name)
+    env = build_env(name)
     env.set_seed(seed)
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         return env.rollout(max_steps, policy, break_when_any_done=True)
@@ -158,9 +158,13 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match=r"Expected `gamma` in \[0, 1\], got 1.5"):
         RolloutRunner(factory, gamma=1.5)
     with pytest.raises(
-        ValueError, match="Expected `backend` to be 'rollout' or 'evaluator', got 'ray'"
+        ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator', .*got 'slurm'"
     ):
-        RolloutRunner(factory, backend="ray")
+        RolloutRunner(factory, backend="slurm")
+    with pytest.raises(TypeError, match="Expected `backend` to be a name .* got int"):
+        RolloutRunner(factory, backend=3)
+    with pytest.raises(ValueError, match="Expected no `backend_options` for backend='rollout'"):
+        RolloutRunner(factory, backend_options={"address": "auto"})
     with pytest.raises(ValueError, match="Expected `num_workers` to be a positive int, got 0"):
         RolloutRunner(factory, num_workers=0)
     with pytest.raises(
@@ -193,8 +197,40 @@ def test_env_names():
         parse_env_name("dm_control:cartpole")
     with pytest.raises(ValueError, match="Expected the env library to be one of"):
         env_factory("atari:Pong")
-    env = make_env("dm_control:cartpole/swingup")
+    env = build_env("dm_control:cartpole/swingup")
     obs = env.observation_spec["observation"]
     assert obs.shape == (5,) and obs.dtype == torch.float32
     td = env.rollout(3)
     assert td["observation"].shape == (3, 5) and td["next", "reward"].shape == (3, 1)
+
+
+def test_threads_refill_a_free_worker_before_a_slow_episode_ends():
+    """Uneven episodes: each request past the first two is drawn as one more result arrives."""
+    import threading
+    import time
+
+    policy = cartpole_actor(0)
+    consumed, drawn_after = [], []
+    slow = threading.Event()
+
+    class SlowFirst:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, td):
+            if not slow.is_set():
+                slow.set()
+                time.sleep(3.0)
+            return self.inner(td)
+
+    def requests():
+        yield SlowFirst(policy), 100
+        for seed in range(1, 6):
+            drawn_after.append(len(consumed))
+            yield policy, seed
+
+    with RolloutRunner("gymnasium:CartPole-v1", max_steps=50, num_workers=2) as runner:
+        for i, res in runner.run_many(requests()):
+            consumed.append((i, res.seed))
+    assert consumed[-1] == (0, 100)
+    assert drawn_after == [0, 1, 2, 3, 4]

@@ -14,12 +14,15 @@ beside them, the distribution of everyone's posterior mean and OPE value;
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from .files import atomic_write_bytes, atomic_write_text
 
 __all__ = ["report_data", "summary_table", "top_candidates", "write_report"]
 
@@ -233,7 +236,9 @@ def _plot(
         hist.set_title(f"all {len(every)} candidates", fontsize=9)
         hist.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    atomic_write_bytes(path, buf.getvalue())
 
 
 def _plot_candidates(ax: Any, data: dict[str, Any], shown: list[int]) -> None:
@@ -335,9 +340,7 @@ def write_report(
         selector, candidates=candidates, timings=timings, true_values=true_values, metadata=metadata
     )
     path = out / "report.json"
-    tmp = out / ".report.json.tmp"
-    tmp.write_text(json.dumps(data, indent=1, default=str) + "\n", encoding="utf-8")
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(data, indent=1, default=str) + "\n")
     if plot:
         _plot(data, out / "report.png", max_candidates=max_candidates_plotted)
     return path

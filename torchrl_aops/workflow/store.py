@@ -9,7 +9,10 @@ mode, `synchronous=FULL`):
 - the configuration (hyper-parameters, selector keyword arguments),
 - the observation log: every episodic return with its candidate, episode
   seed, UTC timestamp and a unique observation id (`INSERT OR IGNORE` on the id),
-- the episode-seed counter and an optional snapshot of the selector's `state_dict`.
+- the episode-seed counter.
+
+The selector's own snapshot is a separate file (`selector.pt`, see
+:mod:`torchrl_aops.workflow.pipeline`).
 
 The `(K, K)` policy distances live in their own file next to it
 (`<file>.distances.npy`, written once per candidate set, checked by its
@@ -62,7 +65,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ._cache import atomic_write_bytes
+from .files import atomic_write_bytes
 
 __all__ = ["Observation", "SelectionStore", "StateCorruptError", "StateLockedError", "read_state"]
 
@@ -365,8 +368,8 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
         path: a state database, or a JSON state of format version 1.
 
     Returns:
-        A dict with `"config"`, `"candidates"`, `"next_seed"`, `"selector_state"`
-        (JSON-compatible, tensors encoded as by the store), `"observations"`
+        A dict with `"config"`, `"candidates"`, `"next_seed"` (JSON-compatible,
+        tensors encoded as by the store), `"observations"`
         (a list of :class:`Observation` dicts, in log order) and `"distances"`
         (a `(K, K)` float64 tensor, or `None`).
 
@@ -493,7 +496,6 @@ class SelectionStore:
             "version": FORMAT_VERSION,
             "config": {},
             "next_seed": 0,
-            "selector_state": None,
             "distances_file": None,
         }
         conn.execute("BEGIN IMMEDIATE")
@@ -514,7 +516,6 @@ class SelectionStore:
                     "created_at": legacy.get("created_at", _now()),
                     "config": legacy.get("config", {}),
                     "next_seed": int(legacy.get("next_seed", 0)),
-                    "selector_state": legacy.get("selector_state"),
                     "migrated_from": {"version": _LEGACY_VERSION, "at": _now()},
                 }
                 d = legacy.get("distances")
@@ -615,7 +616,6 @@ class SelectionStore:
         state = _read_db(self._check_open(), self.path)
         self._config: dict[str, Any] = state.get("config", {})
         self._next_seed = int(state.get("next_seed", 0))
-        self._selector_state = state.get("selector_state")
         self._distances_file: dict[str, Any] | None = state.get("distances_file")
         self._candidates: list[dict[str, Any]] = state["candidates"]
         self._observations: list[Observation] = state["observations"]
@@ -917,34 +917,3 @@ class SelectionStore:
         for record in records:
             selector.observe(record.index, record.value)
         return len(records)
-
-    # ------------------------------------------------------- selector state
-
-    def save_selector_state(self, state_dict: Mapping[str, Any]) -> None:
-        """Snapshot a selector's `state_dict` (tensors are stored as lists).
-
-        The snapshot remembers how many observations it reflects; the log,
-        not the snapshot, is what :meth:`replay` uses.
-        """
-        with self._mutex:
-            self._check_open()
-            obs = self._observations
-            snap = {
-                "observations": len(obs),
-                "last_observation_id": obs[-1].id if obs else None,
-                "state_dict": _encode(state_dict),
-            }
-            self._commit([self._set_meta("selector_state", snap)])
-            self._selector_state = snap
-
-    @property
-    def selector_state(self) -> dict[str, Any] | None:
-        """The last selector snapshot, decoded, if it is in sync with the log; else `None`."""
-        snap = self._selector_state
-        if snap is None:
-            return None
-        obs = self._observations
-        in_sync = snap["observations"] == len(obs) and snap["last_observation_id"] == (
-            obs[-1].id if obs else None
-        )
-        return _decode(snap["state_dict"]) if in_sync else None
