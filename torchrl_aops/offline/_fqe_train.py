@@ -343,27 +343,34 @@ def fit_batched(
     tol_n = cfg.early_stopping_tol * width * c
     min_steps = cfg.min_steps
 
+    # Evaluations run block by block too: K * B critics' activations on the held-out
+    # set at once would be the largest allocation of the fit (GBs at K = 100).
     def init_values(prm):
         with torch.no_grad():
-            return (
-                torch.cat(
-                    [
-                        q_policy(prm, s0[j : j + _CHUNK], ini[:, j : j + _CHUNK])
-                        for j in range(0, len(s0), _CHUNK)
-                    ],
-                    -1,
-                )
-                .double()
-                .mean(-1)
-                .view(k, b)
-            )
+            return torch.cat(
+                [
+                    torch.cat(
+                        [
+                            q_policy(
+                                [p[sl] for p in prm], s0[j : j + _CHUNK], ini[:, j : j + _CHUNK], sl
+                            )
+                            for j in range(0, len(s0), _CHUNK)
+                        ],
+                        -1,
+                    )
+                    .double()
+                    .mean(-1)
+                    for sl in blocks
+                ]
+            ).view(k, b)
 
     def evaluate(step):
         with torch.no_grad():
             v0 = init_values(params).mean(-1)
             if n_val > 0:
-                q = q_data(params, val_idx)
-                delta = td_targets(target, val_idx) - q
+                q = torch.cat([q_data([p[sl] for p in params], val_idx) for sl in blocks])
+                y = [td_targets([t[sl] for t in target], val_idx, sl) for sl in blocks]
+                delta = torch.cat(y) - q
                 msq = delta.square().mean(-1).view(k, b)
                 qmean = q.mean(-1).view(k, b)
         for i in range(k):
