@@ -18,6 +18,13 @@ any seed set or K, not only the one the authors' numbers come from.
     python benchmarks/paper_cartpole.py                       # the full run, 100 experiments
     python benchmarks/paper_cartpole.py --experiments 10 --steps 25   # a quick look
     python benchmarks/paper_cartpole.py --seed-offset 5000 --experiments 60 --released
+    python benchmarks/paper_cartpole.py --workers 1,4,16 --experiments 30   # asynchronous
+
+With `--workers W1,W2,...` it runs A-OPS with W simulated asynchronous workers
+instead: episode durations are random (log-normal, `--duration-sigma`, seeded
+by the experiment), a worker that finishes has its return observed and gets
+its next policy from `suggest(pending=<the policies still running>)`, and the
+regret is taken after each finished episode; W=1 is the sequential loop.
 """
 
 from __future__ import annotations
@@ -83,6 +90,96 @@ def run_method(
         times.append(time.perf_counter() - t0)
         regrets.append(best - true_mean[sel.recommend()])
     return regrets, times
+
+
+def run_async(
+    dist, ope, returns, draws, true_mean, steps, seed, workers, sigma, **kw
+) -> list[float]:
+    """A-OPS with `workers` asynchronous workers; the regret after each finished episode."""
+    import heapq
+
+    sel = ActivePolicySelector(dist, ope=ope, seed=seed, **kw)
+    rng = np.random.default_rng([seed, 7])  # durations: the same for every W at a position
+    used = np.zeros(len(true_mean), dtype=int)
+    best = true_mean.max()
+    running: list[tuple[float, int, int]] = []  # (finish time, start order, policy)
+    started = finished = 0
+    regrets: list[float] = []
+
+    def start(now: float) -> None:
+        nonlocal started
+        k = sel.suggest(pending=[p for _, _, p in running])
+        heapq.heappush(running, (now + float(rng.lognormal(0.0, sigma)), started, k))
+        started += 1
+
+    for _ in range(min(workers, steps)):
+        start(0.0)
+    while running:
+        now, _, k = heapq.heappop(running)
+        sel.observe(k, float(returns[k, draws[k, used[k]]]))
+        used[k] += 1
+        finished += 1
+        regrets.append(best - true_mean[sel.recommend()])
+        if started < steps:
+            start(now)
+    return regrets
+
+
+def async_main(args, ex, kw, gap) -> dict:
+    workers = [int(w) for w in args.workers.split(",")]
+    curves = {w: [] for w in workers}
+    t_start = time.time()
+    for i in range(args.experiments):
+        for w in workers:
+            curves[w].append(
+                run_async(
+                    ex["distances"][i],
+                    ex["ope"][i],
+                    ex["returns"][i],
+                    ex["draws"][i],
+                    ex["true_mean"][i],
+                    args.steps,
+                    args.seed_offset + i,
+                    w,
+                    args.duration_sigma,
+                    **kw,
+                )  # fmt: skip
+            )
+        if (i + 1) % max(1, args.experiments // 10) == 0:
+            print(f"  {i + 1}/{args.experiments} experiments, {time.time() - t_start:.0f} s")
+    budgets = [b for b in BUDGETS if b <= args.steps]
+    print(
+        f"\nA-OPS regret after n finished episodes with W asynchronous workers (mean ± s.e. "
+        f"over {args.experiments} experiments, K={args.num_policies}, seeds "
+        f"{args.seed_offset}-{args.seed_offset + args.experiments - 1}; durations log-normal, "
+        f"sigma {args.duration_sigma}; gap {gap:.2f})"
+    )
+    print(f"{'workers':<10}" + "".join(f"{b:>14d}" for b in budgets))
+    summary, base = {}, None
+    for w, c in curves.items():
+        mean, se = mean_se(c)
+        base = mean if base is None else base
+        summary[w] = {"mean": mean.tolist(), "se": se.tolist()}
+        print(f"W={w:<8}" + "".join(f"{mean[b - 1]:8.2f} ±{se[b - 1]:4.2f}" for b in budgets))
+    print(f"{'':10}" + "".join(f"{'vs W=' + str(workers[0]):>14}" for _ in budgets))
+    for w in workers[1:]:
+        mean = np.asarray(summary[w]["mean"])
+        print(f"W={w:<8}" + "".join(f"{mean[b - 1] - base[b - 1]:+14.2f}" for b in budgets))
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = f"paper_cartpole_async_K{args.num_policies}_s{args.seed_offset}_n{args.experiments}"
+    (args.out / f"{stem}.json").write_text(
+        json.dumps(
+            {
+                "args": {k: str(v) for k, v in vars(args).items()},
+                "budgets": budgets,
+                "gap": gap,
+                "regret": summary,
+            },
+            indent=1,
+        )  # fmt: skip
+    )
+    print(f"\nSaved {args.out / stem}.json")
+    return summary
 
 
 def paired_against_best_other(curves: dict, budgets: list[int], method=AOPS) -> list[dict]:
@@ -161,6 +258,14 @@ def main(argv=None):
     )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument(
+        "--workers",
+        default=None,
+        help="comma-separated numbers of asynchronous workers (A-OPS only), e.g. 1,4,16",
+    )
+    p.add_argument(
+        "--duration-sigma", type=float, default=0.5, help="log-normal sigma of episode durations"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     methods = (
@@ -194,6 +299,8 @@ def main(argv=None):
     if args.refit_max_iter is not None:
         kw["refit_max_iter"] = args.refit_max_iter
     ex = experiments(data, args.num_policies, args.seed_offset, args.experiments, args.steps)
+    if args.workers:
+        return async_main(args, ex, kw, gap)
     curves = {m: [] for m in methods}
     curves["OPE alone"] = []
     step_times = {m: [] for m in methods}
