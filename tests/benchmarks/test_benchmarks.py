@@ -71,3 +71,19 @@ def test_unknown_method_names_the_argument(tmp_path, capsys):
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert "--methods" in err and "'A-OPS'" in err and "A-OPS (GP+UCB+OPE)" in err
+
+
+def test_asynchronous_workers_run_and_one_worker_is_the_sequential_loop(paper_data, tmp_path):
+    common = ["--data", str(SHARED_DATA), "--experiments", "2", "--steps", "6", "--no-plot"]
+    sequential = _bench().main(
+        [*common, "--methods", "A-OPS (GP+UCB+OPE)", "--out", str(tmp_path / "seq")]
+    )
+    summary = _bench().main([*common, "--workers", "1,3", "--out", str(tmp_path / "async")])
+    assert set(summary) == {1, 3}
+    # one worker: suggest, observe, suggest... exactly the sequential loop
+    assert summary[1]["mean"] == pytest.approx(sequential["A-OPS (GP+UCB+OPE)"]["mean"])
+    gap = float(paper_data["returns"].mean(1).max() - paper_data["returns"].mean(1).min())
+    mean = np.asarray(summary[3]["mean"])
+    assert mean.shape == (6,) and (mean >= 0).all() and (mean <= gap).all()
+    saved = json.loads((tmp_path / "async" / "paper_cartpole_async_K50_s805_n2.json").read_text())
+    assert saved["regret"]["3"]["mean"] == summary[3]["mean"]

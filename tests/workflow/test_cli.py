@@ -130,6 +130,8 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--gamma", "1.5"], "expected a discount in [0, 1)"),
         (["--fqe-option", "oops"], "expected KEY=VALUE"),
         (["--fqe-option", "no_such_option=1"], "Error: "),
+        (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
+        (["--address", "auto"], "--address need --backend ray"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
