@@ -5,13 +5,18 @@ PY      = $(VENV)/bin/python
 # The CPU build of torch: a plain `torch` requirement can pull a multi-GB CUDA build.
 TORCH  ?= torch==2.13.0
 
-.PHONY: venv demo test bench clean
+.PHONY: venv demo test bench lint docs clean
 
 $(VENV)/.installed: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
 	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+# The optional tool sets on top of the test install: $(VENV)/.installed-docs, -lint.
+$(VENV)/.installed-%: $(VENV)/.installed pyproject.toml
+	$(PY) -m pip install -q -e ".[test,$*]"
 	touch $@
 
 venv: $(VENV)/.installed
@@ -25,5 +30,13 @@ test: venv  ## the whole test suite
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)
 	$(PY) benchmarks/paper_cartpole.py
 
+lint: $(VENV)/.installed-lint  ## ruff check, ruff format --check, mypy (the selection wing; see pyproject.toml)
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
+
+docs: $(VENV)/.installed-docs  ## the API reference and notes into site/, warnings as errors (no internet needed)
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) .pytest_cache .mypy_cache site

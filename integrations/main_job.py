@@ -1,6 +1,6 @@
 """The main job on an embedded default: pick the best cartpole swingup checkpoint.
 
-python -m torchrl_aops.integrations.main_job [--budget 12] [--out aops_main_job] [--fast]
+`python -m torchrl_aops.integrations.main_job [--budget 12] [--out aops_main_job] [--fast]`
 
 Runs the real pipeline end to end on data that ships with nothing but code:
 

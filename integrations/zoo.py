@@ -163,7 +163,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
             for CartPole-v1).
 
     Returns:
-        A :class:`torchrl.envs.TransformedEnv`.
+        A `torchrl.envs.TransformedEnv`.
     """
     from torchrl.envs import (
         CatTensors,

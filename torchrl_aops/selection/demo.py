@@ -10,11 +10,12 @@ import time
 
 import numpy as np
 
+from .acquisition import AcquisitionName
 from .distances import action_distances
-from .selector import ActivePolicySelector
+from .selector import ActivePolicySelector, ModelName
 from .synthetic import make_policy_set
 
-METHODS = {
+METHODS: dict[str, tuple[ModelName, AcquisitionName, bool]] = {
     "A-OPS (GP+UCB+OPE)": ("gp", "ucb", True),
     "GP+Uniform+OPE": ("gp", "uniform", True),
     "Ind+UCB+OPE": ("independent", "ucb", True),

@@ -40,6 +40,7 @@ class PolicyPosterior:
     @property
     def covariance(self) -> torch.Tensor:
         if self._covariance is None:
+            assert self._covariance_fn is not None  # __init__ requires one of the two
             self._covariance = self._covariance_fn()
         return self._covariance
 

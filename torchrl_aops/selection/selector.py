@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Sequence
-from typing import Literal
+from typing import Literal, overload
 
 import numpy as np
 import torch
@@ -398,6 +398,12 @@ class ActivePolicySelector:
             self._obs.num_sources == 0
             and len(self._history) + num_pending < self.config["initial_random"]
         )
+
+    @overload
+    def suggest(self, n: None = None, *, pending: Sequence[int | str] = ()) -> int: ...
+
+    @overload
+    def suggest(self, n: int, *, pending: Sequence[int | str] = ()) -> list[int]: ...
 
     def suggest(
         self, n: int | None = None, *, pending: Sequence[int | str] = ()

@@ -1,0 +1,56 @@
+# The documentation site: `make docs` builds it into site/ with warnings as errors
+# (`mkdocs build --strict`). No page or plugin fetches anything from the internet.
+site_name: torchrl_aops
+site_description: Active Offline Policy Selection (A-OPS) for TorchRL
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  font: false            # no web fonts: the site works offline
+  features:
+    - navigation.sections
+    - content.code.copy
+
+markdown_extensions:
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: ["."]
+          options:
+            docstring_style: google
+            docstring_options:
+              # Returns sections are prose (continuation lines are not indented further),
+              # and un-annotated arguments (array-likes) are described in the text.
+              returns_multiple_items: false
+              warn_missing_types: false
+            show_source: false
+            show_root_heading: true
+            show_root_full_path: true
+            members_order: source
+            heading_level: 2
+            merge_init_into_class: true
+            separate_signature: true
+            show_signature_annotations: true
+            filters: ["!^_"]
+
+nav:
+  - Home: index.md
+  - Design notes: design.md
+  - Benchmarks: benchmarks.md
+  - API reference:
+      - Selection: api/selection.md
+      - Offline: api/offline.md
+      - Workflow: api/workflow.md
+      - Integrations: api/integrations.md
