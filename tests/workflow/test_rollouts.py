@@ -1,4 +1,4 @@
-"""Tests for torchrl_aops.workflow.rollouts and torchrl_aops.integrations.envs on tiny real envs."""
+"""Tests for torchrl_aops.workflow.rollouts on tiny real envs (env names: tests/integrations)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from torch import nn
 from torchrl.envs import GymEnv
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
-from torchrl_aops.integrations.envs import env_factory, make_env, parse_env_name
+from torchrl_aops.integrations.envs import env_factory, make_env
 
 from torchrl_aops.workflow.rollouts import EpisodeResult, RolloutRunner, discounted_return
 
@@ -182,19 +182,3 @@ def test_bad_arguments():
         evaluator.run(lambda td: td, 0)
     evaluator.close()
     assert EpisodeResult(1.0, 2.0, 3, 4, 0.5).to_dict()["length"] == 3
-
-
-def test_env_names():
-    assert parse_env_name("gym:Pendulum-v1") == ("gymnasium", ("Pendulum-v1",))
-    assert parse_env_name("dm_control:cartpole/swingup") == ("dm_control", ("cartpole", "swingup"))
-    with pytest.raises(ValueError, match="Expected an env name like 'gymnasium:CartPole-v1'"):
-        parse_env_name("CartPole-v1")
-    with pytest.raises(ValueError, match="Expected 'dm_control:<domain>/<task>'"):
-        parse_env_name("dm_control:cartpole")
-    with pytest.raises(ValueError, match="Expected the env library to be one of"):
-        env_factory("atari:Pong")
-    env = make_env("dm_control:cartpole/swingup")
-    obs = env.observation_spec["observation"]
-    assert obs.shape == (5,) and obs.dtype == torch.float32
-    td = env.rollout(3)
-    assert td["observation"].shape == (3, 5) and td["next", "reward"].shape == (3, 1)
