@@ -6,7 +6,7 @@ import pickle
 
 import pytest
 import torch
-from torchrl_aops.integrations.envs import env_factory, make_env, parse_env_name
+from torchrl_aops.integrations.envs import build_env, env_factory, make_env, parse_env_name
 
 
 @pytest.mark.parametrize(
@@ -50,7 +50,7 @@ def test_env_factory_fails_early_and_is_picklable():
 
 
 def test_gymnasium_env():
-    env = make_env("gymnasium:CartPole-v1")
+    env = build_env("gymnasium:CartPole-v1")
     env.set_seed(0)
     td = env.rollout(5)
     assert td["observation"].shape == (5, 4) and td["next", "reward"].shape == (5, 1)
@@ -58,7 +58,7 @@ def test_gymnasium_env():
 
 
 def test_dm_control_observations_become_one_float32_vector():
-    env = make_env("dm_control:cartpole/swingup")
+    env = build_env("dm_control:cartpole/swingup")
     obs = env.observation_spec["observation"]
     assert obs.shape == (5,) and obs.dtype == torch.float32
     # the dm-control entries (position 3, velocity 2) are gone, concatenated
@@ -70,6 +70,13 @@ def test_dm_control_observations_become_one_float32_vector():
 
 
 def test_kwargs_reach_the_torchrl_env():
-    env = make_env("gymnasium:CartPole-v1", device="cpu")
+    env = build_env("gymnasium:CartPole-v1", device="cpu")
     assert env.device == torch.device("cpu")
+    env.close()
+
+
+def test_make_env_is_the_deprecated_name_of_build_env():
+    with pytest.warns(DeprecationWarning, match="`build_env`"):
+        env = make_env("gymnasium:CartPole-v1")
+    assert env.observation_spec["observation"].shape == (4,)
     env.close()
