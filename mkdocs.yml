@@ -45,6 +45,8 @@ plugins:
             show_signature_annotations: true
             filters: ["!^_"]
 
+# Every page under docs/ must be listed here (tests/test_docs.py checks it): add topic pages
+# (docs/mcap.md, docs/operators.md, docs/scale.md, docs/offline_zoo.md, ...) under "Guides".
 nav:
   - Home: index.md
   - Design notes: design.md
