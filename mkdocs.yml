@@ -51,6 +51,7 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
+  - Sweeps and clusters: scale.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md
