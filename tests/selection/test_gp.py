@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
+import gp_reference as ref
 import numpy as np
 import pytest
 import torch
@@ -34,35 +33,6 @@ def _set_hypers(gp, seed):
     gp._set("raw_return_noise", 0.3 + float(u[7]))
 
 
-def _dense(gp, obs, ope, returns, stderr=None):
-    """Posterior and log-likelihood treating every OPE value and return as its own observation."""
-    centre, scale = obs.location_scale()
-    with torch.no_grad():
-        ope_var, ret_var = gp.noise_variances(obs)
-    idx, val, var = [], [], []
-    for m in range(ope.shape[0]):
-        for k in range(ope.shape[1]):
-            if not math.isnan(float(ope[m, k])):
-                idx.append(k)
-                val.append((float(ope[m, k]) - centre) / scale)
-                var.append(float(ope_var[m, k]))
-    for k, v in returns:
-        idx.append(k)
-        val.append((v - centre) / scale)
-        var.append(float(ret_var[k]))
-    idx = torch.tensor(idx)
-    val = torch.tensor(val, dtype=torch.float64)
-    with torch.no_grad():
-        kf = gp.covariance()
-        m0 = float(gp.mean_module.constant)
-    c = kf[idx][:, idx] + torch.diag(torch.tensor(var, dtype=torch.float64))
-    lml = torch.distributions.MultivariateNormal(torch.full_like(val, m0), c).log_prob(val)
-    ks = kf[:, idx]
-    mean = m0 + ks @ torch.linalg.solve(c, val - m0)
-    cov = kf - ks @ torch.linalg.solve(c, ks.T)
-    return centre + scale * mean, scale**2 * cov, float(lml)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
 @pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "matern32", "matern52", "rbf"])
@@ -73,11 +43,16 @@ def test_posterior_equals_dense_gp(seed, noise, kernel):
     obs = _observations(ope, returns, stderr)
     gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel)
     _set_hypers(gp, seed)
-    mean, cov, lml = _dense(gp, obs, ope, returns, stderr)
+    mean, cov, lml = ref.dense(gp, obs, returns)
     post = gp.posterior(obs)
     torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
     torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
-    assert float(gp.log_marginal_likelihood(obs)) == pytest.approx(lml, rel=1e-8)
+    expect = lml + ref.log_prior(gp, obs)
+    assert gp.log_posterior(obs) == pytest.approx(expect, rel=1e-8)
+    ope_var, ret_var = gp.noise_variances(obs)
+    ref_ope_var, ref_ret_var = ref.noise_variances(gp, obs)
+    torch.testing.assert_close(ope_var, ref_ope_var, rtol=1e-12, atol=0)
+    torch.testing.assert_close(ret_var, ref_ret_var, rtol=1e-12, atol=0)
 
 
 def test_posterior_without_any_observation_is_the_prior():
@@ -89,21 +64,21 @@ def test_posterior_without_any_observation_is_the_prior():
         prior = gp.covariance()
     torch.testing.assert_close(post.covariance, prior)
     torch.testing.assert_close(
-        post.mean, torch.full((4,), float(gp.mean_module.constant), dtype=torch.float64)
+        post.mean, torch.full((4,), float(gp.mean_module.constant.detach()), dtype=torch.float64)
     )
 
 
 @pytest.mark.parametrize("tie", [False, True])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
-def test_analytic_objective_matches_autograd(tie, noise):
+def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise):
     d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
     obs = _observations(ope, returns)
     gp = PolicyGP(d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant")
     _set_hypers(gp, 3)
-    data, _ = gp._objective_data(obs)
+    data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, grad = evaluate(theta, data, fixed)
-    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)
+    assert f == pytest.approx(-ref.log_posterior(gp, obs, returns), rel=1e-8)
     eps = 1e-6
     num = np.array(
         [
@@ -125,10 +100,10 @@ def test_map_fit_raises_log_posterior(mean):
     gp = PolicyGP(d, num_ope_sources=1, mean=mean)
     _, scale = obs.location_scale()
     gp.reset_hyperparameters(scale)
-    before = float(gp.log_posterior(obs))
+    before = ref.log_posterior(gp, obs, returns)
     after = gp.fit(obs)
     assert after > before + 1.0
-    assert float(gp.log_posterior(obs)) == pytest.approx(after, rel=1e-8)
+    assert ref.log_posterior(gp, obs, returns) == pytest.approx(after, rel=1e-8)
 
 
 def test_ope_noise_does_not_collapse_with_one_ope_value_per_policy(paper_data):
@@ -212,7 +187,7 @@ def test_log_posterior_uses_the_renewed_lengthscale_prior():
     prior = dict((name, p) for name, _, p, _, _ in gp.named_priors())
     registered = prior["covar_module.kernels.0.base_kernel.lengthscale_prior"]
     assert registered is gp.distance_kernel.lengthscale_prior
-    data, _ = gp._objective_data(obs)
+    data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, _ = evaluate(theta, data, fixed, False)
-    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)
+    assert f == pytest.approx(-ref.log_posterior(gp, obs, returns), rel=1e-8)

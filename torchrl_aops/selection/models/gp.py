@@ -27,21 +27,31 @@ of any magnitude.
 
 from __future__ import annotations
 
+import copy
 import math
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Literal
 
 import gpytorch
 import numpy as np
 import torch
 from gpytorch.constraints import GreaterThan
+from gpytorch.kernels import AdditiveKernel, ConstantKernel, Kernel
 from gpytorch.means import ConstantMean
 from gpytorch.priors import NormalPrior
 from scipy.optimize import minimize
 
+from ..distances import as_distance_matrix
 from ..observations import PolicyObservations
 from ..posterior import PolicyPosterior
-from ._gp_objective import ObjectiveData, evaluate, unpack
+from ._gp_objective import (
+    DistanceCovariance,
+    KernelCovariance,
+    ObjectiveData,
+    evaluate,
+    return_variances,
+    unpack,
+)
 from ._gp_objective import posterior as _posterior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
 from .noise import fit_variance_prior, pooled_variances, pooling_weights
@@ -51,7 +61,6 @@ __all__ = ["GPPriors", "PolicyGP"]
 
 NoiseModel = Literal["heteroscedastic", "homoscedastic", "pooled"]
 MeanModel = Literal["pessimistic", "constant"]
-_LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass(frozen=True)
@@ -89,6 +98,20 @@ class GPPriors:
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
+    def to_dict(self) -> dict[str, float | list[float]]:
+        """Plain data (floats and lists), e.g. for a `weights_only` snapshot."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, state: dict) -> GPPriors:
+        """The priors of :meth:`to_dict`."""
+        if not isinstance(state, dict):
+            raise TypeError(f"Expected `priors` as a dict, got {type(state).__name__}.")
+        unknown = sorted(set(state) - set(cls.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"Unknown GPPriors fields {unknown}.")
+        return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in state.items()})
+
 
 # Pooling distance of noise="pooled", as a fraction of the mean policy distance.
 DEFAULT_VARIANCE_BANDWIDTH = 0.2
@@ -118,7 +141,18 @@ class PolicyGP(gpytorch.Module):
     Args:
         distances: `(K, K)` policy-distance matrix.
         kernel: `"matern12+52"` (default: `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2`),
-            `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`.
+            `"matern12"` (the paper), `"matern32"`, `"matern52"` or `"rbf"`
+            (each `sigma_k^2 * shape(d / l)`, fitted with analytic gradients),
+            or any :class:`gpytorch.kernels.Kernel` over policy indices (float
+            inputs of shape `(K, 1)`, e.g. built from
+            :class:`~torchrl_aops.selection.models.kernels.PolicyDistanceKernel`,
+            and sums or products of them such as
+            `ScaleKernel(PolicyDistanceKernel(d_a)) + ScaleKernel(PolicyDistanceKernel(d_b))`).
+            A kernel object is used as given (its parameters are fitted in
+            place, under the priors registered on it) through torch autograd
+            over the same likelihood and priors; its values at construction
+            are where each first fit starts. In both cases the covariance is
+            the kernel plus a fitted constant (bias) kernel.
         num_ope_sources: number `M` of OPE sources (rows of the OPE array).
         noise: `"pooled"` (default, as in :class:`ActivePolicySelector`: each
             policy's return variance is the scatter of its own and similar
@@ -154,13 +188,23 @@ class PolicyGP(gpytorch.Module):
         >>> _ = gp.fit(obs)
         >>> gp.posterior(obs).mean.shape
         torch.Size([3])
+
+        Any GPyTorch kernel over policy indices, e.g. two distances combined:
+
+        >>> from gpytorch.kernels import ScaleKernel
+        >>> steps = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0], [2.0, 1.0, 0.0]])
+        >>> kernel = ScaleKernel(PolicyDistanceKernel(d)) + ScaleKernel(PolicyDistanceKernel(steps))
+        >>> gp = PolicyGP(d, kernel=kernel, num_ope_sources=1)
+        >>> _ = gp.fit(obs)
+        >>> gp.posterior(obs).mean.shape
+        torch.Size([3])
     """
 
     def __init__(
         self,
         distances,
         *,
-        kernel: KernelName = "matern12+52",
+        kernel: KernelName | Kernel = "matern12+52",
         num_ope_sources: int = 0,
         noise: NoiseModel = "pooled",
         tie_noise: bool = False,
@@ -183,6 +227,8 @@ class PolicyGP(gpytorch.Module):
             raise ValueError(
                 f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
             )
+        if priors is not None and not isinstance(priors, GPPriors):
+            raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
         self.variance_bandwidth = float(variance_bandwidth)
         self.priors = priors if priors is not None else GPPriors()
         self.noise = "homoscedastic" if tie_noise else noise
@@ -191,16 +237,29 @@ class PolicyGP(gpytorch.Module):
         self.num_ope_sources = int(num_ope_sources)
         self.jitter = float(jitter)
         p = self.priors
-        with torch.no_grad():
-            base = PolicyDistanceKernel(distances, kernel)
-        self.covar_module = policy_kernel(
-            base.distances,
-            kernel,
-            # re-centred on the median distance by set_distances below
-            lengthscale_prior=InverseGammaPrior.from_mode(*p.lengthscale),
-            outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
-            bias_prior=InverseGammaPrior.from_mode(*p.bias),
-        )
+        bias = ConstantKernel(constant_prior=InverseGammaPrior.from_mode(*p.bias))
+        if isinstance(kernel, Kernel):
+            # A user kernel: the covariance is `kernel + bias`, the kernel fitted by autograd.
+            self.kernel_name = "custom"
+            self.covar_module = AdditiveKernel(kernel, bias)
+            self.register_buffer("policy_distances", as_distance_matrix(distances))
+        elif isinstance(kernel, str):
+            with torch.no_grad():
+                base = PolicyDistanceKernel(distances, kernel)
+            self.kernel_name = kernel
+            self.covar_module = policy_kernel(
+                base.distances,
+                kernel,
+                # re-centred on the median distance by set_distances below
+                lengthscale_prior=InverseGammaPrior.from_mode(*p.lengthscale),
+                outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
+                bias_prior=InverseGammaPrior.from_mode(*p.bias),
+            )
+        else:
+            raise TypeError(
+                "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
+                f"{type(kernel).__name__}."
+            )
         self.mean_module = ConstantMean(constant_prior=NormalPrior(0.0, p.mean_std))
         m = max(self.num_ope_sources, 1)
         self.register_parameter("raw_ope_noise", torch.nn.Parameter(torch.zeros(m)))
@@ -220,9 +279,12 @@ class PolicyGP(gpytorch.Module):
         )
         # Shape alpha of the per-policy return-variance prior (heteroscedastic noise).
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
-        self._prior_cache = None
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
         self.to(torch.float64)
+        self._initial_kernel = None
+        if self.is_custom_kernel:
+            # Where every first fit starts (reset_hyperparameters).
+            self._initial_kernel = copy.deepcopy(self.kernel.state_dict())
         # The kernel was built at the default dtype: set the distances at full precision, which
         # also caches their median (length-scale) and mean (pooling distance) and re-centres
         # the length-scale prior (set_distances and load_state_dict renew them the same way).
@@ -231,12 +293,32 @@ class PolicyGP(gpytorch.Module):
 
     # ------------------------------------------------------------------ parameters
     @property
+    def is_custom_kernel(self) -> bool:
+        """Whether the kernel is a user's GPyTorch kernel (fitted by autograd)."""
+        return self.kernel_name == "custom"
+
+    @property
+    def kernel(self) -> Kernel:
+        """The covariance without the bias: `ScaleKernel(PolicyDistanceKernel)` or the user's."""
+        return self.covar_module.kernels[0]
+
+    @property
     def distance_kernel(self) -> PolicyDistanceKernel:
+        """The :class:`PolicyDistanceKernel` of a built-in kernel."""
+        if self.is_custom_kernel:
+            raise AttributeError("A PolicyGP with a custom kernel has no built-in distance_kernel.")
         return self.covar_module.kernels[0].base_kernel
 
     @property
+    def distances(self) -> torch.Tensor:
+        """The `(K, K)` policy distances (of the length-scale prior and the noise pooling)."""
+        if self.is_custom_kernel:
+            return self.policy_distances
+        return self.distance_kernel.distances
+
+    @property
     def num_policies(self) -> int:
-        return self.distance_kernel.num_policies
+        return self.distances.shape[0]
 
     @property
     def ope_noise(self) -> torch.Tensor:
@@ -260,13 +342,16 @@ class PolicyGP(gpytorch.Module):
     def reset_hyperparameters(self, scale: float = 1.0) -> None:
         """The paper's initial values: length-scale = median distance, noise 1000, offset 0.
 
-        `scale` converts the raw-unit noise of 1000 to standardised units.
+        `scale` converts the raw-unit noise of 1000 to standardised units. A
+        custom kernel goes back to its values at construction.
         """
-        median = self._median
         noise = min(max(1000.0 / scale**2, 1e-3), 1e3)
         with torch.no_grad():
-            self.distance_kernel.lengthscale = median
-            self.covar_module.kernels[0].outputscale = 1.0
+            if self.is_custom_kernel:
+                self.kernel.load_state_dict(self._initial_kernel)
+            else:
+                self.distance_kernel.lengthscale = self._median
+                self.covar_module.kernels[0].outputscale = 1.0
             self.covar_module.kernels[1].constant = torch.tensor(
                 10.0 / scale**2, dtype=torch.float64
             )
@@ -275,21 +360,49 @@ class PolicyGP(gpytorch.Module):
         self._set("raw_return_noise", noise)
 
     def hyperparameters(self) -> dict[str, float | list[float]]:
-        """Current hyper-parameters in standardised units (for logs and reports)."""
+        """Current hyper-parameters in standardised units (for logs and reports).
+
+        A custom kernel's parameters are listed by name (`"kernel.<name>"`,
+        constrained values).
+        """
         with torch.no_grad():
-            return {
-                "mean": float(self.mean_module.constant),
-                "outputscale": float(self.covar_module.kernels[0].outputscale),
-                "lengthscale": float(self.distance_kernel.lengthscale),
-                "bias": float(self.covar_module.kernels[1].constant),
-                "ope_noise": self.ope_noise.tolist(),
-                "return_noise": float(self.return_noise),
-                "variance_alpha": float(self.variance_alpha),
-            }
+            out: dict[str, float | list[float]] = {"mean": float(self.mean_module.constant)}
+            if self.is_custom_kernel:
+                for name, raw, constraint in self.kernel.named_parameters_and_constraints():
+                    value = raw if constraint is None else constraint.transform(raw)
+                    key = ".".join(part.removeprefix("raw_") for part in name.split("."))
+                    out[f"kernel.{key}"] = value.flatten().tolist()
+            else:
+                out["outputscale"] = float(self.covar_module.kernels[0].outputscale)
+                out["lengthscale"] = float(self.distance_kernel.lengthscale)
+            out.update(
+                {
+                    "bias": float(self.covar_module.kernels[1].constant),
+                    "ope_noise": self.ope_noise.tolist(),
+                    "return_noise": float(self.return_noise),
+                    "variance_alpha": float(self.variance_alpha),
+                }
+            )
+            return out
 
     def set_distances(self, distances) -> None:
-        """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior."""
-        self.distance_kernel.set_distances(distances)
+        """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior.
+
+        Raises:
+            ValueError: with a custom kernel, a different number of policies
+                (the kernel's own inputs cannot be extended here).
+        """
+        if self.is_custom_kernel:
+            d = as_distance_matrix(distances)
+            if d.shape != self.policy_distances.shape:
+                raise ValueError(
+                    "Cannot change the number of policies of a PolicyGP with a custom kernel "
+                    f"(from {self.policy_distances.shape[0]} to {d.shape[0]}): its kernel's "
+                    "inputs are the user's; build a new model with the extended kernel."
+                )
+            self.policy_distances = d
+        else:
+            self.distance_kernel.set_distances(distances)
         self._distances_changed()
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
@@ -300,30 +413,30 @@ class PolicyGP(gpytorch.Module):
 
     def _distances_changed(self) -> None:
         """Re-centre the length-scale prior and drop the caches built from the distances."""
+        d = self.distances
+        median = self._median = _median_distance(d)
+        self._mean_distance = _mean_distance(d)
+        self._pool_weights = None
+        if self.is_custom_kernel:
+            return
         k = self.distance_kernel
-        median = self._median = _median_distance(k.distances)
-        self._mean_distance = _mean_distance(k.distances)
         p = self.priors
         prior = InverseGammaPrior.from_mode(p.lengthscale[0] * median, p.lengthscale[1])
-        # Registered again, not just assigned: GPyTorch's `named_priors` (and so `log_prior`)
-        # reads the registry, which a plain attribute assignment leaves holding the old prior.
+        # Registered again, not just assigned: GPyTorch's `named_priors` reads the registry,
+        # which a plain attribute assignment leaves holding the old prior.
         k.register_prior(
             "lengthscale_prior",
             prior.to(torch.float64),
             k._lengthscale_param,
             k._lengthscale_closure,
         )
-        self._prior_cache = None
-        self._pool_weights = None
 
-    # ------------------------------------------------------------------ the math
+    # ------------------------------------------------------------------ the model
     def covariance(self) -> torch.Tensor:
-        """Prior covariance `(K, K)` in standardised units."""
-        k = self.num_policies
-        x = torch.arange(k, dtype=torch.float64).unsqueeze(-1)
-        ker = self.covar_module.kernels[0]
-        cov = ker.outputscale * ker.base_kernel.forward(x, x)
-        return cov + self.covar_module.kernels[1].constant
+        """Prior covariance `(K, K)` in standardised units (the kernel plus the bias)."""
+        x = torch.arange(self.num_policies, dtype=torch.float64).unsqueeze(-1)
+        with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
+            return self.covar_module(x, x).to_dense()
 
     def noise_variances(self, obs: PolicyObservations) -> tuple[torch.Tensor, torch.Tensor]:
         """Observation noise variances in standardised units.
@@ -331,36 +444,20 @@ class PolicyGP(gpytorch.Module):
         Returns:
             `(M, K)` OPE noise variances and `(K,)` per-policy return variances.
         """
-        _, scale = obs.location_scale()
-        return self._noise_variances(obs, scale)
-
-    def _noise_variances(self, obs: PolicyObservations, scale: float):
-        m, k = obs.ope.shape
-        ope_var = self.ope_noise[:m].unsqueeze(-1).expand(m, k)
-        if obs.ope_stderr is not None:
-            known = (obs.ope_stderr / scale).square().nan_to_num(0.0)
-            ope_var = known + (ope_var if self.learn_ope_noise else 1e-6)
-        if self.noise == "pooled":
-            pooled = torch.from_numpy(self._pooled(obs, scale))
-            ret_var = torch.where(pooled.isnan(), self.return_noise, pooled)
-        elif self.noise == "heteroscedastic":
-            a = self.variance_alpha
-            dof = (obs.count - 1.0).clamp_min(0.0)
-            # Variance of the Student-t marginal of the returns (moment matched), not the
-            # plug-in 1/E[1/v]: a few lucky returns of an erratic policy stay uncertain.
-            ret_var = (a * self.return_noise + 0.5 * obs.m2 / scale**2) / torch.maximum(
-                a + 0.5 * dof - 1.0, a
-            )
-        else:
-            ret_var = self.return_noise.expand(k)
-        return ope_var, ret_var
+        data = self._objective_data(obs)
+        theta, fixed = self._theta(data)
+        p = unpack(theta, data, fixed)
+        s2r = float(p["return_noise"])
+        rho = np.full(data.ope.shape[0], s2r) if data.tie else np.asarray(p["ope_noise"])
+        excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+        ret_var, _ = return_variances(data.count, data.m2, s2r, data.hetero_alpha, data.pooled_var)
+        return torch.from_numpy(data.known_var + excess[:, None]), torch.from_numpy(ret_var)
 
     def _pooled(self, obs: PolicyObservations, scale: float) -> np.ndarray:
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
         if self._pool_weights is None:
-            d = self.distance_kernel.distances
             bandwidth = self.variance_bandwidth * self._mean_distance
-            self._pool_weights = pooling_weights(d.numpy(), bandwidth)
+            self._pool_weights = pooling_weights(self.distances.numpy(), bandwidth)
         return pooled_variances(self._pool_weights, obs.count.numpy(), (obs.m2 / scale**2).numpy())
 
     def fit_noise(self, obs: PolicyObservations) -> None:
@@ -379,87 +476,20 @@ class PolicyGP(gpytorch.Module):
         )
         self.variance_alpha.fill_(vp.alpha)
 
-    def _terms(self, obs: PolicyObservations):
-        centre, scale = obs.location_scale()
-        ope = (obs.ope - centre) / scale
-        have = ~torch.isnan(ope)
-        ope0 = ope.nan_to_num(0.0)
-        ope_var, ret_var = self._noise_variances(obs, scale)
-        n = obs.count
-        rbar = (obs.mean - centre) / scale
-        m2 = obs.m2 / scale**2
-        prec_ope = have / ope_var
-        prec = prec_ope.sum(0) + n / ret_var
-        wsum = (prec_ope * ope0).sum(0) + n * rbar / ret_var
-        seen = prec > 0
-        y = torch.where(seen, wsum / prec.clamp_min(1e-300), torch.zeros_like(prec))
-        # Within-policy scatter around y_k and the log-variance terms.
-        q = (prec_ope * (ope0 - y).square()).sum(0) + (m2 + n * (rbar - y).square()) / ret_var
-        num_obs = have.sum() + n.sum()
-        logv = (have * ope_var.log()).sum() + (n * ret_var.log()).sum()
-        return centre, scale, prec, y, q, num_obs, logv, ret_var
+    def log_posterior(self, obs: PolicyObservations) -> float:
+        """Unnormalised log posterior of the current hyper-parameters (the MAP objective).
 
-    def _cholesky_b(self, kmat: torch.Tensor, sq: torch.Tensor):
-        k = kmat.shape[0]
-        eye = torch.eye(k, dtype=kmat.dtype)
-        jit = 0.0
-        diag_scale = float(kmat.diagonal().mean().detach().clamp_min(1e-12))
-        for attempt in range(6):
-            kj = kmat + jit * diag_scale * eye if jit else kmat
-            b = eye + sq.unsqueeze(-1) * kj * sq.unsqueeze(-2)
-            chol, info = torch.linalg.cholesky_ex(b)
-            if int(info) == 0:
-                return chol, kj
-            jit = self.jitter * 100.0**attempt
-        raise torch.linalg.LinAlgError(
-            "Cholesky of the GP system failed even with jitter; the distance matrix may be "
-            "far from a valid metric for this kernel (try kernel='matern12')."
-        )
-
-    def log_marginal_likelihood(self, obs: PolicyObservations) -> torch.Tensor:
-        """Log density of every observation (OPE values and returns), in standardised units."""
-        _, _, prec, y, q, num_obs, logv, _ = self._terms(obs)
-        kmat = self.covariance()
-        sq = prec.sqrt()
-        chol, _ = self._cholesky_b(kmat, sq)
-        a = sq * (y - self.mean_module.constant)
-        c = torch.cholesky_solve(a.unsqueeze(-1), chol).squeeze(-1)
-        return (
-            -0.5 * (a * c).sum()
-            - chol.diagonal().log().sum()
-            - 0.5 * num_obs * _LOG_2PI
-            - 0.5 * logv
-            - 0.5 * q.sum()
-        )
-
-    def log_prior(self, obs: PolicyObservations | None = None) -> torch.Tensor:
-        """Sum of the hyper-parameter log priors (and of the per-policy noise priors)."""
-        if self._prior_cache is None:
-            self._prior_cache = [(m, p, c) for _, m, p, c, _ in self.named_priors()]
-        total = torch.zeros((), dtype=torch.float64)
-        for module, prior, closure in self._prior_cache:
-            value = closure(module)
-            if prior is getattr(self, "ope_noise_prior", None):
-                value = value[: obs.num_sources] if obs is not None else value
-            total = total + prior.log_prob(value).sum()
-        if obs is not None and self.noise == "heteroscedastic" and obs.num_returns:
-            # The per-policy variances' own prior, IG(alpha, alpha * sigma_r^2).
-            _, scale = obs.location_scale()
-            _, ret_var = self._noise_variances(obs, scale)
-            a = self.variance_alpha
-            b = a * self.return_noise
-            lp = a * b.log() - torch.lgamma(a) - (a + 1.0) * ret_var.log() - b / ret_var
-            total = total + (lp * (obs.count > 0)).sum()
-        return total
-
-    def log_posterior(self, obs: PolicyObservations) -> torch.Tensor:
-        """Unnormalised log posterior of the hyper-parameters (the MAP objective)."""
-        return self.log_marginal_likelihood(obs) + self.log_prior(obs)
+        The log density of every observation (OPE values and returns) plus the
+        hyper-parameters' log priors, in standardised units.
+        """
+        data = self._objective_data(obs)
+        theta, fixed = self._theta(data)
+        return -float(evaluate(theta, data, fixed, want_grad=False)[0])
 
     def posterior(self, obs: PolicyObservations) -> PolicyPosterior:
         """Posterior over the K policy values, in the observations' units."""
         centre, scale = obs.location_scale()
-        data, _ = self._objective_data(obs)
+        data = self._objective_data(obs)
         theta, fixed = self._theta(data)
         mean, var, cov_fn = _posterior(theta, data, fixed, self.jitter)
 
@@ -473,7 +503,20 @@ class PolicyGP(gpytorch.Module):
         )
 
     # ------------------------------------------------------------------ fitting
-    def _objective_data(self, obs: PolicyObservations) -> tuple[ObjectiveData, float]:
+    def _covariance_term(self):
+        if self.is_custom_kernel:
+            return KernelCovariance(self.kernel, self.num_policies)
+        p = self.priors
+        kern = self.distance_kernel
+        lprior = kern.lengthscale_prior
+        return DistanceCovariance(
+            kern.distances.numpy(),
+            kern.components,
+            p_out=(p.outputscale[1], p.outputscale[0] * (p.outputscale[1] + 1.0)),
+            p_len=(float(lprior.concentration), float(lprior.rate)),
+        )
+
+    def _objective_data(self, obs: PolicyObservations) -> ObjectiveData:
         centre, scale = obs.location_scale()
         ope = ((obs.ope - centre) / scale).numpy()
         mask = (~np.isnan(ope)).astype(np.float64)
@@ -481,14 +524,11 @@ class PolicyGP(gpytorch.Module):
         if obs.ope_stderr is not None:
             known = np.nan_to_num((obs.ope_stderr.numpy() / scale) ** 2)
         p = self.priors
-        kern = self.distance_kernel
-        lprior = kern.lengthscale_prior
         m = obs.num_sources
         fit_ope = m > 0 and not self.tie_noise and (obs.ope_stderr is None or self.learn_ope_noise)
         fit_ret = self.tie_noise and m > 0 or obs.num_returns > 0
-        data = ObjectiveData(
-            distances=kern.distances.numpy(),
-            components=kern.components,
+        return ObjectiveData(
+            covariance=self._covariance_term(),
             ope=np.nan_to_num(ope),
             mask=mask,
             known_var=known,
@@ -500,24 +540,21 @@ class PolicyGP(gpytorch.Module):
             learn_ope=self.learn_ope_noise or obs.ope_stderr is None,
             fit_ope=fit_ope,
             fit_ret=fit_ret,
-            p_out=(p.outputscale[1], p.outputscale[0] * (p.outputscale[1] + 1.0)),
-            p_len=(float(lprior.concentration), float(lprior.rate)),
             p_bias=(p.bias[1], p.bias[0] * (p.bias[1] + 1.0)),
             p_ope=(p.ope_noise[1], p.ope_noise[0] * (p.ope_noise[1] + 1.0)),
             p_ret=(p.return_noise[1], p.return_noise[0] * (p.return_noise[1] + 1.0)),
             mean_std=p.mean_std,
             pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
         )
-        return data, self._median
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
         h = self.hyperparameters()
-        theta = [
-            h["mean"],
-            math.log(h["outputscale"]),
-            math.log(h["lengthscale"]),
-            math.log(h["bias"]),
-        ]
+        theta = [h["mean"]]
+        if self.is_custom_kernel:
+            theta.extend(data.covariance.values().tolist())
+        else:
+            theta.extend([math.log(h["outputscale"]), math.log(h["lengthscale"])])
+        theta.append(math.log(h["bias"]))
         m = data.ope.shape[0]
         if data.fit_ope:
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
@@ -528,11 +565,14 @@ class PolicyGP(gpytorch.Module):
 
     def _write_theta(self, theta: np.ndarray, data: ObjectiveData, fixed: dict) -> None:
         p = unpack(theta, data, fixed)
-        scale_kernel, bias_kernel = self.covar_module.kernels
+        bias_kernel = self.covar_module.kernels[1]
         with torch.no_grad():
             self.mean_module.constant.fill_(float(p["mean"]))
-        self._set("raw_outputscale", p["outputscale"], scale_kernel)
-        self._set("raw_lengthscale", p["lengthscale"], self.distance_kernel)
+        if self.is_custom_kernel:
+            data.covariance.write(p["kernel"])
+        else:
+            self._set("raw_outputscale", math.exp(p["kernel"][0]), self.kernel)
+            self._set("raw_lengthscale", math.exp(p["kernel"][1]), self.distance_kernel)
         self._set("raw_constant", p["bias"], bias_kernel)
         if data.fit_ope:
             rho = torch.as_tensor(np.asarray(p["ope_noise"]), dtype=torch.float64)
@@ -558,6 +598,7 @@ class PolicyGP(gpytorch.Module):
         max_iter: int = 100,
         tolerance: float = 1e-6,
         ftol: float = 1e-6,
+        warm_start: bool = True,
     ) -> float:
         """MAP fit of the hyper-parameters (L-BFGS-B), warm-started from their current values.
 
@@ -575,14 +616,19 @@ class PolicyGP(gpytorch.Module):
                 scipy's 2.2e-9. At 1e-5 it took 4, but the refit after the
                 first return stopped short: regret after one rollout on all 76
                 released cartpole_swingup policies went from 1.64 to 2.12.
+            warm_start: start from the current values; False starts from
+                :meth:`reset_hyperparameters` at the observations' scale.
 
         Returns:
             The final log posterior (NaN when there is nothing to fit).
         """
+        if not warm_start:
+            self.reset_hyperparameters(obs.location_scale()[1])
         if obs.num_returns == 0 and obs.num_sources == 0:
             return float("nan")
         self.fit_noise(obs)
-        data, median = self._objective_data(obs)
+        data = self._objective_data(obs)
+        median = self._median
         theta0, fixed = self._theta(data)
         lo_n, hi_n = math.log(1e-6), math.log(1e4)
         if self.mean_kind == "pessimistic":
@@ -591,14 +637,15 @@ class PolicyGP(gpytorch.Module):
             mean_bounds = (m_fix, m_fix)
         else:
             mean_bounds = (-20.0, 20.0)
-        bounds = [
-            mean_bounds,
-            (lo_n, hi_n),
-            (math.log(1e-3 * median), math.log(1e3 * median)),
-            (lo_n, hi_n),
-        ]
-        bounds += [(lo_n, hi_n)] * (len(theta0) - 4)
-        theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
+        bounds: list[tuple[float | None, float | None]] = [mean_bounds]
+        if self.is_custom_kernel:
+            bounds += [(None, None)] * data.covariance.num_params  # raw: unconstrained
+        else:
+            bounds += [(lo_n, hi_n), (math.log(1e-3 * median), math.log(1e3 * median))]
+        bounds += [(lo_n, hi_n)] * (len(theta0) - len(bounds))
+        lower = [-math.inf if b[0] is None else b[0] for b in bounds]
+        upper = [math.inf if b[1] is None else b[1] for b in bounds]
+        theta0 = np.clip(theta0, lower, upper)
         f0 = evaluate(theta0, data, fixed, want_grad=False)[0]
         res = minimize(
             evaluate,

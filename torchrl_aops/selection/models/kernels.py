@@ -5,13 +5,21 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
 import torch
 from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
 from gpytorch.priors import Prior
 
 from ..distances import as_distance_matrix
 
-__all__ = ["COMPONENTS", "KernelName", "PolicyDistanceKernel", "matern_shape", "policy_kernel"]
+__all__ = [
+    "COMPONENTS",
+    "KernelName",
+    "PolicyDistanceKernel",
+    "matern_shape",
+    "policy_kernel",
+    "shape_and_derivative",
+]
 
 KernelName = Literal["matern12+52", "matern12", "matern32", "matern52", "rbf"]
 # Each kernel as a weighted sum of Matérn shapes: (smoothness nu, weight) pairs (inf: RBF).
@@ -24,17 +32,65 @@ COMPONENTS: dict[str, tuple[tuple[float, float], ...]] = {
 }
 
 
-def matern_shape(nu: float, scaled: torch.Tensor) -> torch.Tensor:
-    """Matérn kernel of smoothness `nu` (0.5, 1.5, 2.5; inf: RBF) of `distance / lengthscale`."""
+def matern_shape(nu: float, scaled, *, with_derivative: bool = False):
+    """Matérn kernel of smoothness `nu` (0.5, 1.5, 2.5; inf: RBF) of `distance / lengthscale`.
+
+    The one definition of the shapes, for torch tensors (the GPyTorch kernel)
+    and NumPy arrays (the GP's analytic objective) alike.
+
+    Args:
+        nu: smoothness; `math.inf` for the RBF kernel.
+        scaled: distances divided by the length-scale, tensor or array of any shape.
+        with_derivative: also return the derivative with respect to the log
+            length-scale.
+
+    Returns:
+        The kernel values (same shape as `scaled`), and with `with_derivative`
+        their derivative with respect to `log lengthscale`.
+
+    Examples:
+        >>> import numpy as np
+        >>> matern_shape(0.5, np.array([0.0, 1.0])).round(4)
+        array([1.    , 0.3679])
+        >>> matern_shape(2.5, torch.tensor([0.0, 1.0])).round(decimals=4)
+        tensor([1.0000, 0.5240])
+    """
+    exp = torch.exp if isinstance(scaled, torch.Tensor) else np.exp
+    r = scaled
     if nu == 0.5:
-        return torch.exp(-scaled)
-    if nu == 1.5:
-        z = math.sqrt(3.0) * scaled
-        return (1.0 + z) * torch.exp(-z)
-    if nu == 2.5:
-        z = math.sqrt(5.0) * scaled
-        return (1.0 + z + z.square() / 3.0) * torch.exp(-z)
-    return torch.exp(-0.5 * scaled.square())
+        e = exp(-r)
+        value, deriv = e, (e * r if with_derivative else None)
+    elif nu == 1.5:
+        z = math.sqrt(3.0) * r
+        e = exp(-z)
+        value, deriv = (1.0 + z) * e, (z * z * e if with_derivative else None)
+    elif nu == 2.5:
+        z = math.sqrt(5.0) * r
+        e = exp(-z)
+        value = (1.0 + z + z * z / 3.0) * e
+        deriv = (z * z / 3.0) * (1.0 + z) * e if with_derivative else None
+    else:
+        e = exp(-0.5 * r * r)
+        value, deriv = e, (r * r * e if with_derivative else None)
+    return (value, deriv) if with_derivative else value
+
+
+def shape_and_derivative(components, scaled: np.ndarray):
+    """`sum_c w_c k_c(r)` of `r = distance / lengthscale`, and its derivative w.r.t. log(l).
+
+    Args:
+        components: `(smoothness, weight)` pairs, see :data:`COMPONENTS`.
+        scaled: scaled distances.
+    """
+    (nu, w), *rest = components
+    e, de = matern_shape(nu, scaled, with_derivative=True)
+    if w != 1.0:  # a single kernel (weight 1) costs no extra pass over the (K, K) matrix
+        e, de = w * e, w * de
+    for nu, w in rest:
+        ec, dc = matern_shape(nu, scaled, with_derivative=True)
+        e += w * ec
+        de += w * dc
+    return e, de
 
 
 class PolicyDistanceKernel(Kernel):
@@ -76,9 +132,8 @@ class PolicyDistanceKernel(Kernel):
         super().__init__(**kwargs)
         self.kernel_name = kernel
         self.components = COMPONENTS[kernel]
-        self.register_buffer(
-            "distances", as_distance_matrix(distances).to(torch.get_default_dtype())
-        )
+        # Full precision whatever the default dtype: `forward` casts to the length-scale's dtype.
+        self.register_buffer("distances", as_distance_matrix(distances).to(torch.float64))
 
     @property
     def num_policies(self) -> int:
@@ -91,7 +146,11 @@ class PolicyDistanceKernel(Kernel):
 
     def shape_function(self, scaled: torch.Tensor) -> torch.Tensor:
         """The kernel as a function of `distance / lengthscale`."""
-        return sum(w * matern_shape(nu, scaled) for nu, w in self.components)
+        (nu, w), *rest = self.components
+        out = w * matern_shape(nu, scaled)
+        for nu, w in rest:
+            out = out + w * matern_shape(nu, scaled)
+        return out
 
     def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params):
         if last_dim_is_batch:
