@@ -10,6 +10,7 @@ from conftest import random_problem
 
 from torchrl_aops.selection.models._gp_objective import evaluate
 from torchrl_aops.selection.models.gp import GPPriors, PolicyGP
+from torchrl_aops.selection.models.kernels import scaled_distance_kernel
 from torchrl_aops.selection.observations import PolicyObservations
 
 
@@ -191,3 +192,106 @@ def test_log_posterior_uses_the_renewed_lengthscale_prior():
     theta, fixed = gp._theta(data)
     f, _ = evaluate(theta, data, fixed, False)
     assert f == pytest.approx(-ref.log_posterior(gp, obs, returns), rel=1e-8)
+
+
+# ---------------------------------------------------------------------- custom GPyTorch kernels
+def _set_noise(gp, seed):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(8, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        gp.mean_module.constant.fill_(float(u[0] - 0.5))
+        gp.covar_module.kernels[1].constant = 0.05 + u[3]
+        gp.variance_alpha.fill_(0.5 + float(u[4]))
+    gp._set("raw_ope_noise", 0.2 + u[5 : 5 + gp.raw_ope_noise.numel()])
+    gp._set("raw_return_noise", 0.3 + float(u[7]))
+
+
+def _combined_kernel(d, seed):
+    """Fingerprint-like distance plus a second (training-step-like) distance, non-default values."""
+    steps = torch.arange(d.shape[0], dtype=torch.float64) * (1.0 + seed)
+    k = scaled_distance_kernel(d) + scaled_distance_kernel(
+        (steps[:, None] - steps[None, :]).abs(), "matern12"
+    )
+    with torch.no_grad():
+        k.kernels[0].outputscale = 0.7
+        k.kernels[0].base_kernel.lengthscale = 0.9
+        k.kernels[1].outputscale = 0.4
+        k.kernels[1].base_kernel.lengthscale = 2.5
+    return k
+
+
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
+def test_custom_kernel_equals_the_dense_gp_with_its_covariance(noise):
+    d, ope, returns = random_problem(6, 5, num_returns=15, sources=2)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 0), num_ope_sources=2, noise=noise)
+    _set_noise(gp, 5)
+    mean, cov, _ = ref.dense(gp, obs, returns)
+    post = gp.posterior(obs)
+    torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
+    assert gp.log_posterior(obs) == pytest.approx(ref.log_posterior(gp, obs, returns), rel=1e-10)
+    # The autograd gradient (kernel parameters) and the analytic one (the rest) are exact.
+    data = gp._objective_data(obs)
+    theta, fixed = gp._theta(data)
+    assert len(theta) == 1 + 4 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, noises
+    _, grad = evaluate(theta, data, fixed)
+    eps = 1e-6
+    num = np.array(
+        [
+            (
+                evaluate(theta + eps * e, data, fixed, False)[0]
+                - evaluate(theta - eps * e, data, fixed, False)[0]
+            )
+            / (2 * eps)
+            for e in np.eye(len(theta))
+        ]
+    )
+    np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-6)
+
+
+def test_custom_kernel_fit_raises_the_reference_log_posterior():
+    d, ope, returns = random_problem(7, 6, num_returns=20)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 1), num_ope_sources=1, mean="constant")
+    before = ref.log_posterior(gp, obs, returns)
+    after = gp.fit(obs, warm_start=False, max_iter=200)
+    assert after > before + 1.0
+    assert ref.log_posterior(gp, obs, returns) == pytest.approx(after, rel=1e-8)
+    h = gp.hyperparameters()
+    assert set(h) >= {
+        "kernel.kernels.0.outputscale",
+        "kernel.kernels.0.base_kernel.lengthscale",
+        "kernel.kernels.1.outputscale",
+        "kernel.kernels.1.base_kernel.lengthscale",
+        "bias",
+    }
+    assert h["kernel.kernels.1.base_kernel.lengthscale"] != [2.5]  # fitted, not ignored
+    gp.reset_hyperparameters()
+    assert gp.hyperparameters()["kernel.kernels.1.base_kernel.lengthscale"] == pytest.approx([2.5])
+
+
+@pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "rbf"])
+def test_autograd_path_reproduces_the_analytic_path(kernel):
+    """The built-in kernel given as a GPyTorch object fits to the same MAP as the fast path."""
+    d, ope, returns = random_problem(8, 7, num_returns=25)
+    obs = _observations(ope, returns)
+    fast = PolicyGP(d, kernel=kernel, num_ope_sources=1)
+    slow = PolicyGP(d, kernel=scaled_distance_kernel(d, kernel), num_ope_sources=1)
+    assert fast.log_posterior(obs) == pytest.approx(slow.log_posterior(obs), rel=1e-6)
+    lp_fast = fast.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)
+    lp_slow = slow.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)
+    assert lp_slow == pytest.approx(lp_fast, rel=1e-5)
+    torch.testing.assert_close(
+        slow.posterior(obs).mean, fast.posterior(obs).mean, rtol=0, atol=1e-3
+    )
+
+
+def test_custom_kernel_cannot_change_the_number_of_policies():
+    d, _, _ = random_problem(4, 0)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 0))
+    gp.set_distances(d * 2.0)  # same policies: fine
+    with pytest.raises(ValueError, match="custom kernel"):
+        gp.set_distances(torch.zeros(5, 5))
+    with pytest.raises(TypeError, match="kernel"):
+        PolicyGP(d, kernel=3)

@@ -228,3 +228,88 @@ def test_selection_on_paper_data_beats_ope_alone(paper_data):
         regret_aops.append(t.max() - t[sel.recommend()])
         regret_ope.append(t.max() - t[np.argmax(paper_data["fqe"][idx])])
     assert np.mean(regret_aops) < 0.5 * np.mean(regret_ope)
+
+
+# ---------------------------------------------------------------------- kernels
+# Computed on main before the GP mathematics was merged into one implementation (commit f7be32d):
+# the built-in kernels must keep taking the fast path and giving the same numbers.
+PINNED = {
+    ("matern12+52", "pooled"): (
+        [1, 2, 6, 6, 6, 6, 6, 4, 6, 6, 5, 0],
+        [9.481920905206636, 9.287314992561669, 8.649998975304921],
+        0.874254021202759,
+    ),
+    ("matern12", "homoscedastic"): (
+        [1, 2, 5, 5, 5, 4, 6, 6, 0, 4, 6, 6],
+        [10.44330498526542, 9.486006354407209, 8.953284166804956],
+        0.9198124284081401,
+    ),
+    ("rbf", "heteroscedastic"): (
+        [1, 2, 6, 4, 6, 6, 6, 6, 6, 6, 6, 6],
+        [9.219766234604283, 9.112669763801817, 8.255042853170517],
+        1.1867074666497464,
+    ),
+}
+
+
+@pytest.mark.parametrize("kernel,noise", list(PINNED))
+def test_builtin_kernels_give_the_numbers_of_before(kernel, noise):
+    d, ope, returns = random_problem(7, 3, num_returns=12, sources=1)
+    sel = ActivePolicySelector(d, ope[0], kernel=kernel, noise=noise, seed=1)
+    seq = []
+    for i in range(12):
+        k = sel.suggest()
+        seq.append(k)
+        sel.observe(k, returns[i][1] + k)
+    mean, std = sel.posterior()
+    want_seq, want_mean, want_std = PINNED[(kernel, noise)]
+    assert seq == want_seq
+    np.testing.assert_allclose(mean[:3].numpy(), want_mean, rtol=1e-12)
+    assert float(std[0]) == pytest.approx(want_std, rel=1e-12)
+
+
+def test_a_custom_gpytorch_kernel_changes_the_posterior_and_equals_the_dense_gp():
+    import gp_reference as ref
+
+    from torchrl_aops.selection.models.kernels import scaled_distance_kernel
+
+    d, ope, _ = random_problem(7, 4)
+    steps = torch.arange(7.0, dtype=torch.float64)
+    d_steps = (steps[:, None] - steps[None, :]).abs()
+    kernel = scaled_distance_kernel(d) + scaled_distance_kernel(d_steps)
+    before = copy.deepcopy(kernel.state_dict())
+    default = ActivePolicySelector(d, ope=ope[0], seed=0)
+    custom = ActivePolicySelector(d, ope=ope[0], seed=0, kernel=kernel)
+    for k, v in [(0, 9.0), (3, 12.0), (3, 12.5), (6, 7.0), (2, 10.0)]:
+        default.observe(k, v)
+        custom.observe(k, v)
+    m_default, _ = default.posterior()
+    m_custom, _ = custom.posterior()
+    assert float((m_default - m_custom).abs().max()) > 1e-2
+    # The selector's posterior is the dense GP's with that kernel's (fitted) covariance.
+    mean, cov, _ = ref.dense(custom.model, custom.observations, custom.history)
+    torch.testing.assert_close(m_custom, mean, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(custom.joint_posterior().covariance, cov, rtol=1e-8, atol=1e-10)
+    # The user's kernel object is copied, not fitted in place.
+    for key, value in kernel.state_dict().items():
+        assert torch.equal(value, before[key])
+    with pytest.raises(ValueError, match="custom GPyTorch kernel"):
+        custom.add_policy(torch.ones(7))
+    assert custom.num_policies == 7
+
+
+def test_custom_kernel_state_round_trip():
+    from gpytorch.kernels import ScaleKernel
+
+    from torchrl_aops.selection.models.kernels import PolicyDistanceKernel
+
+    d, ope, _ = random_problem(5, 2)
+    a = ActivePolicySelector(d, ope=ope[0], kernel=ScaleKernel(PolicyDistanceKernel(d, "rbf")))
+    _run(a, 6)
+    state = a.state_dict()
+    b = ActivePolicySelector(d, ope=ope[0], kernel=ScaleKernel(PolicyDistanceKernel(d, "rbf")))
+    b.load_state_dict(state)
+    torch.testing.assert_close(a.posterior()[0], b.posterior()[0], rtol=0, atol=0)
+    plain = ActivePolicySelector(d, ope=ope[0])
+    with pytest.raises(ValueError, match="custom GPyTorch kernel"):
+        plain.load_state_dict(state)

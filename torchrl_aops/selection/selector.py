@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import numbers
 from collections.abc import Sequence
@@ -9,6 +10,7 @@ from typing import Literal
 
 import numpy as np
 import torch
+from gpytorch.kernels import Kernel
 
 from . import acquisition as acq
 from .distances import action_distances, as_distance_matrix
@@ -74,7 +76,17 @@ class ActivePolicySelector:
         seed: seed of the selector's random choices.
         kernel: GP kernel of the distances: `"matern12+52"` (default,
             `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2`), `"matern12"` (the paper),
-            `"matern32"`, `"matern52"`, `"rbf"`.
+            `"matern32"`, `"matern52"`, `"rbf"`; or any
+            :class:`gpytorch.kernels.Kernel` over policy indices (float inputs
+            `(K, 1)`), e.g. the fingerprint distance combined with a distance
+            between checkpoints' training steps,
+            `scaled_distance_kernel(d_fp) + scaled_distance_kernel(d_steps)`
+            (:func:`torchrl_aops.selection.models.kernels.scaled_distance_kernel`).
+            A kernel object is copied; its parameters are fitted (MAP, under
+            its registered priors) through autograd over the same likelihood,
+            see :class:`~torchrl_aops.selection.models.gp.PolicyGP`. A selector
+            with a kernel object cannot `add_policy`, and loads only states
+            saved with a kernel of the same structure.
         noise: `"pooled"` (default: each policy's return variance is the
             scatter of its own and similar policies' returns, pooled with
             weights `exp(-d / (variance_bandwidth * mean distance))`, zero
@@ -124,7 +136,7 @@ class ActivePolicySelector:
         model: ModelName = "gp",
         acquisition: acq.AcquisitionName = "ucb",
         seed: int = 0,
-        kernel: KernelName = "matern12+52",
+        kernel: KernelName | Kernel = "matern12+52",
         noise: NoiseModel = "pooled",
         variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
         tie_noise: bool = False,
@@ -172,6 +184,15 @@ class ActivePolicySelector:
             if bool((stderr_t < 0).any()):
                 raise ValueError("Expected `ope_stderr` >= 0, got negative entries.")
         self._names = self._check_names(names, k)
+        self._kernel = None  # a user's GPyTorch kernel (a private copy), if any
+        if isinstance(kernel, Kernel):
+            self._kernel = copy.deepcopy(kernel)
+            kernel = "custom"
+        elif not isinstance(kernel, str):
+            raise TypeError(
+                "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
+                f"{type(kernel).__name__}."
+            )
         self.config = {
             "model": model,
             "acquisition": acquisition,
@@ -213,9 +234,17 @@ class ActivePolicySelector:
         if c["model"] == "independent":
             a, b = c["independent_prior"]
             return IndependentModel(alpha=a, beta=b)
+        kernel = c["kernel"]
+        if kernel == "custom":
+            if self._kernel is None:
+                raise ValueError(
+                    "This state was saved by a selector with a custom GPyTorch kernel; build the "
+                    "selector with a kernel of the same structure (`kernel=`) to load it."
+                )
+            kernel = copy.deepcopy(self._kernel)
         return PolicyGP(
             self._distances,
-            kernel=c["kernel"],
+            kernel=kernel,
             num_ope_sources=self._obs.num_sources,
             noise=c["noise"],
             variance_bandwidth=c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH),
@@ -496,7 +525,17 @@ class ActivePolicySelector:
             ope: its OPE estimate, `(M,)` for M sources, or None (missing).
             ope_stderr: its known OPE standard error(s), if the selector has them.
             name: its name (default: its index).
+
+        Raises:
+            ValueError: bad input, or a selector with a custom kernel (whose
+                inputs cannot be extended); nothing is changed.
         """
+        if self.config["kernel"] == "custom" and self.config["model"] == "gp":
+            raise ValueError(
+                "Cannot add a policy to a selector with a custom GPyTorch kernel: its kernel's "
+                "inputs cover the original policies only; build a new selector with the "
+                "extended kernel (and replay the returns)."
+            )
         k = self.num_policies
         row = _vector(distances, "distances", k).flatten()
         if row.numel() == k + 1:

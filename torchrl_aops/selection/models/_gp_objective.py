@@ -143,7 +143,7 @@ class KernelCovariance:
         with torch.set_grad_enabled(want_grad):
             k, lp = self.torch_matrix()
         self._graph = (k, lp) if want_grad else None
-        return k.detach().numpy().astype(np.float64, copy=True), float(lp)
+        return k.detach().numpy().astype(np.float64, copy=True), float(lp.detach())
 
     def gradient(self, g_k: np.ndarray) -> list[float]:
         k, lp = self._graph

@@ -53,7 +53,13 @@ from ._gp_objective import (
     unpack,
 )
 from ._gp_objective import posterior as _posterior
-from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
+from .kernels import (
+    KernelName,
+    PolicyDistanceKernel,
+    mean_distance,
+    median_distance,
+    policy_kernel,
+)
 from .noise import fit_variance_prior, pooled_variances, pooling_weights
 from .priors import InverseGammaPrior
 
@@ -115,24 +121,6 @@ class GPPriors:
 
 # Pooling distance of noise="pooled", as a fraction of the mean policy distance.
 DEFAULT_VARIANCE_BANDWIDTH = 0.2
-
-
-def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
-    """The positive distances between distinct policies (upper triangle)."""
-    k = d.shape[0]
-    iu = torch.triu_indices(k, k, 1)
-    off = d[iu[0], iu[1]]
-    return off[off > 0]
-
-
-def _median_distance(d: torch.Tensor) -> float:
-    off = _off_diagonal(d)
-    return float(off.median()) if off.numel() else 1.0
-
-
-def _mean_distance(d: torch.Tensor) -> float:
-    off = _off_diagonal(d)
-    return float(off.double().mean()) if off.numel() else 1.0
 
 
 class PolicyGP(gpytorch.Module):
@@ -414,8 +402,8 @@ class PolicyGP(gpytorch.Module):
     def _distances_changed(self) -> None:
         """Re-centre the length-scale prior and drop the caches built from the distances."""
         d = self.distances
-        median = self._median = _median_distance(d)
-        self._mean_distance = _mean_distance(d)
+        median = self._median = median_distance(d)
+        self._mean_distance = mean_distance(d)
         self._pool_weights = None
         if self.is_custom_kernel:
             return

@@ -11,13 +11,17 @@ from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
 from gpytorch.priors import Prior
 
 from ..distances import as_distance_matrix
+from .priors import InverseGammaPrior
 
 __all__ = [
     "COMPONENTS",
     "KernelName",
     "PolicyDistanceKernel",
     "matern_shape",
+    "mean_distance",
+    "median_distance",
     "policy_kernel",
+    "scaled_distance_kernel",
     "shape_and_derivative",
 ]
 
@@ -30,6 +34,26 @@ COMPONENTS: dict[str, tuple[tuple[float, float], ...]] = {
     "matern52": ((2.5, 1.0),),
     "rbf": ((math.inf, 1.0),),
 }
+
+
+def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
+    """The positive distances between distinct policies (upper triangle)."""
+    k = d.shape[0]
+    iu = torch.triu_indices(k, k, 1)
+    off = d[iu[0], iu[1]]
+    return off[off > 0]
+
+
+def median_distance(distances: torch.Tensor) -> float:
+    """The median positive distance between distinct policies (1 if there is none)."""
+    off = _off_diagonal(distances)
+    return float(off.median()) if off.numel() else 1.0
+
+
+def mean_distance(distances: torch.Tensor) -> float:
+    """The mean positive distance between distinct policies (1 if there is none)."""
+    off = _off_diagonal(distances)
+    return float(off.double().mean()) if off.numel() else 1.0
 
 
 def matern_shape(nu: float, scaled, *, with_derivative: bool = False):
@@ -181,3 +205,50 @@ def policy_kernel(
     return ScaleKernel(base, outputscale_prior=outputscale_prior) + ConstantKernel(
         constant_prior=bias_prior
     )
+
+
+def scaled_distance_kernel(
+    distances,
+    kernel: KernelName = "matern12+52",
+    *,
+    outputscale: tuple[float, float] = (0.5, 2.0),
+    lengthscale: tuple[float, float] = (1.0, 2.0),
+) -> ScaleKernel:
+    """`ScaleKernel(PolicyDistanceKernel)` with the built-in kernel's priors and initial values.
+
+    A building block for combined kernels (pass the sum to `kernel=` of
+    :class:`~torchrl_aops.selection.models.gp.PolicyGP` or
+    :class:`~torchrl_aops.ActivePolicySelector`): the length-scale starts at
+    the median distance under an inverse-gamma prior whose mode is
+    `lengthscale[0]` times that median, the output scale at 1 under an
+    inverse-gamma prior of mode `outputscale[0]` (standardised units), the
+    defaults of :class:`~torchrl_aops.selection.models.gp.GPPriors`.
+
+    Args:
+        distances: `(K, K)` policy distances.
+        kernel: the shape, as for :class:`PolicyDistanceKernel`.
+        outputscale: `(mode, alpha)` of the output-scale prior.
+        lengthscale: `(mode relative to the median distance, alpha)` of the
+            length-scale prior.
+
+    Examples:
+        >>> import torch
+        >>> fp = torch.tensor([[0.0, 1.0, 3.0], [1.0, 0.0, 2.0], [3.0, 2.0, 0.0]])
+        >>> steps = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0], [2.0, 1.0, 0.0]])
+        >>> k = scaled_distance_kernel(fp) + scaled_distance_kernel(steps, "matern12")
+        >>> x = torch.arange(3.0).unsqueeze(-1)
+        >>> k(x).to_dense().shape
+        torch.Size([3, 3])
+    """
+    d = as_distance_matrix(distances)
+    median = median_distance(d)
+    base = PolicyDistanceKernel(
+        d,
+        kernel,
+        lengthscale_prior=InverseGammaPrior.from_mode(lengthscale[0] * median, lengthscale[1]),
+    )
+    scaled = ScaleKernel(base, outputscale_prior=InverseGammaPrior.from_mode(*outputscale))
+    with torch.no_grad():
+        base.lengthscale = median
+        scaled.outputscale = 1.0
+    return scaled
