@@ -76,3 +76,19 @@ def test_probability_best_by_hand():
     assert p.expected_regret(0, 40000, torch.Generator().manual_seed(2)) == pytest.approx(
         1 / math.sqrt(math.pi), abs=0.02
     )
+
+
+def test_one_registry_of_acquisition_names():
+    import typing
+
+    from torchrl_aops.selection.acquisition import (
+        ACQUISITIONS,
+        AcquisitionName,
+        check_acquisition,
+    )
+
+    assert typing.get_args(AcquisitionName) == tuple(ACQUISITIONS)
+    for name in ACQUISITIONS:
+        assert check_acquisition(name) == name
+    with pytest.raises(ValueError, match="Expected `acquisition` in"):
+        check_acquisition("greedy")

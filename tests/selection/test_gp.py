@@ -291,7 +291,7 @@ def test_custom_kernel_cannot_change_the_number_of_policies():
     d, _, _ = random_problem(4, 0)
     gp = PolicyGP(d, kernel=_combined_kernel(d, 0))
     gp.set_distances(d * 2.0)  # same policies: fine
-    with pytest.raises(ValueError, match="custom kernel"):
+    with pytest.raises(ValueError, match="custom GPyTorch kernel"):
         gp.set_distances(torch.zeros(5, 5))
     with pytest.raises(TypeError, match="kernel"):
         PolicyGP(d, kernel=3)

@@ -9,14 +9,31 @@ import pytest
 import torch
 from conftest import random_problem
 
-from torchrl_aops import ActivePolicySelector
-
-ACQUISITIONS = ["ucb", "uniform", "ei", "thompson", "epsilon_greedy"]
+from torchrl_aops import ActivePolicySelector, GPPriors
+from torchrl_aops.selection.acquisition import ACQUISITIONS
 
 
 def _selector(k=6, seed=0, **kw):
     d, ope, _ = random_problem(k, seed)
     return ActivePolicySelector(d, ope=ope[0], seed=seed, **kw), d, ope[0]
+
+
+def _assert_same_state(a, b):
+    """Two selector state_dicts are identical (tensors equal bit for bit)."""
+    assert type(a) is type(b)
+    if isinstance(a, dict):
+        assert sorted(a) == sorted(b)
+        for key in a:
+            _assert_same_state(a[key], b[key])
+    elif isinstance(a, torch.Tensor):
+        assert a.dtype == b.dtype and a.shape == b.shape
+        assert torch.equal(a.nan_to_num(1.2345), b.nan_to_num(1.2345))
+    elif isinstance(a, (list, tuple)):
+        assert len(a) == len(b)
+        for x, y in zip(a, b, strict=True):
+            _assert_same_state(x, y)
+    else:
+        assert a == b
 
 
 def _run(sel, steps, seed=0):
@@ -71,7 +88,7 @@ def test_state_dict_survives_torch_save(tmp_path):
     _run(a, 6)
     torch.save(a.state_dict(), tmp_path / "sel.pt")
     b, _, _ = _selector(k=5, seed=7)
-    b.load_state_dict(torch.load(tmp_path / "sel.pt", weights_only=False))
+    b.load_state_dict(torch.load(tmp_path / "sel.pt", weights_only=True))
     assert _run(a, 5, seed=2) == _run(b, 5, seed=2)
 
 
@@ -166,7 +183,8 @@ def test_bad_returns_change_nothing(value, exc, match):
     before = sel.state_dict()
     with pytest.raises(exc, match=match):
         sel.observe(1, value)
-    assert sel.history == before["history"] and sel.counts.tolist() == [1, 0, 0, 0, 0, 0]
+    assert sel.history == [(0, 1.0)] and sel.counts.tolist() == [1, 0, 0, 0, 0, 0]
+    _assert_same_state(sel.state_dict(), before)
 
 
 @pytest.mark.parametrize(
@@ -313,3 +331,163 @@ def test_custom_kernel_state_round_trip():
     plain = ActivePolicySelector(d, ope=ope[0])
     with pytest.raises(ValueError, match="custom GPyTorch kernel"):
         plain.load_state_dict(state)
+
+
+# ---------------------------------------------------------------------- snapshot format
+def test_state_dict_is_plain_data_that_weights_only_loads(tmp_path):
+    d, ope, _ = random_problem(5, 3)
+    priors = GPPriors(ope_noise=(0.5, 4.0))
+    a = ActivePolicySelector(d, ope=ope[0], priors=priors, acquisition="thompson", seed=4)
+    _run(a, 7)
+    torch.save(a.state_dict(), tmp_path / "sel.pt")
+    state = torch.load(tmp_path / "sel.pt", weights_only=True)
+    assert state["priors"]["ope_noise"] == [0.5, 4.0]
+    b = ActivePolicySelector(d, ope=ope[0])
+    b.load_state_dict(state)
+    assert b._priors == priors
+    assert _run(a, 5, seed=2) == _run(b, 5, seed=2)
+
+
+def _as_version_1(state):
+    """The layout torchrl_aops 0.1 wrote (a pickled GPPriors, a list of (policy, return))."""
+    old = copy.deepcopy(state)
+    old["version"] = 1
+    old["config"]["independent_prior"] = tuple(old["config"]["independent_prior"])
+    old["priors"] = None if state["priors"] is None else GPPriors.from_dict(state["priors"])
+    h = state["history"]
+    old["history"] = list(zip(h["policy"].tolist(), h["value"].tolist(), strict=True))
+    if not old["model"]:
+        old["model"] = None
+    return old
+
+
+@pytest.mark.parametrize("model", ["gp", "independent"])
+def test_loads_version_1_states(model):
+    a, _, _ = _selector(k=5, seed=2, model=model, priors=GPPriors(bias=(0.2, 2.0)))
+    _run(a, 6)
+    b, _, _ = _selector(k=5, seed=9, model=model)
+    b.load_state_dict(_as_version_1(a.state_dict()))
+    _assert_same_state(b.state_dict(), a.state_dict())
+    assert _run(a, 4, seed=1) == _run(b, 4, seed=1)
+
+
+def _history_out_of_range(s):
+    s["history"]["policy"][1] = 7
+
+
+def _nan_return(s):
+    s["history"]["value"][0] = float("nan")
+
+
+def _huge_return(s):
+    s["history"]["value"][0] = 1e200
+
+
+def _short_names(s):
+    s["names"] = s["names"][:-1]
+
+
+def _duplicate_names(s):
+    s["names"][1] = s["names"][0]
+
+
+def _bad_acquisition(s):
+    s["config"]["acquisition"] = "greedy"
+
+
+def _bad_model_state(s):
+    key = next(iter(s["model"]))
+    s["model"][key] = torch.zeros(17, 3)
+
+
+def _inf_ope(s):
+    s["ope"][0, 1] = float("inf")
+
+
+def _negative_stderr(s):
+    s["ope_stderr"] = torch.full_like(s["ope"], -1.0)
+
+
+def _bad_rng(s):
+    s["rng"] = torch.zeros(3, dtype=torch.uint8)
+
+
+def _bad_version(s):
+    s["version"] = 99
+
+
+@pytest.mark.parametrize(
+    "corrupt",
+    [
+        _history_out_of_range,
+        _nan_return,
+        _huge_return,
+        _short_names,
+        _duplicate_names,
+        _bad_acquisition,
+        _bad_model_state,
+        _inf_ope,
+        _negative_stderr,
+        _bad_rng,
+        _bad_version,
+        *[(lambda key: lambda s: s.pop(key))(key) for key in ("history", "model", "names", "rng")],
+    ],
+)
+def test_a_refused_state_changes_nothing(corrupt):
+    src, _, _ = _selector(k=6, seed=1)
+    _run(src, 5)
+    state = copy.deepcopy(src.state_dict())
+    corrupt(state)
+    sel, _, _ = _selector(k=6, seed=5, model="independent", acquisition="ei")
+    _run(sel, 3)
+    post = sel.posterior()[0]
+    before = copy.deepcopy(sel.state_dict())
+    with pytest.raises((ValueError, TypeError)):
+        sel.load_state_dict(state)
+    _assert_same_state(sel.state_dict(), before)
+    torch.testing.assert_close(sel.posterior()[0], post, rtol=0, atol=0)
+
+
+def test_refused_add_policy_and_unrepresentable_values_change_nothing():
+    d, ope, _ = random_problem(4, 0)
+    sel = ActivePolicySelector(d, ope=ope[0], ope_stderr=torch.ones(4))
+    _run(sel, 3)
+    before = copy.deepcopy(sel.state_dict())
+    row = torch.ones(4)
+    for kwargs, match in [
+        ({"ope": [1.0], "ope_stderr": [float("inf")]}, "ope_stderr"),
+        ({"ope": [1.0], "ope_stderr": [-1.0]}, "ope_stderr"),
+        ({"ope": [1e160]}, "magnitude"),
+        ({"ope": [float("inf")]}, "finite"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            sel.add_policy(row, **kwargs)
+        _assert_same_state(sel.state_dict(), before)
+    for value in (1e200, -1e101):
+        with pytest.raises(ValueError, match="magnitude"):
+            sel.observe(0, value)
+        with pytest.raises(ValueError, match="magnitude"):
+            sel.observe_many([1, 0], [1.0, value])
+        _assert_same_state(sel.state_dict(), before)
+    with pytest.raises(ValueError, match="magnitude"):
+        ActivePolicySelector(d, ope=ope[0] * 1e160)
+    with pytest.raises(ValueError, match="ope_stderr"):
+        ActivePolicySelector(d, ope=ope[0], ope_stderr=torch.full((4,), float("inf")))
+
+
+@pytest.mark.parametrize("distance_scale", [1e-300, 1e-30, 1.0, 1e30, 1e300])
+@pytest.mark.parametrize("value_scale", [1e-3, 1.0, 1e98])
+def test_any_finite_scale_gives_a_finite_posterior(distance_scale, value_scale):
+    d, ope, returns = random_problem(5, 2)
+    sel = ActivePolicySelector(d * distance_scale, ope=ope[0] * value_scale, seed=0)
+    for k, v in returns[:8]:
+        sel.observe(k, v * value_scale)
+    mean, std = sel.posterior()
+    assert bool(torch.isfinite(mean).all() and torch.isfinite(std).all())
+    assert isinstance(sel.suggest(), int)
+    assert bool(torch.isfinite(sel.probability_best(64)).all())
+    sel.add_policy(
+        torch.full((5,), 0.5 * distance_scale, dtype=torch.float64),
+        ope=[float(ope[0, 0]) * value_scale],
+    )
+    assert bool(torch.isfinite(sel.posterior()[0]).all())

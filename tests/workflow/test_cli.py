@@ -188,7 +188,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     before = _observations(out)
     assert 3 <= len(before) < budget
     # The snapshot the resume starts from reflects every return but possibly the last one.
-    snap = torch.load(out / "selector.pt", weights_only=False)
+    snap = torch.load(out / "selector.pt", weights_only=True)
     assert len(before) - 1 <= snap["observations"] <= len(before)
     res = _invoke(_select_args(inputs, out, budget=budget, env=slow, extra=["--resume"]))
     assert res.exit_code == 0, res.output

@@ -2,11 +2,14 @@
 
 They never fit anything; choosing the policy to roll out is :func:`select`,
 an arg-max with random tie-breaking over the finite set of policies.
+:data:`ACQUISITIONS` is the one registry of the names a selector accepts.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -14,7 +17,11 @@ import torch
 from .posterior import PolicyPosterior
 
 __all__ = [
+    "ACQUISITIONS",
+    "Acquisition",
     "AcquisitionName",
+    "acquisition_scores",
+    "check_acquisition",
     "epsilon_greedy",
     "expected_improvement",
     "select",
@@ -23,6 +30,7 @@ __all__ = [
     "upper_confidence_bound",
 ]
 
+# For type checkers; equal to tuple(ACQUISITIONS) (tested).
 AcquisitionName = Literal["ucb", "uniform", "ei", "thompson", "epsilon_greedy"]
 
 
@@ -87,3 +95,69 @@ def select(scores: torch.Tensor, generator: torch.Generator | None = None) -> in
     if top.numel() == 1:
         return int(top[0])
     return int(top[torch.randint(top.numel(), (1,), generator=generator)])
+
+
+@dataclass(frozen=True)
+class Acquisition:
+    """One registered acquisition.
+
+    Attributes:
+        scores: `(posterior, *, sqrt_beta, epsilon, generator) -> (K,)` scores.
+        conditions_on_pending: whether a batch (or pending rollouts) is
+            conditioned on by "kriging believer" (fantasised observations at
+            the posterior mean); random acquisitions spread on their own.
+    """
+
+    scores: Callable[..., torch.Tensor]
+    conditions_on_pending: bool
+
+
+ACQUISITIONS: dict[str, Acquisition] = {
+    "ucb": Acquisition(
+        lambda post, *, sqrt_beta, epsilon, generator: upper_confidence_bound(post, sqrt_beta),
+        conditions_on_pending=True,
+    ),
+    "uniform": Acquisition(
+        lambda post, *, sqrt_beta, epsilon, generator: uniform(post, generator),
+        conditions_on_pending=False,
+    ),
+    "ei": Acquisition(
+        lambda post, *, sqrt_beta, epsilon, generator: expected_improvement(post),
+        conditions_on_pending=True,
+    ),
+    "thompson": Acquisition(
+        lambda post, *, sqrt_beta, epsilon, generator: thompson(post, generator),
+        conditions_on_pending=False,
+    ),
+    "epsilon_greedy": Acquisition(
+        lambda post, *, sqrt_beta, epsilon, generator: epsilon_greedy(post, epsilon, generator),
+        conditions_on_pending=True,
+    ),
+}
+
+
+def check_acquisition(name) -> str:
+    """`name` if it is a registered acquisition, else a ValueError listing them."""
+    if not isinstance(name, str) or name not in ACQUISITIONS:
+        raise ValueError(f"Expected `acquisition` in {tuple(ACQUISITIONS)}, got {name!r}.")
+    return name
+
+
+def acquisition_scores(
+    name: AcquisitionName,
+    posterior: PolicyPosterior,
+    *,
+    sqrt_beta: float = 5.0,
+    epsilon: float = 0.1,
+    generator: torch.Generator | None = None,
+) -> torch.Tensor:
+    """`(K,)` scores of the registered acquisition `name`.
+
+    Examples:
+        >>> p = PolicyPosterior(torch.tensor([1.0, 0.0]), torch.diag(torch.tensor([0.0, 1.0])))
+        >>> acquisition_scores("ucb", p, sqrt_beta=2.0)
+        tensor([1., 2.])
+    """
+    return ACQUISITIONS[check_acquisition(name)].scores(
+        posterior, sqrt_beta=sqrt_beta, epsilon=epsilon, generator=generator
+    )

@@ -14,16 +14,34 @@ from gpytorch.kernels import Kernel
 
 from . import acquisition as acq
 from .distances import action_distances, as_distance_matrix
+from .models.base import PolicyModel
 from .models.gp import DEFAULT_VARIANCE_BANDWIDTH, GPPriors, NoiseModel, PolicyGP
 from .models.independent import IndependentModel
-from .models.kernels import KernelName
+from .models.kernels import COMPONENTS, KernelName
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 
 __all__ = ["ActivePolicySelector"]
 
 ModelName = Literal["gp", "independent"]
-_STATE_VERSION = 1
+_STATE_VERSION = 2
+_STATE_KEYS = (
+    "version",
+    "config",
+    "priors",
+    "distances",
+    "names",
+    "ope",
+    "ope_stderr",
+    "history",
+    "model",
+    "fitted",
+    "dirty",
+    "rng",
+)
+# Returns and OPE values are squared inside the models (scatter, standardisation): beyond this
+# magnitude float64 overflows, so larger values are refused instead of poisoning the posterior.
+MAX_ABS_VALUE = 1e100
 
 
 def _vector(x, name: str, length: int | None) -> torch.Tensor:
@@ -39,6 +57,16 @@ def _vector(x, name: str, length: int | None) -> torch.Tensor:
     return t
 
 
+def _check_magnitude(t: torch.Tensor, name: str) -> None:
+    big = t.abs() > MAX_ABS_VALUE  # nan compares False
+    if bool(big.any()):
+        v = float(t[big].flatten()[0])
+        raise ValueError(
+            f"Expected `{name}` with magnitude at most {MAX_ABS_VALUE:g}, got {v:g}: values this "
+            "large cannot be represented once squared; rescale them (e.g. the reward)."
+        )
+
+
 def _ope_matrix(ope, k: int, name: str) -> torch.Tensor:
     t = _vector(ope, name, k)
     if t.ndim == 1:
@@ -50,7 +78,141 @@ def _ope_matrix(ope, k: int, name: str) -> torch.Tensor:
         )
     if bool(torch.isinf(t).any()):
         raise ValueError(f"Expected `{name}` to be finite (nan marks a missing estimate), got inf.")
+    _check_magnitude(t, name)
     return t.clone()
+
+
+def _stderr_matrix(stderr, ope: torch.Tensor | None, name: str = "ope_stderr") -> torch.Tensor:
+    if ope is None:
+        raise ValueError("Got `ope_stderr` without `ope`; pass the OPE estimates too.")
+    t = _ope_matrix(stderr, ope.shape[1], name)
+    if t.shape != ope.shape:
+        raise ValueError(
+            f"Expected `{name}` with the shape of `ope` {tuple(ope.shape)}, got {tuple(t.shape)}."
+        )
+    if bool((t < 0).any()):
+        raise ValueError(f"Expected `{name}` >= 0, got negative entries.")
+    return t
+
+
+def _real(value, name: str, *, lo: float | None = None, hi: float | None = None) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"Expected `{name}` to be a real number, got {type(value).__name__}.")
+    v = float(value)
+    if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
+        bounds = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}" if lo is not None else ""
+        raise ValueError(f"Expected a finite `{name}` {bounds}, got {value!r}.")
+    return v
+
+
+def _int(value, name: str, *, lo: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"Expected `{name}` to be an int, got {type(value).__name__}.")
+    if int(value) < lo:
+        raise ValueError(f"Expected `{name}` >= {lo}, got {value!r}.")
+    return int(value)
+
+
+def _check_return(value, k: int) -> float:
+    """A return as a float, or a clear error (nothing recorded)."""
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1:
+            raise ValueError(
+                f"Expected one return for `value`, got a tensor of shape {tuple(value.shape)}."
+            )
+        value = value.item()
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"Expected `value` to be a real number, got {type(value).__name__}.")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(
+            f"Expected `value` to be finite, got {value} for policy {k}; "
+            "drop the episode or fix the environment's reward."
+        )
+    if abs(value) > MAX_ABS_VALUE:
+        raise ValueError(
+            f"Expected `value` with magnitude at most {MAX_ABS_VALUE:g}, got {value:g} for policy "
+            f"{k}: values this large cannot be represented once squared; rescale the reward."
+        )
+    return value
+
+
+def _check_config(c: dict) -> dict:
+    """Validate every selector option (the constructor's and a loaded state's alike)."""
+    if not isinstance(c, dict):
+        raise TypeError(f"Expected `config` to be a dict, got {type(c).__name__}.")
+    missing = sorted(
+        set(_CONFIG_DEFAULTS) - set(c) - {"variance_bandwidth"}  # absent in early states
+    )
+    if missing:
+        raise ValueError(f"Expected selector options {missing} in `config`.")
+    unknown = sorted(set(c) - set(_CONFIG_DEFAULTS))
+    if unknown:
+        raise ValueError(f"Unknown selector options {unknown} in `config`.")
+    if c["model"] not in ("gp", "independent"):
+        raise ValueError(f"Expected `model` in ('gp', 'independent'), got {c['model']!r}.")
+    kernel = c["kernel"]
+    if not isinstance(kernel, str) or (kernel not in COMPONENTS and kernel != "custom"):
+        raise ValueError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
+    if c["noise"] not in ("heteroscedastic", "homoscedastic", "pooled"):
+        raise ValueError(
+            "Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), "
+            f"got {c['noise']!r}."
+        )
+    if c["prior_mean"] not in ("pessimistic", "constant"):
+        raise ValueError(
+            f"Expected `prior_mean` in ('pessimistic', 'constant'), got {c['prior_mean']!r}."
+        )
+    if not isinstance(c["tie_noise"], (bool, np.bool_)):
+        raise TypeError(f"Expected `tie_noise` to be a bool, got {type(c['tie_noise']).__name__}.")
+    prior = c["independent_prior"]
+    if not isinstance(prior, (list, tuple)) or len(prior) != 2:
+        raise ValueError(f"Expected `independent_prior` as (alpha, beta), got {prior!r}.")
+    prior = tuple(_real(v, "independent_prior", lo=0.0) for v in prior)
+    if not min(prior) > 0:
+        raise ValueError(f"Expected a positive `independent_prior`, got {prior!r}.")
+    bandwidth = c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH)
+    if (
+        isinstance(bandwidth, (bool, np.bool_))
+        or not isinstance(bandwidth, numbers.Real)
+        or not 0 < float(bandwidth) < math.inf
+    ):
+        raise ValueError(f"Expected a positive `variance_bandwidth`, got {bandwidth!r}.")
+    every = c["refit_every"]
+    return {
+        "model": c["model"],
+        "acquisition": acq.check_acquisition(c["acquisition"]),
+        "seed": _int(c["seed"], "seed", lo=-(2**63)),
+        "kernel": kernel,
+        "noise": c["noise"],
+        "variance_bandwidth": float(bandwidth),
+        "tie_noise": bool(c["tie_noise"]),
+        "sqrt_beta": _real(c["sqrt_beta"], "sqrt_beta", lo=0.0),
+        "epsilon": _real(c["epsilon"], "epsilon", lo=0.0, hi=1.0),
+        "initial_random": _int(c["initial_random"], "initial_random", lo=0),
+        "refit_max_iter": _int(c["refit_max_iter"], "refit_max_iter", lo=1),
+        "refit_every": None if every is None else _int(every, "refit_every", lo=1),
+        "prior_mean": c["prior_mean"],
+        "independent_prior": prior,
+    }
+
+
+_CONFIG_DEFAULTS = {
+    "model": "gp",
+    "acquisition": "ucb",
+    "seed": 0,
+    "kernel": "matern12+52",
+    "noise": "pooled",
+    "variance_bandwidth": DEFAULT_VARIANCE_BANDWIDTH,
+    "tie_noise": False,
+    "sqrt_beta": 5.0,
+    "epsilon": 0.1,
+    "initial_random": 5,
+    "refit_max_iter": 10,
+    "refit_every": None,
+    "prior_mean": "pessimistic",
+    "independent_prior": (1.0, 1000.0),
+}
 
 
 class ActivePolicySelector:
@@ -151,39 +313,6 @@ class ActivePolicySelector:
     ):
         d = as_distance_matrix(distances)
         k = d.shape[0]
-        if model not in ("gp", "independent"):
-            raise ValueError(f"Expected `model` in ('gp', 'independent'), got {model!r}.")
-        if acquisition not in ("ucb", "uniform", "ei", "thompson", "epsilon_greedy"):
-            raise ValueError(
-                "Expected `acquisition` in ('ucb', 'uniform', 'ei', 'thompson', 'epsilon_greedy'), "
-                f"got {acquisition!r}."
-            )
-        if not isinstance(seed, numbers.Integral):
-            raise TypeError(f"Expected `seed` to be an int, got {type(seed).__name__}.")
-        if not (isinstance(sqrt_beta, numbers.Real) and sqrt_beta >= 0):
-            raise ValueError(f"Expected `sqrt_beta` >= 0, got {sqrt_beta!r}.")
-        if isinstance(variance_bandwidth, bool) or not (
-            isinstance(variance_bandwidth, numbers.Real) and variance_bandwidth > 0
-        ):
-            raise ValueError(
-                f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
-            )
-        if not (isinstance(epsilon, numbers.Real) and 0 <= epsilon <= 1):
-            raise ValueError(f"Expected `epsilon` in [0, 1], got {epsilon!r}.")
-        ope_t = None if ope is None else _ope_matrix(ope, k, "ope")
-        stderr_t = None
-        if ope_stderr is not None:
-            if ope_t is None:
-                raise ValueError("Got `ope_stderr` without `ope`; pass the OPE estimates too.")
-            stderr_t = _ope_matrix(ope_stderr, k, "ope_stderr")
-            if stderr_t.shape != ope_t.shape:
-                raise ValueError(
-                    f"Expected `ope_stderr` with the shape of `ope` {tuple(ope_t.shape)}, "
-                    f"got {tuple(stderr_t.shape)}."
-                )
-            if bool((stderr_t < 0).any()):
-                raise ValueError("Expected `ope_stderr` >= 0, got negative entries.")
-        self._names = self._check_names(names, k)
         self._kernel = None  # a user's GPyTorch kernel (a private copy), if any
         if isinstance(kernel, Kernel):
             self._kernel = copy.deepcopy(kernel)
@@ -193,28 +322,37 @@ class ActivePolicySelector:
                 "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
                 f"{type(kernel).__name__}."
             )
-        self.config = {
-            "model": model,
-            "acquisition": acquisition,
-            "seed": int(seed),
-            "kernel": kernel,
-            "noise": noise,
-            "variance_bandwidth": float(variance_bandwidth),
-            "tie_noise": bool(tie_noise),
-            "sqrt_beta": float(sqrt_beta),
-            "epsilon": float(epsilon),
-            "initial_random": int(initial_random),
-            "refit_max_iter": int(refit_max_iter),
-            "refit_every": None if refit_every is None else int(refit_every),
-            "prior_mean": prior_mean,
-            "independent_prior": tuple(float(v) for v in independent_prior),
-        }
+        elif kernel == "custom":
+            raise ValueError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
+        self.config = _check_config(
+            {
+                "model": model,
+                "acquisition": acquisition,
+                "seed": seed,
+                "kernel": kernel,
+                "noise": noise,
+                "variance_bandwidth": variance_bandwidth,
+                "tie_noise": tie_noise,
+                "sqrt_beta": sqrt_beta,
+                "epsilon": epsilon,
+                "initial_random": initial_random,
+                "refit_max_iter": refit_max_iter,
+                "refit_every": refit_every,
+                "prior_mean": prior_mean,
+                "independent_prior": independent_prior,
+            }
+        )
+        if priors is not None and not isinstance(priors, GPPriors):
+            raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
+        ope_t = None if ope is None else _ope_matrix(ope, k, "ope")
+        stderr_t = None if ope_stderr is None else _stderr_matrix(ope_stderr, ope_t)
+        self._names = self._check_names(names, k)
         self._priors = priors
         self._distances = d
         self._obs = PolicyObservations.empty(k, ope=ope_t, ope_stderr=stderr_t)
         self._history: list[tuple[int, float]] = []
-        self._generator = torch.Generator().manual_seed(int(seed))
-        self._model = self._make_model()
+        self._generator = torch.Generator().manual_seed(self.config["seed"])
+        self._model: PolicyModel = self._make_model(self.config, d, self._obs.num_sources, priors)
         self._fitted = False  # has the model ever been fitted
         self._dirty = True  # observations changed since the last fit
         self._posterior: PolicyPosterior | None = None
@@ -229,8 +367,7 @@ class ActivePolicySelector:
         """
         return cls(action_distances(actions, metric=metric, scale=scale), ope, **kwargs)
 
-    def _make_model(self):
-        c = self.config
+    def _make_model(self, c: dict, distances, num_sources: int, priors) -> PolicyModel:
         if c["model"] == "independent":
             a, b = c["independent_prior"]
             return IndependentModel(alpha=a, beta=b)
@@ -243,13 +380,13 @@ class ActivePolicySelector:
                 )
             kernel = copy.deepcopy(self._kernel)
         return PolicyGP(
-            self._distances,
+            distances,
             kernel=kernel,
-            num_ope_sources=self._obs.num_sources,
+            num_ope_sources=num_sources,
             noise=c["noise"],
             variance_bandwidth=c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH),
             tie_noise=c["tie_noise"],
-            priors=self._priors,
+            priors=priors,
             mean=c["prior_mean"],
         )
 
@@ -329,24 +466,12 @@ class ActivePolicySelector:
         """Record one episodic (discounted) return of `policy`.
 
         Raises:
-            ValueError: unknown policy, or a nan/infinite return (nothing is recorded).
+            ValueError: unknown policy, or a nan, infinite or unrepresentably large
+                (beyond `1e100`) return (nothing is recorded).
             TypeError: a non-numeric return.
         """
         k = self.index(policy)
-        if isinstance(value, torch.Tensor):
-            if value.numel() != 1:
-                raise ValueError(
-                    f"Expected one return for `value`, got a tensor of shape {tuple(value.shape)}."
-                )
-            value = value.item()
-        if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-            raise TypeError(f"Expected `value` to be a real number, got {type(value).__name__}.")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ValueError(
-                f"Expected `value` to be finite, got {value} for policy {k}; "
-                "drop the episode or fix the environment's reward."
-            )
+        value = _check_return(value, k)
         self._obs.add_return(k, value)
         self._history.append((k, value))
         self._dirty = True
@@ -359,26 +484,24 @@ class ActivePolicySelector:
             raise ValueError(
                 f"Expected as many `values` as `policies`, got {len(values)} and {len(policies)}."
             )
+        checked = []
         for p, v in zip(policies, values, strict=True):
-            self.index(p)  # validates without recording
-            if not (isinstance(v, numbers.Real) and math.isfinite(float(v))):
-                raise ValueError(
-                    f"Expected finite returns in `values`, got {v!r} for policy {p!r}."
-                )
-        for p, v in zip(policies, values, strict=True):
-            self.observe(p, v)
+            k = self.index(p)  # validates without recording
+            try:
+                checked.append((k, _check_return(v, k)))
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"Bad entry of `values` for policy {p!r}: {err}") from None
+        for k, v in checked:
+            self.observe(k, v)
 
     def _refit(self) -> None:
         if not self._dirty:
             return
-        if isinstance(self._model, PolicyGP):
-            every = self.config.get("refit_every") or max(1, self.num_policies // 100)
-            if not self._fitted:
-                _, scale = self._obs.location_scale()
-                self._model.reset_hyperparameters(scale)
-                self._model.fit(self._obs, max_iter=200)
-            elif len(self._history) <= 10 or len(self._history) % every == 0:
-                self._model.fit(self._obs, max_iter=self.config["refit_max_iter"])
+        every = self.config.get("refit_every") or max(1, self.num_policies // 100)
+        if not self._fitted:
+            self._model.fit(self._obs, max_iter=200, warm_start=False)
+        elif len(self._history) <= 10 or len(self._history) % every == 0:
+            self._model.fit(self._obs, max_iter=self.config["refit_max_iter"])
         self._fitted = True
         self._dirty = False
         self._posterior = None
@@ -411,16 +534,13 @@ class ActivePolicySelector:
 
     def _scores(self, post: PolicyPosterior) -> torch.Tensor:
         c = self.config
-        a = c["acquisition"]
-        if a == "ucb":
-            return acq.upper_confidence_bound(post, c["sqrt_beta"])
-        if a == "ei":
-            return acq.expected_improvement(post)
-        if a == "thompson":
-            return acq.thompson(post, self._generator)
-        if a == "epsilon_greedy":
-            return acq.epsilon_greedy(post, c["epsilon"], self._generator)
-        return acq.uniform(post, self._generator)
+        return acq.acquisition_scores(
+            c["acquisition"],
+            post,
+            sqrt_beta=c["sqrt_beta"],
+            epsilon=c["epsilon"],
+            generator=self._generator,
+        )
 
     def _random_phase(self, num_pending: int) -> bool:
         return (
@@ -471,7 +591,7 @@ class ActivePolicySelector:
 
     def _suggest_batch(self, n: int, pending: Sequence[int] = ()) -> list[int]:
         post = self._current_posterior()
-        believe = self.config["acquisition"] not in ("uniform", "thompson")
+        believe = acq.ACQUISITIONS[self.config["acquisition"]].conditions_on_pending
         fantasy = None
 
         def believed(post, ks):
@@ -527,15 +647,9 @@ class ActivePolicySelector:
             name: its name (default: its index).
 
         Raises:
-            ValueError: bad input, or a selector with a custom kernel (whose
-                inputs cannot be extended); nothing is changed.
+            ValueError: bad input, or a model that cannot grow (a GP with a
+                custom kernel, whose inputs cannot be extended); nothing is changed.
         """
-        if self.config["kernel"] == "custom" and self.config["model"] == "gp":
-            raise ValueError(
-                "Cannot add a policy to a selector with a custom GPyTorch kernel: its kernel's "
-                "inputs cover the original policies only; build a new selector with the "
-                "extended kernel (and replay the returns)."
-            )
         k = self.num_policies
         row = _vector(distances, "distances", k).flatten()
         if row.numel() == k + 1:
@@ -560,15 +674,22 @@ class ActivePolicySelector:
             col = _vector(ope, "ope", m).flatten()
             if col.numel() != m or bool(torch.isinf(col).any()):
                 raise ValueError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
+            _check_magnitude(col, "ope")
         err_col = None
         if ope_stderr is not None:
             if self._obs.ope_stderr is None:
                 raise ValueError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
             err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
-            if err_col.numel() != m or bool((err_col < 0).any()):
+            if (
+                err_col.numel() != m
+                or bool((err_col < 0).any())
+                or bool(torch.isinf(err_col).any())
+            ):
                 raise ValueError(
-                    f"Expected `ope_stderr` with {m} value(s) >= 0, got {err_col.tolist()}."
+                    f"Expected `ope_stderr` with {m} finite value(s) >= 0 (nan: unknown), got "
+                    f"{err_col.tolist()}."
                 )
+            _check_magnitude(err_col, "ope_stderr")
         name = str(k) if name is None else name
         if not isinstance(name, str):
             raise TypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
@@ -578,84 +699,148 @@ class ActivePolicySelector:
         d[:k, :k] = self._distances
         d[k, :k] = row
         d[:k, k] = row
-        self._distances = as_distance_matrix(d)
+        d = as_distance_matrix(d)
+        self._model.set_distances(d)  # first: a model that cannot grow refuses, changing nothing
+        self._distances = d
         self._obs.extend(col, err_col)
         self._names.append(name)
-        if isinstance(self._model, PolicyGP):
-            self._model.set_distances(self._distances)
         self._dirty = True
         self._posterior = None
         return k
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
-        """Everything needed to resume exactly: config, data, hyper-parameters, RNG."""
-        model_state = None
-        if isinstance(self._model, PolicyGP):
-            model_state = {n: t.detach().clone() for n, t in self._model.state_dict().items()}
+        """Everything needed to resume exactly: config, data, hyper-parameters, RNG.
+
+        Plain data only (tensors, strings, numbers, lists, dicts, None), so
+        `torch.load(path, weights_only=True)` reads a saved state.
+        """
+        config = dict(self.config)
+        config["independent_prior"] = list(config["independent_prior"])
         return {
             "version": _STATE_VERSION,
-            "config": dict(self.config),
-            "priors": self._priors,
+            "config": config,
+            "priors": None if self._priors is None else self._priors.to_dict(),
             "distances": self._distances.clone(),
             "names": list(self._names),
             "ope": self._obs.ope.clone(),
             "ope_stderr": None if self._obs.ope_stderr is None else self._obs.ope_stderr.clone(),
-            "history": list(self._history),
-            "model": model_state,
+            "history": {
+                "policy": torch.tensor([k for k, _ in self._history], dtype=torch.long),
+                "value": torch.tensor([v for _, v in self._history], dtype=torch.float64),
+            },
+            "model": {n: t.detach().clone() for n, t in self._model.state_dict().items()},
             "fitted": self._fitted,
             "dirty": self._dirty,
             "rng": self._generator.get_state(),
         }
 
     def load_state_dict(self, state: dict) -> None:
-        """Restore a :meth:`state_dict`; later suggestions are identical to the saved run's."""
-        if not isinstance(state, dict) or state.get("version") != _STATE_VERSION:
+        """Restore a :meth:`state_dict`; later suggestions are identical to the saved run's.
+
+        Everything is validated before anything is assigned: a refused state
+        leaves the selector unchanged. States of version 1 (before 0.2, with a
+        pickled `GPPriors`) are read too.
+
+        Raises:
+            ValueError: a missing key, an unknown version or option, an index
+                out of range, names of the wrong length, a nan return, ...
+            TypeError: a value of the wrong type.
+        """
+        if not isinstance(state, dict):
+            raise TypeError(f"Expected a selector state_dict (a dict), got {type(state).__name__}.")
+        version = state.get("version")
+        if version not in (1, _STATE_VERSION):
             raise ValueError(
-                f"Expected a selector state_dict of version {_STATE_VERSION}, "
-                f"got {state.get('version') if isinstance(state, dict) else type(state).__name__}."
+                f"Expected a selector state_dict of version 1 or {_STATE_VERSION}, got {version!r}."
             )
-        self.config = dict(state["config"])
-        self.config["independent_prior"] = tuple(self.config["independent_prior"])
-        self._priors = state["priors"]
-        self._distances = as_distance_matrix(state["distances"])
-        self._names = list(state["names"])
+        missing = [key for key in _STATE_KEYS if key not in state]
+        if missing:
+            raise ValueError(f"Expected keys {missing} in the selector state_dict.")
+        config = _check_config(dict(state["config"]) if isinstance(state["config"], dict) else None)
+        priors = state["priors"]
+        if isinstance(priors, dict):
+            priors = GPPriors.from_dict(priors)
+        elif priors is not None and not isinstance(priors, GPPriors):
+            raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
+        distances = as_distance_matrix(state["distances"])
+        k = distances.shape[0]
+        names = self._check_names(state["names"], k)
+        if not isinstance(state["ope"], torch.Tensor):
+            raise TypeError(f"Expected `ope` as a tensor, got {type(state['ope']).__name__}.")
+        ope = _ope_matrix(state["ope"], k, "ope")
         stderr = state["ope_stderr"]
-        self._obs = PolicyObservations.empty(
-            self._distances.shape[0],
-            ope=state["ope"].clone(),
-            ope_stderr=None if stderr is None else stderr.clone(),
-        )
-        self._history = []
-        for k, v in state["history"]:
-            self._obs.add_return(int(k), float(v))
-            self._history.append((int(k), float(v)))
-        self._model = self._make_model()
-        if state["model"] is not None:
-            self._model.load_state_dict(state["model"])
+        stderr = None if stderr is None else _stderr_matrix(stderr, ope)
+        history = self._check_history(state["history"], k)
+        model_state = state["model"]
+        if model_state is None:  # version 1 of the independent model
+            model_state = {}
+        if not isinstance(model_state, dict) or not all(
+            isinstance(v, torch.Tensor) for v in model_state.values()
+        ):
+            raise TypeError("Expected `model` as a dict of tensors in the selector state_dict.")
+        for key in ("fitted", "dirty"):
+            if not isinstance(state[key], (bool, np.bool_)):
+                raise TypeError(f"Expected `{key}` to be a bool, got {type(state[key]).__name__}.")
+        rng = state["rng"]
+        generator = torch.Generator()
+        try:
+            generator.set_state(rng)
+        except (TypeError, RuntimeError, ValueError) as err:
+            raise ValueError(f"Expected `rng` to be a torch.Generator state: {err}") from None
+        obs = PolicyObservations.empty(k, ope=ope, ope_stderr=stderr)
+        for i, v in history:
+            obs.add_return(i, v)
+        model = self._make_model(config, distances, obs.num_sources, priors)
+        try:
+            model.load_state_dict(model_state)
+        except (KeyError, RuntimeError, ValueError) as err:
+            raise ValueError(
+                f"The `model` state does not fit a {config['model']!r} model of {k} policies "
+                f"with kernel {config['kernel']!r}: {err}"
+            ) from None
+        # All checked: assign.
+        self.config = config
+        self._priors = priors
+        self._distances = distances
+        self._names = names
+        self._obs = obs
+        self._history = history
+        self._model = model
         self._fitted = bool(state["fitted"])
         self._dirty = bool(state["dirty"])
-        self._generator = torch.Generator()
-        self._generator.set_state(state["rng"])
+        self._generator = generator
         self._posterior = None
 
-    def summary(self) -> list[dict]:
-        """One row per policy: name, OPE, returns observed, posterior mean/std, P(best)."""
-        mean, std = self.posterior()
-        pb = self.probability_best()
-        rows = []
-        for k in range(self.num_policies):
-            ope = self._obs.ope[:, k]
-            rows.append(
-                {
-                    "index": k,
-                    "name": self._names[k],
-                    "ope": [None if math.isnan(v) else v for v in ope.tolist()],
-                    "num_returns": int(self._obs.count[k]),
-                    "mean_return": float(self._obs.mean[k]) if self._obs.count[k] > 0 else None,
-                    "posterior_mean": float(mean[k]),
-                    "posterior_std": float(std[k]),
-                    "probability_best": float(pb[k]),
-                }
-            )
-        return rows
+    @staticmethod
+    def _check_history(history, k: int) -> list[tuple[int, float]]:
+        """The observation log of a state (version 2: two tensors; version 1: pairs)."""
+        if isinstance(history, dict):
+            policy, value = history.get("policy"), history.get("value")
+            if not isinstance(policy, torch.Tensor) or not isinstance(value, torch.Tensor):
+                raise TypeError("Expected `history` as tensors 'policy' and 'value'.")
+            if policy.ndim != 1 or policy.shape != value.shape or policy.is_floating_point():
+                raise ValueError(
+                    "Expected `history` with 1-d integer 'policy' and 'value' of one length, "
+                    f"got shapes {tuple(policy.shape)} and {tuple(value.shape)}."
+                )
+            pairs = list(zip(policy.tolist(), value.double().tolist(), strict=True))
+        elif isinstance(history, (list, tuple)):
+            pairs = []
+            for entry in history:
+                if not isinstance(entry, (list, tuple)) or len(entry) != 2:
+                    raise ValueError(f"Expected `history` entries (policy, return), got {entry!r}.")
+                pairs.append(tuple(entry))
+        else:
+            raise TypeError(f"Expected `history` as a dict of tensors, got {type(history)}.")
+        out = []
+        for j, (i, v) in enumerate(pairs):
+            if isinstance(i, (bool, np.bool_)) or not isinstance(i, numbers.Integral):
+                raise TypeError(f"Expected an int policy in `history` entry {j}, got {i!r}.")
+            if not 0 <= int(i) < k:
+                raise ValueError(f"Expected `history` policies in [0, {k}), got {i} in entry {j}.")
+            try:
+                out.append((int(i), _check_return(v, int(i))))
+            except (TypeError, ValueError) as err:
+                raise type(err)(f"Bad return in `history` entry {j}: {err}") from None
+        return out

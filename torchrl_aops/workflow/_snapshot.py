@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -37,7 +38,13 @@ def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | Non
     path = out_dir / SNAPSHOT_FILE
     if not path.is_file():
         return None
-    snap = torch.load(path, weights_only=False)  # our own file: holds the GP priors object
+    try:
+        # Plain data only (the selector's state_dict is tensors, strings, numbers and lists).
+        snap = torch.load(path, weights_only=True)
+    except pickle.UnpicklingError:
+        # A snapshot of torchrl_aops < 0.2 pickled the GP priors object: never unpickled,
+        # the selector is rebuilt from the observation log instead.
+        return None
     obs = store.observations
     n = int(snap["observations"])
     in_log = n <= len(obs) and (obs[n - 1].id if n else None) == snap["last_observation_id"]

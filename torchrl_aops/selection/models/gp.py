@@ -270,6 +270,7 @@ class PolicyGP(gpytorch.Module):
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
         self.to(torch.float64)
         self._initial_kernel = None
+        self._distance_unit = 1.0  # built-in kernels: distances are held in these units
         if self.is_custom_kernel:
             # Where every first fit starts (reset_hyperparameters).
             self._initial_kernel = copy.deepcopy(self.kernel.state_dict())
@@ -299,7 +300,11 @@ class PolicyGP(gpytorch.Module):
 
     @property
     def distances(self) -> torch.Tensor:
-        """The `(K, K)` policy distances (of the length-scale prior and the noise pooling)."""
+        """The `(K, K)` policy distances (of the length-scale prior and the noise pooling).
+
+        With a built-in kernel, in units of a power of two when the median
+        distance is beyond `2^±20` (the length-scale is then in those units too).
+        """
         if self.is_custom_kernel:
             return self.policy_distances
         return self.distance_kernel.distances
@@ -384,13 +389,21 @@ class PolicyGP(gpytorch.Module):
             d = as_distance_matrix(distances)
             if d.shape != self.policy_distances.shape:
                 raise ValueError(
-                    "Cannot change the number of policies of a PolicyGP with a custom kernel "
-                    f"(from {self.policy_distances.shape[0]} to {d.shape[0]}): its kernel's "
-                    "inputs are the user's; build a new model with the extended kernel."
+                    "Cannot change the number of policies of a model with a custom GPyTorch "
+                    f"kernel (from {self.policy_distances.shape[0]} to {d.shape[0]}): its "
+                    "kernel's inputs cover the original policies only; build a new selector "
+                    "with the extended kernel (and replay the returns)."
                 )
             self.policy_distances = d
         else:
-            self.distance_kernel.set_distances(distances)
+            d = as_distance_matrix(distances)
+            # Distances far from 1 (1e-300, 1e300) are rescaled by a power of two, exactly,
+            # so the length-scale and its prior stay representable; the kernel only sees
+            # `d / lengthscale`, so nothing else changes.
+            median = median_distance(d)
+            if not 2.0**-20 <= median / self._distance_unit <= 2.0**20:
+                self._distance_unit = 2.0 ** round(math.log2(median))
+            self.distance_kernel.set_distances(d / self._distance_unit)
         self._distances_changed()
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):

@@ -59,9 +59,14 @@ class IndependentModel:
         self.prior_mean = float(prior_mean)
         self.prior_std = float(prior_std)
 
-    def fit(self, obs: PolicyObservations, **_) -> float:
+    def fit(
+        self, obs: PolicyObservations, *, max_iter: int = 100, warm_start: bool = True
+    ) -> float:
         """Nothing to fit: the posterior is closed form."""
         return float("nan")
+
+    def set_distances(self, distances) -> None:
+        """Policies share nothing: distances are not used."""
 
     def arm_statistics(self, obs: PolicyObservations):
         """Per-policy `(t, mean, scatter)` of the OPE pseudo-return and the returns."""
@@ -90,7 +95,12 @@ class IndependentModel:
         return {"alpha": self.alpha, "beta": self.beta}
 
     def state_dict(self) -> dict:
+        """Nothing fitted: an empty state."""
         return {}
 
     def load_state_dict(self, state: dict) -> None:
-        return None
+        """Accepts only the empty state of :meth:`state_dict`."""
+        if state:
+            raise ValueError(
+                f"Expected an empty IndependentModel state, got keys {sorted(state)[:5]}."
+            )
