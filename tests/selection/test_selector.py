@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 
 import numpy as np
 import pytest
@@ -416,6 +417,10 @@ def _bad_version(s):
     s["version"] = 99
 
 
+def _drop(s, key):
+    del s[key]
+
+
 @pytest.mark.parametrize(
     "corrupt",
     [
@@ -430,7 +435,10 @@ def _bad_version(s):
         _negative_stderr,
         _bad_rng,
         _bad_version,
-        *[(lambda key: lambda s: s.pop(key))(key) for key in ("history", "model", "names", "rng")],
+        functools.partial(_drop, key="history"),
+        functools.partial(_drop, key="model"),
+        functools.partial(_drop, key="names"),
+        functools.partial(_drop, key="rng"),
     ],
 )
 def test_a_refused_state_changes_nothing(corrupt):
