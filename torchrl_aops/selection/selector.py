@@ -623,6 +623,7 @@ class ActivePolicySelector:
 
     def probability_best(self, num_samples: int = 4096) -> torch.Tensor:
         """`(K,)` posterior probability that each policy is the best, from joint samples."""
+        num_samples = _int(num_samples, "num_samples", lo=1)
         return self._current_posterior().probability_best(num_samples, self._sample_generator())
 
     def expected_regret(self, num_samples: int = 4096) -> float:
@@ -631,6 +632,7 @@ class ActivePolicySelector:
         A caller can stop rolling out once this falls below what a wrong
         choice would cost.
         """
+        num_samples = _int(num_samples, "num_samples", lo=1)
         return self._current_posterior().expected_regret(
             self.recommend(), num_samples, self._sample_generator()
         )
