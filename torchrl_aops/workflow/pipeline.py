@@ -41,22 +41,20 @@ from ..selection.selector import ActivePolicySelector
 from ._cache import (
     compute_fingerprints,
     compute_fqe,
-    load_dataset,
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .factories import resolve_env
+from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
 from .store import SelectionStore
 
 __all__ = [
+    "LoadedRun",
     "SelectionResult",
-    "compute_fingerprints",
-    "compute_fqe",
     "load_candidates",
-    "load_dataset",
+    "load_run",
     "load_selector",
-    "resolve_env",
     "select_checkpoints",
 ]
 
@@ -127,14 +125,32 @@ def load_candidates(
     return cands, skipped
 
 
-def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, list[dict[str, Any]]]:
-    """Rebuild the selector of a finished or interrupted run from `out_dir`.
+@dataclass
+class LoadedRun:
+    """A finished or interrupted run read back from its output directory (:func:`load_run`).
 
-    Returns:
-        The selector (snapshot plus newer returns) and the candidate records of the store.
+    Attributes:
+        selector: the selector (last snapshot plus the returns recorded after it).
+        candidates: the store's candidate records (`id`, `path`, `ope`, ...), in selector order.
+        config: the run's recorded settings (`checkpoint_dir`, `gamma`, `seed`, `budget`, ...).
+    """
+
+    selector: ActivePolicySelector
+    candidates: list[dict[str, Any]]
+    config: dict[str, Any]
+
+    def recommended_path(self) -> str:
+        """The recommended checkpoint's absolute path (its id when the run recorded no path)."""
+        rec = self.candidates[self.selector.recommend()]
+        root = self.config.get("checkpoint_dir")
+        return str(Path(root) / rec["path"]) if root and rec.get("path") else str(rec["id"])
+
+
+def load_run(out_dir: str | os.PathLike) -> LoadedRun:
+    """Read back the run recorded in `out_dir`.
 
     Raises:
-        ValueError: `out_dir` holds no selection state.
+        ValueError: `out_dir` holds no selection state, or one without distances yet.
     """
     out = Path(out_dir)
     if not (out / STATE_FILE).is_file():
@@ -143,8 +159,7 @@ def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, lis
         )
     with SelectionStore(out / STATE_FILE) as store:
         records = list(store.candidates)
-        distances = store.distances
-        if distances is None:
+        if store.distances is None:
             raise ValueError(
                 f"The selection state in {str(out)!r} has no distances yet; run `select` first."
             )
@@ -152,7 +167,13 @@ def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, lis
         selector = open_selector(
             out, store, config.get("selector_kwargs", {}), config.get("seed", 0)
         )
-    return selector, records
+    return LoadedRun(selector=selector, candidates=records, config=config)
+
+
+def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, list[dict[str, Any]]]:
+    """The selector and candidate records of the run in `out_dir` (see :func:`load_run`)."""
+    run = load_run(out_dir)
+    return run.selector, run.candidates
 
 
 @contextmanager
@@ -325,21 +346,9 @@ def select_checkpoints(
         runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
-                running: dict[int, int] = {}  # request position -> policy index
 
-                def requests():
-                    # Drawn by the runner whenever a worker is free, after the
-                    # returns that freed it have been observed below.
-                    drawn = 0
-                    while not stopped and len(store) + len(running) < budget:
-                        k = selector.suggest(pending=list(running.values()))
-                        (s,) = store.reserve_seeds(1)
-                        running[drawn] = k
-                        drawn += 1
-                        yield policies[k], int(seed) * 100_003 + s
-
-                for i, res in runner.run_many(requests()):
-                    k = running.pop(i)
+                def record(k: int, res) -> None:
+                    nonlocal stopped
                     store.record(
                         ids[k],
                         res.discounted_return,
@@ -351,6 +360,17 @@ def select_checkpoints(
                     save_snapshot(out, store, selector)
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
+
+                run_episodes(
+                    runner,
+                    policies,
+                    budget=budget,
+                    done=len(store),
+                    choose=lambda pending: selector.suggest(pending=pending),
+                    next_seed=lambda: episode_seed(seed, store.reserve_seeds(1)[0]),
+                    record=record,
+                    stop=lambda: stopped,
+                )
         finally:
             runner.close()
         timings["rollouts_s"] = time.perf_counter() - t
