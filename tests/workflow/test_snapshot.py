@@ -1,0 +1,43 @@
+"""The selector snapshot `OUT/selector.pt`: plain data, never unpickled."""
+
+from __future__ import annotations
+
+import torch
+from conftest import random_problem
+
+from torchrl_aops import ActivePolicySelector, GPPriors
+from torchrl_aops.workflow import _snapshot
+
+
+def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
+    d, ope, _ = random_problem(4, 0)
+    sel = ActivePolicySelector(d, ope=ope[0], priors=GPPriors(bias=(0.2, 2.0)))
+    sel.observe(1, 3.0)
+    torch.save({"observations": 0, "last_observation_id": None, "state_dict": sel.state_dict()},
+               tmp_path / _snapshot.SNAPSHOT_FILE)  # fmt: skip
+    calls = []
+    real_load = torch.load
+
+    def load(*args, **kwargs):
+        calls.append(kwargs.get("weights_only"))
+        return real_load(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "load", load)
+
+    class EmptyStore:
+        observations = []
+
+    snap = _snapshot._read_snapshot(tmp_path, EmptyStore())
+    assert calls == [True]
+    assert snap is not None and snap["state_dict"]["priors"]["bias"] == [0.2, 2.0]
+
+
+def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
+    """torchrl_aops < 0.2 pickled the GPPriors object: ignored, the run rebuilds from its log."""
+    torch.save({"observations": 0, "state_dict": {"priors": GPPriors()}},
+               tmp_path / _snapshot.SNAPSHOT_FILE)  # fmt: skip
+
+    class EmptyStore:
+        observations = []
+
+    assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None
