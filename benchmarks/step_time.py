@@ -40,15 +40,18 @@ def main(argv=None):
         t0 = time.perf_counter()
         a = sel.suggest()
         first = time.perf_counter() - t0
-        times = []
+        every, times = [], []
         for i in range(args.warmup + args.steps):
             t0 = time.perf_counter()
             sel.observe(a, ps.rollout(a, rng))
             a = sel.suggest()
+            every.append(time.perf_counter() - t0)
             if i >= args.warmup:
-                times.append(time.perf_counter() - t0)
+                times.append(every[-1])
         print(
             f"K={k:5d}: first fit + suggest {1000 * first:8.1f} ms; observe + suggest "
+            f"mean over all {len(every)} steps (refits included) "
+            f"{1000 * statistics.fmean(every):7.1f} ms; after {args.warmup} warm-up steps "
             f"median {1000 * statistics.median(times):7.2f} ms, "
             f"p90 {1000 * np.percentile(times, 90):7.2f} ms"
         )
