@@ -51,6 +51,8 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
+  - Guides:
+      - Kernels: kernels.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

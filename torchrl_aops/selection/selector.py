@@ -6,7 +6,7 @@ import copy
 import math
 import numbers
 from collections.abc import Sequence
-from typing import Literal, overload
+from typing import Any, Literal, overload
 
 import numpy as np
 import torch
@@ -137,7 +137,7 @@ def _check_return(value, k: int) -> float:
     return value
 
 
-def _check_config(c: dict) -> dict:
+def _check_config(c: Any) -> dict:
     """Validate every selector option (the constructor's and a loaded state's alike)."""
     if not isinstance(c, dict):
         raise TypeError(f"Expected `config` to be a dict, got {type(c).__name__}.")

@@ -15,6 +15,8 @@ Policies share nothing, so a return teaches nothing about the others.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 
 from ..observations import PolicyObservations
@@ -94,13 +96,13 @@ class IndependentModel:
     def hyperparameters(self) -> dict[str, float]:
         return {"alpha": self.alpha, "beta": self.beta}
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, torch.Tensor]:
         """Nothing fitted: an empty state."""
         return {}
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state_dict: Mapping[str, torch.Tensor]) -> None:
         """Accepts only the empty state of :meth:`state_dict`."""
-        if state:
+        if state_dict:
             raise ValueError(
-                f"Expected an empty IndependentModel state, got keys {sorted(state)[:5]}."
+                f"Expected an empty IndependentModel state, got keys {sorted(state_dict)[:5]}."
             )
