@@ -51,7 +51,9 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
-  - Sweeps and clusters: scale.md
+  - Guides:
+      - Kernels: kernels.md
+      - Sweeps and clusters: scale.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md
