@@ -90,37 +90,44 @@ def test_a_free_worker_is_refilled_before_a_slow_episode_ends(cluster):
     assert drawn_after == [0, 0, 1, 2, 3, 4]
 
 
-def test_killed_and_hung_workers_rerun_their_episode_with_the_same_seed(cluster):
-    policies = [actor(i) for i in range(2)]
-    requests = [(k % 2, 40 + k) for k in range(8)]
-    expected = local_returns(policies, requests)
-    runner = RolloutRunner(
-        ENV,
-        gamma=0.99,
-        max_steps=200,
-        num_workers=2,
-        backend="ray",
-        # seed 43 hangs on its first attempt (60 s): the timeout retries it; 44 is slow only
-        backend_options={"episode_timeout": 4.0, "delays": {43: 60.0, 44: 2.0}},
-    )
-    backend = runner._plugin
-    got = {}
-    killed = []
+def _run_all(runner, policies, requests, kill_first=False):
+    got, killed = {}, False
     try:
         for i, res in runner.run_many((policies[k], s) for k, s in requests):
             assert i not in got  # each episode is reported once
             got[i] = res
-            if not killed:
-                # kill a worker mid-run: whatever it runs is re-queued
-                victim = backend.actors[0]
-                ray.kill(victim, no_restart=True)
-                killed.append(victim)
+            if kill_first and not killed:
+                # kill a worker mid-run: whatever it runs (or runs next) is re-queued
+                ray.kill(runner._plugin.actors[0], no_restart=True)
+                killed = True
     finally:
         runner.close()
+    return got
+
+
+@pytest.mark.parametrize("fault", ["killed", "hung"])
+def test_killed_and_hung_workers_rerun_their_episode_with_the_same_seed(cluster, fault):
+    policies = [actor(i) for i in range(2)]
+    requests = [(k % 2, 40 + k) for k in range(8)]
+    expected = local_returns(policies, requests)
+    # "hung": seed 43 sleeps 60 s on its first attempt and the 4 s timeout retries it;
+    # 44 is slow (2 s) but within the timeout
+    # "killed": every first attempt takes 3 s, so the kill (asynchronous in Ray) lands mid-episode
+    if fault == "hung":
+        options = {"episode_timeout": 4.0, "delays": {43: 60.0, 44: 2.0}}
+    else:
+        options = {"delays": {s: 3.0 for _, s in requests}}
+    runner = RolloutRunner(
+        ENV, gamma=0.99, max_steps=200, num_workers=2, backend="ray", backend_options=options
+    )
+    backend = runner._plugin
+    got = _run_all(runner, policies, requests, kill_first=fault == "killed")
     assert sorted(got) == list(range(len(requests)))
     assert [got[i].discounted_return for i in range(len(requests))] == expected
-    assert 43 in backend.retried_seeds and 44 not in backend.retried_seeds
-    assert backend.restarts == len(backend.retried_seeds) == 2  # the killed one and the hung one
+    assert [got[i].seed for i in range(len(requests))] == [s for _, s in requests]
+    assert backend.restarts == len(backend.retried_seeds) >= 1
+    if fault == "hung":
+        assert backend.retried_seeds == [43]
 
 
 def test_a_failing_env_is_an_error_not_a_retry(cluster):
