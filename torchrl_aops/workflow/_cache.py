@@ -47,9 +47,18 @@ def load_dataset(dataset: Any) -> Any:
 
 
 def _dataset_tag(dataset: Any) -> str:
+    key = getattr(dataset, "cache_key", None)  # a workflow.datasets.DatasetSource
+    if isinstance(key, str):
+        return key
     if isinstance(dataset, (str, os.PathLike)):
         return str(Path(dataset).expanduser().absolute())
     return f"{type(dataset).__name__}[{len(dataset)}]"
+
+
+def _materialize(dataset: Any) -> Any:
+    from .datasets import DatasetSource
+
+    return dataset.load() if isinstance(dataset, DatasetSource) else load_dataset(dataset)
 
 
 def _key(payload: Mapping[str, Any]) -> str:
@@ -114,7 +123,7 @@ def compute_fqe(
     if todo:
         kwargs.setdefault("progress", progress)
         result = FQE([policies[i] for i in todo], gamma=gamma, seed=seed, **kwargs).fit(
-            load_dataset(dataset)
+            _materialize(dataset)
         )
         for j, i in enumerate(todo):
             cache[ids[i]] = {
@@ -151,7 +160,7 @@ def compute_fingerprints(
     fp = PolicyFingerprint(num_states=num_states, seed=seed)
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        fp.fit(load_dataset(dataset))
+        fp.fit(_materialize(dataset))
         actions = fp([policies[i] for i in todo])
         for j, i in enumerate(todo):
             cache[ids[i]] = actions[j].clone()

@@ -82,6 +82,18 @@ def _factory(value: str) -> str:
     return value
 
 
+def _dataset_options(mcap_spec: Path | None, strict: bool, progress: bool = False) -> dict:
+    if mcap_spec is None and not strict:
+        return {}
+    return {"spec": mcap_spec, "strict": strict or None, "progress": progress or None}
+
+
+def _dataset(dataset: str, mcap_spec: Path | None, strict: bool):
+    from .datasets import resolve_dataset
+
+    return resolve_dataset(dataset, options=_dataset_options(mcap_spec, strict))
+
+
 CheckpointDir = typer.Argument(..., help="Directory of TorchRL checkpoints (scanned recursively).")
 PolicyFactory = typer.Option(
     ...,
@@ -90,7 +102,21 @@ PolicyFactory = typer.Option(
     help="'module:function' (or 'file.py:function') building a fresh policy of the checkpoints.",
 )
 Dataset = typer.Option(
-    ..., "--dataset", help="Replay buffer directory written by `rb.dumps(dir)` (offline data)."
+    ...,
+    "--dataset",
+    help="Offline data: an `rb.dumps(dir)` directory, 'mcap:PATH_OR_GLOB' (with --mcap-spec) "
+    "or a 'module:function' returning a replay buffer or TensorDict of transitions.",
+)
+McapSpecFile = typer.Option(
+    None, "--mcap-spec", help="TOML spec mapping MCAP topics to transitions (see docs/mcap.md)."
+)
+RecordMcap = typer.Option(
+    None,
+    "--record-mcap",
+    help="Write every episode and the posterior after each return to this MCAP file.",
+)
+Strict = typer.Option(
+    False, "--strict", help="Refuse truncated MCAP files instead of reading what is readable."
 )
 Out = typer.Option(..., "--out", help="Output directory: state, caches, report.json, report.png.")
 Gamma = typer.Option(0.99, "--gamma", callback=_gamma, help="Discount of FQE and of the returns.")
@@ -113,7 +139,10 @@ def select(
         callback=_env,
         help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
     ),
-    dataset: Path = Dataset,
+    dataset: str = Dataset,
+    mcap_spec: Path | None = McapSpecFile,
+    strict: bool = Strict,
+    record_mcap: Path | None = RecordMcap,
     budget: int = typer.Option(100, "--budget", min=0, help="Online episodes to spend in total."),
     out: Path = Out,
     resume: bool = typer.Option(False, "--resume", help="Continue the run recorded in --out."),
@@ -144,7 +173,12 @@ def select(
     is below the threshold.
     """
     fqe_kwargs = _fqe_options(fqe_option)
+    recorder = None
     try:
+        if record_mcap is not None:
+            from .recording import make_recorder
+
+            recorder = make_recorder("mcap", record_mcap)
         result = pipeline.select_checkpoints(
             checkpoint_dir,
             policy_factory=policy_factory,
@@ -161,9 +195,14 @@ def select(
             progress=progress,
             fqe_kwargs=fqe_kwargs,
             max_steps=max_steps,
+            dataset_options=_dataset_options(mcap_spec, strict, progress),
+            recorder=recorder,
         )
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
     typer.echo(
@@ -195,9 +234,11 @@ def _policies(checkpoint_dir: Path, policy_factory: str):
 def fqe(
     checkpoint_dir: Path = CheckpointDir,
     policy_factory: str = PolicyFactory,
-    dataset: Path = Dataset,
+    dataset: str = Dataset,
     out: Path = Out,
     gamma: float = Gamma,
+    mcap_spec: Path | None = McapSpecFile,
+    strict: bool = Strict,
     seed: int = Seed,
     fqe_option: list[str] | None = FqeOption,
 ) -> None:
@@ -211,7 +252,7 @@ def fqe(
         values, errs = pipeline.compute_fqe(
             ids,
             policies,
-            dataset,
+            _dataset(dataset, mcap_spec, strict),
             out,
             gamma=gamma,
             seed=seed,
@@ -228,8 +269,10 @@ def fqe(
 def fingerprint(
     checkpoint_dir: Path = CheckpointDir,
     policy_factory: str = PolicyFactory,
-    dataset: Path = Dataset,
+    dataset: str = Dataset,
     out: Path = Out,
+    mcap_spec: Path | None = McapSpecFile,
+    strict: bool = Strict,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
     seed: int = Seed,
 ) -> None:
@@ -240,7 +283,12 @@ def fingerprint(
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory)
         d = pipeline.compute_fingerprints(
-            ids, policies, dataset, out, num_states=num_states, seed=seed
+            ids,
+            policies,
+            _dataset(dataset, mcap_spec, strict),
+            out,
+            num_states=num_states,
+            seed=seed,
         )
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
@@ -269,6 +317,109 @@ def report(
     typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
     root = json.loads((Path(out) / pipeline.STATE_FILE).read_text())["config"].get("checkpoint_dir")
     typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])
+
+
+# ------------------------------------------------------ operator in the loop
+# `suggest` / `observe` / `status`: episodes run outside this process (a robot,
+# a lab's scheduler) on a run prepared by `select --budget 0`.
+
+OperatorOut = typer.Argument(..., help="Output directory of a `select` run (e.g. --budget 0).")
+LockTimeout = typer.Option(
+    60.0, "--timeout", min=0.0, help="Seconds to wait for another process holding the state."
+)
+
+
+@app.command()
+def suggest(
+    out: Path = OperatorOut,
+    n: int = typer.Option(1, "--n", min=1, help="Number of slots to reserve."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object per line."),
+    timeout: float = LockTimeout,
+) -> None:
+    """Reserve the next candidate(s) to run, each with its episode seed.
+
+    Prints one line per slot: candidate, seed and checkpoint (with --json: an
+    object with at least `candidate`, `checkpoint` and `seed`). Run each and
+    report its return with `observe OUT CANDIDATE RETURN --seed SEED`.
+    """
+    from . import operator
+
+    try:
+        slots = operator.suggest(out, n, timeout=timeout)
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    for slot in slots:
+        if as_json:
+            typer.echo(json.dumps(slot.to_dict()))
+        else:
+            typer.echo(f"{slot.candidate}\t{slot.seed}\t{slot.checkpoint}")
+
+
+@app.command(context_settings={"ignore_unknown_options": True})
+def observe(
+    out: Path = OperatorOut,
+    candidate: str = typer.Argument(..., help="Candidate id, as `suggest` prints it."),
+    value: str = typer.Argument(..., metavar="RETURN", help="The episode's return (e.g. -141.7)."),
+    seed: int | None = typer.Option(None, "--seed", min=0, help="Seed of the reserved slot."),
+    observation_id: str | None = typer.Option(
+        None, "--id", help="Unique id of the episode (default: episode-SEED); retries are no-ops."
+    ),
+    unplanned: bool = typer.Option(
+        False, "--unplanned", help="Accept an episode that was not reserved by `suggest`."
+    ),
+    timeout: float = LockTimeout,
+) -> None:
+    """Record the return of an episode run elsewhere (idempotent by observation id).
+
+    Refuses an unknown candidate, a non-finite return or a seed that was not
+    reserved (unless --unplanned) with one line on stderr and exit code 2,
+    leaving the state unchanged.
+    """
+    from . import operator
+
+    try:
+        obs = operator.observe(
+            out,
+            candidate,
+            value,
+            seed=seed,
+            observation_id=observation_id,
+            unplanned=unplanned,
+            timeout=timeout,
+        )
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    typer.echo(f"recorded {obs.id}: {obs.candidate} {obs.value:.6g} (seed {obs.seed})", err=True)
+
+
+@app.command()
+def status(
+    out: Path = OperatorOut,
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+    timeout: float = LockTimeout,
+) -> None:
+    """Show the recommendation, P(best), expected regret, rollouts and pending reservations."""
+    from . import operator
+
+    try:
+        st = operator.status(out, timeout=timeout)
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    if as_json:
+        typer.echo(json.dumps(st.to_dict()))
+        return
+    budget = "" if st.budget is None else f" of budget {st.budget}"
+    typer.echo(
+        f"recommended {st.recommended} (posterior mean {st.posterior_mean:.4g} "
+        f"± {st.posterior_std:.3g}, P(best) {st.probability_best:.2f}, expected regret "
+        f"{st.expected_regret:.3g}) after {st.num_rollouts} rollouts{budget}"
+    )
+    typer.echo(f"checkpoint: {st.checkpoint}")
+    for cid, count in st.rollouts.items():
+        typer.echo(f"  {cid}\t{count} rollouts")
+    typer.echo(f"pending reservations: {len(st.pending)}")
+    for p in st.pending:
+        typer.echo(f"  {p['candidate']}\tseed {p['seed']}\treserved {p['timestamp']}")
 
 
 def main() -> None:

@@ -45,7 +45,10 @@ from ._cache import (
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
+from .datasets import resolve_dataset
 from .factories import resolve_env
+from .operator import episode_seed
+from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
 from .store import SelectionStore
 
@@ -197,6 +200,8 @@ def select_checkpoints(
     selector_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     true_values: Sequence[float] | None = None,
+    dataset_options: Mapping[str, Any] | None = None,
+    recorder: SelectionRecorder | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -209,7 +214,9 @@ def select_checkpoints(
         env: env name (`"gymnasium:CartPole-v1"`, `"dm_control:cartpole/swingup"`),
             `"module:function"` or zero-argument factory.
         dataset: offline data for FQE and fingerprints: a replay buffer, a
-            TensorDict of transitions, or a directory written by `rb.dumps`.
+            TensorDict of transitions, a directory written by `rb.dumps`,
+            `"mcap:PATH_OR_GLOB"` (with `dataset_options={"spec": ...}`) or a
+            `"module:function"` loader (see :mod:`torchrl_aops.workflow.datasets`).
         budget: total number of online episodes (returns in the log).
         out_dir: where the state, caches and report go.
         gamma: discount of FQE and of the episode returns.
@@ -225,6 +232,10 @@ def select_checkpoints(
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
         max_steps: cap on episode length (`None`: until the env is done).
         true_values: known values of the candidates, for the report's regret.
+        dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
+        recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
+            (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) receiving every
+            episode, the posterior after every return and `report.png`; the caller closes it.
 
     Returns:
         A :class:`SelectionResult`.
@@ -251,6 +262,7 @@ def select_checkpoints(
         )
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
+    dataset = resolve_dataset(dataset, options=dataset_options)
     env_factory = resolve_env(env)
     cands, skipped = load_candidates(checkpoint_dir, policy_factory)
     config = {
@@ -319,10 +331,19 @@ def select_checkpoints(
             store.set_distances(distances)
         selector = open_selector(out, store, config["selector_kwargs"], seed)
         save_snapshot(out, store, selector)
+        if recorder is not None:
+            for c, policy in zip(candidates, policies, strict=True):
+                recorder.add_candidate(policy, name=c.id, checkpoint=str(cands.directory / c.path))
 
         t = time.perf_counter()
         stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
+        runner = RolloutRunner(
+            env_factory,
+            gamma=gamma,
+            max_steps=max_steps,
+            num_workers=workers,
+            recorder=recorder,
+        )
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
                 running: dict[int, int] = {}  # request position -> policy index
@@ -336,7 +357,7 @@ def select_checkpoints(
                         (s,) = store.reserve_seeds(1)
                         running[drawn] = k
                         drawn += 1
-                        yield policies[k], int(seed) * 100_003 + s
+                        yield policies[k], episode_seed(seed, s)
 
                 for i, res in runner.run_many(requests()):
                     k = running.pop(i)
@@ -349,6 +370,8 @@ def select_checkpoints(
                     )
                     selector.observe(k, res.discounted_return)
                     save_snapshot(out, store, selector)
+                    if recorder is not None:
+                        _record_posterior(recorder, selector, len(store))
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
         finally:
@@ -379,6 +402,10 @@ def select_checkpoints(
             "workers": workers,
         },
     )
+    if recorder is not None:
+        png = report_path.with_name("report.png")
+        if png.is_file():
+            recorder.attach("report.png", png, "image/png")
     k = selector.recommend()
     mean, std = selector.posterior()
     return SelectionResult(
@@ -395,6 +422,17 @@ def select_checkpoints(
         report_path=report_path,
         timings=timings,
         selector=selector,
+    )
+
+
+def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelector, n: int) -> None:
+    mean, std = selector.posterior()
+    recorder.record_posterior(
+        names=selector.names,
+        mean=mean.tolist(),
+        std=std.tolist(),
+        probability_best=selector.probability_best().tolist(),
+        num_observations=n,
     )
 
 

@@ -33,6 +33,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from .factories import resolve_env
+from .recording import EpisodeRecorder
 
 __all__ = ["EpisodeResult", "RolloutRunner", "discounted_return"]
 
@@ -124,7 +125,7 @@ class _RolloutWorker:
         self.env = env_factory()
         self.runner = runner
 
-    def run(self, policy: Callable, seed: int) -> EpisodeResult:
+    def run(self, policy: Callable, seed: int) -> tuple[EpisodeResult, TensorDictBase]:
         from torchrl.envs.utils import set_exploration_type
 
         r = self.runner
@@ -138,7 +139,8 @@ class _RolloutWorker:
                 break_when_any_done=True,
             )
         disc, undisc, length, truncated = _episode_stats(traj, r.gamma, r.reward_key)
-        return EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+        result = EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+        return result, traj
 
     def close(self) -> None:
         if not getattr(self.env, "is_closed", True):
@@ -170,6 +172,7 @@ class _EvaluatorWorker:
         self.runner = runner
         self.signature = _structure(template)
         self._episodes: list[tuple[float, float, int, bool]] = []
+        self._trajectories: list[TensorDictBase] = []
         common = dict(
             num_trajectories=1,
             max_steps=runner.max_steps,
@@ -210,6 +213,8 @@ class _EvaluatorWorker:
                 m = mask[i].reshape(-1)
                 traj = traj[: int(m.sum())]
             self._episodes.append(_episode_stats(traj, self.runner.gamma, self.runner.reward_key))
+            if self.runner.recorder is not None:
+                self._trajectories.append(traj.clone())
         return {}
 
     def _seed(self, seed: int) -> None:
@@ -218,9 +223,10 @@ class _EvaluatorWorker:
         else:  # the env lives in the collector's worker process
             self.evaluator._backend._collector.set_seed(seed, static_seed=True)
 
-    def run(self, policy: nn.Module, seed: int) -> EpisodeResult:
+    def run(self, policy: nn.Module, seed: int) -> tuple[EpisodeResult, TensorDictBase | None]:
         start = time.perf_counter()
         self._episodes.clear()
+        self._trajectories.clear()
         self._seed(seed)
         self.evaluator.evaluate(policy)
         if len(self._episodes) != 1:
@@ -230,7 +236,8 @@ class _EvaluatorWorker:
                 "check that the environment reports `done`."
             )
         disc, undisc, length, truncated = self._episodes[0]
-        return EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+        result = EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
+        return result, (self._trajectories[0] if self._trajectories else None)
 
     def close(self) -> None:
         self.evaluator.shutdown()
@@ -264,6 +271,9 @@ class RolloutRunner:
         num_workers: parallel workers of :meth:`run_many`, each with its own env.
         exploration_type: exploration mode of the policy during episodes.
         reward_key: where the reward is in the trajectory.
+        recorder: an :class:`~torchrl_aops.workflow.recording.EpisodeRecorder`
+            (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) that receives every
+            finished episode's trajectory and result.
 
     Examples:
         >>> import torch
@@ -288,6 +298,7 @@ class RolloutRunner:
         num_workers: int = 1,
         exploration_type: Any = None,
         reward_key: NestedKey = ("next", "reward"),
+        recorder: EpisodeRecorder | None = None,
     ) -> None:
         from torchrl.envs.utils import ExplorationType
 
@@ -324,6 +335,12 @@ class RolloutRunner:
             ExplorationType.DETERMINISTIC if exploration_type is None else exploration_type
         )
         self.reward_key = reward_key
+        if recorder is not None and not isinstance(recorder, EpisodeRecorder):
+            raise TypeError(
+                "Expected `recorder` to have a `record_episode(trajectory, result, *, policy)` "
+                f"method, got {type(recorder).__name__}."
+            )
+        self.recorder = recorder
         self._idle: queue.SimpleQueue = queue.SimpleQueue()
         self._workers: list[Any] = []
         self._create_lock = threading.Lock()
@@ -367,7 +384,7 @@ class RolloutRunner:
                     "Evaluator receives weights only); got a policy whose state dict differs "
                     "from the first."
                 )
-            result = worker.run(policy, seed)
+            result, trajectory = worker.run(policy, seed)
         finally:
             self._idle.put(worker)
         if not math.isfinite(result.discounted_return):
@@ -375,6 +392,8 @@ class RolloutRunner:
                 f"Expected a finite return, got {result.discounted_return} for seed {seed}; "
                 "check the environment's reward."
             )
+        if self.recorder is not None and trajectory is not None:
+            self.recorder.record_episode(trajectory, result, policy=policy)
         return result
 
     # -------------------------------------------------------------------- API

@@ -480,6 +480,56 @@ class SelectionStore:
             self._write()
             return list(range(start, start + n))
 
+    def reserve(
+        self, candidate: int | str, *, info: Mapping[str, Any] | None = None
+    ) -> dict[str, Any]:
+        """Reserve the next seed for an episode of `candidate` run outside this process.
+
+        The reservation (candidate, seed, time, `info`) is on disk when this
+        returns, in the same write as the seed counter, so two callers never
+        get the same seed. It stays pending until an observation with its
+        seed is recorded (see :attr:`pending_reservations`).
+
+        Returns:
+            The reservation record `{"candidate", "index", "seed", "timestamp", "info"}`.
+        """
+        with self._mutex:
+            self._check_open()
+            idx = self.index(candidate)
+            seed = int(self._state.get("next_seed", 0))
+            record = {
+                "candidate": self._state["candidates"][idx]["id"],
+                "index": idx,
+                "seed": seed,
+                "timestamp": _now(),
+                "info": _encode(dict(info or {})),
+            }
+            self._state["next_seed"] = seed + 1
+            self._state.setdefault("reservations", []).append(record)
+            try:
+                self._write()
+            except BaseException:
+                self._state["reservations"].pop()
+                self._state["next_seed"] = seed
+                raise
+            return dict(record)
+
+    @property
+    def reservations(self) -> tuple[dict[str, Any], ...]:
+        """Every reservation made by :meth:`reserve`, in order (copies)."""
+        return tuple(dict(r) for r in self._state.get("reservations", []))
+
+    def pending_reservations(self, seed_of: Any = None) -> tuple[dict[str, Any], ...]:
+        """Reservations without an observation of their seed yet.
+
+        Args:
+            seed_of: maps a reservation's seed to the seed its observation is
+                recorded with (identity if `None`).
+        """
+        observed = {o["seed"] for o in self._state["observations"]}
+        fn = seed_of or (lambda s: s)
+        return tuple(r for r in self.reservations if fn(r["seed"]) not in observed)
+
     # ---------------------------------------------------------- observations
 
     @property

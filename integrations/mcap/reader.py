@@ -1,0 +1,767 @@
+"""MCAP logs in: decoded, aligned on the control clock, out as TorchRL transitions.
+
+:func:`read_mcap` reads one or many MCAP files (paths, globs, directories) with
+an :class:`~torchrl_aops.integrations.mcap.spec.McapSpec` and returns a TorchRL
+replay buffer holding the keys FQE and the fingerprints read:
+`observation`, `action`, `is_init`, `("next", "observation")`,
+`("next", "reward")`, `("next", "done")`, `("next", "terminated")`,
+`("next", "truncated")` (plus `episode`, `step_count` and `log_time`).
+
+Alignment, per control step `t` (a message of the clock topic, the action topic
+by default):
+
+- observation: the latest observation at or before `t`, refused
+  (:class:`StaleObservationError`) when older than `max_age`;
+- next observation: the latest at or before the next step; for an episode's
+  last step, at or before its end marker (or the file's end);
+- reward: the reward messages summed over `[t, t_next)`; for the last step
+  over `[t, t_end]` (a reward stamped with the end marker belongs to the last
+  step); or `reward_fn(obs, action, next_obs)` on the batched tensors;
+- episodes: from start/end markers (`terminated` from the end marker; an
+  episode cut by a new start or by the file's end is truncated), else one
+  truncated episode per file.
+
+Nothing is built until every file has been read and aligned, so an error
+leaves no half-written buffer behind.
+"""
+
+from __future__ import annotations
+
+import glob
+import hashlib
+import os
+import shutil
+import struct
+import tempfile
+import warnings
+from collections import defaultdict
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from ._decoders import Decoders, make_getter, stamp_ns
+from .errors import (
+    EmptyEpisodeError,
+    FieldMismatchError,
+    McapError,
+    NotMcapError,
+    StaleObservationError,
+    TopicMissingError,
+    TruncatedMcapError,
+)
+from .spec import FieldSpec, McapSpec, _as_spec
+
+__all__ = [
+    "TruncatedMcapWarning",
+    "dataset_key",
+    "expand_paths",
+    "read_mcap",
+    "read_transitions",
+]
+
+MAGIC = b"\x89MCAP0\r\n"
+Storage = Literal["auto", "memory", "memmap"]
+_MEMMAP_BYTES = 256 * 2**20  # "auto" memmaps datasets larger than this
+
+
+class TruncatedMcapWarning(UserWarning):
+    """A file stopped before its summary; what was readable was used."""
+
+
+# ----------------------------------------------------------------- file lists
+
+
+def expand_paths(source: str | os.PathLike | Iterable[str | os.PathLike]) -> list[Path]:
+    """The MCAP files named by a path, a glob, a directory (recursive `*.mcap`) or a list of them.
+
+    Raises:
+        McapError: a name matches no file.
+
+    Examples:
+        >>> expand_paths([])  # doctest: +IGNORE_EXCEPTION_DETAIL
+        Traceback (most recent call last):
+        McapError: Expected MCAP files, got an empty list.
+    """
+    items = [source] if isinstance(source, (str, os.PathLike)) else list(source)
+    if not items:
+        raise McapError("Expected MCAP files, got an empty list.")
+    out: list[Path] = []
+    for item in items:
+        text = os.path.expanduser(str(item))
+        path = Path(text)
+        if path.is_dir():
+            found = sorted(p for p in path.rglob("*.mcap") if p.is_file())
+            if not found:
+                raise McapError(f"Expected .mcap files in directory {text!r}; found none.")
+            out.extend(found)
+        elif path.is_file():
+            out.append(path)
+        elif glob.has_magic(text):
+            found = sorted(Path(p) for p in glob.glob(text, recursive=True) if Path(p).is_file())
+            if not found:
+                raise McapError(f"Expected the glob {text!r} to match MCAP files; it matches none.")
+            out.extend(found)
+        else:
+            raise McapError(
+                f"Expected an MCAP file, directory or glob, got {text!r}: no such file."
+            )
+    return list(dict.fromkeys(p.absolute() for p in out))
+
+
+def _file_digest(path: Path) -> str:
+    h = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def dataset_key(
+    source: str | os.PathLike | Iterable[str | os.PathLike],
+    spec: McapSpec | Any,
+    *,
+    reward_fn: Callable | None = None,
+    strict: bool = False,
+) -> str:
+    """Cache key of a dataset: a hash of the files' contents and the spec, not of their paths.
+
+    Renaming or moving the files keeps the key; changing a byte or the spec changes it.
+    """
+    spec = _as_spec(spec)
+    h = hashlib.sha256()
+    for path in expand_paths(source):
+        h.update(_file_digest(path).encode())
+    h.update(spec.fingerprint().encode())
+    if reward_fn is not None:
+        name = getattr(reward_fn, "__qualname__", repr(reward_fn))
+        h.update(f"{getattr(reward_fn, '__module__', '')}.{name}".encode())
+    h.update(b"strict" if strict else b"")
+    return "mcap-" + h.hexdigest()[:24]
+
+
+# -------------------------------------------------------------------- reading
+
+
+@dataclass
+class _Role:
+    """What one role (observation, action, ...) collects from its topic."""
+
+    name: str
+    topic: str
+    getters: list[tuple[str, Callable[[Any], Any]]]
+    times: list[int] = field(default_factory=list)
+    values: list[list[Any]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.values = [[] for _ in self.getters]
+
+
+@dataclass
+class _FileData:
+    path: Path
+    roles: dict[str, _Role]
+    topic_counts: dict[str, int]
+    truncated_at: int | None = None
+    last_log_time: int | None = None
+    end_time: int | None = None
+
+
+def _roles(spec: McapSpec) -> list[_Role]:
+    def fields(fs: FieldSpec) -> list[tuple[str, Callable[[Any], Any]]]:
+        return [(f, make_getter(f)) for f in fs.field]
+
+    roles = [
+        _Role("observation", spec.observation.topic, fields(spec.observation)),
+        _Role("action", spec.action.topic, fields(spec.action)),
+    ]
+    if spec.clock_topic != spec.action.topic:
+        roles.append(_Role("clock", spec.clock_topic, []))
+    if spec.reward is not None:
+        roles.append(_Role("reward", spec.reward.topic, fields(spec.reward)))
+    if spec.episodes is not None:
+        roles.append(
+            _Role(
+                "episodes",
+                spec.episodes,
+                [
+                    (spec.event_field, make_getter(spec.event_field)),
+                    (spec.terminated_field, _default_getter(spec.terminated_field, False)),
+                ],
+            )
+        )
+    return roles
+
+
+def _default_getter(path: str, default: Any) -> Callable[[Any], Any]:
+    get = make_getter(path)
+
+    def getter(msg: Any) -> Any:
+        try:
+            return get(msg)
+        except (KeyError, IndexError, TypeError, AttributeError):
+            return default
+
+    return getter
+
+
+def _time_getter(spec: McapSpec) -> Callable[[Any, Any], int] | None:
+    """`(record, decoded) -> ns` for header/field stamps; `None` for log/publish time."""
+    if spec.timestamp in ("log_time", "publish_time"):
+        return None
+    get = make_getter("header.stamp" if spec.timestamp == "header" else spec.timestamp)
+
+    def stamp(record: Any, msg: Any) -> int:
+        return stamp_ns(get(msg))
+
+    return stamp
+
+
+def _keys_of(msg: Any) -> str:
+    if isinstance(msg, dict):
+        return str(sorted(msg))
+    names = getattr(getattr(msg, "DESCRIPTOR", None), "fields_by_name", None)
+    if names is not None:
+        return str(sorted(names))
+    return type(msg).__name__
+
+
+def _scan_file(
+    path: Path,
+    spec: McapSpec,
+    decoders: Decoders,
+    *,
+    strict: bool,
+    advance: Callable[[int], None],
+) -> _FileData:
+    from mcap.exceptions import McapError as LibMcapError
+    from mcap.records import Channel, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    roles = _roles(spec)
+    by_topic: dict[str, list[_Role]] = defaultdict(list)
+    for role in roles:
+        by_topic[role.topic].append(role)
+    use_publish = spec.timestamp == "publish_time"
+    stamp = _time_getter(spec)
+    schemas: dict[int, Any] = {}
+    channel_topic: dict[int, str] = {}
+    counts: dict[int, int] = defaultdict(int)
+    handlers: dict[int, Callable[[Any], None]] = {}
+    state = {"last": None, "end": None}
+    spath = str(path)
+
+    def make_handler(channel: Any) -> Callable[[Any], None]:
+        decode = decoders.for_channel(channel, schemas.get(channel.schema_id), spath)
+        targets = by_topic[channel.topic]
+        topic = channel.topic
+
+        def handle(record: Any) -> None:
+            try:
+                msg = decode(record.data)
+            except Exception as err:  # a decoder's own error type
+                raise FieldMismatchError(
+                    f"could not decode the message with encoding {channel.message_encoding!r}: "
+                    f"{err}",
+                    path=spath,
+                    topic=topic,
+                    log_time=record.log_time,
+                ) from err
+            if stamp is None:
+                t = record.publish_time if use_publish else record.log_time
+            else:
+                try:
+                    t = stamp(record, msg)
+                except (KeyError, IndexError, TypeError, AttributeError, ValueError):
+                    if topic == spec.episodes:
+                        t = record.log_time
+                    else:
+                        raise FieldMismatchError(
+                            f"expected a timestamp at {spec.timestamp!r} "
+                            f"({'header.stamp' if spec.timestamp == 'header' else 'field'}), "
+                            f"the message has keys {_keys_of(msg)}; use timestamp = 'log_time' "
+                            "or fix the field path.",
+                            path=spath,
+                            topic=topic,
+                            log_time=record.log_time,
+                        ) from None
+            for role in targets:
+                for (name, get), out in zip(role.getters, role.values, strict=True):
+                    try:
+                        out.append(get(msg))
+                    except (KeyError, IndexError, TypeError, AttributeError, ValueError):
+                        raise FieldMismatchError(
+                            f"expected a field {name!r} ({role.name}) in the message, it has "
+                            f"keys {_keys_of(msg)}; fix `{role.name}.field` in the spec.",
+                            path=spath,
+                            topic=topic,
+                            log_time=record.log_time,
+                        ) from None
+                role.times.append(t)
+
+        return handle
+
+    with path.open("rb") as f:
+        head = f.read(len(MAGIC))
+        if head != MAGIC:
+            raise NotMcapError(
+                f"not an MCAP file (it starts with {head[:8]!r}, expected the MCAP magic "
+                f"{MAGIC!r}).",
+                path=spath,
+            )
+        f.seek(0)
+        reader = StreamReader(f, record_size_limit=None)
+        done = False
+        pos = 0
+        try:
+            for record in reader.records:
+                kind = type(record)
+                if kind is Message:
+                    cid = record.channel_id
+                    counts[cid] += 1
+                    handler = handlers.get(cid)
+                    if handler is not None:
+                        handler(record)
+                        state["last"] = record.log_time
+                    elif state["last"] is None or record.log_time > state["last"]:
+                        state["last"] = record.log_time
+                    if state["end"] is None or record.log_time > state["end"]:
+                        state["end"] = record.log_time
+                elif kind is Channel:
+                    channel_topic[record.id] = record.topic
+                    if record.topic in by_topic and record.id not in handlers:
+                        handlers[record.id] = make_handler(record)
+                elif kind is Schema:
+                    schemas[record.id] = record
+                elif kind is Footer:
+                    done = True
+                new = f.tell()
+                if new != pos:
+                    advance(new - pos)
+                    pos = new
+        except McapError:
+            raise
+        except (LibMcapError, struct.error, EOFError, ValueError, OSError) as err:
+            if done:
+                raise McapError(f"unreadable after its footer: {err}", path=spath) from err
+            offset = f.tell()
+            if strict:
+                raise TruncatedMcapError(
+                    f"the recording stops at byte {offset} before its summary (last message "
+                    f"read at log_time {state['last']}); pass strict=False (no --strict) to "
+                    "use what is readable.",
+                    path=spath,
+                    offset=offset,
+                    last_log_time=state["last"],
+                ) from err
+            warnings.warn(
+                TruncatedMcapWarning(
+                    f"MCAP file {spath!r} stops at byte {offset} before its summary; read the "
+                    f"messages up to log_time {state['last']} and ignored the rest "
+                    "(strict=True refuses such files)."
+                ),
+                stacklevel=4,
+            )
+            data = _FileData(path, {r.name: r for r in roles}, {}, offset, state["last"])
+        else:
+            if not done:
+                offset = f.tell()
+                if strict:
+                    raise TruncatedMcapError(
+                        f"the recording stops at byte {offset} without its footer.",
+                        path=spath,
+                        offset=offset,
+                        last_log_time=state["last"],
+                    )
+            data = _FileData(path, {r.name: r for r in roles}, {}, None, state["last"])
+        advance(max(0, path.stat().st_size - pos))
+    topic_counts: dict[str, int] = defaultdict(int)
+    for cid, topic in channel_topic.items():
+        topic_counts[topic] += counts.get(cid, 0)
+    data.topic_counts = dict(topic_counts)
+    data.end_time = state["end"]
+    return data
+
+
+# ----------------------------------------------------------------- alignment
+
+
+def _np_dtype(name: str) -> np.dtype:
+    return np.dtype({"bool": "bool"}.get(name, name))
+
+
+def _column(role: _Role, i: int, dtype: str, path: Path, order: np.ndarray) -> np.ndarray:
+    name = role.getters[i][0]
+    raw = role.values[i]
+    try:
+        arr = np.asarray(raw, dtype=_np_dtype(dtype))
+    except (ValueError, TypeError):
+        arr = None
+    if arr is None or arr.dtype == object:
+        first = np.shape(raw[0]) if raw else ()
+        for j, value in enumerate(raw):
+            try:
+                ok = np.shape(value) == first and np.asarray(value, dtype=np.float64) is not None
+            except (ValueError, TypeError):
+                ok = False
+            if not ok:
+                raise FieldMismatchError(
+                    f"expected field {name!r} ({role.name}) to be numeric with shape {first} as "
+                    f"in the first message, got {value!r}.",
+                    path=path,
+                    topic=role.topic,
+                    log_time=role.times[j],
+                )
+        raise FieldMismatchError(  # pragma: no cover - numpy accepted each value alone
+            f"expected field {name!r} ({role.name}) to be numeric.", path=path, topic=role.topic
+        )
+    arr = arr.reshape(len(raw), -1)
+    return arr[order]
+
+
+def _matrix(role: _Role, fs: FieldSpec, path: Path) -> tuple[np.ndarray, np.ndarray]:
+    times = np.asarray(role.times, dtype=np.int64)
+    order = np.argsort(times, kind="stable")
+    cols = [_column(role, i, fs.dtype, path, order) for i in range(len(role.getters))]
+    return times[order], (np.concatenate(cols, axis=1) if len(cols) > 1 else cols[0])
+
+
+def _episodes(data: _FileData, spec: McapSpec) -> list[tuple[int | None, int | None, bool]]:
+    """`(start, end, terminated)` per episode; `None` = open on that side."""
+    if spec.episodes is None:
+        return [(None, None, False)]
+    role = data.roles["episodes"]
+    times = np.asarray(role.times, dtype=np.int64)
+    order = np.argsort(times, kind="stable")
+    events, terms = role.values
+    out: list[tuple[int | None, int | None, bool]] = []
+    start: int | None = None
+    is_open = False
+    for j in order:
+        t, event = int(times[j]), events[j]
+        if event == "start":
+            if is_open:
+                out.append((start, t, False))  # cut by a new start: truncated
+            start, is_open = t, True
+        elif event == "end":
+            out.append((start if is_open else start, t, bool(terms[j])))
+            start, is_open = t, False
+        else:
+            raise FieldMismatchError(
+                f"expected episode marker field {spec.event_field!r} to be 'start' or 'end', got "
+                f"{event!r}.",
+                path=data.path,
+                topic=spec.episodes,
+                log_time=t,
+            )
+    if is_open:
+        out.append((start, None, False))
+    return out
+
+
+def _align(data: _FileData, spec: McapSpec, reward_fn: Callable | None) -> dict[str, np.ndarray]:
+    path = data.path
+    obs_t, obs = _matrix(data.roles["observation"], spec.observation, path)
+    act_t, act = _matrix(data.roles["action"], spec.action, path)
+    if "clock" in data.roles:
+        clock_t = np.sort(np.asarray(data.roles["clock"].times, dtype=np.int64), kind="stable")
+        a_idx = np.searchsorted(act_t, clock_t, side="right") - 1
+        if (a_idx < 0).any():
+            bad = int(clock_t[int(np.argmax(a_idx < 0))])
+            raise StaleObservationError(
+                "no action at or before this control step of the clock topic.",
+                path=path,
+                topic=spec.action.topic,
+                log_time=bad,
+            )
+        act_t, act = clock_t, act[a_idx]
+    if spec.reward is not None:
+        rew_t, rew = _matrix(data.roles["reward"], spec.reward, path)
+        if rew.shape[1] != 1:
+            raise FieldMismatchError(
+                f"expected a scalar reward field, got {rew.shape[1]} values per message.",
+                path=path,
+                topic=spec.reward.topic,
+                log_time=int(rew_t[0]),
+            )
+        cum = np.concatenate([[0.0], np.cumsum(rew[:, 0].astype(np.float64))])
+    max_age = None if spec.max_age is None else int(round(spec.max_age * 1e9))
+    parts: dict[str, list[np.ndarray]] = defaultdict(list)
+    for start, end, terminated in _episodes(data, spec):
+        lo = 0 if start is None else int(np.searchsorted(act_t, start, side="left"))
+        hi = len(act_t) if end is None else int(np.searchsorted(act_t, end, side="left"))
+        if hi <= lo:
+            raise EmptyEpisodeError(
+                f"the episode from log_time {start} to {end} holds no action on the action "
+                "topic; drop its markers or check the topics of the spec.",
+                path=path,
+                topic=spec.clock_topic,
+                log_time=start if start is not None else end,
+            )
+        t = act_t[lo:hi]
+        i = np.searchsorted(obs_t, t, side="right") - 1
+        _check_age(obs_t, i, t, max_age, path, spec.observation.topic)
+        t_end = t[-1] if end is None else end
+        t_next = np.concatenate([t[1:], [t_end if end is not None else np.iinfo(np.int64).max]])
+        i_next = np.searchsorted(obs_t, t_next, side="right") - 1
+        if end is not None:
+            _check_age(obs_t, i_next[-1:], t_next[-1:], max_age, path, spec.observation.topic)
+        n = hi - lo
+        if spec.reward is not None:
+            r_lo = np.searchsorted(rew_t, t, side="left")
+            r_hi = np.searchsorted(rew_t, t_next, side="left")
+            if end is not None:
+                r_hi[-1] = np.searchsorted(rew_t, end, side="right")
+            parts["reward"].append((cum[r_hi] - cum[r_lo]).astype(np.float32))
+        term = np.zeros(n, dtype=bool)
+        trunc = np.zeros(n, dtype=bool)
+        term[-1] = terminated
+        trunc[-1] = not terminated
+        init = np.zeros(n, dtype=bool)
+        init[0] = True
+        parts["observation"].append(obs[i])
+        parts["next_observation"].append(obs[i_next])
+        parts["action"].append(act[lo:hi])
+        parts["terminated"].append(term)
+        parts["truncated"].append(trunc)
+        parts["is_init"].append(init)
+        parts["step_count"].append(np.arange(n, dtype=np.int64))
+        parts["log_time"].append(t.astype(np.int64))
+        parts["episode_len"].append(np.array([n]))
+    out = {k: np.concatenate(v) for k, v in parts.items()}
+    if spec.reward is None:
+        if reward_fn is None:
+            raise McapError(
+                "the spec has no [reward] table and no `reward_fn` was given; add one of them."
+            )
+        with torch.no_grad():
+            r = reward_fn(
+                torch.from_numpy(out["observation"]).float(),
+                torch.from_numpy(out["action"]),
+                torch.from_numpy(out["next_observation"]).float(),
+            )
+        r = torch.as_tensor(r).reshape(-1)
+        if r.numel() != len(out["action"]):
+            raise McapError(
+                f"expected `reward_fn` to return one reward per step ({len(out['action'])}), got "
+                f"{r.numel()} values.",
+                path=path,
+            )
+        out["reward"] = r.to(torch.float32).numpy()
+    if not np.isfinite(out["reward"]).all():
+        j = int(np.argmax(~np.isfinite(out["reward"])))
+        raise FieldMismatchError(
+            "expected finite rewards, got nan or inf.",
+            path=path,
+            topic=None if spec.reward is None else spec.reward.topic,
+            log_time=int(out["log_time"][j]),
+        )
+    return out
+
+
+def _check_age(obs_t, i, t, max_age, path, topic) -> None:
+    if (i < 0).any():
+        j = int(np.argmax(i < 0))
+        raise StaleObservationError(
+            "no observation at or before this action; the observation topic starts later. "
+            "Trim the log or start the episode after the first observation.",
+            path=path,
+            topic=topic,
+            log_time=int(t[j]),
+        )
+    if max_age is not None:
+        age = t - obs_t[i]
+        if (age > max_age).any():
+            j = int(np.argmax(age > max_age))
+            raise StaleObservationError(
+                f"the latest observation before this step is {age[j] / 1e9:.6g} s old, more than "
+                f"max_age {max_age / 1e9:g} s (observation at log_time {int(obs_t[i[j]])}).",
+                path=path,
+                topic=topic,
+                log_time=int(t[j]),
+            )
+
+
+def _check_topics(data: _FileData, spec: McapSpec) -> None:
+    for role in data.roles.values():
+        if not role.times:
+            counts = ", ".join(f"{t} ({n})" for t, n in sorted(data.topic_counts.items()))
+            raise TopicMissingError(
+                f"expected messages on topic {role.topic!r} ({role.name}); the file has: "
+                f"{counts or 'no messages'}.",
+                path=data.path,
+                topic=role.topic,
+                topics=data.topic_counts,
+            )
+
+
+# ------------------------------------------------------------------------ API
+
+
+def _progress(enabled: bool, total: int):
+    if not enabled:
+        return None
+    from rich.console import Console
+    from rich.progress import (
+        BarColumn,
+        DownloadColumn,
+        Progress,
+        TextColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        DownloadColumn(),
+        TimeRemainingColumn(),
+        console=Console(stderr=True),
+        transient=True,
+    )
+
+
+def read_transitions(
+    source: str | os.PathLike | Iterable[str | os.PathLike],
+    spec: McapSpec | Any,
+    *,
+    reward_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    strict: bool = False,
+    progress: bool = False,
+) -> Any:
+    """Read MCAP files into one TensorDict of transitions, `batch_size=(N,)`.
+
+    Args:
+        source: a file, a glob, a directory (its `*.mcap`, recursively) or a list of them.
+        spec: an :class:`McapSpec`, its dict form, or a TOML file path.
+
+    Keyword Args:
+        reward_fn: `reward_fn(obs, action, next_obs) -> (N,)` on batched
+            tensors of one file; used when the spec has no `[reward]`.
+        strict: refuse a truncated file (:class:`TruncatedMcapError`) instead of
+            reading what is readable (with a :class:`TruncatedMcapWarning`).
+        progress: show a progress bar (rich) over the bytes read.
+
+    Returns:
+        A TensorDict with `observation` `(N, obs_dim)`, `action` `(N, act_dim)`,
+        `is_init`, `step_count`, `episode`, `log_time` `(N, 1)` and under
+        `"next"`: `observation`, `reward` `(N, 1)`, `done`, `terminated`, `truncated` `(N, 1)`.
+
+    Raises:
+        McapError: (a subclass of `ValueError`) naming the file, topic and log_time.
+    """
+    from tensordict import TensorDict
+
+    spec = _as_spec(spec)
+    paths = expand_paths(source)
+    decoders = Decoders()
+    files: list[dict[str, np.ndarray]] = []
+    bar = _progress(progress, sum(p.stat().st_size for p in paths))
+    if bar is not None:
+        bar.start()
+        task = bar.add_task("reading MCAP", total=sum(p.stat().st_size for p in paths))
+    try:
+        for path in paths:
+            if bar is not None:
+                bar.update(task, description=f"reading {path.name}")
+
+                def advance(n: int) -> None:
+                    bar.update(task, advance=n)
+            else:
+
+                def advance(n: int) -> None:
+                    return None
+
+            data = _scan_file(path, spec, decoders, strict=strict, advance=advance)
+            _check_topics(data, spec)
+            files.append(_align(data, spec, reward_fn))
+    finally:
+        if bar is not None:
+            bar.stop()
+    cat = {k: np.concatenate([f[k] for f in files]) for k in files[0]}
+    lengths = cat.pop("episode_len")
+    episode = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)
+    n = len(episode)
+    dims = {cat["observation"].shape[1], cat["next_observation"].shape[1]}
+    if len({f["observation"].shape[1] for f in files}) > 1 or len(dims) > 1:
+        raise FieldMismatchError(
+            f"expected every file to give observations of one size, got sizes "
+            f"{sorted({f['observation'].shape[1] for f in files})}.",
+            topic=spec.observation.topic,
+        )
+
+    def col(name: str) -> torch.Tensor:
+        return torch.from_numpy(np.ascontiguousarray(cat[name])).reshape(n, 1)
+
+    term, trunc = col("terminated"), col("truncated")
+    return TensorDict(
+        {
+            "observation": torch.from_numpy(np.ascontiguousarray(cat["observation"])),
+            "action": torch.from_numpy(np.ascontiguousarray(cat["action"])),
+            "is_init": col("is_init"),
+            "step_count": col("step_count"),
+            "episode": torch.from_numpy(episode).reshape(n, 1),
+            "log_time": col("log_time"),
+            "next": {
+                "observation": torch.from_numpy(np.ascontiguousarray(cat["next_observation"])),
+                "reward": col("reward"),
+                "done": term | trunc,
+                "terminated": term,
+                "truncated": trunc,
+            },
+        },
+        batch_size=[n],
+    )
+
+
+def read_mcap(
+    source: str | os.PathLike | Iterable[str | os.PathLike],
+    spec: McapSpec | Any,
+    *,
+    reward_fn: Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor] | None = None,
+    strict: bool = False,
+    progress: bool = False,
+    storage: Storage = "auto",
+    scratch_dir: str | os.PathLike | None = None,
+) -> Any:
+    """Read MCAP files into a TorchRL replay buffer of transitions (see :func:`read_transitions`).
+
+    Keyword Args:
+        reward_fn: see :func:`read_transitions`.
+        strict: refuse truncated files.
+        progress: show a progress bar.
+        storage: `"memory"` (`LazyTensorStorage`), `"memmap"`
+            (`LazyMemmapStorage`, for logs larger than memory) or `"auto"`
+            (memmap above 256 MiB of transitions).
+        scratch_dir: directory of the memmap storage (a new temporary directory if `None`).
+
+    Returns:
+        A `torchrl.data.ReplayBuffer` holding every transition, in file and time order.
+
+    Raises:
+        McapError: bad input; no buffer or scratch directory is left behind.
+    """
+    from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
+
+    if storage not in ("auto", "memory", "memmap"):
+        raise ValueError(f"Expected `storage` in ('auto', 'memory', 'memmap'), got {storage!r}.")
+    td = read_transitions(source, spec, reward_fn=reward_fn, strict=strict, progress=progress)
+    n = td.shape[0]
+    nbytes = sum(v.numel() * v.element_size() for v in td.values(True, True))
+    use_memmap = storage == "memmap" or (storage == "auto" and nbytes > _MEMMAP_BYTES)
+    if not use_memmap:
+        rb = ReplayBuffer(storage=LazyTensorStorage(n))
+        rb.extend(td)
+        return rb
+    made = scratch_dir is None
+    directory = Path(tempfile.mkdtemp(prefix="aops-mcap-")) if made else Path(scratch_dir)
+    try:
+        rb = ReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=directory))
+        rb.extend(td)
+    except BaseException:
+        if made:
+            shutil.rmtree(directory, ignore_errors=True)
+        raise
+    return rb
