@@ -266,6 +266,25 @@ class McapSpec:
             out["max_age"] = float(self.max_age)
         return out
 
+    def to_toml(self) -> str:
+        """The TOML text of this spec (what :meth:`from_toml` reads).
+
+        Examples:
+            >>> spec = McapSpec(FieldSpec("/s", ("x",)), FieldSpec("/c", ("u",)), max_age=0.1)
+            >>> McapSpec.from_dict(__import__("tomllib").loads(spec.to_toml())) == spec
+            True
+        """
+        lines = []
+        tables = self.to_dict()
+        for key, value in tables.items():
+            if not isinstance(value, dict):
+                lines.append(f"{key} = {json.dumps(value)}")
+        for key, value in tables.items():
+            if isinstance(value, dict):
+                lines.append(f"\n[{key}]")
+                lines.extend(f"{k} = {json.dumps(v)}" for k, v in value.items())
+        return "\n".join(lines) + "\n"
+
     def fingerprint(self) -> str:
         """A hash of the spec's content (part of a dataset's cache key)."""
         return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()
