@@ -7,7 +7,6 @@ import shutil
 import pytest
 import torch
 from mcap_fixtures import EXPECTED, MS, SPEC, SPEC_TOML, write_fixture
-
 from torchrl_aops.integrations.mcap import (
     EmptyEpisodeError,
     FieldMismatchError,

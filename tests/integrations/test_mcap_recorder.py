@@ -16,13 +16,13 @@ from pathlib import Path
 import pytest
 import torch
 from aops_helpers import FAST_FQE
-
 from torchrl_aops.integrations.mcap import (
     McapRecorder,
     TruncatedMcapWarning,
     read_mcap,
     read_transitions,
 )
+
 from torchrl_aops.workflow.recording import EpisodeRecorder, SelectionRecorder
 from torchrl_aops.workflow.rollouts import RolloutRunner
 

@@ -201,9 +201,9 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
     assert len(_state(out)["observations"]) == 4
-    # the operator retries: counted once, however often it is retried
-    for _ in range(2):
-        assert _run(*args).returncode == 0
+    # the operator retries (a process, then in-process): counted once
+    assert _run(*args).returncode == 0
+    assert CliRunner().invoke(app, args).exit_code == 0
     recorded[f"episode-{slot['seed']}"] = value
     # refusals: one clear line, exit code 2, nothing changed
     before = (out / "state.json").read_bytes()
@@ -212,11 +212,11 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
         [slot["candidate"], "nan", "--seed", "0"],
         [slot["candidate"], "-1.5", "--seed", "999"],
     ):
-        res = _run("observe", str(out), *bad)
-        assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
+        res = CliRunner().invoke(app, ["observe", str(out), *bad])
+        assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
     assert (out / "state.json").read_bytes() == before
 
-    res = _run("status", str(out), "--json")
+    res = CliRunner().invoke(app, ["status", str(out), "--json"])
     st = json.loads(res.stdout)
     assert st["num_rollouts"] == 5 and st["pending"] == []
     assert 0.0 <= st["probability_best"] <= 1.0 and st["expected_regret"] >= 0.0
@@ -230,4 +230,4 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     assert all(by_id[k] == v for k, v in recorded.items())
     assert len({o["seed"] for o in obs}) == 8
     # and the operators can go on from where `select` stopped
-    assert _run("suggest", str(out)).returncode == 0
+    assert operator.suggest(out)[0].seed not in {o["seed"] for o in obs}
