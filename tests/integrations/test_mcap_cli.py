@@ -119,7 +119,7 @@ def test_select_from_mcap_and_record_mcap(inputs, tmp_path):
             *("--mcap-spec", str(inputs / "spec.toml")),
             *("--out", str(out)),
             *("--gamma", "0.9"),
-            *args[args.index("--fqe-option") :][: -0 or None],
+            *args[args.index("--fqe-option") :],
         ],
     )
     assert res.exit_code == 0, res.output
