@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import io
 import os
 import shutil
 import struct
@@ -65,7 +66,12 @@ __all__ = [
 
 MAGIC = b"\x89MCAP0\r\n"
 Storage = Literal["auto", "memory", "memmap"]
-_MEMMAP_BYTES = 256 * 2**20  # "auto" memmaps datasets larger than this
+_MEMMAP_BYTES = 256 * 2**20
+_SCHEMA, _CHANNEL, _MESSAGE = (
+    0x03,
+    0x04,
+    0x05,
+)  # MCAP opcodes  # "auto" memmaps datasets larger than this
 
 
 class TruncatedMcapWarning(UserWarning):
@@ -214,7 +220,7 @@ def _time_getter(spec: McapSpec) -> Callable[[Any, Any], int] | None:
         return None
     get = make_getter("header.stamp" if spec.timestamp == "header" else spec.timestamp)
 
-    def stamp(record: Any, msg: Any) -> int:
+    def stamp(_record: Any, msg: Any) -> int:
         return stamp_ns(get(msg))
 
     return stamp
@@ -237,9 +243,10 @@ def _scan_file(
     strict: bool,
     advance: Callable[[int], None],
 ) -> _FileData:
+    from mcap.data_stream import ReadDataStream
     from mcap.exceptions import McapError as LibMcapError
-    from mcap.records import Channel, Footer, Message, Schema
-    from mcap.stream_reader import StreamReader
+    from mcap.records import Channel, Chunk, Footer, Message, Schema
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
 
     roles = _roles(spec)
     by_topic: dict[str, list[_Role]] = defaultdict(list)
@@ -250,59 +257,126 @@ def _scan_file(
     schemas: dict[int, Any] = {}
     channel_topic: dict[int, str] = {}
     counts: dict[int, int] = defaultdict(int)
-    handlers: dict[int, Callable[[Any], None]] = {}
+    handlers: dict[int, Callable[[bytes, int, int], None]] = {}
     state = {"last": None, "end": None}
     spath = str(path)
 
-    def make_handler(channel: Any) -> Callable[[Any], None]:
+    def make_handler(channel: Any) -> Callable[[bytes, int, int], None]:
         decode = decoders.for_channel(channel, schemas.get(channel.schema_id), spath)
-        targets = by_topic[channel.topic]
         topic = channel.topic
+        pairs = [
+            (get, out)
+            for role in by_topic[topic]
+            for (_, get), out in zip(role.getters, role.values, strict=True)
+        ]
+        time_lists = [role.times for role in by_topic[topic]]
 
-        def handle(record: Any) -> None:
+        def fail(data: bytes, log_time: int, err: BaseException) -> None:
+            # the slow path: say exactly what is wrong with this message
             try:
-                msg = decode(record.data)
-            except Exception as err:  # a decoder's own error type
+                msg = decode(data)
+            except Exception as derr:  # a decoder's own error type
                 raise FieldMismatchError(
                     f"could not decode the message with encoding {channel.message_encoding!r}: "
-                    f"{err}",
+                    f"{derr}",
                     path=spath,
                     topic=topic,
-                    log_time=record.log_time,
-                ) from err
-            if stamp is None:
-                t = record.publish_time if use_publish else record.log_time
-            else:
+                    log_time=log_time,
+                ) from derr
+            if stamp is not None:
                 try:
-                    t = stamp(record, msg)
+                    stamp(None, msg)
                 except (KeyError, IndexError, TypeError, AttributeError, ValueError):
-                    if topic == spec.episodes:
-                        t = record.log_time
-                    else:
-                        raise FieldMismatchError(
-                            f"expected a timestamp at {spec.timestamp!r} "
-                            f"({'header.stamp' if spec.timestamp == 'header' else 'field'}), "
-                            f"the message has keys {_keys_of(msg)}; use timestamp = 'log_time' "
-                            "or fix the field path.",
-                            path=spath,
-                            topic=topic,
-                            log_time=record.log_time,
-                        ) from None
-            for role in targets:
-                for (name, get), out in zip(role.getters, role.values, strict=True):
+                    raise FieldMismatchError(
+                        f"expected a timestamp at {spec.timestamp!r} "
+                        f"({'header.stamp' if spec.timestamp == 'header' else 'field'}), "
+                        f"the message has keys {_keys_of(msg)}; use timestamp = 'log_time' "
+                        "or fix the field path.",
+                        path=spath,
+                        topic=topic,
+                        log_time=log_time,
+                    ) from None
+            for role in by_topic[topic]:
+                for name, get in role.getters:
                     try:
-                        out.append(get(msg))
+                        get(msg)
                     except (KeyError, IndexError, TypeError, AttributeError, ValueError):
                         raise FieldMismatchError(
                             f"expected a field {name!r} ({role.name}) in the message, it has "
                             f"keys {_keys_of(msg)}; fix `{role.name}.field` in the spec.",
                             path=spath,
                             topic=topic,
-                            log_time=record.log_time,
+                            log_time=log_time,
                         ) from None
-                role.times.append(t)
+            raise err
+
+        lenient = topic == spec.episodes  # markers without a header use their log time
+
+        def handle(data: bytes, log_time: int, publish_time: int) -> None:
+            # All-or-nothing per message: values are appended only once all are read.
+            try:
+                msg = decode(data)
+                if stamp is None:
+                    t = publish_time if use_publish else log_time
+                else:
+                    try:
+                        t = stamp(None, msg)
+                    except (KeyError, IndexError, TypeError, AttributeError, ValueError):
+                        if not lenient:
+                            raise
+                        t = log_time
+                values = [get(msg) for get, _ in pairs]
+            except Exception as err:
+                fail(data, log_time, err)
+            for (_, out), v in zip(pairs, values, strict=True):
+                out.append(v)
+            for times in time_lists:
+                times.append(t)
 
         return handle
+
+    def on_message(cid: int, data: bytes, log_time: int, publish_time: int) -> None:
+        counts[cid] += 1
+        handler = handlers.get(cid)
+        if handler is not None:
+            handler(data, log_time, publish_time)
+        if state["last"] is None or log_time > state["last"]:
+            state["last"] = log_time
+        if state["end"] is None or log_time > state["end"]:
+            state["end"] = log_time
+
+    def on_channel(record: Any) -> None:
+        channel_topic[record.id] = record.topic
+        if record.topic in by_topic and record.id not in handlers:
+            handlers[record.id] = make_handler(record)
+
+    def on_chunk(chunk: Any) -> None:
+        # The library decompresses; its per-record objects are skipped for messages of
+        # topics the spec does not read (most of a robot log), which are only counted.
+        stream, size = get_chunk_data_stream(chunk)
+        buf = stream.read(size)
+        unpack = struct.unpack_from
+        i = 0
+        while i < size:
+            opcode, length = unpack("<BQ", buf, i)
+            body = i + 9
+            if opcode == _MESSAGE:
+                cid, _seq, log_time, publish_time = unpack("<HIQQ", buf, body)
+                if cid in handlers:
+                    on_message(cid, buf[body + 22 : body + length], log_time, publish_time)
+                else:
+                    counts[cid] += 1
+            elif opcode == _CHANNEL:
+                on_channel(Channel.read(ReadDataStream(io.BytesIO(buf[body : body + length]))))
+            elif opcode == _SCHEMA:
+                record = Schema.read(ReadDataStream(io.BytesIO(buf[body : body + length])))
+                schemas[record.id] = record
+            i = body + length
+        if chunk.message_end_time and (
+            state["end"] is None or chunk.message_end_time > state["end"]
+        ):
+            state["end"] = chunk.message_end_time
+            state["last"] = max(state["last"] or 0, chunk.message_end_time)
 
     with path.open("rb") as f:
         head = f.read(len(MAGIC))
@@ -313,27 +387,18 @@ def _scan_file(
                 path=spath,
             )
         f.seek(0)
-        reader = StreamReader(f, record_size_limit=None)
+        reader = StreamReader(f, record_size_limit=None, emit_chunks=True)
         done = False
         pos = 0
         try:
             for record in reader.records:
                 kind = type(record)
-                if kind is Message:
-                    cid = record.channel_id
-                    counts[cid] += 1
-                    handler = handlers.get(cid)
-                    if handler is not None:
-                        handler(record)
-                        state["last"] = record.log_time
-                    elif state["last"] is None or record.log_time > state["last"]:
-                        state["last"] = record.log_time
-                    if state["end"] is None or record.log_time > state["end"]:
-                        state["end"] = record.log_time
+                if kind is Chunk:
+                    on_chunk(record)
+                elif kind is Message:
+                    on_message(record.channel_id, record.data, record.log_time, record.publish_time)
                 elif kind is Channel:
-                    channel_topic[record.id] = record.topic
-                    if record.topic in by_topic and record.id not in handlers:
-                        handlers[record.id] = make_handler(record)
+                    on_channel(record)
                 elif kind is Schema:
                     schemas[record.id] = record
                 elif kind is Footer:

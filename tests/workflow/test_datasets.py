@@ -17,6 +17,7 @@ from torchrl_aops.workflow.datasets import (
     resolve_dataset,
 )
 
+
 def transitions() -> TensorDict:
     """A `module:function` loader: a TensorDict of 50 CartPole-like transitions."""
     g = torch.Generator().manual_seed(0)
