@@ -42,23 +42,18 @@ from pathlib import Path
 from typing import Any
 
 from ._snapshot import open_selector, save_snapshot
+from .loop import episode_seed
 from .store import Observation, SelectionStore, StateLockedError
 
 __all__ = [
     "OperatorStatus",
     "Suggestion",
-    "episode_seed",
     "observe",
     "status",
     "suggest",
 ]
 
 STATE_FILE = "state.json"
-
-
-def episode_seed(run_seed: int, slot: int) -> int:
-    """The episode seed of reserved slot `slot` in a run seeded `run_seed` (as `select` uses)."""
-    return int(run_seed) * 100_003 + int(slot)
 
 
 @dataclass(frozen=True)
