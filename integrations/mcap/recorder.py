@@ -350,6 +350,15 @@ class McapRecorder:
                 self._file.close()
             os.replace(self.partial_path, self.path)
 
+    def abort(self) -> None:
+        """Stop recording and delete `<path>.partial` (a run that failed before it began)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            self._file.close()
+            self.partial_path.unlink(missing_ok=True)
+
     def _flush(self) -> None:
         self._writer.flush()  # closes the chunk in progress
         os.fsync(self._file.fileno())

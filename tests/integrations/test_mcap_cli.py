@@ -142,3 +142,27 @@ def test_mcap_dataset_without_spec_is_one_clear_line(inputs, tmp_path):
         f"Error: Expected an MCAP spec for dataset 'mcap:{inputs / 'logs'}'; pass --mcap-spec "
         "FILE (a TOML file, see docs/mcap.md) or dataset_options={'spec': ...}."
     ]
+
+
+def test_bad_mcap_log_leaves_no_state(inputs, tmp_path):
+    spec = tmp_path / "bad.toml"
+    spec.write_text((inputs / "spec.toml").read_text().replace('"action"]', '"torque"]'))
+    out = tmp_path / "out"
+    args = [
+        "select",
+        str(inputs / "ckpt"),
+        *("--policy-factory", FACTORY),
+        *("--env", "gymnasium:CartPole-v1"),
+        *("--dataset", f"mcap:{inputs / 'logs'}"),
+        *("--mcap-spec", str(spec)),
+        *("--budget", "2"),
+        *("--out", str(out)),
+        *("--record-mcap", str(tmp_path / "rec.mcap")),
+        "--no-progress",
+    ]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert list(tmp_path.glob("rec.mcap*")) == []
+    (line,) = res.stderr.strip().splitlines()
+    assert "random.mcap" in line and "'torque'" in line and "log_time" in line
+    assert not (out / "state.json").exists()

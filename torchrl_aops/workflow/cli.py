@@ -201,6 +201,8 @@ def select(
             recorder=recorder,
         )
     except _LIBRARY_ERRORS as err:
+        if recorder is not None and getattr(recorder, "episodes", 1) == 0:
+            getattr(recorder, "abort", recorder.close)()  # nothing recorded: leave no file
         raise _fail(err) from None
     finally:
         if recorder is not None:

@@ -44,7 +44,7 @@ from ._cache import (
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
-from .datasets import resolve_dataset
+from .datasets import DatasetSource, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
@@ -285,6 +285,8 @@ def select_checkpoints(
     dataset = resolve_dataset(dataset, options=dataset_options)
     env_factory = resolve_env(env)
     cands, skipped = load_candidates(checkpoint_dir, policy_factory)
+    if isinstance(dataset, DatasetSource) and not state_path.exists():
+        dataset.load()  # a new run: bad data fails here, before any state is written
     config = {
         "gamma": float(gamma),
         "seed": int(seed),
