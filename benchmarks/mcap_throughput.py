@@ -96,13 +96,16 @@ def raw_library(path: Path) -> int:
     return n
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
+def best_of(fn, repeats: int) -> tuple[float, float]:
+    """Best wall-clock and best CPU seconds of `repeats` calls (CPU time is what one core
+    spent, also on a machine shared with other jobs)."""
+    wall, cpu = [], []
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return min(wall), min(cpu)
 
 
 def main(argv: list[str] | None = None) -> dict[str, float]:
@@ -116,9 +119,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         n = write_log(path, args.messages)
         size = path.stat().st_size
         assert raw_library(path) == n
-        t_raw = best_of(lambda: raw_library(path), args.repeats)
+        t_raw, c_raw = best_of(lambda: raw_library(path), args.repeats)
         td = read_transitions(path, SPEC)
-        t_ours = best_of(lambda: read_transitions(path, SPEC), args.repeats)
+        t_ours, c_ours = best_of(lambda: read_transitions(path, SPEC), args.repeats)
     decoded = n - n * 5 // 12  # the camera topic is skipped, not decoded
     out = {
         "messages": n,
@@ -126,15 +129,19 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         "raw_library_msgs_per_s": n / t_raw,
         "read_transitions_msgs_per_s": n / t_ours,
         "read_transitions_decoded_msgs_per_s": decoded / t_ours,
+        "raw_library_msgs_per_cpu_s": n / c_raw,
+        "read_transitions_msgs_per_cpu_s": n / c_ours,
+        "read_transitions_decoded_msgs_per_cpu_s": decoded / c_ours,
     }
     print(f"log: {n} messages ({size / 2**20:.1f} MiB), {out['transitions']} transitions")
-    raw, ours = out["raw_library_msgs_per_s"], out["read_transitions_msgs_per_s"]
-    print(f"raw mcap library, every message decoded : {raw:>9.0f} msg/s")
-    print(
-        f"read_transitions, file messages / s     : {ours:>9.0f} msg/s  "
-        f"({out['read_transitions_decoded_msgs_per_s']:.0f} decoded msg/s; target >= 50000); "
-        f"{ours / raw:.2f}x the raw library"
-    )
+    for unit, suffix in (("wall s", "per_s"), ("CPU s", "per_cpu_s")):
+        raw, ours = out[f"raw_library_msgs_{suffix}"], out[f"read_transitions_msgs_{suffix}"]
+        dec = out[f"read_transitions_decoded_msgs_{suffix}"]
+        print(f"raw mcap library, every message decoded : {raw:>9.0f} msg / {unit}")
+        print(
+            f"read_transitions, messages of the file  : {ours:>9.0f} msg / {unit}  ({dec:.0f} "
+            f"decoded; target >= 50000); {ours / raw:.2f}x the raw library"
+        )
     return out
 
 
