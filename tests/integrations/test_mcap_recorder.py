@@ -161,3 +161,26 @@ def test_killed_run_leaves_a_readable_partial_file(tmp_path):
     assert episodes >= 3
     assert td.shape[0] == 5 * episodes  # every flushed episode is whole
     assert td["observation"][5].tolist() == [100.0, 101.0]
+
+
+def test_parallel_workers_record_every_episode_whole(tmp_path):
+    from torchrl.envs import GymEnv
+    from torchrl.envs.utils import RandomPolicy
+
+    policies = [RandomPolicy(GymEnv("CartPole-v1").action_spec) for _ in range(2)]
+    path = tmp_path / "par.mcap"
+    with McapRecorder(path) as rec:
+        for i, p in enumerate(policies):
+            rec.add_candidate(p, name=f"cand{i}")
+        runner = RolloutRunner(lambda: GymEnv("CartPole-v1"), num_workers=2, recorder=rec)
+        with runner:
+            results = dict(runner.run_many((policies[s % 2], s) for s in range(6)))
+    summaries = messages(path, "/aops/episodes")
+    assert sorted(s["seed"] for s in summaries) == list(range(6))
+    for s in summaries:
+        assert s["candidate"] == f"cand{s['seed'] % 2}"
+        assert s["discounted_return"] == results[s["seed"]].discounted_return
+    for i in range(2):
+        td = read_transitions(path, McapRecorder.spec_of(f"cand{i}", action_dtype="int64"))
+        lengths = torch.bincount(td["episode"][:, 0]).tolist()
+        assert sorted(lengths) == sorted(results[s].length for s in range(i, 6, 2))
