@@ -49,6 +49,9 @@ plugins:
 # (docs/mcap.md, docs/operators.md, docs/scale.md, docs/offline_zoo.md, ...) under "Guides".
 nav:
   - Home: index.md
+  - Guides:
+      - MCAP logs and recordings: mcap.md
+      - Operator in the loop: operators.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
   - API reference:

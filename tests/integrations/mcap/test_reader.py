@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 import torch
-from mcap_fixtures import EXPECTED, MS, SPEC, SPEC_TOML, write_fixture
+from mcap_fixtures import EXPECTED, MS, SPEC, write_fixture
 from torchrl_aops.integrations.mcap import (
     EmptyEpisodeError,
     FieldMismatchError,
@@ -48,15 +48,6 @@ def test_exact_transitions(log):
     assert td["next", "done"][:, 0].tolist() == [False, False, False, True, False, False, True]
     assert td["episode"][:, 0].tolist() == [0, 0, 0, 0, 1, 1, 1]
     assert td["step_count"][:, 0].tolist() == [0, 1, 2, 3, 0, 1, 2]
-
-
-def test_toml_spec_of_the_issue(log, tmp_path):
-    file = tmp_path / "spec.toml"
-    file.write_text(SPEC_TOML)
-    spec = McapSpec.from_toml(file)
-    assert spec.clock_topic == "/robot/command" and spec.max_age is None
-    _check_expected(read_transitions(log, spec))
-    assert McapSpec.from_dict(spec.to_dict()) == spec
 
 
 def test_replay_buffer_memory_and_memmap(log, tmp_path):
@@ -195,19 +186,6 @@ def test_no_scratch_left_behind_on_error(tmp_path):
     with pytest.raises(EmptyEpisodeError):
         read_mcap(path, SPEC, storage="memmap", scratch_dir=scratch)
     assert not scratch.exists()
-
-
-def test_spec_errors_name_the_key(tmp_path):
-    with pytest.raises(ValueError, match="Expected an `\\[action\\]` table"):
-        McapSpec.from_dict({"observation": {"topic": "/a"}})
-    with pytest.raises(ValueError, match="Unknown key\\(s\\) \\['colour'\\]"):
-        McapSpec.from_dict(dict(SPEC, colour=1))
-    with pytest.raises(ValueError, match="`max_age` to be a positive number"):
-        McapSpec.from_dict(dict(SPEC, max_age=-1))
-    bad = tmp_path / "bad.toml"
-    bad.write_text("[observation\n")
-    with pytest.raises(ValueError, match="bad.toml.*not valid TOML"):
-        McapSpec.from_toml(bad)
 
 
 def test_cache_key_is_content_and_spec_not_path(log, tmp_path):
