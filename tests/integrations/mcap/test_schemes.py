@@ -15,7 +15,7 @@ from torchrl_aops.workflow.cli import app
 from torchrl_aops.workflow.rollouts import RolloutRunner
 
 torch.set_num_threads(1)
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = Path(__file__).resolve().parents[3]
 FACTORY = str(ROOT / "tests" / "aops_helpers.py") + ":make_policy"
 
 
