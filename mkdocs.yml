@@ -54,6 +54,8 @@ nav:
       - Operator in the loop: operators.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
+  - Guides:
+      - Kernels: kernels.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

@@ -15,6 +15,8 @@ Policies share nothing, so a return teaches nothing about the others.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 import torch
 
 from ..observations import PolicyObservations
@@ -59,9 +61,14 @@ class IndependentModel:
         self.prior_mean = float(prior_mean)
         self.prior_std = float(prior_std)
 
-    def fit(self, obs: PolicyObservations, **_) -> float:
+    def fit(
+        self, obs: PolicyObservations, *, max_iter: int = 100, warm_start: bool = True
+    ) -> float:
         """Nothing to fit: the posterior is closed form."""
         return float("nan")
+
+    def set_distances(self, distances) -> None:
+        """Policies share nothing: distances are not used."""
 
     def arm_statistics(self, obs: PolicyObservations):
         """Per-policy `(t, mean, scatter)` of the OPE pseudo-return and the returns."""
@@ -89,8 +96,13 @@ class IndependentModel:
     def hyperparameters(self) -> dict[str, float]:
         return {"alpha": self.alpha, "beta": self.beta}
 
-    def state_dict(self) -> dict:
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Nothing fitted: an empty state."""
         return {}
 
-    def load_state_dict(self, state: dict) -> None:
-        return None
+    def load_state_dict(self, state_dict: Mapping[str, torch.Tensor]) -> None:
+        """Accepts only the empty state of :meth:`state_dict`."""
+        if state_dict:
+            raise ValueError(
+                f"Expected an empty IndependentModel state, got keys {sorted(state_dict)[:5]}."
+            )
