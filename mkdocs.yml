@@ -49,13 +49,12 @@ plugins:
 # (docs/mcap.md, docs/operators.md, docs/scale.md, docs/offline_zoo.md, ...) under "Guides".
 nav:
   - Home: index.md
-  - Guides:
-      - MCAP logs and recordings: mcap.md
-      - Operator in the loop: operators.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
   - Guides:
       - Kernels: kernels.md
+      - MCAP logs and recordings: mcap.md
+      - Operator in the loop: operators.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md
