@@ -54,6 +54,8 @@ nav:
   - Guides:
       - Kernels: kernels.md
       - Sweeps and clusters: scale.md
+      - MCAP logs and recordings: mcap.md
+      - Operator in the loop: operators.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

@@ -44,8 +44,10 @@ from ._cache import (
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
+from .datasets import DatasetSource, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
+from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
 from .store import SelectionStore
 
@@ -230,6 +232,8 @@ def select_checkpoints(
     true_values: Sequence[float] | None = None,
     backend: str = "thread",
     backend_options: Mapping[str, Any] | None = None,
+    dataset_options: Mapping[str, Any] | None = None,
+    recorder: SelectionRecorder | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -242,7 +246,9 @@ def select_checkpoints(
         env: env name (`"gymnasium:CartPole-v1"`, `"dm_control:cartpole/swingup"`),
             `"module:function"` or zero-argument factory.
         dataset: offline data for FQE and fingerprints: a replay buffer, a
-            TensorDict of transitions, or a directory written by `rb.dumps`.
+            TensorDict of transitions, a directory written by `rb.dumps`,
+            `"mcap:PATH_OR_GLOB"` (with `dataset_options={"spec": ...}`) or a
+            `"module:function"` loader (see :mod:`torchrl_aops.workflow.datasets`).
         budget: total number of online episodes (returns in the log).
         out_dir: where the state, caches and report go.
         gamma: discount of FQE and of the episode returns.
@@ -265,6 +271,10 @@ def select_checkpoints(
             backend refills a worker as soon as its episode ends.
         backend_options: options of the `"ray"` backend (`address`,
             `episode_timeout`, ...).
+        dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
+        recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
+            (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) receiving every
+            episode, the posterior after every return and `report.png`; the caller closes it.
 
     Returns:
         A :class:`SelectionResult`.
@@ -291,8 +301,11 @@ def select_checkpoints(
         )
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
+    dataset = resolve_dataset(dataset, options=dataset_options)
     env_factory = resolve_env(env)
     cands, skipped = load_candidates(checkpoint_dir, policy_factory)
+    if isinstance(dataset, DatasetSource) and not state_path.exists():
+        dataset.load()  # a new run: bad data fails here, before any state is written
     config = {
         "gamma": float(gamma),
         "seed": int(seed),
@@ -359,10 +372,15 @@ def select_checkpoints(
             store.set_distances(distances)
         selector = open_selector(out, store, config["selector_kwargs"], seed)
         save_snapshot(out, store, selector)
+        if recorder is not None:
+            for c, policy in zip(candidates, policies, strict=True):
+                recorder.add_candidate(policy, name=c.id, checkpoint=str(cands.directory / c.path))
 
         t = time.perf_counter()
         stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = _runner(env, env_factory, backend, backend_options, gamma, max_steps, workers)
+        runner = _runner(
+            env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
+        )
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
 
@@ -377,6 +395,8 @@ def select_checkpoints(
                     )
                     selector.observe(k, res.discounted_return)
                     save_snapshot(out, store, selector)
+                    if recorder is not None:
+                        _record_posterior(recorder, selector, len(store))
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
 
@@ -419,6 +439,10 @@ def select_checkpoints(
             "backend": backend,
         },
     )
+    if recorder is not None:
+        png = report_path.with_name("report.png")
+        if png.is_file():
+            recorder.attach("report.png", png, "image/png")
     k = selector.recommend()
     mean, std = selector.posterior()
     return SelectionResult(
@@ -441,7 +465,9 @@ def select_checkpoints(
 _BACKENDS = ("thread", "process", "ray")
 
 
-def _runner(env, env_factory, backend, backend_options, gamma, max_steps, workers) -> RolloutRunner:
+def _runner(
+    env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
+) -> RolloutRunner:
     if backend not in _BACKENDS:
         raise ValueError(f"Expected `backend` to be one of {_BACKENDS}, got {backend!r}.")
     if backend_options and backend != "ray":
@@ -449,6 +475,13 @@ def _runner(env, env_factory, backend, backend_options, gamma, max_steps, worker
             f"Expected no `backend_options` for backend={backend!r}, got {sorted(backend_options)}."
         )
     common = dict(gamma=gamma, max_steps=max_steps, num_workers=workers)
+    if recorder is not None and backend == "ray":
+        raise ValueError(
+            "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
+            "not send trajectories back; record with --backend thread."
+        )
+    if recorder is not None:
+        common["recorder"] = recorder
     if backend == "process":
         return RolloutRunner(
             env_factory, backend="evaluator", evaluator_backend="process", **common
@@ -462,6 +495,17 @@ def _runner(env, env_factory, backend, backend_options, gamma, max_steps, worker
             **common,
         )
     return RolloutRunner(env_factory, **common)
+
+
+def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelector, n: int) -> None:
+    mean, std = selector.posterior()
+    recorder.record_posterior(
+        names=selector.names,
+        mean=mean.tolist(),
+        std=std.tolist(),
+        probability_best=selector.probability_best().tolist(),
+        num_observations=n,
+    )
 
 
 def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:
