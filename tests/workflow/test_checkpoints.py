@@ -283,3 +283,125 @@ def test_resolve_factory(tmp_path, monkeypatch):
         resolve_factory("my_policies:NOT_CALLABLE")
     with pytest.raises(ValueError, match="module file .* to exist"):
         resolve_factory(f"{tmp_path}/nope.py:make")
+
+
+# ------------------------------------------------ hostile and damaged inputs
+
+
+class _Marker:
+    """Unpickling this creates `path`: proof that a pickle ran."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.path),))
+
+
+def _plant_pickle_leaf(state_dir, marker) -> None:
+    """Add a pickled `NonTensorData` leaf to a checkpoint's `state/` as tensordict writes it."""
+    import json
+
+    from tensordict import NonTensorData, TensorDict
+
+    scratch = state_dir.parent / "_scratch"
+    TensorDict({"evil": NonTensorData(data=_Marker(str(marker)))}, []).memmap(scratch)
+    shutil.copytree(scratch / "evil", state_dir / "evil")
+    shutil.rmtree(scratch)
+    meta = json.loads((state_dir / "meta.json").read_text())
+    meta["evil"] = {"type": "NonTensorData"}
+    (state_dir / "meta.json").write_text(json.dumps(meta))
+
+
+def _state_dir(ckpt):
+    return next((ckpt / "components").glob("*-policy")) / "state"
+
+
+def _snapshot_files(root):
+    return {
+        p: (p.read_bytes(), p.stat().st_mtime_ns) for p in sorted(root.rglob("*")) if p.is_file()
+    }
+
+
+def test_pickled_leaf_in_checkpoint_state_is_never_unpickled(tmp_path):
+    # Failed before the fix: the scan unpickled `evil/other.pickle` (the marker appeared).
+    Checkpoint(policy=seeded_policy(0)).save(tmp_path / "ckpt" / "checkpoint-000000000010")
+    marker = tmp_path / "PWNED"
+    _plant_pickle_leaf(_state_dir(tmp_path / "ckpt" / "checkpoint-000000000010"), marker)
+    with pytest.warns(CheckpointSkippedWarning, match="other.pickle"):
+        cands = CandidateSet(tmp_path / "ckpt", make_policy)
+    assert not marker.exists()
+    assert len(cands) == 0
+    (skip,) = cands.skipped
+    assert "evil/other.pickle" in skip.reason and "trust_pickles" in skip.reason
+    # An explicit trust loads it the way TorchRL does (and the pickle runs).
+    trusted = CandidateSet(tmp_path / "ckpt", make_policy, trust_pickles=True)
+    assert len(trusted) == 1 and marker.exists()
+
+
+def test_pickled_pt_file_is_refused_unless_trusted(tmp_path):
+    marker = tmp_path / "PWNED"
+    torch.save(
+        {"policy": seeded_policy(0).state_dict(), "x": _Marker(str(marker))}, tmp_path / "p.pt"
+    )
+    with pytest.warns(CheckpointSkippedWarning, match="trust_pickles"):
+        cands = CandidateSet(tmp_path, make_policy)
+    assert len(cands) == 0 and not marker.exists()
+
+
+def test_truncated_checkpoint_memmap_is_skipped_and_not_rewritten(tmp_path):
+    # Failed before the fix: accepted with ~all-zero weights, and the file grew back on disk.
+    Checkpoint(policy=seeded_policy(0)).save(tmp_path / "checkpoint-000000000010")
+    Checkpoint(policy=seeded_policy(1)).save(tmp_path / "checkpoint-000000000020")
+    victim = sorted(_state_dir(tmp_path / "checkpoint-000000000010").glob("*.memmap"))[0]
+    victim.write_bytes(victim.read_bytes()[:10])
+    before = _snapshot_files(tmp_path)
+    with pytest.warns(CheckpointSkippedWarning, match="truncated"):
+        cands = CandidateSet(tmp_path, make_policy)
+    assert [c.step for c in cands] == [20]
+    (skip,) = cands.skipped
+    assert skip.path == "checkpoint-000000000010" and victim.name in skip.reason
+    assert "10 bytes" in skip.reason
+    assert _snapshot_files(tmp_path) == before  # bytes and mtimes of every input unchanged
+
+
+def test_checkpoint_with_random_byte_weights_is_skipped(tmp_path):
+    # Failed before the fix: accepted, and the run later aborted on nan/inf actions.
+    Checkpoint(policy=seeded_policy(0)).save(tmp_path / "checkpoint-000000000010")
+    Checkpoint(policy=seeded_policy(1)).save(tmp_path / "checkpoint-000000000020")
+    for f in _state_dir(tmp_path / "checkpoint-000000000020").glob("*.memmap"):
+        f.write_bytes(b"\xff" * f.stat().st_size)  # same size, every float a nan
+    with pytest.warns(CheckpointSkippedWarning, match="nan/inf"):
+        cands = CandidateSet(tmp_path, make_policy)
+    assert [c.step for c in cands] == [10]
+    assert cands.skipped[0].path == "checkpoint-000000000020"
+
+
+def test_symlink_outside_the_directory_is_refused_unless_followed(tmp_path):
+    # Failed before the fix: the link was followed silently.
+    Checkpoint(policy=seeded_policy(0)).save(tmp_path / "elsewhere" / "checkpoint-000000000010")
+    Checkpoint(policy=seeded_policy(1)).save(tmp_path / "ckpt" / "checkpoint-000000000020")
+    os.symlink(
+        tmp_path / "elsewhere" / "checkpoint-000000000010",
+        tmp_path / "ckpt" / "checkpoint-000000000010",
+    )
+    torch.save(seeded_policy(2).state_dict(), tmp_path / "elsewhere" / "p.pt")
+    os.symlink(tmp_path / "elsewhere" / "p.pt", tmp_path / "ckpt" / "p.pt")
+    with pytest.warns(CheckpointSkippedWarning, match="outside"):
+        cands = CandidateSet(tmp_path / "ckpt", make_policy)
+    assert [c.step for c in cands] == [20]
+    assert {s.path for s in cands.skipped} == {"checkpoint-000000000010", "p.pt"}
+    followed = CandidateSet(tmp_path / "ckpt", make_policy, follow_symlinks=True)
+    assert sorted(c.path for c in followed) == sorted(
+        ["checkpoint-000000000010", "checkpoint-000000000020", "p.pt"]
+    )
+
+
+def test_archive_checkpoint_is_read_safely(tmp_path):
+    policy = seeded_policy(5)
+    Checkpoint(policy=policy).save(tmp_path / "checkpoint-000000000070.torchrl", format="archive")
+    cands = CandidateSet(tmp_path, make_policy)
+    assert [c.step for c in cands] == [70]
+    assert same_weights(cands.load(0), policy)

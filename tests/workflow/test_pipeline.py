@@ -93,14 +93,69 @@ def test_stop_when_confident(inputs, tmp_path):
 def test_refuses_to_overwrite_or_change_settings(inputs, tmp_path):
     out = tmp_path / "out"
     _select(inputs, out, budget=1)
-    with pytest.raises(ValueError, match="already holds a selection run; pass resume=True"):
+    with pytest.raises(ValueError, match="already holds a selection run .* pass resume=True"):
         _select(inputs, out, budget=1)
     with pytest.raises(ValueError, match="Expected `gamma` of the resumed run to be 0.9"):
         _select(inputs, out, budget=1, gamma=0.5, resume=True)
     with pytest.raises(ValueError, match="Expected `env` of the resumed run to be 'gymnasium:Cart"):
-        _select(inputs, out, budget=1, env="gymnasium:Acrobot-v1", resume=True)
+        _select(inputs, out, budget=1, env="tests/aops_helpers.py:make_env", resume=True)
     with pytest.raises(ValueError, match="Expected `selector_kwargs` of the resumed run"):
         _select(inputs, out, budget=1, selector_kwargs={"sqrt_beta": 3.0}, resume=True)
+
+
+def test_resume_refuses_settings_that_change_what_returns_mean(inputs, tmp_path):
+    # Failed before the fix: a different dataset, max_steps or FQE option was accepted and
+    # mixed into the old run; a lower budget reported "budget 1" beside 3 rollouts.
+    out = tmp_path / "out"
+    _select(inputs, out, budget=3)
+    before = (out / "state.json").read_bytes()
+    other = tmp_path / "other_data"
+    write_dataset(other, frames=300, seed=1)
+    with pytest.raises(ValueError, match="Expected dataset content of the resumed run"):
+        _select(inputs, out, budget=4, dataset=other, resume=True)
+    with pytest.raises(ValueError, match="Expected `max_steps` of the resumed run to be 25"):
+        _select(inputs, out, budget=4, max_steps=50, resume=True)
+    with pytest.raises(ValueError, match="Expected `fqe_kwargs` of the resumed run"):
+        _select(inputs, out, budget=4, fqe_kwargs={**FAST_FQE, "num_steps": 151}, resume=True)
+    with pytest.raises(ValueError, match="`budget` of the resumed run to be at least the 3"):
+        _select(inputs, out, budget=1, resume=True)
+    assert (out / "state.json").read_bytes() == before  # refused calls changed nothing
+    # The same data under another path is the same dataset: the resume goes on.
+    import shutil
+
+    shutil.copytree(inputs / "data", tmp_path / "copy")
+    assert _select(inputs, out, budget=4, dataset=tmp_path / "copy", resume=True).num_rollouts == 4
+
+
+def test_run_that_failed_before_its_first_return_restarts_in_place(inputs, tmp_path, monkeypatch):
+    # Failed before the fix: a rerun was refused ("already holds a selection run").
+    from torchrl_aops.workflow import pipeline
+
+    out = tmp_path / "out"
+
+    def crash(*args, **kwargs):
+        raise RuntimeError("the env went away")
+
+    monkeypatch.setattr(pipeline.RolloutRunner, "run_many", crash)
+    with pytest.raises(RuntimeError, match="went away"):
+        _select(inputs, out, budget=2)
+    monkeypatch.undo()
+    fqe_mtime = (out / "fqe.json").stat().st_mtime_ns
+    result = _select(inputs, out, budget=2)  # no --resume needed, the caches are kept
+    assert result.num_rollouts == 2
+    assert (out / "fqe.json").stat().st_mtime_ns == fqe_mtime
+
+
+@pytest.mark.parametrize("name", ["fqe.json", "fingerprints.pt", "selector.pt"])
+def test_corrupt_cache_is_rebuilt_and_named(inputs, tmp_path, name):
+    # Failed before the fix: a JSON error naming no file, or an unpickling error.
+    out = tmp_path / "out"
+    first = _select(inputs, out, budget=2)
+    (out / name).write_bytes(b"\x00garbage{")
+    with pytest.warns(RuntimeWarning, match=name):
+        again = _select(inputs, out, budget=3, resume=True)
+    assert again.num_rollouts == 3
+    assert [c.id for c in again.candidates] == [c.id for c in first.candidates]
 
 
 @pytest.mark.parametrize(
@@ -152,3 +207,90 @@ def test_resume_adds_new_checkpoints_as_candidates(inputs, tmp_path):
     assert report["candidates"][4]["ope"] is not None
     restored, _ = load_selector(out)
     torch.testing.assert_close(restored.posterior()[0], second.selector.posterior()[0])
+
+
+# ------------------------------------------------------- the offline dataset
+
+
+class _Marker:
+    def __init__(self, path):
+        self.path = path
+
+    def __reduce__(self):
+        from pathlib import Path
+
+        return (Path.touch, (Path(self.path),))
+
+
+def test_dataset_prefetch_pickle_is_never_unpickled(inputs, tmp_path):
+    # Failed before the fix: `rb.loads` unpickled prefetch.pkl (the marker appeared).
+    import pickle
+    import shutil
+
+    from torchrl_aops.workflow.pipeline import load_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(inputs / "data", data)
+    marker = tmp_path / "PWNED"
+    (data / "prefetch.pkl").write_bytes(pickle.dumps(_Marker(str(marker))))
+    td = load_dataset(data)
+    assert not marker.exists()
+    assert td.shape == (300,) and td["observation"].shape == (300, 4)
+    trusted = load_dataset(data, trust_pickles=True)  # the user's explicit trust: TorchRL's loader
+    assert marker.exists()
+    reference = trusted[:]
+    assert set(td.keys(True, True)) == set(reference.keys(True, True))
+    for key in td.keys(True, True):
+        assert torch.equal(td[key], reference[key]), key
+
+
+def test_dataset_with_a_pickled_leaf_is_refused_with_the_file_named(inputs, tmp_path):
+    import shutil
+
+    from tensordict import NonTensorData, TensorDict
+
+    from torchrl_aops.workflow.pipeline import load_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(inputs / "data", data)
+    marker = tmp_path / "PWNED"
+    TensorDict({"evil": NonTensorData(data=_Marker(str(marker)))}, []).memmap(tmp_path / "s")
+    shutil.copytree(tmp_path / "s" / "evil", data / "storage" / "evil")
+    meta = json.loads((data / "storage" / "meta.json").read_text())
+    meta["evil"] = {"type": "NonTensorData"}
+    (data / "storage" / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match=r"evil/other.pickle holds a pickled .*--trust-pickles"):
+        load_dataset(data)
+    assert not marker.exists()
+
+
+def test_truncated_dataset_memmap_is_an_error_and_not_rewritten(inputs, tmp_path):
+    # Failed before the fix: 300 rows, most of them zeros, and the file grown back on disk.
+    import shutil
+
+    from torchrl_aops.workflow.pipeline import load_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(inputs / "data", data)
+    victim = data / "storage" / "observation.memmap"
+    victim.write_bytes(victim.read_bytes()[:100])
+    mtime = victim.stat().st_mtime_ns
+    for trust in (False, True):
+        with pytest.raises(ValueError, match=r"observation.memmap is 100 bytes where its meta"):
+            load_dataset(data, trust_pickles=trust)
+    assert victim.stat().st_size == 100 and victim.stat().st_mtime_ns == mtime
+    with pytest.raises(ValueError, match="observation.memmap is 100 bytes"):
+        _select(inputs, tmp_path / "out", dataset=data)
+
+
+def test_a_real_run_leaves_every_input_file_unchanged(inputs, tmp_path):
+    def snapshot(root):
+        return {
+            p: (p.read_bytes(), p.stat().st_mtime_ns, p.stat().st_mode)
+            for p in sorted(root.rglob("*"))
+            if p.is_file()
+        }
+
+    before = snapshot(inputs / "ckpt") | snapshot(inputs / "data")
+    _select(inputs, tmp_path / "out", budget=3)
+    assert snapshot(inputs / "ckpt") | snapshot(inputs / "data") == before

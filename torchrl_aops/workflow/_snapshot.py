@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,19 @@ def open_selector(
     records = list(store.candidates)
     distances = store.distances
     ids = [r["id"] for r in records]
-    snap = _read_snapshot(out_dir, store)
+    try:
+        snap = _read_snapshot(out_dir, store)
+        if snap is not None and not isinstance(snap.get("state_dict"), Mapping):
+            raise ValueError("no selector state in it")
+    except Exception as err:  # a damaged snapshot: the log in the state file is the truth
+        warnings.warn(
+            f"Selector snapshot {out_dir / SNAPSHOT_FILE} is unreadable "
+            f"({' '.join(str(err).split())[:200]}); rebuilding the selector from the log in "
+            f"{store.path}.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        snap = None
     k0 = len(records)
     if snap is not None:
         names = list(snap["state_dict"]["names"])

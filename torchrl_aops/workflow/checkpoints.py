@@ -25,7 +25,10 @@ import fnmatch
 import hashlib
 import os
 import re
+import shutil
+import tempfile
 import warnings
+import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -34,6 +37,16 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from ._safe_read import (
+    OutsideRootError,
+    PickleRefusedError,
+    TruncatedFileError,
+    check_inside,
+    check_sizes,
+    decode_state_schema,
+    read_json,
+    read_memmap_dir,
+)
 from .factories import resolve_factory
 
 __all__ = [
@@ -175,8 +188,11 @@ def _is_tensor_state_dict(obj: Any) -> bool:
     )
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
+
+
 def _short(err: BaseException, limit: int = 300) -> str:
-    text = " ".join(str(err).split())
+    text = " ".join(_ANSI.sub("", str(err)).split())
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
@@ -200,8 +216,16 @@ class CandidateSet:
             file's `loss_module` state dict; `None` tries
             `actor_network_params.` and a few others, then any prefix that
             covers every key of the policy.
-        weights_only: passed to `torch.load`; keep `True` unless you trust the
-            files and they hold pickled objects.
+        weights_only: passed to `torch.load` of plain `.pt` files; keep `True`
+            unless you trust the files and they hold pickled objects.
+        trust_pickles: read files that need unpickling: `torch.load(...,
+            weights_only=False)` and TorchRL's own checkpoint loader (which
+            unpickles non-tensor leaves). By default a `torchrl.checkpoint`'s
+            policy is read as tensors and JSON only (memmaps opened read-only,
+            sizes checked against `meta.json`), and a checkpoint that holds a
+            pickle is skipped with the file named. See `docs/security.md`.
+        follow_symlinks: read checkpoints and files whose real path (through a
+            symlink) lies outside `directory`; skipped with the link named otherwise.
         scan: scan once at construction.
 
     Examples:
@@ -227,6 +251,8 @@ class CandidateSet:
         patterns: Sequence[str] = ("*.pt", "*.pth"),
         legacy_prefix: str | None = None,
         weights_only: bool = True,
+        trust_pickles: bool = False,
+        follow_symlinks: bool = False,
         scan: bool = True,
     ) -> None:
         if isinstance(policy_factory, str):
@@ -245,7 +271,9 @@ class CandidateSet:
         self.policy_component = policy_component
         self.patterns = tuple(patterns)
         self.legacy_prefix = legacy_prefix
-        self.weights_only = weights_only
+        self.weights_only = weights_only and not trust_pickles
+        self.trust_pickles = bool(trust_pickles)
+        self.follow_symlinks = bool(follow_symlinks)
         self._candidates: list[Candidate] = []
         self._index: dict[str, int] = {}
         # relative path -> (fingerprint, candidate id or None when skipped)
@@ -412,7 +440,18 @@ class CandidateSet:
 
     def _inspect(self, rel: str, path: Path, kind: str) -> Candidate:
         policy, found_kind, source_key, step = self._load_into_fresh(path, kind)
-        digest = policy_weights_hash(policy.state_dict())
+        state = policy.state_dict()
+        bad = [
+            k
+            for k, v in state.items()
+            if isinstance(v, torch.Tensor) and v.is_floating_point() and not v.isfinite().all()
+        ]
+        if bad:
+            raise _Skip(
+                f"the policy weights hold nan/inf values (in {bad[:3]}); the file is corrupt or "
+                "the training diverged"
+            )
+        digest = policy_weights_hash(state)
         if step is None:
             match = _TRAILING_STEP.search(Path(rel).name.split(".")[0])
             step = int(match.group(1)) if match else None
@@ -438,6 +477,11 @@ class CandidateSet:
         self, path: Path, kind: str
     ) -> tuple[nn.Module, CandidateKind, str, int | None]:
         policy = self._fresh_policy()
+        if not self.follow_symlinks:
+            try:
+                check_inside(path, self.directory)
+            except OutsideRootError as err:
+                raise _Skip(str(err)) from err
         if kind == "torchrl":
             step = self._load_torchrl(policy, path)
             return policy, "torchrl", self.policy_component, step
@@ -458,6 +502,87 @@ class CandidateSet:
                 f"{components}); "
                 "pass `policy_component=` with the right name"
             )
+        record = manifest["components"][self.policy_component]
+        if self.trust_pickles:
+            self._load_torchrl_trusted(policy, path, record)
+        else:
+            try:
+                state = self._read_component(path, record)
+            except (PickleRefusedError, TruncatedFileError, OutsideRootError) as err:
+                raise _Skip(str(err)) from err
+            except (OSError, ValueError, TypeError, KeyError, zipfile.BadZipFile) as err:
+                raise _Skip(
+                    f"could not load the {self.policy_component!r} component ({_short(err)})"
+                ) from err
+            try:
+                policy.load_state_dict(state)
+            except Exception as err:
+                raise _Skip(
+                    f"could not load the {self.policy_component!r} component into the policy "
+                    f"built by `policy_factory` ({_short(err)})"
+                ) from err
+        name = path.name.removesuffix(".torchrl")
+        match = re.fullmatch(r".+-(\d+)", name)
+        if match:
+            return int(match.group(1))
+        metadata = manifest.get("metadata") or {}
+        for key in ("step", "collected_frames"):
+            if isinstance(metadata.get(key), int):
+                return metadata[key]
+        return None
+
+    def _read_component(self, path: Path, record: Mapping[str, Any]) -> Mapping[str, Any]:
+        """The policy state dict of a `torchrl.checkpoint`, read as tensors and JSON only."""
+        adapter = record.get("adapter")
+        if adapter != "torchrl.state_dict":
+            raise PickleRefusedError(
+                path / record["path"],
+                f"a component stored by adapter {adapter!r}, which only TorchRL's own loader reads",
+            )
+        if path.is_dir():
+            outside = None if self.follow_symlinks else self.directory
+            return self._read_component_dir(path / record["path"], root=outside)
+        with tempfile.TemporaryDirectory(prefix="torchrl-aops-ckpt-") as tmp:
+            with zipfile.ZipFile(path) as archive:  # a `.torchrl` archive
+                for name in record["files"]:
+                    member = Path(record["path"]) / name
+                    if member.is_absolute() or ".." in member.parts:
+                        raise ValueError(f"{path}: unsafe archive member {member}")
+                    dest = Path(tmp) / member
+                    dest.parent.mkdir(parents=True, exist_ok=True)
+                    with archive.open(member.as_posix()) as src, open(dest, "wb") as dst:
+                        shutil.copyfileobj(src, dst)
+            return self._read_component_dir(Path(tmp) / record["path"], root=None)
+
+    def _read_component_dir(self, comp: Path, *, root: Path | None) -> Mapping[str, Any]:
+        if (comp / "state.pt").is_file():
+            check_inside(comp / "state.pt", root)
+            try:
+                return torch.load(comp / "state.pt", map_location="cpu", weights_only=True)
+            except Exception as err:
+                if "weights_only" in str(err):
+                    raise PickleRefusedError(comp / "state.pt") from err
+                raise
+        state_dir = comp / "state"
+        if not state_dir.is_dir():
+            other = [comp / n for n in ("state.tdz", "state.tdc") if (comp / n).is_file()]
+            if other:
+                raise PickleRefusedError(
+                    other[0], "a TensorDict archive, which only TorchRL's own loader reads"
+                )
+            raise FileNotFoundError(f"No state-dict payload was found below {comp}.")
+        tensors = read_memmap_dir(state_dir, root=root)
+        schema = read_json(comp / "state.json", root=root)
+        return decode_state_schema(schema, tensors, comp / "state.json")
+
+    def _load_torchrl_trusted(self, policy: nn.Module, path: Path, record: Mapping) -> None:
+        from torchrl.checkpoint import Checkpoint
+
+        if path.is_dir() and (path / record["path"] / "state").is_dir():
+            try:  # TorchRL opens the memmaps writable: refuse short files first
+                check_sizes(path / record["path"] / "state")
+            except TruncatedFileError as err:
+                raise _Skip(str(err)) from err
         try:
             result = Checkpoint(**{self.policy_component: policy}).load(
                 path, components=[self.policy_component], strict="ignore"
@@ -471,22 +596,14 @@ class CandidateSet:
                 f"could not load the {self.policy_component!r} component into the policy built by "
                 f"`policy_factory` ({_short(result.incompatible[self.policy_component])})"
             )
-        name = path.name.removesuffix(".torchrl")
-        match = re.fullmatch(r".+-(\d+)", name)
-        if match:
-            return int(match.group(1))
-        metadata = manifest.get("metadata") or {}
-        for key in ("step", "collected_frames"):
-            if isinstance(metadata.get(key), int):
-                return metadata[key]
-        return None
 
     def _load_file(self, policy: nn.Module, path: Path) -> tuple[CandidateKind, str, int | None]:
         try:
             obj = torch.load(path, map_location="cpu", weights_only=self.weights_only)
         except Exception as err:
             hint = (
-                "; it holds pickled objects: pass `weights_only=False` only if you trust it"
+                "; it holds pickled objects: pass `trust_pickles=True` (CLI: --trust-pickles) "
+                "only if you trust it"
                 if self.weights_only and "weights_only" in str(err)
                 else ""
             )

@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import json
 import os
+import sys
+import tempfile
 import time
 import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -41,6 +43,7 @@ from ..selection.selector import ActivePolicySelector
 from ._cache import (
     compute_fingerprints,
     compute_fqe,
+    dataset_id,
     load_dataset,
 )
 from ._snapshot import open_selector, save_snapshot
@@ -102,9 +105,16 @@ class SelectionResult:
 
 
 def load_candidates(
-    checkpoint_dir: str | os.PathLike, policy_factory: Callable[[], torch.nn.Module] | str
+    checkpoint_dir: str | os.PathLike,
+    policy_factory: Callable[[], torch.nn.Module] | str,
+    *,
+    trust_pickles: bool = False,
+    follow_symlinks: bool = False,
 ) -> tuple[CandidateSet, tuple[str, ...]]:
     """Scan `checkpoint_dir`; returns the set and `"path: reason"` of each skipped checkpoint.
+
+    `trust_pickles` and `follow_symlinks` are those of
+    :class:`~torchrl_aops.workflow.checkpoints.CandidateSet`.
 
     Raises:
         ValueError: the directory does not exist or holds no usable checkpoint.
@@ -116,7 +126,12 @@ def load_candidates(
         )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CheckpointSkippedWarning)
-        cands = CandidateSet(directory, policy_factory)
+        cands = CandidateSet(
+            directory,
+            policy_factory,
+            trust_pickles=trust_pickles,
+            follow_symlinks=follow_symlinks,
+        )
     skipped = tuple(str(s) for s in cands.skipped)
     if not cands.present:
         raise ValueError(
@@ -197,6 +212,8 @@ def select_checkpoints(
     selector_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     true_values: Sequence[float] | None = None,
+    trust_pickles: bool = False,
+    follow_symlinks: bool = False,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -225,14 +242,24 @@ def select_checkpoints(
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
         max_steps: cap on episode length (`None`: until the env is done).
         true_values: known values of the candidates, for the report's regret.
+        trust_pickles: read checkpoints and a dataset directory with loaders
+            that unpickle (only for files you trust; see `docs/security.md`).
+        follow_symlinks: read checkpoints that symlinks lead to outside `checkpoint_dir`.
+
+    A resumed run must keep every setting that changes what a return or an
+    OPE value means (`gamma`, `seed`, `num_states`, `env`, `max_steps`,
+    `fqe_kwargs`, `selector_kwargs` and the dataset's content); `budget`,
+    `workers`, `stop_when_confident` and `progress` may change. A run that
+    recorded no return yet is started again in place, with or without `resume`.
 
     Returns:
         A :class:`SelectionResult`.
 
     Raises:
         ValueError: bad arguments, no usable checkpoint, an `out_dir` that
-            already holds a run without `resume=True`, or a resumed run whose
-            settings or candidates differ.
+            already holds returns without `resume=True`, a resumed run whose
+            settings or candidates differ, an env that cannot be built or does
+            not fit the policies, or unreadable inputs (the file is named).
     """
     from .report import write_report
 
@@ -242,68 +269,118 @@ def select_checkpoints(
         raise ValueError(f"Expected `workers` to be a positive int, got {workers!r}.")
     if stop_when_confident is not None and not 0.0 < float(stop_when_confident) <= 1.0:
         raise ValueError(f"Expected `stop_when_confident` in (0, 1], got {stop_when_confident!r}.")
+    if max_steps is not None and (
+        isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1
+    ):
+        raise ValueError(f"Expected `max_steps` to be a positive int or None, got {max_steps!r}.")
+    if not (isinstance(gamma, (int, float)) and 0.0 <= float(gamma) < 1.0):
+        raise ValueError(f"Expected `gamma` in [0, 1), got {gamma!r}.")
     out = Path(out_dir).expanduser().absolute()
     state_path = out / STATE_FILE
-    if state_path.exists() and not resume:
-        raise ValueError(
-            f"Output directory {str(out)!r} already holds a selection run; pass resume=True "
-            "(--resume) to continue it or choose another output directory."
-        )
+    _check_out_dir(out)
+    say = _say if progress else (lambda _msg: None)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
+    # Everything that can be checked cheaply is checked before FQE: the env
+    # (built once), the data, the candidates, and how they fit together.
     env_factory = resolve_env(env)
-    cands, skipped = load_candidates(checkpoint_dir, policy_factory)
+    probe_env = _build_env(env_factory, env)
+    try:
+        say("reading the dataset")
+        data = load_dataset(dataset, trust_pickles=trust_pickles)
+        data_id = dataset_id(data)
+        say("scanning the checkpoints")
+        cands, skipped = load_candidates(
+            checkpoint_dir,
+            policy_factory,
+            trust_pickles=trust_pickles,
+            follow_symlinks=follow_symlinks,
+        )
+        present = [c.id for c in cands.present]
+        loaded = {c: cands.load(c) for c in present}
+        bad = _check_policies(loaded, data, probe_env, env)
+        for cid, reason in bad.items():
+            skipped = (*skipped, f"{cands[cid].path}: {reason}")
+            del loaded[cid]
+        if not loaded:
+            raise ValueError(
+                f"Found no usable checkpoint in {str(checkpoint_dir)!r}; every one was skipped "
+                f"(first: {skipped[0]})."
+            )
+    finally:
+        if not getattr(probe_env, "is_closed", True):
+            probe_env.close()
     config = {
         "gamma": float(gamma),
         "seed": int(seed),
         "num_states": int(num_states),
         "env": env if isinstance(env, str) else repr(env),
         "selector_kwargs": dict(selector_kwargs or {}),
+        "max_steps": max_steps,
+        "dataset_id": data_id,
+        "fqe_kwargs": {
+            k: (list(v) if isinstance(v, tuple) else v)
+            for k, v in sorted(dict(fqe_kwargs or {}).items())
+        },
     }
     store = SelectionStore(state_path)
     try:
-        old = store.config
-        names = ["gamma", "seed", "num_states", "selector_kwargs"]
-        if not config["env"].startswith("<") and not str(old.get("env", "")).startswith("<"):
-            names.append("env")  # names and "module:function" strings, not factories' reprs
-        for name in names:
-            if name in old and old[name] != json.loads(json.dumps(config[name])):
-                raise ValueError(
-                    f"Expected `{name}` of the resumed run to be {old[name]!r} as recorded in "
-                    f"{str(state_path)!r}, got {config[name]!r}; use the same value or a new "
-                    "out_dir."
-                )
+        restarted = False
+        if len(store) == 0 and store.candidate_ids:
+            # A run that failed before its first return: start it again in
+            # place; the FQE and fingerprint caches are keyed and stay valid.
+            store.clear()
+            restarted = True
+        elif state_path.exists() and len(store) and not resume:
+            raise ValueError(
+                f"Output directory {str(out)!r} already holds a selection run "
+                f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
+                "another output directory."
+            )
+        if restarted:
+            say(f"{out}: the previous run recorded no return; starting it again in place")
+        old = store.config if len(store) else {}
+        _check_resume(old, config, state_path)
+        if len(store) > budget:
+            raise ValueError(
+                f"Expected `budget` of the resumed run to be at least the {len(store)} returns "
+                f"already recorded in {str(state_path)!r}, got {budget}; pass a larger budget "
+                "(or read the run with `report`)."
+            )
         store.update_config(
             **config, checkpoint_dir=str(Path(checkpoint_dir).absolute()), budget=budget
         )
         old_ids = store.candidate_ids
-        absent = [c for c in old_ids if c not in cands or cands[c].status != "present"]
+        absent = [c for c in old_ids if c not in loaded]
         if absent:
             raise ValueError(
                 f"Expected the checkpoints of the resumed run to be present, got {len(absent)} "
                 f"missing (first: {absent[0]!r}); restore them or start a new out_dir."
             )
         # Checkpoints that appeared since the run started join it as new candidates.
-        ids = old_ids + [c.id for c in cands.present if c.id not in set(old_ids)]
+        ids = old_ids + [c for c in loaded if c not in set(old_ids)]
         candidates = tuple(cands[c] for c in ids)
-        policies = [cands.load(c) for c in ids]
+        policies = [loaded[c] for c in ids]
         timings["load_s"] = time.perf_counter() - t0
 
         t = time.perf_counter()
+        say(f"FQE of {len(ids)} candidates")
         ope, ope_err = compute_fqe(
             ids,
             policies,
-            dataset,
+            data,
             out,
             gamma=gamma,
             seed=seed,
             fqe_kwargs=fqe_kwargs,
             progress=progress,
+            data_id=data_id,
         )
         timings["fqe_s"] = time.perf_counter() - t
         t = time.perf_counter()
+        say(f"fingerprints of {len(ids)} candidates")
         distances = compute_fingerprints(
-            ids, policies, dataset, out, num_states=num_states, seed=seed
+            ids, policies, data, out, num_states=num_states, seed=seed, data_id=data_id
         )
         timings["fingerprint_s"] = time.perf_counter() - t
         if len(ids) > len(old_ids):
@@ -396,6 +473,145 @@ def select_checkpoints(
         timings=timings,
         selector=selector,
     )
+
+
+# ------------------------------------------------------------------ checks
+
+# Settings that change what a recorded return or OPE value means.
+_RESUME_KEYS = (
+    "gamma",
+    "seed",
+    "num_states",
+    "selector_kwargs",
+    "max_steps",
+    "dataset_id",
+    "fqe_kwargs",
+)
+
+
+def _check_resume(old: Mapping[str, Any], config: Mapping[str, Any], state_path: Path) -> None:
+    names = list(_RESUME_KEYS)
+    if not config["env"].startswith("<") and not str(old.get("env", "")).startswith("<"):
+        names.append("env")  # names and "module:function" strings, not factories' reprs
+    for name in names:
+        if name not in old and old:
+            if name in ("max_steps", "dataset_id", "fqe_kwargs"):
+                raise ValueError(
+                    f"The run in {str(state_path)!r} was recorded without `{name}` (an older "
+                    "version); its returns cannot be checked against this call. Start a new "
+                    "out_dir."
+                )
+            continue
+        if name in old and old[name] != json.loads(json.dumps(config[name])):
+            what = "dataset content" if name == "dataset_id" else f"`{name}`"
+            raise ValueError(
+                f"Expected {what} of the resumed run to be {old[name]!r} as recorded in "
+                f"{str(state_path)!r}, got {config[name]!r}; the recorded returns and OPE "
+                "values would mean something else. Use the same value or a new out_dir."
+            )
+
+
+def _say(message: str) -> None:
+    print(f"torchrl-aops: {message}", file=sys.stderr, flush=True)
+
+
+def _check_out_dir(out: Path) -> None:
+    """Refuse an `out_dir` that is a file or cannot be written, before any work."""
+    for parent in (out, *out.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(
+                    f"Expected `out_dir` {str(out)!r} to be a directory, but {str(parent)!r} "
+                    "is a file."
+                )
+            break
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-", delete=True)
+        probe.close()
+    except OSError as err:
+        raise ValueError(
+            f"Expected `out_dir` {str(out)!r} to be a writable directory; "
+            f"{type(err).__name__}: {err.strerror or err}."
+        ) from err
+
+
+def _build_env(env_factory: Callable[[], Any], env: Any) -> Any:
+    from torchrl.envs import EnvBase
+
+    name = env if isinstance(env, str) else getattr(env, "__name__", repr(env))
+    try:
+        built = env_factory()
+    except Exception as err:
+        raise ValueError(
+            f"Could not build the env {name!r} given as `env`: {type(err).__name__}: "
+            f"{' '.join(str(err).split())[:300]}"
+        ) from err
+    if not isinstance(built, EnvBase):
+        raise ValueError(
+            f"Expected `env` {name!r} to build a TorchRL env (EnvBase), got {type(built).__name__}."
+        )
+    return built
+
+
+def _check_policies(
+    policies: Mapping[str, torch.nn.Module], data: Any, env: Any, env_name: Any
+) -> dict[str, str]:
+    """Run each policy on a few dataset states; `{id: reason}` of those that fail.
+
+    A policy that raises or acts nan/inf on the data is skipped; one that
+    does not fit the env (or the env the data) is an error.
+    """
+    from tensordict import TensorDictBase
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    td = data if isinstance(data, TensorDictBase) else data[:]
+    sample = td[: min(16, td.shape[0])]
+    action_key = "action"
+    bad: dict[str, str] = {}
+    name = env_name if isinstance(env_name, str) else repr(env_name)
+    obs_keys = [k for k in env.observation_spec.keys(True, True)]
+    missing = [k for k in obs_keys if k not in sample.keys(True, True)]
+    if missing:
+        raise ValueError(
+            f"Expected the dataset to hold the observations of env {name!r} ({obs_keys}), "
+            f"got no {missing}; check `dataset` and `env`."
+        )
+    shape = env.action_spec.shape
+    if action_key in sample.keys() and sample.get(action_key).shape[1:] != shape:
+        raise ValueError(
+            f"Expected the dataset's actions to have the shape {tuple(shape)} of env {name!r}'s "
+            f"action spec, got {tuple(sample.get(action_key).shape[1:])}."
+        )
+    first_ok = None
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        for cid, policy in policies.items():
+            try:
+                out = policy(sample.clone())
+                act = out.get(action_key)
+            except Exception as err:
+                bad[cid] = f"the policy fails on the dataset's states ({type(err).__name__}: {err})"
+                continue
+            if act.is_floating_point() and not torch.isfinite(act).all():
+                bad[cid] = "the policy's actions on the dataset's states are nan/inf"
+                continue
+            if first_ok is None:
+                first_ok = policy
+    if first_ok is not None:
+        try:
+            with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+                act = first_ok(env.reset()).get(action_key)
+        except Exception as err:
+            raise ValueError(
+                f"Expected the policies to act in env {name!r}; the first one fails on its "
+                f"reset state: {type(err).__name__}: {' '.join(str(err).split())[:300]}"
+            ) from err
+        if tuple(act.shape[-len(shape) :] if len(shape) else ()) != tuple(shape):
+            raise ValueError(
+                f"Expected the policies' actions to have the shape {tuple(shape)} of env "
+                f"{name!r}'s action spec, got {tuple(act.shape)}."
+            )
+    return bad
 
 
 def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:

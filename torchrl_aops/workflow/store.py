@@ -451,6 +451,25 @@ class SelectionStore:
             self._state["distances"] = d.tolist()
             self._write()
 
+    def clear(self) -> None:
+        """Forget the candidates, distances, configuration and snapshot of a state with no returns.
+
+        For restarting in place a run that failed before its first return.
+
+        Raises:
+            ValueError: the log holds returns (they are never dropped).
+        """
+        with self._mutex:
+            self._check_open()
+            if self._state["observations"]:
+                raise ValueError(
+                    f"Expected no returns in {self.path} to clear it, got "
+                    f"{len(self._state['observations'])}; returns are never dropped."
+                )
+            self._state.update(config={}, candidates=[], distances=None, selector_state=None)
+            self._rebuild_indices()
+            self._write()
+
     # ---------------------------------------------------------------- config
 
     @property
