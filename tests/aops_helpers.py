@@ -85,3 +85,13 @@ def write_corrupt_checkpoint(directory: Path) -> None:
     bad = directory / "checkpoint-000000099999"
     bad.mkdir(parents=True)
     (bad / "manifest.json").write_text("{not json")
+
+
+def env_factory_raising_oserror():
+    """An env factory whose simulator cannot start (a missing device or licence file)."""
+    raise OSError(2, "No such file or directory", "/dev/simulator0")
+
+
+def not_an_env():
+    """A 'module:function' that returns something other than a TorchRL env."""
+    return {"observation": 0}

@@ -8,7 +8,9 @@
 #   CHECKPOINT_DIR=ckpts DATASET=data POLICY_FACTORY=my_pkg.policies:make_policy \
 #       ENV_NAME=gymnasium:CartPole-v1 bash examples/ci/evaluate.sh
 #
-# Exit code: that of `torchrl-aops select`: 0 pass, 1 below FAIL_BELOW, 2 bad input.
+# Exit code: that of `torchrl-aops select`: 0 pass, 1 below FAIL_BELOW (the gate),
+# 2 bad input (arguments, files, env), 3 internal error (a bug), 127 command not
+# found (activate the project's virtual environment: `source .venv/bin/activate`).
 # The recommended checkpoint's path is printed on stdout; OUT holds
 # report.json and report.png. A rerun with the same OUT resumes the recorded
 # run (and adds new checkpoints as candidates); delete OUT to start over.
@@ -60,6 +62,9 @@ status=$?
 case $status in
     0) echo "evaluate.sh: PASS (report: $OUT/report.json)" >&2 ;;
     1) echo "evaluate.sh: FAIL, the recommended checkpoint is below $FAIL_BELOW (report: $OUT/report.json)" >&2 ;;
-    *) echo "evaluate.sh: ERROR (exit $status)" >&2 ;;
+    2) echo "evaluate.sh: ERROR, bad input (see the Error: line above); no gate was evaluated" >&2 ;;
+    3) echo "evaluate.sh: ERROR, torchrl-aops crashed (rerun with TORCHRL_AOPS_DEBUG=1); no gate was evaluated" >&2 ;;
+    127) echo "evaluate.sh: ERROR, $TORCHRL_AOPS not found; activate the virtual environment (source .venv/bin/activate)" >&2 ;;
+    *) echo "evaluate.sh: ERROR (exit $status); no gate was evaluated" >&2 ;;
 esac
 exit $status

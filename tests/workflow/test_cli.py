@@ -199,3 +199,98 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["num_rollouts"] == budget
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
+
+
+# ---------------------------------------------- exit codes, stdout, faults
+
+
+def _run_cli(args, **kwargs):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    env.pop("TORCHRL_AOPS_DEBUG", None)
+    return subprocess.run(
+        [sys.executable, "-m", "torchrl_aops.workflow.cli", *args],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        **kwargs,
+    )
+
+
+def test_real_process_stdout_is_only_the_recommended_path(inputs, tmp_path):
+    # Failed before the fix: two torchrl INFO lines with ANSI codes came first on stdout.
+    res = _run_cli(_select_args(inputs, tmp_path / "out", budget=2))
+    assert res.returncode == 0, res.stderr
+    (line,) = res.stdout.splitlines()
+    assert Path(line).parent == inputs / "ckpt"
+    assert "\x1b[" not in res.stderr and "Traceback" not in res.stderr
+
+
+@pytest.mark.parametrize(
+    ("env", "message"),
+    [
+        ("gymnasium:NoSuchEnv-v9", "Could not build the env 'gymnasium:NoSuchEnv-v9'"),
+        ("tests/aops_helpers.py:not_an_env", "to build a TorchRL env (EnvBase), got dict"),
+        (
+            "tests/aops_helpers.py:env_factory_raising_oserror",
+            "Error: [Errno 2] No such file or directory: '/dev/simulator0'",
+        ),
+        (
+            "gymnasium:Acrobot-v1",
+            "Expected the dataset's observation 'observation' to have the shape (6,)",
+        ),
+    ],
+)
+def test_bad_env_is_a_clean_exit_2_before_any_expensive_step(inputs, tmp_path, env, message):
+    # Failed before the fix: tracebacks with exit 1 (the "gate failed" code), some after FQE.
+    out = tmp_path / "out"
+    res = _invoke(_select_args(inputs, out, budget=2, env=env))
+    assert res.exit_code == 2, res.output
+    assert message in res.stderr and "Traceback" not in res.output
+    assert not (out / "fqe.json").exists()
+
+
+def test_bad_env_in_a_real_process_exits_2_and_a_rerun_is_not_poisoned(inputs, tmp_path):
+    out = tmp_path / "out"
+    res = _run_cli(_select_args(inputs, out, budget=2, env="gymnasium:CartPole-v9"))
+    assert res.returncode == 2, res.stderr
+    assert res.stderr.count("Error: ") == 1 and "Traceback" not in res.stderr
+    assert res.stdout == ""
+    ok = _invoke(_select_args(inputs, out, budget=2))  # same OUT, no --resume
+    assert ok.exit_code == 0, ok.output
+
+
+def test_out_that_is_a_file_or_read_only_is_exit_2(inputs, tmp_path):
+    plain = tmp_path / "plain"
+    plain.write_text("not a directory")
+    res = _invoke(_select_args(inputs, plain, budget=1))
+    assert res.exit_code == 2 and "is a file" in res.stderr, res.output
+    if os.geteuid() == 0:  # root writes anywhere chmod allows: use a read-only file system
+        read_only = Path("/proc/torchrl-aops-out")
+    else:
+        (tmp_path / "ro").mkdir(mode=0o500)
+        read_only = tmp_path / "ro" / "out"
+    res = _invoke(_select_args(inputs, read_only, budget=1))
+    assert res.exit_code == 2 and "to be a writable directory" in res.stderr, res.output
+    assert "Traceback" not in res.output
+
+
+def test_fail_below_nan_is_refused(inputs, tmp_path):
+    # Failed before the fix: `posterior_mean < nan` is always False, so the gate always passed.
+    res = _invoke(_select_args(inputs, tmp_path / "out", budget=1, extra=["--fail-below", "nan"]))
+    assert res.exit_code == 2 and "expected a finite number, got nan" in res.output
+
+
+def test_internal_error_is_exit_3_with_traceback_only_with_debug(inputs, tmp_path, monkeypatch):
+    from torchrl_aops.workflow import pipeline
+
+    def bug(*args, **kwargs):
+        raise ZeroDivisionError("division by zero")
+
+    monkeypatch.setattr(pipeline, "select_checkpoints", bug)
+    res = _invoke(_select_args(inputs, tmp_path / "out", budget=1))
+    assert res.exit_code == 3 and "Internal error: ZeroDivisionError" in res.stderr
+    assert "Traceback" not in res.output
+    res = _invoke(["--debug", *_select_args(inputs, tmp_path / "out", budget=1)])
+    assert res.exit_code == 3 and "Traceback" in res.stderr

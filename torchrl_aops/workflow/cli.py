@@ -3,20 +3,122 @@
 A thin Typer layer over :mod:`torchrl_aops.workflow.pipeline` and
 :mod:`torchrl_aops.workflow.report`; every command's docstring is its help. Needs the
 `cli` extra (`pip install torchrl_aops[cli]`).
+
+Exit codes (the same for every command, set in one place, :class:`_Commands`):
+0 success, 1 a gate failed (`select --fail-below`), 2 a usage or data error
+(one line on stderr naming the argument or file), 3 an internal error. A
+traceback is printed only with `torchrl-aops --debug ...` (or
+`TORCHRL_AOPS_DEBUG=1`). stdout carries only each command's result (the
+recommended path for `select`); logs and progress go to stderr, without
+colour codes unless stderr is a terminal.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import math
+import os
 import sys
+import traceback
+import warnings
 from pathlib import Path
 from typing import Any
 
 import typer
+from typer.core import TyperGroup
 
 from . import pipeline
+from .store import StateCorruptError, StateLockedError
 
-__all__ = ["app", "main"]
+__all__ = ["EXIT_DATA", "EXIT_GATE", "EXIT_INTERNAL", "EXIT_OK", "app", "main"]
+
+EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL = 0, 1, 2, 3
+
+# Errors that mean "your input or your files", not "a bug": exit 2, one line.
+_DATA_ERRORS = (
+    ValueError,
+    TypeError,
+    KeyError,
+    OSError,
+    StateLockedError,
+    StateCorruptError,
+)
+
+
+def _one_line(err: BaseException) -> str:
+    message = err.args[0] if isinstance(err, KeyError) and err.args else err
+    return " ".join(str(message).split())
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever `sys.stderr` is at the time (a test runner may swap it)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    @property
+    def stream(self):  # type: ignore[override]
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
+def _quiet_host_logs(debug: bool) -> None:
+    """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --debug."""
+    logger = logging.getLogger("torchrl")
+    for handler in list(logger.handlers):
+        if type(handler) is logging.StreamHandler or isinstance(handler, _StderrHandler):
+            logger.removeHandler(handler)  # torchrl's own handler writes to stdout
+    handler = _StderrHandler()
+    if not sys.stderr.isatty():
+        handler.setFormatter(logging.Formatter("%(name)s %(levelname)s: %(message)s"))
+    handler.setLevel(logging.DEBUG if debug else logging.WARNING)
+    logger.addHandler(handler)
+    # dm_control imports glfw, which warns on a machine without a display; episodes
+    # are not rendered, so it is harmless (set MUJOCO_GL=egl to render headless).
+    warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
+
+
+def _is_cli_exception(err: BaseException) -> bool:
+    # click's (or typer's vendored click's) UsageError and kin carry their own exit code.
+    return hasattr(err, "exit_code") and type(err).__module__.startswith(("click", "typer"))
+
+
+class _Commands(TyperGroup):
+    """Every command runs through here: the one place where errors become exit codes."""
+
+    def invoke(self, ctx: typer.Context) -> Any:
+        debug = bool(os.environ.get("TORCHRL_AOPS_DEBUG"))
+        try:
+            return super().invoke(ctx)
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as err:
+            if _is_cli_exception(err):  # usage errors: typer prints them and exits 2
+                raise
+            self._exit_for(err, debug or bool((ctx.obj or {}).get("debug")))
+        except KeyboardInterrupt:
+            typer.echo("Interrupted.", err=True)
+            raise typer.Exit(130) from None
+
+    @staticmethod
+    def _exit_for(err: Exception, debug: bool) -> None:
+        if debug:
+            traceback.print_exc()
+        if isinstance(err, _DATA_ERRORS):
+            typer.echo(f"Error: {_one_line(err)}", err=True)
+            raise typer.Exit(EXIT_DATA) from None
+        typer.echo(
+            f"Internal error: {type(err).__name__}: {_one_line(err)[:500]}. This is a bug in "
+            "torchrl-aops or a library it uses; rerun with `torchrl-aops --debug ...` for the "
+            "traceback and report it.",
+            err=True,
+        )
+        raise typer.Exit(EXIT_INTERNAL) from None
+
 
 app = typer.Typer(
     name="torchrl-aops",
@@ -25,15 +127,29 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
     rich_markup_mode=None,
+    cls=_Commands,
 )
 
-_LIBRARY_ERRORS = (ValueError, TypeError, KeyError, FileNotFoundError, RuntimeError)
+
+@app.callback()
+def _root(
+    ctx: typer.Context,
+    debug: bool = typer.Option(
+        False, "--debug", help="Print tracebacks and the host libraries' INFO logs (stderr)."
+    ),
+) -> None:
+    """Active offline policy selection: pick the best checkpoint with few online rollouts.
+
+    Exit codes: 0 ok, 1 gate failed (--fail-below), 2 usage or data error, 3 internal error.
+    """
+    ctx.obj = {"debug": debug or bool(os.environ.get("TORCHRL_AOPS_DEBUG"))}
+    _quiet_host_logs(ctx.obj["debug"])
 
 
-def _fail(err: BaseException) -> typer.Exit:
-    message = err.args[0] if isinstance(err, KeyError) and err.args else err
-    typer.echo(f"Error: {' '.join(str(message).split())}", err=True)
-    return typer.Exit(2)
+def _finite(value: float | None) -> float | None:
+    if value is not None and not math.isfinite(value):
+        raise typer.BadParameter(f"expected a finite number, got {value}")
+    return value
 
 
 def _fqe_options(values: list[str] | None) -> dict[str, Any]:
@@ -98,6 +214,14 @@ Seed = typer.Option(
     0, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
 )
 ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
+TrustPickles = typer.Option(
+    False,
+    "--trust-pickles",
+    help="Also read files that need unpickling (runs code from them): only for files you trust.",
+)
+FollowSymlinks = typer.Option(
+    False, "--follow-symlinks", help="Read checkpoints that symlinks lead to outside the directory."
+)
 FqeOption = typer.Option(
     None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
 )
@@ -126,6 +250,7 @@ def select(
     fail_below: float | None = typer.Option(
         None,
         "--fail-below",
+        callback=_finite,
         help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
     ),
     workers: int = typer.Option(1, "--workers", min=1, help="Episodes run in parallel."),
@@ -134,7 +259,11 @@ def select(
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
     max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Cap on episode length."),
     fqe_option: list[str] | None = FqeOption,
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+    progress: bool = typer.Option(
+        True, "--progress/--no-progress", help="Show progress bars (stderr)."
+    ),
+    trust_pickles: bool = TrustPickles,
+    follow_symlinks: bool = FollowSymlinks,
 ) -> None:
     """Pick the checkpoint to deploy: FQE + fingerprints, then active online rollouts.
 
@@ -144,26 +273,25 @@ def select(
     is below the threshold.
     """
     fqe_kwargs = _fqe_options(fqe_option)
-    try:
-        result = pipeline.select_checkpoints(
-            checkpoint_dir,
-            policy_factory=policy_factory,
-            env=env,
-            dataset=dataset,
-            budget=budget,
-            out_dir=out,
-            gamma=gamma,
-            seed=seed,
-            num_states=num_states,
-            stop_when_confident=stop_when_confident,
-            resume=resume,
-            workers=workers,
-            progress=progress,
-            fqe_kwargs=fqe_kwargs,
-            max_steps=max_steps,
-        )
-    except _LIBRARY_ERRORS as err:
-        raise _fail(err) from None
+    result = pipeline.select_checkpoints(
+        checkpoint_dir,
+        policy_factory=policy_factory,
+        env=env,
+        dataset=dataset,
+        budget=budget,
+        out_dir=out,
+        gamma=gamma,
+        seed=seed,
+        num_states=num_states,
+        stop_when_confident=stop_when_confident,
+        resume=resume,
+        workers=workers,
+        progress=progress,
+        fqe_kwargs=fqe_kwargs,
+        max_steps=max_steps,
+        trust_pickles=trust_pickles,
+        follow_symlinks=follow_symlinks,
+    )
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
     typer.echo(
@@ -183,8 +311,15 @@ def select(
         raise typer.Exit(1)
 
 
-def _policies(checkpoint_dir: Path, policy_factory: str):
-    cands, skipped = pipeline.load_candidates(checkpoint_dir, policy_factory)
+def _policies(
+    checkpoint_dir: Path, policy_factory: str, trust_pickles: bool, follow_symlinks: bool
+):
+    cands, skipped = pipeline.load_candidates(
+        checkpoint_dir,
+        policy_factory,
+        trust_pickles=trust_pickles,
+        follow_symlinks=follow_symlinks,
+    )
     for line in skipped:
         typer.echo(f"skipped: {line}", err=True)
     ids = [c.id for c in cands.present]
@@ -200,26 +335,26 @@ def fqe(
     gamma: float = Gamma,
     seed: int = Seed,
     fqe_option: list[str] | None = FqeOption,
+    trust_pickles: bool = TrustPickles,
+    follow_symlinks: bool = FollowSymlinks,
 ) -> None:
     """Estimate every checkpoint's value offline with FQE (cached in OUT/fqe.json).
 
     Prints one line per checkpoint: its id, value and standard error.
     """
     fqe_kwargs = _fqe_options(fqe_option)
-    try:
-        ids, policies = _policies(checkpoint_dir, policy_factory)
-        values, errs = pipeline.compute_fqe(
-            ids,
-            policies,
-            dataset,
-            out,
-            gamma=gamma,
-            seed=seed,
-            fqe_kwargs=fqe_kwargs,
-            progress=sys.stderr.isatty(),
-        )
-    except _LIBRARY_ERRORS as err:
-        raise _fail(err) from None
+    ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
+    values, errs = pipeline.compute_fqe(
+        ids,
+        policies,
+        dataset,
+        out,
+        gamma=gamma,
+        seed=seed,
+        fqe_kwargs=fqe_kwargs,
+        progress=sys.stderr.isatty(),
+        trust_pickles=trust_pickles,
+    )
     for cid, v, e in zip(ids, values.tolist(), errs.tolist(), strict=True):
         typer.echo(f"{cid}\t{v:.6g}\t{e:.3g}")
 
@@ -232,18 +367,17 @@ def fingerprint(
     out: Path = Out,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
     seed: int = Seed,
+    trust_pickles: bool = TrustPickles,
+    follow_symlinks: bool = FollowSymlinks,
 ) -> None:
     """Fingerprint every checkpoint's actions on offline states (cached in OUT/fingerprints.pt).
 
     Writes the `(K, K)` distance matrix to OUT/distances.json and prints its size.
     """
-    try:
-        ids, policies = _policies(checkpoint_dir, policy_factory)
-        d = pipeline.compute_fingerprints(
-            ids, policies, dataset, out, num_states=num_states, seed=seed
-        )
-    except _LIBRARY_ERRORS as err:
-        raise _fail(err) from None
+    ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
+    d = pipeline.compute_fingerprints(
+        ids, policies, dataset, out, num_states=num_states, seed=seed, trust_pickles=trust_pickles
+    )
     path = Path(out) / "distances.json"
     path.write_text(json.dumps({"ids": ids, "distances": d.tolist()}, indent=1) + "\n")
     typer.echo(f"{len(ids)} candidates; distances written to {path}")
@@ -259,11 +393,8 @@ def report(
     """
     from .report import write_report
 
-    try:
-        selector, records = pipeline.load_selector(out)
-        path = write_report(selector, out, candidates=records)
-    except _LIBRARY_ERRORS as err:
-        raise _fail(err) from None
+    selector, records = pipeline.load_selector(out)
+    path = write_report(selector, out, candidates=records)
     rec = records[selector.recommend()]
     data = json.loads(path.read_text())
     typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
@@ -272,7 +403,7 @@ def report(
 
 
 def main() -> None:
-    """Console entry point `torchrl-aops`."""
+    """Console entry point `torchrl-aops` (exit codes: see the module docstring)."""
     app()
 
 

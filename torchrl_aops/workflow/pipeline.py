@@ -577,6 +577,13 @@ def _check_policies(
             f"Expected the dataset to hold the observations of env {name!r} ({obs_keys}), "
             f"got no {missing}; check `dataset` and `env`."
         )
+    for key in obs_keys:
+        want, got = env.observation_spec[key].shape, sample.get(key).shape[1:]
+        if got != want:
+            raise ValueError(
+                f"Expected the dataset's observation {key!r} to have the shape {tuple(want)} of "
+                f"env {name!r}, got {tuple(got)}; check `dataset` and `env`."
+            )
     shape = env.action_spec.shape
     if action_key in sample.keys() and sample.get(action_key).shape[1:] != shape:
         raise ValueError(
