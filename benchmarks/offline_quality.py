@@ -8,9 +8,17 @@ compares its values with the true discounted values:
 - normalised regret@1: ``(best true - true of FQE's top pick) / (best - worst)`` (target <= 0.1),
 - normalised MAE: ``mean |FQE - true| / (best - worst)``,
 
+- coverage of FQE's standard error: the fraction of the K policies whose true
+  value lies within ±1 and ±2 stderr of the FQE value (68% and 95% if the
+  stderr measured the error), and the median of |FQE - true| / stderr. The
+  stderr is the spread of FQE's bootstrap critics (transitions reweighted),
+  so it measures the sampling noise of the fit, not FQE's bias; with
+  ``--fqe-seeds N`` FQE is refit with N seeds and the spread across seeds
+  (initialisation, minibatch order) is added in quadrature,
+
 and times ``PolicyFingerprint(num_states=1000)`` on the K policies. Run::
 
-    python benchmarks/offline_quality.py [--zoo cartpole_v1] [--fast]
+    python benchmarks/offline_quality.py [--zoo cartpole_v1] [--fast] [--fqe-seeds 3]
 """
 
 from __future__ import annotations
@@ -58,6 +66,19 @@ def quality(estimate, truth) -> dict[str, float]:
     }
 
 
+def coverage(estimate, stderr, truth) -> dict[str, float]:
+    """How often `truth` lies within ±1 and ±2 `stderr` of `estimate`, over the finite ones."""
+    est, err, tru = (np.asarray(a, float) for a in (estimate, stderr, truth))
+    ok = np.isfinite(est) & np.isfinite(err)
+    z = np.abs(est[ok] - tru[ok]) / np.maximum(err[ok], 1e-12)
+    return {
+        "cover1": float((z <= 1).mean()),
+        "cover2": float((z <= 2).mean()),
+        "median_z": float(np.median(z)),
+        "n": int(ok.sum()),
+    }
+
+
 def fingerprint_cost(zoo, num_states: int = 1000) -> dict[str, float]:
     fp = PolicyFingerprint(num_states=num_states, seed=0)
     t0 = time.perf_counter()
@@ -100,6 +121,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="zoo seed")
     parser.add_argument("--fqe-seed", type=int, default=0)
+    parser.add_argument(
+        "--fqe-seeds",
+        type=int,
+        default=1,
+        help="refit FQE with this many seeds (fqe-seed, fqe-seed+1, ...): values averaged, "
+        "the spread across seeds added to the stderr",
+    )
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
         "--fqe-steps", type=int, default=None, help="FQE num_steps (default: FQE's own default)"
@@ -133,12 +161,26 @@ def main(argv: list[str] | None = None) -> None:
         if args.no_early_stopping:
             options["early_stopping"] = False
         options.update(_parse_options(args.fqe_option))
-        fqe = FQE(zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed, progress=False, **options)
-        result = fqe.fit(zoo.dataset)
+        fits = [
+            FQE(
+                zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed + s, progress=False, **options
+            ).fit(zoo.dataset)
+            for s in range(args.fqe_seeds)
+        ]
+        result = fits[0]
         t_fqe = time.perf_counter() - t
         q = quality(result.value.numpy(), truth)
+        cov = coverage(result.value.numpy(), result.stderr.numpy(), truth)
+        if len(fits) > 1:
+            values = torch.stack([f.value for f in fits])  # (S, K)
+            boot = torch.stack([f.stderr for f in fits]).pow(2).mean(0)
+            multi_value = values.mean(0)
+            # stderr of the mean over seeds: within-fit and across-seed spreads together
+            multi_err = (boot + values.var(0)).sqrt()
+            cov_multi = coverage(multi_value.numpy(), multi_err.numpy(), truth)
+            q_multi = quality(multi_value.numpy(), truth)
         fc = fingerprint_cost(zoo)
-        rows.append((name, q, fc))
+        rows.append((name, q, fc, cov))
         print(f"\n== {name}: K={len(zoo.policies)}, dataset {len(zoo.dataset)} transitions ==")
         print(f"zoo ready in {t_zoo:.1f}s (build times in zoo.json: {zoo.info['timings']})")
         print(
@@ -159,14 +201,26 @@ def main(argv: list[str] | None = None) -> None:
             f"(target <= 0.1)  nMAE {q['nmae']:.3f}  FQE pick {zoo.policy_names[q['pick']]}"
         )
         print(
+            f"stderr coverage over {cov['n']} policies: within 1 stderr {cov['cover1']:.2f} "
+            f"(nominal 0.68), within 2 {cov['cover2']:.2f} (nominal 0.95), median "
+            f"|FQE - true| / stderr {cov['median_z']:.2f}"
+        )
+        if len(fits) > 1:
+            print(
+                f"{len(fits)} FQE seeds (mean value; stderr with the across-seed spread): "
+                f"within 1 stderr {cov_multi['cover1']:.2f}, within 2 {cov_multi['cover2']:.2f}, "
+                f"median z {cov_multi['median_z']:.2f}; spearman {q_multi['spearman']:.3f}, "
+                f"regret@1 {q_multi['regret@1']:.3f}"
+            )
+        print(
             f"fingerprint: {len(zoo.policies)} policies x {fc['num_states']} states in "
             f"{fc['actions_s']:.3f}s (fit {fc['fit_s']:.3f}s, distances {fc['distances_s']:.3f}s)"
         )
-    print("\nzoo                 spearman  regret@1  nMAE   fingerprint_s")
-    for name, q, fc in rows:
+    print("\nzoo                 spearman  regret@1  nMAE   cover1  cover2  fingerprint_s")
+    for name, q, fc, cov in rows:
         print(
             f"{name:<18} {q['spearman']:9.3f} {q['regret@1']:9.3f} {q['nmae']:6.3f} "
-            f"{fc['actions_s']:10.3f}"
+            f"{cov['cover1']:7.2f} {cov['cover2']:7.2f} {fc['actions_s']:10.3f}"
         )
 
 

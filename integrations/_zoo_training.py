@@ -79,8 +79,12 @@ def train_td3(
     cfg: TrainConfig,
     *,
     seed: int,
+    on_frames: Callable[[int], None] | None = None,
 ) -> list[tuple[int, StateDict]]:
-    """Short TD3 run (`torchrl.objectives.TD3Loss`); returns `(frames, actor state)` pairs."""
+    """Short TD3 run (`torchrl.objectives.TD3Loss`); returns `(frames, actor state)` pairs.
+
+    `on_frames(n)` is called with the frames of each collected batch (a progress bar).
+    """
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import AdditiveGaussianModule
     from torchrl.objectives import SoftUpdate, TD3Loss, ValueEstimators
@@ -116,6 +120,8 @@ def train_td3(
     collector = _collector(lambda: env, explore, cfg)
     for batch in collector:
         frames += batch.numel()
+        if on_frames is not None:
+            on_frames(batch.numel())
         rb.extend(batch.reshape(-1).exclude("collector"))
         if frames >= cfg.init_random_frames:
             for _ in range(cfg.updates_per_batch):
@@ -143,8 +149,12 @@ def train_dqn(
     cfg: TrainConfig,
     *,
     seed: int,
+    on_frames: Callable[[int], None] | None = None,
 ) -> list[tuple[int, StateDict]]:
-    """Short DQN run (`torchrl.objectives.DQNLoss`); returns `(frames, Q-net state)` pairs."""
+    """Short DQN run (`torchrl.objectives.DQNLoss`); returns `(frames, Q-net state)` pairs.
+
+    `on_frames(n)` is called with the frames of each collected batch (a progress bar).
+    """
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import EGreedyModule
     from torchrl.objectives import DQNLoss, SoftUpdate
@@ -170,6 +180,8 @@ def train_dqn(
     collector = _collector(lambda: env, explore, cfg)
     for batch in collector:
         frames += batch.numel()
+        if on_frames is not None:
+            on_frames(batch.numel())
         greedy.step(batch.numel())
         rb.extend(batch.reshape(-1).exclude("collector"))
         if frames >= cfg.init_random_frames:

@@ -221,7 +221,7 @@ def run_main_job(
     out_dir.mkdir(parents=True, exist_ok=True)
 
     say(f"zoo {ZOO_NAME!r}{' (fast)' if fast else ''}: loading, or building on first run")
-    zoo = get_zoo(ZOO_NAME, zoo_dir, fast=fast, log=say)
+    zoo = get_zoo(ZOO_NAME, zoo_dir, fast=fast, log=say, progress=progress)
     timings["zoo_s"] = time.perf_counter() - t0
     k = len(zoo.policies)
     say(

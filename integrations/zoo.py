@@ -38,7 +38,8 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -342,6 +343,25 @@ def _egreedy_behaviour(policy, eps: float, gen: torch.Generator):
     return act
 
 
+@contextmanager
+def _frames_bar(enabled: bool, total: int, what: str) -> Iterator[Callable[[int], None] | None]:
+    if not enabled:
+        yield None
+        return
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+    ) as bar:
+        task = bar.add_task(what, total=total)
+        yield lambda n: bar.update(task, advance=n)
+
+
 def build_zoo(
     name: str,
     out_dir: str | os.PathLike | None = None,
@@ -349,6 +369,7 @@ def build_zoo(
     seed: int = 0,
     fast: bool = False,
     log: Callable[[str], None] | None = None,
+    progress: bool = False,
 ) -> Zoo:
     """Train the candidates, collect the dataset, measure true values and save the zoo.
 
@@ -361,6 +382,7 @@ def build_zoo(
             and the evaluation episodes.
         fast: a tiny build (seconds, few candidates, 50-step episodes) for tests.
         log: optional callback receiving one line per stage.
+        progress: a progress bar of the training frames on stderr (rich).
 
     Returns:
         The built :class:`Zoo`, loaded back from ``out_dir``.
@@ -376,22 +398,27 @@ def build_zoo(
     t0 = time.perf_counter()
 
     runs = []
-    for r in range(cfg.seeds):
-        t = time.perf_counter()
-        if name == "cartpole_swingup":
-            snaps = _t.train_td3(
-                env_fn,
-                lambda: make_policy(pconfig),
-                lambda: _qnet_for_td3(5, 1, cfg.hidden),
-                cfg,
-                seed=seed + r,
+    with _frames_bar(progress, cfg.seeds * cfg.total_frames, f"{name}: training") as on_frames:
+        for r in range(cfg.seeds):
+            t = time.perf_counter()
+            if name == "cartpole_swingup":
+                snaps = _t.train_td3(
+                    env_fn,
+                    lambda: make_policy(pconfig),
+                    lambda: _qnet_for_td3(5, 1, cfg.hidden),
+                    cfg,
+                    seed=seed + r,
+                    on_frames=on_frames,
+                )
+            else:
+                snaps = _t.train_dqn(
+                    env_fn, lambda: make_policy(pconfig), cfg, seed=seed + r, on_frames=on_frames
+                )
+            runs.append(snaps)
+            say(
+                f"{name}: trained run {r} ({cfg.total_frames} frames) in "
+                f"{time.perf_counter() - t:.1f}s"
             )
-        else:
-            snaps = _t.train_dqn(env_fn, lambda: make_policy(pconfig), cfg, seed=seed + r)
-        runs.append(snaps)
-        say(
-            f"{name}: trained run {r} ({cfg.total_frames} frames) in {time.perf_counter() - t:.1f}s"
-        )
     timings["train_s"] = time.perf_counter() - t0
 
     # candidates: every trained snapshot (frame 0, the untrained net, only feeds the behaviour)
@@ -557,6 +584,7 @@ def get_zoo(
     fast: bool = False,
     rebuild: bool = False,
     log: Callable[[str], None] | None = None,
+    progress: bool = False,
 ) -> Zoo:
     """Load the zoo from ``dir`` (default cache), building it first if it is missing.
 
@@ -569,4 +597,4 @@ def get_zoo(
         cfg = json.loads(json.dumps(asdict(_BUILD_CONFIGS[(name, bool(fast))])))
         if zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg:
             return zoo
-    return build_zoo(name, path, seed=seed, fast=fast, log=log)
+    return build_zoo(name, path, seed=seed, fast=fast, log=log, progress=progress)

@@ -198,3 +198,39 @@ def test_env_names():
     assert obs.shape == (5,) and obs.dtype == torch.float32
     td = env.rollout(3)
     assert td["observation"].shape == (3, 5) and td["next", "reward"].shape == (3, 1)
+
+
+def test_evaluator_adapter_is_pinned_to_the_torchrl_range_it_was_checked_on():
+    """The one adapter to Evaluator internals: fail loudly when TorchRL moves them."""
+    import tomllib
+    from pathlib import Path
+
+    import torchrl
+    from packaging.version import Version
+    from torchrl.collectors import Evaluator
+
+    from torchrl_aops.workflow import rollouts
+
+    low, high = rollouts.EVALUATOR_CHECKED_TORCHRL
+    assert Version(low) <= Version(torchrl.__version__.split("+")[0]) < Version(high)
+    pyproject = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())
+    assert f"torchrl>={low},<{high}" in pyproject["project"]["dependencies"]
+    env = GymEnv("CartPole-v1")
+    evaluator = Evaluator(env, RandomPolicyForTest(env), num_trajectories=1, max_steps=5)
+    try:
+        collector = rollouts._evaluator_collector(evaluator, build=True)
+        assert callable(collector.set_seed)
+    finally:
+        evaluator.shutdown()
+
+    class Moved:
+        _backend = object()
+
+    with pytest.raises(RuntimeError, match=r"checked on torchrl >=0\.14,<0\.16"):
+        rollouts._evaluator_collector(Moved(), build=True)
+
+
+def RandomPolicyForTest(env):
+    from torchrl.envs.utils import RandomPolicy
+
+    return RandomPolicy(env.action_spec)

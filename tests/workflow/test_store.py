@@ -288,3 +288,22 @@ def test_real_selector_replay(tmp_path):
         )
         assert store.replay(replayed) == 4
         assert replayed.history == live.history
+
+
+def test_import_works_without_fcntl_and_the_store_says_why(tmp_path):
+    # Failed before the fix: `import torchrl_aops` raised ImportError where fcntl is missing.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['fcntl'] = None\n"
+        "import torchrl_aops, torchrl_aops.workflow.pipeline\n"
+        "from torchrl_aops.workflow.store import SelectionStore\n"
+        "try:\n"
+        f"    SelectionStore({str(tmp_path / 'state.json')!r})\n"
+        "except RuntimeError as err:\n"
+        "    print('REFUSED', err)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "REFUSED" in res.stdout and "fcntl.flock" in res.stdout

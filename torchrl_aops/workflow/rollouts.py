@@ -200,8 +200,7 @@ class _EvaluatorWorker:
             )
         # The collector resets the env when it is built; build it now so that
         # the seed set before each episode is not consumed by that reset.
-        # (Evaluator has no public hook for this in torchrl 0.14.)
-        self.evaluator._backend._ensure_collector()
+        _evaluator_collector(self.evaluator, build=True)
 
     def _metrics(self, batch: TensorDictBase) -> dict[str, float]:
         mask = batch.get(("collector", "mask"), None)
@@ -217,7 +216,7 @@ class _EvaluatorWorker:
         if self.env is not None:
             self.env.set_seed(seed)
         else:  # the env lives in the collector's worker process
-            self.evaluator._backend._collector.set_seed(seed, static_seed=True)
+            _evaluator_collector(self.evaluator).set_seed(seed, static_seed=True)
 
     def run(self, policy: nn.Module, seed: int) -> EpisodeResult:
         start = time.perf_counter()
@@ -237,6 +236,30 @@ class _EvaluatorWorker:
         self.evaluator.shutdown()
         if self.env is not None and not getattr(self.env, "is_closed", True):
             self.env.close()
+
+
+# TorchRL's public `Evaluator.evaluate_episodes(seed=)` returns undiscounted
+# returns only and needs the thread backend, so the discounted return of a
+# process worker's episode needs the collector inside the Evaluator: this is
+# the one adapter to those internals, checked on the range below (a test pins it).
+EVALUATOR_CHECKED_TORCHRL = ("0.14", "0.16")  # [low, high)
+
+
+def _evaluator_collector(evaluator: Any, *, build: bool = False) -> Any:
+    backend = getattr(evaluator, "_backend", None)
+    ensure = getattr(backend, "_ensure_collector", None)
+    if ensure is None:
+        import torchrl
+
+        low, high = EVALUATOR_CHECKED_TORCHRL
+        raise RuntimeError(
+            f"torchrl {torchrl.__version__}'s Evaluator has no `_backend._ensure_collector`; "
+            f"backend='evaluator' was checked on torchrl >={low},<{high}. Use "
+            "backend='rollout' or that torchrl."
+        )
+    if build:
+        ensure()
+    return backend._collector
 
 
 def _structure(policy: Any) -> tuple:

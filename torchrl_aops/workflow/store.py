@@ -27,11 +27,11 @@ and may not work across machines on network file systems.
 
 from __future__ import annotations
 
-import fcntl
 import json
 import math
 import os
 import socket
+import sys
 import threading
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -102,6 +102,19 @@ class Observation:
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible record."""
         return asdict(self)
+
+
+def _fcntl() -> Any:
+    """`fcntl`, imported when a store opens (so `import torchrl_aops` works everywhere)."""
+    try:
+        import fcntl
+    except ImportError:
+        raise RuntimeError(
+            "SelectionStore locks its state file with fcntl.flock, which this platform "
+            f"({sys.platform}) lacks; run the selection under Linux or macOS (on Windows: WSL). "
+            "The selector itself (torchrl_aops.ActivePolicySelector) works without it."
+        ) from None
+    return fcntl
 
 
 def _now() -> str:
@@ -228,6 +241,7 @@ class SelectionStore:
     # ------------------------------------------------------------- lifecycle
 
     def _acquire_lock(self) -> None:
+        fcntl = _fcntl()
         fd = os.open(self.lock_path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -261,7 +275,7 @@ class SelectionStore:
                 return
             try:
                 os.ftruncate(self._lock_fd, 0)
-                fcntl.flock(self._lock_fd, fcntl.LOCK_UN)
+                _fcntl().flock(self._lock_fd, _fcntl().LOCK_UN)
             finally:
                 os.close(self._lock_fd)
                 self._lock_fd = None
