@@ -82,7 +82,9 @@ def _cmd(args: list[str]) -> list[str]:
 
 
 def _env() -> dict[str, str]:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    # This checkout's package first (so a copy of the repository measures its own code).
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
+    return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": path}
 
 
 def _log(out: Path) -> list[dict]:
@@ -107,8 +109,10 @@ def _phase(out: Path) -> str:
 def _report(out: Path) -> dict:
     rep = json.loads((out / "report.json").read_text())
     return {
-        "recommended": rep.get("recommended"),
-        "posterior": [(c["id"], c.get("posterior_mean")) for c in rep["candidates"]],
+        "recommended": rep["recommendation"]["name"],
+        "posterior": [
+            (c["name"], c["posterior_mean"], c["posterior_std"]) for c in rep["candidates"]
+        ],
     }
 
 

@@ -198,6 +198,17 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     assert len({o["id"] for o in after}) == budget and len({o["seed"] for o in after}) == budget
     report = json.loads((out / "report.json").read_text())
     assert report["num_rollouts"] == budget
+    # Episodes killed before their return are replayed with their seeds, so the killed and
+    # resumed run records what an uninterrupted run records (failed before: fresh seeds).
+    ref = tmp_path / "uninterrupted"
+    res = _invoke(_select_args(inputs, ref, budget=budget, env=slow))
+    assert res.exit_code == 0, res.output
+
+    def returns(log):
+        return [(o["candidate"], o["seed"], o["value"]) for o in log]
+
+    assert returns(after) == returns(_observations(ref))
+    assert json.loads((ref / "report.json").read_text())["recommended"] == report["recommended"]
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
 
 
