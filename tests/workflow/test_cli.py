@@ -208,7 +208,8 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
         return [(o["candidate"], o["seed"], o["value"]) for o in log]
 
     assert returns(after) == returns(_observations(ref))
-    assert json.loads((ref / "report.json").read_text())["recommended"] == report["recommended"]
+    ref_report = json.loads((ref / "report.json").read_text())
+    assert ref_report["recommendation"] == report["recommendation"]
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
 
 

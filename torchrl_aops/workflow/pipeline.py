@@ -19,12 +19,15 @@ A run killed at any point resumes with `resume=True`: the selector is
 restored from its last snapshot (not rebuilt by replaying every return, which
 would refit its hyper-parameters differently) and only the returns recorded
 after the snapshot are replayed; episodes that were running when the process
-died are played again with fresh seeds, so the log ends with exactly `budget`
-returns, none lost or counted twice.
+died are played again with the seeds they had (the `n`-th episode drawn
+always gets episode seed `n`), so the log ends with exactly `budget` returns,
+none lost or counted twice, and with one worker a killed and resumed run
+records the same returns as an uninterrupted one.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import sys
@@ -418,13 +421,16 @@ def select_checkpoints(
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
 
+                first, drawn = len(store), itertools.count()
                 run_episodes(
                     runner,
                     policies,
                     budget=budget,
                     done=len(store),
                     choose=lambda pending: selector.suggest(pending=pending),
-                    next_seed=lambda: episode_seed(seed, store.reserve_seeds(1)[0]),
+                    # The n-th episode drawn gets seed n: recorded + running, so an
+                    # episode killed before its return is replayed with its seed.
+                    next_seed=lambda: episode_seed(seed, first + next(drawn)),
                     record=record,
                     stop=lambda: stopped,
                 )
