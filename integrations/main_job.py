@@ -393,6 +393,10 @@ def run_main_job(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; see the module docstring."""
+    import warnings
+
+    # dm_control imports glfw, which warns when there is no display; nothing is rendered.
+    warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
     p = argparse.ArgumentParser(
         prog="python -m torchrl_aops.integrations.main_job",
         description="A-OPS end to end on the cartpole swingup policy zoo (no user data needed).",

@@ -307,3 +307,19 @@ def test_import_works_without_fcntl_and_the_store_says_why(tmp_path):
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "REFUSED" in res.stdout and "fcntl.flock" in res.stdout
+
+
+def test_state_files_get_the_permissions_of_the_umask(tmp_path):
+    # Failed before the atomic writer's fix: state.json was created 0600 whatever the umask.
+    import os
+    import stat
+
+    from torchrl_aops.workflow.store import SelectionStore
+
+    old = os.umask(0o022)
+    try:
+        with SelectionStore(tmp_path / "state.json") as store:
+            store.add_candidates([{"id": "a"}])
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "state.json").stat().st_mode) == 0o644
