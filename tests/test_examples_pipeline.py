@@ -92,6 +92,17 @@ def test_ci_evaluate_gate_passes_then_fails(trained, tmp_path):
     # A bad input is exit code 2, not a pass.
     err = _run(["bash", script], tmp_path, **gate, CHECKPOINT_DIR=str(tmp_path / "nope"))
     assert err.returncode == 2 and "Expected `checkpoint_dir`" in err.stderr
+    # An env that does not exist is bad input, not "below the gate" (failed before: exit 1
+    # and "FAIL, the recommended checkpoint is below ...").
+    typo = _run(
+        ["bash", script],
+        tmp_path,
+        **{**gate, "OUT": str(tmp_path / "gate-typo")},
+        ENV_NAME="gymnasium:CartPole-v9",
+    )
+    assert typo.returncode == 2, typo.stderr[-3000:]
+    assert "evaluate.sh: ERROR, bad input" in typo.stderr and "FAIL" not in typo.stderr
+    assert "Traceback" not in typo.stderr
 
 
 def test_trainer_hook(tmp_path):
