@@ -539,6 +539,8 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     """
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
+    from torchrl_aops.workflow.pipeline import load_dataset
+
     _check_name(name)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     meta_file = path / "zoo.json"
@@ -553,8 +555,10 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
             f"{meta.get('name')!r} (format {meta.get('format_version')}); "
             "rebuild it with build_zoo."
         )
+    # Tensors and JSON only (the dump's prefetch.pkl is not unpickled; see docs/security.md).
+    transitions = load_dataset(path / meta["dataset"]["dir"])
     rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
-    rb.loads(path / meta["dataset"]["dir"])
+    rb.extend(transitions)
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])

@@ -576,7 +576,12 @@ def _check_policies(
     action_key = "action"
     bad: dict[str, str] = {}
     name = env_name if isinstance(env_name, str) else repr(env_name)
-    obs_keys = [k for k in env.observation_spec.keys(True, True)]
+    obs_keys = list(env.observation_spec.keys(True, True))
+    read = {  # what the policies read, where they say (TensorDictModule.in_keys)
+        k for p in policies.values() for k in getattr(p, "in_keys", None) or ()
+    }
+    if read:
+        obs_keys = [k for k in obs_keys if k in read]
     missing = [k for k in obs_keys if k not in sample.keys(True, True)]
     if missing:
         raise ValueError(
