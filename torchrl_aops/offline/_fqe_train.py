@@ -115,9 +115,11 @@ def _progress(show: bool, total: int):
     if not show:
         yield lambda n, msg="": None
         return
+    from rich.console import Console
     from rich.progress import Progress
 
-    with Progress(transient=True) as bar:
+    # stderr: stdout is for results (`torchrl-aops select` prints the recommended path).
+    with Progress(transient=True, console=Console(stderr=True)) as bar:
         task = bar.add_task("FQE", total=total)
         yield lambda n, msg="": bar.update(task, advance=n, description=f"FQE {msg}")
 
