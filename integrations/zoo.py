@@ -164,7 +164,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
             for CartPole-v1).
 
     Returns:
-        A :class:`torchrl.envs.TransformedEnv`.
+        A `torchrl.envs.TransformedEnv`.
     """
     from torchrl.envs import (
         CatTensors,
@@ -539,7 +539,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     """
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-    from torchrl_aops.workflow.pipeline import load_dataset
+    from torchrl_aops.workflow.dataset import load_dataset
 
     _check_name(name)
     path = Path(dir) if dir is not None else default_zoo_dir(name)

@@ -29,6 +29,8 @@ import typer
 from typer.core import TyperGroup
 
 from . import pipeline
+from ._cache import compute_fingerprints, compute_fqe
+from .factories import resolve_env
 from .store import StateCorruptError, StateLockedError
 
 __all__ = ["EXIT_DATA", "EXIT_GATE", "EXIT_INTERNAL", "EXIT_OK", "app", "main"]
@@ -182,7 +184,7 @@ def _gamma(value: float) -> float:
 
 def _env(value: str) -> str:
     try:
-        pipeline.resolve_env(value)
+        resolve_env(value)
     except (ValueError, TypeError) as err:
         raise typer.BadParameter(" ".join(str(err).split())) from None
     return value
@@ -344,7 +346,7 @@ def fqe(
     """
     fqe_kwargs = _fqe_options(fqe_option)
     ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
-    values, errs = pipeline.compute_fqe(
+    values, errs = compute_fqe(
         ids,
         policies,
         dataset,
@@ -375,7 +377,7 @@ def fingerprint(
     Writes the `(K, K)` distance matrix to OUT/distances.json and prints its size.
     """
     ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
-    d = pipeline.compute_fingerprints(
+    d = compute_fingerprints(
         ids, policies, dataset, out, num_states=num_states, seed=seed, trust_pickles=trust_pickles
     )
     path = Path(out) / "distances.json"
@@ -393,13 +395,10 @@ def report(
     """
     from .report import write_report
 
-    selector, records = pipeline.load_selector(out)
-    path = write_report(selector, out, candidates=records)
-    rec = records[selector.recommend()]
-    data = json.loads(path.read_text())
-    typer.echo(f"report: {path} ({data['num_rollouts']} rollouts)", err=True)
-    root = json.loads((Path(out) / pipeline.STATE_FILE).read_text())["config"].get("checkpoint_dir")
-    typer.echo(str(Path(root) / rec["path"]) if root and rec.get("path") else rec["id"])
+    run = pipeline.load_run(out)
+    path = write_report(run.selector, out, candidates=run.candidates)
+    typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
+    typer.echo(run.recommended_path())
 
 
 def main() -> None:
