@@ -260,7 +260,7 @@ def test_bad_env_is_a_clean_exit_2_before_any_expensive_step(inputs, tmp_path, e
     res = _invoke(_select_args(inputs, out, budget=2, env=env))
     assert res.exit_code == 2, res.output
     assert message in res.stderr and "Traceback" not in res.output
-    assert not (out / "fqe.json").exists()
+    assert not out.exists()  # refused before any step: nothing written
 
 
 def test_bad_env_in_a_real_process_exits_2_and_a_rerun_is_not_poisoned(inputs, tmp_path):

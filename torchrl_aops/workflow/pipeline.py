@@ -301,15 +301,17 @@ def select_checkpoints(
         raise ValueError(f"Expected `gamma` in [0, 1), got {gamma!r}.")
     out = Path(out_dir).expanduser().absolute()
     state_path = out / STATE_FILE
+    created = not out.exists()
     _check_out_dir(out)
     say = _say if progress else (lambda _msg: None)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     # Everything that can be checked cheaply is checked before FQE: the env
     # (built once), the data, the candidates, and how they fit together.
-    env_factory = resolve_env(env)
-    probe_env = _build_env(env_factory, env)
+    probe_env = None
     try:
+        env_factory = resolve_env(env)
+        probe_env = _build_env(env_factory, env)
         say("reading the dataset")
         data = load_dataset(dataset, trust_pickles=trust_pickles)
         data_id = dataset_id(data)
@@ -331,8 +333,12 @@ def select_checkpoints(
                 f"Found no usable checkpoint in {str(checkpoint_dir)!r}; every one was skipped "
                 f"(first: {skipped[0]})."
             )
+    except BaseException:
+        if created and out.is_dir() and not any(out.iterdir()):
+            out.rmdir()  # a refused call leaves nothing behind
+        raise
     finally:
-        if not getattr(probe_env, "is_closed", True):
+        if probe_env is not None and not getattr(probe_env, "is_closed", True):
             probe_env.close()
     config = {
         "gamma": float(gamma),
