@@ -183,19 +183,6 @@ def _read_non_tensor(directory: Path, *, root: Path | None) -> Any:
     raise PickleRefusedError(pickles[0] if pickles else directory, "a pickled non-tensor leaf")
 
 
-def find_pickles(directory: Path) -> list[Path]:
-    """Pickled non-tensor leaves of a memmap directory tree (`other.pickle` and kin)."""
-    found = []
-    for meta_path in sorted(directory.rglob(_META)):
-        try:
-            meta = json.loads(meta_path.read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        if isinstance(meta, Mapping) and meta.get("_is_non_tensor") and "data" not in meta:
-            found += sorted(p for p in meta_path.parent.iterdir() if p.name != _META)
-    return found
-
-
 def check_sizes(directory: Path) -> None:
     """Check every tensor file of a memmap tree against its metadata (nothing is read)."""
     for meta_path in sorted(directory.rglob(_META)):
