@@ -52,6 +52,9 @@ nav:
   - Design notes: design.md
   - Benchmarks: benchmarks.md
   - Guides:
+      - Kernels: kernels.md
+      - MCAP logs and recordings: mcap.md
+      - Operator in the loop: operators.md
       - Trust model: security.md
       - Reproducibility: reproducibility.md
   - API reference:

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import math
-
+import gp_reference as ref
 import numpy as np
 import pytest
 import torch
@@ -11,6 +10,7 @@ from conftest import random_problem
 
 from torchrl_aops.selection.models._gp_objective import evaluate
 from torchrl_aops.selection.models.gp import GPPriors, PolicyGP
+from torchrl_aops.selection.models.kernels import scaled_distance_kernel
 from torchrl_aops.selection.observations import PolicyObservations
 
 
@@ -34,35 +34,6 @@ def _set_hypers(gp, seed):
     gp._set("raw_return_noise", 0.3 + float(u[7]))
 
 
-def _dense(gp, obs, ope, returns, stderr=None):
-    """Posterior and log-likelihood treating every OPE value and return as its own observation."""
-    centre, scale = obs.location_scale()
-    with torch.no_grad():
-        ope_var, ret_var = gp.noise_variances(obs)
-    idx, val, var = [], [], []
-    for m in range(ope.shape[0]):
-        for k in range(ope.shape[1]):
-            if not math.isnan(float(ope[m, k])):
-                idx.append(k)
-                val.append((float(ope[m, k]) - centre) / scale)
-                var.append(float(ope_var[m, k]))
-    for k, v in returns:
-        idx.append(k)
-        val.append((v - centre) / scale)
-        var.append(float(ret_var[k]))
-    idx = torch.tensor(idx)
-    val = torch.tensor(val, dtype=torch.float64)
-    with torch.no_grad():
-        kf = gp.covariance()
-        m0 = float(gp.mean_module.constant)
-    c = kf[idx][:, idx] + torch.diag(torch.tensor(var, dtype=torch.float64))
-    lml = torch.distributions.MultivariateNormal(torch.full_like(val, m0), c).log_prob(val)
-    ks = kf[:, idx]
-    mean = m0 + ks @ torch.linalg.solve(c, val - m0)
-    cov = kf - ks @ torch.linalg.solve(c, ks.T)
-    return centre + scale * mean, scale**2 * cov, float(lml)
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
 @pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "matern32", "matern52", "rbf"])
@@ -73,11 +44,16 @@ def test_posterior_equals_dense_gp(seed, noise, kernel):
     obs = _observations(ope, returns, stderr)
     gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel)
     _set_hypers(gp, seed)
-    mean, cov, lml = _dense(gp, obs, ope, returns, stderr)
+    mean, cov, lml = ref.dense(gp, obs, returns)
     post = gp.posterior(obs)
     torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
     torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
-    assert float(gp.log_marginal_likelihood(obs)) == pytest.approx(lml, rel=1e-8)
+    expect = lml + ref.log_prior(gp, obs)
+    assert gp.log_posterior(obs) == pytest.approx(expect, rel=1e-8)
+    ope_var, ret_var = gp.noise_variances(obs)
+    ref_ope_var, ref_ret_var = ref.noise_variances(gp, obs)
+    torch.testing.assert_close(ope_var, ref_ope_var, rtol=1e-12, atol=0)
+    torch.testing.assert_close(ret_var, ref_ret_var, rtol=1e-12, atol=0)
 
 
 def test_posterior_without_any_observation_is_the_prior():
@@ -89,21 +65,21 @@ def test_posterior_without_any_observation_is_the_prior():
         prior = gp.covariance()
     torch.testing.assert_close(post.covariance, prior)
     torch.testing.assert_close(
-        post.mean, torch.full((4,), float(gp.mean_module.constant), dtype=torch.float64)
+        post.mean, torch.full((4,), float(gp.mean_module.constant.detach()), dtype=torch.float64)
     )
 
 
 @pytest.mark.parametrize("tie", [False, True])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
-def test_analytic_objective_matches_autograd(tie, noise):
+def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise):
     d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
     obs = _observations(ope, returns)
     gp = PolicyGP(d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant")
     _set_hypers(gp, 3)
-    data, _ = gp._objective_data(obs)
+    data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, grad = evaluate(theta, data, fixed)
-    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)
+    assert f == pytest.approx(-ref.log_posterior(gp, obs, returns), rel=1e-8)
     eps = 1e-6
     num = np.array(
         [
@@ -125,10 +101,10 @@ def test_map_fit_raises_log_posterior(mean):
     gp = PolicyGP(d, num_ope_sources=1, mean=mean)
     _, scale = obs.location_scale()
     gp.reset_hyperparameters(scale)
-    before = float(gp.log_posterior(obs))
+    before = ref.log_posterior(gp, obs, returns)
     after = gp.fit(obs)
     assert after > before + 1.0
-    assert float(gp.log_posterior(obs)) == pytest.approx(after, rel=1e-8)
+    assert ref.log_posterior(gp, obs, returns) == pytest.approx(after, rel=1e-8)
 
 
 def test_ope_noise_does_not_collapse_with_one_ope_value_per_policy(paper_data):
@@ -212,7 +188,110 @@ def test_log_posterior_uses_the_renewed_lengthscale_prior():
     prior = dict((name, p) for name, _, p, _, _ in gp.named_priors())
     registered = prior["covar_module.kernels.0.base_kernel.lengthscale_prior"]
     assert registered is gp.distance_kernel.lengthscale_prior
-    data, _ = gp._objective_data(obs)
+    data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, _ = evaluate(theta, data, fixed, False)
-    assert f == pytest.approx(-float(gp.log_posterior(obs)), rel=1e-8)
+    assert f == pytest.approx(-ref.log_posterior(gp, obs, returns), rel=1e-8)
+
+
+# ---------------------------------------------------------------------- custom GPyTorch kernels
+def _set_noise(gp, seed):
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(8, generator=g, dtype=torch.float64)
+    with torch.no_grad():
+        gp.mean_module.constant.fill_(float(u[0] - 0.5))
+        gp.covar_module.kernels[1].constant = 0.05 + u[3]
+        gp.variance_alpha.fill_(0.5 + float(u[4]))
+    gp._set("raw_ope_noise", 0.2 + u[5 : 5 + gp.raw_ope_noise.numel()])
+    gp._set("raw_return_noise", 0.3 + float(u[7]))
+
+
+def _combined_kernel(d, seed):
+    """Fingerprint-like distance plus a second (training-step-like) distance, non-default values."""
+    steps = torch.arange(d.shape[0], dtype=torch.float64) * (1.0 + seed)
+    k = scaled_distance_kernel(d) + scaled_distance_kernel(
+        (steps[:, None] - steps[None, :]).abs(), "matern12"
+    )
+    with torch.no_grad():
+        k.kernels[0].outputscale = 0.7
+        k.kernels[0].base_kernel.lengthscale = 0.9
+        k.kernels[1].outputscale = 0.4
+        k.kernels[1].base_kernel.lengthscale = 2.5
+    return k
+
+
+@pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
+def test_custom_kernel_equals_the_dense_gp_with_its_covariance(noise):
+    d, ope, returns = random_problem(6, 5, num_returns=15, sources=2)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 0), num_ope_sources=2, noise=noise)
+    _set_noise(gp, 5)
+    mean, cov, _ = ref.dense(gp, obs, returns)
+    post = gp.posterior(obs)
+    torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
+    torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
+    assert gp.log_posterior(obs) == pytest.approx(ref.log_posterior(gp, obs, returns), rel=1e-10)
+    # The autograd gradient (kernel parameters) and the analytic one (the rest) are exact.
+    data = gp._objective_data(obs)
+    theta, fixed = gp._theta(data)
+    assert len(theta) == 1 + 4 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, noises
+    _, grad = evaluate(theta, data, fixed)
+    eps = 1e-6
+    num = np.array(
+        [
+            (
+                evaluate(theta + eps * e, data, fixed, False)[0]
+                - evaluate(theta - eps * e, data, fixed, False)[0]
+            )
+            / (2 * eps)
+            for e in np.eye(len(theta))
+        ]
+    )
+    np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-6)
+
+
+def test_custom_kernel_fit_raises_the_reference_log_posterior():
+    d, ope, returns = random_problem(7, 6, num_returns=20)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 1), num_ope_sources=1, mean="constant")
+    before = ref.log_posterior(gp, obs, returns)
+    after = gp.fit(obs, warm_start=False, max_iter=200)
+    assert after > before + 1.0
+    assert ref.log_posterior(gp, obs, returns) == pytest.approx(after, rel=1e-8)
+    h = gp.hyperparameters()
+    assert set(h) >= {
+        "kernel.kernels.0.outputscale",
+        "kernel.kernels.0.base_kernel.lengthscale",
+        "kernel.kernels.1.outputscale",
+        "kernel.kernels.1.base_kernel.lengthscale",
+        "bias",
+    }
+    assert h["kernel.kernels.1.base_kernel.lengthscale"] != [2.5]  # fitted, not ignored
+    gp.reset_hyperparameters()
+    assert gp.hyperparameters()["kernel.kernels.1.base_kernel.lengthscale"] == pytest.approx([2.5])
+
+
+@pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "rbf"])
+def test_autograd_path_reproduces_the_analytic_path(kernel):
+    """The built-in kernel given as a GPyTorch object fits to the same MAP as the fast path."""
+    d, ope, returns = random_problem(8, 7, num_returns=25)
+    obs = _observations(ope, returns)
+    fast = PolicyGP(d, kernel=kernel, num_ope_sources=1)
+    slow = PolicyGP(d, kernel=scaled_distance_kernel(d, kernel), num_ope_sources=1)
+    assert fast.log_posterior(obs) == pytest.approx(slow.log_posterior(obs), rel=1e-6)
+    lp_fast = fast.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)
+    lp_slow = slow.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)
+    assert lp_slow == pytest.approx(lp_fast, rel=1e-5)
+    torch.testing.assert_close(
+        slow.posterior(obs).mean, fast.posterior(obs).mean, rtol=0, atol=1e-3
+    )
+
+
+def test_custom_kernel_cannot_change_the_number_of_policies():
+    d, _, _ = random_problem(4, 0)
+    gp = PolicyGP(d, kernel=_combined_kernel(d, 0))
+    gp.set_distances(d * 2.0)  # same policies: fine
+    with pytest.raises(ValueError, match="custom GPyTorch kernel"):
+        gp.set_distances(torch.zeros(5, 5))
+    with pytest.raises(TypeError, match="kernel"):
+        PolicyGP(d, kernel=3)

@@ -24,6 +24,9 @@ FINGERPRINT_FILE = "fingerprints.pt"
 
 
 def _dataset_tag(dataset: Any) -> str:
+    key = getattr(dataset, "cache_key", None)  # a workflow.datasets.DatasetSource
+    if isinstance(key, str):
+        return key
     if isinstance(dataset, (str, os.PathLike)):
         return str(Path(dataset).expanduser().absolute())
     return f"{type(dataset).__name__}[{len(dataset)}]"
@@ -45,6 +48,14 @@ def _read_cache(path: Path, read: Any) -> Any:
             stacklevel=3,
         )
         return None
+
+
+def _materialize(dataset: Any, trust_pickles: bool = False) -> Any:
+    from .datasets import DatasetSource
+
+    if isinstance(dataset, DatasetSource):
+        return dataset.load()
+    return load_dataset(dataset, trust_pickles=trust_pickles)
 
 
 def _key(payload: Mapping[str, Any]) -> str:
@@ -97,7 +108,7 @@ def compute_fqe(
     if todo:
         kwargs.setdefault("progress", progress)
         result = FQE([policies[i] for i in todo], gamma=gamma, seed=seed, **kwargs).fit(
-            load_dataset(dataset, trust_pickles=trust_pickles)
+            _materialize(dataset, trust_pickles)
         )
         for j, i in enumerate(todo):
             cache[ids[i]] = {
@@ -136,7 +147,7 @@ def compute_fingerprints(
     fp = PolicyFingerprint(num_states=num_states, seed=seed)
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        fp.fit(load_dataset(dataset, trust_pickles=trust_pickles))
+        fp.fit(_materialize(dataset, trust_pickles))
         actions = fp([policies[i] for i in todo])
         for j, i in enumerate(todo):
             cache[ids[i]] = actions[j].clone()

@@ -50,8 +50,10 @@ from ._cache import (
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .dataset import dataset_id, load_dataset
+from .datasets import DatasetSource, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
+from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
 from .store import SelectionStore
 
@@ -238,6 +240,8 @@ def select_checkpoints(
     true_values: Sequence[float] | None = None,
     trust_pickles: bool = False,
     follow_symlinks: bool = False,
+    dataset_options: Mapping[str, Any] | None = None,
+    recorder: SelectionRecorder | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -250,7 +254,9 @@ def select_checkpoints(
         env: env name (`"gymnasium:CartPole-v1"`, `"dm_control:cartpole/swingup"`),
             `"module:function"` or zero-argument factory.
         dataset: offline data for FQE and fingerprints: a replay buffer, a
-            TensorDict of transitions, or a directory written by `rb.dumps`.
+            TensorDict of transitions, a directory written by `rb.dumps`,
+            `"mcap:PATH_OR_GLOB"` (with `dataset_options={"spec": ...}`) or a
+            `"module:function"` loader (see :mod:`torchrl_aops.workflow.datasets`).
         budget: total number of online episodes (returns in the log).
         out_dir: where the state, caches and report go.
         gamma: discount of FQE and of the episode returns.
@@ -266,6 +272,10 @@ def select_checkpoints(
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
         max_steps: cap on episode length (`None`: until the env is done).
         true_values: known values of the candidates, for the report's regret.
+        dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
+        recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
+            (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) receiving every
+            episode, the posterior after every return and `report.png`; the caller closes it.
         trust_pickles: read checkpoints and a dataset directory with loaders
             that unpickle (only for files you trust; see `docs/security.md`).
         follow_symlinks: read checkpoints that symlinks lead to outside `checkpoint_dir`.
@@ -310,10 +320,14 @@ def select_checkpoints(
     # (built once), the data, the candidates, and how they fit together.
     probe_env = None
     try:
+        dataset = resolve_dataset(dataset, options=dataset_options)
         env_factory = resolve_env(env)
         probe_env = _build_env(env_factory, env)
         say("reading the dataset")
-        data = load_dataset(dataset, trust_pickles=trust_pickles)
+        if isinstance(dataset, DatasetSource):
+            data = dataset.load()  # bad data fails here, before any state is written
+        else:
+            data = load_dataset(dataset, trust_pickles=trust_pickles)
         data_id = dataset_id(data)
         say("scanning the checkpoints")
         cands, skipped = load_candidates(
@@ -426,10 +440,19 @@ def select_checkpoints(
             store.set_distances(distances)
         selector = open_selector(out, store, config["selector_kwargs"], seed)
         save_snapshot(out, store, selector)
+        if recorder is not None:
+            for c, policy in zip(candidates, policies, strict=True):
+                recorder.add_candidate(policy, name=c.id, checkpoint=str(cands.directory / c.path))
 
         t = time.perf_counter()
         stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = RolloutRunner(env_factory, gamma=gamma, max_steps=max_steps, num_workers=workers)
+        runner = RolloutRunner(
+            env_factory,
+            gamma=gamma,
+            max_steps=max_steps,
+            num_workers=workers,
+            recorder=recorder,
+        )
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
 
@@ -444,6 +467,8 @@ def select_checkpoints(
                     )
                     selector.observe(k, res.discounted_return)
                     save_snapshot(out, store, selector)
+                    if recorder is not None:
+                        _record_posterior(recorder, selector, len(store))
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
 
@@ -488,6 +513,10 @@ def select_checkpoints(
             "workers": workers,
         },
     )
+    if recorder is not None:
+        png = report_path.with_name("report.png")
+        if png.is_file():
+            recorder.attach("report.png", png, "image/png")
     k = selector.recommend()
     mean, std = selector.posterior()
     return SelectionResult(
@@ -656,6 +685,17 @@ def _check_policies(
                 f"{name!r}'s action spec, got {tuple(act.shape)}."
             )
     return bad
+
+
+def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelector, n: int) -> None:
+    mean, std = selector.posterior()
+    recorder.record_posterior(
+        names=selector.names,
+        mean=mean.tolist(),
+        std=std.tolist(),
+        probability_best=selector.probability_best().tolist(),
+        num_observations=n,
+    )
 
 
 def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:

@@ -5,13 +5,25 @@ from __future__ import annotations
 import math
 from typing import Literal
 
+import numpy as np
 import torch
 from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
 from gpytorch.priors import Prior
 
 from ..distances import as_distance_matrix
+from .priors import InverseGammaPrior
 
-__all__ = ["COMPONENTS", "KernelName", "PolicyDistanceKernel", "matern_shape", "policy_kernel"]
+__all__ = [
+    "COMPONENTS",
+    "KernelName",
+    "PolicyDistanceKernel",
+    "matern_shape",
+    "mean_distance",
+    "median_distance",
+    "policy_kernel",
+    "scaled_distance_kernel",
+    "shape_and_derivative",
+]
 
 KernelName = Literal["matern12+52", "matern12", "matern32", "matern52", "rbf"]
 # Each kernel as a weighted sum of Matérn shapes: (smoothness nu, weight) pairs (inf: RBF).
@@ -24,17 +36,85 @@ COMPONENTS: dict[str, tuple[tuple[float, float], ...]] = {
 }
 
 
-def matern_shape(nu: float, scaled: torch.Tensor) -> torch.Tensor:
-    """Matérn kernel of smoothness `nu` (0.5, 1.5, 2.5; inf: RBF) of `distance / lengthscale`."""
+def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
+    """The positive distances between distinct policies (upper triangle)."""
+    k = d.shape[0]
+    iu = torch.triu_indices(k, k, 1)
+    off = d[iu[0], iu[1]]
+    return off[off > 0]
+
+
+def median_distance(distances: torch.Tensor) -> float:
+    """The median positive distance between distinct policies (1 if there is none)."""
+    off = _off_diagonal(distances)
+    return float(off.median()) if off.numel() else 1.0
+
+
+def mean_distance(distances: torch.Tensor) -> float:
+    """The mean positive distance between distinct policies (1 if there is none)."""
+    off = _off_diagonal(distances)
+    return float(off.double().mean()) if off.numel() else 1.0
+
+
+def matern_shape(nu: float, scaled, *, with_derivative: bool = False):
+    """Matérn kernel of smoothness `nu` (0.5, 1.5, 2.5; inf: RBF) of `distance / lengthscale`.
+
+    The one definition of the shapes, for torch tensors (the GPyTorch kernel)
+    and NumPy arrays (the GP's analytic objective) alike.
+
+    Args:
+        nu: smoothness; `math.inf` for the RBF kernel.
+        scaled: distances divided by the length-scale, tensor or array of any shape.
+        with_derivative: also return the derivative with respect to the log
+            length-scale.
+
+    Returns:
+        The kernel values (same shape as `scaled`), and with `with_derivative`
+        their derivative with respect to `log lengthscale`.
+
+    Examples:
+        >>> import numpy as np
+        >>> matern_shape(0.5, np.array([0.0, 1.0])).round(4)
+        array([1.    , 0.3679])
+        >>> matern_shape(2.5, torch.tensor([0.0, 1.0])).round(decimals=4)
+        tensor([1.0000, 0.5240])
+    """
+    exp = torch.exp if isinstance(scaled, torch.Tensor) else np.exp
+    r = scaled
     if nu == 0.5:
-        return torch.exp(-scaled)
-    if nu == 1.5:
-        z = math.sqrt(3.0) * scaled
-        return (1.0 + z) * torch.exp(-z)
-    if nu == 2.5:
-        z = math.sqrt(5.0) * scaled
-        return (1.0 + z + z.square() / 3.0) * torch.exp(-z)
-    return torch.exp(-0.5 * scaled.square())
+        e = exp(-r)
+        value, deriv = e, (e * r if with_derivative else None)
+    elif nu == 1.5:
+        z = math.sqrt(3.0) * r
+        e = exp(-z)
+        value, deriv = (1.0 + z) * e, (z * z * e if with_derivative else None)
+    elif nu == 2.5:
+        z = math.sqrt(5.0) * r
+        e = exp(-z)
+        value = (1.0 + z + z * z / 3.0) * e
+        deriv = (z * z / 3.0) * (1.0 + z) * e if with_derivative else None
+    else:
+        e = exp(-0.5 * r * r)
+        value, deriv = e, (r * r * e if with_derivative else None)
+    return (value, deriv) if with_derivative else value
+
+
+def shape_and_derivative(components, scaled: np.ndarray):
+    """`sum_c w_c k_c(r)` of `r = distance / lengthscale`, and its derivative w.r.t. log(l).
+
+    Args:
+        components: `(smoothness, weight)` pairs, see :data:`COMPONENTS`.
+        scaled: scaled distances.
+    """
+    (nu, w), *rest = components
+    e, de = matern_shape(nu, scaled, with_derivative=True)
+    if w != 1.0:  # a single kernel (weight 1) costs no extra pass over the (K, K) matrix
+        e, de = w * e, w * de
+    for nu, w in rest:
+        ec, dc = matern_shape(nu, scaled, with_derivative=True)
+        e += w * ec
+        de += w * dc
+    return e, de
 
 
 class PolicyDistanceKernel(Kernel):
@@ -76,9 +156,8 @@ class PolicyDistanceKernel(Kernel):
         super().__init__(**kwargs)
         self.kernel_name = kernel
         self.components = COMPONENTS[kernel]
-        self.register_buffer(
-            "distances", as_distance_matrix(distances).to(torch.get_default_dtype())
-        )
+        # Full precision whatever the default dtype: `forward` casts to the length-scale's dtype.
+        self.register_buffer("distances", as_distance_matrix(distances).to(torch.float64))
 
     @property
     def num_policies(self) -> int:
@@ -91,7 +170,11 @@ class PolicyDistanceKernel(Kernel):
 
     def shape_function(self, scaled: torch.Tensor) -> torch.Tensor:
         """The kernel as a function of `distance / lengthscale`."""
-        return sum(w * matern_shape(nu, scaled) for nu, w in self.components)
+        (nu, w), *rest = self.components
+        out = w * matern_shape(nu, scaled)
+        for nu, w in rest:
+            out = out + w * matern_shape(nu, scaled)
+        return out
 
     def forward(self, x1, x2, diag: bool = False, last_dim_is_batch: bool = False, **params):
         if last_dim_is_batch:
@@ -122,3 +205,50 @@ def policy_kernel(
     return ScaleKernel(base, outputscale_prior=outputscale_prior) + ConstantKernel(
         constant_prior=bias_prior
     )
+
+
+def scaled_distance_kernel(
+    distances,
+    kernel: KernelName = "matern12+52",
+    *,
+    outputscale: tuple[float, float] = (0.5, 2.0),
+    lengthscale: tuple[float, float] = (1.0, 2.0),
+) -> ScaleKernel:
+    """`ScaleKernel(PolicyDistanceKernel)` with the built-in kernel's priors and initial values.
+
+    A building block for combined kernels (pass the sum to `kernel=` of
+    :class:`~torchrl_aops.selection.models.gp.PolicyGP` or
+    :class:`~torchrl_aops.ActivePolicySelector`): the length-scale starts at
+    the median distance under an inverse-gamma prior whose mode is
+    `lengthscale[0]` times that median, the output scale at 1 under an
+    inverse-gamma prior of mode `outputscale[0]` (standardised units), the
+    defaults of :class:`~torchrl_aops.selection.models.gp.GPPriors`.
+
+    Args:
+        distances: `(K, K)` policy distances.
+        kernel: the shape, as for :class:`PolicyDistanceKernel`.
+        outputscale: `(mode, alpha)` of the output-scale prior.
+        lengthscale: `(mode relative to the median distance, alpha)` of the
+            length-scale prior.
+
+    Examples:
+        >>> import torch
+        >>> fp = torch.tensor([[0.0, 1.0, 3.0], [1.0, 0.0, 2.0], [3.0, 2.0, 0.0]])
+        >>> steps = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 1.0], [2.0, 1.0, 0.0]])
+        >>> k = scaled_distance_kernel(fp) + scaled_distance_kernel(steps, "matern12")
+        >>> x = torch.arange(3.0).unsqueeze(-1)
+        >>> k(x).to_dense().shape
+        torch.Size([3, 3])
+    """
+    d = as_distance_matrix(distances)
+    median = median_distance(d)
+    base = PolicyDistanceKernel(
+        d,
+        kernel,
+        lengthscale_prior=InverseGammaPrior.from_mode(lengthscale[0] * median, lengthscale[1]),
+    )
+    scaled = ScaleKernel(base, outputscale_prior=InverseGammaPrior.from_mode(*outputscale))
+    with torch.no_grad():
+        base.lengthscale = median
+        scaled.outputscale = 1.0
+    return scaled
