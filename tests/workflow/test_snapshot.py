@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import random_problem
 
@@ -40,4 +41,5 @@ def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
     class EmptyStore:
         observations = []
 
-    assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None
+    with pytest.warns(RuntimeWarning, match="selector.pt is not plain data"):
+        assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None

@@ -42,9 +42,15 @@ def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | Non
     try:
         # Plain data only (the selector's state_dict is tensors, strings, numbers and lists).
         snap = torch.load(path, weights_only=True)
-    except pickle.UnpicklingError:
-        # A snapshot of torchrl_aops < 0.2 pickled the GP priors object: never unpickled,
-        # the selector is rebuilt from the observation log instead.
+    except pickle.UnpicklingError as err:
+        # A snapshot of torchrl_aops < 0.2 pickled the GP priors object (or the file is
+        # damaged): never unpickled, the selector is rebuilt from the observation log.
+        warnings.warn(
+            f"Selector snapshot {path} is not plain data ({' '.join(str(err).split())[:120]}); "
+            f"rebuilding the selector from the log in {getattr(store, 'path', 'the state')}.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
     obs = store.observations
     n = int(snap["observations"])
