@@ -198,28 +198,6 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     assert len({o["id"] for o in after}) == budget and len({o["seed"] for o in after}) == budget
     report = json.loads((out / "report.json").read_text())
     assert report["num_rollouts"] == budget
-    # Episodes killed before their return are replayed with their seeds, so the killed and
-    # resumed run records what an uninterrupted run records (failed before: fresh seeds).
-    # (In a fresh process like the killed one: this test process may have changed torch's
-    # global settings, e.g. its thread count, which changes FQE's last bits.)
-    ref = tmp_path / "uninterrupted"
-    res = subprocess.run(
-        [sys.executable, "-c", "from torchrl_aops.workflow.cli import main; main()"]
-        + _select_args(inputs, ref, budget=budget, env=slow),
-        cwd=ROOT,
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert res.returncode == 0, res.stderr[-3000:]
-
-    def returns(log):
-        return [(o["candidate"], o["seed"], o["value"]) for o in log]
-
-    assert returns(after) == returns(_observations(ref))
-    ref_report = json.loads((ref / "report.json").read_text())
-    assert ref_report["recommendation"] == report["recommendation"]
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
 
 

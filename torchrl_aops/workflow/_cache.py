@@ -27,9 +27,9 @@ def _dataset_tag(dataset: Any) -> str:
     key = getattr(dataset, "cache_key", None)  # a workflow.datasets.DatasetSource
     if isinstance(key, str):
         return key
-    if isinstance(dataset, (str, os.PathLike)):
-        return str(Path(dataset).expanduser().absolute())
-    return f"{type(dataset).__name__}[{len(dataset)}]"
+    from .dataset import dataset_id
+
+    return dataset_id(dataset)  # the content, as `select` keys it: the commands share caches
 
 
 def _read_cache(path: Path, read: Any) -> Any:

@@ -19,15 +19,13 @@ A run killed at any point resumes with `resume=True`: the selector is
 restored from its last snapshot (not rebuilt by replaying every return, which
 would refit its hyper-parameters differently) and only the returns recorded
 after the snapshot are replayed; episodes that were running when the process
-died are played again with the seeds they had (the `n`-th episode drawn
-always gets episode seed `n`), so the log ends with exactly `budget` returns,
-none lost or counted twice, and with one worker a killed and resumed run
-records the same returns as an uninterrupted one.
+died are played again with fresh seeds (reserved in the store, which operator
+`suggest` calls share), so the log ends with exactly `budget` returns, none
+lost or counted twice.
 """
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import sys
@@ -409,6 +407,7 @@ def select_checkpoints(
 
         t = time.perf_counter()
         say(f"FQE of {len(ids)} candidates")
+        cache_tag = dataset.cache_key if isinstance(dataset, DatasetSource) else data_id
         ope, ope_err = compute_fqe(
             ids,
             policies,
@@ -418,13 +417,13 @@ def select_checkpoints(
             seed=seed,
             fqe_kwargs=fqe_kwargs,
             progress=progress,
-            data_id=data_id,
+            data_id=cache_tag,
         )
         timings["fqe_s"] = time.perf_counter() - t
         t = time.perf_counter()
         say(f"fingerprints of {len(ids)} candidates")
         distances = compute_fingerprints(
-            ids, policies, data, out, num_states=num_states, seed=seed, data_id=data_id
+            ids, policies, data, out, num_states=num_states, seed=seed, data_id=cache_tag
         )
         timings["fingerprint_s"] = time.perf_counter() - t
         if len(ids) > len(old_ids):
@@ -472,16 +471,13 @@ def select_checkpoints(
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
 
-                first, drawn = len(store), itertools.count()
                 run_episodes(
                     runner,
                     policies,
                     budget=budget,
                     done=len(store),
                     choose=lambda pending: selector.suggest(pending=pending),
-                    # The n-th episode drawn gets seed n: recorded + running, so an
-                    # episode killed before its return is replayed with its seed.
-                    next_seed=lambda: episode_seed(seed, first + next(drawn)),
+                    next_seed=lambda: episode_seed(seed, store.reserve_seeds(1)[0]),
                     record=record,
                     stop=lambda: stopped,
                 )
