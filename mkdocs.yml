@@ -56,6 +56,8 @@ nav:
       - Sweeps and clusters: scale.md
       - MCAP logs and recordings: mcap.md
       - Operator in the loop: operators.md
+      - Trust model: security.md
+      - Reproducibility: reproducibility.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

@@ -221,7 +221,7 @@ def run_main_job(
     out_dir.mkdir(parents=True, exist_ok=True)
 
     say(f"zoo {ZOO_NAME!r}{' (fast)' if fast else ''}: loading, or building on first run")
-    zoo = get_zoo(ZOO_NAME, zoo_dir, fast=fast, log=say)
+    zoo = get_zoo(ZOO_NAME, zoo_dir, fast=fast, log=say, progress=progress)
     timings["zoo_s"] = time.perf_counter() - t0
     k = len(zoo.policies)
     say(
@@ -393,6 +393,10 @@ def run_main_job(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; see the module docstring."""
+    import warnings
+
+    # dm_control imports glfw, which warns when there is no display; nothing is rendered.
+    warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
     p = argparse.ArgumentParser(
         prog="python -m torchrl_aops.integrations.main_job",
         description="A-OPS end to end on the cartpole swingup policy zoo (no user data needed).",

@@ -218,3 +218,39 @@ def test_threads_refill_a_free_worker_before_a_slow_episode_ends():
             consumed.append((i, res.seed))
     assert consumed[-1] == (0, 100)
     assert drawn_after == [0, 1, 2, 3, 4]
+
+
+def test_evaluator_adapter_is_pinned_to_the_torchrl_range_it_was_checked_on():
+    """The one adapter to Evaluator internals: fail loudly when TorchRL moves them."""
+    import tomllib
+    from pathlib import Path
+
+    import torchrl
+    from packaging.version import Version
+    from torchrl.collectors import Evaluator
+
+    from torchrl_aops.workflow import rollouts
+
+    low, high = rollouts.EVALUATOR_CHECKED_TORCHRL
+    assert Version(low) <= Version(torchrl.__version__.split("+")[0]) < Version(high)
+    pyproject = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())
+    assert f"torchrl>={low},<{high}" in pyproject["project"]["dependencies"]
+    env = GymEnv("CartPole-v1")
+    evaluator = Evaluator(env, RandomPolicyForTest(env), num_trajectories=1, max_steps=5)
+    try:
+        collector = rollouts._evaluator_collector(evaluator, build=True)
+        assert callable(collector.set_seed)
+    finally:
+        evaluator.shutdown()
+
+    class Moved:
+        _backend = object()
+
+    with pytest.raises(RuntimeError, match=r"checked on torchrl >=0\.14,<0\.16"):
+        rollouts._evaluator_collector(Moved(), build=True)
+
+
+def RandomPolicyForTest(env):
+    from torchrl.envs.utils import RandomPolicy
+
+    return RandomPolicy(env.action_spec)

@@ -388,3 +388,38 @@ def test_real_selector_replay(tmp_path):
         )
         assert store.replay(replayed) == 4
         assert replayed.history == live.history
+
+
+def test_import_works_without_fcntl_and_the_store_says_why(tmp_path):
+    # Failed before the fix: `import torchrl_aops` raised ImportError where fcntl is missing.
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['fcntl'] = None\n"
+        "import torchrl_aops, torchrl_aops.workflow.pipeline\n"
+        "from torchrl_aops.workflow.store import SelectionStore\n"
+        "try:\n"
+        f"    SelectionStore({str(tmp_path / 'state.json')!r})\n"
+        "except RuntimeError as err:\n"
+        "    print('REFUSED', err)\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "REFUSED" in res.stdout and "fcntl.flock" in res.stdout
+
+
+def test_state_files_get_the_permissions_of_the_umask(tmp_path):
+    # Failed before the atomic writer's fix: state.json was created 0600 whatever the umask.
+    import os
+    import stat
+
+    from torchrl_aops.workflow.store import SelectionStore
+
+    old = os.umask(0o022)
+    try:
+        with SelectionStore(tmp_path / "state.json") as store:
+            store.add_candidates([{"id": "a"}])
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE((tmp_path / "state.json").stat().st_mode) == 0o644

@@ -9,56 +9,53 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from .dataset import load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 
 FQE_FILE = "fqe.json"
 FINGERPRINT_FILE = "fingerprints.pt"
 
 
-def load_dataset(dataset: Any) -> Any:
-    """The offline data: a `ReplayBuffer` or TensorDict as is, or a directory from `rb.dumps(dir)`.
-
-    Raises:
-        ValueError: the directory is not a dumped replay buffer.
-    """
-    if not isinstance(dataset, (str, os.PathLike)):
-        return dataset
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-
-    path = Path(dataset).expanduser()
-    meta = path / "storage" / "meta.json"
-    if not (path / "buffer_metadata.json").is_file() or not meta.is_file():
-        raise ValueError(
-            f"Expected `dataset` {str(path)!r} to be a replay buffer directory written by "
-            "`rb.dumps(dir)` (with buffer_metadata.json and storage/meta.json); it is not."
-        )
-    max_size = int(json.loads(meta.read_text())["shape"][0])
-    rb = ReplayBuffer(storage=LazyTensorStorage(max_size))
-    rb.loads(path)
-    if len(rb) == 0:
-        raise ValueError(f"Expected transitions in `dataset` {str(path)!r}, got an empty buffer.")
-    return rb
-
-
 def _dataset_tag(dataset: Any) -> str:
     key = getattr(dataset, "cache_key", None)  # a workflow.datasets.DatasetSource
     if isinstance(key, str):
         return key
-    if isinstance(dataset, (str, os.PathLike)):
-        return str(Path(dataset).expanduser().absolute())
-    return f"{type(dataset).__name__}[{len(dataset)}]"
+    from .dataset import dataset_id
+
+    return dataset_id(dataset)  # the content, as `select` keys it: the commands share caches
 
 
-def _materialize(dataset: Any) -> Any:
+def _read_cache(path: Path, read: Any) -> Any:
+    """A cache file's content, or `None` (with a warning naming it) when it is unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        stored = read(path)
+        if not isinstance(stored, dict):
+            raise ValueError(f"expected a mapping, got {type(stored).__name__}")
+        return stored
+    except Exception as err:  # any damage: the cache is rebuilt from the inputs
+        warnings.warn(
+            f"Cache {path} is unreadable ({' '.join(str(err).split())[:200]}); rebuilding it.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return None
+
+
+def _materialize(dataset: Any, trust_pickles: bool = False) -> Any:
     from .datasets import DatasetSource
 
-    return dataset.load() if isinstance(dataset, DatasetSource) else load_dataset(dataset)
+    if isinstance(dataset, DatasetSource):
+        return dataset.load()
+    return load_dataset(dataset, trust_pickles=trust_pickles)
 
 
 def _key(payload: Mapping[str, Any]) -> str:
@@ -80,11 +77,15 @@ def compute_fqe(
     seed: int = 0,
     fqe_kwargs: Mapping[str, Any] | None = None,
     progress: bool = False,
+    data_id: str | None = None,
+    trust_pickles: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """FQE value and standard error of each candidate, cached in `out_dir/fqe.json`.
 
     Only candidates missing from the cache (for the same dataset, `gamma`,
-    `seed` and `fqe_kwargs`) are evaluated.
+    `seed` and `fqe_kwargs`) are evaluated. `data_id` identifies the data in
+    the cache key (:func:`dataset_id`; the path, or the type and length, when
+    `None`). An unreadable cache is rebuilt.
 
     Returns:
         `(values, stderrs)`, `(K,)` float64 each, in the order of `ids`.
@@ -93,17 +94,21 @@ def compute_fqe(
 
     kwargs = dict(fqe_kwargs or {})
     path = Path(out_dir) / FQE_FILE
-    key = _key({"gamma": gamma, "seed": seed, "fqe": kwargs, "data": _dataset_tag(dataset)})
+    tag = data_id if data_id is not None else _dataset_tag(dataset)
+    key = _key({"gamma": gamma, "seed": seed, "fqe": kwargs, "data": tag})
     cache: dict[str, Any] = {}
-    if path.is_file():
-        stored = json.loads(path.read_text())
-        if stored.get("key") == key:
-            cache = stored["values"]
+    stored = _read_cache(path, lambda p: json.loads(p.read_text()))
+    if stored is not None and stored.get("key") == key and isinstance(stored.get("values"), dict):
+        cache = {
+            c: v
+            for c, v in stored["values"].items()
+            if isinstance(v, dict) and {"value", "stderr"} <= set(v)
+        }
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
         kwargs.setdefault("progress", progress)
         result = FQE([policies[i] for i in todo], gamma=gamma, seed=seed, **kwargs).fit(
-            _materialize(dataset)
+            _materialize(dataset, trust_pickles)
         )
         for j, i in enumerate(todo):
             cache[ids[i]] = {
@@ -126,21 +131,23 @@ def compute_fingerprints(
     *,
     num_states: int = 1000,
     seed: int = 0,
+    data_id: str | None = None,
+    trust_pickles: bool = False,
 ) -> torch.Tensor:
     """`(K, K)` action distances of the candidates; actions cached in `out_dir/fingerprints.pt`."""
     from ..offline.fingerprint import PolicyFingerprint
 
     path = Path(out_dir) / FINGERPRINT_FILE
-    key = _key({"num_states": num_states, "seed": seed, "data": _dataset_tag(dataset)})
+    tag = data_id if data_id is not None else _dataset_tag(dataset)
+    key = _key({"num_states": num_states, "seed": seed, "data": tag})
     cache: dict[str, torch.Tensor] = {}
-    if path.is_file():
-        stored = torch.load(path, weights_only=True)
-        if stored.get("key") == key:
-            cache = dict(stored["actions"])
+    stored = _read_cache(path, lambda p: torch.load(p, weights_only=True))
+    if stored is not None and stored.get("key") == key and isinstance(stored.get("actions"), dict):
+        cache = {c: a for c, a in stored["actions"].items() if isinstance(a, torch.Tensor)}
     fp = PolicyFingerprint(num_states=num_states, seed=seed)
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        fp.fit(_materialize(dataset))
+        fp.fit(_materialize(dataset, trust_pickles))
         actions = fp([policies[i] for i in todo])
         for j, i in enumerate(todo):
             cache[ids[i]] = actions[j].clone()

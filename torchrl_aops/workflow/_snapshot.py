@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pickle
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -41,9 +42,15 @@ def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | Non
     try:
         # Plain data only (the selector's state_dict is tensors, strings, numbers and lists).
         snap = torch.load(path, weights_only=True)
-    except pickle.UnpicklingError:
-        # A snapshot of torchrl_aops < 0.2 pickled the GP priors object: never unpickled,
-        # the selector is rebuilt from the observation log instead.
+    except pickle.UnpicklingError as err:
+        # A snapshot of torchrl_aops < 0.2 pickled the GP priors object (or the file is
+        # damaged): never unpickled, the selector is rebuilt from the observation log.
+        warnings.warn(
+            f"Selector snapshot {path} is not plain data ({' '.join(str(err).split())[:120]}); "
+            f"rebuilding the selector from the log in {getattr(store, 'path', 'the state')}.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
         return None
     obs = store.observations
     n = int(snap["observations"])
@@ -63,7 +70,19 @@ def open_selector(
     records = list(store.candidates)
     distances = store.distances
     ids = [r["id"] for r in records]
-    snap = _read_snapshot(out_dir, store)
+    try:
+        snap = _read_snapshot(out_dir, store)
+        if snap is not None and not isinstance(snap.get("state_dict"), Mapping):
+            raise ValueError("no selector state in it")
+    except Exception as err:  # a damaged snapshot: the log in the state file is the truth
+        warnings.warn(
+            f"Selector snapshot {out_dir / SNAPSHOT_FILE} is unreadable "
+            f"({' '.join(str(err).split())[:200]}); rebuilding the selector from the log in "
+            f"{store.path}.",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        snap = None
     k0 = len(records)
     if snap is not None:
         names = list(snap["state_dict"]["names"])

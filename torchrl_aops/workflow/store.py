@@ -46,7 +46,6 @@ output directory belongs on the driver's local disk.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import io
 import json
@@ -54,6 +53,7 @@ import math
 import os
 import socket
 import sqlite3
+import sys
 import threading
 import uuid
 from collections.abc import Iterable, Mapping, Sequence
@@ -238,8 +238,22 @@ def _read_legacy(path: Path) -> dict[str, Any]:
     return state
 
 
+def _fcntl() -> Any:
+    """`fcntl`, imported when a store opens (so `import torchrl_aops` works everywhere)."""
+    try:
+        import fcntl
+    except ImportError:
+        raise RuntimeError(
+            "SelectionStore locks its state file with fcntl.flock, which this platform "
+            f"({sys.platform}) lacks; run the selection under Linux or macOS (on Windows: WSL). "
+            "The selector itself (torchrl_aops.ActivePolicySelector) works without it."
+        ) from None
+    return fcntl
+
+
 def _flock(lock_path: Path, target: Path) -> int:
     """Take the exclusive lock of `target` on `lock_path`; its file descriptor."""
+    fcntl = _fcntl()
     fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -266,6 +280,7 @@ def _flock(lock_path: Path, target: Path) -> int:
 
 
 def _unlock(fd: int) -> None:
+    fcntl = _fcntl()
     try:
         os.ftruncate(fd, 0)
         fcntl.flock(fd, fcntl.LOCK_UN)
@@ -779,6 +794,34 @@ class SelectionStore:
             old = self._distances_file
             self._distances_file, self._distances = info, d.clone()
             if old is not None and old["file"] != info["file"]:
+                self.path.with_name(old["file"]).unlink(missing_ok=True)
+
+    def clear(self) -> None:
+        """Forget the candidates, distances and configuration of a state with no returns.
+
+        For restarting in place a run that failed before its first return.
+
+        Raises:
+            ValueError: the log holds returns (they are never dropped).
+        """
+        with self._mutex:
+            self._check_open()
+            if self._observations:
+                raise ValueError(
+                    f"Expected no returns in {self.path} to clear it, got "
+                    f"{len(self._observations)}; returns are never dropped."
+                )
+            self._commit(
+                [
+                    ("DELETE FROM candidates", ()),
+                    self._set_meta("config", {}),
+                    self._set_meta("distances_file", None),
+                ]
+            )
+            old = self._distances_file
+            self._config, self._candidates, self._cand_index = {}, [], {}
+            self._distances_file, self._distances = None, None
+            if old is not None:
                 self.path.with_name(old["file"]).unlink(missing_ok=True)
 
     # ---------------------------------------------------------------- config
