@@ -87,10 +87,18 @@ def _env() -> dict[str, str]:
     return {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": path}
 
 
+def has_run_state(out: Path) -> bool:
+    from torchrl_aops.workflow.store import has_run_state as has
+
+    return has(out)
+
+
 def _log(out: Path) -> list[dict]:
+    from torchrl_aops.workflow.store import STATE_FILE, StateCorruptError, read_state
+
     try:
-        return json.loads((out / "state.json").read_text())["observations"]
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
+        return read_state(out / STATE_FILE)["observations"]
+    except (FileNotFoundError, StateCorruptError, KeyError):
         return []
 
 
@@ -101,7 +109,7 @@ def _phase(out: Path) -> str:
         return "episodes"  # before the first return, after the offline steps
     if (out / "fqe.json").exists():
         return "fingerprints"
-    if (out / "state.json").exists():
+    if has_run_state(out):
         return "fqe"
     return "start-up"
 
@@ -151,7 +159,7 @@ def main(argv: list[str] | None = None) -> None:
         kills = 0
         while kills < args.kills:
             out = outs[-1]
-            extra = ["--resume"] if (out / "state.json").exists() else []
+            extra = ["--resume"] if has_run_state(out) else []
             proc = subprocess.Popen(
                 _cmd(_args(tmp, out, args.budget) + extra),
                 cwd=ROOT,
@@ -177,7 +185,7 @@ def main(argv: list[str] | None = None) -> None:
         doubled = 0
         equal = {"recommendation": 0, "returns": 0, "posterior": 0}
         for out in outs:
-            extra = ["--resume"] if (out / "state.json").exists() else []
+            extra = ["--resume"] if has_run_state(out) else []
             final = subprocess.run(
                 _cmd(_args(tmp, out, args.budget) + extra),
                 cwd=ROOT,

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow import operator
 from torchrl_aops.workflow.cli import app
-from torchrl_aops.workflow.store import SelectionStore, StateLockedError
+from torchrl_aops.workflow.store import SelectionStore, StateLockedError, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -57,7 +57,7 @@ def prepared(tmp_path_factory):
     write_dataset(root / "data", frames=300)
     res = CliRunner().invoke(app, _select(root, root / "base", 0))
     assert res.exit_code == 0, res.output
-    with SelectionStore(root / "base" / "state.json") as store:
+    with SelectionStore(root / "base" / "state.db") as store:
         assert len(store) == 0 and store.distances is not None
     return root
 
@@ -72,7 +72,10 @@ def out(prepared, tmp_path):
 
 
 def _state(out: Path) -> dict:
-    return json.loads((out / "state.json").read_text())
+    """The whole recorded state, comparable with `==` (distances as lists)."""
+    state = read_state(out / "state.db")
+    d = state.pop("distances")
+    return {**state, "distances": None if d is None else d.tolist()}
 
 
 def fake_return(candidate: str, seed: int) -> float:
@@ -95,7 +98,7 @@ def test_suggest_reserves_distinct_slots(out):
 
 def test_observe_is_idempotent_and_refusals_change_nothing(out):
     (slot,) = operator.suggest(out)
-    before = (out / "state.json").read_bytes()
+    before = _state(out)
     bad = [
         (dict(candidate="nope", value=1.0, seed=slot.seed), "Unknown candidate 'nope'"),
         (dict(candidate=slot.candidate, value=math.nan, seed=slot.seed), "finite, got nan"),
@@ -106,7 +109,7 @@ def test_observe_is_idempotent_and_refusals_change_nothing(out):
     for kwargs, match in bad:
         with pytest.raises(ValueError, match=match):
             operator.observe(out, **kwargs)
-    assert (out / "state.json").read_bytes() == before
+    assert _state(out) == before
     o1 = operator.observe(out, slot.candidate, -141.7, seed=slot.seed)
     o2 = operator.observe(out, slot.candidate, -141.7, seed=slot.seed)  # retry
     assert o1.id == o2.id == slot.observation_id
@@ -124,7 +127,7 @@ def test_observe_is_idempotent_and_refusals_change_nothing(out):
 
 
 def test_lock_is_waited_for_then_refused(out):
-    with SelectionStore(out / "state.json"):
+    with SelectionStore(out / "state.db"):
         t = time.perf_counter()
         with pytest.raises(StateLockedError):
             operator.status(out, timeout=0.3)
@@ -195,7 +198,7 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     slot = operator.suggest(out)[0].to_dict()
     value = fake_return(slot["candidate"], slot["seed"])
     args = ["observe", str(out), slot["candidate"], str(value), "--seed", str(slot["seed"])]
-    with SelectionStore(out / "state.json"):
+    with SelectionStore(out / "state.db"):
         proc = subprocess.Popen(_cli(*args), env=ENV, stderr=subprocess.DEVNULL)
         time.sleep(3.0)  # imported and polling the lock
         os.kill(proc.pid, signal.SIGKILL)
@@ -206,7 +209,7 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     assert CliRunner().invoke(app, args).exit_code == 0
     recorded[f"episode-{slot['seed']}"] = value
     # refusals: one clear line, exit code 2, nothing changed
-    before = (out / "state.json").read_bytes()
+    before = _state(out)
     for bad in (
         ["nope", "1.0", "--seed", "0"],
         [slot["candidate"], "nan", "--seed", "0"],
@@ -214,7 +217,7 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     ):
         res = CliRunner().invoke(app, ["observe", str(out), *bad])
         assert res.exit_code == 2 and len(res.stderr.strip().splitlines()) == 1, res.output
-    assert (out / "state.json").read_bytes() == before
+    assert _state(out) == before
 
     res = CliRunner().invoke(app, ["status", str(out), "--json"])
     st = json.loads(res.stdout)

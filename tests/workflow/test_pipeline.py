@@ -10,7 +10,7 @@ from aops_helpers import FAST_FQE, write_checkpoints, write_corrupt_checkpoint, 
 
 from torchrl_aops import fqe as fqe_module
 from torchrl_aops.workflow.pipeline import load_selector, select_checkpoints
-from torchrl_aops.workflow.store import SelectionStore
+from torchrl_aops.workflow.store import SelectionStore, read_state
 
 torch.set_num_threads(1)
 FACTORY = "tests/aops_helpers.py:make_policy"
@@ -108,7 +108,7 @@ def test_resume_refuses_settings_that_change_what_returns_mean(inputs, tmp_path)
     # mixed into the old run; a lower budget reported "budget 1" beside 3 rollouts.
     out = tmp_path / "out"
     _select(inputs, out, budget=3)
-    before = (out / "state.json").read_bytes()
+    before = _plain_state(out)
     other = tmp_path / "other_data"
     write_dataset(other, frames=300, seed=1)
     with pytest.raises(ValueError, match="Expected dataset content of the resumed run"):
@@ -119,7 +119,7 @@ def test_resume_refuses_settings_that_change_what_returns_mean(inputs, tmp_path)
         _select(inputs, out, budget=4, fqe_kwargs={**FAST_FQE, "num_steps": 151}, resume=True)
     with pytest.raises(ValueError, match="`budget` of the resumed run to be at least the 3"):
         _select(inputs, out, budget=1, resume=True)
-    assert (out / "state.json").read_bytes() == before  # refused calls changed nothing
+    assert _plain_state(out) == before  # refused calls changed nothing
     # The same data under another path is the same dataset: the resume goes on.
     import shutil
 
@@ -235,3 +235,10 @@ def test_a_real_run_leaves_every_input_file_unchanged(inputs, tmp_path):
     before = snapshot(inputs / "ckpt") | snapshot(inputs / "data")
     _select(inputs, tmp_path / "out", budget=3)
     assert snapshot(inputs / "ckpt") | snapshot(inputs / "data") == before
+
+
+def _plain_state(out):
+    """The whole recorded state, comparable with `==` (distances as lists)."""
+    state = read_state(out / "state.db")
+    d = state.pop("distances")
+    return {**state, "distances": None if d is None else d.tolist()}

@@ -22,7 +22,7 @@ Examples:
     >>> import tempfile, torch
     >>> from torchrl_aops.workflow.store import SelectionStore
     >>> d = tempfile.mkdtemp()
-    >>> with SelectionStore(f"{d}/state.json", config={"seed": 0}) as s:
+    >>> with SelectionStore(f"{d}/state.db", config={"seed": 0}) as s:
     ...     _ = s.add_candidates([{"id": "a", "ope": 1.0}, {"id": "b", "ope": 2.0}])
     ...     s.set_distances(torch.tensor([[0.0, 1.0], [1.0, 0.0]]))
     >>> (slot,) = suggest(d)
@@ -43,7 +43,14 @@ from typing import Any
 
 from ._snapshot import open_selector, save_snapshot
 from .loop import episode_seed
-from .store import Observation, SelectionStore, StateLockedError
+from .store import (
+    STATE_FILE,
+    Observation,
+    SelectionStore,
+    StateLockedError,
+    has_run_state,
+    open_run_store,
+)
 
 __all__ = [
     "OperatorStatus",
@@ -52,8 +59,6 @@ __all__ = [
     "status",
     "suggest",
 ]
-
-STATE_FILE = "state.json"
 
 
 @dataclass(frozen=True)
@@ -115,8 +120,9 @@ class OperatorStatus:
 
 
 def _state_path(out: str | os.PathLike) -> Path:
-    path = Path(out).expanduser().absolute() / STATE_FILE
-    if not path.is_file():
+    out = Path(out).expanduser().absolute()
+    path = out / STATE_FILE
+    if not has_run_state(out):
         raise ValueError(
             f"Expected a selection state at {str(path)!r}; prepare it with "
             "`torchrl-aops select ... --budget 0 --out OUT` first."
@@ -130,7 +136,7 @@ def _open(out: str | os.PathLike, timeout: float) -> SelectionStore:
     delay = 0.01
     while True:
         try:
-            return SelectionStore(path)
+            return open_run_store(path.parent)
         except StateLockedError:
             if time.monotonic() >= deadline:
                 raise

@@ -53,7 +53,7 @@ from .factories import resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
-from .store import SelectionStore
+from .store import LEGACY_STATE_FILE, STATE_FILE, has_run_state, open_run_store
 
 __all__ = [
     "LoadedRun",
@@ -64,17 +64,8 @@ __all__ = [
     "select_checkpoints",
 ]
 
-STATE_FILE = "state.db"
-LEGACY_STATE_FILE = "state.json"  # torchrl_aops 0.1; migrated to STATE_FILE on resume
-
-
-def _has_state(out: Path) -> bool:
-    return (out / STATE_FILE).is_file() or (out / LEGACY_STATE_FILE).is_file()
-
-
-def _open_store(out: Path) -> SelectionStore:
-    """The run's store, migrating a 0.1 `state.json` into `state.db` the first time."""
-    return SelectionStore(out / STATE_FILE, migrate_from=out / LEGACY_STATE_FILE)
+_has_state = has_run_state
+_open_store = open_run_store
 
 
 @dataclass

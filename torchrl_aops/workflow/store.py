@@ -67,7 +67,20 @@ import torch
 
 from .files import atomic_write_bytes
 
-__all__ = ["Observation", "SelectionStore", "StateCorruptError", "StateLockedError", "read_state"]
+__all__ = [
+    "LEGACY_STATE_FILE",
+    "STATE_FILE",
+    "Observation",
+    "SelectionStore",
+    "StateCorruptError",
+    "StateLockedError",
+    "has_run_state",
+    "open_run_store",
+    "read_state",
+]
+
+STATE_FILE = "state.db"  # the state of a run, inside its output directory
+LEGACY_STATE_FILE = "state.json"  # torchrl_aops 0.1; migrated to STATE_FILE when opened
 
 FORMAT = "torchrl_aops.selection_state"
 FORMAT_VERSION = 2
@@ -84,6 +97,7 @@ CREATE TABLE IF NOT EXISTS observations (
     idx INTEGER NOT NULL, value REAL NOT NULL, seed INTEGER, timestamp TEXT NOT NULL,
     info TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS reservations (seed INTEGER PRIMARY KEY, record TEXT NOT NULL);
 """
 
 
@@ -870,28 +884,33 @@ class SelectionStore:
         with self._mutex:
             self._check_open()
             idx = self.index(candidate)
-            seed = int(self._state.get("next_seed", 0))
+            seed = self._next_seed
             record = {
-                "candidate": self._state["candidates"][idx]["id"],
+                "candidate": self._candidates[idx]["id"],
                 "index": idx,
                 "seed": seed,
                 "timestamp": _now(),
                 "info": _encode(dict(info or {})),
             }
-            self._state["next_seed"] = seed + 1
-            self._state.setdefault("reservations", []).append(record)
-            try:
-                self._write()
-            except BaseException:
-                self._state["reservations"].pop()
-                self._state["next_seed"] = seed
-                raise
+            self._commit(
+                [
+                    self._set_meta("next_seed", seed + 1),
+                    (
+                        "INSERT INTO reservations (seed, record) VALUES (?, ?)",
+                        (seed, _dumps(record)),
+                    ),
+                ]
+            )
+            self._next_seed = seed + 1
             return dict(record)
 
     @property
     def reservations(self) -> tuple[dict[str, Any], ...]:
         """Every reservation made by :meth:`reserve`, in order (copies)."""
-        return tuple(dict(r) for r in self._state.get("reservations", []))
+        with self._mutex:
+            conn = self._check_open()
+            rows = conn.execute("SELECT record FROM reservations ORDER BY seed").fetchall()
+        return tuple(json.loads(r) for (r,) in rows)
 
     def pending_reservations(self, seed_of: Any = None) -> tuple[dict[str, Any], ...]:
         """Reservations without an observation of their seed yet.
@@ -900,7 +919,7 @@ class SelectionStore:
             seed_of: maps a reservation's seed to the seed its observation is
                 recorded with (identity if `None`).
         """
-        observed = {o["seed"] for o in self._state["observations"]}
+        observed = {o.seed for o in self._observations}
         fn = seed_of or (lambda s: s)
         return tuple(r for r in self.reservations if fn(r["seed"]) not in observed)
 
@@ -1010,3 +1029,15 @@ class SelectionStore:
         for record in records:
             selector.observe(record.index, record.value)
         return len(records)
+
+
+def has_run_state(out_dir: str | os.PathLike) -> bool:
+    """Whether the output directory `out_dir` holds a run's state (either format)."""
+    out = Path(out_dir)
+    return (out / STATE_FILE).is_file() or (out / LEGACY_STATE_FILE).is_file()
+
+
+def open_run_store(out_dir: str | os.PathLike) -> SelectionStore:
+    """The store of the run in `out_dir`, migrating a 0.1 `state.json` the first time."""
+    out = Path(out_dir)
+    return SelectionStore(out / STATE_FILE, migrate_from=out / LEGACY_STATE_FILE)
