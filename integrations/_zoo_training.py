@@ -334,20 +334,26 @@ def true_values_dmc(
     max_steps: int,
     gamma: float,
     seed: int,
+    paired: bool = False,
 ) -> np.ndarray:
     """Discounted returns `(K, episodes)` of each policy on raw dm-control cartpole swingup.
 
     Every policy runs on its own `episodes` raw `dm_control` environments, all
     stepped in lockstep, so each step is one batched call per policy. The
     observation is `concat(position, velocity)` in float32, as
-    `CatTensors` + `DoubleToFloat` give through TorchRL.
+    `CatTensors` + `DoubleToFloat` give through TorchRL. Episode `e` of policy
+    `i` runs on the task seeded `seed + 1000 i + e`, or `seed + e` for every
+    policy with `paired=True` (the same initial states for all candidates, so
+    differences between them are not noise of the draw).
     """
     from dm_control import suite
 
     k = len(policies)
     envs = [
         [
-            suite.load("cartpole", "swingup", task_kwargs={"random": seed + 1000 * i + e})
+            suite.load(
+                "cartpole", "swingup", task_kwargs={"random": seed + (0 if paired else 1000 * i) + e}
+            )
             for e in range(episodes)
         ]
         for i in range(k)

@@ -50,8 +50,11 @@ from torch import nn
 
 from . import _zoo_training as _t
 
-ZooName = Literal["cartpole_swingup", "cartpole_v1"]
-ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
+ZooName = Literal["cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline"]
+# "cartpole_swingup_offline": candidates trained offline on one dataset, see
+# :mod:`torchrl_aops.integrations.offline_zoo` (built, loaded and cached through the same calls).
+ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline")
+_OFFLINE = "cartpole_swingup_offline"
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
 GAMMA = 0.99
 _FORMAT_VERSION = 1
@@ -68,8 +71,8 @@ __all__ = [
     "make_policy",
 ]
 
-_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4}
-_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500}
+_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5}
+_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500, _OFFLINE: 1000}
 
 _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
     ("cartpole_swingup", False): _t.TrainConfig(
@@ -177,7 +180,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     )
 
     _check_name(name)
-    if name == "cartpole_swingup":
+    if name in ("cartpole_swingup", _OFFLINE):
         base = DMControlEnv("cartpole", "swingup")
         transform = Compose(
             CatTensors(["position", "velocity"], "observation"),
@@ -255,6 +258,9 @@ class Zoo:
         gamma: the discount.
         path: the directory the zoo was loaded from.
         info: the rest of ``zoo.json`` (build settings, timings, versions).
+        episode_returns: `(K, E)` float64 discounted return of every true-value
+            episode, where the zoo stores them (the offline zoo: episode `e`
+            of every policy starts from the same seeded state), else None.
     """
 
     name: str
@@ -267,6 +273,7 @@ class Zoo:
     gamma: float
     path: Path
     info: dict[str, Any] = field(default_factory=dict)
+    episode_returns: torch.Tensor | None = None
 
     def make_env(self, *, seed: int = 0):
         """The zoo's TorchRL environment (episode cap as in the build)."""
@@ -366,6 +373,10 @@ def build_zoo(
         The built :class:`Zoo`, loaded back from ``out_dir``.
     """
     _check_name(name)
+    if name == _OFFLINE:
+        from .offline_zoo import build_offline_zoo
+
+        return build_offline_zoo(out_dir, seed=seed, fast=fast, log=log)
     cfg = _BUILD_CONFIGS[(name, bool(fast))]
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(name)
     say = log or (lambda msg: None)
@@ -513,6 +524,10 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     _check_name(name)
+    if name == _OFFLINE:
+        from .offline_zoo import load_offline_zoo
+
+        return load_offline_zoo(dir)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     meta_file = path / "zoo.json"
     if not meta_file.is_file():
@@ -563,6 +578,10 @@ def get_zoo(
     A cached zoo built with another seed or other build settings (``fast``, or
     a newer version of this module's budgets) is rebuilt.
     """
+    if _check_name(name) == _OFFLINE:
+        from .offline_zoo import get_offline_zoo
+
+        return get_offline_zoo(dir, seed=seed, fast=fast, rebuild=rebuild, log=log)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_zoo(name, path)

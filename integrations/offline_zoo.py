@@ -1,0 +1,438 @@
+"""An offline-trained policy zoo with ground truth: where the off-policy estimate lies.
+
+The zoos of :mod:`torchrl_aops.integrations.zoo` hold snapshots of online
+training runs, where FQE ranks the candidates well. In the setting of the
+A-OPS paper the candidates are trained *offline*, on one fixed dataset, by
+algorithms and hyper-parameters some of which leave the data; FQE, fitted on
+the same data, then rates the drifted policies far above their worth. This
+zoo (``"cartpole_swingup_offline"``) is that setting on dm-control cartpole
+swingup (episodes capped at 500 steps):
+
+- **dataset**: episodes of a mediocre behaviour policy, a per-episode mixture
+  of a good and a poor snapshot of the ``"cartpole_swingup"`` zoo (built or
+  loaded from the cache), each with Gaussian action noise;
+- **candidates**: trained only on that dataset with TorchRL's loss modules,
+  :class:`torchrl.objectives.TD3BCLoss` over a range of its weight `alpha` on
+  the Q term (2.5 is the paper's; the large ones leave the data),
+  :class:`torchrl.objectives.IQLLoss`, and behaviour cloning (squared error
+  to the data's actions), each saved at several gradient steps as a
+  ``torchrl.checkpoint.Checkpoint(policy=actor)`` directory;
+- **true values**: the mean discounted return (``gamma=0.99``) over
+  fixed-seed episodes on the raw simulator, *paired*: every candidate runs
+  from the same initial states, and the per-episode returns are stored, so a
+  benchmark can draw a candidate's episodic returns from them.
+
+A zoo directory holds::
+
+    zoo.json                            # build settings, timings, one entry per candidate
+    true_values.json                    # per candidate: mean, stderr, n_episodes, returns
+    dataset/                            # ReplayBuffer.dumps(): the offline transitions
+    checkpoints/<run>/checkpoint-<step> # torchrl.checkpoint directories, component "policy"
+
+Every candidate is the zoo's deterministic tanh MLP
+(``make_policy({"type": "td3_actor", ...})``), so one policy factory loads
+all of them through :class:`torchrl_aops.workflow.checkpoints.CandidateSet`.
+It is built by :func:`get_offline_zoo` (or ``get_zoo("cartpole_swingup_offline")``)
+and cached under ``$TORCHRL_AOPS_CACHE/zoo/cartpole_swingup_offline``.
+
+Requires the ``envs`` extra (``dm-control``, ``mujoco``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+
+from . import _offline_training as _o
+from . import _zoo_training as _t
+from .zoo import GAMMA, Zoo, default_zoo_dir, get_zoo, make_policy
+
+__all__ = [
+    "OFFLINE_ZOO_NAME",
+    "OfflineZooConfig",
+    "build_offline_zoo",
+    "get_offline_zoo",
+    "load_offline_zoo",
+]
+
+OFFLINE_ZOO_NAME = "cartpole_swingup_offline"
+_FORMAT_VERSION = 1
+_SOURCE_ZOO = "cartpole_swingup"
+
+
+@dataclass(frozen=True)
+class OfflineZooConfig:
+    """Budget of one offline zoo build.
+
+    Attributes:
+        max_steps: episode cap of the dataset and of the true-value episodes.
+        dataset_episodes: behaviour episodes in the dataset.
+        good_fraction: probability that an episode is the good snapshot's.
+        poor_quantile: the poor snapshot is the source snapshot whose true
+            value is nearest `min + poor_quantile * (max - min)`.
+        behaviour_noise: standard deviation of the Gaussian action noise of
+            both behaviours (actions clamped to `[-1, 1]`).
+        hidden: hidden sizes of every actor and critic.
+        steps: gradient steps at which each run is checkpointed (a candidate each).
+        td3bc_alphas: one TD3+BC run per weight of its Q term.
+        iql: one IQL run per `(expectile, temperature)`.
+        bc: whether to add a behaviour-cloning run.
+        batch_size: transitions per gradient step.
+        lr: Adam learning rate.
+        eval_episodes: paired true-value episodes per candidate.
+    """
+
+    max_steps: int = 500
+    dataset_episodes: int = 40
+    good_fraction: float = 0.5
+    poor_quantile: float = 0.3
+    behaviour_noise: float = 0.3
+    hidden: tuple[int, ...] = (64, 64)
+    steps: tuple[int, ...] = (500, 1000, 2000)
+    td3bc_alphas: tuple[float, ...] = (1.0, 2.5, 10.0, 40.0, 200.0, 1000.0)
+    iql: tuple[tuple[float, float], ...] = ((0.7, 3.0),)
+    bc: bool = True
+    batch_size: int = 256
+    lr: float = 3e-4
+    eval_episodes: int = 50
+
+
+_CONFIGS: dict[bool, OfflineZooConfig] = {
+    False: OfflineZooConfig(),
+    True: OfflineZooConfig(
+        max_steps=50,
+        dataset_episodes=4,
+        hidden=(16, 16),
+        steps=(20, 40),
+        td3bc_alphas=(2.5, 1000.0),
+        iql=(),
+        batch_size=32,
+        lr=1e-3,
+        eval_episodes=3,
+    ),
+}
+
+_POLICY_CONFIG = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1}
+
+
+def _policy_config(cfg: OfflineZooConfig) -> dict[str, Any]:
+    return {**_POLICY_CONFIG, "hidden": list(cfg.hidden)}
+
+
+def _behaviour_pair(source: Zoo, cfg: OfflineZooConfig) -> tuple[int, int]:
+    """Indices of the good (best true value) and the poor snapshot of the source zoo."""
+    v = source.true_values
+    good = int(v.argmax())
+    target = v.min() + cfg.poor_quantile * (v.max() - v.min())
+    poor = int((v - target).abs().argmin())
+    return good, poor
+
+
+def _gaussian(policy, sigma: float, gen: torch.Generator):
+    def act(td: TensorDictBase) -> TensorDictBase:
+        a = policy(td).get("action")
+        return td.set("action", (a + sigma * torch.randn(a.shape, generator=gen)).clamp(-1.0, 1.0))
+
+    return act
+
+
+def _train_runs(data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say) -> list[tuple]:
+    """Every run of the sweep: `(run name, loss, options, [(step, actor state)])`."""
+    pconfig = _policy_config(cfg)
+    make_actor = lambda: make_policy(pconfig)  # noqa: E731
+    common = {"steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr}
+    runs = []
+    r = 0
+    if cfg.bc:
+        t = time.perf_counter()
+        snaps = _o.train_bc(data, make_actor, seed=seed + r, **common)
+        runs.append(("bc", "bc", {}, snaps))
+        say(f"{OFFLINE_ZOO_NAME}: trained bc in {time.perf_counter() - t:.1f}s")
+        r += 1
+    for alpha in cfg.td3bc_alphas:
+        t = time.perf_counter()
+        snaps = _o.train_td3bc(
+            data,
+            make_actor,
+            obs_dim=5,
+            action_dim=1,
+            hidden=cfg.hidden,
+            alpha=alpha,
+            gamma=GAMMA,
+            seed=seed + r,
+            **common,
+        )
+        runs.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, snaps))
+        say(f"{OFFLINE_ZOO_NAME}: trained td3bc alpha={alpha:g} in {time.perf_counter() - t:.1f}s")
+        r += 1
+    for expectile, temperature in cfg.iql:
+        t = time.perf_counter()
+        snaps = _o.train_iql(
+            data,
+            obs_dim=5,
+            action_dim=1,
+            hidden=cfg.hidden,
+            expectile=expectile,
+            temperature=temperature,
+            gamma=GAMMA,
+            seed=seed + r,
+            **common,
+        )
+        opts = {"expectile": expectile, "temperature": temperature}
+        runs.append((f"iql_expectile{expectile:g}", "iql", opts, snaps))
+        say(f"{OFFLINE_ZOO_NAME}: trained iql {opts} in {time.perf_counter() - t:.1f}s")
+        r += 1
+    return runs
+
+
+def build_offline_zoo(
+    out_dir: str | os.PathLike | None = None,
+    *,
+    seed: int = 0,
+    fast: bool = False,
+    source: Zoo | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Zoo:
+    """Collect the dataset, train the sweep on it, measure paired true values, save the zoo.
+
+    Args:
+        out_dir: where to write the zoo; default
+            ``default_zoo_dir("cartpole_swingup_offline")``. An existing zoo
+            there is replaced; the write is atomic (a temporary sibling
+            directory renamed at the end).
+        seed: seeds the dataset, the training runs and the evaluation episodes.
+        fast: a tiny build (seconds: 6 candidates, 50-step episodes) for tests.
+        source: the zoo whose snapshots make the behaviour policy; default the
+            cached ``"cartpole_swingup"`` zoo (built if missing), or with
+            ``fast`` a tiny one built in a temporary directory.
+        log: optional callback receiving one line per stage.
+
+    Returns:
+        The built :class:`~torchrl_aops.integrations.zoo.Zoo`, loaded back from
+        ``out_dir`` (its ``episode_returns`` are the paired per-episode returns).
+    """
+    from torchrl.checkpoint import Checkpoint
+
+    cfg = _CONFIGS[bool(fast)]
+    out = Path(out_dir) if out_dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    say = log or (lambda msg: None)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    tmp_source = None
+    if source is None:
+        if fast:
+            tmp_source = Path(tempfile.mkdtemp(prefix=".offline-source-"))
+            source = get_zoo(_SOURCE_ZOO, tmp_source, seed=seed, fast=True)
+        else:
+            source = get_zoo(_SOURCE_ZOO, seed=seed, log=say)
+    try:
+        good, poor = _behaviour_pair(source, cfg)
+        gen = torch.Generator().manual_seed(seed + 7)
+        behaviours = [
+            _gaussian(source.policies[good], cfg.behaviour_noise, gen),
+            _gaussian(source.policies[poor], cfg.behaviour_noise, gen),
+        ]
+        behaviour = {
+            "source_zoo": source.name,
+            "source_seed": source.info.get("seed"),
+            "good": source.policy_names[good],
+            "good_true_value": float(source.true_values[good]),
+            "poor": source.policy_names[poor],
+            "poor_true_value": float(source.true_values[poor]),
+            "good_fraction": cfg.good_fraction,
+            "noise": cfg.behaviour_noise,
+            "source_max_steps": source.info.get("train_config", {}).get("max_steps"),
+        }
+    finally:
+        if tmp_source is not None:
+            shutil.rmtree(tmp_source, ignore_errors=True)
+    timings["source_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    dataset = _t.collect_dataset_dmc(
+        behaviours,
+        episodes=cfg.dataset_episodes,
+        max_steps=cfg.max_steps,
+        seed=seed + 100,
+        weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
+    )
+    timings["dataset_s"] = time.perf_counter() - t
+    data = dataset[:]
+    rewards = data.get(("next", "reward"))
+    say(
+        f"{OFFLINE_ZOO_NAME}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
+        f"(mean reward {float(rewards.mean()):.3f})"
+    )
+
+    t = time.perf_counter()
+    runs = _train_runs(data, cfg, seed, say)
+    timings["train_s"] = time.perf_counter() - t
+    pconfig = _policy_config(cfg)
+    names, states, entries = [], [], []
+    for run, loss, options, snaps in runs:
+        for step, state in snaps:
+            name = f"{run}_step{step:05d}"
+            names.append(name)
+            states.append(state)
+            entries.append(
+                {
+                    "name": name,
+                    "checkpoint": f"checkpoints/{run}/checkpoint-{step:06d}",
+                    "run": run,
+                    "loss": loss,
+                    "options": options,
+                    "step": step,
+                    "config": pconfig,
+                }
+            )
+    policies = []
+    for state in states:
+        p = make_policy(pconfig)
+        p.load_state_dict(state)
+        policies.append(p.eval())
+
+    t = time.perf_counter()
+    returns = _t.true_values_dmc(
+        policies,
+        episodes=cfg.eval_episodes,
+        max_steps=cfg.max_steps,
+        gamma=GAMMA,
+        seed=seed + 10_000,
+        paired=True,
+    )
+    mean, se = _t.summarise(returns)
+    timings["true_values_s"] = time.perf_counter() - t
+    say(
+        f"{OFFLINE_ZOO_NAME}: true values of {len(policies)} policies in "
+        f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
+        f"max stderr {max(se):.3f})"
+    )
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        dataset.dumps(tmp / "dataset")
+        for entry, policy in zip(entries, policies, strict=True):
+            target = tmp / entry["checkpoint"]
+            target.parent.mkdir(parents=True, exist_ok=True)
+            Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
+        timings["total_s"] = time.perf_counter() - t0
+        meta = {
+            "format_version": _FORMAT_VERSION,
+            "name": OFFLINE_ZOO_NAME,
+            "gamma": GAMMA,
+            "seed": seed,
+            "fast": bool(fast),
+            "build_config": json.loads(json.dumps(asdict(cfg))),
+            "train_config": {"max_steps": cfg.max_steps},
+            "behaviour": behaviour,
+            "dataset": {"dir": "dataset", "size": len(dataset)},
+            "policies": entries,
+            "timings": timings,
+        }
+        (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
+        tv = {
+            "gamma": GAMMA,
+            "paired_seeds": [seed + 10_000 + e for e in range(cfg.eval_episodes)],
+            "policies": [
+                {
+                    "name": n,
+                    "mean": m,
+                    "stderr": s,
+                    "n_episodes": int(returns.shape[1]),
+                    "returns": row.tolist(),
+                }
+                for n, m, s, row in zip(names, mean, se, returns, strict=True)
+            ],
+        }
+        (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
+        if out.exists():
+            shutil.rmtree(out)
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    say(f"{OFFLINE_ZOO_NAME}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_offline_zoo(out)
+
+
+def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
+    """Load an offline zoo saved by :func:`build_offline_zoo`.
+
+    Only each checkpoint's ``policy`` component is read
+    (``Checkpoint(policy=...).load(path, components=["policy"])``).
+
+    Raises:
+        FileNotFoundError: no zoo at ``dir`` (build it with :func:`build_offline_zoo`).
+        ValueError: the zoo at ``dir`` is another zoo or another format.
+    """
+    from torchrl.checkpoint import Checkpoint
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    path = Path(dir) if dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    meta_file = path / "zoo.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(
+            f"No zoo at {str(path)!r} (missing zoo.json); build it with build_offline_zoo()."
+        )
+    meta = json.loads(meta_file.read_text())
+    if meta.get("name") != OFFLINE_ZOO_NAME or meta.get("format_version") != _FORMAT_VERSION:
+        raise ValueError(
+            f"Expected zoo {OFFLINE_ZOO_NAME!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
+            f"{meta.get('name')!r} (format {meta.get('format_version')}); "
+            "rebuild it with build_offline_zoo."
+        )
+    rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
+    rb.loads(path / meta["dataset"]["dir"])
+    policies = []
+    for entry in meta["policies"]:
+        p = make_policy(entry["config"])
+        Checkpoint(policy=p).load(path / entry["checkpoint"], components=["policy"])
+        policies.append(p.eval())
+    tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
+    names = [e["name"] for e in meta["policies"]]
+    return Zoo(
+        name=OFFLINE_ZOO_NAME,
+        dataset=rb,
+        policies=policies,
+        policy_names=names,
+        true_values=torch.tensor([tv[n]["mean"] for n in names], dtype=torch.float64),
+        true_stderr=torch.tensor([tv[n]["stderr"] for n in names], dtype=torch.float64),
+        n_episodes=torch.tensor([tv[n]["n_episodes"] for n in names], dtype=torch.int64),
+        gamma=float(meta["gamma"]),
+        path=path,
+        info=meta,
+        episode_returns=torch.tensor([tv[n]["returns"] for n in names], dtype=torch.float64),
+    )
+
+
+def get_offline_zoo(
+    dir: str | os.PathLike | None = None,
+    *,
+    seed: int = 0,
+    fast: bool = False,
+    rebuild: bool = False,
+    source: Zoo | None = None,
+    log: Callable[[str], None] | None = None,
+) -> Zoo:
+    """Load the offline zoo from ``dir`` (default cache), building it first if it is missing.
+
+    A cached zoo built with another seed or other build settings is rebuilt.
+    """
+    path = Path(dir) if dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    if not rebuild and (path / "zoo.json").is_file():
+        zoo = load_offline_zoo(path)
+        cfg = json.loads(json.dumps(asdict(_CONFIGS[bool(fast)])))
+        if zoo.info.get("seed") == seed and zoo.info.get("build_config") == cfg:
+            return zoo
+    return build_offline_zoo(path, seed=seed, fast=fast, source=source, log=log)
