@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl_aops.integrations.zoo import ZOO_NAMES, build_zoo
+from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, build_zoo
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
-        "--zoo", choices=[*ZOO_NAMES, "all"], default="all", help="which zoo to build"
+        "--zoo", choices=[*ALL_ZOO_NAMES, "all"], default="all", help="which zoo to build"
     )
     parser.add_argument(
         "--out", type=Path, default=None, help="parent directory (default: the cache)"
@@ -32,7 +32,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
-    names = ZOO_NAMES if args.zoo == "all" else (args.zoo,)
+    names = ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,)
     for name in names:
         t = time.perf_counter()
         out = None if args.out is None else args.out / name

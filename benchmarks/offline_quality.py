@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 import torch
-from torchrl_aops.integrations.zoo import ZOO_NAMES, get_zoo
+from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, get_zoo
 
 from torchrl_aops.offline.fingerprint import PolicyFingerprint
 
@@ -94,7 +94,7 @@ def _parse_options(items: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--zoo", choices=[*ZOO_NAMES, "all"], default="all")
+    parser.add_argument("--zoo", choices=[*ALL_ZOO_NAMES, "all"], default="all")
     parser.add_argument(
         "--fast", action="store_true", help="use tiny zoos (a smoke test, not a benchmark)"
     )
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> None:
     from torchrl_aops.offline.fqe import FQE
 
     rows = []
-    for name in ZOO_NAMES if args.zoo == "all" else (args.zoo,):
+    for name in ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,):
         t = time.perf_counter()
         zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
         t_zoo = time.perf_counter() - t

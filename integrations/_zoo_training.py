@@ -335,6 +335,7 @@ def true_values_dmc(
     gamma: float,
     seed: int,
     paired: bool = False,
+    chunk: int | None = None,
 ) -> np.ndarray:
     """Discounted returns `(K, episodes)` of each policy on raw dm-control cartpole swingup.
 
@@ -344,17 +345,34 @@ def true_values_dmc(
     `CatTensors` + `DoubleToFloat` give through TorchRL. Episode `e` of policy
     `i` runs on the task seeded `seed + 1000 i + e`, or `seed + e` for every
     policy with `paired=True` (the same initial states for all candidates, so
-    differences between them are not noise of the draw).
+    differences between them are not noise of the draw). At most `chunk`
+    episodes per policy are simulated at once (each simulator holds ~12 MB;
+    None: all of them), with the same seeds as in one batch (returns equal up to the
+    rounding of differently batched policy calls).
     """
+    if chunk is not None and episodes > chunk:
+        return np.concatenate(
+            [
+                _true_values_dmc(policies, range(e, min(e + chunk, episodes)), max_steps, gamma,
+                                 seed, paired)
+                for e in range(0, episodes, chunk)
+            ],
+            axis=1,
+        )  # fmt: skip
+    return _true_values_dmc(policies, range(episodes), max_steps, gamma, seed, paired)
+
+
+def _true_values_dmc(policies, episode_ids, max_steps, gamma, seed, paired) -> np.ndarray:
     from dm_control import suite
 
     k = len(policies)
+    episodes = len(episode_ids)
     envs = [
         [
             suite.load(
                 "cartpole", "swingup", task_kwargs={"random": seed + (0 if paired else 1000 * i) + e}
             )
-            for e in range(episodes)
+            for e in episode_ids
         ]
         for i in range(k)
     ]

@@ -68,6 +68,7 @@ __all__ = [
 OFFLINE_ZOO_NAME = "cartpole_swingup_offline"
 _FORMAT_VERSION = 1
 _SOURCE_ZOO = "cartpole_swingup"
+_EVAL_CHUNK = 5  # episodes per candidate simulated at once: 24 x 5 simulators, about 1.5 GB
 
 
 @dataclass(frozen=True)
@@ -104,7 +105,7 @@ class OfflineZooConfig:
     bc: bool = True
     batch_size: int = 256
     lr: float = 3e-4
-    eval_episodes: int = 50
+    eval_episodes: int = 40
 
 
 _CONFIGS: dict[bool, OfflineZooConfig] = {
@@ -309,6 +310,7 @@ def build_offline_zoo(
         gamma=GAMMA,
         seed=seed + 10_000,
         paired=True,
+        chunk=_EVAL_CHUNK,
     )
     mean, se = _t.summarise(returns)
     timings["true_values_s"] = time.perf_counter() - t

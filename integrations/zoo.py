@@ -51,15 +51,18 @@ from torch import nn
 from . import _zoo_training as _t
 
 ZooName = Literal["cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline"]
-# "cartpole_swingup_offline": candidates trained offline on one dataset, see
-# :mod:`torchrl_aops.integrations.offline_zoo` (built, loaded and cached through the same calls).
-ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline")
+# The zoos of online-training snapshots built here.
+ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
 _OFFLINE = "cartpole_swingup_offline"
+# With the offline-trained zoo of :mod:`torchrl_aops.integrations.offline_zoo`, which
+# build_zoo, load_zoo, get_zoo and make_zoo_env also take.
+ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE)
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
 GAMMA = 0.99
 _FORMAT_VERSION = 1
 
 __all__ = [
+    "ALL_ZOO_NAMES",
     "CACHE_ENV_VAR",
     "ZOO_NAMES",
     "Zoo",
@@ -139,8 +142,8 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
 
 
 def _check_name(name: str) -> str:
-    if name not in ZOO_NAMES:
-        raise ValueError(f"Expected `name` in {ZOO_NAMES}, got {name!r}.")
+    if name not in ALL_ZOO_NAMES:
+        raise ValueError(f"Expected `name` in {ALL_ZOO_NAMES}, got {name!r}.")
     return name
 
 
@@ -159,7 +162,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     """The TorchRL environment of a zoo, with ``observation``, ``step_count`` and ``is_init`` keys.
 
     Args:
-        name: one of :data:`ZOO_NAMES`.
+        name: one of :data:`ALL_ZOO_NAMES`.
         seed: environment seed.
         max_steps: cap on the episode length (a ``StepCounter`` truncation);
             ``None`` keeps the task's own limit (1000 steps for swingup, 500
@@ -360,7 +363,7 @@ def build_zoo(
     """Train the candidates, collect the dataset, measure true values and save the zoo.
 
     Args:
-        name: one of :data:`ZOO_NAMES`.
+        name: one of :data:`ALL_ZOO_NAMES`.
         out_dir: where to write the zoo; default :func:`default_zoo_dir`. An
             existing zoo there is replaced; the write is atomic (a temporary
             sibling directory renamed at the end).
@@ -514,7 +517,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     """Load a zoo saved by :func:`build_zoo`.
 
     Args:
-        name: one of :data:`ZOO_NAMES`; must match the saved zoo.
+        name: one of :data:`ALL_ZOO_NAMES`; must match the saved zoo.
         dir: the zoo directory; default :func:`default_zoo_dir`.
 
     Raises:

@@ -15,6 +15,7 @@ from .distances import action_distances, as_distance_matrix
 from .models.gp import DEFAULT_VARIANCE_BANDWIDTH, GPPriors, NoiseModel, PolicyGP
 from .models.independent import IndependentModel
 from .models.kernels import KernelName
+from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 
@@ -100,6 +101,17 @@ class ActivePolicySelector:
             value; default) or `"constant"` (fitted, the paper).
         priors: GP hyper-parameter priors, see :class:`torchrl_aops.selection.models.gp.GPPriors`.
         independent_prior: `(alpha, beta)` of the independent model's noise prior.
+        ope_trust: how each policy's OPE noise may differ (GP only; see
+            :mod:`torchrl_aops.selection.models.trust`): `"shared"` (default:
+            one noise per OPE source, the paper), `"support"` (the noise grows
+            with `ope_support`, the growth fitted), `"outlier"` (a
+            heavy-tailed, per-policy multiplier) or `"support+outlier"`.
+        ope_support: `(K,)` non-negative distance of each policy from the
+            offline data's support, e.g.
+            :func:`torchrl_aops.offline.support.support_distances`; needed by
+            the `"support"` kinds of `ope_trust`.
+        trust_priors: priors of the trust parameters, see
+            :class:`~torchrl_aops.selection.models.trust.TrustPriors`.
 
     Examples:
         >>> import torch
@@ -136,9 +148,35 @@ class ActivePolicySelector:
         priors: GPPriors | None = None,
         prior_mean: Literal["pessimistic", "constant"] = "pessimistic",
         independent_prior: tuple[float, float] = (1.0, 1000.0),
+        ope_trust: TrustName = "shared",
+        ope_support=None,
+        trust_priors: TrustPriors | None = None,
     ):
         d = as_distance_matrix(distances)
         k = d.shape[0]
+        if ope_trust not in TRUST_NAMES:
+            raise ValueError(f"Expected `ope_trust` in {TRUST_NAMES}, got {ope_trust!r}.")
+        support_t = None
+        if ope_support is not None:
+            support_t = _vector(ope_support, "ope_support", k).flatten()
+            if support_t.numel() != k:
+                raise ValueError(
+                    f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
+                    f"{tuple(support_t.shape)}."
+                )
+            if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
+                raise ValueError(
+                    f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
+                )
+        if "support" in ope_trust and support_t is None:
+            raise ValueError(
+                f"Expected `ope_support` (one distance from the data per policy) with "
+                f"ope_trust={ope_trust!r}, got None."
+            )
+        if ope_trust != "shared" and ope is None:
+            raise ValueError(
+                f"Expected `ope` with ope_trust={ope_trust!r} (it scales the OPE noise), got None."
+            )
         if model not in ("gp", "independent"):
             raise ValueError(f"Expected `model` in ('gp', 'independent'), got {model!r}.")
         if acquisition not in ("ucb", "uniform", "ei", "thompson", "epsilon_greedy"):
@@ -187,8 +225,11 @@ class ActivePolicySelector:
             "refit_every": None if refit_every is None else int(refit_every),
             "prior_mean": prior_mean,
             "independent_prior": tuple(float(v) for v in independent_prior),
+            "ope_trust": ope_trust,
         }
         self._priors = priors
+        self._trust_priors = trust_priors
+        self._support = support_t
         self._distances = d
         self._obs = PolicyObservations.empty(k, ope=ope_t, ope_stderr=stderr_t)
         self._history: list[tuple[int, float]] = []
@@ -222,7 +263,14 @@ class ActivePolicySelector:
             tie_noise=c["tie_noise"],
             priors=self._priors,
             mean=c["prior_mean"],
+            trust=self._make_trust(),
         )
+
+    def _make_trust(self) -> OPETrust | None:
+        kind = self.config.get("ope_trust", "shared")
+        if kind == "shared":
+            return None
+        return OPETrust(kind, support=self._support, priors=self._trust_priors)
 
     @staticmethod
     def _check_names(names, k: int) -> list[str]:
@@ -487,7 +535,15 @@ class ActivePolicySelector:
         )
 
     # ------------------------------------------------------------------ growing the set
-    def add_policy(self, distances, ope=None, *, ope_stderr=None, name: str | None = None) -> int:
+    def add_policy(
+        self,
+        distances,
+        ope=None,
+        *,
+        ope_stderr=None,
+        name: str | None = None,
+        support: float | None = None,
+    ) -> int:
         """Add a candidate (e.g. a new checkpoint during training); returns its index.
 
         Args:
@@ -496,6 +552,8 @@ class ActivePolicySelector:
             ope: its OPE estimate, `(M,)` for M sources, or None (missing).
             ope_stderr: its known OPE standard error(s), if the selector has them.
             name: its name (default: its index).
+            support: its distance from the data's support, if the selector
+                has `ope_support` (needed with a `"support"` `ope_trust`).
         """
         k = self.num_policies
         row = _vector(distances, "distances", k).flatten()
@@ -530,6 +588,14 @@ class ActivePolicySelector:
                 raise ValueError(
                     f"Expected `ope_stderr` with {m} value(s) >= 0, got {err_col.tolist()}."
                 )
+        if support is not None and self._support is None:
+            raise ValueError("This selector has no `ope_support`; pass `support=None`.")
+        if self._support is not None:
+            if support is None or not math.isfinite(float(support)) or float(support) < 0:
+                raise ValueError(
+                    "Expected `support` (a finite distance >= 0) for the new policy of a selector "
+                    f"with `ope_support`, got {support!r}."
+                )
         name = str(k) if name is None else name
         if not isinstance(name, str):
             raise TypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
@@ -542,7 +608,12 @@ class ActivePolicySelector:
         self._distances = as_distance_matrix(d)
         self._obs.extend(col, err_col)
         self._names.append(name)
+        if self._support is not None:
+            extra = torch.tensor([float(support)], dtype=torch.float64)
+            self._support = torch.cat([self._support, extra])
         if isinstance(self._model, PolicyGP):
+            if self._model.trust is not None and self._model.trust.use_support:
+                self._model.trust.set_support(self._support)
             self._model.set_distances(self._distances)
         self._dirty = True
         self._posterior = None
@@ -558,6 +629,8 @@ class ActivePolicySelector:
             "version": _STATE_VERSION,
             "config": dict(self.config),
             "priors": self._priors,
+            "trust_priors": self._trust_priors,
+            "support": None if self._support is None else self._support.clone(),
             "distances": self._distances.clone(),
             "names": list(self._names),
             "ope": self._obs.ope.clone(),
@@ -579,6 +652,9 @@ class ActivePolicySelector:
         self.config = dict(state["config"])
         self.config["independent_prior"] = tuple(self.config["independent_prior"])
         self._priors = state["priors"]
+        self._trust_priors = state.get("trust_priors")
+        support = state.get("support")
+        self._support = None if support is None else support.clone()
         self._distances = as_distance_matrix(state["distances"])
         self._names = list(state["names"])
         stderr = state["ope_stderr"]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.linalg import lapack, solve_triangular
@@ -51,6 +52,8 @@ class ObjectiveData:
     mean_std: float
     # (K,) pooled return variances (noise="pooled"); nan where the shared sigma_r^2 applies
     pooled_var: np.ndarray | None = None
+    # per-policy OPE-noise multipliers (models/trust.py): an OPETrust, its block ends theta
+    trust: Any = None
 
 
 def _shape(components, r: np.ndarray):
@@ -105,6 +108,10 @@ def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
     if data.fit_ret:
         p["return_noise"] = math.exp(theta[i])
         i += 1
+    if data.trust is not None:
+        n = data.trust.num_params(data.count.shape[0])
+        p["trust"] = np.asarray(theta[i : i + n])
+        i += n
     return p
 
 
@@ -124,6 +131,7 @@ class _System:
     prec: np.ndarray
     y: np.ndarray
     sq: np.ndarray
+    w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
@@ -136,7 +144,8 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     e, de = _shape(data.components, data.distances / p["lengthscale"])
     kmat = p["outputscale"] * e + p["bias"]
     excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
-    ope_var = data.known_var + excess[:, None]
+    w = data.trust.multipliers(p["trust"], k_n) if data.trust is not None else np.ones(k_n)
+    ope_var = data.known_var + excess[:, None] * w[None, :]
     n = data.count
     nu_dof = np.maximum(n - 1.0, 0.0)
     if data.pooled_var is not None:
@@ -157,7 +166,9 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
-    return _System(p, e, de, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec))
+    return _System(
+        p, e, de, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec), w
+    )
 
 
 def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
@@ -208,6 +219,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     if data.fit_ret:
         ls, g_s2r = _ig_logpdf_and_dlog(np.array(s2r), data.p_ret)
         lp += float(ls)
+    if data.trust is not None:
+        lt, g_trust = data.trust.log_prior(p["trust"])
+        lp += lt
     seen_ret = n > 0
     if data.hetero_alpha is not None and seen_ret.any():
         a = data.hetero_alpha
@@ -234,19 +248,24 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     g_vope = (
         0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
     )
+    w = st.w
     if data.fit_ope:
-        grad.extend((rho * g_vope.sum(1) + g_rho).tolist())
+        grad.extend((rho * (g_vope * w[None, :]).sum(1) + g_rho).tolist())
     if data.fit_ret:
         scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
         g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
         d_s2r = float((g_vret * dv).sum())
         if data.tie:
-            d_s2r += float(g_vope.sum())
+            d_s2r += float((g_vope * w[None, :]).sum())
         if data.hetero_alpha is not None and seen_ret.any():
             a = data.hetero_alpha
             rv, dvs = ret_var[seen_ret], dv[seen_ret]
             d_s2r += float((a / s2r - (a + 1.0) / rv * dvs - a / rv + a * s2r / rv**2 * dvs).sum())
         grad.append(d_s2r * s2r + float(g_s2r))
+    if data.trust is not None:
+        excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+        grad_w = (g_vope * excess[:, None]).sum(0)
+        grad.extend((data.trust.gradient(p["trust"], k_n, grad_w) + g_trust).tolist())
     return f, -np.asarray(grad)
 
 

@@ -46,6 +46,7 @@ from ._gp_objective import posterior as _posterior
 from .kernels import KernelName, PolicyDistanceKernel, policy_kernel
 from .noise import fit_variance_prior, pooled_variances, pooling_weights
 from .priors import InverseGammaPrior
+from .trust import OPETrust
 
 __all__ = ["GPPriors", "PolicyGP"]
 
@@ -143,6 +144,10 @@ class PolicyGP(gpytorch.Module):
             an isolated high OPE estimate is discounted; `"constant"`: a
             constant mean fitted by MAP (the paper).
         jitter: relative diagonal jitter tried first when a Cholesky fails.
+        trust: per-policy OPE-noise multipliers fitted with the other
+            hyper-parameters (:class:`~torchrl_aops.selection.models.trust.OPETrust`:
+            noise growing with a support feature, and/or heavy-tailed); None
+            (default): one OPE noise per source (the paper).
 
     Examples:
         >>> import torch
@@ -169,8 +174,12 @@ class PolicyGP(gpytorch.Module):
         mean: MeanModel = "pessimistic",
         jitter: float = 1e-8,
         variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
+        trust: OPETrust | None = None,
     ):
         super().__init__()
+        if trust is not None and not isinstance(trust, OPETrust):
+            raise TypeError(f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}.")
+        self.trust = trust
         if mean not in ("pessimistic", "constant"):
             raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
         self.mean_kind = mean
@@ -222,12 +231,16 @@ class PolicyGP(gpytorch.Module):
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._prior_cache = None
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
+        # Trust parameters (models/trust.py), log values; empty without trust.
+        self.register_buffer("trust_theta", torch.zeros(0, dtype=torch.float64))
         self.to(torch.float64)
         # The kernel was built at the default dtype: set the distances at full precision, which
         # also caches their median (length-scale) and mean (pooling distance) and re-centres
         # the length-scale prior (set_distances and load_state_dict renew them the same way).
         self.set_distances(distances)
         self.reset_hyperparameters()
+        if self.trust is not None:
+            self.trust_theta = torch.from_numpy(self.trust.initial(self.num_policies))
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -285,7 +298,23 @@ class PolicyGP(gpytorch.Module):
                 "ope_noise": self.ope_noise.tolist(),
                 "return_noise": float(self.return_noise),
                 "variance_alpha": float(self.variance_alpha),
+                "ope_noise_multipliers": self.trust_multipliers().tolist(),
             }
+
+    # ------------------------------------------------------------------ trust (models/trust.py)
+    def _trust_block(self) -> np.ndarray:
+        """The trust parameters for the current number of policies."""
+        return self.trust.resize(self.trust_theta.numpy(), self.num_policies)
+
+    def _uses_trust(self, obs: PolicyObservations | None) -> bool:
+        m = self.num_ope_sources if obs is None else obs.num_sources
+        return self.trust is not None and m > 0
+
+    def trust_multipliers(self) -> torch.Tensor:
+        """`(K,)` current multipliers of each policy's OPE noise (ones without `trust`)."""
+        if self.trust is None:
+            return torch.ones(self.num_policies, dtype=torch.float64)
+        return torch.from_numpy(self.trust.multipliers(self._trust_block(), self.num_policies))
 
     def set_distances(self, distances) -> None:
         """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior."""
@@ -294,7 +323,14 @@ class PolicyGP(gpytorch.Module):
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Load parameters and buffers, the distances too, and renew what derives from them."""
+        state_dict = dict(state_dict)
+        # The trust block's length follows K and the trust kind; states saved before it existed
+        # have none (the current one is kept).
+        trust_theta = state_dict.pop("trust_theta", None)
+        state_dict["trust_theta"] = self.trust_theta
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        if trust_theta is not None:
+            self.trust_theta = trust_theta.detach().clone().to(torch.float64)
         self._distances_changed()
         return out
 
@@ -337,6 +373,9 @@ class PolicyGP(gpytorch.Module):
     def _noise_variances(self, obs: PolicyObservations, scale: float):
         m, k = obs.ope.shape
         ope_var = self.ope_noise[:m].unsqueeze(-1).expand(m, k)
+        if self._uses_trust(obs):
+            theta = torch.from_numpy(self._trust_block())
+            ope_var = ope_var * self.trust.multipliers_torch(theta, k)
         if obs.ope_stderr is not None:
             known = (obs.ope_stderr / scale).square().nan_to_num(0.0)
             ope_var = known + (ope_var if self.learn_ope_noise else 1e-6)
@@ -450,6 +489,8 @@ class PolicyGP(gpytorch.Module):
             b = a * self.return_noise
             lp = a * b.log() - torch.lgamma(a) - (a + 1.0) * ret_var.log() - b / ret_var
             total = total + (lp * (obs.count > 0)).sum()
+        if self._uses_trust(obs):
+            total = total + self.trust.log_prior_torch(torch.from_numpy(self._trust_block()))
         return total
 
     def log_posterior(self, obs: PolicyObservations) -> torch.Tensor:
@@ -507,6 +548,7 @@ class PolicyGP(gpytorch.Module):
             p_ret=(p.return_noise[1], p.return_noise[0] * (p.return_noise[1] + 1.0)),
             mean_std=p.mean_std,
             pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
+            trust=self.trust if self._uses_trust(obs) else None,
         )
         return data, self._median
 
@@ -523,6 +565,8 @@ class PolicyGP(gpytorch.Module):
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
         if data.fit_ret:
             theta.append(math.log(h["return_noise"]))
+        if data.trust is not None:
+            theta.extend(self._trust_block().tolist())
         fixed = {"ope_noise": np.asarray(h["ope_noise"][:m]), "return_noise": h["return_noise"]}
         return np.asarray(theta, dtype=np.float64), fixed
 
@@ -541,6 +585,8 @@ class PolicyGP(gpytorch.Module):
             self._set("raw_ope_noise", full)
         if data.fit_ret:
             self._set("raw_return_noise", float(p["return_noise"]))
+        if data.trust is not None:
+            self.trust_theta = torch.as_tensor(np.asarray(p["trust"]), dtype=torch.float64).clone()
 
     @staticmethod
     def pessimistic_mean(obs: PolicyObservations) -> float:
@@ -597,7 +643,10 @@ class PolicyGP(gpytorch.Module):
             (math.log(1e-3 * median), math.log(1e3 * median)),
             (lo_n, hi_n),
         ]
-        bounds += [(lo_n, hi_n)] * (len(theta0) - 4)
+        n_trust = 0 if data.trust is None else data.trust.num_params(self.num_policies)
+        bounds += [(lo_n, hi_n)] * (len(theta0) - 4 - n_trust)
+        if n_trust:  # log tau, log u_k
+            bounds += [(math.log(1e-4), math.log(1e4))] * n_trust
         theta0 = np.clip(theta0, [b[0] for b in bounds], [b[1] for b in bounds])
         f0 = evaluate(theta0, data, fixed, want_grad=False)[0]
         res = minimize(

@@ -1,0 +1,232 @@
+"""A-OPS where the off-policy estimate lies: the offline-trained zoo, its hardness and regret.
+
+On the ``"cartpole_swingup_offline"`` zoo (built on first use into the cache,
+see :mod:`torchrl_aops.integrations.offline_zoo`) this
+
+1. fits ``FQE(policies, gamma=0.99)`` on the zoo's dataset (cached in
+   ``--out``), fingerprints the candidates (``PolicyFingerprint(num_states=1000)``)
+   and measures each one's distance from the data's support
+   (:func:`torchrl_aops.offline.support.support_distances`);
+2. reports the zoo's hardness: the best-worst gap of the true values, the
+   candidates within 10% of the gap from the best, FQE's Spearman correlation
+   with the truth and the normalised regret of FQE's arg-max;
+3. runs selection experiments: experiment ``i`` (seed ``--seed-offset + i``)
+   draws the j-th episode of candidate k as one of its stored paired
+   per-episode returns (common random numbers across methods), and reports
+   the normalised simple regret ``(best true - true of the pick) / gap`` at
+   budgets K/2 .. 4K for OPE alone (FQE arg-max), uniform allocation (the
+   same episodes spread evenly in a seeded random order, best mean return
+   wins), and A-OPS with each ``ope_trust``.
+
+Run::
+
+    python benchmarks/offline_zoo.py                         # 20 experiments, seeds 0-19
+    python benchmarks/offline_zoo.py --seed-offset 100 --experiments 40
+    python benchmarks/offline_zoo.py --trust shared,support  # a subset of the models
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchrl_aops import ActivePolicySelector
+from torchrl_aops.selection.models.trust import TRUST_NAMES
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    order = np.argsort(x, kind="mergesort")
+    ranks = np.empty(len(x))
+    ranks[order] = np.arange(1, len(x) + 1)
+    for v in np.unique(x):
+        tie = x == v
+        ranks[tie] = ranks[tie].mean()
+    return ranks
+
+
+def spearman(x, y) -> float:
+    rx, ry = _ranks(np.asarray(x, float)), _ranks(np.asarray(y, float))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, log=print):
+    """FQE values and stderr, fingerprint distances and support distances (cached in `out`)."""
+    from torchrl_aops.offline.fingerprint import PolicyFingerprint
+    from torchrl_aops.offline.fqe import FQE
+    from torchrl_aops.offline.support import behaviour_actions, support_distances
+
+    out.mkdir(parents=True, exist_ok=True)
+    tag = f"{zoo.name}_seed{zoo.info.get('seed')}_fqe{fqe_seed}"
+    cache = out / f"offline_zoo_inputs_{tag}.json"
+    stamp = zoo.info.get("timings", {}).get("total_s")
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if saved.get("zoo_stamp") == stamp and saved.get("names") == zoo.policy_names:
+            return {k: np.asarray(v) for k, v in saved.items() if k not in ("zoo_stamp", "names")}
+    t = time.perf_counter()
+    result = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False).fit(zoo.dataset)
+    log(f"FQE of {len(zoo.policies)} policies in {time.perf_counter() - t:.1f}s")
+    fp = PolicyFingerprint(num_states=num_states, seed=0).fit(zoo.dataset)
+    actions = fp(zoo.policies)
+    inputs = {
+        "fqe": result.value.double().numpy(),
+        "fqe_stderr": result.stderr.double().numpy(),
+        "distances": fp.distances(actions).double().numpy(),
+        "support": support_distances(actions, behaviour_actions(fp, zoo.dataset)).numpy(),
+    }
+    cache.write_text(
+        json.dumps(
+            {
+                "zoo_stamp": stamp,
+                "names": zoo.policy_names,
+                **{k: v.tolist() for k, v in inputs.items()},
+            }
+        )
+    )
+    return inputs
+
+
+def hardness(truth: np.ndarray, ope: np.ndarray) -> dict:
+    gap = float(truth.max() - truth.min())
+    pick = int(np.argmax(ope))
+    return {
+        "K": len(truth),
+        "gap": gap,
+        "within_10pct": int((truth >= truth.max() - 0.1 * gap).sum()),
+        "fqe_spearman": spearman(ope, truth),
+        "fqe_regret": float((truth.max() - truth[pick]) / gap),
+        "fqe_pick": pick,
+    }
+
+
+def uniform_curve(returns, draws, order, truth, budgets) -> list[float]:
+    """Regret of spreading `b` episodes evenly (seeded random order); best mean return wins."""
+    k = len(truth)
+    gap = truth.max() - truth.min()
+    out = []
+    for b in budgets:
+        counts = np.zeros(k, dtype=int)
+        sums = np.zeros(k)
+        for j in range(b):
+            i = order[j % k]
+            sums[i] += returns[i, draws[i, counts[i]]]
+            counts[i] += 1
+        means = np.where(counts > 0, sums / np.maximum(counts, 1), -np.inf)
+        out.append(float((truth.max() - truth[int(np.argmax(means))]) / gap))
+    return out
+
+
+def aops_curve(dist, ope, returns, draws, truth, budgets, seed, **kw) -> list[float]:
+    sel = ActivePolicySelector(dist, ope=ope, seed=seed, **kw)
+    used = np.zeros(len(truth), dtype=int)
+    gap = truth.max() - truth.min()
+    out, n = [], 0
+    for b in budgets:
+        while n < b:
+            k = sel.suggest()
+            sel.observe(k, float(returns[k, draws[k, used[k]]]))
+            used[k] += 1
+            n += 1
+        out.append(float((truth.max() - truth[sel.recommend()]) / gap))
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--zoo-dir", type=Path, default=None, help="zoo directory (default: cache)")
+    p.add_argument("--experiments", type=int, default=20)
+    p.add_argument("--seed-offset", type=int, default=0)
+    p.add_argument(
+        "--trust", default=",".join(TRUST_NAMES), help=f"comma-separated, from {TRUST_NAMES}"
+    )
+    p.add_argument("--stderr", action="store_true", help="pass FQE's bootstrap stderr as known")
+    p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument(
+        "--oracle",
+        action="store_true",
+        help="also the bound: A-OPS told which candidates' OPE is wrong (support = |FQE - true|)",
+    )
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    from torchrl_aops.integrations.zoo import get_zoo
+
+    zoo = get_zoo("cartpole_swingup_offline", args.zoo_dir, fast=args.fast, log=print)
+    inputs = offline_inputs(zoo, args.out)
+    truth = zoo.true_values.numpy()
+    returns = zoo.episode_returns.numpy()
+    ope = inputs["fqe"]
+    h = hardness(truth, ope)
+    k = h["K"]
+    print(f"\n== {zoo.name}: K={k}, dataset {len(zoo.dataset)} transitions ==")
+    for i, n in enumerate(zoo.policy_names):
+        print(
+            f"  {n:<28} true {truth[i]:8.3f} ± {zoo.true_stderr[i]:.3f}   FQE {ope[i]:8.3f} "
+            f"± {inputs['fqe_stderr'][i]:.3f}   support {inputs['support'][i]:.3f}"
+        )
+    err = np.abs(ope - truth)
+    print(
+        f"hardness: gap {h['gap']:.2f}, {h['within_10pct']} candidates within 10% of the gap, "
+        f"FQE Spearman {h['fqe_spearman']:.3f}, FQE-alone regret {h['fqe_regret']:.3f} "
+        f"(picks {zoo.policy_names[h['fqe_pick']]}); Spearman(support, |FQE - true|) "
+        f"{spearman(inputs['support'], err):.3f}"
+    )
+    budgets = sorted({max(1, k // 2), k, 2 * k, 4 * k})
+    kinds = [t.strip() for t in args.trust.split(",") if t.strip()]
+    methods = {f"A-OPS ({t})": {"ope_trust": t} for t in kinds}
+    if args.oracle:
+        methods["A-OPS (oracle support)"] = {"ope_trust": "support", "oracle": True}
+    curves = {"OPE alone": [], "uniform": [], **{m: [] for m in methods}}
+    t0 = time.time()
+    for e in range(args.experiments):
+        seed = args.seed_offset + e
+        rng = np.random.default_rng(seed)
+        draws = rng.integers(0, returns.shape[1], size=(k, max(budgets)))
+        order = rng.permutation(k)
+        curves["OPE alone"].append([h["fqe_regret"]] * len(budgets))
+        curves["uniform"].append(uniform_curve(returns, draws, order, truth, budgets))
+        for m, opts in methods.items():
+            kw = dict(opts)
+            support = err if kw.pop("oracle", False) else inputs["support"]
+            if "support" in kw["ope_trust"]:
+                kw["ope_support"] = support
+            if args.stderr:
+                kw["ope_stderr"] = inputs["fqe_stderr"]
+            curves[m].append(
+                aops_curve(inputs["distances"], ope, returns, draws, truth, budgets, seed, **kw)
+            )
+        print(f"  {e + 1}/{args.experiments} experiments, {time.time() - t0:.0f}s", flush=True)
+    print(
+        f"\nNormalised regret (mean ± s.e. over {args.experiments} experiments, seeds "
+        f"{args.seed_offset}-{args.seed_offset + args.experiments - 1}), budget in episodes:"
+    )
+    print(f"{'method':28s}" + "".join(f"{b:>14d}" for b in budgets))
+    summary = {}
+    for m, c in curves.items():
+        arr = np.asarray(c)
+        mean, se = arr.mean(0), arr.std(0, ddof=1) / np.sqrt(len(arr))
+        summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
+        print(f"{m:28s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / f"offline_zoo_s{args.seed_offset}_n{args.experiments}.json"
+    path.write_text(
+        json.dumps({"hardness": h, "budgets": budgets, "regret": summary}, indent=1)
+    )
+    print(f"\nSaved {path}")
+    return {"hardness": h, "budgets": budgets, "regret": summary}
+
+
+if __name__ == "__main__":
+    main()

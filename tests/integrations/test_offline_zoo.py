@@ -1,0 +1,100 @@
+"""Tests for torchrl_aops.integrations.offline_zoo (the tiny fast=True build)."""
+
+from __future__ import annotations
+
+import functools
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+pytest.importorskip("dm_control")
+
+from torchrl_aops.integrations import offline_zoo as oz  # noqa: E402
+from torchrl_aops.integrations import zoo as zoo_mod  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("zoo") / oz.OFFLINE_ZOO_NAME
+    return zoo_mod.build_zoo(oz.OFFLINE_ZOO_NAME, out, seed=0, fast=True)
+
+
+def test_fast_build_writes_checkpoints_paired_returns_and_a_dataset(built):
+    path = built.path
+    assert {p.name for p in path.iterdir()} == {
+        "zoo.json",
+        "true_values.json",
+        "dataset",
+        "checkpoints",
+    }
+    meta = json.loads((path / "zoo.json").read_text())
+    cfg = oz._CONFIGS[True]
+    runs = int(cfg.bc) + len(cfg.td3bc_alphas) + len(cfg.iql)
+    k = len(built.policies)
+    assert k == runs * len(cfg.steps) == len(meta["policies"])
+    assert {e["loss"] for e in meta["policies"]} == {"bc", "td3bc"}
+    assert built.episode_returns.shape == (k, cfg.eval_episodes)
+    torch.testing.assert_close(built.episode_returns.mean(1), built.true_values)
+    tv = json.loads((path / "true_values.json").read_text())
+    assert len(tv["paired_seeds"]) == cfg.eval_episodes
+    assert meta["behaviour"]["good_true_value"] >= meta["behaviour"]["poor_true_value"]
+    assert len(built.dataset) == cfg.dataset_episodes * cfg.max_steps
+    assert not any(p.name.startswith(".") for p in path.parent.iterdir())
+
+
+def test_checkpoints_load_through_candidate_set(built):
+    from torchrl_aops.workflow.checkpoints import CandidateSet
+
+    config = json.loads((built.path / "zoo.json").read_text())["policies"][0]["config"]
+    factory = functools.partial(zoo_mod.make_policy, config)
+    cs = CandidateSet(built.path / "checkpoints", factory, scan=False)
+    result = cs.scan()
+    assert len(result.added) == len(built.policies) and not result.skipped
+    assert {c.kind for c in cs.candidates} == {"torchrl"}
+    obs = built.dataset.storage[:7]["observation"]
+    by_path = {e["checkpoint"].removeprefix("checkpoints/"): i for i, e in
+               enumerate(built.info["policies"])}  # fmt: skip
+    for i, cand in enumerate(cs.candidates):
+        p, q = cs.load(i), built.policies[by_path[cand.path]]
+        x = p(TensorDict(observation=obs, batch_size=[7]))["action"]
+        y = q(TensorDict(observation=obs, batch_size=[7]))["action"]
+        assert torch.equal(x, y)
+        assert cand.step == built.info["policies"][by_path[cand.path]]["step"]
+
+
+def test_get_zoo_loads_instead_of_rebuilding(built, monkeypatch):
+    def fail(*args, **kwargs):
+        raise AssertionError("rebuilt a cached zoo")
+
+    monkeypatch.setattr(oz, "build_offline_zoo", fail)
+    zoo = zoo_mod.get_zoo(oz.OFFLINE_ZOO_NAME, built.path, fast=True)
+    assert zoo.policy_names == built.policy_names
+    torch.testing.assert_close(zoo.episode_returns, built.episode_returns)
+    env = zoo.make_env(seed=1)
+    assert env.rollout(3, zoo.policies[0])["action"].shape == (3, 1)
+
+
+def test_load_refuses_another_zoo(tmp_path, built):
+    with pytest.raises(FileNotFoundError, match="build_offline_zoo"):
+        oz.load_offline_zoo(tmp_path)
+    meta = json.loads((built.path / "zoo.json").read_text())
+    (tmp_path / "zoo.json").write_text(json.dumps({**meta, "name": "cartpole_v1"}))
+    with pytest.raises(ValueError, match="cartpole_swingup_offline"):
+        oz.load_offline_zoo(tmp_path)
+
+
+def test_paired_true_values_share_initial_states():
+    from torchrl_aops.integrations import _zoo_training
+
+    config = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": [8]}
+    torch.manual_seed(0)
+    p = zoo_mod.make_policy(config)
+    paired = _zoo_training.true_values_dmc(
+        [p, p], episodes=3, max_steps=10, gamma=0.99, seed=5, paired=True, chunk=2
+    )
+    assert torch.allclose(torch.as_tensor(paired[0]), torch.as_tensor(paired[1]))
+    unpaired = _zoo_training.true_values_dmc([p, p], episodes=3, max_steps=10, gamma=0.99, seed=5)
+    assert not torch.allclose(torch.as_tensor(unpaired[0]), torch.as_tensor(unpaired[1]))
