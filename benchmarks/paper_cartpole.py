@@ -129,6 +129,8 @@ def mean_se(curves) -> tuple[np.ndarray, np.ndarray]:
 def run_method(
     model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw
 ):
+    if not use_ope or model != "gp":
+        kw = {k: v for k, v in kw.items() if k != "ope_trust"}
     sel = ActivePolicySelector(
         dist, ope=ope if use_ope else None, model=model, acquisition=acquisition, seed=seed, **kw
     )
@@ -214,6 +216,13 @@ def main(argv=None):
     )
     p.add_argument("--variance-bandwidth", type=float, default=None)
     p.add_argument("--tie-noise", action="store_true")
+    p.add_argument(
+        "--ope-trust",
+        default="shared",
+        choices=["shared", "outlier"],
+        help="per-policy OPE trust of the GP (the released data has no behaviour actions, so "
+        "the support kinds cannot run here)",
+    )
     p.add_argument("--prior-mean", default=None, choices=["pessimistic", "constant"])
     p.add_argument("--sqrt-beta", type=float, default=None, help="UCB exploration weight (5)")
     p.add_argument("--refit-max-iter", type=int, default=None)
@@ -244,6 +253,8 @@ def main(argv=None):
     all_true = data["returns"].mean(1)
     gap = float(all_true.max() - all_true.min())
     kw = {"noise": args.noise, "tie_noise": args.tie_noise}
+    if args.ope_trust != "shared":
+        kw["ope_trust"] = args.ope_trust
     if args.variance_bandwidth is not None:
         kw["variance_bandwidth"] = args.variance_bandwidth
     if args.sqrt_beta is not None:
