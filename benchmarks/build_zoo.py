@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 
 import torch
+from torchrl_aops.integrations.offline_zoo import OFFLINE_ZOO_NAME, build_offline_zoo
 from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, build_zoo
 
 
@@ -36,7 +37,10 @@ def main(argv: list[str] | None = None) -> None:
     for name in names:
         t = time.perf_counter()
         out = None if args.out is None else args.out / name
-        zoo = build_zoo(name, out, seed=args.seed, fast=args.fast, log=print)
+        if name == OFFLINE_ZOO_NAME:
+            zoo = build_offline_zoo(out, seed=args.seed, fast=args.fast, log=print)
+        else:
+            zoo = build_zoo(name, out, seed=args.seed, fast=args.fast, log=print)
         v, se = zoo.true_values, zoo.true_stderr
         print(
             f"{name}: K={len(zoo.policies)} built in {time.perf_counter() - t:.1f}s; "

@@ -20,6 +20,7 @@ import time
 
 import numpy as np
 import torch
+from torchrl_aops.integrations.offline_zoo import OFFLINE_ZOO_NAME, get_offline_zoo
 from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, get_zoo
 
 from torchrl_aops.offline.fingerprint import PolicyFingerprint
@@ -121,7 +122,10 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name in ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,):
         t = time.perf_counter()
-        zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
+        if name == OFFLINE_ZOO_NAME:
+            zoo = get_offline_zoo(seed=args.seed, fast=args.fast, log=print)
+        else:
+            zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
         t_zoo = time.perf_counter() - t
         truth = zoo.true_values.numpy()
         t = time.perf_counter()

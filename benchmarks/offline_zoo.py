@@ -161,9 +161,9 @@ def main(argv=None):
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from torchrl_aops.integrations.zoo import get_zoo
+    from torchrl_aops.integrations.offline_zoo import get_offline_zoo
 
-    zoo = get_zoo("cartpole_swingup_offline", args.zoo_dir, fast=args.fast, log=print)
+    zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, log=print)
     inputs = offline_inputs(zoo, args.out)
     truth = zoo.true_values.numpy()
     returns = zoo.episode_returns.numpy()

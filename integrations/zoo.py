@@ -54,8 +54,8 @@ ZooName = Literal["cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline"]
 # The zoos of online-training snapshots built here.
 ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
 _OFFLINE = "cartpole_swingup_offline"
-# With the offline-trained zoo of :mod:`torchrl_aops.integrations.offline_zoo`, which
-# build_zoo, load_zoo, get_zoo and make_zoo_env also take.
+# With the offline-trained zoo of :mod:`torchrl_aops.integrations.offline_zoo` (built and
+# loaded there, by get_offline_zoo; make_zoo_env and default_zoo_dir take every name).
 ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE)
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
 GAMMA = 0.99
@@ -145,6 +145,14 @@ def _check_name(name: str) -> str:
     if name not in ALL_ZOO_NAMES:
         raise ValueError(f"Expected `name` in {ALL_ZOO_NAMES}, got {name!r}.")
     return name
+
+
+def _check_snapshot_zoo(name: str) -> None:
+    if name == _OFFLINE:
+        raise ValueError(
+            f"Expected `name` in {ZOO_NAMES}, got {name!r}: the offline-trained zoo is built and "
+            "loaded by torchrl_aops.integrations.offline_zoo.get_offline_zoo()."
+        )
 
 
 def default_zoo_dir(name: str) -> Path:
@@ -376,10 +384,7 @@ def build_zoo(
         The built :class:`Zoo`, loaded back from ``out_dir``.
     """
     _check_name(name)
-    if name == _OFFLINE:
-        from .offline_zoo import build_offline_zoo
-
-        return build_offline_zoo(out_dir, seed=seed, fast=fast, log=log)
+    _check_snapshot_zoo(name)
     cfg = _BUILD_CONFIGS[(name, bool(fast))]
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(name)
     say = log or (lambda msg: None)
@@ -527,10 +532,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     _check_name(name)
-    if name == _OFFLINE:
-        from .offline_zoo import load_offline_zoo
-
-        return load_offline_zoo(dir)
+    _check_snapshot_zoo(name)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     meta_file = path / "zoo.json"
     if not meta_file.is_file():
@@ -581,10 +583,7 @@ def get_zoo(
     A cached zoo built with another seed or other build settings (``fast``, or
     a newer version of this module's budgets) is rebuilt.
     """
-    if _check_name(name) == _OFFLINE:
-        from .offline_zoo import get_offline_zoo
-
-        return get_offline_zoo(dir, seed=seed, fast=fast, rebuild=rebuild, log=log)
+    _check_snapshot_zoo(_check_name(name))
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_zoo(name, path)

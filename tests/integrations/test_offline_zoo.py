@@ -19,7 +19,7 @@ from torchrl_aops.integrations import zoo as zoo_mod  # noqa: E402
 def built(tmp_path_factory):
     torch.set_num_threads(1)
     out = tmp_path_factory.mktemp("zoo") / oz.OFFLINE_ZOO_NAME
-    return zoo_mod.build_zoo(oz.OFFLINE_ZOO_NAME, out, seed=0, fast=True)
+    return oz.build_offline_zoo(out, seed=0, fast=True)
 
 
 def test_fast_build_writes_checkpoints_paired_returns_and_a_dataset(built):
@@ -70,11 +70,17 @@ def test_get_zoo_loads_instead_of_rebuilding(built, monkeypatch):
         raise AssertionError("rebuilt a cached zoo")
 
     monkeypatch.setattr(oz, "build_offline_zoo", fail)
-    zoo = zoo_mod.get_zoo(oz.OFFLINE_ZOO_NAME, built.path, fast=True)
+    zoo = oz.get_offline_zoo(built.path, fast=True)
     assert zoo.policy_names == built.policy_names
     torch.testing.assert_close(zoo.episode_returns, built.episode_returns)
     env = zoo.make_env(seed=1)
     assert env.rollout(3, zoo.policies[0])["action"].shape == (3, 1)
+
+
+def test_the_snapshot_zoo_calls_point_to_the_offline_zoo(built):
+    with pytest.raises(ValueError, match="get_offline_zoo"):
+        zoo_mod.load_zoo(oz.OFFLINE_ZOO_NAME, built.path)
+    assert zoo_mod.default_zoo_dir(oz.OFFLINE_ZOO_NAME).name == oz.OFFLINE_ZOO_NAME
 
 
 def test_load_refuses_another_zoo(tmp_path, built):
