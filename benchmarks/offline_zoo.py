@@ -221,9 +221,7 @@ def main(argv=None):
         print(f"{m:28s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
     args.out.mkdir(parents=True, exist_ok=True)
     path = args.out / f"offline_zoo_s{args.seed_offset}_n{args.experiments}.json"
-    path.write_text(
-        json.dumps({"hardness": h, "budgets": budgets, "regret": summary}, indent=1)
-    )
+    path.write_text(json.dumps({"hardness": h, "budgets": budgets, "regret": summary}, indent=1))
     print(f"\nSaved {path}")
     return {"hardness": h, "budgets": budgets, "regret": summary}
 

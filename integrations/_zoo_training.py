@@ -370,7 +370,9 @@ def _true_values_dmc(policies, episode_ids, max_steps, gamma, seed, paired) -> n
     envs = [
         [
             suite.load(
-                "cartpole", "swingup", task_kwargs={"random": seed + (0 if paired else 1000 * i) + e}
+                "cartpole",
+                "swingup",
+                task_kwargs={"random": seed + (0 if paired else 1000 * i) + e},
             )
             for e in episode_ids
         ]

@@ -32,7 +32,8 @@ A zoo directory holds::
 Every candidate is the zoo's deterministic tanh MLP
 (``make_policy({"type": "td3_actor", ...})``), so one policy factory loads
 all of them through :class:`torchrl_aops.workflow.checkpoints.CandidateSet`.
-It is built by :func:`get_offline_zoo` and cached under ``$TORCHRL_AOPS_CACHE/zoo/cartpole_swingup_offline``.
+It is built by :func:`get_offline_zoo` and cached under
+``$TORCHRL_AOPS_CACHE/zoo/cartpole_swingup_offline``.
 
 Requires the ``envs`` extra (``dm-control``, ``mujoco``).
 """

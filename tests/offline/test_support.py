@@ -45,7 +45,9 @@ def test_support_distance_grows_as_a_policy_leaves_the_data():
 def test_discrete_actions_count_disagreements():
     a = torch.tensor([[[0], [1], [1], [0]], [[1], [1], [1], [1]]])
     b = torch.tensor([[0], [1], [1], [0]])
-    torch.testing.assert_close(support_distances(a, b), torch.tensor([0.0, 0.5], dtype=torch.float64))
+    torch.testing.assert_close(
+        support_distances(a, b), torch.tensor([0.0, 0.5], dtype=torch.float64)
+    )
 
 
 def test_bad_inputs_name_the_argument():

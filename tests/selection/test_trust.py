@@ -145,7 +145,9 @@ def test_support_growth_is_fitted_from_the_returns():
     gp = PolicyGP(d, num_ope_sources=1, trust=OPETrust("support", support=support))
     gp.fit(obs)
     w_wrong = gp.trust_multipliers()
-    assert float(w_wrong[2]) > 5.0 and torch.allclose(w_wrong[[0, 1, 3, 4, 5]], torch.ones(5, dtype=torch.float64))
+    assert float(w_wrong[2]) > 5.0 and torch.allclose(
+        w_wrong[[0, 1, 3, 4, 5]], torch.ones(5, dtype=torch.float64)
+    )
     _, honest = _contradicted_problem(wrong=False)
     gp2 = PolicyGP(d, num_ope_sources=1, trust=OPETrust("support", support=support))
     gp2.fit(honest)

@@ -166,9 +166,7 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> _System:
     wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
-    return _System(
-        p, e, de, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec), w
-    )
+    return _System(p, e, de, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec), w)
 
 
 def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):

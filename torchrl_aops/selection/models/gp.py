@@ -178,7 +178,9 @@ class PolicyGP(gpytorch.Module):
     ):
         super().__init__()
         if trust is not None and not isinstance(trust, OPETrust):
-            raise TypeError(f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}.")
+            raise TypeError(
+                f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}."
+            )
         self.trust = trust
         if mean not in ("pessimistic", "constant"):
             raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")

@@ -104,9 +104,7 @@ class OPETrust:
                 )
             self.set_support(support)
         if not self.priors.outlier_shape > 0:
-            raise ValueError(
-                f"Expected `outlier_shape` > 0, got {self.priors.outlier_shape!r}."
-            )
+            raise ValueError(f"Expected `outlier_shape` > 0, got {self.priors.outlier_shape!r}.")
 
     def set_support(self, support) -> None:
         """Replace the `(K,)` support feature (e.g. after a policy was added)."""
@@ -171,7 +169,7 @@ class OPETrust:
         return g * u
 
     def multipliers_torch(self, theta: torch.Tensor, k: int) -> torch.Tensor:
-        """:meth:`multipliers` in torch (differentiable in `theta`), for the reference likelihood."""
+        """:meth:`multipliers` in torch (differentiable), for the reference likelihood."""
         self._check(k)
         i = 0
         w = torch.ones(k, dtype=torch.float64)
@@ -199,7 +197,7 @@ class OPETrust:
         return np.asarray(out, dtype=np.float64)
 
     def log_prior(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """Log prior density of the parameters (in their natural units) and its gradient in `theta`."""
+        """Log prior of the parameters (natural units) and its gradient in `theta`."""
         theta = np.asarray(theta, dtype=np.float64)
         lp, grad = 0.0, np.zeros_like(theta)
         i = 0
@@ -231,7 +229,8 @@ class OPETrust:
             a = self.priors.outlier_shape
             b = a + 1.0
             lu = theta[i:]
-            total = total + (
-                a * math.log(b) - math.lgamma(a) - (a + 1.0) * lu - b * torch.exp(-lu)
-            ).sum()
+            total = (
+                total
+                + (a * math.log(b) - math.lgamma(a) - (a + 1.0) * lu - b * torch.exp(-lu)).sum()
+            )
         return total
