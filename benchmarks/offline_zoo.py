@@ -152,6 +152,12 @@ def main(argv=None):
         "--trust", default=",".join(TRUST_NAMES), help=f"comma-separated, from {TRUST_NAMES}"
     )
     p.add_argument("--stderr", action="store_true", help="pass FQE's bootstrap stderr as known")
+    p.add_argument(
+        "--losses",
+        default="all",
+        help="comma-separated losses of the candidates to keep (bc, td3bc, iql), or 'all'; "
+        "'bc,td3bc' is the sweep of the issue, where FQE's arg-max is a drifted TD3+BC",
+    )
     p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument(
@@ -165,23 +171,36 @@ def main(argv=None):
 
     zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, log=print)
     inputs = offline_inputs(zoo, args.out)
-    truth = zoo.true_values.numpy()
-    returns = zoo.episode_returns.numpy()
+    keep = np.arange(len(zoo.policies))
+    if args.losses != "all":
+        wanted = {x.strip() for x in args.losses.split(",")}
+        keep = np.array([i for i, e in enumerate(zoo.info["policies"]) if e["loss"] in wanted])
+        if keep.size < 2:
+            raise SystemExit(f"--losses {args.losses!r} keeps {keep.size} candidates; need 2+.")
+    inputs = {
+        key: (v[np.ix_(keep, keep)] if key == "distances" else v[keep])
+        for key, v in inputs.items()
+    }
+    names = [zoo.policy_names[i] for i in keep]
+    truth = zoo.true_values.numpy()[keep]
+    stderr_true = zoo.true_stderr.numpy()[keep]
+    returns = zoo.episode_returns.numpy()[keep]
     ope = inputs["fqe"]
     h = hardness(truth, ope)
     k = h["K"]
     print(f"\n== {zoo.name}: K={k}, dataset {len(zoo.dataset)} transitions ==")
-    for i, n in enumerate(zoo.policy_names):
+    for i, n in enumerate(names):
         print(
-            f"  {n:<28} true {truth[i]:8.3f} ± {zoo.true_stderr[i]:.3f}   FQE {ope[i]:8.3f} "
+            f"  {n:<28} true {truth[i]:8.3f} ± {stderr_true[i]:.3f}   FQE {ope[i]:8.3f} "
             f"± {inputs['fqe_stderr'][i]:.3f}   support {inputs['support'][i]:.3f}"
         )
     err = np.abs(ope - truth)
     print(
         f"hardness: gap {h['gap']:.2f}, {h['within_10pct']} candidates within 10% of the gap, "
         f"FQE Spearman {h['fqe_spearman']:.3f}, FQE-alone regret {h['fqe_regret']:.3f} "
-        f"(picks {zoo.policy_names[h['fqe_pick']]}); Spearman(support, |FQE - true|) "
-        f"{spearman(inputs['support'], err):.3f}"
+        f"(picks {names[h['fqe_pick']]}); Spearman with |FQE - true| of the support distance "
+        f"{spearman(inputs['support'], err):.3f}, of FQE's bootstrap stderr "
+        f"{spearman(inputs['fqe_stderr'], err):.3f}"
     )
     budgets = sorted({max(1, k // 2), k, 2 * k, 4 * k})
     kinds = [t.strip() for t in args.trust.split(",") if t.strip()]
@@ -220,7 +239,9 @@ def main(argv=None):
         summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
         print(f"{m:28s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
     args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / f"offline_zoo_s{args.seed_offset}_n{args.experiments}.json"
+    tag = "" if args.losses == "all" else "_" + args.losses.replace(",", "+")
+    tag += "_stderr" if args.stderr else ""
+    path = args.out / f"offline_zoo{tag}_s{args.seed_offset}_n{args.experiments}.json"
     path.write_text(json.dumps({"hardness": h, "budgets": budgets, "regret": summary}, indent=1))
     print(f"\nSaved {path}")
     return {"hardness": h, "budgets": budgets, "regret": summary}
