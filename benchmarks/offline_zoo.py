@@ -178,8 +178,7 @@ def main(argv=None):
         if keep.size < 2:
             raise SystemExit(f"--losses {args.losses!r} keeps {keep.size} candidates; need 2+.")
     inputs = {
-        key: (v[np.ix_(keep, keep)] if key == "distances" else v[keep])
-        for key, v in inputs.items()
+        key: (v[np.ix_(keep, keep)] if key == "distances" else v[keep]) for key, v in inputs.items()
     }
     names = [zoo.policy_names[i] for i in keep]
     truth = zoo.true_values.numpy()[keep]
