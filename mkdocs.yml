@@ -51,6 +51,11 @@ nav:
   - Home: index.md
   - Design notes: design.md
   - Benchmarks: benchmarks.md
+  - Guides:
+      - Kernels: kernels.md
+      - MCAP logs and recordings: mcap.md
+      - Operator in the loop: operators.md
+      - Offline-trained zoo and OPE trust: offline_zoo.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import gp_reference as ref
 import numpy as np
 import pytest
 import torch
@@ -70,12 +71,21 @@ def test_likelihood_matches_dense_computation(kind, seed):
     gp._set("raw_ope_noise", torch.tensor([0.3, 0.8]))
     obs = _observations(ope, returns, stderr)
     dense = _dense_lml(gp, obs, ope, returns, tau, u, support, stderr)
-    assert float(gp.log_marginal_likelihood(obs).detach()) == pytest.approx(dense, rel=1e-9)
-    # The fast objective (what fit() and posterior() use) agrees with the reference.
-    data, _ = gp._objective_data(obs)
-    th, fixed = gp._theta(data)
-    f, _ = evaluate(th, data, fixed, want_grad=False)
-    assert f == pytest.approx(-float(gp.log_posterior(obs).detach()), rel=1e-8)
+    # The GP's one objective (what fit() and posterior() use) = dense likelihood + priors.
+    trust_lp, _ = gp.trust.log_prior(np.asarray(theta))
+    expect = dense + ref.log_prior(gp, obs) + trust_lp
+    assert gp.log_posterior(obs) == pytest.approx(expect, rel=1e-9)
+    # The posterior too.
+    post = gp.posterior(obs)
+    with torch.no_grad():
+        _, ret_var = gp.noise_variances(obs)
+        ope_var, _ = gp.noise_variances(obs)
+    f = support / support.mean()
+    want = torch.as_tensor(gp.ope_noise.detach().numpy()[:, None] * ((1 + tau * f) * u)[None, :])
+    if stderr is not None:
+        want = want + (stderr / obs.location_scale()[1]) ** 2
+    torch.testing.assert_close(ope_var, want)
+    assert post.mean.shape == (6,)
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -88,7 +98,7 @@ def test_analytic_gradient_matches_finite_differences(kind, tie):
         d, num_ope_sources=2, tie_noise=tie, mean="constant", trust=OPETrust(kind, support=support)
     )
     gp.trust_theta = torch.linspace(-0.5, 0.7, gp.trust_theta.numel(), dtype=torch.float64)
-    data, _ = gp._objective_data(obs)
+    data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     _, grad = evaluate(theta, data, fixed)
     eps = 1e-6
@@ -169,7 +179,7 @@ def test_selector_with_support_trust_adds_policies_and_round_trips():
     state = sel.state_dict()
     again = ActivePolicySelector(d[:2, :2], ope=[0.0, 0.0])
     again.load_state_dict(state)
-    assert again.config["ope_trust"] == "support"
+    assert again._trust["kind"] == "support" and again._model.trust is not None
     torch.testing.assert_close(again.posterior()[0], sel.posterior()[0])
     assert again.suggest() == sel.suggest() or k >= 0
 
