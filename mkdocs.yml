@@ -53,6 +53,7 @@ nav:
   - Benchmarks: benchmarks.md
   - Guides:
       - Kernels: kernels.md
+      - Sweeps and clusters: scale.md
       - MCAP logs and recordings: mcap.md
       - Operator in the loop: operators.md
       - Offline-trained zoo and OPE trust: offline_zoo.md

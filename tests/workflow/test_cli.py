@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -16,6 +17,7 @@ from aops_helpers import write_checkpoints, write_corrupt_checkpoint, write_data
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
+from torchrl_aops.workflow.store import StateCorruptError, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -78,6 +80,9 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     path = Path(res.stdout.strip().splitlines()[-1])
     assert path.is_dir() and path.parent == inputs / "ckpt"
     assert "skipped: checkpoint-000000099999" in res.stderr
+    table = [line for line in res.stderr.splitlines() if line[:2] in ("  ", "* ")]
+    assert table[0].split()[:3] == ["candidate", "posterior", "P(best)"]
+    assert len(table) == 1 + 4 and sum(line.startswith("* ") for line in table) == 1
     report = json.loads((out / "report.json").read_text())
     assert report["num_candidates"] == 4 and report["num_rollouts"] == 5
     assert sum(c["num_rollouts"] for c in report["candidates"]) == 5
@@ -90,8 +95,9 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     low = _invoke(_select_args(inputs, out, budget=5, extra=["--resume", "--fail-below", "-1e9"]))
     assert low.exit_code == 0, low.output
 
-    rep = _invoke(["report", str(out)])
+    rep = _invoke(["report", str(out), "--top", "1"])
     assert rep.exit_code == 0 and rep.stdout.strip() == str(path)
+    assert "others: posterior mean" in rep.stderr  # the rest, in one line
 
 
 def test_fqe_and_fingerprint_commands(inputs, tmp_path):
@@ -124,6 +130,8 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--gamma", "1.5"], "expected a discount in [0, 1)"),
         (["--fqe-option", "oops"], "expected KEY=VALUE"),
         (["--fqe-option", "no_such_option=1"], "Error: "),
+        (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
+        (["--address", "auto"], "--address need --backend ray"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
@@ -153,7 +161,7 @@ def test_missing_checkpoint_dir_and_report_without_run(inputs, tmp_path):
 
 
 def _observations(out: Path) -> list[dict]:
-    return json.loads((out / "state.json").read_text())["observations"]
+    return read_state(out / "state.db")["observations"]
 
 
 def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
@@ -175,7 +183,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
             try:
                 if len(_observations(out)) >= 3:
                     break
-            except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            except (FileNotFoundError, sqlite3.Error, StateCorruptError):
                 pass
             assert proc.poll() is None, "the run ended before it could be killed"
             time.sleep(0.05)

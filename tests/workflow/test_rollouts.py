@@ -158,9 +158,13 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match=r"Expected `gamma` in \[0, 1\], got 1.5"):
         RolloutRunner(factory, gamma=1.5)
     with pytest.raises(
-        ValueError, match="Expected `backend` to be 'rollout' or 'evaluator', got 'ray'"
+        ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator', .*got 'slurm'"
     ):
-        RolloutRunner(factory, backend="ray")
+        RolloutRunner(factory, backend="slurm")
+    with pytest.raises(TypeError, match="Expected `backend` to be a name .* got int"):
+        RolloutRunner(factory, backend=3)
+    with pytest.raises(ValueError, match="Expected no `backend_options` for backend='rollout'"):
+        RolloutRunner(factory, backend_options={"address": "auto"})
     with pytest.raises(ValueError, match="Expected `num_workers` to be a positive int, got 0"):
         RolloutRunner(factory, num_workers=0)
     with pytest.raises(
@@ -182,3 +186,35 @@ def test_bad_arguments():
         evaluator.run(lambda td: td, 0)
     evaluator.close()
     assert EpisodeResult(1.0, 2.0, 3, 4, 0.5).to_dict()["length"] == 3
+
+
+def test_threads_refill_a_free_worker_before_a_slow_episode_ends():
+    """Uneven episodes: each request past the first two is drawn as one more result arrives."""
+    import threading
+    import time
+
+    policy = cartpole_actor(0)
+    consumed, drawn_after = [], []
+    slow = threading.Event()
+
+    class SlowFirst:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __call__(self, td):
+            if not slow.is_set():
+                slow.set()
+                time.sleep(3.0)
+            return self.inner(td)
+
+    def requests():
+        yield SlowFirst(policy), 100
+        for seed in range(1, 6):
+            drawn_after.append(len(consumed))
+            yield policy, seed
+
+    with RolloutRunner("gymnasium:CartPole-v1", max_steps=50, num_workers=2) as runner:
+        for i, res in runner.run_many(requests()):
+            consumed.append((i, res.seed))
+    assert consumed[-1] == (0, 100)
+    assert drawn_after == [0, 1, 2, 3, 4]

@@ -60,6 +60,22 @@ def _probability(value: float | None) -> float | None:
     return value
 
 
+def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
+    if value not in choices:
+        raise typer.BadParameter(f"expected one of {', '.join(choices)}, got {value!r}")
+    return value
+
+
+def _backend_args(backend: str, address: str | None, episode_timeout: float | None) -> dict:
+    options = {k: v for k, v in (("address", address), ("episode_timeout", episode_timeout)) if v}
+    if options and backend != "ray":
+        raise typer.BadParameter(
+            f"{' and '.join('--' + k.replace('_', '-') for k in options)} need --backend ray",
+            param_hint="--backend",
+        )
+    return {"backend": backend, "backend_options": options or None}
+
+
 def _gamma(value: float) -> float:
     if not 0.0 <= value < 1.0:
         raise typer.BadParameter(f"expected a discount in [0, 1), got {value}")
@@ -126,6 +142,21 @@ Seed = typer.Option(
     0, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
 )
 ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
+Top = typer.Option(
+    10,
+    "--top",
+    min=0,
+    help="Candidates listed by posterior mean and by P(best) (the rest in one line); 0: none.",
+)
+
+
+def _print_table(report_path: Path, top: int) -> None:
+    from .report import summary_table
+
+    if top:
+        typer.echo(summary_table(json.loads(Path(report_path).read_text()), top=top), err=True)
+
+
 FqeOption = typer.Option(
     None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
 )
@@ -160,12 +191,31 @@ def select(
         help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
     ),
     workers: int = typer.Option(1, "--workers", min=1, help="Episodes run in parallel."),
+    backend: str = typer.Option(
+        "thread",
+        "--backend",
+        callback=lambda v: _choice(v, ("thread", "process", "ray"), "--backend"),
+        help="Where episodes run: thread, process or ray (Ray actors; the `ray` extra).",
+    ),
+    address: str | None = typer.Option(
+        None,
+        "--address",
+        help="--backend ray: 'auto' (the cluster of `ray start --head`) or HOST:PORT; "
+        "default: a local Ray started for this run.",
+    ),
+    episode_timeout: float | None = typer.Option(
+        None,
+        "--episode-timeout",
+        min=0.001,
+        help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
+    ),
     gamma: float = Gamma,
     seed: int = Seed,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
     max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Cap on episode length."),
     fqe_option: list[str] | None = FqeOption,
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show progress bars."),
+    top: int = Top,
 ) -> None:
     """Pick the checkpoint to deploy: FQE + fingerprints, then active online rollouts.
 
@@ -197,6 +247,7 @@ def select(
             progress=progress,
             fqe_kwargs=fqe_kwargs,
             max_steps=max_steps,
+            **_backend_args(backend, address, episode_timeout),
             dataset_options=_dataset_options(mcap_spec, strict, progress),
             recorder=recorder,
         )
@@ -209,6 +260,7 @@ def select(
             recorder.close()
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
+    _print_table(result.report_path, top)
     typer.echo(
         f"recommended {result.recommended} (posterior mean {result.posterior_mean:.4g} "
         f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
@@ -304,6 +356,7 @@ def fingerprint(
 @app.command()
 def report(
     out: Path = ReportOut,
+    top: int = Top,
 ) -> None:
     """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
 
@@ -316,6 +369,7 @@ def report(
         path = write_report(run.selector, out, candidates=run.candidates)
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
+    _print_table(path, top)
     typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
     typer.echo(run.recommended_path())
 

@@ -60,7 +60,17 @@ __all__ = [
     "select_checkpoints",
 ]
 
-STATE_FILE = "state.json"
+STATE_FILE = "state.db"
+LEGACY_STATE_FILE = "state.json"  # torchrl_aops 0.1; migrated to STATE_FILE on resume
+
+
+def _has_state(out: Path) -> bool:
+    return (out / STATE_FILE).is_file() or (out / LEGACY_STATE_FILE).is_file()
+
+
+def _open_store(out: Path) -> SelectionStore:
+    """The run's store, migrating a 0.1 `state.json` into `state.db` the first time."""
+    return SelectionStore(out / STATE_FILE, migrate_from=out / LEGACY_STATE_FILE)
 
 
 @dataclass
@@ -155,11 +165,11 @@ def load_run(out_dir: str | os.PathLike) -> LoadedRun:
         ValueError: `out_dir` holds no selection state, or one without distances yet.
     """
     out = Path(out_dir)
-    if not (out / STATE_FILE).is_file():
+    if not _has_state(out):
         raise ValueError(
             f"Expected a selection state at {str(out / STATE_FILE)!r}; run `select` first."
         )
-    with SelectionStore(out / STATE_FILE) as store:
+    with _open_store(out) as store:
         records = list(store.candidates)
         if store.distances is None:
             raise ValueError(
@@ -220,6 +230,8 @@ def select_checkpoints(
     selector_kwargs: Mapping[str, Any] | None = None,
     max_steps: int | None = None,
     true_values: Sequence[float] | None = None,
+    backend: str = "thread",
+    backend_options: Mapping[str, Any] | None = None,
     dataset_options: Mapping[str, Any] | None = None,
     recorder: SelectionRecorder | None = None,
 ) -> SelectionResult:
@@ -252,6 +264,13 @@ def select_checkpoints(
         selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
         max_steps: cap on episode length (`None`: until the env is done).
         true_values: known values of the candidates, for the report's regret.
+        backend: where episodes run: `"thread"` (`env.rollout` in threads of
+            this process), `"process"` (`torchrl.collectors.Evaluator`
+            child processes) or `"ray"` (Ray actors, the `ray` extra; see
+            :class:`torchrl_aops.integrations.ray.RayRolloutBackend`). Every
+            backend refills a worker as soon as its episode ends.
+        backend_options: options of the `"ray"` backend (`address`,
+            `episode_timeout`, ...).
         dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
         recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
             (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) receiving every
@@ -275,7 +294,7 @@ def select_checkpoints(
         raise ValueError(f"Expected `stop_when_confident` in (0, 1], got {stop_when_confident!r}.")
     out = Path(out_dir).expanduser().absolute()
     state_path = out / STATE_FILE
-    if state_path.exists() and not resume:
+    if _has_state(out) and not resume:
         raise ValueError(
             f"Output directory {str(out)!r} already holds a selection run; pass resume=True "
             "(--resume) to continue it or choose another output directory."
@@ -294,7 +313,7 @@ def select_checkpoints(
         "env": env if isinstance(env, str) else repr(env),
         "selector_kwargs": dict(selector_kwargs or {}),
     }
-    store = SelectionStore(state_path)
+    store = _open_store(out)
     try:
         old = store.config
         names = ["gamma", "seed", "num_states", "selector_kwargs"]
@@ -359,12 +378,8 @@ def select_checkpoints(
 
         t = time.perf_counter()
         stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = RolloutRunner(
-            env_factory,
-            gamma=gamma,
-            max_steps=max_steps,
-            num_workers=workers,
-            recorder=recorder,
+        runner = _runner(
+            env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
         )
         try:
             with _progress_bar(progress, budget, min(len(store), budget)) as advance:
@@ -421,6 +436,7 @@ def select_checkpoints(
             "checkpoint_dir": str(Path(checkpoint_dir).absolute()),
             "stop_when_confident": stop_when_confident,
             "workers": workers,
+            "backend": backend,
         },
     )
     if recorder is not None:
@@ -444,6 +460,41 @@ def select_checkpoints(
         timings=timings,
         selector=selector,
     )
+
+
+_BACKENDS = ("thread", "process", "ray")
+
+
+def _runner(
+    env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
+) -> RolloutRunner:
+    if backend not in _BACKENDS:
+        raise ValueError(f"Expected `backend` to be one of {_BACKENDS}, got {backend!r}.")
+    if backend_options and backend != "ray":
+        raise ValueError(
+            f"Expected no `backend_options` for backend={backend!r}, got {sorted(backend_options)}."
+        )
+    common = dict(gamma=gamma, max_steps=max_steps, num_workers=workers)
+    if recorder is not None and backend == "ray":
+        raise ValueError(
+            "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
+            "not send trajectories back; record with --backend thread."
+        )
+    if recorder is not None:
+        common["recorder"] = recorder
+    if backend == "process":
+        return RolloutRunner(
+            env_factory, backend="evaluator", evaluator_backend="process", **common
+        )
+    if backend == "ray":
+        # An env name travels as a string: each Ray worker resolves it itself.
+        return RolloutRunner(
+            env if isinstance(env, str) else env_factory,
+            backend="ray",
+            backend_options=dict(backend_options or {}),
+            **common,
+        )
+    return RolloutRunner(env_factory, **common)
 
 
 def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelector, n: int) -> None:
