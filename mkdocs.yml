@@ -58,6 +58,7 @@ nav:
       - Operator in the loop: operators.md
       - Trust model: security.md
       - Reproducibility: reproducibility.md
+      - Offline-trained zoo and OPE trust: offline_zoo.md
   - API reference:
       - Selection: api/selection.md
       - Offline: api/offline.md

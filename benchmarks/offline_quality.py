@@ -28,7 +28,8 @@ import time
 
 import numpy as np
 import torch
-from torchrl_aops.integrations.zoo import ZOO_NAMES, get_zoo
+from torchrl_aops.integrations.offline_zoo import OFFLINE_ZOO_NAME, get_offline_zoo
+from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, get_zoo
 
 from torchrl_aops.offline.fingerprint import PolicyFingerprint
 
@@ -115,7 +116,7 @@ def _parse_options(items: list[str]) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--zoo", choices=[*ZOO_NAMES, "all"], default="all")
+    parser.add_argument("--zoo", choices=[*ALL_ZOO_NAMES, "all"], default="all")
     parser.add_argument(
         "--fast", action="store_true", help="use tiny zoos (a smoke test, not a benchmark)"
     )
@@ -147,9 +148,12 @@ def main(argv: list[str] | None = None) -> None:
     from torchrl_aops.offline.fqe import FQE
 
     rows = []
-    for name in ZOO_NAMES if args.zoo == "all" else (args.zoo,):
+    for name in ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,):
         t = time.perf_counter()
-        zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
+        if name == OFFLINE_ZOO_NAME:
+            zoo = get_offline_zoo(seed=args.seed, fast=args.fast, log=print)
+        else:
+            zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
         t_zoo = time.perf_counter() - t
         truth = zoo.true_values.numpy()
         t = time.perf_counter()

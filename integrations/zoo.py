@@ -51,13 +51,19 @@ from torch import nn
 
 from . import _zoo_training as _t
 
-ZooName = Literal["cartpole_swingup", "cartpole_v1"]
+ZooName = Literal["cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline"]
+# The zoos of online-training snapshots built here.
 ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
+_OFFLINE = "cartpole_swingup_offline"
+# With the offline-trained zoo of :mod:`torchrl_aops.integrations.offline_zoo` (built and
+# loaded there, by get_offline_zoo; make_zoo_env and default_zoo_dir take every name).
+ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE)
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
 GAMMA = 0.99
 _FORMAT_VERSION = 1
 
 __all__ = [
+    "ALL_ZOO_NAMES",
     "CACHE_ENV_VAR",
     "ZOO_NAMES",
     "Zoo",
@@ -69,8 +75,8 @@ __all__ = [
     "make_policy",
 ]
 
-_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4}
-_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500}
+_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5}
+_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500, _OFFLINE: 1000}
 
 _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
     ("cartpole_swingup", False): _t.TrainConfig(
@@ -137,9 +143,17 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
 
 
 def _check_name(name: str) -> str:
-    if name not in ZOO_NAMES:
-        raise ValueError(f"Expected `name` in {ZOO_NAMES}, got {name!r}.")
+    if name not in ALL_ZOO_NAMES:
+        raise ValueError(f"Expected `name` in {ALL_ZOO_NAMES}, got {name!r}.")
     return name
+
+
+def _check_snapshot_zoo(name: str) -> None:
+    if name == _OFFLINE:
+        raise ValueError(
+            f"Expected `name` in {ZOO_NAMES}, got {name!r}: the offline-trained zoo is built and "
+            "loaded by torchrl_aops.integrations.offline_zoo.get_offline_zoo()."
+        )
 
 
 def default_zoo_dir(name: str) -> Path:
@@ -157,7 +171,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     """The TorchRL environment of a zoo, with ``observation``, ``step_count`` and ``is_init`` keys.
 
     Args:
-        name: one of :data:`ZOO_NAMES`.
+        name: one of :data:`ALL_ZOO_NAMES`.
         seed: environment seed.
         max_steps: cap on the episode length (a ``StepCounter`` truncation);
             ``None`` keeps the task's own limit (1000 steps for swingup, 500
@@ -178,7 +192,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     )
 
     _check_name(name)
-    if name == "cartpole_swingup":
+    if name in ("cartpole_swingup", _OFFLINE):
         base = DMControlEnv("cartpole", "swingup")
         transform = Compose(
             CatTensors(["position", "velocity"], "observation"),
@@ -256,6 +270,9 @@ class Zoo:
         gamma: the discount.
         path: the directory the zoo was loaded from.
         info: the rest of ``zoo.json`` (build settings, timings, versions).
+        episode_returns: `(K, E)` float64 discounted return of every true-value
+            episode, where the zoo stores them (the offline zoo: episode `e`
+            of every policy starts from the same seeded state), else None.
     """
 
     name: str
@@ -268,6 +285,7 @@ class Zoo:
     gamma: float
     path: Path
     info: dict[str, Any] = field(default_factory=dict)
+    episode_returns: torch.Tensor | None = None
 
     def make_env(self, *, seed: int = 0):
         """The zoo's TorchRL environment (episode cap as in the build)."""
@@ -374,7 +392,7 @@ def build_zoo(
     """Train the candidates, collect the dataset, measure true values and save the zoo.
 
     Args:
-        name: one of :data:`ZOO_NAMES`.
+        name: one of :data:`ALL_ZOO_NAMES`.
         out_dir: where to write the zoo; default :func:`default_zoo_dir`. An
             existing zoo there is replaced; the write is atomic (a temporary
             sibling directory renamed at the end).
@@ -388,6 +406,7 @@ def build_zoo(
         The built :class:`Zoo`, loaded back from ``out_dir``.
     """
     _check_name(name)
+    _check_snapshot_zoo(name)
     cfg = _BUILD_CONFIGS[(name, bool(fast))]
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(name)
     say = log or (lambda msg: None)
@@ -530,7 +549,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     """Load a zoo saved by :func:`build_zoo`.
 
     Args:
-        name: one of :data:`ZOO_NAMES`; must match the saved zoo.
+        name: one of :data:`ALL_ZOO_NAMES`; must match the saved zoo.
         dir: the zoo directory; default :func:`default_zoo_dir`.
 
     Raises:
@@ -542,6 +561,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     from torchrl_aops.workflow.dataset import load_dataset
 
     _check_name(name)
+    _check_snapshot_zoo(name)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     meta_file = path / "zoo.json"
     if not meta_file.is_file():
@@ -595,6 +615,7 @@ def get_zoo(
     A cached zoo built with another seed or other build settings (``fast``, or
     a newer version of this module's budgets) is rebuilt.
     """
+    _check_snapshot_zoo(_check_name(name))
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_zoo(name, path)

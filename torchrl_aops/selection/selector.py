@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 import numbers
 from collections.abc import Sequence
@@ -18,6 +19,7 @@ from .models.base import PolicyModel
 from .models.gp import DEFAULT_VARIANCE_BANDWIDTH, GPPriors, NoiseModel, PolicyGP
 from .models.independent import IndependentModel
 from .models.kernels import COMPONENTS, KernelName
+from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 
@@ -274,6 +276,17 @@ class ActivePolicySelector:
             value; default) or `"constant"` (fitted, the paper).
         priors: GP hyper-parameter priors, see :class:`torchrl_aops.selection.models.gp.GPPriors`.
         independent_prior: `(alpha, beta)` of the independent model's noise prior.
+        ope_trust: how each policy's OPE noise may differ (GP only; see
+            :mod:`torchrl_aops.selection.models.trust`): `"shared"` (default:
+            one noise per OPE source, the paper), `"support"` (the noise grows
+            with `ope_support`, the growth fitted), `"outlier"` (a
+            heavy-tailed, per-policy multiplier) or `"support+outlier"`.
+        ope_support: `(K,)` non-negative distance of each policy from the
+            offline data's support, e.g.
+            :func:`torchrl_aops.offline.support.support_distances`; needed by
+            the `"support"` kinds of `ope_trust`.
+        trust_priors: priors of the trust parameters, see
+            :class:`~torchrl_aops.selection.models.trust.TrustPriors`.
 
     Examples:
         >>> import torch
@@ -310,9 +323,13 @@ class ActivePolicySelector:
         priors: GPPriors | None = None,
         prior_mean: Literal["pessimistic", "constant"] = "pessimistic",
         independent_prior: tuple[float, float] = (1.0, 1000.0),
+        ope_trust: TrustName = "shared",
+        ope_support=None,
+        trust_priors: TrustPriors | None = None,
     ):
         d = as_distance_matrix(distances)
         k = d.shape[0]
+        self._trust = self._check_trust(ope_trust, ope_support, trust_priors, k, ope is not None)
         self._kernel = None  # a user's GPyTorch kernel (a private copy), if any
         if isinstance(kernel, Kernel):
             self._kernel = copy.deepcopy(kernel)
@@ -388,7 +405,46 @@ class ActivePolicySelector:
             tie_noise=c["tie_noise"],
             priors=priors,
             mean=c["prior_mean"],
+            trust=self._make_trust(getattr(self, "_trust", None)),
         )
+
+    @staticmethod
+    def _check_trust(kind, support, priors, k: int, has_ope: bool) -> dict:
+        """Validate the trust options; returns `{"kind", "support", "priors"}`."""
+        if kind not in TRUST_NAMES:
+            raise ValueError(f"Expected `ope_trust` in {TRUST_NAMES}, got {kind!r}.")
+        support_t = None
+        if support is not None:
+            support_t = _vector(support, "ope_support", k).flatten()
+            if support_t.numel() != k:
+                raise ValueError(
+                    f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
+                    f"{tuple(support_t.shape)}."
+                )
+            if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
+                raise ValueError(
+                    f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
+                )
+        if "support" in kind and support_t is None:
+            raise ValueError(
+                f"Expected `ope_support` (one distance from the data per policy) with "
+                f"ope_trust={kind!r}, got None."
+            )
+        if kind != "shared" and not has_ope:
+            raise ValueError(
+                f"Expected `ope` with ope_trust={kind!r} (it scales the OPE noise), got None."
+            )
+        if priors is not None and not isinstance(priors, TrustPriors):
+            raise TypeError(
+                f"Expected `trust_priors` to be a TrustPriors, got {type(priors).__name__}."
+            )
+        return {"kind": kind, "support": support_t, "priors": priors}
+
+    @staticmethod
+    def _make_trust(trust: dict | None) -> OPETrust | None:
+        if trust is None or trust["kind"] == "shared":
+            return None
+        return OPETrust(trust["kind"], support=trust["support"], priors=trust["priors"])
 
     @staticmethod
     def _check_names(names, k: int) -> list[str]:
@@ -644,7 +700,15 @@ class ActivePolicySelector:
         )
 
     # ------------------------------------------------------------------ growing the set
-    def add_policy(self, distances, ope=None, *, ope_stderr=None, name: str | None = None) -> int:
+    def add_policy(
+        self,
+        distances,
+        ope=None,
+        *,
+        ope_stderr=None,
+        name: str | None = None,
+        support: float | None = None,
+    ) -> int:
         """Add a candidate (e.g. a new checkpoint during training); returns its index.
 
         Args:
@@ -653,6 +717,8 @@ class ActivePolicySelector:
             ope: its OPE estimate, `(M,)` for M sources, or None (missing).
             ope_stderr: its known OPE standard error(s), if the selector has them.
             name: its name (default: its index).
+            support: its distance from the data's support, if the selector
+                has `ope_support` (needed with a `"support"` `ope_trust`).
 
         Raises:
             ValueError: bad input, or a model that cannot grow (a GP with a
@@ -698,6 +764,15 @@ class ActivePolicySelector:
                     f"{err_col.tolist()}."
                 )
             _check_magnitude(err_col, "ope_stderr")
+        own_support = self._trust["support"]
+        if support is not None and own_support is None:
+            raise ValueError("This selector has no `ope_support`; pass `support=None`.")
+        if own_support is not None:
+            if support is None or not math.isfinite(float(support)) or float(support) < 0:
+                raise ValueError(
+                    "Expected `support` (a finite distance >= 0) for the new policy of a selector "
+                    f"with `ope_support`, got {support!r}."
+                )
         name = str(k) if name is None else name
         if not isinstance(name, str):
             raise TypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
@@ -712,6 +787,12 @@ class ActivePolicySelector:
         self._distances = d
         self._obs.extend(col, err_col)
         self._names.append(name)
+        if own_support is not None:
+            extra = torch.tensor([float(support)], dtype=torch.float64)
+            self._trust["support"] = torch.cat([own_support, extra])
+            trust = getattr(self._model, "trust", None)
+            if trust is not None and trust.use_support:
+                trust.set_support(self._trust["support"])
         self._dirty = True
         self._posterior = None
         return k
@@ -729,6 +810,15 @@ class ActivePolicySelector:
             "version": _STATE_VERSION,
             "config": config,
             "priors": None if self._priors is None else self._priors.to_dict(),
+            "trust": {
+                "kind": self._trust["kind"],
+                "support": None
+                if self._trust["support"] is None
+                else self._trust["support"].clone(),
+                "priors": None
+                if self._trust["priors"] is None
+                else list(dataclasses.astuple(self._trust["priors"])),
+            },
             "distances": self._distances.clone(),
             "names": list(self._names),
             "ope": self._obs.ope.clone(),
@@ -799,7 +889,20 @@ class ActivePolicySelector:
         obs = PolicyObservations.empty(k, ope=ope, ope_stderr=stderr)
         for i, v in history:
             obs.add_return(i, v)
-        model = self._make_model(config, distances, obs.num_sources, priors)
+        saved = state.get("trust") or {"kind": "shared"}
+        tp = saved.get("priors")
+        trust = self._check_trust(
+            saved.get("kind"),
+            saved.get("support"),
+            None if tp is None else TrustPriors(tuple(tp[0]), float(tp[1])),
+            k,
+            bool(obs.num_sources),
+        )
+        previous, self._trust = getattr(self, "_trust", None), trust
+        try:
+            model = self._make_model(config, distances, obs.num_sources, priors)
+        finally:
+            self._trust = previous
         try:
             model.load_state_dict(model_state)
         except (KeyError, RuntimeError, ValueError) as err:
@@ -810,6 +913,7 @@ class ActivePolicySelector:
         # All checked: assign.
         self.config = config
         self._priors = priors
+        self._trust = trust
         self._distances = distances
         self._names = names
         self._obs = obs

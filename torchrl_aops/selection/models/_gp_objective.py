@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import gpytorch
 import numpy as np
@@ -179,6 +179,8 @@ class ObjectiveData:
     mean_std: float
     # (K,) pooled return variances (noise="pooled"); nan where the shared sigma_r^2 applies
     pooled_var: np.ndarray | None = None
+    # per-policy OPE-noise multipliers (models/trust.py): an OPETrust, its block ends theta
+    trust: Any = None
 
 
 def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
@@ -196,6 +198,10 @@ def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
     if data.fit_ret:
         p["return_noise"] = math.exp(theta[i])
         i += 1
+    if data.trust is not None:
+        n_trust = data.trust.num_params(data.count.shape[0])
+        p["trust"] = np.asarray(theta[i : i + n_trust])
+        i += n_trust
     return p
 
 
@@ -235,6 +241,7 @@ class _System:
     prec: np.ndarray
     y: np.ndarray
     sq: np.ndarray
+    w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool) -> _System:
@@ -246,7 +253,9 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
     kmat, kernel_lp = data.covariance.matrix(p["kernel"], want_grad)
     kmat = kmat + p["bias"]
     excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
-    ope_var = data.known_var + excess[:, None]
+    k_n = data.count.shape[0]
+    w = data.trust.multipliers(p["trust"], k_n) if data.trust is not None else np.ones(k_n)
+    ope_var = data.known_var + excess[:, None] * w[None, :]
     n = data.count
     ret_var, dv = return_variances(n, data.m2, s2r, data.hetero_alpha, data.pooled_var)
     prec_ope = data.mask / ope_var
@@ -254,7 +263,9 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
     wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
-    return _System(p, kernel_lp, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec))
+    return _System(
+        p, kernel_lp, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec), w
+    )
 
 
 def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
@@ -295,6 +306,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     if data.fit_ret:
         ls, g_s2r = inverse_gamma_log_density(np.array(s2r), *data.p_ret, with_derivative=True)
         lp += float(ls)
+    if data.trust is not None:
+        lt, g_trust = data.trust.log_prior(p["trust"])
+        lp += lt
     seen_ret = n > 0
     if data.hetero_alpha is not None and seen_ret.any():
         # The per-policy variances' own prior, IG(alpha, alpha * sigma_r^2).
@@ -318,18 +332,22 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
     )
     if data.fit_ope:
-        grad.extend((rho * g_vope.sum(1) + g_rho).tolist())
+        grad.extend((rho * (g_vope * st.w[None, :]).sum(1) + g_rho).tolist())
     if data.fit_ret:
         scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
         g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
         d_s2r = float((g_vret * dv).sum())
         if data.tie:
-            d_s2r += float(g_vope.sum())
+            d_s2r += float((g_vope * st.w[None, :]).sum())
         if data.hetero_alpha is not None and seen_ret.any():
             a = data.hetero_alpha
             rv, dvs = ret_var[seen_ret], dv[seen_ret]
             d_s2r += float((a / s2r - (a + 1.0) / rv * dvs - a / rv + a * s2r / rv**2 * dvs).sum())
         grad.append(d_s2r * s2r + float(g_s2r))
+    if data.trust is not None:
+        excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+        grad_w = (g_vope * excess[:, None]).sum(0)
+        grad.extend((data.trust.gradient(p["trust"], k_n, grad_w) + g_trust).tolist())
     return f, -np.asarray(grad)
 
 

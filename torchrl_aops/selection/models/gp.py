@@ -62,6 +62,7 @@ from .kernels import (
 )
 from .noise import fit_variance_prior, pooled_variances, pooling_weights
 from .priors import InverseGammaPrior
+from .trust import OPETrust
 
 __all__ = ["GPPriors", "PolicyGP"]
 
@@ -165,6 +166,9 @@ class PolicyGP(gpytorch.Module):
             an isolated high OPE estimate is discounted; `"constant"`: a
             constant mean fitted by MAP (the paper).
         jitter: relative diagonal jitter tried first when a Cholesky fails.
+        trust: per-policy OPE-noise multipliers fitted with the other
+            hyper-parameters (:class:`~torchrl_aops.selection.models.trust.OPETrust`);
+            None (default): one OPE noise per source (the paper).
 
     Examples:
         >>> import torch
@@ -201,8 +205,14 @@ class PolicyGP(gpytorch.Module):
         mean: MeanModel = "pessimistic",
         jitter: float = 1e-8,
         variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
+        trust: OPETrust | None = None,
     ):
         super().__init__()
+        if trust is not None and not isinstance(trust, OPETrust):
+            raise TypeError(
+                f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}."
+            )
+        self.trust = trust
         if mean not in ("pessimistic", "constant"):
             raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
         self.mean_kind = mean
@@ -268,6 +278,8 @@ class PolicyGP(gpytorch.Module):
         # Shape alpha of the per-policy return-variance prior (heteroscedastic noise).
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
+        # Trust parameters (models/trust.py), log values; empty without trust.
+        self.register_buffer("trust_theta", torch.zeros(0, dtype=torch.float64))
         self.to(torch.float64)
         self._initial_kernel = None
         self._distance_unit = 1.0  # built-in kernels: distances are held in these units
@@ -374,9 +386,23 @@ class PolicyGP(gpytorch.Module):
                     "ope_noise": self.ope_noise.tolist(),
                     "return_noise": float(self.return_noise),
                     "variance_alpha": float(self.variance_alpha),
+                    "ope_noise_multipliers": self.trust_multipliers().tolist(),
                 }
             )
             return out
+
+    # ------------------------------------------------------------------ trust (models/trust.py)
+    def _trust_block(self) -> np.ndarray:
+        """The trust parameters for the current number of policies."""
+        if self.trust_theta.numel() == 0:
+            return self.trust.initial(self.num_policies)
+        return self.trust.resize(self.trust_theta.numpy(), self.num_policies)
+
+    def trust_multipliers(self) -> torch.Tensor:
+        """`(K,)` current multipliers of each policy's OPE noise (ones without `trust`)."""
+        if self.trust is None:
+            return torch.ones(self.num_policies, dtype=torch.float64)
+        return torch.from_numpy(self.trust.multipliers(self._trust_block(), self.num_policies))
 
     def set_distances(self, distances) -> None:
         """Swap in a new `(K', K')` distance matrix and re-centre the length-scale prior.
@@ -408,7 +434,14 @@ class PolicyGP(gpytorch.Module):
 
     def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
         """Load parameters and buffers, the distances too, and renew what derives from them."""
+        state_dict = dict(state_dict)
+        # The trust block's length follows K and the trust kind; states saved before it existed
+        # have none (the current one is kept).
+        trust_theta = state_dict.pop("trust_theta", None)
+        state_dict["trust_theta"] = self.trust_theta
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        if trust_theta is not None:
+            self.trust_theta = trust_theta.detach().clone().to(torch.float64)
         self._distances_changed()
         return out
 
@@ -451,8 +484,11 @@ class PolicyGP(gpytorch.Module):
         s2r = float(p["return_noise"])
         rho = np.full(data.ope.shape[0], s2r) if data.tie else np.asarray(p["ope_noise"])
         excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+        k = data.count.shape[0]
+        w = data.trust.multipliers(p["trust"], k) if data.trust is not None else np.ones(k)
         ret_var, _ = return_variances(data.count, data.m2, s2r, data.hetero_alpha, data.pooled_var)
-        return torch.from_numpy(data.known_var + excess[:, None]), torch.from_numpy(ret_var)
+        ope_var = data.known_var + excess[:, None] * w[None, :]
+        return torch.from_numpy(ope_var), torch.from_numpy(ret_var)
 
     def _pooled(self, obs: PolicyObservations, scale: float) -> np.ndarray:
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
@@ -546,6 +582,7 @@ class PolicyGP(gpytorch.Module):
             p_ret=(p.return_noise[1], p.return_noise[0] * (p.return_noise[1] + 1.0)),
             mean_std=p.mean_std,
             pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
+            trust=self.trust if self.trust is not None and m > 0 else None,
         )
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
@@ -561,6 +598,8 @@ class PolicyGP(gpytorch.Module):
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
         if data.fit_ret:
             theta.append(math.log(h["return_noise"]))
+        if data.trust is not None:
+            theta.extend(self._trust_block().tolist())
         fixed = {"ope_noise": np.asarray(h["ope_noise"][:m]), "return_noise": h["return_noise"]}
         return np.asarray(theta, dtype=np.float64), fixed
 
@@ -582,6 +621,8 @@ class PolicyGP(gpytorch.Module):
             self._set("raw_ope_noise", full)
         if data.fit_ret:
             self._set("raw_return_noise", float(p["return_noise"]))
+        if data.trust is not None:
+            self.trust_theta = torch.as_tensor(np.asarray(p["trust"]), dtype=torch.float64).clone()
 
     @staticmethod
     def pessimistic_mean(obs: PolicyObservations) -> float:
@@ -643,7 +684,9 @@ class PolicyGP(gpytorch.Module):
             bounds += [(None, None)] * data.covariance.num_params  # raw: unconstrained
         else:
             bounds += [(lo_n, hi_n), (math.log(1e-3 * median), math.log(1e3 * median))]
-        bounds += [(lo_n, hi_n)] * (len(theta0) - len(bounds))
+        n_trust = 0 if data.trust is None else data.trust.num_params(self.num_policies)
+        bounds += [(lo_n, hi_n)] * (len(theta0) - len(bounds) - n_trust)
+        bounds += [(math.log(1e-4), math.log(1e4))] * n_trust  # log tau, log u_k
         lower = [-math.inf if b[0] is None else b[0] for b in bounds]
         upper = [math.inf if b[1] is None else b[1] for b in bounds]
         theta0 = np.clip(theta0, lower, upper)
