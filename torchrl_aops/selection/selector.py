@@ -788,7 +788,7 @@ class ActivePolicySelector:
         self._obs.extend(col, err_col)
         self._names.append(name)
         if own_support is not None:
-            extra = torch.tensor([float(support)], dtype=torch.float64)
+            extra = torch.tensor([float(support)], dtype=torch.float64)  # type: ignore[arg-type]
             self._trust["support"] = torch.cat([own_support, extra])
             trust = getattr(self._model, "trust", None)
             if trust is not None and trust.use_support:
@@ -898,7 +898,8 @@ class ActivePolicySelector:
             k,
             bool(obs.num_sources),
         )
-        previous, self._trust = getattr(self, "_trust", None), trust
+        previous: Any = getattr(self, "_trust", None)
+        self._trust = trust
         try:
             model = self._make_model(config, distances, obs.num_sources, priors)
         finally:

@@ -154,6 +154,7 @@ class OPETrust:
         self._check(k)
         i = 0
         if self.use_support:
+            assert self.feature is not None  # checked by _check
             tau = math.exp(float(theta[0]))
             g = 1.0 + tau * self.feature
             i = 1
@@ -183,8 +184,13 @@ class OPETrust:
     def _infer_k(self, theta: np.ndarray) -> int:
         if self.use_outlier:
             return int(np.asarray(theta).size) - int(self.use_support)
-        self._check(self.feature.size)
-        return self.feature.size
+        feature = self.feature
+        if feature is None:
+            raise ValueError(
+                "Expected support values for the support-dependent OPE noise; none set."
+            )
+        self._check(feature.size)
+        return int(feature.size)
 
     def gradient(self, theta: np.ndarray, k: int, grad_w: np.ndarray) -> np.ndarray:
         """Gradient w.r.t. `theta` of a function whose gradient w.r.t. `w` is `grad_w` `(K,)`."""
