@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
 from torchrl_aops.workflow.rollouts import RolloutRunner
+from torchrl_aops.workflow.store import STATE_FILE, has_run_state, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[3]
@@ -70,7 +71,7 @@ def test_select_from_mcap_and_record_mcap(inputs, tmp_path):
     ]
     res = CliRunner().invoke(app, args)
     assert res.exit_code == 0, res.output
-    state = json.loads((out / "state.json").read_text())
+    state = read_state(out / STATE_FILE)
     fqe = json.loads((out / "fqe.json").read_text())
     assert len(fqe["values"]) == 3
     observations = state["observations"]
@@ -165,4 +166,4 @@ def test_bad_mcap_log_leaves_no_state(inputs, tmp_path):
     assert list(tmp_path.glob("rec.mcap*")) == []
     (line,) = res.stderr.strip().splitlines()
     assert "random.mcap" in line and "'torque'" in line and "log_time" in line
-    assert not (out / "state.json").exists()
+    assert not has_run_state(out)
