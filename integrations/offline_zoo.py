@@ -55,7 +55,7 @@ from tensordict import TensorDictBase
 
 from . import _offline_training as _o
 from . import _zoo_training as _t
-from .zoo import GAMMA, Zoo, default_zoo_dir, get_zoo, make_policy
+from .zoo import GAMMA, Zoo, assemble_zoo, default_zoo_dir, get_zoo, make_policy
 
 __all__ = [
     "OFFLINE_ZOO_NAME",
@@ -379,7 +379,6 @@ def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
         ValueError: the zoo at ``dir`` is another zoo or another format.
     """
     from torchrl.checkpoint import Checkpoint
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
 
     path = Path(dir) if dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
     meta_file = path / "zoo.json"
@@ -394,27 +393,19 @@ def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
             f"{meta.get('name')!r} (format {meta.get('format_version')}); "
             "rebuild it with build_offline_zoo."
         )
-    rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
-    rb.loads(path / meta["dataset"]["dir"])
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])
         Checkpoint(policy=p).load(path / entry["checkpoint"], components=["policy"])
         policies.append(p.eval())
     tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
-    names = [e["name"] for e in meta["policies"]]
-    return Zoo(
-        name=OFFLINE_ZOO_NAME,
-        dataset=rb,
-        policies=policies,
-        policy_names=names,
-        true_values=torch.tensor([tv[n]["mean"] for n in names], dtype=torch.float64),
-        true_stderr=torch.tensor([tv[n]["stderr"] for n in names], dtype=torch.float64),
-        n_episodes=torch.tensor([tv[n]["n_episodes"] for n in names], dtype=torch.int64),
-        gamma=float(meta["gamma"]),
-        path=path,
-        info=meta,
-        episode_returns=torch.tensor([tv[n]["returns"] for n in names], dtype=torch.float64),
+    returns = [tv[e["name"]]["returns"] for e in meta["policies"]]
+    return assemble_zoo(
+        OFFLINE_ZOO_NAME,
+        path,
+        meta,
+        policies,
+        episode_returns=torch.tensor(returns, dtype=torch.float64),
     )
 
 

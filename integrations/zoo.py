@@ -556,9 +556,6 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
         FileNotFoundError: no zoo at ``dir`` (build it with :func:`build_zoo`).
         ValueError: the zoo at ``dir`` is another zoo or another format.
     """
-    from torchrl.data import LazyTensorStorage, ReplayBuffer
-
-    from torchrl_aops.workflow.dataset import load_dataset
 
     _check_name(name)
     _check_snapshot_zoo(name)
@@ -575,29 +572,12 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
             f"{meta.get('name')!r} (format {meta.get('format_version')}); "
             "rebuild it with build_zoo."
         )
-    # Tensors and JSON only (the dump's prefetch.pkl is not unpickled; see docs/security.md).
-    transitions = load_dataset(path / meta["dataset"]["dir"])
-    rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
-    rb.extend(transitions)
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])
         p.load_state_dict(torch.load(path / entry["file"], weights_only=True))
         policies.append(p.eval())
-    tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
-    names = [e["name"] for e in meta["policies"]]
-    return Zoo(
-        name=name,
-        dataset=rb,
-        policies=policies,
-        policy_names=names,
-        true_values=torch.tensor([tv[n]["mean"] for n in names], dtype=torch.float64),
-        true_stderr=torch.tensor([tv[n]["stderr"] for n in names], dtype=torch.float64),
-        n_episodes=torch.tensor([tv[n]["n_episodes"] for n in names], dtype=torch.int64),
-        gamma=float(meta["gamma"]),
-        path=path,
-        info=meta,
-    )
+    return assemble_zoo(name, path, meta, policies)
 
 
 def get_zoo(
@@ -623,3 +603,30 @@ def get_zoo(
         if zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg:
             return zoo
     return build_zoo(name, path, seed=seed, fast=fast, log=log, progress=progress)
+
+
+def assemble_zoo(name: str, path: Path, meta: dict[str, Any], policies: list, **extra: Any) -> Zoo:
+    """A :class:`Zoo` from a zoo directory's `zoo.json` (`meta`), its loaded policies and the
+    dataset and true values stored beside them (read as tensors and JSON only: the dump's
+    `prefetch.pkl` is not unpickled; see docs/security.md)."""
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+
+    from torchrl_aops.workflow.dataset import load_dataset
+
+    rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
+    rb.extend(load_dataset(path / meta["dataset"]["dir"]))
+    tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
+    names = [e["name"] for e in meta["policies"]]
+    return Zoo(
+        name=name,
+        dataset=rb,
+        policies=policies,
+        policy_names=names,
+        true_values=torch.tensor([tv[n]["mean"] for n in names], dtype=torch.float64),
+        true_stderr=torch.tensor([tv[n]["stderr"] for n in names], dtype=torch.float64),
+        n_episodes=torch.tensor([tv[n]["n_episodes"] for n in names], dtype=torch.int64),
+        gamma=float(meta["gamma"]),
+        path=path,
+        info=meta,
+        **extra,
+    )
