@@ -10,9 +10,9 @@ from aops_helpers import write_dataset
 from tensordict import TensorDict
 
 from torchrl_aops.workflow._cache import compute_fingerprints
+from torchrl_aops.workflow.dataset import dataset_id
 from torchrl_aops.workflow.datasets import (
     DatasetSource,
-    content_key,
     dataset_schemes,
     resolve_dataset,
 )
@@ -60,7 +60,7 @@ def test_rb_dumps_directory_and_missing_path(tmp_path):
 
 def test_module_function_keyed_by_content(tmp_path):
     src = resolve_dataset(LOADER)
-    assert isinstance(src, DatasetSource) and src.cache_key == content_key(transitions())
+    assert isinstance(src, DatasetSource) and src.cache_key == dataset_id(transitions())
     assert src.load().shape == (50,)
     policy = __import__("aops_helpers").make_policy()
     d1 = compute_fingerprints(["a"], [policy], src, tmp_path, num_states=20)

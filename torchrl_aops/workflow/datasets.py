@@ -23,7 +23,6 @@ settings are unchanged) and a loader called at most once, when the data is neede
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -31,10 +30,11 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any
 
+from .dataset import dataset_id
+
 __all__ = [
     "DATASET_ENTRY_POINT_GROUP",
     "DatasetSource",
-    "content_key",
     "dataset_schemes",
     "resolve_dataset",
 ]
@@ -88,34 +88,12 @@ def _check_data(data: Any, name: str) -> Any:
     )
 
 
-def content_key(data: Any) -> str:
-    """A hash of the contents of a replay buffer or TensorDict (keys, shapes, dtypes, bytes).
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> a = TensorDict({"x": torch.arange(3)}, [3])
-        >>> content_key(a) == content_key(a.clone()), content_key(a) == content_key(a + 1)
-        (True, False)
-    """
-    import torch
-    from torchrl.data import ReplayBuffer
-
-    td = data[:] if isinstance(data, ReplayBuffer) else data
-    h = hashlib.sha256()
-    for key in sorted(td.keys(True, True), key=str):
-        value = td.get(key)
-        h.update(f"{key}|{tuple(value.shape)}|{value.dtype}".encode())
-        h.update(value.detach().cpu().contiguous().view(-1).view(torch.uint8).numpy().tobytes())
-    return "data-" + h.hexdigest()[:24]
-
-
 def _function_source(spec: str) -> DatasetSource:
     from .factories import resolve_factory
 
     loader = resolve_factory(spec.replace("`factory`", "`dataset`"))
     data = _check_data(loader(), spec)
-    return DatasetSource(spec, content_key(data), lambda: data, data)
+    return DatasetSource(spec, dataset_id(data), lambda: data, data)
 
 
 def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -> Any:
