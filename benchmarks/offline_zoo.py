@@ -23,6 +23,8 @@ Run::
     python benchmarks/offline_zoo.py                         # 20 experiments, seeds 0-19
     python benchmarks/offline_zoo.py --seed-offset 100 --experiments 40
     python benchmarks/offline_zoo.py --trust shared,support  # a subset of the models
+    python benchmarks/offline_zoo.py --variant noisy         # the stochastic-task zoo
+    python benchmarks/offline_zoo.py --variant noisy --feature stderr  # FQE's spread as feature
 """
 
 from __future__ import annotations
@@ -96,9 +98,23 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
     return inputs
 
 
-def hardness(truth: np.ndarray, ope: np.ndarray) -> dict:
+def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = None) -> dict:
+    """Gap, near-best candidates, FQE's rank quality and regret; with the `(K, E)` episode
+    `returns`, also the spread of one episode's return (per-candidate sd) against the gaps."""
     gap = float(truth.max() - truth.min())
     pick = int(np.argmax(ope))
+    extra = {}
+    if returns is not None:
+        sd = returns.std(1, ddof=1)
+        top = np.sort(truth)[::-1]
+        extra = {
+            "return_sd_min": float(sd.min()),
+            "return_sd_median": float(np.median(sd)),
+            "return_sd_max": float(sd.max()),
+            "return_sd_best": float(sd[int(np.argmax(truth))]),
+            "best_minus_second": float(top[0] - top[1]),
+            "best_minus_fifth": float(top[0] - top[min(4, len(top) - 1)]),
+        }
     return {
         "K": len(truth),
         "gap": gap,
@@ -106,6 +122,7 @@ def hardness(truth: np.ndarray, ope: np.ndarray) -> dict:
         "fqe_spearman": spearman(ope, truth),
         "fqe_regret": float((truth.max() - truth[pick]) / gap),
         "fqe_pick": pick,
+        **extra,
     }
 
 
@@ -158,6 +175,19 @@ def main(argv=None):
         help="comma-separated losses of the candidates to keep (bc, td3bc, iql), or 'all'; "
         "'bc,td3bc' is the sweep of the issue, where FQE's arg-max is a drifted TD3+BC",
     )
+    p.add_argument(
+        "--variant",
+        choices=("deterministic", "noisy"),
+        default="deterministic",
+        help="the zoo: dm-control's task, or the stochastic one whose returns vary by episode",
+    )
+    p.add_argument(
+        "--feature",
+        default="support",
+        help="comma-separated per-candidate features of the 'support' trust kinds: 'support' "
+        "(distance from the data's actions) and/or 'stderr' (FQE's bootstrap spread); each "
+        "adds its own rows",
+    )
     p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument(
@@ -169,7 +199,7 @@ def main(argv=None):
     torch.set_num_threads(1)
     from torchrl_aops.integrations.offline_zoo import get_offline_zoo
 
-    zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, log=print)
+    zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, variant=args.variant, log=print)
     inputs = offline_inputs(zoo, args.out)
     keep = np.arange(len(zoo.policies))
     if args.losses != "all":
@@ -185,7 +215,7 @@ def main(argv=None):
     stderr_true = zoo.true_stderr.numpy()[keep]
     returns = zoo.episode_returns.numpy()[keep]
     ope = inputs["fqe"]
-    h = hardness(truth, ope)
+    h = hardness(truth, ope, returns)
     k = h["K"]
     print(f"\n== {zoo.name}: K={k}, dataset {len(zoo.dataset)} transitions ==")
     for i, n in enumerate(names):
@@ -201,9 +231,26 @@ def main(argv=None):
         f"{spearman(inputs['support'], err):.3f}, of FQE's bootstrap stderr "
         f"{spearman(inputs['fqe_stderr'], err):.3f}"
     )
+    if "return_sd_median" in h:
+        print(
+            f"one episode's return sd: {h['return_sd_min']:.2f}..{h['return_sd_max']:.2f} "
+            f"(median {h['return_sd_median']:.2f}, the best's {h['return_sd_best']:.2f}); best - "
+            f"second {h['best_minus_second']:.2f}, best - fifth {h['best_minus_fifth']:.2f}"
+        )
     budgets = sorted({max(1, k // 2), k, 2 * k, 4 * k})
     kinds = [t.strip() for t in args.trust.split(",") if t.strip()]
-    methods = {f"A-OPS ({t})": {"ope_trust": t} for t in kinds}
+    features = {"support": inputs["support"], "stderr": inputs["fqe_stderr"]}
+    wanted = [f.strip() for f in args.feature.split(",") if f.strip()]
+    if unknown := set(wanted) - set(features):
+        raise SystemExit(f"--feature: expected names from {tuple(features)}, got {unknown}.")
+    methods = {}
+    for t in kinds:
+        if "support" not in t:
+            methods[f"A-OPS ({t})"] = {"ope_trust": t}
+            continue
+        for f in wanted:
+            label = t if f == "support" else t.replace("support", f"support[{f}]")
+            methods[f"A-OPS ({label})"] = {"ope_trust": t, "feature": f}
     if args.oracle:
         methods["A-OPS (oracle support)"] = {"ope_trust": "support", "oracle": True}
     curves = {"OPE alone": [], "uniform": [], **{m: [] for m in methods}}
@@ -217,7 +264,8 @@ def main(argv=None):
         curves["uniform"].append(uniform_curve(returns, draws, order, truth, budgets))
         for m, opts in methods.items():
             kw = dict(opts)
-            support = err if kw.pop("oracle", False) else inputs["support"]
+            feature = features[kw.pop("feature", "support")]
+            support = err if kw.pop("oracle", False) else feature
             if "support" in kw["ope_trust"]:
                 kw["ope_support"] = support
             if args.stderr:
@@ -230,18 +278,23 @@ def main(argv=None):
         f"\nNormalised regret (mean ± s.e. over {args.experiments} experiments, seeds "
         f"{args.seed_offset}-{args.seed_offset + args.experiments - 1}), budget in episodes:"
     )
-    print(f"{'method':28s}" + "".join(f"{b:>14d}" for b in budgets))
+    print(f"{'method':36s}" + "".join(f"{b:>14d}" for b in budgets))
     summary = {}
     for m, c in curves.items():
         arr = np.asarray(c)
         mean, se = arr.mean(0), arr.std(0, ddof=1) / np.sqrt(len(arr))
         summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
-        print(f"{m:28s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
+        print(f"{m:36s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
     args.out.mkdir(parents=True, exist_ok=True)
-    tag = "" if args.losses == "all" else "_" + args.losses.replace(",", "+")
+    tag = "" if args.variant == "deterministic" else f"_{args.variant}"
+    tag += "" if args.losses == "all" else "_" + args.losses.replace(",", "+")
     tag += "_stderr" if args.stderr else ""
     path = args.out / f"offline_zoo{tag}_s{args.seed_offset}_n{args.experiments}.json"
-    path.write_text(json.dumps({"hardness": h, "budgets": budgets, "regret": summary}, indent=1))
+    path.write_text(
+        json.dumps(
+            {"hardness": h, "budgets": budgets, "regret": summary, "curves": curves}, indent=1
+        )
+    )
     print(f"\nSaved {path}")
     return {"hardness": h, "budgets": budgets, "regret": summary}
 

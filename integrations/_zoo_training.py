@@ -49,6 +49,51 @@ class TrainConfig:
     random_fraction: float = 0.0
 
 
+@dataclass(frozen=True)
+class Perturbation:
+    """A stochastic cartpole swingup: wider initial states and actuator noise.
+
+    Every draw comes from a generator seeded by the episode's task seed, so two
+    policies run on the same seed meet the same initial state and the same
+    noise sequence (paired episodes stay paired).
+
+    Attributes:
+        init_angle: half-width (radians) of a uniform offset added to the
+            pole's initial angle (dm-control: pi plus 0.01 randn, hanging down).
+        init_velocity: standard deviation of a Gaussian added to the initial
+            cart and pole velocities.
+        action_noise: standard deviation of the Gaussian noise the actuator
+            adds to every action (the sum clamped to `[-1, 1]`); the dataset
+            records the commanded action.
+    """
+
+    init_angle: float = 0.0
+    init_velocity: float = 0.0
+    action_noise: float = 0.0
+
+
+def _perturbed_reset(env, perturb: Perturbation | None, rng: np.random.Generator | None):
+    ts = env.reset()
+    if perturb is None or rng is None or not (perturb.init_angle or perturb.init_velocity):
+        return ts
+    physics = env.physics
+    with physics.reset_context():
+        physics.named.data.qpos["hinge_1"] += rng.uniform(-perturb.init_angle, perturb.init_angle)
+        physics.named.data.qvel[:] += perturb.init_velocity * rng.standard_normal(physics.model.nv)
+    return ts._replace(observation=env.task.get_observation(physics))
+
+
+def _perturbed_step(env, action: np.ndarray, perturb: Perturbation | None, rng):
+    if perturb is not None and rng is not None and perturb.action_noise:
+        action = action + perturb.action_noise * rng.standard_normal(action.shape)
+        action = np.clip(action, -1.0, 1.0)
+    return env.step(action)
+
+
+def _episode_rng(perturb: Perturbation | None, task_seed: int) -> np.random.Generator | None:
+    return None if perturb is None else np.random.default_rng([task_seed, 0x5EED])
+
+
 def _snapshot(module: torch.nn.Module) -> StateDict:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
@@ -262,6 +307,7 @@ def collect_dataset_dmc(
     max_steps: int,
     seed: int,
     weights: Sequence[float] | None = None,
+    perturb: Perturbation | None = None,
 ):
     """:func:`collect_dataset` for cartpole swingup on the raw dm-control simulator.
 
@@ -269,7 +315,8 @@ def collect_dataset_dmc(
     ``make_zoo_env("cartpole_swingup")`` (``CatTensors`` + ``DoubleToFloat`` +
     ``StepCounter`` + ``InitTracker``), several times faster because it skips
     TorchRL's per-step env machinery; episode ``e`` runs on the task seeded
-    ``seed + e``.
+    ``seed + e``. With `perturb`, the task is the stochastic one of
+    :class:`Perturbation` (the recorded action is the commanded one).
     """
     from dm_control import suite
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -287,13 +334,14 @@ def collect_dataset_dmc(
         for e in range(episodes):
             b = behaviours[_draw(probs, gen)]
             env = suite.load("cartpole", "swingup", task_kwargs={"random": seed + e})
-            ts = env.reset()
+            rng = _episode_rng(perturb, seed + e)
+            ts = _perturbed_reset(env, perturb, rng)
             obs, acts, rews, last = [flat(ts)], [], [], False
             for _ in range(max_steps):
                 o = torch.as_tensor(obs[-1], dtype=torch.float32).unsqueeze(0)
                 a = b(TensorDict(observation=o, batch_size=[1])).get("action")[0]
                 acts.append(a)
-                ts = env.step(a.numpy().astype(np.float64))
+                ts = _perturbed_step(env, a.numpy().astype(np.float64), perturb, rng)
                 obs.append(flat(ts))
                 rews.append(float(ts.reward or 0.0))
                 if ts.last():
@@ -348,6 +396,7 @@ def true_values_dmc(
     seed: int,
     paired: bool = False,
     chunk: int | None = None,
+    perturb: Perturbation | None = None,
 ) -> np.ndarray:
     """Discounted returns `(K, episodes)` of each policy on raw dm-control cartpole swingup.
 
@@ -360,37 +409,39 @@ def true_values_dmc(
     differences between them are not noise of the draw). At most `chunk`
     episodes per policy are simulated at once (each simulator holds ~12 MB;
     None: all of them), with the same seeds as in one batch (returns equal up to the
-    rounding of differently batched policy calls).
+    rounding of differently batched policy calls). With `perturb`, the task is
+    the stochastic one of :class:`Perturbation`, its draws seeded by the task
+    seed (paired episodes share them).
     """
     if chunk is not None and episodes > chunk:
         return np.concatenate(
             [
                 _true_values_dmc(policies, range(e, min(e + chunk, episodes)), max_steps, gamma,
-                                 seed, paired)
+                                 seed, paired, perturb)
                 for e in range(0, episodes, chunk)
             ],
             axis=1,
         )  # fmt: skip
-    return _true_values_dmc(policies, range(episodes), max_steps, gamma, seed, paired)
+    return _true_values_dmc(policies, range(episodes), max_steps, gamma, seed, paired, perturb)
 
 
-def _true_values_dmc(policies, episode_ids, max_steps, gamma, seed, paired) -> np.ndarray:
+def _true_values_dmc(
+    policies, episode_ids, max_steps, gamma, seed, paired, perturb=None
+) -> np.ndarray:
     from dm_control import suite
 
     k = len(policies)
     episodes = len(episode_ids)
+    task_seeds = [[seed + (0 if paired else 1000 * i) + e for e in episode_ids] for i in range(k)]
     envs = [
-        [
-            suite.load(
-                "cartpole",
-                "swingup",
-                task_kwargs={"random": seed + (0 if paired else 1000 * i) + e},
-            )
-            for e in episode_ids
-        ]
-        for i in range(k)
+        [suite.load("cartpole", "swingup", task_kwargs={"random": s}) for s in row]
+        for row in task_seeds
     ]
-    steps = [[env.reset() for env in row] for row in envs]
+    rngs = [[_episode_rng(perturb, s) for s in row] for row in task_seeds]
+    steps = [
+        [_perturbed_reset(env, perturb, rng) for env, rng in zip(row, rrow, strict=True)]
+        for row, rrow in zip(envs, rngs, strict=True)
+    ]
     returns = np.zeros((k, episodes))
     alive = np.ones((k, episodes), dtype=bool)
     with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -407,7 +458,7 @@ def _true_values_dmc(policies, episode_ids, max_steps, gamma, seed, paired) -> n
                 for e, env in enumerate(envs[i]):
                     if not alive[i, e]:
                         continue
-                    ts = env.step(act[e].astype(np.float64))
+                    ts = _perturbed_step(env, act[e].astype(np.float64), perturb, rngs[i][e])
                     steps[i][e] = ts
                     returns[i, e] += disc * float(ts.reward or 0.0)
                     if ts.last():

@@ -46,9 +46,9 @@ import shutil
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
@@ -58,14 +58,21 @@ from . import _zoo_training as _t
 from .zoo import GAMMA, Zoo, assemble_zoo, default_zoo_dir, get_zoo, make_policy
 
 __all__ = [
+    "NOISY_OFFLINE_ZOO_NAME",
     "OFFLINE_ZOO_NAME",
     "OfflineZooConfig",
+    "OfflineZooVariant",
+    "Perturbation",
     "build_offline_zoo",
     "get_offline_zoo",
     "load_offline_zoo",
 ]
 
 OFFLINE_ZOO_NAME = "cartpole_swingup_offline"
+NOISY_OFFLINE_ZOO_NAME = "cartpole_swingup_offline_noisy"
+OfflineZooVariant = Literal["deterministic", "noisy"]
+_NAMES: dict[str, str] = {"deterministic": OFFLINE_ZOO_NAME, "noisy": NOISY_OFFLINE_ZOO_NAME}
+Perturbation = _t.Perturbation
 _FORMAT_VERSION = 1
 _SOURCE_ZOO = "cartpole_swingup"
 _EVAL_CHUNK = 5  # episodes per candidate simulated at once: 24 x 5 simulators, about 1.5 GB
@@ -91,6 +98,9 @@ class OfflineZooConfig:
         batch_size: transitions per gradient step.
         lr: Adam learning rate.
         eval_episodes: paired true-value episodes per candidate.
+        perturb: the stochastic task of the ``"noisy"`` variant (wider initial
+            states, actuator noise; :class:`Perturbation`), the same in the
+            dataset and in the true-value episodes; None: dm-control's own task.
     """
 
     max_steps: int = 500
@@ -106,22 +116,47 @@ class OfflineZooConfig:
     batch_size: int = 256
     lr: float = 3e-4
     eval_episodes: int = 40
+    perturb: Perturbation | None = None
 
 
-_CONFIGS: dict[bool, OfflineZooConfig] = {
-    False: OfflineZooConfig(),
-    True: OfflineZooConfig(
-        max_steps=50,
-        dataset_episodes=4,
-        hidden=(16, 16),
-        steps=(20, 40),
-        td3bc_alphas=(2.5, 1000.0),
-        iql=(),
-        batch_size=32,
-        lr=1e-3,
-        eval_episodes=3,
+_FAST = OfflineZooConfig(
+    max_steps=50,
+    dataset_episodes=4,
+    hidden=(16, 16),
+    steps=(20, 40),
+    td3bc_alphas=(2.5, 1000.0),
+    iql=(),
+    batch_size=32,
+    lr=1e-3,
+    eval_episodes=3,
+)
+# The noisy variant: the same sweep on a stochastic task (actuator noise 0.5 on every action)
+# whose returns vary from episode to episode about as much as the top candidates differ
+# (docs/offline_zoo.md; wider initial states too made one episode's sd 4x the best-second gap
+# and even an oracle could not beat uniform allocation), with 250-step episodes (0.99^250 <
+# 0.1: little of the discounted return is lost) and as many transitions.
+_NOISE = Perturbation(action_noise=0.5)
+_CONFIGS: dict[tuple[str, bool], OfflineZooConfig] = {
+    ("deterministic", False): OfflineZooConfig(),
+    ("deterministic", True): _FAST,
+    ("noisy", False): OfflineZooConfig(
+        max_steps=250, dataset_episodes=80, eval_episodes=60, perturb=_NOISE
     ),
+    ("noisy", True): replace(_FAST, perturb=_NOISE),
 }
+
+
+def _config(variant: str, fast: bool) -> OfflineZooConfig:
+    if variant not in _NAMES:
+        raise ValueError(f"Expected `variant` in {tuple(_NAMES)}, got {variant!r}.")
+    return _CONFIGS[(variant, bool(fast))]
+
+
+def _same_build(saved: dict[str, Any] | None, cfg: OfflineZooConfig) -> bool:
+    """Whether a saved `build_config` is `cfg` (a zoo saved before `perturb` existed had None)."""
+    if saved is None:
+        return False
+    return {"perturb": None, **saved} == json.loads(json.dumps(asdict(cfg)))
 
 _POLICY_CONFIG = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1}
 
@@ -147,7 +182,9 @@ def _gaussian(policy, sigma: float, gen: torch.Generator):
     return act
 
 
-def _train_runs(data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say) -> list[tuple]:
+def _train_runs(
+    data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say, name: str = OFFLINE_ZOO_NAME
+) -> list[tuple]:
     """Every run of the sweep: `(run name, loss, options, [(step, actor state)])`."""
     pconfig = _policy_config(cfg)
     make_actor = lambda: make_policy(pconfig)  # noqa: E731
@@ -158,7 +195,7 @@ def _train_runs(data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say) -> 
         t = time.perf_counter()
         snaps = _o.train_bc(data, make_actor, seed=seed + r, **common)
         runs.append(("bc", "bc", {}, snaps))
-        say(f"{OFFLINE_ZOO_NAME}: trained bc in {time.perf_counter() - t:.1f}s")
+        say(f"{name}: trained bc in {time.perf_counter() - t:.1f}s")
         r += 1
     for alpha in cfg.td3bc_alphas:
         t = time.perf_counter()
@@ -174,7 +211,7 @@ def _train_runs(data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say) -> 
             **common,
         )
         runs.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, snaps))
-        say(f"{OFFLINE_ZOO_NAME}: trained td3bc alpha={alpha:g} in {time.perf_counter() - t:.1f}s")
+        say(f"{name}: trained td3bc alpha={alpha:g} in {time.perf_counter() - t:.1f}s")
         r += 1
     for expectile, temperature in cfg.iql:
         t = time.perf_counter()
@@ -191,7 +228,7 @@ def _train_runs(data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say) -> 
         )
         opts = {"expectile": expectile, "temperature": temperature}
         runs.append((f"iql_expectile{expectile:g}", "iql", opts, snaps))
-        say(f"{OFFLINE_ZOO_NAME}: trained iql {opts} in {time.perf_counter() - t:.1f}s")
+        say(f"{name}: trained iql {opts} in {time.perf_counter() - t:.1f}s")
         r += 1
     return runs
 
@@ -201,6 +238,7 @@ def build_offline_zoo(
     *,
     seed: int = 0,
     fast: bool = False,
+    variant: OfflineZooVariant = "deterministic",
     source: Zoo | None = None,
     log: Callable[[str], None] | None = None,
 ) -> Zoo:
@@ -208,11 +246,17 @@ def build_offline_zoo(
 
     Args:
         out_dir: where to write the zoo; default
-            ``default_zoo_dir("cartpole_swingup_offline")``. An existing zoo
+            ``default_zoo_dir("cartpole_swingup_offline")`` (``..._noisy`` for
+            the noisy variant). An existing zoo
             there is replaced; the write is atomic (a temporary sibling
             directory renamed at the end).
         seed: seeds the dataset, the training runs and the evaluation episodes.
         fast: a tiny build (seconds: 6 candidates, 50-step episodes) for tests.
+        variant: ``"deterministic"`` (dm-control's task, zoo
+            ``"cartpole_swingup_offline"``) or ``"noisy"`` (the stochastic task
+            of ``OfflineZooConfig.perturb``, zoo ``"cartpole_swingup_offline_noisy"``:
+            returns vary between episodes about as much as the best candidates
+            differ, so that the selection problem is not solved by one episode each).
         source: the zoo whose snapshots make the behaviour policy; default the
             cached ``"cartpole_swingup"`` zoo (built if missing), or with
             ``fast`` a tiny one built in a temporary directory.
@@ -224,8 +268,9 @@ def build_offline_zoo(
     """
     from torchrl.checkpoint import Checkpoint
 
-    cfg = _CONFIGS[bool(fast)]
-    out = Path(out_dir) if out_dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    cfg = _config(variant, fast)
+    zoo_name = _NAMES[variant]
+    out = Path(out_dir) if out_dir is not None else default_zoo_dir(zoo_name)
     say = log or (lambda msg: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -253,6 +298,7 @@ def build_offline_zoo(
             "good_fraction": cfg.good_fraction,
             "noise": cfg.behaviour_noise,
             "source_max_steps": source.info.get("train_config", {}).get("max_steps"),
+            "perturb": None if cfg.perturb is None else asdict(cfg.perturb),
         }
     finally:
         if tmp_source is not None:
@@ -266,17 +312,18 @@ def build_offline_zoo(
         max_steps=cfg.max_steps,
         seed=seed + 100,
         weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
+        perturb=cfg.perturb,
     )
     timings["dataset_s"] = time.perf_counter() - t
     data = dataset[:]
     rewards = data.get(("next", "reward"))
     say(
-        f"{OFFLINE_ZOO_NAME}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
+        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
         f"(mean reward {float(rewards.mean()):.3f})"
     )
 
     t = time.perf_counter()
-    runs = _train_runs(data, cfg, seed, say)
+    runs = _train_runs(data, cfg, seed, say, zoo_name)
     timings["train_s"] = time.perf_counter() - t
     pconfig = _policy_config(cfg)
     names, states, entries = [], [], []
@@ -311,11 +358,12 @@ def build_offline_zoo(
         seed=seed + 10_000,
         paired=True,
         chunk=_EVAL_CHUNK,
+        perturb=cfg.perturb,
     )
     mean, se = _t.summarise(returns)
     timings["true_values_s"] = time.perf_counter() - t
     say(
-        f"{OFFLINE_ZOO_NAME}: true values of {len(policies)} policies in "
+        f"{zoo_name}: true values of {len(policies)} policies in "
         f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
         f"max stderr {max(se):.3f})"
     )
@@ -331,7 +379,7 @@ def build_offline_zoo(
         timings["total_s"] = time.perf_counter() - t0
         meta = {
             "format_version": _FORMAT_VERSION,
-            "name": OFFLINE_ZOO_NAME,
+            "name": zoo_name,
             "gamma": GAMMA,
             "seed": seed,
             "fast": bool(fast),
@@ -364,12 +412,16 @@ def build_offline_zoo(
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    say(f"{OFFLINE_ZOO_NAME}: saved to {out} ({timings['total_s']:.1f}s in all)")
-    return load_offline_zoo(out)
+    say(f"{zoo_name}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_offline_zoo(out, variant=variant)
 
 
-def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
+def load_offline_zoo(
+    dir: str | os.PathLike | None = None, *, variant: OfflineZooVariant = "deterministic"
+) -> Zoo:
     """Load an offline zoo saved by :func:`build_offline_zoo`.
+
+    `variant` names the zoo expected at `dir` (and its default cache directory).
 
     Only each checkpoint's ``policy`` component is read
     (``Checkpoint(policy=...).load(path, components=["policy"])``).
@@ -380,16 +432,18 @@ def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
     """
     from torchrl.checkpoint import Checkpoint
 
-    path = Path(dir) if dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    _config(variant, False)
+    name = _NAMES[variant]
+    path = Path(dir) if dir is not None else default_zoo_dir(name)
     meta_file = path / "zoo.json"
     if not meta_file.is_file():
         raise FileNotFoundError(
             f"No zoo at {str(path)!r} (missing zoo.json); build it with build_offline_zoo()."
         )
     meta = json.loads(meta_file.read_text())
-    if meta.get("name") != OFFLINE_ZOO_NAME or meta.get("format_version") != _FORMAT_VERSION:
+    if meta.get("name") != name or meta.get("format_version") != _FORMAT_VERSION:
         raise ValueError(
-            f"Expected zoo {OFFLINE_ZOO_NAME!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
+            f"Expected zoo {name!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
             f"{meta.get('name')!r} (format {meta.get('format_version')}); "
             "rebuild it with build_offline_zoo."
         )
@@ -401,7 +455,7 @@ def load_offline_zoo(dir: str | os.PathLike | None = None) -> Zoo:
     tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
     returns = [tv[e["name"]]["returns"] for e in meta["policies"]]
     return assemble_zoo(
-        OFFLINE_ZOO_NAME,
+        name,
         path,
         meta,
         policies,
@@ -414,6 +468,7 @@ def get_offline_zoo(
     *,
     seed: int = 0,
     fast: bool = False,
+    variant: OfflineZooVariant = "deterministic",
     rebuild: bool = False,
     source: Zoo | None = None,
     log: Callable[[str], None] | None = None,
@@ -421,11 +476,14 @@ def get_offline_zoo(
     """Load the offline zoo from ``dir`` (default cache), building it first if it is missing.
 
     A cached zoo built with another seed or other build settings is rebuilt.
+    `variant` as in :func:`build_offline_zoo`.
     """
-    path = Path(dir) if dir is not None else default_zoo_dir(OFFLINE_ZOO_NAME)
+    cfg = _config(variant, fast)
+    path = Path(dir) if dir is not None else default_zoo_dir(_NAMES[variant])
     if not rebuild and (path / "zoo.json").is_file():
-        zoo = load_offline_zoo(path)
-        cfg = json.loads(json.dumps(asdict(_CONFIGS[bool(fast)])))
-        if zoo.info.get("seed") == seed and zoo.info.get("build_config") == cfg:
+        zoo = load_offline_zoo(path, variant=variant)
+        if zoo.info.get("seed") == seed and _same_build(zoo.info.get("build_config"), cfg):
             return zoo
-    return build_offline_zoo(path, seed=seed, fast=fast, source=source, log=log)
+    return build_offline_zoo(
+        path, seed=seed, fast=fast, variant=variant, source=source, log=log
+    )

@@ -51,13 +51,16 @@ from torch import nn
 
 from . import _zoo_training as _t
 
-ZooName = Literal["cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline"]
+ZooName = Literal[
+    "cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline", "cartpole_swingup_offline_noisy"
+]
 # The zoos of online-training snapshots built here.
 ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
 _OFFLINE = "cartpole_swingup_offline"
-# With the offline-trained zoo of :mod:`torchrl_aops.integrations.offline_zoo` (built and
+_NOISY = "cartpole_swingup_offline_noisy"
+# With the offline-trained zoos of :mod:`torchrl_aops.integrations.offline_zoo` (built and
 # loaded there, by get_offline_zoo; make_zoo_env and default_zoo_dir take every name).
-ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE)
+ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE, _NOISY)
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
 GAMMA = 0.99
 _FORMAT_VERSION = 1
@@ -75,8 +78,8 @@ __all__ = [
     "make_policy",
 ]
 
-_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5}
-_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500, _OFFLINE: 1000}
+_OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5, _NOISY: 5}
+_TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500, _OFFLINE: 1000, _NOISY: 1000}
 
 _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
     ("cartpole_swingup", False): _t.TrainConfig(
@@ -149,7 +152,7 @@ def _check_name(name: str) -> str:
 
 
 def _check_snapshot_zoo(name: str) -> None:
-    if name == _OFFLINE:
+    if name in (_OFFLINE, _NOISY):
         raise ValueError(
             f"Expected `name` in {ZOO_NAMES}, got {name!r}: the offline-trained zoo is built and "
             "loaded by torchrl_aops.integrations.offline_zoo.get_offline_zoo()."
@@ -192,7 +195,7 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     )
 
     _check_name(name)
-    if name in ("cartpole_swingup", _OFFLINE):
+    if name in ("cartpole_swingup", _OFFLINE, _NOISY):
         base = DMControlEnv("cartpole", "swingup")
         transform = Compose(
             CatTensors(["position", "velocity"], "observation"),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+from dataclasses import asdict
 
 import pytest
 import torch
@@ -31,7 +32,7 @@ def test_fast_build_writes_checkpoints_paired_returns_and_a_dataset(built):
         "checkpoints",
     }
     meta = json.loads((path / "zoo.json").read_text())
-    cfg = oz._CONFIGS[True]
+    cfg = oz._config("deterministic", True)
     runs = int(cfg.bc) + len(cfg.td3bc_alphas) + len(cfg.iql)
     k = len(built.policies)
     assert k == runs * len(cfg.steps) == len(meta["policies"])
@@ -104,3 +105,85 @@ def test_paired_true_values_share_initial_states():
     assert torch.allclose(torch.as_tensor(paired[0]), torch.as_tensor(paired[1]))
     unpaired = _zoo_training.true_values_dmc([p, p], episodes=3, max_steps=10, gamma=0.99, seed=5)
     assert not torch.allclose(torch.as_tensor(unpaired[0]), torch.as_tensor(unpaired[1]))
+
+
+def test_perturbation_is_paired_by_seed_and_changes_the_task():
+    from torchrl_aops.integrations import _zoo_training
+
+    config = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": [8]}
+    torch.manual_seed(0)
+    p = zoo_mod.make_policy(config)
+    noise = _zoo_training.Perturbation(init_angle=0.5, init_velocity=0.2, action_noise=0.5)
+    kw = {"episodes": 3, "max_steps": 20, "gamma": 0.99, "seed": 5, "paired": True}
+    noisy = _zoo_training.true_values_dmc([p, p], perturb=noise, **kw)
+    # Paired episodes share the initial state and the actuator noise, chunked or not.
+    assert torch.allclose(torch.as_tensor(noisy[0]), torch.as_tensor(noisy[1]))
+    chunked = _zoo_training.true_values_dmc([p], perturb=noise, chunk=2, **kw)
+    assert torch.allclose(torch.as_tensor(chunked[0]), torch.as_tensor(noisy[0]))
+    plain = _zoo_training.true_values_dmc([p], **kw)
+    assert not torch.allclose(torch.as_tensor(plain[0]), torch.as_tensor(noisy[0]))
+    # Only the actuator noise: the same first observation, other returns.
+    act = _zoo_training.Perturbation(action_noise=0.5)
+    acting = _zoo_training.true_values_dmc([p], perturb=act, **kw)
+    assert not torch.allclose(torch.as_tensor(acting[0]), torch.as_tensor(plain[0]))
+
+
+def test_perturbed_dataset_records_commanded_actions_from_wider_initial_states():
+    from torchrl_aops.integrations import _zoo_training
+
+    def zero(td):
+        return td.set("action", torch.zeros(td.shape[0], 1))
+
+    kw = {"episodes": 6, "max_steps": 5, "seed": 3}
+    plain = _zoo_training.collect_dataset_dmc([zero], **kw)[:]
+    wide = _zoo_training.Perturbation(init_angle=0.5, init_velocity=0.2, action_noise=0.5)
+    noisy = _zoo_training.collect_dataset_dmc([zero], perturb=wide, **kw)[:]
+    assert torch.equal(noisy["action"], torch.zeros(30, 1))  # the commanded action
+    first = noisy["observation"][noisy["is_init"].squeeze(-1)]
+    base = plain["observation"][plain["is_init"].squeeze(-1)]
+    # observation = (cart x, cos angle, sin angle, velocities): the pole starts within
+    # 0.5 rad of hanging down (cos <= -cos(0.5)), farther from it than dm-control's 0.01.
+    assert (first[:, 1] <= -torch.cos(torch.tensor(0.5)) + 1e-6).all()
+    assert (base[:, 1] <= -0.999).all() and (first[:, 1] > -0.999).any()
+    # the actuator noise moves the cart differently under the same commanded action
+    assert not torch.allclose(noisy["observation"][1:5], plain["observation"][1:5])
+
+
+@pytest.fixture(scope="module")
+def built_noisy(tmp_path_factory, built):
+    torch.set_num_threads(1)
+    out = tmp_path_factory.mktemp("zoo") / oz.NOISY_OFFLINE_ZOO_NAME
+    return oz.build_offline_zoo(out, seed=0, fast=True, variant="noisy")
+
+
+def test_noisy_variant_is_its_own_zoo_on_the_stochastic_task(built_noisy, built, monkeypatch):
+    meta = built_noisy.info
+    assert built_noisy.name == meta["name"] == oz.NOISY_OFFLINE_ZOO_NAME
+    noise = asdict(oz._config("noisy", True).perturb)
+    assert meta["build_config"]["perturb"] == noise and noise["action_noise"] > 0
+    assert meta["behaviour"]["perturb"] == meta["build_config"]["perturb"]
+    assert built.info["build_config"]["perturb"] is None
+    assert built_noisy.policy_names == built.policy_names
+    # Same behaviour and seeds, another task: other data, other returns.
+    assert not torch.allclose(built_noisy.dataset[:]["observation"], built.dataset[:]["observation"])
+    assert not torch.allclose(built_noisy.episode_returns, built.episode_returns)
+    with pytest.raises(ValueError, match="cartpole_swingup_offline_noisy"):
+        oz.load_offline_zoo(built.path, variant="noisy")
+    with pytest.raises(ValueError, match="`variant`"):
+        oz.get_offline_zoo(built.path, variant="stochastic")
+
+    def fail(*args, **kwargs):
+        raise AssertionError("rebuilt a cached zoo")
+
+    monkeypatch.setattr(oz, "build_offline_zoo", fail)
+    again = oz.get_offline_zoo(built_noisy.path, fast=True, variant="noisy")
+    torch.testing.assert_close(again.episode_returns, built_noisy.episode_returns)
+    assert zoo_mod.default_zoo_dir(oz.NOISY_OFFLINE_ZOO_NAME).name == oz.NOISY_OFFLINE_ZOO_NAME
+
+
+def test_a_zoo_saved_before_perturb_existed_is_not_rebuilt():
+    cfg = oz._config("deterministic", False)
+    saved = json.loads(json.dumps({k: v for k, v in asdict(cfg).items() if k != "perturb"}))
+    assert oz._same_build(saved, cfg)
+    assert not oz._same_build(saved, oz._config("noisy", False))
+    assert not oz._same_build(None, cfg)
