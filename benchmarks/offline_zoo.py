@@ -36,6 +36,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
@@ -96,6 +97,22 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
         )
     )
     return inputs
+
+
+def data_returns(dataset, gamma: float) -> np.ndarray:
+    """Discounted return of each episode of the dataset, from its first step (`is_init`)."""
+    data = dataset[:]
+    reward = data.get(("next", "reward")).double().reshape(-1).numpy()
+    start = np.flatnonzero(data.get("is_init").reshape(-1).numpy())
+    out = []
+    for a, b in zip(start, [*start[1:], len(reward)], strict=True):
+        out.append(float((reward[a:b] * gamma ** np.arange(b - a)).sum()))
+    return np.asarray(out)
+
+
+def excess_over_data(ope: np.ndarray, returns: np.ndarray) -> np.ndarray:
+    """How far each estimate lies above the best discounted return in the data (0 if inside)."""
+    return np.maximum(ope - returns.max(), 0.0)
 
 
 def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = None) -> dict:
@@ -185,8 +202,14 @@ def main(argv=None):
         "--feature",
         default="support",
         help="comma-separated per-candidate features of the 'support' trust kinds: 'support' "
-        "(distance from the data's actions) and/or 'stderr' (FQE's bootstrap spread); each "
-        "adds its own rows",
+        "(distance from the data's actions), 'stderr' (FQE's bootstrap spread), 'excess' "
+        "(how far FQE's value lies above the data's best episode return); each adds its rows",
+    )
+    p.add_argument(
+        "--bound",
+        action="store_true",
+        help="also the identification bound: an oracle told the best m = 2, 3, 5 candidates "
+        "(sequential halving over them, benchmarks/identification_bound.py)",
     )
     p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
@@ -239,7 +262,12 @@ def main(argv=None):
         )
     budgets = sorted({max(1, k // 2), k, 2 * k, 4 * k})
     kinds = [t.strip() for t in args.trust.split(",") if t.strip()]
-    features = {"support": inputs["support"], "stderr": inputs["fqe_stderr"]}
+    excess = excess_over_data(ope, data_returns(zoo.dataset, zoo.gamma))
+    print(
+        f"FQE above the data's best episode: {int((excess > 0).sum())} candidates; Spearman "
+        f"with |FQE - true| of that excess {spearman(excess, err):.3f}"
+    )
+    features = {"support": inputs["support"], "stderr": inputs["fqe_stderr"], "excess": excess}
     wanted = [f.strip() for f in args.feature.split(",") if f.strip()]
     if unknown := set(wanted) - set(features):
         raise SystemExit(f"--feature: expected names from {tuple(features)}, got {unknown}.")
@@ -274,6 +302,17 @@ def main(argv=None):
                 aops_curve(inputs["distances"], ope, returns, draws, truth, budgets, seed, **kw)
             )
         print(f"  {e + 1}/{args.experiments} experiments, {time.time() - t0:.0f}s", flush=True)
+    bound = {}
+    if args.bound:
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from identification_bound import oracle_top_m
+
+        rng = np.random.default_rng(args.seed_offset)
+        gap = h["gap"]
+        for m in (2, 3, 5):
+            bound[f"oracle told the best {m}"] = [
+                oracle_top_m(returns, truth, m, b, 2000, rng, "halving") / gap for b in budgets
+            ]
     print(
         f"\nNormalised regret (mean ± s.e. over {args.experiments} experiments, seeds "
         f"{args.seed_offset}-{args.seed_offset + args.experiments - 1}), budget in episodes:"
@@ -285,6 +324,9 @@ def main(argv=None):
         mean, se = arr.mean(0), arr.std(0, ddof=1) / np.sqrt(len(arr))
         summary[m] = {"mean": mean.tolist(), "se": se.tolist()}
         print(f"{m:36s}" + "".join(f"{mu:8.3f} ±{s:5.3f}" for mu, s in zip(mean, se, strict=True)))
+    for m, c in bound.items():
+        summary[m] = {"mean": c, "se": [0.0] * len(c)}
+        print(f"{m:36s}" + "".join(f"{mu:8.3f}       " for mu in c))
     args.out.mkdir(parents=True, exist_ok=True)
     tag = "" if args.variant == "deterministic" else f"_{args.variant}"
     tag += "" if args.losses == "all" else "_" + args.losses.replace(",", "+")

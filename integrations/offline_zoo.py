@@ -22,6 +22,15 @@ swingup (episodes capped at 500 steps):
   from the same initial states, and the per-episode returns are stored, so a
   benchmark can draw a candidate's episodic returns from them.
 
+The ``"noisy"`` variant (``get_offline_zoo(variant="noisy")``, zoo
+``"cartpole_swingup_offline_noisy"``) is the same sweep on a stochastic task:
+the actuator adds Gaussian noise to every action (:class:`Perturbation`, in
+the dataset and in the true-value episodes alike, drawn from the episode's
+seed so paired episodes stay paired), with 250-step episodes. There one
+episode's return varies about as much as the best candidates differ, so a
+selector has to spend episodes to tell them apart. ``Zoo.make_env`` gives
+dm-control's own (noise-free) task.
+
 A zoo directory holds::
 
     zoo.json                            # build settings, timings, one entry per candidate
@@ -157,6 +166,7 @@ def _same_build(saved: dict[str, Any] | None, cfg: OfflineZooConfig) -> bool:
     if saved is None:
         return False
     return {"perturb": None, **saved} == json.loads(json.dumps(asdict(cfg)))
+
 
 _POLICY_CONFIG = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1}
 
@@ -484,6 +494,4 @@ def get_offline_zoo(
         zoo = load_offline_zoo(path, variant=variant)
         if zoo.info.get("seed") == seed and _same_build(zoo.info.get("build_config"), cfg):
             return zoo
-    return build_offline_zoo(
-        path, seed=seed, fast=fast, variant=variant, source=source, log=log
-    )
+    return build_offline_zoo(path, seed=seed, fast=fast, variant=variant, source=source, log=log)

@@ -165,7 +165,9 @@ def test_noisy_variant_is_its_own_zoo_on_the_stochastic_task(built_noisy, built,
     assert built.info["build_config"]["perturb"] is None
     assert built_noisy.policy_names == built.policy_names
     # Same behaviour and seeds, another task: other data, other returns.
-    assert not torch.allclose(built_noisy.dataset[:]["observation"], built.dataset[:]["observation"])
+    assert not torch.allclose(
+        built_noisy.dataset[:]["observation"], built.dataset[:]["observation"]
+    )
     assert not torch.allclose(built_noisy.episode_returns, built.episode_returns)
     with pytest.raises(ValueError, match="cartpole_swingup_offline_noisy"):
         oz.load_offline_zoo(built.path, variant="noisy")
