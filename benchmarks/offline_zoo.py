@@ -99,22 +99,6 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
     return inputs
 
 
-def data_returns(dataset, gamma: float) -> np.ndarray:
-    """Discounted return of each episode of the dataset, from its first step (`is_init`)."""
-    data = dataset[:]
-    reward = data.get(("next", "reward")).double().reshape(-1).numpy()
-    start = np.flatnonzero(data.get("is_init").reshape(-1).numpy())
-    out = []
-    for a, b in zip(start, [*start[1:], len(reward)], strict=True):
-        out.append(float((reward[a:b] * gamma ** np.arange(b - a)).sum()))
-    return np.asarray(out)
-
-
-def excess_over_data(ope: np.ndarray, returns: np.ndarray) -> np.ndarray:
-    """How far each estimate lies above the best discounted return in the data (0 if inside)."""
-    return np.maximum(ope - returns.max(), 0.0)
-
-
 def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = None) -> dict:
     """Gap, near-best candidates, FQE's rank quality and regret; with the `(K, E)` episode
     `returns`, also the spread of one episode's return (per-candidate sd) against the gaps."""
@@ -262,7 +246,9 @@ def main(argv=None):
         )
     budgets = sorted({max(1, k // 2), k, 2 * k, 4 * k})
     kinds = [t.strip() for t in args.trust.split(",") if t.strip()]
-    excess = excess_over_data(ope, data_returns(zoo.dataset, zoo.gamma))
+    from torchrl_aops.offline.support import value_excess
+
+    excess = value_excess(ope, zoo.dataset, gamma=zoo.gamma).numpy()
     print(
         f"FQE above the data's best episode: {int((excess > 0).sum())} candidates; Spearman "
         f"with |FQE - true| of that excess {spearman(excess, err):.3f}"

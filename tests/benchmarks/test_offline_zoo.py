@@ -36,18 +36,3 @@ def test_uniform_allocation_spreads_the_episodes_in_the_given_order(bench):
     # 1 episode: only policy 2 seen -> regret (5 - 1) / 4; 2: policy 0 returns 0, policy 2
     # wins again; 3: policy 1 (5) wins, regret 0.
     assert bench.uniform_curve(returns, draws, order, truth, [1, 2, 3]) == [1.0, 1.0, 0.0]
-
-
-def test_data_returns_and_the_excess_of_an_estimate_over_them(bench):
-    import torch
-    from tensordict import TensorDict
-
-    # two episodes: rewards (1, 1) then (0, 2, 2)
-    reward = torch.tensor([1.0, 1.0, 0.0, 2.0, 2.0]).unsqueeze(-1)
-    init = torch.tensor([True, False, True, False, False]).unsqueeze(-1)
-    data = TensorDict({("next", "reward"): reward, "is_init": init}, batch_size=[5])
-    got = bench.data_returns(data, 0.5)
-    np.testing.assert_allclose(got, [1.5, 0.0 + 1.0 + 0.5])
-    np.testing.assert_allclose(
-        bench.excess_over_data(np.array([1.0, 2.0, 3.5]), got), [0.0, 0.5, 2.0]
-    )

@@ -21,6 +21,12 @@ Examples:
     >>> d = support_distances(fp([on, off]), behaviour_actions(fp, data))
     >>> bool(d[0] == 0) and bool(d[1] > 0)
     True
+
+FQE's own signal of extrapolation is :func:`value_excess`: how far each
+estimate lies above the best discounted return of any episode in the data (a
+Q-value the data never showed). On the noisy offline zoo it tells where FQE
+errs better than the action distance (docs/offline_zoo.md), and is passed the
+same way (``ope_support=value_excess(result.value, data, gamma=0.99)``).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ import torch
 
 from .fingerprint import PolicyFingerprint, _stored_data
 
-__all__ = ["behaviour_actions", "support_distances"]
+__all__ = ["behaviour_actions", "episode_returns", "support_distances", "value_excess"]
 
 
 def behaviour_actions(
@@ -98,3 +104,89 @@ def support_distances(
     if scale is not None:
         diff = diff / scale.double().reshape(1, 1, -1)
     return diff.norm(dim=-1).mean(1)
+
+
+def episode_returns(
+    data,
+    *,
+    gamma: float,
+    reward_key: str | tuple[str, ...] = ("next", "reward"),
+    init_key: str = "is_init",
+) -> torch.Tensor:
+    """Discounted return of every episode of the dataset from its first step, `(E,)`.
+
+    Episodes are the runs of stored transitions that start where ``init_key``
+    (TorchRL's ``InitTracker`` flag) is True; the first transition always starts one.
+
+    Args:
+        data: a replay buffer or TensorDict of transitions, in storage order.
+        gamma: discount factor in `(0, 1]`.
+        reward_key: key of the rewards.
+        init_key: key of the episode-start flags.
+
+    Raises:
+        ValueError: `gamma` outside `(0, 1]`, or no transitions.
+        KeyError: no rewards or start flags under the keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("next", "reward"): torch.tensor([[1.0], [1.0], [2.0]]),
+        ...                  "is_init": torch.tensor([[True], [False], [True]])}, batch_size=[3])
+        >>> episode_returns(td, gamma=0.5)
+        tensor([1.5000, 2.0000], dtype=torch.float64)
+    """
+    if not 0.0 < gamma <= 1.0:
+        raise ValueError(f"Expected `gamma` in (0, 1], got {gamma!r}.")
+    td = _stored_data(data)
+    keys = td.keys(True, True)
+    for key, arg in ((reward_key, "reward_key"), (init_key, "init_key")):
+        if key not in keys:
+            raise KeyError(
+                f"Expected {key!r} in the data, got keys {sorted(map(str, keys))}; pass {arg}=."
+            )
+    reward = td.get(reward_key).double().reshape(td.shape[0], -1).sum(-1)
+    if reward.numel() == 0:
+        raise ValueError("Expected at least one transition in `data`, got none.")
+    start = td.get(init_key).reshape(td.shape[0], -1).any(-1).clone()
+    start[0] = True
+    episode = start.long().cumsum(0) - 1
+    first = torch.nonzero(start).squeeze(-1)
+    t = torch.arange(reward.numel()) - first[episode]
+    disc = reward * torch.as_tensor(gamma, dtype=torch.float64) ** t
+    return torch.zeros(len(first), dtype=torch.float64).index_add_(0, episode, disc)
+
+
+def value_excess(values, data, *, gamma: float, **keys) -> torch.Tensor:
+    """How far each OPE estimate lies above the data's best episode return, `(K,)`, 0 inside.
+
+    Args:
+        values: `(K,)` estimated values (e.g. ``FQE(...).fit(data).value``).
+        data: the dataset the estimates were fitted on.
+        gamma: the estimates' discount factor.
+        **keys: ``reward_key`` / ``init_key`` of :func:`episode_returns`.
+
+    Returns:
+        `(K,)` float64 `max(value - max episode return, 0)`.
+
+    Raises:
+        ValueError: `values` not finite (e.g. a diverged FQE critic: drop or replace it).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> td = TensorDict({("next", "reward"): torch.ones(4, 1),
+        ...                  "is_init": torch.tensor([[True], [False], [True], [False]])},
+        ...                 batch_size=[4])
+        >>> value_excess(torch.tensor([1.0, 2.5]), td, gamma=1.0)  # best episode: 2
+        tensor([0.0000, 0.5000], dtype=torch.float64)
+    """
+    v = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
+    if not torch.isfinite(v).all():
+        bad = torch.nonzero(~torch.isfinite(v)).reshape(-1).tolist()
+        raise ValueError(
+            f"Expected `values` to be finite, got {v[bad[0]].item()} for policy {bad[0]}; "
+            "drop the policy or replace its estimate."
+        )
+    best = episode_returns(data, gamma=gamma, **keys).max()
+    return (v - best).clamp_min(0.0)
