@@ -2,7 +2,7 @@
 
 Run from the repository root::
 
-    python benchmarks/build_zoo.py                       # both zoos into the cache
+    python benchmarks/build_zoo.py                       # every zoo into the cache
     python benchmarks/build_zoo.py --zoo cartpole_swingup --out /tmp/zoo --fast
 
 The cache is ``$TORCHRL_AOPS_CACHE/zoo/<name>`` (default ``~/.cache/torchrl_aops``).
@@ -16,7 +16,11 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl_aops.integrations.offline_zoo import OFFLINE_ZOO_NAME, build_offline_zoo
+from torchrl_aops.integrations.offline_zoo import (
+    NOISY_OFFLINE_ZOO_NAME,
+    OFFLINE_ZOO_NAME,
+    build_offline_zoo,
+)
 from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, build_zoo
 
 
@@ -37,8 +41,9 @@ def main(argv: list[str] | None = None) -> None:
     for name in names:
         t = time.perf_counter()
         out = None if args.out is None else args.out / name
-        if name == OFFLINE_ZOO_NAME:
-            zoo = build_offline_zoo(out, seed=args.seed, fast=args.fast, log=print)
+        if name in (OFFLINE_ZOO_NAME, NOISY_OFFLINE_ZOO_NAME):
+            variant = "noisy" if name == NOISY_OFFLINE_ZOO_NAME else "deterministic"
+            zoo = build_offline_zoo(out, seed=args.seed, fast=args.fast, variant=variant, log=print)
         else:
             zoo = build_zoo(name, out, seed=args.seed, fast=args.fast, log=print)
         v, se = zoo.true_values, zoo.true_stderr

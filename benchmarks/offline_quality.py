@@ -28,7 +28,11 @@ import time
 
 import numpy as np
 import torch
-from torchrl_aops.integrations.offline_zoo import OFFLINE_ZOO_NAME, get_offline_zoo
+from torchrl_aops.integrations.offline_zoo import (
+    NOISY_OFFLINE_ZOO_NAME,
+    OFFLINE_ZOO_NAME,
+    get_offline_zoo,
+)
 from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, get_zoo
 
 from torchrl_aops.offline.fingerprint import PolicyFingerprint
@@ -150,8 +154,9 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for name in ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,):
         t = time.perf_counter()
-        if name == OFFLINE_ZOO_NAME:
-            zoo = get_offline_zoo(seed=args.seed, fast=args.fast, log=print)
+        if name in (OFFLINE_ZOO_NAME, NOISY_OFFLINE_ZOO_NAME):
+            variant = "noisy" if name == NOISY_OFFLINE_ZOO_NAME else "deterministic"
+            zoo = get_offline_zoo(seed=args.seed, fast=args.fast, variant=variant, log=print)
         else:
             zoo = get_zoo(name, seed=args.seed, fast=args.fast, log=print)
         t_zoo = time.perf_counter() - t
