@@ -1,6 +1,11 @@
-"""Median time of one `observe` + `suggest` step of the selector, on one thread.
+"""Time of the selector's steps at sweep scale, on one thread, every step counted.
 
-python benchmarks/step_time.py --policies 50 1000 --steps 60
+For each K: the first call (the first fit from scratch and a suggestion), then
+`observe` + `suggest` over the first `--steps` steps (refits included: the mean,
+the slowest, the median), then a batch `suggest(n)` against a single
+`suggest()`, each right after an `observe` (so each pays for its update).
+
+python benchmarks/step_time.py --policies 50 1000 5000 --steps 100
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import resource
 import statistics
 import time
 
@@ -21,39 +27,65 @@ from torchrl_aops import ActivePolicySelector, action_distances
 from torchrl_aops.selection.synthetic import make_policy_set
 
 
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--policies", type=int, nargs="+", default=[50, 1000])
-    p.add_argument("--steps", type=int, default=60)
-    p.add_argument("--warmup", type=int, default=10)
+    p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--batch", type=int, default=32, help="the batch size of suggest(n)")
+    p.add_argument("--repeats", type=int, default=5, help="timings of suggest() and suggest(n)")
+    p.add_argument("--states", type=int, default=100, help="fingerprint states per policy")
     p.add_argument("--acquisition", default="ucb")
     p.add_argument("--kernel", default="matern12+52", help="the selector's kernel")
+    p.add_argument(
+        "--fit-policies",
+        default="500",
+        help="the selector's fit_policies ('none': every policy in every fit)",
+    )
     args = p.parse_args(argv)
+    fit_policies = None if args.fit_policies.lower() == "none" else int(args.fit_policies)
     torch.set_num_threads(1)
     for k in args.policies:
-        ps = make_policy_set(k, num_states=100, seed=0)
+        ps = make_policy_set(k, num_states=args.states, seed=0)
         d = action_distances(ps.actions)
         sel = ActivePolicySelector(
-            d, ope=ps.ope, acquisition=args.acquisition, kernel=args.kernel, seed=0
+            d,
+            ope=ps.ope,
+            acquisition=args.acquisition,
+            kernel=args.kernel,
+            fit_policies=fit_policies,
+            seed=0,
         )
         rng = np.random.default_rng(0)
-        t0 = time.perf_counter()
-        a = sel.suggest()
-        first = time.perf_counter() - t0
-        every, times = [], []
-        for i in range(args.warmup + args.steps):
+        a, first = _timed(sel.suggest)
+        every = []
+        for _ in range(args.steps):
             t0 = time.perf_counter()
             sel.observe(a, ps.rollout(a, rng))
             a = sel.suggest()
             every.append(time.perf_counter() - t0)
-            if i >= args.warmup:
-                times.append(every[-1])
+        one, batch = [], []
+        for _ in range(args.repeats):
+            sel.observe(a, ps.rollout(a, rng))
+            a, t = _timed(sel.suggest)
+            one.append(t)
+            sel.observe(a, ps.rollout(a, rng))
+            _, t = _timed(lambda: sel.suggest(args.batch))
+            batch.append(t)
+        peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(
-            f"K={k:5d}: first fit + suggest {1000 * first:8.1f} ms; observe + suggest "
-            f"mean over all {len(every)} steps (refits included) "
-            f"{1000 * statistics.fmean(every):7.1f} ms; after {args.warmup} warm-up steps "
-            f"median {1000 * statistics.median(times):7.2f} ms, "
-            f"p90 {1000 * np.percentile(times, 90):7.2f} ms"
+            f"K={k:5d}: first fit + suggest {1000 * first:8.1f} ms; observe + suggest over the "
+            f"first {len(every)} steps (refits included): mean {1000 * statistics.fmean(every):7.1f}"
+            f" ms, max {1000 * max(every):7.1f} ms, median {1000 * statistics.median(every):6.2f}"
+            f" ms; suggest() {1000 * statistics.fmean(one):7.1f} ms, suggest({args.batch}) "
+            f"{1000 * statistics.fmean(batch):7.1f} ms "
+            f"({statistics.fmean(batch) / statistics.fmean(one):.1f}x); peak RSS {peak:.0f} MiB",
+            flush=True,
         )
 
 

@@ -31,7 +31,7 @@ def _off_diagonal(d: torch.Tensor) -> torch.Tensor:
 
 def noise_variances(gp: PolicyGP, obs: PolicyObservations) -> tuple[torch.Tensor, torch.Tensor]:
     """`(M, K)` OPE and `(K,)` return noise variances in standardised units."""
-    _, scale = obs.location_scale()
+    _, scale = gp.units(obs)
     m, k = obs.ope.shape
     with torch.no_grad():
         s2r = gp.return_noise.detach().reshape(())
@@ -65,8 +65,10 @@ def dense(gp: PolicyGP, obs: PolicyObservations, returns):
         gp: the model (its current hyper-parameters).
         obs: the observations (OPE values and the statistics of `returns`).
         returns: every `(policy, return)` in `obs`, one row of the dense GP each.
+
+    The units are the model's (its last fit's standardisation, else `obs`'s own).
     """
-    centre, scale = obs.location_scale()
+    centre, scale = gp.units(obs)
     ope_var, ret_var = noise_variances(gp, obs)
     ope = obs.ope
     idx, val, var = [], [], []

@@ -295,3 +295,111 @@ def test_custom_kernel_cannot_change_the_number_of_policies():
         gp.set_distances(torch.zeros(5, 5))
     with pytest.raises(TypeError, match="kernel"):
         PolicyGP(d, kernel=3)
+
+
+@pytest.mark.parametrize("noise", ["pooled", "heteroscedastic", "homoscedastic"])
+def test_posterior_between_refits_is_the_dense_gp_as_returns_arrive(noise):
+    # One fit, then returns one at a time: each posterior is the OPE-only posterior (cached)
+    # conditioned on the return means, and must equal the dense GP in the fit's units.
+    d, ope, returns = random_problem(9, 3, num_returns=25)
+    ope[0, 4] = float("nan")  # a policy known from its returns only
+    ope[0, 7] = float("nan")  # and one never observed
+    obs = _observations(ope, returns[:3])
+    gp = PolicyGP(d, num_ope_sources=1, noise=noise)
+    gp.fit(obs)
+    units = gp.units(obs)
+    seen = list(returns[:3])
+    for k, v in returns[3:] + [(4, 8.0), (4, 11.0)]:
+        if k == 7:
+            continue
+        obs.add_return(k, v)
+        seen.append((k, v))
+        assert gp.units(obs) == units  # the fit's, not the new observations'
+        mean, cov, _ = ref.dense(gp, obs, seen)
+        post = gp.posterior(obs)
+        torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-9)
+        torch.testing.assert_close(post.variance, cov.diagonal(), rtol=1e-7, atol=1e-9)
+    torch.testing.assert_close(post.covariance, cov, rtol=1e-7, atol=1e-9)
+
+
+def test_units_are_the_last_fits_and_a_reset_forgets_them():
+    d, ope, returns = random_problem(6, 0, num_returns=10)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1)
+    assert gp.units(obs) == obs.location_scale()
+    gp.fit(obs)
+    fitted = obs.location_scale()
+    obs.add_return(0, 1e3)
+    assert gp.units(obs) == fitted != obs.location_scale()
+    clone = PolicyGP(d, num_ope_sources=1)
+    clone.load_state_dict(gp.state_dict())
+    torch.testing.assert_close(clone.posterior(obs).mean, gp.posterior(obs).mean)
+    gp.reset_hyperparameters()
+    assert gp.units(obs) == obs.location_scale()
+
+
+def test_state_saved_before_units_loads_with_the_observations_units():
+    d, ope, returns = random_problem(5, 1, num_returns=6)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1)
+    gp.fit(obs)
+    old = {k: v for k, v in gp.state_dict().items() if k != "fit_units"}
+    other = PolicyGP(d, num_ope_sources=1)
+    other.load_state_dict(old)
+    assert other.units(obs) == obs.location_scale()
+
+
+def test_fit_reads_a_fixed_subset_plus_every_policy_with_returns():
+    d, ope, returns = random_problem(40, 5, num_returns=12)
+    obs = _observations(ope, returns)
+    gp = PolicyGP(d, num_ope_sources=1, fit_policies=10)
+    subset = gp.fit_subset(obs)
+    with_returns = {k for k, _ in returns}
+    assert with_returns <= set(subset.tolist())
+    assert len(subset) <= 10 + len(with_returns)
+    np.testing.assert_array_equal(gp.fit_subset(obs), subset)  # the same at every refit
+    assert PolicyGP(d, num_ope_sources=1, fit_policies=40).fit_subset(obs) is None
+    assert PolicyGP(d, num_ope_sources=1, fit_policies=None).fit_subset(obs) is None
+
+    members = set(subset.tolist())
+    out_a, out_b = [k for k in range(40) if k not in members][:2]
+    inside = next(k for k in subset.tolist() if k not in with_returns)
+
+    def fitted(a, b):
+        # Swapping two OPE values keeps the standardisation (the same values, elsewhere).
+        o = obs.clone()
+        o.ope[0, [a, b]] = o.ope[0, [b, a]].clone()
+        g = PolicyGP(d, num_ope_sources=1, fit_policies=10)
+        g.fit(o)
+        h = g.hyperparameters()
+        return [h["outputscale"], h["lengthscale"], h["bias"], *h["ope_noise"]], g.posterior(o)
+
+    base, post = fitted(out_a, out_a)
+    swapped, post_swapped = fitted(out_a, out_b)
+    assert swapped == base  # values outside the subset do not move the hyper-parameters
+    assert fitted(inside, out_a)[0] != pytest.approx(base, rel=1e-4)  # inside ones do
+    # ... while the posterior conditions on them.
+    assert float((post_swapped.mean - post.mean).abs().max()) > 0.1
+
+
+def test_fit_policies_is_validated():
+    d, _, _ = random_problem(4, 0)
+    for bad in (1, 0, 2.5, True, "10"):
+        with pytest.raises(ValueError, match="fit_policies"):
+            PolicyGP(d, fit_policies=bad)
+
+
+def test_precise_ope_estimates_keep_the_posterior_accurate_and_positive():
+    # OPE errors of 1e-4 (learned excess off): the OPE-only covariance nearly cancels in
+    # `K - K S B⁻¹ S K`; the columns must come from the stable form so that conditioning on
+    # the returns neither fails nor loses the variance.
+    d, ope, returns = random_problem(120, 7, num_returns=30)
+    stderr = torch.full_like(ope, 1e-4)
+    obs = _observations(ope, returns, stderr)
+    gp = PolicyGP(d, num_ope_sources=1, learn_ope_noise=False)
+    gp.fit(obs)
+    post = gp.posterior(obs)
+    mean, cov, _ = ref.dense(gp, obs, returns)
+    torch.testing.assert_close(post.mean, mean, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(post.variance, cov.diagonal(), rtol=1e-4, atol=1e-12)
+    assert bool((post.variance > 0).all())

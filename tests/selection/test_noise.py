@@ -157,3 +157,16 @@ def test_gp_pools_at_a_fraction_of_the_mean_distance():
     other.load_state_dict(gp.state_dict())
     np.testing.assert_allclose(other.noise_variances(obs)[1].detach().numpy(), expect, rtol=1e-12)
     assert ActivePolicySelector(d, ope=np.zeros(k)).config["variance_bandwidth"] == 0.2
+
+
+def test_pooled_variances_of_some_rows_are_those_of_the_full_computation():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(30, 2))
+    w = pooling_weights(np.linalg.norm(pts[:, None] - pts[None], axis=-1), bandwidth=0.5)
+    count = rng.integers(0, 4, size=30)
+    m2 = np.where(count > 1, rng.uniform(0.1, 5.0, size=30), 0.0)
+    full = pooled_variances(w, count, m2)
+    rows = np.flatnonzero(count > 0)
+    some = pooled_variances(w, count, m2, rows=rows)
+    np.testing.assert_allclose(some[rows], full[rows], rtol=1e-12)
+    assert np.isnan(np.delete(some, rows)).all()

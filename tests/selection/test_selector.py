@@ -93,6 +93,25 @@ def test_state_dict_survives_torch_save(tmp_path):
     assert _run(a, 5, seed=2) == _run(b, 5, seed=2)
 
 
+@pytest.mark.parametrize("fit_policies", [None, 4])
+def test_a_state_without_distances_restores_exactly_with_them(fit_policies):
+    a, d, _ = _selector(k=9, seed=3, fit_policies=fit_policies)
+    _run(a, 7)
+    sd = a.state_dict(distances=False)
+    assert sd["distances"] is None
+    assert all(t.numel() < 9 * 9 for t in sd["model"].values())  # no (K, K) copy is left
+    b, _, _ = _selector(k=9, seed=11)
+    before = b.state_dict()
+    with pytest.raises(ValueError, match="distances"):
+        b.load_state_dict(sd)  # they must be given
+    with pytest.raises(ValueError, match="distances"):
+        b.load_state_dict(a.state_dict(), distances=d)  # and only then
+    _assert_same_state(b.state_dict(), before)  # refused: unchanged
+    b.load_state_dict(sd, distances=d)
+    assert _run(a, 6, seed=4) == _run(b, 6, seed=4)
+    torch.testing.assert_close(a.posterior()[0], b.posterior()[0], rtol=0, atol=0)
+
+
 def test_no_ope_first_suggestions_are_uniform():
     d, _, _ = random_problem(40, 0)
     picks = set()

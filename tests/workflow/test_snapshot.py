@@ -43,3 +43,26 @@ def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
 
     with pytest.warns(RuntimeWarning, match="selector.pt is not plain data"):
         assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None
+
+
+def test_the_snapshot_holds_no_distances_and_restores_with_the_stores(tmp_path):
+    from torchrl_aops.workflow.store import SelectionStore
+
+    k = 30
+    d, ope, _ = random_problem(k, 2)
+    store = SelectionStore(tmp_path / "state.db")
+    store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
+    store.set_distances(d)
+    sel = _snapshot.open_selector(tmp_path, store, {}, seed=0)
+    for i in range(4):
+        p = sel.suggest()
+        store.record(f"c{p}", float(i), seed=i, observation_id=f"episode-{i}")
+        sel.observe(p, float(i))
+        _snapshot.save_snapshot(tmp_path, store, sel)
+    snap = torch.load(tmp_path / _snapshot.SNAPSHOT_FILE, weights_only=True)
+    assert snap["state_dict"]["distances"] is None
+    assert max(t.numel() for t in snap["state_dict"]["model"].values()) < k * k
+    again = _snapshot.open_selector(tmp_path, store, {}, seed=0)
+    assert again.history == sel.history
+    assert [again.suggest() for _ in range(1)] == [sel.suggest()]
+    torch.testing.assert_close(again.posterior()[0], sel.posterior()[0], rtol=0, atol=0)

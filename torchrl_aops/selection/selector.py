@@ -16,7 +16,13 @@ from gpytorch.kernels import Kernel
 from . import acquisition as acq
 from .distances import action_distances, as_distance_matrix
 from .models.base import PolicyModel
-from .models.gp import DEFAULT_VARIANCE_BANDWIDTH, GPPriors, NoiseModel, PolicyGP
+from .models.gp import (
+    DEFAULT_FIT_POLICIES,
+    DEFAULT_VARIANCE_BANDWIDTH,
+    GPPriors,
+    NoiseModel,
+    PolicyGP,
+)
 from .models.independent import IndependentModel
 from .models.kernels import COMPONENTS, KernelName
 from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
@@ -139,12 +145,19 @@ def _check_return(value, k: int) -> float:
     return value
 
 
+def _is_distance_buffer(name: str) -> bool:
+    """Whether a model state entry is a copy of the `(K, K)` policy distances."""
+    return name.rsplit(".", 1)[-1] in ("distances", "policy_distances")
+
+
 def _check_config(c: Any) -> dict:
     """Validate every selector option (the constructor's and a loaded state's alike)."""
     if not isinstance(c, dict):
         raise TypeError(f"Expected `config` to be a dict, got {type(c).__name__}.")
     missing = sorted(
-        set(_CONFIG_DEFAULTS) - set(c) - {"variance_bandwidth"}  # absent in early states
+        set(_CONFIG_DEFAULTS)
+        - set(c)
+        - {"variance_bandwidth", "fit_policies"}  # absent in early states
     )
     if missing:
         raise ValueError(f"Expected selector options {missing} in `config`.")
@@ -181,6 +194,7 @@ def _check_config(c: Any) -> dict:
     ):
         raise ValueError(f"Expected a positive `variance_bandwidth`, got {bandwidth!r}.")
     every = c["refit_every"]
+    fit_policies = c.get("fit_policies", DEFAULT_FIT_POLICIES)
     return {
         "model": c["model"],
         "acquisition": acq.check_acquisition(c["acquisition"]),
@@ -194,6 +208,7 @@ def _check_config(c: Any) -> dict:
         "initial_random": _int(c["initial_random"], "initial_random", lo=0),
         "refit_max_iter": _int(c["refit_max_iter"], "refit_max_iter", lo=1),
         "refit_every": None if every is None else _int(every, "refit_every", lo=1),
+        "fit_policies": None if fit_policies is None else _int(fit_policies, "fit_policies", lo=2),
         "prior_mean": c["prior_mean"],
         "independent_prior": prior,
     }
@@ -212,6 +227,7 @@ _CONFIG_DEFAULTS = {
     "initial_random": 5,
     "refit_max_iter": 10,
     "refit_every": None,
+    "fit_policies": DEFAULT_FIT_POLICIES,
     "prior_mean": "pessimistic",
     "independent_prior": (1.0, 1000.0),
 }
@@ -269,9 +285,13 @@ class ActivePolicySelector:
         refit_max_iter: L-BFGS iterations of the warm-started MAP refit after
             each observation (the first fit runs to convergence).
         refit_every: refit the hyper-parameters every this many observations
-            (the posterior itself is always updated). None: every observation
-            up to 100 policies, every `K // 100` beyond, which keeps a step at
-            K=1000 near 100 ms.
+            (the posterior itself is always updated, exactly). None: every
+            observation up to 200 policies, every `K // 100` beyond.
+        fit_policies: the most policies whose observations the hyper-parameter
+            fit reads (default 500; every policy with returns and a fixed
+            random subset of the others beyond it; None: all). The posterior
+            always conditions on every observation. Not used with `ope_trust`
+            other than `"shared"`. See `docs/scale.md`.
         prior_mean: `"pessimistic"` (GP prior mean at the lowest observed
             value; default) or `"constant"` (fitted, the paper).
         priors: GP hyper-parameter priors, see :class:`torchrl_aops.selection.models.gp.GPPriors`.
@@ -320,6 +340,7 @@ class ActivePolicySelector:
         initial_random: int = 5,
         refit_max_iter: int = 10,
         refit_every: int | None = None,
+        fit_policies: int | None = DEFAULT_FIT_POLICIES,
         priors: GPPriors | None = None,
         prior_mean: Literal["pessimistic", "constant"] = "pessimistic",
         independent_prior: tuple[float, float] = (1.0, 1000.0),
@@ -355,6 +376,7 @@ class ActivePolicySelector:
                 "initial_random": initial_random,
                 "refit_max_iter": refit_max_iter,
                 "refit_every": refit_every,
+                "fit_policies": fit_policies,
                 "prior_mean": prior_mean,
                 "independent_prior": independent_prior,
             }
@@ -406,6 +428,7 @@ class ActivePolicySelector:
             priors=priors,
             mean=c["prior_mean"],
             trust=self._make_trust(getattr(self, "_trust", None)),
+            fit_policies=c.get("fit_policies", DEFAULT_FIT_POLICIES),
         )
 
     @staticmethod
@@ -798,11 +821,18 @@ class ActivePolicySelector:
         return k
 
     # ------------------------------------------------------------------ persistence
-    def state_dict(self) -> dict:
+    def state_dict(self, *, distances: bool = True) -> dict:
         """Everything needed to resume exactly: config, data, hyper-parameters, RNG.
 
         Plain data only (tensors, strings, numbers, lists, dicts, None), so
         `torch.load(path, weights_only=True)` reads a saved state.
+
+        Args:
+            distances: include the `(K, K)` distances (default). False leaves
+                them out (`"distances": None`, and none in the model's state),
+                so a state saved after every observation costs `O(K)`, not
+                `O(K^2)`, when the distances are kept elsewhere; pass them to
+                :meth:`load_state_dict` then.
         """
         config = dict(self.config)
         config["independent_prior"] = list(config["independent_prior"])
@@ -819,7 +849,7 @@ class ActivePolicySelector:
                 if self._trust["priors"] is None
                 else list(dataclasses.astuple(self._trust["priors"])),
             },
-            "distances": self._distances.clone(),
+            "distances": self._distances.clone() if distances else None,
             "names": list(self._names),
             "ope": self._obs.ope.clone(),
             "ope_stderr": None if self._obs.ope_stderr is None else self._obs.ope_stderr.clone(),
@@ -827,18 +857,27 @@ class ActivePolicySelector:
                 "policy": torch.tensor([k for k, _ in self._history], dtype=torch.long),
                 "value": torch.tensor([v for _, v in self._history], dtype=torch.float64),
             },
-            "model": {n: t.detach().clone() for n, t in self._model.state_dict().items()},
+            "model": {
+                n: t.detach().clone()
+                for n, t in self._model.state_dict().items()
+                if distances or not _is_distance_buffer(n)
+            },
             "fitted": self._fitted,
             "dirty": self._dirty,
             "rng": self._generator.get_state(),
         }
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, *, distances=None) -> None:
         """Restore a :meth:`state_dict`; later suggestions are identical to the saved run's.
 
         Everything is validated before anything is assigned: a refused state
         leaves the selector unchanged. States of version 1 (before 0.2, with a
         pickled `GPPriors`) are read too.
+
+        Args:
+            state: a :meth:`state_dict`.
+            distances: the `(K, K)` distances of a state saved with
+                `distances=False` (required then, refused otherwise).
 
         Raises:
             ValueError: a missing key, an unknown version or option, an index
@@ -861,7 +900,14 @@ class ActivePolicySelector:
             priors = GPPriors.from_dict(priors)
         elif priors is not None and not isinstance(priors, GPPriors):
             raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
-        distances = as_distance_matrix(state["distances"])
+        if (state["distances"] is None) == (distances is None):
+            raise ValueError(
+                "Expected `distances` exactly when the state was saved without them "
+                f"(state_dict(distances=False)); the state has "
+                f"{'none' if state['distances'] is None else 'its own'} and "
+                f"{'none were' if distances is None else 'distances were'} given."
+            )
+        distances = as_distance_matrix(state["distances"] if distances is None else distances)
         k = distances.shape[0]
         names = self._check_names(state["names"], k)
         if not isinstance(state["ope"], torch.Tensor):
@@ -904,6 +950,12 @@ class ActivePolicySelector:
             model = self._make_model(config, distances, obs.num_sources, priors)
         finally:
             self._trust = previous
+        if state["distances"] is None:
+            # The model's own copies of the distances: those it was just built with.
+            model_state = dict(model_state)
+            for name, t in model.state_dict().items():
+                if _is_distance_buffer(name):
+                    model_state.setdefault(name, t)
         try:
             model.load_state_dict(model_state)
         except (KeyError, RuntimeError, ValueError) as err:

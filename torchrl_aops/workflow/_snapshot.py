@@ -28,7 +28,9 @@ def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySe
         {
             "observations": len(obs),
             "last_observation_id": obs[-1].id if obs else None,
-            "state_dict": selector.state_dict(),
+            # Without the (K, K) distances, which the store keeps (written once): a snapshot
+            # after every return costs O(K), not O(K^2).
+            "state_dict": selector.state_dict(distances=False),
         },
         out_dir / SNAPSHOT_FILE,
     )
@@ -93,7 +95,9 @@ def open_selector(
     selector = build_selector(records[:k0], distances[:k0, :k0], selector_kwargs, seed)
     start = 0
     if snap is not None:
-        selector.load_state_dict(snap["state_dict"])
+        sd = snap["state_dict"]
+        own = sd.get("distances") is None  # saved without them: the store's
+        selector.load_state_dict(sd, distances=distances[:k0, :k0] if own else None)
         start = int(snap["observations"])
     has_ope = selector.observations.num_sources > 0
     has_err = selector.observations.ope_stderr is not None

@@ -42,7 +42,7 @@ import numpy as np
 import torch
 from scipy.linalg import lapack, solve_triangular
 
-from .kernels import shape_and_derivative
+from .kernels import shape, shape_and_derivative
 from .priors import inverse_gamma_log_density
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -80,7 +80,10 @@ class DistanceCovariance:
 
     def matrix(self, params: np.ndarray, want_grad: bool) -> tuple[np.ndarray, float]:
         s2k, ell = math.exp(params[0]), math.exp(params[1])
-        e, de = shape_and_derivative(self.components, self.distances / ell)
+        if want_grad:
+            e, de = shape_and_derivative(self.components, self.distances / ell)
+        else:
+            e, de = shape(self.components, self.distances / ell), None
         lo, g_out = inverse_gamma_log_density(np.array(s2k), *self.p_out, with_derivative=True)
         ll, g_len = inverse_gamma_log_density(np.array(ell), *self.p_len, with_derivative=True)
         self._last = (s2k, e, de, g_out, g_len)
@@ -105,13 +108,20 @@ class KernelCovariance:
         kernel: a float64 :class:`gpytorch.kernels.Kernel` taking policy
             indices as float inputs of shape `(K, 1)`.
         num_policies: K.
+        indices: the policies of the matrix (default: all K, in order).
     """
 
-    def __init__(self, kernel: gpytorch.kernels.Kernel, num_policies: int):
+    def __init__(
+        self,
+        kernel: gpytorch.kernels.Kernel,
+        num_policies: int,
+        indices: np.ndarray | None = None,
+    ):
         self.kernel = kernel
         self.params = [p for p in kernel.parameters() if p.requires_grad]
         self.num_params = sum(p.numel() for p in self.params)
-        self.x = torch.arange(num_policies, dtype=torch.float64).unsqueeze(-1)
+        idx = np.arange(num_policies) if indices is None else np.asarray(indices)
+        self.x = torch.as_tensor(idx, dtype=torch.float64).unsqueeze(-1)
         self._graph = None
 
     def values(self) -> np.ndarray:
@@ -227,6 +237,33 @@ def return_variances(count, m2, s2r: float, hetero_alpha: float | None, pooled_v
 
 
 @dataclass
+class Noise:
+    """The observation noise at one parameter vector, in standardised units."""
+
+    p: dict
+    rho: np.ndarray  # (M,) OPE noise of each source
+    w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
+    ope_var: np.ndarray  # (M, K)
+    ret_var: np.ndarray  # (K,)
+    dv: np.ndarray  # (K,) d ret_var / d sigma_r^2
+
+
+def noise(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> Noise:
+    """OPE and return noise variances of the flat parameter vector `theta`."""
+    p = unpack(theta, data, fixed)
+    s2r = float(p["return_noise"])
+    rho = np.asarray(p["ope_noise"], dtype=np.float64)
+    if data.tie:
+        rho = np.full(data.ope.shape[0], s2r)
+    excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
+    k_n = data.count.shape[0]
+    w = data.trust.multipliers(p["trust"], k_n) if data.trust is not None else np.ones(k_n)
+    ope_var = data.known_var + excess[:, None] * w[None, :]
+    ret_var, dv = return_variances(data.count, data.m2, s2r, data.hetero_alpha, data.pooled_var)
+    return Noise(p, rho, w, ope_var, ret_var, dv)
+
+
+@dataclass
 class _System:
     """The pieces of the GP system shared by the objective and the posterior."""
 
@@ -245,26 +282,29 @@ class _System:
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool) -> _System:
-    p = unpack(theta, data, fixed)
-    s2r = float(p["return_noise"])
-    rho = np.asarray(p["ope_noise"], dtype=np.float64)
-    if data.tie:
-        rho = np.full(data.ope.shape[0], s2r)
+    nz = noise(theta, data, fixed)
+    p = nz.p
     kmat, kernel_lp = data.covariance.matrix(p["kernel"], want_grad)
     kmat = kmat + p["bias"]
-    excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
-    k_n = data.count.shape[0]
-    w = data.trust.multipliers(p["trust"], k_n) if data.trust is not None else np.ones(k_n)
-    ope_var = data.known_var + excess[:, None] * w[None, :]
     n = data.count
-    ret_var, dv = return_variances(n, data.m2, s2r, data.hetero_alpha, data.pooled_var)
-    prec_ope = data.mask / ope_var
-    prec = prec_ope.sum(0) + n / ret_var
-    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / ret_var
+    prec_ope = data.mask / nz.ope_var
+    prec = prec_ope.sum(0) + n / nz.ret_var
+    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / nz.ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
     return _System(
-        p, kernel_lp, kmat, rho, ope_var, ret_var, dv, prec_ope, prec, y, np.sqrt(prec), w
+        p,
+        kernel_lp,
+        kmat,
+        nz.rho,
+        nz.ope_var,
+        nz.ret_var,
+        nz.dv,
+        prec_ope,
+        prec,
+        y,
+        np.sqrt(prec),
+        nz.w,
     )
 
 
@@ -322,9 +362,13 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     binv = np.tril(binv) + np.tril(binv, -1).T
     w = sq[:, None] * binv * sq[None, :]
     g_k = 0.5 * (np.outer(alpha, alpha) - w)
-    kw = kmat @ w
     post_mean = mean + kmat @ alpha
-    post_var = np.maximum(np.diag(kmat) - np.einsum("ij,ij->i", kw, kmat), 0.0)
+    # The posterior variance where there is evidence, without the O(K^3) product K W K:
+    # Λ^½ Σ Λ^½ = I - B⁻¹, so Σ_kk = (1 - B⁻¹_kk) / λ_k (only these are used below).
+    seen = st.prec > 0
+    post_var = np.where(seen, np.maximum(1.0 - np.diag(binv), 0.0), 0.0) / np.where(
+        seen, st.prec, 1.0
+    )
     grad = [float(alpha.sum()) - mean / data.mean_std**2]
     grad.extend(data.covariance.gradient(g_k))
     grad.append(float(g_k.sum()) * bias + float(g_bias))
@@ -351,36 +395,197 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     return f, -np.asarray(grad)
 
 
-def posterior(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):
-    """Posterior mean `(K,)`, variance `(K,)` and a covariance thunk, standardised units."""
-    st = _system(theta, data, fixed, want_grad=False)
-    mean, kmat, y, sq = st.p["mean"], st.kmat, st.y, st.sq
-    k_n = kmat.shape[0]
-    scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
+# Below this relative evidence `lambda_k K_kk` the identity `(1 - B⁻¹_kk) / lambda_k` loses
+# digits to cancellation, and the variance is computed from its definition instead.
+_IDENTITY_MIN_EVIDENCE = 1e-6
+
+
+def _cholesky_with_jitter(make, scale_diag: float, jitter: float, size: int):
+    """`make(extra)` for growing diagonal jitter until its Cholesky succeeds: `(chol, extra)`."""
     for attempt in range(6):
-        kj = (
-            kmat
-            if attempt == 0
-            else kmat + jitter * 100.0 ** (attempt - 1) * scale_diag * np.eye(k_n)
-        )
-        b = sq[:, None] * kj * sq[None, :]
-        b[np.diag_indices(k_n)] += 1.0
-        chol, info = lapack.dpotrf(b, lower=1, clean=1, overwrite_a=1)
+        extra = 0.0 if attempt == 0 else jitter * 100.0 ** (attempt - 1) * scale_diag
+        chol, info = lapack.dpotrf(make(extra), lower=1, clean=1, overwrite_a=1)
         if info == 0:
-            break
-    else:
-        raise np.linalg.LinAlgError(
-            "Cholesky of the GP system failed even with jitter; the distance matrix may be far "
-            "from a valid metric for this kernel (try kernel='matern12')."
-        )
-    kmat = kj
-    c = lapack.dpotrs(chol, sq * (y - mean), lower=1)[0]
-    post_mean = mean + kmat @ (sq * c)
-    v = solve_triangular(chol, sq[:, None] * kmat, lower=True, check_finite=False)
-    var = np.maximum(np.diag(kmat) - np.einsum("ij,ij->j", v, v), 0.0)
+            return chol, extra
+    raise np.linalg.LinAlgError(
+        "Cholesky of the GP system failed even with jitter; the distance matrix may be far "
+        "from a valid metric for this kernel (try kernel='matern12')."
+    )
+
+
+class Anchor:
+    """The posterior given the OPE estimates alone, at fixed hyper-parameters.
+
+    The returns of policy `k` enter the model as one more Gaussian observation
+    of `mu_k` (their mean, of variance `v_k / n_k`), so the full posterior is
+    this one conditioned on the `|R|` return means: `O(K |R|^2)` per update
+    instead of a new `O(K^3)` factorisation, and exact. The OPE part depends
+    only on the hyper-parameters, so one anchor serves every step until the
+    next refit (and every "kriging believer" fantasy of a batch).
+
+    With `O` the policies that have an OPE estimate and `S = Λ_O^½` their
+    OPE precisions' square roots, `B = I + S K_OO S = L Lᵀ`:
+    `mean = m + K_:O S B⁻¹ S (y_O - m)`, `Σ = K - K_:O S B⁻¹ S K_O:`.
+
+    Args:
+        kmat: `(K, K)` prior covariance with the bias (jitter is added here if needed).
+        mean: the prior mean.
+        prec_ope: `(K,)` total OPE precision of each policy (0: no estimate).
+        y_ope: `(K,)` precision-weighted mean OPE estimate (any value where 0).
+        jitter: relative diagonal jitter tried first when a Cholesky fails.
+    """
+
+    def __init__(self, kmat, mean: float, prec_ope, y_ope, jitter: float = 1e-8):
+        k_n = kmat.shape[0]
+        self.mean = float(mean)
+        self.obs = np.flatnonzero(prec_ope > 0)
+        o = self.obs
+        self.sq = np.sqrt(prec_ope[o])
+        scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
+        every = o.size == k_n  # then no (K, K) copies
+        k_oo = kmat if every else kmat[np.ix_(o, o)]
+
+        def system(extra: float) -> np.ndarray:
+            b = self.sq[:, None] * k_oo * self.sq[None, :]
+            b[np.diag_indices(o.size)] += 1.0 + extra * self.sq**2
+            return b
+
+        if o.size:
+            self.chol, extra = _cholesky_with_jitter(system, scale_diag, jitter, o.size)
+        else:
+            self.chol, extra = np.zeros((0, 0)), 0.0
+        if extra:
+            kmat = kmat + extra * np.eye(k_n)
+        self.kmat = kmat
+        self.k_o = kmat if every else kmat[o]  # (|O|, K)
+        diag = np.diag(kmat).copy()
+        self.mu = np.full(k_n, self.mean)
+        if o.size:
+            c = lapack.dpotrs(self.chol, self.sq * (y_ope[o] - self.mean), lower=1)[0]
+            self.mu += (self.sq * c) @ self.k_o
+        var = diag.copy()
+        if o.size:
+            linv = lapack.dtrtri(self.chol, lower=1)[0]  # lower (chol's upper part is 0)
+            evidence = prec_ope[o] * diag[o]
+            ok = evidence >= _IDENTITY_MIN_EVIDENCE
+            # Position in O of each policy whose columns use the identity (-1: the others).
+            self._at_obs = np.full(k_n, -1)
+            self._at_obs[o[ok]] = np.flatnonzero(ok)
+            binv_diag = np.einsum("ij,ij->j", linv, linv)  # diag(B⁻¹), one pass
+            var[o[ok]] = np.maximum(1.0 - binv_diag[ok], 0.0) / prec_ope[o[ok]]
+            rest = np.setdiff1d(np.arange(k_n), o[ok], assume_unique=True)
+            if rest.size:
+                v = linv @ (self.sq[:, None] * self.k_o[:, rest])
+                var[rest] = diag[rest] - (v * v).sum(0)
+            del linv
+        else:
+            self._at_obs = np.full(k_n, -1)
+        self.var = np.maximum(var, 0.0)
+        # Columns of the covariance computed so far, in a buffer that doubles when full.
+        self._pos: dict[int, int] = {}
+        self._buf = np.empty((k_n, 0))
+
+    @property
+    def num_policies(self) -> int:
+        return self.kmat.shape[0]
+
+    def columns(self, idx: np.ndarray) -> np.ndarray:
+        """`(K, len(idx))` columns of the OPE-only posterior covariance (cached)."""
+        missing = list(dict.fromkeys(int(j) for j in idx if int(j) not in self._pos))
+        if missing:
+            cols = self.kmat[:, missing].copy()
+            if self.obs.size:
+                # Where policy j has OPE evidence, `Σ S = K_:O S B⁻¹` gives its column without
+                # the cancellation of `K - K S B⁻¹ S K` (whose terms nearly cancel when the
+                # OPE estimate is precise); elsewhere the difference is accurate.
+                at = self._at_obs[missing]
+                direct = at >= 0
+                if direct.any():
+                    j_o = at[direct]
+                    rhs = np.zeros((self.obs.size, j_o.size))
+                    rhs[j_o, np.arange(j_o.size)] = 1.0
+                    u = lapack.dpotrs(self.chol, rhs, lower=1)[0]
+                    cols[:, direct] = (self.k_o.T @ (self.sq[:, None] * u)) / self.sq[j_o]
+                if (~direct).any():
+                    m = [j for j, d in zip(missing, direct, strict=True) if not d]
+                    rhs = self.sq[:, None] * self.k_o[:, m]
+                    x = lapack.dpotrs(self.chol, rhs, lower=1)[0]
+                    cols[:, ~direct] -= self.k_o.T @ (self.sq[:, None] * x)
+            used = len(self._pos)
+            if used + len(missing) > self._buf.shape[1]:
+                grown = np.empty(
+                    (self.num_policies, max(2 * self._buf.shape[1], used + len(missing), 8))
+                )
+                grown[:, :used] = self._buf[:, :used]
+                self._buf = grown
+            self._buf[:, used : used + len(missing)] = cols
+            for n, j in enumerate(missing):
+                self._pos[j] = used + n
+        return self._buf[:, [self._pos[int(j)] for j in idx]]
+
+    def covariance(self) -> np.ndarray:
+        """The full `(K, K)` OPE-only posterior covariance (`O(K^3)`)."""
+        if not self.obs.size:
+            return self.kmat.copy()
+        v = solve_triangular(self.chol, self.sq[:, None] * self.k_o, lower=True, check_finite=False)
+        return self.kmat - v.T @ v
+
+
+def condition(anchor: Anchor, idx: np.ndarray, values: np.ndarray, variances: np.ndarray, jitter):
+    """Condition an anchor on observations `values` (variances `variances`) of policies `idx`.
+
+    Returns:
+        posterior mean `(K,)`, variance `(K,)` and a thunk of the covariance `(K, K)`.
+    """
+    if idx.size == 0:
+        return anchor.mu.copy(), anchor.var.copy(), anchor.covariance
+    cols = anchor.columns(idx)  # (K, R)
+    g_base = cols[idx]
+    scale_diag = max(float(np.mean(np.abs(np.diag(g_base)) + variances)), 1e-12)
+
+    def system(extra: float) -> np.ndarray:
+        g = 0.5 * (g_base + g_base.T)
+        g[np.diag_indices(idx.size)] += variances + extra
+        return g
+
+    chol, _ = _cholesky_with_jitter(system, scale_diag, jitter, idx.size)
+    c = lapack.dpotrs(chol, values - anchor.mu[idx], lower=1)[0]
+    mean = anchor.mu + cols @ c
+    q = solve_triangular(chol, cols.T, lower=True, check_finite=False)  # (R, K)
+    var = np.maximum(anchor.var - (q * q).sum(0), 0.0)
 
     def covariance() -> np.ndarray:
-        cov = kmat - v.T @ v
+        cov = anchor.covariance() - q.T @ q
         return 0.5 * (cov + cov.T)
 
-    return post_mean, var, covariance
+    return mean, var, covariance
+
+
+def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8) -> Anchor:
+    """The OPE-only posterior of `data` at `theta` (see :class:`Anchor`)."""
+    nz = noise(theta, data, fixed)
+    kmat, _ = data.covariance.matrix(nz.p["kernel"], False)
+    kmat = kmat + nz.p["bias"]
+    prec_ope = data.mask / nz.ope_var
+    total = prec_ope.sum(0)
+    seen = total > 0
+    y = np.where(seen, (prec_ope * data.ope).sum(0) / np.where(seen, total, 1.0), 0.0)
+    return Anchor(kmat, nz.p["mean"], total, y, jitter)
+
+
+def posterior(
+    theta: np.ndarray,
+    data: ObjectiveData,
+    fixed: dict,
+    jitter: float = 1e-8,
+    base: Anchor | None = None,
+):
+    """Posterior mean `(K,)`, variance `(K,)` and a covariance thunk, standardised units.
+
+    `base`: the :func:`anchor` of the same `theta` and OPE data, reused (else built).
+    """
+    base = anchor(theta, data, fixed, jitter) if base is None else base
+    nz = noise(theta, data, fixed)
+    idx = np.flatnonzero(data.count > 0)
+    n = data.count[idx]
+    return condition(base, idx, data.rbar[idx], nz.ret_var[idx] / n, jitter)

@@ -45,11 +45,13 @@ from ..distances import as_distance_matrix
 from ..observations import PolicyObservations
 from ..posterior import PolicyPosterior
 from ._gp_objective import (
+    Anchor,
     DistanceCovariance,
     KernelCovariance,
     ObjectiveData,
+    anchor,
     evaluate,
-    return_variances,
+    noise,
     unpack,
 )
 from ._gp_objective import posterior as _posterior
@@ -123,6 +125,9 @@ class GPPriors:
 # Pooling distance of noise="pooled", as a fraction of the mean policy distance.
 DEFAULT_VARIANCE_BANDWIDTH = 0.2
 
+# Policies in the hyper-parameter fit beyond which it uses a subset (docs/scale.md).
+DEFAULT_FIT_POLICIES = 500
+
 
 class PolicyGP(gpytorch.Module):
     """Gaussian process over K policies with OPE and return observations.
@@ -169,6 +174,18 @@ class PolicyGP(gpytorch.Module):
         trust: per-policy OPE-noise multipliers fitted with the other
             hyper-parameters (:class:`~torchrl_aops.selection.models.trust.OPETrust`);
             None (default): one OPE noise per source (the paper).
+        fit_policies: the most policies whose observations the MAP fit of
+            the hyper-parameters reads (default 500): beyond it, the fit reads
+            every policy with returns and a fixed random subset of the others
+            (the subset's marginal likelihood, `O(m^3)` instead of `O(K^3)` per
+            evaluation), while the posterior always conditions on everything.
+            None: always all. Not with `trust` (whose parameters are per policy).
+
+    The hyper-parameters are in the units of the observations standardised at
+    the last :meth:`fit` (:meth:`units`), so between refits the model in the
+    returns' own units stays what that fit made it, and its posterior is
+    updated exactly from the OPE-only posterior (:class:`Anchor`) in
+    `O(K |R|^2)` for `|R|` policies with returns.
 
     Examples:
         >>> import torch
@@ -206,8 +223,16 @@ class PolicyGP(gpytorch.Module):
         jitter: float = 1e-8,
         variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
         trust: OPETrust | None = None,
+        fit_policies: int | None = DEFAULT_FIT_POLICIES,
     ):
         super().__init__()
+        if fit_policies is not None and (
+            isinstance(fit_policies, bool) or not isinstance(fit_policies, int) or fit_policies < 2
+        ):
+            raise ValueError(
+                f"Expected `fit_policies` to be an int >= 2 or None, got {fit_policies!r}."
+            )
+        self.fit_policies = fit_policies
         if trust is not None and not isinstance(trust, OPETrust):
             raise TypeError(
                 f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}."
@@ -280,6 +305,9 @@ class PolicyGP(gpytorch.Module):
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
         # Trust parameters (models/trust.py), log values; empty without trust.
         self.register_buffer("trust_theta", torch.zeros(0, dtype=torch.float64))
+        # (centre, scale) of the standardisation at the last fit; nan: none yet (see units()).
+        self.register_buffer("fit_units", torch.full((2,), math.nan, dtype=torch.float64))
+        self._anchor: tuple[tuple, Anchor] | None = None  # the OPE-only posterior, cached
         self.to(torch.float64)
         self._initial_kernel = None
         self._distance_unit = 1.0  # built-in kernels: distances are held in these units
@@ -361,8 +389,10 @@ class PolicyGP(gpytorch.Module):
                 10.0 / scale**2, dtype=torch.float64
             )
             self.mean_module.constant.zero_()
+            self.fit_units.fill_(math.nan)
         self._set("raw_ope_noise", noise)
         self._set("raw_return_noise", noise)
+        self._anchor = None
 
     def hyperparameters(self) -> dict[str, float | list[float]]:
         """Current hyper-parameters in standardised units (for logs and reports).
@@ -439,6 +469,8 @@ class PolicyGP(gpytorch.Module):
         # have none (the current one is kept).
         trust_theta = state_dict.pop("trust_theta", None)
         state_dict["trust_theta"] = self.trust_theta
+        # States saved before the fit's units were kept standardise by the observations.
+        state_dict.setdefault("fit_units", torch.full((2,), math.nan, dtype=torch.float64))
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         if trust_theta is not None:
             self.trust_theta = trust_theta.detach().clone().to(torch.float64)
@@ -451,6 +483,8 @@ class PolicyGP(gpytorch.Module):
         median = self._median = median_distance(d)
         self._mean_distance = mean_distance(d)
         self._pool_weights = None
+        self._anchor = None
+        self._subset_order = None
         if self.is_custom_kernel:
             return
         k = self.distance_kernel
@@ -480,28 +514,25 @@ class PolicyGP(gpytorch.Module):
         """
         data = self._objective_data(obs)
         theta, fixed = self._theta(data)
-        p = unpack(theta, data, fixed)
-        s2r = float(p["return_noise"])
-        rho = np.full(data.ope.shape[0], s2r) if data.tie else np.asarray(p["ope_noise"])
-        excess = rho if (data.learn_ope or data.tie) else np.full_like(rho, 1e-6)
-        k = data.count.shape[0]
-        w = data.trust.multipliers(p["trust"], k) if data.trust is not None else np.ones(k)
-        ret_var, _ = return_variances(data.count, data.m2, s2r, data.hetero_alpha, data.pooled_var)
-        ope_var = data.known_var + excess[:, None] * w[None, :]
-        return torch.from_numpy(ope_var), torch.from_numpy(ret_var)
+        nz = noise(theta, data, fixed)
+        return torch.from_numpy(nz.ope_var), torch.from_numpy(nz.ret_var)
 
     def _pooled(self, obs: PolicyObservations, scale: float) -> np.ndarray:
         """Pooled return variances in standardised units (nan: the shared sigma_r^2)."""
         if self._pool_weights is None:
             bandwidth = self.variance_bandwidth * self._mean_distance
             self._pool_weights = pooling_weights(self.distances.numpy(), bandwidth)
-        return pooled_variances(self._pool_weights, obs.count.numpy(), (obs.m2 / scale**2).numpy())
+        count = obs.count.numpy()
+        # Only policies with returns use theirs (the others' returns weigh nothing).
+        return pooled_variances(
+            self._pool_weights, count, (obs.m2 / scale**2).numpy(), rows=np.flatnonzero(count > 0)
+        )
 
     def fit_noise(self, obs: PolicyObservations) -> None:
         """Empirical-Bayes fit of how much return noise differs between policies."""
         if self.noise != "heteroscedastic" or not bool((obs.count > 1).any()):
             return
-        _, scale = obs.location_scale()
+        _, scale = self.units(obs)
         mode, spread = self.priors.variance_alpha
         vp = fit_variance_prior(
             obs.count,
@@ -523,12 +554,22 @@ class PolicyGP(gpytorch.Module):
         theta, fixed = self._theta(data)
         return -float(evaluate(theta, data, fixed, want_grad=False)[0])
 
+    def units(self, obs: PolicyObservations) -> tuple[float, float]:
+        """`(centre, scale)` of the standardised units: the last fit's, else `obs`'s own."""
+        centre, scale = self.fit_units.tolist()
+        if math.isnan(centre):
+            return obs.location_scale()
+        return centre, scale
+
     def posterior(self, obs: PolicyObservations) -> PolicyPosterior:
         """Posterior over the K policy values, in the observations' units."""
-        centre, scale = obs.location_scale()
+        centre, scale = self.units(obs)
         data = self._objective_data(obs)
         theta, fixed = self._theta(data)
-        mean, var, cov_fn = _posterior(theta, data, fixed, self.jitter)
+        key = (theta.tobytes(), data.ope.tobytes(), data.mask.tobytes(), data.known_var.tobytes())
+        if self._anchor is None or self._anchor[0] != key:
+            self._anchor = (key, anchor(theta, data, fixed, self.jitter))
+        mean, var, cov_fn = _posterior(theta, data, fixed, self.jitter, self._anchor[1])
 
         def covariance() -> torch.Tensor:
             return torch.from_numpy(cov_fn()) * scale**2
@@ -540,21 +581,39 @@ class PolicyGP(gpytorch.Module):
         )
 
     # ------------------------------------------------------------------ fitting
-    def _covariance_term(self):
+    def _covariance_term(self, idx: np.ndarray | None = None):
         if self.is_custom_kernel:
-            return KernelCovariance(self.kernel, self.num_policies)
+            return KernelCovariance(self.kernel, self.num_policies, indices=idx)
         p = self.priors
         kern = self.distance_kernel
         lprior = kern.lengthscale_prior
+        d = kern.distances.numpy()
         return DistanceCovariance(
-            kern.distances.numpy(),
+            d if idx is None else d[np.ix_(idx, idx)],
             kern.components,
             p_out=(p.outputscale[1], p.outputscale[0] * (p.outputscale[1] + 1.0)),
             p_len=(float(lprior.concentration), float(lprior.rate)),
         )
 
-    def _objective_data(self, obs: PolicyObservations) -> ObjectiveData:
-        centre, scale = obs.location_scale()
+    def fit_subset(self, obs: PolicyObservations) -> np.ndarray | None:
+        """The policies whose observations the MAP fit reads (None: all; see `fit_policies`).
+
+        Every policy with returns, and a fixed random `fit_policies` of the
+        others (the same ones at every refit, so warm starts stay warm).
+        """
+        k = self.num_policies
+        if self.fit_policies is None or k <= self.fit_policies or self.trust is not None:
+            return None
+        if self._subset_order is None:
+            self._subset_order = np.random.default_rng(0).permutation(k)
+        fill = self._subset_order[: self.fit_policies]
+        return np.union1d(fill, np.flatnonzero(obs.count.numpy() > 0))
+
+    def _objective_data(
+        self, obs: PolicyObservations, idx: np.ndarray | None = None
+    ) -> ObjectiveData:
+        """The observations in standardised units; `idx`: of these policies only."""
+        centre, scale = self.units(obs)
         ope = ((obs.ope - centre) / scale).numpy()
         mask = (~np.isnan(ope)).astype(np.float64)
         known = np.zeros_like(ope)
@@ -564,14 +623,22 @@ class PolicyGP(gpytorch.Module):
         m = obs.num_sources
         fit_ope = m > 0 and not self.tie_noise and (obs.ope_stderr is None or self.learn_ope_noise)
         fit_ret = self.tie_noise and m > 0 or obs.num_returns > 0
+        pooled = self._pooled(obs, scale) if self.noise == "pooled" else None
+        count, rbar = obs.count.numpy(), ((obs.mean - centre) / scale).numpy()
+        m2 = (obs.m2 / scale**2).numpy()
+        ope = np.nan_to_num(ope)
+        if idx is not None:
+            ope, mask, known = ope[:, idx], mask[:, idx], known[:, idx]
+            count, rbar, m2 = count[idx], rbar[idx], m2[idx]
+            pooled = None if pooled is None else pooled[idx]
         return ObjectiveData(
-            covariance=self._covariance_term(),
-            ope=np.nan_to_num(ope),
+            covariance=self._covariance_term(idx),
+            ope=ope,
             mask=mask,
             known_var=known,
-            count=obs.count.numpy(),
-            rbar=((obs.mean - centre) / scale).numpy(),
-            m2=(obs.m2 / scale**2).numpy(),
+            count=count,
+            rbar=rbar,
+            m2=m2,
             hetero_alpha=float(self.variance_alpha) if self.noise == "heteroscedastic" else None,
             tie=self.tie_noise,
             learn_ope=self.learn_ope_noise or obs.ope_stderr is None,
@@ -581,7 +648,7 @@ class PolicyGP(gpytorch.Module):
             p_ope=(p.ope_noise[1], p.ope_noise[0] * (p.ope_noise[1] + 1.0)),
             p_ret=(p.return_noise[1], p.return_noise[0] * (p.return_noise[1] + 1.0)),
             mean_std=p.mean_std,
-            pooled_var=self._pooled(obs, scale) if self.noise == "pooled" else None,
+            pooled_var=pooled,
             trust=self.trust if self.trust is not None and m > 0 else None,
         )
 
@@ -668,8 +735,11 @@ class PolicyGP(gpytorch.Module):
             self.reset_hyperparameters(obs.location_scale()[1])
         if obs.num_returns == 0 and obs.num_sources == 0:
             return float("nan")
+        self._anchor = None
+        with torch.no_grad():
+            self.fit_units.copy_(torch.tensor(obs.location_scale(), dtype=torch.float64))
         self.fit_noise(obs)
-        data = self._objective_data(obs)
+        data = self._objective_data(obs, self.fit_subset(obs))
         median = self._median
         theta0, fixed = self._theta(data)
         lo_n, hi_n = math.log(1e-6), math.log(1e4)

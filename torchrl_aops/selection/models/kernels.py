@@ -99,6 +99,18 @@ def matern_shape(nu: float, scaled, *, with_derivative: bool = False):
     return (value, deriv) if with_derivative else value
 
 
+def shape(components, scaled: np.ndarray) -> np.ndarray:
+    """`sum_c w_c k_c(r)` of `r = distance / lengthscale` (:func:`shape_and_derivative` without
+    the derivative)."""
+    (nu, w), *rest = components
+    e = matern_shape(nu, scaled)
+    if w != 1.0:
+        e = w * e
+    for nu, w in rest:
+        e += w * matern_shape(nu, scaled)
+    return e
+
+
 def shape_and_derivative(components, scaled: np.ndarray):
     """`sum_c w_c k_c(r)` of `r = distance / lengthscale`, and its derivative w.r.t. log(l).
 

@@ -157,6 +157,7 @@ def pooled_variances(
     min_dof: float = 1.0,
     floor: float = 1e-6,
     max_inflation: float = 2.0,
+    rows: np.ndarray | None = None,
 ) -> np.ndarray:
     """Each policy's return variance pooled over similar policies (``noise="pooled"``).
 
@@ -199,6 +200,9 @@ def pooled_variances(
             entry is nan (the caller then uses the shared return noise).
         floor: the smallest variance returned (identical returns give 0).
         max_inflation: largest Student-t factor `nu / (nu - 2)` applied.
+        rows: the policies whose variance is wanted (default all; the others
+            are nan). The cost is `O(len(rows) * P)` for `P` policies with
+            scatter, not `O(K^2)`.
 
     Returns:
         `(K,)` variances, nan where there is too little nearby scatter.
@@ -218,12 +222,18 @@ def pooled_variances(
         raise ValueError(f"Expected `max_inflation` >= 1, got {max_inflation}.")
     dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
     s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
-    den, num = weights @ dof, weights @ s
+    k = dof.shape[0]
+    rows = np.arange(k) if rows is None else np.asarray(rows, dtype=np.int64)
+    scatter = np.flatnonzero((dof > 0) | (s > 0))  # the only policies that contribute
+    w = weights[np.ix_(rows, scatter)]
+    den, num = w @ dof[scatter], w @ s[scatter]
     # The same without each policy's own returns (w_kk = 1 on the diagonal).
-    den_others, num_others = den - dof, num - s
+    den_others, num_others = den - dof[rows], num - s[rows]
     v = num / np.maximum(den, 1e-300)
     others = num_others / np.maximum(den_others, 1e-300)
     v = np.where(den_others >= min_dof, np.maximum(v, others), v)
     inflation = np.where(den > 2.0, den / np.maximum(den - 2.0, 1e-300), np.inf)
     v = v * np.minimum(inflation, max_inflation)
-    return np.where(den >= min_dof, np.maximum(v, floor), np.nan)
+    out = np.full(k, np.nan)
+    out[rows] = np.where(den >= min_dof, np.maximum(v, floor), np.nan)
+    return out

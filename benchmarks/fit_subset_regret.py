@@ -1,0 +1,107 @@
+"""Regret of the selector whose hyper-parameter fit reads a subset, against the exact fit.
+
+At K above `fit_policies` the MAP fit reads every policy with returns and a
+fixed random subset of the others (the posterior always conditions on every
+observation). This runs the same synthetic K-policy problems with
+`fit_policies=None` (every policy in every fit, the exact GP) and with each
+subset size, and prints the mean regret (and its standard error over
+problems) after each budget, and the time per step.
+
+python benchmarks/fit_subset_regret.py -K 1000 --seeds 100-119 --sizes none 500
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import statistics
+import time
+
+import numpy as np
+import torch
+
+from torchrl_aops import ActivePolicySelector, action_distances
+from torchrl_aops.selection.synthetic import make_policy_set
+
+
+def _seeds(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(s) for s in text.split(",")]
+
+
+def run(ps, distances, fit_policies, budgets, seed: int) -> tuple[dict[int, float], float]:
+    """Regret after each budget and the mean step time of one selection run."""
+    sel = ActivePolicySelector(distances, ope=ps.ope, fit_policies=fit_policies, seed=seed)
+    rng = np.random.default_rng(seed)
+    best = float(ps.true_values.max())
+    out, t0 = {}, time.perf_counter()
+    for n in range(1, max(budgets) + 1):
+        k = sel.suggest()
+        sel.observe(k, ps.rollout(k, rng))
+        if n in budgets:
+            out[n] = best - float(ps.true_values[sel.recommend()])
+    return out, (time.perf_counter() - t0) / max(budgets)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("-K", "--policies", type=int, default=1000)
+    p.add_argument("--seeds", default="100-119", help="problem seeds: 'a-b' or 'a,b,c'")
+    p.add_argument("--budgets", type=int, nargs="+", default=[50, 200])
+    p.add_argument("--sizes", nargs="+", default=["none", "500"], help="fit_policies values")
+    p.add_argument("--states", type=int, default=50, help="fingerprint states per policy")
+    p.add_argument("--json", default=None, help="write every run's regrets here")
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    sizes = [None if s.lower() == "none" else int(s) for s in args.sizes]
+    regrets = {s: {b: [] for b in args.budgets} for s in sizes}
+    times = {s: [] for s in sizes}
+    for seed in _seeds(args.seeds):
+        ps = make_policy_set(args.policies, num_states=args.states, seed=seed)
+        d = action_distances(ps.actions)
+        row = []
+        for s in sizes:
+            r, t = run(ps, d, s, set(args.budgets), seed)
+            for b in args.budgets:
+                regrets[s][b].append(r[b])
+            times[s].append(t)
+            row.append(f"{s}: " + " ".join(f"{r[b]:.2f}" for b in args.budgets))
+        print(f"seed {seed}: " + "; ".join(row), flush=True)
+    gap = None
+    for s in sizes:
+        cells = []
+        for b in args.budgets:
+            v = regrets[s][b]
+            se = statistics.stdev(v) / len(v) ** 0.5 if len(v) > 1 else float("nan")
+            cells.append(f"{b}: {statistics.fmean(v):.3f} ± {se:.3f}")
+        print(
+            f"fit_policies={s}: regret " + ", ".join(cells) + f"; mean step "
+            f"{1000 * statistics.fmean(times[s]):.0f} ms",
+            flush=True,
+        )
+    if None in sizes and len(args.seeds) and len(sizes) > 1:
+        for s in sizes:
+            if s is None:
+                continue
+            for b in args.budgets:
+                diff = np.subtract(regrets[s][b], regrets[None][b])
+                se = diff.std(ddof=1) / len(diff) ** 0.5 if len(diff) > 1 else float("nan")
+                gap = statistics.fmean(regrets[None][b])
+                print(
+                    f"fit_policies={s} - exact at {b}: {diff.mean():+.3f} ± {se:.3f} "
+                    f"(exact {gap:.3f})"
+                )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({str(s): {str(b): v for b, v in r.items()} for s, r in regrets.items()}, f)
+
+
+if __name__ == "__main__":
+    main()
