@@ -75,16 +75,17 @@ def main(argv=None):
             a, t = _timed(sel.suggest)
             one.append(t)
             sel.observe(a, ps.rollout(a, rng))
-            _, t = _timed(lambda: sel.suggest(args.batch))
+            _, t = _timed(lambda s=sel: s.suggest(args.batch))
             batch.append(t)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        mean, med = 1000 * statistics.fmean(every), 1000 * statistics.median(every)
+        t_one, t_batch = 1000 * statistics.fmean(one), 1000 * statistics.fmean(batch)
         print(
             f"K={k:5d}: first fit + suggest {1000 * first:8.1f} ms; observe + suggest over the "
-            f"first {len(every)} steps (refits included): mean {1000 * statistics.fmean(every):7.1f}"
-            f" ms, max {1000 * max(every):7.1f} ms, median {1000 * statistics.median(every):6.2f}"
-            f" ms; suggest() {1000 * statistics.fmean(one):7.1f} ms, suggest({args.batch}) "
-            f"{1000 * statistics.fmean(batch):7.1f} ms "
-            f"({statistics.fmean(batch) / statistics.fmean(one):.1f}x); peak RSS {peak:.0f} MiB",
+            f"first {len(every)} steps (refits included): mean {mean:7.1f} ms, "
+            f"max {1000 * max(every):7.1f} ms, median {med:6.2f} ms; suggest() {t_one:7.1f} ms, "
+            f"suggest({args.batch}) {t_batch:7.1f} ms ({t_batch / t_one:.1f}x); "
+            f"peak RSS {peak:.0f} MiB",
             flush=True,
         )
 
