@@ -8,6 +8,7 @@ subset size, and prints the mean regret (and its standard error over
 problems) after each budget, and the time per step.
 
 python benchmarks/fit_subset_regret.py -K 1000 --seeds 100-119 --sizes none 500
+python benchmarks/fit_subset_regret.py -K 1000 --seeds 100-119 --agreement 500
 """
 
 from __future__ import annotations
@@ -50,6 +51,32 @@ def run(ps, distances, fit_policies, budgets, seed: int) -> tuple[dict[int, floa
     return out, (time.perf_counter() - t0) / max(budgets)
 
 
+def agreement(ps, distances, history, fit_policies) -> dict[str, float]:
+    """Fit from scratch on the same observations, exactly and on the subset; compare.
+
+    Free of the trajectory's chaos (a different first suggestion sends a run of
+    200 rollouts elsewhere): the same data, two fits, the two posteriors.
+    """
+    out = []
+    for size in (None, fit_policies):
+        sel = ActivePolicySelector(distances, ope=ps.ope, fit_policies=size, seed=0)
+        sel.observe_many([k for k, _ in history], [v for _, v in history])
+        t0 = time.perf_counter()
+        sel.fit()
+        mean, std = sel.posterior()
+        out.append((sel.recommend(), mean.numpy(), std.numpy(), time.perf_counter() - t0))
+    (rec_a, mean_a, std_a, t_a), (rec_b, mean_b, _, t_b) = out
+    best = float(ps.true_values.max())
+    return {
+        "same_recommendation": float(rec_a == rec_b),
+        "regret_exact": best - float(ps.true_values[rec_a]),
+        "regret_subset": best - float(ps.true_values[rec_b]),
+        "max_mean_shift_in_std": float(np.max(np.abs(mean_b - mean_a) / std_a)),
+        "fit_s_exact": t_a,
+        "fit_s_subset": t_b,
+    }
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("-K", "--policies", type=int, default=1000)
@@ -58,8 +85,42 @@ def main(argv=None):
     p.add_argument("--sizes", nargs="+", default=["none", "500"], help="fit_policies values")
     p.add_argument("--states", type=int, default=50, help="fingerprint states per policy")
     p.add_argument("--json", default=None, help="write every run's regrets here")
+    p.add_argument(
+        "--agreement",
+        type=int,
+        default=None,
+        help="instead: fit from scratch exactly and with this fit_policies on the same "
+        "observations (those of an exact run after each budget) and compare",
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    if args.agreement is not None:
+        rows = {b: [] for b in args.budgets}
+        for seed in _seeds(args.seeds):
+            ps = make_policy_set(args.policies, num_states=args.states, seed=seed)
+            d = action_distances(ps.actions)
+            sel = ActivePolicySelector(d, ope=ps.ope, fit_policies=None, seed=seed)
+            rng = np.random.default_rng(seed)
+            for n in range(1, max(args.budgets) + 1):
+                k = sel.suggest()
+                sel.observe(k, ps.rollout(k, rng))
+                if n in args.budgets:
+                    rows[n].append(agreement(ps, d, sel.history, args.agreement))
+            print(f"seed {seed}: " + "; ".join(f"{b}: {rows[b][-1]}" for b in args.budgets))
+        for b in args.budgets:
+            r = rows[b]
+            mean = {key: statistics.fmean(x[key] for x in r) for key in r[0]}
+            diff = [x["regret_subset"] - x["regret_exact"] for x in r]
+            se = statistics.stdev(diff) / len(diff) ** 0.5 if len(diff) > 1 else float("nan")
+            print(
+                f"after {b} returns, fit_policies={args.agreement} against the exact fit "
+                f"({len(r)} problems): same recommendation {mean['same_recommendation']:.2f}, "
+                f"regret {mean['regret_subset']:.3f} vs {mean['regret_exact']:.3f} "
+                f"(difference {statistics.fmean(diff):+.3f} ± {se:.3f}), largest posterior-mean "
+                f"shift {mean['max_mean_shift_in_std']:.2f} std (mean over problems), fit "
+                f"{mean['fit_s_subset']:.2f} s vs {mean['fit_s_exact']:.2f} s"
+            )
+        return
     sizes = [None if s.lower() == "none" else int(s) for s in args.sizes]
     regrets = {s: {b: [] for b in args.budgets} for s in sizes}
     times = {s: [] for s in sizes}
@@ -74,7 +135,6 @@ def main(argv=None):
             times[s].append(t)
             row.append(f"{s}: " + " ".join(f"{r[b]:.2f}" for b in args.budgets))
         print(f"seed {seed}: " + "; ".join(row), flush=True)
-    gap = None
     for s in sizes:
         cells = []
         for b in args.budgets:
