@@ -212,3 +212,24 @@ def test_benchmark_scripts_do_not_import_each_other_in_a_cycle():
         for name, path in scripts.items()
     }
     assert cycles(graph) == []
+
+
+def test_the_package_and_the_operator_commands_do_not_import_torchrl():
+    """`import torchrl_aops` is lazy (PEP 562): an operator's `suggest` / `observe` / `status`
+    and the selection wing start without torchrl; every public name still resolves."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import torchrl_aops\n"
+        "from torchrl_aops import ActivePolicySelector\n"
+        "import torchrl_aops.workflow.cli, torchrl_aops.workflow.operator\n"
+        "assert 'torchrl' not in sys.modules\n"
+        "missing = [n for n in torchrl_aops.__all__ if getattr(torchrl_aops, n, None) is None]\n"
+        "assert not missing, missing\n"
+        "assert set(torchrl_aops.__all__) <= set(dir(torchrl_aops))\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

@@ -28,10 +28,11 @@ from typing import Any
 import typer
 from typer.core import TyperGroup
 
-from . import pipeline
-from ._cache import compute_fingerprints, compute_fqe
 from .factories import resolve_env
 from .store import StateCorruptError, StateLockedError
+
+# The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
+# `suggest`, `observe` and `status`, which an operator runs once per episode, start in ~2 s.
 
 __all__ = ["EXIT_DATA", "EXIT_GATE", "EXIT_INTERNAL", "EXIT_OK", "app", "main"]
 
@@ -370,6 +371,8 @@ def select(
             from .recording import make_recorder
 
             recorder = make_recorder("mcap", record_mcap)
+        from . import pipeline
+
         result = pipeline.select_checkpoints(
             checkpoint_dir,
             policy_factory=policy_factory,
@@ -422,6 +425,8 @@ def select(
 def _policies(
     checkpoint_dir: Path, policy_factory: str, trust_pickles: bool, follow_symlinks: bool
 ):
+    from . import pipeline
+
     cands, skipped = pipeline.load_candidates(
         checkpoint_dir,
         policy_factory,
@@ -455,6 +460,8 @@ def fqe(
     fqe_kwargs = _fqe_options(fqe_option)
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
+        from ._cache import compute_fqe
+
         values, errs = compute_fqe(
             ids,
             policies,
@@ -491,6 +498,8 @@ def fingerprint(
     """
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
+        from ._cache import compute_fingerprints
+
         d = compute_fingerprints(
             ids,
             policies,
@@ -516,6 +525,7 @@ def report(
 
     Prints the path of the recommended checkpoint.
     """
+    from . import pipeline
     from .report import write_report
 
     run = pipeline.load_run(out)
