@@ -44,11 +44,16 @@ def main(argv=None):
     p.add_argument("--kernel", default="matern12+52", help="the selector's kernel")
     p.add_argument(
         "--fit-policies",
-        default="500",
-        help="the selector's fit_policies ('none': every policy in every fit)",
+        default="default",
+        help="the selector's fit_policies ('none': every policy in every fit; default: its "
+        "default)",
     )
     args = p.parse_args(argv)
-    fit_policies = None if args.fit_policies.lower() == "none" else int(args.fit_policies)
+    options = {}
+    if args.fit_policies.lower() != "default":
+        options["fit_policies"] = (
+            None if args.fit_policies.lower() == "none" else int(args.fit_policies)
+        )
     torch.set_num_threads(1)
     for k in args.policies:
         ps = make_policy_set(k, num_states=args.states, seed=0)
@@ -58,8 +63,8 @@ def main(argv=None):
             ope=ps.ope,
             acquisition=args.acquisition,
             kernel=args.kernel,
-            fit_policies=fit_policies,
             seed=0,
+            **options,
         )
         rng = np.random.default_rng(0)
         a, first = _timed(sel.suggest)

@@ -288,7 +288,7 @@ class ActivePolicySelector:
             (the posterior itself is always updated, exactly). None: every
             observation up to 200 policies, every `K // 100` beyond.
         fit_policies: the most policies whose observations the hyper-parameter
-            fit reads (default 500; every policy with returns and a fixed
+            fit reads (default 1000; every policy with returns and a fixed
             random subset of the others beyond it; None: all). The posterior
             always conditions on every observation. Not used with `ope_trust`
             other than `"shared"`. See `docs/scale.md`.

@@ -126,7 +126,7 @@ class GPPriors:
 DEFAULT_VARIANCE_BANDWIDTH = 0.2
 
 # Policies in the hyper-parameter fit beyond which it uses a subset (docs/scale.md).
-DEFAULT_FIT_POLICIES = 500
+DEFAULT_FIT_POLICIES = 1000
 
 
 class PolicyGP(gpytorch.Module):
@@ -175,7 +175,7 @@ class PolicyGP(gpytorch.Module):
             hyper-parameters (:class:`~torchrl_aops.selection.models.trust.OPETrust`);
             None (default): one OPE noise per source (the paper).
         fit_policies: the most policies whose observations the MAP fit of
-            the hyper-parameters reads (default 500): beyond it, the fit reads
+            the hyper-parameters reads (default 1000): beyond it, the fit reads
             every policy with returns and a fixed random subset of the others
             (the subset's marginal likelihood, `O(m^3)` instead of `O(K^3)` per
             evaluation), while the posterior always conditions on everything.
