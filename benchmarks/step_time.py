@@ -3,7 +3,8 @@
 For each K: the first call (the first fit from scratch and a suggestion), then
 `observe` + `suggest` over the first `--steps` steps (refits included: the mean,
 the slowest, the median), then a batch `suggest(n)` against a single
-`suggest()`, each right after an `observe` (so each pays for its update).
+`suggest()` from the same state, right after an `observe` (each pays for the
+same update, a refit included when one is due).
 
 python benchmarks/step_time.py --policies 50 1000 5000 --steps 100
 """
@@ -16,6 +17,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import copy
 import resource
 import statistics
 import time
@@ -76,11 +78,13 @@ def main(argv=None):
             every.append(time.perf_counter() - t0)
         one, batch = [], []
         for _ in range(args.repeats):
+            # From the same state (one more return, its update not done yet): one suggestion,
+            # and a batch on an exact copy.
             sel.observe(a, ps.rollout(a, rng))
+            twin = copy.deepcopy(sel)
             a, t = _timed(sel.suggest)
             one.append(t)
-            sel.observe(a, ps.rollout(a, rng))
-            _, t = _timed(lambda s=sel: s.suggest(args.batch))
+            _, t = _timed(lambda s=twin: s.suggest(args.batch))
             batch.append(t)
         peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         mean, med = 1000 * statistics.fmean(every), 1000 * statistics.median(every)
