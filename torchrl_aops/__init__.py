@@ -136,4 +136,6 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    # The public names, the private ones and the submodules; not the helpers this file imports.
+    own = {n for n, v in globals().items() if n.startswith("_") or type(v).__name__ == "module"}
+    return sorted((own - {"importlib"}) | set(__all__))

@@ -141,10 +141,10 @@ def test_perturbed_dataset_records_commanded_actions_from_wider_initial_states()
     assert torch.equal(noisy["action"], torch.zeros(30, 1))  # the commanded action
     first = noisy["observation"][noisy["is_init"].squeeze(-1)]
     base = plain["observation"][plain["is_init"].squeeze(-1)]
-    # observation = (cart x, cos angle, sin angle, velocities): the pole starts within
-    # 0.5 rad of hanging down (cos <= -cos(0.5)), farther from it than dm-control's 0.01.
-    assert (first[:, 1] <= -torch.cos(torch.tensor(0.5)) + 1e-6).all()
-    assert (base[:, 1] <= -0.999).all() and (first[:, 1] > -0.999).any()
+    # observation = (cart x, pole angle cosine, sine, velocities): the pole starts within
+    # 0.5 rad of its usual start (|cos| >= cos(0.5)), farther from it than dm-control's 0.01.
+    assert (first[:, 1].abs() >= torch.cos(torch.tensor(0.5)) - 1e-6).all()
+    assert (base[:, 1].abs() >= 0.999).all() and (first[:, 1].abs() < 0.999).any()
     # the actuator noise moves the cart differently under the same commanded action
     assert not torch.allclose(noisy["observation"][1:5], plain["observation"][1:5])
 
