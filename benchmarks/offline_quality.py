@@ -143,11 +143,15 @@ def main(argv: list[str] | None = None) -> None:
         help="any other FQE keyword argument (VALUE parsed as a Python literal, else a string); "
         "repeatable, e.g. --fqe-option lr=3e-4 --fqe-option hidden_sizes=(128,128)",
     )
+    parser.add_argument(
+        "--save", default=None, metavar="PATH", help="write every fit's values and stderrs as JSON"
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     from torchrl_aops.offline.fqe import FQE
 
     rows = []
+    saved: dict[str, dict] = {}
     for name in ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,):
         t = time.perf_counter()
         if name == OFFLINE_ZOO_NAME:
@@ -165,12 +169,20 @@ def main(argv: list[str] | None = None) -> None:
         if args.no_early_stopping:
             options["early_stopping"] = False
         options.update(_parse_options(args.fqe_option))
-        fits = [
-            FQE(
-                zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed + s, progress=False, **options
-            ).fit(zoo.dataset)
-            for s in range(args.fqe_seeds)
-        ]
+        fits = []
+        for s in range(args.fqe_seeds):
+            t_fit = time.perf_counter()
+            fits.append(
+                FQE(
+                    zoo.policies, gamma=zoo.gamma, seed=args.fqe_seed + s, progress=False, **options
+                ).fit(zoo.dataset)
+            )
+            c = coverage(fits[-1].value.numpy(), fits[-1].stderr.numpy(), truth)
+            print(
+                f"FQE seed {args.fqe_seed + s}: {time.perf_counter() - t_fit:.1f}s, bootstrap "
+                f"stderr within 1 / 2: {c['cover1']:.2f} / {c['cover2']:.2f}",
+                flush=True,
+            )
         result = fits[0]
         t_fqe = time.perf_counter() - t
         q = quality(result.value.numpy(), truth)
@@ -185,6 +197,15 @@ def main(argv: list[str] | None = None) -> None:
             q_multi = quality(multi_value.numpy(), truth)
         fc = fingerprint_cost(zoo)
         rows.append((name, q, fc, cov))
+        saved[name] = {
+            "truth": truth.tolist(),
+            "names": list(zoo.policy_names),
+            "fqe_options": {k: repr(v) for k, v in options.items()},
+            "seeds": [args.fqe_seed + s for s in range(len(fits))],
+            "values": [f.value.tolist() for f in fits],
+            "stderrs": [f.stderr.tolist() for f in fits],
+            "fqe_s": t_fqe,
+        }
         print(f"\n== {name}: K={len(zoo.policies)}, dataset {len(zoo.dataset)} transitions ==")
         print(f"zoo ready in {t_zoo:.1f}s (build times in zoo.json: {zoo.info['timings']})")
         print(
@@ -220,6 +241,11 @@ def main(argv: list[str] | None = None) -> None:
             f"fingerprint: {len(zoo.policies)} policies x {fc['num_states']} states in "
             f"{fc['actions_s']:.3f}s (fit {fc['fit_s']:.3f}s, distances {fc['distances_s']:.3f}s)"
         )
+    if args.save:
+        import json
+
+        with open(args.save, "w") as f:
+            json.dump(saved, f, indent=1)
     print("\nzoo                 spearman  regret@1  nMAE   cover1  cover2  fingerprint_s")
     for name, q, fc, cov in rows:
         print(

@@ -209,6 +209,75 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
 
 
+def _select_process(args, env):
+    return subprocess.Popen(
+        [sys.executable, "-m", "torchrl_aops.workflow.cli", *args],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+
+
+def _comparable(report: dict) -> dict:
+    """What must not depend on kills: the pick, the posterior and every return."""
+    return {
+        "recommendation": report["recommendation"],
+        "candidates": [
+            {k: c[k] for k in ("name", "posterior_mean", "posterior_std", "returns")}
+            for c in report["candidates"]
+        ],
+    }
+
+
+def test_sigkill_mid_episode_then_resume_gives_the_uninterrupted_report(inputs, tmp_path):
+    # Failed before the fix: an episode killed before its return was run again with a fresh
+    # seed on resume, so the returns and the posterior differed from an uninterrupted run's.
+    budget = 8
+    slow = str(ROOT / "tests" / "aops_helpers.py") + ":slow_env"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
+    env["PYTHONWARNINGS"] = "ignore"
+    # The reference runs in a fresh process too (this test process's torch settings may
+    # differ from a fresh one's, which changes FQE's last bits).
+    ref = tmp_path / "uninterrupted"
+    done = _select_process(_select_args(inputs, ref, budget=budget, env=slow), env)
+    assert done.wait(300) == 0
+    out = tmp_path / "killed"
+    for kill_at in (2, 5):  # two kills, each while an episode runs (just after a return)
+        extra = ["--resume"] if (out / "state.db").exists() else []
+        proc = _select_process(_select_args(inputs, out, budget=budget, env=slow, extra=extra), env)
+        try:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline:
+                try:
+                    if len(_observations(out)) >= kill_at:
+                        break
+                except (FileNotFoundError, sqlite3.Error, StateCorruptError):
+                    pass
+                assert proc.poll() is None, "the run ended before it could be killed"
+                time.sleep(0.01)
+            time.sleep(0.03)  # the next episode has its seed and is running
+            os.kill(proc.pid, signal.SIGKILL)
+            proc.wait(10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+        assert proc.returncode == -signal.SIGKILL
+        assert len(_observations(out)) < budget
+    final = _select_process(
+        _select_args(inputs, out, budget=budget, env=slow, extra=["--resume"]), env
+    )
+    assert final.wait(300) == 0
+
+    def returns(run):
+        return [(o["candidate"], o["seed"], o["value"]) for o in _observations(run)]
+
+    assert len(returns(out)) == budget
+    assert returns(out) == returns(ref)
+    killed, uninterrupted = (json.loads((d / "report.json").read_text()) for d in (out, ref))
+    assert _comparable(killed) == _comparable(uninterrupted)
+
+
 # ---------------------------------------------- exit codes, stdout, faults
 
 

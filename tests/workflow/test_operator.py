@@ -126,6 +126,28 @@ def test_observe_is_idempotent_and_refusals_change_nothing(out):
     assert obs.candidate == other and operator.status(out).num_rollouts == 2
 
 
+def test_select_resume_respects_slots_that_operators_hold(prepared, out):
+    # Failed before the fix: `select` ignored the operator's pending slot, ran the whole
+    # budget itself and the operator's return then made the log one longer than the budget.
+    (slot,) = operator.suggest(out)
+    res = CliRunner().invoke(app, _select(prepared, out, 3, "--resume"))
+    assert res.exit_code == 0, res.output
+    assert "1 episode(s) reserved by operators are still pending" in res.stderr
+    obs = _state(out)["observations"]
+    assert len(obs) == 2 and slot.seed not in {o["seed"] for o in obs}
+    assert [p["seed"] for p in operator.status(out).pending] == [slot.seed]
+    with SelectionStore(out / "state.db") as store:
+        own = [r for r in store.reservations if r["info"]["source"] == "select"]
+    assert len(own) == 2 and all(slot.index in r["info"]["pending"] for r in own)
+    # the operator reports; the budget is then full and a resume runs nothing more
+    operator.observe(out, slot.candidate, -1.0, seed=slot.seed)
+    res = CliRunner().invoke(app, _select(prepared, out, 3, "--resume"))
+    assert res.exit_code == 0, res.output
+    obs = _state(out)["observations"]
+    assert len(obs) == 3 and len({o["seed"] for o in obs}) == 3
+    assert operator.status(out).pending == ()
+
+
 def test_lock_is_waited_for_then_refused(out):
     with SelectionStore(out / "state.db"):
         t = time.perf_counter()

@@ -43,3 +43,35 @@ def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
 
     with pytest.warns(RuntimeWarning, match="selector.pt is not plain data"):
         assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None
+
+
+def _prepared_store(path):
+    from torchrl_aops.workflow.store import SelectionStore
+
+    store = SelectionStore(path, config={"seed": 0})
+    store.add_candidates([{"id": f"c{i}"} for i in range(4)])  # no OPE: uniform suggestions
+    d, _, _ = random_problem(4, 0)
+    store.set_distances(d)
+    return store
+
+
+def test_open_selector_replays_the_suggestions_of_select_slots_after_the_snapshot(tmp_path):
+    # A `select` killed between reserving a slot and recording its return: the resumed
+    # selector's random stream must be where the killed one's was (failed before the fix:
+    # the stream was the snapshot's, one suggestion behind, so the next pick could differ).
+    with _prepared_store(tmp_path / "state.db") as store:
+        sel = _snapshot.open_selector(tmp_path, store, {}, 0)
+        _snapshot.save_snapshot(tmp_path, store, sel)
+        for pending in ([], [1]):
+            k = sel.suggest(pending=pending)
+            store.reserve(k, info={"source": "select", "pending": pending})
+        store.reserve(2, info={"source": "operator"})  # an operator's slot: not replayed
+        expected = sel.state_dict()["rng"]
+    with _prepared_store(tmp_path / "state.db") as store:
+        resumed = _snapshot.open_selector(tmp_path, store, {}, 0)
+        assert torch.equal(resumed.state_dict()["rng"], expected)
+        assert [resumed.suggest() for _ in range(5)] == [sel.suggest() for _ in range(5)]
+        # once saved, the snapshot reflects those slots: nothing is replayed twice
+        _snapshot.save_snapshot(tmp_path, store, resumed)
+        again = _snapshot.open_selector(tmp_path, store, {}, 0)
+        assert torch.equal(again.state_dict()["rng"], resumed.state_dict()["rng"])

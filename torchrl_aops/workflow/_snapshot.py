@@ -28,6 +28,7 @@ def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySe
         {
             "observations": len(obs),
             "last_observation_id": obs[-1].id if obs else None,
+            "reservations": store.num_reserved,  # slots whose suggestion the state reflects
             "state_dict": selector.state_dict(),
         },
         out_dir / SNAPSHOT_FILE,
@@ -64,8 +65,11 @@ def open_selector(
     """The selector of the store's candidates and returns, restored from the last snapshot.
 
     The snapshot (when valid) restores the selector exactly, including its
-    warm-started hyper-parameters; candidates added to the store after it are
-    added with `add_policy`, and only returns recorded after it are replayed.
+    warm-started hyper-parameters and its random stream; candidates added to
+    the store after it are added with `add_policy`, only returns recorded
+    after it are replayed, and then the suggestions of `select`'s slots
+    reserved after it (each with the pending list it was made with), so the
+    random stream is where the process that wrote the store left it.
     """
     records = list(store.candidates)
     distances = store.distances
@@ -106,7 +110,20 @@ def open_selector(
             name=ids[j],
         )
     store.replay(selector, start=start)
+    if snap is not None:
+        after = int(snap.get("reservations", store.num_reserved))
+        _replay_suggestions(selector, store, after=after)
     return selector
+
+
+def _replay_suggestions(
+    selector: ActivePolicySelector, store: SelectionStore, *, after: int
+) -> None:
+    """Suggest again for `select`'s slots numbered `after` or more: moves the random stream on."""
+    for r in store.reservations:
+        info = r.get("info") or {}
+        if r["seed"] >= after and info.get("source") == "select" and "pending" in info:
+            selector.suggest(pending=[int(k) for k in info["pending"]])
 
 
 def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:

@@ -18,10 +18,17 @@
 A run killed at any point resumes with `resume=True`: the selector is
 restored from its last snapshot (not rebuilt by replaying every return, which
 would refit its hyper-parameters differently) and only the returns recorded
-after the snapshot are replayed; episodes that were running when the process
-died are played again with fresh seeds (reserved in the store, which operator
-`suggest` calls share), so the log ends with exactly `budget` returns, none
-lost or counted twice.
+after the snapshot are replayed. Every episode has a slot in the store's
+reservations, numbered in the order they are reserved (by `select` and by
+operator `suggest` calls alike), and slot `n` is played with episode seed
+:func:`~torchrl_aops.workflow.loop.episode_seed` `(seed, n)`. An episode that
+was running when the process died is played again first, with its slot's
+candidate and seed, so the log ends with exactly `budget` returns, none lost
+or counted twice, and (with one worker) a killed and resumed run records the
+same returns and writes the same report as an uninterrupted one. Slots that
+operators reserved and have not observed yet are respected: they count in the
+budget, every suggestion conditions on them as on running episodes, and their
+returns come from `observe`.
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ import sys
 import tempfile
 import time
 import warnings
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -482,13 +490,33 @@ def select_checkpoints(
                     advance(f"rollouts (best: {selector.recommend()})")
                     stopped = _confident(selector, stop_when_confident)
 
+                reissue, held = _pending_slots(store, ids, seed)
+                if held:  # said even without progress: the run does less than its budget
+                    _say(
+                        f"{len(held)} episode(s) reserved by operators are still pending: they "
+                        "count in the budget and every suggestion conditions on them; record "
+                        "their returns with `torchrl-aops observe`"
+                    )
+                slot: dict[str, int] = {}
+
+                def choose(running: list[int]) -> int:
+                    if reissue:  # killed before its return: the same candidate and seed
+                        r = reissue.popleft()
+                        slot["seed"] = episode_seed(seed, r["seed"])
+                        return int(r["index"])
+                    pending = [*running, *held]
+                    k = selector.suggest(pending=pending)
+                    r = store.reserve(k, info={"source": "select", "pending": pending})
+                    slot["seed"] = episode_seed(seed, r["seed"])
+                    return k
+
                 run_episodes(
                     runner,
                     policies,
                     budget=budget,
-                    done=len(store),
-                    choose=lambda pending: selector.suggest(pending=pending),
-                    next_seed=lambda: episode_seed(seed, store.reserve_seeds(1)[0]),
+                    done=len(store) + len(held),
+                    choose=choose,
+                    next_seed=lambda: slot.pop("seed"),
                     record=record,
                     stop=lambda: stopped,
                 )
@@ -542,6 +570,23 @@ def select_checkpoints(
         timings=timings,
         selector=selector,
     )
+
+
+def _pending_slots(store, ids: Sequence[str], seed: int) -> tuple[deque[dict[str, Any]], list[int]]:
+    """The reserved slots without a return: `select`'s to play again, and operators' indices.
+
+    Only one process holds the store, so a slot that `select` reserved and
+    never recorded belongs to a run that died: it is played again, first.
+    A slot reserved by an operator (`suggest`) is theirs to run and observe.
+    """
+    reissue: deque[dict[str, Any]] = deque()
+    held: list[int] = []
+    for r in store.pending_reservations(lambda n: episode_seed(seed, n)):
+        if (r.get("info") or {}).get("source") != "select":
+            held.append(int(r["index"]))
+        elif r["index"] < len(ids) and ids[r["index"]] == r["candidate"]:
+            reissue.append(r)
+    return reissue, held
 
 
 _BACKENDS = ("thread", "process", "ray")

@@ -868,15 +868,23 @@ class SelectionStore:
             self._next_seed = start + n
             return list(range(start, start + n))
 
+    @property
+    def num_reserved(self) -> int:
+        """Slots handed out so far (by :meth:`reserve` and :meth:`reserve_seeds`)."""
+        return self._next_seed
+
     def reserve(
         self, candidate: int | str, *, info: Mapping[str, Any] | None = None
     ) -> dict[str, Any]:
-        """Reserve the next seed for an episode of `candidate` run outside this process.
+        """Reserve the next slot (numbered by the record's `"seed"`) for an episode of `candidate`.
 
-        The reservation (candidate, seed, time, `info`) is on disk when this
-        returns, in the same write as the seed counter, so two callers never
-        get the same seed. It stays pending until an observation with its
-        seed is recorded (see :attr:`pending_reservations`).
+        Slots are numbered 0, 1, 2, ... in the order they are reserved, by
+        `select` and by operators alike; the episode of slot `n` of a run
+        seeded `s` is played with seed `torchrl_aops.workflow.loop.episode_seed(s, n)`.
+        The reservation (candidate, slot, time, `info`) is on disk when this
+        returns, in the same write as the counter, so two callers never get
+        the same slot. It stays pending until an observation with its seed is
+        recorded (see :meth:`pending_reservations`).
 
         Returns:
             The reservation record `{"candidate", "index", "seed", "timestamp", "info"}`.
