@@ -213,6 +213,8 @@ def main(argv: list[str] | None = None) -> None:
             f"interrupted run(s) of budget {args.budget}"
         )
         print(f"returns lost: {len(lost)}   doubled: {doubled}   (target 0 / 0)")
+        same = all(v == len(outs) for v in equal.values())
+        print(f"final report equals an uninterrupted run's: {'yes' if same else 'no'}")
         print(
             "final report equals the uninterrupted run's, runs out of "
             f"{len(outs)}: recommendation {equal['recommendation']}, the same returns "

@@ -611,7 +611,7 @@ def assemble_zoo(name: str, path: Path, meta: dict[str, Any], policies: list, **
     `prefetch.pkl` is not unpickled; see docs/security.md)."""
     from torchrl.data import LazyTensorStorage, ReplayBuffer
 
-    from torchrl_aops.workflow.dataset import load_dataset
+    from torchrl_aops.workflow.datasets import load_dataset
 
     rb = ReplayBuffer(storage=LazyTensorStorage(meta["dataset"]["size"]))
     rb.extend(load_dataset(path / meta["dataset"]["dir"]))

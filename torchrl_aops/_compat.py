@@ -1,9 +1,10 @@
 """Old module paths (`torchrl_aops.selector`, `torchrl_aops.fqe`, ...) kept for one release.
 
 Version 0.2 moved the modules into the three wings (`selection/`, `offline/`,
-`workflow/`). `import torchrl_aops.fqe` still works: it returns the module at
-its new place (the same object, so patching it patches the real one) and emits
-a `DeprecationWarning` naming the new path. The aliases go in 0.3.
+`workflow/`) and merged `workflow.dataset` into `workflow.datasets`.
+`import torchrl_aops.fqe` still works: it returns the module at its new place
+(the same object, so patching it patches the real one) and emits a
+`DeprecationWarning` naming the new path. The aliases go in 0.3.
 """
 
 from __future__ import annotations
@@ -36,22 +37,27 @@ MOVED: dict[str, str] = {
     "selector": "selection.selector",
     "store": "workflow.store",
     "synthetic": "selection.synthetic",
+    "workflow.dataset": "workflow.datasets",  # merged in 0.2: one dataset module
 }
 _PACKAGE = __name__.rpartition(".")[0]
+
+
+def _old_name(fullname: str) -> str | None:
+    """`"torchrl_aops.workflow.dataset"` -> `"workflow.dataset"` (`None` outside the package)."""
+    prefix = f"{_PACKAGE}."
+    return fullname[len(prefix) :] if fullname.startswith(prefix) else None
 
 
 class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Resolves `torchrl_aops.<old>` to the module at its new path."""
 
     def find_spec(self, fullname, path=None, target=None):
-        prefix, _, leaf = fullname.rpartition(".")
-        if prefix != _PACKAGE or leaf not in MOVED:
+        if _old_name(fullname) not in MOVED:
             return None
         return importlib.util.spec_from_loader(fullname, self)
 
     def create_module(self, spec):
-        leaf = spec.name.rpartition(".")[2]
-        new = f"{_PACKAGE}.{MOVED[leaf]}"
+        new = f"{_PACKAGE}.{MOVED[_old_name(spec.name)]}"
         warnings.warn(
             f"`{spec.name}` moved to `{new}` in torchrl_aops 0.2; the old path goes in 0.3 "
             f"(import the names from `{_PACKAGE}` or `{new}`).",

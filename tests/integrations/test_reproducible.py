@@ -18,7 +18,7 @@ import torch
 from torchrl_aops.integrations import zoo as zoo_mod
 from torchrl_aops.offline.fqe import FQE
 from torchrl_aops.offline.weights import policy_weights_hash
-from torchrl_aops.workflow.dataset import dataset_id
+from torchrl_aops.workflow.datasets import dataset_id
 
 out, name, build = sys.argv[1], sys.argv[2], sys.argv[3] == "build"
 zoo = (zoo_mod.build_zoo(name, out, seed=0, fast=True) if build else zoo_mod.load_zoo(name, out))

@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from .dataset import load_dataset
+from .datasets import DatasetSource, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 
 FQE_FILE = "fqe.json"
@@ -27,8 +27,6 @@ def _dataset_tag(dataset: Any) -> str:
     key = getattr(dataset, "cache_key", None)  # a workflow.datasets.DatasetSource
     if isinstance(key, str):
         return key
-    from .dataset import dataset_id
-
     return dataset_id(dataset)  # the content, as `select` keys it: the commands share caches
 
 
@@ -51,8 +49,6 @@ def _read_cache(path: Path, read: Any) -> Any:
 
 
 def _materialize(dataset: Any, trust_pickles: bool = False) -> Any:
-    from .datasets import DatasetSource
-
     if isinstance(dataset, DatasetSource):
         return dataset.load()
     return load_dataset(dataset, trust_pickles=trust_pickles)

@@ -55,8 +55,7 @@ from ._cache import (
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
-from .dataset import dataset_id, load_dataset
-from .datasets import DatasetSource, resolve_dataset
+from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
