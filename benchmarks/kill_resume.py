@@ -5,7 +5,8 @@ replay buffer dumped by `rb.dumps`, FQE, fingerprints, episodes of a CartPole
 whose steps take 10 ms): one uninterrupted run with `--budget 24`, then the
 same command run as a subprocess and killed with SIGKILL after a random delay
 (drawn uniformly over the uninterrupted run's wall time), resumed with
-`--resume`, killed again, ... `--kills` times, then resumed to the end. Each
+`--resume`, killed again, ... `--kills-per-run` times, then a new run is started the same
+way, until `--kills` kills; finally every run is resumed to the end. Each
 kill is tagged with the phase it hit (start-up, FQE, fingerprints, episodes).
 
 Prints: the kills per phase, the returns lost (recorded before a kill and
@@ -14,7 +15,7 @@ more than `budget` returns), and whether the final report equals the
 uninterrupted run's (same recommendation; same returns as a multiset of
 (candidate, seed, value); same posterior).
 
-Run: `python benchmarks/kill_resume.py --kills 30 --budget 24 --seed 0`.
+Run: `python benchmarks/kill_resume.py --kills 30 --budget 24 --seed 0 [--kills-per-run 3]`.
 """
 
 from __future__ import annotations
@@ -129,6 +130,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--kills", type=int, default=30)
     p.add_argument("--budget", type=int, default=24)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--kills-per-run",
+        type=int,
+        default=3,
+        help="start a new run (a new OUT) after this many kills of one, so that kills land in "
+        "the start-up, FQE and fingerprint phases too (a resume reuses the cached ones)",
+    )
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT / "tests"))
     from aops_helpers import write_checkpoints, write_dataset
@@ -157,7 +165,10 @@ def main(argv: list[str] | None = None) -> None:
         lost: set[str] = set()
         seen: dict[Path, set[str]] = {}
         kills = 0
+        per_run: dict[Path, int] = {}
         while kills < args.kills:
+            if per_run.get(outs[-1], 0) >= args.kills_per_run:
+                outs.append(tmp / f"killed-{len(outs)}")
             out = outs[-1]
             extra = ["--resume"] if has_run_state(out) else []
             proc = subprocess.Popen(
@@ -176,6 +187,7 @@ def main(argv: list[str] | None = None) -> None:
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
             kills += 1
+            per_run[out] = per_run.get(out, 0) + 1
             phases[phase] = phases.get(phase, 0) + 1
             ids = {o["id"] for o in _log(out)}
             lost |= seen.get(out, set()) - ids
