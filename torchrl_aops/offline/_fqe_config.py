@@ -77,9 +77,14 @@ class FQEResult:
             their value estimates (unbiased, `B - 1` in the denominator). Each
             member trains on a Poisson(1) (or exponential) reweighting of the
             transitions from its own initialisation, so this measures the
-            spread due to finite data and critic training noise, an estimate
-            of the standard error of `value`; it does not include FQE's bias
-            (function approximation, too few Bellman backups). nan when
+            spread of one member's estimate due to finite data and critic
+            training noise, estimated from `B` values (with the default
+            `B = 3`, itself noisy). It does not include the spread across FQE
+            seeds beyond that (minibatch order, held-out split) nor FQE's bias
+            (function approximation, too few Bellman backups, policies that go
+            where the data does not): on the 24 snapshots of the cartpole
+            swingup zoo, 42-62% of the errors were within 1 stderr and 75-92%
+            within 2 (nominal 68% and 95%; `docs/benchmarks.md`). nan when
             `B == 1` or diverged.
         diverged: `(K,)` bool, True where the critic produced nan/inf or a
             value outside the range the rewards allow.
