@@ -12,8 +12,9 @@ kill is tagged with the phase it hit (start-up, FQE, fingerprints, episodes).
 Prints: the kills per phase, the returns lost (recorded before a kill and
 missing after) and doubled (an observation id or an episode seed twice, or
 more than `budget` returns), and whether the final report equals the
-uninterrupted run's (same recommendation; same returns as a multiset of
-(candidate, seed, value); same posterior).
+uninterrupted run's, over the runs that were killed at least once (same
+recommendation; the same returns, (candidate, seed, value) in log order; the same posterior
+means and stds).
 
 Run: `python benchmarks/kill_resume.py --kills 30 --budget 24 --seed 0 [--kills-per-run 3]`.
 """
@@ -166,8 +167,9 @@ def main(argv: list[str] | None = None) -> None:
         seen: dict[Path, set[str]] = {}
         kills = 0
         per_run: dict[Path, int] = {}
+        finished: set[Path] = set()  # ended by themselves (exit 0): their report is final
         while kills < args.kills:
-            if per_run.get(outs[-1], 0) >= args.kills_per_run:
+            if outs[-1] in finished or per_run.get(outs[-1], 0) >= args.kills_per_run:
                 outs.append(tmp / f"killed-{len(outs)}")
             out = outs[-1]
             extra = ["--resume"] if has_run_state(out) else []
@@ -179,8 +181,10 @@ def main(argv: list[str] | None = None) -> None:
                 stderr=subprocess.DEVNULL,
             )
             try:
-                proc.wait(rng.uniform(0.0, wall))
-                outs.append(tmp / f"killed-{len(outs)}")  # it finished first: a new run
+                code = proc.wait(rng.uniform(0.0, wall))
+                if code != 0:
+                    raise SystemExit(f"a run of {out} exited with {code} before its kill")
+                finished.add(out)  # it finished first: the next attempt is a new run
                 continue
             except subprocess.TimeoutExpired:
                 phase = _phase(out)
@@ -196,17 +200,18 @@ def main(argv: list[str] | None = None) -> None:
         ref_report = _report(tmp / "ref")
         doubled = 0
         equal = {"recommendation": 0, "returns": 0, "posterior": 0}
+        outs = [out for out in outs if per_run.get(out, 0)]  # the runs that were killed
         for out in outs:
-            extra = ["--resume"] if has_run_state(out) else []
-            final = subprocess.run(
-                _cmd(_args(tmp, out, args.budget) + extra),
-                cwd=ROOT,
-                env=_env(),
-                capture_output=True,
-                text=True,
-            )
-            if final.returncode != 0:
-                raise SystemExit(f"final resume of {out} failed:\n{final.stderr[-2000:]}")
+            if out not in finished:
+                final = subprocess.run(
+                    _cmd(_args(tmp, out, args.budget) + (["--resume"] * has_run_state(out))),
+                    cwd=ROOT,
+                    env=_env(),
+                    capture_output=True,
+                    text=True,
+                )
+                if final.returncode != 0:
+                    raise SystemExit(f"final resume of {out} failed:\n{final.stderr[-2000:]}")
             log = _log(out)
             ids = [o["id"] for o in log]
             seeds = [o["seed"] for o in log]
@@ -217,9 +222,9 @@ def main(argv: list[str] | None = None) -> None:
             rep = _report(out)
             equal["recommendation"] += rep["recommended"] == ref_report["recommended"]
             equal["posterior"] += rep["posterior"] == ref_report["posterior"]
-            equal["returns"] += sorted(
-                (o["candidate"], o["seed"], o["value"]) for o in log
-            ) == sorted((o["candidate"], o["seed"], o["value"]) for o in ref_log)
+            equal["returns"] += [(o["candidate"], o["seed"], o["value"]) for o in log] == [
+                (o["candidate"], o["seed"], o["value"]) for o in ref_log
+            ]
         print(
             f"kills: {kills} (per phase: {dict(sorted(phases.items()))}) over {len(outs)} "
             f"interrupted run(s) of budget {args.budget}"
