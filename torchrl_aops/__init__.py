@@ -11,7 +11,9 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from . import _compat  # noqa: F401  (the 0.1 module paths, a lazy finder)
+from . import _compat
+
+_compat.install()  # the 0.1 module paths, a lazy finder (no import happens here)
 
 # Each public name and its module. They are imported on first use (PEP 562), so that
 # `torchrl-aops status` or `import torchrl_aops.selection` does not pay for torchrl.

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import importlib
 import importlib.abc
+import importlib.machinery
 import importlib.util
 import sys
 import warnings
@@ -51,6 +52,9 @@ def _old_name(fullname: str) -> str | None:
 class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
     """Resolves `torchrl_aops.<old>` to the module at its new path."""
 
+    def __init__(self) -> None:
+        self._specs: dict[str, importlib.machinery.ModuleSpec] = {}
+
     def find_spec(self, fullname, path=None, target=None):
         if _old_name(fullname) not in MOVED:
             return None
@@ -66,10 +70,12 @@ class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         )
         module = importlib.import_module(new)
         sys.modules[spec.name] = module
+        self._specs[spec.name] = module.__spec__  # the import system overwrites it
         return module
 
     def exec_module(self, module):
-        return None  # already executed at its new path
+        # Already executed at its new path; give it back its own spec.
+        module.__spec__ = self._specs.pop(module.__spec__.name, module.__spec__)
 
 
 def install() -> None:

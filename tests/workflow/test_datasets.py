@@ -181,3 +181,4 @@ def test_the_old_module_path_is_this_module_with_a_deprecation_warning():
     with pytest.warns(DeprecationWarning, match="moved to `torchrl_aops.workflow.datasets`"):
         old = importlib.import_module("torchrl_aops.workflow.dataset")
     assert old is datasets and old.load_dataset is load_dataset
+    assert datasets.__spec__.name == "torchrl_aops.workflow.datasets"  # its own, not the alias's
