@@ -136,4 +136,6 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+    # The public names, loaded or not, and the subpackages; not this module's own imports.
+    own = {"annotations", "Any", "TYPE_CHECKING", "importlib"}
+    return sorted((set(globals()) - own) | set(__all__))
