@@ -98,3 +98,33 @@ def test_the_snapshot_holds_no_distances_and_restores_with_the_stores(tmp_path):
     assert again.history == sel.history
     assert [again.suggest() for _ in range(1)] == [sel.suggest()]
     torch.testing.assert_close(again.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
+
+
+def test_a_kill_between_a_logged_return_and_its_snapshot_resumes_exactly(tmp_path):
+    # `select` logs a return, then writes the snapshot; killed in between, the resumed
+    # selector must make the last suggestion before replaying that return, as the killed one
+    # did (failed before: it replayed the return first, so the lazy GP refit started from
+    # other hyper-parameters and the posterior differed in its last bits).
+    from torchrl_aops.workflow.store import SelectionStore
+
+    k = 12
+    d, ope, _ = random_problem(k, 3)
+    with SelectionStore(tmp_path / "state.db", config={"seed": 0}) as store:
+        store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
+        store.set_distances(d)
+        sel = _snapshot.open_selector(tmp_path, store, {}, 0)
+        _snapshot.save_snapshot(tmp_path, store, sel)
+        for step in range(6):
+            p = sel.suggest(pending=[])
+            r = store.reserve(p, info={"source": "select", "pending": [], "observed": len(store)})
+            value = float(ope[0, p]) + 0.3 * step
+            store.record(f"c{p}", value, seed=r["seed"], observation_id=f"episode-{r['seed']}")
+            sel.observe(p, value)
+            if step < 5:  # the last snapshot is never written: the kill
+                _snapshot.save_snapshot(tmp_path, store, sel)
+            sel.recommend()  # as `select` does after each return (the lazy refit)
+    with SelectionStore(tmp_path / "state.db") as store:
+        resumed = _snapshot.open_selector(tmp_path, store, {}, 0)
+    torch.testing.assert_close(resumed.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
+    torch.testing.assert_close(resumed.posterior()[1], sel.posterior()[1], rtol=0, atol=0)
+    assert [resumed.suggest() for _ in range(3)] == [sel.suggest() for _ in range(3)]

@@ -113,21 +113,36 @@ def open_selector(
             ope_stderr=[0.0 if err is None or ope is None else err] if has_err else None,
             name=ids[j],
         )
-    store.replay(selector, start=start)
-    if snap is not None:
+    if snap is None:
+        store.replay(selector, start=start)
+    else:
         after = int(snap.get("reservations", store.num_reserved))
-        _replay_suggestions(selector, store, after=after)
+        _replay(selector, store, start=start, after=after)
     return selector
 
 
-def _replay_suggestions(
-    selector: ActivePolicySelector, store: SelectionStore, *, after: int
+def _replay(
+    selector: ActivePolicySelector, store: SelectionStore, *, start: int, after: int
 ) -> None:
-    """Suggest again for `select`'s slots numbered `after` or more: moves the random stream on."""
+    """Replay the returns from `start` on and `select`'s later suggestions, in their order.
+
+    The suggestions are those of `select`'s slots numbered `after` or more. A
+    suggestion moves the random stream on and may refit the model; made again
+    at the point it was made (after the returns logged before it), it leaves
+    the selector where the process that wrote the store left it.
+    """
+    observations = store.observations
+    done = start
     for r in store.reservations:
         info = r.get("info") or {}
-        if r["seed"] >= after and info.get("source") == "select" and "pending" in info:
-            selector.suggest(pending=[int(k) for k in info["pending"]])
+        if r["seed"] < after or info.get("source") != "select" or "pending" not in info:
+            continue
+        until = min(int(info.get("observed", done)), len(observations))
+        for o in observations[done:until]:
+            selector.observe(o.index, o.value)
+        done = max(done, until)
+        selector.suggest(pending=[int(k) for k in info["pending"]])
+    store.replay(selector, start=done)
 
 
 def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:

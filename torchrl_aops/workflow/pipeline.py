@@ -505,7 +505,8 @@ def select_checkpoints(
                         return int(r["index"])
                     pending = [*running, *held]
                     k = selector.suggest(pending=pending)
-                    r = store.reserve(k, info={"source": "select", "pending": pending})
+                    info = {"source": "select", "pending": pending, "observed": len(store)}
+                    r = store.reserve(k, info=info)
                     slot["seed"] = episode_seed(seed, r["seed"])
                     return k
 
