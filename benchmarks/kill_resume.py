@@ -5,16 +5,18 @@ replay buffer dumped by `rb.dumps`, FQE, fingerprints, episodes of a CartPole
 whose steps take 10 ms): one uninterrupted run with `--budget 24`, then the
 same command run as a subprocess and killed with SIGKILL after a random delay
 (drawn uniformly over the uninterrupted run's wall time), resumed with
-`--resume`, killed again, ... `--kills` times, then resumed to the end. Each
+`--resume`, killed again, ... `--kills-per-run` times, then a new run is started the same
+way, until `--kills` kills; finally every run is resumed to the end. Each
 kill is tagged with the phase it hit (start-up, FQE, fingerprints, episodes).
 
 Prints: the kills per phase, the returns lost (recorded before a kill and
 missing after) and doubled (an observation id or an episode seed twice, or
 more than `budget` returns), and whether the final report equals the
-uninterrupted run's (same recommendation; same returns as a multiset of
-(candidate, seed, value); same posterior).
+uninterrupted run's, over the runs that were killed at least once (same
+recommendation; the same returns, (candidate, seed, value) in log order; the same posterior
+means and stds).
 
-Run: `python benchmarks/kill_resume.py --kills 30 --budget 24 --seed 0`.
+Run: `python benchmarks/kill_resume.py --kills 30 --budget 24 --seed 0 [--kills-per-run 3]`.
 """
 
 from __future__ import annotations
@@ -129,6 +131,13 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--kills", type=int, default=30)
     p.add_argument("--budget", type=int, default=24)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--kills-per-run",
+        type=int,
+        default=3,
+        help="start a new run (a new OUT) after this many kills of one, so that kills land in "
+        "the start-up, FQE and fingerprint phases too (a resume reuses the cached ones)",
+    )
     args = p.parse_args(argv)
     sys.path.insert(0, str(ROOT / "tests"))
     from aops_helpers import write_checkpoints, write_dataset
@@ -157,7 +166,11 @@ def main(argv: list[str] | None = None) -> None:
         lost: set[str] = set()
         seen: dict[Path, set[str]] = {}
         kills = 0
+        per_run: dict[Path, int] = {}
+        finished: set[Path] = set()  # ended by themselves (exit 0): their report is final
         while kills < args.kills:
+            if outs[-1] in finished or per_run.get(outs[-1], 0) >= args.kills_per_run:
+                outs.append(tmp / f"killed-{len(outs)}")
             out = outs[-1]
             extra = ["--resume"] if has_run_state(out) else []
             proc = subprocess.Popen(
@@ -168,14 +181,17 @@ def main(argv: list[str] | None = None) -> None:
                 stderr=subprocess.DEVNULL,
             )
             try:
-                proc.wait(rng.uniform(0.0, wall))
-                outs.append(tmp / f"killed-{len(outs)}")  # it finished first: a new run
+                code = proc.wait(rng.uniform(0.0, wall))
+                if code != 0:
+                    raise SystemExit(f"a run of {out} exited with {code} before its kill")
+                finished.add(out)  # it finished first: the next attempt is a new run
                 continue
             except subprocess.TimeoutExpired:
                 phase = _phase(out)
                 os.kill(proc.pid, signal.SIGKILL)
                 proc.wait()
             kills += 1
+            per_run[out] = per_run.get(out, 0) + 1
             phases[phase] = phases.get(phase, 0) + 1
             ids = {o["id"] for o in _log(out)}
             lost |= seen.get(out, set()) - ids
@@ -184,17 +200,18 @@ def main(argv: list[str] | None = None) -> None:
         ref_report = _report(tmp / "ref")
         doubled = 0
         equal = {"recommendation": 0, "returns": 0, "posterior": 0}
+        outs = [out for out in outs if per_run.get(out, 0)]  # the runs that were killed
         for out in outs:
-            extra = ["--resume"] if has_run_state(out) else []
-            final = subprocess.run(
-                _cmd(_args(tmp, out, args.budget) + extra),
-                cwd=ROOT,
-                env=_env(),
-                capture_output=True,
-                text=True,
-            )
-            if final.returncode != 0:
-                raise SystemExit(f"final resume of {out} failed:\n{final.stderr[-2000:]}")
+            if out not in finished:
+                final = subprocess.run(
+                    _cmd(_args(tmp, out, args.budget) + (["--resume"] * has_run_state(out))),
+                    cwd=ROOT,
+                    env=_env(),
+                    capture_output=True,
+                    text=True,
+                )
+                if final.returncode != 0:
+                    raise SystemExit(f"final resume of {out} failed:\n{final.stderr[-2000:]}")
             log = _log(out)
             ids = [o["id"] for o in log]
             seeds = [o["seed"] for o in log]
@@ -205,14 +222,16 @@ def main(argv: list[str] | None = None) -> None:
             rep = _report(out)
             equal["recommendation"] += rep["recommended"] == ref_report["recommended"]
             equal["posterior"] += rep["posterior"] == ref_report["posterior"]
-            equal["returns"] += sorted(
-                (o["candidate"], o["seed"], o["value"]) for o in log
-            ) == sorted((o["candidate"], o["seed"], o["value"]) for o in ref_log)
+            equal["returns"] += [(o["candidate"], o["seed"], o["value"]) for o in log] == [
+                (o["candidate"], o["seed"], o["value"]) for o in ref_log
+            ]
         print(
             f"kills: {kills} (per phase: {dict(sorted(phases.items()))}) over {len(outs)} "
             f"interrupted run(s) of budget {args.budget}"
         )
         print(f"returns lost: {len(lost)}   doubled: {doubled}   (target 0 / 0)")
+        same = all(v == len(outs) for v in equal.values())
+        print(f"final report equals an uninterrupted run's: {'yes' if same else 'no'}")
         print(
             "final report equals the uninterrupted run's, runs out of "
             f"{len(outs)}: recommendation {equal['recommendation']}, the same returns "

@@ -11,9 +11,9 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
-from . import _compat  # the 0.1 module paths, a lazy finder
+from . import _compat
 
-_compat.install()
+_compat.install()  # the 0.1 module paths, a lazy finder (no import happens here)
 
 # Each public name and its module. They are imported on first use (PEP 562), so that
 # `torchrl-aops status` or `import torchrl_aops.selection` does not pay for torchrl.
@@ -136,6 +136,6 @@ def __getattr__(name: str) -> Any:
 
 
 def __dir__() -> list[str]:
-    # The public names, the private ones and the submodules; not the helpers this file imports.
-    own = {n for n, v in globals().items() if n.startswith("_") or type(v).__name__ == "module"}
-    return sorted((own - {"importlib"}) | set(__all__))
+    # The public names, loaded or not, and the subpackages; not this module's own imports.
+    own = {"annotations", "Any", "TYPE_CHECKING", "importlib"}
+    return sorted((set(globals()) - own) | set(__all__))

@@ -28,6 +28,7 @@ def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySe
         {
             "observations": len(obs),
             "last_observation_id": obs[-1].id if obs else None,
+            "reservations": store.num_reserved,  # slots whose suggestion the state reflects
             # Without the (K, K) distances, which the store keeps (written once): a snapshot
             # after every return costs O(K), not O(K^2).
             "state_dict": selector.state_dict(distances=False),
@@ -66,8 +67,11 @@ def open_selector(
     """The selector of the store's candidates and returns, restored from the last snapshot.
 
     The snapshot (when valid) restores the selector exactly, including its
-    warm-started hyper-parameters; candidates added to the store after it are
-    added with `add_policy`, and only returns recorded after it are replayed.
+    warm-started hyper-parameters and its random stream; candidates added to
+    the store after it are added with `add_policy`, only returns recorded
+    after it are replayed, and then the suggestions of `select`'s slots
+    reserved after it (each with the pending list it was made with), so the
+    random stream is where the process that wrote the store left it.
     """
     records = list(store.candidates)
     distances = store.distances
@@ -109,8 +113,36 @@ def open_selector(
             ope_stderr=[0.0 if err is None or ope is None else err] if has_err else None,
             name=ids[j],
         )
-    store.replay(selector, start=start)
+    if snap is None:
+        store.replay(selector, start=start)
+    else:
+        after = int(snap.get("reservations", store.num_reserved))
+        _replay(selector, store, start=start, after=after)
     return selector
+
+
+def _replay(
+    selector: ActivePolicySelector, store: SelectionStore, *, start: int, after: int
+) -> None:
+    """Replay the returns from `start` on and `select`'s later suggestions, in their order.
+
+    The suggestions are those of `select`'s slots numbered `after` or more. A
+    suggestion moves the random stream on and may refit the model; made again
+    at the point it was made (after the returns logged before it), it leaves
+    the selector where the process that wrote the store left it.
+    """
+    observations = store.observations
+    done = start
+    for r in store.reservations:
+        info = r.get("info") or {}
+        if r["seed"] < after or info.get("source") != "select" or "pending" not in info:
+            continue
+        until = min(int(info.get("observed", done)), len(observations))
+        for o in observations[done:until]:
+            selector.observe(o.index, o.value)
+        done = max(done, until)
+        selector.suggest(pending=[int(k) for k in info["pending"]])
+    store.replay(selector, start=done)
 
 
 def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:
