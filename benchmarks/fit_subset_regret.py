@@ -86,6 +86,12 @@ def main(argv=None):
     p.add_argument("--states", type=int, default=50, help="fingerprint states per policy")
     p.add_argument("--json", default=None, help="write every run's regrets here")
     p.add_argument(
+        "--data-from-subset",
+        action="store_true",
+        help="with --agreement: the observations come from a run with the subset fit (faster "
+        "than an exact run; the comparison itself is on the same data either way)",
+    )
+    p.add_argument(
         "--agreement",
         type=int,
         default=None,
@@ -99,7 +105,8 @@ def main(argv=None):
         for seed in _seeds(args.seeds):
             ps = make_policy_set(args.policies, num_states=args.states, seed=seed)
             d = action_distances(ps.actions)
-            sel = ActivePolicySelector(d, ope=ps.ope, fit_policies=None, seed=seed)
+            source = args.agreement if args.data_from_subset else None
+            sel = ActivePolicySelector(d, ope=ps.ope, fit_policies=source, seed=seed)
             rng = np.random.default_rng(seed)
             for n in range(1, max(args.budgets) + 1):
                 k = sel.suggest()
