@@ -64,7 +64,15 @@ from tensordict import TensorDictBase
 
 from . import _offline_training as _o
 from . import _zoo_training as _t
-from .zoo import GAMMA, Zoo, assemble_zoo, default_zoo_dir, get_zoo, make_policy
+from .zoo import (
+    GAMMA,
+    Zoo,
+    assemble_zoo,
+    default_zoo_dir,
+    get_zoo,
+    make_policy,
+    read_zoo_meta,
+)
 
 __all__ = [
     "NOISY_OFFLINE_ZOO_NAME",
@@ -445,18 +453,7 @@ def load_offline_zoo(
     _config(variant, False)
     name = _NAMES[variant]
     path = Path(dir) if dir is not None else default_zoo_dir(name)
-    meta_file = path / "zoo.json"
-    if not meta_file.is_file():
-        raise FileNotFoundError(
-            f"No zoo at {str(path)!r} (missing zoo.json); build it with build_offline_zoo()."
-        )
-    meta = json.loads(meta_file.read_text())
-    if meta.get("name") != name or meta.get("format_version") != _FORMAT_VERSION:
-        raise ValueError(
-            f"Expected zoo {name!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
-            f"{meta.get('name')!r} (format {meta.get('format_version')}); "
-            "rebuild it with build_offline_zoo."
-        )
+    meta = read_zoo_meta(path, name, _FORMAT_VERSION, "build_offline_zoo()")
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])

@@ -563,18 +563,7 @@ def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     _check_name(name)
     _check_snapshot_zoo(name)
     path = Path(dir) if dir is not None else default_zoo_dir(name)
-    meta_file = path / "zoo.json"
-    if not meta_file.is_file():
-        raise FileNotFoundError(
-            f"No zoo at {str(path)!r} (missing zoo.json); build it with build_zoo({name!r}, ...)."
-        )
-    meta = json.loads(meta_file.read_text())
-    if meta.get("name") != name or meta.get("format_version") != _FORMAT_VERSION:
-        raise ValueError(
-            f"Expected zoo {name!r} (format {_FORMAT_VERSION}) at {str(path)!r}, got "
-            f"{meta.get('name')!r} (format {meta.get('format_version')}); "
-            "rebuild it with build_zoo."
-        )
+    meta = read_zoo_meta(path, name, _FORMAT_VERSION, f"build_zoo({name!r}, ...)")
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])
@@ -606,6 +595,28 @@ def get_zoo(
         if zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg:
             return zoo
     return build_zoo(name, path, seed=seed, fast=fast, log=log, progress=progress)
+
+
+def read_zoo_meta(path: Path, name: str, format_version: int, builder: str) -> dict[str, Any]:
+    """The `zoo.json` of the zoo at `path`, checked to be zoo `name` in `format_version`.
+
+    Raises:
+        FileNotFoundError: no `zoo.json` (the message says to call `builder`).
+        ValueError: another zoo or another format.
+    """
+    meta_file = path / "zoo.json"
+    if not meta_file.is_file():
+        raise FileNotFoundError(
+            f"No zoo at {str(path)!r} (missing zoo.json); build it with {builder}."
+        )
+    meta = json.loads(meta_file.read_text())
+    if meta.get("name") != name or meta.get("format_version") != format_version:
+        raise ValueError(
+            f"Expected zoo {name!r} (format {format_version}) at {str(path)!r}, got "
+            f"{meta.get('name')!r} (format {meta.get('format_version')}); "
+            f"rebuild it with {builder.split('(')[0]}."
+        )
+    return meta
 
 
 def assemble_zoo(name: str, path: Path, meta: dict[str, Any], policies: list, **extra: Any) -> Zoo:
