@@ -42,24 +42,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
 
 from torchrl_aops import ActivePolicySelector
 from torchrl_aops.selection.models.trust import TRUST_NAMES
 
 
-def _ranks(x: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, kind="mergesort")
-    ranks = np.empty(len(x))
-    ranks[order] = np.arange(1, len(x) + 1)
-    for v in np.unique(x):
-        tie = x == v
-        ranks[tie] = ranks[tie].mean()
-    return ranks
-
-
 def spearman(x, y) -> float:
-    rx, ry = _ranks(np.asarray(x, float)), _ranks(np.asarray(y, float))
-    return float(np.corrcoef(rx, ry)[0, 1])
+    """Spearman rank correlation (average ranks for ties), scipy's."""
+    return float(spearmanr(np.asarray(x, float), np.asarray(y, float)).statistic)
 
 
 def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, log=print):
