@@ -11,7 +11,7 @@ Runs the real pipeline end to end on data that ships with nothing but code:
 2. the snapshots written as ``torchrl.checkpoint.Checkpoint(policy=...)``
    directories, ``OUT/checkpoints/seed<r>/checkpoint-<frames>``, which
    :class:`~torchrl_aops.workflow.checkpoints.CandidateSet` discovers;
-3. :func:`torchrl_aops.workflow.pipeline.select_checkpoints`: FQE and fingerprints
+3. :class:`torchrl_aops.workflow.pipeline.SelectionRun`: FQE and fingerprints
    (cached in ``OUT/selection``), then A-OPS with real 1000-step simulator
    episodes, then ``OUT/selection/report.json`` and ``report.png``;
 4. a comparison with the true values: the regret of A-OPS, of OPE alone (the
@@ -50,7 +50,6 @@ __all__ = [
 ]
 
 ZOO_NAME = "cartpole_swingup"
-_KEEP = ("fqe.json", "fingerprints.pt")  # caches of the selection directory kept across reruns
 _UNIFORM_SEED_OFFSET = 7_919_000  # uniform episodes never reuse an A-OPS episode seed
 # The tiny zoo has 100 transitions: a short FQE fit keeps the test run in seconds.
 _FAST_FQE = {"num_steps": 300, "min_steps": 100, "eval_every": 50}
@@ -164,10 +163,14 @@ def uniform_baseline(
 
 def _reset_selection_dir(sel_dir: Path) -> None:
     """Drop a previous run's selection state but keep the FQE and fingerprint caches."""
-    if not sel_dir.is_dir():
+    from torchrl_aops.workflow.rundir import RunDir
+
+    run_dir = RunDir(sel_dir)
+    keep = {run_dir.fqe_file, run_dir.fingerprint_file}
+    if not run_dir.path.is_dir():
         return
-    for entry in sel_dir.iterdir():
-        if entry.name in _KEEP:
+    for entry in run_dir.path.iterdir():
+        if entry in keep:
             continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry)
@@ -177,6 +180,153 @@ def _reset_selection_dir(sel_dir: Path) -> None:
 
 def _fmt(x: float | None, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
+
+
+@dataclass
+class _Selection:
+    """The pipeline's outcome on the zoo: its result and each candidate's zoo index."""
+
+    result: Any
+    zoo_index: list[int]
+
+
+def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path, *,
+            env_factory: ZooEnv, cap: int | None, noise: str, budget: int, seed: int,
+            workers: int, progress: bool, fast: bool) -> _Selection:  # fmt: skip
+    """The pipeline's run, its candidates mapped back to the zoo once they are scanned."""
+    from torchrl_aops.workflow.pipeline import SelectionRun
+
+    from .zoo import make_policy
+
+    policy_factory = functools.partial(make_policy, zoo.info["policies"][0]["config"])
+    _reset_selection_dir(sel_dir)
+    with SelectionRun(
+        ckpt_dir,
+        policy_factory=policy_factory,
+        env=env_factory,
+        dataset=zoo.dataset,
+        budget=budget,
+        out_dir=sel_dir,
+        gamma=zoo.gamma,
+        seed=seed,
+        workers=workers,
+        progress=progress,
+        max_steps=cap,
+        fqe=_FAST_FQE if fast else {},
+        # Swingup episodes from the fixed start are near-deterministic (true-value stderr <= 0.39
+        # over 5 episodes): a per-policy return noise ("pooled", "heteroscedastic") sees that.
+        # With one shared noise (and the earlier FQE defaults), ten returns of 19.3 on a policy
+        # FQE put at 9.2 left the posterior mean at 10.3 (the shared noise grew to explain it).
+        selector={"noise": noise},
+    ) as run:
+        run.prepare()  # the candidates, in the selector's order: map them back to the zoo
+        zoo_index = [rel_to_zoo[c.path] for c in run.candidates]
+        run.true_values = [float(zoo.true_values[i]) for i in zoo_index]
+        return _Selection(run.offline().online().finish(), zoo_index)
+
+
+def _comparison(zoo: Any, sel: _Selection, uniform_pick: int | None, budget: int) -> dict:
+    """The pick, true value, regret and rank of A-OPS, OPE alone and uniform rollouts."""
+    truth = [float(zoo.true_values[i]) for i in sel.zoo_index]
+    best, worst = max(truth), min(truth)
+    span = best - worst if best > worst else 1.0
+    rows = sel.result.report["candidates"]
+    ope = [r["ope"] if r["ope"] is not None else float("-inf") for r in rows]
+    picks = {
+        "A-OPS": sel.result.recommended_index,
+        "OPE alone (FQE arg-max)": max(range(len(ope)), key=ope.__getitem__),
+    }
+    if uniform_pick is not None:
+        picks[f"uniform rollouts ({budget})"] = uniform_pick
+    return {
+        name: {
+            "index": i,
+            "name": zoo.policy_names[sel.zoo_index[i]],
+            "true_value": truth[i],
+            "regret": best - truth[i],
+            "normalised_regret": (best - truth[i]) / span,
+            "rank": 1 + sum(v > truth[i] for v in truth),
+        }
+        for name, i in picks.items()
+    }
+
+
+def _text(zoo: Any, sel: _Selection, comparison: dict, uniform_returns: list, timings: dict) -> str:
+    """The printed table of candidates and the comparison of methods."""
+    result, k = sel.result, len(sel.zoo_index)
+    truth = [float(zoo.true_values[i]) for i in sel.zoo_index]
+    names = [zoo.policy_names[i] for i in sel.zoo_index]
+    best, worst = max(truth), min(truth)
+    lines = [
+        "",
+        f"Candidates ({k} TD3 snapshots of dm-control cartpole swingup; values are discounted "
+        f"returns, gamma={zoo.gamma})",
+        f"{'':2s}{'policy':20s}{'true value':>16s}{'FQE ± stderr':>17s}{'posterior':>17s}"
+        f"{'A-OPS eps':>10s}{'mean ret':>9s}{'unif eps':>9s}",
+    ]
+    for i, r in enumerate(result.report["candidates"]):
+        mark = "*" if i == result.recommended_index else " "
+        lines.append(
+            f"{mark} {names[i]:20s}"
+            f"{truth[i]:9.2f} ± {float(zoo.true_stderr[sel.zoo_index[i]]):4.2f}"
+            f"{_fmt(r['ope']):>9s} ± {_fmt(r['ope_stderr']):5s}"
+            f"{r['posterior_mean']:10.2f} ± {r['posterior_std']:4.2f}"
+            f"{r['num_rollouts']:10d}{_fmt(r['mean_return']):>9s}{len(uniform_returns[i]):9d}"
+        )
+    rec = comparison["A-OPS"]
+    lines += [
+        "",
+        f"Choice: {rec['name']} -> {result.recommended_path}",
+        f"  posterior {result.posterior_mean:.2f} ± {result.posterior_std:.2f}, "
+        f"P(best) {result.probability_best:.2f}, after {result.num_rollouts} episodes",
+        f"Best true value: {best:.2f} ({names[truth.index(best)]}); range {worst:.2f}..{best:.2f}",
+        "",
+        f"{'method':28s}{'pick':>20s}{'true value':>11s}{'regret':>8s}{'norm.':>7s}{'rank':>6s}",
+    ]
+    for name, c in comparison.items():
+        lines.append(
+            f"{name:28s}{c['name']:>20s}{c['true_value']:11.2f}{c['regret']:8.2f}"
+            f"{c['normalised_regret']:7.3f}{c['rank']:4d}/{k}"
+        )
+    lines += [
+        "",
+        f"report: {result.report_path} (+ report.png)",
+        f"time: {timings['total_s']:.1f}s in all (zoo {timings['zoo_s']:.1f}s, selection "
+        f"{timings['select_s']:.1f}s, uniform {timings.get('uniform_s', 0.0):.1f}s)",
+    ]
+    return "\n".join(lines)
+
+
+def _summary(zoo: Any, sel: _Selection, comparison: dict, uniform_returns: list, *,
+             budget: int, seed: int, fast: bool, timings: dict) -> dict[str, Any]:  # fmt: skip
+    """The content of ``OUT/main_job.json``."""
+    result = sel.result
+    return {
+        "zoo": {"name": zoo.name, "path": str(zoo.path), "fast": bool(fast)},
+        "budget": budget,
+        "seed": seed,
+        "candidates": [
+            {
+                "id": c.id,
+                "name": zoo.policy_names[zi],
+                "path": r["path"],
+                "true_value": float(zoo.true_values[zi]),
+                "true_stderr": float(zoo.true_stderr[zi]),
+                "ope": r["ope"],
+                "ope_stderr": r["ope_stderr"],
+                "posterior_mean": r["posterior_mean"],
+                "posterior_std": r["posterior_std"],
+                "num_rollouts": r["num_rollouts"],
+                "uniform_returns": uniform_returns[i],
+            }
+            for i, (c, zi, r) in enumerate(
+                zip(result.candidates, sel.zoo_index, result.report["candidates"], strict=True)
+            )
+        ],
+        "comparison": comparison,
+        "report": str(result.report_path),
+        "timings": timings,
+    }
 
 
 def run_main_job(
@@ -208,9 +358,7 @@ def run_main_job(
     Returns:
         A :class:`MainJobResult`.
     """
-    from torchrl_aops.workflow.pipeline import select_checkpoints
-
-    from .zoo import get_zoo, make_policy
+    from .zoo import get_zoo
 
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
         raise ValueError(f"Expected `budget` to be a positive int, got {budget!r}.")
@@ -235,160 +383,41 @@ def run_main_job(
     timings["checkpoints_s"] = time.perf_counter() - t
     say(f"checkpoints: {k} torchrl checkpoints in {ckpt_dir}")
 
-    config = zoo.info["policies"][0]["config"]
-    policy_factory = functools.partial(make_policy, config)
     cap = zoo.info.get("train_config", {}).get("max_steps")
     task_steps = 1000  # dm-control swingup episodes end (truncated) after 1000 steps
     env_factory = ZooEnv(ZOO_NAME, seed=seed, max_steps=None if cap == task_steps else cap)
-
-    # Candidate order is the pipeline's; map it back to the zoo by checkpoint path.
-    from torchrl_aops.workflow.pipeline import load_candidates
-
-    cands, _ = load_candidates(ckpt_dir, policy_factory)
-    order = [rel_to_zoo[c.path] for c in cands.present]
-    true_values = [float(zoo.true_values[i]) for i in order]
-
     sel_dir = out_dir / "selection"
-    _reset_selection_dir(sel_dir)
     say(f"select_checkpoints: FQE + fingerprints (cached in {sel_dir}), then {budget} episodes")
     t = time.perf_counter()
-    result = select_checkpoints(
-        ckpt_dir,
-        policy_factory=policy_factory,
-        env=env_factory,
-        dataset=zoo.dataset,
-        budget=budget,
-        out_dir=sel_dir,
-        gamma=zoo.gamma,
-        seed=seed,
-        workers=workers,
-        progress=progress,
-        max_steps=cap,
-        true_values=true_values,
-        fqe_kwargs=_FAST_FQE if fast else None,
-        # Swingup episodes from the fixed start are near-deterministic (true-value stderr <= 0.39
-        # over 5 episodes): a per-policy return noise ("pooled", "heteroscedastic") sees that.
-        # With one shared noise (and the earlier FQE defaults), ten returns of 19.3 on a policy
-        # FQE put at 9.2 left the posterior mean at 10.3 (the shared noise grew to explain it).
-        selector_kwargs={"noise": noise},
-    )
+    sel = _select(zoo, ckpt_dir, rel_to_zoo, sel_dir, env_factory=env_factory, cap=cap,
+                  noise=noise, budget=budget, seed=seed, workers=workers, progress=progress,
+                  fast=fast)  # fmt: skip
     timings["select_s"] = time.perf_counter() - t
     for key in ("fqe_s", "fingerprint_s", "rollouts_s"):
-        timings[f"select_{key}"] = float(result.timings.get(key, float("nan")))
+        timings[f"select_{key}"] = float(sel.result.timings.get(key, float("nan")))
     say(
         f"select_checkpoints: done in {timings['select_s']:.1f}s (FQE "
         f"{timings['select_fqe_s']:.1f}s, fingerprints {timings['select_fingerprint_s']:.1f}s, "
         f"rollouts {timings['select_rollouts_s']:.1f}s)"
     )
-    report = json.loads(result.report_path.read_text())
-    rows = report["candidates"]
-    ids = [c.id for c in result.candidates]
-    if [r["path"] for r in rows] != [cands[i].path for i in ids]:
-        raise RuntimeError("report.json candidates do not match the scanned checkpoints")
-    zoo_index = [rel_to_zoo[r["path"]] for r in rows]
-    truth = [float(zoo.true_values[i]) for i in zoo_index]
-    truth_se = [float(zoo.true_stderr[i]) for i in zoo_index]
 
     uniform_pick: int | None = None
-    uniform_returns: list[list[float]] = [[] for _ in rows]
+    uniform_returns: list[list[float]] = [[] for _ in sel.zoo_index]
     if uniform:
         t = time.perf_counter()
         say(f"uniform baseline: {budget} real episodes spread over {k} candidates")
-        policies = [zoo.policies[i] for i in zoo_index]
+        policies = [zoo.policies[i] for i in sel.zoo_index]
         uniform_pick, uniform_returns = uniform_baseline(
             policies, env_factory, budget, gamma=zoo.gamma, seed=seed, max_steps=cap, log=say
         )
         timings["uniform_s"] = time.perf_counter() - t
-
-    best = max(truth)
-    worst = min(truth)
-    span = best - worst if best > worst else 1.0
-    ope = [r["ope"] if r["ope"] is not None else float("-inf") for r in rows]
-    picks = {
-        "A-OPS": result.recommended_index,
-        "OPE alone (FQE arg-max)": max(range(len(ope)), key=ope.__getitem__),
-    }
-    if uniform_pick is not None:
-        picks[f"uniform rollouts ({budget})"] = uniform_pick
-    comparison = {
-        name: {
-            "index": i,
-            "name": zoo.policy_names[zoo_index[i]],
-            "true_value": truth[i],
-            "regret": best - truth[i],
-            "normalised_regret": (best - truth[i]) / span,
-            "rank": 1 + sum(v > truth[i] for v in truth),
-        }
-        for name, i in picks.items()
-    }
+    comparison = _comparison(zoo, sel, uniform_pick, budget)
     timings["total_s"] = time.perf_counter() - t0
-
-    lines = [
-        "",
-        f"Candidates ({k} TD3 snapshots of dm-control cartpole swingup; values are discounted "
-        f"returns, gamma={zoo.gamma})",
-        f"{'':2s}{'policy':20s}{'true value':>16s}{'FQE ± stderr':>17s}{'posterior':>17s}"
-        f"{'A-OPS eps':>10s}{'mean ret':>9s}{'unif eps':>9s}",
-    ]
-    for i, r in enumerate(rows):
-        mark = "*" if i == result.recommended_index else " "
-        lines.append(
-            f"{mark} {zoo.policy_names[zoo_index[i]]:20s}"
-            f"{truth[i]:9.2f} ± {truth_se[i]:4.2f}"
-            f"{_fmt(r['ope']):>9s} ± {_fmt(r['ope_stderr']):5s}"
-            f"{r['posterior_mean']:10.2f} ± {r['posterior_std']:4.2f}"
-            f"{r['num_rollouts']:10d}{_fmt(r['mean_return']):>9s}{len(uniform_returns[i]):9d}"
-        )
-    rec = comparison["A-OPS"]
-    lines += [
-        "",
-        f"Choice: {rec['name']} -> {result.recommended_path}",
-        f"  posterior {result.posterior_mean:.2f} ± {result.posterior_std:.2f}, "
-        f"P(best) {result.probability_best:.2f}, after {result.num_rollouts} episodes",
-        f"Best true value: {best:.2f} ({zoo.policy_names[zoo_index[truth.index(best)]]}); "
-        f"range {worst:.2f}..{best:.2f}",
-        "",
-        f"{'method':28s}{'pick':>20s}{'true value':>11s}{'regret':>8s}{'norm.':>7s}{'rank':>6s}",
-    ]
-    for name, c in comparison.items():
-        lines.append(
-            f"{name:28s}{c['name']:>20s}{c['true_value']:11.2f}{c['regret']:8.2f}"
-            f"{c['normalised_regret']:7.3f}{c['rank']:4d}/{k}"
-        )
-    lines += [
-        "",
-        f"report: {result.report_path} (+ report.png)",
-        f"time: {timings['total_s']:.1f}s in all (zoo {timings['zoo_s']:.1f}s, selection "
-        f"{timings['select_s']:.1f}s, uniform {timings.get('uniform_s', 0.0):.1f}s)",
-    ]
-    text = "\n".join(lines)
-
-    summary = {
-        "zoo": {"name": zoo.name, "path": str(zoo.path), "fast": bool(fast)},
-        "budget": budget,
-        "seed": seed,
-        "candidates": [
-            {
-                "id": ids[i],
-                "name": zoo.policy_names[zoo_index[i]],
-                "path": r["path"],
-                "true_value": truth[i],
-                "true_stderr": truth_se[i],
-                "ope": r["ope"],
-                "ope_stderr": r["ope_stderr"],
-                "posterior_mean": r["posterior_mean"],
-                "posterior_std": r["posterior_std"],
-                "num_rollouts": r["num_rollouts"],
-                "uniform_returns": uniform_returns[i],
-            }
-            for i, r in enumerate(rows)
-        ],
-        "comparison": comparison,
-        "report": str(result.report_path),
-        "timings": timings,
-    }
+    text = _text(zoo, sel, comparison, uniform_returns, timings)
+    summary = _summary(zoo, sel, comparison, uniform_returns, budget=budget, seed=seed,
+                       fast=fast, timings=timings)  # fmt: skip
     (out_dir / "main_job.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return MainJobResult(summary=summary, report_path=result.report_path, text=text)
+    return MainJobResult(summary=summary, report_path=sel.result.report_path, text=text)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

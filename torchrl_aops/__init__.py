@@ -41,7 +41,11 @@ _LAZY: dict[str, str] = {
     "policy_weights_hash": "workflow.checkpoints",
     "resolve_factory": "workflow.checkpoints",
     "SelectionResult": "workflow.pipeline",
+    "SelectionRun": "workflow.pipeline",
     "select_checkpoints": "workflow.pipeline",
+    "RunDir": "workflow.rundir",
+    "RunOptions": "workflow.settings",
+    "RunSettings": "workflow.settings",
     "write_report": "workflow.report",
     "EpisodeResult": "workflow.rollouts",
     "RolloutRunner": "workflow.rollouts",
@@ -76,11 +80,15 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .workflow.checkpoints import policy_weights_hash as policy_weights_hash
     from .workflow.checkpoints import resolve_factory as resolve_factory
     from .workflow.pipeline import SelectionResult as SelectionResult
+    from .workflow.pipeline import SelectionRun as SelectionRun
     from .workflow.pipeline import select_checkpoints as select_checkpoints
     from .workflow.report import write_report as write_report
     from .workflow.rollouts import EpisodeResult as EpisodeResult
     from .workflow.rollouts import RolloutRunner as RolloutRunner
     from .workflow.rollouts import discounted_return as discounted_return
+    from .workflow.rundir import RunDir as RunDir
+    from .workflow.settings import RunOptions as RunOptions
+    from .workflow.settings import RunSettings as RunSettings
     from .workflow.store import Observation as Observation
     from .workflow.store import SelectionStore as SelectionStore
     from .workflow.store import StateCorruptError as StateCorruptError
@@ -112,6 +120,10 @@ __all__ = sorted(
         "PolicyDistanceKernel",
         "PolicyFingerprint",
         "SelectionResult",
+        "SelectionRun",
+        "RunDir",
+        "RunOptions",
+        "RunSettings",
         "select_checkpoints",
         "write_report",
         "PolicyGP",

@@ -139,7 +139,7 @@ def test_a_failing_env_is_an_error_not_a_retry(cluster):
             RolloutRunner(ENV, backend="ray", backend_options={"episode_timeout": 0})
     finally:
         runner.close()
-    with pytest.raises(ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator'"):
+    with pytest.raises(ValueError, match="Expected `backend` to be one of 'thread', 'process'"):
         RolloutRunner(ENV, backend="slurm")
 
 

@@ -126,12 +126,12 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
     [
         (["--env", "bogus"], "Invalid value for '--env'"),
         (["--policy-factory", "no_such_module:fn"], "Invalid value for '--policy-factory'"),
-        (["--stop-when-confident", "2"], "expected a probability in (0, 1]"),
-        (["--gamma", "1.5"], "expected a discount in [0, 1)"),
+        (["--stop-when-confident", "2"], "Expected --stop-when-confident in (0, 1], got 2.0"),
+        (["--gamma", "1.5"], "Expected --gamma in [0, 1), got 1.5"),
         (["--fqe-option", "oops"], "expected KEY=VALUE"),
         (["--fqe-option", "no_such_option=1"], "Error: "),
         (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
-        (["--address", "auto"], "--address need --backend ray"),
+        (["--address", "auto"], "--address needs --backend ray"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
@@ -365,7 +365,7 @@ def test_internal_error_is_exit_3_with_traceback_only_with_debug(inputs, tmp_pat
     def bug(*args, **kwargs):
         raise ZeroDivisionError("division by zero")
 
-    monkeypatch.setattr(pipeline, "select_checkpoints", bug)
+    monkeypatch.setattr(pipeline.SelectionRun, "prepare", bug)
     res = _invoke(_select_args(inputs, tmp_path / "out", budget=1))
     assert res.exit_code == 3 and "Internal error: ZeroDivisionError" in res.stderr
     assert "Traceback" not in res.output

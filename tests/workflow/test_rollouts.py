@@ -158,12 +158,12 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match=r"Expected `gamma` in \[0, 1\], got 1.5"):
         RolloutRunner(factory, gamma=1.5)
     with pytest.raises(
-        ValueError, match="Expected `backend` to be one of 'rollout', 'evaluator', .*got 'slurm'"
+        ValueError, match="Expected `backend` to be one of 'thread', 'process', .*got 'slurm'"
     ):
         RolloutRunner(factory, backend="slurm")
     with pytest.raises(TypeError, match="Expected `backend` to be a name .* got int"):
         RolloutRunner(factory, backend=3)
-    with pytest.raises(ValueError, match="Expected no `backend_options` for backend='rollout'"):
+    with pytest.raises(ValueError, match="Expected no `backend_options` for backend='thread'"):
         RolloutRunner(factory, backend_options={"address": "auto"})
     with pytest.raises(ValueError, match="Expected `num_workers` to be a positive int, got 0"):
         RolloutRunner(factory, num_workers=0)

@@ -8,6 +8,7 @@ from conftest import random_problem
 
 from torchrl_aops import ActivePolicySelector, GPPriors
 from torchrl_aops.workflow import _snapshot
+from torchrl_aops.workflow.rundir import SNAPSHOT_FILE
 
 
 def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
@@ -15,7 +16,7 @@ def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
     sel = ActivePolicySelector(d, ope=ope[0], priors=GPPriors(bias=(0.2, 2.0)))
     sel.observe(1, 3.0)
     torch.save({"observations": 0, "last_observation_id": None, "state_dict": sel.state_dict()},
-               tmp_path / _snapshot.SNAPSHOT_FILE)  # fmt: skip
+               tmp_path / SNAPSHOT_FILE)  # fmt: skip
     calls = []
     real_load = torch.load
 
@@ -28,7 +29,7 @@ def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
     class EmptyStore:
         observations = []
 
-    snap = _snapshot._read_snapshot(tmp_path, EmptyStore())
+    snap = _snapshot._read_snapshot(tmp_path / SNAPSHOT_FILE, EmptyStore())
     assert calls == [True]
     assert snap is not None and snap["state_dict"]["priors"]["bias"] == [0.2, 2.0]
 
@@ -36,13 +37,13 @@ def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
 def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
     """torchrl_aops < 0.2 pickled the GPPriors object: ignored, the run rebuilds from its log."""
     torch.save({"observations": 0, "state_dict": {"priors": GPPriors()}},
-               tmp_path / _snapshot.SNAPSHOT_FILE)  # fmt: skip
+               tmp_path / SNAPSHOT_FILE)  # fmt: skip
 
     class EmptyStore:
         observations = []
 
     with pytest.warns(RuntimeWarning, match="selector.pt is not plain data"):
-        assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None
+        assert _snapshot._read_snapshot(tmp_path / SNAPSHOT_FILE, EmptyStore()) is None
 
 
 def _prepared_store(path):
@@ -60,20 +61,20 @@ def test_open_selector_replays_the_suggestions_of_select_slots_after_the_snapsho
     # selector's random stream must be where the killed one's was (failed before the fix:
     # the stream was the snapshot's, one suggestion behind, so the next pick could differ).
     with _prepared_store(tmp_path / "state.db") as store:
-        sel = _snapshot.open_selector(tmp_path, store, {}, 0)
-        _snapshot.save_snapshot(tmp_path, store, sel)
+        sel = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
         for pending in ([], [1]):
             k = sel.suggest(pending=pending)
             store.reserve(k, info={"source": "select", "pending": pending})
         store.reserve(2, info={"source": "operator"})  # an operator's slot: not replayed
         expected = sel.state_dict()["rng"]
     with _prepared_store(tmp_path / "state.db") as store:
-        resumed = _snapshot.open_selector(tmp_path, store, {}, 0)
+        resumed = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
         assert torch.equal(resumed.state_dict()["rng"], expected)
         assert [resumed.suggest() for _ in range(5)] == [sel.suggest() for _ in range(5)]
         # once saved, the snapshot reflects those slots: nothing is replayed twice
-        _snapshot.save_snapshot(tmp_path, store, resumed)
-        again = _snapshot.open_selector(tmp_path, store, {}, 0)
+        _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, resumed)
+        again = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
         assert torch.equal(again.state_dict()["rng"], resumed.state_dict()["rng"])
 
 
@@ -85,16 +86,16 @@ def test_the_snapshot_holds_no_distances_and_restores_with_the_stores(tmp_path):
     store = SelectionStore(tmp_path / "state.db")
     store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
     store.set_distances(d)
-    sel = _snapshot.open_selector(tmp_path, store, {}, seed=0)
+    sel = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, seed=0)
     for i in range(4):
         p = sel.suggest()
         store.record(f"c{p}", float(i), seed=i, observation_id=f"episode-{i}")
         sel.observe(p, float(i))
-        _snapshot.save_snapshot(tmp_path, store, sel)
-    snap = torch.load(tmp_path / _snapshot.SNAPSHOT_FILE, weights_only=True)
+        _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
+    snap = torch.load(tmp_path / SNAPSHOT_FILE, weights_only=True)
     assert snap["state_dict"]["distances"] is None
     assert max(t.numel() for t in snap["state_dict"]["model"].values()) < k * k
-    again = _snapshot.open_selector(tmp_path, store, {}, seed=0)
+    again = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, seed=0)
     assert again.history == sel.history
     assert [again.suggest() for _ in range(1)] == [sel.suggest()]
     torch.testing.assert_close(again.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
@@ -112,8 +113,8 @@ def test_a_kill_between_a_logged_return_and_its_snapshot_resumes_exactly(tmp_pat
     with SelectionStore(tmp_path / "state.db", config={"seed": 0}) as store:
         store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
         store.set_distances(d)
-        sel = _snapshot.open_selector(tmp_path, store, {}, 0)
-        _snapshot.save_snapshot(tmp_path, store, sel)
+        sel = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
         for step in range(6):
             p = sel.suggest(pending=[])
             r = store.reserve(p, info={"source": "select", "pending": [], "observed": len(store)})
@@ -121,10 +122,10 @@ def test_a_kill_between_a_logged_return_and_its_snapshot_resumes_exactly(tmp_pat
             store.record(f"c{p}", value, seed=r["seed"], observation_id=f"episode-{r['seed']}")
             sel.observe(p, value)
             if step < 5:  # the last snapshot is never written: the kill
-                _snapshot.save_snapshot(tmp_path, store, sel)
+                _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
             sel.recommend()  # as `select` does after each return (the lazy refit)
     with SelectionStore(tmp_path / "state.db") as store:
-        resumed = _snapshot.open_selector(tmp_path, store, {}, 0)
+        resumed = _snapshot.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
     torch.testing.assert_close(resumed.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
     torch.testing.assert_close(resumed.posterior()[1], sel.posterior()[1], rtol=0, atol=0)
     assert [resumed.suggest() for _ in range(3)] == [sel.suggest() for _ in range(3)]

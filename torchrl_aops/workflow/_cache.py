@@ -18,9 +18,7 @@ import torch
 
 from .datasets import DatasetSource, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
-
-FQE_FILE = "fqe.json"
-FINGERPRINT_FILE = "fingerprints.pt"
+from .rundir import RunDir
 
 
 def _dataset_tag(dataset: Any) -> str:
@@ -67,10 +65,10 @@ def compute_fqe(
     ids: Sequence[str],
     policies: Sequence[Any],
     dataset: Any,
-    out_dir: str | os.PathLike,
+    out_dir: str | os.PathLike | RunDir,
     *,
-    gamma: float = 0.99,
-    seed: int = 0,
+    gamma: float,
+    seed: int,
     fqe_kwargs: Mapping[str, Any] | None = None,
     progress: bool = False,
     data_id: str | None = None,
@@ -89,7 +87,7 @@ def compute_fqe(
     from ..offline.fqe import FQE
 
     kwargs = dict(fqe_kwargs or {})
-    path = Path(out_dir) / FQE_FILE
+    path = RunDir(out_dir).fqe_file
     tag = data_id if data_id is not None else _dataset_tag(dataset)
     key = _key({"gamma": gamma, "seed": seed, "fqe": kwargs, "data": tag})
     cache: dict[str, Any] = {}
@@ -123,9 +121,9 @@ def compute_fingerprints(
     ids: Sequence[str],
     policies: Sequence[Any],
     dataset: Any,
-    out_dir: str | os.PathLike,
+    out_dir: str | os.PathLike | RunDir,
     *,
-    num_states: int = 1000,
+    num_states: int,
     seed: int = 0,
     data_id: str | None = None,
     trust_pickles: bool = False,
@@ -133,7 +131,7 @@ def compute_fingerprints(
     """`(K, K)` action distances of the candidates; actions cached in `out_dir/fingerprints.pt`."""
     from ..offline.fingerprint import PolicyFingerprint
 
-    path = Path(out_dir) / FINGERPRINT_FILE
+    path = RunDir(out_dir).fingerprint_file
     tag = data_id if data_id is not None else _dataset_tag(dataset)
     key = _key({"num_states": num_states, "seed": seed, "data": tag})
     cache: dict[str, torch.Tensor] = {}

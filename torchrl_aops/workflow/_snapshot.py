@@ -11,10 +11,8 @@ from typing import Any
 import torch
 
 from ..selection.selector import ActivePolicySelector
-from ._cache import atomic_torch_save
+from .files import atomic_torch_save
 from .store import SelectionStore
-
-SNAPSHOT_FILE = "selector.pt"
 
 
 def _clean_stderr(ope: torch.Tensor, stderr: torch.Tensor) -> torch.Tensor | None:
@@ -22,7 +20,8 @@ def _clean_stderr(ope: torch.Tensor, stderr: torch.Tensor) -> torch.Tensor | Non
     return None if bool(torch.isnan(stderr).any()) else stderr
 
 
-def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySelector) -> None:
+def save_snapshot(path: Path, store: SelectionStore, selector: ActivePolicySelector) -> None:
+    """Write the selector's state to `path` (the run's snapshot file), with the log position."""
     obs = store.observations
     atomic_torch_save(
         {
@@ -33,13 +32,12 @@ def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySe
             # after every return costs O(K), not O(K^2).
             "state_dict": selector.state_dict(distances=False),
         },
-        out_dir / SNAPSHOT_FILE,
+        path,
     )
 
 
-def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | None:
+def _read_snapshot(path: Path, store: SelectionStore) -> dict[str, Any] | None:
     """The saved snapshot if the log still holds every return it reflects, else `None`."""
-    path = out_dir / SNAPSHOT_FILE
     if not path.is_file():
         return None
     try:
@@ -62,7 +60,7 @@ def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | Non
 
 
 def open_selector(
-    out_dir: Path, store: SelectionStore, selector_kwargs: Mapping[str, Any], seed: int
+    path: Path, store: SelectionStore, selector_kwargs: Mapping[str, Any], seed: int
 ) -> ActivePolicySelector:
     """The selector of the store's candidates and returns, restored from the last snapshot.
 
@@ -77,12 +75,12 @@ def open_selector(
     distances = store.distances
     ids = [r["id"] for r in records]
     try:
-        snap = _read_snapshot(out_dir, store)
+        snap = _read_snapshot(path, store)
         if snap is not None and not isinstance(snap.get("state_dict"), Mapping):
             raise ValueError("no selector state in it")
     except Exception as err:  # a damaged snapshot: the log in the state file is the truth
         warnings.warn(
-            f"Selector snapshot {out_dir / SNAPSHOT_FILE} is unreadable "
+            f"Selector snapshot {path} is unreadable "
             f"({' '.join(str(err).split())[:200]}); rebuilding the selector from the log in "
             f"{store.path}.",
             RuntimeWarning,

@@ -29,6 +29,7 @@ import typer
 from typer.core import TyperGroup
 
 from .factories import resolve_env
+from .settings import BACKENDS, RunOptions, RunSettings
 from .store import StateCorruptError, StateLockedError
 
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
@@ -181,32 +182,54 @@ def _fqe_options(values: list[str] | None) -> dict[str, Any]:
     return out
 
 
-def _probability(value: float | None) -> float | None:
-    if value is not None and not 0.0 < value <= 1.0:
-        raise typer.BadParameter(f"expected a probability in (0, 1], got {value}")
-    return value
-
-
 def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
     if value not in choices:
         raise typer.BadParameter(f"expected one of {', '.join(choices)}, got {value!r}")
     return value
 
 
-def _backend_args(backend: str, address: str | None, episode_timeout: float | None) -> dict:
+def _backend_options(backend: str, address: str | None, episode_timeout: float | None):
     options = {k: v for k, v in (("address", address), ("episode_timeout", episode_timeout)) if v}
     if options and backend != "ray":
+        flags = " and ".join(f"--{k.replace('_', '-')}" for k in options)
         raise typer.BadParameter(
-            f"{' and '.join('--' + k.replace('_', '-') for k in options)} need --backend ray",
+            f"{flags} {'need' if len(options) > 1 else 'needs'} --backend ray",
             param_hint="--backend",
         )
-    return {"backend": backend, "backend_options": options or None}
+    return options or None
 
 
-def _gamma(value: float) -> float:
-    if not 0.0 <= value < 1.0:
-        raise typer.BadParameter(f"expected a discount in [0, 1), got {value}")
-    return value
+# Which flag sets which field of the run's settings (workflow.settings): the one place
+# that says it. A refused value names its flag.
+SETTING_FLAGS: dict[str, str] = {
+    # RunSettings: must match on --resume.
+    "env": "--env",
+    "gamma": "--gamma",
+    "seed": "--seed",
+    "num_states": "--num-states",
+    "max_steps": "--max-steps",
+    "fqe": "--fqe-option",
+    # RunOptions: may change on --resume.
+    "budget": "--budget",
+    "workers": "--workers",
+    "backend": "--backend",
+    "backend_options": "--address",
+    "stop_when_confident": "--stop-when-confident",
+    "progress": "--progress",
+}
+
+
+def _settings(cls: type, **values: Any) -> Any:
+    """`cls(**values)` (a settings dataclass), a refused field reported under its flag."""
+    from .settings import SettingError
+
+    try:
+        return cls(**values)
+    except SettingError as err:
+        flag = SETTING_FLAGS.get(err.field, err.field)
+        raise typer.BadParameter(
+            str(err).replace(f"`{err.field}`", flag), param_hint=flag
+        ) from None
 
 
 def _env(value: str) -> str:
@@ -264,9 +287,12 @@ Strict = typer.Option(
     False, "--strict", help="Refuse truncated MCAP files instead of reading what is readable."
 )
 Out = typer.Option(..., "--out", help="Output directory: state, caches, report.json, report.png.")
-Gamma = typer.Option(0.99, "--gamma", callback=_gamma, help="Discount of FQE and of the returns.")
+Gamma = typer.Option(RunSettings.gamma, "--gamma", help="Discount of FQE and of the returns.")
 Seed = typer.Option(
-    0, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
+    RunSettings.seed, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
+)
+NumStates = typer.Option(
+    RunSettings.num_states, "--num-states", min=1, help="States per fingerprint."
 )
 ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
 Top = typer.Option(
@@ -297,62 +323,74 @@ FqeOption = typer.Option(
 )
 
 
+EnvOption = typer.Option(
+    ...,
+    "--env",
+    callback=_env,
+    help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
+)
+Budget = typer.Option(100, "--budget", help="Online episodes to spend in total.")
+Resume = typer.Option(False, "--resume", help="Continue the run recorded in --out.")
+StopWhenConfident = typer.Option(
+    RunOptions.stop_when_confident,
+    "--stop-when-confident",
+    help="Stop once P(recommended is best) reaches this probability.",
+)
+FailBelow = typer.Option(
+    None,
+    "--fail-below",
+    callback=_finite,
+    help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
+)
+Workers = typer.Option(RunOptions.workers, "--workers", help="Episodes run in parallel.")
+BackendOption = typer.Option(
+    RunOptions.backend,
+    "--backend",
+    callback=lambda v: _choice(v, BACKENDS, "--backend"),
+    help="Where episodes run: thread, process or ray (Ray actors; the `ray` extra).",
+)
+Address = typer.Option(
+    None,
+    "--address",
+    help="--backend ray: 'auto' (the cluster of `ray start --head`) or HOST:PORT; "
+    "default: a local Ray started for this run.",
+)
+EpisodeTimeout = typer.Option(
+    None,
+    "--episode-timeout",
+    min=0.001,
+    help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
+)
+MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
+Progress = typer.Option(
+    RunOptions.progress, "--progress/--no-progress", help="Show progress bars (stderr)."
+)
+
+
 @app.command()
 def select(
     checkpoint_dir: Path = CheckpointDir,
     policy_factory: str = PolicyFactory,
-    env: str = typer.Option(
-        ...,
-        "--env",
-        callback=_env,
-        help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
-    ),
+    env: str = EnvOption,
     dataset: str = Dataset,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
-    budget: int = typer.Option(100, "--budget", min=0, help="Online episodes to spend in total."),
+    budget: int = Budget,
     out: Path = Out,
-    resume: bool = typer.Option(False, "--resume", help="Continue the run recorded in --out."),
-    stop_when_confident: float | None = typer.Option(
-        None,
-        "--stop-when-confident",
-        callback=_probability,
-        help="Stop once P(recommended is best) reaches this probability.",
-    ),
-    fail_below: float | None = typer.Option(
-        None,
-        "--fail-below",
-        callback=_finite,
-        help="Exit with code 1 if the recommended posterior mean is below this value (CI gate).",
-    ),
-    workers: int = typer.Option(1, "--workers", min=1, help="Episodes run in parallel."),
-    backend: str = typer.Option(
-        "thread",
-        "--backend",
-        callback=lambda v: _choice(v, ("thread", "process", "ray"), "--backend"),
-        help="Where episodes run: thread, process or ray (Ray actors; the `ray` extra).",
-    ),
-    address: str | None = typer.Option(
-        None,
-        "--address",
-        help="--backend ray: 'auto' (the cluster of `ray start --head`) or HOST:PORT; "
-        "default: a local Ray started for this run.",
-    ),
-    episode_timeout: float | None = typer.Option(
-        None,
-        "--episode-timeout",
-        min=0.001,
-        help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
-    ),
+    resume: bool = Resume,
+    stop_when_confident: float | None = StopWhenConfident,
+    fail_below: float | None = FailBelow,
+    workers: int = Workers,
+    backend: str = BackendOption,
+    address: str | None = Address,
+    episode_timeout: float | None = EpisodeTimeout,
     gamma: float = Gamma,
     seed: int = Seed,
-    num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
-    max_steps: int | None = typer.Option(None, "--max-steps", min=1, help="Cap on episode length."),
+    num_states: int = NumStates,
+    max_steps: int | None = MaxSteps,
     fqe_option: list[str] | None = FqeOption,
-    progress: bool = typer.Option(
-        True, "--progress/--no-progress", help="Show progress bars (stderr)."
-    ),
+    progress: bool = Progress,
     trust_pickles: bool = TrustPickles,
     follow_symlinks: bool = FollowSymlinks,
     top: int = Top,
@@ -364,44 +402,37 @@ def select(
     --fail-below, exits with code 1 when the recommendation's posterior mean
     is below the threshold.
     """
-    fqe_kwargs = _fqe_options(fqe_option)
-    recorder = None
-    try:
-        if record_mcap is not None:
-            from .recording import make_recorder
-
-            recorder = make_recorder("mcap", record_mcap)
-        from . import pipeline
-
-        result = pipeline.select_checkpoints(
-            checkpoint_dir,
-            policy_factory=policy_factory,
-            env=env,
-            dataset=dataset,
-            budget=budget,
-            out_dir=out,
-            gamma=gamma,
-            seed=seed,
-            num_states=num_states,
-            stop_when_confident=stop_when_confident,
-            resume=resume,
-            workers=workers,
-            progress=progress,
-            fqe_kwargs=fqe_kwargs,
-            max_steps=max_steps,
-            **_backend_args(backend, address, episode_timeout),
-            dataset_options=_dataset_options(mcap_spec, strict, progress),
-            recorder=recorder,
-            trust_pickles=trust_pickles,
-            follow_symlinks=follow_symlinks,
-        )
-    except _LIBRARY_ERRORS as err:
-        if recorder is not None and getattr(recorder, "episodes", 1) == 0:
-            getattr(recorder, "abort", recorder.close)()  # nothing recorded: leave no file
-        raise _fail(err) from None
-    finally:
-        if recorder is not None:
-            recorder.close()
+    settings = _settings(
+        RunSettings,
+        env=env,
+        gamma=gamma,
+        seed=seed,
+        num_states=num_states,
+        max_steps=max_steps,
+        fqe=_fqe_options(fqe_option),
+    )
+    options = _settings(
+        RunOptions,
+        budget=budget,
+        workers=workers,
+        backend=backend,
+        backend_options=_backend_options(backend, address, episode_timeout),
+        stop_when_confident=stop_when_confident,
+        progress=progress,
+    )
+    result = _run_selection(
+        checkpoint_dir,
+        settings,
+        options,
+        record_mcap,
+        policy_factory=policy_factory,
+        dataset=dataset,
+        out_dir=out,
+        resume=resume,
+        dataset_options=_dataset_options(mcap_spec, strict, progress),
+        trust_pickles=trust_pickles,
+        follow_symlinks=follow_symlinks,
+    )
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
     _print_table(result.report_path, top)
@@ -419,7 +450,30 @@ def select(
             f"--fail-below {fail_below:g}.",
             err=True,
         )
-        raise typer.Exit(1)
+        raise typer.Exit(EXIT_GATE)
+
+
+def _run_selection(checkpoint_dir, settings, options, record_mcap, **inputs):
+    """The whole run, with the MCAP recorder (if any) opened and closed around it."""
+    from .pipeline import SelectionRun
+
+    recorder = None
+    try:
+        if record_mcap is not None:
+            from .recording import make_recorder
+
+            recorder = make_recorder("mcap", record_mcap)
+        with SelectionRun(
+            checkpoint_dir, settings=settings, options=options, recorder=recorder, **inputs
+        ) as run:
+            return run.prepare().offline().online().finish()
+    except _LIBRARY_ERRORS as err:
+        if recorder is not None and getattr(recorder, "episodes", 1) == 0:
+            getattr(recorder, "abort", recorder.close)()  # nothing recorded: leave no file
+        raise _fail(err) from None
+    finally:
+        if recorder is not None:
+            recorder.close()
 
 
 def _policies(
@@ -487,7 +541,7 @@ def fingerprint(
     out: Path = Out,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
-    num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
+    num_states: int = NumStates,
     seed: int = Seed,
     trust_pickles: bool = TrustPickles,
     follow_symlinks: bool = FollowSymlinks,

@@ -35,22 +35,13 @@ from __future__ import annotations
 
 import math
 import os
-import time
 import uuid
 from dataclasses import asdict, dataclass
-from pathlib import Path
 from typing import Any
 
-from ._snapshot import open_selector, save_snapshot
 from .loop import episode_seed
-from .store import (
-    STATE_FILE,
-    Observation,
-    SelectionStore,
-    StateLockedError,
-    has_run_state,
-    open_run_store,
-)
+from .rundir import RunDir
+from .store import Observation, SelectionStore
 
 __all__ = [
     "OperatorStatus",
@@ -119,60 +110,15 @@ class OperatorStatus:
         return out
 
 
-def _state_path(out: str | os.PathLike) -> Path:
-    out = Path(out).expanduser().absolute()
-    path = out / STATE_FILE
-    if not has_run_state(out):
-        raise ValueError(
-            f"Expected a selection state at {str(path)!r}; prepare it with "
-            "`torchrl-aops select ... --budget 0 --out OUT` first."
-        )
-    return path
+_NOT_PREPARED = "prepare it with `torchrl-aops select ... --budget 0 --out OUT` first"
+_NO_DISTANCES = "run `torchrl-aops select ... --budget 0` to finish preparing it"
 
 
-def _open(out: str | os.PathLike, timeout: float) -> SelectionStore:
-    path = _state_path(out)
-    deadline = time.monotonic() + float(timeout)
-    delay = 0.01
-    while True:
-        try:
-            return open_run_store(path.parent)
-        except StateLockedError:
-            if time.monotonic() >= deadline:
-                raise
-            time.sleep(delay)
-            delay = min(delay * 2, 0.2)
-
-
-def _checkpoint(store: SelectionStore, record: dict[str, Any]) -> str | None:
-    root, rel = store.config.get("checkpoint_dir"), record.get("path")
-    if rel is None:
-        return None
-    return str(Path(root) / rel) if root else str(rel)
-
-
-def _candidate_id(store: SelectionStore, name: str) -> str:
-    """The id of a candidate named by its id, its checkpoint path (relative or absolute)."""
-    records = store.candidates
-    if any(r["id"] == name for r in records):
-        return name
-    matches = {
-        r["id"]
-        for r in records
-        if r.get("path") is not None
-        and name.rstrip("/") in (str(r["path"]).rstrip("/"), _checkpoint(store, r))
-    }
-    return matches.pop() if len(matches) == 1 else name
-
-
-def _selector(out: Path, store: SelectionStore):
-    if store.distances is None:
-        raise ValueError(
-            f"The selection state in {str(out)!r} has no distances yet; run "
-            "`torchrl-aops select ... --budget 0` to finish preparing it."
-        )
-    config = store.config
-    return open_selector(out, store, config.get("selector_kwargs", {}), config.get("seed", 0))
+def _open(out: str | os.PathLike, timeout: float) -> tuple[RunDir, SelectionStore]:
+    """The run directory and its store (taking the lock, waiting up to `timeout` seconds)."""
+    run_dir = RunDir(out)
+    run_dir.require_state(_NOT_PREPARED)
+    return run_dir, run_dir.open_store(timeout=timeout)
 
 
 def _seed_of(store: SelectionStore):
@@ -203,9 +149,9 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
-    out = Path(out).expanduser().absolute()
-    with _open(out, timeout) as store:
-        selector = _selector(out, store)
+    run_dir, store = _open(out, timeout)
+    with store:
+        selector = run_dir.selector(store, hint=_NO_DISTANCES)
         seed_of = _seed_of(store)
         pending = [r["index"] for r in store.pending_reservations(seed_of)]
         picks = selector.suggest(n, pending=pending)
@@ -216,10 +162,14 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
             s = seed_of(rec["seed"])
             result.append(
                 Suggestion(
-                    rec["candidate"], _checkpoint(store, records[k]), s, int(k), f"episode-{s}"
+                    rec["candidate"],
+                    run_dir.checkpoint_path(store, records[k]),
+                    s,
+                    int(k),
+                    f"episode-{s}",
                 )
             )
-        save_snapshot(out, store, selector)
+        run_dir.save_snapshot(store, selector)
     return result
 
 
@@ -275,10 +225,10 @@ def observe(
     val = _value(value)
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
         raise ValueError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
-    out = Path(out).expanduser().absolute()
-    with _open(out, timeout) as store:
+    run_dir, store = _open(out, timeout)
+    with store:
         ids = store.candidate_ids
-        candidate = _candidate_id(store, candidate)
+        candidate = run_dir.candidate_id(store, candidate)
         if candidate not in ids:
             shown = ", ".join(repr(c) for c in ids[:5]) + (", ..." if len(ids) > 5 else "")
             raise ValueError(
@@ -314,19 +264,16 @@ def observe(
                     "id); pass the same --id to retry, or --unplanned for a new episode."
                 )
         details = {"source": "operator", "unplanned": bool(unplanned), **dict(info or {})}
-        obs = store.record(candidate, val, seed=seed, observation_id=oid, info=details)
-        try:
-            save_snapshot(out, store, _selector(out, store))
-        except ValueError:
-            pass  # no distances yet: the snapshot is made once `select` prepares them
-    return obs
+        # The row and nothing else: whoever reads next (`suggest`, `status`, `select
+        # --resume`, `report`) brings the snapshot up to date with the log.
+        return store.record(candidate, val, seed=seed, observation_id=oid, info=details)
 
 
 def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
     """Where the run in `out` stands (see :class:`OperatorStatus`)."""
-    out = Path(out).expanduser().absolute()
-    with _open(out, timeout) as store:
-        selector = _selector(out, store)
+    run_dir, store = _open(out, timeout)
+    with store:
+        selector = run_dir.selector(store, hint=_NO_DISTANCES)
         records = store.candidates
         k = selector.recommend()
         mean, std = selector.posterior()
@@ -341,7 +288,7 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
         budget = store.config.get("budget")
         return OperatorStatus(
             recommended=records[k]["id"],
-            checkpoint=_checkpoint(store, records[k]),
+            checkpoint=run_dir.checkpoint_path(store, records[k]),
             probability_best=float(selector.probability_best()[k]),
             expected_regret=float(selector.expected_regret()),
             posterior_mean=float(mean[k]),

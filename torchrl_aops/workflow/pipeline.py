@@ -33,10 +33,8 @@ returns come from `observe`.
 
 from __future__ import annotations
 
-import json
 import os
 import sys
-import tempfile
 import time
 import warnings
 from collections import deque
@@ -53,31 +51,33 @@ from ._cache import (
     compute_fingerprints,
     compute_fqe,
 )
-from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
-from .store import LEGACY_STATE_FILE, STATE_FILE, has_run_state, open_run_store
+from .rundir import LoadedRun, RunDir, load_run
+from .settings import RunOptions, RunSettings, split_overrides
+from .store import SelectionStore
 
 __all__ = [
     "LoadedRun",
+    "RunDir",
+    "RunOptions",
+    "RunSettings",
     "SelectionResult",
+    "SelectionRun",
     "load_candidates",
     "load_run",
     "load_selector",
     "select_checkpoints",
 ]
 
-_has_state = has_run_state
-_open_store = open_run_store
-
 
 @dataclass
 class SelectionResult:
-    """Outcome of :func:`select_checkpoints`.
+    """Outcome of a selection run (:meth:`SelectionRun.finish`, :func:`select_checkpoints`).
 
     Attributes:
         recommended: id of the recommended candidate.
@@ -93,6 +93,8 @@ class SelectionResult:
         report_path: the written `report.json`.
         timings: seconds spent per stage in this call.
         selector: the selector, with every return observed.
+        report: the content of `report.json`; `report["candidates"][k]` is candidate `k`'s
+            row (its OPE value and error, posterior, returns), in selector order.
     """
 
     recommended: str
@@ -108,6 +110,7 @@ class SelectionResult:
     report_path: Path
     timings: dict[str, float] = field(default_factory=dict)
     selector: ActivePolicySelector | None = field(default=None, repr=False)
+    report: dict[str, Any] = field(default_factory=dict, repr=False)
 
 
 # --------------------------------------------------------------------- inputs
@@ -128,7 +131,7 @@ def load_candidates(
     Raises:
         ValueError: the directory does not exist or holds no usable checkpoint.
     """
-    directory = Path(checkpoint_dir).expanduser()
+    directory = Path(checkpoint_dir).expanduser().absolute()
     if not directory.is_dir():
         raise ValueError(
             f"Expected `checkpoint_dir` {str(directory)!r} to be a directory; it is not."
@@ -149,51 +152,6 @@ def load_candidates(
             + "; check the directory and `policy_factory`."
         )
     return cands, skipped
-
-
-@dataclass
-class LoadedRun:
-    """A finished or interrupted run read back from its output directory (:func:`load_run`).
-
-    Attributes:
-        selector: the selector (last snapshot plus the returns recorded after it).
-        candidates: the store's candidate records (`id`, `path`, `ope`, ...), in selector order.
-        config: the run's recorded settings (`checkpoint_dir`, `gamma`, `seed`, `budget`, ...).
-    """
-
-    selector: ActivePolicySelector
-    candidates: list[dict[str, Any]]
-    config: dict[str, Any]
-
-    def recommended_path(self) -> str:
-        """The recommended checkpoint's absolute path (its id when the run recorded no path)."""
-        rec = self.candidates[self.selector.recommend()]
-        root = self.config.get("checkpoint_dir")
-        return str(Path(root) / rec["path"]) if root and rec.get("path") else str(rec["id"])
-
-
-def load_run(out_dir: str | os.PathLike) -> LoadedRun:
-    """Read back the run recorded in `out_dir`.
-
-    Raises:
-        ValueError: `out_dir` holds no selection state, or one without distances yet.
-    """
-    out = Path(out_dir)
-    if not _has_state(out):
-        raise ValueError(
-            f"Expected a selection state at {str(out / STATE_FILE)!r}; run `select` first."
-        )
-    with _open_store(out) as store:
-        records = list(store.candidates)
-        if store.distances is None:
-            raise ValueError(
-                f"The selection state in {str(out)!r} has no distances yet; run `select` first."
-            )
-        config = store.config
-        selector = open_selector(
-            out, store, config.get("selector_kwargs", {}), config.get("seed", 0)
-        )
-    return LoadedRun(selector=selector, candidates=records, config=config)
 
 
 def load_selector(out_dir: str | os.PathLike) -> tuple[ActivePolicySelector, list[dict[str, Any]]]:
@@ -222,6 +180,447 @@ def _progress_bar(enabled: bool, total: int, done: int) -> Iterator[Callable[[st
         yield lambda msg: bar.update(task, advance=1, description=msg)
 
 
+# ------------------------------------------------------------------- the run
+
+
+class SelectionRun:
+    """One selection run as steps: :meth:`prepare`, :meth:`offline`, :meth:`online`, :meth:`finish`.
+
+    Args:
+        checkpoint_dir: directory of TorchRL checkpoints (scanned recursively).
+
+    Keyword Args:
+        policy_factory: `() -> nn.Module` (or `"module:function"`) building a
+            fresh policy of the checkpoints' architecture.
+        dataset: offline data for FQE and fingerprints: a replay buffer, a
+            TensorDict of transitions, a directory written by `rb.dumps`,
+            `"mcap:PATH_OR_GLOB"` (with `dataset_options={"spec": ...}`) or a
+            `"module:function"` loader (see :mod:`torchrl_aops.workflow.datasets`).
+        out_dir: where the state, caches and report go (a :class:`RunDir` or a path).
+        settings: what gives the returns their meaning (:class:`RunSettings`; must
+            match on resume).
+        options: how the budget is spent (:class:`RunOptions`; may change on resume).
+        resume: continue the run recorded in `out_dir` (raising `budget` is allowed).
+        dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
+        true_values: known values of the candidates in selector order, for the report's
+            regret (may be set after :meth:`prepare`, once the order is known).
+        recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
+            receiving every episode, the posterior after every return and `report.png`;
+            the caller closes it.
+        trust_pickles: read checkpoints and a dataset directory with loaders
+            that unpickle (only for files you trust; see `docs/security.md`).
+        follow_symlinks: read checkpoints that symlinks lead to outside `checkpoint_dir`.
+        **overrides: fields of :class:`RunSettings` or :class:`RunOptions` (`env=`,
+            `budget=`, `gamma=`, ...), applied over `settings` and `options`.
+
+    The steps run in order, each once (:meth:`online` may run again with new options);
+    the state lives on the object. Use it as a context manager, or call :meth:`close`,
+    to release the store's lock if a step fails.
+
+    Attributes:
+        run_dir: the output directory (:class:`RunDir`).
+        candidates: the candidates in selector order (after :meth:`prepare`).
+        policies: their loaded policies, in the same order.
+        skipped: `"path: reason"` of each checkpoint that could not be used.
+        selector: the selector (after :meth:`offline`).
+        timings: seconds per stage.
+    """
+
+    def __init__(
+        self,
+        checkpoint_dir: str | os.PathLike,
+        *,
+        policy_factory: Callable[[], torch.nn.Module] | str,
+        dataset: Any,
+        out_dir: str | os.PathLike | RunDir,
+        settings: RunSettings | None = None,
+        options: RunOptions | None = None,
+        resume: bool = False,
+        dataset_options: Mapping[str, Any] | None = None,
+        true_values: Sequence[float] | None = None,
+        recorder: SelectionRecorder | None = None,
+        trust_pickles: bool = False,
+        follow_symlinks: bool = False,
+        **overrides: Any,
+    ) -> None:
+        self.settings, self.options = split_overrides(settings, options, overrides)
+        if recorder is not None and self.options.backend == "ray":
+            raise ValueError(
+                "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
+                "not send trajectories back; record with --backend thread."
+            )
+        self.checkpoint_dir = Path(checkpoint_dir).expanduser().absolute()
+        self.run_dir = RunDir(out_dir)
+        self.policy_factory = policy_factory
+        self.dataset = dataset
+        self.resume = bool(resume)
+        self.dataset_options = dataset_options
+        self.true_values = true_values
+        self.recorder = recorder
+        self.trust_pickles = trust_pickles
+        self.follow_symlinks = follow_symlinks
+        self.timings: dict[str, float] = {}
+        self.skipped: tuple[str, ...] = ()
+        self.candidates: tuple[Candidate, ...] = ()
+        self.policies: list[torch.nn.Module] = []
+        self.selector: ActivePolicySelector | None = None
+        self.stopped = False
+        self._say = _say if self.options.progress else (lambda _msg: None)
+        self._t0 = time.perf_counter()
+        self._store: SelectionStore | None = None
+        self._data: Any = None
+        self._cache_tag = ""
+        self._new_from = 0  # candidates from this index on are not in the store yet
+        self._next_seed: int | None = None
+
+    # ------------------------------------------------------------- lifecycle
+
+    def __enter__(self) -> SelectionRun:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the store (and its lock); the run can be resumed from its directory."""
+        if self._store is not None:
+            self._store.close()
+            self._store = None
+
+    @property
+    def ids(self) -> list[str]:
+        """The candidates' ids, in selector order."""
+        return [c.id for c in self.candidates]
+
+    @property
+    def store(self) -> SelectionStore:
+        """The run's store (open between :meth:`prepare` and :meth:`finish`)."""
+        if self._store is None:
+            raise RuntimeError("The run's store is not open: call prepare() first.")
+        return self._store
+
+    # ---------------------------------------------------------------- prepare
+
+    def prepare(self) -> SelectionRun:
+        """Check the inputs, read the data and the candidates, open the state (resume rules).
+
+        Everything that can be checked cheaply is checked here, before FQE: the env
+        (built once), the data, the candidates and how they fit together. A refused
+        call leaves nothing behind.
+
+        Raises:
+            ValueError: bad inputs, no usable checkpoint, an `out_dir` that already
+                holds returns without `resume`, or a resumed run whose settings or
+                candidates differ.
+        """
+        if self.run_dir.holds_legacy_state_only() and not self.resume:
+            raise ValueError(
+                f"Output directory {str(self.run_dir.path)!r} holds a selection run of "
+                "torchrl_aops 0.1; pass resume=True (--resume) to migrate and continue it, or "
+                "choose another output directory."
+            )
+        created = self.run_dir.check_writable()
+        try:
+            loaded, data_id = self._read_inputs()
+        except BaseException:
+            if created:
+                self.run_dir.remove_if_empty()  # a refused call leaves nothing behind
+            raise
+        self._store = self.run_dir.open_store()
+        try:
+            self._open_state(loaded, data_id)
+        except BaseException:
+            self.close()
+            raise
+        self.timings["load_s"] = time.perf_counter() - self._t0
+        return self
+
+    def _read_inputs(self) -> tuple[dict[str, torch.nn.Module], str]:
+        """The env probed, the data read, the checkpoints scanned and their policies checked."""
+        env = self.settings.env
+        probe_env = None
+        try:
+            dataset = resolve_dataset(self.dataset, options=self.dataset_options)
+            self._env_factory = resolve_env(env)
+            probe_env = _build_env(self._env_factory, env)
+            self._say("reading the dataset")
+            if isinstance(dataset, DatasetSource):
+                data = dataset.load()  # bad data fails here, before any state is written
+            else:
+                data = load_dataset(dataset, trust_pickles=self.trust_pickles)
+            data_id = dataset_id(data)
+            self._cache_tag = dataset.cache_key if isinstance(dataset, DatasetSource) else data_id
+            self._data = data
+            self._say("scanning the checkpoints")
+            cands, skipped = load_candidates(
+                self.checkpoint_dir,
+                self.policy_factory,
+                trust_pickles=self.trust_pickles,
+                follow_symlinks=self.follow_symlinks,
+            )
+            loaded = {c.id: cands.load(c.id) for c in cands.present}
+            for cid, reason in _check_policies(loaded, data, probe_env, env).items():
+                skipped = (*skipped, f"{cands[cid].path}: {reason}")
+                del loaded[cid]
+            if not loaded:
+                raise ValueError(
+                    f"Found no usable checkpoint in {str(self.checkpoint_dir)!r}; every one was "
+                    f"skipped (first: {skipped[0]})."
+                )
+        finally:
+            if probe_env is not None and not getattr(probe_env, "is_closed", True):
+                probe_env.close()
+        self._cands, self.skipped = cands, skipped
+        return loaded, data_id
+
+    def _open_state(self, loaded: Mapping[str, torch.nn.Module], data_id: str) -> None:
+        """Apply the resume rules, record the settings and fix the candidates' order."""
+        store, where = self.store, self.run_dir.state_file
+        if len(store) == 0 and store.candidate_ids:
+            # A run that failed before its first return: start it again in
+            # place; the FQE and fingerprint caches are keyed and stay valid.
+            store.clear()
+            self._say(
+                f"{self.run_dir.path}: the previous run recorded no return; starting it again "
+                "in place"
+            )
+        elif len(store) and not self.resume:
+            raise ValueError(
+                f"Output directory {str(self.run_dir.path)!r} already holds a selection run "
+                f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
+                "another output directory."
+            )
+        self.settings.check_resume(store.config if len(store) else {}, data_id, where)
+        self._check_budget(self.options.budget)
+        store.update_config(
+            **self.settings.record(data_id),
+            checkpoint_dir=str(self.checkpoint_dir),
+            budget=self.options.budget,
+        )
+        old_ids = store.candidate_ids
+        absent = [c for c in old_ids if c not in loaded]
+        if absent:
+            raise ValueError(
+                f"Expected the checkpoints of the resumed run to be present, got {len(absent)} "
+                f"missing (first: {absent[0]!r}); restore them or start a new out_dir."
+            )
+        # Checkpoints that appeared since the run started join it as new candidates.
+        ids = old_ids + [c for c in loaded if c not in set(old_ids)]
+        self.candidates = tuple(self._cands[c] for c in ids)
+        self.policies = [loaded[c] for c in ids]
+        self._new_from = len(old_ids)
+
+    def _check_budget(self, budget: int) -> None:
+        if len(self.store) > budget:
+            raise ValueError(
+                f"Expected `budget` of the resumed run to be at least the {len(self.store)} "
+                f"returns already recorded in {str(self.run_dir.state_file)!r}, got {budget}; "
+                "pass a larger budget (or read the run with `report`)."
+            )
+
+    # ---------------------------------------------------------------- offline
+
+    def offline(self) -> SelectionRun:
+        """FQE and fingerprints of the candidates (cached in the run directory); the selector."""
+        ids, s = self.ids, self.settings
+        t = time.perf_counter()
+        self._say(f"FQE of {len(ids)} candidates")
+        ope, ope_err = compute_fqe(
+            ids,
+            self.policies,
+            self._data,
+            self.run_dir,
+            gamma=s.gamma,
+            seed=s.seed,
+            fqe_kwargs=s.fqe,
+            progress=self.options.progress,
+            data_id=self._cache_tag,
+        )
+        self.timings["fqe_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        self._say(f"fingerprints of {len(ids)} candidates")
+        distances = compute_fingerprints(
+            ids,
+            self.policies,
+            self._data,
+            self.run_dir,
+            num_states=s.num_states,
+            seed=s.seed,
+            data_id=self._cache_tag,
+        )
+        self.timings["fingerprint_s"] = time.perf_counter() - t
+        n_old = self._new_from
+        if len(ids) > n_old:
+            self.store.add_candidates(
+                {
+                    **c.to_dict(),
+                    "ope": None if torch.isnan(v) else float(v),
+                    "ope_stderr": None if torch.isnan(e) else float(e),
+                }
+                for c, v, e in zip(
+                    self.candidates[n_old:], ope[n_old:], ope_err[n_old:], strict=True
+                )
+            )
+            self.store.set_distances(distances)
+        self.selector = self.run_dir.selector(self.store)
+        self.run_dir.save_snapshot(self.store, self.selector)
+        if self.recorder is not None:
+            for c, policy in zip(self.candidates, self.policies, strict=True):
+                path = str(self.checkpoint_dir / c.path)
+                self.recorder.add_candidate(policy, name=c.id, checkpoint=path)
+        return self
+
+    # ----------------------------------------------------------------- online
+
+    def online(self, options: RunOptions | None = None) -> SelectionRun:
+        """Spend the budget: suggest, run, record and observe, until done or confident.
+
+        Args:
+            options: new options for this call (a larger budget, other workers, ...);
+                the run's own by default.
+        """
+        if self.selector is None:
+            raise RuntimeError("Call offline() before online().")
+        if options is not None:
+            self._check_budget(options.budget)
+            self.store.update_config(budget=options.budget)
+            self.options = options
+        opts, t = self.options, time.perf_counter()
+        self.stopped = (
+            _confident(self.selector, opts.stop_when_confident) if len(self.store) else False
+        )
+        self._reissue, self._held = _pending_slots(self.store, self.ids, self.settings.seed)
+        if self._held:  # said even without progress: the run does less than its budget
+            _say(
+                f"{len(self._held)} episode(s) reserved by operators are still pending: they "
+                "count in the budget and every suggestion conditions on them; record their "
+                "returns with `torchrl-aops observe`"
+            )
+        runner = self._runner()
+        try:
+            with _progress_bar(
+                opts.progress, opts.budget, min(len(self.store), opts.budget)
+            ) as bar:
+                self._advance = bar
+                run_episodes(
+                    runner,
+                    self.policies,
+                    budget=opts.budget,
+                    done=len(self.store) + len(self._held),
+                    choose=self._choose,
+                    next_seed=self._take_seed,
+                    record=self._record,
+                    stop=lambda: self.stopped,
+                )
+        finally:
+            runner.close()
+        self.timings["rollouts_s"] = time.perf_counter() - t
+        return self
+
+    def _runner(self) -> RolloutRunner:
+        s, o = self.settings, self.options
+        env = s.env
+        if o.backend == "ray":  # an env name travels as a string: each worker resolves it
+            env = env if isinstance(env, str) else self._env_factory
+        else:
+            env = self._env_factory
+        return RolloutRunner(
+            env,
+            gamma=s.gamma,
+            max_steps=s.max_steps,
+            num_workers=o.workers,
+            backend=o.backend,
+            backend_options=dict(o.backend_options) if o.backend_options else None,
+            recorder=self.recorder,
+        )
+
+    def _choose(self, running: list[int]) -> int:
+        """The next candidate to run: a slot of a killed run first, else the selector's pick."""
+        seed = self.settings.seed
+        if self._reissue:  # killed before its return: the same candidate and seed
+            r = self._reissue.popleft()
+            self._next_seed = episode_seed(seed, r["seed"])
+            return int(r["index"])
+        pending = [*running, *self._held]
+        k = self.selector.suggest(pending=pending)
+        info = {"source": "select", "pending": pending, "observed": len(self.store)}
+        r = self.store.reserve(k, info=info)
+        self._next_seed = episode_seed(seed, r["seed"])
+        return k
+
+    def _take_seed(self) -> int:
+        seed, self._next_seed = self._next_seed, None
+        return int(seed)
+
+    def _record(self, k: int, res: Any) -> None:
+        """A finished episode: logged, observed, snapshotted, recorded, then the stopping rule."""
+        store, selector = self.store, self.selector
+        store.record(
+            self.ids[k],
+            res.discounted_return,
+            seed=res.seed,
+            observation_id=f"episode-{res.seed}",
+            info=res.to_dict(),
+        )
+        selector.observe(k, res.discounted_return)
+        self.run_dir.save_snapshot(store, selector)
+        if self.recorder is not None:
+            _record_posterior(self.recorder, selector, len(store))
+        self._advance(f"rollouts (best: {selector.recommend()})")
+        self.stopped = _confident(selector, self.options.stop_when_confident)
+
+    # ----------------------------------------------------------------- finish
+
+    def finish(self) -> SelectionResult:
+        """Write the report, release the store and return the :class:`SelectionResult`."""
+        from .report import report_data, save_report
+
+        store, selector, o = self.store, self.selector, self.options
+        self.timings["episodes_wall_s_all_runs"] = sum(
+            float(ob.info.get("wall_time", 0.0)) for ob in store.observations
+        )
+        self.timings["total_s"] = time.perf_counter() - self._t0
+        self.run_dir.save_snapshot(store, selector)
+        records, num_rollouts = list(store.candidates), len(store)
+        self.close()
+        data = report_data(
+            selector,
+            candidates=records,
+            timings=self.timings,
+            true_values=self.true_values,
+            metadata={
+                "budget": o.budget,
+                "stopped_early": self.stopped,
+                "skipped": list(self.skipped),
+                "checkpoint_dir": str(self.checkpoint_dir),
+                "stop_when_confident": o.stop_when_confident,
+                "workers": o.workers,
+                "backend": o.backend,
+            },
+        )
+        report_path = save_report(data, self.run_dir.path)
+        if self.recorder is not None and self.run_dir.report_plot_file.is_file():
+            self.recorder.attach("report.png", self.run_dir.report_plot_file, "image/png")
+        k = selector.recommend()
+        mean, std = selector.posterior()
+        return SelectionResult(
+            recommended=self.ids[k],
+            recommended_path=self.checkpoint_dir / self.candidates[k].path,
+            recommended_index=k,
+            posterior_mean=float(mean[k]),
+            posterior_std=float(std[k]),
+            probability_best=float(selector.probability_best()[k]),
+            num_rollouts=num_rollouts,
+            stopped_early=bool(self.stopped),
+            candidates=self.candidates,
+            skipped=self.skipped,
+            report_path=report_path,
+            timings=self.timings,
+            selector=selector,
+            report=data,
+        )
+
+
 # ------------------------------------------------------------------ main entry
 
 
@@ -233,19 +632,19 @@ def select_checkpoints(
     dataset: Any,
     budget: int,
     out_dir: str | os.PathLike,
-    gamma: float = 0.99,
-    seed: int = 0,
-    num_states: int = 1000,
-    stop_when_confident: float | None = None,
+    gamma: float = RunSettings.gamma,
+    seed: int = RunSettings.seed,
+    num_states: int = RunSettings.num_states,
+    stop_when_confident: float | None = RunOptions.stop_when_confident,
     resume: bool = False,
-    workers: int = 1,
-    progress: bool = True,
+    workers: int = RunOptions.workers,
+    progress: bool = RunOptions.progress,
     fqe_kwargs: Mapping[str, Any] | None = None,
     selector_kwargs: Mapping[str, Any] | None = None,
-    max_steps: int | None = None,
+    max_steps: int | None = RunSettings.max_steps,
     true_values: Sequence[float] | None = None,
-    backend: str = "thread",
-    backend_options: Mapping[str, Any] | None = None,
+    backend: str = RunOptions.backend,
+    backend_options: Mapping[str, Any] | None = RunOptions.backend_options,
     trust_pickles: bool = False,
     follow_symlinks: bool = False,
     dataset_options: Mapping[str, Any] | None = None,
@@ -253,53 +652,12 @@ def select_checkpoints(
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
-    Args:
-        checkpoint_dir: directory of TorchRL checkpoints (scanned recursively).
-
-    Keyword Args:
-        policy_factory: `() -> nn.Module` (or `"module:function"`) building a
-            fresh policy of the checkpoints' architecture.
-        env: env name (`"gymnasium:CartPole-v1"`, `"dm_control:cartpole/swingup"`),
-            `"module:function"` or zero-argument factory.
-        dataset: offline data for FQE and fingerprints: a replay buffer, a
-            TensorDict of transitions, a directory written by `rb.dumps`,
-            `"mcap:PATH_OR_GLOB"` (with `dataset_options={"spec": ...}`) or a
-            `"module:function"` loader (see :mod:`torchrl_aops.workflow.datasets`).
-        budget: total number of online episodes (returns in the log).
-        out_dir: where the state, caches and report go.
-        gamma: discount of FQE and of the episode returns.
-        seed: seed of the selector, FQE, fingerprint states and episode seeds.
-        num_states: states per fingerprint.
-        stop_when_confident: stop once the recommended candidate's posterior
-            probability of being the best reaches this value.
-        resume: continue the run recorded in `out_dir` (raising `budget` is allowed).
-        workers: episodes run in parallel; each freed worker is refilled with
-            `selector.suggest(pending=<the running policies>)`.
-        progress: show progress bars (rich).
-        fqe_kwargs: extra arguments of :class:`torchrl_aops.offline.fqe.FQE`.
-        selector_kwargs: extra arguments of :class:`ActivePolicySelector`.
-        max_steps: cap on episode length (`None`: until the env is done).
-        true_values: known values of the candidates, for the report's regret.
-        backend: where episodes run: `"thread"` (`env.rollout` in threads of
-            this process), `"process"` (`torchrl.collectors.Evaluator`
-            child processes) or `"ray"` (Ray actors, the `ray` extra; see
-            :class:`torchrl_aops.integrations.ray.RayRolloutBackend`). Every
-            backend refills a worker as soon as its episode ends.
-        backend_options: options of the `"ray"` backend (`address`,
-            `episode_timeout`, ...).
-        dataset_options: options of the dataset's scheme (`mcap`: `spec`, `strict`).
-        recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
-            (e.g. `torchrl_aops.integrations.mcap.McapRecorder`) receiving every
-            episode, the posterior after every return and `report.png`; the caller closes it.
-        trust_pickles: read checkpoints and a dataset directory with loaders
-            that unpickle (only for files you trust; see `docs/security.md`).
-        follow_symlinks: read checkpoints that symlinks lead to outside `checkpoint_dir`.
-
-    A resumed run must keep every setting that changes what a return or an
-    OPE value means (`gamma`, `seed`, `num_states`, `env`, `max_steps`,
-    `fqe_kwargs`, `selector_kwargs` and the dataset's content); `budget`,
-    `workers`, `stop_when_confident` and `progress` may change. A run that
-    recorded no return yet is started again in place, with or without `resume`.
+    A :class:`SelectionRun` from start to end: the arguments are those of
+    :class:`SelectionRun`, :class:`RunSettings` (`env`, `gamma`, `seed`, `num_states`,
+    `max_steps`, `fqe_kwargs`, `selector_kwargs`; they must match on resume) and
+    :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
+    `stop_when_confident`, `progress`; they may change). A run that recorded no return
+    yet is started again in place, with or without `resume`.
 
     Returns:
         A :class:`SelectionResult`.
@@ -310,266 +668,38 @@ def select_checkpoints(
             settings or candidates differ, an env that cannot be built or does
             not fit the policies, or unreadable inputs (the file is named).
     """
-    from .report import write_report
-
-    if isinstance(budget, bool) or not isinstance(budget, int) or budget < 0:
-        raise ValueError(f"Expected `budget` to be a non-negative int, got {budget!r}.")
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"Expected `workers` to be a positive int, got {workers!r}.")
-    if stop_when_confident is not None and not 0.0 < float(stop_when_confident) <= 1.0:
-        raise ValueError(f"Expected `stop_when_confident` in (0, 1], got {stop_when_confident!r}.")
-    if max_steps is not None and (
-        isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1
-    ):
-        raise ValueError(f"Expected `max_steps` to be a positive int or None, got {max_steps!r}.")
-    if not (isinstance(gamma, (int, float)) and 0.0 <= float(gamma) < 1.0):
-        raise ValueError(f"Expected `gamma` in [0, 1), got {gamma!r}.")
-    out = Path(out_dir).expanduser().absolute()
-    state_path = out / STATE_FILE
-    if (out / LEGACY_STATE_FILE).is_file() and not (out / STATE_FILE).is_file() and not resume:
-        raise ValueError(
-            f"Output directory {str(out)!r} holds a selection run of torchrl_aops 0.1; pass "
-            "resume=True (--resume) to migrate and continue it, or choose another output directory."
-        )
-    created = not out.exists()
-    _check_out_dir(out)
-    say = _say if progress else (lambda _msg: None)
-    t0 = time.perf_counter()
-    timings: dict[str, float] = {}
-    # Everything that can be checked cheaply is checked before FQE: the env
-    # (built once), the data, the candidates, and how they fit together.
-    probe_env = None
-    try:
-        dataset = resolve_dataset(dataset, options=dataset_options)
-        env_factory = resolve_env(env)
-        probe_env = _build_env(env_factory, env)
-        say("reading the dataset")
-        if isinstance(dataset, DatasetSource):
-            data = dataset.load()  # bad data fails here, before any state is written
-        else:
-            data = load_dataset(dataset, trust_pickles=trust_pickles)
-        data_id = dataset_id(data)
-        say("scanning the checkpoints")
-        cands, skipped = load_candidates(
-            checkpoint_dir,
-            policy_factory,
-            trust_pickles=trust_pickles,
-            follow_symlinks=follow_symlinks,
-        )
-        present = [c.id for c in cands.present]
-        loaded = {c: cands.load(c) for c in present}
-        bad = _check_policies(loaded, data, probe_env, env)
-        for cid, reason in bad.items():
-            skipped = (*skipped, f"{cands[cid].path}: {reason}")
-            del loaded[cid]
-        if not loaded:
-            raise ValueError(
-                f"Found no usable checkpoint in {str(checkpoint_dir)!r}; every one was skipped "
-                f"(first: {skipped[0]})."
-            )
-    except BaseException:
-        if created and out.is_dir() and not any(out.iterdir()):
-            out.rmdir()  # a refused call leaves nothing behind
-        raise
-    finally:
-        if probe_env is not None and not getattr(probe_env, "is_closed", True):
-            probe_env.close()
-    config = {
-        "gamma": float(gamma),
-        "seed": int(seed),
-        "num_states": int(num_states),
-        "env": env if isinstance(env, str) else repr(env),
-        "selector_kwargs": dict(selector_kwargs or {}),
-        "max_steps": max_steps,
-        "dataset_id": data_id,
-        "fqe_kwargs": {
-            k: (list(v) if isinstance(v, tuple) else v)
-            for k, v in sorted(dict(fqe_kwargs or {}).items())
-        },
-    }
-    store = _open_store(out)
-    try:
-        restarted = False
-        if len(store) == 0 and store.candidate_ids:
-            # A run that failed before its first return: start it again in
-            # place; the FQE and fingerprint caches are keyed and stay valid.
-            store.clear()
-            restarted = True
-        elif len(store) and not resume:
-            raise ValueError(
-                f"Output directory {str(out)!r} already holds a selection run "
-                f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
-                "another output directory."
-            )
-        if restarted:
-            say(f"{out}: the previous run recorded no return; starting it again in place")
-        old = store.config if len(store) else {}
-        _check_resume(old, config, state_path)
-        if len(store) > budget:
-            raise ValueError(
-                f"Expected `budget` of the resumed run to be at least the {len(store)} returns "
-                f"already recorded in {str(state_path)!r}, got {budget}; pass a larger budget "
-                "(or read the run with `report`)."
-            )
-        store.update_config(
-            **config, checkpoint_dir=str(Path(checkpoint_dir).absolute()), budget=budget
-        )
-        old_ids = store.candidate_ids
-        absent = [c for c in old_ids if c not in loaded]
-        if absent:
-            raise ValueError(
-                f"Expected the checkpoints of the resumed run to be present, got {len(absent)} "
-                f"missing (first: {absent[0]!r}); restore them or start a new out_dir."
-            )
-        # Checkpoints that appeared since the run started join it as new candidates.
-        ids = old_ids + [c for c in loaded if c not in set(old_ids)]
-        candidates = tuple(cands[c] for c in ids)
-        policies = [loaded[c] for c in ids]
-        timings["load_s"] = time.perf_counter() - t0
-
-        t = time.perf_counter()
-        say(f"FQE of {len(ids)} candidates")
-        cache_tag = dataset.cache_key if isinstance(dataset, DatasetSource) else data_id
-        ope, ope_err = compute_fqe(
-            ids,
-            policies,
-            data,
-            out,
-            gamma=gamma,
-            seed=seed,
-            fqe_kwargs=fqe_kwargs,
-            progress=progress,
-            data_id=cache_tag,
-        )
-        timings["fqe_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        say(f"fingerprints of {len(ids)} candidates")
-        distances = compute_fingerprints(
-            ids, policies, data, out, num_states=num_states, seed=seed, data_id=cache_tag
-        )
-        timings["fingerprint_s"] = time.perf_counter() - t
-        if len(ids) > len(old_ids):
-            n_old = len(old_ids)
-            store.add_candidates(
-                {
-                    **c.to_dict(),
-                    "ope": None if torch.isnan(v) else float(v),
-                    "ope_stderr": None if torch.isnan(e) else float(e),
-                }
-                for c, v, e in zip(candidates[n_old:], ope[n_old:], ope_err[n_old:], strict=True)
-            )
-            store.set_distances(distances)
-        selector = open_selector(out, store, config["selector_kwargs"], seed)
-        save_snapshot(out, store, selector)
-        if recorder is not None:
-            for c, policy in zip(candidates, policies, strict=True):
-                recorder.add_candidate(policy, name=c.id, checkpoint=str(cands.directory / c.path))
-
-        t = time.perf_counter()
-        stopped = _confident(selector, stop_when_confident) if len(store) else False
-        runner = _runner(
-            env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
-        )
-        try:
-            with _progress_bar(progress, budget, min(len(store), budget)) as advance:
-
-                def record(k: int, res) -> None:
-                    nonlocal stopped
-                    store.record(
-                        ids[k],
-                        res.discounted_return,
-                        seed=res.seed,
-                        observation_id=f"episode-{res.seed}",
-                        info=res.to_dict(),
-                    )
-                    selector.observe(k, res.discounted_return)
-                    save_snapshot(out, store, selector)
-                    if recorder is not None:
-                        _record_posterior(recorder, selector, len(store))
-                    advance(f"rollouts (best: {selector.recommend()})")
-                    stopped = _confident(selector, stop_when_confident)
-
-                reissue, held = _pending_slots(store, ids, seed)
-                if held:  # said even without progress: the run does less than its budget
-                    _say(
-                        f"{len(held)} episode(s) reserved by operators are still pending: they "
-                        "count in the budget and every suggestion conditions on them; record "
-                        "their returns with `torchrl-aops observe`"
-                    )
-                slot: dict[str, int] = {}
-
-                def choose(running: list[int]) -> int:
-                    if reissue:  # killed before its return: the same candidate and seed
-                        r = reissue.popleft()
-                        slot["seed"] = episode_seed(seed, r["seed"])
-                        return int(r["index"])
-                    pending = [*running, *held]
-                    k = selector.suggest(pending=pending)
-                    info = {"source": "select", "pending": pending, "observed": len(store)}
-                    r = store.reserve(k, info=info)
-                    slot["seed"] = episode_seed(seed, r["seed"])
-                    return k
-
-                run_episodes(
-                    runner,
-                    policies,
-                    budget=budget,
-                    done=len(store) + len(held),
-                    choose=choose,
-                    next_seed=lambda: slot.pop("seed"),
-                    record=record,
-                    stop=lambda: stopped,
-                )
-        finally:
-            runner.close()
-        timings["rollouts_s"] = time.perf_counter() - t
-        timings["episodes_wall_s_all_runs"] = sum(
-            float(o.info.get("wall_time", 0.0)) for o in store.observations
-        )
-        timings["total_s"] = time.perf_counter() - t0
-        save_snapshot(out, store, selector)
-        records = list(store.candidates)
-        num_rollouts = len(store)
-    finally:
-        store.close()
-
-    report_path = write_report(
-        selector,
-        out,
-        candidates=records,
-        timings=timings,
+    settings = RunSettings(
+        env=env,
+        gamma=gamma,
+        seed=seed,
+        num_states=num_states,
+        max_steps=max_steps,
+        fqe=fqe_kwargs or {},
+        selector=selector_kwargs or {},
+    )
+    options = RunOptions(
+        budget=budget,
+        workers=workers,
+        backend=backend,  # type: ignore[arg-type]
+        backend_options=backend_options,
+        stop_when_confident=stop_when_confident,
+        progress=progress,
+    )
+    with SelectionRun(
+        checkpoint_dir,
+        policy_factory=policy_factory,
+        dataset=dataset,
+        out_dir=out_dir,
+        settings=settings,
+        options=options,
+        resume=resume,
+        dataset_options=dataset_options,
         true_values=true_values,
-        metadata={
-            "budget": budget,
-            "stopped_early": stopped,
-            "skipped": list(skipped),
-            "checkpoint_dir": str(Path(checkpoint_dir).absolute()),
-            "stop_when_confident": stop_when_confident,
-            "workers": workers,
-            "backend": backend,
-        },
-    )
-    if recorder is not None:
-        png = report_path.with_name("report.png")
-        if png.is_file():
-            recorder.attach("report.png", png, "image/png")
-    k = selector.recommend()
-    mean, std = selector.posterior()
-    return SelectionResult(
-        recommended=ids[k],
-        recommended_path=cands.directory / candidates[k].path,
-        recommended_index=k,
-        posterior_mean=float(mean[k]),
-        posterior_std=float(std[k]),
-        probability_best=float(selector.probability_best()[k]),
-        num_rollouts=num_rollouts,
-        stopped_early=bool(stopped),
-        candidates=candidates,
-        skipped=skipped,
-        report_path=report_path,
-        timings=timings,
-        selector=selector,
-    )
+        recorder=recorder,
+        trust_pickles=trust_pickles,
+        follow_symlinks=follow_symlinks,
+    ) as run:
+        return run.prepare().offline().online().finish()
 
 
 def _pending_slots(store, ids: Sequence[str], seed: int) -> tuple[deque[dict[str, Any]], list[int]]:
@@ -589,100 +719,8 @@ def _pending_slots(store, ids: Sequence[str], seed: int) -> tuple[deque[dict[str
     return reissue, held
 
 
-_BACKENDS = ("thread", "process", "ray")
-
-
-def _runner(
-    env, env_factory, backend, backend_options, gamma, max_steps, workers, recorder
-) -> RolloutRunner:
-    if backend not in _BACKENDS:
-        raise ValueError(f"Expected `backend` to be one of {_BACKENDS}, got {backend!r}.")
-    if backend_options and backend != "ray":
-        raise ValueError(
-            f"Expected no `backend_options` for backend={backend!r}, got {sorted(backend_options)}."
-        )
-    common = dict(gamma=gamma, max_steps=max_steps, num_workers=workers)
-    if recorder is not None and backend == "ray":
-        raise ValueError(
-            "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
-            "not send trajectories back; record with --backend thread."
-        )
-    if recorder is not None:
-        common["recorder"] = recorder
-    if backend == "process":
-        return RolloutRunner(
-            env_factory, backend="evaluator", evaluator_backend="process", **common
-        )
-    if backend == "ray":
-        # An env name travels as a string: each Ray worker resolves it itself.
-        return RolloutRunner(
-            env if isinstance(env, str) else env_factory,
-            backend="ray",
-            backend_options=dict(backend_options or {}),
-            **common,
-        )
-    return RolloutRunner(env_factory, **common)
-
-
-# ------------------------------------------------------------------ checks
-
-# Settings that change what a recorded return or OPE value means.
-_RESUME_KEYS = (
-    "gamma",
-    "seed",
-    "num_states",
-    "selector_kwargs",
-    "max_steps",
-    "dataset_id",
-    "fqe_kwargs",
-)
-
-
-def _check_resume(old: Mapping[str, Any], config: Mapping[str, Any], state_path: Path) -> None:
-    names = list(_RESUME_KEYS)
-    if not config["env"].startswith("<") and not str(old.get("env", "")).startswith("<"):
-        names.append("env")  # names and "module:function" strings, not factories' reprs
-    for name in names:
-        if name not in old and old:
-            if name in ("max_steps", "dataset_id", "fqe_kwargs"):
-                raise ValueError(
-                    f"The run in {str(state_path)!r} was recorded without `{name}` (an older "
-                    "version); its returns cannot be checked against this call. Start a new "
-                    "out_dir."
-                )
-            continue
-        if name in old and old[name] != json.loads(json.dumps(config[name])):
-            what = "dataset content" if name == "dataset_id" else f"`{name}`"
-            raise ValueError(
-                f"Expected {what} of the resumed run to be {old[name]!r} as recorded in "
-                f"{str(state_path)!r}, got {config[name]!r}; the recorded returns and OPE "
-                "values would mean something else. Use the same value or a new out_dir."
-            )
-
-
 def _say(message: str) -> None:
     print(f"torchrl-aops: {message}", file=sys.stderr, flush=True)
-
-
-def _check_out_dir(out: Path) -> None:
-    """Refuse an `out_dir` that is a file or cannot be written, before any work."""
-    for parent in (out, *out.parents):
-        if parent.exists():
-            if not parent.is_dir():
-                raise ValueError(
-                    f"Expected `out_dir` {str(out)!r} to be a directory, but {str(parent)!r} "
-                    "is a file."
-                )
-            break
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        probe = tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-", delete=True)
-        probe.close()
-    except OSError as err:
-        raise ValueError(
-            f"Expected `out_dir` {str(out)!r} to be a writable directory; "
-            f"{type(err).__name__}: {err.strerror or err}."
-        ) from err
 
 
 def _build_env(env_factory: Callable[[], Any], env: Any) -> Any:

@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from .files import atomic_write_bytes, atomic_write_text
+from .rundir import RunDir
 
-__all__ = ["report_data", "summary_table", "top_candidates", "write_report"]
+__all__ = ["report_data", "save_report", "summary_table", "top_candidates", "write_report"]
 
 FORMAT = "torchrl_aops.workflow.report"
 FORMAT_VERSION = 1
@@ -334,13 +335,28 @@ def write_report(
         ...     json.loads(path.read_text())["num_candidates"]
         2
     """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     data = report_data(
         selector, candidates=candidates, timings=timings, true_values=true_values, metadata=metadata
     )
-    path = out / "report.json"
+    return save_report(data, out_dir, plot=plot, max_candidates_plotted=max_candidates_plotted)
+
+
+def save_report(
+    data: Mapping[str, Any],
+    out_dir: str | os.PathLike,
+    *,
+    plot: bool = True,
+    max_candidates_plotted: int = MAX_CANDIDATES_PLOTTED,
+) -> Path:
+    """Write report content (:func:`report_data`) as `out_dir/report.json` and `report.png`.
+
+    Returns:
+        The path of `report.json`.
+    """
+    run_dir = RunDir(out_dir)
+    run_dir.path.mkdir(parents=True, exist_ok=True)
+    path = run_dir.report_file
     atomic_write_text(path, json.dumps(data, indent=1, default=str) + "\n")
     if plot:
-        _plot(data, out / "report.png", max_candidates=max_candidates_plotted)
+        _plot(dict(data), run_dir.report_plot_file, max_candidates=max_candidates_plotted)
     return path

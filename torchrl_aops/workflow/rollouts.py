@@ -4,8 +4,8 @@ The selector learns from one number per episode: the discounted episodic
 return `sum_t gamma**t * r_t` of a candidate policy acting deterministically
 (`ExplorationType.DETERMINISTIC`), from an initial state fixed by the episode
 seed. :class:`RolloutRunner` runs such episodes either with `env.rollout`
-(`backend="rollout"`, the simple case) or through
-`torchrl.collectors.Evaluator` (`backend="evaluator"`, thread or process
+(`backend="thread"`, the simple case) or through
+`torchrl.collectors.Evaluator` (`backend="process"`, child process
 workers), and :meth:`RolloutRunner.run_many` runs a batch of
 `(policy, seed)` requests on `num_workers` workers, yielding each result as
 it completes, so n workers can serve the n suggestions of
@@ -54,7 +54,9 @@ __all__ = [
 
 BACKEND_ENTRY_POINT_GROUP = "torchrl_aops.rollout_backends"
 
-Backend = Literal["rollout", "evaluator"] | str
+Backend = Literal["thread", "process", "ray"] | str
+# The run's names (`select --backend`, `RunOptions.backend`) -> (worker kind, Evaluator backend).
+_BACKEND_NAMES = {"thread": ("rollout", "thread"), "process": ("evaluator", "process")}
 EvaluatorBackend = Literal["thread", "process"]
 NestedKey = str | tuple[str, ...]
 
@@ -168,7 +170,7 @@ def rollout_backends() -> dict[str, Any]:
 def _plugin_backend(name: str, runner: RolloutRunner, options: dict[str, Any]) -> RolloutBackend:
     registered = rollout_backends()
     if name.lower() not in registered:
-        names = ", ".join(repr(n) for n in ("rollout", "evaluator", *sorted(registered)))
+        names = ", ".join(repr(n) for n in ("thread", "process", *sorted(registered)))
         raise ValueError(
             f"Expected `backend` to be one of {names} or a backend object, got {name!r}."
         )
@@ -349,10 +351,15 @@ class RolloutRunner:
         gamma: discount of the returns fed to the selector.
         max_steps: cap on episode length; `None` runs until the env says
             done (it must end episodes by itself, e.g. with a time limit).
-        backend: `"rollout"` (`env.rollout` in the calling thread, or in a
-            thread per worker) or `"evaluator"` (`torchrl.collectors.Evaluator`).
-        evaluator_backend: `Evaluator` backend, `"thread"` or `"process"`
-            (one child process per worker; `env_factory` must be picklable).
+        backend: `"thread"` (`env.rollout` in the calling thread, or in a thread
+            per worker), `"process"` (`torchrl.collectors.Evaluator` child processes,
+            one per worker; `env_factory` must be picklable) or a plugin such as
+            `"ray"`: the names of `select --backend` and
+            :class:`~torchrl_aops.workflow.settings.RunOptions`. The older names
+            `"rollout"` (= `"thread"`) and `"evaluator"` (an `Evaluator`, in threads
+            unless `evaluator_backend="process"`) still work.
+        evaluator_backend: `Evaluator` backend of `backend="evaluator"`, `"thread"` or
+            `"process"`.
         num_workers: parallel workers of :meth:`run_many`, each with its own env.
         exploration_type: exploration mode of the policy during episodes.
         reward_key: where the reward is in the trajectory.
@@ -385,7 +392,7 @@ class RolloutRunner:
         *,
         gamma: float = 0.99,
         max_steps: int | None = None,
-        backend: Backend | RolloutBackend = "rollout",
+        backend: Backend | RolloutBackend = "thread",
         evaluator_backend: EvaluatorBackend = "thread",
         num_workers: int = 1,
         exploration_type: Any = None,
@@ -405,10 +412,13 @@ class RolloutRunner:
                 f"like 'gymnasium:CartPole-v1', got {type(env_factory).__name__}."
             )
         plugin = None
+        given = backend
+        if isinstance(backend, str) and backend in _BACKEND_NAMES:
+            backend, evaluator_backend = _BACKEND_NAMES[backend]
         if not isinstance(backend, str):
             if not isinstance(backend, RolloutBackend):
                 raise TypeError(
-                    "Expected `backend` to be a name ('rollout', 'evaluator', 'ray', ...) or an "
+                    "Expected `backend` to be a name ('thread', 'process', 'ray', ...) or an "
                     f"object with run_many(runner, requests) and close(), got "
                     f"{type(backend).__name__}."
                 )
@@ -417,7 +427,7 @@ class RolloutRunner:
             plugin = backend  # resolved below, once the runner's settings are set
         elif backend_options:
             raise ValueError(
-                f"Expected no `backend_options` for backend={backend!r}, got "
+                f"Expected no `backend_options` for backend={given!r}, got "
                 f"{sorted(backend_options)}."
             )
         if evaluator_backend not in ("thread", "process"):
@@ -514,10 +524,10 @@ class RolloutRunner:
     def start(self) -> None:
         """Build the environments of all `num_workers` workers now, not at their first episode.
 
-        For `backend="rollout"` only (the others build theirs from the first policy).
+        For `backend="thread"` only (the others build theirs from the first policy).
         """
         if self.backend != "rollout" or self._plugin is not None:
-            raise ValueError(f"Expected backend='rollout' for `start`, got {self.backend!r}.")
+            raise ValueError(f"Expected backend='thread' for `start`, got {self.backend!r}.")
         with self._create_lock:
             while len(self._workers) < self.num_workers:
                 worker = self._new_worker(None)

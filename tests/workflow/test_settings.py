@@ -1,0 +1,100 @@
+"""The run's settings: each field's default and check once; the split is the resume rule."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from torchrl_aops.workflow.settings import (
+    BACKENDS,
+    RunOptions,
+    RunSettings,
+    SettingError,
+    split_overrides,
+)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field", "message"),
+    [
+        ({"gamma": 1.0}, "gamma", r"Expected `gamma` in \[0, 1\), got 1.0"),
+        ({"gamma": "0.9"}, "gamma", r"Expected `gamma` in \[0, 1\), got '0.9'"),
+        ({"seed": -1}, "seed", "Expected `seed` to be a non-negative int, got -1"),
+        ({"num_states": 0}, "num_states", "Expected `num_states` to be a positive int, got 0"),
+        ({"max_steps": 0}, "max_steps", "positive int or None, got 0"),
+        ({"fqe": [1]}, "fqe", "Expected `fqe` settings to be a mapping, got list"),
+        ({"env": 3}, "env", "Expected `env` to be an env name"),
+    ],
+)
+def test_run_settings_refuse_bad_values_naming_the_field(kwargs, field, message):
+    with pytest.raises(SettingError, match=message) as info:
+        RunSettings(**{"env": "gymnasium:CartPole-v1", **kwargs})
+    assert info.value.field == field and isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field", "message"),
+    [
+        ({"budget": -1}, "budget", "Expected `budget` to be a non-negative int, got -1"),
+        ({"budget": True}, "budget", "non-negative int, got True"),
+        ({"workers": 0}, "workers", "Expected `workers` to be a positive int, got 0"),
+        ({"stop_when_confident": 1.5}, "stop_when_confident", r"in \(0, 1\], got 1.5"),
+        ({"backend": "slurm"}, "backend", "Expected `backend` to be one of"),
+        ({"backend_options": {"address": "auto"}}, "backend_options", "backend='thread'"),
+    ],
+)
+def test_run_options_refuse_bad_values_naming_the_field(kwargs, field, message):
+    with pytest.raises(SettingError, match=message) as info:
+        RunOptions(**{"budget": 3, **kwargs})
+    assert info.value.field == field
+
+
+def test_defaults_are_the_dataclasses_and_the_entry_points_read_them():
+    import inspect
+
+    from torchrl_aops.workflow.pipeline import select_checkpoints
+
+    params = inspect.signature(select_checkpoints).parameters
+    for name in ("gamma", "seed", "num_states", "max_steps"):
+        assert params[name].default == getattr(RunSettings, name)
+    for name in ("workers", "backend", "stop_when_confident", "progress"):
+        assert params[name].default == getattr(RunOptions, name)
+    assert RunOptions.backend in BACKENDS
+
+
+def test_split_overrides_takes_fields_of_either_type_and_old_names():
+    settings, options = split_overrides(
+        None, None, {"env": "e", "gamma": 0.5, "budget": 4, "fqe_kwargs": {"num_steps": 3}}
+    )
+    assert settings == RunSettings(env="e", gamma=0.5, fqe={"num_steps": 3})
+    assert options == RunOptions(budget=4)
+    s2, o2 = split_overrides(settings, options, {"workers": 2, "seed": 7})
+    assert (s2.seed, s2.gamma, o2.workers, o2.budget) == (7, 0.5, 2, 4)
+    with pytest.raises(TypeError, match=r"Unexpected run setting\(s\) \['gama'\]"):
+        split_overrides(settings, options, {"gama": 0.9})
+    with pytest.raises(TypeError, match="Expected `budget`"):
+        split_overrides(settings, None, {})
+
+
+def test_the_split_is_the_resume_rule():
+    where = Path("/run/state.db")
+    s = RunSettings(env="gymnasium:CartPole-v1", gamma=0.9, fqe={"num_steps": (1, 2)})
+    recorded = s.record("data-a")
+    assert recorded["fqe_kwargs"] == {"num_steps": [1, 2]}  # as JSON gives it back
+    s.check_resume(recorded, "data-a", where)  # the same settings: fine
+    s.check_resume({}, "data-b", where)  # nothing recorded yet: fine
+    with pytest.raises(ValueError, match="Expected dataset content of the resumed run"):
+        s.check_resume(recorded, "data-b", where)
+    for change in ({"gamma": 0.8}, {"seed": 1}, {"num_states": 5}, {"max_steps": 10},
+                   {"selector": {"noise": "pooled"}}, {"env": "gymnasium:Acrobot-v1"}):  # fmt: skip
+        other = RunSettings(**{**s.__dict__, **change})
+        name = next(iter(change))
+        with pytest.raises(ValueError, match="of the resumed run to be"):
+            other.check_resume(recorded, "data-a", where)
+        assert name  # each field that gives a return its meaning is checked
+    # A factory is compared only when both runs named the env by a string.
+    RunSettings(**{**s.__dict__, "env": lambda: None}).check_resume(recorded, "data-a", where)
+    old = {k: v for k, v in recorded.items() if k != "fqe_kwargs"}
+    with pytest.raises(ValueError, match="recorded without `fqe_kwargs`"):
+        s.check_resume(old, "data-a", where)

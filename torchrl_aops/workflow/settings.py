@@ -1,0 +1,265 @@
+"""A selection run's settings, written once: what must match on resume, and what may change.
+
+A run's settings come in two types, and the split is the resume rule:
+
+- :class:`RunSettings` gives a recorded return or OPE value its meaning (the env,
+  the discount, the seed, the episode cap, the fingerprint states, FQE's and the
+  selector's settings; the dataset's content is added when the data is read). A
+  resumed run must have the same ones.
+- :class:`RunOptions` says how the budget is spent (how many episodes, how many at
+  a time, where, when to stop, whether to show progress); a resumed run may change
+  any of them.
+
+Each field's default and its check are written here and nowhere else: the Python
+API (:func:`~torchrl_aops.workflow.pipeline.select_checkpoints`,
+:class:`~torchrl_aops.workflow.pipeline.SelectionRun`) and the CLI build these two
+objects and pass them around. A refused value raises :class:`SettingError`, a
+`ValueError` that names the field, so the CLI can name its flag.
+
+Examples:
+    >>> s = RunSettings(env="gymnasium:CartPole-v1", gamma=0.9)
+    >>> s.record("data-1")["gamma"], RunSettings.num_states
+    (0.9, 1000)
+    >>> RunOptions(budget=-1)
+    Traceback (most recent call last):
+    ...
+    torchrl_aops.workflow.settings.SettingError: Expected `budget` to be a non-negative int, got -1.
+"""
+
+from __future__ import annotations
+
+import json
+import numbers
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Literal
+
+__all__ = ["BACKENDS", "RunOptions", "RunSettings", "SettingError", "split_overrides"]
+
+Backend = Literal["thread", "process", "ray"]
+BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
+
+
+class SettingError(ValueError):
+    """A refused setting; `field` names it (the CLI maps it to its flag)."""
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
+
+
+def _positive_int(name: str, value: Any, *, zero: bool = False, none: bool = False) -> None:
+    if none and value is None:
+        return
+    low = 0 if zero else 1
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        what = "a non-negative int" if zero else "a positive int"
+        suffix = " or None" if none else ""
+        raise SettingError(name, f"Expected `{name}` to be {what}{suffix}, got {value!r}.")
+
+
+def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
+    """A JSON-compatible copy of keyword arguments, keys sorted, tuples as lists."""
+    return {
+        k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(dict(mapping or {}).items())
+    }
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    """What gives a run's returns and OPE values their meaning; must match on resume.
+
+    Attributes:
+        env: env name (`"gymnasium:CartPole-v1"`, `"dm_control:cartpole/swingup"`),
+            `"module:function"`, or a zero-argument factory (compared on resume only
+            when both runs named it by a string).
+        gamma: discount of FQE and of the episode returns, in `[0, 1)`.
+        seed: seed of the selector, FQE, fingerprint states and episode seeds.
+        num_states: dataset states per fingerprint.
+        max_steps: cap on episode length (`None`: until the env is done).
+        fqe: keyword arguments of :class:`~torchrl_aops.offline.fqe.FQE` beyond
+            `gamma` and `seed`.
+        selector: keyword arguments of
+            :class:`~torchrl_aops.selection.selector.ActivePolicySelector`.
+    """
+
+    env: str | Callable[[], Any]
+    gamma: float = 0.99
+    seed: int = 0
+    num_states: int = 1000
+    max_steps: int | None = None
+    fqe: Mapping[str, Any] = field(default_factory=dict)
+    selector: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if (
+            not isinstance(self.gamma, (int, float))
+            or isinstance(self.gamma, bool)
+            or not (0.0 <= float(self.gamma) < 1.0)
+        ):
+            raise SettingError("gamma", f"Expected `gamma` in [0, 1), got {self.gamma!r}.")
+        if (
+            isinstance(self.seed, bool)
+            or not isinstance(self.seed, numbers.Integral)
+            or self.seed < 0
+        ):
+            raise SettingError(
+                "seed", f"Expected `seed` to be a non-negative int, got {self.seed!r}."
+            )
+        object.__setattr__(self, "seed", int(self.seed))
+        _positive_int("num_states", self.num_states)
+        _positive_int("max_steps", self.max_steps, none=True)
+        if not (isinstance(self.env, str) or callable(self.env)):
+            raise SettingError(
+                "env",
+                "Expected `env` to be an env name, 'module:function' or a zero-argument factory, "
+                f"got {type(self.env).__name__}.",
+            )
+        for name in ("fqe", "selector"):
+            value = getattr(self, name)
+            if value is None:
+                object.__setattr__(self, name, {})
+            elif not isinstance(value, Mapping):
+                raise SettingError(
+                    name, f"Expected `{name}` settings to be a mapping, got {type(value).__name__}."
+                )
+            else:
+                object.__setattr__(self, name, dict(value))
+        object.__setattr__(self, "gamma", float(self.gamma))
+
+    @property
+    def env_name(self) -> str:
+        """The env as recorded: its name, or the factory's repr."""
+        return self.env if isinstance(self.env, str) else repr(self.env)
+
+    def record(self, dataset_id: str) -> dict[str, Any]:
+        """The recorded form (the store's `config`), with the dataset's content id."""
+        return {
+            "gamma": self.gamma,
+            "seed": int(self.seed),
+            "num_states": int(self.num_states),
+            "env": self.env_name,
+            "selector_kwargs": dict(self.selector),
+            "max_steps": self.max_steps,
+            "dataset_id": dataset_id,
+            "fqe_kwargs": _plain(self.fqe),
+        }
+
+    def check_resume(self, recorded: Mapping[str, Any], dataset_id: str, where: Path) -> None:
+        """Refuse to resume the run `recorded` (its store's config) with other settings.
+
+        Raises:
+            ValueError: a setting, or the dataset's content, differs from the recorded run's
+                (or the run is too old to say).
+        """
+        if not recorded:
+            return
+        mine = self.record(dataset_id)
+        names = [k for k in mine if k != "env"]
+        if not mine["env"].startswith("<") and not str(recorded.get("env", "")).startswith("<"):
+            names.append("env")  # names and "module:function" strings, not factories' reprs
+        for name in names:
+            if name not in recorded:
+                if name in ("max_steps", "dataset_id", "fqe_kwargs"):
+                    raise ValueError(
+                        f"The run in {str(where)!r} was recorded without `{name}` (an older "
+                        "version); its returns cannot be checked against this call. Start a new "
+                        "out_dir."
+                    )
+                continue
+            if recorded[name] != json.loads(json.dumps(mine[name])):
+                what = "dataset content" if name == "dataset_id" else f"`{name}`"
+                raise ValueError(
+                    f"Expected {what} of the resumed run to be {recorded[name]!r} as recorded in "
+                    f"{str(where)!r}, got {mine[name]!r}; the recorded returns and OPE values "
+                    "would mean something else. Use the same value or a new out_dir."
+                )
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    """How a run spends its budget; a resumed run may change every one of them.
+
+    Attributes:
+        budget: total number of online episodes (returns in the log).
+        workers: episodes run in parallel; each freed worker is refilled with
+            `selector.suggest(pending=<the running policies>)`.
+        backend: where episodes run: `"thread"` (`env.rollout` in threads of this
+            process), `"process"` (`torchrl.collectors.Evaluator` child processes) or
+            `"ray"` (Ray actors, the `ray` extra).
+        backend_options: options of the `"ray"` backend (`address`, `episode_timeout`, ...).
+        stop_when_confident: stop once the recommended candidate's posterior
+            probability of being the best reaches this value, in `(0, 1]`.
+        progress: show progress bars (rich, on stderr).
+    """
+
+    budget: int
+    workers: int = 1
+    backend: Backend = "thread"
+    backend_options: Mapping[str, Any] | None = None
+    stop_when_confident: float | None = None
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        _positive_int("budget", self.budget, zero=True)
+        _positive_int("workers", self.workers)
+        if self.stop_when_confident is not None and not (
+            0.0 < float(self.stop_when_confident) <= 1.0
+        ):
+            raise SettingError(
+                "stop_when_confident",
+                f"Expected `stop_when_confident` in (0, 1], got {self.stop_when_confident!r}.",
+            )
+        if self.backend not in BACKENDS:
+            raise SettingError(
+                "backend", f"Expected `backend` to be one of {BACKENDS}, got {self.backend!r}."
+            )
+        if self.backend_options and self.backend != "ray":
+            raise SettingError(
+                "backend_options",
+                f"Expected no `backend_options` for backend={self.backend!r}, got "
+                f"{sorted(self.backend_options)}.",
+            )
+
+
+_SETTINGS_FIELDS = frozenset(f.name for f in fields(RunSettings))
+_OPTIONS_FIELDS = frozenset(f.name for f in fields(RunOptions))
+_OLD_NAMES = {"fqe_kwargs": "fqe", "selector_kwargs": "selector"}  # select_checkpoints' names
+
+
+def split_overrides(
+    settings: RunSettings | None,
+    options: RunOptions | None,
+    overrides: Mapping[str, Any],
+) -> tuple[RunSettings, RunOptions]:
+    """Apply keyword overrides (fields of either type) to `settings` and `options`.
+
+    `fqe_kwargs` and `selector_kwargs` are accepted for `fqe` and `selector`.
+
+    Raises:
+        TypeError: an override names no field of either type, or a required one is missing.
+        SettingError: a value is refused.
+    """
+    named = {_OLD_NAMES.get(k, k): v for k, v in overrides.items()}
+    unknown = sorted(set(named) - _SETTINGS_FIELDS - _OPTIONS_FIELDS)
+    if unknown:
+        raise TypeError(
+            f"Unexpected run setting(s) {unknown}; expected fields of RunSettings "
+            f"{sorted(_SETTINGS_FIELDS)} or RunOptions {sorted(_OPTIONS_FIELDS)}."
+        )
+    s = {k: v for k, v in named.items() if k in _SETTINGS_FIELDS}
+    o = {k: v for k, v in named.items() if k in _OPTIONS_FIELDS}
+    if settings is None:
+        if "env" not in s:
+            raise TypeError("Expected `env` (or `settings=RunSettings(env=...)`).")
+        settings = RunSettings(**s)
+    elif s:
+        settings = replace(settings, **s)
+    if options is None:
+        if "budget" not in o:
+            raise TypeError("Expected `budget` (or `options=RunOptions(budget=...)`).")
+        options = RunOptions(**o)
+    elif o:
+        options = replace(options, **o)
+    return settings, options
