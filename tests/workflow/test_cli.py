@@ -132,6 +132,8 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--fqe-option", "no_such_option=1"], "Error: "),
         (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
         (["--address", "auto"], "--address needs --backend ray"),
+        (["--ope-trust", "bogus"], "expected one of shared, support, outlier, support+outlier"),
+        (["--trust-feature", "bogus"], "expected one of excess, action, got 'bogus'"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):

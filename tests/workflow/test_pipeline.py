@@ -242,3 +242,24 @@ def _plain_state(out):
     state = read_state(out / "state.db")
     d = state.pop("distances")
     return {**state, "distances": None if d is None else d.tolist()}
+
+
+@pytest.mark.parametrize("feature", ["excess", "action"])
+def test_a_support_trust_reads_its_feature_and_resumes(inputs, tmp_path, feature):
+    out = tmp_path / "out"
+    trust = {"ope_trust": "support+outlier"}
+    result = _select(inputs, out, budget=3, selector_kwargs=trust, trust_feature=feature)
+    records = read_state(out / "state.db")["candidates"]
+    support = [r["ope_support"] for r in records]
+    assert len(support) == 4 and all(v >= 0.0 for v in support)
+    if feature == "action":  # four different policies: their actions differ from the data's
+        assert all(v > 0.0 for v in support)
+    trust = result.selector.state_dict()["trust"]
+    assert trust["kind"] == "support+outlier"
+    assert trust["support"].tolist() == pytest.approx(support)
+    trust = {"ope_trust": "support+outlier"}
+    more = _select(inputs, out, budget=4, selector_kwargs=trust, trust_feature=feature, resume=True)
+    assert more.num_rollouts == 4
+    other = "action" if feature == "excess" else "excess"
+    with pytest.raises(ValueError, match="Expected `trust_feature` of the resumed run"):
+        _select(inputs, out, budget=5, selector_kwargs=trust, trust_feature=other, resume=True)

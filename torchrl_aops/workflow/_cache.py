@@ -117,6 +117,45 @@ def compute_fqe(
     return values, stderrs
 
 
+def fingerprint_actions(
+    ids: Sequence[str],
+    policies: Sequence[Any],
+    dataset: Any,
+    out_dir: str | os.PathLike | RunDir,
+    *,
+    num_states: int,
+    seed: int = 0,
+    data_id: str | None = None,
+    trust_pickles: bool = False,
+    fit: bool = False,
+) -> tuple[Any, torch.Tensor]:
+    """The fingerprint and the candidates' actions on its states, cached in `fingerprints.pt`.
+
+    Returns:
+        `(fingerprint, actions)`: a :class:`~torchrl_aops.offline.fingerprint.PolicyFingerprint`
+        (fitted when anything was computed, or with `fit=True`) and `(K, S, *action_shape)`.
+    """
+    from ..offline.fingerprint import PolicyFingerprint
+
+    path = RunDir(out_dir).fingerprint_file
+    tag = data_id if data_id is not None else _dataset_tag(dataset)
+    key = _key({"num_states": num_states, "seed": seed, "data": tag})
+    cache: dict[str, torch.Tensor] = {}
+    stored = _read_cache(path, lambda p: torch.load(p, weights_only=True))
+    if stored is not None and stored.get("key") == key and isinstance(stored.get("actions"), dict):
+        cache = {c: a for c, a in stored["actions"].items() if isinstance(a, torch.Tensor)}
+    fp = PolicyFingerprint(num_states=num_states, seed=seed)
+    todo = [i for i, cid in enumerate(ids) if cid not in cache]
+    if todo or fit:
+        fp.fit(_materialize(dataset, trust_pickles))
+    if todo:
+        actions = fp([policies[i] for i in todo])
+        for j, i in enumerate(todo):
+            cache[ids[i]] = actions[j].clone()
+        atomic_torch_save({"key": key, "actions": cache}, path)
+    return fp, torch.stack([cache[c] for c in ids])
+
+
 def compute_fingerprints(
     ids: Sequence[str],
     policies: Sequence[Any],
@@ -129,21 +168,51 @@ def compute_fingerprints(
     trust_pickles: bool = False,
 ) -> torch.Tensor:
     """`(K, K)` action distances of the candidates; actions cached in `out_dir/fingerprints.pt`."""
-    from ..offline.fingerprint import PolicyFingerprint
+    fp, actions = fingerprint_actions(
+        ids,
+        policies,
+        dataset,
+        out_dir,
+        num_states=num_states,
+        seed=seed,
+        data_id=data_id,
+        trust_pickles=trust_pickles,
+    )
+    return fp.distances(actions)
 
-    path = RunDir(out_dir).fingerprint_file
-    tag = data_id if data_id is not None else _dataset_tag(dataset)
-    key = _key({"num_states": num_states, "seed": seed, "data": tag})
-    cache: dict[str, torch.Tensor] = {}
-    stored = _read_cache(path, lambda p: torch.load(p, weights_only=True))
-    if stored is not None and stored.get("key") == key and isinstance(stored.get("actions"), dict):
-        cache = {c: a for c, a in stored["actions"].items() if isinstance(a, torch.Tensor)}
-    fp = PolicyFingerprint(num_states=num_states, seed=seed)
-    todo = [i for i, cid in enumerate(ids) if cid not in cache]
-    if todo:
-        fp.fit(_materialize(dataset, trust_pickles))
-        actions = fp([policies[i] for i in todo])
-        for j, i in enumerate(todo):
-            cache[ids[i]] = actions[j].clone()
-        atomic_torch_save({"key": key, "actions": cache}, path)
-    return fp.distances(torch.stack([cache[c] for c in ids]))
+
+def support_feature(
+    feature: str,
+    *,
+    ope: torch.Tensor,
+    data: Any,
+    gamma: float,
+    fingerprint: Any = None,
+    actions: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """`(K,)` distance of each candidate from the data, for a `"support"` kind of `ope_trust`.
+
+    `"excess"`: how far its OPE value lies above the data's best episode return (0 for a
+    candidate without an estimate); `"action"`: the mean distance of its actions from the
+    data's on the fingerprint states.
+
+    Raises:
+        ValueError: the data cannot give the feature (no episode starts for `"excess"`).
+    """
+    from ..offline.support import behaviour_actions, support_distances, value_excess
+
+    if feature == "action":
+        behaviour = behaviour_actions(fingerprint, data)
+        return support_distances(actions, behaviour, scale=fingerprint.action_scale)
+    finite = torch.isfinite(ope)
+    out = torch.zeros(ope.shape[0], dtype=torch.float64)
+    try:
+        if finite.any():
+            out[finite] = value_excess(ope[finite], data, gamma=gamma)
+    except KeyError as err:
+        raise ValueError(
+            f"Expected the dataset to mark episode starts for the trust feature 'excess' "
+            f"({' '.join(str(err).split())[:200]}); use --trust-feature action "
+            '(`trust_feature="action"`).'
+        ) from None
+    return out

@@ -105,11 +105,13 @@ def open_selector(
     has_err = selector.observations.ope_stderr is not None
     for j in range(k0, len(records)):
         ope, err = records[j].get("ope"), records[j].get("ope_stderr")
+        support = records[j].get("ope_support")
         selector.add_policy(
             distances[j, :j],
             ope=[float("nan") if ope is None else ope] if has_ope else None,
             ope_stderr=[0.0 if err is None or ope is None else err] if has_err else None,
             name=ids[j],
+            **({"support": float(support)} if support is not None else {}),
         )
     if snap is None:
         store.replay(selector, start=start)
@@ -152,11 +154,14 @@ def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySel
         dtype=torch.float64,
     )
     has_ope = not bool(torch.isnan(ope).all())
+    kwargs = dict(selector_kwargs)
+    if "support" in str(kwargs.get("ope_trust", "shared")):
+        kwargs["ope_support"] = [float(r.get("ope_support") or 0.0) for r in records]
     return ActivePolicySelector(
         distances,
         ope if has_ope else None,
         ope_stderr=_clean_stderr(ope, stderr) if has_ope else None,
         names=[r["id"] for r in records],
         seed=seed,
-        **dict(selector_kwargs),
+        **kwargs,
     )

@@ -29,7 +29,7 @@ import typer
 from typer.core import TyperGroup
 
 from .factories import resolve_env
-from .settings import BACKENDS, RunOptions, RunSettings
+from .settings import BACKENDS, TRUST_FEATURES, RunOptions, RunSettings
 from .store import StateCorruptError, StateLockedError
 
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
@@ -209,6 +209,8 @@ SETTING_FLAGS: dict[str, str] = {
     "num_states": "--num-states",
     "max_steps": "--max-steps",
     "fqe": "--fqe-option",
+    "selector": "--ope-trust",
+    "trust_feature": "--trust-feature",
     # RunOptions: may change on --resume.
     "budget": "--budget",
     "workers": "--workers",
@@ -361,6 +363,29 @@ EpisodeTimeout = typer.Option(
     min=0.001,
     help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
 )
+
+
+def _trust(value: str) -> str:
+    from ..selection.models.trust import TRUST_NAMES
+
+    return _choice(value, TRUST_NAMES, "--ope-trust")
+
+
+OpeTrust = typer.Option(
+    "shared",
+    "--ope-trust",
+    callback=_trust,
+    help="How far each candidate's OPE estimate is trusted: shared (one OPE noise, the "
+    "paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
+    "growing with --trust-feature). See docs/offline_zoo.md.",
+)
+TrustFeature = typer.Option(
+    RunSettings.trust_feature,
+    "--trust-feature",
+    callback=lambda v: _choice(v, TRUST_FEATURES, "--trust-feature"),
+    help="What a support kind of --ope-trust reads: excess (FQE above the data's best episode "
+    "return) or action (action distance from the data on the fingerprint states).",
+)
 MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
 Progress = typer.Option(
     RunOptions.progress, "--progress/--no-progress", help="Show progress bars (stderr)."
@@ -390,6 +415,8 @@ def select(
     num_states: int = NumStates,
     max_steps: int | None = MaxSteps,
     fqe_option: list[str] | None = FqeOption,
+    ope_trust: str = OpeTrust,
+    trust_feature: str = TrustFeature,
     progress: bool = Progress,
     trust_pickles: bool = TrustPickles,
     follow_symlinks: bool = FollowSymlinks,
@@ -410,6 +437,9 @@ def select(
         num_states=num_states,
         max_steps=max_steps,
         fqe=_fqe_options(fqe_option),
+        # Only a non-default trust is written down, so runs of before it resume unchanged.
+        selector={} if ope_trust == "shared" else {"ope_trust": ope_trust},
+        trust_feature=trust_feature,
     )
     options = _settings(
         RunOptions,

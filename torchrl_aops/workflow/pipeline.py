@@ -47,10 +47,7 @@ from typing import Any
 import torch
 
 from ..selection.selector import ActivePolicySelector
-from ._cache import (
-    compute_fingerprints,
-    compute_fqe,
-)
+from ._cache import compute_fqe, fingerprint_actions, support_feature
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
 from .factories import resolve_env
@@ -439,7 +436,7 @@ class SelectionRun:
         self.timings["fqe_s"] = time.perf_counter() - t
         t = time.perf_counter()
         self._say(f"fingerprints of {len(ids)} candidates")
-        distances = compute_fingerprints(
+        fingerprint, actions = fingerprint_actions(
             ids,
             self.policies,
             self._data,
@@ -447,19 +444,31 @@ class SelectionRun:
             num_states=s.num_states,
             seed=s.seed,
             data_id=self._cache_tag,
+            fit=s.uses_support and s.trust_feature == "action",
         )
+        distances = fingerprint.distances(actions)
         self.timings["fingerprint_s"] = time.perf_counter() - t
+        support = None
+        if s.uses_support:
+            support = support_feature(
+                s.trust_feature,
+                ope=ope,
+                data=self._data,
+                gamma=s.gamma,
+                fingerprint=fingerprint,
+                actions=actions,
+            )
         n_old = self._new_from
         if len(ids) > n_old:
             self.store.add_candidates(
                 {
                     **c.to_dict(),
-                    "ope": None if torch.isnan(v) else float(v),
-                    "ope_stderr": None if torch.isnan(e) else float(e),
+                    "ope": None if torch.isnan(ope[j]) else float(ope[j]),
+                    "ope_stderr": None if torch.isnan(ope_err[j]) else float(ope_err[j]),
+                    **({} if support is None else {"ope_support": float(support[j])}),
                 }
-                for c, v, e in zip(
-                    self.candidates[n_old:], ope[n_old:], ope_err[n_old:], strict=True
-                )
+                for j, c in enumerate(self.candidates)
+                if j >= n_old
             )
             self.store.set_distances(distances)
         self.selector = self.run_dir.selector(self.store)
@@ -649,12 +658,14 @@ def select_checkpoints(
     follow_symlinks: bool = False,
     dataset_options: Mapping[str, Any] | None = None,
     recorder: SelectionRecorder | None = None,
+    trust_feature: str = RunSettings.trust_feature,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
     A :class:`SelectionRun` from start to end: the arguments are those of
     :class:`SelectionRun`, :class:`RunSettings` (`env`, `gamma`, `seed`, `num_states`,
-    `max_steps`, `fqe_kwargs`, `selector_kwargs`; they must match on resume) and
+    `max_steps`, `fqe_kwargs`, `selector_kwargs`, `trust_feature`; they must match on
+    resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
     `stop_when_confident`, `progress`; they may change). A run that recorded no return
     yet is started again in place, with or without `resume`.
@@ -676,6 +687,7 @@ def select_checkpoints(
         max_steps=max_steps,
         fqe=fqe_kwargs or {},
         selector=selector_kwargs or {},
+        trust_feature=trust_feature,  # type: ignore[arg-type]
     )
     options = RunOptions(
         budget=budget,

@@ -35,10 +35,19 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
-__all__ = ["BACKENDS", "RunOptions", "RunSettings", "SettingError", "split_overrides"]
+__all__ = [
+    "BACKENDS",
+    "TRUST_FEATURES",
+    "RunOptions",
+    "RunSettings",
+    "SettingError",
+    "split_overrides",
+]
 
 Backend = Literal["thread", "process", "ray"]
 BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
+TrustFeature = Literal["excess", "action"]
+TRUST_FEATURES: tuple[str, ...] = ("excess", "action")
 
 
 class SettingError(ValueError):
@@ -81,7 +90,14 @@ class RunSettings:
         fqe: keyword arguments of :class:`~torchrl_aops.offline.fqe.FQE` beyond
             `gamma` and `seed`.
         selector: keyword arguments of
-            :class:`~torchrl_aops.selection.selector.ActivePolicySelector`.
+            :class:`~torchrl_aops.selection.selector.ActivePolicySelector` (e.g.
+            `{"ope_trust": "support+outlier"}`).
+        trust_feature: what a `"support"` kind of `ope_trust` reads for each candidate:
+            `"excess"` (how far its FQE value lies above the data's best episode return,
+            :func:`~torchrl_aops.offline.support.value_excess`; the data must mark episode
+            starts, `is_init`) or `"action"` (the mean distance of its actions from the
+            data's on the fingerprint states,
+            :func:`~torchrl_aops.offline.support.support_distances`). Unused otherwise.
     """
 
     env: str | Callable[[], Any]
@@ -91,6 +107,7 @@ class RunSettings:
     max_steps: int | None = None
     fqe: Mapping[str, Any] = field(default_factory=dict)
     selector: Mapping[str, Any] = field(default_factory=dict)
+    trust_feature: TrustFeature = "excess"
 
     def __post_init__(self) -> None:
         if (
@@ -127,6 +144,17 @@ class RunSettings:
             else:
                 object.__setattr__(self, name, dict(value))
         object.__setattr__(self, "gamma", float(self.gamma))
+        if self.trust_feature not in TRUST_FEATURES:
+            raise SettingError(
+                "trust_feature",
+                f"Expected `trust_feature` to be one of {TRUST_FEATURES}, got "
+                f"{self.trust_feature!r}.",
+            )
+
+    @property
+    def uses_support(self) -> bool:
+        """Whether the selector's `ope_trust` reads a per-candidate support feature."""
+        return "support" in str(self.selector.get("ope_trust", "shared"))
 
     @property
     def env_name(self) -> str:
@@ -144,6 +172,8 @@ class RunSettings:
             "max_steps": self.max_steps,
             "dataset_id": dataset_id,
             "fqe_kwargs": _plain(self.fqe),
+            # Recorded only where it is read, so runs of before it resume unchanged.
+            **({"trust_feature": self.trust_feature} if self.uses_support else {}),
         }
 
     def check_resume(self, recorded: Mapping[str, Any], dataset_id: str, where: Path) -> None:
