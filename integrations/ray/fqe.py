@@ -60,9 +60,10 @@ def shard_slices(
 def _shard(fqe: FQE, sl: slice) -> FQE:
     part = copy.copy(fqe)
     part.policies = list(fqe.policies[sl])
-    if not isinstance(fqe.stochastic, bool):
-        part.stochastic = list(fqe.stochastic)[sl]
-    part.progress = False
+    stochastic = fqe.config.stochastic
+    part.config = fqe.config.replace(
+        stochastic=stochastic if isinstance(stochastic, bool) else stochastic[sl], progress=False
+    )
     return part
 
 

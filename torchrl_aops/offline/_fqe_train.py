@@ -21,7 +21,7 @@ from ._fqe_config import (
 )
 from ._fqe_critic import critic_features, critic_forward, init_member_params, param_names
 
-__all__ = ["fit_batched"]
+__all__ = ["BatchedFit"]
 
 _MAX_HELDOUT = 4096  # held-out transitions scored per evaluation
 _CHUNK = 4096  # states per forward pass when scoring initial states
@@ -125,118 +125,225 @@ def _progress(show: bool, total: int):
         yield lambda n, msg="": bar.update(task, advance=n, description=f"FQE {msg}")
 
 
-def fit_batched(
-    cfg: FQEConfig,
-    trans,
-    data_act,
-    kind,
-    n_act,
-    acts_next,
-    acts_init,
-    init_obs,
-    *,
-    init_from,
-    init_index,
-) -> FQEResult:
-    """Train all `K * B` critics together; see :meth:`torchrl_aops.offline.fqe.FQE.fit`."""
-    if isinstance(init_from, FQEResult):
-        init_from = init_from.state_dict()
-    if init_from is not None and not isinstance(init_from, TensorDictBase):
-        raise TypeError(
-            "Expected `init_from` to be an FQEResult or its state_dict(), got "
-            f"{type(init_from).__name__}."
+class BatchedFit:
+    """One fit of all `K * B` critics together; see :meth:`torchrl_aops.offline.fqe.FQE.fit`.
+
+    The constructor prepares the normalised tensors, the random streams and
+    the critics; :meth:`run` trains (:meth:`train_step`, :meth:`evaluate`)
+    and returns the :class:`FQEResult`. Critic `c` belongs to policy `c // B`
+    (member `c % B`); its parameters are rows of the `(K * B, ...)` tensors.
+    """
+
+    def __init__(
+        self,
+        cfg: FQEConfig,
+        trans,
+        data_act: torch.Tensor,
+        kind: str,
+        n_act: int | None,
+        acts_next: list,
+        acts_init: list,
+        init_obs: torch.Tensor,
+        *,
+        init_from: FQEResult | TensorDictBase | None,
+        init_index,
+        progress: bool,
+    ) -> None:
+        if isinstance(init_from, FQEResult):
+            init_from = init_from.state_dict()
+        if init_from is not None and not isinstance(init_from, TensorDictBase):
+            raise TypeError(
+                "Expected `init_from` to be an FQEResult or its state_dict(), got "
+                f"{type(init_from).__name__}."
+            )
+        self.cfg, self.kind, self.n_act, self.progress = cfg, kind, n_act, progress
+        self.k, self.b, self.gamma = len(acts_next), cfg.num_bootstrap, cfg.gamma
+        self.c_total = self.k * self.b
+        self.device = cfg.device or trans.obs.device
+        self._prepare_data(trans, data_act, acts_next, acts_init, init_obs, init_from)
+        self._draw_streams()
+        self._init_critics(init_from, init_index)
+        self._init_tracking(trans)
+
+    # ------------------------------------------------------------------ setup
+    def _prepare_data(self, trans, data_act, acts_next, acts_init, init_obs, init_from) -> None:
+        """Normalised transitions, and the policies' actions as `(K, ...)` tensors."""
+        norm = _normalization(self.cfg, trans, data_act, self.kind, init_from)
+        if norm["obs_loc"].shape[0] != trans.obs.shape[1]:
+            raise ValueError(
+                f"Expected `init_from` normalisation for {trans.obs.shape[1]} observation "
+                f"features, got {norm['obs_loc'].shape[0]}."
+            )
+        self.norm, self.c = norm, float(norm["reward_scale"])
+        self._nd = norm.to(self.device)
+        self.n = trans.obs.shape[0]
+        self.obs, self.next_obs = self._obs_n(trans.obs), self._obs_n(trans.next_obs)
+        self.s0 = self._obs_n(init_obs)
+        self.reward = (trans.reward.to(self.device) * self.c).float()
+        self.notterm = (~trans.terminated).to(self.device).float()
+        if self.kind == "continuous":
+            self.act = self._act_n(data_act)
+            self.nxt = self._act_n(_stack_samples(acts_next, "next"))  # (K, N, M, A)
+            self.ini = self._act_n(_stack_samples(acts_init, "initial"))  # (K, S, M0, A)
+            self.in_dim, self.out_dim = self.obs.shape[1] + self.act.shape[1], 1
+        else:
+            self.act = data_act.to(self.device)
+            self.nxt = torch.stack([a.probs for a in acts_next], 0).to(self.device)  # (K, N, A)
+            self.ini = torch.stack([a.probs for a in acts_init], 0).to(self.device)  # (K, S, A)
+            self.in_dim, self.out_dim = self.obs.shape[1], self.n_act
+        self.pol_of = torch.arange(self.c_total, device=self.device) // self.b
+
+    def _draw_streams(self) -> None:
+        """Held-out split, minibatch indices, bootstrap weights, least-squares samples."""
+        cfg, n, b, device = self.cfg, self.n, self.b, self.device
+        g = torch.Generator().manual_seed(_seed(cfg.seed, _SPLIT))
+        perm = torch.randperm(n, generator=g)
+        self.n_val = int(round(cfg.holdout_fraction * n)) if n >= 20 else 0
+        self.val_idx = perm[: self.n_val][:_MAX_HELDOUT].to(device)
+        self.train_idx = perm[self.n_val :].to(device)
+        n_train = self.train_idx.shape[0]
+        g = torch.Generator().manual_seed(_seed(cfg.seed, _BATCHES))
+        self.batch_pos = torch.randint(n_train, (cfg.num_steps, cfg.batch_size), generator=g).to(
+            device
         )
-    k, b, gamma = len(acts_next), cfg.num_bootstrap, cfg.gamma
-    c_total = k * b
-    device = cfg.device or trans.obs.device
-    norm = _normalization(cfg, trans, data_act, kind, init_from)
-    if norm["obs_loc"].shape[0] != trans.obs.shape[1]:
-        raise ValueError(
-            f"Expected `init_from` normalisation for {trans.obs.shape[1]} observation features,"
-            f" got {norm['obs_loc'].shape[0]}."
+        if b == 1:
+            boot = torch.ones(1, n_train)
+        else:
+            boot = torch.empty(b, n_train)
+            for j in range(b):
+                gj = torch.Generator().manual_seed(_seed(cfg.seed, _BOOT, j))
+                if cfg.bootstrap_weights == "poisson":
+                    boot[j] = torch.poisson(torch.ones(n_train), generator=gj)
+                else:
+                    boot[j] = torch.empty(n_train).exponential_(generator=gj)
+        self.boot = boot.to(device)
+        g = torch.Generator().manual_seed(_seed(cfg.seed, _LSTD))
+        lstd_pos = torch.randperm(n_train, generator=g)[: cfg.lstd_samples].to(device)
+        self.lstd_idx = self.train_idx[lstd_pos]
+        self.lstd_w = self.boot[:, lstd_pos].repeat(self.k, 1)
+
+    def _init_critics(self, init_from, init_index) -> None:
+        """Online and target parameters, their blocks and the optimizer.
+
+        Blocks of critics keep activations cache-sized; each critic's gradient
+        is its own either way, so results do not depend on the block size.
+        Each block's parameters are leaf views of the full `(C, ...)` tensors,
+        so a block's backward writes its own gradients directly (no
+        slice-backward scatter into full-size zero gradients) and the
+        optimizer's in-place updates land in `params`.
+        """
+        level = float(self.reward.mean()) / (1 - self.gamma)
+        self.params, self.names = _init_params(
+            self.cfg, self.in_dim, self.out_dim, self.k, level, init_from, init_index, self.device
         )
-    c = float(norm["reward_scale"])
-    nd = norm.to(device)
+        self.target = [p.clone() for p in self.params]
+        block = self.cfg.critics_per_block or self.c_total
+        self.blocks = [
+            slice(c0, min(c0 + block, self.c_total)) for c0 in range(0, self.c_total, block)
+        ]
+        self.leaves = [[p[sl].requires_grad_() for p in self.params] for sl in self.blocks]
+        self.target_blocks = [[t[sl] for t in self.target] for sl in self.blocks]
+        flat_leaves = [p for blk in self.leaves for p in blk]
+        try:  # one fused kernel for all parameters; falls back where unsupported
+            self.opt = torch.optim.Adam(flat_leaves, lr=self.cfg.lr, fused=True)
+        except (RuntimeError, TypeError):
+            self.opt = torch.optim.Adam(flat_leaves, lr=self.cfg.lr, foreach=True)
+        self.final = [p.detach().clone() for p in self.params]
 
-    def obs_n(x):
-        return ((x.to(device) - nd["obs_loc"]) / nd["obs_scale"]).float()
+    def _init_tracking(self, trans) -> None:
+        """The value range, and each policy's training state."""
+        cfg, k, c = self.cfg, self.k, self.c
+        self.lo, self.hi = _value_range(trans.reward, trans.terminated, self.gamma)
+        lo, hi = self.lo, self.hi
+        self.width = (hi - lo) if hi > lo else max(abs(hi), 1.0)
+        self.lo_n = (lo - cfg.divergence_slack * self.width) * c
+        self.hi_n = (hi + cfg.divergence_slack * self.width) * c
+        self.active = [True] * k
+        self.steps = [cfg.num_steps] * k
+        self.reason = ["trained for all num_steps"] * k
+        self.diverged: list[str | None] = [None] * k
+        self.td_rms = torch.full((k,), float("nan"))
+        self.history: list[list[float]] = [[] for _ in range(k)]  # initial-state value (normalised)
+        self.tol_n = cfg.early_stopping_tol * self.width * c
+        self.min_steps = cfg.resolved_min_steps
 
-    def act_n(x):
-        return ((x.to(device) - nd["act_loc"]) / nd["act_scale"]).float()
+    # ------------------------------------------------------------------ tensors
+    def _obs_n(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x.to(self.device) - self._nd["obs_loc"]) / self._nd["obs_scale"]).float()
 
-    n = trans.obs.shape[0]
-    obs, next_obs = obs_n(trans.obs), obs_n(trans.next_obs)
-    s0 = obs_n(init_obs)
-    reward = (trans.reward.to(device) * c).float()
-    notterm = (~trans.terminated).to(device).float()
-    if kind == "continuous":
-        act = act_n(data_act)
-        nxt = act_n(_stack_samples(acts_next, "next"))  # (K, N, M, A)
-        ini = act_n(_stack_samples(acts_init, "initial"))  # (K, S, M0, A)
-        in_dim, out_dim = obs.shape[1] + act.shape[1], 1
-    else:
-        act = data_act.to(device)
-        nxt = torch.stack([a.probs for a in acts_next], 0).to(device)  # (K, N, A)
-        ini = torch.stack([a.probs for a in acts_init], 0).to(device)  # (K, S, A)
-        in_dim, out_dim = obs.shape[1], n_act
+    def _act_n(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x.to(self.device) - self._nd["act_loc"]) / self._nd["act_scale"]).float()
 
-    def expand_k(t):  # (K, ...) -> (K*B, ...), critic index = policy * B + member
-        return t.unsqueeze(1).expand(k, b, *t.shape[1:]).reshape(c_total, *t.shape[1:])
+    def _expand_k(self, t: torch.Tensor) -> torch.Tensor:
+        """`(K, ...) -> (K*B, ...)`, critic index = policy * B + member."""
+        k, b = self.k, self.b
+        return t.unsqueeze(1).expand(k, b, *t.shape[1:]).reshape(self.c_total, *t.shape[1:])
 
-    pol_of = torch.arange(c_total, device=device) // b  # policy of each critic
+    def _select(self, pol_acts: torch.Tensor, sl: slice | None) -> torch.Tensor:
+        """`(K, n, ...) -> (critics in sl, n, ...)`."""
+        return self._expand_k(pol_acts) if sl is None else pol_acts[self.pol_of[sl]]
 
-    def select(pol_acts, sl):  # (K, n, ...) -> (critics in sl, n, ...)
-        return expand_k(pol_acts) if sl is None else pol_acts[pol_of[sl]]
+    def _q_data(self, params, idx: torch.Tensor) -> torch.Tensor:
+        """Q of the dataset's own state-action pairs `idx`, `(C, n)`."""
+        if self.kind == "continuous":
+            return critic_forward(params, torch.cat([self.obs[idx], self.act[idx]], -1))[..., 0]
+        q = critic_forward(params, self.obs[idx])  # (C, n, A)
+        return q.gather(-1, self.act[idx].view(1, -1, 1).expand(q.shape[0], -1, 1))[..., 0]
 
-    def q_data(params, idx):
-        if kind == "continuous":
-            return critic_forward(params, torch.cat([obs[idx], act[idx]], -1))[..., 0]
-        q = critic_forward(params, obs[idx])  # (C, n, A)
-        return q.gather(-1, act[idx].view(1, -1, 1).expand(q.shape[0], -1, 1))[..., 0]
-
-    def q_policy(params, states, pol_acts, sl=None, sel=None):
+    def _q_policy(self, params, states, pol_acts, sl=None, sel=None) -> torch.Tensor:
         """E_{a ~ pi} Q(s, a): states `(n, D)`, pol_acts `(K, n, M, A)` or `(K, n, A)`.
 
-        `sel`, if given, is the critics' own actions, `select(pol_acts, sl)`.
+        `sel`, if given, is the critics' own actions, `_select(pol_acts, sl)`.
         """
         if sel is None:
-            sel = select(pol_acts, sl)
-        if kind == "continuous":
+            sel = self._select(pol_acts, sl)
+        if self.kind == "continuous":
             cc, nn_, m, _ = sel.shape
             x = torch.cat([states[None, :, None, :].expand(cc, nn_, m, -1), sel], -1)
             return critic_forward(params, x.reshape(cc, nn_ * m, -1)).reshape(cc, nn_, m).mean(-1)
         return (critic_forward(params, states) * sel).sum(-1)
 
-    def td_targets(params, idx, sl=None, sel=None, states=None):
+    def _td_targets(self, params, idx, sl=None, sel=None, states=None) -> torch.Tensor:
         with torch.no_grad():
             # A next value outside what the rewards allow is an extrapolation error:
             # clipping it keeps overestimates from compounding through the bootstrap.
-            states = next_obs[idx] if states is None else states
-            pol = None if sel is not None else nxt[:, idx]
-            q_next = q_policy(params, states, pol, sl, sel).clamp(lo * c, hi * c)
-            return reward[idx] + gamma * notterm[idx] * q_next
+            states = self.next_obs[idx] if states is None else states
+            pol = None if sel is not None else self.nxt[:, idx]
+            q_next = self._q_policy(params, states, pol, sl, sel).clamp(
+                self.lo * self.c, self.hi * self.c
+            )
+            return self.reward[idx] + self.gamma * self.notterm[idx] * q_next
 
-    def features(params, x):
+    def _elementwise_loss(self, delta: torch.Tensor) -> torch.Tensor:
+        if self.cfg.loss == "l2":
+            return 0.5 * delta.square()
+        return torch.nn.functional.huber_loss(
+            delta, torch.zeros_like(delta), reduction="none", delta=self.cfg.huber_delta
+        )
+
+    # ------------------------------------------------------------------ LSTD-Q head
+    def _features(self, params, x: torch.Tensor) -> torch.Tensor:
         h = critic_features(params, x)
-        h = h.expand(c_total, *h.shape[-2:]) if h.dim() == 2 else h
+        h = h.expand(self.c_total, *h.shape[-2:]) if h.dim() == 2 else h
         return torch.cat([h, torch.ones_like(h[..., :1])], -1)  # (C, n, H + 1)
 
-    def lstd_features(params, idx):
+    def _lstd_features(self, params, idx) -> tuple[torch.Tensor, torch.Tensor]:
         """`Phi` of the data pairs and `Phi'` of the policy's next pairs, `(C, n, dim)`."""
-        if kind == "continuous":
-            phi = features(params, torch.cat([obs[idx], act[idx]], -1))
-            pa = nxt[:, idx]  # (K, n, M, A)
+        obs, next_obs = self.obs[idx], self.next_obs[idx]
+        if self.kind == "continuous":
+            phi = self._features(params, torch.cat([obs, self.act[idx]], -1))
+            pa = self.nxt[:, idx]  # (K, n, M, A)
             kk, nn_, m, _ = pa.shape
-            x = torch.cat([next_obs[idx][None, :, None, :].expand(kk, nn_, m, -1), pa], -1)
-            phi2 = features(params, expand_k(x.reshape(kk, nn_ * m, -1)))
-            return phi, phi2.reshape(c_total, nn_, m, -1).mean(2)
-        hs, hs2 = features(params, obs[idx]), features(params, next_obs[idx])
-        onehot = torch.nn.functional.one_hot(act[idx], n_act).float()
+            x = torch.cat([next_obs[None, :, None, :].expand(kk, nn_, m, -1), pa], -1)
+            phi2 = self._features(params, self._expand_k(x.reshape(kk, nn_ * m, -1)))
+            return phi, phi2.reshape(self.c_total, nn_, m, -1).mean(2)
+        hs, hs2 = self._features(params, obs), self._features(params, next_obs)
+        onehot = torch.nn.functional.one_hot(self.act[idx], self.n_act).float()
         phi = (hs.unsqueeze(-1) * onehot[None, :, None, :]).flatten(-2)
-        phi2 = (hs2.unsqueeze(-1) * expand_k(nxt[:, idx]).unsqueeze(-2)).flatten(-2)
+        phi2 = (hs2.unsqueeze(-1) * self._expand_k(self.nxt[:, idx]).unsqueeze(-2)).flatten(-2)
         return phi, phi2
 
-    def lstd_head(params, lstd_idx, lstd_w):
+    def _lstd_head(self, params) -> tuple[torch.Tensor, torch.Tensor]:
         """Least-squares TD fixed point of each critic's last layer given its features.
 
         Solves `Phi^T W (Phi - gamma (1 - terminated) Phi'_pi) theta = Phi^T W r`
@@ -244,9 +351,11 @@ def fit_batched(
         at once. Critics whose solution is not finite or leaves the possible
         value range keep their head. Returns the new last-layer weight and bias.
         """
+        cfg, c_total, device = self.cfg, self.c_total, self.device
+        lstd_idx, lstd_w = self.lstd_idx, self.lstd_w
         with torch.no_grad():
-            dim = ((cfg.hidden_sizes[-1] if cfg.hidden_sizes else in_dim) + 1) * (
-                1 if kind == "continuous" else n_act
+            dim = ((cfg.hidden_sizes[-1] if cfg.hidden_sizes else self.in_dim) + 1) * (
+                1 if self.kind == "continuous" else self.n_act
             )
             a_mat = torch.zeros(c_total, dim, dim, device=device)
             rhs = torch.zeros(c_total, dim, device=device)
@@ -254,106 +363,95 @@ def fit_batched(
             total = lstd_idx.shape[0]
             for j in range(0, total, _LSTD_CHUNK):  # accumulate to bound memory
                 idx, wj = lstd_idx[j : j + _LSTD_CHUNK], lstd_w[:, j : j + _LSTD_CHUNK] / total
-                phi, phi2 = lstd_features(params, idx)
+                phi, phi2 = self._lstd_features(params, idx)
                 wphi = phi * wj.unsqueeze(-1)
-                a_mat += torch.einsum("cni,cnj->cij", wphi, phi - gamma * notterm[idx, None] * phi2)
-                rhs += torch.einsum("cni,n->ci", wphi, reward[idx])
+                a_mat += torch.einsum(
+                    "cni,cnj->cij", wphi, phi - self.gamma * self.notterm[idx, None] * phi2
+                )
+                rhs += torch.einsum("cni,n->ci", wphi, self.reward[idx])
                 gram += torch.einsum("cni,cni->c", wphi, phi) / dim
             eye = torch.eye(dim, device=device)
             a_mat = a_mat + (cfg.lstd_ridge * gram.clamp_min(1e-8))[:, None, None] * eye
             theta, info = torch.linalg.solve_ex(a_mat.double(), rhs.double())
             theta = theta.float()
-            phi, _ = lstd_features(params, lstd_idx[:_LSTD_CHUNK])
+            phi, _ = self._lstd_features(params, lstd_idx[:_LSTD_CHUNK])
             q = torch.einsum("cni,ci->cn", phi, theta)
             ok = (info == 0) & torch.isfinite(theta).all(-1)
-            ok &= torch.isfinite(q).all(-1) & (q.amin(-1) >= lo_n) & (q.amax(-1) <= hi_n)
+            ok &= torch.isfinite(q).all(-1) & (q.amin(-1) >= self.lo_n) & (q.amax(-1) <= self.hi_n)
             w_old, b_old = params[-2].detach(), params[-1].detach()
-            theta = theta.view(c_total, -1, out_dim)
+            theta = theta.view(c_total, -1, self.out_dim)
             w_new = torch.where(ok[:, None, None], theta[:, :-1], w_old)
             b_new = torch.where(ok[:, None, None], theta[:, -1:], b_old)
             return w_new, b_new
 
-    def elementwise_loss(delta):
-        if cfg.loss == "l2":
-            return 0.5 * delta.square()
-        return torch.nn.functional.huber_loss(
-            delta, torch.zeros_like(delta), reduction="none", delta=cfg.huber_delta
-        )
+    # ------------------------------------------------------------------ training
+    def run(self) -> FQEResult:
+        """Train until every policy stopped or `num_steps` ran; the values and messages."""
+        cfg = self.cfg
+        with _progress(self.progress, cfg.num_steps) as advance:
+            for step in range(cfg.num_steps):
+                self.train_step(step)
+                if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.num_steps:
+                    self.evaluate(step + 1)
+                    advance(cfg.eval_every, f"{sum(self.active)}/{self.k} policies training")
+                    if not any(self.active):
+                        break
+        for i in range(self.k):
+            if self.active[i]:
+                self._freeze(i, cfg.num_steps, self.reason[i])
+        if cfg.lstd_every:
+            self.final[-2], self.final[-1] = self._lstd_head(self.final)
+        return self._result()
 
-    # ----------------------------------------------------------- random streams
-    g = torch.Generator().manual_seed(_seed(cfg.seed, _SPLIT))
-    perm = torch.randperm(n, generator=g)
-    n_val = int(round(cfg.holdout_fraction * n)) if n >= 20 else 0
-    val_idx, train_idx = perm[:n_val][:_MAX_HELDOUT].to(device), perm[n_val:].to(device)
-    n_train = train_idx.shape[0]
-    g = torch.Generator().manual_seed(_seed(cfg.seed, _BATCHES))
-    batch_pos = torch.randint(n_train, (cfg.num_steps, cfg.batch_size), generator=g).to(device)
-    if b == 1:
-        boot = torch.ones(1, n_train)
-    else:
-        boot = torch.empty(b, n_train)
-        for j in range(b):
-            gj = torch.Generator().manual_seed(_seed(cfg.seed, _BOOT, j))
-            if cfg.bootstrap_weights == "poisson":
-                boot[j] = torch.poisson(torch.ones(n_train), generator=gj)
+    def train_step(self, step: int) -> None:
+        """One optimizer step of every critic on minibatch `step`, then the target update."""
+        cfg, k = self.cfg, self.k
+        idx = self.train_idx[self.batch_pos[step]]
+        w = self.boot[:, self.batch_pos[step]].repeat(k, 1)  # (C, batch), member j's weights
+        self.opt.zero_grad(set_to_none=True)
+        # Gathered once per step, shared by the blocks: each critic's next actions.
+        nxt_c, nobs = self._expand_k(self.nxt[:, idx]), self.next_obs[idx]
+        for sl, blk, tgt in zip(self.blocks, self.leaves, self.target_blocks, strict=True):
+            y = self._td_targets(tgt, idx, sl, sel=nxt_c[sl], states=nobs)
+            delta = self._q_data(blk, idx) - y
+            (w[sl] * self._elementwise_loss(delta)).mean(-1).sum().backward()
+        self.opt.step()
+        with torch.no_grad():
+            if cfg.target_update == "hard":
+                if (step + 1) % cfg.hard_update_period == 0:
+                    torch._foreach_copy_(self.target, self.params)
             else:
-                boot[j] = torch.empty(n_train).exponential_(generator=gj)
-    boot = boot.to(device)
+                torch._foreach_lerp_(self.target, self.params, cfg.tau)
+        if cfg.lstd_every and (step + 1) % cfg.lstd_every == 0 and step + 1 < cfg.num_steps:
+            w_new, b_new = self._lstd_head(self.params)
+            with torch.no_grad():
+                for dst in (self.params, self.target):
+                    dst[-2].copy_(w_new)
+                    dst[-1].copy_(b_new)
 
-    g = torch.Generator().manual_seed(_seed(cfg.seed, _LSTD))
-    lstd_pos = torch.randperm(n_train, generator=g)[: cfg.lstd_samples].to(device)
-    lstd_idx, lstd_w = train_idx[lstd_pos], boot[:, lstd_pos].repeat(k, 1)
-
-    level = float(reward.mean()) / (1 - gamma)
-    params, names = _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device)
-    target = [p.clone() for p in params]
-    # Blocks of critics keep activations cache-sized; each critic's gradient is its own
-    # either way, so results do not depend on the block size. Each block's parameters are
-    # leaf views of the full `(C, ...)` tensors, so a block's backward writes its own
-    # gradients directly (no slice-backward scatter into full-size zero gradients) and
-    # the optimizer's in-place updates land in `params`.
-    block = cfg.critics_per_block or c_total
-    blocks = [slice(c0, min(c0 + block, c_total)) for c0 in range(0, c_total, block)]
-    leaves = [[p[sl].requires_grad_() for p in params] for sl in blocks]
-    target_blocks = [[t[sl] for t in target] for sl in blocks]
-    flat_leaves = [p for blk in leaves for p in blk]
-    try:  # one fused kernel for all parameters; falls back where unsupported
-        opt = torch.optim.Adam(flat_leaves, lr=cfg.lr, fused=True)
-    except (RuntimeError, TypeError):
-        opt = torch.optim.Adam(flat_leaves, lr=cfg.lr, foreach=True)
-    final = [p.detach().clone() for p in params]
-
-    lo, hi = _value_range(trans.reward, trans.terminated, gamma)
-    width = (hi - lo) if hi > lo else max(abs(hi), 1.0)
-    lo_n, hi_n = (lo - cfg.divergence_slack * width) * c, (hi + cfg.divergence_slack * width) * c
-
-    active = [True] * k
-    steps = [cfg.num_steps] * k
-    reason = ["trained for all num_steps"] * k
-    diverged = [None] * k
-    td_rms = torch.full((k,), float("nan"))
-
-    def freeze(i, step, why):
-        active[i] = False
-        steps[i] = step
-        reason[i] = why
-        sl = slice(i * b, (i + 1) * b)
-        for f, p in zip(final, params, strict=True):
+    def _freeze(self, i: int, step: int, why: str) -> None:
+        """Stop training policy `i`: keep its critics as they are now."""
+        self.active[i] = False
+        self.steps[i] = step
+        self.reason[i] = why
+        sl = slice(i * self.b, (i + 1) * self.b)
+        for f, p in zip(self.final, self.params, strict=True):
             f[sl] = p.detach()[sl]
 
-    history = [[] for _ in range(k)]  # initial-state value (normalised) at each evaluation
-    tol_n = cfg.early_stopping_tol * width * c
-    min_steps = cfg.min_steps
+    def _init_values(self, prm) -> torch.Tensor:
+        """`(K, B)` initial-state values (normalised), block by block.
 
-    # Evaluations run block by block too: K * B critics' activations on the held-out
-    # set at once would be the largest allocation of the fit (GBs at K = 100).
-    def init_values(prm):
+        Evaluations run block by block too: K * B critics' activations on the
+        held-out set at once would be the largest allocation of the fit (GBs
+        at K = 100).
+        """
+        s0, ini = self.s0, self.ini
         with torch.no_grad():
             return torch.cat(
                 [
                     torch.cat(
                         [
-                            q_policy(
+                            self._q_policy(
                                 [p[sl] for p in prm], s0[j : j + _CHUNK], ini[:, j : j + _CHUNK], sl
                             )
                             for j in range(0, len(s0), _CHUNK)
@@ -362,129 +460,108 @@ def fit_batched(
                     )
                     .double()
                     .mean(-1)
-                    for sl in blocks
+                    for sl in self.blocks
                 ]
-            ).view(k, b)
+            ).view(self.k, self.b)
 
-    def evaluate(step):
+    def _heldout(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(K, B)` mean squared held-out TD error and mean held-out Q."""
+        k, b, val_idx, blocks = self.k, self.b, self.val_idx, self.blocks
         with torch.no_grad():
-            v0 = init_values(params).mean(-1)
-            if n_val > 0:
-                q = torch.cat([q_data([p[sl] for p in params], val_idx) for sl in blocks])
-                y = [td_targets([t[sl] for t in target], val_idx, sl) for sl in blocks]
-                delta = torch.cat(y) - q
-                msq = delta.square().mean(-1).view(k, b)
-                qmean = q.mean(-1).view(k, b)
-        for i in range(k):
-            if not active[i]:
+            q = torch.cat([self._q_data([p[sl] for p in self.params], val_idx) for sl in blocks])
+            y = [self._td_targets([t[sl] for t in self.target], val_idx, sl) for sl in blocks]
+            delta = torch.cat(y) - q
+            return delta.square().mean(-1).view(k, b), q.mean(-1).view(k, b)
+
+    def evaluate(self, step: int) -> None:
+        """Flag diverged policies, record values, and stop the converged ones."""
+        cfg, c = self.cfg, self.c
+        v0 = self._init_values(self.params).mean(-1)
+        if self.n_val > 0:
+            msq, qmean = self._heldout()
+        for i in range(self.k):
+            if not self.active[i]:
                 continue
-            if n_val > 0:
+            if self.n_val > 0:
                 bad = ~torch.isfinite(msq[i]) | ~torch.isfinite(qmean[i])
-                bad |= (qmean[i] < lo_n) | (qmean[i] > hi_n)
+                bad |= (qmean[i] < self.lo_n) | (qmean[i] > self.hi_n)
                 if bad.any():
-                    diverged[i] = (
+                    self.diverged[i] = (
                         f"held-out mean Q {qmean[i].max().item() / c:.4g} (or nan) left the "
-                        f"possible range [{lo:.4g}, {hi:.4g}] at step {step}"
+                        f"possible range [{self.lo:.4g}, {self.hi:.4g}] at step {step}"
                     )
-                    freeze(i, step, "diverged")
+                    self._freeze(i, step, "diverged")
                     continue
-                td_rms[i] = float(msq[i].mean()) ** 0.5 / c
-            history[i].append(float(v0[i]))
-            last = history[i][-(cfg.patience + 1) :]
+                self.td_rms[i] = float(msq[i].mean()) ** 0.5 / c
+            self.history[i].append(float(v0[i]))
+            last = self.history[i][-(cfg.patience + 1) :]
             if (
                 cfg.early_stopping
-                and step >= min_steps
+                and step >= self.min_steps
                 and len(last) == cfg.patience + 1
-                and max(last) - min(last) <= tol_n
+                and max(last) - min(last) <= self.tol_n
             ):
-                freeze(i, step, "early stopped: initial-state value converged")
+                self._freeze(i, step, "early stopped: initial-state value converged")
 
-    hard = cfg.target_update == "hard"
-    with _progress(cfg.progress, cfg.num_steps) as advance:
-        for step in range(cfg.num_steps):
-            idx = train_idx[batch_pos[step]]
-            w = boot[:, batch_pos[step]].repeat(k, 1)  # (C, batch), member j's weights
-            opt.zero_grad(set_to_none=True)
-            # Gathered once per step, shared by the blocks: each critic's next actions.
-            nxt_c, nobs = expand_k(nxt[:, idx]), next_obs[idx]
-            for sl, blk, tgt in zip(blocks, leaves, target_blocks, strict=True):
-                y = td_targets(tgt, idx, sl, sel=nxt_c[sl], states=nobs)
-                delta = q_data(blk, idx) - y
-                (w[sl] * elementwise_loss(delta)).mean(-1).sum().backward()
-            opt.step()
-            with torch.no_grad():
-                if hard:
-                    if (step + 1) % cfg.hard_update_period == 0:
-                        torch._foreach_copy_(target, params)
-                else:
-                    torch._foreach_lerp_(target, params, cfg.tau)
-            if cfg.lstd_every and (step + 1) % cfg.lstd_every == 0 and step + 1 < cfg.num_steps:
-                w_new, b_new = lstd_head(params, lstd_idx, lstd_w)
-                with torch.no_grad():
-                    for dst in (params, target):
-                        dst[-2].copy_(w_new)
-                        dst[-1].copy_(b_new)
-            if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.num_steps:
-                evaluate(step + 1)
-                advance(cfg.eval_every, f"{sum(active)}/{k} policies training")
-                if not any(active):
-                    break
-    for i in range(k):
-        if active[i]:
-            freeze(i, cfg.num_steps, reason[i])
-
-    if cfg.lstd_every:
-        final[-2], final[-1] = lstd_head(final, lstd_idx, lstd_w)
-    member = (init_values(final) / c).cpu()
-    value, stderr = member.mean(-1), member.std(-1) if b > 1 else torch.full((k,), float("nan"))
-    flags = torch.zeros(k, dtype=torch.bool)
-    messages = []
-    for i in range(k):
-        m = member[i]
-        if diverged[i] is None and (~torch.isfinite(m) | (m * c < lo_n) | (m * c > hi_n)).any():
-            diverged[i] = (
-                f"initial-state value {m.max().item():.4g} (or nan) is outside the "
-                f"possible range [{lo:.4g}, {hi:.4g}]"
+    # ------------------------------------------------------------------ result
+    def _result(self) -> FQEResult:
+        k, b, c = self.k, self.b, self.c
+        member = (self._init_values(self.final) / c).cpu()
+        value, stderr = member.mean(-1), member.std(-1) if b > 1 else torch.full((k,), float("nan"))
+        flags = torch.zeros(k, dtype=torch.bool)
+        messages = []
+        for i in range(k):
+            m = member[i]
+            if (
+                self.diverged[i] is None
+                and (~torch.isfinite(m) | (m * c < self.lo_n) | (m * c > self.hi_n)).any()
+            ):
+                self.diverged[i] = (
+                    f"initial-state value {m.max().item():.4g} (or nan) is outside the "
+                    f"possible range [{self.lo:.4g}, {self.hi:.4g}]"
+                )
+            if self.diverged[i] is not None:
+                flags[i] = True
+                value[i] = stderr[i] = float("nan")
+            messages.append(self._message(i, value[i].item(), stderr[i].item()))
+        if flags.any():
+            bad = flags.nonzero().flatten().tolist()
+            warnings.warn(
+                f"FQE diverged for policies {bad}; their value is nan. "
+                + " ".join(messages[i] for i in bad),
+                FQEDivergenceWarning,
+                stacklevel=4,
             )
-        if diverged[i] is not None:
-            flags[i] = True
-            value[i] = stderr[i] = float("nan")
-            messages.append(
-                f"policy {i}: diverged, {diverged[i]} (slack {cfg.divergence_slack:.0%}); value "
-                "set to nan. Try a lower `lr`, a smaller `tau` or `target_update='hard'`, or "
-                "more data covering this policy's actions."
-            )
-        else:
-            messages.append(
-                f"policy {i}: value {value[i].item():.4g} +- {stderr[i].item():.2g} after "
-                f"{steps[i]} steps ({reason[i]})."
-            )
-    if flags.any():
-        bad = flags.nonzero().flatten().tolist()
-        warnings.warn(
-            f"FQE diverged for policies {bad}; their value is nan. "
-            + " ".join(messages[i] for i in bad),
-            FQEDivergenceWarning,
-            stacklevel=3,
+        critic = TensorDict(
+            {
+                n_: f.detach().reshape(k, b, *f.shape[1:]).cpu()
+                for n_, f in zip(self.names, self.final, strict=True)
+            },
+            batch_size=[k, b],
         )
-    critic = TensorDict(
-        {
-            n_: f.detach().reshape(k, b, *f.shape[1:]).cpu()
-            for n_, f in zip(names, final, strict=True)
-        },
-        batch_size=[k, b],
-    )
-    return FQEResult(
-        value=value.float(),
-        stderr=stderr.float(),
-        diverged=flags,
-        messages=messages,
-        member_values=member.float(),
-        num_steps=torch.tensor(steps),
-        td_error=td_rms,
-        critic=critic,
-        normalization=norm.cpu(),
-    )
+        return FQEResult(
+            value=value.float(),
+            stderr=stderr.float(),
+            diverged=flags,
+            messages=messages,
+            member_values=member.float(),
+            num_steps=torch.tensor(self.steps),
+            td_error=self.td_rms,
+            critic=critic,
+            normalization=self.norm.cpu(),
+        )
+
+    def _message(self, i: int, value: float, stderr: float) -> str:
+        if self.diverged[i] is not None:
+            return (
+                f"policy {i}: diverged, {self.diverged[i]} (slack {self.cfg.divergence_slack:.0%});"
+                " value set to nan. Try a lower `lr`, a smaller `tau` or `target_update='hard'`, "
+                "or more data covering this policy's actions."
+            )
+        return (
+            f"policy {i}: value {value:.4g} +- {stderr:.2g} after "
+            f"{self.steps[i]} steps ({self.reason[i]})."
+        )
 
 
 def _value_range(reward: torch.Tensor, terminated: torch.Tensor, gamma: float):
