@@ -20,6 +20,7 @@ _compat.install()  # the 0.1 module paths, a lazy finder (no import happens here
 _LAZY: dict[str, str] = {
     "PolicyFingerprint": "offline.fingerprint",
     "FQE": "offline.fqe",
+    "FQEConfig": "offline.fqe",
     "FQEDivergenceWarning": "offline.fqe",
     "FQEResult": "offline.fqe",
     "expected_improvement": "selection.acquisition",
@@ -55,6 +56,7 @@ _LAZY: dict[str, str] = {
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .offline.fingerprint import PolicyFingerprint as PolicyFingerprint
     from .offline.fqe import FQE as FQE
+    from .offline.fqe import FQEConfig as FQEConfig
     from .offline.fqe import FQEDivergenceWarning as FQEDivergenceWarning
     from .offline.fqe import FQEResult as FQEResult
     from .selection.acquisition import expected_improvement as expected_improvement
@@ -94,6 +96,7 @@ __all__ = sorted(
         "CheckpointSkippedWarning",
         "EpisodeResult",
         "FQE",
+        "FQEConfig",
         "FQEDivergenceWarning",
         "FQEResult",
         "Observation",

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -13,7 +15,7 @@ from torchrl.data import Bounded, LazyTensorStorage, OneHot, ReplayBuffer
 from torchrl.data import Categorical as CategoricalSpec
 from torchrl.modules import OneHotCategorical, ProbabilisticActor
 
-from torchrl_aops.offline.fqe import FQE, FQEDivergenceWarning, FQEResult
+from torchrl_aops.offline.fqe import FQE, FQEConfig, FQEDivergenceWarning, FQEResult
 
 torch.set_num_threads(1)
 
@@ -227,6 +229,104 @@ def test_replay_buffer_input_matches_tensordict_and_step_count_initial_states():
     from_td = FQE([linear_policy(0.5)], gamma=0.8, **kw).fit(data)
     assert torch.equal(from_rb.value, from_td.value)
     assert from_rb.stderr.isnan().all()  # B == 1: no ensemble spread
+
+
+# --------------------------------------------------------------------------- settings
+def test_config_holds_the_defaults_and_keywords_override_it():
+    policy = linear_policy(0.5)
+    assert FQE([policy]).config == FQEConfig()
+    fqe = FQE([policy], FQEConfig(num_steps=10, hidden_sizes=[8]), lr=0.1, gamma=0.5)
+    assert (fqe.config.num_steps, fqe.config.hidden_sizes, fqe.config.lr) == (10, (8,), 0.1)
+    assert fqe.gamma == 0.5 and fqe.num_steps == 10  # settings read as attributes
+    fqe.num_steps = 20  # assigning one replaces the config by a checked copy
+    assert fqe.config == FQEConfig(num_steps=20, hidden_sizes=(8,), lr=0.1, gamma=0.5)
+    with pytest.raises(ValueError, match="Expected `num_steps` to be an integer >= 1, got 0"):
+        fqe.num_steps = 0
+    assert fqe.config.num_steps == 20  # a refused assignment changes nothing
+    with pytest.raises(TypeError, match=r"unknown FQE setting\(s\) \['num_step'\].*num_steps"):
+        FQE([policy], num_step=10)
+    with pytest.raises(TypeError, match="Expected `config` to be an FQEConfig or None, got str"):
+        FQE([policy], "fast")
+    with pytest.warns(DeprecationWarning, match="by position is deprecated"):
+        assert FQE([policy], 0.9).gamma == 0.9
+
+
+@pytest.mark.parametrize(
+    ("settings", "error", "message"),
+    [
+        ({"gamma": 1.0}, ValueError, r"Expected `gamma` in \[0, 1\), got 1.0"),
+        ({"tau": 0}, ValueError, r"Expected `tau` in \(0, 1\], got 0.0"),
+        ({"lr": -1}, ValueError, "Expected `lr` to be a positive finite number, got -1.0"),
+        ({"batch_size": 2.5}, ValueError, "Expected `batch_size` to be an integer >= 1, got 2.5"),
+        ({"lstd_every": -1}, ValueError, "Expected `lstd_every` to be an integer >= 0, got -1"),
+        ({"critics_per_block": 0}, ValueError, "`critics_per_block` to be None or an integer"),
+        ({"loss": "l1"}, ValueError, r"Expected `loss` in \('huber', 'l2'\), got 'l1'"),
+        ({"action_space": "box"}, ValueError, "Expected `action_space` in"),
+        ({"hidden_sizes": (64, 0)}, ValueError, r"`hidden_sizes` of integers >= 1, got \(64, 0\)"),
+        ({"hidden_sizes": 64}, TypeError, "`hidden_sizes` to be a sequence of layer widths"),
+        ({"early_stopping": 1}, TypeError, "Expected `early_stopping` to be True or False, got 1"),
+        ({"stochastic": [True, "no"]}, TypeError, "`stochastic` to be a bool or one bool per"),
+        ({"huber_delta": 0}, ValueError, "Expected `huber_delta` to be a finite number > 0"),
+        ({"device": "tpu:x"}, ValueError, "Expected `device` to be None, a torch.device"),
+    ],
+)
+def test_config_refuses_bad_settings_naming_them(settings, error, message):
+    with pytest.raises(error, match=message):
+        FQEConfig(**settings)
+    with pytest.raises(error, match=message):
+        FQE([linear_policy(0.5)], **settings)
+
+
+def test_config_from_key_value_strings_and_its_dict_form():
+    parsed = FQEConfig.parse_options(
+        [
+            "num_steps=500",
+            "hidden_sizes=[32, 32]",
+            "target_update=hard",
+            "early_stopping=no",
+            "min_steps=null",
+            "lr = 1e-2",
+            "stochastic=[true, false]",
+        ]
+    )
+    assert parsed == {
+        "num_steps": 500,
+        "hidden_sizes": (32, 32),
+        "target_update": "hard",
+        "early_stopping": False,
+        "min_steps": None,
+        "lr": 0.01,
+        "stochastic": (True, False),
+    }
+    cfg = FQEConfig.from_options(["num_steps=500", "device=cpu"], gamma=0.9)
+    assert cfg == FQEConfig(num_steps=500, device=torch.device("cpu"), gamma=0.9)
+    with pytest.raises(ValueError, match="Expected KEY=VALUE .*got 'oops'"):
+        FQEConfig.parse_options(["oops"])
+    with pytest.raises(ValueError, match="got 'steps'; the settings are: gamma, num_steps, "):
+        FQEConfig.parse_options(["steps=5"])
+    with pytest.raises(ValueError, match="Expected `num_steps` to be an integer >= 1, got 0"):
+        FQEConfig.from_options(["num_steps=0"])
+    # The dict form: JSON-ready, complete, and it builds the same config back.
+    full = cfg.to_dict()
+    assert list(full) == list(FQEConfig.field_names()) and full["device"] == "cpu"
+    assert FQEConfig(**full) == cfg and json.loads(json.dumps(full)) == full
+    assert cfg.to_dict(changed_only=True) == {"gamma": 0.9, "num_steps": 500, "device": "cpu"}
+    assert FQEConfig(num_steps=6000, hidden_sizes=[128, 128]).to_dict(changed_only=True) == {}
+
+
+def test_resolved_min_steps_spans_the_horizon():
+    assert FQEConfig().resolved_min_steps == 500  # 1 / (0.2 * 0.01)
+    assert FQEConfig(target_update="hard", num_steps=100_000).resolved_min_steps == 20_000
+    assert FQEConfig(num_steps=300).resolved_min_steps == 300
+    assert FQEConfig(min_steps=7).resolved_min_steps == 7
+
+
+def test_a_config_and_its_keywords_fit_the_same_values():
+    kw = dict(num_steps=60, hidden_sizes=(16,), num_bootstrap=2, progress=False, gamma=0.8)
+    data, policies = lqr_data(n=300), [linear_policy(k) for k in KAPPAS[:2]]
+    by_name = FQE(policies, **kw).fit(data, initial_states=S0)
+    by_config = FQE(policies, FQEConfig(**kw)).fit(data, initial_states=S0)
+    assert torch.equal(by_name.member_values, by_config.member_values)
 
 
 # --------------------------------------------------------------------------- errors

@@ -242,3 +242,27 @@ def _plain_state(out):
     state = read_state(out / "state.db")
     d = state.pop("distances")
     return {**state, "distances": None if d is None else d.tolist()}
+
+
+def test_fqe_cache_keyed_before_fqeconfig_is_still_read(tmp_path):
+    # compute_fqe keyed its cache by the caller's FQE keyword arguments; FQEConfig keys it by
+    # the settings that differ from the defaults, which is the same JSON for the same call.
+    import hashlib
+
+    from torchrl_aops.workflow._cache import FQE_FILE, compute_fqe
+
+    old = {"gamma": 0.9, "seed": 0, "fqe": FAST_FQE, "data": "d"}
+    key = hashlib.sha256(json.dumps(old, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    entry = {"value": 1.5, "stderr": 0.25, "message": "cached"}
+    payload = {"key": key, "gamma": 0.9, "values": {"a": entry}}
+    (tmp_path / FQE_FILE).write_text(json.dumps(payload))
+    # `None` is no policy: any FQE fit here would fail, so the values come from the cache.
+    common = dict(gamma=0.9, seed=0, data_id="d")
+    values, errs = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=FAST_FQE, **common)
+    assert values.tolist() == [1.5] and errs.tolist() == [0.25]
+    # A setting passed at its default value is the same setting (failed before: a refit).
+    same = {**FAST_FQE, "eval_every": 100, "progress": True}
+    values, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=same, **common)
+    assert values.tolist() == [1.5]
+    with pytest.raises(ValueError, match="Expected `num_steps` to be an integer >= 1, got 0"):
+        compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs={"num_steps": 0}, **common)

@@ -86,12 +86,20 @@ def compute_fqe(
     Returns:
         `(values, stderrs)`, `(K,)` float64 each, in the order of `ids`.
     """
-    from ..offline.fqe import FQE
+    from ..offline.fqe import FQE, FQEConfig
 
     kwargs = dict(fqe_kwargs or {})
+    config = FQEConfig(**{"progress": progress, **kwargs, "gamma": gamma, "seed": seed})
     path = Path(out_dir) / FQE_FILE
     tag = data_id if data_id is not None else _dataset_tag(dataset)
-    key = _key({"gamma": gamma, "seed": seed, "fqe": kwargs, "data": tag})
+    # The settings that differ from FQE's defaults, as the keyword arguments were keyed
+    # before FQEConfig: the same settings keep the same key (and their cache).
+    settings = {
+        k: v
+        for k, v in config.to_dict(changed_only=True).items()
+        if k not in ("gamma", "seed", "progress")
+    }
+    key = _key({"gamma": gamma, "seed": seed, "fqe": settings, "data": tag})
     cache: dict[str, Any] = {}
     stored = _read_cache(path, lambda p: json.loads(p.read_text()))
     if stored is not None and stored.get("key") == key and isinstance(stored.get("values"), dict):
@@ -102,10 +110,7 @@ def compute_fqe(
         }
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        kwargs.setdefault("progress", progress)
-        result = FQE([policies[i] for i in todo], gamma=gamma, seed=seed, **kwargs).fit(
-            _materialize(dataset, trust_pickles)
-        )
+        result = FQE([policies[i] for i in todo], config).fit(_materialize(dataset, trust_pickles))
         for j, i in enumerate(todo):
             cache[ids[i]] = {
                 "value": float(result.value[j]),

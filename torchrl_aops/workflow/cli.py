@@ -165,20 +165,20 @@ def _finite(value: float | None) -> float | None:
     return value
 
 
-def _fqe_options(values: list[str] | None) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in values or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(
-                f"expected KEY=VALUE (e.g. num_steps=1000), got {item!r}", param_hint="--fqe-option"
-            )
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
+def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str, Any]:
+    """`--fqe-option KEY=VALUE` items as FQE settings, all checked before any work."""
+    from ..offline.fqe import FQEConfig
+
+    try:
+        options = FQEConfig.parse_options(values or [])
+        for key, flag in (("gamma", "--gamma"), ("seed", "--seed")):
+            if key in options:
+                raise ValueError(f"expected {key} set by {flag}, got {key}={options[key]!r} here")
+        FQEConfig(**options, gamma=gamma, seed=seed)
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        raise typer.BadParameter(msg[:1].lower() + msg[1:], param_hint="--fqe-option") from None
+    return options
 
 
 def _probability(value: float | None) -> float | None:
@@ -293,7 +293,9 @@ FollowSymlinks = typer.Option(
     False, "--follow-symlinks", help="Read checkpoints that symlinks lead to outside the directory."
 )
 FqeOption = typer.Option(
-    None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
+    None,
+    "--fqe-option",
+    help="An FQE setting KEY=VALUE (a field of FQEConfig; JSON value), repeatable.",
 )
 
 
@@ -364,7 +366,7 @@ def select(
     --fail-below, exits with code 1 when the recommendation's posterior mean
     is below the threshold.
     """
-    fqe_kwargs = _fqe_options(fqe_option)
+    fqe_kwargs = _fqe_options(fqe_option, gamma, seed)
     recorder = None
     try:
         if record_mcap is not None:
@@ -457,7 +459,7 @@ def fqe(
 
     Prints one line per checkpoint: its id, value and standard error.
     """
-    fqe_kwargs = _fqe_options(fqe_option)
+    fqe_kwargs = _fqe_options(fqe_option, gamma, seed)
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
         from ._cache import compute_fqe
