@@ -39,7 +39,7 @@ from collections import defaultdict
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, NoReturn
 
 import numpy as np
 import torch
@@ -235,82 +235,189 @@ def _keys_of(msg: Any) -> str:
     return type(msg).__name__
 
 
-def _scan_file(
-    path: Path,
-    spec: McapSpec,
-    decoders: Decoders,
-    *,
-    strict: bool,
-    advance: Callable[[int], None],
-) -> _FileData:
-    from mcap.data_stream import ReadDataStream
-    from mcap.exceptions import McapError as LibMcapError
-    from mcap.records import Channel, Chunk, Footer, Message, Schema
-    from mcap.stream_reader import StreamReader, get_chunk_data_stream
+class _FileScanner:
+    """One pass over one MCAP file, collecting what each role of the spec reads.
 
-    roles = _roles(spec)
-    by_topic: dict[str, list[_Role]] = defaultdict(list)
-    for role in roles:
-        by_topic[role.topic].append(role)
-    use_publish = spec.timestamp == "publish_time"
-    stamp = _time_getter(spec)
-    schemas: dict[int, Any] = {}
-    channel_topic: dict[int, str] = {}
-    counts: dict[int, int] = defaultdict(int)
-    handlers: dict[int, Callable[[bytes, int, int], None]] = {}
-    state = {"last": None, "end": None}
-    spath = str(path)
+    :meth:`scan` reads the records in file order (chunks are decompressed by
+    the library and walked here, so records of topics the spec does not read
+    are only counted), hands every message of a role's topic to that topic's
+    handler (decode, timestamp, fields: all or nothing per message), and ends
+    in a :class:`_FileData`, or in the error or warning a damaged file calls for.
+    """
 
-    def make_handler(channel: Any) -> Callable[[bytes, int, int], None]:
-        decode = decoders.for_channel(channel, schemas.get(channel.schema_id), spath)
-        topic = channel.topic
+    def __init__(
+        self,
+        path: Path,
+        spec: McapSpec,
+        decoders: Decoders,
+        *,
+        strict: bool,
+        advance: Callable[[int], None],
+    ) -> None:
+        self.path, self.spath, self.spec = path, str(path), spec
+        self.decoders, self.strict, self.advance = decoders, strict, advance
+        self.roles = _roles(spec)
+        self.by_topic: dict[str, list[_Role]] = defaultdict(list)
+        for role in self.roles:
+            self.by_topic[role.topic].append(role)
+        self.use_publish = spec.timestamp == "publish_time"
+        self.stamp = _time_getter(spec)
+        self.schemas: dict[int, Any] = {}
+        self.channel_topic: dict[int, str] = {}
+        self.counts: dict[int, int] = defaultdict(int)
+        self.handlers: dict[int, Callable[[bytes, int, int], None]] = {}
+        self.last: int | None = None  # the latest log time read
+        self.end: int | None = None  # ... or announced by a chunk
+        self.pos = 0  # bytes reported to `advance`
+
+    # ------------------------------------------------------------------ the file
+    def scan(self) -> _FileData:
+        """Read the whole file; its roles' values, the topics' counts and its times."""
+        with self.path.open("rb") as f:
+            head = f.read(len(MAGIC))
+            if head != MAGIC:
+                raise NotMcapError(
+                    f"not an MCAP file (it starts with {head[:8]!r}, expected the MCAP magic "
+                    f"{MAGIC!r}).",
+                    path=self.spath,
+                )
+            f.seek(0)
+            truncated_at = self._read_records(f)
+            self.advance(max(0, self.path.stat().st_size - self.pos))
+        topic_counts: dict[str, int] = defaultdict(int)
+        for cid, topic in self.channel_topic.items():
+            topic_counts[topic] += self.counts.get(cid, 0)
+        roles = {r.name: r for r in self.roles}
+        return _FileData(
+            self.path, roles, dict(topic_counts), truncated_at, self.last, end_time=self.end
+        )
+
+    def _read_records(self, f: Any) -> int | None:
+        """Dispatch every record; the byte offset where a damaged file stops, else None."""
+        from mcap.exceptions import McapError as LibMcapError
+        from mcap.records import Channel, Chunk, Footer, Message, Schema
+        from mcap.stream_reader import StreamReader
+
+        reader = StreamReader(f, record_size_limit=None, emit_chunks=True)
+        done = False
+        try:
+            for record in reader.records:
+                kind = type(record)
+                if kind is Chunk:
+                    self.on_chunk(record)
+                elif kind is Message:
+                    self.on_message(
+                        record.channel_id, record.data, record.log_time, record.publish_time
+                    )
+                elif kind is Channel:
+                    self.on_channel(record)
+                elif kind is Schema:
+                    self.schemas[record.id] = record
+                elif kind is Footer:
+                    done = True
+                new = f.tell()
+                if new != self.pos:
+                    self.advance(new - self.pos)
+                    self.pos = new
+        except McapError:
+            raise
+        except (LibMcapError, struct.error, EOFError, ValueError, OSError) as err:
+            if done:
+                raise McapError(f"unreadable after its footer: {err}", path=self.spath) from err
+            return self._truncated(f.tell(), err)
+        if not done and self.strict:
+            raise TruncatedMcapError(
+                f"the recording stops at byte {f.tell()} without its footer.",
+                path=self.spath,
+                offset=f.tell(),
+                last_log_time=self.last,
+            )
+        return None
+
+    def _truncated(self, offset: int, err: BaseException) -> int:
+        """A file that stops before its summary: refused when strict, else a warning."""
+        if self.strict:
+            raise TruncatedMcapError(
+                f"the recording stops at byte {offset} before its summary (last message "
+                f"read at log_time {self.last}); pass strict=False (no --strict) to "
+                "use what is readable.",
+                path=self.spath,
+                offset=offset,
+                last_log_time=self.last,
+            ) from err
+        warnings.warn(
+            TruncatedMcapWarning(
+                f"MCAP file {self.spath!r} stops at byte {offset} before its summary; read the "
+                f"messages up to log_time {self.last} and ignored the rest "
+                "(strict=True refuses such files)."
+            ),
+            stacklevel=6,  # the caller of read_mcap / read_transitions
+        )
+        return offset
+
+    # ------------------------------------------------------------------ records
+    def on_message(self, cid: int, data: bytes, log_time: int, publish_time: int) -> None:
+        self.counts[cid] += 1
+        handler = self.handlers.get(cid)
+        if handler is not None:
+            handler(data, log_time, publish_time)
+        if self.last is None or log_time > self.last:
+            self.last = log_time
+        if self.end is None or log_time > self.end:
+            self.end = log_time
+
+    def on_channel(self, record: Any) -> None:
+        self.channel_topic[record.id] = record.topic
+        if record.topic in self.by_topic and record.id not in self.handlers:
+            self.handlers[record.id] = self._make_handler(record)
+
+    def on_chunk(self, chunk: Any) -> None:
+        """The records of one chunk; messages of topics no role reads are only counted."""
+        from mcap.data_stream import ReadDataStream
+        from mcap.records import Channel, Schema
+        from mcap.stream_reader import get_chunk_data_stream
+
+        stream, size = get_chunk_data_stream(chunk)
+        buf = stream.read(size)
+        unpack = struct.unpack_from
+        handlers, counts = self.handlers, self.counts
+        i = 0
+        while i < size:
+            opcode, length = unpack("<BQ", buf, i)
+            body = i + 9
+            if opcode == _MESSAGE:
+                cid, _seq, log_time, publish_time = unpack("<HIQQ", buf, body)
+                if cid in handlers:
+                    self.on_message(cid, buf[body + 22 : body + length], log_time, publish_time)
+                else:
+                    counts[cid] += 1
+            elif opcode == _CHANNEL:
+                self.on_channel(Channel.read(ReadDataStream(io.BytesIO(buf[body : body + length]))))
+            elif opcode == _SCHEMA:
+                record = Schema.read(ReadDataStream(io.BytesIO(buf[body : body + length])))
+                self.schemas[record.id] = record
+            i = body + length
+        if chunk.message_end_time and (self.end is None or chunk.message_end_time > self.end):
+            self.end = chunk.message_end_time
+            self.last = max(self.last or 0, chunk.message_end_time)
+
+    # ------------------------------------------------------------------ messages
+    def _make_handler(self, channel: Any) -> Callable[[bytes, int, int], None]:
+        """`handle(data, log_time, publish_time)` for the messages of one channel.
+
+        A closure over locals: it runs once per message read, the hot path of a scan.
+        """
+        decode = self.decoders.for_channel(channel, self.schemas.get(channel.schema_id), self.spath)
+        roles = self.by_topic[channel.topic]
         pairs = [
             (get, out)
-            for role in by_topic[topic]
+            for role in roles
             for (_, get), out in zip(role.getters, role.values, strict=True)
         ]
-        time_lists = [role.times for role in by_topic[topic]]
-
-        def fail(data: bytes, log_time: int, err: BaseException) -> None:
-            # the slow path: say exactly what is wrong with this message
-            try:
-                msg = decode(data)
-            except Exception as derr:  # a decoder's own error type
-                raise FieldMismatchError(
-                    f"could not decode the message with encoding {channel.message_encoding!r}: "
-                    f"{derr}",
-                    path=spath,
-                    topic=topic,
-                    log_time=log_time,
-                ) from derr
-            if stamp is not None:
-                try:
-                    stamp(None, msg)
-                except (KeyError, IndexError, TypeError, AttributeError, ValueError):
-                    raise FieldMismatchError(
-                        f"expected a timestamp at {spec.timestamp!r} "
-                        f"({'header.stamp' if spec.timestamp == 'header' else 'field'}), "
-                        f"the message has keys {_keys_of(msg)}; use timestamp = 'log_time' "
-                        "or fix the field path.",
-                        path=spath,
-                        topic=topic,
-                        log_time=log_time,
-                    ) from None
-            for role in by_topic[topic]:
-                for name, get in role.getters:
-                    try:
-                        get(msg)
-                    except (KeyError, IndexError, TypeError, AttributeError, ValueError):
-                        raise FieldMismatchError(
-                            f"expected a field {name!r} ({role.name}) in the message, it has "
-                            f"keys {_keys_of(msg)}; fix `{role.name}.field` in the spec.",
-                            path=spath,
-                            topic=topic,
-                            log_time=log_time,
-                        ) from None
-            raise err
-
-        lenient = topic == spec.episodes  # markers without a header use their log time
+        time_lists = [role.times for role in roles]
+        stamp, use_publish = self.stamp, self.use_publish
+        lenient = channel.topic == self.spec.episodes  # markers without a header: log time
+        explain = self._explain
 
         def handle(data: bytes, log_time: int, publish_time: int) -> None:
             # All-or-nothing per message: values are appended only once all are read.
@@ -327,7 +434,7 @@ def _scan_file(
                         t = log_time
                 values = [get(msg) for get, _ in pairs]
             except Exception as err:
-                fail(data, log_time, err)
+                explain(channel, decode, data, log_time, err)
             for (_, out), v in zip(pairs, values, strict=True):
                 out.append(v)
             for times in time_lists:
@@ -335,120 +442,45 @@ def _scan_file(
 
         return handle
 
-    def on_message(cid: int, data: bytes, log_time: int, publish_time: int) -> None:
-        counts[cid] += 1
-        handler = handlers.get(cid)
-        if handler is not None:
-            handler(data, log_time, publish_time)
-        if state["last"] is None or log_time > state["last"]:
-            state["last"] = log_time
-        if state["end"] is None or log_time > state["end"]:
-            state["end"] = log_time
-
-    def on_channel(record: Any) -> None:
-        channel_topic[record.id] = record.topic
-        if record.topic in by_topic and record.id not in handlers:
-            handlers[record.id] = make_handler(record)
-
-    def on_chunk(chunk: Any) -> None:
-        # The library decompresses; its per-record objects are skipped for messages of
-        # topics the spec does not read (most of a robot log), which are only counted.
-        stream, size = get_chunk_data_stream(chunk)
-        buf = stream.read(size)
-        unpack = struct.unpack_from
-        i = 0
-        while i < size:
-            opcode, length = unpack("<BQ", buf, i)
-            body = i + 9
-            if opcode == _MESSAGE:
-                cid, _seq, log_time, publish_time = unpack("<HIQQ", buf, body)
-                if cid in handlers:
-                    on_message(cid, buf[body + 22 : body + length], log_time, publish_time)
-                else:
-                    counts[cid] += 1
-            elif opcode == _CHANNEL:
-                on_channel(Channel.read(ReadDataStream(io.BytesIO(buf[body : body + length]))))
-            elif opcode == _SCHEMA:
-                record = Schema.read(ReadDataStream(io.BytesIO(buf[body : body + length])))
-                schemas[record.id] = record
-            i = body + length
-        if chunk.message_end_time and (
-            state["end"] is None or chunk.message_end_time > state["end"]
-        ):
-            state["end"] = chunk.message_end_time
-            state["last"] = max(state["last"] or 0, chunk.message_end_time)
-
-    with path.open("rb") as f:
-        head = f.read(len(MAGIC))
-        if head != MAGIC:
-            raise NotMcapError(
-                f"not an MCAP file (it starts with {head[:8]!r}, expected the MCAP magic "
-                f"{MAGIC!r}).",
-                path=spath,
-            )
-        f.seek(0)
-        reader = StreamReader(f, record_size_limit=None, emit_chunks=True)
-        done = False
-        pos = 0
+    def _explain(
+        self, channel: Any, decode: Callable, data: bytes, log_time: int, err: BaseException
+    ) -> NoReturn:
+        """The slow path of a message that failed: say exactly what is wrong with it."""
+        topic, spath = channel.topic, self.spath
         try:
-            for record in reader.records:
-                kind = type(record)
-                if kind is Chunk:
-                    on_chunk(record)
-                elif kind is Message:
-                    on_message(record.channel_id, record.data, record.log_time, record.publish_time)
-                elif kind is Channel:
-                    on_channel(record)
-                elif kind is Schema:
-                    schemas[record.id] = record
-                elif kind is Footer:
-                    done = True
-                new = f.tell()
-                if new != pos:
-                    advance(new - pos)
-                    pos = new
-        except McapError:
-            raise
-        except (LibMcapError, struct.error, EOFError, ValueError, OSError) as err:
-            if done:
-                raise McapError(f"unreadable after its footer: {err}", path=spath) from err
-            offset = f.tell()
-            if strict:
-                raise TruncatedMcapError(
-                    f"the recording stops at byte {offset} before its summary (last message "
-                    f"read at log_time {state['last']}); pass strict=False (no --strict) to "
-                    "use what is readable.",
+            msg = decode(data)
+        except Exception as derr:  # a decoder's own error type
+            raise FieldMismatchError(
+                f"could not decode the message with encoding {channel.message_encoding!r}: {derr}",
+                path=spath,
+                topic=topic,
+                log_time=log_time,
+            ) from derr
+        if self.stamp is not None:
+            try:
+                self.stamp(None, msg)
+            except (KeyError, IndexError, TypeError, AttributeError, ValueError):
+                where = "header.stamp" if self.spec.timestamp == "header" else "field"
+                raise FieldMismatchError(
+                    f"expected a timestamp at {self.spec.timestamp!r} ({where}), the message "
+                    f"has keys {_keys_of(msg)}; use timestamp = 'log_time' or fix the field path.",
                     path=spath,
-                    offset=offset,
-                    last_log_time=state["last"],
-                ) from err
-            warnings.warn(
-                TruncatedMcapWarning(
-                    f"MCAP file {spath!r} stops at byte {offset} before its summary; read the "
-                    f"messages up to log_time {state['last']} and ignored the rest "
-                    "(strict=True refuses such files)."
-                ),
-                stacklevel=4,
-            )
-            data = _FileData(path, {r.name: r for r in roles}, {}, offset, state["last"])
-        else:
-            if not done:
-                offset = f.tell()
-                if strict:
-                    raise TruncatedMcapError(
-                        f"the recording stops at byte {offset} without its footer.",
+                    topic=topic,
+                    log_time=log_time,
+                ) from None
+        for role in self.by_topic[topic]:
+            for name, get in role.getters:
+                try:
+                    get(msg)
+                except (KeyError, IndexError, TypeError, AttributeError, ValueError):
+                    raise FieldMismatchError(
+                        f"expected a field {name!r} ({role.name}) in the message, it has "
+                        f"keys {_keys_of(msg)}; fix `{role.name}.field` in the spec.",
                         path=spath,
-                        offset=offset,
-                        last_log_time=state["last"],
-                    )
-            data = _FileData(path, {r.name: r for r in roles}, {}, None, state["last"])
-        advance(max(0, path.stat().st_size - pos))
-    topic_counts: dict[str, int] = defaultdict(int)
-    for cid, topic in channel_topic.items():
-        topic_counts[topic] += counts.get(cid, 0)
-    data.topic_counts = dict(topic_counts)
-    data.end_time = state["end"]
-    return data
+                        topic=topic,
+                        log_time=log_time,
+                    ) from None
+        raise err
 
 
 # ----------------------------------------------------------------- alignment
@@ -739,7 +771,7 @@ def read_transitions(
                 def advance(n: int) -> None:
                     return None
 
-            data = _scan_file(path, spec, decoders, strict=strict, advance=advance)
+            data = _FileScanner(path, spec, decoders, strict=strict, advance=advance).scan()
             _check_topics(data, spec)
             files.append(_align(data, spec, reward_fn))
     finally:

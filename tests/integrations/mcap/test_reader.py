@@ -136,6 +136,9 @@ def test_truncated_file_reads_what_is_readable(log, tmp_path):
     _check_expected(td, n=4)  # the first episode is whole
     assert 4 <= td.shape[0] <= 7
     assert td["next", "truncated"][-1, 0]
+    with pytest.warns(TruncatedMcapWarning, match="stops at byte") as record:
+        read_mcap(cut, SPEC)
+    assert record[0].filename == __file__  # the warning points at the caller's line
     with pytest.raises(TruncatedMcapError, match="cut.mcap.*stops at byte") as info:
         read_transitions(cut, SPEC, strict=True)
     assert info.value.offset > 0 and info.value.last_log_time is not None
