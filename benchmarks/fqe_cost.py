@@ -2,7 +2,7 @@
 
 On one ground-truth zoo (built on first use into the cache, see
 ``benchmarks/build_zoo.py``) this fits FQE once per setting and FQE seed, in
-one process on one thread, and prints for each: wall time, the gradient steps
+one process on one thread, and prints for each: CPU and wall time, the gradient steps
 the policies ran (early stopping), Spearman rank correlation with the true
 values, normalised regret@1 of FQE's top pick and normalised MAE. A setting is
 a name and FQE options (``FQEConfig`` fields); ``default`` is FQE's defaults.
@@ -10,8 +10,9 @@ a name and FQE options (``FQEConfig`` fields); ``default`` is FQE's defaults.
 Run::
 
     python benchmarks/fqe_cost.py --zoo cartpole_swingup                 # the main job's zoo
-    python benchmarks/fqe_cost.py --zoo cartpole_swingup_offline --fast  # seconds
-    python benchmarks/fqe_cost.py --setting "w64=hidden_sizes=[64,64]" --fqe-seeds 2
+    python benchmarks/fqe_cost.py --zoo cartpole_swingup_offline --fast  # a smoke test
+    python benchmarks/fqe_cost.py --setting "w64=hidden_sizes=[64,64]" --setting default= \\
+        --fqe-seeds 2
 """
 
 from __future__ import annotations
@@ -64,14 +65,15 @@ def main(argv: list[str] | None = None) -> None:
         action="append",
         default=[],
         metavar="NAME=KEY=VALUE[;KEY=VALUE]",
-        help="a setting to compare (repeatable; default: " + ", ".join(SETTINGS) + ")",
+        help="a setting to compare, in this order (repeatable; `default=` for FQE's defaults; "
+        "without it: " + ", ".join(SETTINGS) + ")",
     )
     parser.add_argument("--save", default=None, metavar="PATH", help="every fit's values, JSON")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     settings = dict(SETTINGS)
     if args.setting:
-        settings = {"default": []}
+        settings = {}
         for item in args.setting:
             name, _, opts = item.partition("=")
             settings[name] = [o for o in opts.split(";") if o]
@@ -82,11 +84,11 @@ def main(argv: list[str] | None = None) -> None:
     for name, options in settings.items():
         config = FQEConfig.from_options(options, gamma=zoo.gamma, progress=False)
         for fqe_seed in range(args.fqe_seeds):
-            t = time.perf_counter()
+            t, cpu = time.perf_counter(), time.process_time()
             result = FQE(zoo.policies, config.replace(seed=fqe_seed)).fit(zoo.dataset)
-            seconds = time.perf_counter() - t
+            seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
             q = quality(result.value.numpy(), truth)
-            row = dict(setting=name, fqe_seed=fqe_seed, seconds=seconds, **q)
+            row = dict(setting=name, fqe_seed=fqe_seed, seconds=seconds, cpu_s=cpu, **q)
             row["mean_steps"] = float(result.num_steps.float().mean())
             rows.append(row)
             saved[f"{name}/{fqe_seed}"] = {
@@ -97,7 +99,8 @@ def main(argv: list[str] | None = None) -> None:
                 **row,
             }
             print(
-                f"{name:<10} seed {fqe_seed}: {seconds:7.1f}s  steps {row['mean_steps']:6.0f}  "
+                f"{name:<10} seed {fqe_seed}: {seconds:7.1f}s ({cpu:.1f}s CPU)  "
+                f"steps {row['mean_steps']:6.0f}  "
                 f"spearman {q['spearman']:.3f}  regret@1 {q['regret@1']:.3f}  nMAE {q['nmae']:.3f}",
                 flush=True,
             )
@@ -105,14 +108,14 @@ def main(argv: list[str] | None = None) -> None:
                 with open(args.save, "w") as f:
                     json.dump({"zoo": zoo.name, "truth": truth.tolist(), "fits": saved}, f)
     load = os.getloadavg()[0]
-    print(f"\nsetting     time_s  x_faster  spearman  regret@1  nMAE   (load {load:.1f})")
-    base = np.mean([r["seconds"] for r in rows if r["setting"] == "default"])
+    print(f"\nsetting      cpu_s  x_faster  spearman  regret@1  nMAE   (load {load:.1f})")
+    base = np.mean([r["cpu_s"] for r in rows if r["setting"] == "default"] or [np.nan])
     for name in settings:
         sub = [r for r in rows if r["setting"] == name]
-        keys = ("seconds", "spearman", "regret@1", "nmae")
+        keys = ("cpu_s", "spearman", "regret@1", "nmae")
         mean = {k: float(np.mean([r[k] for r in sub])) for k in keys}
         print(
-            f"{name:<10} {mean['seconds']:7.1f}  {base / mean['seconds']:8.2f}  "
+            f"{name:<10} {mean['cpu_s']:7.1f}  {base / mean['cpu_s']:8.2f}  "
             f"{mean['spearman']:8.3f}  {mean['regret@1']:8.3f}  {mean['nmae']:5.3f}"
         )
 
