@@ -22,6 +22,7 @@ import os
 import sys
 import traceback
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -166,20 +167,20 @@ def _finite(value: float | None) -> float | None:
     return value
 
 
-def _fqe_options(values: list[str] | None) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in values or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(
-                f"expected KEY=VALUE (e.g. num_steps=1000), got {item!r}", param_hint="--fqe-option"
-            )
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
+def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str, Any]:
+    """`--fqe-option KEY=VALUE` items as FQE settings, all checked before any work."""
+    from ..offline.fqe import FQEConfig
+
+    try:
+        options = FQEConfig.parse_options(values or [])
+        for key, flag in (("gamma", "--gamma"), ("seed", "--seed")):
+            if key in options:
+                raise ValueError(f"expected {key} set by {flag}, got {key}={options[key]!r} here")
+        FQEConfig(**options, gamma=gamma, seed=seed)
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        raise typer.BadParameter(msg[:1].lower() + msg[1:], param_hint="--fqe-option") from None
+    return options
 
 
 def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
@@ -321,7 +322,9 @@ FollowSymlinks = typer.Option(
     False, "--follow-symlinks", help="Read checkpoints that symlinks lead to outside the directory."
 )
 FqeOption = typer.Option(
-    None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
+    None,
+    "--fqe-option",
+    help="An FQE setting KEY=VALUE (a field of FQEConfig; JSON value), repeatable.",
 )
 
 
@@ -436,11 +439,11 @@ def select(
         seed=seed,
         num_states=num_states,
         max_steps=max_steps,
-        fqe=_fqe_options(fqe_option),
         # Only a non-default trust is written down, so runs of before it resume unchanged.
         selector={} if ope_trust == "shared" else {"ope_trust": ope_trust},
         trust_feature=trust_feature,
     )
+    settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
     options = _settings(
         RunOptions,
         budget=budget,
@@ -541,7 +544,7 @@ def fqe(
 
     Prints one line per checkpoint: its id, value and standard error.
     """
-    fqe_kwargs = _fqe_options(fqe_option)
+    fqe_kwargs = _fqe_options(fqe_option, gamma, seed)
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
         from ._cache import compute_fqe

@@ -144,6 +144,14 @@ class RunSettings:
             else:
                 object.__setattr__(self, name, dict(value))
         object.__setattr__(self, "gamma", float(self.gamma))
+        if self.fqe:  # FQE's own settings check them (offline.fqe.FQEConfig), before any work
+            from ..offline.fqe import FQEConfig
+
+            try:
+                FQEConfig(**{**self.fqe, "gamma": self.gamma, "seed": self.seed})
+            except (TypeError, ValueError) as err:
+                message = f"Expected `fqe` settings that FQE takes: {err}"
+                raise SettingError("fqe", message) from None
         if self.trust_feature not in TRUST_FEATURES:
             raise SettingError(
                 "trust_feature",
