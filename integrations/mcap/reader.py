@@ -413,20 +413,24 @@ def _scan_file(
             if done:
                 raise McapError(f"unreadable after its footer: {err}", path=spath) from err
             offset = f.tell()
+            last = (
+                "before any message was read"
+                if state["last"] is None
+                else f"after a message at log_time {state['last']}"
+            )
             if strict:
                 raise TruncatedMcapError(
-                    f"the recording stops at byte {offset} before its summary (last message "
-                    f"read at log_time {state['last']}); pass strict=False (no --strict) to "
-                    "use what is readable.",
+                    f"the recording stops at byte {offset} before its summary, {last}; pass "
+                    "strict=False (no --strict) to use what is readable.",
                     path=spath,
                     offset=offset,
                     last_log_time=state["last"],
                 ) from err
             warnings.warn(
                 TruncatedMcapWarning(
-                    f"MCAP file {spath!r} stops at byte {offset} before its summary; read the "
-                    f"messages up to log_time {state['last']} and ignored the rest "
-                    "(strict=True refuses such files)."
+                    f"MCAP file {spath!r} stops at byte {offset} before its summary, {last}; "
+                    "read the messages before it and ignored the rest (strict=True refuses such "
+                    "files)."
                 ),
                 stacklevel=4,
             )

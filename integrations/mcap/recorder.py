@@ -38,6 +38,8 @@ from typing import Any
 
 import torch
 
+from torchrl_aops.workflow.files import check_output_file
+
 from .spec import FieldSpec, McapSpec
 
 __all__ = ["McapRecorder", "recorder_factory"]
@@ -123,6 +125,8 @@ class McapRecorder:
         observation_key: where the trajectory holds observations.
         action_key: where it holds actions.
         reward_key: where it holds rewards.
+        overwrite: replace an existing file at `path` (refused otherwise,
+            before anything is written; a directory is always refused).
 
     Examples:
         >>> import tempfile, torch
@@ -146,12 +150,13 @@ class McapRecorder:
         observation_key: Any = "observation",
         action_key: Any = "action",
         reward_key: Any = ("next", "reward"),
+        overwrite: bool = False,
     ) -> None:
         from mcap.writer import Writer
 
         if not (isinstance(step_period, (int, float)) and step_period > 0):
             raise ValueError(f"Expected `step_period` > 0 seconds, got {step_period!r}.")
-        self.path = Path(path).expanduser().absolute()
+        self.path = check_output_file(path, option="`path`", overwrite=overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial_path = self.path.with_name(self.path.name + ".partial")
         self.step_ns = int(round(step_period * 1e9))
@@ -374,6 +379,6 @@ class McapRecorder:
         self.close()
 
 
-def recorder_factory(path: str | os.PathLike) -> McapRecorder:
+def recorder_factory(path: str | os.PathLike, *, overwrite: bool = False) -> McapRecorder:
     """Entry point `torchrl_aops.recorders: mcap` (the CLI's `--record-mcap PATH`)."""
-    return McapRecorder(path)
+    return McapRecorder(path, overwrite=overwrite)

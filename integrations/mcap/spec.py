@@ -235,7 +235,10 @@ class McapSpec:
         """
         file = Path(path).expanduser()
         if not file.is_file():
-            raise ValueError(f"Expected `mcap_spec` {str(file)!r} to be a TOML file; no such file.")
+            raise ValueError(
+                f"Expected the MCAP spec (--mcap-spec) {str(file)!r} to be a TOML file; no such "
+                "file. Check the path (see docs/mcap.md for the format)."
+            )
         try:
             data = tomllib.loads(file.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as err:

@@ -34,6 +34,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # pragma: no cover
     from torchrl_aops.workflow.rollouts import EpisodeResult, RolloutRunner
 
+from ._connect import DEFAULT_CONNECT_TIMEOUT, connect
+
 __all__ = ["RayRolloutBackend"]
 
 _POLICY_CACHE = 256  # candidates an actor keeps deserialized
@@ -129,6 +131,9 @@ class RayRolloutBackend:
         episode_timeout: seconds after which a running episode counts as hung:
             its actor is killed and the episode run again on a fresh one.
             `None`: wait as long as it takes.
+        connect_timeout: seconds to wait for the cluster at `address` (the
+            CLI's `--connect-timeout`); then a `ConnectionError` naming
+            `--address` and the address tried.
         max_attempts: runs of one episode before its failure is raised.
         num_cpus: CPUs Ray reserves per actor.
         torch_threads: `torch.set_num_threads` in each actor (`None`: leave it).
@@ -154,6 +159,7 @@ class RayRolloutBackend:
         *,
         address: str | None = None,
         episode_timeout: float | None = None,
+        connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
         max_attempts: int = 3,
         num_cpus: float = 1,
         torch_threads: int | None = 1,
@@ -165,12 +171,23 @@ class RayRolloutBackend:
                 "Expected `episode_timeout` to be positive seconds or None, got "
                 f"{episode_timeout!r}."
             )
+        if isinstance(connect_timeout, bool) or not (
+            isinstance(connect_timeout, (int, float)) and 0 < connect_timeout < float("inf")
+        ):
+            raise ValueError(
+                f"Expected `connect_timeout` to be positive seconds, got {connect_timeout!r}."
+            )
         if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
             raise ValueError(f"Expected `max_attempts` to be a positive int, got {max_attempts!r}.")
         ray = _ray()
         self._owns_ray = False
         if not ray.is_initialized():
-            ray.init(address=address, **{"log_to_driver": False, **(init_kwargs or {})})
+            connect(
+                ray,
+                address,
+                timeout=connect_timeout,
+                **{"log_to_driver": False, **(init_kwargs or {})},
+            )
             self._owns_ray = True
         self.num_workers = runner.num_workers
         self.episode_timeout = None if episode_timeout is None else float(episode_timeout)

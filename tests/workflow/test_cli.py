@@ -131,7 +131,9 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--fqe-option", "oops"], "expected KEY=VALUE"),
         (["--fqe-option", "no_such_option=1"], "Error: "),
         (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
-        (["--address", "auto"], "--address need --backend ray"),
+        (["--address", "auto"], "--address needs --backend ray"),
+        (["--connect-timeout", "5"], "--connect-timeout needs --backend ray"),
+        (["--overwrite"], "needs --record-mcap"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):

@@ -26,7 +26,7 @@ from .models.gp import (
 from .models.independent import IndependentModel
 from .models.kernels import COMPONENTS, KernelName
 from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
-from .observations import PolicyObservations
+from .observations import MAX_ABS_RETURN, PolicyObservations, check_return
 from .posterior import PolicyPosterior
 
 __all__ = ["ActivePolicySelector"]
@@ -47,9 +47,8 @@ _STATE_KEYS = (
     "dirty",
     "rng",
 )
-# Returns and OPE values are squared inside the models (scatter, standardisation): beyond this
-# magnitude float64 overflows, so larger values are refused instead of poisoning the posterior.
-MAX_ABS_VALUE = 1e100
+# Returns and OPE values are squared inside the models: beyond this magnitude float64 overflows.
+MAX_ABS_VALUE = MAX_ABS_RETURN
 
 
 def _vector(x, name: str, length: int | None) -> torch.Tensor:
@@ -122,27 +121,8 @@ def _int(value, name: str, *, lo: int) -> int:
 
 
 def _check_return(value, k: int) -> float:
-    """A return as a float, or a clear error (nothing recorded)."""
-    if isinstance(value, torch.Tensor):
-        if value.numel() != 1:
-            raise ValueError(
-                f"Expected one return for `value`, got a tensor of shape {tuple(value.shape)}."
-            )
-        value = value.item()
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise TypeError(f"Expected `value` to be a real number, got {type(value).__name__}.")
-    value = float(value)
-    if not math.isfinite(value):
-        raise ValueError(
-            f"Expected `value` to be finite, got {value} for policy {k}; "
-            "drop the episode or fix the environment's reward."
-        )
-    if abs(value) > MAX_ABS_VALUE:
-        raise ValueError(
-            f"Expected `value` with magnitude at most {MAX_ABS_VALUE:g}, got {value:g} for policy "
-            f"{k}: values this large cannot be represented once squared; rescale the reward."
-        )
-    return value
+    """A return as a float, or a clear error (nothing recorded): the one rule for returns."""
+    return check_return(value, of=f"policy {k}")
 
 
 def _is_distance_buffer(name: str) -> bool:

@@ -47,7 +47,7 @@ from ._safe_read import (
     read_json,
     read_memmap_dir,
 )
-from .factories import resolve_factory
+from .factories import resolve_factory, user_function
 
 __all__ = [
     "Candidate",
@@ -226,7 +226,7 @@ class CandidateSet:
         scan: bool = True,
     ) -> None:
         if isinstance(policy_factory, str):
-            policy_factory = resolve_factory(policy_factory)
+            policy_factory = user_function(policy_factory, option="--policy-factory")
         if not callable(policy_factory):
             raise TypeError(
                 "Expected `policy_factory` to be a callable returning a fresh policy "

@@ -28,7 +28,7 @@ from typing import Any
 import typer
 from typer.core import TyperGroup
 
-from .factories import resolve_env
+from .factories import UserFunctionError, resolve_env
 from .store import StateCorruptError, StateLockedError
 
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
@@ -46,6 +46,7 @@ _DATA_ERRORS = (
     OSError,
     StateLockedError,
     StateCorruptError,
+    UserFunctionError,  # raised inside a user's module:function, not by us
 )
 
 
@@ -193,11 +194,22 @@ def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
     return value
 
 
-def _backend_args(backend: str, address: str | None, episode_timeout: float | None) -> dict:
-    options = {k: v for k, v in (("address", address), ("episode_timeout", episode_timeout)) if v}
+def _backend_args(
+    backend: str,
+    address: str | None,
+    episode_timeout: float | None,
+    connect_timeout: float | None = None,
+) -> dict:
+    given = (
+        ("address", address),
+        ("episode_timeout", episode_timeout),
+        ("connect_timeout", connect_timeout),
+    )
+    options = {k: v for k, v in given if v}
     if options and backend != "ray":
+        names = [f"--{k.replace('_', '-')}" for k in options]
         raise typer.BadParameter(
-            f"{' and '.join('--' + k.replace('_', '-') for k in options)} need --backend ray",
+            f"{' and '.join(names)} {'needs' if len(names) == 1 else 'need'} --backend ray",
             param_hint="--backend",
         )
     return {"backend": backend, "backend_options": options or None}
@@ -258,7 +270,8 @@ McapSpecFile = typer.Option(
 RecordMcap = typer.Option(
     None,
     "--record-mcap",
-    help="Write every episode and the posterior after each return to this MCAP file.",
+    help="Write every episode and the posterior after each return to this MCAP file "
+    "(a new file, unless --overwrite).",
 )
 Strict = typer.Option(
     False, "--strict", help="Refuse truncated MCAP files instead of reading what is readable."
@@ -311,6 +324,9 @@ def select(
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Let --record-mcap replace an existing file."
+    ),
     budget: int = typer.Option(100, "--budget", min=0, help="Online episodes to spend in total."),
     out: Path = Out,
     resume: bool = typer.Option(False, "--resume", help="Continue the run recorded in --out."),
@@ -345,6 +361,12 @@ def select(
         min=0.001,
         help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
     ),
+    connect_timeout: float | None = typer.Option(
+        None,
+        "--connect-timeout",
+        min=0.001,
+        help="--backend ray --address: seconds to wait for the cluster (default 30), then exit 2.",
+    ),
     gamma: float = Gamma,
     seed: int = Seed,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
@@ -366,11 +388,24 @@ def select(
     """
     fqe_kwargs = _fqe_options(fqe_option)
     recorder = None
+    if overwrite and record_mcap is None:
+        raise typer.BadParameter(
+            "needs --record-mcap (the file it may replace)", param_hint="--overwrite"
+        )
+    if record_mcap is not None:  # before any work: a run never ends on a file it cannot write
+        from .files import check_output_file
+
+        try:
+            record_mcap = check_output_file(
+                record_mcap, option="--record-mcap", overwrite=overwrite
+            )
+        except ValueError as err:
+            raise _fail(err) from None
     try:
         if record_mcap is not None:
             from .recording import make_recorder
 
-            recorder = make_recorder("mcap", record_mcap)
+            recorder = make_recorder("mcap", record_mcap, overwrite=overwrite)
         from . import pipeline
 
         result = pipeline.select_checkpoints(
@@ -389,7 +424,7 @@ def select(
             progress=progress,
             fqe_kwargs=fqe_kwargs,
             max_steps=max_steps,
-            **_backend_args(backend, address, episode_timeout),
+            **_backend_args(backend, address, episode_timeout, connect_timeout),
             dataset_options=_dataset_options(mcap_spec, strict, progress),
             recorder=recorder,
             trust_pickles=trust_pickles,
@@ -587,9 +622,9 @@ def observe(
 ) -> None:
     """Record the return of an episode run elsewhere (idempotent by observation id).
 
-    Refuses an unknown candidate, a non-finite return or a seed that was not
-    reserved (unless --unplanned) with one line on stderr and exit code 2,
-    leaving the state unchanged.
+    Refuses an unknown candidate, a non-finite return or one beyond 1e100 in
+    magnitude, or a seed that was not reserved (unless --unplanned) with one
+    line on stderr and exit code 2, leaving the state unchanged.
     """
     from . import operator
 

@@ -99,9 +99,9 @@ def _check_data(data: Any, name: str) -> Any:
 
 
 def _function_source(spec: str) -> DatasetSource:
-    from .factories import resolve_factory
+    from .factories import user_function
 
-    loader = resolve_factory(spec.replace("`factory`", "`dataset`"))
+    loader = user_function(spec, option="--dataset")  # its errors are the user's, not ours
     data = _check_data(loader(), spec)
     return DatasetSource(spec, dataset_id(data), lambda: data, data)
 

@@ -23,9 +23,93 @@ from typing import Any
 
 from torch import nn
 
-__all__ = ["ENV_ENTRY_POINT_GROUP", "env_schemes", "resolve_env", "resolve_factory"]
+__all__ = [
+    "ENV_ENTRY_POINT_GROUP",
+    "UserFunction",
+    "UserFunctionError",
+    "env_schemes",
+    "resolve_env",
+    "resolve_factory",
+    "user_function",
+]
 
 ENV_ENTRY_POINT_GROUP = "torchrl_aops.envs"
+
+
+class UserFunctionError(Exception):
+    """A user's `module:function` (dataset, policy factory, env factory) raised an error.
+
+    Its message names the option, the function and the error it raised; the
+    CLI reports it as a usage or data error (exit code 2), not as a bug of
+    torchrl-aops. The original error is its `__cause__` (and `error`).
+
+    Attributes:
+        option: the CLI option that named the function (`"--dataset"`).
+        spec: the `"module:function"` string.
+        error: the exception the function raised.
+    """
+
+    def __init__(self, option: str, spec: str, error: BaseException) -> None:
+        what = " ".join(str(error).split())[:500]
+        super().__init__(
+            f"{option} {spec!r} raised {type(error).__name__}: {what}. The error comes from "
+            f"that function, not from torchrl-aops: fix it, or call it alone to debug it "
+            "(`torchrl-aops --debug ...` prints its traceback)."
+        )
+        self.option, self.spec, self.error = option, spec, error
+
+    def __reduce__(self):  # picklable (process and Ray workers send it back)
+        return (type(self), (self.option, self.spec, self.error))
+
+
+class UserFunction:
+    """A user's function named by a `"module:function"` string, blamed for its own errors.
+
+    Calling it calls the function; any `Exception` it raises comes out as a
+    :class:`UserFunctionError` naming `option` and `spec`.
+
+    Args:
+        spec: the `"module:function"` string (see :func:`resolve_factory`).
+        option: the CLI option that gave it (e.g. `"--dataset"`).
+
+    Examples:
+        >>> f = UserFunction("math:sqrt", option="--env")
+        >>> f(4.0)
+        2.0
+        >>> f(-1.0)
+        Traceback (most recent call last):
+        ...
+        torchrl_aops.workflow.factories.UserFunctionError: --env 'math:sqrt' raised \
+ValueError: math domain error. The error comes from that function, not from torchrl-aops: \
+fix it, or call it alone to debug it (`torchrl-aops --debug ...` prints its traceback).
+    """
+
+    def __init__(self, spec: str, *, option: str) -> None:
+        self.spec, self.option = spec, option
+        self.function = resolve_factory(spec)
+        self.__name__ = spec
+
+    def __call__(self, *args: Any, **kwargs: Any) -> Any:
+        try:
+            return self.function(*args, **kwargs)
+        except Exception as err:
+            raise UserFunctionError(self.option, self.spec, err) from err
+
+    def __reduce__(self):  # a worker process resolves the string again
+        return (_user_function, (self.spec, self.option))
+
+    def __repr__(self) -> str:
+        return f"UserFunction({self.spec!r}, option={self.option!r})"
+
+
+def _user_function(spec: str, option: str) -> UserFunction:
+    return UserFunction(spec, option=option)
+
+
+def user_function(spec: str, *, option: str) -> UserFunction:
+    """The callable named by `spec`, whose errors are reported as the user's (see
+    :class:`UserFunction`)."""
+    return UserFunction(spec, option=option)
 
 
 def resolve_factory(spec: str) -> Callable[[], nn.Module]:
@@ -128,7 +212,7 @@ def resolve_env(env: str | Callable[[], Any]) -> Callable[[], Any]:
     if scheme in schemes:
         return schemes[scheme].load()(env)
     try:
-        return resolve_factory(env)
+        return user_function(env, option="--env")
     except (ValueError, TypeError) as err:
         names = ", ".join(f"'{s}:...'" for s in sorted(schemes)) or "none registered"
         raise ValueError(

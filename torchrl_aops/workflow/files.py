@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-__all__ = ["atomic_torch_save", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_torch_save", "atomic_write_bytes", "atomic_write_text", "check_output_file"]
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -30,6 +30,69 @@ def _fsync_directory(directory: Path) -> None:
         pass
     finally:
         os.close(fd)
+
+
+def check_output_file(
+    path: str | os.PathLike, *, option: str = "path", overwrite: bool = False
+) -> Path:
+    """Check, before any work, that a file can be written at `path`; its absolute path.
+
+    An output file is never overwritten unless asked: an existing file is
+    refused without `overwrite`, a directory always, and so is a path whose
+    parent cannot be made (a missing parent is made by the writer only
+    under a writable directory).
+
+    Args:
+        path: where the file will be written.
+
+    Keyword Args:
+        option: how the caller names the path in messages (e.g. `"--record-mcap"`).
+        overwrite: accept an existing file (it is replaced).
+
+    Returns:
+        `path`, expanded and absolute.
+
+    Raises:
+        ValueError: `path` is a directory, an existing file without
+            `overwrite`, or under something that is not a writable directory.
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> with tempfile.TemporaryDirectory() as d:
+        ...     _ = check_output_file(f"{d}/new/run.mcap", option="--record-mcap")
+        ...     check_output_file(d, option="--record-mcap")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        ValueError: Expected --record-mcap to name a file, got the directory '...'; ...
+    """
+    path = Path(path).expanduser().absolute()
+    if path.is_dir():
+        raise ValueError(
+            f"Expected {option} to name a file, got the directory {str(path)!r}; name a file "
+            f"inside it (e.g. {str(path / 'run.mcap')!r})."
+        )
+    if path.exists() or path.is_symlink():
+        if not overwrite:
+            raise ValueError(
+                f"Expected {option} to name a new file, got {str(path)!r}, which exists; "
+                "choose another path, or pass --overwrite to replace it."
+            )
+        if not path.is_file():
+            raise ValueError(f"Expected {option} {str(path)!r} to be a regular file to replace.")
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent  # the writer makes the missing directories below it
+    if not parent.is_dir():
+        raise ValueError(
+            f"Cannot write {option} {str(path)!r}: {str(parent)!r} is not a directory; "
+            "choose a path under a directory."
+        )
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(
+            f"Cannot write {option} {str(path)!r}: the directory {str(parent)!r} is not "
+            "writable; choose a path under a writable directory."
+        )
+    return path
 
 
 def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:

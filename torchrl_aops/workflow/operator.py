@@ -7,9 +7,10 @@ often as the lab's own scheduler wants:
 - :func:`suggest` reserves the next candidate(s) to run, each with an
   episode seed: two operators never get the same slot;
 - :func:`observe` records a return measured elsewhere (idempotent by
-  observation id; refuses unknown candidates, non-finite returns and seeds
-  that were not reserved unless `unplanned=True`), leaving nothing changed
-  when it refuses;
+  observation id; refuses unknown candidates, returns a selector would
+  refuse (non-finite, or beyond `1e100` in magnitude) and seeds that were
+  not reserved unless `unplanned=True`), leaving nothing changed when it
+  refuses;
 - :func:`status` reports the recommendation, P(best), the expected regret,
   the rollouts per candidate and the pending reservations.
 
@@ -33,7 +34,6 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import os
 import time
 import uuid
@@ -41,6 +41,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ..selection.observations import check_return
 from ._snapshot import open_selector, save_snapshot
 from .loop import episode_seed
 from .store import (
@@ -224,15 +225,13 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
 
 
 def _value(value: Any) -> float:
-    try:
-        val = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"Expected `return` to be a number, got {value!r}.") from None
-    if not math.isfinite(val):
-        raise ValueError(
-            f"Expected `return` to be finite, got {val}; drop the episode or fix its reward."
-        )
-    return val
+    """The return as a float, by the rule of every door (:func:`check_return`)."""
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"Expected `return` to be a number, got {value!r}.") from None
+    return check_return(value, name="return")
 
 
 def observe(
@@ -267,7 +266,8 @@ def observe(
         The stored :class:`~torchrl_aops.workflow.store.Observation`.
 
     Raises:
-        ValueError: unknown candidate, non-finite return, a seed that was
+        ValueError: unknown candidate, a non-finite return or one beyond
+            `1e100` in magnitude, a seed that was
             not reserved (or reserved for another candidate, or already
             observed under another id) without `unplanned`, or an id already
             used for another episode.

@@ -56,7 +56,7 @@ from ._cache import (
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
-from .factories import resolve_env
+from .factories import UserFunctionError, resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
@@ -691,6 +691,8 @@ def _build_env(env_factory: Callable[[], Any], env: Any) -> Any:
     name = env if isinstance(env, str) else getattr(env, "__name__", repr(env))
     try:
         built = env_factory()
+    except UserFunctionError:
+        raise  # names --env and the function already
     except Exception as err:
         raise ValueError(
             f"Could not build the env {name!r} given as `env`: {type(err).__name__}: "

@@ -52,8 +52,11 @@ class SelectionRecorder(EpisodeRecorder, Protocol):
         """Finish the recording."""
 
 
-def make_recorder(kind: str, path: str | os.PathLike) -> SelectionRecorder:
+def make_recorder(kind: str, path: str | os.PathLike, **options: Any) -> SelectionRecorder:
     """The recorder registered as `kind` under `torchrl_aops.recorders`, writing to `path`.
+
+    Keyword Args:
+        options: passed to the recorder's factory (for `mcap`: `overwrite`).
 
     Raises:
         ValueError: no recorder of that kind is installed.
@@ -64,4 +67,4 @@ def make_recorder(kind: str, path: str | os.PathLike) -> SelectionRecorder:
             f"Expected a recorder {kind!r} registered under {RECORDER_ENTRY_POINT_GROUP!r}, "
             f"found {sorted(found) or 'none'}; install torchrl_aops[{kind}]."
         )
-    return found[kind.lower()].load()(path)
+    return found[kind.lower()].load()(path, **options)

@@ -65,6 +65,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..selection.observations import check_return
 from .files import atomic_write_bytes
 
 __all__ = [
@@ -967,19 +968,16 @@ class SelectionStore:
             The stored :class:`Observation`; it is on disk when this returns.
 
         Raises:
-            ValueError: `value` is not finite, or `observation_id` is already
-                in the log for another candidate, value or seed.
+            ValueError: `value` is not finite or beyond `1e100` in magnitude (what
+                a selector would refuse when the log is replayed), or
+                `observation_id` is already in the log for another candidate,
+                value or seed.
         """
         with self._mutex:
             self._check_open()
             idx = self.index(candidate)
             cid = self._candidates[idx]["id"]
-            val = float(value.item() if isinstance(value, torch.Tensor) else value)
-            if not math.isfinite(val):
-                raise ValueError(
-                    f"Expected `value` to be finite, got {val} for candidate {cid!r}; "
-                    "drop the episode or fix the environment's reward."
-                )
+            val = check_return(value, of=f"candidate {cid!r}")  # what a selector accepts
             if seed is not None and (
                 isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
             ):
