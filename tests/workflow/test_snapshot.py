@@ -27,6 +27,7 @@ def test_a_snapshot_is_read_with_weights_only(tmp_path, monkeypatch):
 
     class EmptyStore:
         observations = []
+        retractions = ()
 
     snap = _snapshot._read_snapshot(tmp_path, EmptyStore())
     assert calls == [True]
@@ -40,6 +41,7 @@ def test_an_old_pickled_snapshot_is_never_unpickled(tmp_path):
 
     class EmptyStore:
         observations = []
+        retractions = ()
 
     with pytest.warns(RuntimeWarning, match="selector.pt is not plain data"):
         assert _snapshot._read_snapshot(tmp_path, EmptyStore()) is None

@@ -29,6 +29,7 @@ def save_snapshot(out_dir: Path, store: SelectionStore, selector: ActivePolicySe
             "observations": len(obs),
             "last_observation_id": obs[-1].id if obs else None,
             "reservations": store.num_reserved,  # slots whose suggestion the state reflects
+            "retractions": len(store.retractions),  # a later one: rebuilt from the log
             # Without the (K, K) distances, which the store keeps (written once): a snapshot
             # after every return costs O(K), not O(K^2).
             "state_dict": selector.state_dict(distances=False),
@@ -58,7 +59,9 @@ def _read_snapshot(out_dir: Path, store: SelectionStore) -> dict[str, Any] | Non
     obs = store.observations
     n = int(snap["observations"])
     in_log = n <= len(obs) and (obs[n - 1].id if n else None) == snap["last_observation_id"]
-    return snap if in_log else None
+    # A return retracted since the snapshot: the selector is rebuilt from the log without it.
+    same_retractions = int(snap.get("retractions", 0)) == len(store.retractions)
+    return snap if in_log and same_retractions else None
 
 
 def open_selector(
@@ -138,8 +141,8 @@ def _replay(
         if r["seed"] < after or info.get("source") != "select" or "pending" not in info:
             continue
         until = min(int(info.get("observed", done)), len(observations))
-        for o in observations[done:until]:
-            selector.observe(o.index, o.value)
+        if until > done:
+            store.replay(selector, start=done, stop=until)
         done = max(done, until)
         selector.suggest(pending=[int(k) for k in info["pending"]])
     store.replay(selector, start=done)

@@ -390,12 +390,12 @@ def select_checkpoints(
     store = _open_store(out)
     try:
         restarted = False
-        if len(store) == 0 and store.candidate_ids:
+        if store.num_logged == 0 and store.candidate_ids:
             # A run that failed before its first return: start it again in
             # place; the FQE and fingerprint caches are keyed and stay valid.
             store.clear()
             restarted = True
-        elif len(store) and not resume:
+        elif store.num_logged and not resume:
             raise ValueError(
                 f"Output directory {str(out)!r} already holds a selection run "
                 f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
@@ -403,7 +403,7 @@ def select_checkpoints(
             )
         if restarted:
             say(f"{out}: the previous run recorded no return; starting it again in place")
-        old = store.config if len(store) else {}
+        old = store.config if store.num_logged else {}
         _check_resume(old, config, state_path)
         if len(store) > budget:
             raise ValueError(

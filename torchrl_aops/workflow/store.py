@@ -99,6 +99,10 @@ CREATE TABLE IF NOT EXISTS observations (
     info TEXT NOT NULL
 );
 CREATE TABLE IF NOT EXISTS reservations (seed INTEGER PRIMARY KEY, record TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS retractions (
+    seq INTEGER PRIMARY KEY, id TEXT NOT NULL UNIQUE, timestamp TEXT NOT NULL,
+    info TEXT NOT NULL
+);
 """
 
 
@@ -367,7 +371,23 @@ def _read_db(conn: sqlite3.Connection, path: Path) -> dict[str, Any]:
         _observation(row)
         for row in conn.execute(f"SELECT {_OBS_COLUMNS} FROM observations ORDER BY seq")
     ]
-    return {**meta, "candidates": candidates, "observations": observations}
+    tables = {n for (n,) in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    retractions = (
+        [
+            {"id": oid, "timestamp": ts, "info": json.loads(info)}
+            for oid, ts, info in conn.execute(
+                "SELECT id, timestamp, info FROM retractions ORDER BY seq"
+            )
+        ]
+        if "retractions" in tables  # a state written before retractions existed has none
+        else []
+    )
+    return {
+        **meta,
+        "candidates": candidates,
+        "observations": observations,
+        "retractions": retractions,
+    }
 
 
 def _load_distances(path: Path, info: Mapping[str, Any] | None) -> torch.Tensor | None:
@@ -400,8 +420,10 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
     Returns:
         A dict with `"config"`, `"candidates"`, `"next_seed"` (JSON-compatible,
         tensors encoded as by the store), `"observations"`
-        (a list of :class:`Observation` dicts, in log order) and `"distances"`
-        (a `(K, K)` float64 tensor, or `None`).
+        (a list of :class:`Observation` dicts, in log order, without the
+        retracted ones), `"retractions"` (`{"id", "timestamp", "info"}` of
+        each retracted observation) and `"distances"` (a `(K, K)` float64
+        tensor, or `None`).
 
     Raises:
         FileNotFoundError: `path` does not exist.
@@ -436,7 +458,8 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
         state = _read_db(conn, path)
     finally:
         conn.close()
-    state["observations"] = [o.to_dict() for o in state["observations"]]
+    gone = {r["id"] for r in state["retractions"]}
+    state["observations"] = [o.to_dict() for o in state["observations"] if o.id not in gone]
     state["distances"] = _load_distances(path, state.pop("distances_file", None))
     return state
 
@@ -648,7 +671,11 @@ class SelectionStore:
         self._next_seed = int(state.get("next_seed", 0))
         self._distances_file: dict[str, Any] | None = state.get("distances_file")
         self._candidates: list[dict[str, Any]] = state["candidates"]
-        self._observations: list[Observation] = state["observations"]
+        self._observations: list[Observation] = state["observations"]  # the whole log
+        self._retracted: dict[str, dict[str, Any]] = {r["id"]: r for r in state["retractions"]}
+        self._live: list[Observation] = [
+            o for o in self._observations if o.id not in self._retracted
+        ]
         self._cand_index = {c["id"]: i for i, c in enumerate(self._candidates)}
         self._obs_index = {o.id: i for i, o in enumerate(self._observations)}
         # Distance files of earlier candidate sets, or of a writer killed before its commit.
@@ -874,6 +901,105 @@ class SelectionStore:
         """Slots handed out so far (by :meth:`reserve` and :meth:`reserve_seeds`)."""
         return self._next_seed
 
+    def reserve_many(
+        self, candidates: Sequence[int | str], *, info: Mapping[str, Any] | None = None
+    ) -> list[dict[str, Any]]:
+        """Reserve one slot per entry of `candidates`, all in one transaction (see :meth:`reserve`).
+
+        The batch is on disk whole when this returns, or not at all: a
+        process killed during the call leaves no part of it reserved.
+
+        Returns:
+            The reservation records, in the order of `candidates`.
+        """
+        with self._mutex:
+            self._check_open()
+            indices = [self.index(c) for c in candidates]  # all checked before any is written
+            start, now = self._next_seed, _now()
+            extra = _encode(dict(info or {}))
+            records = [
+                {
+                    "candidate": self._candidates[idx]["id"],
+                    "index": idx,
+                    "seed": start + i,
+                    "timestamp": now,
+                    "info": extra,
+                }
+                for i, idx in enumerate(indices)
+            ]
+            if not records:
+                return []
+            self._commit(
+                [
+                    self._set_meta("next_seed", start + len(records)),
+                    *(
+                        (
+                            "INSERT INTO reservations (seed, record) VALUES (?, ?)",
+                            (r["seed"], _dumps(r)),
+                        )
+                        for r in records
+                    ),
+                ]
+            )
+            self._next_seed = start + len(records)
+            return [dict(r) for r in records]
+
+    def release(self, slots: Sequence[int], seed_of: Any = None) -> list[dict[str, Any]]:
+        """Free reserved slots that will never be run: they stop being pending.
+
+        A released slot no longer counts against a budget, and every later
+        suggestion stops conditioning on it; its number is never handed out
+        again. The reservation row keeps its record, with a `"released"`
+        time added. One transaction for all `slots`; a slot released before
+        is left as it is (a retry).
+
+        Args:
+            slots: slot numbers (the reservations' `"seed"`).
+            seed_of: maps a slot to the seed its observation is recorded with
+                (identity if `None`), as in :meth:`pending_reservations`.
+
+        Returns:
+            The updated reservation records, in the order of `slots`.
+
+        Raises:
+            KeyError: a slot was never reserved.
+            ValueError: a slot already has a recorded return (retract the
+                return instead).
+        """
+        with self._mutex:
+            self._check_open()
+            found = {r["seed"]: r for r in self.reservations}
+            observed = {o.seed for o in self._observations}
+            fn = seed_of or (lambda s: s)
+            now, out, changed = _now(), [], []
+            for slot in slots:
+                if int(slot) not in found:
+                    raise KeyError(
+                        f"Slot {slot} was never reserved in {self.path} ({self._next_seed} "
+                        "handed out); use a slot listed by `status`."
+                    )
+                record = dict(found[int(slot)])
+                if "released" not in record:
+                    if fn(record["seed"]) in observed:
+                        raise ValueError(
+                            f"Slot {slot} already has a recorded return; retract the return "
+                            "(`torchrl-aops retract`) instead of releasing its slot."
+                        )
+                    record["released"] = now
+                    changed.append(record)
+                out.append(record)
+            if changed:
+                self._commit(
+                    [
+                        (
+                            "UPDATE reservations SET record = ? WHERE seed = ?",
+                            (_dumps(r), r["seed"]),
+                        )
+                        for r in changed
+                    ]
+                )
+            return out
+
     def reserve(
         self, candidate: int | str, *, info: Mapping[str, Any] | None = None
     ) -> dict[str, Any]:
@@ -922,7 +1048,9 @@ class SelectionStore:
         return tuple(json.loads(r) for (r,) in rows)
 
     def pending_reservations(self, seed_of: Any = None) -> tuple[dict[str, Any], ...]:
-        """Reservations without an observation of their seed yet.
+        """Reservations neither released nor with an observation of their seed yet.
+
+        A slot whose return was retracted is not pending again: its episode ran.
 
         Args:
             seed_of: maps a reservation's seed to the seed its observation is
@@ -930,20 +1058,82 @@ class SelectionStore:
         """
         observed = {o.seed for o in self._observations}
         fn = seed_of or (lambda s: s)
-        return tuple(r for r in self.reservations if fn(r["seed"]) not in observed)
+        return tuple(
+            r for r in self.reservations if "released" not in r and fn(r["seed"]) not in observed
+        )
 
     # ---------------------------------------------------------- observations
 
     @property
     def observations(self) -> tuple[Observation, ...]:
-        """The observation log, in the order it was recorded."""
-        return tuple(self._observations)
+        """The returns the selector sees: the log in recorded order, less retracted entries."""
+        return tuple(self._live)
 
-    def __len__(self) -> int:
+    @property
+    def retractions(self) -> tuple[dict[str, Any], ...]:
+        """`{"id", "timestamp", "info"}` of each retracted observation, in retraction order."""
+        return tuple(dict(r) for r in self._retracted.values())
+
+    @property
+    def num_logged(self) -> int:
+        """Every observation ever recorded, the retracted ones included (never decreases)."""
         return len(self._observations)
 
+    def __len__(self) -> int:
+        return len(self._live)
+
     def __contains__(self, observation_id: object) -> bool:
+        """Whether the id was ever recorded (a retracted id stays taken)."""
         return observation_id in self._obs_index
+
+    def observation(self, observation_id: str) -> Observation:
+        """The logged observation with this id (retracted or not).
+
+        Raises:
+            KeyError: no observation has this id.
+        """
+        if observation_id not in self._obs_index:
+            shown = ", ".join(repr(o.id) for o in self._live[-3:])
+            raise KeyError(
+                f"No observation {observation_id!r} in {self.path} ({len(self._live)} returns"
+                + (f"; the last: {shown}" if shown else "")
+                + "); use an id printed by `observe` or listed by `report`."
+            )
+        return self._observations[self._obs_index[observation_id]]
+
+    def retract(self, observation_id: str, *, info: Mapping[str, Any] | None = None) -> Observation:
+        """Withdraw a logged return: it stays in the log, marked, and no selector sees it.
+
+        The retraction is a row of its own (with its time and `info`), written
+        in one transaction; the observation row is never changed or deleted,
+        so the log stays append-only and a replay (a resumed run, `status`,
+        `report`) gives the selector that never saw the return. Its id stays
+        taken, and the slot of its seed stays used: run the episode again as a
+        new one. Retracting an id again returns it unchanged (a retry).
+
+        Returns:
+            The retracted :class:`Observation`.
+
+        Raises:
+            KeyError: no observation has this id.
+        """
+        with self._mutex:
+            self._check_open()
+            obs = self.observation(str(observation_id))
+            if obs.id in self._retracted:
+                return obs
+            record = {"id": obs.id, "timestamp": _now(), "info": _encode(dict(info or {}))}
+            self._commit(
+                [
+                    (
+                        "INSERT INTO retractions (id, timestamp, info) VALUES (?, ?, ?)",
+                        (obs.id, record["timestamp"], _dumps(record["info"])),
+                    )
+                ]
+            )
+            self._retracted[obs.id] = record
+            self._live = [o for o in self._live if o.id != obs.id]
+            return obs
 
     def record(
         self,
@@ -984,6 +1174,11 @@ class SelectionStore:
                 raise TypeError(f"Expected `seed` to be an int or None, got {type(seed).__name__}.")
             seed = None if seed is None else int(seed)
             oid = uuid.uuid4().hex if observation_id is None else str(observation_id)
+            if oid in self._retracted:
+                raise ValueError(
+                    f"Observation id {oid!r} was retracted at {self._retracted[oid]['timestamp']}; "
+                    "its id stays taken: record the episode again under a new id."
+                )
             if oid in self._obs_index:
                 return self._same_as_logged(
                     self._observations[self._obs_index[oid]], cid, val, seed
@@ -1005,6 +1200,7 @@ class SelectionStore:
                 return self._same_as_logged(_observation(row), cid, val, seed)
             self._obs_index[oid] = len(self._observations)
             self._observations.append(obs)
+            self._live.append(obs)
             return obs
 
     @staticmethod
@@ -1020,20 +1216,35 @@ class SelectionStore:
             )
         return existing
 
-    def replay(self, selector: Any, *, start: int = 0) -> int:
+    def replay(self, selector: Any, *, start: int = 0, stop: int | None = None) -> int:
         """Feed the logged returns to `selector.observe(index, value)`, in order.
+
+        Retracted returns are skipped (`start` and `stop` count the others).
 
         Args:
             selector: anything with `observe(index, value)`, such as an
                 `ActivePolicySelector` over the candidates in index order.
             start: number of leading observations to skip (already observed).
+            stop: replay up to this position (default: to the end).
 
         Returns:
             The number of observations replayed.
+
+        Raises:
+            ValueError: the selector refuses a logged return (one written
+                before every door checked returns); the message names it and
+                how to retract it.
         """
-        records = self._observations[start:]
+        records = self._live[start:stop]
         for record in records:
-            selector.observe(record.index, record.value)
+            try:
+                selector.observe(record.index, record.value)
+            except (TypeError, ValueError) as err:
+                raise ValueError(
+                    f"The log of {self.path} holds a return the selector refuses (observation "
+                    f"{record.id!r}): {err} Retract it with `torchrl-aops retract "
+                    f"{self.path.parent} {record.id}` (it stays in the log, unused)."
+                ) from err
         return len(records)
 
 
