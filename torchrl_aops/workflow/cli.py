@@ -583,7 +583,12 @@ LockTimeout = typer.Option(
 @app.command()
 def suggest(
     out: Path = OperatorOut,
-    n: int = typer.Option(1, "--n", min=1, help="Number of slots to reserve."),
+    n: int = typer.Option(
+        1,
+        "--n",
+        min=1,
+        help="Number of slots to reserve: at most the budget left, or 1000 in a run without one.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per line."),
     timeout: float = LockTimeout,
 ) -> None:
@@ -670,7 +675,83 @@ def status(
         typer.echo(f"  {cid}\t{count} rollouts")
     typer.echo(f"pending reservations: {len(st.pending)}")
     for p in st.pending:
-        typer.echo(f"  {p['candidate']}\tseed {p['seed']}\treserved {p['timestamp']}")
+        typer.echo(
+            f"  {p['candidate']}\tseed {p['seed']}\treserved {_age(p['age_s'])} ago "
+            f"({p['timestamp']})"
+        )
+    if st.retracted:
+        typer.echo(f"retracted: {len(st.retracted)} ({', '.join(st.retracted[:5])}"
+                   f"{', ...' if len(st.retracted) > 5 else ''})")  # fmt: skip
+
+
+def _age(seconds: float) -> str:
+    """`42s`, `7m05s`, `3h02m`, `2d04h`."""
+    s = max(0, int(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    if s < 86400:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    return f"{s // 86400}d{s % 86400 // 3600:02d}h"
+
+
+@app.command()
+def retract(
+    out: Path = OperatorOut,
+    observation_id: str = typer.Argument(
+        ..., metavar="ID", help="Id of the recorded return, as `observe` printed it."
+    ),
+    reason: str | None = typer.Option(None, "--reason", help="Why, kept with the retraction."),
+    timeout: float = LockTimeout,
+) -> None:
+    """Withdraw a recorded return: kept in the log, marked, and no longer used.
+
+    The retraction is an entry of the log (nothing is deleted), so `status`,
+    `report` and `select --resume` read the run as if the return had never
+    been observed. The id stays taken and the slot stays used: record the
+    episode again under a new --id (or run a new one). Works on a run whose
+    log holds a return the selector refuses.
+    """
+    from . import operator
+
+    try:
+        obs = operator.retract(out, observation_id, reason=reason, timeout=timeout)
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    typer.echo(f"retracted {obs.id}: {obs.candidate} {obs.value:.6g} (seed {obs.seed})", err=True)
+
+
+ReleaseSlots = typer.Argument(
+    None, metavar="[SLOT]...", help="Seeds of the reserved slots, as `suggest` printed them."
+)
+
+
+@app.command()
+def release(
+    out: Path = OperatorOut,
+    seeds: list[int] | None = ReleaseSlots,
+    all_unreported: bool = typer.Option(
+        False, "--all-unreported", help="Release every pending slot."
+    ),
+    timeout: float = LockTimeout,
+) -> None:
+    """Free reserved slots that will never be run: no longer pending, nor counted in the budget.
+
+    Prints one line per released slot (candidate, seed). A slot that has a
+    return cannot be released (retract the return instead).
+    """
+    from . import operator
+
+    try:
+        released = operator.release(
+            out, list(seeds or ()), all_unreported=all_unreported, timeout=timeout
+        )
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    for r in released:
+        typer.echo(f"{r['candidate']}\t{r['seed']}")
+    typer.echo(f"released {len(released)} slot(s)", err=True)
 
 
 def main() -> None:

@@ -38,6 +38,7 @@ import os
 import time
 import uuid
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -54,12 +55,19 @@ from .store import (
 )
 
 __all__ = [
+    "MAX_SLOTS_PER_SUGGEST",
     "OperatorStatus",
     "Suggestion",
     "observe",
+    "release",
+    "retract",
     "status",
     "suggest",
 ]
+
+# A run without a budget (prepared with `--budget 0`) caps one `suggest` call: reserving is
+# about 1 ms a slot under the lock, and slots nobody runs only skew the next suggestions.
+MAX_SLOTS_PER_SUGGEST = 1000
 
 
 @dataclass(frozen=True)
@@ -99,7 +107,9 @@ class OperatorStatus:
         num_rollouts: returns recorded.
         budget: the budget recorded by `select` (`None` if none).
         rollouts: returns per candidate id.
-        pending: pending reservations `{"candidate", "seed", "timestamp"}`.
+        pending: pending reservations `{"candidate", "seed", "timestamp",
+            "age_s"}` (`age_s`: seconds since the slot was reserved).
+        retracted: ids of the retracted observations.
     """
 
     recommended: str
@@ -112,11 +122,13 @@ class OperatorStatus:
     budget: int | None
     rollouts: dict[str, int]
     pending: tuple[dict[str, Any], ...]
+    retracted: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible record (`status --json`)."""
         out = asdict(self)
         out["pending"] = [dict(p) for p in self.pending]
+        out["retracted"] = list(self.retracted)
         return out
 
 
@@ -195,33 +207,60 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
     Keyword Args:
         timeout: seconds to wait for the store's lock.
 
+    The slots are reserved in one transaction: all of them, or (a call
+    refused or killed) none.
+
     Returns:
         The reserved :class:`Suggestion` s, in order.
 
     Raises:
-        ValueError: no prepared state in `out`, or `n < 1`.
+        ValueError: no prepared state in `out`, `n < 1`, `n` beyond the
+            budget left (returns and pending slots count against it), or,
+            in a run without a budget, beyond :data:`MAX_SLOTS_PER_SUGGEST`.
         StateLockedError: the lock stayed held for `timeout` seconds.
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
+    if n > MAX_SLOTS_PER_SUGGEST:  # refused before the lock is taken
+        raise ValueError(_too_many(n))
     out = Path(out).expanduser().absolute()
     with _open(out, timeout) as store:
         selector = _selector(out, store)
         seed_of = _seed_of(store)
         pending = [r["index"] for r in store.pending_reservations(seed_of)]
-        picks = selector.suggest(n, pending=pending)
+        _check_budget(store, n, len(pending))
+        picks = [int(k) for k in selector.suggest(n, pending=pending)]
         records = store.candidates
         result = []
-        for k in picks:
-            rec = store.reserve(int(k), info={"source": "operator"})
-            s = seed_of(rec["seed"])
+        for rec in store.reserve_many(picks, info={"source": "operator"}):
+            s, k = seed_of(rec["seed"]), int(rec["index"])
             result.append(
-                Suggestion(
-                    rec["candidate"], _checkpoint(store, records[k]), s, int(k), f"episode-{s}"
-                )
+                Suggestion(rec["candidate"], _checkpoint(store, records[k]), s, k, f"episode-{s}")
             )
         save_snapshot(out, store, selector)
     return result
+
+
+def _too_many(n: int) -> str:
+    return (
+        f"Expected `n` (--n) at most {MAX_SLOTS_PER_SUGGEST} slots in one call, got {n}; reserve "
+        "what operators will run soon (a slot nobody runs counts as pending until released)."
+    )
+
+
+def _check_budget(store: SelectionStore, n: int, num_pending: int) -> None:
+    """Refuse `n` new slots beyond the run's budget (a budget of 0 or none: no budget)."""
+    budget = int(store.config.get("budget") or 0)
+    if budget <= 0:
+        return
+    left = budget - len(store) - num_pending
+    if n > left:
+        raise ValueError(
+            f"Expected `n` (--n) at most the {max(left, 0)} slot(s) left of the run's budget of "
+            f"{budget} ({len(store)} returns, {num_pending} pending), got {n}; raise the budget "
+            "with `select --resume --budget N`, or free unreported slots with "
+            "`torchrl-aops release OUT --all-unreported`."
+        )
 
 
 def _value(value: Any) -> float:
@@ -303,6 +342,11 @@ def observe(
                     f"Seed {seed} was not reserved in this run; use the seed printed by "
                     "`suggest`, or pass --unplanned."
                 )
+            if "released" in slots[0]:
+                raise ValueError(
+                    f"Seed {seed} was reserved, then released at {slots[0]['released']}; pass "
+                    "--unplanned to record its episode anyway."
+                )
             if slots[0]["candidate"] != candidate:
                 raise ValueError(
                     f"Seed {seed} was reserved for candidate {slots[0]['candidate']!r}, not "
@@ -334,8 +378,14 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
         for o in store.observations:
             counts[o.candidate] += 1
         seed_of = _seed_of(store)
+        now = datetime.now(UTC)
         pending = tuple(
-            {"candidate": r["candidate"], "seed": seed_of(r["seed"]), "timestamp": r["timestamp"]}
+            {
+                "candidate": r["candidate"],
+                "seed": seed_of(r["seed"]),
+                "timestamp": r["timestamp"],
+                "age_s": round((now - datetime.fromisoformat(r["timestamp"])).total_seconds(), 3),
+            }
             for r in store.pending_reservations(seed_of)
         )
         budget = store.config.get("budget")
@@ -350,4 +400,107 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
             budget=None if budget is None else int(budget),
             rollouts=counts,
             pending=pending,
+            retracted=tuple(r["id"] for r in store.retractions),
         )
+
+
+def retract(
+    out: str | os.PathLike,
+    observation_id: str,
+    *,
+    reason: str | None = None,
+    timeout: float = 60.0,
+) -> Observation:
+    """Withdraw a recorded return (a wrong value, an episode that did not count).
+
+    The retraction is written to the log as an entry of its own: the return
+    stays there, marked, and the selector is rebuilt without it, so `status`,
+    `report` and `select --resume` all read the run as if it had never been
+    observed. Its observation id stays taken and its slot stays used: run the
+    episode again as a new one (`observe ... --unplanned`, or the next
+    `suggest`). Retracting the same id again is a no-op.
+
+    This works on a state whose log holds a return the selector refuses (one
+    recorded before every door checked returns): it needs no selector.
+
+    Args:
+        out: output directory of the run.
+        observation_id: the id `observe` printed (`recorded ID: ...`).
+
+    Keyword Args:
+        reason: why, kept with the retraction.
+        timeout: seconds to wait for the store's lock.
+
+    Returns:
+        The retracted :class:`~torchrl_aops.workflow.store.Observation`.
+
+    Raises:
+        KeyError: no observation has this id (nothing changes).
+    """
+    if not isinstance(observation_id, str) or not observation_id:
+        raise ValueError(f"Expected an observation id (ID), got {observation_id!r}.")
+    out = Path(out).expanduser().absolute()
+    with _open(out, timeout) as store:
+        info = {"source": "operator", **({"reason": str(reason)} if reason else {})}
+        return store.retract(observation_id, info=info)
+
+
+def release(
+    out: str | os.PathLike,
+    seeds: list[int] | tuple[int, ...] = (),
+    *,
+    all_unreported: bool = False,
+    timeout: float = 60.0,
+) -> list[dict[str, Any]]:
+    """Free reserved slots that will never be run (they stop counting against the budget).
+
+    Args:
+        out: output directory of the run.
+        seeds: the episode seeds of the slots, as :func:`suggest` and
+            :func:`status` give them.
+
+    Keyword Args:
+        all_unreported: release every pending slot (then `seeds` must be empty).
+        timeout: seconds to wait for the store's lock.
+
+    Returns:
+        The released reservations `{"candidate", "seed", "timestamp", "released"}`
+        (`seed`: the episode seed).
+
+    Raises:
+        ValueError: no seed and no `all_unreported` (or both), a seed that was
+            never reserved, or one that already has a return (nothing changes).
+    """
+    seeds = list(seeds)
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise ValueError(f"Expected each seed (SLOT) to be a non-negative int, got {s!r}.")
+    if bool(seeds) == bool(all_unreported):
+        raise ValueError(
+            "Expected the seeds of the slots to release (SLOT ...) or --all-unreported, "
+            f"got {'both' if seeds else 'neither'}."
+        )
+    out = Path(out).expanduser().absolute()
+    with _open(out, timeout) as store:
+        seed_of = _seed_of(store)
+        if all_unreported:
+            slots = [r["seed"] for r in store.pending_reservations(seed_of)]
+        else:
+            by_seed = {seed_of(r["seed"]): r["seed"] for r in store.reservations}
+            unknown = [s for s in seeds if s not in by_seed]
+            if unknown:
+                raise ValueError(
+                    f"Seed {unknown[0]} was not reserved in this run; use a seed listed under "
+                    "`pending reservations` by `torchrl-aops status`."
+                )
+            slots = [by_seed[s] for s in seeds]
+        released = store.release(slots, seed_of)
+    return [
+        {
+            "candidate": r["candidate"],
+            "seed": seed_of(r["seed"]),
+            "timestamp": r["timestamp"],
+            "released": r["released"],
+        }
+        for r in released
+    ]
