@@ -254,5 +254,6 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     by_id = {o["id"]: o["value"] for o in obs}
     assert all(by_id[k] == v for k, v in recorded.items())
     assert len({o["seed"] for o in obs}) == 8
-    # and the operators can go on from where `select` stopped
-    assert operator.suggest(out)[0].seed not in {o["seed"] for o in obs}
+    # the budget is spent: operators get no slot beyond it (issue 26)
+    with pytest.raises(ValueError, match=r"at most the 0 slot\(s\) left of the run's budget of 8"):
+        operator.suggest(out)

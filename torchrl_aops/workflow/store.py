@@ -317,10 +317,17 @@ def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
                 f"Selection state {path} is a SQLite file without a readable selection state "
                 f"(tables: {sorted(tables)}); restore it from a copy or start a new state file."
             )
-    conn.execute("PRAGMA journal_mode=WAL")
+    # Write-ahead log mode is set by the first write (`_wal`): a store opened only to read
+    # (a refused call, `status`) leaves the file's bytes as they were.
     conn.execute("PRAGMA synchronous=FULL")  # fsync the log at every commit
-    conn.executescript(_SCHEMA)
+    conn.executescript(_SCHEMA)  # writes only to a state older than one of its tables
     return conn
+
+
+def _wal(conn: sqlite3.Connection) -> bool:
+    """Put the database in write-ahead log mode; whether it is in it."""
+    (mode,) = conn.execute("PRAGMA journal_mode=WAL").fetchone()
+    return str(mode).lower() == "wal"
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -511,6 +518,7 @@ class SelectionStore:
         self._mutex = threading.RLock()
         self._lock_fd: int | None = None
         self._conn: sqlite3.Connection | None = None
+        self._in_wal = False
         self._distances: torch.Tensor | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock_fd = _flock(self.lock_path, self.path)
@@ -531,6 +539,9 @@ class SelectionStore:
             else:
                 created = not self.path.exists()
             self._conn = _connect(self.path, create=created)
+            # A state left in WAL mode (a writer killed before closing) is folded back on close.
+            (mode,) = self._conn.execute("PRAGMA journal_mode").fetchone()
+            self._in_wal = str(mode).lower() == "wal"
             if created:
                 self._initialise(self._conn, {"created_at": _now()})
             self._load()
@@ -624,7 +635,8 @@ class SelectionStore:
                 try:
                     # Fold the write-ahead log into the file: a closed state is one
                     # self-contained file that can be copied or read anywhere.
-                    self._conn.execute("PRAGMA journal_mode=DELETE")
+                    if self._in_wal:
+                        self._conn.execute("PRAGMA journal_mode=DELETE")
                 except sqlite3.Error:
                     pass  # a reader holds the file; the log stays next to it
                 finally:
@@ -687,6 +699,8 @@ class SelectionStore:
     def _commit(self, statements: Sequence[tuple[str, Sequence[Any]]]) -> sqlite3.Cursor:
         """Run `statements` in one transaction, durable on return; the last cursor."""
         conn = self._check_open()
+        if not self._in_wal:
+            self._in_wal = _wal(conn)
         conn.execute("BEGIN IMMEDIATE")
         try:
             cursor = None
