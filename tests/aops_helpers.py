@@ -95,3 +95,13 @@ def env_factory_raising_oserror():
 def not_an_env():
     """A 'module:function' that returns something other than a TorchRL env."""
     return {"observation": 0}
+
+
+def dataset_raising():
+    """A `--dataset module:function` whose database is down."""
+    raise RuntimeError("database connection refused")
+
+
+def policy_factory_raising():
+    """A `--policy-factory module:function` that fails inside the user's own code."""
+    raise RuntimeError("no weights server at http://localhost:9")

@@ -207,3 +207,63 @@ def test_cli_on_ray_driver_killed_then_resumed_loses_nothing(cluster, tmp_path):
     after = read_state(out / "state.db")["observations"]
     assert len(after) == budget and after[: len(before)] == before
     assert len({o["id"] for o in after}) == budget and len({o["seed"] for o in after}) == budget
+
+
+# -------------------------------------------- issue 26, case 4: an address that hangs
+
+
+def _listener():
+    """A TCP port that accepts connections and never answers (no Ray behind it)."""
+    import socket
+
+    sock = socket.socket()
+    sock.bind(("127.0.0.1", 0))
+    sock.listen(8)
+    return sock
+
+
+@pytest.mark.slow
+def test_cli_ray_address_that_nobody_answers_exits_2_naming_it(tmp_path):
+    # Failed before the fix: Ray retried for minutes (killed after 129 s), logging another
+    # address than the one given. RAY_AUTH_MODE=disabled: Ray then waits instead of
+    # refusing at once for want of a token.
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from aops_helpers import write_checkpoints, write_dataset
+
+    root = Path(__file__).resolve().parents[2]
+    write_checkpoints(tmp_path / "ckpt", num=2)
+    write_dataset(tmp_path / "data", frames=300)
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "RAY_AUTH_MODE": "disabled"}
+    listener = _listener()
+    silent = f"127.0.0.1:{listener.getsockname()[1]}"
+    try:
+        for address in ("127.0.0.1:1", silent):  # refused; accepted and never answered
+            args = [
+                "select", str(tmp_path / "ckpt"),
+                "--policy-factory", str(root / "tests" / "aops_helpers.py") + ":make_policy",
+                "--env", "gymnasium:CartPole-v1", "--dataset", str(tmp_path / "data"),
+                "--budget", "2", "--out", str(tmp_path / "out"), "--gamma", "0.9",
+                "--num-states", "20", "--max-steps", "10", "--no-progress",
+                "--fqe-option", "num_steps=50", "--fqe-option", "hidden_sizes=[8]",
+                "--fqe-option", "num_bootstrap=2", "--fqe-option", "min_steps=20",
+                "--backend", "ray", "--address", address, "--connect-timeout", "3",
+            ]  # fmt: skip
+            t = time.monotonic()
+            res = subprocess.run(
+                [sys.executable, "-m", "torchrl_aops.workflow.cli", *args],
+                capture_output=True,
+                text=True,
+                env=env,
+                cwd=root,
+                timeout=150,
+            )
+            assert res.returncode == 2, res.stderr[-2000:]
+            line = next(x for x in res.stderr.splitlines() if x.startswith("Error: "))
+            assert f"Could not connect to a Ray cluster at --address '{address}' within 3 s" in line
+            assert time.monotonic() - t < 150
+    finally:
+        listener.close()
