@@ -23,7 +23,7 @@ torch.set_num_threads(1)
 IDS = ["a", "b", "c", "d"]
 REFUSED = (ValueError, TypeError, KeyError)
 SETTINGS = settings(
-    max_examples=15,
+    max_examples=40,
     deadline=None,
     derandomize=True,  # the same examples every run: a failure reproduces
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],

@@ -423,3 +423,65 @@ def test_state_files_get_the_permissions_of_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE((tmp_path / "state.json").stat().st_mode) == 0o644
+
+
+def test_record_refuses_what_a_selector_would_refuse_and_nothing_is_written(tmp_path):
+    # Failed before the fix: 1e200 was logged (the run loop's selector refused it only after),
+    # and every later replay of the log failed.
+    path = tmp_path / "state.db"
+    with SelectionStore(path) as store:
+        store.add_candidates([{"id": "a"}, {"id": "b"}])
+        store.record("a", -1.0, observation_id="ok")
+    before = path.read_bytes()
+    with SelectionStore(path) as store:
+        for bad in (1e200, -1e101, float("inf"), torch.tensor([1.0, 2.0]), "3.0"):
+            with pytest.raises((ValueError, TypeError), match="`value`"):
+                store.record("b", bad)
+        assert len(store) == 1
+    assert path.read_bytes() == before
+
+
+def test_retractions_are_rows_of_the_log_and_replays_skip_them(tmp_path):
+    path = tmp_path / "state.db"
+    with SelectionStore(path) as store:
+        store.add_candidates([{"id": "a"}, {"id": "b"}])
+        for i, v in enumerate([1.0, 2.0, 3.0]):
+            store.record("ab"[i % 2], v, seed=i, observation_id=f"ep-{i}")
+        assert store.retract("ep-1", info={"reason": "typo"}).value == 2.0
+        assert store.retract("ep-1").value == 2.0  # a retry
+        with pytest.raises(KeyError, match="No observation 'ep-9'"):
+            store.retract("ep-9")
+        with pytest.raises(ValueError, match="was retracted"):
+            store.record("b", 2.0, seed=1, observation_id="ep-1")
+    with SelectionStore(path) as store:  # read back
+        assert [o.id for o in store.observations] == ["ep-0", "ep-2"]
+        assert len(store) == 2 and store.num_logged == 3 and "ep-1" in store
+        assert [r["id"] for r in store.retractions] == ["ep-1"]
+        assert store.retractions[0]["info"] == {"reason": "typo"}
+        sel = RecordingSelector()
+        store.replay(sel)
+        assert sel.calls == [(0, 1.0), (0, 3.0)]
+    state = read_state(path)
+    assert [o["id"] for o in state["observations"]] == ["ep-0", "ep-2"]
+    assert [r["id"] for r in state["retractions"]] == ["ep-1"]
+
+
+def test_reserve_many_is_one_transaction_and_release_frees_slots(tmp_path):
+    path = tmp_path / "state.db"
+    with SelectionStore(path) as store:
+        store.add_candidates([{"id": "a"}, {"id": "b"}])
+        with pytest.raises(KeyError, match="Unknown candidate 'zz'"):
+            store.reserve_many(["a", "zz"])  # checked whole before any is written
+        assert store.num_reserved == 0 and store.reservations == ()
+        recs = store.reserve_many(["a", "b", 1])
+        assert [(r["candidate"], r["seed"]) for r in recs] == [("a", 0), ("b", 1), ("b", 2)]
+        store.record("a", 1.0, seed=0)
+        with pytest.raises(ValueError, match="Slot 0 already has a recorded return"):
+            store.release([1, 0])
+        with pytest.raises(KeyError, match="Slot 7 was never reserved"):
+            store.release([7])
+        assert [r["seed"] for r in store.pending_reservations()] == [1, 2]
+        assert "released" in store.release([1])[0]
+    with SelectionStore(path) as store:
+        assert [r["seed"] for r in store.pending_reservations()] == [2]
+        assert store.num_reserved == 3

@@ -312,8 +312,10 @@ def observe(
             used for another episode.
     """
     val = _value(value)
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-        raise ValueError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63
+    ):
+        raise ValueError(f"Expected `seed` to be a non-negative 64-bit int, got {seed!r}.")
     out = Path(out).expanduser().absolute()
     with _open(out, timeout) as store:
         ids = store.candidate_ids

@@ -1187,6 +1187,8 @@ class SelectionStore:
             ):
                 raise TypeError(f"Expected `seed` to be an int or None, got {type(seed).__name__}.")
             seed = None if seed is None else int(seed)
+            if seed is not None and not -(2**63) <= seed < 2**63:  # an SQLite INTEGER
+                raise ValueError(f"Expected `seed` to fit in 64 bits, got {seed}.")
             oid = uuid.uuid4().hex if observation_id is None else str(observation_id)
             if oid in self._retracted:
                 raise ValueError(
