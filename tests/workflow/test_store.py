@@ -485,3 +485,13 @@ def test_reserve_many_is_one_transaction_and_release_frees_slots(tmp_path):
     with SelectionStore(path) as store:
         assert [r["seed"] for r in store.pending_reservations()] == [2]
         assert store.num_reserved == 3
+
+
+def test_an_ope_value_a_selector_would_refuse_is_refused_by_the_store(tmp_path):
+    with SelectionStore(tmp_path / "state.db") as store:
+        with pytest.raises(ValueError, match="magnitude at most 1e"):
+            store.add_candidates([{"id": "a", "ope": 1e200}])
+        store.add_candidates([{"id": "a", "ope": 1.0}])
+        with pytest.raises(ValueError, match="magnitude at most 1e"):
+            store.set_ope("a", 1.0, stderr=-1e150)
+        assert store.candidates[0]["ope"] == 1.0 and store.candidate_ids == ["a"]

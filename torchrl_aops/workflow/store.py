@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..selection.observations import check_return
+from ..selection.observations import MAX_ABS_RETURN, check_return
 from .files import atomic_write_bytes
 
 __all__ = [
@@ -214,6 +214,10 @@ def _optional_float(value: Any, name: str) -> float | None:
         ) from err
     if not math.isfinite(out):
         raise ValueError(f"Expected `{name}` to be finite, got {out}.")
+    if abs(out) > MAX_ABS_RETURN:  # what a selector built from the store would refuse
+        raise ValueError(
+            f"Expected `{name}` with magnitude at most {MAX_ABS_RETURN:g}, got {out:g}."
+        )
     return out
 
 
