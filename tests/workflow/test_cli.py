@@ -134,6 +134,8 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--address", "auto"], "--address needs --backend ray"),
         (["--connect-timeout", "5"], "--connect-timeout needs --backend ray"),
         (["--overwrite"], "needs --record-mcap"),
+        (["--ope-trust", "bogus"], "expected one of shared, support, outlier, support+outlier"),
+        (["--trust-feature", "bogus"], "expected one of excess, action, got 'bogus'"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
