@@ -272,7 +272,9 @@ def test_resolve_factory(tmp_path, monkeypatch):
     assert isinstance(resolve_factory("my_policies:Builders.small")(), nn.Linear)
     assert isinstance(resolve_factory(f"{module}:make")(), nn.Linear)
     cands = CandidateSet(tmp_path / "none", "my_policies:make")
-    assert cands.policy_factory is resolve_factory("my_policies:make")
+    # the user's function, wrapped so that its own errors are reported as its own (issue 26)
+    assert cands.policy_factory.function is resolve_factory("my_policies:make")
+    assert cands.policy_factory.option == "--policy-factory"
     with pytest.raises(ValueError, match="Expected `factory` as 'module:function'"):
         resolve_factory("my_policies.make")
     with pytest.raises(ValueError, match="Could not import module 'no_such_mod_xyz'"):
