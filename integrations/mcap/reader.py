@@ -336,20 +336,24 @@ class _FileScanner:
 
     def _truncated(self, offset: int, err: BaseException) -> int:
         """A file that stops before its summary: refused when strict, else a warning."""
+        last = (
+            "before any message was read"
+            if self.last is None
+            else f"after a message at log_time {self.last}"
+        )
         if self.strict:
             raise TruncatedMcapError(
-                f"the recording stops at byte {offset} before its summary (last message "
-                f"read at log_time {self.last}); pass strict=False (no --strict) to "
-                "use what is readable.",
+                f"the recording stops at byte {offset} before its summary, {last}; pass "
+                "strict=False (no --strict) to use what is readable.",
                 path=self.spath,
                 offset=offset,
                 last_log_time=self.last,
             ) from err
         warnings.warn(
             TruncatedMcapWarning(
-                f"MCAP file {self.spath!r} stops at byte {offset} before its summary; read the "
-                f"messages up to log_time {self.last} and ignored the rest "
-                "(strict=True refuses such files)."
+                f"MCAP file {self.spath!r} stops at byte {offset} before its summary, {last}; "
+                "read the messages before it and ignored the rest (strict=True refuses such "
+                "files)."
             ),
             stacklevel=6,  # the caller of read_mcap / read_transitions
         )

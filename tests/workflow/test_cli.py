@@ -134,6 +134,8 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--fqe-option", "seed=3"], "expected seed set by --seed, got seed=3 here"),
         (["--backend", "slurm"], "expected one of thread, process, ray, got 'slurm'"),
         (["--address", "auto"], "--address needs --backend ray"),
+        (["--connect-timeout", "5"], "--connect-timeout needs --backend ray"),
+        (["--overwrite"], "needs --record-mcap"),
         (["--ope-trust", "bogus"], "expected one of shared, support, outlier, support+outlier"),
         (["--trust-feature", "bogus"], "expected one of excess, action, got 'bogus'"),
     ],
