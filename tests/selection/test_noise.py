@@ -124,7 +124,7 @@ def test_selector_validates_the_bandwidth_and_keeps_it_in_its_state():
         sel.observe(k, r)
     other = ActivePolicySelector(d, ope=[1.0, 2.0])
     other.load_state_dict(sel.state_dict())
-    assert other.config["variance_bandwidth"] == 0.5
+    assert other.config.variance_bandwidth == 0.5
     torch.testing.assert_close(other.posterior()[0], sel.posterior()[0])
 
 
@@ -156,7 +156,7 @@ def test_gp_pools_at_a_fraction_of_the_mean_distance():
     other = PolicyGP(torch.as_tensor(d * 2.0), noise="pooled", variance_bandwidth=0.5)
     other.load_state_dict(gp.state_dict())
     np.testing.assert_allclose(other.noise_variances(obs)[1].detach().numpy(), expect, rtol=1e-12)
-    assert ActivePolicySelector(d, ope=np.zeros(k)).config["variance_bandwidth"] == 0.2
+    assert ActivePolicySelector(d, ope=np.zeros(k)).config.variance_bandwidth == 0.2
 
 
 def test_pooled_variances_of_some_rows_are_those_of_the_full_computation():

@@ -364,7 +364,7 @@ def test_state_dict_is_plain_data_that_weights_only_loads(tmp_path):
     assert state["priors"]["ope_noise"] == [0.5, 4.0]
     b = ActivePolicySelector(d, ope=ope[0])
     b.load_state_dict(state)
-    assert b._priors == priors
+    assert b.config.priors == priors
     assert _run(a, 5, seed=2) == _run(b, 5, seed=2)
 
 

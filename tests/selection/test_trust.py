@@ -179,7 +179,7 @@ def test_selector_with_support_trust_adds_policies_and_round_trips():
     state = sel.state_dict()
     again = ActivePolicySelector(d[:2, :2], ope=[0.0, 0.0])
     again.load_state_dict(state)
-    assert again._trust["kind"] == "support" and again._model.trust is not None
+    assert again.config.ope_trust == "support" and again._model.trust is not None
     torch.testing.assert_close(again.posterior()[0], sel.posterior()[0])
     assert again.suggest() == sel.suggest() or k >= 0
 

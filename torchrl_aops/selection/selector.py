@@ -7,31 +7,24 @@ import dataclasses
 import math
 import numbers
 from collections.abc import Sequence
-from typing import Any, Literal, overload
+from typing import Any, overload
 
 import numpy as np
 import torch
 from gpytorch.kernels import Kernel
 
+from . import _checks
 from . import acquisition as acq
+from .config import CUSTOM_KERNEL, ModelName, SelectorConfig, make_acquisition, make_model
 from .distances import action_distances, as_distance_matrix
 from .models.base import PolicyModel
-from .models.gp import (
-    DEFAULT_FIT_POLICIES,
-    DEFAULT_VARIANCE_BANDWIDTH,
-    GPPriors,
-    NoiseModel,
-    PolicyGP,
-)
-from .models.independent import IndependentModel
-from .models.kernels import COMPONENTS, KernelName
-from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
+from .models.gp import GPPriors
+from .models.trust import TrustPriors
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 
-__all__ = ["ActivePolicySelector"]
+__all__ = ["ActivePolicySelector", "ModelName", "SelectorConfig"]
 
-ModelName = Literal["gp", "independent"]
 _STATE_VERSION = 2
 _STATE_KEYS = (
     "version",
@@ -47,6 +40,15 @@ _STATE_KEYS = (
     "dirty",
     "rng",
 )
+# A state keeps the config's fields in "config", but for these, which it keeps in "priors" and
+# "trust" (the layout of 0.1); "variance_bandwidth" and "fit_policies" are absent in early states.
+_STATE_OUTSIDE_CONFIG = ("priors", "ope_trust", "trust_priors")
+_STATE_CONFIG_FIELDS = frozenset(
+    f.name for f in dataclasses.fields(SelectorConfig) if f.name not in _STATE_OUTSIDE_CONFIG
+)
+_STATE_CONFIG_OPTIONAL = frozenset({"variance_bandwidth", "fit_policies"})
+# The arguments of ActivePolicySelector that are data, not settings.
+_DATA_ARGUMENTS = ("distances", "ope", "ope_stderr", "names", "ope_support")
 # Returns and OPE values are squared inside the models (scatter, standardisation): beyond this
 # magnitude float64 overflows, so larger values are refused instead of poisoning the posterior.
 MAX_ABS_VALUE = 1e100
@@ -103,24 +105,6 @@ def _stderr_matrix(stderr, ope: torch.Tensor | None, name: str = "ope_stderr") -
     return t
 
 
-def _real(value, name: str, *, lo: float | None = None, hi: float | None = None) -> float:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
-        raise TypeError(f"Expected `{name}` to be a real number, got {type(value).__name__}.")
-    v = float(value)
-    if not math.isfinite(v) or (lo is not None and v < lo) or (hi is not None and v > hi):
-        bounds = f"in [{lo}, {hi}]" if hi is not None else f">= {lo}" if lo is not None else ""
-        raise ValueError(f"Expected a finite `{name}` {bounds}, got {value!r}.")
-    return v
-
-
-def _int(value, name: str, *, lo: int) -> int:
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"Expected `{name}` to be an int, got {type(value).__name__}.")
-    if int(value) < lo:
-        raise ValueError(f"Expected `{name}` >= {lo}, got {value!r}.")
-    return int(value)
-
-
 def _check_return(value, k: int) -> float:
     """A return as a float, or a clear error (nothing recorded)."""
     if isinstance(value, torch.Tensor):
@@ -150,87 +134,127 @@ def _is_distance_buffer(name: str) -> bool:
     return name.rsplit(".", 1)[-1] in ("distances", "policy_distances")
 
 
-def _check_config(c: Any) -> dict:
-    """Validate every selector option (the constructor's and a loaded state's alike)."""
-    if not isinstance(c, dict):
-        raise TypeError(f"Expected `config` to be a dict, got {type(c).__name__}.")
-    missing = sorted(
-        set(_CONFIG_DEFAULTS)
-        - set(c)
-        - {"variance_bandwidth", "fit_policies"}  # absent in early states
+def _resolve_config(
+    config: SelectorConfig | None, overrides: dict[str, Any]
+) -> tuple[SelectorConfig, Kernel | None]:
+    """The selector's config (`config` with `overrides`) and its GPyTorch kernel, if any."""
+    if config is not None and not isinstance(config, SelectorConfig):
+        raise TypeError(
+            f"Expected `config` to be a SelectorConfig or None, got {type(config).__name__}; "
+            "SelectorConfig.from_dict(options) reads a dict."
+        )
+    fields = SelectorConfig.__dataclass_fields__
+    unknown = sorted(set(overrides) - set(fields))
+    if unknown:
+        raise TypeError(
+            f"ActivePolicySelector() got unexpected keyword arguments {unknown}; expected the "
+            f"data arguments {list(_DATA_ARGUMENTS)}, `config`, or fields of SelectorConfig "
+            f"{sorted(fields)}."
+        )
+    kernel = overrides.get("kernel")
+    if isinstance(kernel, Kernel):
+        overrides = {**overrides, "kernel": CUSTOM_KERNEL}
+        kernel = copy.deepcopy(kernel)  # a private copy: its parameters are fitted
+    elif kernel is not None and not isinstance(kernel, str):
+        raise TypeError(
+            "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
+            f"{type(kernel).__name__}."
+        )
+    elif kernel == CUSTOM_KERNEL:
+        raise ValueError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
+    else:
+        kernel = None
+    config = (
+        SelectorConfig(**overrides) if config is None else dataclasses.replace(config, **overrides)
     )
+    if config.kernel == CUSTOM_KERNEL and kernel is None:
+        raise ValueError(
+            "Expected the GPyTorch kernel object as `kernel=` with a config whose kernel is "
+            "'custom', got none; pass ActivePolicySelector(..., config=config, kernel=my_kernel)."
+        )
+    return config, kernel
+
+
+def _check_support(config: SelectorConfig, support, k: int, has_ope: bool) -> torch.Tensor | None:
+    """The `(K,)` `ope_support` as a tensor (or None), checked against `config.ope_trust`."""
+    kind = config.ope_trust
+    support_t = None
+    if support is not None:
+        support_t = _vector(support, "ope_support", k).flatten()
+        if support_t.numel() != k:
+            raise ValueError(
+                f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
+                f"{tuple(support_t.shape)}."
+            )
+        if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
+            raise ValueError(
+                f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
+            )
+    if "support" in kind and support_t is None:
+        raise ValueError(
+            f"Expected `ope_support` (one distance from the data per policy) with "
+            f"ope_trust={kind!r}, got None."
+        )
+    if kind != "shared" and not has_ope:
+        raise ValueError(
+            f"Expected `ope` with ope_trust={kind!r} (it scales the OPE noise), got None."
+        )
+    return support_t
+
+
+def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
+    """The config of a saved state, and its saved `ope_support` (unchecked)."""
+    raw = state["config"]
+    if not isinstance(raw, dict):
+        raise TypeError(f"Expected `config` to be a dict, got {type(raw).__name__}.")
+    missing = sorted(_STATE_CONFIG_FIELDS - _STATE_CONFIG_OPTIONAL - set(raw))
     if missing:
         raise ValueError(f"Expected selector options {missing} in `config`.")
-    unknown = sorted(set(c) - set(_CONFIG_DEFAULTS))
+    unknown = sorted(set(raw) - _STATE_CONFIG_FIELDS)
     if unknown:
         raise ValueError(f"Unknown selector options {unknown} in `config`.")
-    if c["model"] not in ("gp", "independent"):
-        raise ValueError(f"Expected `model` in ('gp', 'independent'), got {c['model']!r}.")
-    kernel = c["kernel"]
-    if not isinstance(kernel, str) or (kernel not in COMPONENTS and kernel != "custom"):
-        raise ValueError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
-    if c["noise"] not in ("heteroscedastic", "homoscedastic", "pooled"):
-        raise ValueError(
-            "Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), "
-            f"got {c['noise']!r}."
-        )
-    if c["prior_mean"] not in ("pessimistic", "constant"):
-        raise ValueError(
-            f"Expected `prior_mean` in ('pessimistic', 'constant'), got {c['prior_mean']!r}."
-        )
-    if not isinstance(c["tie_noise"], (bool, np.bool_)):
-        raise TypeError(f"Expected `tie_noise` to be a bool, got {type(c['tie_noise']).__name__}.")
-    prior = c["independent_prior"]
-    if not isinstance(prior, (list, tuple)) or len(prior) != 2:
-        raise ValueError(f"Expected `independent_prior` as (alpha, beta), got {prior!r}.")
-    prior = tuple(_real(v, "independent_prior", lo=0.0) for v in prior)
-    if not min(prior) > 0:
-        raise ValueError(f"Expected a positive `independent_prior`, got {prior!r}.")
-    bandwidth = c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH)
-    if (
-        isinstance(bandwidth, (bool, np.bool_))
-        or not isinstance(bandwidth, numbers.Real)
-        or not 0 < float(bandwidth) < math.inf
-    ):
-        raise ValueError(f"Expected a positive `variance_bandwidth`, got {bandwidth!r}.")
-    every = c["refit_every"]
-    fit_policies = c.get("fit_policies", DEFAULT_FIT_POLICIES)
-    return {
-        "model": c["model"],
-        "acquisition": acq.check_acquisition(c["acquisition"]),
-        "seed": _int(c["seed"], "seed", lo=-(2**63)),
-        "kernel": kernel,
-        "noise": c["noise"],
-        "variance_bandwidth": float(bandwidth),
-        "tie_noise": bool(c["tie_noise"]),
-        "sqrt_beta": _real(c["sqrt_beta"], "sqrt_beta", lo=0.0),
-        "epsilon": _real(c["epsilon"], "epsilon", lo=0.0, hi=1.0),
-        "initial_random": _int(c["initial_random"], "initial_random", lo=0),
-        "refit_max_iter": _int(c["refit_max_iter"], "refit_max_iter", lo=1),
-        "refit_every": None if every is None else _int(every, "refit_every", lo=1),
-        "fit_policies": None if fit_policies is None else _int(fit_policies, "fit_policies", lo=2),
-        "prior_mean": c["prior_mean"],
-        "independent_prior": prior,
+    priors = state["priors"]
+    if priors is not None and not isinstance(priors, (dict, GPPriors)):
+        raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
+    trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
+    if not isinstance(trust, dict):
+        raise TypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
+    tp = trust.get("priors")
+    options = {
+        **raw,
+        "priors": priors,
+        "ope_trust": trust.get("kind"),
+        "trust_priors": None if tp is None else TrustPriors(tuple(tp[0]), float(tp[1])),
     }
+    return SelectorConfig.from_dict(options), trust.get("support")
 
 
-_CONFIG_DEFAULTS = {
-    "model": "gp",
-    "acquisition": "ucb",
-    "seed": 0,
-    "kernel": "matern12+52",
-    "noise": "pooled",
-    "variance_bandwidth": DEFAULT_VARIANCE_BANDWIDTH,
-    "tie_noise": False,
-    "sqrt_beta": 5.0,
-    "epsilon": 0.1,
-    "initial_random": 5,
-    "refit_max_iter": 10,
-    "refit_every": None,
-    "fit_policies": DEFAULT_FIT_POLICIES,
-    "prior_mean": "pessimistic",
-    "independent_prior": (1.0, 1000.0),
-}
+def _load_model_state(
+    model: PolicyModel, model_state, config: SelectorConfig, k: int, *, with_distances
+) -> None:
+    """Load a saved model state into the model just made for it (a clear error if it misfits).
+
+    `with_distances` is the state's own distances (None: saved without them, so the model's
+    copies of the distances are those it was just made with).
+    """
+    if model_state is None:  # version 1 of the independent model
+        model_state = {}
+    if not isinstance(model_state, dict) or not all(
+        isinstance(v, torch.Tensor) for v in model_state.values()
+    ):
+        raise TypeError("Expected `model` as a dict of tensors in the selector state_dict.")
+    if with_distances is None:
+        model_state = dict(model_state)
+        for name, t in model.state_dict().items():
+            if _is_distance_buffer(name):
+                model_state.setdefault(name, t)
+    try:
+        model.load_state_dict(model_state)
+    except (KeyError, RuntimeError, ValueError) as err:
+        raise ValueError(
+            f"The `model` state does not fit a {config.model!r} model of {k} policies "
+            f"with kernel {config.kernel!r}: {err}"
+        ) from None
 
 
 class ActivePolicySelector:
@@ -242,6 +266,10 @@ class ActivePolicySelector:
     function (UCB by default) turns it into the next policy to roll out, and the
     recommendation is the arg-max of the posterior mean.
 
+    The settings are a :class:`~torchrl_aops.selection.config.SelectorConfig`,
+    given whole (`config=`), field by field (`sqrt_beta=3.0`, ...), or both
+    (the fields replace those of `config`); :attr:`config` is the selector's.
+
     Args:
         distances: `(K, K)` policy distances (tensor or array), e.g. from
             :func:`torchrl_aops.action_distances` of action fingerprints.
@@ -250,63 +278,25 @@ class ActivePolicySelector:
         ope_stderr: known standard errors of `ope`, same shape (e.g. FQE's
             bootstrap errors), or None.
         names: optional K distinct policy names, accepted wherever an index is.
-        model: `"gp"` (A-OPS) or `"independent"` (the paper's `Ind`).
-        acquisition: `"ucb"`, `"uniform"`, `"ei"`, `"thompson"` or
-            `"epsilon_greedy"`.
-        seed: seed of the selector's random choices.
-        kernel: GP kernel of the distances: `"matern12+52"` (default,
-            `0.2 * Matérn 1/2 + 0.8 * Matérn 5/2`), `"matern12"` (the paper),
-            `"matern32"`, `"matern52"`, `"rbf"`; or any
-            :class:`gpytorch.kernels.Kernel` over policy indices (float inputs
-            `(K, 1)`), e.g. the fingerprint distance combined with a distance
-            between checkpoints' training steps,
-            `scaled_distance_kernel(d_fp) + scaled_distance_kernel(d_steps)`
-            (:func:`torchrl_aops.selection.models.kernels.scaled_distance_kernel`).
-            A kernel object is copied; its parameters are fitted (MAP, under
-            its registered priors) through autograd over the same likelihood,
-            see :class:`~torchrl_aops.selection.models.gp.PolicyGP`. A selector
-            with a kernel object cannot `add_policy`, and loads only states
-            saved with a kernel of the same structure.
-        noise: `"pooled"` (default: each policy's return variance is the
-            scatter of its own and similar policies' returns, pooled with
-            weights `exp(-d / (variance_bandwidth * mean distance))`, zero
-            beyond 6 such bandwidths, and widened to the Student-t variance
-            of an estimate with that few degrees of freedom; the shared,
-            fitted variance until there is nearby scatter),
-            `"homoscedastic"` (one return variance, the paper) or
-            `"heteroscedastic"` (per-policy return variances shrunk to a
-            shared one by empirical Bayes).
-        variance_bandwidth: pooling distance of `noise="pooled"`, as a
-            fraction of the mean policy distance.
-        tie_noise: one noise variance for OPE and returns (the released code).
-        sqrt_beta: UCB exploration weight (5 in the paper).
-        epsilon: exploration rate of `"epsilon_greedy"`.
-        initial_random: without OPE, the first suggestions that are uniform.
-        refit_max_iter: L-BFGS iterations of the warm-started MAP refit after
-            each observation (the first fit runs to convergence).
-        refit_every: refit the hyper-parameters every this many observations
-            (the posterior itself is always updated, exactly). None: every
-            observation up to 200 policies, every `K // 100` beyond.
-        fit_policies: the most policies whose observations the hyper-parameter
-            fit reads (default 1000; every policy with returns and a fixed
-            random subset of the others beyond it; None: all). The posterior
-            always conditions on every observation. Not used with `ope_trust`
-            other than `"shared"`. See `docs/scale.md`.
-        prior_mean: `"pessimistic"` (GP prior mean at the lowest observed
-            value; default) or `"constant"` (fitted, the paper).
-        priors: GP hyper-parameter priors, see :class:`torchrl_aops.selection.models.gp.GPPriors`.
-        independent_prior: `(alpha, beta)` of the independent model's noise prior.
-        ope_trust: how each policy's OPE noise may differ (GP only; see
-            :mod:`torchrl_aops.selection.models.trust`): `"shared"` (default:
-            one noise per OPE source, the paper), `"support"` (the noise grows
-            with `ope_support`, the growth fitted), `"outlier"` (a
-            heavy-tailed, per-policy multiplier) or `"support+outlier"`.
         ope_support: `(K,)` non-negative distance of each policy from the
             offline data's support, e.g.
             :func:`torchrl_aops.offline.support.support_distances`; needed by
             the `"support"` kinds of `ope_trust`.
-        trust_priors: priors of the trust parameters, see
-            :class:`~torchrl_aops.selection.models.trust.TrustPriors`.
+        config: the settings (default: `SelectorConfig()`).
+        **overrides: fields of :class:`~torchrl_aops.selection.config.SelectorConfig`
+            (`model`, `acquisition`, `seed`, `kernel`, `noise`, `sqrt_beta`,
+            `priors`, `ope_trust`, ...; see there). `kernel` may also be any
+            :class:`gpytorch.kernels.Kernel` over policy indices (float inputs
+            `(K, 1)`), e.g. the fingerprint distance combined with a distance
+            between checkpoints' training steps,
+            `scaled_distance_kernel(d_fp) + scaled_distance_kernel(d_steps)`
+            (:func:`torchrl_aops.selection.models.kernels.scaled_distance_kernel`);
+            the config then says `kernel="custom"`. A kernel object is copied;
+            its parameters are fitted (MAP, under its registered priors)
+            through autograd over the same likelihood, see
+            :class:`~torchrl_aops.selection.models.gp.PolicyGP`. A selector
+            with a kernel object cannot `add_policy`, and loads only states
+            saved with a kernel of the same structure.
 
     Examples:
         >>> import torch
@@ -319,7 +309,26 @@ class ActivePolicySelector:
         >>> mean, std = sel.posterior()
         >>> mean.shape, std.shape
         (torch.Size([3]), torch.Size([3]))
+        >>> sel.config.sqrt_beta
+        5.0
+        >>> same = ActivePolicySelector(d, ope=[10.0, 12.0, 5.0], config=SelectorConfig(seed=0))
+        >>> same.config == sel.config
+        True
     """
+
+    _config: SelectorConfig
+    _kernel: Kernel | None  # a user's GPyTorch kernel (a private copy), if any
+    _support: torch.Tensor | None  # `(K,)` distances from the data's support, if given
+    _distances: torch.Tensor
+    _names: list[str]
+    _obs: PolicyObservations
+    _history: list[tuple[int, float]]
+    _generator: torch.Generator
+    _acquisition: acq.Acquisition
+    _model: PolicyModel
+    _fitted: bool  # has the model ever been fitted
+    _dirty: bool  # observations changed since the last fit
+    _posterior: PolicyPosterior | None
 
     def __init__(
         self,
@@ -328,73 +337,31 @@ class ActivePolicySelector:
         *,
         ope_stderr=None,
         names: Sequence[str] | None = None,
-        model: ModelName = "gp",
-        acquisition: acq.AcquisitionName = "ucb",
-        seed: int = 0,
-        kernel: KernelName | Kernel = "matern12+52",
-        noise: NoiseModel = "pooled",
-        variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH,
-        tie_noise: bool = False,
-        sqrt_beta: float = 5.0,
-        epsilon: float = 0.1,
-        initial_random: int = 5,
-        refit_max_iter: int = 10,
-        refit_every: int | None = None,
-        fit_policies: int | None = DEFAULT_FIT_POLICIES,
-        priors: GPPriors | None = None,
-        prior_mean: Literal["pessimistic", "constant"] = "pessimistic",
-        independent_prior: tuple[float, float] = (1.0, 1000.0),
-        ope_trust: TrustName = "shared",
         ope_support=None,
-        trust_priors: TrustPriors | None = None,
+        config: SelectorConfig | None = None,
+        **overrides: Any,
     ):
         d = as_distance_matrix(distances)
         k = d.shape[0]
-        self._trust = self._check_trust(ope_trust, ope_support, trust_priors, k, ope is not None)
-        self._kernel = None  # a user's GPyTorch kernel (a private copy), if any
-        if isinstance(kernel, Kernel):
-            self._kernel = copy.deepcopy(kernel)
-            kernel = "custom"
-        elif not isinstance(kernel, str):
-            raise TypeError(
-                "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
-                f"{type(kernel).__name__}."
-            )
-        elif kernel == "custom":
-            raise ValueError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
-        self.config = _check_config(
-            {
-                "model": model,
-                "acquisition": acquisition,
-                "seed": seed,
-                "kernel": kernel,
-                "noise": noise,
-                "variance_bandwidth": variance_bandwidth,
-                "tie_noise": tie_noise,
-                "sqrt_beta": sqrt_beta,
-                "epsilon": epsilon,
-                "initial_random": initial_random,
-                "refit_max_iter": refit_max_iter,
-                "refit_every": refit_every,
-                "fit_policies": fit_policies,
-                "prior_mean": prior_mean,
-                "independent_prior": independent_prior,
-            }
-        )
-        if priors is not None and not isinstance(priors, GPPriors):
-            raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
+        config, kernel = _resolve_config(config, overrides)
+        support = _check_support(config, ope_support, k, ope is not None)
         ope_t = None if ope is None else _ope_matrix(ope, k, "ope")
         stderr_t = None if ope_stderr is None else _stderr_matrix(ope_stderr, ope_t)
         self._names = self._check_names(names, k)
-        self._priors = priors
+        self._config = config
+        self._kernel = kernel
+        self._support = support
         self._distances = d
         self._obs = PolicyObservations.empty(k, ope=ope_t, ope_stderr=stderr_t)
-        self._history: list[tuple[int, float]] = []
-        self._generator = torch.Generator().manual_seed(self.config["seed"])
-        self._model: PolicyModel = self._make_model(self.config, d, self._obs.num_sources, priors)
-        self._fitted = False  # has the model ever been fitted
-        self._dirty = True  # observations changed since the last fit
-        self._posterior: PolicyPosterior | None = None
+        self._history = []
+        self._generator = torch.Generator().manual_seed(config.seed)
+        self._acquisition = make_acquisition(config, self._generator)
+        self._model = make_model(
+            config, d, num_ope_sources=self._obs.num_sources, support=support, kernel=kernel
+        )
+        self._fitted = False
+        self._dirty = True
+        self._posterior = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -405,69 +372,6 @@ class ActivePolicySelector:
         for integer actions), see :func:`torchrl_aops.action_distances`.
         """
         return cls(action_distances(actions, metric=metric, scale=scale), ope, **kwargs)
-
-    def _make_model(self, c: dict, distances, num_sources: int, priors) -> PolicyModel:
-        if c["model"] == "independent":
-            a, b = c["independent_prior"]
-            return IndependentModel(alpha=a, beta=b)
-        kernel = c["kernel"]
-        if kernel == "custom":
-            if self._kernel is None:
-                raise ValueError(
-                    "This state was saved by a selector with a custom GPyTorch kernel; build the "
-                    "selector with a kernel of the same structure (`kernel=`) to load it."
-                )
-            kernel = copy.deepcopy(self._kernel)
-        return PolicyGP(
-            distances,
-            kernel=kernel,
-            num_ope_sources=num_sources,
-            noise=c["noise"],
-            variance_bandwidth=c.get("variance_bandwidth", DEFAULT_VARIANCE_BANDWIDTH),
-            tie_noise=c["tie_noise"],
-            priors=priors,
-            mean=c["prior_mean"],
-            trust=self._make_trust(getattr(self, "_trust", None)),
-            fit_policies=c.get("fit_policies", DEFAULT_FIT_POLICIES),
-        )
-
-    @staticmethod
-    def _check_trust(kind, support, priors, k: int, has_ope: bool) -> dict:
-        """Validate the trust options; returns `{"kind", "support", "priors"}`."""
-        if kind not in TRUST_NAMES:
-            raise ValueError(f"Expected `ope_trust` in {TRUST_NAMES}, got {kind!r}.")
-        support_t = None
-        if support is not None:
-            support_t = _vector(support, "ope_support", k).flatten()
-            if support_t.numel() != k:
-                raise ValueError(
-                    f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
-                    f"{tuple(support_t.shape)}."
-                )
-            if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
-                raise ValueError(
-                    f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
-                )
-        if "support" in kind and support_t is None:
-            raise ValueError(
-                f"Expected `ope_support` (one distance from the data per policy) with "
-                f"ope_trust={kind!r}, got None."
-            )
-        if kind != "shared" and not has_ope:
-            raise ValueError(
-                f"Expected `ope` with ope_trust={kind!r} (it scales the OPE noise), got None."
-            )
-        if priors is not None and not isinstance(priors, TrustPriors):
-            raise TypeError(
-                f"Expected `trust_priors` to be a TrustPriors, got {type(priors).__name__}."
-            )
-        return {"kind": kind, "support": support_t, "priors": priors}
-
-    @staticmethod
-    def _make_trust(trust: dict | None) -> OPETrust | None:
-        if trust is None or trust["kind"] == "shared":
-            return None
-        return OPETrust(trust["kind"], support=trust["support"], priors=trust["priors"])
 
     @staticmethod
     def _check_names(names, k: int) -> list[str]:
@@ -484,6 +388,11 @@ class ActivePolicySelector:
         return names
 
     # ------------------------------------------------------------------ properties
+    @property
+    def config(self) -> SelectorConfig:
+        """The selector's settings (frozen; `dataclasses.replace` makes a changed copy)."""
+        return self._config
+
     @property
     def num_policies(self) -> int:
         return self._distances.shape[0]
@@ -576,11 +485,11 @@ class ActivePolicySelector:
     def _refit(self) -> None:
         if not self._dirty:
             return
-        every = self.config.get("refit_every") or max(1, self.num_policies // 100)
+        every = self._config.refit_every or max(1, self.num_policies // 100)
         if not self._fitted:
             self._model.fit(self._obs, max_iter=200, warm_start=False)
         elif len(self._history) <= 10 or len(self._history) % every == 0:
-            self._model.fit(self._obs, max_iter=self.config["refit_max_iter"])
+            self._model.fit(self._obs, max_iter=self._config.refit_max_iter)
         self._fitted = True
         self._dirty = False
         self._posterior = None
@@ -611,20 +520,10 @@ class ActivePolicySelector:
     def recommend_name(self) -> str:
         return self._names[self.recommend()]
 
-    def _scores(self, post: PolicyPosterior) -> torch.Tensor:
-        c = self.config
-        return acq.acquisition_scores(
-            c["acquisition"],
-            post,
-            sqrt_beta=c["sqrt_beta"],
-            epsilon=c["epsilon"],
-            generator=self._generator,
-        )
-
     def _random_phase(self, num_pending: int) -> bool:
         return (
             self._obs.num_sources == 0
-            and len(self._history) + num_pending < self.config["initial_random"]
+            and len(self._history) + num_pending < self._config.initial_random
         )
 
     @overload
@@ -676,7 +575,7 @@ class ActivePolicySelector:
 
     def _suggest_batch(self, n: int, pending: Sequence[int] = ()) -> list[int]:
         post = self._current_posterior()
-        believe = acq.ACQUISITIONS[self.config["acquisition"]].conditions_on_pending
+        believe = self._acquisition.conditions_on_pending
         fantasy = None
 
         def believed(post, ks):
@@ -695,7 +594,7 @@ class ActivePolicySelector:
             if self._random_phase(len(pending) + i):
                 out.append(int(torch.randint(self.num_policies, (1,), generator=self._generator)))
                 continue
-            k = acq.select(self._scores(post), self._generator)
+            k = acq.select(self._acquisition(post), self._generator)
             out.append(k)
             if i + 1 < n:
                 post = believed(post, [k])
@@ -704,11 +603,11 @@ class ActivePolicySelector:
     # ------------------------------------------------------------------ beyond the paper
     def _sample_generator(self) -> torch.Generator:
         # Independent of the suggestion stream, so asking never changes what comes next.
-        return torch.Generator().manual_seed(self.config["seed"] * 1_000_003 + len(self._history))
+        return torch.Generator().manual_seed(self._config.seed * 1_000_003 + len(self._history))
 
     def probability_best(self, num_samples: int = 4096) -> torch.Tensor:
         """`(K,)` posterior probability that each policy is the best, from joint samples."""
-        num_samples = _int(num_samples, "num_samples", lo=1)
+        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
         return self._current_posterior().probability_best(num_samples, self._sample_generator())
 
     def expected_regret(self, num_samples: int = 4096) -> float:
@@ -717,7 +616,7 @@ class ActivePolicySelector:
         A caller can stop rolling out once this falls below what a wrong
         choice would cost.
         """
-        num_samples = _int(num_samples, "num_samples", lo=1)
+        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
         return self._current_posterior().expected_regret(
             self.recommend(), num_samples, self._sample_generator()
         )
@@ -787,7 +686,7 @@ class ActivePolicySelector:
                     f"{err_col.tolist()}."
                 )
             _check_magnitude(err_col, "ope_stderr")
-        own_support = self._trust["support"]
+        own_support = self._support
         if support is not None and own_support is None:
             raise ValueError("This selector has no `ope_support`; pass `support=None`.")
         if own_support is not None:
@@ -812,10 +711,10 @@ class ActivePolicySelector:
         self._names.append(name)
         if own_support is not None:
             extra = torch.tensor([float(support)], dtype=torch.float64)  # type: ignore[arg-type]
-            self._trust["support"] = torch.cat([own_support, extra])
+            self._support = torch.cat([own_support, extra])
             trust = getattr(self._model, "trust", None)
             if trust is not None and trust.use_support:
-                trust.set_support(self._trust["support"])
+                trust.set_support(self._support)
         self._dirty = True
         self._posterior = None
         return k
@@ -834,20 +733,18 @@ class ActivePolicySelector:
                 `O(K^2)`, when the distances are kept elsewhere; pass them to
                 :meth:`load_state_dict` then.
         """
-        config = dict(self.config)
-        config["independent_prior"] = list(config["independent_prior"])
+        c = self._config
+        config = {k: v for k, v in c.to_dict().items() if k in _STATE_CONFIG_FIELDS}
         return {
             "version": _STATE_VERSION,
             "config": config,
-            "priors": None if self._priors is None else self._priors.to_dict(),
+            "priors": None if c.priors is None else c.priors.to_dict(),
             "trust": {
-                "kind": self._trust["kind"],
-                "support": None
-                if self._trust["support"] is None
-                else self._trust["support"].clone(),
+                "kind": c.ope_trust,
+                "support": None if self._support is None else self._support.clone(),
                 "priors": None
-                if self._trust["priors"] is None
-                else list(dataclasses.astuple(self._trust["priors"])),
+                if c.trust_priors is None
+                else list(dataclasses.astuple(c.trust_priors)),
             },
             "distances": self._distances.clone() if distances else None,
             "names": list(self._names),
@@ -894,12 +791,12 @@ class ActivePolicySelector:
         missing = [key for key in _STATE_KEYS if key not in state]
         if missing:
             raise ValueError(f"Expected keys {missing} in the selector state_dict.")
-        config = _check_config(dict(state["config"]) if isinstance(state["config"], dict) else None)
-        priors = state["priors"]
-        if isinstance(priors, dict):
-            priors = GPPriors.from_dict(priors)
-        elif priors is not None and not isinstance(priors, GPPriors):
-            raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
+        config, saved_support = _config_of_state(state)
+        if config.kernel == CUSTOM_KERNEL and self._kernel is None:
+            raise ValueError(
+                "This state was saved by a selector with a custom GPyTorch kernel; build the "
+                "selector with a kernel of the same structure (`kernel=`) to load it."
+            )
         if (state["distances"] is None) == (distances is None):
             raise ValueError(
                 "Expected `distances` exactly when the state was saved without them "
@@ -916,57 +813,26 @@ class ActivePolicySelector:
         stderr = state["ope_stderr"]
         stderr = None if stderr is None else _stderr_matrix(stderr, ope)
         history = self._check_history(state["history"], k)
-        model_state = state["model"]
-        if model_state is None:  # version 1 of the independent model
-            model_state = {}
-        if not isinstance(model_state, dict) or not all(
-            isinstance(v, torch.Tensor) for v in model_state.values()
-        ):
-            raise TypeError("Expected `model` as a dict of tensors in the selector state_dict.")
         for key in ("fitted", "dirty"):
             if not isinstance(state[key], (bool, np.bool_)):
                 raise TypeError(f"Expected `{key}` to be a bool, got {type(state[key]).__name__}.")
-        rng = state["rng"]
         generator = torch.Generator()
         try:
-            generator.set_state(rng)
+            generator.set_state(state["rng"])
         except (TypeError, RuntimeError, ValueError) as err:
             raise ValueError(f"Expected `rng` to be a torch.Generator state: {err}") from None
         obs = PolicyObservations.empty(k, ope=ope, ope_stderr=stderr)
         for i, v in history:
             obs.add_return(i, v)
-        saved = state.get("trust") or {"kind": "shared"}
-        tp = saved.get("priors")
-        trust = self._check_trust(
-            saved.get("kind"),
-            saved.get("support"),
-            None if tp is None else TrustPriors(tuple(tp[0]), float(tp[1])),
-            k,
-            bool(obs.num_sources),
+        support = _check_support(config, saved_support, k, bool(obs.num_sources))
+        kernel = self._kernel if config.kernel == CUSTOM_KERNEL else None
+        model = make_model(
+            config, distances, num_ope_sources=obs.num_sources, support=support, kernel=kernel
         )
-        previous: Any = getattr(self, "_trust", None)
-        self._trust = trust
-        try:
-            model = self._make_model(config, distances, obs.num_sources, priors)
-        finally:
-            self._trust = previous
-        if state["distances"] is None:
-            # The model's own copies of the distances: those it was just built with.
-            model_state = dict(model_state)
-            for name, t in model.state_dict().items():
-                if _is_distance_buffer(name):
-                    model_state.setdefault(name, t)
-        try:
-            model.load_state_dict(model_state)
-        except (KeyError, RuntimeError, ValueError) as err:
-            raise ValueError(
-                f"The `model` state does not fit a {config['model']!r} model of {k} policies "
-                f"with kernel {config['kernel']!r}: {err}"
-            ) from None
+        _load_model_state(model, state["model"], config, k, with_distances=state["distances"])
         # All checked: assign.
-        self.config = config
-        self._priors = priors
-        self._trust = trust
+        self._config = config
+        self._support = support
         self._distances = distances
         self._names = names
         self._obs = obs
@@ -975,6 +841,7 @@ class ActivePolicySelector:
         self._fitted = bool(state["fitted"])
         self._dirty = bool(state["dirty"])
         self._generator = generator
+        self._acquisition = make_acquisition(config, generator)
         self._posterior = None
 
     @staticmethod
