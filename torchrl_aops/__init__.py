@@ -33,6 +33,7 @@ _LAZY: dict[str, str] = {
     "PolicyObservations": "selection.observations",
     "PolicyPosterior": "selection.posterior",
     "ActivePolicySelector": "selection.selector",
+    "SelectorConfig": "selection.config",
     "Candidate": "workflow.checkpoints",
     "CandidateSet": "workflow.checkpoints",
     "CheckpointSkippedWarning": "workflow.checkpoints",
@@ -59,6 +60,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .offline.fqe import FQEResult as FQEResult
     from .selection.acquisition import expected_improvement as expected_improvement
     from .selection.acquisition import upper_confidence_bound as upper_confidence_bound
+    from .selection.config import SelectorConfig as SelectorConfig
     from .selection.distances import action_distances as action_distances
     from .selection.models.gp import GPPriors as GPPriors
     from .selection.models.gp import PolicyGP as PolicyGP
@@ -112,6 +114,7 @@ __all__ = sorted(
         "PolicyDistanceKernel",
         "PolicyFingerprint",
         "SelectionResult",
+        "SelectorConfig",
         "select_checkpoints",
         "write_report",
         "PolicyGP",

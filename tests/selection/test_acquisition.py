@@ -92,3 +92,99 @@ def test_one_registry_of_acquisition_names():
         assert check_acquisition(name) == name
     with pytest.raises(ValueError, match="Expected `acquisition` in"):
         check_acquisition("greedy")
+
+
+# ---------------------------------------------------------------------- bound acquisitions
+def _seeded(seed: int = 0) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def test_bound_acquisitions_give_the_pure_functions_scores():
+    p = _post([1.0, 0.5, 0.0], [0.0, 0.04, 1.0], [[0.0, 0, 0], [0, 0.04, 0.01], [0, 0.01, 1.0]])
+    torch.testing.assert_close(acq.UCB(sqrt_beta=2.0)(p), acq.upper_confidence_bound(p, 2.0))
+    torch.testing.assert_close(acq.UCB()(p), acq.upper_confidence_bound(p))
+    torch.testing.assert_close(acq.EI()(p), acq.expected_improvement(p))
+    torch.testing.assert_close(acq.EI(best=0.7)(p), acq.expected_improvement(p, 0.7))
+    for make, pure in [
+        (lambda g: acq.Thompson(generator=g), lambda g: acq.thompson(p, g)),
+        (lambda g: acq.Uniform(generator=g), lambda g: acq.uniform(p, g)),
+        (
+            lambda g: acq.EpsilonGreedy(epsilon=0.5, generator=g),
+            lambda g: acq.epsilon_greedy(p, 0.5, g),
+        ),
+    ]:
+        bound, g = make(_seeded(3)), _seeded(3)
+        # Bound to the generator: each call draws on from it, like the pure function would.
+        for _ in range(5):
+            torch.testing.assert_close(bound(p), pure(g))
+
+
+def test_the_registry_maps_names_to_constructors_of_their_own_parameters():
+    import inspect
+
+    params = {
+        name: list(inspect.signature(kind).parameters) for name, kind in acq.ACQUISITIONS.items()
+    }
+    assert params == {
+        "ucb": ["sqrt_beta"],
+        "uniform": ["generator"],
+        "ei": ["best"],
+        "thompson": ["generator"],
+        "epsilon_greedy": ["epsilon", "generator"],
+    }
+    pending = {name: kind.conditions_on_pending for name, kind in acq.ACQUISITIONS.items()}
+    assert pending == {
+        "ucb": True,
+        "uniform": False,
+        "ei": True,
+        "thompson": False,
+        "epsilon_greedy": True,
+    }
+    for kind in acq.ACQUISITIONS.values():
+        assert issubclass(kind, acq.Acquisition)
+
+
+def test_build_acquisition_offers_each_its_own_parameters():
+    g = _seeded()
+    options = {"sqrt_beta": 2.0, "epsilon": 0.3, "generator": g}
+    assert acq.build_acquisition("ucb", **options) == acq.UCB(sqrt_beta=2.0)
+    assert acq.build_acquisition("ei", **options) == acq.EI()
+    assert acq.build_acquisition("thompson", **options).generator is g
+    assert acq.build_acquisition("epsilon_greedy", **options) == acq.EpsilonGreedy(0.3, g)
+    with pytest.raises(ValueError, match="Expected `acquisition` in"):
+        acq.build_acquisition("greedy", **options)  # type: ignore[arg-type]
+
+
+def test_bound_acquisitions_check_their_parameters():
+    with pytest.raises(ValueError, match=r"Expected a finite `sqrt_beta` >= 0.0, got -1.0"):
+        acq.UCB(sqrt_beta=-1.0)
+    with pytest.raises(TypeError, match="Expected `sqrt_beta` to be a real number, got 'a'"):
+        acq.UCB(sqrt_beta="a")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match=r"`epsilon` in \[0.0, 1.0\], got 2.0"):
+        acq.EpsilonGreedy(epsilon=2.0)
+    with pytest.raises(TypeError, match="Expected `generator` to be a torch.Generator or None"):
+        acq.Thompson(generator=3)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="Expected a finite `best`"):
+        acq.EI(best=float("nan"))
+    with pytest.raises(TypeError):
+        acq.Acquisition()  # type: ignore[abstract]
+
+
+def test_acquisition_scores_and_the_deprecated_registry_call_still_work():
+    p = _post([1.0, 0.0], [0.0, 1.0])
+    torch.testing.assert_close(
+        acq.acquisition_scores("ucb", p, sqrt_beta=2.0), acq.upper_confidence_bound(p, 2.0)
+    )
+    with pytest.warns(DeprecationWarning, match=r"UCB\(sqrt_beta=5.0\)\(posterior\)"):
+        old = acq.ACQUISITIONS["ucb"].scores(p, sqrt_beta=2.0, epsilon=0.1, generator=None)
+    torch.testing.assert_close(old, acq.upper_confidence_bound(p, 2.0))
+    with pytest.warns(DeprecationWarning):
+        drawn = acq.ACQUISITIONS["uniform"].scores(p, generator=_seeded(1))
+    torch.testing.assert_close(drawn, acq.uniform(p, _seeded(1)))
+
+
+def test_expected_improvement_of_a_float32_posterior_with_a_zero_std():
+    p = PolicyPosterior(torch.tensor([0.0, 0.0]), torch.diag(torch.tensor([1.0, 0.0])))
+    ei = acq.expected_improvement(p)
+    assert ei.dtype == torch.float32 and ei[1] == 0.0
+    assert float(ei[0]) == pytest.approx(1 / math.sqrt(2 * math.pi), rel=1e-6)
