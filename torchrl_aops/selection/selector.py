@@ -134,6 +134,23 @@ def _is_distance_buffer(name: str) -> bool:
     return name.rsplit(".", 1)[-1] in ("distances", "policy_distances")
 
 
+def _distance_row(distances, k: int) -> torch.Tensor:
+    """The `(K,)` distances of a new policy to the K others (a `(K + 1,)` row ends with 0)."""
+    row = _vector(distances, "distances", k).flatten()
+    if row.numel() == k + 1:
+        if abs(float(row[-1])) > 1e-8:
+            raise ValueError(
+                "Expected the last entry of `distances` (self-distance) to be 0, got "
+                f"{float(row[-1])}."
+            )
+        row = row[:k]
+    if row.numel() != k:
+        raise ValueError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
+    if not bool(torch.isfinite(row).all()) or bool((row < 0).any()):
+        raise ValueError("Expected `distances` to be finite and non-negative.")
+    return row
+
+
 def _resolve_config(
     config: SelectorConfig | None, overrides: dict[str, Any]
 ) -> tuple[SelectorConfig, Kernel | None]:
@@ -647,45 +664,8 @@ class ActivePolicySelector:
                 custom kernel, whose inputs cannot be extended); nothing is changed.
         """
         k = self.num_policies
-        row = _vector(distances, "distances", k).flatten()
-        if row.numel() == k + 1:
-            if abs(float(row[-1])) > 1e-8:
-                raise ValueError(
-                    "Expected the last entry of `distances` (self-distance) to be 0, got "
-                    f"{float(row[-1])}."
-                )
-            row = row[:k]
-        if row.numel() != k:
-            raise ValueError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
-        if not bool(torch.isfinite(row).all()) or bool((row < 0).any()):
-            raise ValueError("Expected `distances` to be finite and non-negative.")
-        m = self._obs.num_sources
-        if ope is None:
-            col = torch.full((m,), float("nan"), dtype=torch.float64)
-        else:
-            if m == 0:
-                raise ValueError(
-                    "This selector was built without OPE; pass `ope=None` for new policies."
-                )
-            col = _vector(ope, "ope", m).flatten()
-            if col.numel() != m or bool(torch.isinf(col).any()):
-                raise ValueError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
-            _check_magnitude(col, "ope")
-        err_col = None
-        if ope_stderr is not None:
-            if self._obs.ope_stderr is None:
-                raise ValueError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
-            err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
-            if (
-                err_col.numel() != m
-                or bool((err_col < 0).any())
-                or bool(torch.isinf(err_col).any())
-            ):
-                raise ValueError(
-                    f"Expected `ope_stderr` with {m} finite value(s) >= 0 (nan: unknown), got "
-                    f"{err_col.tolist()}."
-                )
-            _check_magnitude(err_col, "ope_stderr")
+        row = _distance_row(distances, k)
+        col, err_col = self._new_ope_column(ope, ope_stderr)
         own_support = self._support
         if support is not None and own_support is None:
             raise ValueError("This selector has no `ope_support`; pass `support=None`.")
@@ -718,6 +698,37 @@ class ActivePolicySelector:
         self._dirty = True
         self._posterior = None
         return k
+
+    def _new_ope_column(self, ope, ope_stderr) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The `(M,)` OPE estimates (nan: missing) and standard errors of a new policy."""
+        m = self._obs.num_sources
+        if ope is None:
+            col = torch.full((m,), float("nan"), dtype=torch.float64)
+        else:
+            if m == 0:
+                raise ValueError(
+                    "This selector was built without OPE; pass `ope=None` for new policies."
+                )
+            col = _vector(ope, "ope", m).flatten()
+            if col.numel() != m or bool(torch.isinf(col).any()):
+                raise ValueError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
+            _check_magnitude(col, "ope")
+        err_col = None
+        if ope_stderr is not None:
+            if self._obs.ope_stderr is None:
+                raise ValueError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
+            err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
+            if (
+                err_col.numel() != m
+                or bool((err_col < 0).any())
+                or bool(torch.isinf(err_col).any())
+            ):
+                raise ValueError(
+                    f"Expected `ope_stderr` with {m} finite value(s) >= 0 (nan: unknown), got "
+                    f"{err_col.tolist()}."
+                )
+            _check_magnitude(err_col, "ope_stderr")
+        return col, err_col
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self, *, distances: bool = True) -> dict:

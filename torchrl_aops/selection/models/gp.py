@@ -129,6 +129,28 @@ DEFAULT_VARIANCE_BANDWIDTH = 0.2
 DEFAULT_FIT_POLICIES = 1000
 
 
+def _check_gp_options(fit_policies, trust, mean, noise, variance_bandwidth, priors) -> None:
+    """The checks of :class:`PolicyGP`'s options (a clear error each)."""
+    if fit_policies is not None and (
+        isinstance(fit_policies, bool) or not isinstance(fit_policies, int) or fit_policies < 2
+    ):
+        raise ValueError(
+            f"Expected `fit_policies` to be an int >= 2 or None, got {fit_policies!r}."
+        )
+    if trust is not None and not isinstance(trust, OPETrust):
+        raise TypeError(f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}.")
+    if mean not in ("pessimistic", "constant"):
+        raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
+    if noise not in ("heteroscedastic", "homoscedastic", "pooled"):
+        raise ValueError(
+            f"Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), got {noise!r}."
+        )
+    if isinstance(variance_bandwidth, bool) or not float(variance_bandwidth) > 0:
+        raise ValueError(f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}.")
+    if priors is not None and not isinstance(priors, GPPriors):
+        raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
+
+
 class PolicyGP(gpytorch.Module):
     """Gaussian process over K policies with OPE and return observations.
 
@@ -226,32 +248,10 @@ class PolicyGP(gpytorch.Module):
         fit_policies: int | None = DEFAULT_FIT_POLICIES,
     ):
         super().__init__()
-        if fit_policies is not None and (
-            isinstance(fit_policies, bool) or not isinstance(fit_policies, int) or fit_policies < 2
-        ):
-            raise ValueError(
-                f"Expected `fit_policies` to be an int >= 2 or None, got {fit_policies!r}."
-            )
+        _check_gp_options(fit_policies, trust, mean, noise, variance_bandwidth, priors)
         self.fit_policies = fit_policies
-        if trust is not None and not isinstance(trust, OPETrust):
-            raise TypeError(
-                f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}."
-            )
         self.trust = trust
-        if mean not in ("pessimistic", "constant"):
-            raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
         self.mean_kind = mean
-        if noise not in ("heteroscedastic", "homoscedastic", "pooled"):
-            raise ValueError(
-                "Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), "
-                f"got {noise!r}."
-            )
-        if isinstance(variance_bandwidth, bool) or not float(variance_bandwidth) > 0:
-            raise ValueError(
-                f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
-            )
-        if priors is not None and not isinstance(priors, GPPriors):
-            raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
         self.variance_bandwidth = float(variance_bandwidth)
         self.priors = priors if priors is not None else GPPriors()
         self.noise = "homoscedastic" if tie_noise else noise
@@ -259,47 +259,9 @@ class PolicyGP(gpytorch.Module):
         self.learn_ope_noise = bool(learn_ope_noise)
         self.num_ope_sources = int(num_ope_sources)
         self.jitter = float(jitter)
-        p = self.priors
-        bias = ConstantKernel(constant_prior=InverseGammaPrior.from_mode(*p.bias))
-        if isinstance(kernel, Kernel):
-            # A user kernel: the covariance is `kernel + bias`, the kernel fitted by autograd.
-            self.kernel_name = "custom"
-            self.covar_module = AdditiveKernel(kernel, bias)
-            self.register_buffer("policy_distances", as_distance_matrix(distances))
-        elif isinstance(kernel, str):
-            with torch.no_grad():
-                base = PolicyDistanceKernel(distances, kernel)
-            self.kernel_name = kernel
-            self.covar_module = policy_kernel(
-                base.distances,
-                kernel,
-                # re-centred on the median distance by set_distances below
-                lengthscale_prior=InverseGammaPrior.from_mode(*p.lengthscale),
-                outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
-                bias_prior=InverseGammaPrior.from_mode(*p.bias),
-            )
-        else:
-            raise TypeError(
-                "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
-                f"{type(kernel).__name__}."
-            )
-        self.mean_module = ConstantMean(constant_prior=NormalPrior(0.0, p.mean_std))
-        m = max(self.num_ope_sources, 1)
-        self.register_parameter("raw_ope_noise", torch.nn.Parameter(torch.zeros(m)))
-        self.register_constraint("raw_ope_noise", GreaterThan(1e-6))
-        self.register_parameter("raw_return_noise", torch.nn.Parameter(torch.zeros(1)))
-        self.register_constraint("raw_return_noise", GreaterThan(1e-6))
-        if not self.tie_noise:
-            self.register_prior(
-                "ope_noise_prior",
-                InverseGammaPrior.from_mode(*p.ope_noise),
-                lambda mod: mod.ope_noise,
-            )
-        self.register_prior(
-            "return_noise_prior",
-            InverseGammaPrior.from_mode(*p.return_noise),
-            lambda mod: mod.return_noise,
-        )
+        self._build_covariance(kernel, distances)
+        self.mean_module = ConstantMean(constant_prior=NormalPrior(0.0, self.priors.mean_std))
+        self._register_noise()
         # Shape alpha of the per-policy return-variance prior (heteroscedastic noise).
         self.register_buffer("variance_alpha", torch.tensor(float(self.priors.variance_alpha[0])))
         self._pool_weights = None  # (K, K) weights of noise="pooled", built on first use
@@ -319,6 +281,53 @@ class PolicyGP(gpytorch.Module):
         # the length-scale prior (set_distances and load_state_dict renew them the same way).
         self.set_distances(distances)
         self.reset_hyperparameters()
+
+    def _build_covariance(self, kernel, distances) -> None:
+        """`covar_module`: the kernel (a name, or a user's GPyTorch kernel) plus a bias kernel."""
+        p = self.priors
+        bias = ConstantKernel(constant_prior=InverseGammaPrior.from_mode(*p.bias))
+        if isinstance(kernel, Kernel):
+            # A user kernel: the covariance is `kernel + bias`, the kernel fitted by autograd.
+            self.kernel_name = "custom"
+            self.covar_module = AdditiveKernel(kernel, bias)
+            self.register_buffer("policy_distances", as_distance_matrix(distances))
+        elif isinstance(kernel, str):
+            with torch.no_grad():
+                base = PolicyDistanceKernel(distances, kernel)
+            self.kernel_name = kernel
+            self.covar_module = policy_kernel(
+                base.distances,
+                kernel,
+                # re-centred on the median distance by set_distances in __init__
+                lengthscale_prior=InverseGammaPrior.from_mode(*p.lengthscale),
+                outputscale_prior=InverseGammaPrior.from_mode(*p.outputscale),
+                bias_prior=InverseGammaPrior.from_mode(*p.bias),
+            )
+        else:
+            raise TypeError(
+                "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
+                f"{type(kernel).__name__}."
+            )
+
+    def _register_noise(self) -> None:
+        """The OPE and return noise variances (one per OPE source, one shared) and their priors."""
+        p = self.priors
+        m = max(self.num_ope_sources, 1)
+        self.register_parameter("raw_ope_noise", torch.nn.Parameter(torch.zeros(m)))
+        self.register_constraint("raw_ope_noise", GreaterThan(1e-6))
+        self.register_parameter("raw_return_noise", torch.nn.Parameter(torch.zeros(1)))
+        self.register_constraint("raw_return_noise", GreaterThan(1e-6))
+        if not self.tie_noise:
+            self.register_prior(
+                "ope_noise_prior",
+                InverseGammaPrior.from_mode(*p.ope_noise),
+                lambda mod: mod.ope_noise,
+            )
+        self.register_prior(
+            "return_noise_prior",
+            InverseGammaPrior.from_mode(*p.return_noise),
+            lambda mod: mod.return_noise,
+        )
 
     # ------------------------------------------------------------------ parameters
     @property
