@@ -23,7 +23,14 @@ import torch
 from gpytorch.kernels import Kernel
 
 from . import _checks
-from .acquisition import Acquisition, AcquisitionName, build_acquisition, check_acquisition
+from .acquisition import (
+    UCB,
+    Acquisition,
+    AcquisitionName,
+    EpsilonGreedy,
+    build_acquisition,
+    check_acquisition,
+)
 from .models.base import PolicyModel
 from .models.gp import (
     DEFAULT_FIT_POLICIES,
@@ -124,8 +131,8 @@ class SelectorConfig:
     noise: NoiseModel = "pooled"
     variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH
     tie_noise: bool = False
-    sqrt_beta: float = 5.0
-    epsilon: float = 0.1
+    sqrt_beta: float = UCB.sqrt_beta  # the acquisitions' own defaults: 5 (the paper) and 0.1
+    epsilon: float = EpsilonGreedy.epsilon
     initial_random: int = 5
     refit_max_iter: int = 10
     refit_every: int | None = None

@@ -11,8 +11,9 @@ import time
 import numpy as np
 
 from .acquisition import AcquisitionName
+from .config import ModelName
 from .distances import action_distances
-from .selector import ActivePolicySelector, ModelName
+from .selector import ActivePolicySelector
 from .synthetic import make_policy_set
 
 METHODS: dict[str, tuple[ModelName, AcquisitionName, bool]] = {

@@ -15,7 +15,8 @@ from gpytorch.kernels import Kernel
 
 from . import _checks
 from . import acquisition as acq
-from .config import CUSTOM_KERNEL, ModelName, SelectorConfig, make_acquisition, make_model
+from .config import CUSTOM_KERNEL, SelectorConfig, make_acquisition, make_model
+from .config import ModelName as ModelName  # its 0.1 home
 from .distances import action_distances, as_distance_matrix
 from .models.base import PolicyModel
 from .models.gp import GPPriors
@@ -23,7 +24,7 @@ from .models.trust import TrustPriors
 from .observations import PolicyObservations
 from .posterior import PolicyPosterior
 
-__all__ = ["ActivePolicySelector", "ModelName", "SelectorConfig"]
+__all__ = ["ActivePolicySelector"]
 
 _STATE_VERSION = 2
 _STATE_KEYS = (
