@@ -387,17 +387,17 @@ ConnectTimeout = typer.Option(
 Overwrite = typer.Option(False, "--overwrite", help="Let --record-mcap replace an existing file.")
 
 
-def _trust(value: str) -> str:
+def _trust(value: str | None) -> str | None:
     from ..selection.models.trust import TRUST_NAMES
 
-    return _choice(value, TRUST_NAMES, "--ope-trust")
+    return None if value is None else _choice(value, TRUST_NAMES, "--ope-trust")
 
 
 OpeTrust = typer.Option(
-    "shared",
+    None,
     "--ope-trust",
     callback=_trust,
-    help="How far each candidate's OPE estimate is trusted: shared (one OPE noise, the "
+    help="How far each candidate's OPE estimate is trusted: shared (the default: one OPE noise, the "
     "paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
     "growing with --trust-feature). See docs/offline_zoo.md.",
 )
@@ -439,7 +439,7 @@ def select(
     num_states: int = NumStates,
     max_steps: int | None = MaxSteps,
     fqe_option: list[str] | None = FqeOption,
-    ope_trust: str = OpeTrust,
+    ope_trust: str | None = OpeTrust,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
     trust_pickles: bool = TrustPickles,
@@ -453,6 +453,9 @@ def select(
     --fail-below, exits with code 1 when the recommendation's posterior mean
     is below the threshold.
     """
+    from ..selection.config import SelectorConfig
+
+    trust = SelectorConfig.ope_trust if ope_trust is None else ope_trust
     settings = _settings(
         RunSettings,
         env=env,
@@ -461,7 +464,7 @@ def select(
         num_states=num_states,
         max_steps=max_steps,
         # Only a non-default trust is written down, so runs of before it resume unchanged.
-        selector={} if ope_trust == "shared" else {"ope_trust": ope_trust},
+        selector={} if trust == SelectorConfig.ope_trust else {"ope_trust": trust},
         trust_feature=trust_feature,
     )
     settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
