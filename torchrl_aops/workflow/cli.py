@@ -397,8 +397,8 @@ OpeTrust = typer.Option(
     None,
     "--ope-trust",
     callback=_trust,
-    help="How far each candidate's OPE estimate is trusted: shared (the default: one OPE noise, the "
-    "paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
+    help="How far each candidate's OPE estimate is trusted: shared (the default: one OPE "
+    "noise, the paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
     "growing with --trust-feature). See docs/offline_zoo.md.",
 )
 TrustFeature = typer.Option(
