@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 import torch
-from torchrl_aops.integrations.offline_zoo import (
+from torchrl_aops.integrations.zoo import (
     NOISY_OFFLINE_ZOO_NAME,
     OFFLINE_ZOO_NAME,
     build_offline_zoo,

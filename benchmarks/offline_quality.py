@@ -28,7 +28,7 @@ import time
 
 import numpy as np
 import torch
-from torchrl_aops.integrations.offline_zoo import (
+from torchrl_aops.integrations.zoo import (
     NOISY_OFFLINE_ZOO_NAME,
     OFFLINE_ZOO_NAME,
     get_offline_zoo,

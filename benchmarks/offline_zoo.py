@@ -1,7 +1,7 @@
 """A-OPS where the off-policy estimate lies: the offline-trained zoo, its hardness and regret.
 
 On the ``"cartpole_swingup_offline"`` zoo (built on first use into the cache,
-see :mod:`torchrl_aops.integrations.offline_zoo`) this
+see :mod:`torchrl_aops.integrations.zoo.offline`) this
 
 1. fits ``FQE(policies, gamma=0.99)`` on the zoo's dataset (cached in
    ``--out``), fingerprints the candidates (``PolicyFingerprint(num_states=1000)``)
@@ -195,7 +195,7 @@ def main(argv=None):
     )
     args = p.parse_args(argv)
     torch.set_num_threads(1)
-    from torchrl_aops.integrations.offline_zoo import get_offline_zoo
+    from torchrl_aops.integrations.zoo import get_offline_zoo
 
     zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, variant=args.variant, log=print)
     inputs = offline_inputs(zoo, args.out)

@@ -1,7 +1,9 @@
 """Old module paths (`torchrl_aops.selector`, `torchrl_aops.fqe`, ...) kept for one release.
 
 Version 0.2 moved the modules into the three wings (`selection/`, `offline/`,
-`workflow/`) and merged `workflow.dataset` into `workflow.datasets`.
+`workflow/`) and merged `workflow.dataset` into `workflow.datasets`; it also gathered the
+policy zoos into `integrations/zoo/` (`torchrl_aops.integrations.offline_zoo` is now
+`torchrl_aops.integrations.zoo.offline`).
 `import torchrl_aops.fqe` still works: it returns the module at its new place
 (the same object, so patching it patches the real one) and emits a
 `DeprecationWarning` naming the new path. The aliases go in 0.3.
@@ -39,6 +41,11 @@ MOVED: dict[str, str] = {
     "store": "workflow.store",
     "synthetic": "selection.synthetic",
     "workflow.dataset": "workflow.datasets",  # merged in 0.2: one dataset module
+    # 0.2 gathered the zoos and their training into one subpackage, integrations/zoo/ (the
+    # adapters envs, mcap/, ray/ stay where they are). Names only: nothing is imported here.
+    "integrations.offline_zoo": "integrations.zoo.offline",
+    "integrations._zoo_training": "integrations.zoo._training",
+    "integrations._offline_training": "integrations.zoo._offline_training",
 }
 _PACKAGE = __name__.rpartition(".")[0]
 
@@ -62,9 +69,11 @@ class _MovedModuleFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
 
     def create_module(self, spec):
         new = f"{_PACKAGE}.{MOVED[_old_name(spec.name)]}"
+        # The adapters' names are not re-exported by the package itself.
+        where = f"`{new}`" if ".integrations." in new else f"`{_PACKAGE}` or `{new}`"
         warnings.warn(
             f"`{spec.name}` moved to `{new}` in torchrl_aops 0.2; the old path goes in 0.3 "
-            f"(import the names from `{_PACKAGE}` or `{new}`).",
+            f"(import the names from {where}).",
             DeprecationWarning,
             stacklevel=2,
         )

@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[2]
 _SCRIPT = """
 import json, sys
 import torch
-from torchrl_aops.integrations import zoo as zoo_mod
+from torchrl_aops.integrations.zoo import snapshots as zoo_mod
 from torchrl_aops.offline.fqe import FQE
 from torchrl_aops.offline.weights import policy_weights_hash
 from torchrl_aops.workflow.datasets import dataset_id

@@ -49,7 +49,16 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from . import _zoo_training as _t
+from ._training import (
+    TrainConfig,
+    collect_dataset,
+    collect_dataset_dmc,
+    summarise,
+    train_dqn,
+    train_td3,
+    true_values_dmc,
+    true_values_gym,
+)
 
 ZooName = Literal[
     "cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline", "cartpole_swingup_offline_noisy"
@@ -58,7 +67,7 @@ ZooName = Literal[
 ZOO_NAMES: tuple[str, ...] = ("cartpole_swingup", "cartpole_v1")
 _OFFLINE = "cartpole_swingup_offline"
 _NOISY = "cartpole_swingup_offline_noisy"
-# With the offline-trained zoos of :mod:`torchrl_aops.integrations.offline_zoo` (built and
+# With the offline-trained zoos of :mod:`torchrl_aops.integrations.zoo.offline` (built and
 # loaded there, by get_offline_zoo; make_zoo_env and default_zoo_dir take every name).
 ALL_ZOO_NAMES: tuple[str, ...] = (*ZOO_NAMES, _OFFLINE, _NOISY)
 CACHE_ENV_VAR = "TORCHRL_AOPS_CACHE"
@@ -81,8 +90,8 @@ __all__ = [
 _OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5, _NOISY: 5}
 _TASK_STEPS = {"cartpole_swingup": 1000, "cartpole_v1": 500, _OFFLINE: 1000, _NOISY: 1000}
 
-_BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
-    ("cartpole_swingup", False): _t.TrainConfig(
+_BUILD_CONFIGS: dict[tuple[str, bool], TrainConfig] = {
+    ("cartpole_swingup", False): TrainConfig(
         seeds=2,
         total_frames=18_000,
         init_random_frames=2_000,
@@ -98,7 +107,7 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         behaviour_noise=(0.05, 0.2, 0.5),
         stage_bias=3.0,
     ),
-    ("cartpole_swingup", True): _t.TrainConfig(
+    ("cartpole_swingup", True): TrainConfig(
         seeds=1,
         total_frames=300,
         init_random_frames=100,
@@ -112,7 +121,7 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         dataset_episodes=2,
         eval_episodes=2,
     ),
-    ("cartpole_v1", False): _t.TrainConfig(
+    ("cartpole_v1", False): TrainConfig(
         seeds=2,
         total_frames=24_000,
         init_random_frames=1_000,
@@ -127,7 +136,7 @@ _BUILD_CONFIGS: dict[tuple[str, bool], _t.TrainConfig] = {
         eval_episodes=100,
         behaviour_noise=(0.1, 0.3),  # epsilon-greedy epsilons
     ),
-    ("cartpole_v1", True): _t.TrainConfig(
+    ("cartpole_v1", True): TrainConfig(
         seeds=1,
         total_frames=400,
         init_random_frames=100,
@@ -155,7 +164,7 @@ def _check_snapshot_zoo(name: str) -> None:
     if name in (_OFFLINE, _NOISY):
         raise ValueError(
             f"Expected `name` in {ZOO_NAMES}, got {name!r}: the offline-trained zoo is built and "
-            "loaded by torchrl_aops.integrations.offline_zoo.get_offline_zoo()."
+            "loaded by torchrl_aops.integrations.zoo.get_offline_zoo()."
         )
 
 
@@ -305,7 +314,7 @@ def _policy_config(name: str, hidden) -> dict[str, Any]:
 
 
 def _behaviours(
-    name: str, runs, cfg: _t.TrainConfig, seed: int, env
+    name: str, runs, cfg: TrainConfig, seed: int, env
 ) -> tuple[list[Callable], list[float]]:
     """Perturbed snapshots: the behaviour mixture that writes the offline dataset.
 
@@ -418,70 +427,17 @@ def build_zoo(
     pconfig = _policy_config(name, cfg.hidden)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
-
-    runs = []
-    with _frames_bar(progress, cfg.seeds * cfg.total_frames, f"{name}: training") as on_frames:
-        for r in range(cfg.seeds):
-            t = time.perf_counter()
-            if name == "cartpole_swingup":
-                snaps = _t.train_td3(
-                    env_fn,
-                    lambda: make_policy(pconfig),
-                    lambda: _qnet_for_td3(5, 1, cfg.hidden),
-                    cfg,
-                    seed=seed + r,
-                    on_frames=on_frames,
-                )
-            else:
-                snaps = _t.train_dqn(
-                    env_fn, lambda: make_policy(pconfig), cfg, seed=seed + r, on_frames=on_frames
-                )
-            runs.append(snaps)
-            say(
-                f"{name}: trained run {r} ({cfg.total_frames} frames) in "
-                f"{time.perf_counter() - t:.1f}s"
-            )
+    runs = _train_snapshot_runs(name, cfg, env_fn, pconfig, seed, say, progress)
     timings["train_s"] = time.perf_counter() - t0
-
-    # candidates: every trained snapshot (frame 0, the untrained net, only feeds the behaviour)
-    names, states = [], []
-    for r, snaps in enumerate(runs):
-        for frames, state in snaps:
-            if frames > 0:
-                names.append(f"seed{r}_frames{frames:06d}")
-                states.append(state)
-    policies = []
-    for state in states:
-        p = make_policy(pconfig)
-        p.load_state_dict(state)
-        policies.append(p)
+    names, states, policies = _snapshot_candidates(runs, pconfig)
 
     t = time.perf_counter()
-    env = env_fn()
-    behaviours, weights = _behaviours(name, runs, cfg, seed, env)
-    if name == "cartpole_swingup":  # the raw simulator: same transitions, ~2x faster
-        dataset = _t.collect_dataset_dmc(
-            behaviours,
-            episodes=cfg.dataset_episodes,
-            max_steps=cfg.max_steps,
-            seed=seed + 100,
-            weights=weights,
-        )
-    else:
-        dataset = _t.collect_dataset(
-            env,
-            behaviours,
-            episodes=cfg.dataset_episodes,
-            max_steps=cfg.max_steps,
-            seed=seed + 100,
-            weights=weights,
-        )
-    env.close()
+    dataset = _snapshot_dataset(name, runs, cfg, env_fn, seed)
     timings["dataset_s"] = time.perf_counter() - t
     say(f"{name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s")
 
     t = time.perf_counter()
-    evaluate = _t.true_values_dmc if name == "cartpole_swingup" else _t.true_values_gym
+    evaluate = true_values_dmc if name == "cartpole_swingup" else true_values_gym
     returns = evaluate(
         policies,
         episodes=cfg.eval_episodes,
@@ -489,16 +445,14 @@ def build_zoo(
         gamma=GAMMA,
         seed=seed + 10_000,
     )
-    mean, se = _t.summarise(returns)
+    mean, se = summarise(returns)
     timings["true_values_s"] = time.perf_counter() - t
     say(
         f"{name}: true values of {len(policies)} policies in {timings['true_values_s']:.1f}s "
         f"(range {min(mean):.2f}..{max(mean):.2f}, max stderr {max(se):.3f})"
     )
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
+    def fill(tmp: Path) -> None:
         dataset.dumps(tmp / "dataset")
         (tmp / "policies").mkdir()
         entries = []
@@ -527,14 +481,82 @@ def build_zoo(
             ],
         }
         (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
+
+    write_zoo_dir(out, fill)
+    say(f"{name}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_zoo(name, out)
+
+
+def _train_snapshot_runs(name, cfg, env_fn, pconfig, seed, say, progress) -> list:
+    """`cfg.seeds` online training runs (TD3 for swingup, DQN for CartPole): their snapshots."""
+    runs = []
+    with _frames_bar(progress, cfg.seeds * cfg.total_frames, f"{name}: training") as on_frames:
+        for r in range(cfg.seeds):
+            t = time.perf_counter()
+            if name == "cartpole_swingup":
+                snaps = train_td3(
+                    env_fn,
+                    lambda: make_policy(pconfig),
+                    lambda: _qnet_for_td3(5, 1, cfg.hidden),
+                    cfg,
+                    seed=seed + r,
+                    on_frames=on_frames,
+                )
+            else:
+                snaps = train_dqn(
+                    env_fn, lambda: make_policy(pconfig), cfg, seed=seed + r, on_frames=on_frames
+                )
+            runs.append(snaps)
+            say(
+                f"{name}: trained run {r} ({cfg.total_frames} frames) in "
+                f"{time.perf_counter() - t:.1f}s"
+            )
+    return runs
+
+
+def _snapshot_candidates(runs, pconfig) -> tuple[list[str], list, list[TensorDictModuleBase]]:
+    """Names, states and modules of every trained snapshot (frame 0, the untrained net, only
+    feeds the behaviour)."""
+    names, states = [], []
+    for r, snaps in enumerate(runs):
+        for frames, state in snaps:
+            if frames > 0:
+                names.append(f"seed{r}_frames{frames:06d}")
+                states.append(state)
+    policies = []
+    for state in states:
+        p = make_policy(pconfig)
+        p.load_state_dict(state)
+        policies.append(p)
+    return names, states, policies
+
+
+def _snapshot_dataset(name, runs, cfg, env_fn, seed):
+    """The offline dataset of a snapshot zoo, from the perturbed-snapshot mixture."""
+    env = env_fn()
+    behaviours, weights = _behaviours(name, runs, cfg, seed, env)
+    kw = {"episodes": cfg.dataset_episodes, "max_steps": cfg.max_steps, "seed": seed + 100}
+    if name == "cartpole_swingup":  # the raw simulator: same transitions, ~2x faster
+        dataset = collect_dataset_dmc(behaviours, weights=weights, **kw)
+    else:
+        dataset = collect_dataset(env, behaviours, weights=weights, **kw)
+    env.close()
+    return dataset
+
+
+def write_zoo_dir(out: Path, fill: Callable[[Path], None]) -> None:
+    """Write a zoo directory atomically: `fill(tmp)` writes a temporary sibling of `out`, which
+    then replaces `out` (an existing zoo there included); on any error nothing changes."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
+    try:
+        fill(tmp)
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    say(f"{name}: saved to {out} ({timings['total_s']:.1f}s in all)")
-    return load_zoo(name, out)
 
 
 def _versions() -> dict[str, str]:

@@ -1,6 +1,6 @@
 """Training loops, behaviour data and ground-truth rollouts for the policy zoos.
 
-Private helpers of :mod:`torchrl_aops.integrations.zoo`: a short TD3 run
+Private helpers of :mod:`torchrl_aops.integrations.zoo.snapshots`: a short TD3 run
 (dm-control cartpole swingup) and a short DQN run (gymnasium CartPole-v1),
 both with TorchRL losses and collectors, a behaviour dataset collected with
 TorchRL rollouts, and the true discounted value of every candidate measured

@@ -1,6 +1,6 @@
 """Offline training runs of the offline zoo: TD3+BC, IQL and behaviour cloning on one dataset.
 
-Private helpers of :mod:`torchrl_aops.integrations.offline_zoo`. Every run
+Private helpers of :mod:`torchrl_aops.integrations.zoo.offline`. Every run
 trains only on the fixed transitions of the dataset (no environment step) with
 TorchRL's own loss modules (:class:`torchrl.objectives.TD3BCLoss`,
 :class:`torchrl.objectives.IQLLoss`; behaviour cloning is the mean squared

@@ -1,4 +1,4 @@
-"""Tests for torchrl_aops.integrations.offline_zoo (the tiny fast=True build)."""
+"""Tests for torchrl_aops.integrations.zoo.offline (the tiny fast=True build)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from tensordict import TensorDict
 
 pytest.importorskip("dm_control")
 
-from torchrl_aops.integrations import offline_zoo as oz  # noqa: E402
-from torchrl_aops.integrations import zoo as zoo_mod  # noqa: E402
+from torchrl_aops.integrations.zoo import offline as oz  # noqa: E402
+from torchrl_aops.integrations.zoo import snapshots as zoo_mod  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +94,7 @@ def test_load_refuses_another_zoo(tmp_path, built):
 
 
 def test_paired_true_values_share_initial_states():
-    from torchrl_aops.integrations import _zoo_training
+    from torchrl_aops.integrations.zoo import _training as _zoo_training
 
     config = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": [8]}
     torch.manual_seed(0)
@@ -108,7 +108,7 @@ def test_paired_true_values_share_initial_states():
 
 
 def test_perturbation_is_paired_by_seed_and_changes_the_task():
-    from torchrl_aops.integrations import _zoo_training
+    from torchrl_aops.integrations.zoo import _training as _zoo_training
 
     config = {"type": "td3_actor", "obs_dim": 5, "action_dim": 1, "hidden": [8]}
     torch.manual_seed(0)
@@ -129,7 +129,7 @@ def test_perturbation_is_paired_by_seed_and_changes_the_task():
 
 
 def test_perturbed_dataset_records_commanded_actions_from_wider_initial_states():
-    from torchrl_aops.integrations import _zoo_training
+    from torchrl_aops.integrations.zoo import _training as _zoo_training
 
     def zero(td):
         return td.set("action", torch.zeros(td.shape[0], 1))
@@ -189,3 +189,32 @@ def test_a_zoo_saved_before_perturb_existed_is_not_rebuilt():
     assert oz._same_build(saved, cfg)
     assert not oz._same_build(saved, oz._config("noisy", False))
     assert not oz._same_build(None, cfg)
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("offline_zoo", "zoo.offline"),
+        ("_zoo_training", "zoo._training"),
+        ("_offline_training", "zoo._offline_training"),
+    ],
+)
+def test_the_old_module_paths_are_the_new_modules_with_a_deprecation_warning(old, new):
+    import importlib
+    import sys
+
+    sys.modules.pop(f"torchrl_aops.integrations.{old}", None)
+    with pytest.warns(DeprecationWarning, match=f"moved to `torchrl_aops.integrations.{new}`"):
+        module = importlib.import_module(f"torchrl_aops.integrations.{old}")
+    assert module is importlib.import_module(f"torchrl_aops.integrations.{new}")
+    assert module.__spec__.name == f"torchrl_aops.integrations.{new}"
+
+
+def test_the_zoo_package_exports_the_zoos_public_names():
+    from torchrl_aops.integrations import zoo
+
+    assert zoo.__all__ == sorted(zoo.__all__)
+    assert zoo.get_offline_zoo is oz.get_offline_zoo and zoo.get_zoo is zoo_mod.get_zoo
+    assert {n for n in dir(zoo) if not n.startswith("_")} - {
+        m for m in dir(zoo) if type(getattr(zoo, m)).__name__ == "module"
+    } == set(zoo.__all__)

@@ -1,6 +1,6 @@
 """An offline-trained policy zoo with ground truth: where the off-policy estimate lies.
 
-The zoos of :mod:`torchrl_aops.integrations.zoo` hold snapshots of online
+The zoos of :mod:`torchrl_aops.integrations.zoo.snapshots` hold snapshots of online
 training runs, where FQE ranks the candidates well. In the setting of the
 A-OPS paper the candidates are trained *offline*, on one fixed dataset, by
 algorithms and hyper-parameters some of which leave the data; FQE, fitted on
@@ -61,10 +61,11 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
-from . import _offline_training as _o
-from . import _zoo_training as _t
-from .zoo import (
+from ._offline_training import train_bc, train_iql, train_td3bc
+from ._training import Perturbation, collect_dataset_dmc, summarise, true_values_dmc
+from .snapshots import (
     GAMMA,
     Zoo,
     assemble_zoo,
@@ -72,6 +73,7 @@ from .zoo import (
     get_zoo,
     make_policy,
     read_zoo_meta,
+    write_zoo_dir,
 )
 
 __all__ = [
@@ -89,7 +91,6 @@ OFFLINE_ZOO_NAME = "cartpole_swingup_offline"
 NOISY_OFFLINE_ZOO_NAME = "cartpole_swingup_offline_noisy"
 OfflineZooVariant = Literal["deterministic", "noisy"]
 _NAMES: dict[str, str] = {"deterministic": OFFLINE_ZOO_NAME, "noisy": NOISY_OFFLINE_ZOO_NAME}
-Perturbation = _t.Perturbation
 _FORMAT_VERSION = 1
 _SOURCE_ZOO = "cartpole_swingup"
 _EVAL_CHUNK = 5  # episodes per candidate simulated at once: 24 x 5 simulators, about 1.5 GB
@@ -211,13 +212,13 @@ def _train_runs(
     r = 0
     if cfg.bc:
         t = time.perf_counter()
-        snaps = _o.train_bc(data, make_actor, seed=seed + r, **common)
+        snaps = train_bc(data, make_actor, seed=seed + r, **common)
         runs.append(("bc", "bc", {}, snaps))
         say(f"{name}: trained bc in {time.perf_counter() - t:.1f}s")
         r += 1
     for alpha in cfg.td3bc_alphas:
         t = time.perf_counter()
-        snaps = _o.train_td3bc(
+        snaps = train_td3bc(
             data,
             make_actor,
             obs_dim=5,
@@ -233,7 +234,7 @@ def _train_runs(
         r += 1
     for expectile, temperature in cfg.iql:
         t = time.perf_counter()
-        snaps = _o.train_iql(
+        snaps = train_iql(
             data,
             obs_dim=5,
             action_dim=1,
@@ -284,14 +285,80 @@ def build_offline_zoo(
         The built :class:`~torchrl_aops.integrations.zoo.Zoo`, loaded back from
         ``out_dir`` (its ``episode_returns`` are the paired per-episode returns).
     """
-    from torchrl.checkpoint import Checkpoint
-
     cfg = _config(variant, fast)
     zoo_name = _NAMES[variant]
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(zoo_name)
     say = log or (lambda msg: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    behaviours, behaviour = _source_behaviours(source, cfg, seed=seed, fast=fast, say=say)
+    timings["source_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    dataset = collect_dataset_dmc(
+        behaviours,
+        episodes=cfg.dataset_episodes,
+        max_steps=cfg.max_steps,
+        seed=seed + 100,
+        weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
+        perturb=cfg.perturb,
+    )
+    timings["dataset_s"] = time.perf_counter() - t
+    data = dataset[:]
+    rewards = data.get(("next", "reward"))
+    say(
+        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
+        f"(mean reward {float(rewards.mean()):.3f})"
+    )
+
+    t = time.perf_counter()
+    runs = _train_runs(data, cfg, seed, say, zoo_name)
+    timings["train_s"] = time.perf_counter() - t
+    entries, policies = offline_candidates(runs, _policy_config(cfg))
+
+    t = time.perf_counter()
+    returns = true_values_dmc(
+        policies,
+        episodes=cfg.eval_episodes,
+        max_steps=cfg.max_steps,
+        gamma=GAMMA,
+        seed=seed + 10_000,
+        paired=True,
+        chunk=_EVAL_CHUNK,
+        perturb=cfg.perturb,
+    )
+    timings["true_values_s"] = time.perf_counter() - t
+    mean, se = summarise(returns)
+    say(
+        f"{zoo_name}: true values of {len(policies)} policies in "
+        f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
+        f"max stderr {max(se):.3f})"
+    )
+    meta = {
+        "format_version": _FORMAT_VERSION,
+        "name": zoo_name,
+        "gamma": GAMMA,
+        "seed": seed,
+        "fast": bool(fast),
+        "build_config": json.loads(json.dumps(asdict(cfg))),
+        "train_config": {"max_steps": cfg.max_steps},
+        "behaviour": behaviour,
+        "dataset": {"dir": "dataset", "size": len(dataset)},
+        "policies": entries,
+        "timings": timings,
+    }
+    seeds = [seed + 10_000 + e for e in range(cfg.eval_episodes)]
+    write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
+                                                     started=t0))  # fmt: skip
+    say(f"{zoo_name}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_offline_zoo(out, variant=variant)
+
+
+def _source_behaviours(
+    source: Zoo | None, cfg: OfflineZooConfig, *, seed: int, fast: bool, say
+) -> tuple[list[Callable], dict[str, Any]]:
+    """The good and the poor noisy behaviour from the source zoo (built or loaded if `None`),
+    and their description for `zoo.json`."""
     tmp_source = None
     if source is None:
         if fast:
@@ -321,38 +388,19 @@ def build_offline_zoo(
     finally:
         if tmp_source is not None:
             shutil.rmtree(tmp_source, ignore_errors=True)
-    timings["source_s"] = time.perf_counter() - t0
+    return behaviours, behaviour
 
-    t = time.perf_counter()
-    dataset = _t.collect_dataset_dmc(
-        behaviours,
-        episodes=cfg.dataset_episodes,
-        max_steps=cfg.max_steps,
-        seed=seed + 100,
-        weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
-        perturb=cfg.perturb,
-    )
-    timings["dataset_s"] = time.perf_counter() - t
-    data = dataset[:]
-    rewards = data.get(("next", "reward"))
-    say(
-        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
-        f"(mean reward {float(rewards.mean()):.3f})"
-    )
 
-    t = time.perf_counter()
-    runs = _train_runs(data, cfg, seed, say, zoo_name)
-    timings["train_s"] = time.perf_counter() - t
-    pconfig = _policy_config(cfg)
-    names, states, entries = [], [], []
+def offline_candidates(
+    runs: list[tuple], pconfig: dict[str, Any]
+) -> tuple[list[dict[str, Any]], list[TensorDictModuleBase]]:
+    """The `zoo.json` entry and the loaded (eval-mode) module of every checkpoint of `runs`."""
+    entries, policies = [], []
     for run, loss, options, snaps in runs:
         for step, state in snaps:
-            name = f"{run}_step{step:05d}"
-            names.append(name)
-            states.append(state)
             entries.append(
                 {
-                    "name": name,
+                    "name": f"{run}_step{step:05d}",
                     "checkpoint": f"checkpoints/{run}/checkpoint-{step:06d}",
                     "run": run,
                     "loss": loss,
@@ -361,77 +409,50 @@ def build_offline_zoo(
                     "config": pconfig,
                 }
             )
-    policies = []
-    for state in states:
-        p = make_policy(pconfig)
-        p.load_state_dict(state)
-        policies.append(p.eval())
+            p = make_policy(pconfig)
+            p.load_state_dict(state)
+            policies.append(p.eval())
+    return entries, policies
 
-    t = time.perf_counter()
-    returns = _t.true_values_dmc(
-        policies,
-        episodes=cfg.eval_episodes,
-        max_steps=cfg.max_steps,
-        gamma=GAMMA,
-        seed=seed + 10_000,
-        paired=True,
-        chunk=_EVAL_CHUNK,
-        perturb=cfg.perturb,
-    )
-    mean, se = _t.summarise(returns)
-    timings["true_values_s"] = time.perf_counter() - t
-    say(
-        f"{zoo_name}: true values of {len(policies)} policies in "
-        f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
-        f"max stderr {max(se):.3f})"
-    )
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
-        dataset.dumps(tmp / "dataset")
-        for entry, policy in zip(entries, policies, strict=True):
-            target = tmp / entry["checkpoint"]
-            target.parent.mkdir(parents=True, exist_ok=True)
-            Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
-        timings["total_s"] = time.perf_counter() - t0
-        meta = {
-            "format_version": _FORMAT_VERSION,
-            "name": zoo_name,
-            "gamma": GAMMA,
-            "seed": seed,
-            "fast": bool(fast),
-            "build_config": json.loads(json.dumps(asdict(cfg))),
-            "train_config": {"max_steps": cfg.max_steps},
-            "behaviour": behaviour,
-            "dataset": {"dir": "dataset", "size": len(dataset)},
-            "policies": entries,
-            "timings": timings,
-        }
-        (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
-        tv = {
-            "gamma": GAMMA,
-            "paired_seeds": [seed + 10_000 + e for e in range(cfg.eval_episodes)],
-            "policies": [
-                {
-                    "name": n,
-                    "mean": m,
-                    "stderr": s,
-                    "n_episodes": int(returns.shape[1]),
-                    "returns": row.tolist(),
-                }
-                for n, m, s, row in zip(names, mean, se, returns, strict=True)
-            ],
-        }
-        (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    say(f"{zoo_name}: saved to {out} ({timings['total_s']:.1f}s in all)")
-    return load_offline_zoo(out, variant=variant)
+def write_offline_zoo(
+    tmp: Path,
+    meta: dict[str, Any],
+    dataset,
+    policies: list[TensorDictModuleBase],
+    returns,
+    paired_seeds: list[int],
+    *,
+    started: float,
+) -> None:
+    """Fill a zoo directory: the dataset, one ``torchrl.checkpoint`` per candidate, `zoo.json`
+    (`meta`, its total time measured from `started`) and the paired per-episode returns."""
+    from torchrl.checkpoint import Checkpoint
+
+    dataset.dumps(tmp / "dataset")
+    entries = meta["policies"]
+    for entry, policy in zip(entries, policies, strict=True):
+        target = tmp / entry["checkpoint"]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
+    meta["timings"]["total_s"] = time.perf_counter() - started
+    (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
+    mean, se = summarise(returns)
+    tv = {
+        "gamma": meta["gamma"],
+        "paired_seeds": paired_seeds,
+        "policies": [
+            {
+                "name": e["name"],
+                "mean": m,
+                "stderr": s,
+                "n_episodes": int(returns.shape[1]),
+                "returns": row.tolist(),
+            }
+            for e, m, s, row in zip(entries, mean, se, returns, strict=True)
+        ],
+    }
+    (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
 
 
 def load_offline_zoo(

@@ -1,4 +1,4 @@
-"""Tests for torchrl_aops.integrations.zoo (tiny fast=True builds)."""
+"""Tests for torchrl_aops.integrations.zoo.snapshots (tiny fast=True builds)."""
 
 from __future__ import annotations
 
@@ -12,8 +12,8 @@ from tensordict import TensorDict
 pytest.importorskip("dm_control")
 pytest.importorskip("gymnasium")
 
-from torchrl_aops.integrations import _zoo_training  # noqa: E402
-from torchrl_aops.integrations import zoo as zoo_mod  # noqa: E402
+from torchrl_aops.integrations.zoo import _training as _zoo_training  # noqa: E402
+from torchrl_aops.integrations.zoo import snapshots as zoo_mod  # noqa: E402
 
 
 @pytest.fixture(scope="module", params=zoo_mod.ZOO_NAMES)
