@@ -17,11 +17,12 @@ from pathlib import Path
 
 import torch
 from torchrl_aops.integrations.zoo import (
+    ALL_ZOO_NAMES,
     NOISY_OFFLINE_ZOO_NAME,
     OFFLINE_ZOO_NAME,
     build_offline_zoo,
+    build_zoo,
 )
-from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, build_zoo
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -29,11 +29,12 @@ import time
 import numpy as np
 import torch
 from torchrl_aops.integrations.zoo import (
+    ALL_ZOO_NAMES,
     NOISY_OFFLINE_ZOO_NAME,
     OFFLINE_ZOO_NAME,
     get_offline_zoo,
+    get_zoo,
 )
-from torchrl_aops.integrations.zoo import ALL_ZOO_NAMES, get_zoo
 
 from torchrl_aops.offline.fingerprint import PolicyFingerprint
 
