@@ -44,6 +44,30 @@ def _qnet(obs_dim: int, action_dim: int, hidden: Sequence[int]) -> TensorDictMod
     return ValueOperator(mlp, in_keys=["observation", "action"])
 
 
+def _tanh_normal_actor(obs_dim: int, action_dim: int, hidden: Sequence[int]):
+    """A TanhNormal actor whose location net has the zoo's td3_actor layout (``module.0.*``):
+    `(location module, actor)`; the location net's state loads into ``make_policy``'s actor,
+    whose tanh is the distribution's deterministic action."""
+    from tensordict.nn import TensorDictSequential
+    from tensordict.nn.distributions import AddStateIndependentNormalScale
+    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+
+    mlp = MLP(in_features=obs_dim, out_features=action_dim, num_cells=list(hidden))
+    loc = TensorDictModule(nn.Sequential(mlp), in_keys=["observation"], out_keys=["loc"])
+    scale = TensorDictModule(
+        AddStateIndependentNormalScale(action_dim, init_value=-1.0),
+        in_keys=["loc"],
+        out_keys=["loc", "scale"],
+    )
+    actor = ProbabilisticActor(
+        TensorDictSequential(loc, scale),
+        in_keys=["loc", "scale"],
+        distribution_class=TanhNormal,
+        return_log_prob=False,
+    )
+    return loc, actor
+
+
 def train_bc(
     data: TensorDictBase,
     make_actor: Callable[[], TensorDictModuleBase],
@@ -131,26 +155,11 @@ def train_iql(
     seed: int,
 ) -> list[tuple[int, StateDict]]:
     """IQL (:class:`torchrl.objectives.IQLLoss`); returns the location net as a tanh actor."""
-    from tensordict.nn import TensorDictSequential
-    from tensordict.nn.distributions import AddStateIndependentNormalScale
-    from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+    from torchrl.modules import MLP, ValueOperator
     from torchrl.objectives import IQLLoss, SoftUpdate, ValueEstimators
 
     torch.manual_seed(seed)
-    mlp = MLP(in_features=obs_dim, out_features=action_dim, num_cells=list(hidden))
-    # Same parameter names as the zoo's td3_actor (``module.0.*``): its state loads there.
-    loc = TensorDictModule(nn.Sequential(mlp), in_keys=["observation"], out_keys=["loc"])
-    scale = TensorDictModule(
-        AddStateIndependentNormalScale(action_dim, init_value=-1.0),
-        in_keys=["loc"],
-        out_keys=["loc", "scale"],
-    )
-    actor = ProbabilisticActor(
-        TensorDictSequential(loc, scale),
-        in_keys=["loc", "scale"],
-        distribution_class=TanhNormal,
-        return_log_prob=False,
-    )
+    loc, actor = _tanh_normal_actor(obs_dim, action_dim, hidden)
     qnet = _qnet(obs_dim, action_dim, hidden)
     value = ValueOperator(
         MLP(in_features=obs_dim, out_features=1, num_cells=list(hidden)),
@@ -172,4 +181,116 @@ def train_iql(
         updater.step()
         if step in steps:
             out.append((step, _snapshot(loc)))
+    return out
+
+
+def train_cql(
+    data: TensorDictBase,
+    *,
+    obs_dim: int,
+    action_dim: int,
+    hidden: Sequence[int],
+    min_q_weight: float,
+    steps: Sequence[int],
+    batch_size: int,
+    lr: float,
+    gamma: float,
+    seed: int,
+) -> list[tuple[int, StateDict]]:
+    """CQL (:class:`torchrl.objectives.CQLLoss`, the conservative weight `min_q_weight`);
+    returns the location net as a tanh actor, as :func:`train_iql`."""
+    from torchrl.data import Bounded
+    from torchrl.objectives import CQLLoss, SoftUpdate, ValueEstimators
+
+    torch.manual_seed(seed)
+    loc, actor = _tanh_normal_actor(obs_dim, action_dim, hidden)
+    qnet = _qnet(obs_dim, action_dim, hidden)
+    spec = Bounded(-torch.ones(action_dim), torch.ones(action_dim), (action_dim,))
+    loss = CQLLoss(actor, qnet, action_spec=spec, min_q_weight=float(min_q_weight), num_random=4)
+    loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
+    updater = SoftUpdate(loss, tau=0.005)
+    opt = torch.optim.Adam(loss.parameters(), lr=lr)
+    out, batches = [], _batches(data, batch_size, seed)
+    for step in range(1, max(steps) + 1):
+        batch = next(batches)
+        batch.set("action", batch.get("action").clamp(-_IQL_ACTION_BOUND, _IQL_ACTION_BOUND))
+        losses = loss(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_") and v.requires_grad)
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        updater.step()
+        if step in steps:
+            out.append((step, _snapshot(loc)))
+    return out
+
+
+def train_bc_discrete(
+    data: TensorDictBase,
+    make_qnet: Callable[[], TensorDictModuleBase],
+    *,
+    steps: Sequence[int],
+    batch_size: int,
+    lr: float,
+    seed: int,
+) -> list[tuple[int, StateDict]]:
+    """Behaviour cloning of integer actions: cross-entropy of the Q-net's outputs as logits
+    (its greedy action is the most likely one)."""
+    torch.manual_seed(seed)
+    qnet = make_qnet()
+    opt = torch.optim.Adam(qnet.parameters(), lr=lr)
+    out, batches = [], _batches(data, batch_size, seed)
+    for step in range(1, max(steps) + 1):
+        batch = next(batches)
+        logits = qnet(batch.select("observation").clone()).get("action_value")
+        loss = nn.functional.cross_entropy(logits, batch.get("action").reshape(-1))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step in steps:
+            out.append((step, _snapshot(qnet)))
+    return out
+
+
+def train_dqn_offline(
+    data: TensorDictBase,
+    make_qnet: Callable[[], TensorDictModuleBase],
+    *,
+    cql_weight: float,
+    steps: Sequence[int],
+    batch_size: int,
+    lr: float,
+    gamma: float,
+    seed: int,
+) -> list[tuple[int, StateDict]]:
+    """Double DQN on the fixed data (:class:`torchrl.objectives.DQNLoss` with its target
+    network), plus, with `cql_weight > 0`, the discrete CQL term
+    ``cql_weight * mean(logsumexp_a Q(s, a) - Q(s, a_data))``.
+
+    Not :class:`torchrl.objectives.DiscreteCQLLoss`: in TorchRL 0.15 its TD target is
+    computed with the online network (it passes ``params=`` where the estimator reads
+    ``target_params=``), so its target network changes nothing; DQNLoss's target is right.
+    """
+    from torchrl.objectives import DQNLoss, SoftUpdate
+
+    torch.manual_seed(seed)
+    qnet = make_qnet()
+    loss = DQNLoss(qnet, action_space=qnet.spec, delay_value=True, double_dqn=True)
+    loss.make_value_estimator(gamma=gamma)
+    updater = SoftUpdate(loss, tau=0.005)
+    opt = torch.optim.Adam(loss.parameters(), lr=lr)
+    out, batches = [], _batches(data, batch_size, seed)
+    for step in range(1, max(steps) + 1):
+        batch = next(batches)
+        total = loss(batch.clone())["loss"]
+        if cql_weight > 0:
+            q = qnet(batch.select("observation").clone()).get("action_value")
+            q_data = q.gather(-1, batch.get("action").reshape(-1, 1)).squeeze(-1)
+            total = total + cql_weight * (torch.logsumexp(q, -1) - q_data).mean()
+        opt.zero_grad()
+        total.backward()
+        opt.step()
+        updater.step()
+        if step in steps:
+            out.append((step, _snapshot(qnet)))
     return out

@@ -63,7 +63,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
-from ._offline_training import train_bc, train_iql, train_td3bc
+from ._offline_training import train_bc, train_cql, train_iql, train_td3bc
 from ._training import Perturbation, collect_dataset_dmc, summarise, true_values_dmc
 from .snapshots import (
     GAMMA,
@@ -204,51 +204,67 @@ def _gaussian(policy, sigma: float, gen: torch.Generator):
 def _train_runs(
     data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say, name: str = OFFLINE_ZOO_NAME
 ) -> list[tuple]:
-    """Every run of the sweep: `(run name, loss, options, [(step, actor state)])`."""
-    pconfig = _policy_config(cfg)
-    make_actor = lambda: make_policy(pconfig)  # noqa: E731
+    """Every run of the cartpole sweep (see :func:`train_sweep`)."""
+    sweep = {"bc": cfg.bc, "td3bc_alphas": cfg.td3bc_alphas, "iql": cfg.iql}
     common = {"steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr}
-    runs = []
-    r = 0
-    if cfg.bc:
-        t = time.perf_counter()
-        snaps = train_bc(data, make_actor, seed=seed + r, **common)
-        runs.append(("bc", "bc", {}, snaps))
-        say(f"{name}: trained bc in {time.perf_counter() - t:.1f}s")
-        r += 1
-    for alpha in cfg.td3bc_alphas:
-        t = time.perf_counter()
-        snaps = train_td3bc(
-            data,
-            make_actor,
-            obs_dim=5,
-            action_dim=1,
-            hidden=cfg.hidden,
-            alpha=alpha,
-            gamma=GAMMA,
-            seed=seed + r,
-            **common,
+    return train_sweep(data, sweep, common, obs_dim=5, action_dim=1, hidden=cfg.hidden,
+                       seed=seed, say=say, name=name)  # fmt: skip
+
+
+def train_sweep(
+    data: TensorDictBase,
+    sweep: dict[str, Any],
+    common: dict[str, Any],
+    *,
+    obs_dim: int,
+    action_dim: int,
+    hidden: tuple[int, ...],
+    seed: int,
+    say: Callable[[str], None],
+    name: str,
+) -> list[tuple]:
+    """Every run of a continuous-action sweep, one after the other in this process on the one
+    dataset: `(run name, loss, options, [(step, actor state)])`.
+
+    Args:
+        data: the dataset's transitions.
+        sweep: ``bc`` (bool), ``td3bc_alphas``, ``iql`` (`(expectile, temperature)` pairs) and
+            optionally ``cql`` (``min_q_weight`` values), in this order; run `r` is seeded
+            ``seed + r``.
+        common: ``steps``, ``batch_size``, ``lr`` of every run.
+        obs_dim, action_dim, hidden: the actors' and critics' layout.
+        seed, say, name: the first run's seed, a one-line log and the zoo's name in it.
+    """
+    actor_config = {**_POLICY_CONFIG, "obs_dim": obs_dim, "action_dim": action_dim}
+    make_actor = lambda: make_policy({**actor_config, "hidden": list(hidden)})  # noqa: E731
+    nets = {"obs_dim": obs_dim, "action_dim": action_dim, "hidden": hidden}
+    plan: list[tuple[str, str, dict[str, Any], Callable[[int], list]]] = []
+    if sweep.get("bc"):
+        plan.append(("bc", "bc", {}, lambda s: train_bc(data, make_actor, seed=s, **common)))
+    for alpha in sweep.get("td3bc_alphas", ()):
+        run = lambda s, a=alpha: train_td3bc(  # noqa: E731
+            data, make_actor, alpha=a, gamma=GAMMA, seed=s, **nets, **common
         )
-        runs.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, snaps))
-        say(f"{name}: trained td3bc alpha={alpha:g} in {time.perf_counter() - t:.1f}s")
-        r += 1
-    for expectile, temperature in cfg.iql:
-        t = time.perf_counter()
-        snaps = train_iql(
-            data,
-            obs_dim=5,
-            action_dim=1,
-            hidden=cfg.hidden,
-            expectile=expectile,
-            temperature=temperature,
-            gamma=GAMMA,
-            seed=seed + r,
-            **common,
-        )
+        plan.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, run))
+    for expectile, temperature in sweep.get("iql", ()):
         opts = {"expectile": expectile, "temperature": temperature}
-        runs.append((f"iql_expectile{expectile:g}", "iql", opts, snaps))
-        say(f"{name}: trained iql {opts} in {time.perf_counter() - t:.1f}s")
-        r += 1
+        run = lambda s, o=opts: train_iql(data, gamma=GAMMA, seed=s, **o, **nets, **common)  # noqa: E731
+        plan.append((f"iql_expectile{expectile:g}", "iql", opts, run))
+    for weight in sweep.get("cql", ()):
+        opts = {"min_q_weight": weight}
+        run = lambda s, o=opts: train_cql(data, gamma=GAMMA, seed=s, **o, **nets, **common)  # noqa: E731
+        plan.append((f"cql_weight{weight:g}", "cql", opts, run))
+    return run_plan(plan, seed, say, name)
+
+
+def run_plan(plan: list[tuple], seed: int, say: Callable[[str], None], name: str) -> list[tuple]:
+    """Train each `(run, loss, options, train(seed))` of `plan`, run `r` with seed `seed + r`,
+    logging each run's time; `(run, loss, options, snapshots)` each."""
+    runs = []
+    for r, (run, loss, options, train) in enumerate(plan):
+        t = time.perf_counter()
+        runs.append((run, loss, options, train(seed + r)))
+        say(f"{name}: trained {run} ({r + 1}/{len(plan)}) in {time.perf_counter() - t:.1f}s")
     return runs
 
 
@@ -469,12 +485,18 @@ def load_offline_zoo(
         FileNotFoundError: no zoo at ``dir`` (build it with :func:`build_offline_zoo`).
         ValueError: the zoo at ``dir`` is another zoo or another format.
     """
-    from torchrl.checkpoint import Checkpoint
-
     _config(variant, False)
     name = _NAMES[variant]
     path = Path(dir) if dir is not None else default_zoo_dir(name)
-    meta = read_zoo_meta(path, name, _FORMAT_VERSION, "build_offline_zoo()")
+    return load_checkpoint_zoo(path, name, _FORMAT_VERSION, "build_offline_zoo()")
+
+
+def load_checkpoint_zoo(path: Path, name: str, format_version: int, builder: str) -> Zoo:
+    """A zoo whose candidates are ``torchrl.checkpoint`` directories and whose true values
+    hold each candidate's paired per-episode returns (the offline and the suite zoos)."""
+    from torchrl.checkpoint import Checkpoint
+
+    meta = read_zoo_meta(path, name, format_version, builder)
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])
@@ -483,11 +505,7 @@ def load_offline_zoo(
     tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
     returns = [tv[e["name"]]["returns"] for e in meta["policies"]]
     return assemble_zoo(
-        name,
-        path,
-        meta,
-        policies,
-        episode_returns=torch.tensor(returns, dtype=torch.float64),
+        name, path, meta, policies, episode_returns=torch.tensor(returns, dtype=torch.float64)
     )
 
 

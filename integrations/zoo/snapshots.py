@@ -84,7 +84,10 @@ __all__ = [
     "get_zoo",
     "load_zoo",
     "make_zoo_env",
+    "make_named_env",
     "make_policy",
+    "write_zoo_dir",
+    "zoo_cache_dir",
 ]
 
 _OBS_DIM = {"cartpole_swingup": 5, "cartpole_v1": 4, _OFFLINE: 5, _NOISY: 5}
@@ -173,10 +176,15 @@ def default_zoo_dir(name: str) -> Path:
 
     Without the variable: ``~/.cache/torchrl_aops/zoo/<name>``.
     """
-    _check_name(name)
+    return zoo_cache_dir() / _check_name(name)
+
+
+def zoo_cache_dir() -> Path:
+    """The folder of every cached zoo: ``$TORCHRL_AOPS_CACHE/zoo`` (without the variable:
+    ``~/.cache/torchrl_aops/zoo``)."""
     root = os.environ.get(CACHE_ENV_VAR)
     base = Path(root).expanduser() if root else Path.home() / ".cache" / "torchrl_aops"
-    return base / "zoo" / name
+    return base / "zoo"
 
 
 def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
@@ -218,6 +226,30 @@ def make_zoo_env(name: str, *, seed: int = 0, max_steps: int | None = None):
     env = TransformedEnv(base, transform)
     env.set_seed(seed)
     return env
+
+
+def make_named_env(env: str, *, seed: int = 0, max_steps: int | None = None):
+    """:func:`torchrl_aops.integrations.envs.build_env` (gymnasium's discrete actions as
+    integer indices) with the zoo envs' ``StepCounter(max_steps)`` and ``InitTracker``.
+
+    Examples:
+        >>> env = make_named_env("gymnasium:CartPole-v1", max_steps=5)
+        >>> env.rollout(10)["next", "truncated"].nonzero()[0].tolist()  # capped at 5 steps
+        [4, 0]
+    """
+    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
+
+    from ..envs import build_env, parse_env_name
+
+    lib, _ = parse_env_name(env)
+    kw = {"categorical_action_encoding": True} if lib == "gymnasium" else {}
+    out = build_env(env, **kw)
+    if isinstance(out, TransformedEnv):  # dm-control's concatenated observation
+        out.append_transform(Compose(StepCounter(max_steps), InitTracker()))
+    else:
+        out = TransformedEnv(out, Compose(StepCounter(max_steps), InitTracker()))
+    out.set_seed(seed)
+    return out
 
 
 def make_policy(config: dict[str, Any]) -> TensorDictModuleBase:
@@ -302,6 +334,8 @@ class Zoo:
     def make_env(self, *, seed: int = 0):
         """The zoo's TorchRL environment (episode cap as in the build)."""
         cap = self.info.get("train_config", {}).get("max_steps")
+        if "env" in self.info:  # a suite zoo: the env by its name (integrations.envs)
+            return make_named_env(self.info["env"], seed=seed, max_steps=cap)
         return make_zoo_env(
             self.name, seed=seed, max_steps=None if cap == _TASK_STEPS[self.name] else cap
         )
