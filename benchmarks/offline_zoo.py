@@ -53,14 +53,22 @@ def spearman(x, y) -> float:
     return float(spearmanr(np.asarray(x, float), np.asarray(y, float)).statistic)
 
 
-def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, log=print):
-    """FQE values and stderr, fingerprint distances and support distances (cached in `out`)."""
+def offline_inputs(
+    zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, log=print, fqe_kwargs=None
+):
+    """FQE values and stderr, fingerprint distances and support distances (cached in `out`).
+
+    `fqe_kwargs` overrides FQE's settings (e.g. ``{"num_steps": 50}`` for a smoke test); the
+    cache file names them, so estimates with other settings are kept apart.
+    """
     from torchrl_aops.offline.fingerprint import PolicyFingerprint
     from torchrl_aops.offline.fqe import FQE
     from torchrl_aops.offline.support import behaviour_actions, support_distances
 
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"{zoo.name}_seed{zoo.info.get('seed')}_fqe{fqe_seed}"
+    fqe_kwargs = dict(fqe_kwargs or {})
+    tag = f"{zoo.name}{'_fast' if zoo.info.get('fast') else ''}_seed{zoo.info.get('seed')}"
+    tag += f"_fqe{fqe_seed}" + "".join(f"_{k}{v}" for k, v in sorted(fqe_kwargs.items()))
     cache = out / f"offline_zoo_inputs_{tag}.json"
     stamp = zoo.info.get("timings", {}).get("total_s")
     if cache.is_file():
@@ -68,7 +76,8 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
         if saved.get("zoo_stamp") == stamp and saved.get("names") == zoo.policy_names:
             return {k: np.asarray(v) for k, v in saved.items() if k not in ("zoo_stamp", "names")}
     t = time.perf_counter()
-    result = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False).fit(zoo.dataset)
+    fqe = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False, **fqe_kwargs)
+    result = fqe.fit(zoo.dataset)
     log(f"FQE of {len(zoo.policies)} policies in {time.perf_counter() - t:.1f}s")
     fp = PolicyFingerprint(num_states=num_states, seed=0).fit(zoo.dataset)
     actions = fp(zoo.policies)
@@ -95,6 +104,7 @@ def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = No
     `returns`, also the spread of one episode's return (per-candidate sd) against the gaps."""
     gap = float(truth.max() - truth.min())
     pick = int(np.argmax(ope))
+    norm = gap or 1.0  # no gap: every pick has regret 0
     extra = {}
     if returns is not None:
         sd = returns.std(1, ddof=1)
@@ -111,8 +121,8 @@ def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = No
         "K": len(truth),
         "gap": gap,
         "within_10pct": int((truth >= truth.max() - 0.1 * gap).sum()),
-        "fqe_spearman": spearman(ope, truth),
-        "fqe_regret": float((truth.max() - truth[pick]) / gap),
+        "fqe_spearman": spearman(ope, truth) if gap else float("nan"),
+        "fqe_regret": float((truth.max() - truth[pick]) / norm),
         "fqe_pick": pick,
         **extra,
     }

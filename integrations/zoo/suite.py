@@ -52,6 +52,7 @@ from ._offline_training import train_bc_discrete, train_dqn_offline
 from ._tasks import DmcSim, GymSim, collect_episodes, paired_returns
 from ._training import TrainConfig, summarise, train_dqn, train_td3
 from .offline import (
+    OFFLINE_ZOO_NAME,
     get_offline_zoo,
     load_checkpoint_zoo,
     offline_candidates,
@@ -62,6 +63,7 @@ from .offline import (
 from .snapshots import (
     GAMMA,
     Zoo,
+    default_zoo_dir,
     make_named_env,
     make_policy,
     write_zoo_dir,
@@ -157,7 +159,7 @@ class SuiteTask:
             "cql": (1.0,),
             "batch_size": 32,
             "lr": 1e-3,
-            "eval_episodes": 3,
+            "eval_episodes": 2,
         }
         return replace(self, **{**tiny, **self._fast})
 
@@ -181,7 +183,7 @@ SUITE: dict[str, SuiteTask] = {
         td3bc_alphas=(),
         iql=(),
         cql=(0.0, 0.5, 2.0, 8.0),
-        _fast={"cql": (0.0, 1.0)},
+        _fast={"cql": (0.0, 1.0), "max_steps": 100, "eval_episodes": 4},
     ),
 }
 # The tasks the defaults are chosen on, fixed before any held-out zoo was built or looked at:
@@ -206,8 +208,12 @@ def _config(task: SuiteTask) -> dict[str, Any]:
 
 
 def suite_zoo_dir(name: str, *, fast: bool = False) -> Path:
-    """Cache directory of a suite zoo: ``$TORCHRL_AOPS_CACHE/zoo/suite_<name>[_fast]``."""
-    _task(name, fast)
+    """Cache directory of a suite zoo: ``$TORCHRL_AOPS_CACHE/zoo/suite_<name>[_fast]``
+    (cartpole_swingup: the offline zoo's own, ``cartpole_swingup_offline``)."""
+    if name == _OFFLINE_CARTPOLE and not fast:
+        return default_zoo_dir(OFFLINE_ZOO_NAME)
+    if name != _OFFLINE_CARTPOLE:
+        _task(name, fast)
     return zoo_cache_dir() / f"suite_{name}{'_fast' if fast else ''}"
 
 
@@ -284,8 +290,10 @@ def _behaviours(task: SuiteTask, pconfig: dict, seed: int, say) -> tuple[list, d
         p = make_policy(pconfig)
         p.load_state_dict(state)
         policies.append(p.eval())
-    values = paired_returns(_sim_factory(task), policies, episodes=3, max_steps=task.max_steps,
-                            gamma=GAMMA, seed=seed + 50_000, chunk=3).mean(1)  # fmt: skip
+    n_eval = min(3, task.eval_episodes)
+    values = paired_returns(_sim_factory(task), policies, episodes=n_eval,
+                            max_steps=task.max_steps, gamma=GAMMA, seed=seed + 50_000,
+                            chunk=n_eval).mean(1)  # fmt: skip
     good = int(values.argmax())
     target = values.min() + task.poor_quantile * (values.max() - values.min())
     poor = int(np.abs(values - target).argmin())
@@ -491,7 +499,8 @@ def get_suite_zoo(
     ``"cartpole_swingup"`` is the offline zoo (:func:`get_offline_zoo`).
     """
     if name == _OFFLINE_CARTPOLE:
-        return get_offline_zoo(dir, seed=seed, fast=fast, rebuild=rebuild, log=log)
+        path = dir if dir is not None else suite_zoo_dir(name, fast=fast)
+        return get_offline_zoo(path, seed=seed, fast=fast, rebuild=rebuild, log=log)
     task = _task(name, fast)
     path = Path(dir) if dir is not None else suite_zoo_dir(name, fast=fast)
     if not rebuild and (path / "zoo.json").is_file():

@@ -1,0 +1,314 @@
+"""The paper's main figure on a suite of tasks: normalised regret against online episodes.
+
+For every task of the suite (:mod:`torchrl_aops.integrations.zoo.suite`: the
+cartpole swingup offline zoo and the suite's offline-trained zoos) this
+
+1. builds or loads the task's zoo (cached under the zoo cache; its build time,
+   phase by phase, is printed from ``zoo.json``);
+2. runs FQE once on the zoo's dataset and fingerprints the candidates (cached
+   beside the zoos, ``$TORCHRL_AOPS_CACHE/zoo/fqe``; ``offline_zoo.offline_inputs``);
+3. prints the zoo's hardness (the gap, the candidates within 10% of it, one
+   episode's spread against it) and the OPE quality in DOPE's terms
+   (Spearman, regret@1, regret@5, absolute error normalised by the gap), and
+   whether the zoo is **rejected**: *easy* when a uniform budget of K
+   episodes already finds the best (mean regret below 1% of the gap), *noisy*
+   when an oracle told the best two candidates (sequential halving,
+   ``identification_bound.oracle_top_m``) cannot beat uniform at 4K episodes;
+4. replays selection from the stored paired returns (experiment ``i``, seed
+   ``--seed-offset + i``, draws the j-th episode of candidate k from its
+   returns, the same draws for every method): A-OPS with the default trust
+   model and with each other one, the paper's ablations (GP+Uniform+OPE,
+   Ind+UCB+OPE, Ind+Uniform+OPE; ``paper_cartpole.run_method``), uniform
+   allocation without a model and OPE alone, at every budget 1..4K;
+5. prints a table per task and the mean over the accepted held-out tasks (and
+   over all accepted tasks) of the gap-normalised regret with standard
+   errors, and draws the figure (one panel per task plus the mean).
+
+The choosing set (where defaults may be chosen) is ``CHOOSING_SET``; every
+other task is held out (``HELD_OUT``), see docs/benchmarks.md#suite.
+
+Run::
+
+    python benchmarks/suite.py                              # every task, 20 seeds
+    python benchmarks/suite.py --tasks cartpole_v1,walker_stand --experiments 30
+    python benchmarks/suite.py --cached-only                # the zoos built so far
+    python benchmarks/suite.py --fast --fqe-steps 50 --experiments 2   # smoke test
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from identification_bound import oracle_top_m  # noqa: E402
+from offline_zoo import hardness, offline_inputs, spearman, uniform_curve  # noqa: E402
+from paper_cartpole import METHODS, run_method  # noqa: E402
+from paper_experiments import mean_se  # noqa: E402
+
+from torchrl_aops.selection.models.trust import TRUST_NAMES  # noqa: E402
+
+DEFAULT = "A-OPS (GP+UCB+OPE)"
+ABLATIONS = ("GP+Uniform+OPE", "Ind+UCB+OPE", "Ind+Uniform+OPE")
+SHOWN = (DEFAULT, "OPE alone", "uniform")
+
+
+def ope_quality(truth: np.ndarray, ope: np.ndarray) -> dict[str, float]:
+    """DOPE's OPE metrics: Spearman, regret@1 and @5 (normalised by the gap), and the mean
+    absolute error normalised by the gap.
+
+    Examples:
+        >>> q = ope_quality(np.array([0.0, 1.0, 2.0]), np.array([0.0, 2.0, 1.0]))
+        >>> q["spearman"], q["regret@1"], q["regret@5"], round(q["abs_error"], 3)
+        (0.5, 0.5, 0.0, 0.333)
+    """
+    gap = float(truth.max() - truth.min()) or 1.0
+    order = np.argsort(-ope, kind="stable")
+    return {
+        "spearman": spearman(ope, truth),
+        "regret@1": float((truth.max() - truth[order[0]]) / gap),
+        "regret@5": float((truth.max() - truth[order[:5]].max()) / gap),
+        "abs_error": float(np.abs(ope - truth).mean() / gap),
+    }
+
+
+def methods() -> dict[str, tuple[str, str, bool, dict]]:
+    """label -> (model, acquisition, use OPE, selector options): A-OPS with each trust model
+    (the default first), then the paper's ablations."""
+    out = {DEFAULT: (*METHODS[DEFAULT], {})}
+    for trust in TRUST_NAMES:
+        if trust != "shared":  # the selector's default
+            out[f"A-OPS (trust {trust})"] = (*METHODS[DEFAULT], {"ope_trust": trust})
+    for name in ABLATIONS:
+        out[name] = (*METHODS[name], {})
+    return out
+
+
+def replay(truth, returns, inputs, *, experiments: int, seed_offset: int, budget: int) -> dict:
+    """Normalised regret `(experiments, budget)` of every method on one zoo, budgets 1..budget.
+
+    Experiment `i` draws (seed `seed_offset + i`) which stored episode each rollout returns,
+    the same draws for every method (common random numbers).
+    """
+    k = len(truth)
+    gap_ok = truth.max() > truth.min()
+    gap = float(truth.max() - truth.min()) if gap_ok else 1.0  # no gap: every regret is 0
+    ope = inputs["fqe"]
+    budgets = list(range(1, budget + 1))
+    curves: dict[str, list] = {"OPE alone": [], "uniform": [], **{m: [] for m in methods()}}
+    for e in range(experiments):
+        seed = seed_offset + e
+        rng = np.random.default_rng(seed)
+        draws = rng.integers(0, returns.shape[1], size=(k, budget))
+        order = rng.permutation(k)
+        curves["OPE alone"].append([(truth.max() - truth[int(np.argmax(ope))]) / gap] * budget)
+        uniform = uniform_curve(returns, draws, order, truth, budgets) if gap_ok else [0.0] * budget
+        curves["uniform"].append(uniform)
+        for m, (model, acquisition, use_ope, kw) in methods().items():
+            if "support" in kw.get("ope_trust", ""):
+                kw = {**kw, "ope_support": inputs["support"]}
+            reg, _ = run_method(model, acquisition, use_ope, inputs["distances"], ope, returns,
+                                draws, truth, budget, seed, **kw)  # fmt: skip
+            curves[m].append((np.asarray(reg) / gap).tolist())
+    return curves
+
+
+def verdict(truth, returns, curves, k: int, seed: int) -> str:
+    """``"accepted"``, or why the zoo is rejected (``"no gap"``, ``"easy"``, ``"noisy"``)."""
+    gap = float(truth.max() - truth.min())
+    if gap <= 0:
+        return "no gap"
+    uni_mean, uni_se = mean_se(curves["uniform"])
+    if uni_mean[k - 1] < 0.01:
+        return "easy: a uniform budget of K episodes finds the best"
+    oracle = oracle_top_m(returns, truth, 2, 4 * k, 2000, np.random.default_rng(seed), "halving")
+    beaten = uni_mean[4 * k - 1] - uni_se[4 * k - 1]
+    if uni_mean[4 * k - 1] > 0.01 and oracle / gap >= beaten:
+        return (
+            f"noisy: an oracle told the best two reaches {oracle / gap:.3f} at 4K, uniform "
+            f"{uni_mean[4 * k - 1]:.3f}"
+        )
+    return "accepted"
+
+
+def run_task(name: str, args) -> dict:
+    """Zoo, FQE, hardness, OPE quality, replay and verdict of one task (printed as it goes)."""
+    from torchrl_aops.integrations.zoo.snapshots import zoo_cache_dir
+    from torchrl_aops.integrations.zoo.suite import HELD_OUT, get_suite_zoo
+
+    t = time.perf_counter()
+    zoo = get_suite_zoo(name, seed=args.zoo_seed, fast=args.fast, log=print)
+    timings = zoo.info.get("timings", {})
+    print(f"\n== {name} ({'held out' if name in HELD_OUT else 'choosing set'}): zoo {zoo.path}")
+    print("build time " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items())
+          + f" (loaded in {time.perf_counter() - t:.1f}s)")  # fmt: skip
+    fqe_kwargs = {"num_steps": args.fqe_steps} if args.fqe_steps else {}
+    t = time.perf_counter()
+    inputs = offline_inputs(zoo, zoo_cache_dir() / "fqe", fqe_kwargs=fqe_kwargs)
+    print(f"FQE and fingerprints (cached) in {time.perf_counter() - t:.1f}s")
+    truth = zoo.true_values.numpy()
+    returns = zoo.episode_returns.numpy()
+    k = len(truth)
+    h = hardness(truth, inputs["fqe"], returns)
+    q = ope_quality(truth, inputs["fqe"])
+    t = time.perf_counter()
+    curves = replay(truth, returns, inputs, experiments=args.experiments,
+                    seed_offset=args.seed_offset, budget=4 * k)  # fmt: skip
+    status = verdict(truth, returns, curves, k, args.seed_offset)
+    sd = h.get("return_sd_median", 0.0)
+    spread = f"one episode's sd {sd:.2f} (median; {sd / (h['gap'] or 1):.2f} of the gap)"
+    dope = ", ".join(f"{m} {v:.3f}" for m, v in q.items())
+    print(
+        f"K={k}, {len(zoo.dataset)} transitions; gap {h['gap']:.2f}, {h['within_10pct']} within "
+        f"10% of it, best - second {h.get('best_minus_second', 0):.2f}, {spread}; FQE {dope}; "
+        + status
+    )
+    print_table(curves, k, f"replayed in {time.perf_counter() - t:.0f}s")
+    summary = {m: dict(zip(("mean", "se"), (v.tolist() for v in mean_se(c)), strict=True))
+               for m, c in curves.items()}  # fmt: skip
+    return {"K": k, "hardness": h, "ope": q, "status": status, "held_out": name in HELD_OUT,
+            "timings": timings, "regret": summary}  # fmt: skip
+
+
+def table_budgets(k: int) -> list[int]:
+    return sorted({1, 2, max(1, k // 2), k, 2 * k, 4 * k})
+
+
+def print_table(curves: dict, k: int, note: str) -> None:
+    budgets = table_budgets(k)
+    n = len(next(iter(curves.values())))
+    print(f"normalised regret (mean ± s.e. over {n} seeds; {note}), budget in episodes:")
+    print(f"{'method':28s}" + "".join(f"{b:>15d}" for b in budgets))
+    for m, c in curves.items():
+        mean, se = mean_se(c)
+        print(f"{m:28s}" + "".join(f"{mean[b - 1]:8.3f} ±{se[b - 1]:5.3f}" for b in budgets))
+
+
+def across_tasks(results: dict, held_out_only: bool) -> dict:
+    """Mean over accepted tasks of each method's normalised regret at budgets expressed in
+    multiples of K (1, 2 episodes, K/2, K, 2K, 4K), with the standard error of that mean
+    (the tasks' standard errors combined)."""
+    tasks = [t for t, r in results.items() if r["status"] == "accepted"
+             and (r["held_out"] or not held_out_only)]  # fmt: skip
+    if not tasks:
+        return {}
+    out = {"tasks": tasks, "budgets": ["1", "2", "K/2", "K", "2K", "4K"], "regret": {}}
+    for m in results[tasks[0]]["regret"]:
+        rows, ses = [], []
+        for t in tasks:
+            k = results[t]["K"]
+            idx = [0, 1, max(1, k // 2) - 1, k - 1, 2 * k - 1, 4 * k - 1]
+            rows.append(np.asarray(results[t]["regret"][m]["mean"])[idx])
+            ses.append(np.asarray(results[t]["regret"][m]["se"])[idx])
+        mean = np.mean(rows, 0)
+        se = np.sqrt(np.sum(np.square(ses), 0)) / len(tasks)
+        out["regret"][m] = {"mean": mean.tolist(), "se": se.tolist()}
+    return out
+
+
+def print_across(mean: dict, label: str) -> None:
+    if not mean:
+        print(f"\n{label}: no accepted task")
+        return
+    print(f"\n{label} ({', '.join(mean['tasks'])}), normalised regret, mean ± s.e.:")
+    print(f"{'method':28s}" + "".join(f"{b:>15s}" for b in mean["budgets"]))
+    for m, r in mean["regret"].items():
+        print(f"{m:28s}" + "".join(f"{a:8.3f} ±{s:5.3f}"
+                                   for a, s in zip(r["mean"], r["se"], strict=True)))  # fmt: skip
+
+
+def plot(results: dict, mean: dict, path: Path) -> None:
+    """One panel per task (regret against episodes) and one of the across-task mean."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    fig, axes = plt.subplots(1, len(names) + 1, figsize=(3.2 * (len(names) + 1), 3), squeeze=False)
+    for ax, name in zip(axes[0], names, strict=False):
+        r = results[name]
+        for m in (*SHOWN, *ABLATIONS):
+            mu, se = (np.asarray(r["regret"][m][x]) for x in ("mean", "se"))
+            x = np.arange(1, len(mu) + 1)
+            style = "-" if m in SHOWN else ":"
+            ax.plot(x, mu, style, label=m, lw=1.5 if m in SHOWN else 1)
+            ax.fill_between(x, mu - se, mu + se, alpha=0.15)
+        tag = "held out" if r["held_out"] else "choosing"
+        ax.set_title(f"{name} ({tag}, K={r['K']})" + ("" if r["status"] == "accepted" else
+                                                     "\nrejected: " + r["status"].split(":")[0]),
+                     fontsize=8)  # fmt: skip
+        ax.set_xlabel("episodes")
+    axes[0][0].set_ylabel("normalised regret")
+    ax = axes[0][-1]
+    if mean:
+        x = np.arange(len(mean["budgets"]))
+        for m in (*SHOWN, *ABLATIONS):
+            mu, se = (np.asarray(mean["regret"][m][k]) for k in ("mean", "se"))
+            ax.errorbar(x, mu, yerr=se, label=m, ls="-" if m in SHOWN else ":", capsize=2)
+        ax.set_xticks(x, mean["budgets"])
+        ax.set_title(f"mean over held-out ({len(mean['tasks'])})", fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=6)
+    else:
+        axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    print(f"Saved {path}")
+
+
+def main(argv=None):
+    from torchrl_aops.integrations.zoo.suite import CHOOSING_SET, HELD_OUT, suite_zoo_dir
+
+    p = argparse.ArgumentParser(description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p.add_argument("--tasks", default="all", help="comma-separated task names, or 'all'")
+    p.add_argument("--experiments", type=int, default=20, help="selection seeds per task")
+    p.add_argument("--seed-offset", type=int, default=0)
+    p.add_argument("--zoo-seed", type=int, default=0, help="the seed the zoos are built with")
+    p.add_argument("--fast", action="store_true", help="the tiny zoos (a smoke test)")
+    p.add_argument("--fqe-steps", type=int, default=None, help="FQE's num_steps (default: FQE's)")
+    p.add_argument("--cached-only", action="store_true", help="skip tasks whose zoo is not built")
+    p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
+    p.add_argument("--plot", type=Path, default=None,
+                   help="the figure (default docs/img/suite.png; --fast: in --out)")  # fmt: skip
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)
+    every = (*CHOOSING_SET, *HELD_OUT)
+    tasks = list(every) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",")]
+    if unknown := [t for t in tasks if t not in every]:
+        raise SystemExit(f"--tasks: expected names from {every}, got {unknown}.")
+    if args.cached_only:
+        tasks = [t for t in tasks if (suite_zoo_dir(t, fast=args.fast) / "zoo.json").is_file()]
+    t0 = time.time()
+    results = {t: run_task(t, args) for t in tasks}
+    held = across_tasks(results, held_out_only=True)
+    every_accepted = across_tasks(results, held_out_only=False)
+    print_across(held, "Mean over the accepted held-out tasks")
+    print_across(every_accepted, "Mean over every accepted task")
+    print(f"\nSuite wall time {time.time() - t0:.0f}s")
+    args.out.mkdir(parents=True, exist_ok=True)
+    tag = f"suite{'_fast' if args.fast else ''}_s{args.seed_offset}_n{args.experiments}"
+    path = args.out / f"{tag}.json"
+    path.write_text(json.dumps({"tasks": results, "held_out_mean": held,
+                                "accepted_mean": every_accepted}, indent=1))  # fmt: skip
+    print(f"Saved {path}")
+    fig = args.plot or (args.out / f"{tag}.png" if args.fast else Path("docs/img/suite.png"))
+    plot(results, held or every_accepted, fig)
+    return {"tasks": results, "held_out_mean": held, "accepted_mean": every_accepted}
+
+
+if __name__ == "__main__":
+    main()
