@@ -53,3 +53,28 @@ def random_problem(k: int, seed: int, num_returns: int = 20, sources: int = 1):
     idx = torch.randint(0, k, (num_returns,), generator=g).tolist()
     vals = (torch.randn(num_returns, generator=g, dtype=torch.float64) * 2 + 9).tolist()
     return d, ope, list(zip(idx, vals, strict=True))
+
+
+@pytest.fixture(scope="session")
+def suite_cache(tmp_path_factory):
+    """A zoo cache (``$TORCHRL_AOPS_CACHE``) holding every suite task's fast zoo, built once.
+
+    Returns `(cache root, {task: Zoo})`; the variable points at the root while the session
+    runs (the suite benchmark finds the zoos there).
+    """
+    pytest.importorskip("dm_control")
+    pytest.importorskip("gymnasium")
+    from torchrl_aops.integrations.zoo.snapshots import CACHE_ENV_VAR
+    from torchrl_aops.integrations.zoo.suite import CHOOSING_SET, HELD_OUT, get_suite_zoo
+
+    root = tmp_path_factory.mktemp("suite-cache")
+    old = os.environ.get(CACHE_ENV_VAR)
+    os.environ[CACHE_ENV_VAR] = str(root)
+    try:
+        zoos = {name: get_suite_zoo(name, fast=True) for name in (*CHOOSING_SET, *HELD_OUT)}
+        yield root, zoos
+    finally:
+        if old is None:
+            os.environ.pop(CACHE_ENV_VAR, None)
+        else:
+            os.environ[CACHE_ENV_VAR] = old
