@@ -115,8 +115,11 @@ def test_paired_episodes_share_their_seed_and_noise_and_reused_simulators_match_
     paired = _tasks.paired_returns(make_sim, [p, p], chunk=4, **kw)
     np.testing.assert_array_equal(paired[0], paired[1])
     assert len(set(paired[0].round(6))) > 1  # different seeds: different episodes
-    # one chunk at a time reuses (re-seeds) the simulators: the same episodes
-    np.testing.assert_array_equal(_tasks.paired_returns(make_sim, [p], chunk=1, **kw)[0], paired[0])
+    # the second chunk re-seeds the first chunk's simulators: the episodes of fresh ones
+    reused = _tasks.paired_returns(make_sim, [p], chunk=2, **kw)[0]
+    fresh = _tasks.paired_returns(make_sim, [p], chunk=2, **{**kw, "episodes": 2, "seed": 13})
+    np.testing.assert_array_equal(reused[2:], fresh[0])
+    np.testing.assert_allclose(reused, paired[0], rtol=1e-5)  # batched calls round differently
 
 
 def test_offline_dqn_with_the_cql_term_keeps_q_of_the_data_actions_on_top(suite_cache):

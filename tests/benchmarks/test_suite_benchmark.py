@@ -1,0 +1,85 @@
+"""The suite benchmark: its replay on every task's fast zoo, and its pieces on hand-worked cases."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import load_benchmark
+
+
+@pytest.fixture(scope="module")
+def bench():
+    return load_benchmark("suite")
+
+
+def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
+    root, zoos = suite_cache
+    out = bench.main(["--fast", "--fqe-steps", "20", "--experiments", "2", "--out",
+                      str(tmp_path), "--plot", str(tmp_path / "suite.png")])  # fmt: skip
+    assert set(out["tasks"]) == set(zoos) and (tmp_path / "suite.png").stat().st_size > 0
+    saved = json.loads((tmp_path / "suite_fast_s0_n2.json").read_text())
+    assert set(saved["tasks"]) == set(zoos)
+    for name, r in out["tasks"].items():
+        zoo = zoos[name]
+        truth = zoo.true_values.numpy()
+        k = len(truth)
+        assert r["K"] == k and set(r["ope"]) == {"spearman", "regret@1", "regret@5", "abs_error"}
+        assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods()}
+        for m, curve in r["regret"].items():
+            assert len(curve["mean"]) == 4 * k, (name, m)
+            assert all(0.0 <= v <= 1.0 + 1e-9 for v in curve["mean"]), (name, m)
+        # FQE was fitted once, cached beside the zoos; OPE alone is its arg-max's regret
+        (cache,) = (root / "zoo" / "fqe").glob(f"offline_zoo_inputs_{zoo.name}_fast_*.json")
+        fqe = np.asarray(json.loads(cache.read_text())["fqe"])
+        gap = truth.max() - truth.min()
+        expected = (truth.max() - truth[np.argmax(fqe)]) / gap if gap > 0 else 0.0
+        assert r["regret"]["OPE alone"]["mean"][0] == pytest.approx(expected)
+        if gap == 0:
+            assert r["status"] == "no gap"
+    assert out["tasks"]["cartpole_v1"]["held_out"] and not out["tasks"]["walker_stand"]["held_out"]
+
+
+def test_ope_quality_in_dope_terms_on_a_hand_worked_case(bench):
+    truth = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 10.0])  # gap 10
+    ope = np.array([9.0, 8.0, 7.0, 6.0, 5.0, 1.0, 0.0])  # the best ranked last
+    q = bench.ope_quality(truth, ope)
+    assert q["regret@1"] == pytest.approx(1.0)  # picks the worst
+    assert q["regret@5"] == pytest.approx(0.6)  # best of the top five by OPE: 4
+    assert q["abs_error"] == pytest.approx(np.abs(ope - truth).mean() / 10)
+    assert q["spearman"] == pytest.approx(-1.0)
+
+
+def test_the_verdict_rejects_an_easy_and_a_noisy_zoo(bench):
+    k = 4
+    easy = np.repeat(np.array([[3.0], [2.0], [1.0], [0.0]]), 5, axis=1)  # no noise
+    curves = {"uniform": [[1.0] * 3 + [0.0] * (4 * k - 3)] * 3}
+    assert bench.verdict(easy.mean(1), easy, curves, k, 0).startswith("easy")
+    rng = np.random.default_rng(0)
+    noisy = np.array([[0.1], [0.0], [0.0], [0.0]]) + 50 * rng.standard_normal((4, 200))
+    noisy -= noisy.mean(1, keepdims=True) - np.array([[0.1], [0.0], [0.0], [0.0]])
+    # told the best two, the oracle still guesses between them (regret 0 or 1): about 0.5,
+    # no better than uniform's 0.475 ± 0.025
+    curves = {"uniform": [[0.5] * (4 * k), [0.45] * (4 * k)]}
+    assert bench.verdict(noisy.mean(1), noisy, curves, k, 0).startswith("noisy")
+    steady = easy + 0.5 * rng.standard_normal(easy.shape)
+    curves = {"uniform": [[0.5] * (4 * k), [0.4] * (4 * k)]}
+    assert bench.verdict(steady.mean(1), steady, curves, k, 0) == "accepted"
+    flat = np.zeros((4, 5))
+    assert bench.verdict(flat.mean(1), flat, curves, k, 0) == "no gap"
+
+
+def test_the_across_task_mean_combines_the_tasks_standard_errors(bench):
+    def task(k, level, se, held_out=True, status="accepted"):
+        curve = {"mean": [level] * (4 * k), "se": [se] * (4 * k)}
+        return {"K": k, "held_out": held_out, "status": status,
+                "regret": {"A": curve, "B": curve}}  # fmt: skip
+
+    results = {"a": task(2, 0.2, 0.03), "b": task(4, 0.4, 0.04), "c": task(2, 0.9, 0.1, False),
+               "d": task(2, 0.0, 0.0, status="easy")}  # fmt: skip
+    held = bench.across_tasks(results, held_out_only=True)
+    assert held["tasks"] == ["a", "b"]
+    assert held["regret"]["A"]["mean"] == pytest.approx([0.3] * 6)
+    assert held["regret"]["A"]["se"] == pytest.approx([0.025] * 6)  # sqrt(.03² + .04²) / 2
+    assert bench.across_tasks(results, held_out_only=False)["tasks"] == ["a", "b", "c"]
