@@ -4,7 +4,9 @@
   snapshots (``"cartpole_swingup"``, TD3; ``"cartpole_v1"``, DQN), the
   :class:`Zoo` container, the zoo cache (:func:`default_zoo_dir`);
 - :mod:`~torchrl_aops.integrations.zoo.offline`: the offline-trained cartpole
-  swingup zoos (TD3+BC, IQL, behaviour cloning on one fixed dataset).
+  swingup zoos (TD3+BC, IQL, behaviour cloning on one fixed dataset);
+- :mod:`~torchrl_aops.integrations.zoo.suite`: offline-trained zoos on a table of
+  tasks (dm-control and a discrete gymnasium task), the suite of ``benchmarks/suite.py``.
 
 Everything public is importable from here (``from torchrl_aops.integrations.zoo
 import get_zoo, get_offline_zoo``). Version 0.2 gathered the zoo modules here;
@@ -33,25 +35,39 @@ from .snapshots import load_zoo as load_zoo
 from .snapshots import make_policy as make_policy
 from .snapshots import make_zoo_env as make_zoo_env
 from .snapshots import read_zoo_meta as read_zoo_meta
+from .suite import CHOOSING_SET as CHOOSING_SET
+from .suite import HELD_OUT as HELD_OUT
+from .suite import SUITE as SUITE
+from .suite import SuiteTask as SuiteTask
+from .suite import build_suite_zoo as build_suite_zoo
+from .suite import get_suite_zoo as get_suite_zoo
+from .suite import load_suite_zoo as load_suite_zoo
 
 __all__ = [
     "ALL_ZOO_NAMES",
     "CACHE_ENV_VAR",
+    "CHOOSING_SET",
     "GAMMA",
+    "HELD_OUT",
     "NOISY_OFFLINE_ZOO_NAME",
     "OFFLINE_ZOO_NAME",
     "OfflineZooConfig",
     "OfflineZooVariant",
     "Perturbation",
+    "SUITE",
+    "SuiteTask",
     "ZOO_NAMES",
     "Zoo",
     "assemble_zoo",
     "build_offline_zoo",
+    "build_suite_zoo",
     "build_zoo",
     "default_zoo_dir",
     "get_offline_zoo",
+    "get_suite_zoo",
     "get_zoo",
     "load_offline_zoo",
+    "load_suite_zoo",
     "load_zoo",
     "make_policy",
     "make_zoo_env",

@@ -28,9 +28,9 @@ Each task's zoo is made the way a user makes theirs, and the way
 :data:`SUITE` lists the tasks; ``fast=True`` gives each a tiny version (seconds)
 for tests. A zoo is cached under ``$TORCHRL_AOPS_CACHE/zoo/suite_<task>``
 (``suite_<task>_fast``) and rebuilt when its task's settings change. The
-``"cartpole_swingup"`` entry of the suite is the offline zoo of
-:mod:`~torchrl_aops.integrations.zoo.offline` (:func:`get_suite_zoo` loads it
-from there). Requires the ``envs`` extra.
+``"cartpole_swingup"`` entry of the suite is the noisy offline zoo of
+:mod:`~torchrl_aops.integrations.zoo.offline` (``variant="noisy"``, where the
+trust models were chosen; :func:`get_suite_zoo` loads it from there). Requires the ``envs`` extra.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from ._offline_training import train_bc_discrete, train_dqn_offline
 from ._tasks import DmcSim, GymSim, collect_episodes, paired_returns
 from ._training import TrainConfig, summarise, train_dqn, train_td3
 from .offline import (
-    OFFLINE_ZOO_NAME,
+    NOISY_OFFLINE_ZOO_NAME,
     get_offline_zoo,
     load_checkpoint_zoo,
     offline_candidates,
@@ -164,7 +164,8 @@ class SuiteTask:
         return replace(self, **{**tiny, **self._fast})
 
 
-# Budgets for 2 shared CPU cores: 250-step episodes, 18-21 candidates, 30 paired episodes.
+# Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 paired
+# episodes.
 SUITE: dict[str, SuiteTask] = {
     "reacher_easy": SuiteTask("dm_control:reacher/easy", online_frames=20_000),
     "finger_spin": SuiteTask("dm_control:finger/spin", online_frames=20_000),
@@ -220,9 +221,9 @@ def _config(task: SuiteTask) -> dict[str, Any]:
 
 def suite_zoo_dir(name: str, *, fast: bool = False) -> Path:
     """Cache directory of a suite zoo: ``$TORCHRL_AOPS_CACHE/zoo/suite_<name>[_fast]``
-    (cartpole_swingup: the offline zoo's own, ``cartpole_swingup_offline``)."""
+    (cartpole_swingup: the noisy offline zoo's own, ``cartpole_swingup_offline_noisy``)."""
     if name == _OFFLINE_CARTPOLE and not fast:
-        return default_zoo_dir(OFFLINE_ZOO_NAME)
+        return default_zoo_dir(NOISY_OFFLINE_ZOO_NAME)
     if name != _OFFLINE_CARTPOLE:
         _task(name, fast)
     return zoo_cache_dir() / f"suite_{name}{'_fast' if fast else ''}"
@@ -507,11 +508,13 @@ def get_suite_zoo(
     """Load a suite zoo from ``dir`` (default cache), building it first if it is missing.
 
     A cached zoo built with another seed or other task settings is rebuilt.
-    ``"cartpole_swingup"`` is the offline zoo (:func:`get_offline_zoo`).
+    ``"cartpole_swingup"`` is the noisy offline zoo (``get_offline_zoo(variant="noisy")``).
     """
     if name == _OFFLINE_CARTPOLE:
         path = dir if dir is not None else suite_zoo_dir(name, fast=fast)
-        return get_offline_zoo(path, seed=seed, fast=fast, rebuild=rebuild, log=log)
+        return get_offline_zoo(
+            path, seed=seed, fast=fast, variant="noisy", rebuild=rebuild, log=log
+        )
     task = _task(name, fast)
     path = Path(dir) if dir is not None else suite_zoo_dir(name, fast=fast)
     if not rebuild and (path / "zoo.json").is_file():

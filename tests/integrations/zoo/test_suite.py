@@ -137,7 +137,8 @@ def test_offline_dqn_with_the_cql_term_keeps_q_of_the_data_actions_on_top(suite_
         )  # fmt: skip
         q = make_policy(config)
         q.load_state_dict(state)
-        values = q(data.select("observation").clone())["action_value"]
+        with torch.no_grad():
+            values = q(data.select("observation").clone())["action_value"]
         chosen = values.gather(-1, data["action"].reshape(-1, 1)).squeeze(-1)
         return float((torch.logsumexp(values, -1) - chosen).mean())
 
@@ -145,13 +146,13 @@ def test_offline_dqn_with_the_cql_term_keeps_q_of_the_data_actions_on_top(suite_
 
 
 def test_truth_hardness_against_a_hand_worked_zoo():
-    returns = np.array([[1.0, 3.0], [0.0, 0.0], [1.5, 2.1]])
+    returns = np.array([[1.0, 3.0], [0.0, 0.0], [1.4, 2.1]])  # true values 2, 0, 1.75
     h = zs.truth_hardness(returns)
-    assert (
-        h["gap"] == 2.0 and h["within_10pct"] == 1 and h["best_minus_second"] == pytest.approx(0.2)
-    )
+    assert h["gap"] == 2.0 and h["within_10pct"] == 1  # 1.75 < 2 - 0.2
+    assert h["best_minus_second"] == pytest.approx(0.25)
     assert h["return_sd_best"] == pytest.approx(np.sqrt(2.0))
-    assert h["return_sd_median"] == pytest.approx(np.std([1.5, 2.1], ddof=1))
+    assert h["return_sd_median"] == pytest.approx(np.std([1.4, 2.1], ddof=1))
+    assert h["sd_over_gap"] == pytest.approx(h["return_sd_median"] / 2.0)
 
 
 def test_the_choosing_set_and_the_held_out_tasks_partition_the_suite():
