@@ -232,8 +232,12 @@ def train_sweep(
             optionally ``cql`` (``min_q_weight`` values), in this order; run `r` is seeded
             ``seed + r``.
         common: ``steps``, ``batch_size``, ``lr`` of every run.
-        obs_dim, action_dim, hidden: the actors' and critics' layout.
-        seed, say, name: the first run's seed, a one-line log and the zoo's name in it.
+        obs_dim: observation size of the actors and critics.
+        action_dim: action size.
+        hidden: hidden sizes of every actor and critic.
+        seed: the first run's seed.
+        say: a one-line log.
+        name: the zoo's name in the log.
     """
     actor_config = {**_POLICY_CONFIG, "obs_dim": obs_dim, "action_dim": action_dim}
     make_actor = lambda: make_policy({**actor_config, "hidden": list(hidden)})  # noqa: E731
