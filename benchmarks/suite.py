@@ -228,6 +228,26 @@ def print_across(mean: dict, label: str) -> None:
                                    for a, s in zip(r["mean"], r["se"], strict=True)))  # fmt: skip
 
 
+def criteria(mean: dict) -> list[str]:
+    """The issue's bar on the held-out mean, one line per test: A-OPS (the default) below OPE
+    alone from 2 episodes and below uniform from K/2 to 4K, each by more than one standard
+    error, and at 4K at most half of uniform's regret."""
+    if not mean:
+        return []
+    r = mean["regret"]
+    a, a_se = np.asarray(r[DEFAULT]["mean"]), np.asarray(r[DEFAULT]["se"])
+    lines = []
+    for other, start in (("OPE alone", 1), ("uniform", 2)):
+        o, o_se = np.asarray(r[other]["mean"]), np.asarray(r[other]["se"])
+        for j in range(start, len(a)):
+            ok = a[j] + a_se[j] < o[j] - o_se[j]
+            lines.append(f"{'holds' if ok else 'FAILS'}: A-OPS {a[j]:.3f} ± {a_se[j]:.3f} below "
+                         f"{other} {o[j]:.3f} ± {o_se[j]:.3f} at {mean['budgets'][j]}")  # fmt: skip
+    half = a[-1] <= 0.5 * np.asarray(r["uniform"]["mean"])[-1]
+    lines.append(f"{'holds' if half else 'FAILS'}: A-OPS at 4K at most half of uniform's")
+    return lines
+
+
 def plot(results: dict, mean: dict, path: Path) -> None:
     """One panel per task (regret against episodes) and one of the across-task mean."""
     import matplotlib
@@ -298,6 +318,8 @@ def main(argv=None):
     every_accepted = across_tasks(results, held_out_only=False)
     print_across(held, "Mean over the accepted held-out tasks")
     print_across(every_accepted, "Mean over every accepted task")
+    for line in criteria(held):
+        print(line)
     print(f"\nSuite wall time {time.time() - t0:.0f}s")
     args.out.mkdir(parents=True, exist_ok=True)
     tag = f"suite{'_fast' if args.fast else ''}_s{args.seed_offset}_n{args.experiments}"

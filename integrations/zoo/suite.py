@@ -118,6 +118,8 @@ class SuiteTask:
         eval_episodes: paired true-value episodes per candidate.
         eval_chunk: episodes per candidate simulated at once (memory: each
             dm-control simulator holds ~12 MB).
+        fast_overrides: settings of :meth:`fast`'s tiny version that differ from
+            the common tiny budget (not part of this task's own settings).
     """
 
     env: str
@@ -139,7 +141,7 @@ class SuiteTask:
     lr: float = 3e-4
     eval_episodes: int = 30
     eval_chunk: int = 3
-    _fast: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
+    fast_overrides: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def discrete(self) -> bool:
@@ -161,7 +163,7 @@ class SuiteTask:
             "lr": 1e-3,
             "eval_episodes": 2,
         }
-        return replace(self, **{**tiny, **self._fast})
+        return replace(self, **{**tiny, **self.fast_overrides})
 
 
 # Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 paired
@@ -185,7 +187,7 @@ SUITE: dict[str, SuiteTask] = {
         iql=(),
         cql=(0.0, 0.5, 2.0, 8.0),
         # the tiny version: enough steps and step size for its candidates to differ
-        _fast={
+        fast_overrides={
             "cql": (0.0, 1.0),
             "max_steps": 100,
             "eval_episodes": 4,
@@ -215,7 +217,7 @@ def _task(name: str, fast: bool) -> SuiteTask:
 
 def _config(task: SuiteTask) -> dict[str, Any]:
     cfg = asdict(task)
-    cfg.pop("_fast")
+    cfg.pop("fast_overrides")  # how the tiny version differs: not a setting of this one
     return json.loads(json.dumps(cfg))
 
 
