@@ -83,3 +83,20 @@ def test_the_across_task_mean_combines_the_tasks_standard_errors(bench):
     assert held["regret"]["A"]["mean"] == pytest.approx([0.3] * 6)
     assert held["regret"]["A"]["se"] == pytest.approx([0.025] * 6)  # sqrt(.03² + .04²) / 2
     assert bench.across_tasks(results, held_out_only=False)["tasks"] == ["a", "b", "c"]
+
+
+def test_the_bar_on_the_held_out_mean_names_each_failing_budget(bench):
+    def curve(values, se=0.01):
+        return {"mean": values, "se": [se] * len(values)}
+
+    mean = {"budgets": ["1", "2", "K/2", "K", "2K", "4K"], "regret": {
+        bench.DEFAULT: curve([0.5, 0.3, 0.2, 0.1, 0.05, 0.02]),
+        "OPE alone": curve([0.4] * 6),
+        "uniform": curve([0.9, 0.8, 0.6, 0.1, 0.065, 0.05]),
+    }}  # fmt: skip
+    lines = bench.criteria(mean)
+    failing = [line for line in lines if line.startswith("FAILS")]
+    # ties with uniform at K (0.1 vs 0.1), within the s.e. at 2K (0.05 + 0.01 > 0.065 - 0.01)
+    assert [line.split(" at ")[-1] for line in failing] == ["K", "2K"]
+    assert lines[-1] == "holds: A-OPS at 4K at most half of uniform's"  # 0.02 <= 0.025
+    assert len(lines) == 5 + 4 + 1 and bench.criteria({}) == []
