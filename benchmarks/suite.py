@@ -76,7 +76,7 @@ def ope_quality(truth: np.ndarray, ope: np.ndarray) -> dict[str, float]:
     gap = float(truth.max() - truth.min()) or 1.0
     order = np.argsort(-ope, kind="stable")
     return {
-        "spearman": spearman(ope, truth),
+        "spearman": spearman(ope, truth) if np.ptp(truth) and np.ptp(ope) else float("nan"),
         "regret@1": float((truth.max() - truth[order[0]]) / gap),
         "regret@5": float((truth.max() - truth[order[:5]].max()) / gap),
         "abs_error": float(np.abs(ope - truth).mean() / gap),
