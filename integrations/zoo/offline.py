@@ -1,6 +1,6 @@
 """An offline-trained policy zoo with ground truth: where the off-policy estimate lies.
 
-The zoos of :mod:`torchrl_aops.integrations.zoo` hold snapshots of online
+The zoos of :mod:`torchrl_aops.integrations.zoo.snapshots` hold snapshots of online
 training runs, where FQE ranks the candidates well. In the setting of the
 A-OPS paper the candidates are trained *offline*, on one fixed dataset, by
 algorithms and hyper-parameters some of which leave the data; FQE, fitted on
@@ -61,10 +61,11 @@ from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 
-from . import _offline_training as _o
-from . import _zoo_training as _t
-from .zoo import (
+from ._offline_training import train_bc, train_cql, train_iql, train_td3bc
+from ._training import Perturbation, collect_dataset_dmc, summarise, true_values_dmc
+from .snapshots import (
     GAMMA,
     Zoo,
     assemble_zoo,
@@ -72,6 +73,7 @@ from .zoo import (
     get_zoo,
     make_policy,
     read_zoo_meta,
+    write_zoo_dir,
 )
 
 __all__ = [
@@ -89,7 +91,6 @@ OFFLINE_ZOO_NAME = "cartpole_swingup_offline"
 NOISY_OFFLINE_ZOO_NAME = "cartpole_swingup_offline_noisy"
 OfflineZooVariant = Literal["deterministic", "noisy"]
 _NAMES: dict[str, str] = {"deterministic": OFFLINE_ZOO_NAME, "noisy": NOISY_OFFLINE_ZOO_NAME}
-Perturbation = _t.Perturbation
 _FORMAT_VERSION = 1
 _SOURCE_ZOO = "cartpole_swingup"
 _EVAL_CHUNK = 5  # episodes per candidate simulated at once: 24 x 5 simulators, about 1.5 GB
@@ -203,51 +204,71 @@ def _gaussian(policy, sigma: float, gen: torch.Generator):
 def _train_runs(
     data: TensorDictBase, cfg: OfflineZooConfig, seed: int, say, name: str = OFFLINE_ZOO_NAME
 ) -> list[tuple]:
-    """Every run of the sweep: `(run name, loss, options, [(step, actor state)])`."""
-    pconfig = _policy_config(cfg)
-    make_actor = lambda: make_policy(pconfig)  # noqa: E731
+    """Every run of the cartpole sweep (see :func:`train_sweep`)."""
+    sweep = {"bc": cfg.bc, "td3bc_alphas": cfg.td3bc_alphas, "iql": cfg.iql}
     common = {"steps": cfg.steps, "batch_size": cfg.batch_size, "lr": cfg.lr}
-    runs = []
-    r = 0
-    if cfg.bc:
-        t = time.perf_counter()
-        snaps = _o.train_bc(data, make_actor, seed=seed + r, **common)
-        runs.append(("bc", "bc", {}, snaps))
-        say(f"{name}: trained bc in {time.perf_counter() - t:.1f}s")
-        r += 1
-    for alpha in cfg.td3bc_alphas:
-        t = time.perf_counter()
-        snaps = _o.train_td3bc(
-            data,
-            make_actor,
-            obs_dim=5,
-            action_dim=1,
-            hidden=cfg.hidden,
-            alpha=alpha,
-            gamma=GAMMA,
-            seed=seed + r,
-            **common,
+    return train_sweep(data, sweep, common, obs_dim=5, action_dim=1, hidden=cfg.hidden,
+                       seed=seed, say=say, name=name)  # fmt: skip
+
+
+def train_sweep(
+    data: TensorDictBase,
+    sweep: dict[str, Any],
+    common: dict[str, Any],
+    *,
+    obs_dim: int,
+    action_dim: int,
+    hidden: tuple[int, ...],
+    seed: int,
+    say: Callable[[str], None],
+    name: str,
+) -> list[tuple]:
+    """Every run of a continuous-action sweep, one after the other in this process on the one
+    dataset: `(run name, loss, options, [(step, actor state)])`.
+
+    Args:
+        data: the dataset's transitions.
+        sweep: ``bc`` (bool), ``td3bc_alphas``, ``iql`` (`(expectile, temperature)` pairs) and
+            optionally ``cql`` (``min_q_weight`` values), in this order; run `r` is seeded
+            ``seed + r``.
+        common: ``steps``, ``batch_size``, ``lr`` of every run.
+        obs_dim: observation size of the actors and critics.
+        action_dim: action size.
+        hidden: hidden sizes of every actor and critic.
+        seed: the first run's seed.
+        say: a one-line log.
+        name: the zoo's name in the log.
+    """
+    actor_config = {**_POLICY_CONFIG, "obs_dim": obs_dim, "action_dim": action_dim}
+    make_actor = lambda: make_policy({**actor_config, "hidden": list(hidden)})  # noqa: E731
+    nets = {"obs_dim": obs_dim, "action_dim": action_dim, "hidden": hidden}
+    plan: list[tuple[str, str, dict[str, Any], Callable[[int], list]]] = []
+    if sweep.get("bc"):
+        plan.append(("bc", "bc", {}, lambda s: train_bc(data, make_actor, seed=s, **common)))
+    for alpha in sweep.get("td3bc_alphas", ()):
+        run = lambda s, a=alpha: train_td3bc(  # noqa: E731
+            data, make_actor, alpha=a, gamma=GAMMA, seed=s, **nets, **common
         )
-        runs.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, snaps))
-        say(f"{name}: trained td3bc alpha={alpha:g} in {time.perf_counter() - t:.1f}s")
-        r += 1
-    for expectile, temperature in cfg.iql:
-        t = time.perf_counter()
-        snaps = _o.train_iql(
-            data,
-            obs_dim=5,
-            action_dim=1,
-            hidden=cfg.hidden,
-            expectile=expectile,
-            temperature=temperature,
-            gamma=GAMMA,
-            seed=seed + r,
-            **common,
-        )
+        plan.append((f"td3bc_alpha{alpha:g}", "td3bc", {"alpha": alpha}, run))
+    for expectile, temperature in sweep.get("iql", ()):
         opts = {"expectile": expectile, "temperature": temperature}
-        runs.append((f"iql_expectile{expectile:g}", "iql", opts, snaps))
-        say(f"{name}: trained iql {opts} in {time.perf_counter() - t:.1f}s")
-        r += 1
+        run = lambda s, o=opts: train_iql(data, gamma=GAMMA, seed=s, **o, **nets, **common)  # noqa: E731
+        plan.append((f"iql_expectile{expectile:g}", "iql", opts, run))
+    for weight in sweep.get("cql", ()):
+        opts = {"min_q_weight": weight}
+        run = lambda s, o=opts: train_cql(data, gamma=GAMMA, seed=s, **o, **nets, **common)  # noqa: E731
+        plan.append((f"cql_weight{weight:g}", "cql", opts, run))
+    return run_plan(plan, seed, say, name)
+
+
+def run_plan(plan: list[tuple], seed: int, say: Callable[[str], None], name: str) -> list[tuple]:
+    """Train each `(run, loss, options, train(seed))` of `plan`, run `r` with seed `seed + r`,
+    logging each run's time; `(run, loss, options, snapshots)` each."""
+    runs = []
+    for r, (run, loss, options, train) in enumerate(plan):
+        t = time.perf_counter()
+        runs.append((run, loss, options, train(seed + r)))
+        say(f"{name}: trained {run} ({r + 1}/{len(plan)}) in {time.perf_counter() - t:.1f}s")
     return runs
 
 
@@ -284,14 +305,80 @@ def build_offline_zoo(
         The built :class:`~torchrl_aops.integrations.zoo.Zoo`, loaded back from
         ``out_dir`` (its ``episode_returns`` are the paired per-episode returns).
     """
-    from torchrl.checkpoint import Checkpoint
-
     cfg = _config(variant, fast)
     zoo_name = _NAMES[variant]
     out = Path(out_dir) if out_dir is not None else default_zoo_dir(zoo_name)
     say = log or (lambda msg: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
+    behaviours, behaviour = _source_behaviours(source, cfg, seed=seed, fast=fast, say=say)
+    timings["source_s"] = time.perf_counter() - t0
+
+    t = time.perf_counter()
+    dataset = collect_dataset_dmc(
+        behaviours,
+        episodes=cfg.dataset_episodes,
+        max_steps=cfg.max_steps,
+        seed=seed + 100,
+        weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
+        perturb=cfg.perturb,
+    )
+    timings["dataset_s"] = time.perf_counter() - t
+    data = dataset[:]
+    rewards = data.get(("next", "reward"))
+    say(
+        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
+        f"(mean reward {float(rewards.mean()):.3f})"
+    )
+
+    t = time.perf_counter()
+    runs = _train_runs(data, cfg, seed, say, zoo_name)
+    timings["train_s"] = time.perf_counter() - t
+    entries, policies = offline_candidates(runs, _policy_config(cfg))
+
+    t = time.perf_counter()
+    returns = true_values_dmc(
+        policies,
+        episodes=cfg.eval_episodes,
+        max_steps=cfg.max_steps,
+        gamma=GAMMA,
+        seed=seed + 10_000,
+        paired=True,
+        chunk=_EVAL_CHUNK,
+        perturb=cfg.perturb,
+    )
+    timings["true_values_s"] = time.perf_counter() - t
+    mean, se = summarise(returns)
+    say(
+        f"{zoo_name}: true values of {len(policies)} policies in "
+        f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
+        f"max stderr {max(se):.3f})"
+    )
+    meta = {
+        "format_version": _FORMAT_VERSION,
+        "name": zoo_name,
+        "gamma": GAMMA,
+        "seed": seed,
+        "fast": bool(fast),
+        "build_config": json.loads(json.dumps(asdict(cfg))),
+        "train_config": {"max_steps": cfg.max_steps},
+        "behaviour": behaviour,
+        "dataset": {"dir": "dataset", "size": len(dataset)},
+        "policies": entries,
+        "timings": timings,
+    }
+    seeds = [seed + 10_000 + e for e in range(cfg.eval_episodes)]
+    write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
+                                                     started=t0))  # fmt: skip
+    say(f"{zoo_name}: saved to {out} ({timings['total_s']:.1f}s in all)")
+    return load_offline_zoo(out, variant=variant)
+
+
+def _source_behaviours(
+    source: Zoo | None, cfg: OfflineZooConfig, *, seed: int, fast: bool, say
+) -> tuple[list[Callable], dict[str, Any]]:
+    """The good and the poor noisy behaviour from the source zoo (built or loaded if `None`),
+    and their description for `zoo.json`."""
     tmp_source = None
     if source is None:
         if fast:
@@ -321,38 +408,19 @@ def build_offline_zoo(
     finally:
         if tmp_source is not None:
             shutil.rmtree(tmp_source, ignore_errors=True)
-    timings["source_s"] = time.perf_counter() - t0
+    return behaviours, behaviour
 
-    t = time.perf_counter()
-    dataset = _t.collect_dataset_dmc(
-        behaviours,
-        episodes=cfg.dataset_episodes,
-        max_steps=cfg.max_steps,
-        seed=seed + 100,
-        weights=[cfg.good_fraction, 1.0 - cfg.good_fraction],
-        perturb=cfg.perturb,
-    )
-    timings["dataset_s"] = time.perf_counter() - t
-    data = dataset[:]
-    rewards = data.get(("next", "reward"))
-    say(
-        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
-        f"(mean reward {float(rewards.mean()):.3f})"
-    )
 
-    t = time.perf_counter()
-    runs = _train_runs(data, cfg, seed, say, zoo_name)
-    timings["train_s"] = time.perf_counter() - t
-    pconfig = _policy_config(cfg)
-    names, states, entries = [], [], []
+def offline_candidates(
+    runs: list[tuple], pconfig: dict[str, Any]
+) -> tuple[list[dict[str, Any]], list[TensorDictModuleBase]]:
+    """The `zoo.json` entry and the loaded (eval-mode) module of every checkpoint of `runs`."""
+    entries, policies = [], []
     for run, loss, options, snaps in runs:
         for step, state in snaps:
-            name = f"{run}_step{step:05d}"
-            names.append(name)
-            states.append(state)
             entries.append(
                 {
-                    "name": name,
+                    "name": f"{run}_step{step:05d}",
                     "checkpoint": f"checkpoints/{run}/checkpoint-{step:06d}",
                     "run": run,
                     "loss": loss,
@@ -361,77 +429,50 @@ def build_offline_zoo(
                     "config": pconfig,
                 }
             )
-    policies = []
-    for state in states:
-        p = make_policy(pconfig)
-        p.load_state_dict(state)
-        policies.append(p.eval())
+            p = make_policy(pconfig)
+            p.load_state_dict(state)
+            policies.append(p.eval())
+    return entries, policies
 
-    t = time.perf_counter()
-    returns = _t.true_values_dmc(
-        policies,
-        episodes=cfg.eval_episodes,
-        max_steps=cfg.max_steps,
-        gamma=GAMMA,
-        seed=seed + 10_000,
-        paired=True,
-        chunk=_EVAL_CHUNK,
-        perturb=cfg.perturb,
-    )
-    mean, se = _t.summarise(returns)
-    timings["true_values_s"] = time.perf_counter() - t
-    say(
-        f"{zoo_name}: true values of {len(policies)} policies in "
-        f"{timings['true_values_s']:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, "
-        f"max stderr {max(se):.3f})"
-    )
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}-", dir=out.parent))
-    try:
-        dataset.dumps(tmp / "dataset")
-        for entry, policy in zip(entries, policies, strict=True):
-            target = tmp / entry["checkpoint"]
-            target.parent.mkdir(parents=True, exist_ok=True)
-            Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
-        timings["total_s"] = time.perf_counter() - t0
-        meta = {
-            "format_version": _FORMAT_VERSION,
-            "name": zoo_name,
-            "gamma": GAMMA,
-            "seed": seed,
-            "fast": bool(fast),
-            "build_config": json.loads(json.dumps(asdict(cfg))),
-            "train_config": {"max_steps": cfg.max_steps},
-            "behaviour": behaviour,
-            "dataset": {"dir": "dataset", "size": len(dataset)},
-            "policies": entries,
-            "timings": timings,
-        }
-        (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
-        tv = {
-            "gamma": GAMMA,
-            "paired_seeds": [seed + 10_000 + e for e in range(cfg.eval_episodes)],
-            "policies": [
-                {
-                    "name": n,
-                    "mean": m,
-                    "stderr": s,
-                    "n_episodes": int(returns.shape[1]),
-                    "returns": row.tolist(),
-                }
-                for n, m, s, row in zip(names, mean, se, returns, strict=True)
-            ],
-        }
-        (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
-        if out.exists():
-            shutil.rmtree(out)
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    say(f"{zoo_name}: saved to {out} ({timings['total_s']:.1f}s in all)")
-    return load_offline_zoo(out, variant=variant)
+def write_offline_zoo(
+    tmp: Path,
+    meta: dict[str, Any],
+    dataset,
+    policies: list[TensorDictModuleBase],
+    returns,
+    paired_seeds: list[int],
+    *,
+    started: float,
+) -> None:
+    """Fill a zoo directory: the dataset, one ``torchrl.checkpoint`` per candidate, `zoo.json`
+    (`meta`, its total time measured from `started`) and the paired per-episode returns."""
+    from torchrl.checkpoint import Checkpoint
+
+    dataset.dumps(tmp / "dataset")
+    entries = meta["policies"]
+    for entry, policy in zip(entries, policies, strict=True):
+        target = tmp / entry["checkpoint"]
+        target.parent.mkdir(parents=True, exist_ok=True)
+        Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
+    meta["timings"]["total_s"] = time.perf_counter() - started
+    (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
+    mean, se = summarise(returns)
+    tv = {
+        "gamma": meta["gamma"],
+        "paired_seeds": paired_seeds,
+        "policies": [
+            {
+                "name": e["name"],
+                "mean": m,
+                "stderr": s,
+                "n_episodes": int(returns.shape[1]),
+                "returns": row.tolist(),
+            }
+            for e, m, s, row in zip(entries, mean, se, returns, strict=True)
+        ],
+    }
+    (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
 
 
 def load_offline_zoo(
@@ -448,12 +489,18 @@ def load_offline_zoo(
         FileNotFoundError: no zoo at ``dir`` (build it with :func:`build_offline_zoo`).
         ValueError: the zoo at ``dir`` is another zoo or another format.
     """
-    from torchrl.checkpoint import Checkpoint
-
     _config(variant, False)
     name = _NAMES[variant]
     path = Path(dir) if dir is not None else default_zoo_dir(name)
-    meta = read_zoo_meta(path, name, _FORMAT_VERSION, "build_offline_zoo()")
+    return load_checkpoint_zoo(path, name, _FORMAT_VERSION, "build_offline_zoo()")
+
+
+def load_checkpoint_zoo(path: Path, name: str, format_version: int, builder: str) -> Zoo:
+    """A zoo whose candidates are ``torchrl.checkpoint`` directories and whose true values
+    hold each candidate's paired per-episode returns (the offline and the suite zoos)."""
+    from torchrl.checkpoint import Checkpoint
+
+    meta = read_zoo_meta(path, name, format_version, builder)
     policies = []
     for entry in meta["policies"]:
         p = make_policy(entry["config"])
@@ -462,11 +509,7 @@ def load_offline_zoo(
     tv = {e["name"]: e for e in json.loads((path / "true_values.json").read_text())["policies"]}
     returns = [tv[e["name"]]["returns"] for e in meta["policies"]]
     return assemble_zoo(
-        name,
-        path,
-        meta,
-        policies,
-        episode_returns=torch.tensor(returns, dtype=torch.float64),
+        name, path, meta, policies, episode_returns=torch.tensor(returns, dtype=torch.float64)
     )
 
 
