@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import warnings
 from collections.abc import Mapping, Sequence
@@ -221,3 +222,72 @@ def support_feature(
             '(`trust_feature="action"`).'
         ) from None
     return out
+
+
+def compute_model_based(
+    ids: Sequence[str],
+    policies: Sequence[Any],
+    dataset: Any,
+    out_dir: str | os.PathLike | RunDir,
+    *,
+    gamma: float,
+    seed: int,
+    model_kwargs: Mapping[str, Any] | None = None,
+    progress: bool = False,
+    data_id: str | None = None,
+    trust_pickles: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Model-based value, standard error and disagreement of each candidate, cached.
+
+    Cached in the run directory's `model_based.json` like FQE's values: only candidates
+    missing from the cache (for the same dataset, `gamma`, `seed` and settings) are
+    evaluated, all of them in one ensemble fit.
+
+    Returns:
+        `(values, stderrs, disagreements)`, `(K,)` float64 each (nan where a rollout diverged).
+    """
+    from ..offline.model_based import ModelBasedConfig, ModelBasedOPE
+
+    kwargs = dict(model_kwargs or {})
+    config = ModelBasedConfig(**{"progress": progress, **kwargs, "gamma": gamma, "seed": seed})
+    path = RunDir(out_dir).model_file
+    tag = data_id if data_id is not None else _dataset_tag(dataset)
+    key = _key({"gamma": gamma, "seed": seed, "model": _plain_settings(kwargs), "data": tag})
+    cache: dict[str, Any] = {}
+    stored = _read_cache(path, lambda p: json.loads(p.read_text()))
+    if stored is not None and stored.get("key") == key and isinstance(stored.get("values"), dict):
+        wanted = {"value", "stderr", "disagreement"}
+        cache = {
+            c: v for c, v in stored["values"].items() if isinstance(v, dict) and wanted <= set(v)
+        }
+    todo = [i for i, cid in enumerate(ids) if cid not in cache]
+    if todo:
+        result = ModelBasedOPE([policies[i] for i in todo], config).fit(
+            _materialize(dataset, trust_pickles)
+        )
+        for j, i in enumerate(todo):
+            cache[ids[i]] = {
+                "value": _json_float(result.value[j]),
+                "stderr": _json_float(result.stderr[j]),
+                "disagreement": _json_float(result.disagreement[j]),
+                "message": result.messages[j],
+            }
+        payload = {"key": key, "gamma": gamma, "values": cache}
+        atomic_write_bytes(path, (json.dumps(payload, indent=1) + "\n").encode())
+
+    def column(name: str) -> torch.Tensor:
+        return torch.tensor(
+            [float("nan") if cache[c][name] is None else cache[c][name] for c in ids],
+            dtype=torch.float64,
+        )
+
+    return column("value"), column("stderr"), column("disagreement")
+
+
+def _json_float(x: Any) -> float | None:
+    v = float(x)
+    return v if math.isfinite(v) else None
+
+
+def _plain_settings(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(kwargs.items())}

@@ -106,13 +106,20 @@ def open_selector(
         start = int(snap["observations"])
     has_ope = selector.observations.num_sources > 0
     has_err = selector.observations.ope_stderr is not None
+    sources = ope_sources(records)[: selector.observations.num_sources]
     for j in range(k0, len(records)):
-        ope, err = records[j].get("ope"), records[j].get("ope_stderr")
-        support = records[j].get("ope_support")
+        rec = records[j]
+        support = rec.get("ope_support")
         selector.add_policy(
             distances[j, :j],
-            ope=[float("nan") if ope is None else ope] if has_ope else None,
-            ope_stderr=[0.0 if err is None or ope is None else err] if has_err else None,
+            ope=[float("nan") if rec.get(v) is None else rec[v] for v, _ in sources]
+            if has_ope
+            else None,
+            ope_stderr=[
+                0.0 if rec.get(e) is None or rec.get(v) is None else rec[e] for v, e in sources
+            ]
+            if has_err
+            else None,
             name=ids[j],
             **({"support": float(support)} if support is not None else {}),
         )
@@ -148,15 +155,25 @@ def _replay(
     store.replay(selector, start=done)
 
 
+# The OPE sources a candidate record may hold, (value key, stderr key), in the selector's order.
+OPE_RECORD_KEYS = (("ope", "ope_stderr"), ("ope_model", "ope_model_stderr"))
+
+
+def ope_sources(records) -> list[tuple[str, str]]:
+    """The OPE sources that the candidate records hold (any candidate with a value)."""
+    return [(v, e) for v, e in OPE_RECORD_KEYS if any(r.get(v) is not None for r in records)]
+
+
 def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:
-    ope = torch.tensor(
-        [float("nan") if r.get("ope") is None else r["ope"] for r in records], dtype=torch.float64
-    )
-    stderr = torch.tensor(
-        [float("nan") if r.get("ope_stderr") is None else r["ope_stderr"] for r in records],
-        dtype=torch.float64,
-    )
-    has_ope = not bool(torch.isnan(ope).all())
+    def column(key: str) -> list[float]:
+        return [float("nan") if r.get(key) is None else r[key] for r in records]
+
+    sources = ope_sources(records)
+    ope = torch.tensor([column(v) for v, _ in sources], dtype=torch.float64)
+    stderr = torch.tensor([column(e) for _, e in sources], dtype=torch.float64)
+    if len(sources) == 1:  # one source: `(K,)`, as the selector takes it
+        ope, stderr = ope[0], stderr[0]
+    has_ope = bool(sources)
     kwargs = dict(selector_kwargs)
     if "support" in str(kwargs.get("ope_trust", "shared")):
         kwargs["ope_support"] = [float(r.get("ope_support") or 0.0) for r in records]

@@ -222,6 +222,8 @@ SETTING_FLAGS: dict[str, str] = {
     "max_steps": "--max-steps",
     "fqe": "--fqe-option",
     "selector": "--ope-trust",
+    "ope": "--ope",
+    "model": "--model-option",
     "trust_feature": "--trust-feature",
     # RunOptions: may change on --resume.
     "budget": "--budget",
@@ -406,8 +408,38 @@ TrustFeature = typer.Option(
     "--trust-feature",
     callback=lambda v: _choice(v, TRUST_FEATURES, "--trust-feature"),
     help="What a support kind of --ope-trust reads: excess (FQE above the data's best episode "
-    "return) or action (action distance from the data on the fingerprint states).",
+    "return), action (action distance from the data on the fingerprint states) or "
+    "disagreement (the model ensemble's, along each candidate's rollouts; needs --ope model).",
 )
+OpeSources = typer.Option(
+    ",".join(RunSettings.ope),
+    "--ope",
+    help="Off-policy estimates the GP fuses, comma-separated: fqe, model (a learned dynamics "
+    "ensemble, every candidate rolled out in it) or fqe,model; each gets its own fitted noise.",
+)
+ModelOption = typer.Option(
+    None,
+    "--model-option",
+    help="Setting of the model-based estimate KEY=VALUE (JSON value, e.g. num_steps=1000), "
+    "repeatable.",
+)
+
+
+def _key_values(values: list[str] | None, flag: str) -> dict[str, Any]:
+    """`KEY=VALUE` items (JSON values, else strings; lists as tuples)."""
+    out: dict[str, Any] = {}
+    for item in values or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=flag)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
 MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
 Progress = typer.Option(
     RunOptions.progress, "--progress/--no-progress", help="Show progress bars (stderr)."
@@ -439,6 +471,8 @@ def select(
     num_states: int = NumStates,
     max_steps: int | None = MaxSteps,
     fqe_option: list[str] | None = FqeOption,
+    ope: str = OpeSources,
+    model_option: list[str] | None = ModelOption,
     ope_trust: str | None = OpeTrust,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
@@ -466,6 +500,8 @@ def select(
         # Only a non-default trust is written down, so runs of before it resume unchanged.
         selector={} if trust == SelectorConfig.ope_trust else {"ope_trust": trust},
         trust_feature=trust_feature,
+        ope=tuple(o.strip() for o in ope.split(",") if o.strip()),
+        model=_key_values(model_option, "--model-option"),
     )
     settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
     options = _settings(

@@ -47,7 +47,7 @@ from typing import Any
 import torch
 
 from ..selection.selector import ActivePolicySelector
-from ._cache import compute_fqe, fingerprint_actions, support_feature
+from ._cache import compute_fqe, compute_model_based, fingerprint_actions, support_feature
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
 from .factories import UserFunctionError, resolve_env
@@ -418,22 +418,9 @@ class SelectionRun:
     # ---------------------------------------------------------------- offline
 
     def offline(self) -> SelectionRun:
-        """FQE and fingerprints of the candidates (cached in the run directory); the selector."""
+        """The OPE estimates and fingerprints (cached in the run directory); the selector."""
         ids, s = self.ids, self.settings
-        t = time.perf_counter()
-        self._say(f"FQE of {len(ids)} candidates")
-        ope, ope_err = compute_fqe(
-            ids,
-            self.policies,
-            self._data,
-            self.run_dir,
-            gamma=s.gamma,
-            seed=s.seed,
-            fqe_kwargs=s.fqe,
-            progress=self.options.progress,
-            data_id=self._cache_tag,
-        )
-        self.timings["fqe_s"] = time.perf_counter() - t
+        estimates = self._estimates()
         t = time.perf_counter()
         self._say(f"fingerprints of {len(ids)} candidates")
         fingerprint, actions = fingerprint_actions(
@@ -449,24 +436,24 @@ class SelectionRun:
         distances = fingerprint.distances(actions)
         self.timings["fingerprint_s"] = time.perf_counter() - t
         support = None
-        if s.uses_support:
+        if s.uses_support and s.trust_feature == "disagreement":
+            support = _finite_or_max(estimates["model_disagreement"])
+        elif s.uses_support:
+            first = estimates["ope"] if "fqe" in s.ope else estimates["ope_model"]
             support = support_feature(
                 s.trust_feature,
-                ope=ope,
+                ope=first,
                 data=self._data,
                 gamma=s.gamma,
                 fingerprint=fingerprint,
                 actions=actions,
             )
+        if support is not None:
+            estimates["ope_support"] = support
         n_old = self._new_from
         if len(ids) > n_old:
             self.store.add_candidates(
-                {
-                    **c.to_dict(),
-                    "ope": None if torch.isnan(ope[j]) else float(ope[j]),
-                    "ope_stderr": None if torch.isnan(ope_err[j]) else float(ope_err[j]),
-                    **({} if support is None else {"ope_support": float(support[j])}),
-                }
+                {**c.to_dict(), **{key: _optional(v[j]) for key, v in estimates.items()}}
                 for j, c in enumerate(self.candidates)
                 if j >= n_old
             )
@@ -478,6 +465,30 @@ class SelectionRun:
                 path = str(self.checkpoint_dir / c.path)
                 self.recorder.add_candidate(policy, name=c.id, checkpoint=path)
         return self
+
+    def _estimates(self) -> dict[str, torch.Tensor]:
+        """Each OPE source's values and errors, `(K,)` each, by the candidate record's key."""
+        ids, s = self.ids, self.settings
+        common = dict(gamma=s.gamma, seed=s.seed, progress=self.options.progress,
+                      data_id=self._cache_tag)  # fmt: skip
+        out: dict[str, torch.Tensor] = {}
+        if "fqe" in s.ope:
+            t = time.perf_counter()
+            self._say(f"FQE of {len(ids)} candidates")
+            out["ope"], out["ope_stderr"] = compute_fqe(
+                ids, self.policies, self._data, self.run_dir, fqe_kwargs=s.fqe, **common
+            )
+            self.timings["fqe_s"] = time.perf_counter() - t
+        if "model" in s.ope:
+            t = time.perf_counter()
+            self._say(f"model-based OPE of {len(ids)} candidates")
+            values, errs, disagreement = compute_model_based(
+                ids, self.policies, self._data, self.run_dir, model_kwargs=s.model, **common
+            )
+            out["ope_model"], out["ope_model_stderr"] = values, errs
+            out["model_disagreement"] = disagreement
+            self.timings["model_s"] = time.perf_counter() - t
+        return out
 
     # ----------------------------------------------------------------- online
 
@@ -842,3 +853,15 @@ def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:
     if threshold is None:
         return False
     return float(selector.probability_best()[selector.recommend()]) >= float(threshold)
+
+
+def _optional(x: torch.Tensor) -> float | None:
+    """A record's number: `None` for nan (no estimate)."""
+    return None if torch.isnan(x) else float(x)
+
+
+def _finite_or_max(x: torch.Tensor) -> torch.Tensor:
+    """`x` with its nans (diverged rollouts) set to its largest finite value (or 0)."""
+    finite = torch.isfinite(x)
+    top = x[finite].max() if finite.any() else torch.zeros((), dtype=x.dtype)
+    return torch.where(finite, x, top)

@@ -42,6 +42,7 @@ __all__ = [
     "FINGERPRINT_FILE",
     "FQE_FILE",
     "LEGACY_STATE_FILE",
+    "MODEL_FILE",
     "REPORT_FILE",
     "SNAPSHOT_FILE",
     "STATE_FILE",
@@ -52,6 +53,7 @@ __all__ = [
 
 SNAPSHOT_FILE = "selector.pt"
 FQE_FILE = "fqe.json"
+MODEL_FILE = "model_based.json"
 FINGERPRINT_FILE = "fingerprints.pt"
 REPORT_FILE = "report.json"
 REPORT_PLOT_FILE = "report.png"
@@ -135,6 +137,11 @@ class RunDir:
     def fqe_file(self) -> Path:
         """The FQE cache."""
         return self.path / FQE_FILE
+
+    @property
+    def model_file(self) -> Path:
+        """The model-based estimate's cache."""
+        return self.path / MODEL_FILE
 
     @property
     def fingerprint_file(self) -> Path:

@@ -37,6 +37,7 @@ from typing import Any, Literal
 
 __all__ = [
     "BACKENDS",
+    "OPE_SOURCES",
     "TRUST_FEATURES",
     "RunOptions",
     "RunSettings",
@@ -46,8 +47,9 @@ __all__ = [
 
 Backend = Literal["thread", "process", "ray"]
 BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
-TrustFeature = Literal["excess", "action"]
-TRUST_FEATURES: tuple[str, ...] = ("excess", "action")
+TrustFeature = Literal["excess", "action", "disagreement"]
+TRUST_FEATURES: tuple[str, ...] = ("excess", "action", "disagreement")
+OPE_SOURCES: tuple[str, ...] = ("fqe", "model")
 
 
 class SettingError(ValueError):
@@ -75,6 +77,11 @@ def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
     }
 
 
+# Keys of the recorded settings written only when they are not their default, and what their
+# absence means (a run recorded before the setting existed had that default).
+_ABSENT_MEANS: dict[str, Any] = {"ope": ["fqe"], "model_kwargs": {}, "trust_feature": "excess"}
+
+
 @dataclass(frozen=True)
 class RunSettings:
     """What gives a run's returns and OPE values their meaning; must match on resume.
@@ -97,7 +104,15 @@ class RunSettings:
             :func:`~torchrl_aops.offline.support.value_excess`; the data must mark episode
             starts, `is_init`) or `"action"` (the mean distance of its actions from the
             data's on the fingerprint states,
-            :func:`~torchrl_aops.offline.support.support_distances`). Unused otherwise.
+            :func:`~torchrl_aops.offline.support.support_distances`) or
+            `"disagreement"` (the model-based estimate's ensemble disagreement along the
+            candidate's own rollouts; needs `"model"` in `ope`). Unused otherwise.
+        ope: the off-policy estimates the selector fuses, each a source with its own
+            fitted noise: `("fqe",)` (the default), `("model",)` (the model-based
+            estimate, :class:`~torchrl_aops.offline.model_based.ModelBasedOPE`) or both.
+        model: keyword arguments of the model-based estimate
+            (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
+            and `seed`.
     """
 
     env: str | Callable[[], Any]
@@ -108,6 +123,8 @@ class RunSettings:
     fqe: Mapping[str, Any] = field(default_factory=dict)
     selector: Mapping[str, Any] = field(default_factory=dict)
     trust_feature: TrustFeature = "excess"
+    ope: tuple[str, ...] = ("fqe",)
+    model: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (
@@ -133,7 +150,7 @@ class RunSettings:
                 "Expected `env` to be an env name, 'module:function' or a zero-argument factory, "
                 f"got {type(self.env).__name__}.",
             )
-        for name in ("fqe", "selector"):
+        for name in ("fqe", "selector", "model"):
             value = getattr(self, name)
             if value is None:
                 object.__setattr__(self, name, {})
@@ -152,11 +169,35 @@ class RunSettings:
             except (TypeError, ValueError) as err:
                 message = f"Expected `fqe` settings that FQE takes: {err}"
                 raise SettingError("fqe", message) from None
+        self._check_ope()
         if self.trust_feature not in TRUST_FEATURES:
             raise SettingError(
                 "trust_feature",
                 f"Expected `trust_feature` to be one of {TRUST_FEATURES}, got "
                 f"{self.trust_feature!r}.",
+            )
+
+    def _check_ope(self) -> None:
+        ope = (self.ope,) if isinstance(self.ope, str) else tuple(self.ope)
+        if not ope or len(set(ope)) != len(ope) or any(o not in OPE_SOURCES for o in ope):
+            raise SettingError(
+                "ope",
+                f"Expected `ope` to be distinct names among {OPE_SOURCES}, got {self.ope!r}.",
+            )
+        object.__setattr__(self, "ope", ope)
+        if self.model:
+            from ..offline.model_based import ModelBasedConfig
+
+            try:
+                ModelBasedConfig(**{**self.model, "gamma": self.gamma, "seed": self.seed})
+            except (TypeError, ValueError) as err:
+                message = f"Expected `model` settings that ModelBasedOPE takes: {err}"
+                raise SettingError("model", message) from None
+        if self.trust_feature == "disagreement" and "model" not in ope:
+            raise SettingError(
+                "trust_feature",
+                "Expected `ope` to include 'model' with trust_feature='disagreement' (the "
+                f"model's ensemble gives it), got ope={ope!r}.",
             )
 
     @property
@@ -180,8 +221,10 @@ class RunSettings:
             "max_steps": self.max_steps,
             "dataset_id": dataset_id,
             "fqe_kwargs": _plain(self.fqe),
-            # Recorded only where it is read, so runs of before it resume unchanged.
+            # Recorded only where they are read, so runs of before them resume unchanged.
             **({"trust_feature": self.trust_feature} if self.uses_support else {}),
+            **({"ope": list(self.ope)} if self.ope != ("fqe",) else {}),
+            **({"model_kwargs": _plain(self.model)} if "model" in self.ope else {}),
         }
 
     def check_resume(self, recorded: Mapping[str, Any], dataset_id: str, where: Path) -> None:
@@ -198,6 +241,8 @@ class RunSettings:
         if not mine["env"].startswith("<") and not str(recorded.get("env", "")).startswith("<"):
             names.append("env")  # names and "module:function" strings, not factories' reprs
         for name in names:
+            if name not in recorded and name in _ABSENT_MEANS:  # recorded only when not default
+                recorded = {**recorded, name: _ABSENT_MEANS[name]}
             if name not in recorded:
                 if name in ("max_steps", "dataset_id", "fqe_kwargs"):
                     raise ValueError(
