@@ -25,6 +25,16 @@ Run::
     python benchmarks/offline_zoo.py --trust shared,support  # a subset of the models
     python benchmarks/offline_zoo.py --variant noisy         # the stochastic-task zoo
     python benchmarks/offline_zoo.py --variant noisy --feature stderr  # FQE's spread as feature
+    python benchmarks/offline_zoo.py --ope fqe,model --feature support,disagreement
+    python benchmarks/offline_zoo.py --zoo cartpole_swingup --ope fqe,model  # the TD3 zoo
+
+``--ope`` picks the OPE sources handed to the selector: ``fqe``, ``model``
+(:class:`torchrl_aops.offline.model_based.ModelBasedOPE`, cached in ``--out`` like
+FQE) or both, as two sources with a fitted noise each; every source's
+Spearman, regret@1 and wall time is printed, and ``--feature disagreement``
+is the model's disagreement along each candidate's rollouts. ``--zoo
+cartpole_swingup`` runs on the TD3 snapshot zoo instead (replayed A-OPS where
+it stores per-episode returns).
 """
 
 from __future__ import annotations
@@ -46,6 +56,8 @@ from scipy.stats import spearmanr
 
 from torchrl_aops import ActivePolicySelector
 from torchrl_aops.selection.models.trust import TRUST_NAMES
+
+OPE_SOURCES = ("fqe", "model")
 
 
 def spearman(x, y) -> float:
@@ -69,7 +81,10 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
             return {k: np.asarray(v) for k, v in saved.items() if k not in ("zoo_stamp", "names")}
     t = time.perf_counter()
     result = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False).fit(zoo.dataset)
-    log(f"FQE of {len(zoo.policies)} policies in {time.perf_counter() - t:.1f}s")
+    fqe_seconds = time.perf_counter() - t
+    log(
+        f"FQE of {len(zoo.policies)} policies in {fqe_seconds:.1f}s (load {os.getloadavg()[0]:.1f})"
+    )
     fp = PolicyFingerprint(num_states=num_states, seed=0).fit(zoo.dataset)
     actions = fp(zoo.policies)
     inputs = {
@@ -77,6 +92,7 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
         "fqe_stderr": result.stderr.double().numpy(),
         "distances": fp.distances(actions).double().numpy(),
         "support": support_distances(actions, behaviour_actions(fp, zoo.dataset)).numpy(),
+        "fqe_seconds": np.asarray(fqe_seconds),
     }
     cache.write_text(
         json.dumps(
@@ -87,6 +103,41 @@ def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000,
             }
         )
     )
+    return inputs
+
+
+def model_inputs(zoo, out: Path, *, seed: int = 0, log=print) -> dict:
+    """The model-based estimate, its stderr and disagreement, and its wall time (cached)."""
+    from torchrl_aops.offline.model_based import ModelBasedConfig, ModelBasedOPE
+
+    cfg = ModelBasedConfig(gamma=zoo.gamma, seed=seed, progress=False)
+    out.mkdir(parents=True, exist_ok=True)
+    cache = out / f"offline_zoo_model_{zoo.name}_seed{zoo.info.get('seed')}_mb{seed}.json"
+    stamp = zoo.info.get("timings", {}).get("total_s")
+    if cache.is_file():
+        saved = json.loads(cache.read_text())
+        if (
+            saved.get("zoo_stamp") == stamp
+            and saved.get("names") == zoo.policy_names
+            and saved.get("settings") == cfg.cache_dict()
+        ):
+            return {k: np.asarray(v) for k, v in saved["inputs"].items()}
+    t = time.perf_counter()
+    result = ModelBasedOPE(zoo.policies, cfg).fit(zoo.dataset)
+    seconds = time.perf_counter() - t
+    log(
+        f"model-based OPE of {len(zoo.policies)} policies in {seconds:.1f}s "
+        f"(load {os.getloadavg()[0]:.1f}; held-out model RMSE {result.model_error.tolist()})"
+    )
+    inputs = {
+        "model": result.value.numpy(),
+        "model_stderr": result.stderr.numpy(),
+        "disagreement": result.disagreement.numpy() / result.data_disagreement,
+        "model_seconds": np.asarray(seconds),
+    }
+    payload = {"zoo_stamp": stamp, "names": zoo.policy_names, "settings": cfg.cache_dict()}
+    payload["inputs"] = {k: v.tolist() for k, v in inputs.items()}
+    cache.write_text(json.dumps(payload))
     return inputs
 
 
@@ -186,6 +237,20 @@ def main(argv=None):
         help="also the identification bound: an oracle told the best m = 2, 3, 5 candidates "
         "(sequential halving over them, benchmarks/identification_bound.py)",
     )
+    p.add_argument(
+        "--ope",
+        default="fqe",
+        help=f"comma-separated OPE sources from {OPE_SOURCES}, each its own source of the "
+        "selector with a fitted noise (the first is the one 'OPE alone' and 'excess' read)",
+    )
+    p.add_argument("--model-seed", type=int, default=0, help="seed of the model-based estimate")
+    p.add_argument(
+        "--zoo",
+        choices=("offline", "cartpole_swingup"),
+        default="offline",
+        help="the offline-trained zoo (--variant), or the TD3 snapshot zoo (quality only: it "
+        "stores no per-episode returns to replay)",
+    )
     p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument(
@@ -194,11 +259,21 @@ def main(argv=None):
         help="also the bound: A-OPS told which candidates' OPE is wrong (support = |FQE - true|)",
     )
     args = p.parse_args(argv)
+    sources = [x.strip() for x in args.ope.split(",") if x.strip()]
+    if not sources or set(sources) - set(OPE_SOURCES) or len(set(sources)) < len(sources):
+        raise SystemExit(f"--ope: expected distinct names from {OPE_SOURCES}, got {args.ope!r}.")
     torch.set_num_threads(1)
     from torchrl_aops.integrations.offline_zoo import get_offline_zoo
+    from torchrl_aops.integrations.zoo import get_zoo
 
-    zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, variant=args.variant, log=print)
+    if args.zoo == "offline":
+        zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, variant=args.variant, log=print)
+    else:
+        zoo = get_zoo(args.zoo, args.zoo_dir, fast=args.fast, log=print)
     inputs = offline_inputs(zoo, args.out)
+    if "model" in sources or "disagreement" in args.feature:
+        inputs |= model_inputs(zoo, args.out, seed=args.model_seed)
+    seconds = {k: float(inputs.pop(k)) for k in list(inputs) if k.endswith("_seconds")}
     keep = np.arange(len(zoo.policies))
     if args.losses != "all":
         wanted = {x.strip() for x in args.losses.split(",")}
@@ -211,8 +286,9 @@ def main(argv=None):
     names = [zoo.policy_names[i] for i in keep]
     truth = zoo.true_values.numpy()[keep]
     stderr_true = zoo.true_stderr.numpy()[keep]
-    returns = zoo.episode_returns.numpy()[keep]
-    ope = inputs["fqe"]
+    returns = None if zoo.episode_returns is None else zoo.episode_returns.numpy()[keep]
+    ope_by = {name: inputs[name] for name in sources}
+    ope = ope_by[sources[0]]
     h = hardness(truth, ope, returns)
     k = h["K"]
     print(f"\n== {zoo.name}: K={k}, dataset {len(zoo.dataset)} transitions ==")
@@ -229,6 +305,16 @@ def main(argv=None):
         f"{spearman(inputs['support'], err):.3f}, of FQE's bootstrap stderr "
         f"{spearman(inputs['fqe_stderr'], err):.3f}"
     )
+    for name in sources:
+        hs = hardness(truth, ope_by[name])
+        print(
+            f"OPE source {name}: Spearman {hs['fqe_spearman']:.3f}, regret@1 "
+            f"{hs['fqe_regret']:.3f} (picks {names[hs['fqe_pick']]}), wall time "
+            f"{seconds.get(name + '_seconds', float('nan')):.1f}s"
+        )
+    if returns is None:
+        print("\nThis zoo stores no per-episode returns: no selection experiments to replay.")
+        return {"hardness": h, "sources": {n: hardness(truth, ope_by[n]) for n in sources}}
     if "return_sd_median" in h:
         print(
             f"one episode's return sd: {h['return_sd_min']:.2f}..{h['return_sd_max']:.2f} "
@@ -245,6 +331,8 @@ def main(argv=None):
         f"with |FQE - true| of that excess {spearman(excess, err):.3f}"
     )
     features = {"support": inputs["support"], "stderr": inputs["fqe_stderr"], "excess": excess}
+    if "disagreement" in inputs:
+        features["disagreement"] = inputs["disagreement"]
     wanted = [f.strip() for f in args.feature.split(",") if f.strip()]
     if unknown := set(wanted) - set(features):
         raise SystemExit(f"--feature: expected names from {tuple(features)}, got {unknown}.")
@@ -258,14 +346,18 @@ def main(argv=None):
             methods[f"A-OPS ({label})"] = {"ope_trust": t, "feature": f}
     if args.oracle:
         methods["A-OPS (oracle support)"] = {"ope_trust": "support", "oracle": True}
-    curves = {"OPE alone": [], "uniform": [], **{m: [] for m in methods}}
+    alone = {f"OPE alone ({n})": hardness(truth, ope_by[n])["fqe_regret"] for n in sources}
+    curves = {**{m: [] for m in alone}, "uniform": [], **{m: [] for m in methods}}
+    ope_sel = np.stack([ope_by[n] for n in sources]) if len(sources) > 1 else ope
+    stderr_sel = np.stack([inputs[f"{n}_stderr"] for n in sources]) if len(sources) > 1 else None
     t0 = time.time()
     for e in range(args.experiments):
         seed = args.seed_offset + e
         rng = np.random.default_rng(seed)
         draws = rng.integers(0, returns.shape[1], size=(k, max(budgets)))
         order = rng.permutation(k)
-        curves["OPE alone"].append([h["fqe_regret"]] * len(budgets))
+        for m, r in alone.items():
+            curves[m].append([r] * len(budgets))
         curves["uniform"].append(uniform_curve(returns, draws, order, truth, budgets))
         for m, opts in methods.items():
             kw = dict(opts)
@@ -274,9 +366,11 @@ def main(argv=None):
             if "support" in kw["ope_trust"]:
                 kw["ope_support"] = support
             if args.stderr:
-                kw["ope_stderr"] = inputs["fqe_stderr"]
+                kw["ope_stderr"] = (
+                    inputs[f"{sources[0]}_stderr"] if stderr_sel is None else stderr_sel
+                )
             curves[m].append(
-                aops_curve(inputs["distances"], ope, returns, draws, truth, budgets, seed, **kw)
+                aops_curve(inputs["distances"], ope_sel, returns, draws, truth, budgets, seed, **kw)
             )
         print(f"  {e + 1}/{args.experiments} experiments, {time.time() - t0:.0f}s", flush=True)
     bound = {}
@@ -306,8 +400,10 @@ def main(argv=None):
         print(f"{m:36s}" + "".join(f"{mu:8.3f}       " for mu in c))
     args.out.mkdir(parents=True, exist_ok=True)
     tag = "" if args.variant == "deterministic" else f"_{args.variant}"
+    tag += "" if args.zoo == "offline" else f"_{args.zoo}"
     tag += "" if args.losses == "all" else "_" + args.losses.replace(",", "+")
     tag += "_stderr" if args.stderr else ""
+    tag += "" if sources == ["fqe"] else "_ope-" + "+".join(sources)
     path = args.out / f"offline_zoo{tag}_s{args.seed_offset}_n{args.experiments}.json"
     path.write_text(
         json.dumps(

@@ -22,6 +22,9 @@ _LAZY: dict[str, str] = {
     "FQE": "offline.fqe",
     "FQEDivergenceWarning": "offline.fqe",
     "FQEResult": "offline.fqe",
+    "ModelBasedConfig": "offline.model_based",
+    "ModelBasedOPE": "offline.model_based",
+    "ModelBasedResult": "offline.model_based",
     "expected_improvement": "selection.acquisition",
     "upper_confidence_bound": "selection.acquisition",
     "action_distances": "selection.distances",
@@ -57,6 +60,9 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .offline.fqe import FQE as FQE
     from .offline.fqe import FQEDivergenceWarning as FQEDivergenceWarning
     from .offline.fqe import FQEResult as FQEResult
+    from .offline.model_based import ModelBasedConfig as ModelBasedConfig
+    from .offline.model_based import ModelBasedOPE as ModelBasedOPE
+    from .offline.model_based import ModelBasedResult as ModelBasedResult
     from .selection.acquisition import expected_improvement as expected_improvement
     from .selection.acquisition import upper_confidence_bound as upper_confidence_bound
     from .selection.distances import action_distances as action_distances
@@ -96,6 +102,9 @@ __all__ = sorted(
         "FQE",
         "FQEDivergenceWarning",
         "FQEResult",
+        "ModelBasedConfig",
+        "ModelBasedOPE",
+        "ModelBasedResult",
         "Observation",
         "RolloutRunner",
         "ScanResult",

@@ -177,35 +177,10 @@ def to_right(o):
     return torch.full((o.shape[0],), 2, dtype=torch.long)
 
 
-@pytest.mark.parametrize("one_hot", [False, True])
-def test_discrete_actions_and_termination_match_the_simulated_truth(one_hot):
-    data = walk_data(one_hot=one_hot)
-    fns = (to_center, to_right)
-    result = ModelBasedOPE(
-        [index_policy(f, one_hot) for f in fns], gamma=0.9, sample_dynamics=False, **FAST
-    ).fit(data)
-    s0 = data["observation"][data["is_init"][:, 0]]
-    truth = [
-        simulate(
-            index_policy(f, False),
-            s0,
-            0.9,
-            result.horizon,
-            walk_step,
-            torch.ones_like,
-            walk_terminal,
-        )
-        for f in fns
-    ]
-    assert truth[0] > 2 * truth[1]
-    assert abs(float(result.value[0]) - truth[0]) < 0.1 * truth[0]
-    assert abs(float(result.value[1]) - truth[1]) < 0.2 * truth[1]
-
-
-def stochastic_actor(logits):
+def stochastic_actor(probs):
     lin = nn.Linear(1, 3)
     lin.weight.data.zero_()
-    lin.bias.data = torch.as_tensor(logits).float()
+    lin.bias.data = probs.clamp_min(1e-9).log().float()
     return ProbabilisticActor(
         TensorDictModule(lin, ["observation"], ["logits"]),
         in_keys=["logits"],
@@ -215,36 +190,47 @@ def stochastic_actor(logits):
     )
 
 
-def test_stochastic_policies_are_rolled_out_with_their_own_draws():
-    data = walk_data()
-    probs = torch.tensor([0.45, 0.0, 0.55])  # mode: right; random: a slow drift
-    actor = stochastic_actor(probs.clamp_min(1e-9).log())
-    ope = dict(gamma=0.9, sample_dynamics=False, num_initial_states=32, **FAST)
-    det = ModelBasedOPE([actor], stochastic=False, **ope).fit(data)
-    sto = ModelBasedOPE([actor], stochastic=True, **ope).fit(data)
-    s0 = data["observation"][data["is_init"][:, 0]]
-    det_truth = simulate(
-        index_policy(to_right, False),
-        s0,
-        0.9,
-        det.horizon,
-        walk_step,
-        torch.ones_like,
-        walk_terminal,
-    )
-    # the random policy's truth by Monte Carlo on the true walk
+def random_walk_value(probs, s0, gamma, horizon, repeats=200):
+    """The value of drawing actions from `probs` on the true walk, by Monte Carlo."""
     g = torch.Generator().manual_seed(1)
-    s = s0.repeat(200, 1)
+    s = s0.repeat(repeats, 1)
     v, alive = torch.zeros(s.shape[0]), torch.ones(s.shape[0])
-    for t in range(sto.horizon):
+    for t in range(horizon):
         a = torch.multinomial(probs, s.shape[0], replacement=True, generator=g)
-        v += 0.9**t * alive
+        v += gamma**t * alive
         s = walk_step(s, a)
         alive = alive * (~walk_terminal(s)).float()[:, 0]
-    sto_truth = float(v.mean())
-    assert sto_truth > det_truth + 1.0
-    assert abs(float(det.value[0]) - det_truth) < 0.2 * det_truth
-    assert abs(float(sto.value[0]) - sto_truth) < abs(float(sto.value[0]) - det_truth)
+    return float(v.mean())
+
+
+@pytest.mark.parametrize("one_hot", [False, True])
+def test_discrete_actions_termination_and_stochastic_policies_match_the_truth(one_hot):
+    data = walk_data(one_hot=one_hot)
+    fns = (to_center, to_right)
+    policies, flags = [index_policy(f, one_hot) for f in fns], [False, False]
+    probs = torch.tensor([0.45, 0.0, 0.55])  # mode: right; drawn: a slow drift
+    if not one_hot:  # one stochastic actor, evaluated both ways in the same fit
+        policies += [stochastic_actor(probs)] * 2
+        flags += [False, True]
+    result = ModelBasedOPE(
+        policies, gamma=0.9, sample_dynamics=False, stochastic=tuple(flags), **FAST
+    ).fit(data)
+    s0 = data["observation"][data["is_init"][:, 0]]
+    h = result.horizon
+    truth = [
+        simulate(index_policy(f, False), s0, 0.9, h, walk_step, torch.ones_like, walk_terminal)
+        for f in fns
+    ]
+    assert truth[0] > 2 * truth[1]
+    assert abs(float(result.value[0]) - truth[0]) < 0.1 * truth[0]
+    assert abs(float(result.value[1]) - truth[1]) < 0.2 * truth[1]
+    if one_hot:
+        return
+    drawn = random_walk_value(probs, s0, 0.9, h)
+    assert drawn > truth[1] + 1.0
+    det, sto = float(result.value[2]), float(result.value[3])
+    assert abs(det - truth[1]) < 0.2 * truth[1]  # DETERMINISTIC: the mode, always right
+    assert abs(sto - drawn) < 0.15 * drawn
 
 
 # --------------------------------------------------------------------------- failures and settings
