@@ -36,3 +36,9 @@ def test_uniform_allocation_spreads_the_episodes_in_the_given_order(bench):
     # 1 episode: only policy 2 seen -> regret (5 - 1) / 4; 2: policy 0 returns 0, policy 2
     # wins again; 3: policy 1 (5) wins, regret 0.
     assert bench.uniform_curve(returns, draws, order, truth, [1, 2, 3]) == [1.0, 1.0, 0.0]
+
+
+@pytest.mark.parametrize("ope", ["fqe,mdl", "", "model,model"])
+def test_a_bad_ope_list_is_refused_before_any_work(bench, ope):
+    with pytest.raises(SystemExit, match=r"--ope: expected distinct names from \('fqe', 'model'\)"):
+        bench.main(["--ope", ope, "--fast"])
