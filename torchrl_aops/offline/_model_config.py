@@ -55,6 +55,10 @@ class ModelBasedConfig:
         obs_margin: the rolled-out observations are kept within the data's
             range per feature, widened by this fraction of its width on each
             side (the model is not trusted to extrapolate further).
+        disagreement_every: measure the disagreement every this many steps
+            (from step 0): it evaluates all `E` members at every rollout's
+            states, `E` times the cost of a step that only advances each
+            rollout with its own member.
         stochastic: evaluate each policy as stochastic (actions drawn under
             RANDOM exploration, one draw per state and step) or deterministic
             (DETERMINISTIC actions); one bool for all or one per policy.
@@ -95,6 +99,7 @@ class ModelBasedConfig:
     num_initial_states: int | None = 256
     sample_dynamics: bool = True
     obs_margin: float = 0.1
+    disagreement_every: int = 10
     stochastic: bool | tuple[bool, ...] = False
     action_space: Literal["auto", "continuous", "categorical", "one-hot"] = "auto"
     num_actions: int | None = None
@@ -113,6 +118,7 @@ class ModelBasedConfig:
             ("eval_every", 1),
             ("max_horizon", 1),
             ("rollout_chunk", 1),
+            ("disagreement_every", 1),
         ):
             _check_int(name, getattr(self, name), lo)
         for name in ("horizon", "num_initial_states", "num_actions"):

@@ -73,6 +73,34 @@ def _actions(policy, k: int, obs: torch.Tensor, spec: RolloutSpec, stochastic: b
     return action_index(act, spec.kind, spec.num_actions, f"the actions of policy {k}"), None
 
 
+def _predict(ens: Ensemble, x: torch.Tensor, kc: int, s_num: int, measure: bool):
+    """Each rollout's own member's prediction at its states, and (if `measure`) the spread.
+
+    `x` is `(kc * E * S, in)`, rollout-major. Returns the own member's mean and
+    log-std `(kc, E, S, D + 1)`, termination logit `(kc, E, S)` (or None), and
+    the members' disagreement `(kc, E, S)` (None unless `measure`).
+    """
+    e_num = ens.num_members
+    with torch.no_grad():
+        if not measure:  # member e on rollout e's states only
+            xe = x.reshape(kc, e_num, s_num, -1).transpose(0, 1).reshape(e_num, kc * s_num, -1)
+            mean, logstd, logit = ens.forward(xe)  # (E, kc * S, ...)
+
+            def own(t):
+                return t.reshape(e_num, kc, s_num, *t.shape[2:]).transpose(0, 1)
+
+            return own(mean), own(logstd), None if logit is None else own(logit), None
+        mean, logstd, logit = ens.forward(x)  # every member on every rollout's states
+    idx = torch.arange(e_num, device=x.device)
+
+    def diag(t):  # (E_m, kc * E * S, ...) -> (kc, E, S, ...), member e at rollout e
+        t = t.reshape(e_num, kc, e_num, s_num, *t.shape[2:])
+        return t[idx, :, idx].transpose(0, 1)
+
+    spread = mean.reshape(e_num, kc, e_num, s_num, -1).std(0).mean(-1)
+    return diag(mean), diag(logstd), None if logit is None else diag(logit), spread
+
+
 def _rollout_chunk(
     cfg: ModelBasedConfig,
     ens: Ensemble,
@@ -91,7 +119,6 @@ def _rollout_chunk(
     ret = torch.zeros(kc, e_num, s_num, device=dev)
     dis, wsum = torch.zeros(kc, device=dev), torch.zeros(kc, device=dev)
     failure: list[str | None] = [None] * kc
-    own = torch.arange(e_num, device=dev)
     for t in range(horizon):
         act_seed = _seed(cfg.seed, ACTIONS, t)
         encoded = []
@@ -108,26 +135,22 @@ def _rollout_chunk(
                 )
             encoded.append(ens.encode_actions(a))
         x = ens.inputs(obs.reshape(-1, d), torch.cat(encoded, 0))
-        with torch.no_grad():
-            mean, logstd, logit = ens.forward(x)  # (E_m, kc * E * S, ...)
-        mean = mean.reshape(e_num, kc, e_num, s_num, d + 1)
-        spread = mean.std(0).mean(-1)  # (kc, E, S)
-        m_own = mean[own, :, own].transpose(0, 1)  # (kc, E, S, D + 1): member e at rollout e
+        measure = t % cfg.disagreement_every == 0
+        m_own, ls_own, lg_own, spread = _predict(ens, x, kc, s_num, measure)
         y = m_own
         if cfg.sample_dynamics:
-            ls = logstd.reshape(e_num, kc, e_num, s_num, d + 1)[own, :, own].transpose(0, 1)
             gen = torch.Generator().manual_seed(_seed(cfg.seed, NOISE, t))
             noise = torch.randn(e_num, s_num, d + 1, generator=gen).to(dev)
-            y = m_own + torch.exp(ls) * noise
+            y = m_own + torch.exp(ls_own) * noise
         delta = y[..., :d] * ens.delta_scale + ens.delta_loc
         reward = (y[..., d] * ens.rew_scale + ens.rew_loc).clamp(ens.rew_lo, ens.rew_hi)
         w = alive * gamma**t
         ret += w * reward
-        dis += (w * spread).sum((1, 2))
-        wsum += w.sum((1, 2))
-        if logit is not None:
-            lg = logit.reshape(e_num, kc, e_num, s_num)[own, :, own].transpose(0, 1)
-            alive = alive * (1.0 - torch.sigmoid(lg))
+        if spread is not None:
+            dis += (w * spread).sum((1, 2))
+            wsum += w.sum((1, 2))
+        if lg_own is not None:
+            alive = alive * (1.0 - torch.sigmoid(lg_own))
         nxt = torch.maximum(torch.minimum(obs + delta, ens.obs_hi), ens.obs_lo)
         finite = torch.isfinite(nxt).all(-1).all(-1).all(-1) & torch.isfinite(ret).all(-1).all(-1)
         for j in range(kc):
