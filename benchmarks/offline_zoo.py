@@ -65,35 +65,41 @@ def spearman(x, y) -> float:
     return float(spearmanr(np.asarray(x, float), np.asarray(y, float)).statistic)
 
 
-def offline_inputs(zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, log=print):
-    """FQE values and stderr, fingerprint distances and support distances (cached in `out`)."""
+def offline_inputs(
+    zoo, out: Path, *, fqe_seed: int = 0, num_states: int = 1000, fqe: bool = True, log=print
+):
+    """FQE values and stderr, fingerprint distances and support distances (cached in `out`).
+
+    With `fqe=False` (no FQE source asked for) only the fingerprint inputs, cached apart.
+    """
     from torchrl_aops.offline.fingerprint import PolicyFingerprint
     from torchrl_aops.offline.fqe import FQE
     from torchrl_aops.offline.support import behaviour_actions, support_distances
 
     out.mkdir(parents=True, exist_ok=True)
-    tag = f"{zoo.name}_seed{zoo.info.get('seed')}_fqe{fqe_seed}"
+    tag = f"{zoo.name}_seed{zoo.info.get('seed')}" + (f"_fqe{fqe_seed}" if fqe else "_nofqe")
     cache = out / f"offline_zoo_inputs_{tag}.json"
     stamp = zoo.info.get("timings", {}).get("total_s")
     if cache.is_file():
         saved = json.loads(cache.read_text())
         if saved.get("zoo_stamp") == stamp and saved.get("names") == zoo.policy_names:
             return {k: np.asarray(v) for k, v in saved.items() if k not in ("zoo_stamp", "names")}
-    t = time.perf_counter()
-    result = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False).fit(zoo.dataset)
-    fqe_seconds = time.perf_counter() - t
-    log(
-        f"FQE of {len(zoo.policies)} policies in {fqe_seconds:.1f}s (load {os.getloadavg()[0]:.1f})"
-    )
+    inputs = {}
+    if fqe:
+        t = time.perf_counter()
+        result = FQE(zoo.policies, gamma=zoo.gamma, seed=fqe_seed, progress=False).fit(zoo.dataset)
+        fqe_seconds = time.perf_counter() - t
+        log(
+            f"FQE of {len(zoo.policies)} policies in {fqe_seconds:.1f}s "
+            f"(load {os.getloadavg()[0]:.1f})"
+        )
+        inputs["fqe"] = result.value.double().numpy()
+        inputs["fqe_stderr"] = result.stderr.double().numpy()
+        inputs["fqe_seconds"] = np.asarray(fqe_seconds)
     fp = PolicyFingerprint(num_states=num_states, seed=0).fit(zoo.dataset)
     actions = fp(zoo.policies)
-    inputs = {
-        "fqe": result.value.double().numpy(),
-        "fqe_stderr": result.stderr.double().numpy(),
-        "distances": fp.distances(actions).double().numpy(),
-        "support": support_distances(actions, behaviour_actions(fp, zoo.dataset)).numpy(),
-        "fqe_seconds": np.asarray(fqe_seconds),
-    }
+    inputs["distances"] = fp.distances(actions).double().numpy()
+    inputs["support"] = support_distances(actions, behaviour_actions(fp, zoo.dataset)).numpy()
     cache.write_text(
         json.dumps(
             {
@@ -270,7 +276,7 @@ def main(argv=None):
         zoo = get_offline_zoo(args.zoo_dir, fast=args.fast, variant=args.variant, log=print)
     else:
         zoo = get_zoo(args.zoo, args.zoo_dir, fast=args.fast, log=print)
-    inputs = offline_inputs(zoo, args.out)
+    inputs = offline_inputs(zoo, args.out, fqe="fqe" in sources)
     if "model" in sources or "disagreement" in args.feature:
         inputs |= model_inputs(zoo, args.out, seed=args.model_seed)
     seconds = {k: float(inputs.pop(k)) for k in list(inputs) if k.endswith("_seconds")}
@@ -292,18 +298,28 @@ def main(argv=None):
     h = hardness(truth, ope, returns)
     k = h["K"]
     print(f"\n== {zoo.name}: K={k}, dataset {len(zoo.dataset)} transitions ==")
+    first, first_se = sources[0], inputs[f"{sources[0]}_stderr"]
     for i, n in enumerate(names):
+        extra = "".join(
+            f"   {src} {ope_by[src][i]:8.3f} ± {inputs[src + '_stderr'][i]:.3f}" for src in sources
+        )
+        if "disagreement" in inputs:
+            extra += f"   disagreement {inputs['disagreement'][i]:.2f}"
         print(
-            f"  {n:<28} true {truth[i]:8.3f} ± {stderr_true[i]:.3f}   FQE {ope[i]:8.3f} "
-            f"± {inputs['fqe_stderr'][i]:.3f}   support {inputs['support'][i]:.3f}"
+            f"  {n:<28} true {truth[i]:8.3f} ± {stderr_true[i]:.3f}{extra}   "
+            f"support {inputs['support'][i]:.3f}"
         )
     err = np.abs(ope - truth)
     print(
         f"hardness: gap {h['gap']:.2f}, {h['within_10pct']} candidates within 10% of the gap, "
-        f"FQE Spearman {h['fqe_spearman']:.3f}, FQE-alone regret {h['fqe_regret']:.3f} "
-        f"(picks {names[h['fqe_pick']]}); Spearman with |FQE - true| of the support distance "
-        f"{spearman(inputs['support'], err):.3f}, of FQE's bootstrap stderr "
-        f"{spearman(inputs['fqe_stderr'], err):.3f}"
+        f"{first} Spearman {h['fqe_spearman']:.3f}, {first}-alone regret {h['fqe_regret']:.3f} "
+        f"(picks {names[h['fqe_pick']]}); Spearman with |{first} - true| of the support distance "
+        f"{spearman(inputs['support'], err):.3f}, of {first}'s stderr {spearman(first_se, err):.3f}"
+        + (
+            f", of the model's disagreement {spearman(inputs['disagreement'], err):.3f}"
+            if "disagreement" in inputs
+            else ""
+        )
     )
     for name in sources:
         hs = hardness(truth, ope_by[name])
@@ -330,7 +346,9 @@ def main(argv=None):
         f"FQE above the data's best episode: {int((excess > 0).sum())} candidates; Spearman "
         f"with |FQE - true| of that excess {spearman(excess, err):.3f}"
     )
-    features = {"support": inputs["support"], "stderr": inputs["fqe_stderr"], "excess": excess}
+    features = {"support": inputs["support"], "excess": excess}
+    if "fqe_stderr" in inputs:
+        features["stderr"] = inputs["fqe_stderr"]
     if "disagreement" in inputs:
         features["disagreement"] = inputs["disagreement"]
     wanted = [f.strip() for f in args.feature.split(",") if f.strip()]
