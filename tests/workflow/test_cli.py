@@ -137,7 +137,10 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--connect-timeout", "5"], "--connect-timeout needs --backend ray"),
         (["--overwrite"], "needs --record-mcap"),
         (["--ope-trust", "bogus"], "expected one of shared, support, outlier, support+outlier"),
-        (["--trust-feature", "bogus"], "expected one of excess, action, got 'bogus'"),
+        (["--trust-feature", "bogus"], "expected one of excess, action, disagreement"),
+        (["--ope", "fqe,dice"], "Expected --ope to be distinct names among ('fqe', 'model')"),
+        (["--model-option", "num_members=1"], "num_members"),
+        (["--trust-feature", "disagreement"], "Expected --ope to include 'model'"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):

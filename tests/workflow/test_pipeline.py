@@ -288,3 +288,30 @@ def test_fqe_cache_keyed_before_fqeconfig_is_still_read(tmp_path):
     assert values.tolist() == [1.5]
     with pytest.raises(ValueError, match="Expected `num_steps` to be an integer >= 1, got 0"):
         compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs={"num_steps": 0}, **common)
+
+
+FAST_MODEL = {"num_steps": 60, "hidden_sizes": (16,), "num_members": 2, "max_horizon": 20}
+
+
+def test_fqe_and_the_model_based_estimate_are_two_sources_of_the_run(inputs, tmp_path):
+    out = tmp_path / "out"
+    common = dict(ope=("fqe", "model"), model_kwargs=FAST_MODEL, budget=2)
+    result = _select(inputs, out, **common)
+    assert result.selector.observations.num_sources == 2
+    rows = result.report["candidates"]
+    assert all(isinstance(r["ope"], list) and len(r["ope"]) == 2 for r in rows)
+    records = read_state(out / "state.db")["candidates"]
+    keys = {"ope", "ope_model", "ope_model_stderr", "model_disagreement"}
+    assert all(keys <= set(r) for r in records)
+    assert (out / "model_based.json").is_file() and "model_s" in result.timings
+    # Resumed with the same sources: the caches serve; with other sources: refused.
+    more = _select(inputs, out, **{**common, "budget": 3}, resume=True)
+    assert more.num_rollouts == 3
+    with pytest.raises(ValueError, match="Expected `ope` of the resumed run to be"):
+        _select(inputs, out, budget=4, resume=True)
+    # The model alone, with its disagreement as the support feature of the trust model.
+    trust = {"ope_trust": "support"}
+    alone = _select(inputs, tmp_path / "alone", ope=("model",), model_kwargs=FAST_MODEL,
+                    budget=2, selector_kwargs=trust, trust_feature="disagreement")  # fmt: skip
+    assert alone.selector.observations.num_sources == 1
+    assert alone.selector.state_dict()["trust"]["kind"] == "support"

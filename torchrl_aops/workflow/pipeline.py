@@ -670,13 +670,16 @@ def select_checkpoints(
     dataset_options: Mapping[str, Any] | None = None,
     recorder: SelectionRecorder | None = None,
     trust_feature: str = RunSettings.trust_feature,
+    ope: Sequence[str] = RunSettings.ope,
+    model_kwargs: Mapping[str, Any] | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
     A :class:`SelectionRun` from start to end: the arguments are those of
     :class:`SelectionRun`, :class:`RunSettings` (`env`, `gamma`, `seed`, `num_states`,
-    `max_steps`, `fqe_kwargs`, `selector_kwargs`, `trust_feature`; they must match on
-    resume) and
+    `max_steps`, `fqe_kwargs`, `selector_kwargs`, `trust_feature`, `ope` (the OPE sources:
+    `("fqe",)`, `("model",)` or both), `model_kwargs` (the model-based estimate's
+    settings); they must match on resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
     `stop_when_confident`, `progress`; they may change). A run that recorded no return
     yet is started again in place, with or without `resume`.
@@ -699,6 +702,8 @@ def select_checkpoints(
         fqe=fqe_kwargs or {},
         selector=selector_kwargs or {},
         trust_feature=trust_feature,  # type: ignore[arg-type]
+        ope=tuple(ope),
+        model=model_kwargs or {},
     )
     options = RunOptions(
         budget=budget,

@@ -236,7 +236,7 @@ class RunSettings:
         """
         if not recorded:
             return
-        mine = self.record(dataset_id)
+        mine = {**_ABSENT_MEANS, **self.record(dataset_id)}
         names = [k for k in mine if k != "env"]
         if not mine["env"].startswith("<") and not str(recorded.get("env", "")).startswith("<"):
             names.append("env")  # names and "module:function" strings, not factories' reprs
