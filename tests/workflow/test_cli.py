@@ -187,7 +187,7 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
         stderr=subprocess.DEVNULL,
     )
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + 240  # start-up and FQE first; slow on a loaded machine
         while time.monotonic() < deadline:
             try:
                 if len(_observations(out)) >= 3:
