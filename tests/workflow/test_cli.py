@@ -371,3 +371,42 @@ def test_internal_error_is_exit_3_with_traceback_only_with_debug(inputs, tmp_pat
     assert "Traceback" not in res.output
     res = _invoke(["--debug", *_select_args(inputs, tmp_path / "out", budget=1)])
     assert res.exit_code == 3 and "Traceback" in res.stderr
+
+
+# ------------------------------------------------- quiet by default, --version
+
+_BUFFER_LOADER = """
+def load():
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl_aops.workflow.datasets import load_dataset
+    td = load_dataset({data!r})
+    rb = ReplayBuffer(storage=LazyTensorStorage(len(td)))  # torchrl logs this at INFO
+    rb.extend(td)
+    return rb
+"""
+
+
+def test_host_info_logs_only_with_verbose_and_never_in_colour_or_on_stdout(inputs, tmp_path):
+    # Failed before the fix: torchrl, imported after the CLI set its logging up, replaced the
+    # handler; "[torchrl][INFO] Initialized LazyTensorStorage ..." came on stdout, in colour.
+    loader = tmp_path / "loader.py"
+    loader.write_text(_BUFFER_LOADER.format(data=str(inputs / "data")))
+    args = ["fingerprint", str(inputs / "ckpt"), "--policy-factory", FACTORY, "--dataset"]
+    args += [f"{loader}:load", "--num-states", "20"]
+    quiet = _run_cli([*args, "--out", str(tmp_path / "a")])
+    assert quiet.returncode == 0, quiet.stderr
+    assert quiet.stdout.splitlines() == [
+        f"4 candidates; distances written to {tmp_path / 'a'}/distances.json"
+    ]
+    assert "INFO" not in quiet.stderr and "\x1b[" not in quiet.stderr
+    loud = _run_cli(["--verbose", *args, "--out", str(tmp_path / "b")])
+    assert loud.returncode == 0, loud.stderr
+    assert "torchrl INFO: Initialized LazyTensorStorage" in loud.stderr
+    assert "INFO" not in loud.stdout and "\x1b[" not in loud.stderr + loud.stdout
+
+
+def test_version():
+    from torchrl_aops import __version__
+
+    res = _invoke(["--version"])
+    assert res.exit_code == 0 and res.output.strip() == f"torchrl-aops {__version__}"

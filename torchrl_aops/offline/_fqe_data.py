@@ -246,6 +246,7 @@ def infer_action_space(
 def action_index(action: torch.Tensor, kind: str, n: int, what: str) -> torch.Tensor:
     """Dataset/policy discrete actions as `(N,)` long indices in `[0, n)`."""
     if kind == "one-hot":
+        action = action.long() if action.dtype == torch.bool else action  # argmax needs numbers
         idx = action.reshape(action.shape[0], -1, n).argmax(-1).reshape(action.shape[0], -1)
     else:
         idx = action.reshape(action.shape[0], -1).round().long()

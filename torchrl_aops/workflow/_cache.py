@@ -16,7 +16,7 @@ from typing import Any
 
 import torch
 
-from .datasets import DatasetSource, dataset_id, load_dataset
+from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 
 FQE_FILE = "fqe.json"
@@ -48,10 +48,13 @@ def _read_cache(path: Path, read: Any) -> Any:
         return None
 
 
-def _materialize(dataset: Any, trust_pickles: bool = False) -> Any:
+def _materialize(dataset: Any, trust_pickles: bool = False, policies: Sequence[Any] = ()) -> Any:
+    """The data, its discrete actions in the policies' encoding (integer or one-hot)."""
     if isinstance(dataset, DatasetSource):
-        return dataset.load()
-    return load_dataset(dataset, trust_pickles=trust_pickles)
+        data = dataset.load()
+    else:
+        data = load_dataset(dataset, trust_pickles=trust_pickles)
+    return conform_actions(data, policies=policies)
 
 
 def _key(payload: Mapping[str, Any]) -> str:
@@ -103,8 +106,9 @@ def compute_fqe(
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
         kwargs.setdefault("progress", progress)
-        result = FQE([policies[i] for i in todo], gamma=gamma, seed=seed, **kwargs).fit(
-            _materialize(dataset, trust_pickles)
+        chosen = [policies[i] for i in todo]
+        result = FQE(chosen, gamma=gamma, seed=seed, **kwargs).fit(
+            _materialize(dataset, trust_pickles, chosen)
         )
         for j, i in enumerate(todo):
             cache[ids[i]] = {
@@ -143,8 +147,9 @@ def compute_fingerprints(
     fp = PolicyFingerprint(num_states=num_states, seed=seed)
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        fp.fit(_materialize(dataset, trust_pickles))
-        actions = fp([policies[i] for i in todo])
+        chosen = [policies[i] for i in todo]
+        fp.fit(_materialize(dataset, trust_pickles, chosen))
+        actions = fp(chosen)
         for j, i in enumerate(todo):
             cache[ids[i]] = actions[j].clone()
         atomic_torch_save({"key": key, "actions": cache}, path)

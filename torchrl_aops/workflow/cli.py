@@ -79,8 +79,22 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def _quiet_host_logs(debug: bool) -> None:
-    """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --debug."""
+# Commands that never import torchrl (an operator runs them once per episode; they start fast).
+_LIGHT_COMMANDS = frozenset({"suggest", "observe", "status"})
+
+
+def _quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:
+    """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --verbose.
+
+    torchrl replaces every handler of its logger when it is imported (and writes INFO lines,
+    in colour, to stdout), so it is imported first; processes started by this one (episode
+    workers) get the same settings through torchrl's own environment variables.
+    """
+    os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
+    if not verbose:
+        os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    if import_torchrl:
+        import torchrl  # noqa: F401  (its import-time logging set-up, before ours)
     logger = logging.getLogger("torchrl")
     for handler in list(logger.handlers):
         if type(handler) is logging.StreamHandler or isinstance(handler, _StderrHandler):
@@ -88,11 +102,21 @@ def _quiet_host_logs(debug: bool) -> None:
     handler = _StderrHandler()
     if not sys.stderr.isatty():
         handler.setFormatter(logging.Formatter("%(name)s %(levelname)s: %(message)s"))
-    handler.setLevel(logging.DEBUG if debug else logging.WARNING)
+    level = logging.INFO if verbose else logging.WARNING
+    handler.setLevel(level)
+    logger.setLevel(level)
     logger.addHandler(handler)
     # dm_control imports glfw, which warns on a machine without a display; episodes
     # are not rendered, so it is harmless (set MUJOCO_GL=egl to render headless).
     warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from .. import __version__
+
+        typer.echo(f"torchrl-aops {__version__}")
+        raise typer.Exit()
 
 
 def _is_cli_exception(err: BaseException) -> bool:
@@ -150,13 +174,25 @@ def _root(
     debug: bool = typer.Option(
         False, "--debug", help="Print tracebacks and the host libraries' INFO logs (stderr)."
     ),
+    verbose: bool = typer.Option(
+        False, "--verbose", help="Show the host libraries' INFO logs (torchrl's; stderr)."
+    ),
+    version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the version and exit.",
+    ),
 ) -> None:
     """Active offline policy selection: pick the best checkpoint with few online rollouts.
 
     Exit codes: 0 ok, 1 gate failed (--fail-below), 2 usage or data error, 3 internal error.
     """
     ctx.obj = {"debug": debug or bool(os.environ.get("TORCHRL_AOPS_DEBUG"))}
-    _quiet_host_logs(ctx.obj["debug"])
+    _quiet_host_logs(
+        verbose or ctx.obj["debug"], import_torchrl=ctx.invoked_subcommand not in _LIGHT_COMMANDS
+    )
 
 
 def _finite(value: float | None) -> float | None:

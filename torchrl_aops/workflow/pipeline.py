@@ -55,7 +55,7 @@ from ._cache import (
 )
 from ._snapshot import open_selector, save_snapshot
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
-from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
+from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset, resolve_dataset
 from .factories import resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
@@ -349,6 +349,7 @@ def select_checkpoints(
         else:
             data = load_dataset(dataset, trust_pickles=trust_pickles)
         data_id = dataset_id(data)
+        data = conform_actions(data, action_spec=probe_env.action_spec)  # integer or one-hot
         say("scanning the checkpoints")
         cands, skipped = load_candidates(
             checkpoint_dir,
