@@ -8,6 +8,9 @@ messages need `mcap-protobuf` / `mcap-ros2`. See docs/mcap.md.
 - :func:`read_mcap` / :func:`read_transitions`: files, globs or directories to
   a replay buffer / TensorDict of transitions; :func:`dataset_key` their cache key.
 - :class:`McapRecorder`: what a selection run did, as MCAP for Foxglove.
+- :func:`register`: `mcap:` in TorchRL's dataset registry, so
+  `torchrl.data.datasets.load_dataset("mcap:logs/*.mcap", spec=...)` works (called
+  explicitly, never on import).
 - :class:`McapError` and its subclasses: bad input, naming file, topic and log_time.
 """
 
@@ -42,6 +45,8 @@ from .reader import read_transitions as read_transitions
 from .recorder import McapRecorder as McapRecorder
 from .recorder import recorder_factory as recorder_factory
 from .schemes import dataset_scheme as dataset_scheme
+from .schemes import register as register
+from .schemes import torchrl_dataset as torchrl_dataset
 from .spec import FieldSpec as FieldSpec
 from .spec import McapSpec as McapSpec
 
@@ -63,4 +68,6 @@ __all__ = [
     "read_mcap",
     "read_transitions",
     "recorder_factory",
+    "register",
+    "torchrl_dataset",
 ]

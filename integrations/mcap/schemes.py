@@ -1,4 +1,4 @@
-"""Entry points: the `mcap:` dataset scheme and the `mcap` recorder of the workflow's CLI."""
+"""Entry points: the `mcap:` dataset scheme and recorder; `mcap:` in TorchRL's dataset registry."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from torchrl_aops.workflow.factories import resolve_factory
 from .reader import dataset_key, read_mcap
 from .spec import McapSpec, _as_spec
 
-__all__ = ["dataset_scheme"]
+__all__ = ["dataset_scheme", "register", "torchrl_dataset"]
 
 
 def dataset_scheme(
@@ -60,3 +60,86 @@ def dataset_scheme(
             sources, spec, reward_fn=reward_fn, strict=strict, progress=progress, storage=storage
         ),
     )
+
+
+def torchrl_dataset(
+    location: str,
+    *,
+    spec: McapSpec | str | os.PathLike | dict | None = None,
+    batch_size: int | None = None,
+    strict: bool = False,
+    reward_fn: Callable | str | None = None,
+    progress: bool = False,
+    sampler: Any = None,
+    transform: Any = None,
+) -> Any:
+    """`torchrl.data.datasets.load_dataset("mcap:<location>", spec=...)` (after :func:`register`).
+
+    The transitions of `--dataset mcap:<location> --mcap-spec SPEC`, in a TorchRL
+    `TensorDictReplayBuffer` to sample from.
+
+    Args:
+        location: what follows `mcap:`: files, globs or directories, comma-separated.
+
+    Keyword Args:
+        spec: the :class:`McapSpec`, its dict or a TOML file.
+        batch_size: the buffer's sample size.
+        strict: refuse truncated files.
+        reward_fn: a callable or `"module:function"` (used when the spec has no reward).
+        progress: show a progress bar while reading.
+        sampler: the buffer's sampler (TorchRL's default when `None`).
+        transform: the buffer's transform.
+
+    Returns:
+        A `torchrl.data.TensorDictReplayBuffer` holding every transition.
+    """
+    from tensordict import TensorDictBase
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    source = dataset_scheme(
+        location, spec=spec, strict=strict, reward_fn=reward_fn, progress=progress
+    )
+    data = source.load()
+    td = data if isinstance(data, TensorDictBase) else data[:]
+    options = {"sampler": sampler} if sampler is not None else {}
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(td.shape[0]),
+        batch_size=batch_size,
+        transform=transform,
+        **options,
+    )
+    rb.extend(td)
+    return rb
+
+
+def register(*, replace: bool = False) -> None:
+    """Register the `mcap:` prefix with TorchRL's `torchrl.data.datasets.register_dataset`.
+
+    Then `torchrl.data.datasets.load_dataset("mcap:logs/*.mcap", spec="spec.toml")`
+    works in a user's TorchRL code (see :func:`torchrl_dataset`). Nothing
+    registers it on import: TorchRL 0.15 reads no entry points, so a program
+    calls this once. Calling it again is a no-op.
+
+    Keyword Args:
+        replace: replace another factory already registered under `mcap`.
+
+    Raises:
+        ValueError: another factory holds the `mcap` prefix and `replace` is false.
+
+    Examples:
+        >>> from torchrl_aops.integrations.mcap import register
+        >>> register()
+        >>> register()  # again: nothing changes
+    """
+    from torchrl.data.datasets import register_dataset, utils
+
+    current = getattr(utils, "_DATASET_REGISTRY", {}).get("mcap")
+    if current is torchrl_dataset:
+        return
+    try:
+        register_dataset("mcap", torchrl_dataset, replace=replace)
+    except KeyError as err:
+        raise ValueError(
+            f"Expected the TorchRL dataset prefix 'mcap' to be free, got {current!r} registered; "
+            "pass replace=True to register torchrl_aops' MCAP reader in its place."
+        ) from err

@@ -201,13 +201,13 @@ def _finite(value: float | None) -> float | None:
     return value
 
 
-def _fqe_options(values: list[str] | None) -> dict[str, Any]:
+def _key_values(values: list[str] | None, flag: str, example: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for item in values or []:
         key, sep, raw = item.partition("=")
         if not sep or not key.strip():
             raise typer.BadParameter(
-                f"expected KEY=VALUE (e.g. num_steps=1000), got {item!r}", param_hint="--fqe-option"
+                f"expected KEY=VALUE (e.g. {example}), got {item!r}", param_hint=flag
             )
         try:
             value = json.loads(raw)
@@ -215,6 +215,10 @@ def _fqe_options(values: list[str] | None) -> dict[str, Any]:
             value = raw
         out[key.strip()] = tuple(value) if isinstance(value, list) else value
     return out
+
+
+def _fqe_options(values: list[str] | None) -> dict[str, Any]:
+    return _key_values(values, "--fqe-option", "num_steps=1000")
 
 
 def _probability(value: float | None) -> float | None:
@@ -263,16 +267,32 @@ def _factory(value: str) -> str:
     return value
 
 
-def _dataset_options(mcap_spec: Path | None, strict: bool, progress: bool = False) -> dict:
+def _dataset_options(
+    mcap_spec: Path | None,
+    strict: bool,
+    progress: bool = False,
+    dataset_option: list[str] | None = None,
+    dataset_download: bool = False,
+) -> dict:
+    extra = _key_values(dataset_option, "--dataset-option", "root=/data/minari")
+    if dataset_download:
+        extra["download"] = True
     if mcap_spec is None and not strict:
-        return {}
-    return {"spec": mcap_spec, "strict": strict or None, "progress": progress or None}
+        return extra
+    return {"spec": mcap_spec, "strict": strict or None, "progress": progress or None, **extra}
 
 
-def _dataset(dataset: str, mcap_spec: Path | None, strict: bool):
+def _dataset(
+    dataset: str,
+    mcap_spec: Path | None,
+    strict: bool,
+    dataset_option: list[str] | None = None,
+    dataset_download: bool = False,
+):
     from .datasets import resolve_dataset
 
-    return resolve_dataset(dataset, options=_dataset_options(mcap_spec, strict))
+    options = _dataset_options(mcap_spec, strict, False, dataset_option, dataset_download)
+    return resolve_dataset(dataset, options=options)
 
 
 CheckpointDir = typer.Argument(..., help="Directory of TorchRL checkpoints (scanned recursively).")
@@ -285,8 +305,20 @@ PolicyFactory = typer.Option(
 Dataset = typer.Option(
     ...,
     "--dataset",
-    help="Offline data: an `rb.dumps(dir)` directory, 'mcap:PATH_OR_GLOB' (with --mcap-spec) "
-    "or a 'module:function' returning a replay buffer or TensorDict of transitions.",
+    help="Offline data: an `rb.dumps(dir)` directory, 'mcap:PATH_OR_GLOB' (with --mcap-spec), "
+    "a TorchRL dataset 'minari:ID', 'd4rl:ID', 'openx:ID', ... (local data unless "
+    "--dataset-download) or a 'module:function' returning a replay buffer or TensorDict.",
+)
+DatasetOptions = typer.Option(
+    None,
+    "--dataset-option",
+    help="Option KEY=VALUE (JSON value) of a TorchRL dataset's constructor (e.g. root=DIR for "
+    "minari:ID), repeatable.",
+)
+DatasetDownload = typer.Option(
+    False,
+    "--dataset-download",
+    help="Let TorchRL download a 'minari:', 'd4rl:', ... dataset missing locally.",
 )
 McapSpecFile = typer.Option(
     None, "--mcap-spec", help="TOML spec mapping MCAP topics to transitions (see docs/mcap.md)."
@@ -344,6 +376,8 @@ def select(
         help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
     ),
     dataset: str = Dataset,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
@@ -426,7 +460,9 @@ def select(
             fqe_kwargs=fqe_kwargs,
             max_steps=max_steps,
             **_backend_args(backend, address, episode_timeout),
-            dataset_options=_dataset_options(mcap_spec, strict, progress),
+            dataset_options=_dataset_options(
+                mcap_spec, strict, progress, dataset_option, dataset_download
+            ),
             recorder=recorder,
             trust_pickles=trust_pickles,
             follow_symlinks=follow_symlinks,
@@ -482,6 +518,8 @@ def fqe(
     dataset: str = Dataset,
     out: Path = Out,
     gamma: float = Gamma,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     seed: int = Seed,
@@ -501,7 +539,7 @@ def fqe(
         values, errs = compute_fqe(
             ids,
             policies,
-            _dataset(dataset, mcap_spec, strict),
+            _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),
             out,
             gamma=gamma,
             seed=seed,
@@ -521,6 +559,8 @@ def fingerprint(
     policy_factory: str = PolicyFactory,
     dataset: str = Dataset,
     out: Path = Out,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     num_states: int = typer.Option(1000, "--num-states", min=1, help="States per fingerprint."),
@@ -539,7 +579,7 @@ def fingerprint(
         d = compute_fingerprints(
             ids,
             policies,
-            _dataset(dataset, mcap_spec, strict),
+            _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),
             out,
             num_states=num_states,
             seed=seed,

@@ -15,8 +15,18 @@
       [project.entry-points."torchrl_aops.datasets"]
       lerobot = "my_pkg.data:dataset_scheme"  # dataset_scheme(location, **options) -> DatasetSource
 
+- `"<prefix>:<id>"` for a prefix of TorchRL's dataset registry
+  (`torchrl.data.datasets.load_dataset`: `minari:`, `d4rl:`, `openx:`, ...,
+  :func:`torchrl_dataset_prefixes`), read from local data only (`download=False`;
+  a Minari dataset from the local Minari store, `MINARI_DATASETS_PATH`) unless the
+  options say `download=True` (`--dataset-download`); other options go to the
+  dataset's constructor (`--dataset-option root=DIR`);
 - `"module:function"` (or `"file.py:function"`): a zero-argument loader
-  returning a replay buffer or a TensorDict of transitions (Minari, D4RL, your own).
+  returning a replay buffer or a TensorDict of transitions (your own format).
+
+Discrete actions are taken as they come (integers `(N,)`, `(N, 1)` or one-hot)
+and converted once, where the data is read, to the encoding of the env and the
+policies (:func:`conform_actions`).
 
 :func:`resolve_dataset` is the one dispatch: the string forms resolve to a
 :class:`DatasetSource`, a cache key (so FQE values and fingerprints computed
@@ -48,6 +58,7 @@ __all__ = [
     "dataset_schemes",
     "load_dataset",
     "resolve_dataset",
+    "torchrl_dataset_prefixes",
 ]
 
 DATASET_ENTRY_POINT_GROUP = "torchrl_aops.datasets"
@@ -166,6 +177,8 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
                 f"{type(source).__name__}."
             )
         return source
+    if scheme.strip().lower() in torchrl_dataset_prefixes():  # minari:, d4rl:, openx:, ...
+        return _torchrl_source(scheme.strip().lower(), rest, opts)
     if opts:
         raise ValueError(
             f"Expected no dataset options (got {sorted(opts)}) for the loader {text!r}."
@@ -173,7 +186,7 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
     try:
         return _function_source(text)
     except (ValueError, TypeError) as err:
-        names = ", ".join(f"'{s}:...'" for s in sorted(schemes)) or "none registered"
+        names = ", ".join(f"'{s}:...'" for s in sorted({*schemes, *torchrl_dataset_prefixes()}))
         raise type(err)(
             f"Expected `dataset` to be an `rb.dumps` directory, '<scheme>:<location>' (schemes: "
             f"{names}) or a 'module:function' loader, got {text!r}: {err}"
@@ -448,3 +461,177 @@ def conform_actions(
     for key, value in converted.items():
         out.set(key, value)
     return out
+
+
+# --------------------------------------------- TorchRL's registry of datasets
+
+# TorchRL 0.15's built-in prefixes (`torchrl.data.datasets.load_dataset`), used when its
+# registry cannot be listed; a package may register more with `register_dataset`.
+_TORCHRL_BUILTIN = (
+    "atari",
+    "atari_dqn",
+    "d4rl",
+    "gen_dgrl",
+    "lerobot",
+    "minari",
+    "openml",
+    "openx",
+    "roboset",
+    "vd4rl",
+)
+
+
+def torchrl_dataset_prefixes() -> tuple[str, ...]:
+    """The prefixes of `torchrl.data.datasets.load_dataset` (`"minari"`, `"d4rl"`, ...).
+
+    `--dataset PREFIX:ID` reads them (after this package's own schemes, see
+    :func:`dataset_schemes`), from local data only unless the user allows a download.
+
+    Examples:
+        >>> {"minari", "d4rl", "openx"} <= set(torchrl_dataset_prefixes())
+        True
+    """
+    from torchrl.data.datasets import utils
+
+    registry = getattr(utils, "_DATASET_REGISTRY", None)  # not public in TorchRL 0.15
+    return tuple(sorted(registry)) if isinstance(registry, dict) else _TORCHRL_BUILTIN
+
+
+def _torchrl_factory(prefix: str) -> Any:
+    from torchrl.data.datasets import utils
+
+    get = getattr(utils, "_get_dataset_factory", None)
+    return get(prefix) if get is not None else None
+
+
+def _minari_local(dataset_id_: str) -> bool:
+    """Whether the local Minari store (`MINARI_DATASETS_PATH`) holds the dataset `dataset_id_`."""
+    store = Path(os.environ.get("MINARI_DATASETS_PATH", "~/.minari/datasets")).expanduser()
+    return (store / dataset_id_ / "data" / "main_data.hdf5").is_file()
+
+
+def _torchrl_kwargs(prefix: str, name: str, options: dict[str, Any]) -> dict[str, Any]:
+    import inspect
+
+    kwargs = dict(options)
+    download = bool(kwargs.pop("download", False))
+    factory = _torchrl_factory(prefix)
+    try:
+        target = factory.__init__ if isinstance(factory, type) else factory  # a buffer class
+        params = inspect.signature(target).parameters if factory is not None else {}
+    except (TypeError, ValueError):
+        params = {}
+    if "batch_size" in params:
+        kwargs.setdefault("batch_size", 1)  # the whole storage is read, not sampled
+    if "download" in params:
+        kwargs["download"] = download
+    elif params and not download:
+        raise ValueError(
+            f"Expected a dataset that can be read from local data, got '{prefix}:{name}': "
+            f"TorchRL's {prefix!r} datasets always download; pass --dataset-download "
+            "(dataset_options={'download': True}) to let TorchRL fetch it."
+        )
+    root = Path(kwargs.get("root") or Path("~/.cache/torchrl", prefix)).expanduser()
+    copy = root / name
+    pickles = sorted(copy.rglob("*.pickle")) + sorted(copy.rglob("*.pkl")) if copy.is_dir() else []
+    if pickles:
+        raise ValueError(
+            f"Refusing to read {str(pickles[0])!r} of dataset '{prefix}:{name}': TorchRL would "
+            "unpickle it (it can run code). Delete TorchRL's copy to convert it again, or load "
+            "the dataset yourself in a 'module:function' loader if you trust the file."
+        )
+    return kwargs
+
+
+def _with_episode_starts(td: Any) -> Any:
+    """`is_init` (the first transition of each episode) where the data has none, as FQE needs."""
+    keys = td.keys(include_nested=True)
+    if "is_init" in keys or "step_count" in keys:
+        return td
+    n = td.shape[0]
+    start = torch.zeros(n, dtype=torch.bool)
+    if n:
+        start[0] = True
+    if "episode" in keys:  # Minari, D4RL with episode ids
+        episode = td.get("episode").reshape(n, -1)[:, 0]
+        start[1:] = episode[1:] != episode[:-1]
+    elif ("next", "done") in keys:
+        start[1:] = td.get(("next", "done")).reshape(n, -1).any(-1)[:-1]
+    else:
+        return td
+    return td.set("is_init", start.unsqueeze(-1))
+
+
+def _minari_transitions(name: str) -> Any:
+    """The local Minari store's dataset `name` as TorchRL transitions, through Minari's own API.
+
+    The layout is that of TorchRL's `MinariExperienceReplay` (`observation`, `action`,
+    `("next", ...)`, `episode`) plus `is_init`. TorchRL 0.15.0's converter writes its copy
+    with `memmap_like`, which keeps shapes and drops the content: every value read back
+    is 0 (`tests/workflow/test_torchrl_datasets.py` checks that it still does).
+    """
+    import minari
+    import numpy as np
+    from tensordict import TensorDict
+
+    dataset = minari.load_dataset(name)  # local only: Minari downloads on request alone
+    parts = []
+    for episode in dataset.iterate_episodes():
+        obs = episode.observations
+        if not isinstance(obs, np.ndarray):
+            raise ValueError(
+                f"Expected the Minari dataset {name!r} to have array observations, got "
+                f"{type(obs).__name__}; load it with a 'module:function' loader."
+            )
+        steps = len(episode.actions)
+        terminated = torch.as_tensor(np.asarray(episode.terminations, dtype=bool)).reshape(-1, 1)
+        truncated = torch.as_tensor(np.asarray(episode.truncations, dtype=bool)).reshape(-1, 1)
+        parts.append(
+            TensorDict(
+                {
+                    "observation": torch.as_tensor(obs[:-1]),
+                    "action": torch.as_tensor(np.asarray(episode.actions)),
+                    "episode": torch.full((steps,), int(episode.id)),
+                    "is_init": torch.arange(steps).reshape(steps, 1) == 0,
+                    "next": {
+                        "observation": torch.as_tensor(obs[1:]),
+                        "reward": torch.as_tensor(np.asarray(episode.rewards)).reshape(steps, 1),
+                        "terminated": terminated,
+                        "truncated": truncated,
+                        "done": terminated | truncated,
+                    },
+                },
+                [steps],
+            )
+        )
+    if not parts:
+        raise ValueError(f"Expected episodes in the Minari dataset {name!r}, got none.")
+    return torch.cat(parts)
+
+
+def _torchrl_source(prefix: str, name: str, options: dict[str, Any]) -> DatasetSource:
+    from tensordict import TensorDictBase
+    from torchrl.data.datasets import load_dataset as torchrl_load_dataset
+
+    spec = f"{prefix}:{name}"
+    if prefix == "minari" and not options.get("download") and _minari_local(name):
+        unknown = sorted(set(options) - {"download"})
+        if unknown:
+            raise ValueError(
+                f"Expected no dataset options for {spec!r} (read from the local Minari store, "
+                f"MINARI_DATASETS_PATH), got {unknown}; drop --dataset-option."
+            )
+        td = _minari_transitions(name)
+        return DatasetSource(spec, dataset_id(td), lambda: td, td)
+    kwargs = _torchrl_kwargs(prefix, name, options)
+    try:
+        data = torchrl_load_dataset(spec, **kwargs)
+    except (ImportError, OSError, ValueError, KeyError, RuntimeError) as err:
+        hint = "" if kwargs.get("download") else " (local data only; --dataset-download fetches it)"
+        raise ValueError(
+            f"Could not read the TorchRL dataset {spec!r}{hint}: {type(err).__name__}: "
+            f"{' '.join(str(err).split())[:400]}"
+        ) from err
+    td = data if isinstance(data, TensorDictBase) else data[:]
+    td = _with_episode_starts(td.to_tensordict() if hasattr(td, "to_tensordict") else td)
+    return DatasetSource(spec, dataset_id(td), lambda: td, td)

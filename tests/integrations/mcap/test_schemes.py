@@ -167,3 +167,47 @@ def test_bad_mcap_log_leaves_no_state(inputs, tmp_path):
     (line,) = res.stderr.strip().splitlines()
     assert "random.mcap" in line and "'torque'" in line and "log_time" in line
     assert not has_run_state(out)
+
+
+def test_torchrl_load_dataset_mcap_gives_the_transitions_of_dataset_mcap(inputs):
+    from torchrl.data import TensorDictReplayBuffer
+    from torchrl.data.datasets import load_dataset, utils
+    from torchrl_aops.integrations.mcap import register, torchrl_dataset
+
+    from torchrl_aops.workflow.datasets import resolve_dataset
+
+    location = str(inputs / "logs" / "*.mcap")
+    spec = str(inputs / "spec.toml")
+    assert "mcap" not in utils._DATASET_REGISTRY or (
+        utils._DATASET_REGISTRY["mcap"] is torchrl_dataset
+    )  # importing the package registered nothing
+    register()
+    register()  # idempotent
+    rb = load_dataset(f"mcap:{location}", spec=spec, batch_size=8)
+    assert isinstance(rb, TensorDictReplayBuffer) and rb.sample().shape == (8,)
+    ours = resolve_dataset(f"mcap:{location}", options={"spec": spec}).load()[:]
+    theirs = rb[:].exclude("index")  # the buffer adds where each row is stored
+    assert theirs.shape == ours.shape and ours.shape[0] > 100
+    flat_ours, flat_theirs = ours.flatten_keys("."), theirs.flatten_keys(".")
+    assert set(flat_ours.keys()) == set(flat_theirs.keys())
+    for key in flat_ours.keys():
+        assert torch.equal(flat_ours[key], flat_theirs[key]), key
+
+
+def test_register_refuses_to_replace_another_mcap_factory():
+    from torchrl.data.datasets import register_dataset, utils
+    from torchrl_aops.integrations.mcap import register, torchrl_dataset
+
+    saved = utils._DATASET_REGISTRY.get("mcap")
+    try:
+        register_dataset("mcap", "other.pkg:Reader", replace=True)
+        with pytest.raises(ValueError, match="pass replace=True"):
+            register()
+        assert utils._DATASET_REGISTRY["mcap"] == "other.pkg:Reader"  # unchanged
+        register(replace=True)
+        assert utils._DATASET_REGISTRY["mcap"] is torchrl_dataset
+    finally:
+        if saved is None:
+            utils._DATASET_REGISTRY.pop("mcap", None)
+        else:
+            utils._DATASET_REGISTRY["mcap"] = saved
