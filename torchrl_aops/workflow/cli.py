@@ -113,9 +113,9 @@ def _quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:
 
 def _print_version(value: bool) -> None:
     if value:
-        from .. import __version__
+        from importlib.metadata import version
 
-        typer.echo(f"torchrl-aops {__version__}")
+        typer.echo(f"torchrl-aops {version('torchrl_aops')}")
         raise typer.Exit()
 
 
