@@ -410,3 +410,36 @@ def test_version():
 
     res = _invoke(["--version"])
     assert res.exit_code == 0 and res.output.strip() == f"torchrl-aops {__version__}"
+
+
+# ------------------------------------------------------ CI summaries
+
+
+def test_report_formats_and_the_github_step_summary(inputs, tmp_path):
+    out, summary = tmp_path / "out", tmp_path / "summary.md"
+    summary.write_text("earlier step\n")
+    res = CliRunner().invoke(
+        app, _select_args(inputs, out, budget=3), env={"GITHUB_STEP_SUMMARY": str(summary)}
+    )
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "report.json").read_text())
+    rec = report["recommendation"]
+    written = summary.read_text()
+    assert written.startswith("earlier step\n### torchrl-aops: deploy `")  # appended
+    assert f"deploy `{rec['name']}`" in written and f"**{rec['posterior_mean']:.4g}**" in written
+    rows = [line for line in written.splitlines() if line.startswith("| ")]
+    assert len(rows) == 1 + 4  # header and the four candidates
+    assert sum("**→**" in line for line in rows) == 1
+    (marked,) = [line for line in rows if "**→**" in line]
+    assert f"| {rec['name']} |" in marked
+
+    md = _invoke(["report", str(out), "--format", "markdown", "--top", "1"])
+    assert md.exit_code == 0, md.output
+    assert md.stdout.startswith(f"### torchrl-aops: deploy `{rec['name']}`")
+    assert "other candidates (all in `report.json`)" in md.stdout  # --top 1 leaves some out
+    as_json = _invoke(["report", str(out), "--format", "json"])
+    assert as_json.exit_code == 0
+    assert json.loads(as_json.stdout) == json.loads((out / "report.json").read_text())
+    assert json.loads(as_json.stdout)["candidates"] == report["candidates"]
+    bad = _invoke(["report", str(out), "--format", "html"])
+    assert bad.exit_code == 2 and "expected one of text, markdown, json" in bad.output

@@ -100,3 +100,34 @@ def test_report_at_sweep_scale_shows_the_top_and_the_rest(tmp_path):
     others = k - len(shown)
     assert table[-1].strip().startswith(f"... {others} others: posterior mean")
     assert f"rollouts {5 - sum(rows[i]['num_rollouts'] for i in shown)}" in table[-1]
+
+
+def test_markdown_summary_by_hand():
+    from torchrl_aops.workflow.report import markdown_summary
+
+    rows = [
+        {"index": 0, "name": "a|b", "posterior_mean": 1.0, "posterior_std": 0.5,
+         "probability_best": 0.25, "ope": 0.9, "num_rollouts": 2, "mean_return": 1.25},
+        {"index": 1, "name": "c", "posterior_mean": 2.0, "posterior_std": 0.25,
+         "probability_best": 0.75, "ope": None, "num_rollouts": 0, "mean_return": None},
+    ]  # fmt: skip
+    data = {
+        "num_candidates": 2,
+        "num_rollouts": 2,
+        "candidates": rows,
+        "recommendation": {"index": 1, "name": "c", "path": "ckpt/c", "posterior_mean": 2.0,
+                           "posterior_std": 0.25, "probability_best": 0.75,
+                           "expected_regret": 0.125},
+    }  # fmt: skip
+    assert markdown_summary(data).splitlines() == [
+        "### torchrl-aops: deploy `c`",
+        "",
+        "Posterior mean **2** ± 0.25, P(best) 0.75, expected regret 0.125; 2 rollouts over 2 "
+        "candidates. Checkpoint: `ckpt/c`.",
+        "",
+        "| | candidate | posterior mean | ± std | P(best) | OPE | rollouts | mean return |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| **→** | c | 2 | 0.25 | 0.750 | – | 0 | – |",
+        "|  | a\\|b | 1 | 0.5 | 0.250 | 0.9 | 2 | 1.25 |",
+    ]
+    assert markdown_summary(data, top=0).count("\n") == 3

@@ -352,6 +352,18 @@ def _print_table(report_path: Path, top: int) -> None:
         typer.echo(summary_table(json.loads(Path(report_path).read_text()), top=top), err=True)
 
 
+def _write_step_summary(report_path: Path, top: int) -> None:
+    """Append the markdown summary to `$GITHUB_STEP_SUMMARY` (a CI job's page), when it is set."""
+    target = os.environ.get("GITHUB_STEP_SUMMARY")
+    if not target:
+        return
+    from .report import markdown_summary
+
+    text = markdown_summary(json.loads(Path(report_path).read_text()), top=top or 10)
+    with open(target, "a", encoding="utf-8") as f:
+        f.write(text + "\n")
+
+
 TrustPickles = typer.Option(
     False,
     "--trust-pickles",
@@ -485,6 +497,7 @@ def select(
         err=True,
     )
     typer.echo(str(result.recommended_path))
+    _write_step_summary(result.report_path, top)
     if fail_below is not None and result.posterior_mean < fail_below:
         typer.echo(
             f"FAIL: recommended checkpoint's posterior mean {result.posterior_mean:.4g} is below "
@@ -596,16 +609,30 @@ def fingerprint(
 def report(
     out: Path = ReportOut,
     top: int = Top,
+    fmt: str = typer.Option(
+        "text",
+        "--format",
+        callback=lambda v: _choice(v, ("text", "markdown", "json"), "--format"),
+        help="stdout: text (the recommended path; the table on stderr), markdown (the summary, "
+        "e.g. >> $GITHUB_STEP_SUMMARY) or json (report.json).",
+    ),
 ) -> None:
     """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
 
-    Prints the path of the recommended checkpoint.
+    Prints the path of the recommended checkpoint (--format text), the markdown
+    summary (--format markdown) or the report's JSON (--format json).
     """
     from . import pipeline
-    from .report import write_report
+    from .report import markdown_summary, write_report
 
     run = pipeline.load_run(out)
     path = write_report(run.selector, out, candidates=run.candidates)
+    if fmt == "json":
+        typer.echo(Path(path).read_text().rstrip("\n"))
+        return
+    if fmt == "markdown":
+        typer.echo(markdown_summary(json.loads(Path(path).read_text()), top=top), nl=False)
+        return
     _print_table(path, top)
     typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
     typer.echo(run.recommended_path())

@@ -24,7 +24,7 @@ from typing import Any
 
 from .files import atomic_write_bytes, atomic_write_text
 
-__all__ = ["report_data", "summary_table", "top_candidates", "write_report"]
+__all__ = ["markdown_summary", "report_data", "summary_table", "top_candidates", "write_report"]
 
 FORMAT = "torchrl_aops.workflow.report"
 FORMAT_VERSION = 1
@@ -106,6 +106,66 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
             f"{sum(r['num_rollouts'] for r in rest)}"
         )
     return "\n".join(lines)
+
+
+def _md(text: Any) -> str:
+    return str(text).replace("|", "\\|").replace("\n", " ")
+
+
+def _num(value: Any, fmt: str = ".4g") -> str:
+    return "–" if not isinstance(value, (int, float)) else format(value, fmt)
+
+
+def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
+    """The report as GitHub-flavoured markdown, for a CI job's summary (`$GITHUB_STEP_SUMMARY`).
+
+    A heading with the recommendation, one line with its posterior, P(best),
+    expected regret and the rollouts spent, and the table of
+    :func:`summary_table` (the top candidates, a line for the rest).
+
+    Args:
+        data: the content of `report.json` (:func:`report_data`).
+        top: candidates taken by posterior mean and by probability of being best.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0],
+        ...                            names=["a", "b|c"])
+        >>> print(markdown_summary(report_data(sel)).splitlines()[0])
+        ### torchrl-aops: deploy `b\|c`
+    """
+    rows = data["candidates"]
+    rec = data["recommendation"]
+    lines = [
+        f"### torchrl-aops: deploy `{_md(rec['name'])}`",
+        "",
+        f"Posterior mean **{_num(rec['posterior_mean'])}** ± {_num(rec['posterior_std'], '.3g')}, "
+        f"P(best) {_num(rec['probability_best'], '.2f')}, expected regret "
+        f"{_num(rec.get('expected_regret'), '.3g')}; {data['num_rollouts']} rollouts over "
+        f"{data['num_candidates']} candidates."
+        + (f" Checkpoint: `{_md(rec['path'])}`." if rec.get("path") else ""),
+    ]
+    if top <= 0:
+        return "\n".join(lines) + "\n"
+    shown = top_candidates(data, top)
+    lines += [
+        "",
+        "| | candidate | posterior mean | ± std | P(best) | OPE | rollouts | mean return |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for i in shown:
+        r = rows[i]
+        lines.append(
+            f"| {'**→**' if i == rec['index'] else ''} | {_md(r['name'])} | "
+            f"{_num(r['posterior_mean'])} | {_num(r['posterior_std'], '.3g')} | "
+            f"{_num(r['probability_best'], '.3f')} | {_num(r['ope'])} | {r['num_rollouts']} | "
+            f"{_num(r['mean_return'])} |"
+        )
+    rest = len(rows) - len(shown)
+    if rest:
+        lines += ["", f"… and {rest} other candidates (all in `report.json`)."]
+    return "\n".join(lines) + "\n"
 
 
 def report_data(
