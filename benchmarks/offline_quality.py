@@ -7,6 +7,10 @@ compares its values with the true discounted values:
 - Spearman rank correlation (targets: >= 0.8),
 - normalised regret@1: ``(best true - true of FQE's top pick) / (best - worst)`` (target <= 0.1),
 - normalised MAE: ``mean |FQE - true| / (best - worst)``,
+- the OPE-selection metrics compared across libraries: top-k regret
+  (``regret@k``, normalised like regret@1) and SharpeRatio@k as SCOPE-RL
+  defines it (``sharpe@k``, against the behaviour policy's value in the data),
+  for k = 1, 3, 5,
 
 - coverage of FQE's standard error: the fraction of the K policies whose true
   value lies within ±1 and ±2 stderr of the FQE value (68% and 95% if the
@@ -69,6 +73,81 @@ def quality(estimate, truth) -> dict[str, float]:
         "nmae": float(np.abs(est[ok] - tru[ok]).mean() / width),
         "pick": pick,
     }
+
+
+def _top_k_truth(estimate, truth, k: int) -> np.ndarray:
+    """True values of the `k` candidates the estimate ranks highest (best estimate first)."""
+    est, tru = np.asarray(estimate, float), np.asarray(truth, float)
+    if not 1 <= k <= len(tru):
+        raise ValueError(f"Expected k in [1, {len(tru)}], got {k}.")
+    order = np.argsort(-np.where(np.isfinite(est), est, -np.inf), kind="stable")
+    return tru[order[:k]]
+
+
+def regret_at_k(estimate, truth, k: int, *, normalize: bool = True) -> float:
+    """Top-k regret: best true value minus the best true value among the estimate's top `k`.
+
+    What a user pays when the estimate shortlists `k` candidates and the best of
+    them is deployed after checking them online (k = 1: the estimate's pick);
+    with `normalize`, divided by the true range (best - worst), as regret@1 above.
+    """
+    tru = np.asarray(truth, float)
+    regret = float(tru.max() - _top_k_truth(estimate, truth, k).max())
+    width = float(tru.max() - tru.min())
+    return regret / width if normalize and width > 0 else regret
+
+
+def sharpe_ratio_at_k(estimate, truth, k: int, baseline: float, *, clip: bool = True) -> float:
+    """SharpeRatio@k of SCOPE-RL (Kiyohara et al., 2023): return over risk of a top-k shortlist.
+
+    `(max(best@k - baseline, 0)) / std@k`, where best@k and std@k (ddof=1) are
+    the maximum and the standard deviation of the true values of the
+    estimate's top `k` candidates, and `baseline` is the behaviour policy's
+    value (SCOPE-RL: the mean discounted return in the logged data). As
+    SCOPE-RL's `clip_sharpe_ratio=True` (its default), for k >= 2 a nan is 0
+    and the ratio is clipped to [0, 100]; at k = 1 the std, and so the ratio,
+    is nan (`scope_rl/ope/ops.py`, `OffPolicySelection.evaluate_topk_*`).
+    """
+    top = _top_k_truth(estimate, truth, k)
+    std = float(top.std(ddof=1)) if k > 1 else float("nan")
+    gain = max(float(top.max()) - float(baseline), 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = float(np.float64(gain) / np.float64(std))
+    if clip and k > 1:
+        ratio = float(np.clip(np.nan_to_num(ratio, nan=0.0, posinf=1e2), 0.0, 1e2))
+    return ratio
+
+
+def behaviour_value(dataset, gamma: float) -> float:
+    """Mean discounted return of the dataset's episodes (its behaviour policy's value).
+
+    Episodes start at `is_init`; an episode cut by the end of the data counts
+    with the rewards it has, as SCOPE-RL sums its fixed-length trajectories.
+    """
+    from tensordict import TensorDictBase
+
+    td = dataset if isinstance(dataset, TensorDictBase) else dataset[:]
+    reward = td.get(("next", "reward")).reshape(-1).double().numpy()
+    start = td.get("is_init").reshape(len(reward), -1).any(-1).numpy()
+    starts = [*np.flatnonzero(start), len(reward)]
+    returns = [
+        float((reward[a:b] * gamma ** np.arange(b - a)).sum())
+        for a, b in zip(starts[:-1], starts[1:], strict=True)
+    ]
+    return float(np.mean(returns))
+
+
+SELECTION_KS = (1, 3, 5)
+
+
+def selection_metrics(estimate, truth, baseline: float, ks=SELECTION_KS) -> dict[str, float]:
+    """Top-k regret (normalised) and SharpeRatio@k for each `k` (those above K are left out)."""
+    out: dict[str, float] = {}
+    for k in ks:
+        if k <= len(truth):
+            out[f"regret@{k}"] = regret_at_k(estimate, truth, k)
+            out[f"sharpe@{k}"] = sharpe_ratio_at_k(estimate, truth, k, baseline)
+    return out
 
 
 def coverage(estimate, stderr, truth) -> dict[str, float]:
@@ -200,6 +279,8 @@ def main(argv: list[str] | None = None) -> None:
             multi_err = (boot + values.var(0)).sqrt()
             cov_multi = coverage(multi_value.numpy(), multi_err.numpy(), truth)
             q_multi = quality(multi_value.numpy(), truth)
+        baseline = behaviour_value(zoo.dataset, zoo.gamma)
+        sel = selection_metrics(result.value.numpy(), truth, baseline)
         fc = fingerprint_cost(zoo)
         rows.append((name, q, fc, cov))
         saved[name] = {
@@ -210,6 +291,8 @@ def main(argv: list[str] | None = None) -> None:
             "values": [f.value.tolist() for f in fits],
             "stderrs": [f.stderr.tolist() for f in fits],
             "fqe_s": t_fqe,
+            "behaviour_value": baseline,
+            "selection": sel,
         }
         print(f"\n== {name}: K={len(zoo.policies)}, dataset {len(zoo.dataset)} transitions ==")
         print(f"zoo ready in {t_zoo:.1f}s (build times in zoo.json: {zoo.info['timings']})")
@@ -229,6 +312,10 @@ def main(argv: list[str] | None = None) -> None:
         print(
             f"spearman {q['spearman']:.3f} (target >= 0.8)  regret@1 {q['regret@1']:.3f} "
             f"(target <= 0.1)  nMAE {q['nmae']:.3f}  FQE pick {zoo.policy_names[q['pick']]}"
+        )
+        print(
+            "OPE selection (SCOPE-RL's metrics; behaviour value "
+            f"{baseline:.3f}): " + "  ".join(f"{k} {v:.3f}" for k, v in sel.items())
         )
         print(
             f"stderr coverage over {cov['n']} policies: within 1 stderr {cov['cover1']:.2f} "
