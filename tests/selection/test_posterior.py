@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import pytest
 import torch
 
-from torchrl_aops.selection.posterior import PolicyPosterior
+from torchrl_aops.selection.posterior import DeployDecision, PolicyPosterior
 
 
 def normal_cdf(x: float) -> float:
@@ -118,3 +119,89 @@ def test_rank_deficient_and_indefinite_covariances_still_sample():
     evals, evecs = torch.linalg.eigh(indefinite)
     clipped = evecs @ torch.diag(evals.clamp_min(0)) @ evecs.T
     assert torch.cov(s.T).flatten().tolist() == pytest.approx(clipped.flatten().tolist(), abs=0.03)
+
+
+# ----------------------------------------------------------- deploy rules, against closed forms
+
+_N = NormalDist()
+
+
+def _independent(mean, std) -> PolicyPosterior:
+    std = torch.tensor(std, dtype=torch.float64)
+    return PolicyPosterior(torch.tensor(mean, dtype=torch.float64), torch.diag(std**2))
+
+
+def test_probability_above_and_lower_bound_are_the_normal_closed_forms():
+    post = _independent([1.0, -2.0, 0.5, 3.0], [2.0, 0.5, 1e-3, 0.0])
+    value = 0.25
+    expected = [1 - _N.cdf((value - m) / s) for m, s in [(1.0, 2.0), (-2.0, 0.5), (0.5, 1e-3)]]
+    got = post.probability_above(value).tolist()
+    assert got[:3] == pytest.approx(expected, abs=1e-12) and got[3] == 1.0  # std 0: exact
+    assert post.probability_above(3.0)[3] == 0.0  # not strictly above
+    z = _N.inv_cdf(0.9)
+    assert post.lower_bound(0.9).tolist() == pytest.approx(
+        [1.0 - 2.0 * z, -2.0 - 0.5 * z, 0.5 - 1e-3 * z, 3.0], abs=1e-12
+    )
+
+
+def test_deploy_lcb_prefers_the_well_measured_policy():
+    post = _independent([1.0, 1.4], [0.05, 1.0])
+    assert post.deploy("mean") == 1 and post.deploy("lcb", confidence=0.9) == 0
+    assert post.deploy("lcb", confidence=0.6) == 1  # a narrow bound: the mean decides
+
+
+@pytest.mark.parametrize(("m", "s", "v"), [(1.0, 0.5, 0.2), (0.0, 2.0, 1.5)])
+def test_must_beat_one_policy_regret_is_the_closed_form(m, s, v):
+    post = _independent([m], [s])
+    gen = torch.Generator().manual_seed(0)
+    decision = post.must_beat(v, 0.5, num_samples=400_000, generator=gen)
+    p_above = 1 - _N.cdf((v - m) / s)
+    assert decision.probability_above.tolist() == pytest.approx([p_above], abs=1e-12)
+    assert decision.qualifies == (p_above >= 0.5)
+
+    def partial(d):  # E[(X - v)+] for X ~ N(v + d, s^2)
+        return d * _N.cdf(d / s) + s * _N.pdf(d / s)
+
+    # Deployed: E[max(mu, v) - mu] = E[(v - mu)+]; refused: E[max(mu, v) - v] = E[(mu - v)+].
+    expected = partial(v - m) if decision.qualifies else partial(m - v)
+    assert decision.expected_regret == pytest.approx(expected, abs=4 * s / 400_000**0.5)
+
+
+def test_must_beat_two_independent_policies_against_clarks_formula():
+    m1, s1, m2, s2 = 2.0, 0.3, 1.8, 1.2
+    post = _independent([m1, m2], [s1, s2])
+    # A bar far below both: the regret is E[max(mu1, mu2)] - m1 (Clark, 1961).
+    theta = (s1**2 + s2**2) ** 0.5
+    alpha = (m1 - m2) / theta
+    e_max = m1 * _N.cdf(alpha) + m2 * _N.cdf(-alpha) + theta * _N.pdf(alpha)
+    gen = torch.Generator().manual_seed(1)
+    decision = post.must_beat(-1e6, 0.99, num_samples=400_000, generator=gen)
+    assert isinstance(decision, DeployDecision) and decision.candidate == 0
+    assert decision.expected_regret == pytest.approx(e_max - m1, abs=0.01)
+
+
+def test_must_beat_picks_among_those_that_qualify_or_none():
+    post = _independent([1.0, 2.0, 1.5], [0.1, 3.0, 0.2])
+    # P(mu > 1.2): ~0.02, ~0.62, ~0.99: only policy 2 clears 0.9, though 1 has the top mean.
+    decision = post.must_beat(1.2, 0.9)
+    assert decision.candidate == 2 and decision.rule == "mean" and decision.qualifies
+    assert post.must_beat(-5.0, 0.9, rule="mean").candidate == 1  # all qualify: top mean
+    assert post.must_beat(-5.0, 0.9, rule="lcb").candidate == 2  # top lower bound
+    none = post.must_beat(1.6, 0.95)
+    assert none.candidate is None and not none.qualifies
+    assert none.value == 1.6 and none.confidence == 0.95 and none.expected_regret > 0
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "match"),
+    [
+        ({"value": float("nan"), "confidence": 0.9}, ValueError, "`value` to be a finite number"),
+        ({"value": 0.0, "confidence": 1.0}, ValueError, r"`confidence` in \(0, 1\), got 1.0"),
+        ({"value": 0.0, "confidence": "high"}, TypeError, "`confidence` to be a float"),
+        ({"value": 0.0, "confidence": 0.9, "rule": "max"}, ValueError, "`rule` in"),
+        ({"value": 0.0, "confidence": 0.9, "num_samples": 0}, ValueError, "`num_samples`"),
+    ],
+)
+def test_must_beat_refuses_bad_arguments(kwargs, error, match):
+    with pytest.raises(error, match=match):
+        _independent([0.0], [1.0]).must_beat(**kwargs)

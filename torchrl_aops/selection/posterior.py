@@ -1,12 +1,67 @@
-"""A Gaussian posterior over the values of K policies."""
+"""A Gaussian posterior over the values of K policies, and the deploy rules read from it."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
-__all__ = ["PolicyPosterior"]
+__all__ = ["DeployDecision", "DeployRule", "PolicyPosterior"]
+
+DeployRule = Literal["mean", "lcb"]
+
+
+def _confidence(confidence: float, name: str = "confidence") -> float:
+    if isinstance(confidence, bool) or not isinstance(confidence, (int, float)):
+        raise TypeError(f"Expected `{name}` to be a float in (0, 1), got {confidence!r}.")
+    if not 0.0 < float(confidence) < 1.0:
+        raise ValueError(f"Expected `{name}` in (0, 1), got {confidence!r}.")
+    return float(confidence)
+
+
+def _rule(rule: str) -> DeployRule:
+    if rule == "mean":
+        return "mean"
+    if rule == "lcb":
+        return "lcb"
+    raise ValueError(f"Expected `rule` in ('mean', 'lcb'), got {rule!r}.")
+
+
+@dataclass(frozen=True)
+class DeployDecision:
+    """What a deploy rule with a bar to clear decided (:meth:`PolicyPosterior.must_beat`).
+
+    Attributes:
+        candidate: the policy to deploy, or `None` when none clears the bar.
+        value: the bar (`--must-beat`): the value a deployed policy must exceed.
+        confidence: the posterior probability it must exceed it with (`--confidence`).
+        rule: how the candidate is chosen among those that qualify (`"mean"` or `"lcb"`).
+        probability_above: `(K,)` posterior P(value_k > `value`) of every policy.
+        expected_regret: posterior expected regret of the decision against the best
+            of the policies and the bar, `E[max(max_j mu_j, value) - mu_candidate]`
+            (with `value` in place of `mu_candidate` when none is deployed).
+    """
+
+    candidate: int | None
+    value: float
+    confidence: float
+    rule: str
+    probability_above: torch.Tensor
+    expected_regret: float
+
+    @property
+    def qualifies(self) -> bool:
+        """Whether a candidate clears the bar (what a CI gate checks)."""
+        return self.candidate is not None
+
+
+def _finite(value: float, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ValueError(f"Expected `{name}` to be a finite number, got {value!r}.")
+    return float(value)
 
 
 class PolicyPosterior:
@@ -91,3 +146,108 @@ class PolicyPosterior:
         """Posterior expected simple regret `E[max_j mu_j - mu_k]` of choosing `k`."""
         s = self.sample(num_samples, generator)
         return float((s.max(-1).values - s[:, k]).mean())
+
+    # ------------------------------------------------------------------ deploy rules
+    def lower_bound(self, confidence: float = 0.95) -> torch.Tensor:
+        """`(K,)` one-sided lower confidence bound `mean - z * std`, `z = Phi^-1(confidence)`.
+
+        Each policy's value exceeds its bound with posterior probability `confidence`.
+
+        Examples:
+            >>> var = torch.tensor([0.0, 4.0])
+            >>> post = PolicyPosterior(torch.tensor([1.0, 2.0]), torch.diag(var))
+            >>> post.lower_bound(0.5).tolist(), round(float(post.lower_bound(0.975)[1]), 3)
+            ([1.0, 2.0], -1.92)
+        """
+        z = float(torch.special.ndtri(torch.tensor(_confidence(confidence), dtype=torch.float64)))
+        return self.mean - z * self.std
+
+    def deploy(self, rule: DeployRule = "mean", *, confidence: float = 0.95) -> int:
+        """The policy to deploy: the arg-max of the posterior mean (`"mean"`, the paper's
+        choice) or of the lower confidence bound (`"lcb"`, a cautious deploy that
+        prefers a well-measured policy to a promising but uncertain one).
+
+        Examples:
+            >>> var = torch.tensor([0.0, 4.0])
+            >>> post = PolicyPosterior(torch.tensor([1.0, 2.0]), torch.diag(var))
+            >>> post.deploy("mean"), post.deploy("lcb", confidence=0.95)
+            (1, 0)
+        """
+        if _rule(rule) == "mean":
+            return int(self.mean.argmax())
+        return int(self.lower_bound(confidence).argmax())
+
+    def probability_above(self, value: float) -> torch.Tensor:
+        """`(K,)` posterior probability `P(mu_k > value) = Phi((mean_k - value) / std_k)`.
+
+        A policy known exactly (std 0) has probability 1 above a smaller value, else 0.
+
+        Examples:
+            >>> var = torch.tensor([1.0, 0.0])
+            >>> post = PolicyPosterior(torch.tensor([0.0, 3.0]), torch.diag(var))
+            >>> post.probability_above(0.0).tolist()
+            [0.5, 1.0]
+        """
+        value = _finite(value, "value")
+        std, gap = self.std, self.mean - value
+        exact = (gap > 0).to(self.mean.dtype)
+        safe = torch.where(std > 0, std, torch.ones_like(std))
+        return torch.where(std > 0, torch.special.ndtr(gap / safe), exact)
+
+    def must_beat(
+        self,
+        value: float,
+        confidence: float,
+        *,
+        rule: DeployRule = "mean",
+        num_samples: int = 4096,
+        generator: torch.Generator | None = None,
+    ) -> DeployDecision:
+        """Deploy only a policy whose value exceeds `value` with probability >= `confidence`.
+
+        Among the policies that qualify, `rule` chooses (the highest posterior
+        mean, or the highest lower bound at `confidence`); when none does, the
+        decision is to deploy none (`candidate is None`), which a gate reports
+        as a failure. The expected regret is estimated from `num_samples`
+        joint posterior samples (see :class:`DeployDecision`).
+
+        Args:
+            value: the bar, e.g. the value of the policy in production.
+            confidence: in (0, 1).
+
+        Keyword Args:
+            rule: `"mean"` or `"lcb"`.
+            num_samples: joint samples for the expected regret.
+            generator: their random generator.
+
+        Returns:
+            A :class:`DeployDecision`.
+
+        Examples:
+            >>> var = torch.tensor([0.01, 4.0])
+            >>> post = PolicyPosterior(torch.tensor([1.0, 2.0]), torch.diag(var))
+            >>> post.must_beat(0.5, 0.9).candidate, post.must_beat(1.5, 0.9).candidate
+            (0, None)
+        """
+        confidence, rule = _confidence(confidence), _rule(rule)
+        if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
+            raise ValueError(f"Expected `num_samples` to be a positive int, got {num_samples!r}.")
+        above = self.probability_above(value)
+        qualified = above >= confidence
+        candidate = None
+        if bool(qualified.any()):
+            score = self.mean if rule == "mean" else self.lower_bound(confidence)
+            candidate = int(
+                torch.where(qualified, score, torch.full_like(score, -math.inf)).argmax()
+            )
+        s = self.sample(num_samples, generator)
+        best = s.max(-1).values.clamp_min(float(value))
+        chosen = s[:, candidate] if candidate is not None else torch.full_like(best, float(value))
+        return DeployDecision(
+            candidate=candidate,
+            value=float(value),
+            confidence=confidence,
+            rule=rule,
+            probability_above=above,
+            expected_regret=float((best - chosen).mean()),
+        )
