@@ -54,6 +54,7 @@ nav:
   - Guides:
       - Kernels: kernels.md
       - Sweeps and clusters: scale.md
+      - Offline data and TorchRL datasets: datasets.md
       - MCAP logs and recordings: mcap.md
       - Operator in the loop: operators.md
       - Trust model: security.md
