@@ -149,3 +149,18 @@ def test_conform_actions_refuses_continuous_data_for_a_discrete_env():
     td = TensorDict({"action": torch.rand(4, 2)}, [4])
     with pytest.raises(ValueError, match=r"to be discrete actions .* check --dataset and --env"):
         conform_actions(td, action_spec=OneHot(2))
+
+
+def test_fqe_in_python_points_to_conform_actions_and_works_after_it():
+    from aops_helpers import make_policy
+
+    from torchrl_aops.offline.fqe import FQE
+
+    torch.manual_seed(0)
+    policies = [make_policy() for _ in range(2)]
+    data = _integer_action_data(frames=120)
+    fqe = FQE(policies, gamma=0.9, num_steps=20, min_steps=10, num_bootstrap=2, progress=False)
+    with pytest.raises(ValueError, match=r"got shape \(120,\); convert the data with .*conform"):
+        fqe.fit(data)
+    result = fqe.fit(conform_actions(data, policies=policies))
+    assert torch.isfinite(result.value).all()

@@ -152,3 +152,17 @@ def test_select_on_a_minari_dataset_end_to_end(store, tmp_path):
     fqe = json.loads((out / "fqe.json").read_text())["values"]
     values = [v["value"] for v in fqe.values()]
     assert all(np.isfinite(values)) and max(values) > 0.5  # rewards of 1 per step, not zeros
+
+
+def test_cli_names_the_download_flag(tmp_path):
+    from typer.testing import CliRunner
+
+    from torchrl_aops.workflow.cli import app
+
+    write_checkpoints(tmp_path / "ckpt", num=1)
+    args = ["fqe", str(tmp_path / "ckpt"), "--policy-factory", FACTORY, "--out"]
+    args += [str(tmp_path / "o"), "--dataset", "d4rl:hopper-medium-v2", "--dataset-option"]
+    res = CliRunner().invoke(app, [*args, f"root={tmp_path / 'none'}"])
+    assert res.exit_code == 2 and "--dataset-download fetches it" in res.output
+    bad = CliRunner().invoke(app, [*args, "root"])
+    assert bad.exit_code == 2 and "expected KEY=VALUE (e.g. root=/data/minari)" in bad.output

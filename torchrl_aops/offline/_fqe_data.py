@@ -227,14 +227,17 @@ def infer_action_space(
     if kind == "one-hot":
         if action.dim() < 2:
             raise ValueError(
-                "Expected one-hot dataset actions of shape (N, num_actions), got shape "
-                f"{tuple(action.shape)}; use action_space='categorical' for integer actions."
+                "Expected one-hot dataset actions of shape (N, num_actions), as the policies "
+                f"write them, got shape {tuple(action.shape)}; convert the data with "
+                "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)` "
+                "(the torchrl-aops CLI does it when it reads --dataset)."
             )
         n = n or action.shape[-1]
         if action.shape[-1] != n:
             raise ValueError(
                 f"Expected one-hot dataset actions with {n} entries, got shape "
-                f"{tuple(action.shape)}."
+                f"{tuple(action.shape)}; integer actions of shape (N, 1) convert with "
+                "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)`."
             )
     elif kind == "categorical":
         if action.is_floating_point():
