@@ -434,7 +434,7 @@ def conform_actions(
         >>> from tensordict import TensorDict
         >>> from torchrl.data import OneHot
         >>> td = TensorDict({"action": torch.tensor([0, 2, 1])}, [3])
-        >>> conform_actions(td, action_spec=OneHot(3))["action"].tolist()
+        >>> conform_actions(td, action_spec=OneHot(3, dtype=torch.int64))["action"].tolist()
         [[1, 0, 0], [0, 0, 1], [0, 1, 0]]
     """
     from tensordict import TensorDictBase
