@@ -20,6 +20,7 @@ _compat.install()  # the 0.1 module paths, a lazy finder (no import happens here
 _LAZY: dict[str, str] = {
     "PolicyFingerprint": "offline.fingerprint",
     "FQE": "offline.fqe",
+    "FQEConfig": "offline.fqe",
     "FQEDivergenceWarning": "offline.fqe",
     "FQEResult": "offline.fqe",
     "expected_improvement": "selection.acquisition",
@@ -33,6 +34,7 @@ _LAZY: dict[str, str] = {
     "PolicyObservations": "selection.observations",
     "PolicyPosterior": "selection.posterior",
     "ActivePolicySelector": "selection.selector",
+    "SelectorConfig": "selection.config",
     "Candidate": "workflow.checkpoints",
     "CandidateSet": "workflow.checkpoints",
     "CheckpointSkippedWarning": "workflow.checkpoints",
@@ -59,10 +61,12 @@ _LAZY: dict[str, str] = {
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .offline.fingerprint import PolicyFingerprint as PolicyFingerprint
     from .offline.fqe import FQE as FQE
+    from .offline.fqe import FQEConfig as FQEConfig
     from .offline.fqe import FQEDivergenceWarning as FQEDivergenceWarning
     from .offline.fqe import FQEResult as FQEResult
     from .selection.acquisition import expected_improvement as expected_improvement
     from .selection.acquisition import upper_confidence_bound as upper_confidence_bound
+    from .selection.config import SelectorConfig as SelectorConfig
     from .selection.distances import action_distances as action_distances
     from .selection.models.gp import GPPriors as GPPriors
     from .selection.models.gp import PolicyGP as PolicyGP
@@ -102,6 +106,7 @@ __all__ = sorted(
         "CheckpointSkippedWarning",
         "EpisodeResult",
         "FQE",
+        "FQEConfig",
         "FQEDivergenceWarning",
         "FQEResult",
         "Observation",
@@ -120,6 +125,7 @@ __all__ = sorted(
         "PolicyDistanceKernel",
         "PolicyFingerprint",
         "SelectionResult",
+        "SelectorConfig",
         "SelectionRun",
         "RunDir",
         "RunOptions",

@@ -79,9 +79,9 @@ def test_split_overrides_takes_fields_of_either_type_and_old_names():
 
 def test_the_split_is_the_resume_rule():
     where = Path("/run/state.db")
-    s = RunSettings(env="gymnasium:CartPole-v1", gamma=0.9, fqe={"num_steps": (1, 2)})
+    s = RunSettings(env="gymnasium:CartPole-v1", gamma=0.9, fqe={"hidden_sizes": (32, 32)})
     recorded = s.record("data-a")
-    assert recorded["fqe_kwargs"] == {"num_steps": [1, 2]}  # as JSON gives it back
+    assert recorded["fqe_kwargs"] == {"hidden_sizes": [32, 32]}  # as JSON gives it back
     s.check_resume(recorded, "data-a", where)  # the same settings: fine
     s.check_resume({}, "data-b", where)  # nothing recorded yet: fine
     with pytest.raises(ValueError, match="Expected dataset content of the resumed run"):
@@ -98,3 +98,11 @@ def test_the_split_is_the_resume_rule():
     old = {k: v for k, v in recorded.items() if k != "fqe_kwargs"}
     with pytest.raises(ValueError, match="recorded without `fqe_kwargs`"):
         s.check_resume(old, "data-a", where)
+
+
+def test_fqe_settings_are_checked_by_fqe_config_at_once():
+    with pytest.raises(SettingError, match="Expected `fqe` settings that FQE takes") as info:
+        RunSettings(env="e", fqe={"num_step": 3})
+    assert info.value.field == "fqe"
+    with pytest.raises(SettingError, match="num_steps"):
+        RunSettings(env="e", fqe={"num_steps": 0})

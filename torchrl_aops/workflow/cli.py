@@ -22,13 +22,14 @@ import os
 import sys
 import traceback
 import warnings
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import typer
 from typer.core import TyperGroup
 
-from .factories import resolve_env
+from .factories import UserFunctionError, resolve_env
 from .settings import BACKENDS, TRUST_FEATURES, RunOptions, RunSettings
 from .store import StateCorruptError, StateLockedError
 
@@ -47,6 +48,7 @@ _DATA_ERRORS = (
     OSError,
     StateLockedError,
     StateCorruptError,
+    UserFunctionError,  # raised inside a user's module:function, not by us
 )
 
 
@@ -218,8 +220,20 @@ def _key_values(values: list[str] | None, flag: str, example: str) -> dict[str, 
     return out
 
 
-def _fqe_options(values: list[str] | None) -> dict[str, Any]:
-    return _key_values(values, "--fqe-option", "num_steps=1000")
+def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str, Any]:
+    """`--fqe-option KEY=VALUE` items as FQE settings, all checked before any work."""
+    from ..offline.fqe import FQEConfig
+
+    try:
+        options = FQEConfig.parse_options(values or [])
+        for key, flag in (("gamma", "--gamma"), ("seed", "--seed")):
+            if key in options:
+                raise ValueError(f"expected {key} set by {flag}, got {key}={options[key]!r} here")
+        FQEConfig(**options, gamma=gamma, seed=seed)
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        raise typer.BadParameter(msg[:1].lower() + msg[1:], param_hint="--fqe-option") from None
+    return options
 
 
 def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
@@ -228,8 +242,18 @@ def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
     return value
 
 
-def _backend_options(backend: str, address: str | None, episode_timeout: float | None):
-    options = {k: v for k, v in (("address", address), ("episode_timeout", episode_timeout)) if v}
+def _backend_options(
+    backend: str,
+    address: str | None,
+    episode_timeout: float | None,
+    connect_timeout: float | None = None,
+):
+    given = (
+        ("address", address),
+        ("episode_timeout", episode_timeout),
+        ("connect_timeout", connect_timeout),
+    )
+    options = {k: v for k, v in given if v}
     if options and backend != "ray":
         flags = " and ".join(f"--{k.replace('_', '-')}" for k in options)
         raise typer.BadParameter(
@@ -351,7 +375,8 @@ McapSpecFile = typer.Option(
 RecordMcap = typer.Option(
     None,
     "--record-mcap",
-    help="Write every episode and the posterior after each return to this MCAP file.",
+    help="Write every episode and the posterior after each return to this MCAP file "
+    "(a new file, unless --overwrite).",
 )
 Strict = typer.Option(
     False, "--strict", help="Refuse truncated MCAP files instead of reading what is readable."
@@ -401,7 +426,9 @@ FollowSymlinks = typer.Option(
     False, "--follow-symlinks", help="Read checkpoints that symlinks lead to outside the directory."
 )
 FqeOption = typer.Option(
-    None, "--fqe-option", help="Extra FQE argument KEY=VALUE (JSON value), repeatable."
+    None,
+    "--fqe-option",
+    help="An FQE setting KEY=VALUE (a field of FQEConfig; JSON value), repeatable.",
 )
 
 
@@ -443,20 +470,27 @@ EpisodeTimeout = typer.Option(
     min=0.001,
     help="--backend ray: seconds after which a running episode is retried on a fresh worker.",
 )
+ConnectTimeout = typer.Option(
+    None,
+    "--connect-timeout",
+    min=0.001,
+    help="--backend ray --address: seconds to wait for the cluster (default 30), then exit 2.",
+)
+Overwrite = typer.Option(False, "--overwrite", help="Let --record-mcap replace an existing file.")
 
 
-def _trust(value: str) -> str:
+def _trust(value: str | None) -> str | None:
     from ..selection.models.trust import TRUST_NAMES
 
-    return _choice(value, TRUST_NAMES, "--ope-trust")
+    return None if value is None else _choice(value, TRUST_NAMES, "--ope-trust")
 
 
 OpeTrust = typer.Option(
-    "shared",
+    None,
     "--ope-trust",
     callback=_trust,
-    help="How far each candidate's OPE estimate is trusted: shared (one OPE noise, the "
-    "paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
+    help="How far each candidate's OPE estimate is trusted: shared (the default: one OPE "
+    "noise, the paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
     "growing with --trust-feature). See docs/offline_zoo.md.",
 )
 TrustFeature = typer.Option(
@@ -483,6 +517,7 @@ def select(
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
+    overwrite: bool = Overwrite,
     budget: int = Budget,
     out: Path = Out,
     resume: bool = Resume,
@@ -492,12 +527,13 @@ def select(
     backend: str = BackendOption,
     address: str | None = Address,
     episode_timeout: float | None = EpisodeTimeout,
+    connect_timeout: float | None = ConnectTimeout,
     gamma: float = Gamma,
     seed: int = Seed,
     num_states: int = NumStates,
     max_steps: int | None = MaxSteps,
     fqe_option: list[str] | None = FqeOption,
-    ope_trust: str = OpeTrust,
+    ope_trust: str | None = OpeTrust,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
     trust_pickles: bool = TrustPickles,
@@ -511,6 +547,9 @@ def select(
     --fail-below, exits with code 1 when the recommendation's posterior mean
     is below the threshold.
     """
+    from ..selection.config import SelectorConfig
+
+    trust = SelectorConfig.ope_trust if ope_trust is None else ope_trust
     settings = _settings(
         RunSettings,
         env=env,
@@ -518,25 +557,27 @@ def select(
         seed=seed,
         num_states=num_states,
         max_steps=max_steps,
-        fqe=_fqe_options(fqe_option),
         # Only a non-default trust is written down, so runs of before it resume unchanged.
-        selector={} if ope_trust == "shared" else {"ope_trust": ope_trust},
+        selector={} if trust == SelectorConfig.ope_trust else {"ope_trust": trust},
         trust_feature=trust_feature,
     )
+    settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
     options = _settings(
         RunOptions,
         budget=budget,
         workers=workers,
         backend=backend,
-        backend_options=_backend_options(backend, address, episode_timeout),
+        backend_options=_backend_options(backend, address, episode_timeout, connect_timeout),
         stop_when_confident=stop_when_confident,
         progress=progress,
     )
+    record_mcap = _record_path(record_mcap, overwrite)
     result = _run_selection(
         checkpoint_dir,
         settings,
         options,
         record_mcap,
+        overwrite,
         policy_factory=policy_factory,
         dataset=dataset,
         out_dir=out,
@@ -568,7 +609,23 @@ def select(
         raise typer.Exit(EXIT_GATE)
 
 
-def _run_selection(checkpoint_dir, settings, options, record_mcap, **inputs):
+def _record_path(record_mcap: Path | None, overwrite: bool) -> Path | None:
+    """`--record-mcap`, checked before any work: a run never ends on a file it cannot write."""
+    if overwrite and record_mcap is None:
+        raise typer.BadParameter(
+            "needs --record-mcap (the file it may replace)", param_hint="--overwrite"
+        )
+    if record_mcap is None:
+        return None
+    from .files import check_output_file
+
+    try:
+        return check_output_file(record_mcap, option="--record-mcap", overwrite=overwrite)
+    except ValueError as err:
+        raise _fail(err) from None
+
+
+def _run_selection(checkpoint_dir, settings, options, record_mcap, overwrite, **inputs):
     """The whole run, with the MCAP recorder (if any) opened and closed around it."""
     from .pipeline import SelectionRun
 
@@ -577,7 +634,7 @@ def _run_selection(checkpoint_dir, settings, options, record_mcap, **inputs):
         if record_mcap is not None:
             from .recording import make_recorder
 
-            recorder = make_recorder("mcap", record_mcap)
+            recorder = make_recorder("mcap", record_mcap, overwrite=overwrite)
         with SelectionRun(
             checkpoint_dir, settings=settings, options=options, recorder=recorder, **inputs
         ) as run:
@@ -628,7 +685,7 @@ def fqe(
 
     Prints one line per checkpoint: its id, value and standard error.
     """
-    fqe_kwargs = _fqe_options(fqe_option)
+    fqe_kwargs = _fqe_options(fqe_option, gamma, seed)
     try:
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
         from ._cache import compute_fqe
@@ -735,7 +792,12 @@ LockTimeout = typer.Option(
 @app.command()
 def suggest(
     out: Path = OperatorOut,
-    n: int = typer.Option(1, "--n", min=1, help="Number of slots to reserve."),
+    n: int = typer.Option(
+        1,
+        "--n",
+        min=1,
+        help="Number of slots to reserve: at most the budget left, or 1000 in a run without one.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="One JSON object per line."),
     timeout: float = LockTimeout,
 ) -> None:
@@ -774,9 +836,9 @@ def observe(
 ) -> None:
     """Record the return of an episode run elsewhere (idempotent by observation id).
 
-    Refuses an unknown candidate, a non-finite return or a seed that was not
-    reserved (unless --unplanned) with one line on stderr and exit code 2,
-    leaving the state unchanged.
+    Refuses an unknown candidate, a non-finite return or one beyond 1e100 in
+    magnitude, or a seed that was not reserved (unless --unplanned) with one
+    line on stderr and exit code 2, leaving the state unchanged.
     """
     from . import operator
 
@@ -822,7 +884,83 @@ def status(
         typer.echo(f"  {cid}\t{count} rollouts")
     typer.echo(f"pending reservations: {len(st.pending)}")
     for p in st.pending:
-        typer.echo(f"  {p['candidate']}\tseed {p['seed']}\treserved {p['timestamp']}")
+        typer.echo(
+            f"  {p['candidate']}\tseed {p['seed']}\treserved {_age(p['age_s'])} ago "
+            f"({p['timestamp']})"
+        )
+    if st.retracted:
+        typer.echo(f"retracted: {len(st.retracted)} ({', '.join(st.retracted[:5])}"
+                   f"{', ...' if len(st.retracted) > 5 else ''})")  # fmt: skip
+
+
+def _age(seconds: float) -> str:
+    """`42s`, `7m05s`, `3h02m`, `2d04h`."""
+    s = max(0, int(seconds))
+    if s < 60:
+        return f"{s}s"
+    if s < 3600:
+        return f"{s // 60}m{s % 60:02d}s"
+    if s < 86400:
+        return f"{s // 3600}h{s % 3600 // 60:02d}m"
+    return f"{s // 86400}d{s % 86400 // 3600:02d}h"
+
+
+@app.command()
+def retract(
+    out: Path = OperatorOut,
+    observation_id: str = typer.Argument(
+        ..., metavar="ID", help="Id of the recorded return, as `observe` printed it."
+    ),
+    reason: str | None = typer.Option(None, "--reason", help="Why, kept with the retraction."),
+    timeout: float = LockTimeout,
+) -> None:
+    """Withdraw a recorded return: kept in the log, marked, and no longer used.
+
+    The retraction is an entry of the log (nothing is deleted), so `status`,
+    `report` and `select --resume` read the run as if the return had never
+    been observed. The id stays taken and the slot stays used: record the
+    episode again under a new --id (or run a new one). Works on a run whose
+    log holds a return the selector refuses.
+    """
+    from . import operator
+
+    try:
+        obs = operator.retract(out, observation_id, reason=reason, timeout=timeout)
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    typer.echo(f"retracted {obs.id}: {obs.candidate} {obs.value:.6g} (seed {obs.seed})", err=True)
+
+
+ReleaseSlots = typer.Argument(
+    None, metavar="[SLOT]...", help="Seeds of the reserved slots, as `suggest` printed them."
+)
+
+
+@app.command()
+def release(
+    out: Path = OperatorOut,
+    seeds: list[int] | None = ReleaseSlots,
+    all_unreported: bool = typer.Option(
+        False, "--all-unreported", help="Release every pending slot."
+    ),
+    timeout: float = LockTimeout,
+) -> None:
+    """Free reserved slots that will never be run: no longer pending, nor counted in the budget.
+
+    Prints one line per released slot (candidate, seed). A slot that has a
+    return cannot be released (retract the return instead).
+    """
+    from . import operator
+
+    try:
+        released = operator.release(
+            out, list(seeds or ()), all_unreported=all_unreported, timeout=timeout
+        )
+    except (*_LIBRARY_ERRORS, OSError) as err:
+        raise _fail(err) from None
+    for r in released:
+        typer.echo(f"{r['candidate']}\t{r['seed']}")
+    typer.echo(f"released {len(released)} slot(s)", err=True)
 
 
 def main() -> None:

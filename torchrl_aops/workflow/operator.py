@@ -7,9 +7,10 @@ often as the lab's own scheduler wants:
 - :func:`suggest` reserves the next candidate(s) to run, each with an
   episode seed: two operators never get the same slot;
 - :func:`observe` records a return measured elsewhere (idempotent by
-  observation id; refuses unknown candidates, non-finite returns and seeds
-  that were not reserved unless `unplanned=True`), leaving nothing changed
-  when it refuses;
+  observation id; refuses unknown candidates, returns a selector would
+  refuse (non-finite, or beyond `1e100` in magnitude) and seeds that were
+  not reserved unless `unplanned=True`), leaving nothing changed when it
+  refuses;
 - :func:`status` reports the recommendation, P(best), the expected regret,
   the rollouts per candidate and the pending reservations.
 
@@ -33,23 +34,31 @@ Examples:
 
 from __future__ import annotations
 
-import math
 import os
 import uuid
 from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
 from typing import Any
 
+from ..selection.observations import check_return
 from .loop import episode_seed
 from .rundir import RunDir
 from .store import Observation, SelectionStore
 
 __all__ = [
+    "MAX_SLOTS_PER_SUGGEST",
     "OperatorStatus",
     "Suggestion",
     "observe",
+    "release",
+    "retract",
     "status",
     "suggest",
 ]
+
+# A run without a budget (prepared with `--budget 0`) caps one `suggest` call: reserving is
+# about 1 ms a slot under the lock, and slots nobody runs only skew the next suggestions.
+MAX_SLOTS_PER_SUGGEST = 1000
 
 
 @dataclass(frozen=True)
@@ -89,7 +98,9 @@ class OperatorStatus:
         num_rollouts: returns recorded.
         budget: the budget recorded by `select` (`None` if none).
         rollouts: returns per candidate id.
-        pending: pending reservations `{"candidate", "seed", "timestamp"}`.
+        pending: pending reservations `{"candidate", "seed", "timestamp",
+            "age_s"}` (`age_s`: seconds since the slot was reserved).
+        retracted: ids of the retracted observations.
     """
 
     recommended: str
@@ -102,11 +113,13 @@ class OperatorStatus:
     budget: int | None
     rollouts: dict[str, int]
     pending: tuple[dict[str, Any], ...]
+    retracted: tuple[str, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible record (`status --json`)."""
         out = asdict(self)
         out["pending"] = [dict(p) for p in self.pending]
+        out["retracted"] = list(self.retracted)
         return out
 
 
@@ -140,32 +153,39 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
     Keyword Args:
         timeout: seconds to wait for the store's lock.
 
+    The slots are reserved in one transaction: all of them, or (a call
+    refused or killed) none.
+
     Returns:
         The reserved :class:`Suggestion` s, in order.
 
     Raises:
-        ValueError: no prepared state in `out`, or `n < 1`.
+        ValueError: no prepared state in `out`, `n < 1`, `n` beyond the
+            budget left (returns and pending slots count against it), or,
+            in a run without a budget, beyond :data:`MAX_SLOTS_PER_SUGGEST`.
         StateLockedError: the lock stayed held for `timeout` seconds.
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
+    if n > MAX_SLOTS_PER_SUGGEST:  # refused before the lock is taken
+        raise ValueError(_too_many(n))
     run_dir, store = _open(out, timeout)
     with store:
         selector = run_dir.selector(store, hint=_NO_DISTANCES)
         seed_of = _seed_of(store)
         pending = [r["index"] for r in store.pending_reservations(seed_of)]
-        picks = selector.suggest(n, pending=pending)
+        _check_budget(store, n, len(pending))
+        picks = [int(k) for k in selector.suggest(n, pending=pending)]
         records = store.candidates
         result = []
-        for k in picks:
-            rec = store.reserve(int(k), info={"source": "operator"})
-            s = seed_of(rec["seed"])
+        for rec in store.reserve_many(picks, info={"source": "operator"}):
+            s, k = seed_of(rec["seed"]), int(rec["index"])
             result.append(
                 Suggestion(
                     rec["candidate"],
                     run_dir.checkpoint_path(store, records[k]),
                     s,
-                    int(k),
+                    k,
                     f"episode-{s}",
                 )
             )
@@ -173,16 +193,36 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
     return result
 
 
-def _value(value: Any) -> float:
-    try:
-        val = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"Expected `return` to be a number, got {value!r}.") from None
-    if not math.isfinite(val):
+def _too_many(n: int) -> str:
+    return (
+        f"Expected `n` (--n) at most {MAX_SLOTS_PER_SUGGEST} slots in one call, got {n}; reserve "
+        "what operators will run soon (a slot nobody runs counts as pending until released)."
+    )
+
+
+def _check_budget(store: SelectionStore, n: int, num_pending: int) -> None:
+    """Refuse `n` new slots beyond the run's budget (a budget of 0 or none: no budget)."""
+    budget = int(store.config.get("budget") or 0)
+    if budget <= 0:
+        return
+    left = budget - len(store) - num_pending
+    if n > left:
         raise ValueError(
-            f"Expected `return` to be finite, got {val}; drop the episode or fix its reward."
+            f"Expected `n` (--n) at most the {max(left, 0)} slot(s) left of the run's budget of "
+            f"{budget} ({len(store)} returns, {num_pending} pending), got {n}; raise the budget "
+            "with `select --resume --budget N`, or free unreported slots with "
+            "`torchrl-aops release OUT --all-unreported`."
         )
-    return val
+
+
+def _value(value: Any) -> float:
+    """The return as a float, by the rule of every door (:func:`check_return`)."""
+    if isinstance(value, str):
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"Expected `return` to be a number, got {value!r}.") from None
+    return check_return(value, name="return")
 
 
 def observe(
@@ -217,14 +257,17 @@ def observe(
         The stored :class:`~torchrl_aops.workflow.store.Observation`.
 
     Raises:
-        ValueError: unknown candidate, non-finite return, a seed that was
+        ValueError: unknown candidate, a non-finite return or one beyond
+            `1e100` in magnitude, a seed that was
             not reserved (or reserved for another candidate, or already
             observed under another id) without `unplanned`, or an id already
             used for another episode.
     """
     val = _value(value)
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
-        raise ValueError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
+    if seed is not None and (
+        isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63
+    ):
+        raise ValueError(f"Expected `seed` to be a non-negative 64-bit int, got {seed!r}.")
     run_dir, store = _open(out, timeout)
     with store:
         ids = store.candidate_ids
@@ -252,6 +295,11 @@ def observe(
                 raise ValueError(
                     f"Seed {seed} was not reserved in this run; use the seed printed by "
                     "`suggest`, or pass --unplanned."
+                )
+            if "released" in slots[0]:
+                raise ValueError(
+                    f"Seed {seed} was reserved, then released at {slots[0]['released']}; pass "
+                    "--unplanned to record its episode anyway."
                 )
             if slots[0]["candidate"] != candidate:
                 raise ValueError(
@@ -281,8 +329,14 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
         for o in store.observations:
             counts[o.candidate] += 1
         seed_of = _seed_of(store)
+        now = datetime.now(UTC)
         pending = tuple(
-            {"candidate": r["candidate"], "seed": seed_of(r["seed"]), "timestamp": r["timestamp"]}
+            {
+                "candidate": r["candidate"],
+                "seed": seed_of(r["seed"]),
+                "timestamp": r["timestamp"],
+                "age_s": round((now - datetime.fromisoformat(r["timestamp"])).total_seconds(), 3),
+            }
             for r in store.pending_reservations(seed_of)
         )
         budget = store.config.get("budget")
@@ -297,4 +351,107 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
             budget=None if budget is None else int(budget),
             rollouts=counts,
             pending=pending,
+            retracted=tuple(r["id"] for r in store.retractions),
         )
+
+
+def retract(
+    out: str | os.PathLike,
+    observation_id: str,
+    *,
+    reason: str | None = None,
+    timeout: float = 60.0,
+) -> Observation:
+    """Withdraw a recorded return (a wrong value, an episode that did not count).
+
+    The retraction is written to the log as an entry of its own: the return
+    stays there, marked, and the selector is rebuilt without it, so `status`,
+    `report` and `select --resume` all read the run as if it had never been
+    observed. Its observation id stays taken and its slot stays used: run the
+    episode again as a new one (`observe ... --unplanned`, or the next
+    `suggest`). Retracting the same id again is a no-op.
+
+    This works on a state whose log holds a return the selector refuses (one
+    recorded before every door checked returns): it needs no selector.
+
+    Args:
+        out: output directory of the run.
+        observation_id: the id `observe` printed (`recorded ID: ...`).
+
+    Keyword Args:
+        reason: why, kept with the retraction.
+        timeout: seconds to wait for the store's lock.
+
+    Returns:
+        The retracted :class:`~torchrl_aops.workflow.store.Observation`.
+
+    Raises:
+        KeyError: no observation has this id (nothing changes).
+    """
+    if not isinstance(observation_id, str) or not observation_id:
+        raise ValueError(f"Expected an observation id (ID), got {observation_id!r}.")
+    _, store = _open(out, timeout)
+    with store:  # the row only: the next reader rebuilds the selector without the return
+        info = {"source": "operator", **({"reason": str(reason)} if reason else {})}
+        return store.retract(observation_id, info=info)
+
+
+def release(
+    out: str | os.PathLike,
+    seeds: list[int] | tuple[int, ...] = (),
+    *,
+    all_unreported: bool = False,
+    timeout: float = 60.0,
+) -> list[dict[str, Any]]:
+    """Free reserved slots that will never be run (they stop counting against the budget).
+
+    Args:
+        out: output directory of the run.
+        seeds: the episode seeds of the slots, as :func:`suggest` and
+            :func:`status` give them.
+
+    Keyword Args:
+        all_unreported: release every pending slot (then `seeds` must be empty).
+        timeout: seconds to wait for the store's lock.
+
+    Returns:
+        The released reservations `{"candidate", "seed", "timestamp", "released"}`
+        (`seed`: the episode seed).
+
+    Raises:
+        ValueError: no seed and no `all_unreported` (or both), a seed that was
+            never reserved, or one that already has a return (nothing changes).
+    """
+    seeds = list(seeds)
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, int) or s < 0:
+            raise ValueError(f"Expected each seed (SLOT) to be a non-negative int, got {s!r}.")
+    if bool(seeds) == bool(all_unreported):
+        raise ValueError(
+            "Expected the seeds of the slots to release (SLOT ...) or --all-unreported, "
+            f"got {'both' if seeds else 'neither'}."
+        )
+    _, store = _open(out, timeout)
+    with store:
+        seed_of = _seed_of(store)
+        if all_unreported:
+            slots = [r["seed"] for r in store.pending_reservations(seed_of)]
+        else:
+            by_seed = {seed_of(r["seed"]): r["seed"] for r in store.reservations}
+            unknown = [s for s in seeds if s not in by_seed]
+            if unknown:
+                raise ValueError(
+                    f"Seed {unknown[0]} was not reserved in this run; use a seed listed under "
+                    "`pending reservations` by `torchrl-aops status`."
+                )
+            slots = [by_seed[s] for s in seeds]
+        released = store.release(slots, seed_of)
+    return [
+        {
+            "candidate": r["candidate"],
+            "seed": seed_of(r["seed"]),
+            "timestamp": r["timestamp"],
+            "released": r["released"],
+        }
+        for r in released
+    ]

@@ -50,7 +50,7 @@ from ..selection.selector import ActivePolicySelector
 from ._cache import compute_fqe, fingerprint_actions, support_feature
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset, resolve_dataset
-from .factories import resolve_env
+from .factories import UserFunctionError, resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
@@ -374,7 +374,7 @@ class SelectionRun:
     def _open_state(self, loaded: Mapping[str, torch.nn.Module], data_id: str) -> None:
         """Apply the resume rules, record the settings and fix the candidates' order."""
         store, where = self.store, self.run_dir.state_file
-        if len(store) == 0 and store.candidate_ids:
+        if store.num_logged == 0 and store.candidate_ids:  # retracted returns count here
             # A run that failed before its first return: start it again in
             # place; the FQE and fingerprint caches are keyed and stay valid.
             store.clear()
@@ -382,13 +382,13 @@ class SelectionRun:
                 f"{self.run_dir.path}: the previous run recorded no return; starting it again "
                 "in place"
             )
-        elif len(store) and not self.resume:
+        elif store.num_logged and not self.resume:
             raise ValueError(
                 f"Output directory {str(self.run_dir.path)!r} already holds a selection run "
                 f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
                 "another output directory."
             )
-        self.settings.check_resume(store.config if len(store) else {}, data_id, where)
+        self.settings.check_resume(store.config if store.num_logged else {}, data_id, where)
         self._check_budget(self.options.budget)
         store.update_config(
             **self.settings.record(data_id),
@@ -742,6 +742,8 @@ def _build_env(env_factory: Callable[[], Any], env: Any) -> Any:
     name = env if isinstance(env, str) else getattr(env, "__name__", repr(env))
     try:
         built = env_factory()
+    except UserFunctionError:
+        raise  # names --env and the function already
     except Exception as err:
         raise ValueError(
             f"Could not build the env {name!r} given as `env`: {type(err).__name__}: "
