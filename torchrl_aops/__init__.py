@@ -23,6 +23,9 @@ _LAZY: dict[str, str] = {
     "FQEConfig": "offline.fqe",
     "FQEDivergenceWarning": "offline.fqe",
     "FQEResult": "offline.fqe",
+    "ModelBasedConfig": "offline.model_based",
+    "ModelBasedOPE": "offline.model_based",
+    "ModelBasedResult": "offline.model_based",
     "expected_improvement": "selection.acquisition",
     "upper_confidence_bound": "selection.acquisition",
     "action_distances": "selection.distances",
@@ -64,6 +67,9 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .offline.fqe import FQEConfig as FQEConfig
     from .offline.fqe import FQEDivergenceWarning as FQEDivergenceWarning
     from .offline.fqe import FQEResult as FQEResult
+    from .offline.model_based import ModelBasedConfig as ModelBasedConfig
+    from .offline.model_based import ModelBasedOPE as ModelBasedOPE
+    from .offline.model_based import ModelBasedResult as ModelBasedResult
     from .selection.acquisition import expected_improvement as expected_improvement
     from .selection.acquisition import upper_confidence_bound as upper_confidence_bound
     from .selection.config import SelectorConfig as SelectorConfig
@@ -109,6 +115,9 @@ __all__ = sorted(
         "FQEConfig",
         "FQEDivergenceWarning",
         "FQEResult",
+        "ModelBasedConfig",
+        "ModelBasedOPE",
+        "ModelBasedResult",
         "Observation",
         "RolloutRunner",
         "ScanResult",
