@@ -204,14 +204,14 @@ def _finite(value: float | None) -> float | None:
     return value
 
 
-def _key_values(values: list[str] | None, flag: str, example: str) -> dict[str, Any]:
+def _key_values(values: list[str] | None, flag: str, example: str | None = None) -> dict[str, Any]:
+    """`KEY=VALUE` items (JSON values, else strings; lists as tuples)."""
     out: dict[str, Any] = {}
     for item in values or []:
         key, sep, raw = item.partition("=")
         if not sep or not key.strip():
-            raise typer.BadParameter(
-                f"expected KEY=VALUE (e.g. {example}), got {item!r}", param_hint=flag
-            )
+            hint = f" (e.g. {example})" if example else ""
+            raise typer.BadParameter(f"expected KEY=VALUE{hint}, got {item!r}", param_hint=flag)
         try:
             value = json.loads(raw)
         except json.JSONDecodeError:
@@ -515,21 +515,6 @@ ModelOption = typer.Option(
     help="Setting of the model-based estimate KEY=VALUE (JSON value, e.g. num_steps=1000), "
     "repeatable.",
 )
-
-
-def _key_values(values: list[str] | None, flag: str) -> dict[str, Any]:
-    """`KEY=VALUE` items (JSON values, else strings; lists as tuples)."""
-    out: dict[str, Any] = {}
-    for item in values or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=flag)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
 
 
 MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
