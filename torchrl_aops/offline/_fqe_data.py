@@ -227,14 +227,17 @@ def infer_action_space(
     if kind == "one-hot":
         if action.dim() < 2:
             raise ValueError(
-                "Expected one-hot dataset actions of shape (N, num_actions), got shape "
-                f"{tuple(action.shape)}; use action_space='categorical' for integer actions."
+                "Expected one-hot dataset actions of shape (N, num_actions), as the policies "
+                f"write them, got shape {tuple(action.shape)}; convert the data with "
+                "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)` "
+                "(the torchrl-aops CLI does it when it reads --dataset)."
             )
         n = n or action.shape[-1]
         if action.shape[-1] != n:
             raise ValueError(
                 f"Expected one-hot dataset actions with {n} entries, got shape "
-                f"{tuple(action.shape)}."
+                f"{tuple(action.shape)}; integer actions of shape (N, 1) convert with "
+                "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)`."
             )
     elif kind == "categorical":
         if action.is_floating_point():
@@ -246,6 +249,7 @@ def infer_action_space(
 def action_index(action: torch.Tensor, kind: str, n: int, what: str) -> torch.Tensor:
     """Dataset/policy discrete actions as `(N,)` long indices in `[0, n)`."""
     if kind == "one-hot":
+        action = action.long() if action.dtype == torch.bool else action  # argmax needs numbers
         idx = action.reshape(action.shape[0], -1, n).argmax(-1).reshape(action.shape[0], -1)
     else:
         idx = action.reshape(action.shape[0], -1).round().long()

@@ -17,7 +17,7 @@ from typing import Any
 
 import torch
 
-from .datasets import DatasetSource, dataset_id, load_dataset
+from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 from .rundir import RunDir
 
@@ -47,10 +47,13 @@ def _read_cache(path: Path, read: Any) -> Any:
         return None
 
 
-def _materialize(dataset: Any, trust_pickles: bool = False) -> Any:
+def _materialize(dataset: Any, trust_pickles: bool = False, policies: Sequence[Any] = ()) -> Any:
+    """The data, its discrete actions in the policies' encoding (integer or one-hot)."""
     if isinstance(dataset, DatasetSource):
-        return dataset.load()
-    return load_dataset(dataset, trust_pickles=trust_pickles)
+        data = dataset.load()
+    else:
+        data = load_dataset(dataset, trust_pickles=trust_pickles)
+    return conform_actions(data, policies=policies)
 
 
 def _key(payload: Mapping[str, Any]) -> str:
@@ -109,7 +112,8 @@ def compute_fqe(
         }
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        result = FQE([policies[i] for i in todo], config).fit(_materialize(dataset, trust_pickles))
+        chosen = [policies[i] for i in todo]
+        result = FQE(chosen, config).fit(_materialize(dataset, trust_pickles, chosen))
         for j, i in enumerate(todo):
             cache[ids[i]] = {
                 "value": float(result.value[j]),
@@ -153,9 +157,10 @@ def fingerprint_actions(
     fp = PolicyFingerprint(num_states=num_states, seed=seed)
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo or fit:
-        fp.fit(_materialize(dataset, trust_pickles))
+        chosen = [policies[i] for i in todo]
+        fp.fit(_materialize(dataset, trust_pickles, chosen or list(policies)))
     if todo:
-        actions = fp([policies[i] for i in todo])
+        actions = fp(chosen)
         for j, i in enumerate(todo):
             cache[ids[i]] = actions[j].clone()
         atomic_torch_save({"key": key, "actions": cache}, path)

@@ -82,8 +82,22 @@ class _StderrHandler(logging.StreamHandler):
         pass
 
 
-def _quiet_host_logs(debug: bool) -> None:
-    """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --debug."""
+# Commands that never import torchrl (an operator runs them once per episode; they start fast).
+_LIGHT_COMMANDS = frozenset({"suggest", "observe", "status"})
+
+
+def _quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:
+    """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --verbose.
+
+    torchrl replaces every handler of its logger when it is imported (and writes INFO lines,
+    in colour, to stdout), so it is imported first; processes started by this one (episode
+    workers) get the same settings through torchrl's own environment variables.
+    """
+    os.environ.setdefault("TORCHRL_CONSOLE_STREAM", "stderr")
+    if not verbose:
+        os.environ.setdefault("RL_LOGGING_LEVEL", "WARNING")
+    if import_torchrl:
+        import torchrl  # noqa: F401  (its import-time logging set-up, before ours)
     logger = logging.getLogger("torchrl")
     for handler in list(logger.handlers):
         if type(handler) is logging.StreamHandler or isinstance(handler, _StderrHandler):
@@ -91,11 +105,21 @@ def _quiet_host_logs(debug: bool) -> None:
     handler = _StderrHandler()
     if not sys.stderr.isatty():
         handler.setFormatter(logging.Formatter("%(name)s %(levelname)s: %(message)s"))
-    handler.setLevel(logging.DEBUG if debug else logging.WARNING)
+    level = logging.INFO if verbose else logging.WARNING
+    handler.setLevel(level)
+    logger.setLevel(level)
     logger.addHandler(handler)
     # dm_control imports glfw, which warns on a machine without a display; episodes
     # are not rendered, so it is harmless (set MUJOCO_GL=egl to render headless).
     warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from importlib.metadata import version
+
+        typer.echo(f"torchrl-aops {version('torchrl_aops')}")
+        raise typer.Exit()
 
 
 def _is_cli_exception(err: BaseException) -> bool:
@@ -153,19 +177,47 @@ def _root(
     debug: bool = typer.Option(
         False, "--debug", help="Print tracebacks and the host libraries' INFO logs (stderr)."
     ),
+    verbose: bool = typer.Option(
+        False, "--verbose", help="Show the host libraries' INFO logs (torchrl's; stderr)."
+    ),
+    version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the version and exit.",
+    ),
 ) -> None:
     """Active offline policy selection: pick the best checkpoint with few online rollouts.
 
     Exit codes: 0 ok, 1 gate failed (--fail-below), 2 usage or data error, 3 internal error.
     """
     ctx.obj = {"debug": debug or bool(os.environ.get("TORCHRL_AOPS_DEBUG"))}
-    _quiet_host_logs(ctx.obj["debug"])
+    _quiet_host_logs(
+        verbose or ctx.obj["debug"], import_torchrl=ctx.invoked_subcommand not in _LIGHT_COMMANDS
+    )
 
 
 def _finite(value: float | None) -> float | None:
     if value is not None and not math.isfinite(value):
         raise typer.BadParameter(f"expected a finite number, got {value}")
     return value
+
+
+def _key_values(values: list[str] | None, flag: str, example: str | None = None) -> dict[str, Any]:
+    """`KEY=VALUE` items (JSON values, else strings; lists as tuples)."""
+    out: dict[str, Any] = {}
+    for item in values or []:
+        key, sep, raw = item.partition("=")
+        if not sep or not key.strip():
+            hint = f" (e.g. {example})" if example else ""
+            raise typer.BadParameter(f"expected KEY=VALUE{hint}, got {item!r}", param_hint=flag)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        out[key.strip()] = tuple(value) if isinstance(value, list) else value
+    return out
 
 
 def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str, Any]:
@@ -266,16 +318,32 @@ def _factory(value: str) -> str:
     return value
 
 
-def _dataset_options(mcap_spec: Path | None, strict: bool, progress: bool = False) -> dict:
+def _dataset_options(
+    mcap_spec: Path | None,
+    strict: bool,
+    progress: bool = False,
+    dataset_option: list[str] | None = None,
+    dataset_download: bool = False,
+) -> dict:
+    extra = _key_values(dataset_option, "--dataset-option", "root=/data/minari")
+    if dataset_download:
+        extra["download"] = True
     if mcap_spec is None and not strict:
-        return {}
-    return {"spec": mcap_spec, "strict": strict or None, "progress": progress or None}
+        return extra
+    return {"spec": mcap_spec, "strict": strict or None, "progress": progress or None, **extra}
 
 
-def _dataset(dataset: str, mcap_spec: Path | None, strict: bool):
+def _dataset(
+    dataset: str,
+    mcap_spec: Path | None,
+    strict: bool,
+    dataset_option: list[str] | None = None,
+    dataset_download: bool = False,
+):
     from .datasets import resolve_dataset
 
-    return resolve_dataset(dataset, options=_dataset_options(mcap_spec, strict))
+    options = _dataset_options(mcap_spec, strict, False, dataset_option, dataset_download)
+    return resolve_dataset(dataset, options=options)
 
 
 CheckpointDir = typer.Argument(..., help="Directory of TorchRL checkpoints (scanned recursively).")
@@ -288,8 +356,20 @@ PolicyFactory = typer.Option(
 Dataset = typer.Option(
     ...,
     "--dataset",
-    help="Offline data: an `rb.dumps(dir)` directory, 'mcap:PATH_OR_GLOB' (with --mcap-spec) "
-    "or a 'module:function' returning a replay buffer or TensorDict of transitions.",
+    help="Offline data: an `rb.dumps(dir)` directory, 'mcap:PATH_OR_GLOB' (with --mcap-spec), "
+    "a TorchRL dataset 'minari:ID', 'd4rl:ID', 'openx:ID', ... (local data unless "
+    "--dataset-download) or a 'module:function' returning a replay buffer or TensorDict.",
+)
+DatasetOptions = typer.Option(
+    None,
+    "--dataset-option",
+    help="Option KEY=VALUE (JSON value) of a TorchRL dataset's constructor (e.g. root=DIR for "
+    "minari:ID), repeatable.",
+)
+DatasetDownload = typer.Option(
+    False,
+    "--dataset-download",
+    help="Let TorchRL download a 'minari:', 'd4rl:', ... dataset missing locally.",
 )
 McapSpecFile = typer.Option(
     None, "--mcap-spec", help="TOML spec mapping MCAP topics to transitions (see docs/mcap.md)."
@@ -325,6 +405,18 @@ def _print_table(report_path: Path, top: int) -> None:
 
     if top:
         typer.echo(summary_table(json.loads(Path(report_path).read_text()), top=top), err=True)
+
+
+def _write_step_summary(report_path: Path, top: int) -> None:
+    """Append the markdown summary to `$GITHUB_STEP_SUMMARY` (a CI job's page), when it is set."""
+    target = os.environ.get("GITHUB_STEP_SUMMARY")
+    if not target:
+        return
+    from .report import markdown_summary
+
+    text = markdown_summary(json.loads(Path(report_path).read_text()), top=top or 10)
+    with open(target, "a", encoding="utf-8") as f:
+        f.write(text + "\n")
 
 
 TrustPickles = typer.Option(
@@ -425,21 +517,6 @@ ModelOption = typer.Option(
 )
 
 
-def _key_values(values: list[str] | None, flag: str) -> dict[str, Any]:
-    """`KEY=VALUE` items (JSON values, else strings; lists as tuples)."""
-    out: dict[str, Any] = {}
-    for item in values or []:
-        key, sep, raw = item.partition("=")
-        if not sep or not key.strip():
-            raise typer.BadParameter(f"expected KEY=VALUE, got {item!r}", param_hint=flag)
-        try:
-            value = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        out[key.strip()] = tuple(value) if isinstance(value, list) else value
-    return out
-
-
 MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
 Progress = typer.Option(
     RunOptions.progress, "--progress/--no-progress", help="Show progress bars (stderr)."
@@ -452,6 +529,8 @@ def select(
     policy_factory: str = PolicyFactory,
     env: str = EnvOption,
     dataset: str = Dataset,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
@@ -524,7 +603,9 @@ def select(
         dataset=dataset,
         out_dir=out,
         resume=resume,
-        dataset_options=_dataset_options(mcap_spec, strict, progress),
+        dataset_options=_dataset_options(
+            mcap_spec, strict, progress, dataset_option, dataset_download
+        ),
         trust_pickles=trust_pickles,
         follow_symlinks=follow_symlinks,
     )
@@ -539,6 +620,7 @@ def select(
         err=True,
     )
     typer.echo(str(result.recommended_path))
+    _write_step_summary(result.report_path, top)
     if fail_below is not None and result.posterior_mean < fail_below:
         typer.echo(
             f"FAIL: recommended checkpoint's posterior mean {result.posterior_mean:.4g} is below "
@@ -611,6 +693,8 @@ def fqe(
     dataset: str = Dataset,
     out: Path = Out,
     gamma: float = Gamma,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     seed: int = Seed,
@@ -630,7 +714,7 @@ def fqe(
         values, errs = compute_fqe(
             ids,
             policies,
-            _dataset(dataset, mcap_spec, strict),
+            _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),
             out,
             gamma=gamma,
             seed=seed,
@@ -650,6 +734,8 @@ def fingerprint(
     policy_factory: str = PolicyFactory,
     dataset: str = Dataset,
     out: Path = Out,
+    dataset_option: list[str] | None = DatasetOptions,
+    dataset_download: bool = DatasetDownload,
     mcap_spec: Path | None = McapSpecFile,
     strict: bool = Strict,
     num_states: int = NumStates,
@@ -668,7 +754,7 @@ def fingerprint(
         d = compute_fingerprints(
             ids,
             policies,
-            _dataset(dataset, mcap_spec, strict),
+            _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),
             out,
             num_states=num_states,
             seed=seed,
@@ -685,16 +771,30 @@ def fingerprint(
 def report(
     out: Path = ReportOut,
     top: int = Top,
+    fmt: str = typer.Option(
+        "text",
+        "--format",
+        callback=lambda v: _choice(v, ("text", "markdown", "json"), "--format"),
+        help="stdout: text (the recommended path; the table on stderr), markdown (the summary, "
+        "e.g. >> $GITHUB_STEP_SUMMARY) or json (report.json).",
+    ),
 ) -> None:
     """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
 
-    Prints the path of the recommended checkpoint.
+    Prints the path of the recommended checkpoint (--format text), the markdown
+    summary (--format markdown) or the report's JSON (--format json).
     """
     from . import pipeline
-    from .report import write_report
+    from .report import markdown_summary, write_report
 
     run = pipeline.load_run(out)
     path = write_report(run.selector, out, candidates=run.candidates)
+    if fmt == "json":
+        typer.echo(Path(path).read_text().rstrip("\n"))
+        return
+    if fmt == "markdown":
+        typer.echo(markdown_summary(json.loads(Path(path).read_text()), top=top), nl=False)
+        return
     _print_table(path, top)
     typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
     typer.echo(run.recommended_path())

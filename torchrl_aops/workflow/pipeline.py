@@ -49,7 +49,7 @@ import torch
 from ..selection.selector import ActivePolicySelector
 from ._cache import compute_fqe, compute_model_based, fingerprint_actions, support_feature
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
-from .datasets import DatasetSource, dataset_id, load_dataset, resolve_dataset
+from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset, resolve_dataset
 from .factories import UserFunctionError, resolve_env
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
@@ -346,6 +346,7 @@ class SelectionRun:
             else:
                 data = load_dataset(dataset, trust_pickles=self.trust_pickles)
             data_id = dataset_id(data)
+            data = conform_actions(data, action_spec=probe_env.action_spec)  # integer or one-hot
             self._cache_tag = dataset.cache_key if isinstance(dataset, DatasetSource) else data_id
             self._data = data
             self._say("scanning the checkpoints")
