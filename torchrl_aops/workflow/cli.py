@@ -294,10 +294,11 @@ def _settings(cls: type, **values: Any) -> Any:
     try:
         return cls(**values)
     except SettingError as err:
+        message = str(err)
+        for name, option in SETTING_FLAGS.items():  # every setting it names, by its flag
+            message = message.replace(f"`{name}`", option)
         flag = SETTING_FLAGS.get(err.field, err.field)
-        raise typer.BadParameter(
-            str(err).replace(f"`{err.field}`", flag), param_hint=flag
-        ) from None
+        raise typer.BadParameter(message, param_hint=flag) from None
 
 
 def _env(value: str) -> str:
