@@ -16,7 +16,7 @@ import torch
 from aops_helpers import write_checkpoints, write_corrupt_checkpoint, write_dataset
 from typer.testing import CliRunner
 
-from torchrl_aops.workflow.cli import app
+from torchrl_aops.workflow.cli import EXIT_NONE_QUALIFIES, app
 from torchrl_aops.workflow.store import StateCorruptError, read_state
 
 torch.set_num_threads(1)
@@ -452,3 +452,23 @@ def test_report_formats_and_the_github_step_summary(inputs, tmp_path):
     assert json.loads(as_json.stdout)["candidates"] == report["candidates"]
     bad = _invoke(["report", str(out), "--format", "html"])
     assert bad.exit_code == 2 and "expected one of text, markdown, json" in bad.output
+
+
+def test_must_beat_gates_the_deploy_with_its_own_exit_code(inputs, tmp_path):
+    out = tmp_path / "out"
+    # CartPole returns are at most ~10 here (gamma 0.9): nobody clears 1e6.
+    res = _invoke(_select_args(inputs, out, budget=2) + ["--must-beat", "1e6"])
+    assert res.exit_code == EXIT_NONE_QUALIFIES, res.output
+    assert "NONE QUALIFIES: no candidate has P(value > 1e+06) >= 0.95" in res.stderr
+    assert res.stdout.strip() == ""
+    deploy = json.loads((out / "report.json").read_text())["metadata"]["deploy"]
+    assert deploy["qualifies"] is False and len(deploy["probability_above"]) == 4
+    # A bar every candidate clears for sure: the deploy rule picks among them.
+    res = _invoke(
+        _select_args(inputs, out, budget=3, extra=["--resume"])
+        + ["--must-beat", "-1e6", "--deploy", "lcb"]
+    )
+    assert res.exit_code == 0, res.output
+    deploy = json.loads((out / "report.json").read_text())["metadata"]["deploy"]
+    assert deploy["qualifies"] is True and deploy["rule"] == "lcb"
+    assert res.stdout.strip().startswith(str(inputs / "ckpt"))

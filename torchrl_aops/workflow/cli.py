@@ -6,7 +6,8 @@ A thin Typer layer over :mod:`torchrl_aops.workflow.pipeline` and
 
 Exit codes (the same for every command, set in one place, :class:`_Commands`):
 0 success, 1 a gate failed (`select --fail-below`), 2 a usage or data error
-(one line on stderr naming the argument or file), 3 an internal error. A
+(one line on stderr naming the argument or file), 3 an internal error, 4 no candidate
+clears `select --must-beat` (nothing to deploy). A
 traceback is printed only with `torchrl-aops --debug ...` (or
 `TORCHRL_AOPS_DEBUG=1`). stdout carries only each command's result (the
 recommended path for `select`); logs and progress go to stderr, without
@@ -36,9 +37,17 @@ from .store import StateCorruptError, StateLockedError
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
 # `suggest`, `observe` and `status`, which an operator runs once per episode, start in ~2 s.
 
-__all__ = ["EXIT_DATA", "EXIT_GATE", "EXIT_INTERNAL", "EXIT_OK", "app", "main"]
+__all__ = [
+    "EXIT_DATA",
+    "EXIT_GATE",
+    "EXIT_INTERNAL",
+    "EXIT_NONE_QUALIFIES",
+    "EXIT_OK",
+    "app",
+    "main",
+]
 
-EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES = 0, 1, 2, 3, 4
 
 # Errors that mean "your input or your files", not "a bug": exit 2, one line.
 _DATA_ERRORS = (
@@ -190,7 +199,8 @@ def _root(
 ) -> None:
     """Active offline policy selection: pick the best checkpoint with few online rollouts.
 
-    Exit codes: 0 ok, 1 gate failed (--fail-below), 2 usage or data error, 3 internal error.
+    Exit codes: 0 ok, 1 gate failed (--fail-below), 2 usage or data error, 3 internal error,
+    4 no candidate clears --must-beat.
     """
     ctx.obj = {"debug": debug or bool(os.environ.get("TORCHRL_AOPS_DEBUG"))}
     _quiet_host_logs(
@@ -284,6 +294,9 @@ SETTING_FLAGS: dict[str, str] = {
     "backend_options": "--address",
     "stop_when_confident": "--stop-when-confident",
     "progress": "--progress",
+    "deploy": "--deploy",
+    "must_beat": "--must-beat",
+    "confidence": "--confidence",
 }
 
 
@@ -518,6 +531,22 @@ ModelOption = typer.Option(
 )
 
 
+DeployOption = typer.Option(
+    RunOptions.deploy,
+    "--deploy",
+    help="Deploy rule: mean (the arg-max of the posterior mean) or lcb (the highest lower "
+    "confidence bound at --confidence: a cautious deploy).",
+)
+MustBeat = typer.Option(
+    RunOptions.must_beat,
+    "--must-beat",
+    callback=_finite,
+    help="Recommend only a candidate with P(value > VALUE) >= --confidence; if none has, "
+    f"say so and exit with code {EXIT_NONE_QUALIFIES} (a deploy gate).",
+)
+Confidence = typer.Option(
+    RunOptions.confidence, "--confidence", help="Probability of --deploy lcb and --must-beat."
+)
 MaxSteps = typer.Option(RunSettings.max_steps, "--max-steps", help="Cap on episode length.")
 Progress = typer.Option(
     RunOptions.progress, "--progress/--no-progress", help="Show progress bars (stderr)."
@@ -556,6 +585,9 @@ def select(
     ope_trust: str | None = OpeTrust,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
+    deploy: str = DeployOption,
+    must_beat: float | None = MustBeat,
+    confidence: float = Confidence,
     trust_pickles: bool = TrustPickles,
     follow_symlinks: bool = FollowSymlinks,
     top: int = Top,
@@ -592,6 +624,9 @@ def select(
         backend_options=_backend_options(backend, address, episode_timeout, connect_timeout),
         stop_when_confident=stop_when_confident,
         progress=progress,
+        deploy=deploy,
+        must_beat=must_beat,
+        confidence=confidence,
     )
     record_mcap = _record_path(record_mcap, overwrite)
     result = _run_selection(
@@ -620,8 +655,16 @@ def select(
         f"report: {result.report_path}",
         err=True,
     )
-    typer.echo(str(result.recommended_path))
     _write_step_summary(result.report_path, top)
+    if result.recommended is None:  # --must-beat: no candidate clears the bar
+        p = max(result.decision["probability_above"])
+        typer.echo(
+            f"NONE QUALIFIES: no candidate has P(value > {must_beat:g}) >= {confidence:g} "
+            f"(the highest is {p:.3f}); nothing to deploy.",
+            err=True,
+        )
+        raise typer.Exit(EXIT_NONE_QUALIFIES)
+    typer.echo(str(result.recommended_path))
     if fail_below is not None and result.posterior_mean < fail_below:
         typer.echo(
             f"FAIL: recommended checkpoint's posterior mean {result.posterior_mean:.4g} is below "

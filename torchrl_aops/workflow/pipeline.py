@@ -92,11 +92,16 @@ class SelectionResult:
         selector: the selector, with every return observed.
         report: the content of `report.json`; `report["candidates"][k]` is candidate `k`'s
             row (its OPE value and error, posterior, returns), in selector order.
+        decision: the deploy rule's decision (`rule`, `must_beat`, `confidence`,
+            `qualifies`, `expected_regret`, `probability_above` per candidate); with
+            `must_beat` and no candidate that clears it, `recommended`,
+            `recommended_path` and `recommended_index` are `None` and the posterior
+            fields describe the arg-max of the posterior mean.
     """
 
-    recommended: str
-    recommended_path: Path
-    recommended_index: int
+    recommended: str | None
+    recommended_path: Path | None
+    recommended_index: int | None
     posterior_mean: float
     posterior_std: float
     probability_best: float
@@ -108,6 +113,7 @@ class SelectionResult:
     timings: dict[str, float] = field(default_factory=dict)
     selector: ActivePolicySelector | None = field(default=None, repr=False)
     report: dict[str, Any] = field(default_factory=dict, repr=False)
+    decision: dict[str, Any] = field(default_factory=dict)
 
 
 # --------------------------------------------------------------------- inputs
@@ -604,6 +610,7 @@ class SelectionRun:
         self.run_dir.save_snapshot(store, selector)
         records, num_rollouts = list(store.candidates), len(store)
         self.close()
+        k, decision = self._decide()
         data = report_data(
             selector,
             candidates=records,
@@ -617,20 +624,25 @@ class SelectionRun:
                 "stop_when_confident": o.stop_when_confident,
                 "workers": o.workers,
                 "backend": o.backend,
+                **(
+                    {"deploy": decision}
+                    if decision["rule"] != "mean" or o.must_beat is not None
+                    else {}
+                ),
             },
         )
         report_path = save_report(data, self.run_dir.path)
         if self.recorder is not None and self.run_dir.report_plot_file.is_file():
             self.recorder.attach("report.png", self.run_dir.report_plot_file, "image/png")
-        k = selector.recommend()
+        shown = selector.recommend() if k is None else k
         mean, std = selector.posterior()
         return SelectionResult(
-            recommended=self.ids[k],
-            recommended_path=self.checkpoint_dir / self.candidates[k].path,
+            recommended=None if k is None else self.ids[k],
+            recommended_path=None if k is None else self.checkpoint_dir / self.candidates[k].path,
             recommended_index=k,
-            posterior_mean=float(mean[k]),
-            posterior_std=float(std[k]),
-            probability_best=float(selector.probability_best()[k]),
+            posterior_mean=float(mean[shown]),
+            posterior_std=float(std[shown]),
+            probability_best=float(selector.probability_best()[shown]),
             num_rollouts=num_rollouts,
             stopped_early=bool(self.stopped),
             candidates=self.candidates,
@@ -639,7 +651,28 @@ class SelectionRun:
             timings=self.timings,
             selector=selector,
             report=data,
+            decision=decision,
         )
+
+    def _decide(self) -> tuple[int | None, dict[str, Any]]:
+        """The candidate the deploy rule picks (`None`: none clears `must_beat`), and why."""
+        o, selector = self.options, self.selector
+        decision: dict[str, Any] = {"rule": o.deploy, "must_beat": o.must_beat,
+                                    "confidence": o.confidence}  # fmt: skip
+        if o.deploy == "mean" and o.must_beat is None:
+            return selector.recommend(), {**decision, "qualifies": True}  # the paper's rule
+        post = selector.joint_posterior()
+        if o.must_beat is None:
+            return post.deploy(o.deploy, confidence=o.confidence), {**decision, "qualifies": True}
+        # Its own stream: the selector's is left where a resumed run expects it.
+        gen = torch.Generator().manual_seed(self.settings.seed)
+        d = post.must_beat(o.must_beat, o.confidence, rule=o.deploy, generator=gen)
+        return d.candidate, {
+            **decision,
+            "qualifies": d.qualifies,
+            "expected_regret": float(d.expected_regret),
+            "probability_above": [float(p) for p in d.probability_above],
+        }
 
 
 # ------------------------------------------------------------------ main entry
@@ -871,3 +904,8 @@ def _finite_or_max(x: torch.Tensor) -> torch.Tensor:
     finite = torch.isfinite(x)
     top = x[finite].max() if finite.any() else torch.zeros((), dtype=x.dtype)
     return torch.where(finite, x, top)
+
+
+def _custom_rule(options: RunOptions) -> bool:
+    """Whether the run decides by another rule than the posterior mean's arg-max."""
+    return options.deploy != "mean" or options.must_beat is not None

@@ -29,6 +29,7 @@ Examples:
 from __future__ import annotations
 
 import json
+import math
 import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
@@ -37,6 +38,7 @@ from typing import Any, Literal
 
 __all__ = [
     "BACKENDS",
+    "DEPLOY_RULES",
     "OPE_SOURCES",
     "TRUST_FEATURES",
     "RunOptions",
@@ -50,6 +52,8 @@ BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
 TrustFeature = Literal["excess", "action", "disagreement"]
 TRUST_FEATURES: tuple[str, ...] = ("excess", "action", "disagreement")
 OPE_SOURCES: tuple[str, ...] = ("fqe", "model")
+DeployRule = Literal["mean", "lcb"]
+DEPLOY_RULES: tuple[str, ...] = ("mean", "lcb")
 
 
 class SettingError(ValueError):
@@ -275,6 +279,12 @@ class RunOptions:
         stop_when_confident: stop once the recommended candidate's posterior
             probability of being the best reaches this value, in `(0, 1]`.
         progress: show progress bars (rich, on stderr).
+        deploy: the deploy rule: `"mean"` (the arg-max of the posterior mean, the paper's)
+            or `"lcb"` (the highest lower confidence bound at `confidence`, a cautious deploy).
+        must_beat: a bar to clear: only a candidate whose posterior `P(value > must_beat)`
+            is at least `confidence` is recommended; when none is, the run says so (the
+            CLI's gate exits with its own code). `None`: no bar.
+        confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
     """
 
     budget: int
@@ -283,6 +293,9 @@ class RunOptions:
     backend_options: Mapping[str, Any] | None = None
     stop_when_confident: float | None = None
     progress: bool = True
+    deploy: DeployRule = "mean"
+    must_beat: float | None = None
+    confidence: float = 0.95
 
     def __post_init__(self) -> None:
         _positive_int("budget", self.budget, zero=True)
@@ -297,6 +310,20 @@ class RunOptions:
         if self.backend not in BACKENDS:
             raise SettingError(
                 "backend", f"Expected `backend` to be one of {BACKENDS}, got {self.backend!r}."
+            )
+        if self.deploy not in DEPLOY_RULES:
+            raise SettingError(
+                "deploy", f"Expected `deploy` to be one of {DEPLOY_RULES}, got {self.deploy!r}."
+            )
+        if self.must_beat is not None and not (
+            isinstance(self.must_beat, (int, float)) and math.isfinite(self.must_beat)
+        ):
+            raise SettingError(
+                "must_beat", f"Expected `must_beat` to be a finite number, got {self.must_beat!r}."
+            )
+        if not (isinstance(self.confidence, (int, float)) and 0.0 < self.confidence < 1.0):
+            raise SettingError(
+                "confidence", f"Expected `confidence` in (0, 1), got {self.confidence!r}."
             )
         if self.backend_options and self.backend != "ray":
             raise SettingError(
