@@ -645,6 +645,11 @@ def select(
         trust_pickles=trust_pickles,
         follow_symlinks=follow_symlinks,
     )
+    _say_result(result, top, fail_below, must_beat, confidence)
+
+
+def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
+    """The summary (stderr), the recommended path (stdout), then the gates' exit codes."""
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
     _print_table(result.report_path, top)
