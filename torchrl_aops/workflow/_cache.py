@@ -20,6 +20,7 @@ import torch
 from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 from .rundir import RunDir
+from .settings import plain_settings
 
 
 def _dataset_tag(dataset: Any) -> str:
@@ -103,13 +104,7 @@ def compute_fqe(
     }
     key = _key({"gamma": gamma, "seed": seed, "fqe": settings, "data": tag})
     cache: dict[str, Any] = {}
-    stored = _read_cache(path, lambda p: json.loads(p.read_text()))
-    if stored is not None and stored.get("key") == key and isinstance(stored.get("values"), dict):
-        cache = {
-            c: v
-            for c, v in stored["values"].items()
-            if isinstance(v, dict) and {"value", "stderr"} <= set(v)
-        }
+    cache.update(_read_values(path, key, {"value", "stderr"}))
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
         chosen = [policies[i] for i in todo]
@@ -120,8 +115,7 @@ def compute_fqe(
                 "stderr": float(result.stderr[j]),
                 "message": result.messages[j],
             }
-        payload = {"key": key, "gamma": gamma, "values": cache}
-        atomic_write_bytes(path, (json.dumps(payload, indent=1) + "\n").encode())
+        _write_values(path, key, gamma, cache)
     values = torch.tensor([cache[c]["value"] for c in ids], dtype=torch.float64)
     stderrs = torch.tensor([cache[c]["stderr"] for c in ids], dtype=torch.float64)
     return values, stderrs
@@ -257,14 +251,9 @@ def compute_model_based(
     config = ModelBasedConfig(**{"progress": progress, **kwargs, "gamma": gamma, "seed": seed})
     path = RunDir(out_dir).model_file
     tag = data_id if data_id is not None else _dataset_tag(dataset)
-    key = _key({"gamma": gamma, "seed": seed, "model": _plain_settings(kwargs), "data": tag})
+    key = _key({"gamma": gamma, "seed": seed, "model": plain_settings(kwargs), "data": tag})
     cache: dict[str, Any] = {}
-    stored = _read_cache(path, lambda p: json.loads(p.read_text()))
-    if stored is not None and stored.get("key") == key and isinstance(stored.get("values"), dict):
-        wanted = {"value", "stderr", "disagreement"}
-        cache = {
-            c: v for c, v in stored["values"].items() if isinstance(v, dict) and wanted <= set(v)
-        }
+    cache.update(_read_values(path, key, {"value", "stderr", "disagreement"}))
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
         result = ModelBasedOPE([policies[i] for i in todo], config).fit(
@@ -277,8 +266,7 @@ def compute_model_based(
                 "disagreement": _json_float(result.disagreement[j]),
                 "message": result.messages[j],
             }
-        payload = {"key": key, "gamma": gamma, "values": cache}
-        atomic_write_bytes(path, (json.dumps(payload, indent=1) + "\n").encode())
+        _write_values(path, key, gamma, cache)
 
     def column(name: str) -> torch.Tensor:
         return torch.tensor(
@@ -294,5 +282,14 @@ def _json_float(x: Any) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _plain_settings(kwargs: Mapping[str, Any]) -> dict[str, Any]:
-    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(kwargs.items())}
+def _read_values(path: Path, key: str, wanted: set[str]) -> dict[str, Any]:
+    """The per-candidate entries of a values cache (FQE's, the model's) under `key`, or none."""
+    stored = _read_cache(path, lambda p: json.loads(p.read_text()))
+    if stored is None or stored.get("key") != key or not isinstance(stored.get("values"), dict):
+        return {}
+    return {c: v for c, v in stored["values"].items() if isinstance(v, dict) and wanted <= set(v)}
+
+
+def _write_values(path: Path, key: str, gamma: float, values: Mapping[str, Any]) -> None:
+    payload = {"key": key, "gamma": gamma, "values": dict(values)}
+    atomic_write_bytes(path, (json.dumps(payload, indent=1) + "\n").encode())

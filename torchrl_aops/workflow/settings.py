@@ -74,7 +74,7 @@ def _positive_int(name: str, value: Any, *, zero: bool = False, none: bool = Fal
         raise SettingError(name, f"Expected `{name}` to be {what}{suffix}, got {value!r}.")
 
 
-def _plain(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
+def plain_settings(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
     """A JSON-compatible copy of keyword arguments, keys sorted, tuples as lists."""
     return {
         k: (list(v) if isinstance(v, tuple) else v) for k, v in sorted(dict(mapping or {}).items())
@@ -224,11 +224,11 @@ class RunSettings:
             "selector_kwargs": dict(self.selector),
             "max_steps": self.max_steps,
             "dataset_id": dataset_id,
-            "fqe_kwargs": _plain(self.fqe),
+            "fqe_kwargs": plain_settings(self.fqe),
             # Recorded only where they are read, so runs of before them resume unchanged.
             **({"trust_feature": self.trust_feature} if self.uses_support else {}),
             **({"ope": list(self.ope)} if self.ope != ("fqe",) else {}),
-            **({"model_kwargs": _plain(self.model)} if "model" in self.ope else {}),
+            **({"model_kwargs": plain_settings(self.model)} if "model" in self.ope else {}),
         }
 
     def check_resume(self, recorded: Mapping[str, Any], dataset_id: str, where: Path) -> None:
