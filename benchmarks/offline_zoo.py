@@ -208,17 +208,27 @@ def uniform_curve(returns, draws, order, truth, budgets) -> list[float]:
 
 
 def aops_curve(dist, ope, returns, draws, truth, budgets, seed, **kw) -> list[float]:
+    return aops_curves(dist, ope, returns, draws, truth, budgets, seed, **kw)["mean"]
+
+
+def aops_curves(
+    dist, ope, returns, draws, truth, budgets, seed, rules=("mean",), **kw
+) -> dict[str, list[float]]:
+    """A-OPS's normalised regret at each budget for each deploy rule, on the same episodes."""
     sel = ActivePolicySelector(dist, ope=ope, seed=seed, **kw)
     used = np.zeros(len(truth), dtype=int)
     gap = truth.max() - truth.min()
-    out, n = [], 0
+    out: dict[str, list[float]] = {r: [] for r in rules}
+    n = 0
     for b in budgets:
         while n < b:
             k = sel.suggest()
             sel.observe(k, float(returns[k, draws[k, used[k]]]))
             used[k] += 1
             n += 1
-        out.append(float((truth.max() - truth[sel.recommend()]) / gap))
+        post = sel.joint_posterior()
+        for r in rules:
+            out[r].append(float((truth.max() - truth[post.deploy(r)]) / gap))
     return out
 
 
@@ -272,6 +282,13 @@ def main(argv=None):
         help="the offline-trained zoo (--variant), or the TD3 snapshot zoo (quality only: it "
         "stores no per-episode returns to replay)",
     )
+    p.add_argument(
+        "--deploy",
+        default="mean",
+        help="comma-separated deploy rules of every A-OPS row, read off the same posterior: "
+        "'mean' (the paper's), 'lcb' (the highest 95%% lower bound); 'lcb' adds rows "
+        "'A-OPS (<trust>), deploy lcb'",
+    )
     p.add_argument("--fast", action="store_true", help="the tiny zoo (a smoke test)")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument(
@@ -280,6 +297,11 @@ def main(argv=None):
         help="also the bound: A-OPS told which candidates' OPE is wrong (support = |FQE - true|)",
     )
     args = p.parse_args(argv)
+    rules = tuple(
+        dict.fromkeys(["mean", *(r.strip() for r in args.deploy.split(",") if r.strip())])
+    )
+    if set(rules) - {"mean", "lcb"}:
+        raise SystemExit(f"--deploy: expected rules from ('mean', 'lcb'), got {args.deploy!r}.")
     sources = [x.strip() for x in args.ope.split(",") if x.strip()]
     if not sources or set(sources) - set(OPE_SOURCES) or len(set(sources)) < len(sources):
         raise SystemExit(f"--ope: expected distinct names from {OPE_SOURCES}, got {args.ope!r}.")
@@ -380,6 +402,7 @@ def main(argv=None):
         methods["A-OPS (oracle support)"] = {"ope_trust": "support", "oracle": True}
     alone = {f"OPE alone ({n})": hardness(truth, ope_by[n])["fqe_regret"] for n in sources}
     curves = {**{m: [] for m in alone}, "uniform": [], **{m: [] for m in methods}}
+    curves.update({f"{m}, deploy {r}": [] for m in methods for r in rules if r != "mean"})
     ope_sel = np.stack([ope_by[n] for n in sources]) if len(sources) > 1 else ope
     stderr_sel = np.stack([inputs[f"{n}_stderr"] for n in sources]) if len(sources) > 1 else None
     t0 = time.time()
@@ -401,9 +424,11 @@ def main(argv=None):
                 kw["ope_stderr"] = (
                     inputs[f"{sources[0]}_stderr"] if stderr_sel is None else stderr_sel
                 )
-            curves[m].append(
-                aops_curve(inputs["distances"], ope_sel, returns, draws, truth, budgets, seed, **kw)
+            by_rule = aops_curves(
+                inputs["distances"], ope_sel, returns, draws, truth, budgets, seed, rules, **kw
             )
+            for r, c in by_rule.items():
+                curves[m if r == "mean" else f"{m}, deploy {r}"].append(c)
         print(f"  {e + 1}/{args.experiments} experiments, {time.time() - t0:.0f}s", flush=True)
     bound = {}
     if args.bound:

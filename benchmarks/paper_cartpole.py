@@ -72,8 +72,25 @@ METHODS = {
 
 
 def run_method(
-    model, acquisition, use_ope, dist, ope, returns, draws, true_mean, steps, seed, **kw
+    model,
+    acquisition,
+    use_ope,
+    dist,
+    ope,
+    returns,
+    draws,
+    true_mean,
+    steps,
+    seed,
+    *,
+    rules=None,
+    **kw,
 ):
+    """Replay one method; the regret of the posterior mean's arg-max after each step.
+
+    `rules`: an optional `{deploy rule: list}` (`"lcb"`, ...) that gets the regret of
+    that rule's pick (:meth:`PolicyPosterior.deploy`) after each step, on the same episodes.
+    """  # fmt: skip
     if not use_ope or model != "gp":
         kw = {k: v for k, v in kw.items() if k != "ope_trust"}
     sel = ActivePolicySelector(
@@ -91,6 +108,10 @@ def run_method(
         k = sel.suggest()
         times.append(time.perf_counter() - t0)
         regrets.append(best - true_mean[sel.recommend()])
+        if rules:
+            post = sel.joint_posterior()
+            for rule, out in rules.items():
+                out.append(best - true_mean[post.deploy(rule)])
     return regrets, times
 
 
@@ -265,6 +286,13 @@ def main(argv=None):
         help="also replay the authors' released A-OPS recipe on the same experiments "
         "(benchmarks/reference_aops.py; about 7.5 min per 100 experiments of 50 policies)",
     )
+    p.add_argument(
+        "--deploy",
+        default="mean",
+        help="comma-separated deploy rules read off A-OPS's posterior on the same episodes: "
+        "'mean' (the paper's) and 'lcb' (the highest 95%% lower bound); each rule but 'mean' "
+        "adds a row 'A-OPS, deploy <rule>'",
+    )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--no-plot", action="store_true")
     p.add_argument(
@@ -312,8 +340,12 @@ def main(argv=None):
     ex = experiments(data, args.num_policies, args.seed_offset, args.experiments, args.steps)
     if args.workers:
         return async_main(args, ex, kw, gap)
+    rules = [r.strip() for r in args.deploy.split(",") if r.strip() and r.strip() != "mean"]
+    if set(rules) - {"lcb"}:
+        p.error(f"--deploy: expected rules from ('mean', 'lcb'), got {args.deploy!r}")
     curves = {m: [] for m in methods}
     curves["OPE alone"] = []
+    curves.update({f"A-OPS, deploy {r}": [] for r in rules if AOPS in methods})
     step_times = {m: [] for m in methods}
     t_start = time.time()
     for i in range(args.experiments):
@@ -324,6 +356,7 @@ def main(argv=None):
         )
         for m in methods:
             model, acquisition, use_ope = METHODS[m]
+            extra = {r: [] for r in rules} if m == AOPS else None
             reg, times = run_method(
                 model,
                 acquisition,
@@ -335,9 +368,12 @@ def main(argv=None):
                 true_mean,
                 args.steps,
                 seed,
+                rules=extra,
                 **kw,
             )
             curves[m].append(reg)
+            for r, c in (extra or {}).items():
+                curves[f"A-OPS, deploy {r}"].append(c)
             step_times[m].extend(times)
         if (i + 1) % max(1, args.experiments // 10) == 0:
             print(
@@ -368,7 +404,9 @@ def main(argv=None):
                 f"{'  reference (TF code)':24s}"
                 + "".join(f"{ref[BUDGETS.index(b)]:14.2f}" for b in budgets)
             )
-    paired = paired_against_best_other(curves, budgets)
+    paired = paired_against_best_other(  # the other deploy rules are A-OPS itself, not rivals
+        {m: c for m, c in curves.items() if not m.startswith("A-OPS, deploy")}, budgets
+    )
     released = []
     if args.released and AOPS in curves:
         released = released_rows(args, curves[AOPS], budgets, summary)

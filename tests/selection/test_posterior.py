@@ -205,3 +205,29 @@ def test_must_beat_picks_among_those_that_qualify_or_none():
 def test_must_beat_refuses_bad_arguments(kwargs, error, match):
     with pytest.raises(error, match=match):
         _independent([0.0], [1.0]).must_beat(**kwargs)
+
+
+def test_stop_reason_reads_the_deploy_rule_and_the_bar():
+    # Policy 1 is clearly best but noisy; policy 0 is known exactly and second.
+    post = PolicyPosterior(
+        torch.tensor([1.0, 3.0, -5.0], dtype=torch.float64),
+        torch.diag(torch.tensor([1e-6, 4.0, 1e-6], dtype=torch.float64)),
+    )
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    # The mean rule deploys 1, which is best with P ~ Phi(1) ~ 0.84.
+    assert post.stop_reason(0.8, generator=gen()) == "confident"
+    assert post.stop_reason(0.9, generator=gen()) is None
+    # The cautious rule deploys 0 (its lower bound 1 beats 3 - 1.64 * 2), best with P ~ 0.16.
+    assert post.deploy("lcb") == 0
+    assert post.stop_reason(0.5, rule="lcb", generator=gen()) is None
+    assert post.stop_reason(0.1, rule="lcb", generator=gen()) == "confident"
+    # A bar only 1 may clear, not yet with 0.95 (P(mu_1 > 2) ~ 0.69): go on ...
+    assert post.stop_reason(0.5, must_beat=2.0, generator=gen()) is None
+    # ... a bar nobody can clear (P(mu_1 > 12) ~ 3e-6): stop, none qualifies ...
+    assert post.stop_reason(0.99, must_beat=12.0, generator=gen()) == "none_qualifies"
+    # ... a bar 0 and 1 clear: the mean rule picks 1 among them, P(best) 0.84.
+    assert post.stop_reason(0.8, must_beat=-4.0, confidence=0.6, generator=gen()) == "confident"
+    with pytest.raises(ValueError, match=r"`threshold` in \(0, 1\], got 0.0"):
+        post.stop_reason(0.0)
+    with pytest.raises(ValueError, match="`rule` in"):
+        post.stop_reason(0.5, rule="max")

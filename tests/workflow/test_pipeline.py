@@ -315,3 +315,14 @@ def test_fqe_and_the_model_based_estimate_are_two_sources_of_the_run(inputs, tmp
                     budget=2, selector_kwargs=trust, trust_feature="disagreement")  # fmt: skip
     assert alone.selector.observations.num_sources == 1
     assert alone.selector.state_dict()["trust"]["kind"] == "support"
+
+
+def test_stop_when_confident_that_none_qualifies(inputs, tmp_path):
+    # Returns here are at most ~10 (gamma 0.9): with a bar of 1e6 every candidate is below it
+    # for sure after one return, so the run stops instead of spending the budget.
+    out = tmp_path / "out"
+    result = _select(inputs, out, budget=20, stop_when_confident=0.9, must_beat=1e6, confidence=0.9)
+    assert result.recommended is None and result.decision["qualifies"] is False
+    assert result.stop_reason == "none_qualifies" and result.num_rollouts < 20
+    meta = json.loads((out / "report.json").read_text())["metadata"]
+    assert meta["stop_reason"] == "none_qualifies" and meta["stopped_early"] is True

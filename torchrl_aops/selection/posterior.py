@@ -251,3 +251,48 @@ class PolicyPosterior:
             probability_above=above,
             expected_regret=float((best - chosen).mean()),
         )
+
+    def stop_reason(
+        self,
+        threshold: float,
+        *,
+        rule: DeployRule = "mean",
+        must_beat: float | None = None,
+        confidence: float = 0.95,
+        num_samples: int = 4096,
+        generator: torch.Generator | None = None,
+    ) -> str | None:
+        """Why rolling out may stop now, by the deploy rule, or `None` to go on.
+
+        - `"confident"`: the candidate `rule` deploys (among those that clear
+          `must_beat`, when given) is the best with probability >= `threshold`;
+        - `"none_qualifies"` (only with `must_beat`): no candidate clears the bar and
+          each is below it with probability >= `threshold`, so no episode is likely
+          to change the answer "deploy none".
+
+        A candidate clears the bar when `P(value > must_beat) >= confidence`
+        (:meth:`must_beat`); while some might but none does yet, the run goes on.
+
+        Examples:
+            >>> var = torch.tensor([0.01, 0.01])
+            >>> post = PolicyPosterior(torch.tensor([0.0, 5.0]), torch.diag(var))
+            >>> post.stop_reason(0.9), post.stop_reason(0.9, must_beat=9.0)
+            ('confident', 'none_qualifies')
+            >>> post.stop_reason(0.9, must_beat=5.0) is None  # P(above) 0.5: not yet known
+            True
+        """
+        threshold = float(threshold)
+        if not 0.0 < threshold <= 1.0:
+            raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
+        rule, confidence = _rule(rule), _confidence(confidence)
+        score = self.mean if rule == "mean" else self.lower_bound(confidence)
+        if must_beat is not None:
+            above = self.probability_above(must_beat)
+            qualified = above >= confidence
+            if not bool(qualified.any()):
+                return "none_qualifies" if float(above.max()) <= 1.0 - threshold else None
+            score = torch.where(qualified, score, torch.full_like(score, -math.inf))
+        pick = int(score.argmax())
+        if float(self.probability_best(num_samples, generator)[pick]) >= threshold:
+            return "confident"
+        return None

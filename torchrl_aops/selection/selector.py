@@ -609,6 +609,28 @@ class ActivePolicySelector:
         num_samples = _checks.integer(num_samples, "num_samples", lo=1)
         return self._current_posterior().probability_best(num_samples, self._sample_generator())
 
+    def stop_reason(
+        self,
+        threshold: float,
+        *,
+        rule: str = "mean",
+        must_beat: float | None = None,
+        confidence: float = 0.95,
+        num_samples: int = 4096,
+    ) -> str | None:
+        """Why rolling out may stop now under a deploy rule (`"confident"`,
+        `"none_qualifies"`), or `None`: :meth:`PolicyPosterior.stop_reason`, with the
+        selector's own sample stream (so :meth:`probability_best` agrees with it)."""
+        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
+        return self._current_posterior().stop_reason(
+            threshold,
+            rule=rule,  # type: ignore[arg-type]
+            must_beat=must_beat,
+            confidence=confidence,
+            num_samples=num_samples,
+            generator=self._sample_generator(),
+        )
+
     def expected_regret(self, num_samples: int = 4096) -> float:
         """Posterior expected simple regret of the current recommendation.
 

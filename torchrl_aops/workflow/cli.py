@@ -459,7 +459,8 @@ Resume = typer.Option(False, "--resume", help="Continue the run recorded in --ou
 StopWhenConfident = typer.Option(
     RunOptions.stop_when_confident,
     "--stop-when-confident",
-    help="Stop once P(recommended is best) reaches this probability.",
+    help="Stop once P(best) of the candidate --deploy picks reaches this probability "
+    "(with --must-beat: also once every candidate is below the bar with it).",
 )
 FailBelow = typer.Option(
     None,
@@ -648,6 +649,12 @@ def select(
     _say_result(result, top, fail_below, must_beat, confidence)
 
 
+def _stopped(reason: str | None) -> str:
+    return {None: "", "none_qualifies": " (stopped: none can qualify)"}.get(
+        reason, f" (stopped: {reason})"
+    )
+
+
 def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
     """The summary (stderr), the recommended path (stdout), then the gates' exit codes."""
     for line in result.skipped:
@@ -656,7 +663,7 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
     typer.echo(
         f"recommended {result.recommended} (posterior mean {result.posterior_mean:.4g} "
         f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
-        f"{result.num_rollouts} rollouts{' (stopped: confident)' if result.stopped_early else ''}; "
+        f"{result.num_rollouts} rollouts{_stopped(result.stop_reason)}; "
         f"report: {result.report_path}",
         err=True,
     )

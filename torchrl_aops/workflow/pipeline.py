@@ -85,6 +85,9 @@ class SelectionResult:
         probability_best: posterior probability that it is the best candidate.
         num_rollouts: returns in the log (at most `budget`).
         stopped_early: whether `stop_when_confident` ended the loop.
+        stop_reason: why it ended early: `"confident"` (the deploy rule's candidate is the
+            best with that probability) or `"none_qualifies"` (with `must_beat`: every
+            candidate is below the bar with that probability); `None` when it did not.
         candidates: the candidates, in selector order.
         skipped: `"path: reason"` of each checkpoint that could not be used.
         report_path: the written `report.json`.
@@ -114,6 +117,7 @@ class SelectionResult:
     selector: ActivePolicySelector | None = field(default=None, repr=False)
     report: dict[str, Any] = field(default_factory=dict, repr=False)
     decision: dict[str, Any] = field(default_factory=dict)
+    stop_reason: str | None = None
 
 
 # --------------------------------------------------------------------- inputs
@@ -268,6 +272,7 @@ class SelectionRun:
         self.policies: list[torch.nn.Module] = []
         self.selector: ActivePolicySelector | None = None
         self.stopped = False
+        self.stop_reason: str | None = None  # "confident" / "none_qualifies" once stopped
         self._say = _say if self.options.progress else (lambda _msg: None)
         self._t0 = time.perf_counter()
         self._store: SelectionStore | None = None
@@ -513,9 +518,8 @@ class SelectionRun:
             self.store.update_config(budget=options.budget)
             self.options = options
         opts, t = self.options, time.perf_counter()
-        self.stopped = (
-            _confident(self.selector, opts.stop_when_confident) if len(self.store) else False
-        )
+        self.stop_reason = _stop_reason(self.selector, opts) if len(self.store) else None
+        self.stopped = self.stop_reason is not None
         self._reissue, self._held = _pending_slots(self.store, self.ids, self.settings.seed)
         if self._held:  # said even without progress: the run does less than its budget
             _say(
@@ -594,7 +598,8 @@ class SelectionRun:
         if self.recorder is not None:
             _record_posterior(self.recorder, selector, len(store))
         self._advance(f"rollouts (best: {selector.recommend()})")
-        self.stopped = _confident(selector, self.options.stop_when_confident)
+        self.stop_reason = _stop_reason(selector, self.options)
+        self.stopped = self.stop_reason is not None
 
     # ----------------------------------------------------------------- finish
 
@@ -619,6 +624,7 @@ class SelectionRun:
             metadata={
                 "budget": o.budget,
                 "stopped_early": self.stopped,
+                "stop_reason": self.stop_reason,
                 "skipped": list(self.skipped),
                 "checkpoint_dir": str(self.checkpoint_dir),
                 "stop_when_confident": o.stop_when_confident,
@@ -645,6 +651,7 @@ class SelectionRun:
             probability_best=float(selector.probability_best()[shown]),
             num_rollouts=num_rollouts,
             stopped_early=bool(self.stopped),
+            stop_reason=self.stop_reason,
             candidates=self.candidates,
             skipped=self.skipped,
             report_path=report_path,
@@ -706,6 +713,9 @@ def select_checkpoints(
     trust_feature: str = RunSettings.trust_feature,
     ope: Sequence[str] = RunSettings.ope,
     model_kwargs: Mapping[str, Any] | None = None,
+    deploy: str = RunOptions.deploy,
+    must_beat: float | None = RunOptions.must_beat,
+    confidence: float = RunOptions.confidence,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -715,7 +725,8 @@ def select_checkpoints(
     `("fqe",)`, `("model",)` or both), `model_kwargs` (the model-based estimate's
     settings); they must match on resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
-    `stop_when_confident`, `progress`; they may change). A run that recorded no return
+    `stop_when_confident`, `progress`, `deploy`, `must_beat`, `confidence`; they may
+    change). A run that recorded no return
     yet is started again in place, with or without `resume`.
 
     Returns:
@@ -746,6 +757,9 @@ def select_checkpoints(
         backend_options=backend_options,
         stop_when_confident=stop_when_confident,
         progress=progress,
+        deploy=deploy,  # type: ignore[arg-type]
+        must_beat=must_beat,
+        confidence=confidence,
     )
     with SelectionRun(
         checkpoint_dir,
@@ -888,10 +902,16 @@ def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelecto
     )
 
 
-def _confident(selector: ActivePolicySelector, threshold: float | None) -> bool:
-    if threshold is None:
-        return False
-    return float(selector.probability_best()[selector.recommend()]) >= float(threshold)
+def _stop_reason(selector: ActivePolicySelector, options: RunOptions) -> str | None:
+    """Why the run may stop (`--stop-when-confident`, read by the deploy rule), or `None`."""
+    if options.stop_when_confident is None:
+        return None
+    return selector.stop_reason(
+        options.stop_when_confident,
+        rule=options.deploy,
+        must_beat=options.must_beat,
+        confidence=options.confidence,
+    )
 
 
 def _optional(x: torch.Tensor) -> float | None:

@@ -276,8 +276,10 @@ class RunOptions:
             process), `"process"` (`torchrl.collectors.Evaluator` child processes) or
             `"ray"` (Ray actors, the `ray` extra).
         backend_options: options of the `"ray"` backend (`address`, `episode_timeout`, ...).
-        stop_when_confident: stop once the recommended candidate's posterior
-            probability of being the best reaches this value, in `(0, 1]`.
+        stop_when_confident: stop once the candidate the deploy rule picks (`deploy`,
+            among those that clear `must_beat`) is the best with this posterior
+            probability, in `(0, 1]`; with `must_beat`, also once every candidate is
+            below the bar with this probability (none can qualify).
         progress: show progress bars (rich, on stderr).
         deploy: the deploy rule: `"mean"` (the arg-max of the posterior mean, the paper's)
             or `"lcb"` (the highest lower confidence bound at `confidence`, a cautious deploy).
