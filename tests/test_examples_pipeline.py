@@ -79,12 +79,18 @@ def test_ci_evaluate_gate_passes_then_fails(trained, tmp_path):
         FQE_STEPS="200",
         NUM_STATES="100",
     )
-    ok = _run(["bash", script], tmp_path, **gate, FAIL_BELOW="0")
+    summary = tmp_path / "step_summary.md"  # what GitHub Actions shows on the job's page
+    ok = _run(["bash", script], tmp_path, **gate, FAIL_BELOW="0", GITHUB_STEP_SUMMARY=str(summary))
     assert ok.returncode == 0, ok.stderr[-3000:]
     recommended = Path(ok.stdout.strip().splitlines()[-1])
     assert recommended.parent == (run_dir / "checkpoints").resolve() and recommended.is_dir()
     assert "evaluate.sh: PASS" in ok.stderr
     assert (tmp_path / "gate" / "report.json").is_file()
+    assert summary.read_text().startswith(f"### torchrl-aops: deploy `{recommended.name}@")
+    # No checkpoint beats a bar of 1e9: the gate's own exit code (4), said as such.
+    none = _run(["bash", script], tmp_path, **gate, MUST_BEAT="1e9", CONFIDENCE="0.9")
+    assert none.returncode == 4, none.stderr[-3000:]
+    assert "evaluate.sh: FAIL, no checkpoint beats 1e9 with probability 0.9" in none.stderr
     # Same OUT: the run resumes (no new episodes) and the gate now fails with exit code 1.
     bad = _run(["bash", script], tmp_path, **gate, FAIL_BELOW="1e9")
     assert bad.returncode == 1, bad.stderr[-3000:]

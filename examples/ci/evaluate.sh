@@ -1,18 +1,22 @@
 #!/usr/bin/env bash
 # CI gate: pick the checkpoint to deploy with `torchrl-aops select` and fail the
-# job when its posterior mean return is below FAIL_BELOW.
+# job when its posterior mean return is below FAIL_BELOW, or, with MUST_BEAT set,
+# when no checkpoint beats MUST_BEAT with probability CONFIDENCE (default 0.95).
 #
 # Usage (from the repository root, after `python examples/select_after_training.py`):
 #   bash examples/ci/evaluate.sh
 #   FAIL_BELOW=80 BUDGET=20 bash examples/ci/evaluate.sh
+#   MUST_BEAT=60 CONFIDENCE=0.9 DEPLOY=lcb bash examples/ci/evaluate.sh
 #   CHECKPOINT_DIR=ckpts DATASET=data POLICY_FACTORY=my_pkg.policies:make_policy \
 #       ENV_NAME=gymnasium:CartPole-v1 bash examples/ci/evaluate.sh
 #
 # Exit code: that of `torchrl-aops select`: 0 pass, 1 below FAIL_BELOW (the gate),
-# 2 bad input (arguments, files, env), 3 internal error (a bug), 127 command not
-# found (activate the project's virtual environment: `source .venv/bin/activate`).
+# 2 bad input (arguments, files, env), 3 internal error (a bug), 4 none qualifies
+# (MUST_BEAT), 127 command not found (activate the project's virtual environment:
+# `source .venv/bin/activate`).
 # The recommended checkpoint's path is printed on stdout; OUT holds
-# report.json and report.png. A rerun with the same OUT resumes the recorded
+# report.json and report.png. On GitHub Actions (GITHUB_STEP_SUMMARY set) `select`
+# appends the decision and the top candidates as markdown to the job's summary page. A rerun with the same OUT resumes the recorded
 # run (and adds new checkpoints as candidates); delete OUT to start over.
 set -uo pipefail
 
@@ -29,6 +33,9 @@ GAMMA="${GAMMA:-0.99}"
 MAX_STEPS="${MAX_STEPS:-200}"
 NUM_STATES="${NUM_STATES:-300}"
 FQE_STEPS="${FQE_STEPS:-600}"
+DEPLOY="${DEPLOY:-mean}"             # mean (the paper's) or lcb (a cautious pick)
+MUST_BEAT="${MUST_BEAT:-}"           # empty: no bar
+CONFIDENCE="${CONFIDENCE:-0.95}"
 TORCHRL_AOPS="${TORCHRL_AOPS:-torchrl-aops}"
 
 # The policy factory must be importable: put examples/ on the path.
@@ -38,6 +45,10 @@ export OMP_NUM_THREADS="${OMP_NUM_THREADS:-1}" OPENBLAS_NUM_THREADS="${OPENBLAS_
 resume=()
 if [[ -f "$OUT/state.db" || -f "$OUT/state.json" ]]; then
     resume=(--resume)
+fi
+bar=()
+if [[ -n "$MUST_BEAT" ]]; then
+    bar=(--must-beat "$MUST_BEAT" --confidence "$CONFIDENCE")
 fi
 
 "$TORCHRL_AOPS" select "$CHECKPOINT_DIR" \
@@ -55,14 +66,16 @@ fi
     --fqe-option "lstd_every=100" \
     --fqe-option "min_steps=$((FQE_STEPS / 3))" \
     --fail-below "$FAIL_BELOW" \
+    --deploy "$DEPLOY" \
     --no-progress \
-    "${resume[@]}"
+    "${bar[@]}" "${resume[@]}"
 status=$?
 
 case $status in
     0) echo "evaluate.sh: PASS (report: $OUT/report.json)" >&2 ;;
     1) echo "evaluate.sh: FAIL, the recommended checkpoint is below $FAIL_BELOW (report: $OUT/report.json)" >&2 ;;
     2) echo "evaluate.sh: ERROR, bad input (see the Error: line above); no gate was evaluated" >&2 ;;
+    4) echo "evaluate.sh: FAIL, no checkpoint beats $MUST_BEAT with probability $CONFIDENCE (report: $OUT/report.json)" >&2 ;;
     3) echo "evaluate.sh: ERROR, torchrl-aops crashed (rerun with TORCHRL_AOPS_DEBUG=1); no gate was evaluated" >&2 ;;
     127) echo "evaluate.sh: ERROR, $TORCHRL_AOPS not found; activate the virtual environment (source .venv/bin/activate)" >&2 ;;
     *) echo "evaluate.sh: ERROR (exit $status); no gate was evaluated" >&2 ;;

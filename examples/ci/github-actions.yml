@@ -17,6 +17,9 @@ on:
       budget:
         description: "Online evaluation episodes"
         default: "12"
+      must_beat:
+        description: "Deploy only a checkpoint that beats this value (empty: no bar)"
+        default: ""
 
 jobs:
   select-checkpoint:
@@ -28,6 +31,7 @@ jobs:
       RUN_DIR: runs/select_after_training
       FAIL_BELOW: ${{ github.event.inputs.fail_below || '50' }}
       BUDGET: ${{ github.event.inputs.budget || '12' }}
+      MUST_BEAT: ${{ github.event.inputs.must_beat || '' }}
     steps:
       - uses: actions/checkout@v4
 
@@ -45,7 +49,11 @@ jobs:
       - name: Train and write checkpoints + offline dataset
         run: python examples/select_after_training.py --run-dir "$RUN_DIR"
 
-      - name: A-OPS gate (fails the job below FAIL_BELOW)
+      # Fails the job below FAIL_BELOW (exit 1) or when no checkpoint beats MUST_BEAT
+      # (exit 4). `select` writes the decision and the top candidates to the job's summary
+      # page itself, pass or fail: GitHub sets $GITHUB_STEP_SUMMARY, and the markdown lands
+      # there (the same text as `torchrl-aops report OUT --format markdown`).
+      - name: A-OPS gate
         run: bash examples/ci/evaluate.sh
 
       - name: Upload the selection report
