@@ -57,6 +57,7 @@ nav:
       - Offline data and TorchRL datasets: datasets.md
       - MCAP logs and recordings: mcap.md
       - Operator in the loop: operators.md
+      - Deciding what to deploy: deploy.md
       - Trust model: security.md
       - Reproducibility: reproducibility.md
       - Offline-trained zoo and OPE trust: offline_zoo.md
