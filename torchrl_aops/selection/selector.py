@@ -18,6 +18,7 @@ from . import acquisition as acq
 from .config import CUSTOM_KERNEL, SelectorConfig, make_acquisition, make_model
 from .config import ModelName as ModelName  # its 0.1 home
 from .distances import action_distances, as_distance_matrix
+from .influence import ObservationInfluence
 from .models.base import PolicyModel
 from .models.gp import GPPriors
 from .models.trust import TrustPriors
@@ -511,6 +512,32 @@ class ActivePolicySelector:
     def joint_posterior(self) -> PolicyPosterior:
         """The joint posterior (mean and `(K, K)` covariance)."""
         return self._current_posterior()
+
+    def observation_influence(self) -> ObservationInfluence:
+        """Which observations each posterior mean leaned on: returns, others' returns, OPE.
+
+        The weight of each kind of observation in each policy's posterior mean,
+        from the fitted model (:mod:`torchrl_aops.selection.influence`);
+        `.leaned_on(names)` gives them as shares per policy.
+
+        Raises:
+            TypeError: the model has no `observation_influence` (a custom model).
+
+        Examples:
+            >>> sel = ActivePolicySelector([[0.0, 1.0], [1.0, 0.0]], ope=[1.0, 2.0],
+            ...                            model="independent")
+            >>> sel.observe(0, 1.5)
+            >>> sel.observation_influence().leaned_on(["fqe"])[0]
+            {'returns': 0.5, 'other_returns': 0.0, 'fqe': 0.5}
+        """
+        influence = getattr(self._model, "observation_influence", None)
+        if influence is None:
+            raise TypeError(
+                f"Expected a model with `observation_influence(obs)`, got "
+                f"{type(self._model).__name__}; the GP and the independent model have one."
+            )
+        self._refit()
+        return influence(self._obs)
 
     def recommend(self) -> int:
         """The policy to deploy: the arg-max of the posterior mean."""

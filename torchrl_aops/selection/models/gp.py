@@ -42,6 +42,7 @@ from gpytorch.priors import NormalPrior
 from scipy.optimize import minimize
 
 from ..distances import as_distance_matrix
+from ..influence import ObservationInfluence, observation_influence
 from ..observations import PolicyObservations
 from ..posterior import PolicyPosterior
 from ._gp_objective import (
@@ -588,6 +589,22 @@ class PolicyGP(gpytorch.Module):
             variance=scale**2 * torch.from_numpy(var),
             covariance_fn=covariance,
         )
+
+    def observation_influence(self, obs: PolicyObservations) -> ObservationInfluence:
+        """The weight of each kind of observation in each policy's posterior mean.
+
+        Each OPE estimate and each policy's returns weigh `Σ_kj lambda` in policy
+        `k`'s mean (:mod:`torchrl_aops.selection.influence`), with `Σ` the posterior
+        covariance and `lambda` the observation's precision, the fitted OPE noise
+        (with the trust model's multipliers and the known standard errors) and the
+        return noise of :meth:`noise_variances`.
+        """
+        _, scale = self.units(obs)
+        cov = self.posterior(obs).covariance / scale**2
+        ope_var, ret_var = self.noise_variances(obs)
+        ope_prec = torch.where(torch.isnan(obs.ope), 0.0, 1.0 / ope_var)
+        ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)
+        return observation_influence(cov, ope_prec, ret_prec)
 
     # ------------------------------------------------------------------ fitting
     def _covariance_term(self, idx: np.ndarray | None = None):

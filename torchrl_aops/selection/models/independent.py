@@ -19,6 +19,7 @@ from collections.abc import Mapping
 
 import torch
 
+from ..influence import ObservationInfluence, observation_influence
 from ..observations import PolicyObservations
 from ..posterior import PolicyPosterior
 
@@ -92,6 +93,28 @@ class IndependentModel:
         var = torch.where(t > 0, sigma2 / t.clamp_min(1), torch.full_like(t, self.prior_std**2))
         mean = torch.where(t > 0, mean, torch.full_like(t, self.prior_mean))
         return PolicyPosterior(mean=mean, covariance=torch.diag(var))
+
+    def observation_influence(self, obs: PolicyObservations) -> ObservationInfluence:
+        """The weight of each kind of observation in each posterior mean.
+
+        An arm's mean is the plain average of its `t` observations: each OPE
+        estimate and each return weighs `1 / t`, and other policies weigh nothing.
+
+        Examples:
+            >>> import torch
+            >>> from torchrl_aops.selection.observations import PolicyObservations
+            >>> obs = PolicyObservations.empty(1, ope=torch.tensor([[10.0]], dtype=torch.float64))
+            >>> for r in (11.0, 12.0, 13.0):
+            ...     obs.add_return(0, r)
+            >>> IndependentModel().observation_influence(obs).leaned_on(["fqe"])
+            [{'returns': 0.75, 'other_returns': 0.0, 'fqe': 0.25}]
+        """
+        t, _, _ = self.arm_statistics(obs)
+        seen = t > 0
+        # Σ_kk = sigma2 / t and each observation's precision 1 / sigma2: weights 1 / t.
+        var = torch.where(seen, 1.0 / t.clamp_min(1), torch.zeros_like(t))
+        ope_prec = (~torch.isnan(obs.ope)).to(torch.float64)
+        return observation_influence(torch.diag(var), ope_prec, obs.count.to(torch.float64))
 
     def hyperparameters(self) -> dict[str, float]:
         return {"alpha": self.alpha, "beta": self.beta}
