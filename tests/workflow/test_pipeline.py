@@ -280,11 +280,11 @@ def test_fqe_cache_keyed_before_fqeconfig_is_still_read(tmp_path):
     (tmp_path / FQE_FILE).write_text(json.dumps(payload))
     # `None` is no policy: any FQE fit here would fail, so the values come from the cache.
     common = dict(gamma=0.9, seed=0, data_id="d")
-    values, errs = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=FAST_FQE, **common)
+    values, errs, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=FAST_FQE, **common)
     assert values.tolist() == [1.5] and errs.tolist() == [0.25]
     # A setting passed at its default value is the same setting (failed before: a refit).
     same = {**FAST_FQE, "eval_every": 100, "progress": True}
-    values, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=same, **common)
+    values, _, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=same, **common)
     assert values.tolist() == [1.5]
     with pytest.raises(ValueError, match="Expected `num_steps` to be an integer >= 1, got 0"):
         compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs={"num_steps": 0}, **common)

@@ -13,7 +13,7 @@ import os
 import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 
@@ -21,6 +21,21 @@ from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 from .rundir import RunDir
 from .settings import plain_settings
+
+
+class OPEValues(NamedTuple):
+    """One OPE source's estimates of the candidates, in the order of their ids.
+
+    Attributes:
+        value: `(K,)` float64 estimates; nan where there is none (diverged).
+        stderr: `(K,)` float64 standard errors; nan where there is none.
+        diagnostics: name -> `K` plain values (float, bool, int, or `None`: not known,
+            e.g. in an entry cached before the diagnostic was kept).
+    """
+
+    value: torch.Tensor
+    stderr: torch.Tensor
+    diagnostics: dict[str, list[Any]]
 
 
 def _dataset_tag(dataset: Any) -> str:
@@ -78,8 +93,8 @@ def compute_fqe(
     progress: bool = False,
     data_id: str | None = None,
     trust_pickles: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """FQE value and standard error of each candidate, cached in `out_dir/fqe.json`.
+) -> OPEValues:
+    """FQE value, standard error and diagnostics of each candidate, cached in `out_dir/fqe.json`.
 
     Only candidates missing from the cache (for the same dataset, `gamma`,
     `seed` and `fqe_kwargs`) are evaluated. `data_id` identifies the data in
@@ -87,7 +102,10 @@ def compute_fqe(
     `None`). An unreadable cache is rebuilt.
 
     Returns:
-        `(values, stderrs)`, `(K,)` float64 each, in the order of `ids`.
+        :class:`OPEValues` in the order of `ids` (nan where FQE diverged), with the
+        diagnostics `td_error` (root-mean-square held-out TD error, reward units),
+        `diverged`, `steps` (gradient steps run) and `stopped_early` (early stopping
+        ended it before `num_steps`).
     """
     from ..offline.fqe import FQE, FQEConfig
 
@@ -110,15 +128,18 @@ def compute_fqe(
         chosen = [policies[i] for i in todo]
         result = FQE(chosen, config).fit(_materialize(dataset, trust_pickles, chosen))
         for j, i in enumerate(todo):
+            diverged, steps = bool(result.diverged[j]), int(result.num_steps[j])
             cache[ids[i]] = {
-                "value": float(result.value[j]),
-                "stderr": float(result.stderr[j]),
+                "value": _json_float(result.value[j]),
+                "stderr": _json_float(result.stderr[j]),
+                "td_error": _json_float(result.td_error[j]),
+                "diverged": diverged,
+                "steps": steps,
+                "stopped_early": not diverged and steps < config.num_steps,
                 "message": result.messages[j],
             }
         _write_values(path, key, gamma, cache)
-    values = torch.tensor([cache[c]["value"] for c in ids], dtype=torch.float64)
-    stderrs = torch.tensor([cache[c]["stderr"] for c in ids], dtype=torch.float64)
-    return values, stderrs
+    return _columns(cache, ids)
 
 
 def fingerprint_actions(
@@ -235,15 +256,17 @@ def compute_model_based(
     progress: bool = False,
     data_id: str | None = None,
     trust_pickles: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Model-based value, standard error and disagreement of each candidate, cached.
+) -> OPEValues:
+    """Model-based value, standard error and diagnostics of each candidate, cached.
 
     Cached in the run directory's `model_based.json` like FQE's values: only candidates
     missing from the cache (for the same dataset, `gamma`, `seed` and settings) are
     evaluated, all of them in one ensemble fit.
 
     Returns:
-        `(values, stderrs, disagreements)`, `(K,)` float64 each (nan where a rollout diverged).
+        :class:`OPEValues` in the order of `ids` (nan where a rollout diverged), with
+        the diagnostics `disagreement` (the ensemble's
+        disagreement along the policy's rollouts, `None` where diverged) and `diverged`.
     """
     from ..offline.model_based import ModelBasedConfig, ModelBasedOPE
 
@@ -264,22 +287,30 @@ def compute_model_based(
                 "value": _json_float(result.value[j]),
                 "stderr": _json_float(result.stderr[j]),
                 "disagreement": _json_float(result.disagreement[j]),
+                "diverged": bool(result.diverged[j]),
                 "message": result.messages[j],
             }
         _write_values(path, key, gamma, cache)
-
-    def column(name: str) -> torch.Tensor:
-        return torch.tensor(
-            [float("nan") if cache[c][name] is None else cache[c][name] for c in ids],
-            dtype=torch.float64,
-        )
-
-    return column("value"), column("stderr"), column("disagreement")
+    return _columns(cache, ids)
 
 
 def _json_float(x: Any) -> float | None:
     v = float(x)
     return v if math.isfinite(v) else None
+
+
+def _columns(cache: Mapping[str, Any], ids: Sequence[str]) -> OPEValues:
+    """The cached values and errors of `ids` as tensors (nan for none), the rest as diagnostics."""
+
+    def column(name: str) -> torch.Tensor:
+        vals = [cache[c].get(name) for c in ids]
+        return torch.tensor(
+            [float("nan") if v is None else float(v) for v in vals], dtype=torch.float64
+        )
+
+    names = sorted({n for c in ids for n in cache[c]} - {"value", "stderr", "message"})
+    diagnostics = {n: [cache[c].get(n) for c in ids] for n in names}
+    return OPEValues(column("value"), column("stderr"), diagnostics)
 
 
 def _read_values(path: Path, key: str, wanted: set[str]) -> dict[str, Any]:

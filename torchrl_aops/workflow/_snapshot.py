@@ -155,8 +155,15 @@ def _replay(
     store.replay(selector, start=done)
 
 
-# The OPE sources a candidate record may hold, (value key, stderr key), in the selector's order.
-OPE_RECORD_KEYS = (("ope", "ope_stderr"), ("ope_model", "ope_model_stderr"))
+# The OPE sources a candidate record may hold, in the selector's order: the source's name (as
+# `--ope` spells it), its value and stderr keys, and the diagnostics the report shows, recorded
+# as `<name>_<diagnostic>` (`fqe_td_error`, ...; the values caches in `_cache.py` keep them).
+OPE_SOURCES = (
+    ("fqe", "ope", "ope_stderr", ("td_error", "diverged", "stopped_early", "steps")),
+    ("model", "ope_model", "ope_model_stderr", ("disagreement", "diverged")),
+)
+# (value key, stderr key) of each source.
+OPE_RECORD_KEYS = tuple((v, e) for _, v, e, _ in OPE_SOURCES)
 
 
 def ope_sources(records) -> list[tuple[str, str]]:

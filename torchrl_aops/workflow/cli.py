@@ -760,7 +760,7 @@ def fqe(
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
         from ._cache import compute_fqe
 
-        values, errs = compute_fqe(
+        values, errs, _ = compute_fqe(
             ids,
             policies,
             _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),

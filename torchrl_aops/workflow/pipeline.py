@@ -33,6 +33,7 @@ returns come from `observe`.
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -275,6 +276,7 @@ class SelectionRun:
         self._cache_tag = ""
         self._new_from = 0  # candidates from this index on are not in the store yet
         self._next_seed: int | None = None
+        self._diagnostics: dict[str, list[Any]] = {}  # OPE diagnostics by record key
 
     # ------------------------------------------------------------- lifecycle
 
@@ -444,7 +446,12 @@ class SelectionRun:
         self.timings["fingerprint_s"] = time.perf_counter() - t
         support = None
         if s.uses_support and s.trust_feature == "disagreement":
-            support = _finite_or_max(estimates["model_disagreement"])
+            disagreement = self._diagnostics["model_disagreement"]
+            support = _finite_or_max(
+                torch.tensor(
+                    [math.nan if v is None else v for v in disagreement], dtype=torch.float64
+                )
+            )
         elif s.uses_support:
             first = estimates["ope"] if "fqe" in s.ope else estimates["ope_model"]
             support = support_feature(
@@ -460,7 +467,11 @@ class SelectionRun:
         n_old = self._new_from
         if len(ids) > n_old:
             self.store.add_candidates(
-                {**c.to_dict(), **{key: _optional(v[j]) for key, v in estimates.items()}}
+                {
+                    **c.to_dict(),
+                    **{key: _optional(v[j]) for key, v in estimates.items()},
+                    **{key: v[j] for key, v in self._diagnostics.items()},
+                }
                 for j, c in enumerate(self.candidates)
                 if j >= n_old
             )
@@ -474,27 +485,37 @@ class SelectionRun:
         return self
 
     def _estimates(self) -> dict[str, torch.Tensor]:
-        """Each OPE source's values and errors, `(K,)` each, by the candidate record's key."""
+        """Each OPE source's values and errors, `(K,)` each, by the candidate record's key.
+
+        Their diagnostics (FQE's TD error, divergence and steps, the model's
+        disagreement) go to `self._diagnostics`, by record key (`fqe_td_error`, ...).
+        """
         ids, s = self.ids, self.settings
         common = dict(gamma=s.gamma, seed=s.seed, progress=self.options.progress,
                       data_id=self._cache_tag)  # fmt: skip
         out: dict[str, torch.Tensor] = {}
+        computed = []
         if "fqe" in s.ope:
             t = time.perf_counter()
             self._say(f"FQE of {len(ids)} candidates")
-            out["ope"], out["ope_stderr"] = compute_fqe(
+            fqe = compute_fqe(
                 ids, self.policies, self._data, self.run_dir, fqe_kwargs=s.fqe, **common
             )
+            computed.append(("fqe", "ope", fqe))
             self.timings["fqe_s"] = time.perf_counter() - t
         if "model" in s.ope:
             t = time.perf_counter()
             self._say(f"model-based OPE of {len(ids)} candidates")
-            values, errs, disagreement = compute_model_based(
+            model = compute_model_based(
                 ids, self.policies, self._data, self.run_dir, model_kwargs=s.model, **common
             )
-            out["ope_model"], out["ope_model_stderr"] = values, errs
-            out["model_disagreement"] = disagreement
+            computed.append(("model", "ope_model", model))
             self.timings["model_s"] = time.perf_counter() - t
+        self._diagnostics = {}
+        for name, key, est in computed:
+            out[key], out[f"{key}_stderr"] = est.value, est.stderr
+            for diag, values in est.diagnostics.items():
+                self._diagnostics[f"{name}_{diag}"] = values
         return out
 
     # ----------------------------------------------------------------- online

@@ -22,6 +22,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ._snapshot import OPE_SOURCES
 from .files import atomic_write_bytes, atomic_write_text
 from .rundir import RunDir
 
@@ -49,6 +50,50 @@ def _record(candidate: Any) -> dict[str, Any]:
     if hasattr(candidate, "to_dict"):
         return dict(candidate.to_dict())
     return dict(candidate)
+
+
+def _source_names(records: Sequence[Mapping[str, Any]] | None, m: int) -> list[str]:
+    """The names of the selector's `m` OPE rows: `fqe`, `model` in a run, else `ope`, `ope_0`..."""
+    if records is not None:
+        names = [n for n, v, _, _ in OPE_SOURCES if any(r.get(v) is not None for r in records)]
+        if len(names) == m:
+            return names
+    return ["ope"] if m == 1 else [f"ope_{i}" for i in range(m)]
+
+
+def _estimates(
+    info: Mapping[str, Any], sources: Sequence[str], ope: list, stderr: list | None
+) -> dict[str, dict[str, Any]]:
+    """Each OPE source's value, stderr and diagnostics for one candidate (`None`: none).
+
+    A source the run recorded but that no candidate kept an estimate of (all diverged)
+    is there too, with its diagnostics, so a candidate without OPE says why.
+    """
+    out = {
+        name: {"value": ope[m], "stderr": None if stderr is None or ope[m] is None else stderr[m]}
+        for m, name in enumerate(sources)
+    }
+    for name, value_key, _, diagnostics in OPE_SOURCES:
+        if name not in out and value_key in info:
+            out[name] = {"value": None, "stderr": None}
+        if name in out:
+            out[name].update({d: info.get(f"{name}_{d}") for d in diagnostics})
+    return out
+
+
+def _leaned_on(selector: Any, sources: Sequence[str]) -> list[dict[str, float] | None]:
+    """Per candidate, the share of its posterior mean from each kind of observation.
+
+    `None` for all with a model that cannot say (a custom model without
+    `observation_influence`), and for a candidate whose mean no observation moves.
+    """
+    model = getattr(selector, "model", None)
+    if getattr(model, "observation_influence", None) is None:
+        return [None] * selector.num_policies
+    return [
+        None if row is None else {k: float(v) for k, v in row.items()}
+        for row in selector.observation_influence().leaned_on(sources)
+    ]
 
 
 def top_candidates(data: Mapping[str, Any], top: int = 10) -> list[int]:
@@ -90,11 +135,16 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
     shown = top_candidates(data, top)
     rec = int(data["recommendation"]["index"])
     name_w = max([9] + [len(str(rows[i]["name"])) for i in shown])
+    extra = [
+        (head, [cell(rows[i], "-") for i in shown]) for head, cell in _diagnostic_columns(rows)
+    ]
+    widths = [max([len(head)] + [len(c) for c in cells]) for head, cells in extra]
     lines = [
         f"{'':2}{'candidate':<{name_w}}  {'posterior':>17}  {'P(best)':>7}  {'OPE':>9}  "
-        f"{'rollouts':>8}  {'mean return':>11}"
+        + "".join(f"{head:>{w}}  " for (head, _), w in zip(extra, widths, strict=True))
+        + f"{'rollouts':>8}  {'mean return':>11}"
     ]
-    for i in shown:
+    for n, i in enumerate(shown):
         r = rows[i]
         ope = r["ope"] if isinstance(r["ope"], (int, float)) else None
         mean_ret = r["mean_return"]
@@ -102,7 +152,8 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
             f"{'*' if i == rec else ' ':2}{str(r['name']):<{name_w}}  "
             f"{r['posterior_mean']:>9.4g} ± {r['posterior_std']:<6.3g}  "
             f"{r['probability_best']:>7.3f}  {'-' if ope is None else f'{ope:.4g}':>9}  "
-            f"{r['num_rollouts']:>8d}  {'-' if mean_ret is None else f'{mean_ret:.4g}':>11}"
+            + "".join(f"{cells[n]:>{w}}  " for (_, cells), w in zip(extra, widths, strict=True))
+            + f"{r['num_rollouts']:>8d}  {'-' if mean_ret is None else f'{mean_ret:.4g}':>11}"
         )
     rest = [rows[i] for i in range(len(rows)) if i not in set(shown)]
     if rest:
@@ -113,7 +164,61 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
             f"{sum(r['probability_best'] for r in rest):.3f} in all, rollouts "
             f"{sum(r['num_rollouts'] for r in rest)}"
         )
-    return "\n".join(lines)
+    return "\n".join(lines + _diverged_notes(rows))
+
+
+def _diagnostic(row: Mapping[str, Any], source: str, name: str) -> Any:
+    """One OPE source's diagnostic in a report row (`None` when it has none)."""
+    return ((row.get("estimates") or {}).get(source) or {}).get(name)
+
+
+def _ope_share(row: Mapping[str, Any]) -> float | None:
+    """The share of the row's posterior mean that came from OPE (`None`: no OPE in the run)."""
+    leaned = row.get("leaned_on")
+    if not leaned:
+        return None
+    shares = [v for k, v in leaned.items() if k not in ("returns", "other_returns")]
+    return float(sum(shares)) if shares else None
+
+
+def _flags(row: Mapping[str, Any]) -> str:
+    """`fqe:div` (diverged: no estimate) and `fqe:early` (early stopping) of a row's sources."""
+    out = []
+    for source, est in (row.get("estimates") or {}).items():
+        if (est or {}).get("diverged"):
+            out.append(f"{source}:div")
+        elif (est or {}).get("stopped_early"):
+            out.append(f"{source}:early")
+    return ",".join(out)
+
+
+def _cell(value: Any, fmt: str, missing: str) -> str:
+    return format(value, fmt) if isinstance(value, (int, float)) else missing
+
+
+def _diagnostic_columns(rows: Sequence[Mapping[str, Any]]) -> list[tuple[str, Any]]:
+    """The tables' diagnostic columns that some row fills: `(header, cell(row, missing))`."""
+    columns = [
+        ("TD err", lambda r, m: _cell(_diagnostic(r, "fqe", "td_error"), ".3g", m)),
+        ("disagr.", lambda r, m: _cell(_diagnostic(r, "model", "disagreement"), ".3g", m)),
+        ("OPE share", lambda r, m: _cell(_ope_share(r), ".0%", m)),
+        ("flags", lambda r, m: _flags(r) or m),
+    ]
+    return [(head, cell) for head, cell in columns if any(cell(r, None) for r in rows)]
+
+
+def _diverged_notes(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """A line per OPE source that diverged for some candidate: kept, with no estimate."""
+    notes = []
+    for source in dict.fromkeys(s for r in rows for s in r.get("estimates") or {}):
+        bad = [str(r["name"]) for r in rows if _diagnostic(r, source, "diverged")]
+        if bad:
+            names = ", ".join(bad[:3]) + (f" and {len(bad) - 3} more" if len(bad) > 3 else "")
+            notes.append(
+                f"{source} diverged for {len(bad)} candidate(s) ({names}): kept, with no "
+                f"{source} estimate ({source}:div)."
+            )
+    return notes
 
 
 def _md(text: Any) -> str:
@@ -157,22 +262,29 @@ def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
     if top <= 0:
         return "\n".join(lines) + "\n"
     shown = top_candidates(data, top)
+    extra = _diagnostic_columns(rows)
     lines += [
         "",
-        "| | candidate | posterior mean | ± std | P(best) | OPE | rollouts | mean return |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| | candidate | posterior mean | ± std | P(best) | OPE | "
+        + "".join(f"{head} | " for head, _ in extra)
+        + "rollouts | mean return |",
+        "|---|---|---:|---:|---:|---:|" + "---:|" * len(extra) + "---:|---:|",
     ]
     for i in shown:
         r = rows[i]
         lines.append(
             f"| {'**→**' if i == rec['index'] else ''} | {_md(r['name'])} | "
             f"{_num(r['posterior_mean'])} | {_num(r['posterior_std'], '.3g')} | "
-            f"{_num(r['probability_best'], '.3f')} | {_num(r['ope'])} | {r['num_rollouts']} | "
-            f"{_num(r['mean_return'])} |"
+            f"{_num(r['probability_best'], '.3f')} | {_num(r['ope'])} | "
+            + "".join(f"{_md(cell(r, '–'))} | " for _, cell in extra)
+            + f"{r['num_rollouts']} | {_num(r['mean_return'])} |"
         )
     rest = len(rows) - len(shown)
     if rest:
         lines += ["", f"… and {rest} other candidates (all in `report.json`)."]
+    notes = _diverged_notes(rows)
+    if notes:
+        lines += ["", *notes]
     return "\n".join(lines) + "\n"
 
 
@@ -211,9 +323,12 @@ def report_data(
     for k, v in selector.history:
         returns[k].append(float(v))
     rec = selector.recommend()
+    records = [_record(c) for c in candidates] if candidates is not None else None
+    sources = _source_names(records, ope.shape[0])
+    leaned = _leaned_on(selector, sources)
     rows = []
     for k in range(k_total):
-        info = _record(candidates[k]) if candidates is not None else {}
+        info = records[k] if records is not None else {}
         ope_k = [_finite(v) for v in ope[:, k].tolist()]
         err_k = None if stderr is None else [_finite(v) for v in stderr[:, k].tolist()]
         row = {
@@ -229,6 +344,8 @@ def report_data(
             "num_rollouts": len(returns[k]),
             "returns": returns[k],
             "mean_return": sum(returns[k]) / len(returns[k]) if returns[k] else None,
+            "estimates": _estimates(info, sources, ope_k, err_k),
+            "leaned_on": leaned[k],
         }
         if true_values is not None:
             row["true_value"] = float(true_values[k])
