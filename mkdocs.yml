@@ -52,6 +52,7 @@ nav:
   - Design notes: design.md
   - Benchmarks: benchmarks.md
   - Guides:
+      - Reading the report: report.md
       - Kernels: kernels.md
       - Sweeps and clusters: scale.md
       - Offline data and TorchRL datasets: datasets.md

@@ -105,3 +105,42 @@ def dataset_raising():
 def policy_factory_raising():
     """A `--policy-factory module:function` that fails inside the user's own code."""
     raise RuntimeError("no weights server at http://localhost:9")
+
+
+def make_pendulum_policy() -> nn.Module:
+    """A linear deterministic actor for Pendulum-v1 (continuous actions)."""
+    from tensordict.nn import TensorDictModule
+
+    return TensorDictModule(nn.Linear(3, 1), in_keys=["observation"], out_keys=["action"])
+
+
+def make_pendulum_env():
+    """Pendulum-v1 with episode starts marked (`is_init`), as FQE needs in the data."""
+    from torchrl.envs import GymEnv, InitTracker, TransformedEnv
+
+    return TransformedEnv(GymEnv("Pendulum-v1"), InitTracker())
+
+
+def write_pendulum_run_inputs(root: Path, num: int = 3, wild: int = 1, frames: int = 400) -> None:
+    """`root/ckpt`: `num` Pendulum checkpoints, candidate `wild` acting 1e4 times harder
+    than any action in the data (FQE diverges on it); `root/data`: random-policy data."""
+    from torchrl.checkpoint import Checkpoint, CheckpointRotation
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.envs.utils import RandomPolicy
+
+    torch.manual_seed(0)
+    rotation = CheckpointRotation(root / "ckpt", keep_last=num + 5)
+    for i in range(num):
+        policy = make_pendulum_policy()
+        if i == wild:
+            with torch.no_grad():
+                policy.module.weight.mul_(1e4)
+        rotation.save(Checkpoint(policy=policy), step=(i + 1) * 100)
+    env = make_pendulum_env()
+    env.set_seed(0)
+    data = env.rollout(frames, RandomPolicy(env.action_spec), auto_reset=True,
+                       break_when_any_done=False)  # fmt: skip
+    rb = ReplayBuffer(storage=LazyTensorStorage(frames))
+    rb.extend(data.reshape(-1))
+    rb.dumps(root / "data")
+    env.close()

@@ -280,8 +280,11 @@ def test_fqe_cache_keyed_before_fqeconfig_is_still_read(tmp_path):
     (tmp_path / FQE_FILE).write_text(json.dumps(payload))
     # `None` is no policy: any FQE fit here would fail, so the values come from the cache.
     common = dict(gamma=0.9, seed=0, data_id="d")
-    values, errs, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=FAST_FQE, **common)
+    values, errs, diagnostics = compute_fqe(
+        ["a"], [None], None, tmp_path, fqe_kwargs=FAST_FQE, **common
+    )
     assert values.tolist() == [1.5] and errs.tolist() == [0.25]
+    assert diagnostics == {}  # cached before they were kept: the report shows them as null
     # A setting passed at its default value is the same setting (failed before: a refit).
     same = {**FAST_FQE, "eval_every": 100, "progress": True}
     values, _, _ = compute_fqe(["a"], [None], None, tmp_path, fqe_kwargs=same, **common)
@@ -301,8 +304,14 @@ def test_fqe_and_the_model_based_estimate_are_two_sources_of_the_run(inputs, tmp
     rows = result.report["candidates"]
     assert all(isinstance(r["ope"], list) and len(r["ope"]) == 2 for r in rows)
     records = read_state(out / "state.db")["candidates"]
-    keys = {"ope", "ope_model", "ope_model_stderr", "model_disagreement"}
+    keys = {"ope", "ope_model", "ope_model_stderr", "model_disagreement", "model_diverged"}
     assert all(keys <= set(r) for r in records)
+    for row, rec in zip(rows, records, strict=True):  # the report's view of both sources
+        model = row["estimates"]["model"]
+        assert model["value"] == row["ope"][1] == pytest.approx(rec["ope_model"])
+        assert model["disagreement"] == rec["model_disagreement"] and model["diverged"] is False
+        assert row["estimates"]["fqe"]["td_error"] == rec["fqe_td_error"]
+        assert set(row["leaned_on"]) == {"returns", "other_returns", "fqe", "model"}
     assert (out / "model_based.json").is_file() and "model_s" in result.timings
     # Resumed with the same sources: the caches serve; with other sources: refused.
     more = _select(inputs, out, **{**common, "budget": 3}, resume=True)
@@ -315,3 +324,58 @@ def test_fqe_and_the_model_based_estimate_are_two_sources_of_the_run(inputs, tmp
                     budget=2, selector_kwargs=trust, trust_feature="disagreement")  # fmt: skip
     assert alone.selector.observations.num_sources == 1
     assert alone.selector.state_dict()["trust"]["kind"] == "support"
+
+
+def test_a_diverged_fqe_estimate_keeps_its_candidate_without_ope(tmp_path, monkeypatch):
+    """Pendulum, one candidate acting 1e4 times beyond the data: FQE diverges on it (a real
+    path); the candidate stays, with no OPE, and the report says why, after a cache hit and
+    a resume too."""
+    from aops_helpers import make_pendulum_env, make_pendulum_policy, write_pendulum_run_inputs
+    from torchrl_aops.fqe import FQEDivergenceWarning
+
+    from torchrl_aops.workflow.report import report_data, summary_table
+    from torchrl_aops.workflow.rundir import load_run
+
+    write_pendulum_run_inputs(tmp_path, num=3, wild=1)
+    args = dict(policy_factory=make_pendulum_policy, env=make_pendulum_env,
+                dataset=tmp_path / "data", budget=3, gamma=0.9, num_states=30, progress=False,
+                fqe_kwargs=FAST_FQE, max_steps=10)  # fmt: skip
+    out = tmp_path / "out"
+    with pytest.warns(FQEDivergenceWarning, match=r"policies \[1\]"):
+        result = select_checkpoints(tmp_path / "ckpt", out_dir=out, **args)
+    rows = result.report["candidates"]
+    assert len(rows) == 3 and not result.skipped  # kept, not dropped
+    wild = rows[1]["estimates"]["fqe"]
+    assert rows[1]["ope"] is None and wild["value"] is None and wild["stderr"] is None
+    assert wild["diverged"] is True and wild["stopped_early"] is False
+    assert torch.isnan(result.selector.observations.ope[0, 1])
+    for r in (rows[0], rows[2]):
+        fqe = r["estimates"]["fqe"]
+        assert fqe["value"] == r["ope"] and fqe["stderr"] == r["ope_stderr"] > 0
+        assert fqe["diverged"] is False and isinstance(fqe["stopped_early"], bool)
+        assert fqe["td_error"] > 0 and 0 < fqe["steps"] <= FAST_FQE["num_steps"]
+        assert fqe["stopped_early"] == (fqe["steps"] < FAST_FQE["num_steps"])
+    for r in rows:
+        assert set(r["leaned_on"]) == {"returns", "other_returns", "fqe"}
+        assert sum(r["leaned_on"].values()) == pytest.approx(1.0)
+    table = summary_table(result.report)
+    (line,) = [ln for ln in table.splitlines() if ln[2:].startswith(rows[1]["name"])]
+    assert "fqe:div" in line and "TD err" in table and "OPE share" in table
+    assert table.splitlines()[-1].startswith("fqe diverged for 1 candidate(s)")
+
+    def boom(*a, **k):
+        raise AssertionError("FQE refitted despite the cache")
+
+    monkeypatch.setattr(fqe_module.FQE, "fit", boom)
+    # A cache hit: a new run directory holding the first one's FQE cache.
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    (fresh / "fqe.json").write_bytes((out / "fqe.json").read_bytes())
+    again = select_checkpoints(tmp_path / "ckpt", out_dir=fresh, **args)
+    assert [r["estimates"] for r in again.report["candidates"]] == [r["estimates"] for r in rows]
+    # A resume, and the report rebuilt from the saved state, keep them too.
+    more = select_checkpoints(tmp_path / "ckpt", out_dir=out, **{**args, "budget": 4}, resume=True)
+    assert [r["estimates"] for r in more.report["candidates"]] == [r["estimates"] for r in rows]
+    run = load_run(out)
+    rebuilt = report_data(run.selector, candidates=run.candidates)["candidates"]
+    assert rebuilt == more.report["candidates"]

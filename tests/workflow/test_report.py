@@ -131,3 +131,76 @@ def test_markdown_summary_by_hand():
         "|  | a\\|b | 1 | 0.5 | 0.250 | 0.9 | 2 | 1.25 |",
     ]
     assert markdown_summary(data, top=0).count("\n") == 3
+
+
+def test_rows_hold_each_estimate_and_what_the_posterior_leaned_on():
+    sel = _selector()
+    records = [
+        {"id": "a", "ope": 1.0, "ope_stderr": 0.1, "fqe_td_error": 0.5, "fqe_diverged": False,
+         "fqe_stopped_early": True, "fqe_steps": 40},
+        {"id": "b", "ope": 2.0, "ope_stderr": 0.2},  # cached before the diagnostics were kept
+        {"id": "c", "ope": None, "ope_stderr": None, "fqe_td_error": None, "fqe_diverged": True,
+         "fqe_stopped_early": False, "fqe_steps": 10},
+    ]  # fmt: skip
+    rows = report_data(sel, candidates=records)["candidates"]
+    assert rows[0]["estimates"] == {"fqe": {"value": 1.0, "stderr": pytest.approx(0.1),
+                                            "td_error": 0.5, "diverged": False,
+                                            "stopped_early": True, "steps": 40}}  # fmt: skip
+    assert rows[1]["estimates"]["fqe"]["td_error"] is None
+    assert rows[2]["estimates"]["fqe"] == {"value": None, "stderr": None, "td_error": None,
+                                           "diverged": True, "stopped_early": False,
+                                           "steps": 10}  # fmt: skip
+    expect = sel.observation_influence().leaned_on(["fqe"])
+    assert [r["leaned_on"] for r in rows] == expect
+    # a: no return of its own, so all its weight is b's returns and OPE; c: mostly its return.
+    assert rows[0]["leaned_on"]["returns"] == 0.0 and rows[2]["leaned_on"]["returns"] > 0.5
+    # Without records the one source is "ope" and has no diagnostics.
+    plain = report_data(sel)["candidates"]
+    assert plain[0]["estimates"] == {"ope": {"value": 1.0, "stderr": pytest.approx(0.1)}}
+    assert set(plain[0]["leaned_on"]) == {"returns", "other_returns", "ope"}
+
+
+def test_tables_show_the_diagnostics_by_hand():
+    from torchrl_aops.workflow.report import markdown_summary, summary_table
+
+    fqe = {"value": 0.9, "stderr": 0.1, "td_error": 0.25, "diverged": False,
+           "stopped_early": True, "steps": 40}  # fmt: skip
+    div = {"value": None, "stderr": None, "td_error": None, "diverged": True,
+           "stopped_early": False, "steps": 10}  # fmt: skip
+    rows = [
+        {"index": 0, "name": "a", "posterior_mean": 1.0, "posterior_std": 0.5,
+         "probability_best": 0.25, "ope": 0.9, "num_rollouts": 2, "mean_return": 1.25,
+         "estimates": {"fqe": fqe},
+         "leaned_on": {"returns": 0.6, "other_returns": 0.1, "fqe": 0.3}},
+        {"index": 1, "name": "c", "posterior_mean": 2.0, "posterior_std": 0.25,
+         "probability_best": 0.75, "ope": None, "num_rollouts": 1, "mean_return": 2.0,
+         "estimates": {"fqe": div},
+         "leaned_on": {"returns": 0.9, "other_returns": 0.05, "fqe": 0.05}},
+    ]  # fmt: skip
+    data = {
+        "num_candidates": 2,
+        "num_rollouts": 3,
+        "candidates": rows,
+        "recommendation": {"index": 1, "name": "c", "path": None, "posterior_mean": 2.0,
+                           "posterior_std": 0.25, "probability_best": 0.75,
+                           "expected_regret": 0.125},
+    }  # fmt: skip
+    note = "fqe diverged for 1 candidate(s) (c): kept, with no fqe estimate (fqe:div)."
+    assert markdown_summary(data).splitlines()[4:] == [
+        "| | candidate | posterior mean | ± std | P(best) | OPE | TD err | OPE share | flags | "
+        "rollouts | mean return |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| **→** | c | 2 | 0.25 | 0.750 | – | – | 5% | fqe:div | 1 | 2 |",
+        "|  | a | 1 | 0.5 | 0.250 | 0.9 | 0.25 | 30% | fqe:early | 2 | 1.25 |",
+        "",
+        note,
+    ]
+    assert summary_table(data).splitlines() == [
+        "  candidate          posterior  P(best)        OPE  TD err  OPE share      flags  "
+        "rollouts  mean return",
+        "* c                  2 ± 0.25      0.750          -       -         5%    fqe:div  "
+        "       1            2",
+        "  a                  1 ± 0.5       0.250        0.9    0.25        30%  fqe:early  "
+        "       2         1.25",
+        note,
+    ]

@@ -536,8 +536,7 @@ class ActivePolicySelector:
                 f"Expected a model with `observation_influence(obs)`, got "
                 f"{type(self._model).__name__}; the GP and the independent model have one."
             )
-        self._refit()
-        return influence(self._obs)
+        return influence(self._obs, self._current_posterior())
 
     def recommend(self) -> int:
         """The policy to deploy: the arg-max of the posterior mean."""

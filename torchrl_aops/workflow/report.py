@@ -146,12 +146,11 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
     ]
     for n, i in enumerate(shown):
         r = rows[i]
-        ope = r["ope"] if isinstance(r["ope"], (int, float)) else None
         mean_ret = r["mean_return"]
         lines.append(
             f"{'*' if i == rec else ' ':2}{str(r['name']):<{name_w}}  "
             f"{r['posterior_mean']:>9.4g} ± {r['posterior_std']:<6.3g}  "
-            f"{r['probability_best']:>7.3f}  {'-' if ope is None else f'{ope:.4g}':>9}  "
+            f"{r['probability_best']:>7.3f}  {_ope_text(r['ope'], '-'):>9}  "
             + "".join(f"{cells[n]:>{w}}  " for (_, cells), w in zip(extra, widths, strict=True))
             + f"{r['num_rollouts']:>8d}  {'-' if mean_ret is None else f'{mean_ret:.4g}':>11}"
         )
@@ -190,6 +189,13 @@ def _flags(row: Mapping[str, Any]) -> str:
         elif (est or {}).get("stopped_early"):
             out.append(f"{source}:early")
     return ",".join(out)
+
+
+def _ope_text(ope: Any, missing: str) -> str:
+    """A row's OPE value, or its sources' values joined by `/` (`missing` for none)."""
+    if isinstance(ope, list):
+        return "/".join(_cell(v, ".4g", missing) for v in ope)
+    return _cell(ope, ".4g", missing)
 
 
 def _cell(value: Any, fmt: str, missing: str) -> str:
@@ -275,7 +281,7 @@ def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
         lines.append(
             f"| {'**→**' if i == rec['index'] else ''} | {_md(r['name'])} | "
             f"{_num(r['posterior_mean'])} | {_num(r['posterior_std'], '.3g')} | "
-            f"{_num(r['probability_best'], '.3f')} | {_num(r['ope'])} | "
+            f"{_num(r['probability_best'], '.3f')} | {_ope_text(r['ope'], '–')} | "
             + "".join(f"{_md(cell(r, '–'))} | " for _, cell in extra)
             + f"{r['num_rollouts']} | {_num(r['mean_return'])} |"
         )

@@ -590,17 +590,21 @@ class PolicyGP(gpytorch.Module):
             covariance_fn=covariance,
         )
 
-    def observation_influence(self, obs: PolicyObservations) -> ObservationInfluence:
+    def observation_influence(
+        self, obs: PolicyObservations, posterior: PolicyPosterior | None = None
+    ) -> ObservationInfluence:
         """The weight of each kind of observation in each policy's posterior mean.
 
         Each OPE estimate and each policy's returns weigh `Σ_kj lambda` in policy
         `k`'s mean (:mod:`torchrl_aops.selection.influence`), with `Σ` the posterior
         covariance and `lambda` the observation's precision, the fitted OPE noise
         (with the trust model's multipliers and the known standard errors) and the
-        return noise of :meth:`noise_variances`.
+        return noise of :meth:`noise_variances`. `posterior`: :meth:`posterior` of `obs`,
+        if the caller has it (its covariance is the `O(K^3)` part).
         """
         _, scale = self.units(obs)
-        cov = self.posterior(obs).covariance / scale**2
+        post = self.posterior(obs) if posterior is None else posterior
+        cov = post.covariance / scale**2
         ope_var, ret_var = self.noise_variances(obs)
         ope_prec = torch.where(torch.isnan(obs.ope), 0.0, 1.0 / ope_var)
         ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)

@@ -94,11 +94,14 @@ class IndependentModel:
         mean = torch.where(t > 0, mean, torch.full_like(t, self.prior_mean))
         return PolicyPosterior(mean=mean, covariance=torch.diag(var))
 
-    def observation_influence(self, obs: PolicyObservations) -> ObservationInfluence:
+    def observation_influence(
+        self, obs: PolicyObservations, posterior: PolicyPosterior | None = None
+    ) -> ObservationInfluence:
         """The weight of each kind of observation in each posterior mean.
 
         An arm's mean is the plain average of its `t` observations: each OPE
-        estimate and each return weighs `1 / t`, and other policies weigh nothing.
+        estimate and each return weighs `1 / t`, and other policies weigh nothing
+        (`posterior` is not needed; it is accepted like the GP's).
 
         Examples:
             >>> import torch
