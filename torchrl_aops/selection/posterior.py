@@ -136,16 +136,20 @@ class PolicyPosterior:
         self, num_samples: int = 4096, generator: torch.Generator | None = None
     ) -> torch.Tensor:
         """`(K,)` posterior probability that each policy has the highest value."""
-        s = self.sample(num_samples, generator)
-        counts = torch.bincount(s.argmax(-1), minlength=self.num_policies)
-        return counts.to(self.mean.dtype) / num_samples
+        return _share_best(self.sample(num_samples, generator))
 
     def expected_regret(
         self, k: int, num_samples: int = 4096, generator: torch.Generator | None = None
     ) -> float:
         """Posterior expected simple regret `E[max_j mu_j - mu_k]` of choosing `k`."""
+        return _regret(self.sample(num_samples, generator), k)
+
+    def probability_best_and_regret(
+        self, k: int, num_samples: int = 4096, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, float]:
+        """:meth:`probability_best` and :meth:`expected_regret` of `k` from one set of samples."""
         s = self.sample(num_samples, generator)
-        return float((s.max(-1).values - s[:, k]).mean())
+        return _share_best(s), _regret(s, k)
 
     # ------------------------------------------------------------------ deploy rules
     def lower_bound(self, confidence: float = 0.95) -> torch.Tensor:
@@ -251,3 +255,14 @@ class PolicyPosterior:
             probability_above=above,
             expected_regret=float((best - chosen).mean()),
         )
+
+
+def _share_best(samples: torch.Tensor) -> torch.Tensor:
+    """`(K,)` share of the `(S, K)` joint samples in which each policy is the highest."""
+    counts = torch.bincount(samples.argmax(-1), minlength=samples.shape[-1])
+    return counts.to(samples.dtype) / samples.shape[0]
+
+
+def _regret(samples: torch.Tensor, k: int) -> float:
+    """Mean over the `(S, K)` joint samples of the best value minus policy `k`'s."""
+    return float((samples.max(-1).values - samples[:, k]).mean())

@@ -620,6 +620,23 @@ class ActivePolicySelector:
             self.recommend(), num_samples, self._sample_generator()
         )
 
+    def probability_best_and_regret(self, num_samples: int = 4096) -> tuple[torch.Tensor, float]:
+        """:meth:`probability_best` and :meth:`expected_regret` from one set of joint samples.
+
+        The same numbers as the two calls (they draw the same samples), for half the work.
+
+        Examples:
+            >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])
+            >>> sel.observe(1, 2.5)
+            >>> p, regret = sel.probability_best_and_regret()
+            >>> bool((p == sel.probability_best()).all()), regret == sel.expected_regret()
+            (True, True)
+        """
+        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
+        return self._current_posterior().probability_best_and_regret(
+            self.recommend(), num_samples, self._sample_generator()
+        )
+
     # ------------------------------------------------------------------ growing the set
     def add_policy(
         self,

@@ -16,6 +16,7 @@ colour codes unless stderr is a terminal.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import math
@@ -495,6 +496,39 @@ ConnectTimeout = typer.Option(
 Overwrite = typer.Option(False, "--overwrite", help="Let --record-mcap replace an existing file.")
 
 
+def _logger_kind(value: str | None) -> str | None:
+    """`--logger`, refused before any work: a kind this TorchRL has, its package installed."""
+    if value is None:
+        return None
+    from .loggers import LOGGER_PACKAGES, logger_kinds
+
+    _choice(value, logger_kinds(), "--logger")
+    package = LOGGER_PACKAGES[value]
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise typer.BadParameter(
+            f"{value} needs the {package!r} package, which is not installed: pip install {package}"
+        )
+    return value
+
+
+LoggerOption = typer.Option(
+    None,
+    "--logger",
+    callback=_logger_kind,
+    help="Also log to a TorchRL logger: csv, tensorboard, wandb, mlflow or trackio (those "
+    "this TorchRL has). After every return: the recommendation, its posterior mean and std, "
+    "P(best), the expected regret, the budget used (aops/...); at the end the report's table "
+    "and report.png. See docs/logging.md.",
+)
+LoggerDir = typer.Option(None, "--logger-dir", help="Where --logger writes (default: OUT/logs).")
+ExpName = typer.Option(
+    None,
+    "--exp-name",
+    help="--logger's experiment name (default: select; a --resume with the same name goes on "
+    "with the same series).",
+)
+
+
 def _trust(value: str | None) -> str | None:
     from ..selection.models.trust import TRUST_NAMES
 
@@ -565,6 +599,9 @@ def select(
     strict: bool = Strict,
     record_mcap: Path | None = RecordMcap,
     overwrite: bool = Overwrite,
+    logger: str | None = LoggerOption,
+    logger_dir: Path | None = LoggerDir,
+    exp_name: str | None = ExpName,
     budget: int = Budget,
     out: Path = Out,
     resume: bool = Resume,
@@ -629,6 +666,9 @@ def select(
         confidence=confidence,
     )
     record_mcap = _record_path(record_mcap, overwrite)
+    if logger is None and (logger_dir is not None or exp_name is not None):
+        flag = "--logger-dir" if logger_dir is not None else "--exp-name"
+        raise typer.BadParameter("needs --logger (the kind to log to)", param_hint=flag)
     result = _run_selection(
         checkpoint_dir,
         settings,
@@ -644,6 +684,9 @@ def select(
         ),
         trust_pickles=trust_pickles,
         follow_symlinks=follow_symlinks,
+        logger=logger,
+        logger_dir=logger_dir,
+        exp_name=exp_name,
     )
     _say_result(result, top, fail_below, must_beat, confidence)
 
@@ -837,7 +880,7 @@ def report(
     from .report import markdown_summary, write_report
 
     run = pipeline.load_run(out)
-    path = write_report(run.selector, out, candidates=run.candidates)
+    path = write_report(run.selector, out, candidates=run.candidates, trace=run.trace)
     if fmt == "json":
         typer.echo(Path(path).read_text().rstrip("\n"))
         return

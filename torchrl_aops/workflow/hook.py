@@ -8,6 +8,13 @@ OPE value, warm-started from the previous snapshot's critic), spends a few
 evaluation episodes on the candidates the selector suggests, and logs
 `aops/...` scalars. Its state (snapshots, selector, fingerprint states) is
 part of the trainer's checkpoint.
+
+With a trainer that has a logger (`Trainer(logger=...)`), every evaluation return is
+also logged through it, as `select --logger` logs a run
+(:class:`~torchrl_aops.workflow.loggers.SelectionLogger`): the recommended snapshot, its
+posterior mean and std, P(best), the expected regret and the returns so far, under
+`aops/per_return/...` at step = the number of returns (the trainer's own `aops/...`
+scalars are at its frame count).
 """
 
 from __future__ import annotations
@@ -25,12 +32,14 @@ from torchrl.trainers import TrainerHookBase
 
 from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
+from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
 
 _STATE_VERSION = 1
+PER_RETURN_PREFIX = "aops/per_return"  # the trainer logger's names of the per-return scalars
 
 
 @dataclass(frozen=True)
@@ -44,6 +53,8 @@ class Recommendation:
         posterior_mean: posterior mean of its value.
         probability_best: posterior probability that it is the best snapshot.
         policy: the snapshot itself (a deep copy of the policy).
+        posterior_std: posterior standard deviation of its value.
+        expected_regret: posterior expected regret of deploying it.
     """
 
     index: int
@@ -52,6 +63,8 @@ class Recommendation:
     posterior_mean: float
     probability_best: float
     policy: nn.Module
+    posterior_std: float = math.nan
+    expected_regret: float = math.nan
 
 
 def _fqe_state(result: Any) -> dict[str, Any]:
@@ -190,7 +203,9 @@ class ActivePolicySelectorHook(TrainerHookBase):
             "aops/recommended": float(rec.index),
             "aops/recommended_frames": float(rec.frames),
             "aops/posterior_mean": rec.posterior_mean,
+            "aops/posterior_std": rec.posterior_std,
             "aops/probability_best": rec.probability_best,
+            "aops/expected_regret": rec.expected_regret,
             "aops/num_candidates": float(self.selector.num_policies),
             "aops/num_rollouts": float(len(self.selector.history)),
         }
@@ -200,14 +215,17 @@ class ActivePolicySelectorHook(TrainerHookBase):
         if self.selector is None or not self.snapshots:
             return None
         k = self.selector.recommend()
-        mean, _ = self.selector.posterior()
+        mean, std = self.selector.posterior()
+        pbest, regret = self.selector.probability_best_and_regret()
         return Recommendation(
             index=k,
             name=self.selector.names[k],
             frames=self._frames[k],
             posterior_mean=float(mean[k]),
-            probability_best=float(self.selector.probability_best()[k]),
+            probability_best=float(pbest[k]),
             policy=self.snapshots[k],
+            posterior_std=float(std[k]),
+            expected_regret=regret,
         )
 
     # ---------------------------------------------------------------- rounds
@@ -275,8 +293,23 @@ class ActivePolicySelectorHook(TrainerHookBase):
             budget=self.episodes_per_round,
             choose=lambda pending: self.selector.suggest(pending=pending),
             next_seed=next_seed,
-            record=lambda k, result: self.selector.observe(k, result.discounted_return),
+            record=self._observe,
         )
+
+    def _observe(self, k: int, result: Any) -> None:
+        """One evaluation return: observed, then logged through the trainer's logger."""
+        selector = self.selector
+        selector.observe(k, result.discounted_return)
+        logger = getattr(self._trainer, "logger", None)
+        if logger is None:
+            return
+        entry = trace_entry(
+            selector,
+            step=len(selector.history),
+            candidate=selector.names[k],
+            episode_return=result.discounted_return,
+        )
+        SelectionLogger(logger, prefix=PER_RETURN_PREFIX).log_step(entry)
 
     def close(self) -> None:
         """Close the evaluation environment."""

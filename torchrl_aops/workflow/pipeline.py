@@ -15,6 +15,13 @@
    snapshot of the selector is saved next to it;
 4. write `report.json` and `report.png` (:func:`torchrl_aops.workflow.report.write_report`).
 
+After every return the run takes a trace entry (the recommendation, its posterior,
+P(best), the expected regret, the budget used;
+:func:`~torchrl_aops.workflow.loggers.trace_entry`), writes it to the store and, with
+`logger=`, logs it to a TorchRL logger
+(:class:`~torchrl_aops.workflow.loggers.SelectionLogger`); `report.json` holds them
+all under `"trace"`.
+
 A run killed at any point resumes with `resume=True`: the selector is
 restored from its last snapshot (not rebuilt by replaying every return, which
 would refit its hyper-parameters differently) and only the returns recorded
@@ -51,6 +58,7 @@ from ._cache import compute_fqe, compute_model_based, fingerprint_actions, suppo
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
 from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset, resolve_dataset
 from .factories import UserFunctionError, resolve_env
+from .loggers import SelectionLogger, check_logger_kind, make_logger, trace_entry
 from .loop import episode_seed, run_episodes
 from .recording import SelectionRecorder
 from .rollouts import RolloutRunner
@@ -210,6 +218,14 @@ class SelectionRun:
         recorder: a :class:`~torchrl_aops.workflow.recording.SelectionRecorder`
             receiving every episode, the posterior after every return and `report.png`;
             the caller closes it.
+        logger: a TorchRL logger (:class:`torchrl.record.loggers.Logger`; the caller
+            closes it) or a kind (`"csv"`, `"tensorboard"`, `"wandb"`, `"mlflow"`,
+            `"trackio"`; made when the online step starts, closed with the run) receiving
+            each trace entry as `aops/...` scalars and, at the end, the report's table
+            and `report.png` (:class:`~torchrl_aops.workflow.loggers.SelectionLogger`).
+        logger_dir: where a logger given by kind writes (default: `out_dir/logs`).
+        exp_name: its experiment name (default `"select"`; a resumed run with the same
+            name continues the same series).
         trust_pickles: read checkpoints and a dataset directory with loaders
             that unpickle (only for files you trust; see `docs/security.md`).
         follow_symlinks: read checkpoints that symlinks lead to outside `checkpoint_dir`.
@@ -242,11 +258,15 @@ class SelectionRun:
         dataset_options: Mapping[str, Any] | None = None,
         true_values: Sequence[float] | None = None,
         recorder: SelectionRecorder | None = None,
+        logger: Any = None,
+        logger_dir: str | os.PathLike | None = None,
+        exp_name: str | None = None,
         trust_pickles: bool = False,
         follow_symlinks: bool = False,
         **overrides: Any,
     ) -> None:
         self.settings, self.options = split_overrides(settings, options, overrides)
+        self._log_spec = _logger_spec(logger, logger_dir, exp_name)
         if recorder is not None and self.options.backend == "ray":
             raise ValueError(
                 "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
@@ -275,6 +295,7 @@ class SelectionRun:
         self._cache_tag = ""
         self._new_from = 0  # candidates from this index on are not in the store yet
         self._next_seed: int | None = None
+        self._log: SelectionLogger | None = None
 
     # ------------------------------------------------------------- lifecycle
 
@@ -285,7 +306,13 @@ class SelectionRun:
         self.close()
 
     def close(self) -> None:
-        """Release the store (and its lock); the run can be resumed from its directory."""
+        """Release the store (and its lock) and a logger made by kind; the run can be resumed."""
+        self._close_store()
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def _close_store(self) -> None:
         if self._store is not None:
             self._store.close()
             self._store = None
@@ -513,6 +540,8 @@ class SelectionRun:
             self.store.update_config(budget=options.budget)
             self.options = options
         opts, t = self.options, time.perf_counter()
+        self._open_logger()
+        self._recover_trace()
         self.stopped = (
             _confident(self.selector, opts.stop_when_confident) if len(self.store) else False
         )
@@ -582,7 +611,7 @@ class SelectionRun:
     def _record(self, k: int, res: Any) -> None:
         """A finished episode: logged, observed, snapshotted, recorded, then the stopping rule."""
         store, selector = self.store, self.selector
-        store.record(
+        obs = store.record(
             self.ids[k],
             res.discounted_return,
             seed=res.seed,
@@ -591,10 +620,51 @@ class SelectionRun:
         )
         selector.observe(k, res.discounted_return)
         self.run_dir.save_snapshot(store, selector)
+        entry = self._trace(obs)
+        self._advance(f"rollouts (best: {entry['recommended']})")
+        threshold = self.options.stop_when_confident
+        self.stopped = threshold is not None and entry["probability_best"] >= float(threshold)
+
+    def _trace(self, obs: Any) -> dict[str, Any]:
+        """The trace entry after the return `obs`: stored, then logged and recorded."""
+        store, selector = self.store, self.selector
+        entry = trace_entry(
+            selector,
+            step=len(store),
+            budget=self.options.budget,
+            candidate=obs.candidate,
+            episode_return=obs.value,
+        )
+        entry = store.add_trace(obs.id, entry)
+        if self._log is not None:
+            self._log.log_step(entry)
         if self.recorder is not None:
             _record_posterior(self.recorder, selector, len(store))
-        self._advance(f"rollouts (best: {selector.recommend()})")
-        self.stopped = _confident(selector, self.options.stop_when_confident)
+        return entry
+
+    def _recover_trace(self) -> None:
+        """The trace entry of the last return, if a kill came between the two.
+
+        The selector reflects every return in the log (snapshot, then replay), so the
+        entry is the posterior after it. Returns an operator recorded (`observe`) have
+        no entry: `select` did not report them.
+        """
+        obs = self.store.observations
+        if not obs or self.store.traced(obs[-1].id) or obs[-1].info.get("source") == "operator":
+            return
+        self._trace(obs[-1])
+
+    def _open_logger(self) -> None:
+        """The logger, made from its kind the first time the budget is spent."""
+        if self._log is not None or self._log_spec is None:
+            return
+        logger, logger_dir, exp_name = self._log_spec
+        if isinstance(logger, str):
+            directory = self.run_dir.log_dir if logger_dir is None else logger_dir
+            made = make_logger(logger, directory, exp_name or "select")
+            self._log = SelectionLogger(made, owns=True)
+        else:
+            self._log = SelectionLogger(logger)
 
     # ----------------------------------------------------------------- finish
 
@@ -608,8 +678,8 @@ class SelectionRun:
         )
         self.timings["total_s"] = time.perf_counter() - self._t0
         self.run_dir.save_snapshot(store, selector)
-        records, num_rollouts = list(store.candidates), len(store)
-        self.close()
+        records, num_rollouts, trace = list(store.candidates), len(store), list(store.trace)
+        self._close_store()
         k, decision = self._decide()
         data = report_data(
             selector,
@@ -630,10 +700,15 @@ class SelectionRun:
                     else {}
                 ),
             },
+            trace=trace,
         )
         report_path = save_report(data, self.run_dir.path)
-        if self.recorder is not None and self.run_dir.report_plot_file.is_file():
-            self.recorder.attach("report.png", self.run_dir.report_plot_file, "image/png")
+        plot = self.run_dir.report_plot_file
+        if self.recorder is not None and plot.is_file():
+            self.recorder.attach("report.png", plot, "image/png")
+        if self._log is not None:
+            self._log.log_report(data, plot)
+        self.close()
         shown = selector.recommend() if k is None else k
         mean, std = selector.posterior()
         return SelectionResult(
@@ -703,6 +778,9 @@ def select_checkpoints(
     follow_symlinks: bool = False,
     dataset_options: Mapping[str, Any] | None = None,
     recorder: SelectionRecorder | None = None,
+    logger: Any = None,
+    logger_dir: str | os.PathLike | None = None,
+    exp_name: str | None = None,
     trust_feature: str = RunSettings.trust_feature,
     ope: Sequence[str] = RunSettings.ope,
     model_kwargs: Mapping[str, Any] | None = None,
@@ -758,6 +836,9 @@ def select_checkpoints(
         dataset_options=dataset_options,
         true_values=true_values,
         recorder=recorder,
+        logger=logger,
+        logger_dir=logger_dir,
+        exp_name=exp_name,
         trust_pickles=trust_pickles,
         follow_symlinks=follow_symlinks,
     ) as run:
@@ -875,6 +956,34 @@ def _check_policies(
                 f"{name!r}'s action spec, got {tuple(act.shape)}."
             )
     return bad
+
+
+def _logger_spec(logger: Any, logger_dir: Any, exp_name: Any) -> tuple[Any, Any, Any] | None:
+    """`(logger, logger_dir, exp_name)` checked before any work; `None` without a logger."""
+    if logger is None:
+        if logger_dir is not None or exp_name is not None:
+            raise ValueError(
+                "Expected `logger` (a kind such as 'tensorboard') with `logger_dir` or "
+                "`exp_name`; pass it, or leave them out."
+            )
+        return None
+    if not isinstance(logger, str):
+        if logger_dir is not None or exp_name is not None:
+            raise ValueError(
+                "Expected `logger_dir` and `exp_name` only with a logger kind: a logger "
+                "object has its own directory and name."
+            )
+        SelectionLogger(logger)  # a TypeError now for anything that cannot log scalars
+        return logger, None, None
+    check_logger_kind(logger)
+    if exp_name is not None and (not isinstance(exp_name, str) or not exp_name.strip()):
+        raise ValueError(f"Expected `exp_name` to be a non-empty string, got {exp_name!r}.")
+    directory = None if logger_dir is None else Path(logger_dir).expanduser().absolute()
+    if directory is not None and directory.exists() and not directory.is_dir():
+        raise ValueError(
+            f"Expected `logger_dir` {str(directory)!r} to be a directory; it is a file."
+        )
+    return logger, directory, exp_name
 
 
 def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelector, n: int) -> None:

@@ -183,6 +183,7 @@ def report_data(
     timings: Mapping[str, float] | None = None,
     true_values: Sequence[float] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    trace: Sequence[Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
     """The JSON-compatible content of `report.json` (see :func:`write_report`).
 
@@ -258,6 +259,7 @@ def report_data(
         "candidates": rows,
         "timings": {str(k): float(v) for k, v in (timings or {}).items()},
         "metadata": dict(metadata or {}),
+        "trace": [dict(t) for t in trace or ()],
     }
 
 
@@ -369,6 +371,7 @@ def write_report(
     timings: Mapping[str, float] | None = None,
     true_values: Sequence[float] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    trace: Sequence[Mapping[str, Any]] | None = None,
     plot: bool = True,
     max_candidates_plotted: int = MAX_CANDIDATES_PLOTTED,
 ) -> Path:
@@ -384,6 +387,8 @@ def write_report(
         timings: seconds per stage, copied to the report.
         true_values: known values of the candidates (benchmarks), for regret.
         metadata: extra JSON-compatible fields under `"metadata"`.
+        trace: the posterior after each return, in order (the run's trace entries,
+            :func:`~torchrl_aops.workflow.loggers.trace_entry`), under `"trace"`.
         plot: also write `report.png`.
         max_candidates_plotted: above this many candidates the plot shows
             the top ones and the distribution of all (`report.json` keeps all).
@@ -391,7 +396,7 @@ def write_report(
     Returns:
         The path of `report.json`. Per candidate it holds the OPE value and
         error, posterior mean and std, probability of being best, number of
-        rollouts and their returns; plus the recommendation and timings.
+        rollouts and their returns; plus the recommendation, timings and the trace.
 
     Examples:
         >>> import json, tempfile, torch
@@ -403,7 +408,12 @@ def write_report(
         2
     """
     data = report_data(
-        selector, candidates=candidates, timings=timings, true_values=true_values, metadata=metadata
+        selector,
+        candidates=candidates,
+        timings=timings,
+        true_values=true_values,
+        metadata=metadata,
+        trace=trace,
     )
     return save_report(data, out_dir, plot=plot, max_candidates_plotted=max_candidates_plotted)
 

@@ -3,7 +3,8 @@
 A run's directory holds the state (:data:`STATE_FILE`, a
 :class:`~torchrl_aops.workflow.store.SelectionStore`), the selector snapshot
 (:data:`SNAPSHOT_FILE`), the offline caches (:data:`FQE_FILE`,
-:data:`FINGERPRINT_FILE`) and the report (:data:`REPORT_FILE`, `report.png`).
+:data:`FINGERPRINT_FILE`), the report (:data:`REPORT_FILE`, `report.png`) and, by
+default, the logs of a `--logger` (:data:`LOG_DIR`).
 :class:`RunDir` owns all of it: the path is expanded and made absolute once, in its
 constructor; the pipeline, the operator verbs, the report and the CLI ask it for
 file paths, the store (with the lock and its wait), the selector and a candidate's
@@ -30,7 +31,7 @@ import os
 import tempfile
 import time
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -42,6 +43,7 @@ __all__ = [
     "FINGERPRINT_FILE",
     "FQE_FILE",
     "LEGACY_STATE_FILE",
+    "LOG_DIR",
     "MODEL_FILE",
     "REPORT_FILE",
     "SNAPSHOT_FILE",
@@ -57,6 +59,7 @@ MODEL_FILE = "model_based.json"
 FINGERPRINT_FILE = "fingerprints.pt"
 REPORT_FILE = "report.json"
 REPORT_PLOT_FILE = "report.png"
+LOG_DIR = "logs"  # a logger's files when the run names no other directory
 
 
 @dataclass
@@ -67,11 +70,13 @@ class LoadedRun:
         selector: the selector (last snapshot plus the returns recorded after it).
         candidates: the store's candidate records (`id`, `path`, `ope`, ...), in selector order.
         config: the run's recorded settings (`checkpoint_dir`, `gamma`, `seed`, `budget`, ...).
+        trace: the posterior after each return `select` recorded (the store's trace).
     """
 
     selector: ActivePolicySelector
     candidates: list[dict[str, Any]]
     config: dict[str, Any]
+    trace: list[dict[str, Any]] = field(default_factory=list)
 
     def recommended_path(self) -> str:
         """The recommended checkpoint's absolute path (its id when the run recorded no path)."""
@@ -157,6 +162,11 @@ class RunDir:
     def report_plot_file(self) -> Path:
         """`report.png`."""
         return self.path / REPORT_PLOT_FILE
+
+    @property
+    def log_dir(self) -> Path:
+        """Where a logger made by kind writes when the run names no directory."""
+        return self.path / LOG_DIR
 
     def has_state(self) -> bool:
         """Whether the directory holds a run's state (either format)."""
@@ -280,7 +290,10 @@ class RunDir:
         with self.open_store() as store:
             selector = self.selector(store)
             return LoadedRun(
-                selector=selector, candidates=list(store.candidates), config=store.config
+                selector=selector,
+                candidates=list(store.candidates),
+                config=store.config,
+                trace=list(store.trace),
             )
 
 

@@ -9,7 +9,10 @@ mode, `synchronous=FULL`):
 - the configuration (hyper-parameters, selector keyword arguments),
 - the observation log: every episodic return with its candidate, episode
   seed, UTC timestamp and a unique observation id (`INSERT OR IGNORE` on the id),
-- the episode-seed counter.
+- the episode-seed counter,
+- the trace: after a return, what `select` reported of the posterior (the
+  recommendation, its posterior, P(best), expected regret, the budget used), one
+  row per return (:meth:`SelectionStore.add_trace`).
 
 The selector's own snapshot is a separate file (`selector.pt`, see
 :mod:`torchrl_aops.workflow.pipeline`).
@@ -102,6 +105,9 @@ CREATE TABLE IF NOT EXISTS reservations (seed INTEGER PRIMARY KEY, record TEXT N
 CREATE TABLE IF NOT EXISTS retractions (
     seq INTEGER PRIMARY KEY, id TEXT NOT NULL UNIQUE, timestamp TEXT NOT NULL,
     info TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS trace (
+    seq INTEGER PRIMARY KEY, observation_id TEXT NOT NULL UNIQUE, record TEXT NOT NULL
 );
 """
 
@@ -393,11 +399,17 @@ def _read_db(conn: sqlite3.Connection, path: Path) -> dict[str, Any]:
         if "retractions" in tables  # a state written before retractions existed has none
         else []
     )
+    trace = (
+        [json.loads(r) for (r,) in conn.execute("SELECT record FROM trace ORDER BY seq")]
+        if "trace" in tables  # nor one written before the trace
+        else []
+    )
     return {
         **meta,
         "candidates": candidates,
         "observations": observations,
         "retractions": retractions,
+        "trace": trace,
     }
 
 
@@ -433,8 +445,8 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
         tensors encoded as by the store), `"observations"`
         (a list of :class:`Observation` dicts, in log order, without the
         retracted ones), `"retractions"` (`{"id", "timestamp", "info"}` of
-        each retracted observation) and `"distances"` (a `(K, K)` float64
-        tensor, or `None`).
+        each retracted observation), `"trace"` (:attr:`SelectionStore.trace`) and
+        `"distances"` (a `(K, K)` float64 tensor, or `None`).
 
     Raises:
         FileNotFoundError: `path` does not exist.
@@ -457,6 +469,7 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
         state = _read_legacy(path)
         d = state.get("distances")
         state["distances"] = None if d is None else torch.tensor(d, dtype=torch.float64)
+        state.setdefault("trace", [])
         return state
     try:
         conn = sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True, timeout=30.0)
@@ -689,6 +702,8 @@ class SelectionStore:
         self._candidates: list[dict[str, Any]] = state["candidates"]
         self._observations: list[Observation] = state["observations"]  # the whole log
         self._retracted: dict[str, dict[str, Any]] = {r["id"]: r for r in state["retractions"]}
+        self._trace: list[dict[str, Any]] = state["trace"]
+        self._traced = {str(t["observation_id"]) for t in self._trace}
         self._live: list[Observation] = [
             o for o in self._observations if o.id not in self._retracted
         ]
@@ -1235,6 +1250,52 @@ class SelectionStore:
                 "unique per episode."
             )
         return existing
+
+    # ----------------------------------------------------------------- trace
+
+    @property
+    def trace(self) -> tuple[dict[str, Any], ...]:
+        """The trace entries (:meth:`add_trace`), in the order they were added (copies)."""
+        return tuple(dict(t) for t in self._trace)
+
+    def traced(self, observation_id: str) -> bool:
+        """Whether the observation with this id has a trace entry."""
+        return str(observation_id) in self._traced
+
+    def add_trace(self, observation_id: str, record: Mapping[str, Any]) -> dict[str, Any]:
+        """Append what was reported after the return `observation_id`, durably.
+
+        A second entry for the same observation is not written: the first one is
+        returned (a retry after a crash).
+
+        Args:
+            observation_id: the id of a logged return.
+            record: JSON-compatible numbers and strings (`step`, `recommended`,
+                `posterior_mean`, ...); stored with `observation_id` added.
+
+        Returns:
+            The stored entry.
+
+        Raises:
+            KeyError: no observation has this id.
+        """
+        with self._mutex:
+            self._check_open()
+            oid = self.observation(str(observation_id)).id  # raises for an unknown id
+            if oid in self._traced:
+                return dict(next(t for t in self._trace if t["observation_id"] == oid))
+            entry = {**_encode(dict(record)), "observation_id": oid}
+            self._commit(
+                [
+                    (
+                        "INSERT OR IGNORE INTO trace (observation_id, record) VALUES (?, ?)",
+                        (oid, _dumps(entry)),
+                    )
+                ]
+            )
+            self._trace.append(entry)
+            self._traced.add(oid)
+            return dict(entry)
 
     def replay(self, selector: Any, *, start: int = 0, stop: int | None = None) -> int:
         """Feed the logged returns to `selector.observe(index, value)`, in order.
