@@ -56,6 +56,7 @@ nav:
       - Sweeps and clusters: scale.md
       - Offline data and TorchRL datasets: datasets.md
       - MCAP logs and recordings: mcap.md
+      - Logging to TensorBoard, CSV, W&B: logging.md
       - Operator in the loop: operators.md
       - Trust model: security.md
       - Reproducibility: reproducibility.md

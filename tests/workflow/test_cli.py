@@ -216,6 +216,8 @@ def test_sigkill_then_resume_loses_and_duplicates_nothing(inputs, tmp_path):
     report = json.loads((out / "report.json").read_text())
     assert report["num_rollouts"] == budget
     assert sum(len(c["returns"]) for c in report["candidates"]) == budget
+    # The posterior after every return, the one before the kill's too (written on resume).
+    assert [t["step"] for t in report["trace"]] == list(range(1, budget + 1))
 
 
 def _select_process(args, env):
@@ -236,6 +238,7 @@ def _comparable(report: dict) -> dict:
             {k: c[k] for k in ("name", "posterior_mean", "posterior_std", "returns")}
             for c in report["candidates"]
         ],
+        "trace": report["trace"],
     }
 
 

@@ -157,3 +157,31 @@ def test_state_survives_a_trainer_checkpoint(rb, tmp_path):
     assert logs["aops/num_candidates"] == 3.0
     hook.close()
     hook2.close()
+
+
+def test_hook_logs_every_return_through_the_trainers_logger(rb, tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    torch.manual_seed(0)
+    policy = make_policy()
+    trainer = _trainer(policy, total_frames=200, logger=CSVLogger("hook", log_dir=str(tmp_path)))
+    hook = _hook(rb, policy)
+    hook.register(trainer)
+    trainer.train()
+    # 200 frames / 50 per batch = 4 calls: 2 snapshots, 2 returns after each.
+    scalars = tmp_path / "hook" / "scalars" / "aops" / "per_return"
+
+    def rows(key):
+        return [line.split(",") for line in (scalars / f"{key}.csv").read_text().splitlines()]
+
+    assert [int(step) for step, _ in rows("posterior_mean")] == [1, 2, 3, 4]
+    rec = hook.recommendation()  # the last row is the posterior after the last return
+    assert float(rows("posterior_mean")[-1][1]) == rec.posterior_mean
+    assert float(rows("posterior_std")[-1][1]) == rec.posterior_std
+    assert float(rows("expected_regret")[-1][1]) == rec.expected_regret
+    assert float(rows("recommended_index")[-1][1]) == rec.index
+    assert not (scalars / "budget.csv").exists()  # a hook has no budget
+    logged = trainer._log_dict
+    assert logged["aops/posterior_std"][-1] == rec.posterior_std
+    assert logged["aops/expected_regret"][-1] == rec.expected_regret
+    hook.close()

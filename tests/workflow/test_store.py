@@ -495,3 +495,21 @@ def test_an_ope_value_a_selector_would_refuse_is_refused_by_the_store(tmp_path):
         with pytest.raises(ValueError, match="magnitude at most 1e"):
             store.set_ope("a", 1.0, stderr=-1e150)
         assert store.candidates[0]["ope"] == 1.0 and store.candidate_ids == ["a"]
+
+
+def test_trace_entries_persist_once_per_return(tmp_path):
+    path = tmp_path / "state.db"
+    with SelectionStore(path) as store:
+        store.add_candidates([{"id": "a"}, {"id": "b"}])
+        store.record("a", 1.0, seed=0, observation_id="ep-0")
+        first = store.add_trace("ep-0", {"step": 1, "posterior_mean": 1.0})
+        assert first == {"step": 1, "posterior_mean": 1.0, "observation_id": "ep-0"}
+        # A retry after a crash keeps the first entry.
+        assert store.add_trace("ep-0", {"step": 1, "posterior_mean": 2.0}) == first
+        with pytest.raises(KeyError, match="No observation 'ep-9'"):
+            store.add_trace("ep-9", {"step": 2})
+        assert store.traced("ep-0") and not store.traced("ep-9")
+        live = read_state(path)["trace"]  # read while the store is open
+    assert live == [first]
+    with SelectionStore(path) as store:
+        assert store.trace == (first,)

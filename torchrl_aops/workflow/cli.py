@@ -666,9 +666,7 @@ def select(
         confidence=confidence,
     )
     record_mcap = _record_path(record_mcap, overwrite)
-    if logger is None and (logger_dir is not None or exp_name is not None):
-        flag = "--logger-dir" if logger_dir is not None else "--exp-name"
-        raise typer.BadParameter("needs --logger (the kind to log to)", param_hint=flag)
+    _check_logger_flags(logger, logger_dir, exp_name)
     result = _run_selection(
         checkpoint_dir,
         settings,
@@ -720,6 +718,13 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
             err=True,
         )
         raise typer.Exit(EXIT_GATE)
+
+
+def _check_logger_flags(logger: str | None, logger_dir: Path | None, exp_name: str | None) -> None:
+    """`--logger-dir` and `--exp-name` only with `--logger`."""
+    if logger is None and (logger_dir is not None or exp_name is not None):
+        flag = "--logger-dir" if logger_dir is not None else "--exp-name"
+        raise typer.BadParameter("needs --logger (the kind to log to)", param_hint=flag)
 
 
 def _record_path(record_mcap: Path | None, overwrite: bool) -> Path | None:
