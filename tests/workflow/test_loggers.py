@@ -169,10 +169,11 @@ def test_cli_logger_csv_and_refusals(inputs, tmp_path, monkeypatch):
     assert missing.exit_code == 2 and "pip install no_such_package_here" in missing.stderr
     assert not out.exists() and not logs.exists()  # refused before any work
 
-    res = runner.invoke(
-        app, [*args, "--logger", "csv", "--logger-dir", str(logs), "--exp-name", "e"]
-    )
+    mcap = tmp_path / "run.mcap"  # with a recorder too: both get every step
+    flags = ["--logger", "csv", "--logger-dir", str(logs), "--exp-name", "e"]
+    res = runner.invoke(app, [*args, *flags, "--record-mcap", str(mcap)])
     assert res.exit_code == 0, res.output
+    assert mcap.stat().st_size > 1000
     trace = _trace(out)
     _check_trace(trace, 3, 4)
     for key in TRACE_SCALARS:
