@@ -57,6 +57,7 @@ nav:
       - Sweeps and clusters: scale.md
       - Offline data and TorchRL datasets: datasets.md
       - MCAP logs and recordings: mcap.md
+      - Logging to TensorBoard, CSV, W&B: logging.md
       - Operator in the loop: operators.md
       - Deciding what to deploy: deploy.md
       - Trust model: security.md
