@@ -17,6 +17,24 @@ FAST_FQE = {
 }
 
 
+def cartpole_run(inputs: Path, out: Path, **overrides) -> dict:
+    """`select_checkpoints` keyword arguments of the tiny CartPole run the workflow tests share
+    (`inputs` holds `ckpt/` and `data/` from `write_checkpoints` and `write_dataset`)."""
+    args = dict(
+        policy_factory=str(Path(__file__).resolve()) + ":make_policy",
+        env="gymnasium:CartPole-v1",
+        dataset=inputs / "data",
+        budget=6,
+        out_dir=out,
+        gamma=0.9,
+        num_states=50,
+        progress=False,
+        fqe_kwargs=FAST_FQE,
+        max_steps=25,
+    )
+    return {**args, **overrides}
+
+
 def make_policy() -> nn.Module:
     """A small Q-value actor for CartPole-v1 (one-hot actions)."""
     from torchrl.data import OneHot

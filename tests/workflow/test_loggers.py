@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import FAST_FQE, write_checkpoints, write_dataset
+from aops_helpers import cartpole_run, write_checkpoints, write_dataset
 from typer.testing import CliRunner
 
 from torchrl_aops import ActivePolicySelector
@@ -37,20 +37,9 @@ def inputs(tmp_path_factory):
 
 
 def _select(inputs, out, **kwargs):
-    args = dict(
-        policy_factory=FACTORY,
-        env="gymnasium:CartPole-v1",
-        dataset=inputs / "data",
-        budget=4,
-        out_dir=out,
-        gamma=0.9,
-        num_states=50,
-        progress=False,
-        fqe_kwargs=FAST_FQE,
-        max_steps=25,
+    return select_checkpoints(
+        inputs / "ckpt", **cartpole_run(inputs, out, **{"budget": 4, **kwargs})
     )
-    args.update(kwargs)
-    return select_checkpoints(inputs / "ckpt", **args)
 
 
 def _trace(out: Path) -> list[dict]:

@@ -6,7 +6,13 @@ import json
 
 import pytest
 import torch
-from aops_helpers import FAST_FQE, write_checkpoints, write_corrupt_checkpoint, write_dataset
+from aops_helpers import (
+    FAST_FQE,
+    cartpole_run,
+    write_checkpoints,
+    write_corrupt_checkpoint,
+    write_dataset,
+)
 
 from torchrl_aops import fqe as fqe_module
 from torchrl_aops.workflow.pipeline import load_selector, select_checkpoints
@@ -26,18 +32,7 @@ def inputs(tmp_path_factory):
 
 
 def _common(inputs, out):
-    return dict(
-        policy_factory=FACTORY,
-        env="gymnasium:CartPole-v1",
-        dataset=inputs / "data",
-        budget=6,
-        out_dir=out,
-        gamma=0.9,
-        num_states=50,
-        progress=False,
-        fqe_kwargs=FAST_FQE,
-        max_steps=25,
-    )
+    return cartpole_run(inputs, out, policy_factory=FACTORY)
 
 
 def _select(inputs, out, **kwargs):
