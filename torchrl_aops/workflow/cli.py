@@ -7,7 +7,7 @@ A thin Typer layer over :mod:`torchrl_aops.workflow.pipeline` and
 Exit codes (the same for every command, set in one place, :class:`_Commands`):
 0 success, 1 a gate failed (`select --fail-below`), 2 a usage or data error
 (one line on stderr naming the argument or file), 3 an internal error, 4 no candidate
-clears `select --must-beat` (nothing to deploy). A
+clears `select --must-beat` (nothing to deploy; `report` of such a run too). A
 traceback is printed only with `torchrl-aops --debug ...` (or
 `TORCHRL_AOPS_DEBUG=1`). stdout carries only each command's result (the
 recommended path for `select`); logs and progress go to stderr, without
@@ -837,23 +837,30 @@ def report(
 ) -> None:
     """Rewrite OUT/report.json and OUT/report.png from the saved state of a run, finished or not.
 
-    Prints the path of the recommended checkpoint (--format text), the markdown
-    summary (--format markdown) or the report's JSON (--format json).
+    Prints the path of the checkpoint to deploy (--format text), the markdown
+    summary (--format markdown) or the report's JSON (--format json). The deploy
+    rule, --must-beat and --confidence are those the run recorded in report.json;
+    with text, when no candidate clears the bar it prints no path and exits with
+    code 4, as `select` did.
     """
     from . import pipeline
-    from .report import markdown_summary, write_report
+    from .report import markdown_summary
 
-    run = pipeline.load_run(out)
-    path = write_report(run.selector, out, candidates=run.candidates)
+    run, data = pipeline.rewrite_report(out)
+    path = pipeline.RunDir(out).report_file
     if fmt == "json":
-        typer.echo(Path(path).read_text().rstrip("\n"))
+        typer.echo(path.read_text().rstrip("\n"))
         return
     if fmt == "markdown":
-        typer.echo(markdown_summary(json.loads(Path(path).read_text()), top=top), nl=False)
+        typer.echo(markdown_summary(data, top=top), nl=False)
         return
     _print_table(path, top)
     typer.echo(f"report: {path} ({len(run.selector.history)} rollouts)", err=True)
-    typer.echo(run.recommended_path())
+    rec = data["recommendation"]
+    if not rec.get("qualifies", True):
+        typer.echo("NONE QUALIFIES: nothing to deploy.", err=True)
+        raise typer.Exit(EXIT_NONE_QUALIFIES)
+    typer.echo(run.recommended_path(int(rec["index"])))
 
 
 # ------------------------------------------------------ operator in the loop

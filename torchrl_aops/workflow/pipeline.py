@@ -33,6 +33,7 @@ returns come from `observe`.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -66,9 +67,11 @@ __all__ = [
     "RunSettings",
     "SelectionResult",
     "SelectionRun",
+    "deploy_decision",
     "load_candidates",
     "load_run",
     "load_selector",
+    "rewrite_report",
     "select_checkpoints",
 ]
 
@@ -96,8 +99,9 @@ class SelectionResult:
         selector: the selector, with every return observed.
         report: the content of `report.json`; `report["candidates"][k]` is candidate `k`'s
             row (its OPE value and error, posterior, returns), in selector order.
-        decision: the deploy rule's decision (`rule`, `must_beat`, `confidence`,
-            `qualifies`, `expected_regret`, `probability_above` per candidate); with
+        decision: the deploy rule's decision (:func:`deploy_decision`: `rule`, `must_beat`,
+            `confidence`, `candidate`, `name`, `qualifies`, `expected_regret`,
+            `probability_above` per candidate); with
             `must_beat` and no candidate that clears it, `recommended`,
             `recommended_path` and `recommended_index` are `None` and the posterior
             fields describe the arg-max of the posterior mean.
@@ -651,12 +655,9 @@ class SelectionRun:
                 "stop_when_confident": o.stop_when_confident,
                 "workers": o.workers,
                 "backend": o.backend,
-                **(
-                    {"deploy": decision}
-                    if decision["rule"] != "mean" or o.must_beat is not None
-                    else {}
-                ),
+                **({"deploy": decision} if _custom_rule(o) else {}),
             },
+            decision=decision,
         )
         report_path = save_report(data, self.run_dir.path)
         if self.recorder is not None and self.run_dir.report_plot_file.is_file():
@@ -684,23 +685,125 @@ class SelectionRun:
 
     def _decide(self) -> tuple[int | None, dict[str, Any]]:
         """The candidate the deploy rule picks (`None`: none clears `must_beat`), and why."""
-        o, selector = self.options, self.selector
-        decision: dict[str, Any] = {"rule": o.deploy, "must_beat": o.must_beat,
-                                    "confidence": o.confidence}  # fmt: skip
-        if o.deploy == "mean" and o.must_beat is None:
-            return selector.recommend(), {**decision, "qualifies": True}  # the paper's rule
+        o = self.options
+        decision = deploy_decision(
+            self.selector,
+            rule=o.deploy,
+            must_beat=o.must_beat,
+            confidence=o.confidence,
+            seed=self.settings.seed,
+        )
+        return decision["candidate"], decision
+
+
+def deploy_decision(
+    selector: ActivePolicySelector,
+    *,
+    rule: str = "mean",
+    must_beat: float | None = None,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """What the deploy rule decides on the posterior now (`report.json`'s `metadata.deploy`).
+
+    Args:
+        selector: the selector, with its returns observed.
+
+    Keyword Args:
+        rule: `"mean"` (the arg-max of the posterior mean) or `"lcb"` (of the lower bound).
+        must_beat: the bar a deployed candidate must clear with probability `confidence`.
+        confidence: the probability of `"lcb"` and of `must_beat`.
+        seed: seeds the joint samples of the expected regret (the run's seed, so a report
+            rewritten later from the saved state decides the same).
+
+    Returns:
+        `rule`, `must_beat`, `confidence`; `candidate` (its index, `None` when none clears
+        the bar), `name`, `qualifies`, `expected_regret` (of the decision; against the best
+        of the candidates and the bar with `must_beat`) and `probability_above` (per
+        candidate, in selector order; `None` without a bar).
+
+    Examples:
+        >>> sel = ActivePolicySelector([[0.0, 1.0], [1.0, 0.0]], ope=[1.0, 2.0], names=["a", "b"])
+        >>> d = deploy_decision(sel, must_beat=1e6)
+        >>> d["candidate"], d["qualifies"], len(d["probability_above"])
+        (None, False, 2)
+    """
+    out: dict[str, Any] = {"rule": rule, "must_beat": must_beat, "confidence": confidence}
+    gen = torch.Generator().manual_seed(int(seed))  # the selector's stream is left alone
+    if rule == "mean" and must_beat is None:  # the paper's rule
+        k: int | None = selector.recommend()
+        regret, above = selector.expected_regret(), None
+    elif must_beat is None:
         post = selector.joint_posterior()
-        if o.must_beat is None:
-            return post.deploy(o.deploy, confidence=o.confidence), {**decision, "qualifies": True}
-        # Its own stream: the selector's is left where a resumed run expects it.
-        gen = torch.Generator().manual_seed(self.settings.seed)
-        d = post.must_beat(o.must_beat, o.confidence, rule=o.deploy, generator=gen)
-        return d.candidate, {
-            **decision,
-            "qualifies": d.qualifies,
-            "expected_regret": float(d.expected_regret),
-            "probability_above": [float(p) for p in d.probability_above],
-        }
+        k = post.deploy(rule, confidence=confidence)  # type: ignore[arg-type]
+        regret, above = post.expected_regret(k, generator=gen), None
+    else:
+        d = selector.joint_posterior().must_beat(
+            must_beat,
+            confidence,
+            rule=rule,  # type: ignore[arg-type]
+            generator=gen,
+        )
+        k, regret = d.candidate, d.expected_regret
+        above = [float(p) for p in d.probability_above]
+    return {
+        **out,
+        "candidate": k,
+        "name": None if k is None else selector.names[k],
+        "qualifies": k is not None,
+        "expected_regret": float(regret),
+        "probability_above": above,
+    }
+
+
+def rewrite_report(out_dir: str | os.PathLike) -> tuple[LoadedRun, dict[str, Any]]:
+    """Rewrite `report.json` and `report.png` from the saved state of a run (`torchrl-aops report`).
+
+    The deploy rule, bar and confidence are those the run recorded (`report.json`'s
+    `metadata.deploy`; the paper's rule when there is none) and the decision is made
+    again on the posterior of the saved state, with the run's seed: on a finished run it
+    is the run's own. The run's `metadata` and `timings` are carried over.
+
+    Returns:
+        The run (:func:`load_run`) and the report's content.
+
+    Raises:
+        ValueError: `out_dir` holds no selection state, or one without distances yet.
+    """
+    from .report import report_data, save_report
+
+    run = load_run(out_dir)
+    previous = _previous_report(RunDir(out_dir).report_file)
+    metadata = dict(previous.get("metadata") or {})
+    rule = metadata.get("deploy") or {}
+    decision = deploy_decision(
+        run.selector,
+        rule=rule.get("rule", "mean"),
+        must_beat=rule.get("must_beat"),
+        confidence=rule.get("confidence", RunOptions.confidence),
+        seed=int(run.config.get("seed", RunSettings.seed)),
+    )
+    data = report_data(
+        run.selector,
+        candidates=run.candidates,
+        timings=previous.get("timings"),
+        metadata={**metadata, **({"deploy": decision} if rule else {})},
+        decision=decision,
+    )
+    save_report(data, out_dir)
+    return run, data
+
+
+def _previous_report(path: Path) -> dict[str, Any]:
+    """The content of the `report.json` a run wrote (`{}`: none, or not one we can read)."""
+    if not path.is_file():
+        return {}
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        _say(f"{path}: not readable JSON ({err}); rewriting it with the paper's deploy rule")
+        return {}
+    return data if isinstance(data, dict) else {}
 
 
 # ------------------------------------------------------------------ main entry

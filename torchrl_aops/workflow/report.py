@@ -22,6 +22,8 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from ._snapshot import OPE_SOURCES
 from .files import atomic_write_bytes, atomic_write_text
 from .rundir import RunDir
@@ -118,6 +120,9 @@ def top_candidates(data: Mapping[str, Any], top: int = 10) -> list[int]:
 def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
     """A text table of the top candidates (see :func:`top_candidates`) and a line for the rest.
 
+    With a deploy rule (`metadata.deploy`) and a bar, a `P(>bar)` column, and a last line
+    with the decision; `*` marks the candidate to deploy (none when none qualifies).
+
     Args:
         data: the content of `report.json` (:func:`report_data`).
         top: candidates taken by posterior mean and by probability of being best.
@@ -133,11 +138,9 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
     """
     rows = data["candidates"]
     shown = top_candidates(data, top)
-    rec = int(data["recommendation"]["index"])
+    rec = int(data["recommendation"]["index"]) if _qualifies(data) else -1
     name_w = max([9] + [len(str(rows[i]["name"])) for i in shown])
-    extra = [
-        (head, [cell(rows[i], "-") for i in shown]) for head, cell in _diagnostic_columns(rows)
-    ]
+    extra = [(head, [cell(rows[i], "-") for i in shown]) for head, cell in _columns(data)]
     widths = [max([len(head)] + [len(c) for c in cells]) for head, cells in extra]
     lines = [
         f"{'':2}{'candidate':<{name_w}}  {'posterior':>17}  {'P(best)':>7}  {'OPE':>9}  "
@@ -163,7 +166,8 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
             f"{sum(r['probability_best'] for r in rest):.3f} in all, rollouts "
             f"{sum(r['num_rollouts'] for r in rest)}"
         )
-    return "\n".join(lines + _diverged_notes(rows))
+    decided = _decision_line(data, code=False)
+    return "\n".join(lines + _diverged_notes(rows) + ([decided] if decided else []))
 
 
 def _diagnostic(row: Mapping[str, Any], source: str, name: str) -> Any:
@@ -227,6 +231,55 @@ def _diverged_notes(rows: Sequence[Mapping[str, Any]]) -> list[str]:
     return notes
 
 
+def _decision(data: Mapping[str, Any]) -> Mapping[str, Any] | None:
+    """The deploy rule's decision the report records (`metadata.deploy`), or `None`."""
+    d = (data.get("metadata") or {}).get("deploy")
+    return d if isinstance(d, Mapping) else None
+
+
+def _qualifies(data: Mapping[str, Any]) -> bool:
+    """Whether the recommendation is deployed (`False`: none clears the bar)."""
+    return bool(data["recommendation"].get("qualifies", True))
+
+
+def _columns(data: Mapping[str, Any]) -> list[tuple[str, Any]]:
+    """The tables' optional columns: `P(>bar)` with a bar, then the diagnostics."""
+    rows = data["candidates"]
+    bar = (_decision(data) or {}).get("must_beat")
+    above = []
+    if isinstance(bar, (int, float)) and any(r.get("probability_above") is not None for r in rows):
+        above = [(f"P(>{bar:g})", lambda r, m: _cell(r.get("probability_above"), ".3f", m))]
+    return above + _diagnostic_columns(rows)
+
+
+def _decision_line(data: Mapping[str, Any], *, code: bool) -> str | None:
+    """One line with the deploy rule, its bar and confidence, what it decided and its regret.
+
+    `None` for the paper's rule without a bar (no `metadata.deploy`); `code`: names in
+    backticks (markdown).
+    """
+    d = _decision(data)
+    if d is None:
+        return None
+    rule, conf, bar = d.get("rule", "mean"), d.get("confidence"), d.get("must_beat")
+    how = f"`{rule}`" if code else rule
+    if rule == "lcb":
+        how += f" at confidence {_num(conf, 'g')}"
+    if isinstance(bar, (int, float)):
+        how += f", must beat {bar:g} with P >= {_num(conf, 'g')}"
+    rows = data["candidates"]
+    if d.get("qualifies", True):
+        k = int(data["recommendation"]["index"])
+        name = _md(rows[k]["name"]) if code else str(rows[k]["name"])
+        what = f"deploy `{name}`" if code else f"deploy {name}"
+        if rows[k].get("probability_above") is not None:
+            what += f" (P(>{bar:g}) {rows[k]['probability_above']:.3f})"
+    else:
+        top = max((r.get("probability_above") or 0.0 for r in rows), default=0.0)
+        what = f"none qualifies (the highest P(>{bar:g}) is {top:.3f}): nothing to deploy"
+    return f"Decision: rule {how}: {what}; expected regret {_num(d.get('expected_regret'), '.3g')}."
+
+
 def _md(text: Any) -> str:
     return str(text).replace("|", "\\|").replace("\n", " ")
 
@@ -238,8 +291,9 @@ def _num(value: Any, fmt: str = ".4g") -> str:
 def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
     """The report as GitHub-flavoured markdown, for a CI job's summary (`$GITHUB_STEP_SUMMARY`).
 
-    A heading with the recommendation, one line with its posterior, P(best),
-    expected regret and the rollouts spent, and the table of
+    A heading with the candidate to deploy (or "none qualifies" when none clears the
+    bar), one line with its posterior, P(best), expected regret and the rollouts
+    spent, with a deploy rule one line with its decision, and the table of
     :func:`summary_table` (the top candidates, a line for the rest).
 
     Args:
@@ -255,31 +309,47 @@ def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
         ### torchrl-aops: deploy `b\|c`
     """
     rows = data["candidates"]
-    rec = data["recommendation"]
-    lines = [
-        f"### torchrl-aops: deploy `{_md(rec['name'])}`",
-        "",
+    rec, qualifies = data["recommendation"], _qualifies(data)
+    posterior = (
         f"Posterior mean **{_num(rec['posterior_mean'])}** ± {_num(rec['posterior_std'], '.3g')}, "
-        f"P(best) {_num(rec['probability_best'], '.2f')}, expected regret "
-        f"{_num(rec.get('expected_regret'), '.3g')}; {data['num_rollouts']} rollouts over "
-        f"{data['num_candidates']} candidates."
-        + (f" Checkpoint: `{_md(rec['path'])}`." if rec.get("path") else ""),
-    ]
+        f"P(best) {_num(rec['probability_best'], '.2f')}"
+    )
+    if qualifies:
+        lines = [
+            f"### torchrl-aops: deploy `{_md(rec['name'])}`",
+            "",
+            f"{posterior}, expected regret {_num(rec.get('expected_regret'), '.3g')}; "
+            f"{data['num_rollouts']} rollouts over {data['num_candidates']} candidates."
+            + (f" Checkpoint: `{_md(rec['path'])}`." if rec.get("path") else ""),
+        ]
+    else:
+        d = _decision(data) or {}
+        lines = [
+            f"### torchrl-aops: none qualifies (P(value > {_num(d.get('must_beat'), 'g')}) >= "
+            f"{_num(d.get('confidence'), 'g')})",
+            "",
+            f"Nothing to deploy. The highest posterior mean is `{_md(rec['name'])}`'s: "
+            f"{posterior[0].lower()}{posterior[1:]}; {data['num_rollouts']} rollouts over "
+            f"{data['num_candidates']} candidates.",
+        ]
+    decided = _decision_line(data, code=True)
+    if decided:
+        lines += ["", decided]
     if top <= 0:
         return "\n".join(lines) + "\n"
     shown = top_candidates(data, top)
-    extra = _diagnostic_columns(rows)
+    extra = _columns(data)
     lines += [
         "",
         "| | candidate | posterior mean | ± std | P(best) | OPE | "
-        + "".join(f"{head} | " for head, _ in extra)
+        + "".join(f"{_md(head)} | " for head, _ in extra)
         + "rollouts | mean return |",
         "|---|---|---:|---:|---:|---:|" + "---:|" * len(extra) + "---:|---:|",
     ]
     for i in shown:
         r = rows[i]
         lines.append(
-            f"| {'**→**' if i == rec['index'] else ''} | {_md(r['name'])} | "
+            f"| {'**→**' if qualifies and i == rec['index'] else ''} | {_md(r['name'])} | "
             f"{_num(r['posterior_mean'])} | {_num(r['posterior_std'], '.3g')} | "
             f"{_num(r['probability_best'], '.3f')} | {_ope_text(r['ope'], '–')} | "
             + "".join(f"{_md(cell(r, '–'))} | " for _, cell in extra)
@@ -301,8 +371,14 @@ def report_data(
     timings: Mapping[str, float] | None = None,
     true_values: Sequence[float] | None = None,
     metadata: Mapping[str, Any] | None = None,
+    decision: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The JSON-compatible content of `report.json` (see :func:`write_report`).
+
+    With a deploy rule's `decision` (:func:`~torchrl_aops.workflow.pipeline.deploy_decision`)
+    the recommendation is the candidate it deploys (the posterior mean's arg-max, with
+    `qualifies: false`, when none clears its bar) and each row holds its
+    `probability_above` the bar (`None` without one).
 
     Examples:
         >>> import torch
@@ -320,6 +396,7 @@ def report_data(
         )
     if true_values is not None and len(true_values) != k_total:
         raise ValueError(f"Expected {k_total} `true_values`, got {len(true_values)}.")
+    above = _check_decision(decision, k_total)
     obs = selector.observations
     ope = obs.ope  # (M, K)
     stderr = obs.ope_stderr
@@ -329,6 +406,9 @@ def report_data(
     for k, v in selector.history:
         returns[k].append(float(v))
     rec = selector.recommend()
+    qualifies = decision is None or bool(decision["qualifies"])
+    if decision is not None and decision["candidate"] is not None:
+        rec = int(decision["candidate"])
     records = [_record(c) for c in candidates] if candidates is not None else None
     sources = _source_names(records, ope.shape[0])
     leaned = _leaned_on(selector, sources)
@@ -347,6 +427,7 @@ def report_data(
             "posterior_mean": float(mean[k]),
             "posterior_std": float(std[k]),
             "probability_best": float(pbest[k]),
+            "probability_above": None if above is None else float(above[k]),
             "num_rollouts": len(returns[k]),
             "returns": returns[k],
             "mean_return": sum(returns[k]) / len(returns[k]) if returns[k] else None,
@@ -368,7 +449,14 @@ def report_data(
             "probability_best",
         )
     }
-    recommendation["expected_regret"] = float(selector.expected_regret())
+    recommendation["qualifies"] = qualifies
+    recommendation["expected_regret"] = (
+        float(selector.expected_regret())
+        if rec == selector.recommend()  # the selector's own stream, as `status` shows it
+        else selector.joint_posterior().expected_regret(
+            rec, generator=torch.Generator().manual_seed(0)
+        )
+    )
     if true_values is not None:
         best = max(float(v) for v in true_values)
         recommendation["regret"] = best - float(true_values[rec])
@@ -382,6 +470,28 @@ def report_data(
         "timings": {str(k): float(v) for k, v in (timings or {}).items()},
         "metadata": dict(metadata or {}),
     }
+
+
+def _check_decision(decision: Mapping[str, Any] | None, k_total: int) -> list[float] | None:
+    """A decision's `probability_above` (`None`: no bar), after checking it fits the selector."""
+    if decision is None:
+        return None
+    missing = {"candidate", "qualifies", "probability_above"} - set(decision)
+    if missing:
+        raise ValueError(
+            f"Expected `decision` to hold {sorted(missing)} (see `deploy_decision`), got "
+            f"keys {sorted(decision)}."
+        )
+    k = decision["candidate"]
+    if k is not None and not (isinstance(k, int) and 0 <= k < k_total):
+        raise ValueError(f"Expected `decision['candidate']` in [0, {k_total}) or None, got {k!r}.")
+    above = decision["probability_above"]
+    if above is not None and len(above) != k_total:
+        raise ValueError(
+            f"Expected one `decision['probability_above']` per policy ({k_total}), got "
+            f"{len(above)}."
+        )
+    return None if above is None else [float(p) for p in above]
 
 
 MAX_CANDIDATES_PLOTTED = 40
@@ -411,9 +521,14 @@ def _plot(
         )
         means = [r["posterior_mean"] for r in every]
         hist.hist(means, bins=40, color="tab:blue", alpha=0.6, label="posterior mean")
-        opes = [r["ope"] for r in every if isinstance(r["ope"], (int, float))]
-        if opes:
-            hist.hist(opes, bins=40, color="tab:gray", alpha=0.5, label="OPE (FQE)")
+        for source, values in _plotted_sources(every).items():
+            hist.hist(
+                [v for _, v, _ in values],
+                bins=40,
+                color=_SOURCE_MARKERS.get(source, ("D", "tab:brown"))[1],
+                alpha=0.5,
+                label=f"OPE ({source})",
+            )
         for i in shown:
             hist.axvline(every[i]["posterior_mean"], color="tab:blue", lw=0.5, alpha=0.6)
         hist.axvline(
@@ -432,6 +547,31 @@ def _plot(
     atomic_write_bytes(path, buf.getvalue())
 
 
+_SOURCE_MARKERS = {"fqe": ("s", "tab:gray"), "model": ("^", "tab:purple"), "ope": ("s", "tab:gray")}
+
+
+def _plotted_sources(
+    rows: Sequence[Mapping[str, Any]],
+) -> dict[str, list[tuple[int, float, float]]]:
+    """Per OPE source, `(position in rows, value, stderr or 0)` of the rows that have a value.
+
+    From each row's `estimates`; a row without them (a report of before them) gives its
+    `ope` as source `ope`.
+    """
+    out: dict[str, list[tuple[int, float, float]]] = {}
+    for x, r in enumerate(rows):
+        estimates = r.get("estimates")
+        if estimates is None:
+            estimates = {"ope": {"value": r.get("ope"), "stderr": r.get("ope_stderr")}}
+        for source, est in estimates.items():
+            value, err = (est or {}).get("value"), (est or {}).get("stderr")
+            if isinstance(value, (int, float)):
+                out.setdefault(source, []).append(
+                    (x, float(value), float(err) if isinstance(err, (int, float)) else 0.0)
+                )
+    return out
+
+
 def _plot_candidates(ax: Any, data: dict[str, Any], shown: list[int]) -> None:
     """Error bars of the candidates `shown` (indices into `data["candidates"]`), in that order."""
     rows = [data["candidates"][i] for i in shown]
@@ -442,22 +582,18 @@ def _plot_candidates(ax: Any, data: dict[str, Any], shown: list[int]) -> None:
     ax.errorbar(
         xs, mean, yerr=std, fmt="o", color="tab:blue", capsize=3, label="posterior mean ± std"
     )
-    ope_x = [x for x, r in zip(xs, rows, strict=True) if isinstance(r["ope"], (int, float))]
-    if ope_x:
-        ope_y = [rows[x]["ope"] for x in ope_x]
-        err = [
-            rows[x]["ope_stderr"] if isinstance(rows[x]["ope_stderr"], (int, float)) else 0.0
-            for x in ope_x
-        ]
+    sources = _plotted_sources(rows)
+    for n, (source, values) in enumerate(sources.items()):
+        shift = -0.2 - 0.12 * n if len(sources) > 1 else -0.2
         ax.errorbar(
-            [x - 0.2 for x in ope_x],
-            ope_y,
-            yerr=err,
-            fmt="s",
-            color="tab:gray",
+            [xs[x] + shift for x, _, _ in values],
+            [v for _, v, _ in values],
+            yerr=[e for _, _, e in values],
+            fmt=_SOURCE_MARKERS.get(source, ("D", "tab:brown"))[0],
+            color=_SOURCE_MARKERS.get(source, ("D", "tab:brown"))[1],
             capsize=2,
             markersize=4,
-            label="OPE (FQE) ± stderr",
+            label=f"OPE ({source}) ± stderr",
         )
     ret_x = [x + 0.2 for x, r in zip(xs, rows, strict=True) for _ in r["returns"]]
     ret_y = [v for r in rows for v in r["returns"]]
@@ -472,8 +608,12 @@ def _plot_candidates(ax: Any, data: dict[str, Any], shown: list[int]) -> None:
             color="black",
             label="true value",
         )
+    bar = (_decision(data) or {}).get("must_beat")
+    if isinstance(bar, (int, float)):
+        ax.axhline(bar, color="tab:red", lw=1, ls="--", label=f"must beat {bar:g}")
     rec = shown.index(data["recommendation"]["index"])
-    ax.axvspan(rec - 0.45, rec + 0.45, color="tab:green", alpha=0.15, label="recommended")
+    if _qualifies(data):
+        ax.axvspan(rec - 0.45, rec + 0.45, color="tab:green", alpha=0.15, label="recommended")
     ax.set_xlabel("candidate")
     ax.set_ylabel("discounted return")
     ax.set_title(f"A-OPS: {data['num_rollouts']} rollouts over {k_total} candidates")

@@ -73,9 +73,13 @@ class LoadedRun:
     candidates: list[dict[str, Any]]
     config: dict[str, Any]
 
-    def recommended_path(self) -> str:
-        """The recommended checkpoint's absolute path (its id when the run recorded no path)."""
-        rec = self.candidates[self.selector.recommend()]
+    def recommended_path(self, index: int | None = None) -> str:
+        """The recommended checkpoint's absolute path (its id when the run recorded no path).
+
+        Args:
+            index: the candidate a deploy rule picked; `None`: the posterior mean's arg-max.
+        """
+        rec = self.candidates[self.selector.recommend() if index is None else index]
         return checkpoint_path(self.config, rec) or str(rec["id"])
 
 
