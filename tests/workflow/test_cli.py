@@ -454,6 +454,12 @@ def test_report_formats_and_the_github_step_summary(inputs, tmp_path):
     assert bad.exit_code == 2 and "expected one of text, markdown, json" in bad.output
 
 
+def _table(stderr):
+    """The summary table's lines, through its decision line."""
+    lines = [x for x in stderr.splitlines() if not x.startswith("skipped: ")]
+    return lines[: 1 + next(i for i, x in enumerate(lines) if x.startswith("Decision: "))]
+
+
 def test_must_beat_gates_the_deploy_with_its_own_exit_code(inputs, tmp_path):
     out = tmp_path / "out"
     # CartPole returns are at most ~10 here (gamma 0.9): nobody clears 1e6.
@@ -461,14 +467,41 @@ def test_must_beat_gates_the_deploy_with_its_own_exit_code(inputs, tmp_path):
     assert res.exit_code == EXIT_NONE_QUALIFIES, res.output
     assert "NONE QUALIFIES: no candidate has P(value > 1e+06) >= 0.95" in res.stderr
     assert res.stdout.strip() == ""
-    deploy = json.loads((out / "report.json").read_text())["metadata"]["deploy"]
+    written = json.loads((out / "report.json").read_text())
+    deploy = written["metadata"]["deploy"]
     assert deploy["qualifies"] is False and len(deploy["probability_above"]) == 4
+    assert [r["probability_above"] for r in written["candidates"]] == deploy["probability_above"]
+    assert written["recommendation"]["qualifies"] is False
+    table = _table(res.stderr)
+    assert "P(>1e+06)" in table[0] and "P(best)" in table[0] and len(table) == 1 + 4 + 1
+    decided = "Decision: rule mean, must beat 1e+06 with P >= 0.95: none qualifies"
+    assert table[-1].startswith(decided) and "expected regret" in table[-1]
+    # `report` later: the same table, decision, JSON, and the same exit code.
+    again = _invoke(["report", str(out)])
+    assert again.exit_code == EXIT_NONE_QUALIFIES and again.stdout == ""
+    assert _table(again.stderr) == table
+    assert json.loads((out / "report.json").read_text()) == written
+    md = _invoke(["report", str(out), "--format", "markdown"])
+    assert md.exit_code == 0 and md.stdout.startswith(
+        "### torchrl-aops: none qualifies (P(value > 1e+06) >= 0.95)"
+    )
+    assert "| P(>1e+06) |" in md.stdout and "**→**" not in md.stdout
     # A bar every candidate clears for sure: the deploy rule picks among them.
     res = _invoke(
         _select_args(inputs, out, budget=3, extra=["--resume"])
         + ["--must-beat", "-1e6", "--deploy", "lcb"]
     )
     assert res.exit_code == 0, res.output
-    deploy = json.loads((out / "report.json").read_text())["metadata"]["deploy"]
+    written = json.loads((out / "report.json").read_text())
+    deploy = written["metadata"]["deploy"]
     assert deploy["qualifies"] is True and deploy["rule"] == "lcb"
+    assert [r["probability_above"] for r in written["candidates"]] == deploy["probability_above"]
+    assert written["recommendation"]["index"] == deploy["candidate"]
     assert res.stdout.strip().startswith(str(inputs / "ckpt"))
+    again = _invoke(["report", str(out)])
+    assert again.exit_code == 0 and again.stdout == res.stdout  # the path the run deployed
+    assert _table(again.stderr) == _table(res.stderr)
+    assert json.loads((out / "report.json").read_text()) == written
+    md = _invoke(["report", str(out), "--format", "markdown"])
+    assert md.stdout.startswith(f"### torchrl-aops: deploy `{deploy['name']}`")
+    assert "Decision: rule `lcb` at confidence 0.95, must beat -1e+06 with P >= 0.95: " in md.stdout

@@ -204,3 +204,135 @@ def test_tables_show_the_diagnostics_by_hand():
         "       2         1.25",
         note,
     ]
+
+
+def test_report_data_follows_the_deploy_decision():
+    from torchrl_aops.workflow.pipeline import deploy_decision
+
+    sel = _selector()
+    mean, std = sel.posterior()
+    bar = float(mean.median())
+    d = deploy_decision(sel, must_beat=bar, confidence=0.6, seed=0)
+    data = report_data(sel, metadata={"deploy": d}, decision=d)
+    hand = torch.special.ndtr((mean - bar) / std).tolist()  # P(value > bar), closed form
+    assert [r["probability_above"] for r in data["candidates"]] == pytest.approx(hand)
+    assert d["probability_above"] == pytest.approx(hand)
+    assert data["recommendation"]["index"] == d["candidate"] == int(mean.argmax())
+    assert data["recommendation"]["qualifies"] is True
+    # lcb, no bar: the highest mean - z(0.95) * std, by hand; no P(> bar) anywhere.
+    lcb = deploy_decision(sel, rule="lcb", seed=0)
+    k = int((mean - 1.6448536 * std).argmax())
+    data = report_data(sel, decision=lcb)
+    assert data["recommendation"]["index"] == lcb["candidate"] == k
+    assert lcb["probability_above"] is None
+    assert all(r["probability_above"] is None for r in data["candidates"])
+    assert data["recommendation"]["expected_regret"] >= 0.0
+    # A bar nobody clears: nothing to deploy; the recommendation is the highest mean.
+    none = deploy_decision(sel, must_beat=1e6, seed=0)
+    data = report_data(sel, decision=none)
+    assert none["candidate"] is None and none["name"] is None
+    assert data["recommendation"]["index"] == int(mean.argmax())
+    assert data["recommendation"]["qualifies"] is False
+    with pytest.raises(ValueError, match=r"one `decision\['probability_above'\]` per policy \(3\)"):
+        report_data(sel, decision={**none, "probability_above": [0.1]})
+    with pytest.raises(ValueError, match=r"`decision\['candidate'\]` in \[0, 3\) or None, got 7"):
+        report_data(sel, decision={**none, "candidate": 7})
+
+
+def _deploy_data(qualifies):
+    rows = [
+        {"index": 0, "name": "a", "posterior_mean": 13.0, "posterior_std": 0.5,
+         "probability_best": 0.75, "probability_above": 0.841, "ope": 12.0, "num_rollouts": 2,
+         "mean_return": 13.25},
+        {"index": 1, "name": "c", "posterior_mean": 12.0, "posterior_std": 0.25,
+         "probability_best": 0.25, "probability_above": 0.023, "ope": None, "num_rollouts": 1,
+         "mean_return": 12.0},
+    ]  # fmt: skip
+    deploy = {"rule": "lcb", "must_beat": 12.5, "confidence": 0.8,
+              "candidate": 0 if qualifies else None, "name": "a" if qualifies else None,
+              "qualifies": qualifies, "expected_regret": 0.0625,
+              "probability_above": [0.841, 0.023]}  # fmt: skip
+    return {
+        "num_candidates": 2,
+        "num_rollouts": 3,
+        "candidates": rows,
+        "recommendation": {"index": 0, "name": "a", "path": "ckpt/a", "posterior_mean": 13.0,
+                           "posterior_std": 0.5, "probability_best": 0.75,
+                           "expected_regret": 0.125, "qualifies": qualifies},
+        "metadata": {"deploy": deploy},
+    }  # fmt: skip
+
+
+def test_tables_show_the_bar_and_the_decision_by_hand():
+    from torchrl_aops.workflow.report import markdown_summary, summary_table
+
+    data = _deploy_data(qualifies=True)
+    decided = (
+        "Decision: rule `lcb` at confidence 0.8, must beat 12.5 with P >= 0.8: deploy `a` "
+        "(P(>12.5) 0.841); expected regret 0.0625."
+    )
+    assert markdown_summary(data).splitlines() == [
+        "### torchrl-aops: deploy `a`",
+        "",
+        "Posterior mean **13** ± 0.5, P(best) 0.75, expected regret 0.125; 3 rollouts over 2 "
+        "candidates. Checkpoint: `ckpt/a`.",
+        "",
+        decided,
+        "",
+        "| | candidate | posterior mean | ± std | P(best) | OPE | P(>12.5) | rollouts | "
+        "mean return |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| **→** | a | 13 | 0.5 | 0.750 | 12 | 0.841 | 2 | 13.25 |",
+        "|  | c | 12 | 0.25 | 0.250 | – | 0.023 | 1 | 12 |",
+    ]
+    assert summary_table(data).splitlines() == [
+        "  candidate          posterior  P(best)        OPE  P(>12.5)  rollouts  mean return",
+        "* a                 13 ± 0.5       0.750         12     0.841         2        13.25",
+        "  c                 12 ± 0.25      0.250          -     0.023         1           12",
+        decided.replace("`", ""),
+    ]
+    # None clears the bar: the heading says so and no row is marked.
+    data = _deploy_data(qualifies=False)
+    md = markdown_summary(data).splitlines()
+    assert md[:5] == [
+        "### torchrl-aops: none qualifies (P(value > 12.5) >= 0.8)",
+        "",
+        "Nothing to deploy. The highest posterior mean is `a`'s: posterior mean **13** ± 0.5, "
+        "P(best) 0.75; 3 rollouts over 2 candidates.",
+        "",
+        "Decision: rule `lcb` at confidence 0.8, must beat 12.5 with P >= 0.8: none qualifies "
+        "(the highest P(>12.5) is 0.841): nothing to deploy; expected regret 0.0625.",
+    ]
+    assert not any("**→**" in line for line in md)
+    table = summary_table(data).splitlines()
+    assert not any(line.startswith("*") for line in table)
+    assert table[-1].startswith("Decision: rule lcb at confidence 0.8, must beat 12.5")
+
+
+def test_plot_shows_every_ope_source():
+    from matplotlib.figure import Figure
+
+    from torchrl_aops.workflow.report import _plot_candidates
+
+    records = [
+        {"id": "a", "ope": 1.0, "ope_stderr": 0.1, "ope_model": 1.5, "ope_model_stderr": 0.3},
+        {"id": "b", "ope": 2.0, "ope_stderr": 0.2, "ope_model": None, "ope_model_stderr": None},
+        {"id": "c", "ope": None, "ope_stderr": None, "ope_model": 0.2, "ope_model_stderr": 0.1},
+    ]
+    nan = float("nan")
+    sel = ActivePolicySelector(
+        [[0.0, 0.3, 1.0], [0.3, 0.0, 1.0], [1.0, 1.0, 0.0]],
+        ope=[[1.0, 2.0, nan], [1.5, nan, 0.2]],
+        names=["a", "b", "c"],
+        seed=0,
+    )
+    data = report_data(sel, candidates=records)
+    assert isinstance(data["candidates"][0]["ope"], list)  # two sources: no single `ope`
+    ax = Figure().subplots()
+    _plot_candidates(ax, data, [0, 1, 2])
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert "OPE (fqe) ± stderr" in labels and "OPE (model) ± stderr" in labels
+    by_label = dict(zip(*reversed(ax.get_legend_handles_labels()), strict=True))
+    fqe, model = by_label["OPE (fqe) ± stderr"], by_label["OPE (model) ± stderr"]
+    assert fqe.lines[0].get_marker() != model.lines[0].get_marker()
+    assert list(model.lines[0].get_ydata()) == [1.5, 0.2]  # a and c; b has no model value
