@@ -437,29 +437,7 @@ def report_data(
         if true_values is not None:
             row["true_value"] = float(true_values[k])
         rows.append(row)
-    recommendation = {
-        key: rows[rec][key]
-        for key in (
-            "index",
-            "name",
-            "path",
-            "step",
-            "posterior_mean",
-            "posterior_std",
-            "probability_best",
-        )
-    }
-    recommendation["qualifies"] = qualifies
-    recommendation["expected_regret"] = (
-        float(selector.expected_regret())
-        if rec == selector.recommend()  # the selector's own stream, as `status` shows it
-        else selector.joint_posterior().expected_regret(
-            rec, generator=torch.Generator().manual_seed(0)
-        )
-    )
-    if true_values is not None:
-        best = max(float(v) for v in true_values)
-        recommendation["regret"] = best - float(true_values[rec])
+    recommendation = _recommendation(selector, rows, rec, qualifies, true_values)
     return {
         "format": FORMAT,
         "version": FORMAT_VERSION,
@@ -470,6 +448,32 @@ def report_data(
         "timings": {str(k): float(v) for k, v in (timings or {}).items()},
         "metadata": dict(metadata or {}),
     }
+
+
+_RECOMMENDATION_KEYS = ("index", "name", "path", "step", "posterior_mean", "posterior_std",
+                        "probability_best")  # fmt: skip
+
+
+def _recommendation(
+    selector: Any,
+    rows: Sequence[Mapping[str, Any]],
+    rec: int,
+    qualifies: bool,
+    true_values: Sequence[float] | None,
+) -> dict[str, Any]:
+    """The report's `recommendation`: row `rec`'s posterior, its expected regret (and regret)."""
+    out = {key: rows[rec][key] for key in _RECOMMENDATION_KEYS}
+    out["qualifies"] = qualifies
+    out["expected_regret"] = (
+        float(selector.expected_regret())
+        if rec == selector.recommend()  # the selector's own stream, as `status` shows it
+        else selector.joint_posterior().expected_regret(
+            rec, generator=torch.Generator().manual_seed(0)
+        )
+    )
+    if true_values is not None:
+        out["regret"] = max(float(v) for v in true_values) - float(true_values[rec])
+    return out
 
 
 def _check_decision(decision: Mapping[str, Any] | None, k_total: int) -> list[float] | None:
