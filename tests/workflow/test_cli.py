@@ -469,6 +469,7 @@ def test_must_beat_gates_the_deploy_with_its_own_exit_code(inputs, tmp_path):
     res = _invoke(_select_args(inputs, out, budget=2) + ["--must-beat", "1e6"])
     assert res.exit_code == EXIT_NONE_QUALIFIES, res.output
     assert "NONE QUALIFIES: no candidate has P(value > 1e+06) >= 0.95" in res.stderr
+    assert "recommended None" not in res.stderr and "none qualifies; the posterior" in res.stderr
     assert res.stdout.strip() == ""
     written = json.loads((out / "report.json").read_text())
     deploy = written["metadata"]["deploy"]

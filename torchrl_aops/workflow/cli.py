@@ -701,8 +701,13 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
     _print_table(result.report_path, top)
+    what = (
+        f"recommended {result.recommended}"
+        if result.recommended is not None
+        else "none qualifies; the posterior mean's best"
+    )
     typer.echo(
-        f"recommended {result.recommended} (posterior mean {result.posterior_mean:.4g} "
+        f"{what} (posterior mean {result.posterior_mean:.4g} "
         f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
         f"{result.num_rollouts} rollouts{_stopped(result.stop_reason)}; "
         f"report: {result.report_path}",
