@@ -25,7 +25,7 @@ demo: venv  ## the main job: A-OPS end to end on a dm-control cartpole swingup p
 	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.integrations.main_job
 
 test: venv  ## the whole test suite
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest --durations=20
 
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)
 	$(PY) benchmarks/paper_cartpole.py

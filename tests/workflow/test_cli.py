@@ -501,6 +501,11 @@ def test_must_beat_gates_the_deploy_with_its_own_exit_code(inputs, tmp_path):
     assert deploy["qualifies"] is True and deploy["rule"] == "lcb"
     assert [r["probability_above"] for r in written["candidates"]] == deploy["probability_above"]
     assert written["recommendation"]["index"] == deploy["candidate"]
+    # Everyone clears the bar, so the pick is the rule's over all of them: the highest bound.
+    rows = written["candidates"]
+    assert all(p == 1.0 for p in deploy["probability_above"])
+    lcb = [r["posterior_mean"] - 1.6448536 * r["posterior_std"] for r in rows]
+    assert deploy["candidate"] == max(range(len(rows)), key=lcb.__getitem__)
     assert res.stdout.strip().startswith(str(inputs / "ckpt"))
     again = _invoke(["report", str(out)])
     assert again.exit_code == 0 and again.stdout == res.stdout  # the path the run deployed
