@@ -11,6 +11,7 @@ Run::
 
     python benchmarks/fqe_cost.py --zoo cartpole_swingup                 # the main job's zoo
     python benchmarks/fqe_cost.py --zoo cartpole_swingup_offline --fast  # a smoke test
+    python benchmarks/fqe_cost.py --zoo suite_walker_stand               # a task of the suite
     python benchmarks/fqe_cost.py --setting "w64=hidden_sizes=[64,64]" --setting default= \\
         --fqe-seeds 2
 """
@@ -48,6 +49,12 @@ def load_zoo(name: str, *, seed: int, fast: bool):
     )
     from torchrl_aops.integrations.zoo import get_zoo
 
+    if name.startswith(
+        "suite_"
+    ):  # a task of the suite (benchmarks/suite.py), e.g. suite_walker_stand
+        from torchrl_aops.integrations.zoo.suite import get_suite_zoo
+
+        return get_suite_zoo(name.removeprefix("suite_"), seed=seed, fast=fast, log=print)
     if name in (OFFLINE_ZOO_NAME, NOISY_OFFLINE_ZOO_NAME):
         variant = "noisy" if name == NOISY_OFFLINE_ZOO_NAME else "deterministic"
         return get_offline_zoo(seed=seed, fast=fast, variant=variant, log=print)
