@@ -60,6 +60,10 @@ from paper_experiments import mean_se  # noqa: E402
 from torchrl_aops.selection.models.trust import TRUST_NAMES  # noqa: E402
 
 DEFAULT = "A-OPS (GP+UCB+OPE)"
+# `--trust-feature` of the run -> the input that holds it: `excess` (FQE's value above the
+# data's best discounted episode return, the run's default) and `action` (the action distance
+# from the data).
+SUPPORT_FEATURES = {"excess": "excess", "action": "support"}
 ABLATIONS = ("GP+Uniform+OPE", "Ind+UCB+OPE", "Ind+Uniform+OPE")
 SHOWN = (DEFAULT, "OPE alone", "uniform")
 
@@ -88,8 +92,17 @@ def methods() -> dict[str, tuple[str, str, bool, dict]]:
     (the default first), then the paper's ablations."""
     out = {DEFAULT: (*METHODS[DEFAULT], {})}
     for trust in TRUST_NAMES:
-        if trust != "shared":  # the selector's default
+        if trust == "shared":  # the selector's default
+            continue
+        if "support" not in trust:
             out[f"A-OPS (trust {trust})"] = (*METHODS[DEFAULT], {"ope_trust": trust})
+            continue
+        for feature in SUPPORT_FEATURES:  # what `--trust-feature` offers the run
+            label = trust.replace("support", f"support[{feature}]")
+            out[f"A-OPS (trust {label})"] = (
+                *METHODS[DEFAULT],
+                {"ope_trust": trust, "feature": feature},
+            )
     for name in ABLATIONS:
         out[name] = (*METHODS[name], {})
     return out
@@ -116,8 +129,9 @@ def replay(truth, returns, inputs, *, experiments: int, seed_offset: int, budget
         uniform = uniform_curve(returns, draws, order, truth, budgets) if gap_ok else [0.0] * budget
         curves["uniform"].append(uniform)
         for m, (model, acquisition, use_ope, kw) in methods().items():
-            if "support" in kw.get("ope_trust", ""):
-                kw = {**kw, "ope_support": inputs["support"]}
+            if "feature" in kw:
+                kw = dict(kw)
+                kw["ope_support"] = inputs[SUPPORT_FEATURES[kw.pop("feature")]]
             reg, _ = run_method(model, acquisition, use_ope, inputs["distances"], ope, returns,
                                 draws, truth, budget, seed, **kw)  # fmt: skip
             curves[m].append((np.asarray(reg) / gap).tolist())
@@ -157,6 +171,9 @@ def run_task(name: str, args) -> dict:
     t = time.perf_counter()
     inputs = offline_inputs(zoo, zoo_cache_dir() / "fqe", fqe_kwargs=fqe_kwargs)
     print(f"FQE and fingerprints (cached) in {time.perf_counter() - t:.1f}s")
+    from torchrl_aops.offline.support import value_excess
+
+    inputs["excess"] = value_excess(inputs["fqe"], zoo.dataset, gamma=zoo.gamma).numpy()
     truth = zoo.true_values.numpy()
     returns = zoo.episode_returns.numpy()
     k = len(truth)
