@@ -45,6 +45,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -126,13 +127,17 @@ def offline_inputs(
     return inputs
 
 
-def model_inputs(zoo, out: Path, *, seed: int = 0, log=print) -> dict:
-    """The model-based estimate, its stderr and disagreement, and its wall time (cached)."""
+def model_inputs(zoo, out: Path, *, seed: int = 0, steps: int | None = None, log=print) -> dict:
+    """The model-based estimate, its stderr and disagreement, and its wall time (cached;
+    `steps`: the model's `num_steps`, for smoke tests)."""
     from torchrl_aops.offline.model_based import ModelBasedConfig, ModelBasedOPE
 
     cfg = ModelBasedConfig(gamma=zoo.gamma, seed=seed, progress=False)
+    if steps is not None:
+        cfg = dataclasses.replace(cfg, num_steps=steps)
     out.mkdir(parents=True, exist_ok=True)
-    cache = out / f"offline_zoo_model_{zoo.name}_seed{zoo.info.get('seed')}_mb{seed}.json"
+    fast = "_fast" if zoo.info.get("fast") else ""
+    cache = out / f"offline_zoo_model_{zoo.name}{fast}_seed{zoo.info.get('seed')}_mb{seed}.json"
     stamp = zoo.info.get("timings", {}).get("total_s")
     if cache.is_file():
         saved = json.loads(cache.read_text())

@@ -53,7 +53,13 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from identification_bound import oracle_top_m  # noqa: E402
-from offline_zoo import hardness, offline_inputs, spearman, uniform_curve  # noqa: E402
+from offline_zoo import (  # noqa: E402
+    hardness,
+    model_inputs,
+    offline_inputs,
+    spearman,
+    uniform_curve,
+)
 from paper_cartpole import METHODS, run_method  # noqa: E402
 from paper_experiments import mean_se  # noqa: E402
 
@@ -108,7 +114,9 @@ def methods() -> dict[str, tuple[str, str, bool, dict]]:
     return out
 
 
-def replay(truth, returns, inputs, *, experiments: int, seed_offset: int, budget: int) -> dict:
+def replay(
+    truth, returns, inputs, *, experiments: int, seed_offset: int, budget: int, sources=("fqe",)
+) -> dict:
     """Normalised regret `(experiments, budget)` of every method on one zoo, budgets 1..budget.
 
     Experiment `i` draws (seed `seed_offset + i`) which stored episode each rollout returns,
@@ -119,7 +127,12 @@ def replay(truth, returns, inputs, *, experiments: int, seed_offset: int, budget
     gap = float(truth.max() - truth.min()) if gap_ok else 1.0  # no gap: every regret is 0
     ope = inputs["fqe"]
     budgets = list(range(1, budget + 1))
+    fused = np.stack([inputs[name] for name in sources]) if len(sources) > 1 else None
     curves: dict[str, list] = {"OPE alone": [], "uniform": [], **{m: [] for m in methods()}}
+    extra = {f"OPE alone ({n})": n for n in sources if n != "fqe"}
+    if fused is not None:
+        extra[f"A-OPS ({'+'.join(sources)})"] = fused
+    curves.update({m: [] for m in extra})
     for e in range(experiments):
         seed = seed_offset + e
         rng = np.random.default_rng(seed)
@@ -134,6 +147,14 @@ def replay(truth, returns, inputs, *, experiments: int, seed_offset: int, budget
                 kw["ope_support"] = inputs[SUPPORT_FEATURES[kw.pop("feature")]]
             reg, _ = run_method(model, acquisition, use_ope, inputs["distances"], ope, returns,
                                 draws, truth, budget, seed, **kw)  # fmt: skip
+            curves[m].append((np.asarray(reg) / gap).tolist())
+        for m, what in extra.items():
+            if isinstance(what, str):  # another source's arg-max
+                pick = int(np.argmax(inputs[what]))
+                curves[m].append([(truth.max() - truth[pick]) / gap] * budget)
+                continue
+            reg, _ = run_method(*METHODS[DEFAULT][:3], inputs["distances"], what, returns, draws,
+                                truth, budget, seed)  # fmt: skip
             curves[m].append((np.asarray(reg) / gap).tolist())
     return curves
 
@@ -174,6 +195,11 @@ def run_task(name: str, args) -> dict:
     from torchrl_aops.offline.support import value_excess
 
     inputs["excess"] = value_excess(inputs["fqe"], zoo.dataset, gamma=zoo.gamma).numpy()
+    sources = tuple(x.strip() for x in args.ope.split(",") if x.strip())
+    if "model" in sources:
+        t = time.perf_counter()
+        inputs |= model_inputs(zoo, zoo_cache_dir() / "fqe", steps=args.model_steps)
+        print(f"model-based OPE (cached) in {time.perf_counter() - t:.1f}s")
     truth = zoo.true_values.numpy()
     returns = zoo.episode_returns.numpy()
     k = len(truth)
@@ -181,7 +207,7 @@ def run_task(name: str, args) -> dict:
     q = ope_quality(truth, inputs["fqe"])
     t = time.perf_counter()
     curves = replay(truth, returns, inputs, experiments=args.experiments,
-                    seed_offset=args.seed_offset, budget=4 * k)  # fmt: skip
+                    seed_offset=args.seed_offset, budget=4 * k, sources=sources)  # fmt: skip
     status = verdict(truth, returns, curves, k, args.seed_offset)
     sd = h.get("return_sd_median", 0.0)
     spread = f"one episode's sd {sd:.2f} (median; {sd / (h['gap'] or 1):.2f} of the gap)"
@@ -191,10 +217,17 @@ def run_task(name: str, args) -> dict:
         f"10% of it, best - second {h.get('best_minus_second', 0):.2f}, {spread}; FQE {dope}; "
         + status
     )
+    quality = {"fqe": q}
+    if "model" in sources:
+        quality["model"] = ope_quality(truth, inputs["model"])
+        model_s, fqe_s = (float(inputs.get(f"{n}_seconds", np.nan)) for n in ("model", "fqe"))
+        said = ", ".join(f"{m} {v:.3f}" for m, v in quality["model"].items())
+        print(f"model-based OPE: {said} ({model_s:.0f}s when fitted, FQE {fqe_s:.0f}s)")
     print_table(curves, k, f"replayed in {time.perf_counter() - t:.0f}s")
     summary = {m: dict(zip(("mean", "se"), (v.tolist() for v in mean_se(c)), strict=True))
                for m, c in curves.items()}  # fmt: skip
-    return {"K": k, "hardness": h, "ope": q, "status": status, "held_out": name in HELD_OUT,
+    return {"K": k, "hardness": h, "ope": q, "ope_sources": quality, "status": status,
+            "held_out": name in HELD_OUT,
             "timings": timings, "regret": summary}  # fmt: skip
 
 
@@ -318,6 +351,14 @@ def main(argv=None):
     p.add_argument("--fast", action="store_true", help="the tiny zoos (a smoke test)")
     p.add_argument("--fqe-steps", type=int, default=None, help="FQE's num_steps (default: FQE's)")
     p.add_argument("--cached-only", action="store_true", help="skip tasks whose zoo is not built")
+    p.add_argument(
+        "--ope",
+        default="fqe,model",
+        choices=("fqe", "fqe,model"),
+        help="OPE sources: FQE (every A-OPS row), plus the model-based estimate (its quality, "
+        "OPE alone by it, and A-OPS with both as two sources)",
+    )
+    p.add_argument("--model-steps", type=int, default=None, help="the model's num_steps")
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--plot", type=Path, default=None,
                    help="the figure (default docs/img/suite.png; --fast: in --out)")  # fmt: skip

@@ -16,8 +16,8 @@ def bench():
 
 def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
     root, zoos = suite_cache
-    out = bench.main(["--fast", "--fqe-steps", "20", "--experiments", "2", "--out",
-                      str(tmp_path), "--plot", str(tmp_path / "suite.png")])  # fmt: skip
+    out = bench.main(["--fast", "--fqe-steps", "20", "--experiments", "2", "--ope", "fqe",
+                      "--out", str(tmp_path), "--plot", str(tmp_path / "suite.png")])  # fmt: skip
     assert set(out["tasks"]) == set(zoos) and (tmp_path / "suite.png").stat().st_size > 0
     saved = json.loads((tmp_path / "suite_fast_s0_n2.json").read_text())
     assert set(saved["tasks"]) == set(zoos)
@@ -39,6 +39,26 @@ def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
         if gap == 0:
             assert r["status"] == "no gap"
     assert out["tasks"]["cartpole_v1"]["held_out"] and not out["tasks"]["walker_stand"]["held_out"]
+
+
+def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
+    root, zoos = suite_cache
+    out = bench.main(["--fast", "--fqe-steps", "20", "--model-steps", "20", "--experiments", "2",
+                      "--tasks", "reacher_easy", "--out", str(tmp_path), "--plot",
+                      str(tmp_path / "suite.png")])  # fmt: skip
+    r = out["tasks"]["reacher_easy"]
+    zoo = zoos["reacher_easy"]
+    truth = zoo.true_values.numpy()
+    assert set(r["ope_sources"]) == {"fqe", "model"} and r["ope_sources"]["fqe"] == r["ope"]
+    assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods(), "OPE alone (model)",
+                                "A-OPS (fqe+model)"}  # fmt: skip
+    (cache,) = (root / "zoo" / "fqe").glob(f"offline_zoo_model_{zoo.name}_fast_*.json")
+    model = np.asarray(json.loads(cache.read_text())["inputs"]["model"])
+    gap = truth.max() - truth.min()
+    expected = (truth.max() - truth[np.argmax(model)]) / gap if gap > 0 else 0.0
+    assert r["regret"]["OPE alone (model)"]["mean"] == pytest.approx([expected] * 4 * len(truth))
+    assert r["ope_sources"]["model"] == pytest.approx(bench.ope_quality(truth, model), nan_ok=True)
+    assert len(r["regret"]["A-OPS (fqe+model)"]["mean"]) == 4 * len(truth)
 
 
 def test_ope_quality_in_dope_terms_on_a_hand_worked_case(bench):
