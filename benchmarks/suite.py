@@ -33,6 +33,7 @@ Run::
     python benchmarks/suite.py --tasks cartpole_v1,walker_stand --experiments 30
     python benchmarks/suite.py --cached-only                # the zoos built so far
     python benchmarks/suite.py --fast --fqe-steps 50 --experiments 2   # smoke test
+    python benchmarks/suite.py --merge a/suite_s0_n20.json b/suite_s0_n20.json  # runs apart
 """
 
 from __future__ import annotations
@@ -255,6 +256,8 @@ def across_tasks(results: dict, held_out_only: bool) -> dict:
         return {}
     out = {"tasks": tasks, "budgets": ["1", "2", "K/2", "K", "2K", "4K"], "regret": {}}
     for m in results[tasks[0]]["regret"]:
+        if any(m not in results[t]["regret"] for t in tasks):  # merged runs of other methods
+            continue
         rows, ses = [], []
         for t in tasks:
             k = results[t]["K"]
@@ -359,6 +362,16 @@ def main(argv=None):
         "OPE alone by it, and A-OPS with both as two sources)",
     )
     p.add_argument("--model-steps", type=int, default=None, help="the model's num_steps")
+    p.add_argument(
+        "--merge",
+        nargs="+",
+        type=Path,
+        default=None,
+        metavar="JSON",
+        help="instead of running tasks, merge the saved results of earlier runs (their "
+        "`suite_*.json`, a task in a later file replacing the same task in an earlier one) into "
+        "the means, the criteria and the figure",
+    )
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     p.add_argument("--plot", type=Path, default=None,
                    help="the figure (default docs/img/suite.png; --fast: in --out)")  # fmt: skip
@@ -371,7 +384,12 @@ def main(argv=None):
     if args.cached_only:
         tasks = [t for t in tasks if (suite_zoo_dir(t, fast=args.fast) / "zoo.json").is_file()]
     t0 = time.time()
-    results = {t: run_task(t, args) for t in tasks}
+    if args.merge:  # tasks run apart (one process each), summed up without replaying them
+        results = {}
+        for saved in args.merge:
+            results |= json.loads(Path(saved).read_text())["tasks"]
+    else:
+        results = {t: run_task(t, args) for t in tasks}
     held = across_tasks(results, held_out_only=True)
     every_accepted = across_tasks(results, held_out_only=False)
     print_across(held, "Mean over the accepted held-out tasks")

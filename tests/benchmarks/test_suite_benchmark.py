@@ -39,6 +39,14 @@ def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
         if gap == 0:
             assert r["status"] == "no gap"
     assert out["tasks"]["cartpole_v1"]["held_out"] and not out["tasks"]["walker_stand"]["held_out"]
+    # Two halves run apart, then merged: the same means as the run of all, with no replay.
+    half = tmp_path / "half.json"
+    half.write_text(json.dumps({"tasks": {"cartpole_v1": saved["tasks"]["cartpole_v1"]}}))
+    whole = str(tmp_path / "suite_fast_s0_n2.json")
+    merged = bench.main(["--merge", str(half), whole, "--out", str(tmp_path / "merged"),
+                         "--plot", str(tmp_path / "merged.png")])  # fmt: skip
+    assert merged["held_out_mean"] == saved["held_out_mean"]
+    assert merged["accepted_mean"] == saved["accepted_mean"]
 
 
 def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
