@@ -35,6 +35,35 @@ def cartpole_run(inputs: Path, out: Path, **overrides) -> dict:
     return {**args, **overrides}
 
 
+def cartpole_cli(inputs: Path, out: Path, budget: int = 5, env: str = "gymnasium:CartPole-v1",
+                 extra=(), fqe=("num_steps=150", "min_steps=50")) -> list[str]:  # fmt: skip
+    """`torchrl-aops select` arguments of the same tiny CartPole run (`cartpole_run`); `fqe`:
+    its `--fqe-option` values."""
+    return [
+        "select",
+        str(inputs / "ckpt"),
+        "--policy-factory",
+        str(Path(__file__).resolve()) + ":make_policy",
+        "--env",
+        env,
+        "--dataset",
+        str(inputs / "data"),
+        "--budget",
+        str(budget),
+        "--out",
+        str(out),
+        "--gamma",
+        "0.9",
+        "--num-states",
+        "50",
+        "--max-steps",
+        "25",
+        "--no-progress",
+        *(arg for option in fqe for arg in ("--fqe-option", option)),
+        *extra,
+    ]
+
+
 def make_policy() -> nn.Module:
     """A small Q-value actor for CartPole-v1 (one-hot actions)."""
     from torchrl.data import OneHot

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import write_checkpoints, write_corrupt_checkpoint, write_dataset
+from aops_helpers import cartpole_cli, write_checkpoints, write_corrupt_checkpoint, write_dataset
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import EXIT_NONE_QUALIFIES, app
@@ -44,29 +44,7 @@ def inputs(tmp_path_factory):
 
 
 def _select_args(inputs, out, budget=5, env="gymnasium:CartPole-v1", extra=()):
-    return [
-        "select",
-        str(inputs / "ckpt"),
-        "--policy-factory",
-        FACTORY,
-        "--env",
-        env,
-        "--dataset",
-        str(inputs / "data"),
-        "--budget",
-        str(budget),
-        "--out",
-        str(out),
-        "--gamma",
-        "0.9",
-        "--num-states",
-        "50",
-        "--max-steps",
-        "25",
-        "--no-progress",
-        *FQE_OPTS,
-        *extra,
-    ]
+    return cartpole_cli(inputs, out, budget, env, extra=[*FQE_OPTS, *extra], fqe=())
 
 
 def _invoke(args):

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import cartpole_run, write_checkpoints, write_dataset
+from aops_helpers import cartpole_cli, cartpole_run, write_checkpoints, write_dataset
 from typer.testing import CliRunner
 
 from torchrl_aops import ActivePolicySelector
@@ -120,31 +120,7 @@ def test_csv_logger_object_gets_every_step_even_after_a_kill_before_its_trace(
 
 def test_cli_logger_csv_and_refusals(inputs, tmp_path, monkeypatch):
     out, logs = tmp_path / "out", tmp_path / "logs"
-    args = [
-        "select",
-        str(inputs / "ckpt"),
-        "--policy-factory",
-        FACTORY,
-        "--env",
-        "gymnasium:CartPole-v1",
-        "--dataset",
-        str(inputs / "data"),
-        "--budget",
-        "3",
-        "--out",
-        str(out),
-        "--gamma",
-        "0.9",
-        "--num-states",
-        "50",
-        "--max-steps",
-        "25",
-        "--no-progress",
-        "--fqe-option",
-        "num_steps=150",
-        "--fqe-option",
-        "min_steps=50",
-    ]
+    args = cartpole_cli(inputs, out, budget=3)
     runner = CliRunner()
     bad = runner.invoke(app, [*args, "--logger", "nope"])
     assert bad.exit_code == 2 and "--logger" in bad.stderr
