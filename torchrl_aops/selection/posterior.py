@@ -265,6 +265,7 @@ class PolicyPosterior:
         confidence: float = 0.95,
         num_samples: int = 4096,
         generator: torch.Generator | None = None,
+        probability_best: torch.Tensor | None = None,
     ) -> str | None:
         """Why rolling out may stop now, by the deploy rule, or `None` to go on.
 
@@ -276,6 +277,8 @@ class PolicyPosterior:
 
         A candidate clears the bar when `P(value > must_beat) >= confidence`
         (:meth:`must_beat`); while some might but none does yet, the run goes on.
+        `probability_best`: the `(K,)` :meth:`probability_best` already drawn, if any
+        (else `num_samples` are drawn from `generator`).
 
         Examples:
             >>> var = torch.tensor([0.01, 0.01])
@@ -297,7 +300,9 @@ class PolicyPosterior:
                 return "none_qualifies" if float(above.max()) <= 1.0 - threshold else None
             score = torch.where(qualified, score, torch.full_like(score, -math.inf))
         pick = int(score.argmax())
-        if float(self.probability_best(num_samples, generator)[pick]) >= threshold:
+        if probability_best is None:
+            probability_best = self.probability_best(num_samples, generator)
+        if float(probability_best[pick]) >= threshold:
             return "confident"
         return None
 

@@ -362,6 +362,8 @@ class ActivePolicySelector:
         self._fitted = False
         self._dirty = True
         self._posterior = None
+        # (posterior, num_samples, P(best), regret of the recommendation): one draw per state
+        self._sampled: tuple[PolicyPosterior, int, torch.Tensor, float] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -502,6 +504,7 @@ class ActivePolicySelector:
         self._refit()
         if self._posterior is None:
             self._posterior = self._model.posterior(self._obs)
+            self._sampled = None  # drawn from the old posterior: let it go
         return self._posterior
 
     def posterior(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -632,8 +635,7 @@ class ActivePolicySelector:
 
     def probability_best(self, num_samples: int = 4096) -> torch.Tensor:
         """`(K,)` posterior probability that each policy is the best, from joint samples."""
-        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
-        return self._current_posterior().probability_best(num_samples, self._sample_generator())
+        return self.probability_best_and_regret(num_samples)[0].clone()
 
     def stop_reason(
         self,
@@ -647,14 +649,12 @@ class ActivePolicySelector:
         """Why rolling out may stop now under a deploy rule (`"confident"`,
         `"none_qualifies"`), or `None`: :meth:`PolicyPosterior.stop_reason`, with the
         selector's own sample stream (so :meth:`probability_best` agrees with it)."""
-        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
         return self._current_posterior().stop_reason(
             threshold,
             rule=rule,  # type: ignore[arg-type]
             must_beat=must_beat,
             confidence=confidence,
-            num_samples=num_samples,
-            generator=self._sample_generator(),
+            probability_best=self.probability_best_and_regret(num_samples)[0],
         )
 
     def expected_regret(self, num_samples: int = 4096) -> float:
@@ -663,15 +663,14 @@ class ActivePolicySelector:
         A caller can stop rolling out once this falls below what a wrong
         choice would cost.
         """
-        num_samples = _checks.integer(num_samples, "num_samples", lo=1)
-        return self._current_posterior().expected_regret(
-            self.recommend(), num_samples, self._sample_generator()
-        )
+        return self.probability_best_and_regret(num_samples)[1]
 
     def probability_best_and_regret(self, num_samples: int = 4096) -> tuple[torch.Tensor, float]:
         """:meth:`probability_best` and :meth:`expected_regret` from one set of joint samples.
 
-        The same numbers as the two calls (they draw the same samples), for half the work.
+        The same numbers as the two calls: the joint samples are drawn once per posterior
+        (the selector's own stream, seeded by the number of returns) and kept until the
+        posterior changes, so asking again (the trace, the stopping rule, the report) is free.
 
         Examples:
             >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])
@@ -681,9 +680,13 @@ class ActivePolicySelector:
             (True, True)
         """
         num_samples = _checks.integer(num_samples, "num_samples", lo=1)
-        return self._current_posterior().probability_best_and_regret(
-            self.recommend(), num_samples, self._sample_generator()
-        )
+        post, cached = self._current_posterior(), self._sampled
+        if cached is None or cached[0] is not post or cached[1] != num_samples:
+            pbest, regret = post.probability_best_and_regret(
+                int(post.mean.argmax()), num_samples, self._sample_generator()
+            )
+            cached = self._sampled = (post, num_samples, pbest, regret)
+        return cached[2].clone(), cached[3]
 
     # ------------------------------------------------------------------ growing the set
     def add_policy(

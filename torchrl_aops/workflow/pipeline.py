@@ -651,13 +651,7 @@ class SelectionRun:
         self.run_dir.save_snapshot(store, selector)
         entry = self._trace(obs)
         self._advance(f"rollouts (best: {entry['recommended']})")
-        opts = self.options
-        if opts.stop_when_confident is not None and not _custom_rule(opts):
-            # The paper's rule: the entry's P(best) is the stopping rule's (the same samples).
-            confident = entry["probability_best"] >= float(opts.stop_when_confident)
-            self.stop_reason = "confident" if confident else None
-        else:
-            self.stop_reason = _stop_reason(selector, opts)
+        self.stop_reason = _stop_reason(selector, self.options)  # the trace's samples, reused
         self.stopped = self.stop_reason is not None
 
     def _trace(self, obs: Any) -> dict[str, Any]:
