@@ -385,3 +385,17 @@ def test_a_diverged_fqe_estimate_keeps_its_candidate_without_ope(tmp_path, monke
     run = load_run(out)
     rebuilt = report_data(run.selector, candidates=run.candidates)["candidates"]
     assert rebuilt == more.report["candidates"]
+
+
+def test_previous_report_that_is_not_json_is_ignored_with_a_line(tmp_path, capsys):
+    from torchrl_aops.workflow.pipeline import _previous_report
+
+    assert _previous_report(tmp_path / "report.json") == {}  # none yet
+    bad = tmp_path / "report.json"
+    bad.write_bytes(b"\xff{not json")
+    assert _previous_report(bad) == {}
+    assert "is not valid JSON" in capsys.readouterr().err
+    bad.write_text("[1, 2]")
+    assert _previous_report(bad) == {}
+    bad.write_text('{"metadata": {"deploy": {"rule": "lcb"}}}')
+    assert _previous_report(bad)["metadata"]["deploy"]["rule"] == "lcb"

@@ -40,7 +40,6 @@ returns come from `observe`.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -873,10 +872,12 @@ def _previous_report(path: Path) -> dict[str, Any]:
     """The content of the `report.json` a run wrote (`{}`: none, or not one we can read)."""
     if not path.is_file():
         return {}
+    from ._safe_read import read_json
+
     try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        _say(f"{path}: not readable JSON ({err}); rewriting it with the paper's deploy rule")
+        data = read_json(path)
+    except ValueError as err:
+        _say(f"{err} Rewriting it with the paper's deploy rule.")
         return {}
     return data if isinstance(data, dict) else {}
 
