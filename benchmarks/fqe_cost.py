@@ -14,6 +14,7 @@ Run::
     python benchmarks/fqe_cost.py --zoo suite_walker_stand               # a task of the suite
     python benchmarks/fqe_cost.py --setting "w64=hidden_sizes=[64,64]" --setting default= \\
         --fqe-seeds 2
+    python benchmarks/fqe_cost.py --setting default= --fqe-seeds 2 --first-fqe-seed 1  # seeds 1, 2
 """
 
 from __future__ import annotations
@@ -42,7 +43,7 @@ SETTINGS = {
 
 
 def load_zoo(name: str, *, seed: int, fast: bool):
-    from torchrl_aops.integrations.offline_zoo import (
+    from torchrl_aops.integrations.zoo.offline import (
         NOISY_OFFLINE_ZOO_NAME,
         OFFLINE_ZOO_NAME,
         get_offline_zoo,
@@ -66,7 +67,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--zoo", default="cartpole_swingup")
     parser.add_argument("--fast", action="store_true", help="the zoo's tiny build (a smoke test)")
     parser.add_argument("--seed", type=int, default=0, help="zoo seed")
-    parser.add_argument("--fqe-seeds", type=int, default=1, help="FQE seeds 0 .. N-1")
+    parser.add_argument("--fqe-seeds", type=int, default=1, help="FQE seeds F .. F+N-1")
+    parser.add_argument("--first-fqe-seed", type=int, default=0, metavar="F", help="(default 0)")
     parser.add_argument(
         "--setting",
         action="append",
@@ -90,7 +92,7 @@ def main(argv: list[str] | None = None) -> None:
     rows, saved = [], {}
     for name, options in settings.items():
         config = FQEConfig.from_options(options, gamma=zoo.gamma, progress=False)
-        for fqe_seed in range(args.fqe_seeds):
+        for fqe_seed in range(args.first_fqe_seed, args.first_fqe_seed + args.fqe_seeds):
             t, cpu = time.perf_counter(), time.process_time()
             result = FQE(zoo.policies, config.replace(seed=fqe_seed)).fit(zoo.dataset)
             seconds, cpu = time.perf_counter() - t, time.process_time() - cpu

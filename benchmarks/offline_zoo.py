@@ -54,6 +54,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from scipy.stats import spearmanr
+from torchrl_aops.integrations.zoo.suite import best_minus_second_z
 
 from torchrl_aops import ActivePolicySelector
 from torchrl_aops.selection.models.trust import TRUST_NAMES
@@ -182,6 +183,10 @@ def hardness(truth: np.ndarray, ope: np.ndarray, returns: np.ndarray | None = No
             "return_sd_max": float(sd.max()),
             "return_sd_best": float(sd[int(np.argmax(truth))]),
             "best_minus_second": float(top[0] - top[1]),
+            # The candidates that decide the regret: the best three's spread, and whether the
+            # stored (paired, fixed-seed) episodes resolve the best from the second at all.
+            "return_sd_top3": float(sd[np.argsort(-truth)[:3]].mean()),
+            "best_minus_second_z": best_minus_second_z(returns),
             "best_minus_fifth": float(top[0] - top[min(4, len(top) - 1)]),
         }
     return {

@@ -67,6 +67,8 @@ from paper_experiments import mean_se  # noqa: E402
 from torchrl_aops.selection.models.trust import TRUST_NAMES  # noqa: E402
 
 DEFAULT = "A-OPS (GP+UCB+OPE)"
+# The default's run, deployed by the highest lower confidence bound (`--deploy lcb`).
+LCB = "A-OPS, deploy lcb"
 # `--trust-feature` of the run -> the input that holds it: `excess` (FQE's value above the
 # data's best discounted episode return, the run's default) and `action` (the action distance
 # from the data).
@@ -98,6 +100,9 @@ def methods() -> dict[str, tuple[str, str, bool, dict]]:
     """label -> (model, acquisition, use OPE, selector options): A-OPS with each trust model
     (the default first), then the paper's ablations."""
     out = {DEFAULT: (*METHODS[DEFAULT], {})}
+    # The return-noise model: the default pools each candidate's scatter with its neighbours'
+    # (chosen on the released data); the paper's single fitted noise (`--return-noise`).
+    out["A-OPS (noise homoscedastic)"] = (*METHODS[DEFAULT], {"noise": "homoscedastic"})
     for trust in TRUST_NAMES:
         if trust == "shared":  # the selector's default
             continue
@@ -130,7 +135,10 @@ def replay(
     budgets = list(range(1, budget + 1))
     fused = np.stack([inputs[name] for name in sources]) if len(sources) > 1 else None
     curves: dict[str, list] = {"OPE alone": [], "uniform": [], **{m: [] for m in methods()}}
-    extra = {f"OPE alone ({n})": n for n in sources if n != "fqe"}
+    curves[LCB] = []
+    extra: dict[str, str | np.ndarray] = {f"OPE alone ({n})": n for n in sources if n != "fqe"}
+    # A-OPS with another source as its only OPE (e.g. the model-based estimate alone).
+    extra |= {f"A-OPS ({n})": np.asarray(inputs[n]) for n in sources if n != "fqe"}
     if fused is not None:
         extra[f"A-OPS ({'+'.join(sources)})"] = fused
     curves.update({m: [] for m in extra})
@@ -146,9 +154,12 @@ def replay(
             if "feature" in kw:
                 kw = dict(kw)
                 kw["ope_support"] = inputs[SUPPORT_FEATURES[kw.pop("feature")]]
+            rules = {"lcb": []} if m == DEFAULT else None  # read off the same posteriors
             reg, _ = run_method(model, acquisition, use_ope, inputs["distances"], ope, returns,
-                                draws, truth, budget, seed, **kw)  # fmt: skip
+                                draws, truth, budget, seed, rules=rules, **kw)  # fmt: skip
             curves[m].append((np.asarray(reg) / gap).tolist())
+            if rules:
+                curves[LCB].append((np.asarray(rules["lcb"]) / gap).tolist())
         for m, what in extra.items():
             if isinstance(what, str):  # another source's arg-max
                 pick = int(np.argmax(inputs[what]))
@@ -210,8 +221,10 @@ def run_task(name: str, args) -> dict:
     curves = replay(truth, returns, inputs, experiments=args.experiments,
                     seed_offset=args.seed_offset, budget=4 * k, sources=sources)  # fmt: skip
     status = verdict(truth, returns, curves, k, args.seed_offset)
-    sd = h.get("return_sd_median", 0.0)
-    spread = f"one episode's sd {sd:.2f} (median; {sd / (h['gap'] or 1):.2f} of the gap)"
+    sd, top = h.get("return_sd_median", 0.0), h.get("return_sd_top3", 0.0)
+    spread = (f"one episode's sd {sd:.2f} (median; {sd / (h['gap'] or 1):.2f} of the gap), "
+              f"{top / (h['gap'] or 1):.2f} of the gap for the best three; best - second "
+              f"{h.get('best_minus_second_z', float('nan')):.1f} paired s.e. from 0")  # fmt: skip
     dope = ", ".join(f"{m} {v:.3f}" for m, v in q.items())
     print(
         f"K={k}, {len(zoo.dataset)} transitions; gap {h['gap']:.2f}, {h['within_10pct']} within "

@@ -75,9 +75,11 @@ __all__ = [
     "HELD_OUT",
     "SUITE",
     "SuiteTask",
+    "best_minus_second_z",
     "build_suite_zoo",
     "get_suite_zoo",
     "load_suite_zoo",
+    "resolve_true_values",
     "suite_zoo_dir",
     "truth_hardness",
 ]
@@ -115,7 +117,12 @@ class SuiteTask:
         bc: whether to add a behaviour-cloning run.
         batch_size: transitions per gradient step.
         lr: Adam learning rate of the offline runs.
-        eval_episodes: paired true-value episodes per candidate.
+        eval_episodes: paired true-value episodes per candidate, and how many more each
+            round adds while the best is not resolved from the second.
+        max_eval_episodes: the most paired episodes per candidate.
+        resolve_z: the true values are measured until the best minus the second true value
+            is at least this many paired standard errors from 0
+            (:func:`best_minus_second_z`), or `max_eval_episodes` are reached.
         eval_chunk: episodes per candidate simulated at once (memory: each
             dm-control simulator holds ~12 MB).
         fast_overrides: settings of :meth:`fast`'s tiny version that differ from
@@ -140,6 +147,8 @@ class SuiteTask:
     batch_size: int = 256
     lr: float = 3e-4
     eval_episodes: int = 30
+    max_eval_episodes: int = 180
+    resolve_z: float = 2.0
     eval_chunk: int = 3
     fast_overrides: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
@@ -163,7 +172,10 @@ class SuiteTask:
             "lr": 1e-3,
             "eval_episodes": 2,
         }
-        return replace(self, **{**tiny, **self.fast_overrides})
+        small = replace(self, **{**tiny, **self.fast_overrides})
+        if "max_eval_episodes" in self.fast_overrides:
+            return small
+        return replace(small, max_eval_episodes=small.eval_episodes)  # no rounds: seconds
 
 
 # Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 paired
@@ -363,8 +375,10 @@ def truth_hardness(returns: np.ndarray) -> dict[str, float]:
     """What the true values alone say about a zoo's difficulty, from its `(K, E)` returns.
 
     The gap (best minus worst true value), how many candidates lie within 10% of the gap from
-    the best, the best minus the second, and one episode's return sd (median over the
-    candidates, and the best's) against the gap.
+    the best, the best minus the second and how many paired standard errors it is from 0
+    (:func:`best_minus_second_z`), and one episode's return sd (median over the candidates,
+    the best's, and the mean over the best three, the candidates that decide the regret)
+    against the gap.
 
     Examples:
         >>> h = truth_hardness(np.array([[1.0, 3.0], [0.0, 0.0], [1.9, 2.1]]))
@@ -382,7 +396,9 @@ def truth_hardness(returns: np.ndarray) -> dict[str, float]:
         "best_minus_second": float(top[0] - top[1]) if len(top) > 1 else 0.0,
         "return_sd_median": float(np.median(sd)),
         "return_sd_best": float(sd[int(np.argmax(truth))]),
+        "return_sd_top3": float(sd[np.argsort(-truth, kind="stable")[:3]].mean()),
         "sd_over_gap": float(np.median(sd) / gap) if gap > 0 else float("inf"),
+        "best_minus_second_z": best_minus_second_z(returns),
     }
 
 
@@ -459,7 +475,7 @@ def build_suite_zoo(
         "policies": entries,
         "timings": timings,
     }
-    seeds = [seed + 10_000 + e for e in range(task.eval_episodes)]
+    seeds = [seed + 10_000 + e for e in range(returns.shape[1])]
     write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
                                                      started=t0))  # fmt: skip
     say(f"saved to {out} ({timings['total_s']:.1f}s in all: " + ", ".join(
@@ -467,23 +483,70 @@ def build_suite_zoo(
     return load_suite_zoo(name, out)
 
 
-def _measure(task, policies, seed, say, timings) -> np.ndarray:
+def _measure(
+    task, policies, seed, say, timings, returns: np.ndarray | None = None, key="true_values_s"
+) -> np.ndarray:
+    """Paired returns `(K, E)`: `eval_episodes` of them, then rounds of as many more until the
+    best is resolved from the second (`resolve_z`) or `max_eval_episodes`; given `returns`
+    (the first episodes, measured earlier), it goes on from them. Episode `e` of every
+    candidate is seeded `seed + 10_000 + e` whichever round measures it, so going on from
+    `returns` gives what one measurement of all the episodes gives."""
     t = time.perf_counter()
+    parts = [] if returns is None else [returns]
+    done = 0 if returns is None else returns.shape[1]
+    target = max(done, min(task.eval_episodes, task.max_eval_episodes))
+    while True:
+        if target > done:
+            start = done
 
-    def progress(done: int) -> None:
-        say(f"true values: {done}/{task.eval_episodes} paired episodes, "
-            f"{time.perf_counter() - t:.0f}s")  # fmt: skip
+            def progress(n: int, start=start, target=target) -> None:
+                say(f"true values: {start + n}/{target} paired episodes, "
+                    f"{time.perf_counter() - t:.0f}s")  # fmt: skip
 
-    returns = paired_returns(_sim_factory(task), policies, episodes=task.eval_episodes,
-                             max_steps=task.max_steps, gamma=GAMMA, seed=seed + 10_000,
-                             chunk=task.eval_chunk, on_chunk=progress)  # fmt: skip
-    timings["true_values_s"] = time.perf_counter() - t
+            parts.append(paired_returns(_sim_factory(task), policies, episodes=target - start,
+                                        max_steps=task.max_steps, gamma=GAMMA,
+                                        seed=seed + 10_000 + start, chunk=task.eval_chunk,
+                                        on_chunk=progress))  # fmt: skip
+            done = target
+        returns = np.concatenate(parts, axis=1)
+        z = best_minus_second_z(returns)
+        if z >= task.resolve_z or done >= task.max_eval_episodes:
+            break
+        target = min(done + task.eval_episodes, task.max_eval_episodes)
+        say(f"best - second is {z:.2f} paired s.e. from 0 after {done} episodes: measuring "
+            f"{target - done} more")  # fmt: skip
+    timings[key] = time.perf_counter() - t
     mean, se = summarise(returns)
     say(
-        f"true values of {len(policies)} candidates in {timings['true_values_s']:.1f}s "
-        f"(range {min(mean):.2f}..{max(mean):.2f}, max stderr {max(se):.3f})"
+        f"true values of {len(policies)} candidates from {done} paired episodes in "
+        f"{timings[key]:.1f}s (range {min(mean):.2f}..{max(mean):.2f}, max stderr "
+        f"{max(se):.3f}; best - second {z:.2f} paired s.e. from 0)"
     )
     return returns
+
+
+def best_minus_second_z(returns: np.ndarray) -> float:
+    """How many paired standard errors the best true value lies above the second.
+
+    `returns` is `(K, E)` with episode `e` of every candidate from the same seed, so the
+    standard error is that of the per-episode differences (the seeds' own spread cancels);
+    `inf` where those differences do not vary and the best is above the second.
+
+    Examples:
+        >>> r = np.array([[10.0, 20.0, 30.0, 44.0], [9.0, 19.0, 31.0, 41.0], [0.0, 0.0, 0.0, 0.0]])
+        >>> round(best_minus_second_z(r), 3)  # differences 1, 1, -1, 3: mean 1, s.e. 0.816
+        1.225
+    """
+    truth = returns.mean(1)
+    if len(truth) < 2 or returns.shape[1] < 2:
+        return 0.0
+    first, second = np.argsort(-truth, kind="stable")[:2]
+    diff = returns[first] - returns[second]
+    gap = float(truth[first] - truth[second])
+    se = float(diff.std(ddof=1)) / np.sqrt(len(diff))
+    if se > 0:
+        return float(gap / se)
+    return float("inf") if gap > 0 else 0.0
 
 
 def load_suite_zoo(name: str, dir: str | os.PathLike | None = None, *, fast: bool = False) -> Zoo:
@@ -523,4 +586,60 @@ def get_suite_zoo(
         zoo = load_suite_zoo(name, path, fast=fast)
         if zoo.info.get("seed") == seed and zoo.info.get("build_config") == _config(task):
             return zoo
+        if zoo.info.get("seed") == seed and _only_truth_rule_differs(zoo, task):
+            return resolve_true_values(name, path, fast=fast, log=log)
     return build_suite_zoo(name, path, seed=seed, fast=fast, log=log)
+
+
+# The settings of the true-value rule (added after the first zoos were built).
+_TRUTH_RULE = ("max_eval_episodes", "resolve_z")
+
+
+def _only_truth_rule_differs(zoo: Zoo, task: SuiteTask) -> bool:
+    built = dict(zoo.info.get("build_config") or {})
+    now = _config(task)
+    if any(k not in now for k in built):
+        return False
+    same = {k: v for k, v in now.items() if k not in _TRUTH_RULE}
+    return {k: v for k, v in built.items() if k not in _TRUTH_RULE} == same
+
+
+def resolve_true_values(
+    name: str,
+    dir: str | os.PathLike | None = None,
+    *,
+    fast: bool = False,
+    log: Callable[[str], None] | None = None,
+) -> Zoo:
+    """Bring a zoo's true values up to the task's rule (`resolve_z`, `max_eval_episodes`).
+
+    A zoo built before the rule (30 paired episodes, whatever they resolved) goes on from its
+    stored episodes with the next seeds, as :func:`build_suite_zoo` would have measured them,
+    and its `true_values.json` and `zoo.json` are rewritten (the time taken is recorded as
+    `timings["true_values_more_s"]`; `total_s`, the build's own time, is kept). Its dataset
+    and checkpoints are not touched, so estimates cached for them stay valid.
+    """
+    task = _task(name, fast)
+    path = Path(dir) if dir is not None else suite_zoo_dir(name, fast=fast)
+    zoo = load_suite_zoo(name, path, fast=fast)
+    zoo_name = f"suite_{name}"
+    say = (lambda m: log(f"{zoo_name}: {m}")) if log else (lambda m: None)
+    meta = json.loads((path / "zoo.json").read_text())
+    old = zoo.episode_returns.numpy()
+    timings = dict(meta["timings"])
+    returns = _measure(
+        task, zoo.policies, meta["seed"], say, timings, returns=old, key="true_values_more_s"
+    )
+    tv = json.loads((path / "true_values.json").read_text())
+    mean, se = summarise(returns)
+    tv["paired_seeds"] = [meta["seed"] + 10_000 + e for e in range(returns.shape[1])]
+    for entry, m, e, row in zip(tv["policies"], mean, se, returns, strict=True):
+        entry.update(mean=m, stderr=e, n_episodes=int(returns.shape[1]), returns=row.tolist())
+    meta.update(build_config=_config(task), hardness=truth_hardness(returns), timings=timings)
+    # true_values.json first: a kill before zoo.json leaves a zoo whose config still asks for
+    # this step (or a rebuild), never new settings over old values.
+    for file, payload in (("true_values.json", tv), ("zoo.json", meta)):
+        tmp = path / f".{file}.tmp"
+        tmp.write_text(json.dumps(payload, indent=2))
+        os.replace(tmp, path / file)
+    return load_suite_zoo(name, path, fast=fast)

@@ -25,7 +25,19 @@ def test_hardness_reports_the_gap_fqe_and_the_spread_of_one_episode(bench):
     assert h["return_sd_best"] == pytest.approx(sd)
     assert h["return_sd_min"] == 0.0 and h["return_sd_max"] == pytest.approx(2 * sd)
     assert h["best_minus_second"] == 2.0 and h["best_minus_fifth"] == 9.0
+    assert h["return_sd_top3"] == pytest.approx((sd + sd + 2 * sd) / 3)  # the best three's
+    assert h["best_minus_second_z"] == np.inf  # the paired differences (2, 2) do not vary
     assert "return_sd_median" not in bench.hardness(truth, ope)
+
+
+def test_best_minus_second_z_is_over_its_paired_standard_error(bench):
+    # Episode j of every candidate shares seed j: the seeds' own spread cancels in the pairs.
+    returns = np.array([[10.0, 20.0, 30.0, 44.0], [9.0, 19.0, 31.0, 41.0], [0.0, 0.0, 0.0, 0.0]])
+    # true values 26, 25, 0
+    diff = returns[0] - returns[1]  # 1, 1, -1, 3
+    z = 1.0 / (diff.std(ddof=1) / 2.0)
+    assert bench.best_minus_second_z(returns) == pytest.approx(z)
+    assert z > 1.0 > 1.0 / (np.sqrt(returns[0].var(ddof=1) + returns[1].var(ddof=1)) / 2.0)
 
 
 def test_uniform_allocation_spreads_the_episodes_in_the_given_order(bench):

@@ -26,7 +26,7 @@ def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
         truth = zoo.true_values.numpy()
         k = len(truth)
         assert r["K"] == k and set(r["ope"]) == {"spearman", "regret@1", "regret@5", "abs_error"}
-        assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods()}
+        assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods(), bench.LCB}
         for m, curve in r["regret"].items():
             assert len(curve["mean"]) == 4 * k, (name, m)
             assert all(0.0 <= v <= 1.0 + 1e-9 for v in curve["mean"]), (name, m)
@@ -58,8 +58,8 @@ def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
     zoo = zoos["reacher_easy"]
     truth = zoo.true_values.numpy()
     assert set(r["ope_sources"]) == {"fqe", "model"} and r["ope_sources"]["fqe"] == r["ope"]
-    assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods(), "OPE alone (model)",
-                                "A-OPS (fqe+model)"}  # fmt: skip
+    rows = {"OPE alone (model)", "A-OPS (model)", "A-OPS (fqe+model)"}
+    assert set(r["regret"]) == {"OPE alone", "uniform", *bench.methods(), bench.LCB, *rows}
     (cache,) = (root / "zoo" / "fqe").glob(f"offline_zoo_model_{zoo.name}_fast_*.json")
     model = np.asarray(json.loads(cache.read_text())["inputs"]["model"])
     gap = truth.max() - truth.min()
@@ -67,6 +67,18 @@ def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
     assert r["regret"]["OPE alone (model)"]["mean"] == pytest.approx([expected] * 4 * len(truth))
     assert r["ope_sources"]["model"] == pytest.approx(bench.ope_quality(truth, model), nan_ok=True)
     assert len(r["regret"]["A-OPS (fqe+model)"]["mean"]) == 4 * len(truth)
+    # "A-OPS (model)" is A-OPS with the model's values as its only OPE, on the same draws.
+    (fqe_cache,) = (root / "zoo" / "fqe").glob(f"offline_zoo_inputs_{zoo.name}_fast_*.json")
+    dist = np.asarray(json.loads(fqe_cache.read_text())["distances"])
+    returns, k = zoo.episode_returns.numpy(), len(truth)
+    curves = []
+    for seed in (0, 1):
+        draws = np.random.default_rng(seed).integers(0, returns.shape[1], size=(k, 4 * k))
+        reg, _ = bench.run_method(
+            "gp", "ucb", True, dist, model, returns, draws, truth, 4 * k, seed
+        )
+        curves.append(np.asarray(reg) / (gap if gap > 0 else 1.0))
+    assert r["regret"]["A-OPS (model)"]["mean"] == pytest.approx(np.mean(curves, 0).tolist())
 
 
 def test_ope_quality_in_dope_terms_on_a_hand_worked_case(bench):

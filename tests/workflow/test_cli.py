@@ -17,6 +17,7 @@ from aops_helpers import cartpole_cli, write_checkpoints, write_corrupt_checkpoi
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import EXIT_NONE_QUALIFIES, app
+from torchrl_aops.workflow.rundir import SNAPSHOT_FILE
 from torchrl_aops.workflow.store import StateCorruptError, read_state
 
 torch.set_num_threads(1)
@@ -78,6 +79,25 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     assert "others: posterior mean" in rep.stderr  # the rest, in one line
 
 
+def test_return_noise_reaches_the_selector_and_must_match_on_resume(inputs, tmp_path):
+    out = tmp_path / "out"
+    res = _invoke(_select_args(inputs, out, budget=2, extra=["--return-noise", "homoscedastic"]))
+    assert res.exit_code == 0, res.output
+    state = read_state(out / "state.db")
+    assert state["config"]["selector_kwargs"] == {"noise": "homoscedastic"}
+    snapshot = torch.load(out / SNAPSHOT_FILE, weights_only=True)  # the selector that ran
+    assert snapshot["state_dict"]["config"]["noise"] == "homoscedastic"
+    # The default is not written down (runs of before the flag resume unchanged) ...
+    res = _invoke(_select_args(inputs, out, budget=2, extra=["--resume"]))
+    assert res.exit_code == 2 and "selector_kwargs" in res.output
+    # ... and naming it is the same as leaving it out.
+    res = _invoke(
+        _select_args(inputs, tmp_path / "b", budget=1, extra=["--return-noise", "pooled"])
+    )
+    assert res.exit_code == 0, res.output
+    assert read_state(tmp_path / "b" / "state.db")["config"]["selector_kwargs"] == {}
+
+
 def test_fqe_and_fingerprint_commands(inputs, tmp_path):
     common = [
         str(inputs / "ckpt"),
@@ -116,6 +136,7 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--overwrite"], "needs --record-mcap"),
         (["--ope-trust", "bogus"], "expected one of shared, support, outlier, support+outlier"),
         (["--trust-feature", "bogus"], "expected one of excess, action, disagreement"),
+        (["--return-noise", "loud"], "expected one of heteroscedastic, homoscedastic, pooled"),
         (["--ope", "fqe,dice"], "Expected --ope to be distinct names among ('fqe', 'model')"),
         (["--model-option", "num_members=1"], "num_members"),
         (["--trust-feature", "disagreement"], "Expected --ope to include 'model'"),

@@ -284,7 +284,7 @@ SETTING_FLAGS: dict[str, str] = {
     "num_states": "--num-states",
     "max_steps": "--max-steps",
     "fqe": "--fqe-option",
-    "selector": "--ope-trust",
+    "selector": "--ope-trust or --return-noise",
     "ope": "--ope",
     "model": "--model-option",
     "trust_feature": "--trust-feature",
@@ -544,6 +544,23 @@ OpeTrust = typer.Option(
     "noise, the paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
     "growing with --trust-feature). See docs/offline_zoo.md.",
 )
+
+
+def _return_noise(value: str | None) -> str | None:
+    from ..selection.config import NOISE_NAMES
+
+    return None if value is None else _choice(value, NOISE_NAMES, "--return-noise")
+
+
+ReturnNoise = typer.Option(
+    None,
+    "--return-noise",
+    callback=_return_noise,
+    help="How the GP models the spread of each candidate's returns: pooled (the default: its "
+    "own and similar candidates' scatter; best where candidates differ in how erratic they "
+    "are), homoscedastic (one fitted spread, the paper's; better on the offline-trained suite, "
+    "where candidates' returns spread alike) or heteroscedastic. See docs/design.md.",
+)
 TrustFeature = typer.Option(
     RunSettings.trust_feature,
     "--trust-feature",
@@ -621,6 +638,7 @@ def select(
     ope: str = OpeSources,
     model_option: list[str] | None = ModelOption,
     ope_trust: str | None = OpeTrust,
+    return_noise: str | None = ReturnNoise,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
     deploy: str = DeployOption,
@@ -639,7 +657,13 @@ def select(
     """
     from ..selection.config import SelectorConfig
 
-    trust = SelectorConfig.ope_trust if ope_trust is None else ope_trust
+    # Only non-default selector settings are written down, so runs of before them resume unchanged.
+    chosen = {"ope_trust": ope_trust, "noise": return_noise}
+    selector = {
+        name: value
+        for name, value in chosen.items()
+        if value is not None and value != getattr(SelectorConfig, name)
+    }
     settings = _settings(
         RunSettings,
         env=env,
@@ -647,8 +671,7 @@ def select(
         seed=seed,
         num_states=num_states,
         max_steps=max_steps,
-        # Only a non-default trust is written down, so runs of before it resume unchanged.
-        selector={} if trust == SelectorConfig.ope_trust else {"ope_trust": trust},
+        selector=selector,
         trust_feature=trust_feature,
         ope=tuple(o.strip() for o in ope.split(",") if o.strip()),
         model=_key_values(model_option, "--model-option"),

@@ -82,6 +82,48 @@ def test_the_cached_zoo_is_loaded_and_a_changed_task_is_rebuilt(suite_cache, mon
     )
 
 
+def test_true_values_go_on_until_resolved_as_one_measurement_would(suite_cache, monkeypatch):
+    _, zoos = suite_cache
+    built = zoos["cartpole_v1"]
+    out = built.path.parent / "more_episodes"
+    shutil.copytree(built.path, out)
+    first = built.episode_returns.numpy()
+    n = first.shape[1]
+    # A rule that no zoo meets (resolve_z inf) stops at the cap: two more rounds of n episodes.
+    task = zs.SUITE["cartpole_v1"]
+    more = {**task.fast_overrides, "max_eval_episodes": 3 * n, "resolve_z": float("inf")}
+    monkeypatch.setitem(zs.SUITE, "cartpole_v1", dataclasses.replace(task, fast_overrides=more))
+    lines = []
+    zoo = zs.get_suite_zoo("cartpole_v1", out, fast=True, log=lines.append)
+    returns = zoo.episode_returns.numpy()
+    assert returns.shape == (len(built.policies), 3 * n)
+    np.testing.assert_array_equal(returns[:, :n], first)  # the stored episodes are kept
+    # the next seeds, as one measurement of all 3n episodes gives them
+    small = zs.SUITE["cartpole_v1"].fast()
+    once = _tasks.paired_returns(
+        zs._sim_factory(small), zoo.policies, episodes=3 * n, max_steps=small.max_steps,
+        gamma=zs.GAMMA, seed=built.info["seed"] + 10_000, chunk=small.eval_chunk,
+    )  # fmt: skip
+    np.testing.assert_allclose(returns, once, rtol=1e-5)
+    # only the true values changed: the build (dataset, checkpoints, its time) is the same
+    assert zoo.info["timings"]["total_s"] == built.info["timings"]["total_s"]
+    assert "true_values_more_s" in zoo.info["timings"]
+    assert zoo.info["build_config"] == zs._config(small)
+    assert zoo.info["hardness"] == zs.truth_hardness(returns)
+    tv = json.loads((out / "true_values.json").read_text())
+    assert tv["paired_seeds"] == [built.info["seed"] + 10_000 + e for e in range(3 * n)]
+    assert sum("measuring" in line for line in lines) == 2
+    again = zs.get_suite_zoo("cartpole_v1", out, fast=True)  # now up to the rule: loaded
+    assert again.info["timings"] == zoo.info["timings"]
+
+
+def test_best_minus_second_z_on_hand_worked_returns():
+    r = np.array([[3.0, 5.0, 4.0], [2.0, 3.0, 4.0], [0.0, 0.0, 0.0]])  # pairs differ 1, 2, 0
+    assert zs.best_minus_second_z(r) == pytest.approx(1.0 / (1.0 / np.sqrt(3.0)))
+    assert zs.best_minus_second_z(np.array([[2.0, 2.0], [1.0, 1.0]])) == np.inf
+    assert zs.best_minus_second_z(np.array([[1.0, 1.0], [1.0, 1.0]])) == 0.0
+
+
 def test_an_unknown_task_is_refused_with_the_list():
     with pytest.raises(ValueError, match="Expected a suite task in .*walker_stand.*got 'pong'"):
         zs.get_suite_zoo("pong", fast=True)
@@ -153,6 +195,10 @@ def test_truth_hardness_against_a_hand_worked_zoo():
     assert h["return_sd_best"] == pytest.approx(np.sqrt(2.0))
     assert h["return_sd_median"] == pytest.approx(np.std([1.4, 2.1], ddof=1))
     assert h["sd_over_gap"] == pytest.approx(h["return_sd_median"] / 2.0)
+    sds = returns.std(1, ddof=1)
+    assert h["return_sd_top3"] == pytest.approx(sds.mean())  # all three are the best three
+    diff = returns[0] - returns[2]  # best minus second, paired: -0.4, 0.9
+    assert h["best_minus_second_z"] == pytest.approx(0.25 / (diff.std(ddof=1) / np.sqrt(2)))
 
 
 def test_the_choosing_set_and_the_held_out_tasks_partition_the_suite():
