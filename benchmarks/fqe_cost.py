@@ -43,12 +43,12 @@ SETTINGS = {
 
 
 def load_zoo(name: str, *, seed: int, fast: bool):
+    from torchrl_aops.integrations.zoo import get_zoo
     from torchrl_aops.integrations.zoo.offline import (
         NOISY_OFFLINE_ZOO_NAME,
         OFFLINE_ZOO_NAME,
         get_offline_zoo,
     )
-    from torchrl_aops.integrations.zoo import get_zoo
 
     if name.startswith(
         "suite_"

@@ -24,6 +24,7 @@ import os
 import sys
 import traceback
 import warnings
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 from typing import Any
@@ -530,36 +531,41 @@ ExpName = typer.Option(
 )
 
 
-def _trust(value: str | None) -> str | None:
+def _selector_choice(flag: str, help: str, names: Callable[[], tuple[str, ...]]) -> Any:
+    """An optional flag that takes one of a selector setting's `names()` (read when used)."""
+
+    def check(value: str | None) -> str | None:
+        return None if value is None else _choice(value, names(), flag)
+
+    return typer.Option(None, flag, callback=check, help=help)
+
+
+def _trust_names() -> tuple[str, ...]:
     from ..selection.models.trust import TRUST_NAMES
 
-    return None if value is None else _choice(value, TRUST_NAMES, "--ope-trust")
+    return TRUST_NAMES
 
 
-OpeTrust = typer.Option(
-    None,
-    "--ope-trust",
-    callback=_trust,
-    help="How far each candidate's OPE estimate is trusted: shared (the default: one OPE "
-    "noise, the paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
-    "growing with --trust-feature). See docs/offline_zoo.md.",
-)
-
-
-def _return_noise(value: str | None) -> str | None:
+def _noise_names() -> tuple[str, ...]:
     from ..selection.config import NOISE_NAMES
 
-    return None if value is None else _choice(value, NOISE_NAMES, "--return-noise")
+    return NOISE_NAMES
 
 
-ReturnNoise = typer.Option(
-    None,
+OpeTrust = _selector_choice(
+    "--ope-trust",
+    "How far each candidate's OPE estimate is trusted: shared (the default: one OPE "
+    "noise, the paper's), outlier (heavy-tailed per candidate), support or support+outlier (noise "
+    "growing with --trust-feature). See docs/offline_zoo.md.",
+    _trust_names,
+)
+ReturnNoise = _selector_choice(
     "--return-noise",
-    callback=_return_noise,
-    help="How the GP models the spread of each candidate's returns: pooled (the default: its "
+    "How the GP models the spread of each candidate's returns: pooled (the default: its "
     "own and similar candidates' scatter; best where candidates differ in how erratic they "
     "are), homoscedastic (one fitted spread, the paper's; better on the offline-trained suite, "
     "where candidates' returns spread alike) or heteroscedastic. See docs/design.md.",
+    _noise_names,
 )
 TrustFeature = typer.Option(
     RunSettings.trust_feature,
