@@ -23,7 +23,9 @@ Each task's zoo is made the way a user makes theirs, and the way
 - **true values**: discounted returns (``gamma=0.99``) of paired fixed-seed
   episodes on the raw simulator (episode ``e`` of every candidate from the
   same seed), every candidate's episodes stepped in lockstep with one batched
-  policy call per candidate per step; every per-episode return is stored.
+  policy call per candidate per step; every per-episode return is stored. 30
+  episodes, then rounds of 30 more until the best is 2 paired standard errors
+  above the second (:func:`best_minus_second_z`) or 180 have run.
 
 :data:`SUITE` lists the tasks; ``fast=True`` gives each a tiny version (seconds)
 for tests. A zoo is cached under ``$TORCHRL_AOPS_CACHE/zoo/suite_<task>``
@@ -178,8 +180,8 @@ class SuiteTask:
         return replace(small, max_eval_episodes=small.eval_episodes)  # no rounds: seconds
 
 
-# Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 paired
-# episodes.
+# Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 to 180
+# paired episodes.
 SUITE: dict[str, SuiteTask] = {
     "reacher_easy": SuiteTask("dm_control:reacher/easy", online_frames=20_000),
     "finger_spin": SuiteTask("dm_control:finger/spin", online_frames=20_000),
