@@ -611,6 +611,18 @@ Progress = typer.Option(
 )
 
 
+def _selector_settings(**chosen: str | None) -> dict[str, str]:
+    """The selector settings the flags chose. Only those that differ from the default are
+    written down, so runs from before a flag existed resume unchanged."""
+    from ..selection.config import SelectorConfig
+
+    return {
+        name: value
+        for name, value in chosen.items()
+        if value is not None and value != getattr(SelectorConfig, name)
+    }
+
+
 @app.command()
 def select(
     checkpoint_dir: Path = CheckpointDir,
@@ -661,15 +673,6 @@ def select(
     --fail-below, exits with code 1 when the recommendation's posterior mean
     is below the threshold.
     """
-    from ..selection.config import SelectorConfig
-
-    # Only non-default selector settings are written down, so runs of before them resume unchanged.
-    chosen = {"ope_trust": ope_trust, "noise": return_noise}
-    selector = {
-        name: value
-        for name, value in chosen.items()
-        if value is not None and value != getattr(SelectorConfig, name)
-    }
     settings = _settings(
         RunSettings,
         env=env,
@@ -677,7 +680,7 @@ def select(
         seed=seed,
         num_states=num_states,
         max_steps=max_steps,
-        selector=selector,
+        selector=_selector_settings(ope_trust=ope_trust, noise=return_noise),
         trust_feature=trust_feature,
         ope=tuple(o.strip() for o in ope.split(",") if o.strip()),
         model=_key_values(model_option, "--model-option"),
