@@ -457,22 +457,29 @@ def write_offline_zoo(
         Checkpoint(policy=policy).save(target, metadata={"zoo_policy": entry["name"]})
     meta["timings"]["total_s"] = time.perf_counter() - started
     (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
+    tv = true_values_payload(meta["gamma"], [e["name"] for e in entries], returns, paired_seeds)
+    (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
+
+
+def true_values_payload(
+    gamma: float, names: list[str], returns, paired_seeds: list[int]
+) -> dict[str, Any]:
+    """A zoo's `true_values.json`: each candidate's mean, stderr and every paired return."""
     mean, se = summarise(returns)
-    tv = {
-        "gamma": meta["gamma"],
+    return {
+        "gamma": gamma,
         "paired_seeds": paired_seeds,
         "policies": [
             {
-                "name": e["name"],
+                "name": name,
                 "mean": m,
                 "stderr": s,
                 "n_episodes": int(returns.shape[1]),
                 "returns": row.tolist(),
             }
-            for e, m, s, row in zip(entries, mean, se, returns, strict=True)
+            for name, m, s, row in zip(names, mean, se, returns, strict=True)
         ],
     }
-    (tmp / "true_values.json").write_text(json.dumps(tv, indent=2))
 
 
 def load_offline_zoo(

@@ -60,6 +60,7 @@ from .offline import (
     offline_candidates,
     run_plan,
     train_sweep,
+    true_values_payload,
     write_offline_zoo,
 )
 from .snapshots import (
@@ -477,12 +478,20 @@ def build_suite_zoo(
         "policies": entries,
         "timings": timings,
     }
-    seeds = [seed + 10_000 + e for e in range(returns.shape[1])]
+    seeds = _paired_seeds(seed, returns.shape[1])
     write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
                                                      started=t0))  # fmt: skip
     say(f"saved to {out} ({timings['total_s']:.1f}s in all: " + ", ".join(
         f"{k} {v:.1f}s" for k, v in timings.items() if k != "total_s") + ")")  # fmt: skip
     return load_suite_zoo(name, out)
+
+
+_EPISODE_SEEDS = 10_000  # true-value episode `e` of every candidate: seed + 10_000 + e
+
+
+def _paired_seeds(seed: int, episodes: int) -> list[int]:
+    """The seed of each true-value episode (episode `e` of every candidate)."""
+    return [seed + _EPISODE_SEEDS + e for e in range(episodes)]
 
 
 def _measure(
@@ -507,7 +516,8 @@ def _measure(
 
             parts.append(paired_returns(_sim_factory(task), policies, episodes=target - start,
                                         max_steps=task.max_steps, gamma=GAMMA,
-                                        seed=seed + 10_000 + start, chunk=task.eval_chunk,
+                                        seed=seed + _EPISODE_SEEDS + start,
+                                        chunk=task.eval_chunk,
                                         on_chunk=progress))  # fmt: skip
             done = target
         returns = np.concatenate(parts, axis=1)
@@ -632,11 +642,8 @@ def resolve_true_values(
     returns = _measure(
         task, zoo.policies, meta["seed"], say, timings, returns=old, key="true_values_more_s"
     )
-    tv = json.loads((path / "true_values.json").read_text())
-    mean, se = summarise(returns)
-    tv["paired_seeds"] = [meta["seed"] + 10_000 + e for e in range(returns.shape[1])]
-    for entry, m, e, row in zip(tv["policies"], mean, se, returns, strict=True):
-        entry.update(mean=m, stderr=e, n_episodes=int(returns.shape[1]), returns=row.tolist())
+    tv = true_values_payload(meta["gamma"], zoo.policy_names, returns,
+                             _paired_seeds(meta["seed"], returns.shape[1]))  # fmt: skip
     meta.update(build_config=_config(task), hardness=truth_hardness(returns), timings=timings)
     # true_values.json first: a kill before zoo.json leaves a zoo whose config still asks for
     # this step (or a rebuild), never new settings over old values.
