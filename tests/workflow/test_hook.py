@@ -185,3 +185,30 @@ def test_hook_logs_every_return_through_the_trainers_logger(rb, tmp_path):
     assert logged["aops/posterior_std"][-1] == rec.posterior_std
     assert logged["aops/expected_regret"][-1] == rec.expected_regret
     hook.close()
+
+
+def test_hook_deploys_by_the_rule_and_can_say_none_qualifies(rb):
+    with pytest.raises(ValueError, match="Expected `deploy` to be one of"):
+        ActivePolicySelectorHook({}, make_env, rb, every=1, deploy="best")
+    with pytest.raises(ValueError, match="Expected `confidence` in"):
+        ActivePolicySelectorHook({}, make_env, rb, every=1, deploy="lcb", confidence=1.0)
+    torch.manual_seed(3)
+    policy = make_policy()
+    lcb, bar = _hook(rb, policy, deploy="lcb", confidence=0.9), _hook(rb, policy, must_beat=1e6)
+    for frames in (10, 20, 30):
+        for hook in (lcb, bar):
+            hook.step(copy.deepcopy(policy), frames=frames)
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.5)
+    want = lcb.selector.joint_posterior().deploy("lcb", confidence=0.9)
+    rec = lcb.recommendation()
+    assert rec.index == want and lcb.logs()["aops/recommended"] == float(want)
+    assert lcb.logs()["aops/qualifies"] == 1.0
+    # Nobody clears a bar of 1e6: no snapshot to deploy, and the logs say so.
+    assert bar.recommendation() is None
+    logs = bar.logs()
+    assert logs["aops/qualifies"] == 0.0 and "aops/recommended" not in logs
+    # Deploying none costs nothing against a bar no candidate can reach.
+    assert logs["aops/num_candidates"] == 3.0 and logs["aops/expected_regret"] == 0.0
+    lcb.close()
+    bar.close()

@@ -55,10 +55,18 @@ def _csv_scalars(directory: Path, key: str) -> list[tuple[int, float]]:
     return [(int(s), float(v)) for s, v in (row.split(",") for row in rows)]
 
 
+def _logged(trace: list[dict]) -> list[str]:
+    """The scalars a run with the paper's deploy rule logs: all but `qualifies`."""
+    keys = [k for k in TRACE_SCALARS if k != "qualifies"]
+    assert all(set(keys) <= set(t) and "qualifies" not in t for t in trace)
+    return keys
+
+
 def _check_trace(trace: list[dict], budget: int, num_candidates: int) -> None:
     assert [t["step"] for t in trace] == list(range(1, budget + 1))
+    _logged(trace)
     for t in trace:
-        assert set(TRACE_SCALARS) <= set(t) and t["budget_used"] == t["step"]
+        assert t["budget_used"] == t["step"]
         assert 0 <= t["recommended_index"] < num_candidates
         assert 0.0 <= t["probability_best"] <= 1.0 and t["expected_regret"] >= 0.0
 
@@ -74,7 +82,7 @@ def test_tensorboard_events_equal_the_reports_trace_across_a_resume(inputs, tmp_
     _check_trace(trace, 5, 4)
     events = EventAccumulator(str(out / "logs" / "select"), size_guidance={"scalars": 0})
     events.Reload()
-    for key in TRACE_SCALARS:
+    for key in _logged(trace):
         got = [(e.step, e.value) for e in events.Scalars(f"aops/{key}")]
         want = _expected(trace, key)
         assert [s for s, _ in got] == [s for s, _ in want], key
@@ -110,7 +118,7 @@ def test_csv_logger_object_gets_every_step_even_after_a_kill_before_its_trace(
     trace = _trace(out)
     _check_trace(trace, 5, 4)
     assert trace == result.report["trace"]
-    for key in TRACE_SCALARS:  # the first run logged steps 1-2, the resumed one 3-5
+    for key in _logged(trace):  # the first run logged steps 1-2, the resumed one 3-5
         got = _csv_scalars(logs / "first", key) + _csv_scalars(logs / "second", key)
         assert got == _expected(trace, key), key
     assert (logs / "second" / "texts" / "aops" / "report5.txt").read_text().startswith("### ")
@@ -141,10 +149,41 @@ def test_cli_logger_csv_and_refusals(inputs, tmp_path, monkeypatch):
     assert mcap.stat().st_size > 1000
     trace = _trace(out)
     _check_trace(trace, 3, 4)
-    for key in TRACE_SCALARS:
+    for key in _logged(trace):
         assert _csv_scalars(logs / "e", key) == _expected(trace, key), key
     rep = runner.invoke(app, ["report", str(out)])  # rewritten from the state: the same trace
     assert rep.exit_code == 0 and _trace(out) == trace
+
+
+def test_the_trace_follows_the_deploy_rule_and_says_when_none_qualifies(inputs, tmp_path):
+    from torchrl.record.loggers import CSVLogger
+
+    from torchrl_aops.workflow.pipeline import deploy_decision
+
+    # Failed before the fix: with --deploy lcb (or a bar) the trace and the logger named
+    # the posterior mean's arg-max, not the candidate the run would deploy.
+    out, logs = tmp_path / "lcb", tmp_path / "logs"
+    result = _select(inputs, out, budget=4, deploy="lcb", logger=CSVLogger("l", str(logs)))
+    trace = _trace(out)
+    last, decision = trace[-1], result.report["metadata"]["deploy"]
+    assert last["recommended"] == decision["name"] == result.recommended
+    assert last["expected_regret"] == pytest.approx(decision["expected_regret"])
+    assert all(t["deploy_rule"] == "lcb" and t["qualifies"] for t in trace)
+    sel = result.selector  # the lcb arg-max, read off the final posterior
+    want = deploy_decision(sel, rule="lcb")
+    assert last["recommended_index"] == want["candidate"]
+    assert _csv_scalars(logs / "l", "qualifies") == [(t["step"], 1.0) for t in trace]
+
+    out = tmp_path / "bar"
+    result = _select(inputs, out, budget=3, must_beat=1e6, logger=CSVLogger("b", str(logs)))
+    trace = _trace(out)
+    assert result.recommended is None
+    for t in trace:  # nobody to recommend, and the logger is told so at every step
+        assert t["recommended"] is None and t["recommended_index"] is None
+        assert t["posterior_mean"] is None and t["qualifies"] is False
+    assert _csv_scalars(logs / "b", "qualifies") == [(1, 0.0), (2, 0.0), (3, 0.0)]
+    assert not (logs / "b" / "scalars" / "aops" / "recommended_index.csv").exists()
+    assert [s for s, _ in _csv_scalars(logs / "b", "expected_regret")] == [1, 2, 3]
 
 
 def test_wandb_offline(inputs, tmp_path, monkeypatch):

@@ -34,7 +34,9 @@ from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
+from .pipeline import deploy_decision
 from .rollouts import RolloutRunner
+from .settings import RunOptions
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
 
@@ -112,6 +114,13 @@ class ActivePolicySelectorHook(TrainerHookBase):
         dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
             `"post_optim"`.
         seed: seed of the evaluation episodes and fingerprint states.
+        deploy: the deploy rule of :meth:`recommendation`: `"mean"` (the posterior
+            mean's arg-max, the paper's) or `"lcb"` (of the lower confidence bound at
+            `confidence`); as `select --deploy` (docs/deploy.md).
+        must_beat: a bar: only a snapshot with `P(value > must_beat) >= confidence` is
+            recommended; while none clears it, :meth:`recommendation` is `None` and the
+            logs say `aops/qualifies` 0. `None`: no bar.
+        confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
     """
 
     def __init__(
@@ -129,6 +138,9 @@ class ActivePolicySelectorHook(TrainerHookBase):
         fqe_kwargs: Mapping[str, Any] | None = {},  # noqa: B006 - read only
         dest: str = "post_steps_log",
         seed: int = 0,
+        deploy: str = "mean",
+        must_beat: float | None = None,
+        confidence: float = 0.95,
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
@@ -143,6 +155,13 @@ class ActivePolicySelectorHook(TrainerHookBase):
             )
         if dest not in ("post_steps_log", "post_optim"):
             raise ValueError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
+        # The run's own checks of the deploy rule (SettingError is a ValueError naming it).
+        self._rule = RunOptions(
+            budget=0,
+            deploy=deploy,
+            must_beat=must_beat,
+            confidence=confidence,  # type: ignore[arg-type]
+        )
         self.selector_config = dict(selector_config or {})
         self.env_factory = env_factory
         self.replay_buffer = replay_buffer
@@ -195,10 +214,19 @@ class ActivePolicySelectorHook(TrainerHookBase):
         return self.logs()
 
     def logs(self) -> dict[str, float]:
-        """The `aops/...` scalars of the current state."""
+        """The `aops/...` scalars of the current state (`aops/qualifies` with a bar or lcb)."""
         if self.selector is None:
             return {}
-        rec = self.recommendation()
+        decision = self._decision()
+        out = {
+            "aops/num_candidates": float(self.selector.num_policies),
+            "aops/num_rollouts": float(len(self.selector.history)),
+        }
+        if decision is not None:
+            out["aops/qualifies"] = float(decision["qualifies"])
+        rec = self._recommend(decision)
+        if rec is None:  # none clears the bar
+            return {"aops/expected_regret": float(decision["expected_regret"]), **out}  # type: ignore[index]
         return {
             "aops/recommended": float(rec.index),
             "aops/recommended_frames": float(rec.frames),
@@ -206,17 +234,38 @@ class ActivePolicySelectorHook(TrainerHookBase):
             "aops/posterior_std": rec.posterior_std,
             "aops/probability_best": rec.probability_best,
             "aops/expected_regret": rec.expected_regret,
-            "aops/num_candidates": float(self.selector.num_policies),
-            "aops/num_rollouts": float(len(self.selector.history)),
+            **out,
         }
 
     def recommendation(self) -> Recommendation | None:
-        """The snapshot to deploy now (the posterior-mean arg-max), or `None` before the first."""
+        """The snapshot to deploy now by the deploy rule (the posterior-mean arg-max by
+        default), or `None` before the first snapshot and while none clears `must_beat`."""
         if self.selector is None or not self.snapshots:
             return None
-        k = self.selector.recommend()
+        return self._recommend(self._decision())
+
+    def _decision(self) -> dict[str, Any] | None:
+        """The deploy rule's decision (`deploy_decision`), or `None` for the paper's rule."""
+        o = self._rule
+        if self.selector is None or (o.deploy == "mean" and o.must_beat is None):
+            return None
+        return deploy_decision(
+            self.selector,
+            rule=o.deploy,
+            must_beat=o.must_beat,
+            confidence=o.confidence,
+            seed=self.seed,
+        )
+
+    def _recommend(self, decision: Mapping[str, Any] | None) -> Recommendation | None:
+        assert self.selector is not None
         mean, std = self.selector.posterior()
         pbest, regret = self.selector.probability_best_and_regret()
+        k = self.selector.recommend()
+        if decision is not None:
+            k, regret = decision["candidate"], decision["expected_regret"]
+            if k is None:
+                return None
         return Recommendation(
             index=k,
             name=self.selector.names[k],
@@ -225,7 +274,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             probability_best=float(pbest[k]),
             policy=self.snapshots[k],
             posterior_std=float(std[k]),
-            expected_regret=regret,
+            expected_regret=float(regret),
         )
 
     # ---------------------------------------------------------------- rounds
@@ -308,6 +357,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             step=len(selector.history),
             candidate=selector.names[k],
             episode_return=result.discounted_return,
+            decision=self._decision(),
         )
         SelectionLogger(logger, prefix=PER_RETURN_PREFIX).log_step(entry)
 

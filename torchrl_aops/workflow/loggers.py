@@ -64,6 +64,7 @@ LOGGER_PACKAGES: dict[str, str | None] = {
 # The numbers of a trace entry that a logger gets, each as the scalar `<prefix>/<key>`.
 TRACE_SCALARS = (
     "recommended_index",
+    "qualifies",
     "posterior_mean",
     "posterior_std",
     "probability_best",
@@ -133,6 +134,7 @@ def trace_entry(
     budget: int | None = None,
     candidate: str | None = None,
     episode_return: float | None = None,
+    decision: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """What the run reports after a return: the recommendation and its posterior.
 
@@ -143,24 +145,44 @@ def trace_entry(
         step: returns observed so far (the logger's step).
         budget: the run's budget (`budget_used` is `step`); left out when `None`.
         candidate: the candidate whose return it was, and `episode_return` its value.
+        decision: the deploy rule's decision now (the pipeline's `deploy_decision`), for
+            a run that deploys by another rule than the posterior mean's arg-max: the
+            recommendation is then its candidate and the expected regret its own. When
+            no candidate clears the bar, `recommended` and `recommended_index` are
+            `None` and so are the candidate's posterior numbers.
 
     Returns:
         `step`, `recommended_index`, `recommended` (its name), `posterior_mean`,
         `posterior_std`, `probability_best`, `expected_regret`, `budget_used`, and
-        `budget`, `candidate`, `episode_return` when given.
+        `budget`, `candidate`, `episode_return` when given; with `decision`, also
+        `deploy_rule` and `qualifies`.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> sel = ActivePolicySelector(1 - torch.eye(2), ope=[1.0, 2.0])
+        >>> d = {"rule": "mean", "candidate": None, "qualifies": False, "expected_regret": 0.5}
+        >>> e = trace_entry(sel, step=0, decision=d)
+        >>> e["recommended"], e["posterior_mean"], e["qualifies"], e["expected_regret"]
+        (None, None, False, 0.5)
     """
     mean, std = selector.posterior()
     pbest, regret = selector.probability_best_and_regret()
-    k = int(mean.argmax())  # selector.recommend()
+    k: int | None = int(mean.argmax())  # selector.recommend()
+    extra: dict[str, Any] = {}
+    if decision is not None:
+        k, regret = decision["candidate"], decision["expected_regret"]
+        extra = {"deploy_rule": str(decision["rule"]), "qualifies": bool(decision["qualifies"])}
     entry: dict[str, Any] = {
         "step": int(step),
         "recommended_index": k,
-        "recommended": str(selector.names[k]),
-        "posterior_mean": float(mean[k]),
-        "posterior_std": float(std[k]),
-        "probability_best": float(pbest[k]),
+        "recommended": None if k is None else str(selector.names[k]),
+        "posterior_mean": None if k is None else float(mean[k]),
+        "posterior_std": None if k is None else float(std[k]),
+        "probability_best": None if k is None else float(pbest[k]),
         "expected_regret": float(regret),
         "budget_used": int(step),
+        **extra,
     }
     if budget is not None:
         entry["budget"] = int(budget)

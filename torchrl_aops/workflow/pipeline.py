@@ -649,7 +649,7 @@ class SelectionRun:
         selector.observe(k, res.discounted_return)
         self.run_dir.save_snapshot(store, selector)
         entry = self._trace(obs)
-        self._advance(f"rollouts (best: {entry['recommended']})")
+        self._advance(f"rollouts (best: {entry['recommended'] or 'none qualifies'})")
         self.stop_reason = _stop_reason(selector, self.options)  # the trace's samples, reused
         self.stopped = self.stop_reason is not None
 
@@ -662,6 +662,7 @@ class SelectionRun:
             budget=self.options.budget,
             candidate=obs.candidate,
             episode_return=obs.value,
+            decision=self._decide()[1] if _custom_rule(self.options) else None,
         )
         entry = store.add_trace(obs.id, entry)
         if self._log is not None:
