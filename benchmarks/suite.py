@@ -33,6 +33,7 @@ Run::
     python benchmarks/suite.py --tasks cartpole_v1,walker_stand --experiments 30
     python benchmarks/suite.py --cached-only                # the zoos built so far
     python benchmarks/suite.py --fast --fqe-steps 50 --experiments 2   # smoke test
+    python benchmarks/suite.py --fqe-option "hidden_sizes=[64, 64]" --fqe-option tau=0.4  # FQE's options
     python benchmarks/suite.py --merge a/suite_s0_n20.json b/suite_s0_n20.json  # runs apart
 """
 
@@ -94,6 +95,28 @@ def ope_quality(truth: np.ndarray, ope: np.ndarray) -> dict[str, float]:
         "regret@5": float((truth.max() - truth[order[:5]].max()) / gap),
         "abs_error": float(np.abs(ope - truth).mean() / gap),
     }
+
+
+def fqe_options(items: list[str]) -> dict:
+    """`--fqe-option KEY=VALUE` items as FQE keyword arguments (values read as Python
+    literals, checked by `FQEConfig`).
+
+    Examples:
+        >>> fqe_options(["hidden_sizes=[64, 64]", "num_steps=3000", "tau=0.4"])
+        {'hidden_sizes': [64, 64], 'num_steps': 3000, 'tau': 0.4}
+    """
+    import ast
+
+    from torchrl_aops.offline.fqe import FQEConfig
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--fqe-option: expected KEY=VALUE, got {item!r}.")
+        out[key.strip()] = ast.literal_eval(value.strip())
+    FQEConfig(gamma=0.99, **out)  # refused here, not after the zoos are loaded
+    return out
 
 
 def methods() -> dict[str, tuple[str, str, bool, dict]]:
@@ -200,7 +223,9 @@ def run_task(name: str, args) -> dict:
     print(f"\n== {name} ({'held out' if name in HELD_OUT else 'choosing set'}): zoo {zoo.path}")
     print("build time " + ", ".join(f"{k} {v:.0f}s" for k, v in timings.items())
           + f" (loaded in {time.perf_counter() - t:.1f}s)")  # fmt: skip
-    fqe_kwargs = {"num_steps": args.fqe_steps} if args.fqe_steps else {}
+    fqe_kwargs = fqe_options(args.fqe_option)
+    if args.fqe_steps:
+        fqe_kwargs["num_steps"] = args.fqe_steps
     t = time.perf_counter()
     inputs = offline_inputs(zoo, zoo_cache_dir() / "fqe", fqe_kwargs=fqe_kwargs)
     print(f"FQE and fingerprints (cached) in {time.perf_counter() - t:.1f}s")
@@ -366,6 +391,9 @@ def main(argv=None):
     p.add_argument("--zoo-seed", type=int, default=0, help="the seed the zoos are built with")
     p.add_argument("--fast", action="store_true", help="the tiny zoos (a smoke test)")
     p.add_argument("--fqe-steps", type=int, default=None, help="FQE's num_steps (default: FQE's)")
+    p.add_argument("--fqe-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="an FQE option (an FQEConfig field, e.g. hidden_sizes=[64,64]; "
+                   "repeatable), cached apart from the defaults' fits")  # fmt: skip
     p.add_argument("--cached-only", action="store_true", help="skip tasks whose zoo is not built")
     p.add_argument(
         "--ope",

@@ -14,6 +14,8 @@ from torchrl.modules import OneHotCategorical, ProbabilisticActor
 from torchrl_aops.workflow.rollouts import RolloutRunner
 
 ray = pytest.importorskip("ray", reason="the `ray` extra is not installed")
+# A Ray cluster of its own, and deadlines (hung workers, a driver killed mid-run): alone.
+pytestmark = pytest.mark.serial
 
 torch.set_num_threads(1)
 ENV = "gymnasium:CartPole-v1"

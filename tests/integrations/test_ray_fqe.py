@@ -12,6 +12,7 @@ from torchrl_aops.integrations.ray.fqe import fit_fqe_sharded, shard_slices
 from torchrl_aops.offline.fqe import FQE
 
 torch.set_num_threads(1)
+pytestmark = pytest.mark.serial  # a Ray cluster of its own
 KW = dict(num_steps=120, hidden_sizes=(16, 16), num_bootstrap=2, progress=False, eval_every=40)
 KW.update(min_steps=40, seed=5, critics_per_block=3)
 

@@ -241,6 +241,7 @@ def _comparable(report: dict) -> dict:
     }
 
 
+@pytest.mark.serial  # the kill lands a fixed time into the running episode
 def test_sigkill_mid_episode_then_resume_gives_the_uninterrupted_report(inputs, tmp_path):
     # Failed before the fix: an episode killed before its return was run again with a fresh
     # seed on resume, so the returns and the posterior differed from an uninterrupted run's.

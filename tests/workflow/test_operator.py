@@ -176,6 +176,7 @@ def _run(*args: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
+@pytest.mark.serial  # the kill waits a fixed time for the process to reach the lock
 def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     recorded: dict[str, float] = {}
     # 1. one operator's loop of suggest / observe processes (negative returns as positionals)
