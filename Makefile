@@ -24,8 +24,8 @@ venv: $(VENV)/.installed
 demo: venv  ## the main job: A-OPS end to end on a dm-control cartpole swingup policy zoo (built and cached on first run)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.integrations.main_job
 
-test: venv  ## the whole test suite: on two workers, then the `serial` tests alone
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist loadfile -m "not serial" --durations=20; \
+test: venv  ## the whole test suite: on two workers (one thread each), then the `serial` tests alone
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist worksteal -m "not serial" --durations=20; \
 	status=$$?; \
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m serial --durations=10 || status=1; \
 	exit $$status
