@@ -33,7 +33,7 @@ Run::
     python benchmarks/suite.py --tasks cartpole_v1,walker_stand --experiments 30
     python benchmarks/suite.py --cached-only                # the zoos built so far
     python benchmarks/suite.py --fast --fqe-steps 50 --experiments 2   # smoke test
-    python benchmarks/suite.py --fqe-option "hidden_sizes=[64, 64]" --fqe-option tau=0.4  # FQE's options
+    python benchmarks/suite.py --fqe-option "hidden_sizes=[64, 64]" --fqe-option tau=0.4  # FQE opts
     python benchmarks/suite.py --merge a/suite_s0_n20.json b/suite_s0_n20.json  # runs apart
 """
 

@@ -37,6 +37,38 @@ def _batches(data: TensorDictBase, batch_size: int, seed: int):
         yield data[torch.randint(n, (batch_size,), generator=gen)]
 
 
+def _descend(
+    data: TensorDictBase,
+    loss_of: Callable[[TensorDictBase], torch.Tensor],
+    opt: torch.optim.Optimizer,
+    keep: nn.Module,
+    *,
+    steps: Sequence[int],
+    batch_size: int,
+    seed: int,
+    updater=None,
+) -> list[tuple[int, StateDict]]:
+    """Gradient steps on `loss_of(batch)` (one optimiser, then the target `updater`, if any)
+    over seeded batches of `data`; `keep`'s weights at each of `steps`."""
+    out, batches = [], _batches(data, batch_size, seed)
+    for step in range(1, max(steps) + 1):
+        loss = loss_of(next(batches))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if updater is not None:
+            updater.step()
+        if step in steps:
+            out.append((step, _snapshot(keep)))
+    return out
+
+
+def _clamped(batch: TensorDictBase) -> TensorDictBase:
+    """`batch` with its actions just inside the bounds (a TanhNormal's support)."""
+    batch.set("action", batch.get("action").clamp(-_IQL_ACTION_BOUND, _IQL_ACTION_BOUND))
+    return batch
+
+
 def _qnet(obs_dim: int, action_dim: int, hidden: Sequence[int]) -> TensorDictModuleBase:
     from torchrl.modules import MLP, ValueOperator
 
@@ -81,17 +113,12 @@ def train_bc(
     torch.manual_seed(seed)
     actor = make_actor()
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
-    out, batches = [], _batches(data, batch_size, seed)
-    for step in range(1, max(steps) + 1):
-        batch = next(batches)
+
+    def loss_of(batch: TensorDictBase) -> torch.Tensor:
         pred = actor(batch.select("observation").clone()).get("action")
-        loss = (pred - batch.get("action")).square().mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step in steps:
-            out.append((step, _snapshot(actor)))
-    return out
+        return (pred - batch.get("action")).square().mean()
+
+    return _descend(data, loss_of, opt, actor, steps=steps, batch_size=batch_size, seed=seed)
 
 
 def train_td3bc(
@@ -169,19 +196,14 @@ def train_iql(
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     updater = SoftUpdate(loss, tau=0.005)
     opt = torch.optim.Adam(loss.parameters(), lr=lr)
-    out, batches = [], _batches(data, batch_size, seed)
-    for step in range(1, max(steps) + 1):
-        batch = next(batches)
-        batch.set("action", batch.get("action").clamp(-_IQL_ACTION_BOUND, _IQL_ACTION_BOUND))
-        losses = loss(batch)
-        total = losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_value"]
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        updater.step()
-        if step in steps:
-            out.append((step, _snapshot(loc)))
-    return out
+
+    def loss_of(batch: TensorDictBase) -> torch.Tensor:
+        losses = loss(_clamped(batch))
+        return losses["loss_actor"] + losses["loss_qvalue"] + losses["loss_value"]
+
+    return _descend(
+        data, loss_of, opt, loc, steps=steps, batch_size=batch_size, seed=seed, updater=updater
+    )
 
 
 def train_cql(
@@ -210,19 +232,14 @@ def train_cql(
     loss.make_value_estimator(ValueEstimators.TD0, gamma=gamma)
     updater = SoftUpdate(loss, tau=0.005)
     opt = torch.optim.Adam(loss.parameters(), lr=lr)
-    out, batches = [], _batches(data, batch_size, seed)
-    for step in range(1, max(steps) + 1):
-        batch = next(batches)
-        batch.set("action", batch.get("action").clamp(-_IQL_ACTION_BOUND, _IQL_ACTION_BOUND))
-        losses = loss(batch)
-        total = sum(v for k, v in losses.items() if k.startswith("loss_") and v.requires_grad)
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        updater.step()
-        if step in steps:
-            out.append((step, _snapshot(loc)))
-    return out
+
+    def loss_of(batch: TensorDictBase) -> torch.Tensor:
+        losses = loss(_clamped(batch))
+        return sum(v for k, v in losses.items() if k.startswith("loss_") and v.requires_grad)
+
+    return _descend(
+        data, loss_of, opt, loc, steps=steps, batch_size=batch_size, seed=seed, updater=updater
+    )
 
 
 def train_bc_discrete(
@@ -239,17 +256,12 @@ def train_bc_discrete(
     torch.manual_seed(seed)
     qnet = make_qnet()
     opt = torch.optim.Adam(qnet.parameters(), lr=lr)
-    out, batches = [], _batches(data, batch_size, seed)
-    for step in range(1, max(steps) + 1):
-        batch = next(batches)
+
+    def loss_of(batch: TensorDictBase) -> torch.Tensor:
         logits = qnet(batch.select("observation").clone()).get("action_value")
-        loss = nn.functional.cross_entropy(logits, batch.get("action").reshape(-1))
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-        if step in steps:
-            out.append((step, _snapshot(qnet)))
-    return out
+        return nn.functional.cross_entropy(logits, batch.get("action").reshape(-1))
+
+    return _descend(data, loss_of, opt, qnet, steps=steps, batch_size=batch_size, seed=seed)
 
 
 def train_dqn_offline(
@@ -279,18 +291,15 @@ def train_dqn_offline(
     loss.make_value_estimator(gamma=gamma)
     updater = SoftUpdate(loss, tau=0.005)
     opt = torch.optim.Adam(loss.parameters(), lr=lr)
-    out, batches = [], _batches(data, batch_size, seed)
-    for step in range(1, max(steps) + 1):
-        batch = next(batches)
+
+    def loss_of(batch: TensorDictBase) -> torch.Tensor:
         total = loss(batch.clone())["loss"]
         if cql_weight > 0:
             q = qnet(batch.select("observation").clone()).get("action_value")
             q_data = q.gather(-1, batch.get("action").reshape(-1, 1)).squeeze(-1)
             total = total + cql_weight * (torch.logsumexp(q, -1) - q_data).mean()
-        opt.zero_grad()
-        total.backward()
-        opt.step()
-        updater.step()
-        if step in steps:
-            out.append((step, _snapshot(qnet)))
-    return out
+        return total
+
+    return _descend(
+        data, loss_of, opt, qnet, steps=steps, batch_size=batch_size, seed=seed, updater=updater
+    )
