@@ -98,25 +98,20 @@ def ope_quality(truth: np.ndarray, ope: np.ndarray) -> dict[str, float]:
 
 
 def fqe_options(items: list[str]) -> dict:
-    """`--fqe-option KEY=VALUE` items as FQE keyword arguments (values read as Python
-    literals, checked by `FQEConfig`).
+    """`--fqe-option KEY=VALUE` items as FQE keyword arguments (`FQEConfig.from_options`:
+    refused here, not after the zoos are loaded), those that differ from FQE's defaults.
 
     Examples:
         >>> fqe_options(["hidden_sizes=[64, 64]", "num_steps=3000", "tau=0.4"])
-        {'hidden_sizes': [64, 64], 'num_steps': 3000, 'tau': 0.4}
+        {'num_steps': 3000, 'hidden_sizes': [64, 64], 'tau': 0.4}
     """
-    import ast
-
     from torchrl_aops.offline.fqe import FQEConfig
 
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--fqe-option: expected KEY=VALUE, got {item!r}.")
-        out[key.strip()] = ast.literal_eval(value.strip())
-    FQEConfig(gamma=0.99, **out)  # refused here, not after the zoos are loaded
-    return out
+    try:
+        config = FQEConfig.from_options(items)
+    except (TypeError, ValueError) as err:
+        raise SystemExit(f"--fqe-option: {err}") from None
+    return config.to_dict(changed_only=True)
 
 
 def methods() -> dict[str, tuple[str, str, bool, dict]]:

@@ -258,23 +258,22 @@ class ActivePolicySelectorHook(TrainerHookBase):
         )
 
     def _recommend(self, decision: Mapping[str, Any] | None) -> Recommendation | None:
+        """The snapshot `decision` deploys (the mean's arg-max without one), as the trace
+        entry reads it (:func:`trace_entry`); `None` when none clears the bar."""
         assert self.selector is not None
-        mean, std = self.selector.posterior()
-        pbest, regret = self.selector.probability_best_and_regret()
-        k = self.selector.recommend()
-        if decision is not None:
-            k, regret = decision["candidate"], decision["expected_regret"]
-            if k is None:
-                return None
+        entry = trace_entry(self.selector, step=len(self.selector.history), decision=decision)
+        k = entry["recommended_index"]
+        if k is None:
+            return None
         return Recommendation(
             index=k,
-            name=self.selector.names[k],
+            name=entry["recommended"],
             frames=self._frames[k],
-            posterior_mean=float(mean[k]),
-            probability_best=float(pbest[k]),
+            posterior_mean=entry["posterior_mean"],
+            probability_best=entry["probability_best"],
             policy=self.snapshots[k],
-            posterior_std=float(std[k]),
-            expected_regret=float(regret),
+            posterior_std=entry["posterior_std"],
+            expected_regret=entry["expected_regret"],
         )
 
     # ---------------------------------------------------------------- rounds
