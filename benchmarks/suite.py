@@ -22,7 +22,10 @@ cartpole swingup offline zoo and the suite's offline-trained zoos) this
    allocation without a model and OPE alone, at every budget 1..4K;
 5. prints a table per task and the mean over the accepted held-out tasks (and
    over all accepted tasks) of the gap-normalised regret with standard
-   errors, and draws the figure (one panel per task plus the mean).
+   errors, and draws the figure (one panel per task plus the mean);
+6. prints what the episodes alone allow on each task (an oracle told the best
+   2, 4 or 8 candidates, and sequential halving told nothing), the bound the
+   issue's bar is read against, and which rows pass every test of the bar.
 
 The choosing set (where defaults may be chosen) is ``CHOOSING_SET``; every
 other task is held out (``HELD_OUT``), see docs/benchmarks.md#suite.
@@ -261,7 +264,7 @@ def run_task(name: str, args) -> dict:
     summary = {m: dict(zip(("mean", "se"), (v.tolist() for v in mean_se(c)), strict=True))
                for m, c in curves.items()}  # fmt: skip
     return {"K": k, "hardness": h, "ope": q, "ope_sources": quality, "status": status,
-            "held_out": name in HELD_OUT,
+            "held_out": name in HELD_OUT, "fast": bool(args.fast),
             "timings": timings, "regret": summary}  # fmt: skip
 
 
@@ -314,24 +317,94 @@ def print_across(mean: dict, label: str) -> None:
                                    for a, s in zip(r["mean"], r["se"], strict=True)))  # fmt: skip
 
 
-def criteria(mean: dict) -> list[str]:
-    """The issue's bar on the held-out mean, one line per test: A-OPS (the default) below OPE
-    alone from 2 episodes and below uniform from K/2 to 4K, each by more than one standard
-    error, and at 4K at most half of uniform's regret."""
+def criteria(mean: dict, method: str = DEFAULT) -> list[str]:
+    """The issue's bar on the held-out mean, one line per test: `method` (the default A-OPS)
+    below OPE alone from 2 episodes and below uniform from K/2 to 4K, each by more than one
+    standard error, and at 4K at most half of uniform's regret."""
     if not mean:
         return []
     r = mean["regret"]
-    a, a_se = np.asarray(r[DEFAULT]["mean"]), np.asarray(r[DEFAULT]["se"])
+    a, a_se = np.asarray(r[method]["mean"]), np.asarray(r[method]["se"])
     lines = []
     for other, start in (("OPE alone", 1), ("uniform", 2)):
         o, o_se = np.asarray(r[other]["mean"]), np.asarray(r[other]["se"])
         for j in range(start, len(a)):
             ok = a[j] + a_se[j] < o[j] - o_se[j]
-            lines.append(f"{'holds' if ok else 'FAILS'}: A-OPS {a[j]:.3f} ± {a_se[j]:.3f} below "
-                         f"{other} {o[j]:.3f} ± {o_se[j]:.3f} at {mean['budgets'][j]}")  # fmt: skip
+            said = f"{method} {a[j]:.3f} ± {a_se[j]:.3f} below {other} {o[j]:.3f} ± {o_se[j]:.3f}"
+            lines.append(f"{'holds' if ok else 'FAILS'}: {said} at {mean['budgets'][j]}")
     half = a[-1] <= 0.5 * np.asarray(r["uniform"]["mean"])[-1]
-    lines.append(f"{'holds' if half else 'FAILS'}: A-OPS at 4K at most half of uniform's")
+    lines.append(f"{'holds' if half else 'FAILS'}: {method} at 4K at most half of uniform's")
     return lines
+
+
+def rows_meeting_the_bar(mean: dict) -> list[str]:
+    """The rows (of every A-OPS variant and ablation) that pass every test of :func:`criteria`."""
+    if not mean:
+        return []
+    rows = [m for m in mean["regret"] if m not in ("OPE alone", "uniform")]
+    return [m for m in rows if not any(x.startswith("FAILS") for x in criteria(mean, m))]
+
+
+# How many of the best candidates the oracle of `identification_bounds` is told.
+BOUND_TOPS = (2, 4, 8)
+TOLD_NOTHING = "halving, told nothing"
+
+
+def identification_bounds(results: dict, fast: bool, zoo_seed: int, seed: int,
+                          repeats: int = 2000) -> dict:  # fmt: skip
+    """What the episodes alone allow, per accepted task with a built zoo, at K/2, K, 2K, 4K
+    (gap-normalised regret): an oracle told the best `m` candidates (`BOUND_TOPS`), spending the
+    budget on them by sequential halving (``identification_bound.oracle_top_m``), and sequential
+    halving over all K told nothing (a best-arm identification with no OPE)."""
+    from torchrl_aops.integrations.zoo.suite import get_suite_zoo, suite_zoo_dir
+
+    out = {}
+    for name, r in results.items():
+        tiny = r.get("fast", fast)  # merged results say which build they replayed
+        if r["status"] != "accepted" or not (suite_zoo_dir(name, fast=tiny) / "zoo.json").is_file():
+            continue
+        zoo = get_suite_zoo(name, seed=zoo_seed, fast=tiny, log=lambda *a: None)
+        truth, returns = zoo.true_values.numpy(), zoo.episode_returns.numpy()
+        k, gap = len(truth), float(truth.max() - truth.min())
+        if k != r["K"]:  # merged results of another build (`--fast` or not)
+            continue
+        budgets = [max(1, k // 2), k, 2 * k, 4 * k]
+        told = {f"oracle told the best {m}": m for m in BOUND_TOPS if m < k} | {TOLD_NOTHING: k}
+        out[name] = {
+            label: [
+                oracle_top_m(returns, truth, m, b, repeats, np.random.default_rng(seed), "halving")
+                / gap
+                for b in budgets
+            ]  # fmt: skip
+            for label, m in told.items()
+        }
+    return out
+
+
+def print_bounds(bounds: dict, results: dict, held: dict) -> dict:
+    """The bounds per task and their mean over the held-out tasks, beside uniform and the
+    default A-OPS; returns that mean (label -> the four budgets)."""
+    if not bounds:
+        return {}
+    print("\nWhat the episodes alone allow (sequential halving; gap-normalised regret at K/2, K, "
+          "2K, 4K):")  # fmt: skip
+    for name, rows in bounds.items():
+        for label, row in rows.items():
+            print(f"{name:18s} {label:26s}" + "".join(f"{v:8.3f}" for v in row))
+    tasks = [t for t in (held or {}).get("tasks", []) if t in bounds]
+    if len(tasks) != len((held or {}).get("tasks", [])) or not tasks:
+        return {}
+    labels = [lab for lab in bounds[tasks[0]] if all(lab in bounds[t] for t in tasks)]
+    mean = {lab: np.mean([bounds[t][lab] for t in tasks], 0).tolist() for lab in labels}
+    print(f"Mean over the held-out tasks ({', '.join(tasks)}):")
+    for label, row in mean.items():
+        print(f"{'':18s} {label:26s}" + "".join(f"{v:8.3f}" for v in row))
+    for m in ("uniform", DEFAULT):
+        row = np.asarray(held["regret"][m]["mean"])[2:]
+        print(f"{'':18s} {m[:26]:26s}" + "".join(f"{v:8.3f}" for v in row))
+    half = 0.5 * held["regret"]["uniform"]["mean"][-1]
+    print(f"the bar at 4K (half of uniform's): {half:.3f}")
+    return mean
 
 
 def plot(results: dict, mean: dict, path: Path) -> None:
@@ -432,16 +505,28 @@ def main(argv=None):
     print_across(every_accepted, "Mean over every accepted task")
     for line in criteria(held):
         print(line)
+    if held:
+        meeting = rows_meeting_the_bar(held)
+        print(f"Rows that pass every test: {', '.join(meeting) if meeting else 'none'}")
+    bounds = identification_bounds(results, args.fast, args.zoo_seed, args.seed_offset)
+    bound_mean = print_bounds(bounds, results, held)
     print(f"\nSuite wall time {time.time() - t0:.0f}s")
     args.out.mkdir(parents=True, exist_ok=True)
     tag = f"suite{'_fast' if args.fast else ''}_s{args.seed_offset}_n{args.experiments}"
     path = args.out / f"{tag}.json"
     path.write_text(json.dumps({"tasks": results, "held_out_mean": held,
-                                "accepted_mean": every_accepted}, indent=1))  # fmt: skip
+                                "accepted_mean": every_accepted, "bounds": bounds,
+                                "held_out_bounds": bound_mean}, indent=1))  # fmt: skip
     print(f"Saved {path}")
     fig = args.plot or (args.out / f"{tag}.png" if args.fast else Path("docs/img/suite.png"))
     plot(results, held or every_accepted, fig)
-    return {"tasks": results, "held_out_mean": held, "accepted_mean": every_accepted}
+    return {
+        "tasks": results,
+        "held_out_mean": held,
+        "accepted_mean": every_accepted,
+        "bounds": bounds,
+        "held_out_bounds": bound_mean,
+    }
 
 
 if __name__ == "__main__":

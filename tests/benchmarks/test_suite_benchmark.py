@@ -47,6 +47,16 @@ def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
                          "--plot", str(tmp_path / "merged.png")])  # fmt: skip
     assert merged["held_out_mean"] == saved["held_out_mean"]
     assert merged["accepted_mean"] == saved["accepted_mean"]
+    # What the episodes alone allow, per accepted task, from its stored returns: an oracle told
+    # the best two can at worst pick the second best; told nothing it is a real selection.
+    accepted = {t for t, r in out["tasks"].items() if r["status"] == "accepted"}
+    assert set(out["bounds"]) == accepted and merged["bounds"] == out["bounds"]
+    for name, rows in out["bounds"].items():
+        truth = np.sort(zoos[name].true_values.numpy())
+        gap = truth[-1] - truth[0]
+        told_nothing = rows[bench.TOLD_NOTHING]
+        assert len(told_nothing) == 4 and all(0 <= v <= 1 for v in told_nothing)
+        assert max(rows["oracle told the best 2"]) <= (truth[-1] - truth[-2]) / gap + 1e-12
 
 
 def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
@@ -138,5 +148,10 @@ def test_the_bar_on_the_held_out_mean_names_each_failing_budget(bench):
     failing = [line for line in lines if line.startswith("FAILS")]
     # ties with uniform at K (0.1 vs 0.1), within the s.e. at 2K (0.05 + 0.01 > 0.065 - 0.01)
     assert [line.split(" at ")[-1] for line in failing] == ["K", "2K"]
-    assert lines[-1] == "holds: A-OPS at 4K at most half of uniform's"  # 0.02 <= 0.025
+    assert lines[-1] == f"holds: {bench.DEFAULT} at 4K at most half of uniform's"  # 0.02 <= 0.025
     assert len(lines) == 5 + 4 + 1 and bench.criteria({}) == []
+    # Every A-OPS row is held to the same tests; the default fails two, a row below all passes.
+    mean["regret"]["better"] = curve([0.3, 0.2, 0.1, 0.05, 0.02, 0.01])
+    mean["regret"]["worse at 4K"] = curve([0.3, 0.2, 0.1, 0.05, 0.02, 0.03])  # above 0.025
+    assert bench.rows_meeting_the_bar(mean) == ["better"]
+    assert bench.rows_meeting_the_bar({}) == []
