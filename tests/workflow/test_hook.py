@@ -212,3 +212,41 @@ def test_hook_deploys_by_the_rule_and_can_say_none_qualifies(rb):
     assert logs["aops/num_candidates"] == 3.0 and logs["aops/expected_regret"] == 0.0
     lcb.close()
     bar.close()
+
+
+def test_hook_stops_a_round_when_confident_as_select_does(rb):
+    with pytest.raises(ValueError, match=r"Expected `stop_when_confident` in \(0, 1\]"):
+        ActivePolicySelectorHook({}, make_env, rb, every=1, stop_when_confident=1.5)
+    torch.manual_seed(4)
+    policy = make_policy()
+    plain = _hook(rb, policy)
+    assert "aops/stopped" not in plain.step(copy.deepcopy(policy), frames=10)
+    assert len(plain.selector.history) == 2  # a lone snapshot still gets its round
+    plain.close()
+    hook = _hook(rb, policy, stop_when_confident=0.9)
+    hook.episodes_per_round = 4
+    logs = hook.step(copy.deepcopy(policy), frames=10)
+    # One snapshot is the best for sure: the round spends nothing, and says why.
+    assert hook.stop_reason == "confident" and len(hook.selector.history) == 0
+    assert logs["aops/stopped"] == 1.0 and logs["aops/num_rollouts"] == 0.0
+    early = 0
+    for frames in (20, 30, 40):
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.5)
+        before = len(hook.selector.history)
+        logs = hook.step(copy.deepcopy(policy), frames=frames)
+        spent = len(hook.selector.history) - before
+        if hook.stop_reason is None:
+            assert spent == 4 and logs["aops/stopped"] == 0.0
+        else:  # ended early, and the rule still holds on the state it left
+            assert spent < 4 and logs["aops/stopped"] == 1.0
+            assert hook.selector.stop_reason(0.9) == hook.stop_reason
+            early += 1
+    assert early  # the rule ended a round of several snapshots, not only the first one
+    hook.close()
+    # Against a bar nobody can reach, no episode is spent: "deploy none" is already known.
+    bar = _hook(rb, policy, must_beat=1e6, stop_when_confident=0.9)
+    bar.step(copy.deepcopy(policy), frames=10)
+    assert bar.stop_reason == "none_qualifies" and len(bar.selector.history) == 0
+    assert bar.recommendation() is None
+    bar.close()

@@ -34,7 +34,7 @@ from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
-from .pipeline import deploy_decision
+from .pipeline import _stop_reason, deploy_decision
 from .rollouts import RolloutRunner
 from .settings import RunOptions
 
@@ -121,6 +121,12 @@ class ActivePolicySelectorHook(TrainerHookBase):
             recommended; while none clears it, :meth:`recommendation` is `None` and the
             logs say `aops/qualifies` 0. `None`: no bar.
         confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
+        stop_when_confident: as `select --stop-when-confident`: a round spends no more
+            episodes once the snapshot the deploy rule picks is the best with this
+            probability (with `must_beat`: also once every snapshot is below the bar with
+            it); :attr:`stop_reason` says why, the logs `aops/stopped` 1. A new snapshot
+            usually lowers that probability, and the next round spends again. `None`: every
+            round spends `episodes_per_round`.
     """
 
     def __init__(
@@ -141,6 +147,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
         deploy: str = "mean",
         must_beat: float | None = None,
         confidence: float = 0.95,
+        stop_when_confident: float | None = None,
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
@@ -161,6 +168,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             deploy=deploy,
             must_beat=must_beat,
             confidence=confidence,  # type: ignore[arg-type]
+            stop_when_confident=stop_when_confident,
         )
         self.selector_config = dict(selector_config or {})
         self.env_factory = env_factory
@@ -185,6 +193,9 @@ class ActivePolicySelectorHook(TrainerHookBase):
         self._trainer: Any = None
         self._calls = 0
         self._next_seed = 0
+        # Why the last round spent fewer episodes than `episodes_per_round` (its stopping
+        # rule, `"confident"` or `"none_qualifies"`), or `None`.
+        self.stop_reason: str | None = None
 
     # ------------------------------------------------------------ trainer API
 
@@ -224,6 +235,8 @@ class ActivePolicySelectorHook(TrainerHookBase):
         }
         if decision is not None:
             out["aops/qualifies"] = float(decision["qualifies"])
+        if self._rule.stop_when_confident is not None:
+            out["aops/stopped"] = float(self.stop_reason is not None)
         rec = self._recommend(decision)
         if rec is None:  # none clears the bar
             return {"aops/expected_regret": float(decision["expected_regret"]), **out}  # type: ignore[index]
@@ -324,6 +337,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
         self._actions.append(actions)
 
     def _evaluate(self) -> None:
+        self.stop_reason = None
         if self.episodes_per_round == 0:
             return
         if self._runner is None:
@@ -335,14 +349,21 @@ class ActivePolicySelectorHook(TrainerHookBase):
             self._next_seed += 1
             return episode_seed(self.seed, self._next_seed - 1)
 
-        run_episodes(
+        def stop() -> bool:
+            self.stop_reason = _stop_reason(self.selector, self._rule)
+            return self.stop_reason is not None
+
+        spent = run_episodes(
             self._runner,
             self.snapshots,
             budget=self.episodes_per_round,
             choose=lambda pending: self.selector.suggest(pending=pending),
             next_seed=next_seed,
             record=self._observe,
+            stop=stop,
         )
+        if spent >= self.episodes_per_round:  # the rule was read after the last one: no stop
+            self.stop_reason = None
 
     def _observe(self, k: int, result: Any) -> None:
         """One evaluation return: observed, then logged through the trainer's logger."""
