@@ -9,6 +9,7 @@ import torch
 from aops_helpers import FAST_FQE, make_env, make_policy, write_dataset
 
 from torchrl_aops.workflow.hook import ActivePolicySelectorHook, Recommendation
+from torchrl_aops.workflow.settings import SettingError
 
 torch.set_num_threads(1)
 pytestmark = pytest.mark.filterwarnings(
@@ -42,9 +43,9 @@ def _trainer(policy, total_frames=300, **kwargs):
     )
 
 
-def _hook(rb, policy, **kwargs):
+def _hook(rb, policy, selector_config=None, **kwargs):
     return ActivePolicySelectorHook(
-        {"seed": 0},
+        selector_config or {"seed": 0},
         make_env,
         rb,
         every=2,
@@ -117,6 +118,71 @@ def test_hook_validates_arguments(rb):
     assert hook.recommendation() is None and hook.logs() == {}
     with pytest.raises(ValueError, match="version"):
         hook.load_state_dict({"version": -1})
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field", "message"),
+    [
+        ({"gamma": 5.0}, "gamma", r"Expected `gamma` in \[0, 1\), got 5.0"),
+        ({"gamma": "0.9"}, "gamma", r"got '0.9'"),
+        ({"seed": -1}, "seed", "Expected `seed` to be a non-negative int, got -1"),
+        ({"num_states": 0}, "num_states", "Expected `num_states` to be a positive int, got 0"),
+        ({"max_steps": -3}, "max_steps", "positive int or None, got -3"),
+        ({"env_factory": 3}, "env_factory", "Expected `env_factory` to be an env name"),
+        ({"fqe_kwargs": {"num_stepz": 3}}, "fqe_kwargs", "Expected `fqe_kwargs` settings that FQE"),
+        ({"selector_config": {"model": "bogus"}}, "selector_config", r"`model` in \('gp'"),
+        ({"selector_config": {"names": ["a"]}}, "selector_config", "unexpected keyword.*'names'"),
+        ({"selector_config": [1]}, "selector_config", "a mapping of SelectorConfig fields"),
+        ({"trust_feature": "disagreement"}, "trust_feature", "the hook runs FQE only"),
+        ({"stop_when_confident": True}, "stop_when_confident", r"in \(0, 1\], got True"),
+    ],
+)
+def test_hook_refuses_a_bad_setting_before_training_naming_it(rb, kwargs, field, message):
+    """Refused at construction with the run's own checks, not at the first snapshot (which may
+    come hours into training)."""
+    args = {"selector_config": {}, "env_factory": make_env, "replay_buffer": rb, **kwargs}
+    with pytest.raises(SettingError, match=message) as info:
+        ActivePolicySelectorHook(
+            args.pop("selector_config"), args.pop("env_factory"), args.pop("replay_buffer"),
+            every=1, **args,
+        )  # fmt: skip
+    assert info.value.field == field
+
+
+@pytest.mark.parametrize(
+    ("trust", "feature"), [("support", "excess"), ("support+outlier", "action")]
+)
+def test_hook_reaches_the_support_trust_models_and_resumes_them(rb, trust, feature):
+    from torchrl_aops.offline.support import behaviour_actions, support_distances, value_excess
+
+    torch.manual_seed(5)
+    policy = make_policy()
+    hook = _hook(rb, policy, selector_config={"seed": 0, "ope_trust": trust},
+                 trust_feature=feature)  # fmt: skip
+    for frames in (10, 20, 30):
+        hook.step(copy.deepcopy(policy), frames=frames)
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.5)
+    assert hook.selector.config.ope_trust == trust
+    # Each snapshot's distance from the data, as `select --trust-feature` computes it.
+    if feature == "excess":
+        ope = hook.selector.state_dict()["ope"].reshape(-1)  # one source: FQE
+        want = value_excess(ope, rb, gamma=0.9)
+    else:
+        behaviour = behaviour_actions(hook._fingerprint, rb)
+        scale = hook._fingerprint.action_scale
+        want = support_distances(torch.stack(hook._actions), behaviour, scale=scale)
+    torch.testing.assert_close(hook.selector.state_dict()["trust"]["support"], want.double())
+    other = _hook(rb, policy, selector_config={"seed": 0, "ope_trust": trust},
+                  trust_feature=feature)  # fmt: skip
+    other.load_state_dict(copy.deepcopy(hook.state_dict()))
+    other.step(copy.deepcopy(policy), frames=40)
+    hook.step(copy.deepcopy(policy), frames=40)
+    torch.testing.assert_close(other.selector.state_dict()["trust"]["support"],
+                               hook.selector.state_dict()["trust"]["support"])  # fmt: skip
+    assert other.selector.history == hook.selector.history
+    hook.close()
+    other.close()
 
 
 def test_state_survives_a_trainer_checkpoint(rb, tmp_path):

@@ -36,7 +36,7 @@ from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
 from .pipeline import _stop_reason, deploy_decision
 from .rollouts import RolloutRunner
-from .settings import RunOptions
+from .settings import RunOptions, RunSettings, SettingError
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
 
@@ -78,6 +78,50 @@ def _fqe_state(result: Any) -> dict[str, Any]:
     }
 
 
+# RunSettings' names -> the hook's arguments.
+_HOOK_NAMES = {"env": "env_factory", "fqe": "fqe_kwargs", "selector": "selector_config"}
+
+
+def _checked_settings(
+    selector_config, env_factory, gamma, seed, num_states, max_steps, fqe_kwargs, trust_feature
+) -> RunSettings:
+    """The hook's settings through the run's own checks (:class:`RunSettings`, and
+    :class:`SelectorConfig` for `selector_config`); a `SettingError` names the bad one."""
+    from ..selection.config import SelectorConfig
+
+    if selector_config is not None and not isinstance(selector_config, Mapping):
+        raise SettingError(
+            "selector_config",
+            "Expected `selector_config` to be a mapping of SelectorConfig fields or None, got "
+            f"{type(selector_config).__name__}.",
+        )
+    try:
+        SelectorConfig(**dict(selector_config or {}))
+    except (TypeError, ValueError) as err:
+        message = f"Expected `selector_config` that ActivePolicySelector takes: {err}"
+        raise SettingError("selector_config", message) from None
+    if trust_feature not in ("excess", "action"):  # "disagreement" needs the model estimate
+        raise SettingError(
+            "trust_feature",
+            f"Expected `trust_feature` in ('excess', 'action') (the hook runs FQE only), got "
+            f"{trust_feature!r}.",
+        )
+    try:
+        return RunSettings(
+            env=env_factory,
+            gamma=gamma,
+            seed=seed,
+            num_states=num_states,
+            max_steps=max_steps,
+            fqe=dict(fqe_kwargs or {}),
+            selector=dict(selector_config or {}),
+            trust_feature=trust_feature,  # type: ignore[arg-type]
+        )
+    except SettingError as err:  # named as the hook's arguments are
+        name = _HOOK_NAMES.get(err.field, err.field)
+        raise SettingError(name, str(err).replace(f"`{err.field}`", f"`{name}`")) from None
+
+
 def _default_policy_getter(trainer: Any) -> nn.Module:
     loss = getattr(trainer, "loss_module", None)
     for attr in ("actor_network", "value_network", "policy"):
@@ -93,9 +137,14 @@ def _default_policy_getter(trainer: Any) -> nn.Module:
 class ActivePolicySelectorHook(TrainerHookBase):
     """Snapshot the policy during training and select the snapshot to deploy with A-OPS.
 
+    Every setting is checked here, with the run's own checks (`select`'s), not at the
+    first snapshot: a bad value raises a `ValueError` naming it before training starts.
+
     Args:
-        selector_config: keyword arguments of :class:`ActivePolicySelector`
-            (`model`, `acquisition`, `seed`, `sqrt_beta`, ...).
+        selector_config: fields of :class:`~torchrl_aops.selection.config.SelectorConfig`
+            (`model`, `acquisition`, `seed`, `sqrt_beta`, `noise`, `ope_trust`, ...); with a
+            `"support"` kind of `ope_trust`, each snapshot's distance from the data is
+            `trust_feature`.
         env_factory: zero-argument env factory (or env name) for evaluation episodes.
         replay_buffer: offline data for FQE and fingerprints (the trainer's
             replay buffer works; it needs `is_init` or `step_count` entries
@@ -121,6 +170,10 @@ class ActivePolicySelectorHook(TrainerHookBase):
             recommended; while none clears it, :meth:`recommendation` is `None` and the
             logs say `aops/qualifies` 0. `None`: no bar.
         confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
+        trust_feature: what a `"support"` kind of `ope_trust` reads, as `select
+            --trust-feature`: `"excess"` (the snapshot's FQE value above the data's best
+            episode return) or `"action"` (its actions' distance from the data's on the
+            fingerprint states, those read when the fingerprint is fitted).
         stop_when_confident: as `select --stop-when-confident`: a round spends no more
             episodes once the snapshot the deploy rule picks is the best with this
             probability (with `must_beat`: also once every snapshot is below the bar with
@@ -148,6 +201,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
         must_beat: float | None = None,
         confidence: float = 0.95,
         stop_when_confident: float | None = None,
+        trust_feature: str = "excess",
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
@@ -162,6 +216,10 @@ class ActivePolicySelectorHook(TrainerHookBase):
             )
         if dest not in ("post_steps_log", "post_optim"):
             raise ValueError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
+        self._settings = _checked_settings(
+            selector_config, env_factory, gamma, seed, num_states, max_steps, fqe_kwargs,
+            trust_feature,
+        )  # fmt: skip
         # The run's own checks of the deploy rule (SettingError is a ValueError naming it).
         self._rule = RunOptions(
             budget=0,
@@ -176,18 +234,20 @@ class ActivePolicySelectorHook(TrainerHookBase):
         self.every = every
         self.policy_getter = policy_getter or _default_policy_getter
         self.episodes_per_round = episodes_per_round
-        self.gamma = float(gamma)
+        self.gamma = self._settings.gamma
         self.max_steps = max_steps
         self.num_states = num_states
         self.fqe_kwargs = None if fqe_kwargs is None else dict(fqe_kwargs)
         self.dest = dest
-        self.seed = int(seed)
+        self.seed = self._settings.seed
         self.selector: ActivePolicySelector | None = None
         self.snapshots: list[nn.Module] = []
         self._frames: list[int] = []
         self._actions: list[torch.Tensor] = []
         self._pending_policies: list[dict[str, torch.Tensor]] | None = None
         self._fingerprint = None
+        # The data's actions on the fingerprint states, read once (`trust_feature="action"`).
+        self._behaviour: torch.Tensor | None = None
         self._fqe_result = None
         self._runner: RolloutRunner | None = None
         self._trainer: Any = None
@@ -317,6 +377,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             self._fingerprint.fit(self.replay_buffer)
         actions = self._fingerprint([policy])[0]
         value, err = self._ope(policy)
+        support = self._support(value, actions)
         name = f"frames-{frames}"
         if self.selector is not None and name in self.selector.names:
             name = f"{name}-{len(self.snapshots)}"
@@ -326,15 +387,35 @@ class ActivePolicySelectorHook(TrainerHookBase):
                 ope=[value],
                 ope_stderr=[err],
                 names=[name],
+                **({} if support is None else {"ope_support": [support]}),
                 **self.selector_config,
             )
         else:
             stacked = torch.stack([*self._actions, actions])
             row = action_distances(stacked)[-1, :-1]
-            self.selector.add_policy(row, ope=[value], ope_stderr=[err], name=name)
+            self.selector.add_policy(row, ope=[value], ope_stderr=[err], name=name, support=support)
         self.snapshots.append(policy)
         self._frames.append(frames)
         self._actions.append(actions)
+
+    def _support(self, value: float, actions: torch.Tensor) -> float | None:
+        """The snapshot's distance from the data (`trust_feature`), or `None` without a
+        `"support"` kind of `ope_trust`."""
+        if not self._settings.uses_support:
+            return None
+        from ..offline.support import behaviour_actions, support_distances
+        from ._cache import support_feature
+
+        if self._settings.trust_feature == "excess":
+            ope = torch.tensor([value], dtype=torch.float64)
+            return float(support_feature("excess", ope=ope, data=self.replay_buffer,
+                                         gamma=self.gamma)[0])  # fmt: skip
+        fingerprint = self._fingerprint
+        assert fingerprint is not None
+        if self._behaviour is None:  # the buffer may be overwritten later: read them now
+            self._behaviour = behaviour_actions(fingerprint, self.replay_buffer)
+        distance = support_distances(actions[None], self._behaviour, scale=fingerprint.action_scale)
+        return float(distance[0])
 
     def _evaluate(self) -> None:
         self.stop_reason = None
@@ -408,6 +489,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             if self._fingerprint is None
             else self._fingerprint.get_extra_state(),
             "fqe": None if self._fqe_result is None else _fqe_state(self._fqe_result),
+            "behaviour": None if self._behaviour is None else self._behaviour.clone(),
         }
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
@@ -431,10 +513,18 @@ class ActivePolicySelectorHook(TrainerHookBase):
         self.selector = None
         if state_dict["selector"] is not None:
             k = len(self._frames)
+            # The state holds the selector's data (its support too); these only build it.
+            support = (
+                {"ope": torch.zeros(k), "ope_support": torch.zeros(k)}
+                if self._settings.uses_support
+                else {}
+            )
             self.selector = ActivePolicySelector(
-                torch.zeros(k, k, dtype=torch.float64), **self.selector_config
+                torch.zeros(k, k, dtype=torch.float64), **support, **self.selector_config
             )
             self.selector.load_state_dict(state_dict["selector"])
+        behaviour = state_dict.get("behaviour")  # absent from states of before trust_feature
+        self._behaviour = None if behaviour is None else behaviour.clone()
         self._fingerprint = None
         if state_dict["fingerprint"] is not None:
             self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)

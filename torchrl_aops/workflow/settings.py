@@ -74,6 +74,11 @@ def _positive_int(name: str, value: Any, *, zero: bool = False, none: bool = Fal
         raise SettingError(name, f"Expected `{name}` to be {what}{suffix}, got {value!r}.")
 
 
+def _number(value: Any) -> bool:
+    """A real number, not a bool (`True` is an int to Python, never a probability or a bar)."""
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
 def plain_settings(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
     """A JSON-compatible copy of keyword arguments, keys sorted, tuples as lists."""
     return {
@@ -303,7 +308,7 @@ class RunOptions:
         _positive_int("budget", self.budget, zero=True)
         _positive_int("workers", self.workers)
         if self.stop_when_confident is not None and not (
-            0.0 < float(self.stop_when_confident) <= 1.0
+            _number(self.stop_when_confident) and 0.0 < self.stop_when_confident <= 1.0
         ):
             raise SettingError(
                 "stop_when_confident",
@@ -318,12 +323,12 @@ class RunOptions:
                 "deploy", f"Expected `deploy` to be one of {DEPLOY_RULES}, got {self.deploy!r}."
             )
         if self.must_beat is not None and not (
-            isinstance(self.must_beat, (int, float)) and math.isfinite(self.must_beat)
+            _number(self.must_beat) and math.isfinite(self.must_beat)
         ):
             raise SettingError(
                 "must_beat", f"Expected `must_beat` to be a finite number, got {self.must_beat!r}."
             )
-        if not (isinstance(self.confidence, (int, float)) and 0.0 < self.confidence < 1.0):
+        if not (_number(self.confidence) and 0.0 < self.confidence < 1.0):
             raise SettingError(
                 "confidence", f"Expected `confidence` in (0, 1), got {self.confidence!r}."
             )
