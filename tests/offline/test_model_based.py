@@ -6,6 +6,7 @@ independently (the known dynamics, not the learned model).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 
@@ -107,6 +108,20 @@ def test_a_policy_gets_the_same_estimate_alone_and_in_a_batch(linear_fit):
     # chunking the candidates changes nothing either
     chunked = ModelBasedOPE(policies, ope.config, rollout_chunk=1).fit(data)
     assert torch.allclose(chunked.value, result.value, rtol=1e-5, atol=1e-6)
+
+
+def test_a_trained_ensemble_rolls_out_later_candidates_without_training(linear_fit):
+    data, policies, ope, result = linear_fit
+    later = ModelBasedOPE([policies[1]], ope.config).fit(data, ensemble=result.model)
+    assert torch.allclose(later.value, result.value[1:2], rtol=1e-5, atol=1e-6)
+    assert torch.allclose(later.disagreement, result.disagreement[1:2], rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(later.model_error, result.model_error)  # measured again
+    assert later.data_disagreement == pytest.approx(result.data_disagreement)
+    other = dataclasses.replace(ope.config, hidden_sizes=(8,))
+    with pytest.raises(ValueError, match="Expected `ensemble` trained with these settings"):
+        ModelBasedOPE([policies[1]], other).fit(data, ensemble=result.model)
+    with pytest.raises(ValueError, match="Expected `ensemble` to be a trained model's state"):
+        ModelBasedOPE([policies[1]], ope.config).fit(data, ensemble=TensorDict(a=torch.ones(1)))
 
 
 def test_disagreement_grows_where_the_policy_leaves_the_data():

@@ -133,7 +133,8 @@ def test_hook_validates_arguments(rb):
         ({"selector_config": {"model": "bogus"}}, "selector_config", r"`model` in \('gp'"),
         ({"selector_config": {"names": ["a"]}}, "selector_config", "unexpected keyword.*'names'"),
         ({"selector_config": [1]}, "selector_config", "a mapping of SelectorConfig fields"),
-        ({"trust_feature": "disagreement"}, "trust_feature", "the hook runs FQE only"),
+        ({"trust_feature": "disagreement"}, "trust_feature", "Expected `ope` to include 'model'"),
+        ({"ope": "fqe,model"}, "ope", "Expected `ope` to be distinct names among"),
         ({"stop_when_confident": True}, "stop_when_confident", r"in \(0, 1\], got True"),
     ],
 )
@@ -316,3 +317,49 @@ def test_hook_stops_a_round_when_confident_as_select_does(rb):
     assert bar.stop_reason == "none_qualifies" and len(bar.selector.history) == 0
     assert bar.recommendation() is None
     bar.close()
+
+
+FAST_MODEL = {"num_steps": 60, "hidden_sizes": [16, 16], "num_members": 3, "eval_every": 20}
+
+
+def test_hook_fuses_the_model_based_estimate_trained_once(rb):
+    from torchrl_aops.offline.model_based import ModelBasedOPE
+
+    with pytest.raises(SettingError, match="Expected `ope` to include 'model'") as info:
+        ActivePolicySelectorHook({"ope_trust": "support"}, make_env, rb, every=1,
+                                 trust_feature="disagreement")  # fmt: skip
+    assert info.value.field == "trust_feature"
+    with pytest.raises(SettingError, match="`model_kwargs` settings that ModelBasedOPE") as info:
+        ActivePolicySelectorHook({}, make_env, rb, every=1, ope="model",
+                                 model_kwargs={"num_stepz": 1})  # fmt: skip
+    torch.manual_seed(6)
+    policy = make_policy()
+    config = {"seed": 0, "ope_trust": "support"}
+
+    def hook_():
+        return _hook(rb, policy, selector_config=config, ope=("fqe", "model"),
+                     model_kwargs=FAST_MODEL, trust_feature="disagreement")  # fmt: skip
+
+    hook, snapshots = hook_(), []
+    for frames in (10, 20):
+        snapshots.append(copy.deepcopy(policy))
+        hook.step(copy.deepcopy(policy), frames=frames)
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.5)
+    ope = hook.selector.state_dict()["ope"]
+    assert ope.shape == (2, 2)  # (sources, candidates): FQE, then the model
+    # The ensemble is trained once (it reads no policy): the snapshots' values are those of
+    # one fit of every snapshot, and the disagreement is the support of `trust_feature`.
+    both = ModelBasedOPE(snapshots, gamma=0.9, seed=0, progress=False, **FAST_MODEL).fit(rb)
+    torch.testing.assert_close(ope[1], both.value)
+    torch.testing.assert_close(hook.selector.state_dict()["trust"]["support"], both.disagreement)
+    other = hook_()
+    other.load_state_dict(copy.deepcopy(hook.state_dict()))
+    for h in (hook, other):
+        h.step(copy.deepcopy(policy), frames=30)
+    torch.testing.assert_close(
+        other.selector.state_dict()["ope"], hook.selector.state_dict()["ope"]
+    )
+    assert other.selector.history == hook.selector.history
+    hook.close()
+    other.close()

@@ -98,23 +98,8 @@ class Ensemble:
     def state_dict(self) -> TensorDict:
         names = {f"p{i}": p for i, p in enumerate(self.params)}
         names |= {f"t{i}": p for i, p in enumerate(self.term_params or [])}
-        tensors = {
-            k: getattr(self, k)
-            for k in (
-                "obs_loc",
-                "obs_scale",
-                "act_loc",
-                "act_scale",
-                "delta_loc",
-                "delta_scale",
-                "obs_lo",
-                "obs_hi",
-            )
-        }
-        scalars = {
-            k: torch.tensor(float(getattr(self, k)))
-            for k in ("rew_loc", "rew_scale", "rew_lo", "rew_hi")
-        }
+        tensors = {k: getattr(self, k) for k in _NORMALIZATION}
+        scalars = {k: torch.tensor(float(getattr(self, k))) for k in _SCALARS}
         return TensorDict(params=TensorDict(names), normalization=TensorDict(tensors | scalars))
 
 
@@ -216,6 +201,76 @@ def heldout_stats(ens: Ensemble, x, y, params=None) -> tuple[torch.Tensor, float
     return sq / x.shape[0], spread / x.shape[0]
 
 
+def _split(cfg: ModelBasedConfig, n: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The held-out and training positions of `n` transitions (seeded by `cfg.seed`)."""
+    gen = torch.Generator().manual_seed(_seed(cfg.seed, SPLIT))
+    perm = torch.randperm(n, generator=gen).to(device)
+    n_hold = int(round(cfg.holdout_fraction * n)) if n > 1 else 0
+    return perm[:n_hold], perm[n_hold:]
+
+
+def _final_stats(ens: Ensemble, x, y, hold) -> tuple[torch.Tensor, float]:
+    """The members' held-out RMSE `(E,)` and disagreement (nan without a held-out set)."""
+    if not hold.numel():
+        return torch.full((ens.num_members,), math.nan), math.nan
+    err, spread = heldout_stats(ens, x[hold], y[hold])
+    return err.sqrt().cpu(), spread
+
+
+_NORMALIZATION = ("obs_loc", "obs_scale", "act_loc", "act_scale", "delta_loc", "delta_scale",
+                  "obs_lo", "obs_hi")  # fmt: skip
+_SCALARS = ("rew_loc", "rew_scale", "rew_lo", "rew_hi")
+
+
+def load_ensemble(
+    cfg: ModelBasedConfig, trans, data_act, kind, n_act, state
+) -> tuple[Ensemble, torch.Tensor, float]:
+    """A trained ensemble (:meth:`Ensemble.state_dict`, a result's `model`) for new data:
+    its members and normalisation as they were trained, its held-out error and disagreement
+    measured on this data's held-out split. No training.
+
+    Raises:
+        ValueError: `state` is not an ensemble of these settings for data of these shapes.
+    """
+    device = torch.device(cfg.device) if cfg.device is not None else trans.obs.device
+    ens = _init_ensemble(cfg, trans, data_act, kind, n_act, device)  # the shapes it must have
+    try:
+        params, norm = state["params"], state["normalization"]
+        new = [params[f"p{i}"].to(device) for i in range(len(ens.params))]
+        term = (
+            [params[f"t{i}"].to(device) for i in range(len(ens.params))] if "t0" in params else None
+        )
+        extra = (
+            set(params.keys())
+            - {f"p{i}" for i in range(len(new))}
+            - {f"t{i}" for i in range(len(term or []))}
+        )
+        tensors = {k: norm[k].to(device) for k in _NORMALIZATION}
+        scalars = {k: float(norm[k]) for k in _SCALARS}
+    except (KeyError, TypeError, AttributeError) as err:
+        raise ValueError(
+            f"Expected `ensemble` to be a trained model's state (a ModelBasedResult's `model`), "
+            f"got one without {err}."
+        ) from None
+    shapes = [tuple(p.shape) for p in ens.params]
+    if (
+        extra
+        or [tuple(p.shape) for p in new] != shapes
+        or any(tuple(t.shape) != tuple(getattr(ens, k).shape) for k, t in tensors.items())
+    ):
+        raise ValueError(
+            "Expected `ensemble` trained with these settings (num_members, hidden_sizes) on data "
+            f"of these observation and action shapes (parameters {shapes}), got parameters "
+            f"{[tuple(p.shape) for p in new]}."
+        )
+    ens.params, ens.term_params, ens.has_term = new, term, term is not None
+    for k, v in (tensors | scalars).items():
+        setattr(ens, k, v)
+    x, y, _ = _dataset(ens, trans, data_act, device)
+    hold, _ = _split(cfg, x.shape[0], device)
+    return ens, *_final_stats(ens, x, y, hold)
+
+
 def train_ensemble(
     cfg: ModelBasedConfig, trans, data_act, kind, n_act, advance: Callable[[int, str], None]
 ) -> tuple[Ensemble, torch.Tensor, float]:
@@ -230,10 +285,8 @@ def train_ensemble(
     ens = _init_ensemble(cfg, trans, data_act, kind, n_act, device)
     x, y, term = _dataset(ens, trans, data_act, device)
     n, e_num = x.shape[0], cfg.num_members
-    gen = torch.Generator().manual_seed(_seed(cfg.seed, SPLIT))
-    perm = torch.randperm(n, generator=gen).to(device)
-    n_hold = int(round(cfg.holdout_fraction * n)) if n > 1 else 0
-    hold, train = perm[:n_hold], perm[n_hold:]
+    hold, train = _split(cfg, n, device)
+    n_hold = hold.numel()
     boot = torch.stack(
         [
             torch.randint(
@@ -266,10 +319,7 @@ def train_ensemble(
         advance(1, "training the models")
     final = best if n_hold else [p.detach().clone() for p in trainable]
     ens.params, ens.term_params = final[: len(ens.params)], final[len(ens.params) :] or None
-    if not n_hold:
-        return ens, torch.full((e_num,), math.nan), math.nan
-    err, spread = heldout_stats(ens, x[hold], y[hold])
-    return ens, err.sqrt().cpu(), spread
+    return ens, *_final_stats(ens, x, y, hold)
 
 
 @contextlib.contextmanager

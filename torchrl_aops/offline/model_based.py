@@ -53,7 +53,7 @@ from ._fqe_config import _seed
 from ._fqe_data import action_index, as_transitions, find_initial_states, infer_action_space
 from ._model_config import ModelBasedConfig, ModelBasedResult, ModelRolloutWarning
 from ._model_rollout import RolloutSpec, rollout_all
-from ._model_train import SUBSET, progress_bar, train_ensemble
+from ._model_train import SUBSET, load_ensemble, progress_bar, train_ensemble
 
 __all__ = ["ModelBasedConfig", "ModelBasedOPE", "ModelBasedResult", "ModelRolloutWarning"]
 
@@ -158,7 +158,11 @@ class ModelBasedOPE:
             )
 
     def fit(
-        self, data, *, initial_states: TensorDictBase | torch.Tensor | None = None
+        self,
+        data,
+        *,
+        initial_states: TensorDictBase | torch.Tensor | None = None,
+        ensemble: TensorDictBase | None = None,
     ) -> ModelBasedResult:
         """Train the ensemble on `data`, roll every policy out in it, estimate the values.
 
@@ -169,6 +173,11 @@ class ModelBasedOPE:
             initial_states: TensorDict (or `(S, obs_dim)` tensor) of the states
                 the rollouts start from; by default the data's episode starts
                 (`is_init`, `step_count == 0` or `("collector", "step_count") == 0`).
+            ensemble: a trained ensemble (an earlier result's `model`) to roll these
+                policies out in instead of training one: the training reads no policy, so
+                candidates that come later (a new checkpoint) need only their rollouts.
+                Its held-out error and disagreement are measured on `data`'s held-out
+                split; it must come from the same settings and data of the same shapes.
 
         Returns:
             A :class:`ModelBasedResult` with `(K,)` `value`, `stderr`,
@@ -201,8 +210,16 @@ class ModelBasedOPE:
         )
         horizon = cfg.resolved_horizon()
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
-        with progress_bar(show, cfg.num_steps + k * horizon) as advance:
-            ens, model_error, data_dis = train_ensemble(cfg, trans, data_act, kind, n_act, advance)
+        steps = 0 if ensemble is not None else cfg.num_steps
+        with progress_bar(show, steps + k * horizon) as advance:
+            if ensemble is None:
+                ens, model_error, data_dis = train_ensemble(
+                    cfg, trans, data_act, kind, n_act, advance
+                )
+            else:
+                ens, model_error, data_dis = load_ensemble(
+                    cfg, trans, data_act, kind, n_act, ensemble
+                )
             roll = rollout_all(
                 cfg, ens, self.policies, init_obs.to(ens.obs_loc.device), spec, flags, advance
             )

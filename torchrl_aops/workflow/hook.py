@@ -21,12 +21,12 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.trainers import TrainerHookBase
 
@@ -79,12 +79,15 @@ def _fqe_state(result: Any) -> dict[str, Any]:
 
 
 # RunSettings' names -> the hook's arguments.
-_HOOK_NAMES = {"env": "env_factory", "fqe": "fqe_kwargs", "selector": "selector_config"}
+_HOOK_NAMES = {
+    "env": "env_factory",
+    "fqe": "fqe_kwargs",
+    "selector": "selector_config",
+    "model": "model_kwargs",
+}
 
 
-def _checked_settings(
-    selector_config, env_factory, gamma, seed, num_states, max_steps, fqe_kwargs, trust_feature
-) -> RunSettings:
+def _checked_settings(selector_config: Any, **run: Any) -> RunSettings:
     """The hook's settings through the run's own checks (:class:`RunSettings`, and
     :class:`SelectorConfig` for `selector_config`); a `SettingError` names the bad one."""
     from ..selection.config import SelectorConfig
@@ -100,23 +103,8 @@ def _checked_settings(
     except (TypeError, ValueError) as err:
         message = f"Expected `selector_config` that ActivePolicySelector takes: {err}"
         raise SettingError("selector_config", message) from None
-    if trust_feature not in ("excess", "action"):  # "disagreement" needs the model estimate
-        raise SettingError(
-            "trust_feature",
-            f"Expected `trust_feature` in ('excess', 'action') (the hook runs FQE only), got "
-            f"{trust_feature!r}.",
-        )
     try:
-        return RunSettings(
-            env=env_factory,
-            gamma=gamma,
-            seed=seed,
-            num_states=num_states,
-            max_steps=max_steps,
-            fqe=dict(fqe_kwargs or {}),
-            selector=dict(selector_config or {}),
-            trust_feature=trust_feature,  # type: ignore[arg-type]
-        )
+        return RunSettings(selector=dict(selector_config or {}), **run)
     except SettingError as err:  # named as the hook's arguments are
         name = _HOOK_NAMES.get(err.field, err.field)
         raise SettingError(name, str(err).replace(f"`{err.field}`", f"`{name}`")) from None
@@ -160,6 +148,15 @@ class ActivePolicySelectorHook(TrainerHookBase):
         num_states: states per fingerprint.
         fqe_kwargs: extra arguments of :class:`torchrl_aops.offline.fqe.FQE`; `None`
             disables FQE (the selector then runs without OPE).
+        ope: the off-policy estimates the GP fuses, each with its own fitted noise, as
+            `select --ope`: `("fqe",)`, `("model",)` (the model-based estimate,
+            :class:`~torchrl_aops.offline.model_based.ModelBasedOPE`) or both. The model's
+            ensemble is trained once, on the buffer at the first snapshot, and every later
+            snapshot is only rolled out in it (a trainer training offline reads one fixed
+            buffer; FQE is refitted at each snapshot, warm-started).
+        model_kwargs: settings of the model-based estimate
+            (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
+            and `seed`.
         dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
             `"post_optim"`.
         seed: seed of the evaluation episodes and fingerprint states.
@@ -172,8 +169,10 @@ class ActivePolicySelectorHook(TrainerHookBase):
         confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
         trust_feature: what a `"support"` kind of `ope_trust` reads, as `select
             --trust-feature`: `"excess"` (the snapshot's FQE value above the data's best
-            episode return) or `"action"` (its actions' distance from the data's on the
-            fingerprint states, those read when the fingerprint is fitted).
+            episode return), `"action"` (its actions' distance from the data's on the
+            fingerprint states, those read when the fingerprint is fitted) or
+            `"disagreement"` (the model ensemble's along its rollouts; `ope` with
+            `"model"`).
         stop_when_confident: as `select --stop-when-confident`: a round spends no more
             episodes once the snapshot the deploy rule picks is the best with this
             probability (with `must_beat`: also once every snapshot is below the bar with
@@ -202,6 +201,8 @@ class ActivePolicySelectorHook(TrainerHookBase):
         confidence: float = 0.95,
         stop_when_confident: float | None = None,
         trust_feature: str = "excess",
+        ope: str | Sequence[str] = ("fqe",),
+        model_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
             raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
@@ -217,9 +218,17 @@ class ActivePolicySelectorHook(TrainerHookBase):
         if dest not in ("post_steps_log", "post_optim"):
             raise ValueError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
         self._settings = _checked_settings(
-            selector_config, env_factory, gamma, seed, num_states, max_steps, fqe_kwargs,
-            trust_feature,
-        )  # fmt: skip
+            selector_config,
+            env=env_factory,
+            gamma=gamma,
+            seed=seed,
+            num_states=num_states,
+            max_steps=max_steps,
+            fqe=dict(fqe_kwargs or {}),
+            trust_feature=trust_feature,
+            ope=(ope,) if isinstance(ope, str) else tuple(ope),
+            model=dict(model_kwargs or {}),
+        )
         # The run's own checks of the deploy rule (SettingError is a ValueError naming it).
         self._rule = RunOptions(
             budget=0,
@@ -249,6 +258,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
         # The data's actions on the fingerprint states, read once (`trust_feature="action"`).
         self._behaviour: torch.Tensor | None = None
         self._fqe_result = None
+        self._ensemble: TensorDictBase | None = None  # the model estimate's, once trained
         self._runner: RolloutRunner | None = None
         self._trainer: Any = None
         self._calls = 0
@@ -351,7 +361,33 @@ class ActivePolicySelectorHook(TrainerHookBase):
 
     # ---------------------------------------------------------------- rounds
 
-    def _ope(self, policy: nn.Module) -> tuple[float, float]:
+    def _estimates(self, policy: nn.Module) -> tuple[list[float], list[float], float]:
+        """The snapshot's value and stderr by each source of `ope` (nan and 0 for none),
+        and the model's disagreement along its rollouts (nan without the model)."""
+        values, errs, disagreement = [], [], math.nan
+        for source in self._settings.ope:
+            if source == "fqe":
+                value, err = self._fqe(policy)
+            else:
+                value, err, disagreement = self._model(policy)
+            values.append(value)
+            errs.append(err)
+        return values, errs, disagreement
+
+    def _model(self, policy: nn.Module) -> tuple[float, float, float]:
+        from ..offline.model_based import ModelBasedConfig, ModelBasedOPE
+
+        model = {"progress": False, **self._settings.model}
+        config = ModelBasedConfig(**{**model, "gamma": self.gamma, "seed": self.seed})
+        result = ModelBasedOPE([policy], config).fit(self.replay_buffer, ensemble=self._ensemble)
+        if self._ensemble is None:
+            self._ensemble = result.model
+        value, err = float(result.value[0]), float(result.stderr[0])
+        if not math.isfinite(value):
+            return math.nan, 0.0, math.nan
+        return value, err if math.isfinite(err) else 0.0, float(result.disagreement[0])
+
+    def _fqe(self, policy: nn.Module) -> tuple[float, float]:
         if self.fqe_kwargs is None:
             return math.nan, 0.0
         from ..offline.fqe import FQE
@@ -376,16 +412,17 @@ class ActivePolicySelectorHook(TrainerHookBase):
             self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)
             self._fingerprint.fit(self.replay_buffer)
         actions = self._fingerprint([policy])[0]
-        value, err = self._ope(policy)
-        support = self._support(value, actions)
+        values, errs, disagreement = self._estimates(policy)
+        support = self._support(values[0], actions, disagreement)
         name = f"frames-{frames}"
         if self.selector is not None and name in self.selector.names:
             name = f"{name}-{len(self.snapshots)}"
         if self.selector is None:
             self.selector = ActivePolicySelector(
                 torch.zeros(1, 1, dtype=torch.float64),
-                ope=[value],
-                ope_stderr=[err],
+                # `(M, 1)` for M sources: the selector's `ope` is sources by candidates.
+                ope=[[v] for v in values] if len(values) > 1 else values,
+                ope_stderr=[[e] for e in errs] if len(values) > 1 else errs,
                 names=[name],
                 **({} if support is None else {"ope_support": [support]}),
                 **self.selector_config,
@@ -393,16 +430,18 @@ class ActivePolicySelectorHook(TrainerHookBase):
         else:
             stacked = torch.stack([*self._actions, actions])
             row = action_distances(stacked)[-1, :-1]
-            self.selector.add_policy(row, ope=[value], ope_stderr=[err], name=name, support=support)
+            self.selector.add_policy(row, ope=values, ope_stderr=errs, name=name, support=support)
         self.snapshots.append(policy)
         self._frames.append(frames)
         self._actions.append(actions)
 
-    def _support(self, value: float, actions: torch.Tensor) -> float | None:
-        """The snapshot's distance from the data (`trust_feature`), or `None` without a
-        `"support"` kind of `ope_trust`."""
+    def _support(self, value: float, actions: torch.Tensor, disagreement: float) -> float | None:
+        """The snapshot's distance from the data (`trust_feature`; `value` is the first
+        source's), or `None` without a `"support"` kind of `ope_trust`."""
         if not self._settings.uses_support:
             return None
+        if self._settings.trust_feature == "disagreement":  # none where the rollout diverged:
+            return disagreement if math.isfinite(disagreement) else 0.0  # and no estimate
         from ..offline.support import behaviour_actions, support_distances
         from ._cache import support_feature
 
@@ -490,6 +529,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             else self._fingerprint.get_extra_state(),
             "fqe": None if self._fqe_result is None else _fqe_state(self._fqe_result),
             "behaviour": None if self._behaviour is None else self._behaviour.clone(),
+            "ensemble": None if self._ensemble is None else self._ensemble.to_dict(),
         }
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
@@ -525,6 +565,8 @@ class ActivePolicySelectorHook(TrainerHookBase):
             self.selector.load_state_dict(state_dict["selector"])
         behaviour = state_dict.get("behaviour")  # absent from states of before trust_feature
         self._behaviour = None if behaviour is None else behaviour.clone()
+        ensemble = state_dict.get("ensemble")  # absent from states of before `ope`
+        self._ensemble = None if ensemble is None else TensorDict(ensemble)
         self._fingerprint = None
         if state_dict["fingerprint"] is not None:
             self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)
