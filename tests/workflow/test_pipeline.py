@@ -321,6 +321,43 @@ def test_fqe_and_the_model_based_estimate_are_two_sources_of_the_run(inputs, tmp
     assert alone.selector.state_dict()["trust"]["kind"] == "support"
 
 
+def test_candidates_added_later_are_rolled_out_in_the_cached_ensemble(tmp_path, monkeypatch):
+    from aops_helpers import make_policy
+
+    import torchrl_aops.offline.model_based as mb
+    from torchrl_aops.workflow._cache import compute_model_based
+
+    rb = write_dataset(tmp_path / "data", frames=300)
+    torch.manual_seed(7)
+    policies = [make_policy() for _ in range(3)]
+    common = dict(gamma=0.9, seed=0, model_kwargs=FAST_MODEL, data_id="d")
+    out = tmp_path / "out"
+    first = compute_model_based(["a", "b"], policies[:2], rb, out, **common)
+    assert (out / "model_ensemble.pt").is_file()
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("the ensemble was trained again")
+
+    with monkeypatch.context() as m:
+        m.setattr(mb, "train_ensemble", no_training)
+        later = compute_model_based(["a", "b", "c"], policies, rb, out, **common)
+    torch.testing.assert_close(later.value[:2], first.value)  # from the values cache
+    # "c" alone, rolled out in the cached ensemble: what one fit of all three gives it.
+    every = compute_model_based(["a", "b", "c"], policies, rb, tmp_path / "every", **common)
+    torch.testing.assert_close(later.value, every.value)
+    # A damaged ensemble is trained again, with a warning naming the file.
+    (tmp_path / "every" / "model_based.json").unlink()
+    torch.save({"key": "x", "model": {"params": {}}}, tmp_path / "every" / "model_ensemble.pt")
+    again = compute_model_based(["a", "b", "c"], policies, rb, tmp_path / "every", **common)
+    torch.testing.assert_close(again.value, every.value)  # another key: simply retrained
+    torch.save({"key": torch.load(out / "model_ensemble.pt", weights_only=True)["key"],
+                "model": {"params": {}}}, out / "model_ensemble.pt")  # fmt: skip
+    (out / "model_based.json").unlink()
+    with pytest.warns(RuntimeWarning, match="model_ensemble.pt does not fit"):
+        damaged = compute_model_based(["a", "b", "c"], policies, rb, out, **common)
+    torch.testing.assert_close(damaged.value, every.value)
+
+
 def test_stop_when_confident_that_none_qualifies(inputs, tmp_path):
     # Returns here are at most ~10 (gamma 0.9): with a bar of 1e6 every candidate is below it
     # for sure after one return, so the run stops instead of spending the budget.

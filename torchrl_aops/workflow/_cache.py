@@ -279,8 +279,11 @@ def compute_model_based(
     cache.update(_read_values(path, key, {"value", "stderr", "disagreement"}))
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
     if todo:
-        result = ModelBasedOPE([policies[i] for i in todo], config).fit(
-            _materialize(dataset, trust_pickles)
+        result = _fit_model(
+            ModelBasedOPE([policies[i] for i in todo], config),
+            _materialize(dataset, trust_pickles),
+            RunDir(out_dir).model_ensemble_file,
+            key,
         )
         for j, i in enumerate(todo):
             cache[ids[i]] = {
@@ -292,6 +295,26 @@ def compute_model_based(
             }
         _write_values(path, key, gamma, cache)
     return _columns(cache, ids)
+
+
+def _fit_model(estimator: Any, data: Any, path: Path, key: str) -> Any:
+    """`estimator.fit(data)` in the ensemble cached at `path` under `key` (candidates added
+    to a run later are only rolled out: the training reads no policy), else trained there."""
+    from tensordict import TensorDict
+
+    stored = _read_cache(path, lambda p: torch.load(p, weights_only=True))
+    if stored is not None and stored.get("key") == key and isinstance(stored.get("model"), dict):
+        try:
+            return estimator.fit(data, ensemble=TensorDict(stored["model"]))
+        except ValueError as err:  # damaged: trained again, as any unreadable cache is
+            warnings.warn(
+                f"Cache {path} does not fit ({' '.join(str(err).split())[:200]}); rebuilding it.",
+                RuntimeWarning,
+                stacklevel=3,
+            )
+    result = estimator.fit(data)
+    atomic_torch_save({"key": key, "model": result.model.to_dict()}, path)
+    return result
 
 
 def _json_float(x: Any) -> float | None:

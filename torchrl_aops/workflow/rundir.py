@@ -2,9 +2,9 @@
 
 A run's directory holds the state (:data:`STATE_FILE`, a
 :class:`~torchrl_aops.workflow.store.SelectionStore`), the selector snapshot
-(:data:`SNAPSHOT_FILE`), the offline caches (:data:`FQE_FILE`,
-:data:`FINGERPRINT_FILE`), the report (:data:`REPORT_FILE`, `report.png`) and, by
-default, the logs of a `--logger` (:data:`LOG_DIR`).
+(:data:`SNAPSHOT_FILE`), the offline caches (:data:`FQE_FILE`, :data:`MODEL_FILE`,
+:data:`MODEL_ENSEMBLE_FILE`, :data:`FINGERPRINT_FILE`), the report (:data:`REPORT_FILE`,
+`report.png`) and, by default, the logs of a `--logger` (:data:`LOG_DIR`).
 :class:`RunDir` owns all of it: the path is expanded and made absolute once, in its
 constructor; the pipeline, the operator verbs, the report and the CLI ask it for
 file paths, the store (with the lock and its wait), the selector and a candidate's
@@ -44,6 +44,7 @@ __all__ = [
     "FQE_FILE",
     "LEGACY_STATE_FILE",
     "LOG_DIR",
+    "MODEL_ENSEMBLE_FILE",
     "MODEL_FILE",
     "REPORT_FILE",
     "SNAPSHOT_FILE",
@@ -56,6 +57,7 @@ __all__ = [
 SNAPSHOT_FILE = "selector.pt"
 FQE_FILE = "fqe.json"
 MODEL_FILE = "model_based.json"
+MODEL_ENSEMBLE_FILE = "model_ensemble.pt"  # the trained ensemble: later candidates reuse it
 FINGERPRINT_FILE = "fingerprints.pt"
 REPORT_FILE = "report.json"
 REPORT_PLOT_FILE = "report.png"
@@ -151,6 +153,12 @@ class RunDir:
     def model_file(self) -> Path:
         """The model-based estimate's cache."""
         return self.path / MODEL_FILE
+
+    @property
+    def model_ensemble_file(self) -> Path:
+        """The model-based estimate's trained ensemble (tensors only, read with
+        `weights_only=True`): candidates added later are rolled out in it, not retrained."""
+        return self.path / MODEL_ENSEMBLE_FILE
 
     @property
     def fingerprint_file(self) -> Path:
