@@ -21,6 +21,7 @@ from torchrl.data import LazyTensorStorage, ReplayBuffer
 from torchrl.modules import ProbabilisticActor
 
 from torchrl_aops.offline.model_based import (
+    EnsembleMismatchError,
     ModelBasedConfig,
     ModelBasedOPE,
     ModelBasedResult,
@@ -118,7 +119,7 @@ def test_a_trained_ensemble_rolls_out_later_candidates_without_training(linear_f
     torch.testing.assert_close(later.model_error, result.model_error)  # measured again
     assert later.data_disagreement == pytest.approx(result.data_disagreement)
     other = dataclasses.replace(ope.config, hidden_sizes=(8,))
-    with pytest.raises(ValueError, match="Expected `ensemble` trained with these settings"):
+    with pytest.raises(EnsembleMismatchError, match="Expected `ensemble` trained with these"):
         ModelBasedOPE([policies[1]], other).fit(data, ensemble=result.model)
     with pytest.raises(ValueError, match="Expected `ensemble` to be a trained model's state"):
         ModelBasedOPE([policies[1]], ope.config).fit(data, ensemble=TensorDict(a=torch.ones(1)))

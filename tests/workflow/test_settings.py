@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 
 from torchrl_aops.workflow.settings import (
     BACKENDS,
@@ -112,3 +113,16 @@ def test_fqe_settings_are_checked_by_fqe_config_at_once():
     assert info.value.field == "fqe"
     with pytest.raises(SettingError, match="num_steps"):
         RunSettings(env="e", fqe={"num_steps": 0})
+
+
+def test_run_options_read_the_stopping_rule_by_their_deploy_rule():
+    from torchrl_aops.selection.selector import ActivePolicySelector
+
+    sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[0.0, 10.0], seed=0)
+    for _ in range(3):
+        sel.observe(0, 0.0)
+        sel.observe(1, 10.0)
+    assert RunOptions(budget=6).stop_reason(sel) is None  # no stopping rule: never stops
+    assert RunOptions(budget=6, stop_when_confident=0.9).stop_reason(sel) == "confident"
+    bar = RunOptions(budget=6, stop_when_confident=0.9, must_beat=1e6)
+    assert bar.stop_reason(sel) == sel.stop_reason(0.9, must_beat=1e6) == "none_qualifies"

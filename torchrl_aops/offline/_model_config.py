@@ -217,6 +217,11 @@ class ModelRolloutWarning(RuntimeWarning):
     """Some policies' model rollouts were not finite; their `value` is nan (see `messages`)."""
 
 
+class EnsembleMismatchError(ValueError):
+    """`ModelBasedOPE.fit(ensemble=...)` got no trained ensemble of these settings and data
+    shapes (a `ValueError`, so a caller may treat it as any refused input)."""
+
+
 @dataclass
 class ModelBasedResult:
     """Value estimates of `K` policies from :meth:`ModelBasedOPE.fit`.

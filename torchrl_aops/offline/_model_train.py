@@ -24,7 +24,7 @@ from tensordict import TensorDict
 
 from ._fqe_config import _seed
 from ._fqe_critic import critic_forward, init_member_params
-from ._model_config import ModelBasedConfig
+from ._model_config import EnsembleMismatchError, ModelBasedConfig
 
 __all__ = ["Ensemble", "progress_bar", "train_ensemble"]
 
@@ -230,7 +230,8 @@ def load_ensemble(
     measured on this data's held-out split. No training.
 
     Raises:
-        ValueError: `state` is not an ensemble of these settings for data of these shapes.
+        EnsembleMismatchError: `state` is not an ensemble of these settings for data of these
+            shapes.
     """
     device = torch.device(cfg.device) if cfg.device is not None else trans.obs.device
     ens = _init_ensemble(cfg, trans, data_act, kind, n_act, device)  # the shapes it must have
@@ -248,7 +249,7 @@ def load_ensemble(
         tensors = {k: norm[k].to(device) for k in _NORMALIZATION}
         scalars = {k: float(norm[k]) for k in _SCALARS}
     except (KeyError, TypeError, AttributeError) as err:
-        raise ValueError(
+        raise EnsembleMismatchError(
             f"Expected `ensemble` to be a trained model's state (a ModelBasedResult's `model`), "
             f"got one without {err}."
         ) from None
@@ -258,7 +259,7 @@ def load_ensemble(
         or [tuple(p.shape) for p in new] != shapes
         or any(tuple(t.shape) != tuple(getattr(ens, k).shape) for k, t in tensors.items())
     ):
-        raise ValueError(
+        raise EnsembleMismatchError(
             "Expected `ensemble` trained with these settings (num_members, hidden_sizes) on data "
             f"of these observation and action shapes (parameters {shapes}), got parameters "
             f"{[tuple(p.shape) for p in new]}."

@@ -51,11 +51,22 @@ from tensordict.utils import NestedKey
 
 from ._fqe_config import _seed
 from ._fqe_data import action_index, as_transitions, find_initial_states, infer_action_space
-from ._model_config import ModelBasedConfig, ModelBasedResult, ModelRolloutWarning
+from ._model_config import (
+    EnsembleMismatchError,
+    ModelBasedConfig,
+    ModelBasedResult,
+    ModelRolloutWarning,
+)
 from ._model_rollout import RolloutSpec, rollout_all
 from ._model_train import SUBSET, load_ensemble, progress_bar, train_ensemble
 
-__all__ = ["ModelBasedConfig", "ModelBasedOPE", "ModelBasedResult", "ModelRolloutWarning"]
+__all__ = [
+    "EnsembleMismatchError",
+    "ModelBasedConfig",
+    "ModelBasedOPE",
+    "ModelBasedResult",
+    "ModelRolloutWarning",
+]
 
 
 class ModelBasedOPE:
@@ -177,7 +188,8 @@ class ModelBasedOPE:
                 policies out in instead of training one: the training reads no policy, so
                 candidates that come later (a new checkpoint) need only their rollouts.
                 Its held-out error and disagreement are measured on `data`'s held-out
-                split; it must come from the same settings and data of the same shapes.
+                split; it must come from the same settings and data of the same shapes
+                (else :class:`EnsembleMismatchError`).
 
         Returns:
             A :class:`ModelBasedResult` with `(K,)` `value`, `stderr`,

@@ -302,11 +302,13 @@ def _fit_model(estimator: Any, data: Any, path: Path, key: str) -> Any:
     to a run later are only rolled out: the training reads no policy), else trained there."""
     from tensordict import TensorDict
 
+    from ..offline.model_based import EnsembleMismatchError
+
     stored = _read_cache(path, lambda p: torch.load(p, weights_only=True))
     if stored is not None and stored.get("key") == key and isinstance(stored.get("model"), dict):
         try:
             return estimator.fit(data, ensemble=TensorDict(stored["model"]))
-        except ValueError as err:  # damaged: trained again, as any unreadable cache is
+        except EnsembleMismatchError as err:  # damaged: trained again, as any unreadable cache
             warnings.warn(
                 f"Cache {path} does not fit ({' '.join(str(err).split())[:200]}); rebuilding it.",
                 RuntimeWarning,

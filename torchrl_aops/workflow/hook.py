@@ -34,7 +34,7 @@ from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
-from .pipeline import _stop_reason, deploy_decision
+from .pipeline import deploy_decision
 from .rollouts import RolloutRunner
 from .settings import RunOptions, RunSettings, SettingError
 
@@ -470,7 +470,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             return episode_seed(self.seed, self._next_seed - 1)
 
         def stop() -> bool:
-            self.stop_reason = _stop_reason(self.selector, self._rule)
+            self.stop_reason = self._rule.stop_reason(self.selector)
             return self.stop_reason is not None
 
         spent = run_episodes(

@@ -571,7 +571,7 @@ class SelectionRun:
         opts, t = self.options, time.perf_counter()
         self._open_logger()
         self._recover_trace()
-        self.stop_reason = _stop_reason(self.selector, opts) if len(self.store) else None
+        self.stop_reason = opts.stop_reason(self.selector) if len(self.store) else None
         self.stopped = self.stop_reason is not None
         self._reissue, self._held = _pending_slots(self.store, self.ids, self.settings.seed)
         if self._held:  # said even without progress: the run does less than its budget
@@ -650,7 +650,7 @@ class SelectionRun:
         self.run_dir.save_snapshot(store, selector)
         entry = self._trace(obs)
         self._advance(f"rollouts (best: {entry['recommended'] or 'none qualifies'})")
-        self.stop_reason = _stop_reason(selector, self.options)  # the trace's samples, reused
+        self.stop_reason = self.options.stop_reason(selector)  # the trace's samples, reused
         self.stopped = self.stop_reason is not None
 
     def _trace(self, obs: Any) -> dict[str, Any]:
@@ -1134,18 +1134,6 @@ def _record_posterior(recorder: SelectionRecorder, selector: ActivePolicySelecto
         std=std.tolist(),
         probability_best=selector.probability_best().tolist(),
         num_observations=n,
-    )
-
-
-def _stop_reason(selector: ActivePolicySelector, options: RunOptions) -> str | None:
-    """Why the run may stop (`--stop-when-confident`, read by the deploy rule), or `None`."""
-    if options.stop_when_confident is None:
-        return None
-    return selector.stop_reason(
-        options.stop_when_confident,
-        rule=options.deploy,
-        must_beat=options.must_beat,
-        confidence=options.confidence,
     )
 
 

@@ -339,6 +339,18 @@ class RunOptions:
                 f"{sorted(self.backend_options)}.",
             )
 
+    def stop_reason(self, selector: Any) -> str | None:
+        """Why rolling out may stop now under these options (`stop_when_confident`, read by
+        the deploy rule: :meth:`ActivePolicySelector.stop_reason`), or `None` to go on."""
+        if self.stop_when_confident is None:
+            return None
+        return selector.stop_reason(
+            self.stop_when_confident,
+            rule=self.deploy,
+            must_beat=self.must_beat,
+            confidence=self.confidence,
+        )
+
 
 _SETTINGS_FIELDS = frozenset(f.name for f in fields(RunSettings))
 _OPTIONS_FIELDS = frozenset(f.name for f in fields(RunOptions))
