@@ -12,6 +12,7 @@ from torchrl_aops.workflow.hook import ActivePolicySelectorHook, Recommendation
 from torchrl_aops.workflow.settings import SettingError
 
 torch.set_num_threads(1)
+FAST_MODEL = {"num_steps": 60, "hidden_sizes": [16, 16], "num_members": 3, "eval_every": 20}
 pytestmark = pytest.mark.filterwarnings(
     "ignore:The 'optimizer' hook stage:FutureWarning"  # torchrl Trainer(optimizer=...) itself
 )
@@ -186,7 +187,13 @@ def test_hook_reaches_the_support_trust_models_and_resumes_them(rb, trust, featu
     other.close()
 
 
-def test_state_survives_a_trainer_checkpoint(rb, tmp_path):
+# The default hook, and one whose state also holds a model ensemble and the data's actions.
+WITH_MODEL = {"selector_config": {"seed": 0, "ope_trust": "support"}, "trust_feature": "action",
+              "ope": ("fqe", "model"), "model_kwargs": FAST_MODEL}  # fmt: skip
+
+
+@pytest.mark.parametrize("kwargs", [{}, WITH_MODEL], ids=["fqe", "fqe+model+support"])
+def test_state_survives_a_trainer_checkpoint(rb, tmp_path, kwargs):
     from torchrl.checkpoint import Checkpoint, CheckpointRotation
 
     torch.manual_seed(2)
@@ -198,7 +205,7 @@ def test_state_survives_a_trainer_checkpoint(rb, tmp_path):
         checkpoint_rotation=CheckpointRotation(tmp_path / "ck", keep_last=2),
         save_trainer_interval=100,
     )
-    hook = _hook(rb, policy)
+    hook = _hook(rb, policy, **kwargs)
     hook.register(trainer)
     trainer.train()
     last = sorted((tmp_path / "ck").iterdir())[-1]
@@ -211,9 +218,12 @@ def test_state_survives_a_trainer_checkpoint(rb, tmp_path):
         checkpoint=Checkpoint(),
         checkpoint_rotation=CheckpointRotation(tmp_path / "ck2", keep_last=2),
     )
-    hook2 = _hook(rb, policy2)
+    hook2 = _hook(rb, policy2, **kwargs)
     hook2.register(trainer2)
     trainer2.load_from_file(last)
+    if kwargs:  # the ensemble and the data's actions came back with the trainer's state
+        assert (hook2._ensemble == hook._ensemble).all()
+        torch.testing.assert_close(hook2._behaviour, hook._behaviour)
     assert hook2.selector.names == hook.selector.names == ["frames-100", "frames-200"]
     torch.testing.assert_close(hook2.selector.posterior()[0], hook.selector.posterior()[0])
     rec, rec2 = hook.recommendation(), hook2.recommendation()
@@ -317,9 +327,6 @@ def test_hook_stops_a_round_when_confident_as_select_does(rb):
     assert bar.stop_reason == "none_qualifies" and len(bar.selector.history) == 0
     assert bar.recommendation() is None
     bar.close()
-
-
-FAST_MODEL = {"num_steps": 60, "hidden_sizes": [16, 16], "num_members": 3, "eval_every": 20}
 
 
 def test_hook_fuses_the_model_based_estimate_trained_once(rb):
