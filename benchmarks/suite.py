@@ -381,7 +381,7 @@ def identification_bounds(results: dict, fast: bool, zoo_seed: int, seed: int,
     return out
 
 
-def print_bounds(bounds: dict, results: dict, held: dict) -> dict:
+def print_bounds(bounds: dict, held: dict) -> dict:
     """The bounds per task and their mean over the held-out tasks, beside uniform and the
     default A-OPS; returns that mean (label -> the four budgets)."""
     if not bounds:
@@ -509,7 +509,7 @@ def main(argv=None):
         meeting = rows_meeting_the_bar(held)
         print(f"Rows that pass every test: {', '.join(meeting) if meeting else 'none'}")
     bounds = identification_bounds(results, args.fast, args.zoo_seed, args.seed_offset)
-    bound_mean = print_bounds(bounds, results, held)
+    bound_mean = print_bounds(bounds, held)
     print(f"\nSuite wall time {time.time() - t0:.0f}s")
     args.out.mkdir(parents=True, exist_ok=True)
     tag = f"suite{'_fast' if args.fast else ''}_s{args.seed_offset}_n{args.experiments}"
