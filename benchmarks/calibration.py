@@ -52,6 +52,7 @@ import numpy as np
 import torch
 
 from torchrl_aops import ActivePolicySelector
+from torchrl_aops.selection.models.gp import GPPriors
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from paper_experiments import DEFAULT_DATA, experiments, load  # noqa: E402
@@ -88,6 +89,7 @@ class Claims:
     above: list[np.ndarray] = field(default_factory=list)  # (Q, K) claimed P(value > V_q)
     is_above: list[np.ndarray] = field(default_factory=list)  # (Q, K) held
     covered: list[np.ndarray] = field(default_factory=list)  # (L, K) inside the interval
+    count: list[np.ndarray] = field(default_factory=list)  # (K,) returns of each so far
     claimed_regret: list[float] = field(default_factory=list)
     regret: list[float] = field(default_factory=list)
     stops: dict = field(default_factory=dict)  # rule -> (step or None, regret, tolerance)
@@ -166,6 +168,7 @@ def replay(task: Task, steps: int, seed: int, *, stop: float, options: dict) -> 
         claims.above.append(np.stack([post.probability_above(float(v)).numpy() for v in quart]))
         claims.is_above.append(truth[None, :] > quart[:, None])
         claims.covered.append(np.stack([np.abs(truth - mean) <= z[lv] * std for lv in LEVELS]))
+        claims.count.append(used.copy())
         claims.claimed_regret.append(float(shortfall.mean()))
         claims.regret.append(regret)
         if "bayes" not in claims.stops and claims.pgood[-1] >= stop:
@@ -194,6 +197,12 @@ def summarise(runs: list[Claims], steps: int, stop: float) -> dict:
     }
     cov = np.stack([np.stack(c.covered) for c in runs])  # (runs, steps, L, K)
     out["coverage"] = {str(lv): float(cov[:, :, i].mean()) for i, lv in enumerate(LEVELS)}
+    count = np.stack([np.stack(c.count) for c in runs])  # (runs, steps, K)
+    out["coverage_by_returns"] = {
+        name: float(cov[:, :, 1][sel].mean()) if sel.any() else float("nan")
+        for name, sel in (("0", count == 0), ("1-2", (count >= 1) & (count <= 2)),
+                          ("3+", count >= 3))
+    }  # fmt: skip
     above, held = cat("above"), cat("is_above")
     hi = above >= 0.95
     out["gate_095"] = (int(hi.sum()), float(held[hi].mean()) if hi.any() else float("nan"))
@@ -237,6 +246,8 @@ def print_summary(label: str, s: dict, stop: float) -> None:
     print(f"gate: claims P(value > V) >= 0.95: {n} cases, {held:.3f} held (bar 0.93)")
     cov = ", ".join(f"{float(k):.0%} intervals cover {v:.3f}" for k, v in s["coverage"].items())
     print(cov + " (bar for 90%: 0.85-0.95)")
+    print("  90% coverage by the candidate's returns so far: " + ", ".join(
+        f"{k}: {v:.3f}" for k, v in s["coverage_by_returns"].items()))  # fmt: skip
     print("expected regret claimed / realised (mean realised ± s.e.) by budget:")
     for b, (c, r, se) in s["regret"].items():
         ratio = c / r if r > 0 else float("inf")
@@ -300,6 +311,8 @@ def main(argv=None) -> dict:
     p.add_argument("--out", type=Path, default=Path("benchmarks/results"))
     args = p.parse_args(argv)
     options = parse_options(args.option)
+    if isinstance(options.get("priors"), dict):
+        options["priors"] = GPPriors.from_dict({**GPPriors().to_dict(), **options["priors"]})
     if args.source == "released":
         groups = {"released": released_tasks(args)}
     elif args.source.startswith("suite:"):

@@ -125,15 +125,24 @@ def test_ope_noise_does_not_collapse_with_one_ope_value_per_policy(paper_data):
 
 
 def test_duplicate_policies_and_single_policy():
-    d = torch.zeros(3, 3, dtype=torch.float64)  # three identical policies
+    d = torch.zeros(3, 3, dtype=torch.float64)  # three identical fingerprints
     obs = PolicyObservations.empty(3, ope=torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64))
     obs.add_return(0, 2.5)
+    # Without a nugget, policies at distance 0 share one value.
+    gp = PolicyGP(d, num_ope_sources=1, priors=GPPriors(nugget=None))
+    gp.fit(obs)
+    post = gp.posterior(obs)
+    assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
+    assert float(post.mean.max() - post.mean.min()) < 1e-6
+    # With one (the default), they share what the OPE estimates see, and a policy's own part
+    # is seen only by its own returns: the two without returns share one value, the one
+    # with a return is pulled towards it.
     gp = PolicyGP(d, num_ope_sources=1)
     gp.fit(obs)
     post = gp.posterior(obs)
     assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
-    # Identical policies share one value.
-    assert float(post.mean.max() - post.mean.min()) < 1e-6
+    assert float(post.mean[1] - post.mean[2]).__abs__() < 1e-9
+    assert post.mean[1] < post.mean[0] < 2.5
     one = PolicyGP(torch.zeros(1, 1), num_ope_sources=0)
     o1 = PolicyObservations.empty(1)
     o1.add_return(0, 4.0)
@@ -234,7 +243,7 @@ def test_custom_kernel_equals_the_dense_gp_with_its_covariance(noise):
     # The autograd gradient (kernel parameters) and the analytic one (the rest) are exact.
     data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
-    assert len(theta) == 1 + 4 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, noises
+    assert len(theta) == 1 + 4 + 1 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, nugget, noises
     _, grad = evaluate(theta, data, fixed)
     eps = 1e-6
     num = np.array(

@@ -214,20 +214,43 @@ def test_stop_reason_reads_the_deploy_rule_and_the_bar():
         torch.diag(torch.tensor([1e-6, 4.0, 1e-6], dtype=torch.float64)),
     )
     gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    stop = lambda p, **kw: post.stop_reason(p, tolerance=0.0, generator=gen(), **kw)  # noqa: E731
     # The mean rule deploys 1, which is best with P ~ Phi(1) ~ 0.84.
-    assert post.stop_reason(0.8, generator=gen()) == "confident"
-    assert post.stop_reason(0.9, generator=gen()) is None
+    assert stop(0.8) == "confident"
+    assert stop(0.9) is None
     # The cautious rule deploys 0 (its lower bound 1 beats 3 - 1.64 * 2), best with P ~ 0.16.
     assert post.deploy("lcb") == 0
-    assert post.stop_reason(0.5, rule="lcb", generator=gen()) is None
-    assert post.stop_reason(0.1, rule="lcb", generator=gen()) == "confident"
+    assert stop(0.5, rule="lcb") is None
+    assert stop(0.1, rule="lcb") == "confident"
     # A bar only 1 may clear, not yet with 0.95 (P(mu_1 > 2) ~ 0.69): go on ...
-    assert post.stop_reason(0.5, must_beat=2.0, generator=gen()) is None
+    assert stop(0.5, must_beat=2.0) is None
     # ... a bar nobody can clear (P(mu_1 > 12) ~ 3e-6): stop, none qualifies ...
-    assert post.stop_reason(0.99, must_beat=12.0, generator=gen()) == "none_qualifies"
+    assert stop(0.99, must_beat=12.0) == "none_qualifies"
     # ... a bar 0 and 1 clear: the mean rule picks 1 among them, P(best) 0.84.
-    assert post.stop_reason(0.8, must_beat=-4.0, confidence=0.6, generator=gen()) == "confident"
+    assert stop(0.8, must_beat=-4.0, confidence=0.6) == "confident"
     with pytest.raises(ValueError, match=r"`threshold` in \(0, 1\], got 0.0"):
         post.stop_reason(0.0)
     with pytest.raises(ValueError, match="`rule` in"):
         post.stop_reason(0.5, rule="max")
+
+
+def test_stop_reason_reads_the_tolerance():
+    # Policy 1 is best by 1 with P ~ 0.84; within 1 of the best, P ~ Phi(2) ~ 0.98.
+    post = PolicyPosterior(
+        torch.tensor([1.0, 3.0, -5.0], dtype=torch.float64),
+        torch.diag(torch.tensor([1e-6, 4.0, 1e-6], dtype=torch.float64)),
+    )
+    gen = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    # P(mu_0 - mu_1 <= tol) = Phi((2 + tol) / 2).
+    assert post.probability_good(1, 0.0, generator=gen()) == pytest.approx(0.841, abs=0.02)
+    assert post.probability_good(1, 2.0, generator=gen()) == pytest.approx(0.977, abs=0.01)
+    assert post.stop_reason(0.95, tolerance=0.0, generator=gen()) is None
+    assert post.stop_reason(0.95, tolerance=2.0, generator=gen()) == "confident"
+    # The default tolerance: a tenth of the spread of the means (0.8 here), P ~ Phi(1.4) ~ 0.92.
+    assert post.default_tolerance() == pytest.approx(0.8)
+    assert post.probability_good(1, generator=gen()) == pytest.approx(0.919, abs=0.02)
+    assert post.stop_reason(0.9, generator=gen()) == "confident"
+    assert post.stop_reason(0.95, generator=gen()) is None
+    for bad in (-1.0, math.nan, math.inf, "1", True):
+        with pytest.raises(ValueError, match="`tolerance` to be a finite number >= 0"):
+            post.stop_reason(0.9, tolerance=bad)

@@ -140,6 +140,13 @@ def test_fqe_and_fingerprint_commands(inputs, tmp_path):
         (["--ope", "fqe,dice"], "Expected --ope to be distinct names among ('fqe', 'model')"),
         (["--model-option", "num_members=1"], "num_members"),
         (["--trust-feature", "disagreement"], "Expected --ope to include 'model'"),
+        (["--tolerance", "-1"], "Expected --tolerance to be a finite number >= 0"),
+        (["--tolerance", "nan"], "Expected --tolerance to be a finite number >= 0"),
+        (["--stop-rule", "bogus"], "expected one of bayes, anytime, got 'bogus'"),
+        (["--stop-rule", "anytime"], "Expected --return-bounds (the least and most"),
+        (["--return-bounds", "1"], "expected LOW,HIGH (two numbers"),
+        (["--return-bounds", "5,1"], "Expected --return-bounds as two finite numbers low < high"),
+        (["--stop-when-confident", "nan"], "Expected --stop-when-confident in (0, 1]"),
     ],
 )
 def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
@@ -155,6 +162,26 @@ def test_bad_arguments_give_one_clear_line(inputs, tmp_path, change, message):
     assert message in res.output
     assert "Traceback" not in res.output
     assert sum(line.startswith("Error") for line in res.output.splitlines()) == 1
+
+
+def test_stop_when_confident_with_a_tolerance_stops_early_and_says_on_what(inputs, tmp_path):
+    # CartPole's discounted returns (gamma 0.99) lie in [0, 100]: within 60 of the best is
+    # soon certain to the GP, while the anytime rule needs far more than 8 episodes for it.
+    stop = ["--stop-when-confident", "0.95", "--tolerance", "60"]
+    res = _invoke(_select_args(inputs, tmp_path / "bayes", budget=8, extra=stop))
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "bayes" / "report.json").read_text())
+    meta = report["metadata"]
+    assert meta["stop_reason"] == "confident" and report["num_rollouts"] < 8
+    assert meta["stop"]["tolerance"] == 60.0 and meta["stop"]["stop_rule"] == "bayes"
+    assert meta["stop"]["probability_good"] >= 0.95
+    assert "stopped: P(within 60 of the best) >= 0.95" in res.stderr
+    anytime = [*stop, "--stop-rule", "anytime", "--return-bounds", "0,100"]
+    res = _invoke(_select_args(inputs, tmp_path / "anytime", budget=8, extra=anytime))
+    assert res.exit_code == 0, res.output
+    report = json.loads((tmp_path / "anytime" / "report.json").read_text())
+    assert report["metadata"]["stop_reason"] is None and report["num_rollouts"] == 8
+    assert report["metadata"]["stop"]["stop_rule"] == "anytime"
 
 
 def test_missing_checkpoint_dir_and_report_without_run(inputs, tmp_path):

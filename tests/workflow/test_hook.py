@@ -300,7 +300,9 @@ def test_hook_stops_a_round_when_confident_as_select_does(rb):
     assert "aops/stopped" not in plain.step(copy.deepcopy(policy), frames=10)
     assert len(plain.selector.history) == 2  # a lone snapshot still gets its round
     plain.close()
-    hook = _hook(rb, policy, stop_when_confident=0.9)
+    # The snapshots are near-ties (their returns differ by less than their noise): being
+    # within 1 of the best is what can be certified in a round, exactly the best is not.
+    hook = _hook(rb, policy, stop_when_confident=0.9, tolerance=1.0)
     hook.episodes_per_round = 4
     logs = hook.step(copy.deepcopy(policy), frames=10)
     # One snapshot is the best for sure: the round spends nothing, and says why.
@@ -317,7 +319,8 @@ def test_hook_stops_a_round_when_confident_as_select_does(rb):
             assert spent == 4 and logs["aops/stopped"] == 0.0
         else:  # ended early, and the rule still holds on the state it left
             assert spent < 4 and logs["aops/stopped"] == 1.0
-            assert hook.selector.stop_reason(0.9) == hook.stop_reason
+            assert hook.selector.stop_reason(0.9, tolerance=1.0) == hook.stop_reason
+            assert logs["aops/tolerance"] == 1.0 and logs["aops/probability_good"] >= 0.9
             early += 1
     assert early  # the rule ended a round of several snapshots, not only the first one
     hook.close()

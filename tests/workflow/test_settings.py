@@ -49,6 +49,14 @@ def test_run_settings_refuse_bad_values_naming_the_field(kwargs, field, message)
         ({"confidence": True}, "confidence", r"Expected `confidence` in \(0, 1\), got True"),
         ({"backend": "slurm"}, "backend", "Expected `backend` to be one of"),
         ({"backend_options": {"address": "auto"}}, "backend_options", "backend='thread'"),
+        ({"tolerance": -0.1}, "tolerance", "Expected `tolerance` to be a finite number >= 0"),
+        ({"tolerance": float("inf")}, "tolerance", "finite number >= 0 .* got inf"),
+        ({"tolerance": True}, "tolerance", "finite number >= 0 .* got True"),
+        ({"stop_rule": "frequentist"}, "stop_rule", "Expected `stop_rule` to be one of"),
+        ({"stop_rule": "anytime"}, "return_bounds", "Expected `return_bounds` .* got None"),
+        ({"return_bounds": (1.0, 0.0)}, "return_bounds", r"low < high .* got \(1.0, 0.0\)"),
+        ({"return_bounds": (0.0, float("nan"))}, "return_bounds", "two finite numbers"),
+        ({"return_bounds": "0,1"}, "return_bounds", "two finite numbers"),
     ],
 )
 def test_run_options_refuse_bad_values_naming_the_field(kwargs, field, message):
@@ -65,7 +73,8 @@ def test_defaults_are_the_dataclasses_and_the_entry_points_read_them():
     params = inspect.signature(select_checkpoints).parameters
     for name in ("gamma", "seed", "num_states", "max_steps"):
         assert params[name].default == getattr(RunSettings, name)
-    for name in ("workers", "backend", "stop_when_confident", "progress"):
+    for name in ("workers", "backend", "stop_when_confident", "progress", "tolerance",
+                 "stop_rule", "return_bounds"):  # fmt: skip
         assert params[name].default == getattr(RunOptions, name)
     assert RunOptions.backend in BACKENDS
 
@@ -126,3 +135,11 @@ def test_run_options_read_the_stopping_rule_by_their_deploy_rule():
     assert RunOptions(budget=6, stop_when_confident=0.9).stop_reason(sel) == "confident"
     bar = RunOptions(budget=6, stop_when_confident=0.9, must_beat=1e6)
     assert bar.stop_reason(sel) == sel.stop_reason(0.9, must_beat=1e6) == "none_qualifies"
+    # Six returns in [0, 10] certify nothing to the anytime rule: it needs many more.
+    anytime = RunOptions(
+        budget=6, stop_when_confident=0.9, stop_rule="anytime", return_bounds=(0.0, 10.0)
+    )
+    assert anytime.stop_reason(sel) is None
+    claim = RunOptions(budget=6, stop_when_confident=0.9, tolerance=0.5).stop_claim(sel)
+    assert claim["tolerance"] == 0.5 and claim["probability_good"] >= 0.9
+    assert claim["stop_rule"] == "bayes" and claim["tolerance_rule"] == "given"

@@ -9,9 +9,32 @@ from typing import Literal
 
 import torch
 
-__all__ = ["DeployDecision", "DeployRule", "PolicyPosterior"]
+__all__ = ["DEFAULT_TOLERANCE_SHARE", "DeployDecision", "DeployRule", "PolicyPosterior"]
 
 DeployRule = Literal["mean", "lcb"]
+
+# The stop's default tolerance: this share of the spread (max - min) of the candidates'
+# posterior means. Chosen on the released cartpole_swingup seeds 805-904 (docs/benchmarks.md,
+# "Calibration"): at 0.1 the stop at 0.95 fires within 100 returns in most runs and its
+# picks are within the tolerance; exactly-the-best (0) fires in few.
+DEFAULT_TOLERANCE_SHARE = 0.1
+
+
+def check_tolerance(tolerance, name: str = "tolerance") -> float | None:
+    """`tolerance` as a float >= 0 (return units), or None (the default rule)."""
+    if tolerance is None:
+        return None
+    if (
+        isinstance(tolerance, bool)
+        or not isinstance(tolerance, (int, float))
+        or not math.isfinite(tolerance)
+        or tolerance < 0
+    ):
+        raise ValueError(
+            f"Expected `{name}` to be a finite number >= 0 (in return units) or None, "
+            f"got {tolerance!r}."
+        )
+    return float(tolerance)
 
 
 def _confidence(confidence: float, name: str = "confidence") -> float:
@@ -151,6 +174,35 @@ class PolicyPosterior:
         s = self.sample(num_samples, generator)
         return _share_best(s), _regret(s, k)
 
+    def default_tolerance(self) -> float:
+        """The stop's default tolerance: :data:`DEFAULT_TOLERANCE_SHARE` of the spread
+        `max - min` of the posterior means (return units).
+
+        Examples:
+            >>> PolicyPosterior(torch.tensor([0.0, 10.0, 4.0]), torch.eye(3)).default_tolerance()
+            1.0
+        """
+        return DEFAULT_TOLERANCE_SHARE * float(self.mean.max() - self.mean.min())
+
+    def probability_good(
+        self,
+        k: int,
+        tolerance: float | None = None,
+        num_samples: int = 4096,
+        generator: torch.Generator | None = None,
+        *,
+        samples: torch.Tensor | None = None,
+    ) -> float:
+        """Posterior `P(max_j mu_j - mu_k <= tolerance)`: that `k` is within `tolerance` of
+        the best (`tolerance=0`: that it is the best; None: :meth:`default_tolerance`).
+
+        `samples`: `(S, K)` joint samples already drawn (else `num_samples` from `generator`).
+        """
+        tol = check_tolerance(tolerance)
+        tol = self.default_tolerance() if tol is None else tol
+        s = self.sample(num_samples, generator) if samples is None else samples
+        return float(((s.max(-1).values - s[:, k]) <= tol).to(s.dtype).mean())
+
     # ------------------------------------------------------------------ deploy rules
     def lower_bound(self, confidence: float = 0.95) -> torch.Tensor:
         """`(K,)` one-sided lower confidence bound `mean - z * std`, `z = Phi^-1(confidence)`.
@@ -256,29 +308,49 @@ class PolicyPosterior:
             expected_regret=float((best - chosen).mean()),
         )
 
+    def pick(
+        self, rule: DeployRule = "mean", *, must_beat: float | None = None, confidence: float = 0.95
+    ) -> int | None:
+        """The candidate `rule` deploys, among those that clear `must_beat` when given
+        (`None`: none does)."""
+        rule, confidence = _rule(rule), _confidence(confidence)
+        score = self.mean if rule == "mean" else self.lower_bound(confidence)
+        if must_beat is not None:
+            qualified = self.probability_above(must_beat) >= confidence
+            if not bool(qualified.any()):
+                return None
+            score = torch.where(qualified, score, torch.full_like(score, -math.inf))
+        return int(score.argmax())
+
     def stop_reason(
         self,
         threshold: float,
         *,
+        tolerance: float | None = None,
         rule: DeployRule = "mean",
         must_beat: float | None = None,
         confidence: float = 0.95,
         num_samples: int = 4096,
         generator: torch.Generator | None = None,
         probability_best: torch.Tensor | None = None,
+        samples: torch.Tensor | None = None,
     ) -> str | None:
         """Why rolling out may stop now, by the deploy rule, or `None` to go on.
 
         - `"confident"`: the candidate `rule` deploys (among those that clear
-          `must_beat`, when given) is the best with probability >= `threshold`;
+          `must_beat`, when given) is within `tolerance` of the best with probability
+          >= `threshold`, `P(max_j mu_j - mu_pick <= tolerance) >= threshold`
+          (:meth:`probability_good`; `tolerance=None`: :meth:`default_tolerance`;
+          `0`: that it is exactly the best, which near-ties make slow to certify);
         - `"none_qualifies"` (only with `must_beat`): no candidate clears the bar and
           each is below it with probability >= `threshold`, so no episode is likely
           to change the answer "deploy none".
 
         A candidate clears the bar when `P(value > must_beat) >= confidence`
         (:meth:`must_beat`); while some might but none does yet, the run goes on.
-        `probability_best`: the `(K,)` :meth:`probability_best` already drawn, if any
-        (else `num_samples` are drawn from `generator`).
+        `samples`: `(S, K)` joint samples already drawn; `probability_best`: with
+        `tolerance=0`, the `(K,)` :meth:`probability_best` already drawn (else
+        `num_samples` are drawn from `generator`).
 
         Examples:
             >>> var = torch.tensor([0.01, 0.01])
@@ -287,24 +359,26 @@ class PolicyPosterior:
             ('confident', 'none_qualifies')
             >>> post.stop_reason(0.9, must_beat=5.0) is None  # P(above) 0.5: not yet known
             True
+            >>> near = PolicyPosterior(torch.tensor([5.0, 5.1]), torch.diag(var))
+            >>> near.stop_reason(0.9, tolerance=0.0), near.stop_reason(0.9, tolerance=0.5)
+            (None, 'confident')
         """
         threshold = float(threshold)
         if not 0.0 < threshold <= 1.0:
             raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
-        rule, confidence = _rule(rule), _confidence(confidence)
-        score = self.mean if rule == "mean" else self.lower_bound(confidence)
-        if must_beat is not None:
+        tol = check_tolerance(tolerance)
+        pick = self.pick(rule, must_beat=must_beat, confidence=confidence)
+        if pick is None:
+            assert must_beat is not None
             above = self.probability_above(must_beat)
-            qualified = above >= confidence
-            if not bool(qualified.any()):
-                return "none_qualifies" if float(above.max()) <= 1.0 - threshold else None
-            score = torch.where(qualified, score, torch.full_like(score, -math.inf))
-        pick = int(score.argmax())
-        if probability_best is None:
-            probability_best = self.probability_best(num_samples, generator)
-        if float(probability_best[pick]) >= threshold:
-            return "confident"
-        return None
+            return "none_qualifies" if float(above.max()) <= 1.0 - threshold else None
+        if tol == 0.0 and samples is None and probability_best is not None:
+            held = float(probability_best[pick])
+        else:
+            if samples is None:
+                samples = self.sample(num_samples, generator)
+            held = self.probability_good(pick, tol, samples=samples)
+        return "confident" if held >= threshold else None
 
 
 def _share_best(samples: torch.Tensor) -> torch.Tensor:

@@ -23,11 +23,13 @@ from .models.base import PolicyModel
 from .models.gp import GPPriors
 from .models.trust import TrustPriors
 from .observations import MAX_ABS_RETURN, PolicyObservations, check_return
-from .posterior import PolicyPosterior
+from .anytime import anytime_stop_reason, check_bounds, confidence_sequences
+from .posterior import PolicyPosterior, _regret, _share_best, check_tolerance
 
 __all__ = ["ActivePolicySelector"]
 
-_STATE_VERSION = 2
+# 3: the GP's priors have a nugget; states of 1 and 2 were written by a GP without one.
+_STATE_VERSION = 3
 _STATE_KEYS = (
     "version",
     "config",
@@ -216,6 +218,12 @@ def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
     priors = state["priors"]
     if priors is not None and not isinstance(priors, (dict, GPPriors)):
         raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
+    if state.get("version") in (1, 2) and raw.get("model", "gp") == "gp":
+        # Written by a GP without a nugget: it continues as that model did.
+        if priors is None:
+            priors = GPPriors(nugget=None)
+        elif isinstance(priors, dict) and "nugget" not in priors:
+            priors = {**priors, "nugget": None}
     trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
     if not isinstance(trust, dict):
         raise TypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
@@ -363,7 +371,7 @@ class ActivePolicySelector:
         self._dirty = True
         self._posterior = None
         # (posterior, num_samples, P(best), regret of the recommendation): one draw per state
-        self._sampled: tuple[PolicyPosterior, int, torch.Tensor, float] | None = None
+        self._sampled: tuple[PolicyPosterior, int, torch.Tensor, float, torch.Tensor] | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -637,24 +645,92 @@ class ActivePolicySelector:
         """`(K,)` posterior probability that each policy is the best, from joint samples."""
         return self.probability_best_and_regret(num_samples)[0].clone()
 
+    def tolerance(self) -> float:
+        """The stop's default tolerance now, in return units: a share
+        (:data:`~torchrl_aops.selection.posterior.DEFAULT_TOLERANCE_SHARE`, 0.1) of the
+        spread `max - min` of the candidates' posterior means."""
+        return self._current_posterior().default_tolerance()
+
+    def probability_good(
+        self, tolerance: float | None = None, *, policy: int | str | None = None,
+        num_samples: int = 4096,
+    ) -> float:  # fmt: skip
+        """Posterior probability that `policy` (default: the recommendation) is within
+        `tolerance` of the best (None: :meth:`tolerance`; 0: that it is the best), from
+        the same joint samples as :meth:`probability_best_and_regret`."""
+        k = self.recommend() if policy is None else self.index(policy)
+        return self._current_posterior().probability_good(
+            k, tolerance, samples=self._samples(num_samples)
+        )
+
+    def confidence_sequences(
+        self, return_bounds: tuple[float, float], confidence: float = 0.95
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """`(K,)` lower and upper ends of each candidate's anytime-valid interval on its mean
+        return, jointly valid with probability `confidence` at every time
+        (:func:`~torchrl_aops.selection.anytime.confidence_sequences`; they read the
+        returns only, not the model). `return_bounds`: `(low, high)` no episode goes beyond."""
+        return confidence_sequences(self._history, self.num_policies, return_bounds, confidence)
+
     def stop_reason(
         self,
         threshold: float,
         *,
+        tolerance: float | None = None,
         rule: str = "mean",
         must_beat: float | None = None,
         confidence: float = 0.95,
         num_samples: int = 4096,
+        stop_rule: str = "bayes",
+        return_bounds: tuple[float, float] | None = None,
     ) -> str | None:
         """Why rolling out may stop now under a deploy rule (`"confident"`,
-        `"none_qualifies"`), or `None`: :meth:`PolicyPosterior.stop_reason`, with the
-        selector's own sample stream (so :meth:`probability_best` agrees with it)."""
-        return self._current_posterior().stop_reason(
+        `"none_qualifies"`), or `None`.
+
+        `stop_rule="bayes"` (default): :meth:`PolicyPosterior.stop_reason`, the pick within
+        `tolerance` of the best with posterior probability `threshold` (None: the default
+        tolerance, :meth:`tolerance`), from the selector's own sample stream (so
+        :meth:`probability_best` agrees with it).
+
+        `stop_rule="anytime"`: the same claims read from anytime-valid confidence
+        sequences on the returns at `threshold` (:meth:`confidence_sequences`, which need
+        `return_bounds`), right with probability at least `threshold` whatever the model:
+        `"confident"` once the pick's lower end plus the tolerance reaches every other
+        candidate's upper end (and, with `must_beat`, its lower end is above the bar);
+        `"none_qualifies"` once every upper end is below `must_beat`.
+        """
+        if stop_rule not in ("bayes", "anytime"):
+            raise ValueError(f"Expected `stop_rule` in ('bayes', 'anytime'), got {stop_rule!r}.")
+        post = self._current_posterior()
+        if stop_rule == "anytime":
+            if return_bounds is None:
+                raise ValueError(
+                    "Expected `return_bounds` (the least and most an episode can return) with "
+                    "stop_rule='anytime', got None."
+                )
+            bounds, tol = check_bounds(return_bounds), check_tolerance(tolerance)
+            if not 0.0 < float(threshold) <= 1.0:
+                raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
+            if threshold == 1.0:
+                return None  # certainty: no finite number of episodes gives it
+            lower, upper = self.confidence_sequences(bounds, float(threshold))
+            pick = post.pick(rule, must_beat=must_beat, confidence=confidence)  # type: ignore[arg-type]
+            if pick is None:  # the deploy rule's own bar: pick the best by the mean to test
+                pick = int(post.mean.argmax())
+            return anytime_stop_reason(
+                pick,
+                lower,
+                upper,
+                post.default_tolerance() if tol is None else tol,
+                must_beat=must_beat,
+            )
+        return post.stop_reason(
             threshold,
+            tolerance=tolerance,
             rule=rule,  # type: ignore[arg-type]
             must_beat=must_beat,
             confidence=confidence,
-            probability_best=self.probability_best_and_regret(num_samples)[0],
+            samples=self._samples(num_samples),
         )
 
     def expected_regret(self, num_samples: int = 4096) -> float:
@@ -679,14 +755,21 @@ class ActivePolicySelector:
             >>> bool((p == sel.probability_best()).all()), regret == sel.expected_regret()
             (True, True)
         """
+        cached = self._draw(num_samples)
+        return cached[2].clone(), cached[3]
+
+    def _samples(self, num_samples: int) -> torch.Tensor:
+        """The `(S, K)` joint samples of the current posterior (drawn once, then kept)."""
+        return self._draw(num_samples)[4]
+
+    def _draw(self, num_samples: int):
         num_samples = _checks.integer(num_samples, "num_samples", lo=1)
         post, cached = self._current_posterior(), self._sampled
         if cached is None or cached[0] is not post or cached[1] != num_samples:
-            pbest, regret = post.probability_best_and_regret(
-                int(post.mean.argmax()), num_samples, self._sample_generator()
-            )
-            cached = self._sampled = (post, num_samples, pbest, regret)
-        return cached[2].clone(), cached[3]
+            s = post.sample(num_samples, self._sample_generator())
+            k = int(post.mean.argmax())
+            cached = self._sampled = (post, num_samples, _share_best(s), _regret(s, k), s)
+        return cached
 
     # ------------------------------------------------------------------ growing the set
     def add_policy(
@@ -845,9 +928,10 @@ class ActivePolicySelector:
         if not isinstance(state, dict):
             raise TypeError(f"Expected a selector state_dict (a dict), got {type(state).__name__}.")
         version = state.get("version")
-        if version not in (1, _STATE_VERSION):
+        if version not in (1, 2, _STATE_VERSION):
             raise ValueError(
-                f"Expected a selector state_dict of version 1 or {_STATE_VERSION}, got {version!r}."
+                f"Expected a selector state_dict of version 1, 2 or {_STATE_VERSION}, got "
+                f"{version!r}."
             )
         missing = [key for key in _STATE_KEYS if key not in state]
         if missing:

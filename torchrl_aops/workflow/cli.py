@@ -33,7 +33,7 @@ import typer
 from typer.core import TyperGroup
 
 from .factories import UserFunctionError, resolve_env
-from .settings import BACKENDS, TRUST_FEATURES, RunOptions, RunSettings
+from .settings import BACKENDS, STOP_RULES, TRUST_FEATURES, RunOptions, RunSettings
 from .store import StateCorruptError, StateLockedError
 
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
@@ -248,6 +248,20 @@ def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str,
     return options
 
 
+def _bounds(value: str | None, flag: str) -> tuple[float, float] | None:
+    """`LOW,HIGH` as two floats (RunOptions checks them), or a BadParameter naming `flag`."""
+    if value is None:
+        return None
+    parts = value.split(",")
+    try:
+        low, high = (float(p) for p in parts)
+    except ValueError:
+        raise typer.BadParameter(
+            f"expected LOW,HIGH (two numbers, e.g. 0,1000), got {value!r}", param_hint=flag
+        ) from None
+    return low, high
+
+
 def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
     if value not in choices:
         raise typer.BadParameter(f"expected one of {', '.join(choices)}, got {value!r}")
@@ -295,6 +309,9 @@ SETTING_FLAGS: dict[str, str] = {
     "backend": "--backend",
     "backend_options": "--address",
     "stop_when_confident": "--stop-when-confident",
+    "tolerance": "--tolerance",
+    "stop_rule": "--stop-rule",
+    "return_bounds": "--return-bounds",
     "progress": "--progress",
     "deploy": "--deploy",
     "must_beat": "--must-beat",
@@ -461,8 +478,28 @@ Resume = typer.Option(False, "--resume", help="Continue the run recorded in --ou
 StopWhenConfident = typer.Option(
     RunOptions.stop_when_confident,
     "--stop-when-confident",
-    help="Stop once P(best) of the candidate --deploy picks reaches this probability "
-    "(with --must-beat: also once every candidate is below the bar with it).",
+    help="Stop once the candidate --deploy picks is within --tolerance of the best with "
+    "this probability (with --must-beat: also once every candidate is below the bar with it).",
+)
+ToleranceOption = typer.Option(
+    RunOptions.tolerance,
+    "--tolerance",
+    help="How far below the best a pick may be and still count as right, in return units "
+    "(0: only the best). Default: a tenth of the spread (max - min) of the candidates' "
+    "posterior means.",
+)
+StopRuleOption = typer.Option(
+    RunOptions.stop_rule,
+    "--stop-rule",
+    callback=lambda v: _choice(v, STOP_RULES, "--stop-rule"),
+    help="What --stop-when-confident reads: bayes (the GP posterior) or anytime "
+    "(confidence sequences on the returns, right with that probability whatever the model; "
+    "needs --return-bounds).",
+)
+ReturnBoundsOption = typer.Option(
+    None,
+    "--return-bounds",
+    help="LOW,HIGH: the least and most an episode can return (for --stop-rule anytime).",
 )
 FailBelow = typer.Option(
     None,
@@ -642,6 +679,9 @@ def select(
     out: Path = Out,
     resume: bool = Resume,
     stop_when_confident: float | None = StopWhenConfident,
+    tolerance: float | None = ToleranceOption,
+    stop_rule: str = StopRuleOption,
+    return_bounds: str | None = ReturnBoundsOption,
     fail_below: float | None = FailBelow,
     workers: int = Workers,
     backend: str = BackendOption,
@@ -693,6 +733,9 @@ def select(
         backend=backend,
         backend_options=_backend_options(backend, address, episode_timeout, connect_timeout),
         stop_when_confident=stop_when_confident,
+        tolerance=tolerance,
+        stop_rule=stop_rule,
+        return_bounds=_bounds(return_bounds, "--return-bounds"),
         progress=progress,
         deploy=deploy,
         must_beat=must_beat,
@@ -722,10 +765,19 @@ def select(
     _say_result(result, top, fail_below, must_beat, confidence)
 
 
-def _stopped(reason: str | None) -> str:
-    return {None: "", "none_qualifies": " (stopped: none can qualify)"}.get(
-        reason, f" (stopped: {reason})"
-    )
+def _stopped(reason: str | None, claim: dict[str, Any] | None = None) -> str:
+    """What the stop rule said when it ended the run, for the summary line."""
+    if reason is None:
+        return ""
+    if reason == "none_qualifies":
+        return " (stopped: none can qualify)"
+    if reason == "confident" and claim:
+        rule = " by the anytime rule" if claim.get("stop_rule") == "anytime" else ""
+        return (
+            f" (stopped: P(within {claim['tolerance']:.3g} of the best) >= "
+            f"{claim['threshold']:g}{rule})"
+        )
+    return f" (stopped: {reason})"
 
 
 def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
@@ -741,7 +793,8 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
     typer.echo(
         f"{what} (posterior mean {result.posterior_mean:.4g} "
         f"± {result.posterior_std:.3g}, P(best) {result.probability_best:.2f}) after "
-        f"{result.num_rollouts} rollouts{_stopped(result.stop_reason)}; "
+        f"{result.num_rollouts} rollouts"
+        f"{_stopped(result.stop_reason, result.report.get('metadata', {}).get('stop'))}; "
         f"report: {result.report_path}",
         err=True,
     )
@@ -1031,12 +1084,14 @@ def status(
     out: Path = OperatorOut,
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
     timeout: float = LockTimeout,
+    tolerance: float | None = ToleranceOption,
 ) -> None:
-    """Show the recommendation, P(best), expected regret, rollouts and pending reservations."""
+    """Show the recommendation, P(best), P(within the tolerance of the best), expected
+    regret, rollouts and pending reservations."""
     from . import operator
 
     try:
-        st = operator.status(out, timeout=timeout)
+        st = operator.status(out, timeout=timeout, tolerance=tolerance)
     except (*_LIBRARY_ERRORS, OSError) as err:
         raise _fail(err) from None
     if as_json:
@@ -1045,7 +1100,8 @@ def status(
     budget = "" if st.budget is None else f" of budget {st.budget}"
     typer.echo(
         f"recommended {st.recommended} (posterior mean {st.posterior_mean:.4g} "
-        f"± {st.posterior_std:.3g}, P(best) {st.probability_best:.2f}, expected regret "
+        f"± {st.posterior_std:.3g}, P(best) {st.probability_best:.2f}, P(within "
+        f"{st.tolerance:.3g} of the best) {st.probability_good:.2f}, expected regret "
         f"{st.expected_regret:.3g}) after {st.num_rollouts} rollouts{budget}"
     )
     typer.echo(f"checkpoint: {st.checkpoint}")

@@ -174,11 +174,17 @@ class ActivePolicySelectorHook(TrainerHookBase):
             `"disagreement"` (the model ensemble's along its rollouts; `ope` with
             `"model"`).
         stop_when_confident: as `select --stop-when-confident`: a round spends no more
-            episodes once the snapshot the deploy rule picks is the best with this
-            probability (with `must_beat`: also once every snapshot is below the bar with
+            episodes once the snapshot the deploy rule picks is within `tolerance` of the
+            best with this probability (with `must_beat`: also once every snapshot is below the bar with
             it); :attr:`stop_reason` says why, the logs `aops/stopped` 1. A new snapshot
             usually lowers that probability, and the next round spends again. `None`: every
             round spends `episodes_per_round`.
+        tolerance: as `select --tolerance`: how far below the best a pick may be and
+            still count as right, in return units (`None`: a tenth of the spread of the
+            posterior means).
+        stop_rule: as `select --stop-rule`: `"bayes"` (the GP posterior) or `"anytime"`
+            (confidence sequences on the returns; needs `return_bounds`).
+        return_bounds: `(low, high)`, the least and most an episode can return.
     """
 
     def __init__(
@@ -200,6 +206,9 @@ class ActivePolicySelectorHook(TrainerHookBase):
         must_beat: float | None = None,
         confidence: float = 0.95,
         stop_when_confident: float | None = None,
+        tolerance: float | None = None,
+        stop_rule: str = "bayes",
+        return_bounds: tuple[float, float] | None = None,
         trust_feature: str = "excess",
         ope: str | Sequence[str] = ("fqe",),
         model_kwargs: Mapping[str, Any] | None = None,
@@ -236,6 +245,9 @@ class ActivePolicySelectorHook(TrainerHookBase):
             must_beat=must_beat,
             confidence=confidence,  # type: ignore[arg-type]
             stop_when_confident=stop_when_confident,
+            tolerance=tolerance,
+            stop_rule=stop_rule,  # type: ignore[arg-type]
+            return_bounds=return_bounds,
         )
         self.selector_config = dict(selector_config or {})
         self.env_factory = env_factory
@@ -307,6 +319,10 @@ class ActivePolicySelectorHook(TrainerHookBase):
             out["aops/qualifies"] = float(decision["qualifies"])
         if self._rule.stop_when_confident is not None:
             out["aops/stopped"] = float(self.stop_reason is not None)
+            claim = self._rule.stop_claim(self.selector)
+            out["aops/tolerance"] = float(claim["tolerance"])
+            if "probability_good" in claim:
+                out["aops/probability_good"] = float(claim["probability_good"])
         rec = self._recommend(decision)
         if rec is None:  # none clears the bar
             return {"aops/expected_regret": float(decision["expected_regret"]), **out}  # type: ignore[index]

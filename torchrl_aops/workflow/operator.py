@@ -101,6 +101,10 @@ class OperatorStatus:
         pending: pending reservations `{"candidate", "seed", "timestamp",
             "age_s"}` (`age_s`: seconds since the slot was reserved).
         retracted: ids of the retracted observations.
+        tolerance: the tolerance of `probability_good`, in return units (the one asked
+            for, else the stop's default: a tenth of the spread of the posterior means).
+        probability_good: the posterior probability that the recommendation is within
+            `tolerance` of the best (what `select --stop-when-confident` reads).
     """
 
     recommended: str
@@ -114,6 +118,8 @@ class OperatorStatus:
     rollouts: dict[str, int]
     pending: tuple[dict[str, Any], ...]
     retracted: tuple[str, ...] = ()
+    tolerance: float = 0.0
+    probability_good: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible record (`status --json`)."""
@@ -317,8 +323,14 @@ def observe(
         return store.record(candidate, val, seed=seed, observation_id=oid, info=details)
 
 
-def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
-    """Where the run in `out` stands (see :class:`OperatorStatus`)."""
+def status(
+    out: str | os.PathLike, *, timeout: float = 60.0, tolerance: float | None = None
+) -> OperatorStatus:
+    """Where the run in `out` stands (see :class:`OperatorStatus`); `tolerance`: that of
+    its `probability_good` (None: the stop's default rule)."""
+    from ..selection.posterior import check_tolerance
+
+    tolerance = check_tolerance(tolerance)
     run_dir, store = _open(out, timeout)
     with store:
         selector = run_dir.selector(store, hint=_NO_DISTANCES)
@@ -352,6 +364,8 @@ def status(out: str | os.PathLike, *, timeout: float = 60.0) -> OperatorStatus:
             rollouts=counts,
             pending=pending,
             retracted=tuple(r["id"] for r in store.retractions),
+            tolerance=selector.tolerance() if tolerance is None else tolerance,
+            probability_good=selector.probability_good(tolerance),
         )
 
 

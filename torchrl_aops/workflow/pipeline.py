@@ -96,8 +96,8 @@ class SelectionResult:
         probability_best: posterior probability that it is the best candidate.
         num_rollouts: returns in the log (at most `budget`).
         stopped_early: whether `stop_when_confident` ended the loop.
-        stop_reason: why it ended early: `"confident"` (the deploy rule's candidate is the
-            best with that probability) or `"none_qualifies"` (with `must_beat`: every
+        stop_reason: why it ended early: `"confident"` (the deploy rule's candidate is
+            within the tolerance of the best with that probability) or `"none_qualifies"` (with `must_beat`: every
             candidate is below the bar with that probability); `None` when it did not.
         candidates: the candidates, in selector order.
         skipped: `"path: reason"` of each checkpoint that could not be used.
@@ -722,6 +722,7 @@ class SelectionRun:
                 "skipped": list(self.skipped),
                 "checkpoint_dir": str(self.checkpoint_dir),
                 "stop_when_confident": o.stop_when_confident,
+                **({"stop": o.stop_claim(selector)} if o.stop_when_confident is not None else {}),
                 "workers": o.workers,
                 "backend": o.backend,
                 **({"deploy": decision} if _custom_rule(o) else {}),
@@ -920,6 +921,9 @@ def select_checkpoints(
     deploy: str = RunOptions.deploy,
     must_beat: float | None = RunOptions.must_beat,
     confidence: float = RunOptions.confidence,
+    tolerance: float | None = RunOptions.tolerance,
+    stop_rule: str = RunOptions.stop_rule,
+    return_bounds: tuple[float, float] | None = RunOptions.return_bounds,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -929,8 +933,8 @@ def select_checkpoints(
     `("fqe",)`, `("model",)` or both), `model_kwargs` (the model-based estimate's
     settings); they must match on resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
-    `stop_when_confident`, `progress`, `deploy`, `must_beat`, `confidence`; they may
-    change). A run that recorded no return
+    `stop_when_confident`, `tolerance`, `stop_rule`, `return_bounds`, `progress`,
+    `deploy`, `must_beat`, `confidence`; they may change). A run that recorded no return
     yet is started again in place, with or without `resume`.
 
     Returns:
@@ -964,6 +968,9 @@ def select_checkpoints(
         deploy=deploy,  # type: ignore[arg-type]
         must_beat=must_beat,
         confidence=confidence,
+        tolerance=tolerance,
+        stop_rule=stop_rule,  # type: ignore[arg-type]
+        return_bounds=return_bounds,
     )
     with SelectionRun(
         checkpoint_dir,

@@ -40,6 +40,7 @@ __all__ = [
     "BACKENDS",
     "DEPLOY_RULES",
     "OPE_SOURCES",
+    "STOP_RULES",
     "TRUST_FEATURES",
     "RunOptions",
     "RunSettings",
@@ -54,6 +55,8 @@ TRUST_FEATURES: tuple[str, ...] = ("excess", "action", "disagreement")
 OPE_SOURCES: tuple[str, ...] = ("fqe", "model")
 DeployRule = Literal["mean", "lcb"]
 DEPLOY_RULES: tuple[str, ...] = ("mean", "lcb")
+StopRule = Literal["bayes", "anytime"]
+STOP_RULES: tuple[str, ...] = ("bayes", "anytime")
 
 
 class SettingError(ValueError):
@@ -282,9 +285,20 @@ class RunOptions:
             `"ray"` (Ray actors, the `ray` extra).
         backend_options: options of the `"ray"` backend (`address`, `episode_timeout`, ...).
         stop_when_confident: stop once the candidate the deploy rule picks (`deploy`,
-            among those that clear `must_beat`) is the best with this posterior
-            probability, in `(0, 1]`; with `must_beat`, also once every candidate is
+            among those that clear `must_beat`) is within `tolerance` of the best with
+            this probability, in `(0, 1]`; with `must_beat`, also once every candidate is
             below the bar with this probability (none can qualify).
+        tolerance: how far below the best a pick may be and still count as right, in
+            return units, `>= 0` (`0`: only the best). `None` (default): a tenth of the
+            spread (max - min) of the candidates' posterior means, read at each check.
+        stop_rule: what `stop_when_confident` reads: `"bayes"` (default: the GP's
+            posterior, `P(regret of the pick <= tolerance)`) or `"anytime"`
+            (anytime-valid confidence sequences on each candidate's returns, right with
+            probability at least `stop_when_confident` whatever the model; needs
+            `return_bounds`; the GP still chooses the rollouts).
+        return_bounds: `(low, high)`, the least and most an episode can return (e.g.
+            `(0, 1000)` for an undiscounted dm-control task of 1000 steps); needed by
+            `stop_rule="anytime"`, unused otherwise.
         progress: show progress bars (rich, on stderr).
         deploy: the deploy rule: `"mean"` (the arg-max of the posterior mean, the paper's)
             or `"lcb"` (the highest lower confidence bound at `confidence`, a cautious deploy).
@@ -303,9 +317,13 @@ class RunOptions:
     deploy: DeployRule = "mean"
     must_beat: float | None = None
     confidence: float = 0.95
+    tolerance: float | None = None
+    stop_rule: StopRule = "bayes"
+    return_bounds: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         _positive_int("budget", self.budget, zero=True)
+        self._check_stop_rule()
         _positive_int("workers", self.workers)
         if self.stop_when_confident is not None and not (
             _number(self.stop_when_confident) and 0.0 < self.stop_when_confident <= 1.0
@@ -339,17 +357,74 @@ class RunOptions:
                 f"{sorted(self.backend_options)}.",
             )
 
+    def _check_stop_rule(self) -> None:
+        t = self.tolerance
+        if t is not None and not (_number(t) and math.isfinite(t) and t >= 0):
+            raise SettingError(
+                "tolerance",
+                f"Expected `tolerance` to be a finite number >= 0 (return units) or None, got "
+                f"{t!r}.",
+            )
+        if self.stop_rule not in STOP_RULES:
+            raise SettingError(
+                "stop_rule",
+                f"Expected `stop_rule` to be one of {STOP_RULES}, got {self.stop_rule!r}.",
+            )
+        bounds = self.return_bounds
+        if bounds is not None:
+            if (
+                isinstance(bounds, (str, bytes))
+                or not isinstance(bounds, (list, tuple))
+                or len(bounds) != 2
+                or not all(_number(b) and math.isfinite(b) for b in bounds)
+                or not bounds[0] < bounds[1]
+            ):
+                raise SettingError(
+                    "return_bounds",
+                    "Expected `return_bounds` as two finite numbers low < high (the least and "
+                    f"most an episode can return), got {bounds!r}.",
+                )
+            object.__setattr__(self, "return_bounds", (float(bounds[0]), float(bounds[1])))
+        if self.stop_rule == "anytime" and self.return_bounds is None:
+            raise SettingError(
+                "return_bounds",
+                "Expected `return_bounds` (the least and most an episode can return) with "
+                "stop_rule='anytime': its confidence sequences need them; got None.",
+            )
+
     def stop_reason(self, selector: Any) -> str | None:
-        """Why rolling out may stop now under these options (`stop_when_confident`, read by
-        the deploy rule: :meth:`ActivePolicySelector.stop_reason`), or `None` to go on."""
+        """Why rolling out may stop now under these options (`stop_when_confident` at
+        `tolerance`, by `stop_rule`, read by the deploy rule:
+        :meth:`ActivePolicySelector.stop_reason`), or `None` to go on."""
         if self.stop_when_confident is None:
             return None
         return selector.stop_reason(
             self.stop_when_confident,
+            tolerance=self.tolerance,
             rule=self.deploy,
             must_beat=self.must_beat,
             confidence=self.confidence,
+            stop_rule=self.stop_rule,
+            return_bounds=self.return_bounds,
         )
+
+    def stop_claim(self, selector: Any) -> dict[str, Any] | None:
+        """What the stop reads now, for the report: the rule, the tolerance in return units
+        and the claimed probability that the pick is within it (`None` without a stop)."""
+        if self.stop_when_confident is None:
+            return None
+        tolerance = selector.tolerance() if self.tolerance is None else self.tolerance
+        claim: dict[str, Any] = {
+            "stop_rule": self.stop_rule,
+            "threshold": self.stop_when_confident,
+            "tolerance": tolerance,
+            "tolerance_rule": "default (0.1 x spread of the posterior means)"
+            if self.tolerance is None
+            else "given",
+        }
+        if self.stop_rule == "bayes":
+            claim["probability_good"] = selector.probability_good(tolerance)
+        return claim
 
 
 _SETTINGS_FIELDS = frozenset(f.name for f in fields(RunSettings))

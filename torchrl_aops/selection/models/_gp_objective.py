@@ -26,9 +26,20 @@ observations that share a noise parameter through the sufficient statistics.
 The tests check all of it against a dense GP over every single observation
 (`tests/selection/gp_reference.py`) and against finite differences.
 
-The flat parameter vector is `[mean, kernel parameters..., log bias, log OPE
-noise (M, when fitted), log return noise (when fitted)]`; the built-in kernels'
-parameters are `[log sigma_k^2, log lengthscale]`.
+The flat parameter vector is `[mean, kernel parameters..., log bias, log nugget (when
+the model has one), log OPE noise (M, when fitted), log return noise (when fitted)]`;
+the built-in kernels' parameters are `[log sigma_k^2, log lengthscale]`.
+
+The nugget: a policy's value is `mu_k = f_k + u_k`, `f ~ GP(m, kernel + bias)` what the
+OPE estimates see (`rho_mk ~ N(f_k, sigma_m^2)`) and `u_k ~ N(0, tau^2)` its own part,
+which no OPE estimate and no other policy's returns see, only its own returns
+(`r_ki ~ N(mu_k, v_k)`). Marginalising `u_k`, the mean of policy `k`'s `n_k` returns
+is one observation of `f_k` of variance `s_k = v_k / n_k + tau^2`, and their scatter
+`m2_k` is independent of it (`log p = -(n-1)/2 log v - 1/2 log(n s) - m2 / 2v - ...`).
+So the GP over `f` keeps one pseudo-observation per policy, and the posterior of `mu`
+follows from that of `f` (:func:`value_posterior`): with `w_k = tau^2 / s_k` (0
+without returns), `mu_k = (1 - w_k) f_k + w_k rbar_k + eta_k`,
+`eta_k ~ N(0, tau^2 (1 - w_k))`.
 """
 
 from __future__ import annotations
@@ -191,6 +202,8 @@ class ObjectiveData:
     pooled_var: np.ndarray | None = None
     # per-policy OPE-noise multipliers (models/trust.py): an OPETrust, its block ends theta
     trust: Any = None
+    # (alpha, beta) of the nugget's inverse-gamma prior; None: the model has no nugget
+    p_nugget: tuple[float, float] | None = None
 
 
 def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
@@ -201,6 +214,10 @@ def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
     p["kernel"] = theta[1 : 1 + n]
     p["bias"] = math.exp(theta[1 + n])
     i = 2 + n
+    p["nugget"] = 0.0
+    if data.p_nugget is not None:
+        p["nugget"] = math.exp(theta[i])
+        i += 1
     m = data.ope.shape[0]
     if data.fit_ope:
         p["ope_noise"] = np.exp(theta[i : i + m])
@@ -263,6 +280,12 @@ def noise(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> Noise:
     return Noise(p, rho, w, ope_var, ret_var, dv)
 
 
+def return_mean_variances(count: np.ndarray, ret_var: np.ndarray, nugget: float) -> np.ndarray:
+    """`(K,)` variance `v_k / n_k + tau^2` of each policy's mean return about `f_k` (inf: none)."""
+    seen = count > 0
+    return np.where(seen, ret_var / np.where(seen, count, 1.0) + nugget, np.inf)
+
+
 @dataclass
 class _System:
     """The pieces of the GP system shared by the objective and the posterior."""
@@ -279,6 +302,7 @@ class _System:
     y: np.ndarray
     sq: np.ndarray
     w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
+    prec_ret: np.ndarray  # (K,) precision of each policy's mean return about f_k (0: none)
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool) -> _System:
@@ -288,8 +312,9 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
     kmat = kmat + p["bias"]
     n = data.count
     prec_ope = data.mask / nz.ope_var
-    prec = prec_ope.sum(0) + n / nz.ret_var
-    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / nz.ret_var
+    prec_ret = 1.0 / return_mean_variances(n, nz.ret_var, p["nugget"])  # 0 without returns
+    prec = prec_ope.sum(0) + prec_ret
+    wsum = (prec_ope * data.ope).sum(0) + prec_ret * data.rbar
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
     return _System(
@@ -305,6 +330,7 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
         y,
         np.sqrt(prec),
         nz.w,
+        prec_ret,
     )
 
 
@@ -327,9 +353,18 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         return math.inf, np.zeros_like(theta)
     av = sq * (y - mean)
     c = lapack.dpotrs(chol, av, lower=1)[0]
-    q = (prec_ope * (data.ope - y) ** 2).sum(0) + (data.m2 + n * (data.rbar - y) ** 2) / ret_var
+    prec_ret, nugget = st.prec_ret, p["nugget"]
+    q = (
+        (prec_ope * (data.ope - y) ** 2).sum(0)
+        + data.m2 / ret_var
+        + prec_ret * (data.rbar - y) ** 2
+    )
     num_obs = data.mask.sum() + n.sum()
-    logv = (data.mask * np.log(ope_var)).sum() + (n * np.log(ret_var)).sum()
+    seen_ret = n > 0
+    # The returns' covariance `v I + tau^2 11ᵀ` has log-determinant (n-1) log v + log(v + n tau^2).
+    logv = (data.mask * np.log(ope_var)).sum() + (
+        (n - 1.0) * np.log(ret_var) + np.log(ret_var + n * nugget)
+    )[seen_ret].sum()
     lml = (
         -0.5 * float(av @ c)
         - float(np.log(np.diag(chol)).sum())
@@ -340,6 +375,11 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     lp = -0.5 * (mean / data.mean_std) ** 2 - math.log(data.mean_std) - 0.5 * _LOG_2PI
     lb, g_bias = inverse_gamma_log_density(np.array(bias), *data.p_bias, with_derivative=True)
     lp += float(st.kernel_lp + lb)
+    if data.p_nugget is not None:
+        ln, g_nugget = inverse_gamma_log_density(
+            np.array(p["nugget"]), *data.p_nugget, with_derivative=True
+        )
+        lp += float(ln)
     if data.fit_ope:
         lr, g_rho = inverse_gamma_log_density(rho, *data.p_ope, with_derivative=True)
         lp += float(lr.sum())
@@ -349,7 +389,6 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     if data.trust is not None:
         lt, g_trust = data.trust.log_prior(p["trust"])
         lp += lt
-    seen_ret = n > 0
     if data.hetero_alpha is not None and seen_ret.any():
         # The per-policy variances' own prior, IG(alpha, alpha * sigma_r^2).
         a = data.hetero_alpha
@@ -372,14 +411,22 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     grad = [float(alpha.sum()) - mean / data.mean_std**2]
     grad.extend(data.covariance.gradient(g_k))
     grad.append(float(g_k.sum()) * bias + float(g_bias))
+    # d log p / d s_k of each mean return, s_k = v_k / n_k + tau^2 (0 without returns).
+    g_s = np.where(
+        seen_ret, 0.5 * (((data.rbar - post_mean) ** 2 + post_var) * prec_ret**2 - prec_ret), 0.0
+    )
+    if data.p_nugget is not None:
+        grad.append(float(g_s.sum()) * nugget + float(g_nugget))
     g_vope = (
         0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
     )
     if data.fit_ope:
         grad.extend((rho * (g_vope * st.w[None, :]).sum(1) + g_rho).tolist())
     if data.fit_ret:
-        scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
-        g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
+        # The mean return's share (through s_k) and the scatter's, (n-1) log v and m2 / v.
+        g_vret = g_s / np.maximum(n, 1.0) + np.where(
+            seen_ret, 0.5 * (data.m2 / ret_var**2 - (n - 1.0) / ret_var), 0.0
+        )
         d_s2r = float((g_vret * dv).sum())
         if data.tie:
             d_s2r += float((g_vope * st.w[None, :]).sum())
@@ -587,5 +634,31 @@ def posterior(
     base = anchor(theta, data, fixed, jitter) if base is None else base
     nz = noise(theta, data, fixed)
     idx = np.flatnonzero(data.count > 0)
-    n = data.count[idx]
-    return condition(base, idx, data.rbar[idx], nz.ret_var[idx] / n, jitter)
+    s_k = return_mean_variances(data.count, nz.ret_var, nz.p["nugget"])
+    f_mean, f_var, f_cov = condition(base, idx, data.rbar[idx], s_k[idx], jitter)
+    return value_posterior(f_mean, f_var, f_cov, data.count, data.rbar, s_k, nz.p["nugget"])
+
+
+def value_posterior(f_mean, f_var, f_cov, count, rbar, s_k, nugget: float):
+    """The posterior of the values `mu = f + u` from that of `f` (the module's docstring).
+
+    With `w_k = tau^2 / s_k` (0 without returns): mean `(1 - w) f_mean + w rbar`,
+    covariance `D Σ_f D + diag(tau^2 (1 - w))`, `D = diag(1 - w)`.
+    """
+    if not nugget:
+        return f_mean, f_var, f_cov
+    seen = count > 0
+    # 1 - w = (v / n) / s, without the cancellation of 1 - tau^2 / s when v / n << tau^2.
+    keep = np.where(seen, (s_k - nugget) / np.where(seen, s_k, 1.0), 1.0)
+    keep = np.where(seen, np.clip(keep, 0.0, 1.0), 1.0)
+    w = 1.0 - keep
+    mean = keep * f_mean + w * np.where(seen, rbar, 0.0)
+    own = nugget * keep
+    var = keep**2 * f_var + own
+
+    def covariance() -> np.ndarray:
+        cov = keep[:, None] * f_cov() * keep[None, :]
+        cov[np.diag_indices(cov.shape[0])] += own
+        return cov
+
+    return mean, var, covariance

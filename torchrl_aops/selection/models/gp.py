@@ -51,8 +51,10 @@ from ._gp_objective import (
     KernelCovariance,
     ObjectiveData,
     anchor,
+    condition,
     evaluate,
     noise,
+    return_mean_variances,
     unpack,
 )
 from ._gp_objective import posterior as _posterior
@@ -94,10 +96,13 @@ class GPPriors:
             fitted to about 0.3, gave 3.21 / 3.10 regret at 1 / 5 rollouts
             against 2.78 / 2.83 (seeds 805-904, K=50).
         return_noise: (mode, alpha) of the return noise variance `sigma_r^2`.
-        mean_std: standard deviation of the Normal prior on the constant mean.
-        variance_alpha: (mode, log-space spread) of the hyper-prior on the
-            shape of the per-policy return-variance prior (heteroscedastic
-            noise, see :mod:`torchrl_aops.selection.models.noise`).
+        nugget: (mode, alpha) of the nugget `tau^2`: the variance of each policy's own
+            part of its value, which neither the OPE estimates nor similar policies'
+            returns see, only its own returns (`mu_k = f_k + u_k`, the OPE estimates
+            observe `f_k`; see :mod:`torchrl_aops.selection.models._gp_objective`). None:
+            no nugget (the model of 0.2). Without it the intervals of the policies not yet
+            rolled out are too narrow: on the released cartpole_swingup policies their 90%
+            intervals covered 0.68 of the true values (docs/benchmarks.md, "Calibration").
     """
 
     outputscale: tuple[float, float] = (0.5, 2.0)
@@ -105,6 +110,7 @@ class GPPriors:
     lengthscale: tuple[float, float] = (1.0, 2.0)
     ope_noise: tuple[float, float] = (1.0, 5.0)
     return_noise: tuple[float, float] = (0.1, 0.5)
+    nugget: tuple[float, float] | None = (0.3, 2.0)
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
@@ -329,6 +335,10 @@ class PolicyGP(gpytorch.Module):
             InverseGammaPrior.from_mode(*p.return_noise),
             lambda mod: mod.return_noise,
         )
+        # The nugget: registered whether or not the priors use one, so every state has it
+        # (its prior is read by the objective, from `priors.nugget`).
+        self.register_parameter("raw_nugget", torch.nn.Parameter(torch.zeros(1)))
+        self.register_constraint("raw_nugget", GreaterThan(1e-6))
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -373,6 +383,13 @@ class PolicyGP(gpytorch.Module):
     def return_noise(self) -> torch.Tensor:
         return self.raw_return_noise_constraint.transform(self.raw_return_noise)
 
+    @property
+    def nugget(self) -> torch.Tensor:
+        """The nugget `tau^2` (standardised units; 0 when the priors have none)."""
+        if self.priors.nugget is None:
+            return torch.zeros(1, dtype=torch.float64)
+        return self.raw_nugget_constraint.transform(self.raw_nugget)
+
     def _set(self, name: str, value: float | torch.Tensor, module=None) -> None:
         """Set the constrained value of raw parameter `name` of `module` (default: the GP)."""
         module = self if module is None else module
@@ -402,6 +419,7 @@ class PolicyGP(gpytorch.Module):
             self.fit_units.fill_(math.nan)
         self._set("raw_ope_noise", noise)
         self._set("raw_return_noise", noise)
+        self._set("raw_nugget", self.priors.nugget[0] if self.priors.nugget is not None else 1e-3)
         self._anchor = None
 
     def hyperparameters(self) -> dict[str, float | list[float]]:
@@ -423,6 +441,7 @@ class PolicyGP(gpytorch.Module):
             out.update(
                 {
                     "bias": float(self.covar_module.kernels[1].constant),
+                    "nugget": float(self.nugget),
                     "ope_noise": self.ope_noise.tolist(),
                     "return_noise": float(self.return_noise),
                     "variance_alpha": float(self.variance_alpha),
@@ -481,6 +500,8 @@ class PolicyGP(gpytorch.Module):
         state_dict["trust_theta"] = self.trust_theta
         # States saved before the fit's units were kept standardise by the observations.
         state_dict.setdefault("fit_units", torch.full((2,), math.nan, dtype=torch.float64))
+        # States saved before the nugget existed had none: the smallest one, until a refit.
+        state_dict.setdefault("raw_nugget", torch.full((1,), -20.0, dtype=torch.float64))
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         if trust_theta is not None:
             self.trust_theta = trust_theta.detach().clone().to(torch.float64)
@@ -511,10 +532,12 @@ class PolicyGP(gpytorch.Module):
 
     # ------------------------------------------------------------------ the model
     def covariance(self) -> torch.Tensor:
-        """Prior covariance `(K, K)` in standardised units (the kernel plus the bias)."""
+        """Prior covariance `(K, K)` of the values in standardised units: the kernel and the
+        bias (that of `f`, what the OPE estimates see) plus the nugget `tau^2 I`."""
         x = torch.arange(self.num_policies, dtype=torch.float64).unsqueeze(-1)
         with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
-            return self.covar_module(x, x).to_dense()
+            cov = self.covar_module(x, x).to_dense()
+            return cov + float(self.nugget) * torch.eye(self.num_policies, dtype=cov.dtype)
 
     def noise_variances(self, obs: PolicyObservations) -> tuple[torch.Tensor, torch.Tensor]:
         """Observation noise variances in standardised units.
@@ -603,12 +626,40 @@ class PolicyGP(gpytorch.Module):
         if the caller has it (its covariance is the `O(K^3)` part).
         """
         _, scale = self.units(obs)
-        post = self.posterior(obs) if posterior is None else posterior
-        cov = post.covariance / scale**2
         ope_var, ret_var = self.noise_variances(obs)
         ope_prec = torch.where(torch.isnan(obs.ope), 0.0, 1.0 / ope_var)
-        ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)
-        return observation_influence(cov, ope_prec, ret_prec)
+        nugget = float(self.nugget.detach())
+        if not nugget:
+            post = self.posterior(obs) if posterior is None else posterior
+            cov = post.covariance / scale**2
+            ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)
+            return observation_influence(cov, ope_prec, ret_prec)
+        # With a nugget, mean(mu_k) = (1 - w_k) mean(f_k) + w_k rbar_k: the weights in f's
+        # mean (its covariance, the mean returns' precision 1 / s_k), scaled by 1 - w_k,
+        # and w_k more on k's own returns.
+        s_k = torch.from_numpy(
+            return_mean_variances(obs.count.numpy(), ret_var.numpy(), nugget)
+        )
+        ret_prec = torch.where(obs.count > 0, 1.0 / s_k, 0.0)
+        inf = observation_influence(self._f_covariance(obs), ope_prec, ret_prec)
+        w = nugget * ret_prec
+        keep = 1.0 - w
+        return ObservationInfluence(
+            own_returns=keep * inf.own_returns + w,
+            other_returns=keep * inf.other_returns,
+            ope=keep[None, :] * inf.ope,
+        )
+
+    def _f_covariance(self, obs: PolicyObservations) -> torch.Tensor:
+        """`(K, K)` posterior covariance of `f` (what the OPE estimates see), standardised."""
+        data = self._objective_data(obs)
+        theta, fixed = self._theta(data)
+        base = anchor(theta, data, fixed, self.jitter)
+        nz = noise(theta, data, fixed)
+        idx = np.flatnonzero(data.count > 0)
+        s_k = return_mean_variances(data.count, nz.ret_var, nz.p["nugget"])
+        _, _, cov = condition(base, idx, data.rbar[idx], s_k[idx], self.jitter)
+        return torch.from_numpy(cov())
 
     # ------------------------------------------------------------------ fitting
     def _covariance_term(self, idx: np.ndarray | None = None):
@@ -680,6 +731,7 @@ class PolicyGP(gpytorch.Module):
             mean_std=p.mean_std,
             pooled_var=pooled,
             trust=self.trust if self.trust is not None and m > 0 else None,
+            p_nugget=None if p.nugget is None else (p.nugget[1], p.nugget[0] * (p.nugget[1] + 1.0)),
         )
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
@@ -690,6 +742,8 @@ class PolicyGP(gpytorch.Module):
         else:
             theta.extend([math.log(h["outputscale"]), math.log(h["lengthscale"])])
         theta.append(math.log(h["bias"]))
+        if data.p_nugget is not None:
+            theta.append(math.log(h["nugget"]))
         m = data.ope.shape[0]
         if data.fit_ope:
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
@@ -711,6 +765,8 @@ class PolicyGP(gpytorch.Module):
             self._set("raw_outputscale", math.exp(p["kernel"][0]), self.kernel)
             self._set("raw_lengthscale", math.exp(p["kernel"][1]), self.distance_kernel)
         self._set("raw_constant", p["bias"], bias_kernel)
+        if data.p_nugget is not None:
+            self._set("raw_nugget", p["nugget"])
         if data.fit_ope:
             rho = torch.as_tensor(np.asarray(p["ope_noise"]), dtype=torch.float64)
             full = self.ope_noise.detach().clone()
