@@ -60,8 +60,7 @@ from paper_experiments import DEFAULT_DATA, experiments, load  # noqa: E402
 BINS = (0.0, 0.05, 0.2, 0.5, 0.8, 0.95, 1.0000001)
 QUARTILES = (0.25, 0.5, 0.75)
 LEVELS = (0.5, 0.9)
-NUM_SAMPLES = 2048
-TOLERANCE_SHARE = 0.1
+ANYTIME_EVERY = 10  # the anytime rule is read every this many returns (it is O(returns))
 
 
 @dataclass
@@ -105,16 +104,24 @@ def released_tasks(args) -> list[Task]:
             ex["ope"][i],
             ex["returns"][i],
             ex["true_mean"][i],
-            ex["draws"][i],
+            _extend(ex["draws"][i], ex["returns"][i].shape[1], args, args.seed_offset + i),
         )
         for i in range(args.experiments)
     ]
 
 
+def _extend(draws: np.ndarray, n: int, args, seed: int) -> np.ndarray:
+    """`draws` (the benchmark's, kept as they are) and more for the anytime rule's longer runs."""
+    more = args.anytime_steps - draws.shape[1]
+    if more <= 0:
+        return draws
+    extra = np.random.default_rng(seed + 1_000_000).integers(0, n, size=(draws.shape[0], more))
+    return np.concatenate([draws, extra], axis=1)
+
+
 def suite_tasks(names: list[str], args) -> list[Task]:
     """The built suite zoos among `names`, once per experiment (seeds from --seed-offset)."""
     from offline_zoo import offline_inputs
-
     from torchrl_aops.integrations.zoo.snapshots import zoo_cache_dir
     from torchrl_aops.integrations.zoo.suite import get_suite_zoo, suite_zoo_dir
 
@@ -130,25 +137,41 @@ def suite_tasks(names: list[str], args) -> list[Task]:
         returns = zoo.episode_returns.numpy()
         for e in range(args.experiments):
             rng = np.random.default_rng(args.seed_offset + e)
+            draws = rng.integers(0, returns.shape[1], size=(len(truth), args.steps))
             out.append(
                 Task(f"{name} seed {args.seed_offset + e}", np.asarray(inputs["distances"]),
                      np.asarray(inputs["fqe"]), returns, truth,
-                     rng.integers(0, returns.shape[1], size=(len(truth), args.steps)))
+                     _extend(draws, returns.shape[1], args, args.seed_offset + e))
             )  # fmt: skip
     return out
 
 
-def replay(task: Task, steps: int, seed: int, *, stop: float, options: dict) -> Claims:
-    """One run of the selector on `task`; the claims after each return and the stops."""
+def replay(
+    task: Task,
+    steps: int,
+    seed: int,
+    *,
+    stop: float,
+    options: dict,
+    anytime_steps: int = 0,
+    tolerance: float | None = None,
+) -> Claims:
+    """One run of the selector on `task`; the claims after each return and the stops.
+
+    Every claim is the selector's own (`probability_best_and_regret`, `probability_good`,
+    `tolerance`, `stop_reason`, `joint_posterior`), as a run prints them. The anytime
+    rule is read with the stored returns' range as `return_bounds`; with `anytime_steps`
+    beyond `steps` the run goes on (reading only that rule) to see when it fires.
+    """
     sel = ActivePolicySelector(task.distances, ope=task.ope, seed=seed, **options)
     truth = task.truth
     best = float(truth.max())
     quart = np.quantile(truth, QUARTILES)
+    bounds = (float(task.returns.min()), float(task.returns.max()))
     z = {level: float(torch.special.ndtri(torch.tensor(0.5 + level / 2))) for level in LEVELS}
     used = np.zeros(len(truth), dtype=int)
     claims = Claims()
-    gen = torch.Generator().manual_seed(seed)
-    for step in range(1, steps + 1):
+    for step in range(1, max(steps, anytime_steps) + 1):
         k = sel.suggest()
         r = float(task.returns[k, task.draws[k, used[k]]])
         used[k] += 1
@@ -156,22 +179,32 @@ def replay(task: Task, steps: int, seed: int, *, stop: float, options: dict) -> 
         post = sel.joint_posterior()
         mean, std = post.mean.numpy(), post.std.numpy()
         pick = int(np.argmax(mean))
-        s = post.sample(NUM_SAMPLES, gen).numpy()
-        shortfall = s.max(1) - s[:, pick]
-        tol = TOLERANCE_SHARE * float(mean.max() - mean.min())
         regret = best - float(truth[pick])
-        claims.pbest.append(float((s.argmax(1) == pick).mean()))
+        tol = sel.tolerance() if tolerance is None else tolerance
+        if step <= anytime_steps and "anytime" not in claims.stops and step % ANYTIME_EVERY == 0:
+            reason = sel.stop_reason(
+                stop, tolerance=tolerance, stop_rule="anytime", return_bounds=bounds
+            )
+            if reason == "confident":
+                claims.stops["anytime"] = (step, regret, tol)
+        if step > steps:
+            if "anytime" in claims.stops:
+                break
+            continue
+        pbest, claimed_regret = sel.probability_best_and_regret()
+        claims.pbest.append(float(pbest[pick]))
         claims.best.append(regret <= 0.0)
-        claims.pgood.append(float((shortfall <= tol).mean()))
+        claims.pgood.append(sel.probability_good(tolerance))
         claims.good.append(regret <= tol)
         claims.tolerance.append(tol)
         claims.above.append(np.stack([post.probability_above(float(v)).numpy() for v in quart]))
         claims.is_above.append(truth[None, :] > quart[:, None])
         claims.covered.append(np.stack([np.abs(truth - mean) <= z[lv] * std for lv in LEVELS]))
         claims.count.append(used.copy())
-        claims.claimed_regret.append(float(shortfall.mean()))
+        claims.claimed_regret.append(claimed_regret)
         claims.regret.append(regret)
-        if "bayes" not in claims.stops and claims.pgood[-1] >= stop:
+        bayes = sel.stop_reason(stop, tolerance=tolerance)
+        if "bayes" not in claims.stops and bayes == "confident":
             claims.stops["bayes"] = (step, regret, tol)
     return claims
 
@@ -304,6 +337,15 @@ def main(argv=None) -> dict:
     p.add_argument("--num-policies", type=int, default=50)
     p.add_argument("--steps", type=int, default=100, help="returns per replay")
     p.add_argument("--stop", type=float, default=0.95, help="stop_when_confident")
+    p.add_argument(
+        "--anytime-steps",
+        type=int,
+        default=0,
+        help="read the anytime rule up to this many returns (0: not at all)",
+    )
+    p.add_argument(
+        "--tolerance", type=float, default=None, help="the stop's tolerance (default: the rule)"
+    )
     p.add_argument("--option", action="append", default=[], help="a SelectorConfig field=value")
     p.add_argument("--fast", action="store_true", help="suite: the tiny zoos (a smoke test)")
     p.add_argument("--fqe-steps", type=int, default=None, help="suite: FQE's num_steps")
@@ -327,20 +369,24 @@ def main(argv=None) -> dict:
     for label, tasks in groups.items():
         t0 = time.perf_counter()
         runs = [
-            replay(t, min(args.steps, t.draws.shape[1]), args.seed_offset + i, stop=args.stop,
-                   options=options)
+            replay(t, args.steps, args.seed_offset + i, stop=args.stop,
+                   options=options, anytime_steps=args.anytime_steps, tolerance=args.tolerance)
             for i, t in enumerate(tasks)
         ]  # fmt: skip
-        s = summarise(runs, min(args.steps, tasks[0].draws.shape[1]), args.stop)
+        s = summarise(runs, args.steps, args.stop)
         results[label] = s
         print_summary(f"{label}: {len(runs)} runs of {args.steps} returns, seeds "
                       f"{args.seed_offset}-{args.seed_offset + len(runs) - 1}, options {options} "
                       f"({time.perf_counter() - t0:.0f} s)", s, args.stop)  # fmt: skip
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"calibration_{args.source.replace(':', '_').replace(',', '+')}_s{args.seed_offset}"
+    stem += "" if args.tolerance is None else f"_tol{args.tolerance:g}"
     (args.out / f"{stem}_n{args.experiments}.json").write_text(
-        json.dumps({"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
-                   indent=1, default=str)  # fmt: skip
+        json.dumps(
+            {"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
+            indent=1,
+            default=str,
+        )  # fmt: skip
     )
     if args.plot:
         plot(results, args.plot)

@@ -82,24 +82,17 @@ def dense(gp: PolicyGP, obs: PolicyObservations, returns):
         idx.append(k)
         val.append((v - centre) / scale)
         var.append(float(ret_var[k]))
-    # The values `mu = f + u`: `f` what the OPE estimates see, `u ~ N(0, tau^2 I)` what only
-    # a policy's own returns see (the nugget), so two returns of one policy share `tau^2`.
-    nugget = float(gp.nugget.detach())
-    kmu = gp.covariance()
-    kf = kmu - nugget * torch.eye(kmu.shape[0], dtype=kmu.dtype)
+    kf = gp.covariance()  # the kernel, the bias and the nugget
     m0 = float(gp.mean_module.constant.detach())
     if not idx:
-        return centre + scale * torch.full((kf.shape[0],), m0, dtype=torch.float64), kmu, 0.0
-    is_return = torch.tensor([False] * (len(idx) - len(returns)) + [True] * len(returns))
+        return centre + scale * torch.full((kf.shape[0],), m0, dtype=torch.float64), kf, 0.0
     idx = torch.tensor(idx)
     val = torch.tensor(val, dtype=torch.float64)
-    same = ((idx[:, None] == idx[None, :]) & is_return[:, None] & is_return[None, :]).to(kf.dtype)
-    c = kf[idx][:, idx] + nugget * same + torch.diag(torch.tensor(var, dtype=torch.float64))
+    c = kf[idx][:, idx] + torch.diag(torch.tensor(var, dtype=torch.float64))
     lml = MultivariateNormal(torch.full_like(val, m0), c).log_prob(val)
-    own = ((torch.arange(kf.shape[0])[:, None] == idx[None, :]) & is_return[None, :]).to(kf.dtype)
-    ks = kf[:, idx] + nugget * own  # Cov(mu, observations)
+    ks = kf[:, idx]
     mean = m0 + ks @ torch.linalg.solve(c, val - m0)
-    cov = kmu - ks @ torch.linalg.solve(c, ks.T)
+    cov = kf - ks @ torch.linalg.solve(c, ks.T)
     return centre + scale * mean, scale**2 * cov, float(lml)
 
 

@@ -42,7 +42,8 @@ def test_posterior_equals_dense_gp(seed, noise, kernel):
     ope[1, 2] = float("nan")
     stderr = torch.full_like(ope, 0.7) if seed == 2 else None
     obs = _observations(ope, returns, stderr)
-    gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel)
+    nugget = (0.3, 2.0) if seed == 1 else None  # one seed of each with a nugget
+    gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel, priors=GPPriors(nugget=nugget))
     _set_hypers(gp, seed)
     mean, cov, lml = ref.dense(gp, obs, returns)
     post = gp.posterior(obs)
@@ -69,13 +70,19 @@ def test_posterior_without_any_observation_is_the_prior():
     )
 
 
+@pytest.mark.parametrize("nugget", [None, (0.3, 2.0)])
 @pytest.mark.parametrize("tie", [False, True])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
-def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise):
+def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise, nugget):
     d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
     obs = _observations(ope, returns)
-    gp = PolicyGP(d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant")
+    gp = PolicyGP(
+        d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant",
+        priors=GPPriors(nugget=nugget),
+    )  # fmt: skip
     _set_hypers(gp, 3)
+    if nugget is not None:
+        gp._set("raw_nugget", 0.17)
     data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, grad = evaluate(theta, data, fixed)
@@ -128,21 +135,19 @@ def test_duplicate_policies_and_single_policy():
     d = torch.zeros(3, 3, dtype=torch.float64)  # three identical fingerprints
     obs = PolicyObservations.empty(3, ope=torch.tensor([[1.0, 2.0, 3.0]], dtype=torch.float64))
     obs.add_return(0, 2.5)
-    # Without a nugget, policies at distance 0 share one value.
-    gp = PolicyGP(d, num_ope_sources=1, priors=GPPriors(nugget=None))
-    gp.fit(obs)
-    post = gp.posterior(obs)
-    assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
-    assert float(post.mean.max() - post.mean.min()) < 1e-6
-    # With one (the default), they share what the OPE estimates see, and a policy's own part
-    # is seen only by its own returns: the two without returns share one value, the one
-    # with a return is pulled towards it.
+    # Without a nugget (the default), policies at distance 0 share one value.
     gp = PolicyGP(d, num_ope_sources=1)
     gp.fit(obs)
     post = gp.posterior(obs)
     assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
-    assert float(post.mean[1] - post.mean[2]).__abs__() < 1e-9
-    assert post.mean[1] < post.mean[0] < 2.5
+    assert float(post.mean.max() - post.mean.min()) < 1e-6
+    # With one, each keeps its own part: the two without returns ordered as
+    # their OPE values say, the one with a return pulled towards it from its OPE value.
+    gp = PolicyGP(d, num_ope_sources=1, priors=GPPriors(nugget=(0.3, 2.0)))
+    gp.fit(obs)
+    post = gp.posterior(obs)
+    assert torch.isfinite(post.mean).all() and torch.isfinite(post.covariance).all()
+    assert post.mean[1] < post.mean[2] and 1.0 < post.mean[0] < 2.5
     one = PolicyGP(torch.zeros(1, 1), num_ope_sources=0)
     o1 = PolicyObservations.empty(1)
     o1.add_return(0, 4.0)
@@ -243,7 +248,7 @@ def test_custom_kernel_equals_the_dense_gp_with_its_covariance(noise):
     # The autograd gradient (kernel parameters) and the analytic one (the rest) are exact.
     data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
-    assert len(theta) == 1 + 4 + 1 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, nugget, noises
+    assert len(theta) == 1 + 4 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, noises
     _, grad = evaluate(theta, data, fixed)
     eps = 1e-6
     num = np.array(

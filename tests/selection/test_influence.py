@@ -9,7 +9,7 @@ import torch
 from conftest import random_problem
 
 from torchrl_aops.selection.influence import ObservationInfluence, observation_influence
-from torchrl_aops.selection.models.gp import GPPriors, PolicyGP
+from torchrl_aops.selection.models.gp import PolicyGP
 from torchrl_aops.selection.models.independent import IndependentModel
 from torchrl_aops.selection.models.trust import OPETrust
 from torchrl_aops.selection.observations import PolicyObservations
@@ -44,33 +44,22 @@ def _dense_weights(gp: PolicyGP, obs: PolicyObservations, returns):
         val.append((v - centre) / scale)
         var.append(float(ret_var[k]))
         kind.append(("ret", k))
-    # The values are `f + u`, the nugget `u` seen only by each policy's own returns.
-    nugget = float(gp.nugget.detach())
-    kf = gp.covariance() - nugget * torch.eye(gp.num_policies, dtype=torch.float64)
+    kf = gp.covariance()
     i = torch.tensor(idx)
-    ret = torch.tensor([t == "ret" for t, _ in kind])
-    same = ((i[:, None] == i[None, :]) & ret[:, None] & ret[None, :]).to(torch.float64)
-    c = kf[i][:, i] + nugget * same + torch.diag(torch.tensor(var, dtype=torch.float64))
-    own = ((torch.arange(gp.num_policies)[:, None] == i[None, :]) & ret[None, :]).double()
-    w = torch.linalg.solve(c, (kf[:, i] + nugget * own).T).T  # (K, N) = Cov(mu, obs) C⁻¹
+    c = kf[i][:, i] + torch.diag(torch.tensor(var, dtype=torch.float64))
+    w = torch.linalg.solve(c, kf[i]).T  # (K, N) = K_:o C⁻¹ (C symmetric)
     m0 = float(gp.mean_module.constant.detach())
     mean = centre + scale * (m0 + w @ (torch.tensor(val, dtype=torch.float64) - m0))
     return w, kind, mean
 
 
-@pytest.mark.parametrize("nugget", [True, False])
 @pytest.mark.parametrize("trust", [None, "outlier"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_gp_influence_is_the_dense_weight_mass(seed, trust, nugget):
+def test_gp_influence_is_the_dense_weight_mass(seed, trust):
     d, ope, returns = random_problem(6, seed, num_returns=12, sources=2)
     ope[1, 3] = float("nan")
     obs = _observations(ope, returns)
-    gp = PolicyGP(
-        d,
-        num_ope_sources=2,
-        trust=None if trust is None else OPETrust(trust),
-        priors=None if nugget else GPPriors(nugget=None),
-    )
+    gp = PolicyGP(d, num_ope_sources=2, trust=None if trust is None else OPETrust(trust))
     gp.fit(obs)
     w, kind, mean = _dense_weights(gp, obs, returns)
     # The dense weights are the model's: they rebuild its posterior mean.

@@ -15,6 +15,7 @@ from gpytorch.kernels import Kernel
 
 from . import _checks
 from . import acquisition as acq
+from .anytime import anytime_stop_reason, check_bounds, confidence_sequences
 from .config import CUSTOM_KERNEL, SelectorConfig, make_acquisition, make_model
 from .config import ModelName as ModelName  # its 0.1 home
 from .distances import action_distances, as_distance_matrix
@@ -23,7 +24,6 @@ from .models.base import PolicyModel
 from .models.gp import GPPriors
 from .models.trust import TrustPriors
 from .observations import MAX_ABS_RETURN, PolicyObservations, check_return
-from .anytime import anytime_stop_reason, check_bounds, confidence_sequences
 from .posterior import PolicyPosterior, _regret, _share_best, check_tolerance
 
 __all__ = ["ActivePolicySelector"]

@@ -727,20 +727,12 @@ def select(
     )
     settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
     options = _settings(
-        RunOptions,
-        budget=budget,
-        workers=workers,
-        backend=backend,
+        RunOptions, budget=budget, workers=workers, backend=backend,
         backend_options=_backend_options(backend, address, episode_timeout, connect_timeout),
-        stop_when_confident=stop_when_confident,
-        tolerance=tolerance,
-        stop_rule=stop_rule,
-        return_bounds=_bounds(return_bounds, "--return-bounds"),
-        progress=progress,
-        deploy=deploy,
-        must_beat=must_beat,
-        confidence=confidence,
-    )
+        stop_when_confident=stop_when_confident, tolerance=tolerance, stop_rule=stop_rule,
+        return_bounds=_bounds(return_bounds, "--return-bounds"), progress=progress,
+        deploy=deploy, must_beat=must_beat, confidence=confidence,
+    )  # fmt: skip
     record_mcap = _record_path(record_mcap, overwrite)
     _check_logger_flags(logger, logger_dir, exp_name)
     result = _run_selection(

@@ -175,10 +175,10 @@ class ActivePolicySelectorHook(TrainerHookBase):
             `"model"`).
         stop_when_confident: as `select --stop-when-confident`: a round spends no more
             episodes once the snapshot the deploy rule picks is within `tolerance` of the
-            best with this probability (with `must_beat`: also once every snapshot is below the bar with
-            it); :attr:`stop_reason` says why, the logs `aops/stopped` 1. A new snapshot
-            usually lowers that probability, and the next round spends again. `None`: every
-            round spends `episodes_per_round`.
+            best with this probability (with `must_beat`: also once every snapshot is
+            below the bar with it); :attr:`stop_reason` says why, the logs `aops/stopped`
+            1. A new snapshot usually lowers that probability, and the next round spends
+            again. `None`: every round spends `episodes_per_round`.
         tolerance: as `select --tolerance`: how far below the best a pick may be and
             still count as right, in return units (`None`: a tenth of the spread of the
             posterior means).

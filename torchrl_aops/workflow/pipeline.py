@@ -97,8 +97,9 @@ class SelectionResult:
         num_rollouts: returns in the log (at most `budget`).
         stopped_early: whether `stop_when_confident` ended the loop.
         stop_reason: why it ended early: `"confident"` (the deploy rule's candidate is
-            within the tolerance of the best with that probability) or `"none_qualifies"` (with `must_beat`: every
-            candidate is below the bar with that probability); `None` when it did not.
+            within the tolerance of the best with that probability) or `"none_qualifies"`
+            (with `must_beat`: every candidate is below the bar with that probability);
+            `None` when it did not.
         candidates: the candidates, in selector order.
         skipped: `"path: reason"` of each checkpoint that could not be used.
         report_path: the written `report.json`.
@@ -959,19 +960,12 @@ def select_checkpoints(
         model=model_kwargs or {},
     )
     options = RunOptions(
-        budget=budget,
-        workers=workers,
-        backend=backend,  # type: ignore[arg-type]
-        backend_options=backend_options,
-        stop_when_confident=stop_when_confident,
-        progress=progress,
+        budget=budget, workers=workers, backend_options=backend_options,
+        stop_when_confident=stop_when_confident, tolerance=tolerance,
+        return_bounds=return_bounds, progress=progress, must_beat=must_beat,
+        confidence=confidence, backend=backend, stop_rule=stop_rule,  # type: ignore[arg-type]
         deploy=deploy,  # type: ignore[arg-type]
-        must_beat=must_beat,
-        confidence=confidence,
-        tolerance=tolerance,
-        stop_rule=stop_rule,  # type: ignore[arg-type]
-        return_bounds=return_bounds,
-    )
+    )  # fmt: skip
     with SelectionRun(
         checkpoint_dir,
         policy_factory=policy_factory,

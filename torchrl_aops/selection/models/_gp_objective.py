@@ -28,18 +28,10 @@ The tests check all of it against a dense GP over every single observation
 
 The flat parameter vector is `[mean, kernel parameters..., log bias, log nugget (when
 the model has one), log OPE noise (M, when fitted), log return noise (when fitted)]`;
-the built-in kernels' parameters are `[log sigma_k^2, log lengthscale]`.
-
-The nugget: a policy's value is `mu_k = f_k + u_k`, `f ~ GP(m, kernel + bias)` what the
-OPE estimates see (`rho_mk ~ N(f_k, sigma_m^2)`) and `u_k ~ N(0, tau^2)` its own part,
-which no OPE estimate and no other policy's returns see, only its own returns
-(`r_ki ~ N(mu_k, v_k)`). Marginalising `u_k`, the mean of policy `k`'s `n_k` returns
-is one observation of `f_k` of variance `s_k = v_k / n_k + tau^2`, and their scatter
-`m2_k` is independent of it (`log p = -(n-1)/2 log v - 1/2 log(n s) - m2 / 2v - ...`).
-So the GP over `f` keeps one pseudo-observation per policy, and the posterior of `mu`
-follows from that of `f` (:func:`value_posterior`): with `w_k = tau^2 / s_k` (0
-without returns), `mu_k = (1 - w_k) f_k + w_k rbar_k + eta_k`,
-`eta_k ~ N(0, tau^2 (1 - w_k))`.
+the built-in kernels' parameters are `[log sigma_k^2, log lengthscale]`. The prior
+covariance is the kernel plus the bias (a constant) plus the nugget `tau^2 I`: each
+policy's own part of its value, which its own OPE estimates and returns see and no
+other policy's observations do.
 """
 
 from __future__ import annotations
@@ -280,10 +272,12 @@ def noise(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> Noise:
     return Noise(p, rho, w, ope_var, ret_var, dv)
 
 
-def return_mean_variances(count: np.ndarray, ret_var: np.ndarray, nugget: float) -> np.ndarray:
-    """`(K,)` variance `v_k / n_k + tau^2` of each policy's mean return about `f_k` (inf: none)."""
-    seen = count > 0
-    return np.where(seen, ret_var / np.where(seen, count, 1.0) + nugget, np.inf)
+def _with_bias_and_nugget(kmat: np.ndarray, p: dict) -> np.ndarray:
+    """The kernel matrix plus the constant bias and the nugget on the diagonal (a new array)."""
+    out = kmat + p["bias"]
+    if p["nugget"]:
+        out[np.diag_indices(out.shape[0])] += p["nugget"]
+    return out
 
 
 @dataclass
@@ -302,19 +296,17 @@ class _System:
     y: np.ndarray
     sq: np.ndarray
     w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
-    prec_ret: np.ndarray  # (K,) precision of each policy's mean return about f_k (0: none)
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool) -> _System:
     nz = noise(theta, data, fixed)
     p = nz.p
     kmat, kernel_lp = data.covariance.matrix(p["kernel"], want_grad)
-    kmat = kmat + p["bias"]
+    kmat = _with_bias_and_nugget(kmat, p)
     n = data.count
     prec_ope = data.mask / nz.ope_var
-    prec_ret = 1.0 / return_mean_variances(n, nz.ret_var, p["nugget"])  # 0 without returns
-    prec = prec_ope.sum(0) + prec_ret
-    wsum = (prec_ope * data.ope).sum(0) + prec_ret * data.rbar
+    prec = prec_ope.sum(0) + n / nz.ret_var
+    wsum = (prec_ope * data.ope).sum(0) + n * data.rbar / nz.ret_var
     seen = prec > 0
     y = np.where(seen, wsum / np.where(seen, prec, 1.0), 0.0)
     return _System(
@@ -330,7 +322,6 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
         y,
         np.sqrt(prec),
         nz.w,
-        prec_ret,
     )
 
 
@@ -353,18 +344,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         return math.inf, np.zeros_like(theta)
     av = sq * (y - mean)
     c = lapack.dpotrs(chol, av, lower=1)[0]
-    prec_ret, nugget = st.prec_ret, p["nugget"]
-    q = (
-        (prec_ope * (data.ope - y) ** 2).sum(0)
-        + data.m2 / ret_var
-        + prec_ret * (data.rbar - y) ** 2
-    )
+    q = (prec_ope * (data.ope - y) ** 2).sum(0) + (data.m2 + n * (data.rbar - y) ** 2) / ret_var
     num_obs = data.mask.sum() + n.sum()
-    seen_ret = n > 0
-    # The returns' covariance `v I + tau^2 11ᵀ` has log-determinant (n-1) log v + log(v + n tau^2).
-    logv = (data.mask * np.log(ope_var)).sum() + (
-        (n - 1.0) * np.log(ret_var) + np.log(ret_var + n * nugget)
-    )[seen_ret].sum()
+    logv = (data.mask * np.log(ope_var)).sum() + (n * np.log(ret_var)).sum()
     lml = (
         -0.5 * float(av @ c)
         - float(np.log(np.diag(chol)).sum())
@@ -389,6 +371,7 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     if data.trust is not None:
         lt, g_trust = data.trust.log_prior(p["trust"])
         lp += lt
+    seen_ret = n > 0
     if data.hetero_alpha is not None and seen_ret.any():
         # The per-policy variances' own prior, IG(alpha, alpha * sigma_r^2).
         a = data.hetero_alpha
@@ -411,22 +394,16 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     grad = [float(alpha.sum()) - mean / data.mean_std**2]
     grad.extend(data.covariance.gradient(g_k))
     grad.append(float(g_k.sum()) * bias + float(g_bias))
-    # d log p / d s_k of each mean return, s_k = v_k / n_k + tau^2 (0 without returns).
-    g_s = np.where(
-        seen_ret, 0.5 * (((data.rbar - post_mean) ** 2 + post_var) * prec_ret**2 - prec_ret), 0.0
-    )
-    if data.p_nugget is not None:
-        grad.append(float(g_s.sum()) * nugget + float(g_nugget))
+    if data.p_nugget is not None:  # the nugget adds tau^2 to the diagonal of K
+        grad.append(float(np.trace(g_k)) * p["nugget"] + float(g_nugget))
     g_vope = (
         0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
     )
     if data.fit_ope:
         grad.extend((rho * (g_vope * st.w[None, :]).sum(1) + g_rho).tolist())
     if data.fit_ret:
-        # The mean return's share (through s_k) and the scatter's, (n-1) log v and m2 / v.
-        g_vret = g_s / np.maximum(n, 1.0) + np.where(
-            seen_ret, 0.5 * (data.m2 / ret_var**2 - (n - 1.0) / ret_var), 0.0
-        )
+        scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
+        g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
         d_s2r = float((g_vret * dv).sum())
         if data.tie:
             d_s2r += float((g_vope * st.w[None, :]).sum())
@@ -612,7 +589,7 @@ def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 
     """The OPE-only posterior of `data` at `theta` (see :class:`Anchor`)."""
     nz = noise(theta, data, fixed)
     kmat, _ = data.covariance.matrix(nz.p["kernel"], False)
-    kmat = kmat + nz.p["bias"]
+    kmat = _with_bias_and_nugget(kmat, nz.p)
     prec_ope = data.mask / nz.ope_var
     total = prec_ope.sum(0)
     seen = total > 0
@@ -634,31 +611,5 @@ def posterior(
     base = anchor(theta, data, fixed, jitter) if base is None else base
     nz = noise(theta, data, fixed)
     idx = np.flatnonzero(data.count > 0)
-    s_k = return_mean_variances(data.count, nz.ret_var, nz.p["nugget"])
-    f_mean, f_var, f_cov = condition(base, idx, data.rbar[idx], s_k[idx], jitter)
-    return value_posterior(f_mean, f_var, f_cov, data.count, data.rbar, s_k, nz.p["nugget"])
-
-
-def value_posterior(f_mean, f_var, f_cov, count, rbar, s_k, nugget: float):
-    """The posterior of the values `mu = f + u` from that of `f` (the module's docstring).
-
-    With `w_k = tau^2 / s_k` (0 without returns): mean `(1 - w) f_mean + w rbar`,
-    covariance `D Σ_f D + diag(tau^2 (1 - w))`, `D = diag(1 - w)`.
-    """
-    if not nugget:
-        return f_mean, f_var, f_cov
-    seen = count > 0
-    # 1 - w = (v / n) / s, without the cancellation of 1 - tau^2 / s when v / n << tau^2.
-    keep = np.where(seen, (s_k - nugget) / np.where(seen, s_k, 1.0), 1.0)
-    keep = np.where(seen, np.clip(keep, 0.0, 1.0), 1.0)
-    w = 1.0 - keep
-    mean = keep * f_mean + w * np.where(seen, rbar, 0.0)
-    own = nugget * keep
-    var = keep**2 * f_var + own
-
-    def covariance() -> np.ndarray:
-        cov = keep[:, None] * f_cov() * keep[None, :]
-        cov[np.diag_indices(cov.shape[0])] += own
-        return cov
-
-    return mean, var, covariance
+    n = data.count[idx]
+    return condition(base, idx, data.rbar[idx], nz.ret_var[idx] / n, jitter)

@@ -51,10 +51,8 @@ from ._gp_objective import (
     KernelCovariance,
     ObjectiveData,
     anchor,
-    condition,
     evaluate,
     noise,
-    return_mean_variances,
     unpack,
 )
 from ._gp_objective import posterior as _posterior
@@ -96,13 +94,14 @@ class GPPriors:
             fitted to about 0.3, gave 3.21 / 3.10 regret at 1 / 5 rollouts
             against 2.78 / 2.83 (seeds 805-904, K=50).
         return_noise: (mode, alpha) of the return noise variance `sigma_r^2`.
-        nugget: (mode, alpha) of the nugget `tau^2`: the variance of each policy's own
-            part of its value, which neither the OPE estimates nor similar policies'
-            returns see, only its own returns (`mu_k = f_k + u_k`, the OPE estimates
-            observe `f_k`; see :mod:`torchrl_aops.selection.models._gp_objective`). None:
-            no nugget (the model of 0.2). Without it the intervals of the policies not yet
-            rolled out are too narrow: on the released cartpole_swingup policies their 90%
-            intervals covered 0.68 of the true values (docs/benchmarks.md, "Calibration").
+        nugget: (mode, alpha) of a nugget `tau^2`: the variance of each policy's own part
+            of its value, which its own OPE estimates and returns see and similar
+            policies' do not (the prior covariance is `kernel + bias + tau^2 I`). None
+            (default): no nugget. With one the GP borrows less between similar policies
+            and its intervals widen: on the released cartpole_swingup policies mode 0.3
+            lifts the 90% coverage of the policies not yet rolled out from 0.68 to 0.87,
+            but raises the regret at 25 rollouts from 0.63 to 1.58 (docs/design.md,
+            "Calibration: what was tried").
     """
 
     outputscale: tuple[float, float] = (0.5, 2.0)
@@ -110,7 +109,7 @@ class GPPriors:
     lengthscale: tuple[float, float] = (1.0, 2.0)
     ope_noise: tuple[float, float] = (1.0, 5.0)
     return_noise: tuple[float, float] = (0.1, 0.5)
-    nugget: tuple[float, float] | None = (0.3, 2.0)
+    nugget: tuple[float, float] | None = None
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
@@ -532,8 +531,7 @@ class PolicyGP(gpytorch.Module):
 
     # ------------------------------------------------------------------ the model
     def covariance(self) -> torch.Tensor:
-        """Prior covariance `(K, K)` of the values in standardised units: the kernel and the
-        bias (that of `f`, what the OPE estimates see) plus the nugget `tau^2 I`."""
+        """Prior covariance `(K, K)` in standardised units (the kernel, bias and nugget)."""
         x = torch.arange(self.num_policies, dtype=torch.float64).unsqueeze(-1)
         with torch.no_grad(), gpytorch.settings.lazily_evaluate_kernels(False):
             cov = self.covar_module(x, x).to_dense()
@@ -628,38 +626,10 @@ class PolicyGP(gpytorch.Module):
         _, scale = self.units(obs)
         ope_var, ret_var = self.noise_variances(obs)
         ope_prec = torch.where(torch.isnan(obs.ope), 0.0, 1.0 / ope_var)
-        nugget = float(self.nugget.detach())
-        if not nugget:
-            post = self.posterior(obs) if posterior is None else posterior
-            cov = post.covariance / scale**2
-            ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)
-            return observation_influence(cov, ope_prec, ret_prec)
-        # With a nugget, mean(mu_k) = (1 - w_k) mean(f_k) + w_k rbar_k: the weights in f's
-        # mean (its covariance, the mean returns' precision 1 / s_k), scaled by 1 - w_k,
-        # and w_k more on k's own returns.
-        s_k = torch.from_numpy(
-            return_mean_variances(obs.count.numpy(), ret_var.numpy(), nugget)
-        )
-        ret_prec = torch.where(obs.count > 0, 1.0 / s_k, 0.0)
-        inf = observation_influence(self._f_covariance(obs), ope_prec, ret_prec)
-        w = nugget * ret_prec
-        keep = 1.0 - w
-        return ObservationInfluence(
-            own_returns=keep * inf.own_returns + w,
-            other_returns=keep * inf.other_returns,
-            ope=keep[None, :] * inf.ope,
-        )
-
-    def _f_covariance(self, obs: PolicyObservations) -> torch.Tensor:
-        """`(K, K)` posterior covariance of `f` (what the OPE estimates see), standardised."""
-        data = self._objective_data(obs)
-        theta, fixed = self._theta(data)
-        base = anchor(theta, data, fixed, self.jitter)
-        nz = noise(theta, data, fixed)
-        idx = np.flatnonzero(data.count > 0)
-        s_k = return_mean_variances(data.count, nz.ret_var, nz.p["nugget"])
-        _, _, cov = condition(base, idx, data.rbar[idx], s_k[idx], self.jitter)
-        return torch.from_numpy(cov())
+        post = self.posterior(obs) if posterior is None else posterior
+        cov = post.covariance / scale**2
+        ret_prec = torch.where(obs.count > 0, obs.count / ret_var, 0.0)
+        return observation_influence(cov, ope_prec, ret_prec)
 
     # ------------------------------------------------------------------ fitting
     def _covariance_term(self, idx: np.ndarray | None = None):
