@@ -155,6 +155,7 @@ def replay(
     options: dict,
     anytime_steps: int = 0,
     tolerance: float | None = None,
+    tolerance_share: float | None = None,
 ) -> Claims:
     """One run of the selector on `task`; the claims after each return and the stops.
 
@@ -180,6 +181,8 @@ def replay(
         mean, std = post.mean.numpy(), post.std.numpy()
         pick = int(np.argmax(mean))
         regret = best - float(truth[pick])
+        if tolerance_share is not None:  # another share of the spread than the default's
+            tolerance = tolerance_share * float(mean.max() - mean.min())
         tol = sel.tolerance() if tolerance is None else tolerance
         if step <= anytime_steps and "anytime" not in claims.stops and step % ANYTIME_EVERY == 0:
             reason = sel.stop_reason(
@@ -346,6 +349,12 @@ def main(argv=None) -> dict:
     p.add_argument(
         "--tolerance", type=float, default=None, help="the stop's tolerance (default: the rule)"
     )
+    p.add_argument(
+        "--tolerance-share",
+        type=float,
+        default=None,
+        help="the stop's tolerance as this share of the spread of the posterior means",
+    )
     p.add_argument("--option", action="append", default=[], help="a SelectorConfig field=value")
     p.add_argument("--fast", action="store_true", help="suite: the tiny zoos (a smoke test)")
     p.add_argument("--fqe-steps", type=int, default=None, help="suite: FQE's num_steps")
@@ -370,7 +379,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         runs = [
             replay(t, args.steps, args.seed_offset + i, stop=args.stop,
-                   options=options, anytime_steps=args.anytime_steps, tolerance=args.tolerance)
+                   options=options, anytime_steps=args.anytime_steps, tolerance=args.tolerance,
+                   tolerance_share=args.tolerance_share)
             for i, t in enumerate(tasks)
         ]  # fmt: skip
         s = summarise(runs, args.steps, args.stop)
@@ -381,6 +391,7 @@ def main(argv=None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"calibration_{args.source.replace(':', '_').replace(',', '+')}_s{args.seed_offset}"
     stem += "" if args.tolerance is None else f"_tol{args.tolerance:g}"
+    stem += "" if args.tolerance_share is None else f"_share{args.tolerance_share:g}"
     (args.out / f"{stem}_n{args.experiments}.json").write_text(
         json.dumps(
             {"args": {k: str(v) for k, v in vars(args).items()}, "results": results},
