@@ -117,6 +117,13 @@ def test_observe_is_idempotent_and_refusals_change_nothing(out):
         operator.observe(out, slot.candidate, -1.0, seed=slot.seed)
     st = operator.status(out)
     assert st.num_rollouts == 1 and st.pending == () and st.rollouts[slot.candidate] == 1
+    # What the stop reads: within the default tolerance, or one asked for (0: the best).
+    assert st.probability_good >= st.probability_best and st.tolerance >= 0
+    exact = operator.status(out, tolerance=0.0)
+    assert exact.tolerance == 0.0 and exact.probability_good == exact.probability_best
+    assert operator.status(out, tolerance=1e9).probability_good == 1.0
+    with pytest.raises(ValueError, match="`tolerance` to be a finite number >= 0"):
+        operator.status(out, tolerance=-1.0)
     # an episode nobody reserved needs --unplanned; the checkpoint path names the candidate too
     other = next(c for c in st.rollouts if c != slot.candidate)
     with pytest.raises(ValueError, match="reserved for candidate"):
