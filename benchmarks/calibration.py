@@ -60,6 +60,7 @@ from paper_experiments import DEFAULT_DATA, experiments, load  # noqa: E402
 BINS = (0.0, 0.05, 0.2, 0.5, 0.8, 0.95, 1.0000001)
 QUARTILES = (0.25, 0.5, 0.75)
 LEVELS = (0.5, 0.9)
+GATE = 0.95  # the gate's confidence (`--must-beat V --confidence 0.95`)
 ANYTIME_EVERY = 10  # the anytime rule is read every this many returns (it is O(returns))
 
 
@@ -87,6 +88,8 @@ class Claims:
     tolerance: list[float] = field(default_factory=list)
     above: list[np.ndarray] = field(default_factory=list)  # (Q, K) claimed P(value > V_q)
     is_above: list[np.ndarray] = field(default_factory=list)  # (Q, K) held
+    # the gate's decision (`must_beat(V_q, 0.95)`): (held, candidate had returns) per deploy
+    gate: list[tuple[bool, bool]] = field(default_factory=list)
     covered: list[np.ndarray] = field(default_factory=list)  # (L, K) inside the interval
     count: list[np.ndarray] = field(default_factory=list)  # (K,) returns of each so far
     claimed_regret: list[float] = field(default_factory=list)
@@ -202,6 +205,10 @@ def replay(
         claims.tolerance.append(tol)
         claims.above.append(np.stack([post.probability_above(float(v)).numpy() for v in quart]))
         claims.is_above.append(truth[None, :] > quart[:, None])
+        for v in quart:  # what a CI gate deploys: the mean rule among those that clear V
+            chosen = post.pick("mean", must_beat=float(v), confidence=GATE)
+            if chosen is not None:
+                claims.gate.append((bool(truth[chosen] > v), bool(used[chosen] > 0)))
         claims.covered.append(np.stack([np.abs(truth - mean) <= z[lv] * std for lv in LEVELS]))
         claims.count.append(used.copy())
         claims.claimed_regret.append(claimed_regret)
@@ -242,6 +249,15 @@ def summarise(runs: list[Claims], steps: int, stop: float) -> dict:
     above, held = cat("above"), cat("is_above")
     hi = above >= 0.95
     out["gate_095"] = (int(hi.sum()), float(held[hi].mean()) if hi.any() else float("nan"))
+    gate = np.array([g for c in runs for g in c.gate], dtype=bool).reshape(-1, 2)
+    deployed = {
+        "all": gate[:, 0],
+        "with returns": gate[gate[:, 1], 0],
+        "without": gate[~gate[:, 1], 0],
+    }
+    out["gate_decisions"] = {
+        k: (int(v.size), float(v.mean()) if v.size else float("nan")) for k, v in deployed.items()
+    }
     budgets = [b for b in (1, 5, 10, 25, 50, 100, 200) if b <= steps]
     claimed = np.array([c.claimed_regret for c in runs])
     real = np.array([c.regret for c in runs])
@@ -280,6 +296,10 @@ def print_summary(label: str, s: dict, stop: float) -> None:
             print(f"  {b:>11} {n:7d} {c:6.3f} {h:6.3f}{flag}")
     n, held = s["gate_095"]
     print(f"gate: claims P(value > V) >= 0.95: {n} cases, {held:.3f} held (bar 0.93)")
+    decisions = ", ".join(
+        f"{k} {share:.3f} ({m} cases)" for k, (m, share) in s["gate_decisions"].items()
+    )
+    print(f"  what the gate deploys (--must-beat V --confidence 0.95) is above V: {decisions}")
     cov = ", ".join(f"{float(k):.0%} intervals cover {v:.3f}" for k, v in s["coverage"].items())
     print(cov + " (bar for 90%: 0.85-0.95)")
     print("  90% coverage by the candidate's returns so far: " + ", ".join(

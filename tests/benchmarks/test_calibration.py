@@ -21,6 +21,8 @@ def test_tiny_run_checks_each_claim_against_the_truth(paper_data, tmp_path):
     above = {b: (n, held) for b, n, _, held in s["above"]}
     assert sum(n for n, _ in above.values()) == 2 * 12 * 3 * 50
     assert above["0.00-0.05"][1] < 0.3 and above["0.95-1.00"][1] > 0.7
+    decisions = s["gate_decisions"]
+    assert decisions["all"][0] == decisions["with returns"][0] + decisions["without"][0]
     for value in (*s["coverage"].values(), *s["coverage_by_returns"].values()):
         assert 0.0 <= value <= 1.0
     assert s["coverage"]["0.5"] <= s["coverage"]["0.9"]
