@@ -282,6 +282,8 @@ def summarise(runs: list[Claims], steps: int, stop: float) -> dict:
             "median_step": float(np.median([s for s, _, _ in fired])) if fired else float("nan"),
             "within_tolerance": float(np.mean(within)) if fired else float("nan"),
             "best": float(np.mean([reg <= 0 for _, reg, _ in fired])) if fired else float("nan"),
+            "mean_regret": float(np.mean([reg for _, reg, _ in fired])) if fired else float("nan"),
+            "mean_tolerance": float(np.mean([t for _, _, t in fired])) if fired else float("nan"),
         }
     return out
 
@@ -314,7 +316,8 @@ def print_summary(label: str, s: dict, stop: float) -> None:
         print(
             f"stop ({rule}, P >= {stop}): fired in {st['fired']}/{st['runs']} runs, median at "
             f"return {st['median_step']:.0f}; its pick within the tolerance "
-            f"{st['within_tolerance']:.3f}, the best {st['best']:.3f}"
+            f"{st['within_tolerance']:.3f}, the best {st['best']:.3f}; mean regret "
+            f"{st['mean_regret']:.3f} (mean tolerance {st['mean_tolerance']:.3f})"
         )
 
 

@@ -246,11 +246,11 @@ def test_stop_reason_reads_the_tolerance():
     assert post.probability_good(1, 2.0, generator=gen()) == pytest.approx(0.977, abs=0.01)
     assert post.stop_reason(0.95, tolerance=0.0, generator=gen()) is None
     assert post.stop_reason(0.95, tolerance=2.0, generator=gen()) == "confident"
-    # The default tolerance: a tenth of the spread of the means (0.8 here), P ~ Phi(1.4) ~ 0.92.
-    assert post.default_tolerance() == pytest.approx(0.8)
-    assert post.probability_good(1, generator=gen()) == pytest.approx(0.919, abs=0.02)
-    assert post.stop_reason(0.9, generator=gen()) == "confident"
-    assert post.stop_reason(0.95, generator=gen()) is None
+    # The default tolerance: a fifth of the spread of the means (1.6 here), P ~ Phi(1.8) ~ 0.96.
+    assert post.default_tolerance() == pytest.approx(1.6)
+    assert post.probability_good(1, generator=gen()) == pytest.approx(0.964, abs=0.015)
+    assert post.stop_reason(0.95, generator=gen()) == "confident"
+    assert post.stop_reason(0.98, generator=gen()) is None
     for bad in (-1.0, math.nan, math.inf, "1", True):
         with pytest.raises(ValueError, match="`tolerance` to be a finite number >= 0"):
             post.stop_reason(0.9, tolerance=bad)

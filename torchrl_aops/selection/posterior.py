@@ -14,10 +14,11 @@ __all__ = ["DEFAULT_TOLERANCE_SHARE", "DeployDecision", "DeployRule", "PolicyPos
 DeployRule = Literal["mean", "lcb"]
 
 # The stop's default tolerance: this share of the spread (max - min) of the candidates'
-# posterior means. Chosen on the released cartpole_swingup seeds 805-904 (docs/benchmarks.md,
-# "Calibration"): at 0.1 the stop at 0.95 fires within 100 returns in most runs and its
-# picks are within the tolerance; exactly-the-best (0) fires in few.
-DEFAULT_TOLERANCE_SHARE = 0.1
+# posterior means. Chosen on the released cartpole_swingup seeds 805-904 (docs/design.md,
+# "The stop's tolerance"), the stop at 0.95 within 100 returns: 0.2 fired in 100 of 100 runs,
+# 0.97 of its picks within the tolerance; 0.1 fired in 94, 0.936 within (a broken promise);
+# 0.05 in 28; exactly the best (0) in none.
+DEFAULT_TOLERANCE_SHARE = 0.2
 
 
 def check_tolerance(tolerance, name: str = "tolerance") -> float | None:
@@ -180,7 +181,7 @@ class PolicyPosterior:
 
         Examples:
             >>> PolicyPosterior(torch.tensor([0.0, 10.0, 4.0]), torch.eye(3)).default_tolerance()
-            1.0
+            2.0
         """
         return DEFAULT_TOLERANCE_SHARE * float(self.mean.max() - self.mean.min())
 

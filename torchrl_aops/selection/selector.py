@@ -647,7 +647,7 @@ class ActivePolicySelector:
 
     def tolerance(self) -> float:
         """The stop's default tolerance now, in return units: a share
-        (:data:`~torchrl_aops.selection.posterior.DEFAULT_TOLERANCE_SHARE`, 0.1) of the
+        (:data:`~torchrl_aops.selection.posterior.DEFAULT_TOLERANCE_SHARE`, 0.2) of the
         spread `max - min` of the candidates' posterior means."""
         return self._current_posterior().default_tolerance()
 

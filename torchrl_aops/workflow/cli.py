@@ -485,7 +485,7 @@ ToleranceOption = typer.Option(
     RunOptions.tolerance,
     "--tolerance",
     help="How far below the best a pick may be and still count as right, in return units "
-    "(0: only the best). Default: a tenth of the spread (max - min) of the candidates' "
+    "(0: only the best). Default: a fifth of the spread (max - min) of the candidates' "
     "posterior means.",
 )
 StopRuleOption = typer.Option(

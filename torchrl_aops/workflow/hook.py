@@ -180,7 +180,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             1. A new snapshot usually lowers that probability, and the next round spends
             again. `None`: every round spends `episodes_per_round`.
         tolerance: as `select --tolerance`: how far below the best a pick may be and
-            still count as right, in return units (`None`: a tenth of the spread of the
+            still count as right, in return units (`None`: a fifth of the spread of the
             posterior means).
         stop_rule: as `select --stop-rule`: `"bayes"` (the GP posterior) or `"anytime"`
             (confidence sequences on the returns; needs `return_bounds`).

@@ -102,7 +102,7 @@ class OperatorStatus:
             "age_s"}` (`age_s`: seconds since the slot was reserved).
         retracted: ids of the retracted observations.
         tolerance: the tolerance of `probability_good`, in return units (the one asked
-            for, else the stop's default: a tenth of the spread of the posterior means).
+            for, else the stop's default: a fifth of the spread of the posterior means).
         probability_good: the posterior probability that the recommendation is within
             `tolerance` of the best (what `select --stop-when-confident` reads).
     """

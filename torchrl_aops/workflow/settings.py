@@ -289,7 +289,7 @@ class RunOptions:
             this probability, in `(0, 1]`; with `must_beat`, also once every candidate is
             below the bar with this probability (none can qualify).
         tolerance: how far below the best a pick may be and still count as right, in
-            return units, `>= 0` (`0`: only the best). `None` (default): a tenth of the
+            return units, `>= 0` (`0`: only the best). `None` (default): a fifth of the
             spread (max - min) of the candidates' posterior means, read at each check.
         stop_rule: what `stop_when_confident` reads: `"bayes"` (default: the GP's
             posterior, `P(regret of the pick <= tolerance)`) or `"anytime"`
@@ -418,7 +418,7 @@ class RunOptions:
             "stop_rule": self.stop_rule,
             "threshold": self.stop_when_confident,
             "tolerance": tolerance,
-            "tolerance_rule": "default (0.1 x spread of the posterior means)"
+            "tolerance_rule": "default (0.2 x spread of the posterior means)"
             if self.tolerance is None
             else "given",
         }
