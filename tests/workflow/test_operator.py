@@ -253,6 +253,11 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     st = json.loads(res.stdout)
     assert st["num_rollouts"] == 5 and st["pending"] == []
     assert 0.0 <= st["probability_best"] <= 1.0 and st["expected_regret"] >= 0.0
+    assert st["probability_good"] >= st["probability_best"] and st["tolerance"] >= 0.0
+    res = CliRunner().invoke(app, ["status", str(out), "--tolerance", "0"])
+    assert res.exit_code == 0 and "P(within 0 of the best)" in res.stdout, res.output
+    res = CliRunner().invoke(app, ["status", str(out), "--tolerance", "-1"])
+    assert res.exit_code == 2 and "`tolerance` to be a finite number >= 0" in res.stderr
 
     # 4. `select --resume` finishes the budget: every return counted once
     res = CliRunner().invoke(app, _select(prepared, out, 8, "--resume"))
