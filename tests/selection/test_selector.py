@@ -522,3 +522,21 @@ def test_any_finite_scale_gives_a_finite_posterior(distance_scale, value_scale):
         ope=[float(ope[0, 0]) * value_scale],
     )
     assert bool(torch.isfinite(sel.posterior()[0]).all())
+
+
+def test_probability_good_is_the_same_whether_the_samples_were_kept(monkeypatch):
+    import torchrl_aops.selection.selector as selector_module
+
+    d, ope, returns = random_problem(6, 4, num_returns=8, sources=1)
+    values = []
+    for keep in (10**9, 1):  # kept between reads, or drawn again from the same seed
+        monkeypatch.setattr(selector_module, "_KEEP_SAMPLES", keep)
+        sel = ActivePolicySelector(d, ope[0], seed=3)
+        for k, v in returns:
+            sel.observe(k, v)
+        tol = sel.tolerance()
+        values.append(
+            (sel.probability_good(), sel.probability_good(0.0), sel.stop_reason(0.5, tolerance=tol))
+        )
+        assert sel.probability_good(0.0) == float(sel.probability_best()[sel.recommend()])
+    assert values[0] == values[1]

@@ -28,6 +28,9 @@ from .posterior import PolicyPosterior, _regret, _share_best, check_tolerance
 
 __all__ = ["ActivePolicySelector"]
 
+# The joint samples kept between reads of one posterior, at most (64 MB of float64: 4096 samples
+# of 2048 candidates); a larger draw is made again from its seed when read.
+_KEEP_SAMPLES = 4096 * 2048
 # 3: the GP's priors have a nugget; states of 1 and 2 were written by a GP without one.
 _STATE_VERSION = 3
 _STATE_KEYS = (
@@ -371,7 +374,9 @@ class ActivePolicySelector:
         self._dirty = True
         self._posterior = None
         # (posterior, num_samples, P(best), regret of the recommendation): one draw per state
-        self._sampled: tuple[PolicyPosterior, int, torch.Tensor, float, torch.Tensor] | None = None
+        self._sampled: (
+            tuple[PolicyPosterior, int, torch.Tensor, float, torch.Tensor | None] | None
+        ) = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -759,8 +764,12 @@ class ActivePolicySelector:
         return cached[2].clone(), cached[3]
 
     def _samples(self, num_samples: int) -> torch.Tensor:
-        """The `(S, K)` joint samples of the current posterior (drawn once, then kept)."""
-        return self._draw(num_samples)[4]
+        """The `(S, K)` joint samples of the current posterior (drawn once, then kept; beyond
+        `_KEEP_SAMPLES` values drawn again from the same seed, the same numbers)."""
+        kept = self._draw(num_samples)[4]
+        if kept is not None:
+            return kept
+        return self._current_posterior().sample(num_samples, self._sample_generator())
 
     def _draw(self, num_samples: int):
         num_samples = _checks.integer(num_samples, "num_samples", lo=1)
@@ -768,7 +777,8 @@ class ActivePolicySelector:
         if cached is None or cached[0] is not post or cached[1] != num_samples:
             s = post.sample(num_samples, self._sample_generator())
             k = int(post.mean.argmax())
-            cached = self._sampled = (post, num_samples, _share_best(s), _regret(s, k), s)
+            keep = s if s.numel() <= _KEEP_SAMPLES else None
+            cached = self._sampled = (post, num_samples, _share_best(s), _regret(s, k), keep)
         return cached
 
     # ------------------------------------------------------------------ growing the set
