@@ -422,10 +422,8 @@ def run_main_job(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point; see the module docstring."""
-    import warnings
+    from torchrl_aops.workflow.cli import quiet_host_logs
 
-    # dm_control imports glfw, which warns when there is no display; nothing is rendered.
-    warnings.filterwarnings("ignore", message=r".*DISPLAY environment variable is missing")
     p = argparse.ArgumentParser(
         prog="python -m torchrl_aops.integrations.main_job",
         description="A-OPS end to end on the cartpole swingup policy zoo (no user data needed).",
@@ -455,7 +453,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=None,
         help="torch threads (default: torch's, one per core; batched FQE uses them all)",
     )
+    p.add_argument(
+        "--verbose", action="store_true", help="also the libraries' INFO lines (torchrl's)"
+    )
     args = p.parse_args(argv)
+    # torchrl's INFO lines (in colour, on stdout) only with --verbose; the glfw warning of a
+    # machine without a display never (nothing is rendered).
+    quiet_host_logs(args.verbose)
     if args.budget < 1:
         p.error(f"--budget must be a positive integer, got {args.budget}")
     if args.threads is not None:

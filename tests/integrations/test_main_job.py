@@ -119,4 +119,5 @@ def test_module_runs_from_the_command_line(zoo_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "uniform rollouts (4)" in proc.stdout and "Choice:" in proc.stdout
     assert "trained run" not in proc.stdout  # the cached zoo was reused, not rebuilt
+    assert "INFO" not in proc.stdout + proc.stderr  # torchrl's lines only with --verbose
     assert (tmp_path / "out" / "selection" / "report.json").is_file()

@@ -47,6 +47,7 @@ __all__ = [
     "EXIT_OK",
     "app",
     "main",
+    "quiet_host_logs",
 ]
 
 EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES = 0, 1, 2, 3, 4
@@ -97,7 +98,7 @@ class _StderrHandler(logging.StreamHandler):
 _LIGHT_COMMANDS = frozenset({"suggest", "observe", "status"})
 
 
-def _quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:
+def quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:
     """Host libraries' logs to stderr, plain unless it is a terminal; INFO only with --verbose.
 
     torchrl replaces every handler of its logger when it is imported (and writes INFO lines,
@@ -205,7 +206,7 @@ def _root(
     4 no candidate clears --must-beat.
     """
     ctx.obj = {"debug": debug or bool(os.environ.get("TORCHRL_AOPS_DEBUG"))}
-    _quiet_host_logs(
+    quiet_host_logs(
         verbose or ctx.obj["debug"], import_torchrl=ctx.invoked_subcommand not in _LIGHT_COMMANDS
     )
 
