@@ -5,19 +5,26 @@ PY      = $(VENV)/bin/python
 # The CPU build of torch: a plain `torch` requirement can pull a multi-GB CUDA build.
 TORCH  ?= torch==2.13.0
 
-.PHONY: venv demo test bench lint docs clean
+# The lock: the exact versions of every other package (`make lock` writes it from .venv).
+LOCK   ?= constraints.txt
 
-$(VENV)/.installed: pyproject.toml
+.PHONY: venv lock demo test bench lint docs clean
+
+$(VENV)/.installed: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q "$(TORCH)"
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -c $(LOCK) -e ".[test]"
 	touch $@
 
 # The optional tool sets on top of the test install: $(VENV)/.installed-docs, -lint.
-$(VENV)/.installed-%: $(VENV)/.installed pyproject.toml
-	$(PY) -m pip install -q -e ".[test,$*]"
+$(VENV)/.installed-%: $(VENV)/.installed pyproject.toml $(LOCK)
+	$(PY) -m pip install -q -c $(LOCK) -e ".[test,$*]"
 	touch $@
+
+lock: $(VENV)/.installed-docs $(VENV)/.installed-lint  ## write constraints.txt from .venv (after a deliberate upgrade)
+	{ sed -n '1,3p' $(LOCK); $(PY) -m pip freeze | grep -v '^-e \|^torch==' | LC_ALL=C sort -f; } > $(LOCK).new
+	mv $(LOCK).new $(LOCK)
 
 venv: $(VENV)/.installed
 
