@@ -213,8 +213,10 @@ def replay(
         claims.count.append(used.copy())
         claims.claimed_regret.append(claimed_regret)
         claims.regret.append(regret)
-        bayes = sel.stop_reason(stop, tolerance=tolerance)
-        if "bayes" not in claims.stops and bayes == "confident":
+        if (
+            "bayes" not in claims.stops
+            and sel.stop_reason(stop, tolerance=tolerance) == "confident"
+        ):
             claims.stops["bayes"] = (step, regret, tol)
     return claims
 

@@ -34,11 +34,12 @@ Examples:
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable, Sequence
 
 import torch
 
-from .posterior import _confidence, _finite
+from .posterior import _confidence
 
 __all__ = ["anytime_stop_reason", "check_bounds", "confidence_sequences"]
 
@@ -47,15 +48,22 @@ _LAMBDA_MAX = 0.5  # the truncation `c` of the paper's predictable plug-in
 
 def check_bounds(bounds, name: str = "return_bounds") -> tuple[float, float]:
     """`bounds` as `(low, high)`, finite floats with `low < high`, or a ValueError naming `name`."""
-    if isinstance(bounds, (str, bytes)) or not isinstance(bounds, Sequence) or len(bounds) != 2:
+    if (
+        isinstance(bounds, (str, bytes))
+        or not isinstance(bounds, Sequence)
+        or len(bounds) != 2
+        or not all(_is_finite(v) for v in bounds)
+        or not float(bounds[0]) < float(bounds[1])
+    ):
         raise ValueError(
-            f"Expected `{name}` as (low, high), the least and most an episode can return, "
-            f"got {bounds!r}."
+            f"Expected `{name}` as two finite numbers low < high (given as (low, high): the "
+            f"least and most an episode can return), got {bounds!r}."
         )
-    low, high = (_finite(v, name) for v in bounds)
-    if not low < high:
-        raise ValueError(f"Expected `{name}` with low < high, got {bounds!r}.")
-    return low, high
+    return float(bounds[0]), float(bounds[1])
+
+
+def _is_finite(value) -> bool:
+    return isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
 
 
 def _interval(xs: list[float], log_term: float) -> tuple[float, float]:

@@ -21,6 +21,14 @@ DeployRule = Literal["mean", "lcb"]
 DEFAULT_TOLERANCE_SHARE = 0.2
 
 
+def check_threshold(threshold) -> float:
+    """A stop's probability `threshold` as a float in `(0, 1]`, or a ValueError."""
+    value = float(threshold)
+    if not 0.0 < value <= 1.0:
+        raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
+    return value
+
+
 def check_tolerance(tolerance, name: str = "tolerance") -> float | None:
     """`tolerance` as a float >= 0 (return units), or None (the default rule)."""
     if tolerance is None:
@@ -364,10 +372,7 @@ class PolicyPosterior:
             >>> near.stop_reason(0.9, tolerance=0.0), near.stop_reason(0.9, tolerance=0.5)
             (None, 'confident')
         """
-        threshold = float(threshold)
-        if not 0.0 < threshold <= 1.0:
-            raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
-        tol = check_tolerance(tolerance)
+        threshold, tol = check_threshold(threshold), check_tolerance(tolerance)
         pick = self.pick(rule, must_beat=must_beat, confidence=confidence)
         if pick is None:
             assert must_beat is not None

@@ -24,7 +24,7 @@ from .models.base import PolicyModel
 from .models.gp import GPPriors
 from .models.trust import TrustPriors
 from .observations import MAX_ABS_RETURN, PolicyObservations, check_return
-from .posterior import PolicyPosterior, _regret, _share_best, check_tolerance
+from .posterior import PolicyPosterior, _regret, _share_best, check_threshold, check_tolerance
 
 __all__ = ["ActivePolicySelector"]
 
@@ -714,9 +714,7 @@ class ActivePolicySelector:
                     "stop_rule='anytime', got None."
                 )
             bounds, tol = check_bounds(return_bounds), check_tolerance(tolerance)
-            if not 0.0 < float(threshold) <= 1.0:
-                raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
-            if threshold == 1.0:
+            if check_threshold(threshold) == 1.0:
                 return None  # certainty: no finite number of episodes gives it
             lower, upper = self.confidence_sequences(bounds, float(threshold))
             pick = post.pick(rule, must_beat=must_beat, confidence=confidence)  # type: ignore[arg-type]

@@ -358,33 +358,25 @@ class RunOptions:
             )
 
     def _check_stop_rule(self) -> None:
-        t = self.tolerance
-        if t is not None and not (_number(t) and math.isfinite(t) and t >= 0):
-            raise SettingError(
-                "tolerance",
-                f"Expected `tolerance` to be a finite number >= 0 (return units) or None, got "
-                f"{t!r}.",
-            )
+        # The selection wing's own checks, so the run refuses what the selector would.
+        from ..selection.anytime import check_bounds
+        from ..selection.posterior import check_tolerance
+
+        try:
+            check_tolerance(self.tolerance)
+        except ValueError as err:
+            raise SettingError("tolerance", str(err)) from None
         if self.stop_rule not in STOP_RULES:
             raise SettingError(
                 "stop_rule",
                 f"Expected `stop_rule` to be one of {STOP_RULES}, got {self.stop_rule!r}.",
             )
-        bounds = self.return_bounds
-        if bounds is not None:
-            if (
-                isinstance(bounds, (str, bytes))
-                or not isinstance(bounds, (list, tuple))
-                or len(bounds) != 2
-                or not all(_number(b) and math.isfinite(b) for b in bounds)
-                or not bounds[0] < bounds[1]
-            ):
-                raise SettingError(
-                    "return_bounds",
-                    "Expected `return_bounds` as two finite numbers low < high (the least and "
-                    f"most an episode can return), got {bounds!r}.",
-                )
-            object.__setattr__(self, "return_bounds", (float(bounds[0]), float(bounds[1])))
+        if self.return_bounds is not None:
+            try:
+                bounds = check_bounds(self.return_bounds)
+            except ValueError as err:
+                raise SettingError("return_bounds", str(err)) from None
+            object.__setattr__(self, "return_bounds", bounds)
         if self.stop_rule == "anytime" and self.return_bounds is None:
             raise SettingError(
                 "return_bounds",
