@@ -64,6 +64,7 @@ nav:
       - Reproducibility: reproducibility.md
       - Offline-trained zoo and OPE trust: offline_zoo.md
   - API reference:
+      - Errors: api/errors.md
       - Selection: api/selection.md
       - Offline: api/offline.md
       - Workflow: api/workflow.md

@@ -16,6 +16,8 @@ import warnings
 from collections.abc import Callable
 from typing import Any
 
+from torchrl_aops.errors import ArgumentError
+
 __all__ = ["build_env", "env_factory", "make_env", "parse_env_name"]
 
 _GYM = ("gymnasium", "gym")
@@ -42,7 +44,7 @@ def parse_env_name(name: str) -> tuple[str, tuple[str, ...]]:
         ('dm_control', ('cartpole', 'swingup'))
     """
     if not isinstance(name, str) or ":" not in name:
-        raise ValueError(
+        raise ArgumentError(
             "Expected an env name like 'gymnasium:CartPole-v1' or 'dm_control:cartpole/swingup', "
             f"got {name!r}."
         )
@@ -51,17 +53,17 @@ def parse_env_name(name: str) -> tuple[str, tuple[str, ...]]:
     rest = rest.strip()
     if lib in _GYM:
         if not rest:
-            raise ValueError(f"Expected a gymnasium env id after '{lib}:', got {name!r}.")
+            raise ArgumentError(f"Expected a gymnasium env id after '{lib}:', got {name!r}.")
         return "gymnasium", (rest,)
     if lib in _DMC:
         parts = rest.split("/")
         if len(parts) != 2 or not all(parts):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected 'dm_control:<domain>/<task>' (e.g. 'dm_control:cartpole/swingup'), "
                 f"got {name!r}."
             )
         return "dm_control", (parts[0], parts[1])
-    raise ValueError(
+    raise ArgumentError(
         f"Expected the env library to be one of {list(_GYM + _DMC)}, got {lib!r} in {name!r}."
     )
 

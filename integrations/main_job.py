@@ -40,6 +40,8 @@ from typing import Any
 
 import torch
 
+from torchrl_aops.errors import ArgumentError
+
 __all__ = [
     "MainJobResult",
     "ZooEnv",
@@ -361,7 +363,7 @@ def run_main_job(
     from .zoo import get_zoo
 
     if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
-        raise ValueError(f"Expected `budget` to be a positive int, got {budget!r}.")
+        raise ArgumentError(f"Expected `budget` to be a positive int, got {budget!r}.")
     t0 = time.perf_counter()
     say = functools.partial(_say, t0=t0)
     timings: dict[str, float] = {}

@@ -2,8 +2,9 @@
 
 Wings, bottom up: `selection` < `offline` < `workflow` < `integrations`; the
 package's top-level modules (`torchrl_aops/__init__.py`, `_compat.py`) sit
-above them all. A module may import its own wing and the wings below it,
-never one above; `selection` imports no torchrl or tensordict and no
+above them all, except the error tree (`torchrl_aops/errors.py`), the floor below
+every wing, which imports nothing of the package. A module may import its own
+wing and the wings below it, never one above; `selection` imports no torchrl or tensordict and no
 file-handling module; a private module (`_x.py`) is imported only from its own
 wing; there is no import cycle among the package's modules, nor among the
 benchmark scripts. The checker is run on a planted tree first, so a checker
@@ -21,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "torchrl_aops"
 WINGS = ("selection", "offline", "workflow", "integrations")
 TOP = len(WINGS)  # rank of the package's own top-level modules
+FLOOR = (f"{PACKAGE}.errors",)  # below every wing: each may raise the error tree
 # What the pure selection wing may not import (third-party and file handling).
 SELECTION_FORBIDDEN = ("torchrl", "tensordict", "pathlib", "shutil", "tempfile", "glob", "pickle")
 
@@ -68,6 +70,8 @@ def imports_of(name: str, path: Path, mods: dict[str, Path]) -> set[str]:
 
 
 def rank(name: str) -> int:
+    if name in FLOOR:
+        return -1
     parts = name.split(".")
     if len(parts) >= 2 and parts[1] in WINGS:
         return WINGS.index(parts[1])
@@ -156,6 +160,7 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
             f"{PACKAGE}/workflow/_cache.py": "from .pipeline import y\n",
             f"{PACKAGE}/workflow/pipeline.py": "from ._cache import x\n",
             f"{PACKAGE}/selection/gp.py": "from tensordict import TensorDict\n",
+            f"{PACKAGE}/errors.py": "from .selection import gp\n",
             "integrations/zoo.py": "from torchrl_aops.selection import selector\n",
         },
     )
@@ -167,6 +172,7 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
         "private module of another wing: torchrl_aops.offline.fqe imports "
         "torchrl_aops.workflow._cache",
         "selection wing imports tensordict: torchrl_aops.selection.gp",
+        "upward import: torchrl_aops.errors imports torchrl_aops.selection.gp",
         "import cycle: torchrl_aops.workflow._cache -> torchrl_aops.workflow.pipeline",
     ]
     for line in expected:
@@ -176,7 +182,9 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
         tmp_path / "clean",
         {
             f"{PACKAGE}/workflow/pipeline.py": "from ..selection import selector\nimport torchrl\n",
-            f"{PACKAGE}/selection/selector.py": "import torch\nfrom .models import gp\n",
+            f"{PACKAGE}/selection/selector.py": "import torch\nfrom .models import gp\n"
+            "from ..errors import ArgumentError\n",
+            f"{PACKAGE}/errors.py": "import re\n",
             f"{PACKAGE}/selection/models/__init__.py": "",
             f"{PACKAGE}/selection/models/gp.py": "import numpy\n",
             "integrations/zoo.py": "from torchrl_aops.workflow import pipeline\n",
@@ -198,7 +206,7 @@ def test_each_wing_is_a_folder(wing):
 
 def test_no_flat_modules_left_beside_the_wings():
     flat = sorted(p.name for p in (ROOT / PACKAGE).glob("*.py"))
-    assert flat == ["__init__.py", "_compat.py"]
+    assert flat == ["__init__.py", "_compat.py", "errors.py"]  # errors: the floor
 
 
 def test_benchmark_scripts_do_not_import_each_other_in_a_cycle():

@@ -8,7 +8,9 @@ The rule (simple on purpose, so a new module's author knows where its tests go):
 - `torchrl_aops/<wing>/<mod>.py` is tested by `tests/<wing>/test_<mod>.py`;
 - a module of a sub-package, `torchrl_aops/<wing>/<sub>/<mod>.py` (e.g.
   `selection/models/gp.py`), by `tests/<wing>/<sub>/test_<mod>.py`,
-  `tests/<wing>/test_<mod>.py`, or `tests/<wing>/test_<sub>.py` (one file for a small
+  `tests/<wing>/test_<mod>.py`, `tests/<wing>/<sub>/test_<sub>_<mod>.py` (where
+  `test_<mod>.py` would clash with another test module's name, as pytest imports test
+  files by their base name), or `tests/<wing>/test_<sub>.py` (one file for a small
   adapter package such as `integrations/ray/`);
 - `integrations/<mod>.py` (installed as `torchrl_aops.integrations.<mod>`) by
   `tests/integrations/test_<mod>.py`;
@@ -49,6 +51,7 @@ def expected_test_files(dotted: str, tests: Path = TESTS) -> list[Path]:
     places = [tests.joinpath(*package, name)]
     if len(package) > 1:
         places.append(tests / package[0] / name)
+        places.append(tests.joinpath(*package, f"test_{package[-1]}_{mod}.py"))
         places.append(tests.joinpath(*package[:-1], f"test_{package[-1]}.py"))
     return places
 

@@ -57,11 +57,15 @@ _LAZY: dict[str, str] = {
     "discounted_return": "workflow.rollouts",
     "Observation": "workflow.store",
     "SelectionStore": "workflow.store",
-    "StateCorruptError": "workflow.store",
-    "StateLockedError": "workflow.store",
+    "StateCorruptError": "errors",
+    "StateLockedError": "errors",
+    "AopsError": "errors",
 }
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
+    from .errors import AopsError as AopsError
+    from .errors import StateCorruptError as StateCorruptError
+    from .errors import StateLockedError as StateLockedError
     from .offline.fingerprint import PolicyFingerprint as PolicyFingerprint
     from .offline.fqe import FQE as FQE
     from .offline.fqe import FQEConfig as FQEConfig
@@ -101,12 +105,11 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .workflow.settings import RunSettings as RunSettings
     from .workflow.store import Observation as Observation
     from .workflow.store import SelectionStore as SelectionStore
-    from .workflow.store import StateCorruptError as StateCorruptError
-    from .workflow.store import StateLockedError as StateLockedError
 
 __all__ = sorted(
     [
         "ActivePolicySelector",
+        "AopsError",
         "Candidate",
         "CandidateSet",
         "CheckpointSkippedWarning",

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from torchrl_aops.errors import DataError
+
 __all__ = [
     "EmptyEpisodeError",
     "FieldMismatchError",
@@ -15,7 +17,7 @@ __all__ = [
 ]
 
 
-class McapError(ValueError):
+class McapError(DataError):
     """Bad MCAP input; the message names the file, the topic and the log time when known.
 
     Attributes:

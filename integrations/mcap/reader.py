@@ -44,6 +44,8 @@ from typing import Any, Literal, NoReturn
 import numpy as np
 import torch
 
+from torchrl_aops.errors import DataError
+
 from ._decoders import Decoders, make_getter, stamp_ns
 from .errors import (
     EmptyEpisodeError,
@@ -847,7 +849,7 @@ def read_mcap(
     from torchrl.data import LazyMemmapStorage, LazyTensorStorage, ReplayBuffer
 
     if storage not in ("auto", "memory", "memmap"):
-        raise ValueError(f"Expected `storage` in ('auto', 'memory', 'memmap'), got {storage!r}.")
+        raise DataError(f"Expected `storage` in ('auto', 'memory', 'memmap'), got {storage!r}.")
     td = read_transitions(source, spec, reward_fn=reward_fn, strict=strict, progress=progress)
     n = td.shape[0]
     nbytes = sum(v.numel() * v.element_size() for v in td.values(True, True))

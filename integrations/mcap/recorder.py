@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 
+from torchrl_aops.errors import ArgumentError, ClosedError
 from torchrl_aops.workflow.files import check_output_file
 
 from .spec import FieldSpec, McapSpec
@@ -155,7 +156,7 @@ class McapRecorder:
         from mcap.writer import Writer
 
         if not (isinstance(step_period, (int, float)) and step_period > 0):
-            raise ValueError(f"Expected `step_period` > 0 seconds, got {step_period!r}.")
+            raise ArgumentError(f"Expected `step_period` > 0 seconds, got {step_period!r}.")
         self.path = check_output_file(path, option="`path`", overwrite=overwrite)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.partial_path = self.path.with_name(self.path.name + ".partial")
@@ -370,7 +371,7 @@ class McapRecorder:
 
     def _check_open(self) -> None:
         if self._closed:
-            raise ValueError(f"The recorder of {str(self.path)!r} is closed.")
+            raise ClosedError(f"The recorder of {str(self.path)!r} is closed.")
 
     def __enter__(self) -> McapRecorder:
         return self

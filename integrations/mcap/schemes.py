@@ -6,6 +6,7 @@ import os
 from collections.abc import Callable
 from typing import Any
 
+from torchrl_aops.errors import DataError
 from torchrl_aops.workflow.datasets import DatasetSource
 from torchrl_aops.workflow.factories import resolve_factory
 
@@ -44,7 +45,7 @@ def dataset_scheme(
         ValueError: no spec, or no file matches `location`.
     """
     if spec is None:
-        raise ValueError(
+        raise DataError(
             f"Expected an MCAP spec for dataset 'mcap:{location}'; pass --mcap-spec FILE "
             "(a TOML file, see docs/mcap.md) or dataset_options={'spec': ...}."
         )
@@ -139,7 +140,7 @@ def register(*, replace: bool = False) -> None:
     try:
         register_dataset("mcap", torchrl_dataset, replace=replace)
     except KeyError as err:
-        raise ValueError(
+        raise DataError(
             f"Expected the TorchRL dataset prefix 'mcap' to be free, got {current!r} registered; "
             "pass replace=True to register torchrl_aops' MCAP reader in its place."
         ) from err

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from torchrl_aops.errors import ArgumentTypeError, DataError
+
 __all__ = ["FieldSpec", "McapSpec"]
 
 _DTYPES = ("float32", "float64", "int64", "int32", "bool", "uint8")
@@ -48,7 +50,7 @@ def _fields(value: Any, where: str) -> tuple[str, ...]:
         or not value
         or not all(isinstance(v, str) and v.strip() for v in value)
     ):
-        raise ValueError(
+        raise DataError(
             f"Expected `{where}.field` to be a dotted field path or a non-empty list of them, "
             f"got {value!r}."
         )
@@ -74,18 +76,18 @@ class FieldSpec:
     def from_dict(cls, data: Mapping[str, Any], where: str) -> FieldSpec:
         """Build from a TOML table such as `{"topic": "/a", "field": "x"}`."""
         if not isinstance(data, Mapping):
-            raise ValueError(f"Expected `{where}` to be a table, got {type(data).__name__}.")
+            raise DataError(f"Expected `{where}` to be a table, got {type(data).__name__}.")
         unknown = sorted(set(data) - {"topic", "field", "dtype"})
         if unknown:
-            raise ValueError(
+            raise DataError(
                 f"Unknown key(s) {unknown} in `{where}`; expected 'topic', 'field', 'dtype'."
             )
         topic = data.get("topic")
         if not isinstance(topic, str) or not topic:
-            raise ValueError(f"Expected `{where}.topic` to be a topic name, got {topic!r}.")
+            raise DataError(f"Expected `{where}.topic` to be a topic name, got {topic!r}.")
         dtype = data.get("dtype", "float32")
         if dtype not in _DTYPES:
-            raise ValueError(f"Expected `{where}.dtype` in {_DTYPES}, got {dtype!r}.")
+            raise DataError(f"Expected `{where}.dtype` in {_DTYPES}, got {dtype!r}.")
         return cls(topic, _fields(data.get("field", "data"), where), dtype)
 
     def to_dict(self) -> dict[str, Any]:
@@ -137,13 +139,13 @@ class McapSpec:
         if self.max_age is not None:
             age = self.max_age
             if isinstance(age, bool) or not isinstance(age, (int, float)) or not age > 0:
-                raise ValueError(
+                raise DataError(
                     f"Expected `max_age` to be a positive number of seconds, got {age!r}."
                 )
             if not math.isfinite(float(age)):
                 object.__setattr__(self, "max_age", None)
         if not isinstance(self.timestamp, str) or not self.timestamp:
-            raise ValueError(
+            raise DataError(
                 "Expected `timestamp` to be 'log_time', 'publish_time', 'header' or a field path, "
                 f"got {self.timestamp!r}."
             )
@@ -173,7 +175,7 @@ class McapSpec:
             ValueError: a missing table, an unknown key or a bad value, named.
         """
         if not isinstance(data, Mapping):
-            raise ValueError(f"Expected the spec to be a table, got {type(data).__name__}.")
+            raise DataError(f"Expected the spec to be a table, got {type(data).__name__}.")
         known = {
             "observation",
             "action",
@@ -185,22 +187,20 @@ class McapSpec:
         }
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(
-                f"Unknown key(s) {unknown} in the MCAP spec; expected {sorted(known)}."
-            )
+            raise DataError(f"Unknown key(s) {unknown} in the MCAP spec; expected {sorted(known)}.")
         for name in ("observation", "action"):
             if name not in data:
-                raise ValueError(f"Expected an `[{name}]` table in the MCAP spec; it is missing.")
+                raise DataError(f"Expected an `[{name}]` table in the MCAP spec; it is missing.")
         episodes = data.get("episodes")
         event_field, terminated_field, ep_topic = "event", "terminated", None
         if episodes is not None:
             if not isinstance(episodes, Mapping) or not isinstance(episodes.get("topic"), str):
-                raise ValueError(
+                raise DataError(
                     f"Expected `[episodes]` to be a table with a `topic`, got {episodes!r}."
                 )
             bad = sorted(set(episodes) - {"topic", "event_field", "terminated_field"})
             if bad:
-                raise ValueError(
+                raise DataError(
                     f"Unknown key(s) {bad} in `episodes`; expected 'topic', 'event_field', "
                     "'terminated_field'."
                 )
@@ -209,7 +209,7 @@ class McapSpec:
             terminated_field = str(episodes.get("terminated_field", "terminated"))
         clock = data.get("clock")
         if clock is not None and not isinstance(clock, str):
-            raise ValueError(f"Expected `clock` to be a topic name, got {clock!r}.")
+            raise DataError(f"Expected `clock` to be a topic name, got {clock!r}.")
         if clock in ("action", "observation"):
             clock = data[clock]["topic"] if isinstance(data[clock], Mapping) else None
         return cls(
@@ -235,18 +235,18 @@ class McapSpec:
         """
         file = Path(path).expanduser()
         if not file.is_file():
-            raise ValueError(
+            raise DataError(
                 f"Expected the MCAP spec (--mcap-spec) {str(file)!r} to be a TOML file; no such "
                 "file. Check the path (see docs/mcap.md for the format)."
             )
         try:
             data = tomllib.loads(file.read_text(encoding="utf-8"))
         except tomllib.TOMLDecodeError as err:
-            raise ValueError(f"MCAP spec {str(file)!r} is not valid TOML: {err}.") from err
+            raise DataError(f"MCAP spec {str(file)!r} is not valid TOML: {err}.") from err
         try:
             return cls.from_dict(data)
         except ValueError as err:
-            raise ValueError(f"MCAP spec {str(file)!r}: {err}") from None
+            raise DataError(f"MCAP spec {str(file)!r}: {err}") from None
 
     def to_dict(self) -> dict[str, Any]:
         """The TOML structure of this spec (what :meth:`from_dict` reads)."""
@@ -300,6 +300,6 @@ def _as_spec(spec: McapSpec | Mapping[str, Any] | str | os.PathLike | Sequence) 
         return McapSpec.from_dict(spec)
     if isinstance(spec, (str, os.PathLike)):
         return McapSpec.from_toml(spec)
-    raise TypeError(
+    raise ArgumentTypeError(
         f"Expected `spec` to be an McapSpec, a dict or a TOML file path, got {type(spec).__name__}."
     )

@@ -14,10 +14,12 @@ import threading
 import time
 from typing import Any
 
+from torchrl_aops.errors import ConnectError
+
 DEFAULT_CONNECT_TIMEOUT = 30.0  # seconds; a healthy head answers in well under one
 
 
-class RayConnectError(ConnectionError):
+class RayConnectError(ConnectError):
     """Ray could not be reached at the address given (`--address`) in time."""
 
 

@@ -25,6 +25,7 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_aops.errors import ArgumentError
 from torchrl_aops.offline.fqe import FQE, FQEResult
 
 __all__ = ["fit_fqe_sharded", "shard_slices"]
@@ -42,18 +43,18 @@ def shard_slices(
         [slice(0, 2, None), slice(2, 4, None), slice(4, 5, None)]
     """
     if (shards is None) == (shard_size is None):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected exactly one of `shards` and `shard_size`, got shards={shards!r}, "
             f"shard_size={shard_size!r}."
         )
     if shards is not None:
         if isinstance(shards, bool) or not isinstance(shards, int) or shards < 1:
-            raise ValueError(f"Expected `shards` to be a positive int, got {shards!r}.")
+            raise ArgumentError(f"Expected `shards` to be a positive int, got {shards!r}.")
         n = min(shards, k)
         bounds = [round(i * k / n) for i in range(n + 1)]
         return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
     if isinstance(shard_size, bool) or not isinstance(shard_size, int) or shard_size < 1:
-        raise ValueError(f"Expected `shard_size` to be a positive int, got {shard_size!r}.")
+        raise ArgumentError(f"Expected `shard_size` to be a positive int, got {shard_size!r}.")
     return [slice(a, min(a + shard_size, k)) for a in range(0, k, shard_size)]
 
 
@@ -151,10 +152,10 @@ def fit_fqe_sharded(
 
     k = len(fqe.policies)
     if k == 0:
-        raise ValueError("Expected at least one policy in `fqe.policies`, got an empty list.")
+        raise ArgumentError("Expected at least one policy in `fqe.policies`, got an empty list.")
     slices = shard_slices(k, shards=shards, shard_size=shard_size)
     if backend not in ("ray", "local"):
-        raise ValueError(f"Expected `backend` to be 'ray' or 'local', got {backend!r}.")
+        raise ArgumentError(f"Expected `backend` to be 'ray' or 'local', got {backend!r}.")
     td = data[:] if isinstance(data, ReplayBuffer) else data
     parts = [_shard(fqe, sl) for sl in slices]
     if backend == "local":

@@ -34,6 +34,8 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:  # pragma: no cover
     from torchrl_aops.workflow.rollouts import EpisodeResult, RolloutRunner
 
+from torchrl_aops.errors import ArgumentError, EnvironmentFailedError
+
 from ._connect import DEFAULT_CONNECT_TIMEOUT, connect
 
 __all__ = ["RayRolloutBackend"]
@@ -167,18 +169,20 @@ class RayRolloutBackend:
         delays: dict[int, float] | None = None,
     ) -> None:
         if episode_timeout is not None and not float(episode_timeout) > 0:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `episode_timeout` to be positive seconds or None, got "
                 f"{episode_timeout!r}."
             )
         if isinstance(connect_timeout, bool) or not (
             isinstance(connect_timeout, (int, float)) and 0 < connect_timeout < float("inf")
         ):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `connect_timeout` to be positive seconds, got {connect_timeout!r}."
             )
         if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
-            raise ValueError(f"Expected `max_attempts` to be a positive int, got {max_attempts!r}.")
+            raise ArgumentError(
+                f"Expected `max_attempts` to be a positive int, got {max_attempts!r}."
+            )
         ray = _ray()
         self._owns_ray = False
         if not ray.is_initialized():
@@ -291,7 +295,7 @@ class RayRolloutBackend:
             self._drop_actor(actor)
             self.restarts += 1
             if task.attempts >= self.max_attempts:
-                raise RuntimeError(
+                raise EnvironmentFailedError(
                     f"Episode with seed {task.seed} failed {task.attempts} times on Ray workers "
                     f"(last: {why}); check the environment and the cluster."
                 )

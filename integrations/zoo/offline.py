@@ -63,6 +63,8 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 
+from torchrl_aops.errors import ArgumentError
+
 from ._offline_training import train_bc, train_cql, train_iql, train_td3bc
 from ._training import Perturbation, collect_dataset_dmc, summarise, true_values_dmc
 from .snapshots import (
@@ -166,7 +168,7 @@ _CONFIGS: dict[tuple[str, bool], OfflineZooConfig] = {
 
 def _config(variant: str, fast: bool) -> OfflineZooConfig:
     if variant not in _NAMES:
-        raise ValueError(f"Expected `variant` in {tuple(_NAMES)}, got {variant!r}.")
+        raise ArgumentError(f"Expected `variant` in {tuple(_NAMES)}, got {variant!r}.")
     return _CONFIGS[(variant, bool(fast))]
 
 

@@ -49,6 +49,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from torchrl_aops.errors import ArgumentError, MissingFileError
+
 from ._training import (
     TrainConfig,
     collect_dataset,
@@ -159,13 +161,13 @@ _BUILD_CONFIGS: dict[tuple[str, bool], TrainConfig] = {
 
 def _check_name(name: str) -> str:
     if name not in ALL_ZOO_NAMES:
-        raise ValueError(f"Expected `name` in {ALL_ZOO_NAMES}, got {name!r}.")
+        raise ArgumentError(f"Expected `name` in {ALL_ZOO_NAMES}, got {name!r}.")
     return name
 
 
 def _check_snapshot_zoo(name: str) -> None:
     if name in (_OFFLINE, _NOISY):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `name` in {ZOO_NAMES}, got {name!r}: the offline-trained zoo is built and "
             "loaded by torchrl_aops.integrations.zoo.get_offline_zoo()."
         )
@@ -285,7 +287,7 @@ def make_policy(config: dict[str, Any]) -> TensorDictModuleBase:
     if kind == "dqn_qvalue":
         mlp = MLP(in_features=config["obs_dim"], out_features=config["n_actions"], num_cells=hidden)
         return QValueActor(mlp, in_keys=["observation"], spec=Categorical(config["n_actions"]))
-    raise ValueError(
+    raise ArgumentError(
         f"Expected `config['type']` in ('td3_actor', 'dqn_qvalue'), got {kind!r}; "
         "pass a policy config read from a zoo's zoo.json."
     )
@@ -662,12 +664,12 @@ def read_zoo_meta(path: Path, name: str, format_version: int, builder: str) -> d
     """
     meta_file = path / "zoo.json"
     if not meta_file.is_file():
-        raise FileNotFoundError(
+        raise MissingFileError(
             f"No zoo at {str(path)!r} (missing zoo.json); build it with {builder}."
         )
     meta = json.loads(meta_file.read_text())
     if meta.get("name") != name or meta.get("format_version") != format_version:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected zoo {name!r} (format {format_version}) at {str(path)!r}, got "
             f"{meta.get('name')!r} (format {meta.get('format_version')}); "
             f"rebuild it with {builder.split('(')[0]}."

@@ -50,6 +50,8 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from torchrl_aops.errors import ArgumentError
+
 from ._offline_training import train_bc_discrete, train_dqn_offline
 from ._tasks import DmcSim, GymSim, collect_episodes, paired_returns
 from ._training import TrainConfig, summarise, train_dqn, train_td3
@@ -223,7 +225,7 @@ HELD_OUT: tuple[str, ...] = ("reacher_easy", "finger_spin", "cheetah_run", "cart
 
 def _task(name: str, fast: bool) -> SuiteTask:
     if name not in SUITE:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected a suite task in {(*SUITE, _OFFLINE_CARTPOLE)}, got {name!r}; "
             "the suite's tasks are listed in torchrl_aops.integrations.zoo.suite.SUITE."
         )

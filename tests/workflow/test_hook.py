@@ -126,7 +126,7 @@ def test_hook_validates_arguments(rb):
     [
         ({"gamma": 5.0}, "gamma", r"Expected `gamma` in \[0, 1\), got 5.0"),
         ({"gamma": "0.9"}, "gamma", r"got '0.9'"),
-        ({"seed": -1}, "seed", "Expected `seed` to be a non-negative int, got -1"),
+        ({"seed": -1}, "seed", r"Expected `seed` to be an int in \[0, 42947\], got -1"),
         ({"num_states": 0}, "num_states", "Expected `num_states` to be a positive int, got 0"),
         ({"max_steps": -3}, "max_steps", "positive int or None, got -3"),
         ({"env_factory": 3}, "env_factory", "Expected `env_factory` to be an env name"),

@@ -21,7 +21,7 @@ from torchrl_aops.workflow.settings import (
     [
         ({"gamma": 1.0}, "gamma", r"Expected `gamma` in \[0, 1\), got 1.0"),
         ({"gamma": "0.9"}, "gamma", r"Expected `gamma` in \[0, 1\), got '0.9'"),
-        ({"seed": -1}, "seed", "Expected `seed` to be a non-negative int, got -1"),
+        ({"seed": -1}, "seed", r"Expected `seed` to be an int in \[0, 42947\], got -1"),
         ({"num_states": 0}, "num_states", "Expected `num_states` to be a positive int, got 0"),
         ({"max_steps": 0}, "max_steps", "positive int or None, got 0"),
         ({"fqe": [1]}, "fqe", "Expected `fqe` settings to be a mapping, got list"),

@@ -19,6 +19,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from ..errors import ArgumentError, ArgumentTypeError
+
 __all__ = ["FQEConfig", "FQEDivergenceWarning", "FQEResult"]
 
 _ACTION_SPACES = ("auto", "continuous", "categorical", "one-hot")
@@ -194,19 +196,19 @@ class FQEConfig:
         for name, lo, hi in (("gamma", 0.0, 1.0), ("holdout_fraction", 0.0, 1.0)):
             v = _real(name, getattr(self, name))
             if not lo <= v < hi:
-                raise ValueError(f"Expected `{name}` in [{lo:g}, {hi:g}), got {v}.")
+                raise ArgumentError(f"Expected `{name}` in [{lo:g}, {hi:g}), got {v}.")
             set_(self, name, v)
         for name in ("tau", "lr"):
             v = _real(name, getattr(self, name))
             if not (0.0 < v <= 1.0 if name == "tau" else 0.0 < v < float("inf")):
                 what = "in (0, 1]" if name == "tau" else "to be a positive finite number"
-                raise ValueError(f"Expected `{name}` {what}, got {v}.")
+                raise ArgumentError(f"Expected `{name}` {what}, got {v}.")
             set_(self, name, v)
         for name in _FLOATS_AT_LEAST_0:
             v = _real(name, getattr(self, name))
             if not 0.0 <= v < float("inf") or (name == "huber_delta" and v == 0.0):
                 bound = "> 0" if name == "huber_delta" else ">= 0"
-                raise ValueError(f"Expected `{name}` to be a finite number {bound}, got {v}.")
+                raise ArgumentError(f"Expected `{name}` to be a finite number {bound}, got {v}.")
             set_(self, name, v)
         for name, lo in _INTS:
             set_(self, name, _integer(name, getattr(self, name), lo))
@@ -216,14 +218,14 @@ class FQEConfig:
         set_(self, "seed", _integer("seed", self.seed, None))
         for name, options in _CHOICES.items():
             if getattr(self, name) not in options:
-                raise ValueError(f"Expected `{name}` in {options}, got {getattr(self, name)!r}.")
+                raise ArgumentError(f"Expected `{name}` in {options}, got {getattr(self, name)!r}.")
         for name in (*_BOOLS, "progress"):
             v = getattr(self, name)
             if name == "progress" and v is None:
                 continue
             if not isinstance(v, bool | np.bool_):
                 allowed = "True, False or None" if name == "progress" else "True or False"
-                raise TypeError(f"Expected `{name}` to be {allowed}, got {v!r}.")
+                raise ArgumentTypeError(f"Expected `{name}` to be {allowed}, got {v!r}.")
             set_(self, name, bool(v))
         set_(self, "hidden_sizes", _hidden_sizes(self.hidden_sizes))
         set_(self, "stochastic", _stochastic(self.stochastic))
@@ -231,7 +233,7 @@ class FQEConfig:
             try:
                 set_(self, "device", torch.device(self.device))
             except (RuntimeError, TypeError) as err:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `device` to be None, a torch.device or a device name such as "
                     f"'cpu' or 'cuda:0', got {self.device!r} ({err})."
                 ) from None
@@ -287,9 +289,9 @@ class FQEConfig:
             key, sep, raw = str(item).partition("=")
             key = key.strip()
             if not sep or not key:
-                raise ValueError(f"Expected KEY=VALUE (e.g. num_steps=1000), got {item!r}.")
+                raise ArgumentError(f"Expected KEY=VALUE (e.g. num_steps=1000), got {item!r}.")
             if key not in names:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected an FQE setting as KEY in {item!r}, got {key!r}; the settings are: "
                     f"{', '.join(cls.field_names())}."
                 )
@@ -330,7 +332,7 @@ class FQEConfig:
 def _check_names(settings: Mapping[str, Any], where: str) -> None:
     unknown = sorted(set(settings) - set(FQEConfig.field_names()))
     if unknown:
-        raise TypeError(
+        raise ArgumentTypeError(
             f"{where} got unknown FQE setting(s) {unknown}; the settings are: "
             f"{', '.join(FQEConfig.field_names())}."
         )
@@ -338,7 +340,7 @@ def _check_names(settings: Mapping[str, Any], where: str) -> None:
 
 def _real(name: str, v: Any) -> float:
     if isinstance(v, bool) or not isinstance(v, numbers.Real):
-        raise TypeError(f"Expected `{name}` to be a number, got {v!r}.")
+        raise ArgumentTypeError(f"Expected `{name}` to be a number, got {v!r}.")
     return float(v)
 
 
@@ -346,17 +348,19 @@ def _integer(name: str, v: Any, lo: int | None, optional: bool = False) -> int:
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or (lo is not None and v < lo):
         what = "None or an integer" if optional else "an integer"
         bound = "" if lo is None else f" >= {lo}"
-        raise ValueError(f"Expected `{name}` to be {what}{bound}, got {v!r}.")
+        raise ArgumentError(f"Expected `{name}` to be {what}{bound}, got {v!r}.")
     return int(v)
 
 
 def _hidden_sizes(v: Any) -> tuple[int, ...]:
     if isinstance(v, str) or not isinstance(v, Iterable):
-        raise TypeError(f"Expected `hidden_sizes` to be a sequence of layer widths, got {v!r}.")
+        raise ArgumentTypeError(
+            f"Expected `hidden_sizes` to be a sequence of layer widths, got {v!r}."
+        )
     sizes = tuple(v)
     for h in sizes:
         if isinstance(h, bool) or not isinstance(h, numbers.Integral) or h < 1:
-            raise ValueError(f"Expected `hidden_sizes` of integers >= 1, got {v!r}.")
+            raise ArgumentError(f"Expected `hidden_sizes` of integers >= 1, got {v!r}.")
     return tuple(int(h) for h in sizes)
 
 
@@ -365,7 +369,9 @@ def _stochastic(v: Any) -> bool | tuple[bool, ...]:
         return bool(v)
     flags = tuple(v) if isinstance(v, Iterable) and not isinstance(v, str) else None
     if flags is None or not all(isinstance(f, bool | np.bool_) for f in flags):
-        raise TypeError(f"Expected `stochastic` to be a bool or one bool per policy, got {v!r}.")
+        raise ArgumentTypeError(
+            f"Expected `stochastic` to be a bool or one bool per policy, got {v!r}."
+        )
     return tuple(bool(f) for f in flags)
 
 

@@ -16,6 +16,8 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 
+from ..errors import ArgumentTypeError, DataError, TooLittleDataError
+
 ActionSpace = Literal["auto", "continuous", "categorical", "one-hot"]
 
 __all__ = [
@@ -41,7 +43,7 @@ def _keys_present(td: TensorDictBase) -> list:
 def _get(td: TensorDictBase, key: NestedKey, what: str, hint: str = "") -> torch.Tensor:
     key = unravel_key(key)
     if key not in td.keys(include_nested=True):
-        raise ValueError(
+        raise DataError(
             f"Expected the transitions to hold the {what} under key {key!r}, but it is missing; "
             f"keys present: {_keys_present(td)}.{hint} Map your keys with "
             "`fqe.set_keys(observation=..., action=..., reward=..., terminated=...)`."
@@ -61,40 +63,73 @@ class Transitions:
     terminated: torch.Tensor  # (N,) bool
 
 
+# The least data an off-policy estimate is fitted on (FQE's critics, the model's ensemble):
+# below it the call is refused; below FEW_TRANSITIONS the report warns that the estimates
+# (and their error bars) rest on little data. docs/security.md states both.
+MIN_TRANSITIONS = 32
+FEW_TRANSITIONS = 1000
+
+
+def count_transitions(data) -> int:
+    """The number of transitions in a replay buffer or a TensorDict (0 for no batch dim)."""
+    from torchrl.data import ReplayBuffer
+
+    if isinstance(data, ReplayBuffer):
+        return len(data)
+    if isinstance(data, TensorDictBase):
+        return int(data.numel()) if data.batch_dims else 0
+    raise ArgumentTypeError(
+        "Expected `data` to be a torchrl ReplayBuffer or a TensorDict of transitions, "
+        f"got {type(data).__name__}."
+    )
+
+
+def check_transitions(n: int, what: str = "an off-policy estimate") -> int:
+    """Refuse fewer than :data:`MIN_TRANSITIONS` transitions, saying how many of each."""
+    if 0 < n < MIN_TRANSITIONS:
+        raise TooLittleDataError(
+            f"Expected at least {MIN_TRANSITIONS} transitions in `data` for {what}, got {n}: "
+            "an estimate fitted on so few is noise with a confident error bar; collect more "
+            "data."
+        )
+    return n
+
+
 def as_transitions(data, keys) -> Transitions:
     """Read `data` (a TorchRL replay buffer or a TensorDict) into flat tensors."""
     from torchrl.data import ReplayBuffer
 
     if isinstance(data, ReplayBuffer):
         if len(data) == 0:
-            raise ValueError(
+            raise DataError(
                 "Expected a non-empty replay buffer, got one with 0 transitions; "
                 "`extend` it with collected data before calling `fit`."
             )
         td = data[:]
         if not isinstance(td, TensorDictBase):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected a replay buffer whose storage returns TensorDicts (e.g. "
                 f"LazyTensorStorage or LazyMemmapStorage), got items of type {type(td).__name__}."
             )
     elif isinstance(data, TensorDictBase):
         td = data
     else:
-        raise TypeError(
+        raise ArgumentTypeError(
             "Expected `data` to be a torchrl ReplayBuffer or a TensorDict of transitions, "
             f"got {type(data).__name__}."
         )
     if td.batch_dims == 0:
-        raise ValueError(
+        raise DataError(
             "Expected a TensorDict of transitions with a batch dimension, got batch_size=[]."
         )
     if td.batch_dims > 1:
         td = td.reshape(-1)
     n = td.shape[0]
     if n == 0:
-        raise ValueError(
+        raise DataError(
             "Expected at least one transition, got an empty TensorDict (batch_size=[0])."
         )
+    check_transitions(n)
     obs = _get(td, keys.observation, "observation")
     next_obs = _get(td, _next(keys.observation), "next observation")
     action = _get(td, keys.action, "action")
@@ -112,25 +147,30 @@ def as_transitions(data, keys) -> Transitions:
     terminated = td.get(term_key)
     for name, t in (("reward", reward), ("terminated", terminated)):
         if t.numel() != n:
-            raise ValueError(
+            raise DataError(
                 f"Expected one `{name}` per transition ({n}), got a tensor of shape "
                 f"{tuple(t.shape)}."
             )
     obs = obs.reshape(n, -1).float()
     next_obs = next_obs.reshape(n, -1).float()
     if obs.shape != next_obs.shape:
-        raise ValueError(
+        raise DataError(
             f"Expected observation and next observation of the same shape, got {tuple(obs.shape)} "
             f"and {tuple(next_obs.shape)}."
         )
     reward = reward.reshape(n).float()
     if not torch.isfinite(reward).all():
         bad = int((~torch.isfinite(reward)).sum())
-        raise ValueError(
-            f"Expected finite rewards, got {bad} non-finite values; drop those transitions."
+        raise DataError(
+            f"Expected finite rewards in `data`, got {bad} non-finite values; drop those "
+            "transitions."
         )
-    if not torch.isfinite(obs).all() or not torch.isfinite(next_obs).all():
-        raise ValueError("Expected finite observations, got nan or inf; drop those transitions.")
+    finite = torch.isfinite(obs).all(-1) & torch.isfinite(next_obs).all(-1)
+    if not finite.all():
+        raise DataError(
+            f"Expected finite observations in `data`, got nan or inf in {int((~finite).sum())} "
+            f"of {n} transitions; drop those transitions."
+        )
     return Transitions(td, obs, next_obs, action, reward, terminated.reshape(n).bool())
 
 
@@ -143,14 +183,14 @@ def find_initial_states(trans: Transitions, keys, initial_states) -> tuple[Tenso
                 {keys.observation: initial_states}, batch_size=initial_states.shape[:1]
             )
         if not isinstance(initial_states, TensorDictBase):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `initial_states` to be a TensorDict (or a tensor of observations), "
                 f"got {type(initial_states).__name__}."
             )
         if initial_states.batch_dims > 1:
             initial_states = initial_states.reshape(-1)
         if initial_states.batch_dims == 0 or initial_states.shape[0] == 0:
-            raise ValueError(
+            raise DataError(
                 f"Expected `initial_states` with at least one state, got batch_size="
                 f"{list(initial_states.batch_size)}."
             )
@@ -169,7 +209,7 @@ def find_initial_states(trans: Transitions, keys, initial_states) -> tuple[Tenso
             mask = to_mask(td.get(key)).reshape(td.shape[0], -1).any(-1)
             if mask.any():
                 return td[mask].exclude("next"), repr(key)
-    raise ValueError(
+    raise DataError(
         "Could not find the initial states FQE estimates the value of. Pass "
         "`fit(..., initial_states=td)`, or store episode starts in the data: an "
         f"{tried[0]!r} entry (torchrl InitTracker), a {tried[1]!r} entry equal to 0 "
@@ -220,13 +260,13 @@ def infer_action_space(
         else:
             kind = "categorical"
     if kind not in ("continuous", "categorical", "one-hot"):
-        raise ValueError(
+        raise DataError(
             "Expected `action_space` in ('auto', 'continuous', 'categorical', 'one-hot'), "
             f"got {action_space!r}."
         )
     if kind == "one-hot":
         if action.dim() < 2:
-            raise ValueError(
+            raise DataError(
                 "Expected one-hot dataset actions of shape (N, num_actions), as the policies "
                 f"write them, got shape {tuple(action.shape)}; convert the data with "
                 "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)` "
@@ -234,7 +274,7 @@ def infer_action_space(
             )
         n = n or action.shape[-1]
         if action.shape[-1] != n:
-            raise ValueError(
+            raise DataError(
                 f"Expected one-hot dataset actions with {n} entries, got shape "
                 f"{tuple(action.shape)}; integer actions of shape (N, 1) convert with "
                 "`torchrl_aops.workflow.datasets.conform_actions(data, policies=policies)`."
@@ -254,13 +294,13 @@ def action_index(action: torch.Tensor, kind: str, n: int, what: str) -> torch.Te
     else:
         idx = action.reshape(action.shape[0], -1).round().long()
     if idx.shape[1] != 1:
-        raise ValueError(
+        raise DataError(
             f"Expected one discrete action per transition in {what}, got shape "
             f"{tuple(action.shape)} (multi-discrete actions are not supported)."
         )
     idx = idx[:, 0]
     if (idx < 0).any() or (idx >= n).any():
-        raise ValueError(
+        raise DataError(
             f"Expected discrete actions in [0, {n}) in {what}, got values in "
             f"[{int(idx.min())}, {int(idx.max())}]; pass `num_actions=` to FQE."
         )
@@ -294,14 +334,14 @@ def _call(policy, td: TensorDictBase, index: int, key) -> TensorDictBase:
     try:
         out = policy(x)
     except KeyError as err:
-        raise ValueError(
+        raise DataError(
             f"Policy {index} could not run on the transitions: {err}. Keys present: "
             f"{_keys_present(td)}."
         ) from err
     if not isinstance(out, TensorDictBase):
         out = x
     if unravel_key(key) not in out.keys(include_nested=True):
-        raise ValueError(
+        raise DataError(
             f"Expected policy {index} to write the action under {key!r}, but its output "
             f"has keys {_keys_present(out)}."
         )
@@ -363,7 +403,7 @@ def policy_actions(
                 out = _call(policy, sub, index, key)
                 act = out.get(key).detach()
                 if act.shape[1:] != data_action_shape:
-                    raise ValueError(
+                    raise DataError(
                         f"Expected policy {index} to output actions of shape "
                         f"{tuple(data_action_shape)} per transition (the dataset's "
                         f"{key!r}), got {tuple(act.shape[1:])}; check the policy's action spec."
@@ -371,7 +411,7 @@ def policy_actions(
                 if kind == "continuous":
                     act = act.reshape(act.shape[0], -1).float()
                     if not torch.isfinite(act).all():
-                        raise ValueError(
+                        raise DataError(
                             f"Expected policy {index} to output finite actions, got "
                             f"{int((~torch.isfinite(act)).any(-1).sum())} states with nan/inf "
                             "actions; fix or drop this policy."
@@ -393,7 +433,7 @@ def policy_actions(
                     chunk_probs = torch.nn.functional.one_hot(idx, num_actions).float().mean(1)
                 chunk_probs = chunk_probs.detach().float().cpu()
                 if not torch.isfinite(chunk_probs).all():
-                    raise ValueError(
+                    raise DataError(
                         f"Expected policy {index} to output finite action probabilities, "
                         "got nan/inf; fix or drop this policy."
                     )

@@ -8,6 +8,7 @@ import warnings
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from ..errors import ArgumentError, ArgumentTypeError
 from ._fqe_config import (
     _BATCHES,
     _BOOT,
@@ -80,18 +81,18 @@ def _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device):
             init_index = [min(i, k_prev - 1) for i in range(k)]
         init_index = list(init_index)
         if len(init_index) != k:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `init_index` with one entry per policy ({k}), got {len(init_index)}."
             )
         if prev.batch_size[1] != b or set(prev.keys()) != set(names):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `init_from` critics with the same architecture (num_bootstrap="
                 f"{b}, {len(names) // 2} layers), got batch_size {list(prev.batch_size)} and "
                 f"parameters {sorted(prev.keys())}."
             )
         for n in names:
             if prev[n].shape[2:] != params[n].shape[2:]:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `init_from` parameter {n!r} of shape {tuple(params[n].shape[2:])}"
                     f" per critic, got {tuple(prev[n].shape[2:])}; hidden sizes or input "
                     "dimension differ."
@@ -100,7 +101,7 @@ def _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device):
             if j is None:
                 continue
             if not 0 <= j < k_prev:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `init_index` entries in [0, {k_prev}) or None, got {j} for "
                     f"policy {i}."
                 )
@@ -152,7 +153,7 @@ class BatchedFit:
         if isinstance(init_from, FQEResult):
             init_from = init_from.state_dict()
         if init_from is not None and not isinstance(init_from, TensorDictBase):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `init_from` to be an FQEResult or its state_dict(), got "
                 f"{type(init_from).__name__}."
             )
@@ -170,7 +171,7 @@ class BatchedFit:
         """Normalised transitions, and the policies' actions as `(K, ...)` tensors."""
         norm = _normalization(self.cfg, trans, data_act, self.kind, init_from)
         if norm["obs_loc"].shape[0] != trans.obs.shape[1]:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `init_from` normalisation for {trans.obs.shape[1]} observation "
                 f"features, got {norm['obs_loc'].shape[0]}."
             )

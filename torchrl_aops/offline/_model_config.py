@@ -14,6 +14,8 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDictBase
 
+from ..errors import ArgumentError, ModelMismatchError
+
 __all__ = ["ModelBasedConfig", "ModelBasedResult", "ModelRolloutWarning"]
 
 _ACTION_SPACES = ("auto", "continuous", "categorical", "one-hot")
@@ -110,7 +112,7 @@ class ModelBasedConfig:
 
     def __post_init__(self) -> None:
         if not isinstance(self.gamma, (int, float)) or not 0.0 <= self.gamma < 1.0:
-            raise ValueError(f"Expected `gamma` in [0, 1), got {self.gamma!r}.")
+            raise ArgumentError(f"Expected `gamma` in [0, 1), got {self.gamma!r}.")
         for name, lo in (
             ("num_members", 2),
             ("num_steps", 1),
@@ -128,7 +130,7 @@ class ModelBasedConfig:
         if not isinstance(hidden, (tuple, list)) or not all(
             isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in hidden
         ):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `hidden_sizes` to be a tuple of integers >= 1, got {hidden!r}."
             )
         object.__setattr__(self, "hidden_sizes", tuple(hidden))
@@ -138,19 +140,19 @@ class ModelBasedConfig:
         ):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not lo < v < hi:
-                raise ValueError(f"Expected `{name}` in ({lo}, {hi}), got {v!r}.")
+                raise ArgumentError(f"Expected `{name}` in ({lo}, {hi}), got {v!r}.")
         for name in ("weight_decay", "obs_margin"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not 0.0 <= v < math.inf:
-                raise ValueError(f"Expected `{name}` to be a finite number >= 0, got {v!r}.")
+                raise ArgumentError(f"Expected `{name}` to be a finite number >= 0, got {v!r}.")
         if not isinstance(self.holdout_fraction, (int, float)) or not (
             0.0 <= self.holdout_fraction < 1.0
         ):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `holdout_fraction` in [0, 1), got {self.holdout_fraction!r}."
             )
         if self.action_space not in _ACTION_SPACES:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `action_space` in {_ACTION_SPACES}, got {self.action_space!r}."
             )
         st = self.stochastic
@@ -160,15 +162,15 @@ class ModelBasedConfig:
         if not isinstance(st, bool) and not (
             isinstance(st, tuple) and all(isinstance(s, bool) for s in st)
         ):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `stochastic` to be a bool or a tuple of bools (one per policy), got "
                 f"{st!r}."
             )
         for name in ("sample_dynamics",):
             if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"Expected `{name}` to be a bool, got {getattr(self, name)!r}.")
+                raise ArgumentError(f"Expected `{name}` to be a bool, got {getattr(self, name)!r}.")
         if self.progress is not None and not isinstance(self.progress, bool):
-            raise ValueError(f"Expected `progress` to be None or a bool, got {self.progress!r}.")
+            raise ArgumentError(f"Expected `progress` to be None or a bool, got {self.progress!r}.")
         if self.device is not None:
             object.__setattr__(self, "device", str(torch.device(self.device)))
 
@@ -185,7 +187,7 @@ class ModelBasedConfig:
         if isinstance(self.stochastic, bool):
             return [self.stochastic] * k
         if len(self.stochastic) != k:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `stochastic` to be a bool or {k} bools (one per policy), got "
                 f"{len(self.stochastic)}: {self.stochastic!r}."
             )
@@ -210,14 +212,14 @@ class ModelBasedConfig:
 def _check_int(name: str, v: Any, lo: int, none_ok: bool = False) -> None:
     if not isinstance(v, int) or isinstance(v, bool) or v < lo:
         extra = "None or " if none_ok else ""
-        raise ValueError(f"Expected `{name}` to be {extra}an integer >= {lo}, got {v!r}.")
+        raise ArgumentError(f"Expected `{name}` to be {extra}an integer >= {lo}, got {v!r}.")
 
 
 class ModelRolloutWarning(RuntimeWarning):
     """Some policies' model rollouts were not finite; their `value` is nan (see `messages`)."""
 
 
-class EnsembleMismatchError(ValueError):
+class EnsembleMismatchError(ModelMismatchError):
     """`ModelBasedOPE.fit(ensemble=...)` got no trained ensemble of these settings and data
     shapes (a `ValueError`, so a caller may treat it as any refused input)."""
 

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDict
 
+from ..errors import ArgumentError
 from ._fqe_config import _seed
 from ._fqe_data import _call, action_index
 from ._model_config import ModelBasedConfig
@@ -59,7 +60,7 @@ def _actions(policy, k: int, obs: torch.Tensor, spec: RolloutSpec, stochastic: b
         torch.manual_seed(seed)
         act = _call(policy, td, k, spec.action_key).get(spec.action_key).detach()
     if act.shape[1:] != spec.action_shape:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected policy {k} to output actions of shape {tuple(spec.action_shape)} per "
             f"state (the dataset's {spec.action_key!r}), got {tuple(act.shape[1:])}; check the "
             "policy's action spec."

@@ -23,6 +23,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.envs import ExplorationType, set_exploration_type
 from torchrl.envs.transforms import Transform
 
+from ..errors import ArgumentError, ArgumentTypeError, NotFoundError
 from ..selection.distances import Metric, action_distances
 from .weights import policy_weights_hash
 
@@ -40,11 +41,8 @@ class FingerprintCacheInfo(NamedTuple):
     size: int
 
 
-class _MissingKeyError(KeyError):
-    """A `KeyError` whose message prints without the quotes `KeyError` adds."""
-
-    def __str__(self) -> str:
-        return str(self.args[0])
+class _MissingKeyError(NotFoundError):
+    """A key missing from the data (a `KeyError` printed without quotes)."""
 
 
 def parameter_hash(module: torch.nn.Module) -> str:
@@ -63,13 +61,13 @@ def _stored_data(data) -> TensorDictBase:
         return data.reshape(-1) if data.batch_dims != 1 else data
     storage = getattr(data, "storage", None)
     if storage is None or not hasattr(data, "sample"):
-        raise TypeError(
+        raise ArgumentTypeError(
             "Expected `data` to be a torchrl ReplayBuffer or a TensorDict, "
             f"got {type(data).__name__}."
         )
     n = len(data)
     if n == 0:
-        raise ValueError(
+        raise ArgumentError(
             "Expected a non-empty replay buffer, got one with 0 transitions; "
             "extend it with data before calling fit()."
         )
@@ -77,7 +75,7 @@ def _stored_data(data) -> TensorDictBase:
     if isinstance(out, list) and out and all(isinstance(x, TensorDictBase) for x in out):
         out = torch.stack(out)
     if not isinstance(out, TensorDictBase):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected the replay buffer to store TensorDicts, got {type(out).__name__}."
         )
     return out.reshape(-1)
@@ -161,21 +159,21 @@ class PolicyFingerprint(Transform):
         num_samples: int = 64,
     ) -> None:
         if isinstance(num_states, bool) or not isinstance(num_states, int) or num_states < 1:
-            raise ValueError(f"Expected `num_states` to be a positive int, got {num_states!r}.")
+            raise ArgumentError(f"Expected `num_states` to be a positive int, got {num_states!r}.")
         if strategy not in ("uniform", "episode_starts"):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `strategy` in ('uniform', 'episode_starts'), got {strategy!r}."
             )
         if normalize not in (False, True, "std", "range"):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `normalize` in (False, True, 'std', 'range'), got {normalize!r}."
             )
         if metric not in ("auto", "euclidean", "hamming"):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `metric` in ('auto', 'euclidean', 'hamming'), got {metric!r}."
             )
         if batch_size < 1 or num_samples < 1:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected positive `batch_size` and `num_samples`, "
                 f"got {batch_size} and {num_samples}."
             )
@@ -219,7 +217,7 @@ class PolicyFingerprint(Transform):
         td = _stored_data(data)
         n = td.shape[0]
         if n == 0:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected non-empty data, got 0 transitions; collect data before fit()."
             )
         keys = set(td.keys(True, True))
@@ -257,7 +255,7 @@ class PolicyFingerprint(Transform):
             )
         starts = mask.nonzero().flatten()
         if starts.numel() == 0:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected at least one episode start in the data, got none; use strategy='uniform'."
             )
         return starts
@@ -278,7 +276,7 @@ class PolicyFingerprint(Transform):
     # ---------------------------------------------------------------- policies
     def _check_fitted(self) -> TensorDictBase:
         if self.states is None:
-            raise ValueError(
+            raise ArgumentError(
                 "PolicyFingerprint has no states yet; call fit(replay_buffer) before "
                 "fingerprinting policies."
             )
@@ -299,7 +297,7 @@ class PolicyFingerprint(Transform):
         a = torch.cat(outs, 0)
         if a.is_floating_point() and not bool(torch.isfinite(a).all()):
             bad = int((~torch.isfinite(a)).reshape(a.shape[0], -1).any(-1).sum())
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected finite actions, got nan or inf from policy {index} "
                 f"({type(policy).__name__}) on {bad} of {a.shape[0]} states; "
                 "check that policy's weights."
@@ -308,16 +306,16 @@ class PolicyFingerprint(Transform):
 
     def _check_policies(self, policies) -> list:
         if isinstance(policies, torch.nn.Module):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected a list of policy modules, got a single "
                 f"{type(policies).__name__}; wrap it in a list."
             )
         policies = list(policies)
         if not policies:
-            raise ValueError("Expected at least one policy, got an empty list.")
+            raise ArgumentError("Expected at least one policy, got an empty list.")
         for i, p in enumerate(policies):
             if not callable(p):
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"Expected policy {i} to be a TorchRL policy module, got {type(p).__name__}."
                 )
         return policies
@@ -340,7 +338,7 @@ class PolicyFingerprint(Transform):
             rows.append(row)
         shapes = {tuple(r.shape) for r in rows}
         if len(shapes) > 1:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected every policy's actions to share one shape, got {sorted(shapes)}."
             )
         return torch.stack(rows, 0)
@@ -419,7 +417,7 @@ class PolicyFingerprint(Transform):
         feats, discrete = [], None
         for i, p in enumerate(self._check_policies(policies)):
             if not hasattr(p, "get_dist"):
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"Expected policy {i} to expose get_dist() (a ProbabilisticActor), got "
                     f"{type(p).__name__}; use distances() for deterministic policies."
                 )
@@ -441,7 +439,7 @@ class PolicyFingerprint(Transform):
                     discrete = is_disc if discrete is None else discrete
             f = torch.cat(chunks, 0)
             if not bool(torch.isfinite(f).all()):
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected finite action distributions, got nan or inf from policy {i}; "
                     "check that policy's weights."
                 )
@@ -462,7 +460,7 @@ class PolicyFingerprint(Transform):
         """`(*td.batch_size, K, *action_shape)` actions of the transform's policies on `td`."""
         policies = self.policies
         if not policies:
-            raise ValueError(
+            raise ArgumentError(
                 "PolicyFingerprint used as a transform needs policies; pass policies= or call "
                 "set_policies() first."
             )
@@ -502,7 +500,7 @@ class PolicyFingerprint(Transform):
     def transform_observation_spec(self, observation_spec):
         policies = self.policies
         if not policies:
-            raise ValueError(
+            raise ArgumentError(
                 "PolicyFingerprint in an environment needs policies; pass policies= first."
             )
         parent = self.parent

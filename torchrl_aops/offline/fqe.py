@@ -31,6 +31,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..errors import ArgumentError, ArgumentTypeError
 from ._fqe_config import (
     _SAMPLE_INIT,
     _SAMPLE_NEXT,
@@ -121,12 +122,12 @@ class FQE:
     ) -> None:
         if config is not None and not isinstance(config, FQEConfig):
             if isinstance(config, bool) or not isinstance(config, numbers.Real):
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"Expected `config` to be an FQEConfig or None, got {type(config).__name__}; "
                     "pass settings by name, e.g. FQE(policies, gamma=0.9)."
                 )
             if "gamma" in overrides:
-                raise TypeError("FQE() got multiple values for argument 'gamma'.")
+                raise ArgumentTypeError("FQE() got multiple values for argument 'gamma'.")
             warnings.warn(
                 "FQE(policies, gamma) with `gamma` by position is deprecated and will be removed "
                 "in 0.3; pass FQE(policies, gamma=...).",
@@ -166,7 +167,7 @@ class FQE:
         fields = self._AcceptedKeys.__dataclass_fields__
         for key, value in kwargs.items():
             if key not in fields:
-                raise ValueError(
+                raise ArgumentError(
                     f"{key!r} is not an accepted tensordict key; accepted keys are {list(fields)}."
                 )
             setattr(
@@ -218,7 +219,7 @@ class FQE:
         from ._fqe_train import BatchedFit
 
         if len(self.policies) == 0:
-            raise ValueError("Expected at least one policy in `policies`, got an empty list.")
+            raise ArgumentError("Expected at least one policy in `policies`, got an empty list.")
         cfg, keys = self.config, self._tensor_keys
         trans = as_transitions(data, keys)
         kind, n_act = infer_action_space(
@@ -233,7 +234,7 @@ class FQE:
         )
         init_obs = init_td.get(keys.observation).reshape(init_td.shape[0], -1).float()
         if init_obs.shape[1] != trans.obs.shape[1]:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected initial-state observations with {trans.obs.shape[1]} features, got "
                 f"shape {tuple(init_obs.shape)}."
             )
@@ -279,7 +280,7 @@ class FQE:
         if isinstance(stochastic, bool):
             return [stochastic] * k
         if len(stochastic) != k:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `stochastic` to be a bool or {k} bools (one per policy), got "
                 f"{list(stochastic)!r}."
             )

@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from ..errors import ArgumentError, ArgumentTypeError
 from ._fqe_config import _seed
 from ._fqe_data import action_index, as_transitions, find_initial_states, infer_action_space
 from ._model_config import (
@@ -135,12 +136,12 @@ class ModelBasedOPE:
         if config is None:
             config = ModelBasedConfig()
         if not isinstance(config, ModelBasedConfig):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `config` to be a ModelBasedConfig or None, got {type(config).__name__}."
             )
         fields = {f.name for f in dataclasses.fields(ModelBasedConfig)}
         if unknown := sorted(set(overrides) - fields):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Unknown setting(s) {unknown} of ModelBasedOPE; the settings are the fields of "
                 f"ModelBasedConfig: {sorted(fields)}."
             )
@@ -158,7 +159,7 @@ class ModelBasedOPE:
         fields = self._AcceptedKeys.__dataclass_fields__
         for key in kwargs:
             if key not in fields:
-                raise ValueError(
+                raise ArgumentError(
                     f"{key!r} is not an accepted tensordict key; accepted keys are {list(fields)}."
                 )
         for key, value in kwargs.items():
@@ -198,7 +199,7 @@ class ModelBasedOPE:
         cfg, keys = self.config, self._tensor_keys
         k = len(self.policies)
         if k == 0:
-            raise ValueError("Expected at least one policy in `policies`, got an empty list.")
+            raise ArgumentError("Expected at least one policy in `policies`, got an empty list.")
         flags = cfg.stochastic_flags(k)
         trans = as_transitions(data, keys)
         kind, n_act = infer_action_space(
@@ -242,12 +243,12 @@ class ModelBasedOPE:
         init_td, _ = find_initial_states(trans, keys, initial_states)
         init_obs = init_td.get(keys.observation).reshape(init_td.shape[0], -1).float()
         if init_obs.shape[1] != trans.obs.shape[1]:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected initial-state observations with {trans.obs.shape[1]} features, got "
                 f"shape {tuple(init_obs.shape)}."
             )
         if not torch.isfinite(init_obs).all():
-            raise ValueError(
+            raise ArgumentError(
                 "Expected finite initial-state observations, got nan or inf; drop those states."
             )
         s = init_obs.shape[0]

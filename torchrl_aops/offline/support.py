@@ -33,9 +33,20 @@ from __future__ import annotations
 
 import torch
 
+from ..errors import DataError, NotFoundError
+from ._fqe_data import FEW_TRANSITIONS, MIN_TRANSITIONS, check_transitions, count_transitions
 from .fingerprint import PolicyFingerprint, _stored_data
 
-__all__ = ["behaviour_actions", "episode_returns", "support_distances", "value_excess"]
+__all__ = [
+    "FEW_TRANSITIONS",
+    "MIN_TRANSITIONS",
+    "behaviour_actions",
+    "check_transitions",
+    "count_transitions",
+    "episode_returns",
+    "support_distances",
+    "value_excess",
+]
 
 
 def behaviour_actions(
@@ -54,19 +65,19 @@ def behaviour_actions(
         KeyError: no actions under ``action_key``.
     """
     if fingerprint.indices is None:
-        raise ValueError(
+        raise DataError(
             "Expected a fitted PolicyFingerprint, got one without states; call fit(data) first."
         )
     td = _stored_data(data)
     key = fingerprint.action_key if action_key is None else action_key
     if key not in td.keys(True, True):
-        raise KeyError(
+        raise NotFoundError(
             f"Expected actions under {key!r} in the data, got keys "
             f"{sorted(map(str, td.keys(True, True)))}; pass action_key=."
         )
     idx = fingerprint.indices
     if int(idx.max()) >= td.shape[0]:
-        raise ValueError(
+        raise DataError(
             f"Expected the data the fingerprint was fitted on ({int(idx.max()) + 1}+ "
             f"transitions), got {td.shape[0]}."
         )
@@ -93,7 +104,7 @@ def support_distances(
         `(K,)` float64 distances, 0 for a policy that takes the data's actions.
     """
     if actions.ndim < 2 or tuple(actions.shape[1:]) != tuple(behaviour.shape):
-        raise ValueError(
+        raise DataError(
             "Expected `actions` of shape (K, *behaviour.shape) = (K, "
             f"{', '.join(map(str, behaviour.shape))}), got {tuple(actions.shape)}."
         )
@@ -137,17 +148,17 @@ def episode_returns(
         tensor([1.5000, 2.0000], dtype=torch.float64)
     """
     if not 0.0 < gamma <= 1.0:
-        raise ValueError(f"Expected `gamma` in (0, 1], got {gamma!r}.")
+        raise DataError(f"Expected `gamma` in (0, 1], got {gamma!r}.")
     td = _stored_data(data)
     keys = td.keys(True, True)
     for key, arg in ((reward_key, "reward_key"), (init_key, "init_key")):
         if key not in keys:
-            raise KeyError(
+            raise NotFoundError(
                 f"Expected {key!r} in the data, got keys {sorted(map(str, keys))}; pass {arg}=."
             )
     reward = td.get(reward_key).double().reshape(td.shape[0], -1).sum(-1)
     if reward.numel() == 0:
-        raise ValueError("Expected at least one transition in `data`, got none.")
+        raise DataError("Expected at least one transition in `data`, got none.")
     start = td.get(init_key).reshape(td.shape[0], -1).any(-1).clone()
     start[0] = True
     episode = start.long().cumsum(0) - 1
@@ -184,7 +195,7 @@ def value_excess(values, data, *, gamma: float, **keys) -> torch.Tensor:
     v = torch.as_tensor(values, dtype=torch.float64).reshape(-1)
     if not torch.isfinite(v).all():
         bad = torch.nonzero(~torch.isfinite(v)).reshape(-1).tolist()
-        raise ValueError(
+        raise DataError(
             f"Expected `values` to be finite, got {v[bad[0]].item()} for policy {bad[0]}; "
             "drop the policy or replace its estimate."
         )

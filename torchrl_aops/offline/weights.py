@@ -13,6 +13,8 @@ from collections.abc import Mapping
 
 import torch
 
+from ..errors import ArgumentTypeError
+
 __all__ = ["policy_weights_hash", "weights_signature"]
 
 
@@ -21,7 +23,7 @@ def _state(obj: torch.nn.Module | Mapping[str, object]) -> Mapping[str, object]:
         return obj.state_dict()
     if isinstance(obj, Mapping):
         return obj
-    raise TypeError(
+    raise ArgumentTypeError(
         f"Expected an nn.Module or a state dict (mapping of names to tensors), got "
         f"{type(obj).__name__}."
     )

@@ -19,6 +19,7 @@ from typing import Any, ClassVar, Literal
 
 import torch
 
+from ..errors import ArgumentError, ArgumentTypeError
 from . import _checks
 from .posterior import PolicyPosterior
 
@@ -150,7 +151,7 @@ class Acquisition(abc.ABC):
 
 def _check_generator(generator) -> None:
     if generator is not None and not isinstance(generator, torch.Generator):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `generator` to be a torch.Generator or None, got {type(generator).__name__}."
         )
 
@@ -266,7 +267,7 @@ ACQUISITIONS: dict[str, type[Acquisition]] = {
 def check_acquisition(name) -> str:
     """`name` if it is a registered acquisition, else a ValueError listing them."""
     if not isinstance(name, str) or name not in ACQUISITIONS:
-        raise ValueError(f"Expected `acquisition` in {tuple(ACQUISITIONS)}, got {name!r}.")
+        raise ArgumentError(f"Expected `acquisition` in {tuple(ACQUISITIONS)}, got {name!r}.")
     return name
 
 

@@ -39,6 +39,7 @@ from collections.abc import Iterable, Sequence
 
 import torch
 
+from ..errors import ArgumentError
 from .posterior import _confidence
 
 __all__ = ["anytime_stop_reason", "check_bounds", "confidence_sequences"]
@@ -55,7 +56,7 @@ def check_bounds(bounds, name: str = "return_bounds") -> tuple[float, float]:
         or not all(_is_finite(v) for v in bounds)
         or not float(bounds[0]) < float(bounds[1])
     ):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` as two finite numbers low < high (given as (low, high): the "
             f"least and most an episode can return), got {bounds!r}."
         )
@@ -110,7 +111,7 @@ def confidence_sequences(
     per_arm: list[list[float]] = [[] for _ in range(num_policies)]
     for k, r in history:
         if not low <= r <= high:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected every return inside `return_bounds` {(low, high)!r}, got {r!r} for "
                 f"candidate {k}: the anytime-valid stop's guarantee needs bounds that hold."
             )

@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from gpytorch.kernels import Kernel
 
+from ..errors import ArgumentError, ArgumentTypeError
 from . import _checks
 from .acquisition import (
     UCB,
@@ -118,10 +119,10 @@ class SelectorConfig:
         (3.0, 'gp')
         >>> SelectorConfig.from_dict(config.to_dict()) == config
         True
-        >>> SelectorConfig(noise="loud")
+        >>> SelectorConfig(noise="loud")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), got 'loud'.
+        torchrl_aops.errors.ArgumentError: Expected `noise` in ('heteroscedastic', ...), got 'loud'.
     """
 
     model: ModelName = "gp"
@@ -149,7 +150,8 @@ class SelectorConfig:
 
         put("model", _checks.choice(self.model, "model", MODEL_NAMES))
         put("acquisition", check_acquisition(self.acquisition))
-        put("seed", _checks.integer(self.seed, "seed", lo=-(2**63)))
+        # Each refit's generator is seeded `seed * 1_000_003 + returns`: within 64 bits.
+        put("seed", _checks.integer(self.seed, "seed", lo=-(2**43), hi=2**43))
         put("kernel", _check_kernel_name(self.kernel))
         put("noise", _checks.choice(self.noise, "noise", NOISE_NAMES))
         put("variance_bandwidth", _check_bandwidth(self.variance_bandwidth))
@@ -194,10 +196,12 @@ class SelectorConfig:
             ValueError: an unknown field or a bad value.
         """
         if not isinstance(options, dict):
-            raise TypeError(f"Expected selector options as a dict, got {type(options).__name__}.")
+            raise ArgumentTypeError(
+                f"Expected selector options as a dict, got {type(options).__name__}."
+            )
         unknown = sorted(set(options) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
-            raise ValueError(
+            raise ArgumentError(
                 f"Unknown selector options {unknown}; expected fields of SelectorConfig."
             )
         options = dict(options)
@@ -207,7 +211,7 @@ class SelectorConfig:
         if isinstance(tp, dict):
             unknown = sorted(set(tp) - set(TrustPriors.__dataclass_fields__))
             if unknown:
-                raise ValueError(f"Unknown TrustPriors fields {unknown} in `trust_priors`.")
+                raise ArgumentError(f"Unknown TrustPriors fields {unknown} in `trust_priors`.")
             fields: dict[str, Any] = dict(tp)
             if "support_growth" in fields:
                 fields["support_growth"] = tuple(fields["support_growth"])
@@ -229,12 +233,12 @@ class SelectorConfig:
 
 def _check_kernel_name(kernel) -> str:
     if isinstance(kernel, Kernel):
-        raise TypeError(
+        raise ArgumentTypeError(
             "Expected `kernel` to be a kernel name in a SelectorConfig, got a GPyTorch kernel "
             "object; pass the object to ActivePolicySelector(kernel=...) instead."
         )
     if not isinstance(kernel, str) or (kernel not in COMPONENTS and kernel != CUSTOM_KERNEL):
-        raise ValueError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
+        raise ArgumentError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
     return kernel
 
 
@@ -244,22 +248,22 @@ def _check_bandwidth(bandwidth) -> float:
         or not isinstance(bandwidth, numbers.Real)
         or not 0 < float(bandwidth) < math.inf
     ):
-        raise ValueError(f"Expected a positive `variance_bandwidth`, got {bandwidth!r}.")
+        raise ArgumentError(f"Expected a positive `variance_bandwidth`, got {bandwidth!r}.")
     return float(bandwidth)
 
 
 def _check_independent_prior(prior) -> tuple[float, float]:
     if not isinstance(prior, (list, tuple)) or len(prior) != 2:
-        raise ValueError(f"Expected `independent_prior` as (alpha, beta), got {prior!r}.")
+        raise ArgumentError(f"Expected `independent_prior` as (alpha, beta), got {prior!r}.")
     alpha, beta = (_checks.real(v, "independent_prior", lo=0.0) for v in prior)
     if not min(alpha, beta) > 0:
-        raise ValueError(f"Expected a positive `independent_prior`, got {(alpha, beta)!r}.")
+        raise ArgumentError(f"Expected a positive `independent_prior`, got {(alpha, beta)!r}.")
     return alpha, beta
 
 
 def _check_instance(value, name: str, kind: type) -> None:
     if value is not None and not isinstance(value, kind):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `{name}` to be a {kind.__name__} or None, got {type(value).__name__}."
         )
 
@@ -292,7 +296,7 @@ def make_model(
         alpha, beta = config.independent_prior
         return IndependentModel(alpha=alpha, beta=beta)
     if (config.kernel == CUSTOM_KERNEL) != (kernel is not None):
-        raise ValueError(
+        raise ArgumentError(
             "Expected a GPyTorch `kernel` exactly when config.kernel is 'custom', got "
             f"config.kernel={config.kernel!r} and kernel={type(kernel).__name__}."
         )

@@ -14,6 +14,8 @@ from typing import Literal
 import numpy as np
 import torch
 
+from ..errors import ArgumentError, ArgumentTypeError
+
 Metric = Literal["auto", "euclidean", "hamming"]
 
 __all__ = ["action_distances", "as_distance_matrix"]
@@ -28,10 +30,10 @@ def _as_tensor(x, name: str) -> torch.Tensor:
         try:
             return torch.as_tensor(np.asarray(x))
         except (TypeError, ValueError) as err:
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `{name}` to be a tensor or array, got {type(x).__name__}."
             ) from err
-    raise TypeError(f"Expected `{name}` to be a tensor or array, got {type(x).__name__}.")
+    raise ArgumentTypeError(f"Expected `{name}` to be a tensor or array, got {type(x).__name__}.")
 
 
 def action_distances(
@@ -71,12 +73,12 @@ def action_distances(
     """
     a = _as_tensor(actions, "actions")
     if a.ndim < 2:
-        raise ValueError(
+        raise ArgumentError(
             "Expected `actions` of shape (K, S, *action_shape), "
             f"got a tensor with shape {tuple(a.shape)}."
         )
     if a.shape[0] == 0 or a.shape[1] == 0:
-        raise ValueError(
+        raise ArgumentError(
             "Expected `actions` with at least one policy and one state, got shape "
             f"{tuple(a.shape)}."
         )
@@ -84,10 +86,12 @@ def action_distances(
     if metric == "auto":
         metric = "hamming" if discrete else "euclidean"
     if metric not in ("euclidean", "hamming"):
-        raise ValueError(f"Expected `metric` in ('auto', 'euclidean', 'hamming'), got {metric!r}.")
+        raise ArgumentError(
+            f"Expected `metric` in ('auto', 'euclidean', 'hamming'), got {metric!r}."
+        )
     if a.is_floating_point() and not bool(torch.isfinite(a).all()):
         bad = (~torch.isfinite(a)).flatten(1).any(1).nonzero().flatten().tolist()
-        raise ValueError(
+        raise ArgumentError(
             f"Expected finite `actions`, got nan or inf for policies {bad}; "
             "check those policies' outputs."
         )
@@ -104,7 +108,7 @@ def action_distances(
     if scale is not None:
         sc = _as_tensor(scale, "scale").double().reshape(-1)
         if sc.numel() != x.shape[-1] or not bool((sc > 0).all()):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `scale` to hold {x.shape[-1]} positive values, got {sc.tolist()}."
             )
         x = x / sc
@@ -126,31 +130,31 @@ def as_distance_matrix(distances, *, name: str = "distances") -> torch.Tensor:
     """
     d = _as_tensor(distances, name)
     if d.ndim != 2 or d.shape[0] != d.shape[1]:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to be a square (K, K) matrix, got shape {tuple(d.shape)}."
         )
     if d.shape[0] == 0:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to hold at least one policy, got shape {tuple(d.shape)}."
         )
     d = d.to(torch.float64)
     if not bool(torch.isfinite(d).all()):
-        raise ValueError(f"Expected `{name}` to be finite, got nan or inf entries.")
+        raise ArgumentError(f"Expected `{name}` to be finite, got nan or inf entries.")
     if bool((d < 0).any()):
         i, j = (d < 0).nonzero()[0].tolist()
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to be non-negative, got {d[i, j].item():.4g} at ({i}, {j})."
         )
     tol = 1e-6 * max(1.0, float(d.abs().max()))
     asym = (d - d.T).abs()
     if bool((asym > tol).any()):
         i, j = divmod(int(asym.argmax()), d.shape[0])
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to be symmetric, got {d[i, j].item():.6g} at ({i}, {j}) "
             f"but {d[j, i].item():.6g} at ({j}, {i})."
         )
     if bool((d.diagonal().abs() > tol).any()):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to have a zero diagonal, got {d.diagonal().max().item():.4g}."
         )
     d = 0.5 * (d + d.T)

@@ -21,6 +21,8 @@ from dataclasses import dataclass
 
 import torch
 
+from ..errors import ArgumentError
+
 __all__ = ["ObservationInfluence", "observation_influence"]
 
 
@@ -84,7 +86,7 @@ class ObservationInfluence:
             sources = ["ope"] if m == 1 else [f"ope_{i}" for i in range(m)]
         sources = list(sources)
         if len(sources) != m or len(set(sources)) != m:
-            raise ValueError(f"Expected {m} distinct `sources` names, got {sources!r}.")
+            raise ArgumentError(f"Expected {m} distinct `sources` names, got {sources!r}.")
         keys = ["returns", "other_returns", *sources]
         out: list[dict[str, float] | None] = []
         for row in self.shares().tolist():
@@ -119,14 +121,14 @@ def observation_influence(
     cov = torch.as_tensor(covariance, dtype=torch.float64)
     k = cov.shape[-1]
     if cov.shape != (k, k):
-        raise ValueError(f"Expected `covariance` of shape (K, K), got {tuple(cov.shape)}.")
+        raise ArgumentError(f"Expected `covariance` of shape (K, K), got {tuple(cov.shape)}.")
     ope = torch.as_tensor(ope_precision, dtype=torch.float64).reshape(-1, k)
     ret = torch.as_tensor(return_precision, dtype=torch.float64)
     if ret.shape != (k,):
-        raise ValueError(f"Expected `return_precision` of shape ({k},), got {tuple(ret.shape)}.")
+        raise ArgumentError(f"Expected `return_precision` of shape ({k},), got {tuple(ret.shape)}.")
     for name, t in (("ope_precision", ope), ("return_precision", ret)):
         if bool((t < 0).any()) or not bool(torch.isfinite(t).all()):
-            raise ValueError(f"Expected `{name}` to be finite and non-negative.")
+            raise ArgumentError(f"Expected `{name}` to be finite and non-negative.")
     a = cov.abs()
     own = a.diagonal() * ret
     return ObservationInfluence(

@@ -15,6 +15,8 @@ from typing import Any
 
 import torch
 
+from ..errors import ArgumentError, ArgumentTypeError
+
 __all__ = ["MAX_ABS_RETURN", "PolicyObservations", "check_return"]
 
 # Returns and OPE values are squared inside the models (scatter, standardisation): beyond this
@@ -51,30 +53,30 @@ def check_return(value: Any, *, name: str = "value", of: str | None = None) -> f
         >>> check_return(1e308, of="policy 2")
         Traceback (most recent call last):
         ...
-        ValueError: Expected `value` with magnitude at most 1e+100, got 1e+308 for policy 2: \
-values this large cannot be represented once squared; rescale the reward.
+        torchrl_aops.errors.ArgumentError: Expected `value` with magnitude at most 1e+100, got \
+1e+308 for policy 2: values this large cannot be represented once squared; rescale the reward.
     """
     where = f" for {of}" if of else ""
     if isinstance(value, torch.Tensor) or (hasattr(value, "size") and hasattr(value, "item")):
         size = value.numel() if isinstance(value, torch.Tensor) else value.size
         if size != 1:
             shape = tuple(getattr(value, "shape", ()))
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected one return for `{name}`{where}, got {size} (shape {shape})."
             )
         value = value.item()
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `{name}` to be a real number{where}, got {type(value).__name__}."
         )
     out = float(value)
     if not math.isfinite(out):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to be finite, got {out}{where}; "
             "drop the episode or fix the environment's reward."
         )
     if abs(out) > MAX_ABS_RETURN:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` with magnitude at most {MAX_ABS_RETURN:g}, got {out:g}{where}: "
             "values this large cannot be represented once squared; rescale the reward."
         )

@@ -9,6 +9,8 @@ from typing import Literal
 
 import torch
 
+from ..errors import ArgumentError, ArgumentTypeError
+
 __all__ = ["DEFAULT_TOLERANCE_SHARE", "DeployDecision", "DeployRule", "PolicyPosterior"]
 
 DeployRule = Literal["mean", "lcb"]
@@ -25,7 +27,7 @@ def check_threshold(threshold) -> float:
     """A stop's probability `threshold` as a float in `(0, 1]`, or a ValueError."""
     value = float(threshold)
     if not 0.0 < value <= 1.0:
-        raise ValueError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
+        raise ArgumentError(f"Expected `threshold` in (0, 1], got {threshold!r}.")
     return value
 
 
@@ -39,7 +41,7 @@ def check_tolerance(tolerance, name: str = "tolerance") -> float | None:
         or not math.isfinite(tolerance)
         or tolerance < 0
     ):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` to be a finite number >= 0 (in return units) or None, "
             f"got {tolerance!r}."
         )
@@ -48,9 +50,9 @@ def check_tolerance(tolerance, name: str = "tolerance") -> float | None:
 
 def _confidence(confidence: float, name: str = "confidence") -> float:
     if isinstance(confidence, bool) or not isinstance(confidence, (int, float)):
-        raise TypeError(f"Expected `{name}` to be a float in (0, 1), got {confidence!r}.")
+        raise ArgumentTypeError(f"Expected `{name}` to be a float in (0, 1), got {confidence!r}.")
     if not 0.0 < float(confidence) < 1.0:
-        raise ValueError(f"Expected `{name}` in (0, 1), got {confidence!r}.")
+        raise ArgumentError(f"Expected `{name}` in (0, 1), got {confidence!r}.")
     return float(confidence)
 
 
@@ -59,7 +61,7 @@ def _rule(rule: str) -> DeployRule:
         return "mean"
     if rule == "lcb":
         return "lcb"
-    raise ValueError(f"Expected `rule` in ('mean', 'lcb'), got {rule!r}.")
+    raise ArgumentError(f"Expected `rule` in ('mean', 'lcb'), got {rule!r}.")
 
 
 @dataclass(frozen=True)
@@ -92,7 +94,7 @@ class DeployDecision:
 
 def _finite(value: float, name: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"Expected `{name}` to be a finite number, got {value!r}.")
+        raise ArgumentError(f"Expected `{name}` to be a finite number, got {value!r}.")
     return float(value)
 
 
@@ -116,7 +118,7 @@ class PolicyPosterior:
         covariance_fn: Callable[[], torch.Tensor] | None = None,
     ):
         if covariance is None and (covariance_fn is None or variance is None):
-            raise ValueError(
+            raise ArgumentError(
                 "PolicyPosterior needs `covariance`, or `variance` and `covariance_fn`."
             )
         self.mean = mean
@@ -296,7 +298,9 @@ class PolicyPosterior:
         """
         confidence, rule = _confidence(confidence), _rule(rule)
         if isinstance(num_samples, bool) or not isinstance(num_samples, int) or num_samples < 1:
-            raise ValueError(f"Expected `num_samples` to be a positive int, got {num_samples!r}.")
+            raise ArgumentError(
+                f"Expected `num_samples` to be a positive int, got {num_samples!r}."
+            )
         above = self.probability_above(value)
         qualified = above >= confidence
         candidate = None

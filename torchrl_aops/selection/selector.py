@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from gpytorch.kernels import Kernel
 
+from ..errors import ArgumentError, ArgumentTypeError
 from . import _checks
 from . import acquisition as acq
 from .anytime import anytime_stop_reason, check_bounds, confidence_sequences
@@ -68,7 +69,7 @@ def _vector(x, name: str, length: int | None) -> torch.Tensor:
         try:
             t = torch.as_tensor(np.asarray(x, dtype=np.float64))
         except (TypeError, ValueError) as err:
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `{name}` to be a tensor or array of numbers, got {type(x).__name__}."
             ) from err
     return t
@@ -78,7 +79,7 @@ def _check_magnitude(t: torch.Tensor, name: str) -> None:
     big = t.abs() > MAX_ABS_VALUE  # nan compares False
     if bool(big.any()):
         v = float(t[big].flatten()[0])
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` with magnitude at most {MAX_ABS_VALUE:g}, got {v:g}: values this "
             "large cannot be represented once squared; rescale them (e.g. the reward)."
         )
@@ -89,26 +90,28 @@ def _ope_matrix(ope, k: int, name: str) -> torch.Tensor:
     if t.ndim == 1:
         t = t.unsqueeze(0)
     if t.ndim != 2 or t.shape[1] != k:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` of shape ({k},) or (M, {k}) for {k} policies, got shape "
             f"{tuple(t.shape)}."
         )
     if bool(torch.isinf(t).any()):
-        raise ValueError(f"Expected `{name}` to be finite (nan marks a missing estimate), got inf.")
+        raise ArgumentError(
+            f"Expected `{name}` to be finite (nan marks a missing estimate), got inf."
+        )
     _check_magnitude(t, name)
     return t.clone()
 
 
 def _stderr_matrix(stderr, ope: torch.Tensor | None, name: str = "ope_stderr") -> torch.Tensor:
     if ope is None:
-        raise ValueError("Got `ope_stderr` without `ope`; pass the OPE estimates too.")
+        raise ArgumentError("Got `ope_stderr` without `ope`; pass the OPE estimates too.")
     t = _ope_matrix(stderr, ope.shape[1], name)
     if t.shape != ope.shape:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` with the shape of `ope` {tuple(ope.shape)}, got {tuple(t.shape)}."
         )
     if bool((t < 0).any()):
-        raise ValueError(f"Expected `{name}` >= 0, got negative entries.")
+        raise ArgumentError(f"Expected `{name}` >= 0, got negative entries.")
     return t
 
 
@@ -127,15 +130,15 @@ def _distance_row(distances, k: int) -> torch.Tensor:
     row = _vector(distances, "distances", k).flatten()
     if row.numel() == k + 1:
         if abs(float(row[-1])) > 1e-8:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected the last entry of `distances` (self-distance) to be 0, got "
                 f"{float(row[-1])}."
             )
         row = row[:k]
     if row.numel() != k:
-        raise ValueError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
+        raise ArgumentError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
     if not bool(torch.isfinite(row).all()) or bool((row < 0).any()):
-        raise ValueError("Expected `distances` to be finite and non-negative.")
+        raise ArgumentError("Expected `distances` to be finite and non-negative.")
     return row
 
 
@@ -144,14 +147,14 @@ def _resolve_config(
 ) -> tuple[SelectorConfig, Kernel | None]:
     """The selector's config (`config` with `overrides`) and its GPyTorch kernel, if any."""
     if config is not None and not isinstance(config, SelectorConfig):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `config` to be a SelectorConfig or None, got {type(config).__name__}; "
             "SelectorConfig.from_dict(options) reads a dict."
         )
     fields = SelectorConfig.__dataclass_fields__
     unknown = sorted(set(overrides) - set(fields))
     if unknown:
-        raise TypeError(
+        raise ArgumentTypeError(
             f"ActivePolicySelector() got unexpected keyword arguments {unknown}; expected the "
             f"data arguments {list(_DATA_ARGUMENTS)}, `config`, or fields of SelectorConfig "
             f"{sorted(fields)}."
@@ -161,19 +164,19 @@ def _resolve_config(
         overrides = {**overrides, "kernel": CUSTOM_KERNEL}
         kernel = copy.deepcopy(kernel)  # a private copy: its parameters are fitted
     elif kernel is not None and not isinstance(kernel, str):
-        raise TypeError(
+        raise ArgumentTypeError(
             "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
             f"{type(kernel).__name__}."
         )
     elif kernel == CUSTOM_KERNEL:
-        raise ValueError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
+        raise ArgumentError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
     else:
         kernel = None
     config = (
         SelectorConfig(**overrides) if config is None else dataclasses.replace(config, **overrides)
     )
     if config.kernel == CUSTOM_KERNEL and kernel is None:
-        raise ValueError(
+        raise ArgumentError(
             "Expected the GPyTorch kernel object as `kernel=` with a config whose kernel is "
             "'custom', got none; pass ActivePolicySelector(..., config=config, kernel=my_kernel)."
         )
@@ -187,21 +190,21 @@ def _check_support(config: SelectorConfig, support, k: int, has_ope: bool) -> to
     if support is not None:
         support_t = _vector(support, "ope_support", k).flatten()
         if support_t.numel() != k:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
                 f"{tuple(support_t.shape)}."
             )
         if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
             )
     if "support" in kind and support_t is None:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `ope_support` (one distance from the data per policy) with "
             f"ope_trust={kind!r}, got None."
         )
     if kind != "shared" and not has_ope:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `ope` with ope_trust={kind!r} (it scales the OPE noise), got None."
         )
     return support_t
@@ -211,16 +214,18 @@ def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
     """The config of a saved state, and its saved `ope_support` (unchecked)."""
     raw = state["config"]
     if not isinstance(raw, dict):
-        raise TypeError(f"Expected `config` to be a dict, got {type(raw).__name__}.")
+        raise ArgumentTypeError(f"Expected `config` to be a dict, got {type(raw).__name__}.")
     missing = sorted(_STATE_CONFIG_FIELDS - _STATE_CONFIG_OPTIONAL - set(raw))
     if missing:
-        raise ValueError(f"Expected selector options {missing} in `config`.")
+        raise ArgumentError(f"Expected selector options {missing} in `config`.")
     unknown = sorted(set(raw) - _STATE_CONFIG_FIELDS)
     if unknown:
-        raise ValueError(f"Unknown selector options {unknown} in `config`.")
+        raise ArgumentError(f"Unknown selector options {unknown} in `config`.")
     priors = state["priors"]
     if priors is not None and not isinstance(priors, (dict, GPPriors)):
-        raise TypeError(f"Expected `priors` as a dict or None, got {type(priors).__name__}.")
+        raise ArgumentTypeError(
+            f"Expected `priors` as a dict or None, got {type(priors).__name__}."
+        )
     if state.get("version") in (1, 2) and raw.get("model", "gp") == "gp":
         # Written by a GP without a nugget: it continues as that model did.
         if priors is None:
@@ -229,7 +234,7 @@ def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
             priors = {**priors, "nugget": None}
     trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
     if not isinstance(trust, dict):
-        raise TypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
+        raise ArgumentTypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
     tp = trust.get("priors")
     options = {
         **raw,
@@ -253,7 +258,7 @@ def _load_model_state(
     if not isinstance(model_state, dict) or not all(
         isinstance(v, torch.Tensor) for v in model_state.values()
     ):
-        raise TypeError("Expected `model` as a dict of tensors in the selector state_dict.")
+        raise ArgumentTypeError("Expected `model` as a dict of tensors in the selector state_dict.")
     if with_distances is None:
         model_state = dict(model_state)
         for name, t in model.state_dict().items():
@@ -262,7 +267,7 @@ def _load_model_state(
     try:
         model.load_state_dict(model_state)
     except (KeyError, RuntimeError, ValueError) as err:
-        raise ValueError(
+        raise ArgumentError(
             f"The `model` state does not fit a {config.model!r} model of {k} policies "
             f"with kernel {config.kernel!r}: {err}"
         ) from None
@@ -394,12 +399,12 @@ class ActivePolicySelector:
             return [str(i) for i in range(k)]
         names = list(names)
         if len(names) != k:
-            raise ValueError(f"Expected {k} `names`, one per policy, got {len(names)}.")
+            raise ArgumentError(f"Expected {k} `names`, one per policy, got {len(names)}.")
         if not all(isinstance(n, str) for n in names):
-            raise TypeError("Expected `names` to be strings.")
+            raise ArgumentTypeError("Expected `names` to be strings.")
         if len(set(names)) != k:
             dup = sorted({n for n in names if names.count(n) > 1})
-            raise ValueError(f"Expected distinct `names`, got duplicates {dup}.")
+            raise ArgumentError(f"Expected distinct `names`, got duplicates {dup}.")
         return names
 
     # ------------------------------------------------------------------ properties
@@ -444,24 +449,24 @@ class ActivePolicySelector:
             try:
                 return self._names.index(policy)
             except ValueError:
-                raise ValueError(
+                raise ArgumentError(
                     f"Unknown policy name {policy!r}; known names: {self._names[:10]}..."
                 ) from None
         if isinstance(policy, (bool, np.bool_)) or not isinstance(
             policy, (numbers.Integral, torch.Tensor)
         ):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `policy` to be an int index or a name, got {type(policy).__name__}."
             )
         if isinstance(policy, torch.Tensor):
             if policy.numel() != 1 or policy.is_floating_point():
-                raise TypeError(
+                raise ArgumentTypeError(
                     f"Expected `policy` to be an integer scalar, got tensor {policy!r}."
                 )
             policy = int(policy)
         policy = int(policy)
         if not 0 <= policy < self.num_policies:
-            raise ValueError(f"Expected `policy` in [0, {self.num_policies}), got {policy}.")
+            raise ArgumentError(f"Expected `policy` in [0, {self.num_policies}), got {policy}.")
         return policy
 
     # ------------------------------------------------------------------ core loop
@@ -484,7 +489,7 @@ class ActivePolicySelector:
         """Record several returns; all are validated before any is recorded."""
         policies, values = list(policies), list(values)
         if len(policies) != len(values):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected as many `values` as `policies`, got {len(values)} and {len(policies)}."
             )
         checked = []
@@ -548,7 +553,7 @@ class ActivePolicySelector:
         """
         influence = getattr(self._model, "observation_influence", None)
         if influence is None:
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected a model with `observation_influence(obs)`, got "
                 f"{type(self._model).__name__}; the GP and the independent model have one."
             )
@@ -599,7 +604,7 @@ class ActivePolicySelector:
             True
         """
         if isinstance(pending, (str, numbers.Integral, torch.Tensor)):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `pending` to be a sequence of policies, got {type(pending).__name__}."
             )
         running = []
@@ -611,7 +616,7 @@ class ActivePolicySelector:
         if n is None:
             return self._suggest_batch(1, running)[0]
         if isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1:
-            raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
+            raise ArgumentError(f"Expected `n` to be a positive int, got {n!r}.")
         return self._suggest_batch(int(n), running)
 
     def _suggest_batch(self, n: int, pending: Sequence[int] = ()) -> list[int]:
@@ -705,11 +710,11 @@ class ActivePolicySelector:
         `"none_qualifies"` once every upper end is below `must_beat`.
         """
         if stop_rule not in ("bayes", "anytime"):
-            raise ValueError(f"Expected `stop_rule` in ('bayes', 'anytime'), got {stop_rule!r}.")
+            raise ArgumentError(f"Expected `stop_rule` in ('bayes', 'anytime'), got {stop_rule!r}.")
         post = self._current_posterior()
         if stop_rule == "anytime":
             if return_bounds is None:
-                raise ValueError(
+                raise ArgumentError(
                     "Expected `return_bounds` (the least and most an episode can return) with "
                     "stop_rule='anytime', got None."
                 )
@@ -809,18 +814,18 @@ class ActivePolicySelector:
         col, err_col = self._new_ope_column(ope, ope_stderr)
         own_support = self._support
         if support is not None and own_support is None:
-            raise ValueError("This selector has no `ope_support`; pass `support=None`.")
+            raise ArgumentError("This selector has no `ope_support`; pass `support=None`.")
         if own_support is not None:
             if support is None or not math.isfinite(float(support)) or float(support) < 0:
-                raise ValueError(
+                raise ArgumentError(
                     "Expected `support` (a finite distance >= 0) for the new policy of a selector "
                     f"with `ope_support`, got {support!r}."
                 )
         name = str(k) if name is None else name
         if not isinstance(name, str):
-            raise TypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
+            raise ArgumentTypeError(f"Expected `name` to be a string, got {type(name).__name__}.")
         if name in self._names:
-            raise ValueError(f"Expected a new policy name, got {name!r} which is already used.")
+            raise ArgumentError(f"Expected a new policy name, got {name!r} which is already used.")
         d = torch.zeros(k + 1, k + 1, dtype=torch.float64)
         d[:k, :k] = self._distances
         d[k, :k] = row
@@ -847,24 +852,24 @@ class ActivePolicySelector:
             col = torch.full((m,), float("nan"), dtype=torch.float64)
         else:
             if m == 0:
-                raise ValueError(
+                raise ArgumentError(
                     "This selector was built without OPE; pass `ope=None` for new policies."
                 )
             col = _vector(ope, "ope", m).flatten()
             if col.numel() != m or bool(torch.isinf(col).any()):
-                raise ValueError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
+                raise ArgumentError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
             _check_magnitude(col, "ope")
         err_col = None
         if ope_stderr is not None:
             if self._obs.ope_stderr is None:
-                raise ValueError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
+                raise ArgumentError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
             err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
             if (
                 err_col.numel() != m
                 or bool((err_col < 0).any())
                 or bool(torch.isinf(err_col).any())
             ):
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `ope_stderr` with {m} finite value(s) >= 0 (nan: unknown), got "
                     f"{err_col.tolist()}."
                 )
@@ -934,24 +939,26 @@ class ActivePolicySelector:
             TypeError: a value of the wrong type.
         """
         if not isinstance(state, dict):
-            raise TypeError(f"Expected a selector state_dict (a dict), got {type(state).__name__}.")
+            raise ArgumentTypeError(
+                f"Expected a selector state_dict (a dict), got {type(state).__name__}."
+            )
         version = state.get("version")
         if version not in (1, 2, _STATE_VERSION):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected a selector state_dict of version 1, 2 or {_STATE_VERSION}, got "
                 f"{version!r}."
             )
         missing = [key for key in _STATE_KEYS if key not in state]
         if missing:
-            raise ValueError(f"Expected keys {missing} in the selector state_dict.")
+            raise ArgumentError(f"Expected keys {missing} in the selector state_dict.")
         config, saved_support = _config_of_state(state)
         if config.kernel == CUSTOM_KERNEL and self._kernel is None:
-            raise ValueError(
+            raise ArgumentError(
                 "This state was saved by a selector with a custom GPyTorch kernel; build the "
                 "selector with a kernel of the same structure (`kernel=`) to load it."
             )
         if (state["distances"] is None) == (distances is None):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `distances` exactly when the state was saved without them "
                 f"(state_dict(distances=False)); the state has "
                 f"{'none' if state['distances'] is None else 'its own'} and "
@@ -961,19 +968,23 @@ class ActivePolicySelector:
         k = distances.shape[0]
         names = self._check_names(state["names"], k)
         if not isinstance(state["ope"], torch.Tensor):
-            raise TypeError(f"Expected `ope` as a tensor, got {type(state['ope']).__name__}.")
+            raise ArgumentTypeError(
+                f"Expected `ope` as a tensor, got {type(state['ope']).__name__}."
+            )
         ope = _ope_matrix(state["ope"], k, "ope")
         stderr = state["ope_stderr"]
         stderr = None if stderr is None else _stderr_matrix(stderr, ope)
         history = self._check_history(state["history"], k)
         for key in ("fitted", "dirty"):
             if not isinstance(state[key], (bool, np.bool_)):
-                raise TypeError(f"Expected `{key}` to be a bool, got {type(state[key]).__name__}.")
+                raise ArgumentTypeError(
+                    f"Expected `{key}` to be a bool, got {type(state[key]).__name__}."
+                )
         generator = torch.Generator()
         try:
             generator.set_state(state["rng"])
         except (TypeError, RuntimeError, ValueError) as err:
-            raise ValueError(f"Expected `rng` to be a torch.Generator state: {err}") from None
+            raise ArgumentError(f"Expected `rng` to be a torch.Generator state: {err}") from None
         obs = PolicyObservations.empty(k, ope=ope, ope_stderr=stderr)
         for i, v in history:
             obs.add_return(i, v)
@@ -1003,9 +1014,9 @@ class ActivePolicySelector:
         if isinstance(history, dict):
             policy, value = history.get("policy"), history.get("value")
             if not isinstance(policy, torch.Tensor) or not isinstance(value, torch.Tensor):
-                raise TypeError("Expected `history` as tensors 'policy' and 'value'.")
+                raise ArgumentTypeError("Expected `history` as tensors 'policy' and 'value'.")
             if policy.ndim != 1 or policy.shape != value.shape or policy.is_floating_point():
-                raise ValueError(
+                raise ArgumentError(
                     "Expected `history` with 1-d integer 'policy' and 'value' of one length, "
                     f"got shapes {tuple(policy.shape)} and {tuple(value.shape)}."
                 )
@@ -1014,16 +1025,24 @@ class ActivePolicySelector:
             pairs = []
             for entry in history:
                 if not isinstance(entry, (list, tuple)) or len(entry) != 2:
-                    raise ValueError(f"Expected `history` entries (policy, return), got {entry!r}.")
+                    raise ArgumentError(
+                        f"Expected `history` entries (policy, return), got {entry!r}."
+                    )
                 pairs.append(tuple(entry))
         else:
-            raise TypeError(f"Expected `history` as a dict of tensors, got {type(history)}.")
+            raise ArgumentTypeError(
+                f"Expected `history` as a dict of tensors, got {type(history)}."
+            )
         out = []
         for j, (i, v) in enumerate(pairs):
             if isinstance(i, (bool, np.bool_)) or not isinstance(i, numbers.Integral):
-                raise TypeError(f"Expected an int policy in `history` entry {j}, got {i!r}.")
+                raise ArgumentTypeError(
+                    f"Expected an int policy in `history` entry {j}, got {i!r}."
+                )
             if not 0 <= int(i) < k:
-                raise ValueError(f"Expected `history` policies in [0, {k}), got {i} in entry {j}.")
+                raise ArgumentError(
+                    f"Expected `history` policies in [0, {k}), got {i} in entry {j}."
+                )
             try:
                 out.append((int(i), _check_return(v, int(i))))
             except (TypeError, ValueError) as err:

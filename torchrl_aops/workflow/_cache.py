@@ -17,6 +17,7 @@ from typing import Any, NamedTuple
 
 import torch
 
+from ..errors import DataError
 from .datasets import DatasetSource, conform_actions, dataset_id, load_dataset
 from .files import atomic_torch_save, atomic_write_bytes
 from .rundir import RunDir
@@ -52,7 +53,7 @@ def _read_cache(path: Path, read: Any) -> Any:
     try:
         stored = read(path)
         if not isinstance(stored, dict):
-            raise ValueError(f"expected a mapping, got {type(stored).__name__}")
+            raise DataError(f"expected a mapping, got {type(stored).__name__}")
         return stored
     except Exception as err:  # any damage: the cache is rebuilt from the inputs
         warnings.warn(
@@ -236,7 +237,7 @@ def support_feature(
         if finite.any():
             out[finite] = value_excess(ope[finite], data, gamma=gamma)
     except KeyError as err:
-        raise ValueError(
+        raise DataError(
             f"Expected the dataset to mark episode starts for the trust feature 'excess' "
             f"({' '.join(str(err).split())[:200]}); use --trust-feature action "
             '(`trust_feature="action"`).'

@@ -28,10 +28,13 @@ from typing import Any
 
 import torch
 
+from ..errors import DataError, UnsafeFileError
+from ..errors import TruncatedFileError as _TruncatedFileError
+
 _META = "meta.json"
 
 
-class PickleRefusedError(ValueError):
+class PickleRefusedError(UnsafeFileError):
     """A file would have to be unpickled to be read, and pickles are not trusted."""
 
     def __init__(self, path: Path, what: str = "a pickled object") -> None:
@@ -42,7 +45,7 @@ class PickleRefusedError(ValueError):
         self.path = path
 
 
-class TruncatedFileError(ValueError):
+class TruncatedFileError(_TruncatedFileError):
     """A tensor file's size does not match the dtype and shape its metadata gives."""
 
     def __init__(self, path: Path, expected: int, got: int) -> None:
@@ -53,7 +56,7 @@ class TruncatedFileError(ValueError):
         self.path = path
 
 
-class OutsideRootError(ValueError):
+class OutsideRootError(UnsafeFileError):
     """A path (through a symlink) leads outside the directory being read."""
 
     def __init__(self, path: Path, root: Path) -> None:
@@ -80,13 +83,13 @@ def read_json(path: Path, *, root: Path | None = None) -> Any:
         with open(path, encoding="utf-8") as f:
             return json.load(f)
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise ValueError(f"{path} is not valid JSON ({err}).") from err
+        raise DataError(f"{path} is not valid JSON ({err}).") from err
 
 
 def _dtype(name: Any, path: Path) -> torch.dtype:
     dtype = getattr(torch, str(name).removeprefix("torch."), None)
     if not isinstance(dtype, torch.dtype):
-        raise ValueError(f"{path}: unknown dtype {name!r} in meta.json.")
+        raise DataError(f"{path}: unknown dtype {name!r} in meta.json.")
     return dtype
 
 
@@ -137,10 +140,10 @@ def read_memmap_dir(
     """
     meta_path = directory / _META
     if not meta_path.is_file():
-        raise ValueError(f"Expected TensorDict metadata at {meta_path}; there is none.")
+        raise DataError(f"Expected TensorDict metadata at {meta_path}; there is none.")
     meta = read_json(meta_path, root=root)
     if not isinstance(meta, Mapping):
-        raise ValueError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}.")
+        raise DataError(f"{meta_path}: expected a JSON object, got {type(meta).__name__}.")
     out: dict[str, Any] = {"__batch_size__": list(meta.get("shape", []))}
     for key, entry in meta.items():
         if (
@@ -151,7 +154,7 @@ def read_memmap_dir(
             continue
         if "dtype" in entry and "shape" in entry:
             if entry.get("is_nested"):
-                raise ValueError(f"{meta_path}: leaf {key!r} is a nested tensor (unsupported).")
+                raise DataError(f"{meta_path}: leaf {key!r} is a nested tensor (unsupported).")
             out[key] = read_tensor_file(
                 directory / f"{key}.memmap",
                 _dtype(entry["dtype"], meta_path),
@@ -167,7 +170,7 @@ def read_memmap_dir(
                 out[key] = value
             continue
         if not (sub / _META).is_file():
-            raise ValueError(f"{meta_path}: entry {key!r} ({kind or entry}) has no {sub / _META}.")
+            raise DataError(f"{meta_path}: entry {key!r} ({kind or entry}) has no {sub / _META}.")
         out[key] = read_memmap_dir(sub, root=root, allow_non_tensors=allow_non_tensors)
     return out
 
@@ -206,12 +209,12 @@ def decode_state_schema(value: Any, tensors: Mapping[str, torch.Tensor], where: 
     from collections import OrderedDict
 
     if not isinstance(value, Mapping) or "kind" not in value:
-        raise ValueError(f"{where}: malformed state schema entry {str(value)[:80]!r}.")
+        raise DataError(f"{where}: malformed state schema entry {str(value)[:80]!r}.")
     kind = value["kind"]
     if kind == "tensor":
         key = value.get("key")
         if key not in tensors:
-            raise ValueError(f"{where}: the schema names tensor {key!r}, absent from state/.")
+            raise DataError(f"{where}: the schema names tensor {key!r}, absent from state/.")
         return tensors[key]
     if kind in ("dict", "ordered_dict"):
         mapping: dict = OrderedDict() if kind == "ordered_dict" else {}
@@ -235,4 +238,4 @@ def decode_state_schema(value: Any, tensors: Mapping[str, torch.Tensor], where: 
         return torch.device(value["value"])
     if kind == "value":
         return value["value"]
-    raise ValueError(f"{where}: state schema kind {kind!r} is not read by torchrl_aops.")
+    raise DataError(f"{where}: state schema kind {kind!r} is not read by torchrl_aops.")

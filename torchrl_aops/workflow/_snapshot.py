@@ -10,6 +10,7 @@ from typing import Any
 
 import torch
 
+from ..errors import ArgumentError
 from ..selection.selector import ActivePolicySelector
 from .files import atomic_torch_save
 from .store import SelectionStore
@@ -80,7 +81,7 @@ def open_selector(
     try:
         snap = _read_snapshot(path, store)
         if snap is not None and not isinstance(snap.get("state_dict"), Mapping):
-            raise ValueError("no selector state in it")
+            raise ArgumentError("no selector state in it")
     except Exception as err:  # a damaged snapshot: the log in the state file is the truth
         warnings.warn(
             f"Selector snapshot {path} is unreadable "

@@ -36,6 +36,13 @@ from typing import Any, Literal
 import torch
 from torch import nn
 
+from ..errors import (
+    ArgumentError,
+    ArgumentTypeError,
+    MissingFileError,
+    NotFoundError,
+    OutOfRangeError,
+)
 from ..offline.weights import policy_weights_hash
 from ._safe_read import (
     OutsideRootError,
@@ -228,12 +235,12 @@ class CandidateSet:
         if isinstance(policy_factory, str):
             policy_factory = user_function(policy_factory, option="--policy-factory")
         if not callable(policy_factory):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `policy_factory` to be a callable returning a fresh policy "
                 f"(or a 'module:function' string), got {type(policy_factory).__name__}."
             )
         if isinstance(patterns, str):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `patterns` to be a sequence of globs, got the string {patterns!r}."
             )
         self.directory = Path(directory).expanduser().absolute()
@@ -291,16 +298,16 @@ class CandidateSet:
         if isinstance(key, Candidate):
             key = key.id
         if isinstance(key, bool) or not isinstance(key, (int, str)):
-            raise TypeError(f"Expected a candidate index or id, got {type(key).__name__}.")
+            raise ArgumentTypeError(f"Expected a candidate index or id, got {type(key).__name__}.")
         if isinstance(key, str):
             if key not in self._index:
-                raise KeyError(
+                raise NotFoundError(
                     f"No candidate with id {key!r}; known ids: "
                     f"{self.ids[:5]}{'...' if len(self) > 5 else ''}."
                 )
             return self._index[key]
         if not -len(self) <= key < len(self):
-            raise IndexError(f"Expected a candidate index in [0, {len(self)}), got {key}.")
+            raise OutOfRangeError(f"Expected a candidate index in [0, {len(self)}), got {key}.")
         return key % len(self)
 
     # -------------------------------------------------------------------- scan
@@ -437,7 +444,7 @@ class CandidateSet:
             callable(getattr(policy, "state_dict", None))
             and callable(getattr(policy, "load_state_dict", None))
         ):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `policy_factory` to return a module with `state_dict`/`load_state_dict`, "
                 f"got {type(policy).__name__}."
             )
@@ -517,7 +524,7 @@ class CandidateSet:
                 for name in record["files"]:
                     member = Path(record["path"]) / name
                     if member.is_absolute() or ".." in member.parts:
-                        raise ValueError(f"{path}: unsafe archive member {member}")
+                        raise ArgumentError(f"{path}: unsafe archive member {member}")
                     dest = Path(tmp) / member
                     dest.parent.mkdir(parents=True, exist_ok=True)
                     with archive.open(member.as_posix()) as src, open(dest, "wb") as dst:
@@ -540,7 +547,7 @@ class CandidateSet:
                 raise PickleRefusedError(
                     other[0], "a TensorDict archive, which only TorchRL's own loader reads"
                 )
-            raise FileNotFoundError(f"No state-dict payload was found below {comp}.")
+            raise MissingFileError(f"No state-dict payload was found below {comp}.")
         tensors = read_memmap_dir(state_dir, root=root)
         schema = read_json(comp / "state.json", root=root)
         return decode_state_schema(schema, tensors, comp / "state.json")
@@ -660,7 +667,7 @@ class CandidateSet:
         cand = self[self.index(key)]
         path = self.directory / cand.path
         if not path.exists():
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"Checkpoint of candidate {cand.id!r} is missing at {path}; it was probably "
                 "deleted by "
                 "checkpoint rotation. Raise `keep_last` or pick a present candidate."
@@ -669,10 +676,12 @@ class CandidateSet:
         try:
             policy, *_ = self._load_into_fresh(path, kind)
         except _Skip as err:
-            raise ValueError(f"Could not load candidate {cand.id!r} from {path}: {err}.") from err
+            raise ArgumentError(
+                f"Could not load candidate {cand.id!r} from {path}: {err}."
+            ) from err
         digest = policy_weights_hash(policy.state_dict())
         if digest != cand.weights_hash:
-            raise ValueError(
+            raise ArgumentError(
                 f"Checkpoint {path} changed since it was scanned: expected weights hash "
                 f"{cand.weights_hash[:_HASH_CHARS]}, got {digest[:_HASH_CHARS]}. Call `scan()` "
                 "again."
@@ -692,13 +701,13 @@ class CandidateSet:
         """Restore the candidate history; call :meth:`scan` afterwards to refresh statuses."""
         records = state_dict.get("candidates")
         if not isinstance(records, list):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `state_dict['candidates']` to be a list, got {type(records).__name__}."
             )
         candidates = [Candidate.from_dict(r) for r in records]
         ids = [c.id for c in candidates]
         if len(set(ids)) != len(ids):
-            raise ValueError("Expected unique candidate ids in `state_dict`, got duplicates.")
+            raise ArgumentError("Expected unique candidate ids in `state_dict`, got duplicates.")
         self._candidates = candidates
         self._index = {c.id: i for i, c in enumerate(candidates)}
         self._seen = {}

@@ -32,9 +32,9 @@ from typing import Any
 import typer
 from typer.core import TyperGroup
 
-from .factories import UserFunctionError, resolve_env
-from .settings import BACKENDS, STOP_RULES, TRUST_FEATURES, RunOptions, RunSettings
-from .store import StateCorruptError, StateLockedError
+from ..errors import AopsError, ArgumentError
+from .factories import resolve_env
+from .settings import BACKENDS, MAX_RUN_SEED, STOP_RULES, TRUST_FEATURES, RunOptions, RunSettings
 
 # The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
 # `suggest`, `observe` and `status`, which an operator runs once per episode, start in ~2 s.
@@ -52,26 +52,35 @@ __all__ = [
 
 EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES = 0, 1, 2, 3, 4
 
-# Errors that mean "your input or your files", not "a bug": exit 2, one line.
-_DATA_ERRORS = (
-    ValueError,
-    TypeError,
-    KeyError,
-    OSError,
-    StateLockedError,
-    StateCorruptError,
-    UserFunctionError,  # raised inside a user's module:function, not by us
-)
+# What is the user's to fix (exit 2, one line): the error tree, and what the system says
+# of a file it names (permissions, a full disk, a missing path). Anything else is a bug of
+# ours or of a library we call (exit 3), even a bare ValueError or KeyError.
+_LIBRARY_ERRORS = (AopsError, OSError)
 
 
-# Commands that catch these themselves (to clean up first) end with `raise _fail(err)`.
-_LIBRARY_ERRORS = _DATA_ERRORS
+def _is_users(err: BaseException) -> bool:
+    if isinstance(err, AopsError):
+        return True
+    return isinstance(err, OSError) and err.filename is not None
 
 
-def _fail(err: BaseException) -> typer.Exit:
-    """One `Error: ...` line on stderr; the exit code for a usage or data error."""
-    typer.echo(f"Error: {_one_line(err)}", err=True)
+def _fail(err: BaseException) -> BaseException:
+    """One `Error: ...` line on stderr and exit 2 for the user's errors; others go on as bugs.
+
+    Commands that catch errors to clean up first end with `raise _fail(err) from None`.
+    """
+    if not _is_users(err):
+        return err  # re-raised: `_Commands` reports it as an internal error (exit 3)
+    typer.echo(f"Error: {_user_message(err)}", err=True)
     return typer.Exit(EXIT_DATA)
+
+
+def _user_message(err: BaseException) -> str:
+    """The error on one line, the argument it names written as its flag (`seed` -> --seed)."""
+    message = _one_line(err)
+    name = getattr(err, "argument", None)
+    flag = _FLAG_OF.get(name) if isinstance(name, str) else None
+    return message.replace(f"`{name}`", flag) if flag else message
 
 
 def _one_line(err: BaseException) -> str:
@@ -160,8 +169,8 @@ class _Commands(TyperGroup):
     def _exit_for(err: Exception, debug: bool) -> None:
         if debug:
             traceback.print_exc()
-        if isinstance(err, _DATA_ERRORS):
-            typer.echo(f"Error: {_one_line(err)}", err=True)
+        if _is_users(err):
+            typer.echo(f"Error: {_user_message(err)}", err=True)
             raise typer.Exit(EXIT_DATA) from None
         typer.echo(
             f"Internal error: {type(err).__name__}: {_one_line(err)[:500]}. This is a bug in "
@@ -241,7 +250,9 @@ def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str,
         options = FQEConfig.parse_options(values or [])
         for key, flag in (("gamma", "--gamma"), ("seed", "--seed")):
             if key in options:
-                raise ValueError(f"expected {key} set by {flag}, got {key}={options[key]!r} here")
+                raise ArgumentError(
+                    f"expected {key} set by {flag}, got {key}={options[key]!r} here"
+                )
         FQEConfig(**options, gamma=gamma, seed=seed)
     except (TypeError, ValueError) as err:
         msg = str(err)
@@ -317,6 +328,16 @@ SETTING_FLAGS: dict[str, str] = {
     "deploy": "--deploy",
     "must_beat": "--must-beat",
     "confidence": "--confidence",
+}
+
+
+# The flag of each name an error may give as its `argument`: the settings', then the inputs'.
+_FLAG_OF: dict[str, str] = {
+    **SETTING_FLAGS,
+    "dataset": "--dataset",
+    "data": "--dataset",
+    "policy_factory": "--policy-factory",
+    "logger_dir": "--logger-dir",
 }
 
 
@@ -420,7 +441,12 @@ Strict = typer.Option(
 Out = typer.Option(..., "--out", help="Output directory: state, caches, report.json, report.png.")
 Gamma = typer.Option(RunSettings.gamma, "--gamma", help="Discount of FQE and of the returns.")
 Seed = typer.Option(
-    RunSettings.seed, "--seed", min=0, help="Seed of the selector, FQE, fingerprints and episodes."
+    RunSettings.seed,
+    "--seed",
+    min=0,
+    max=MAX_RUN_SEED,
+    help="Seed of the selector, FQE, fingerprints and episodes "
+    f"(0-{MAX_RUN_SEED}: every episode seed then fits 32 bits).",
 )
 NumStates = typer.Option(
     RunSettings.num_states, "--num-states", min=1, help="States per fingerprint."
@@ -441,16 +467,44 @@ def _print_table(report_path: Path, top: int) -> None:
         typer.echo(summary_table(json.loads(Path(report_path).read_text()), top=top), err=True)
 
 
-def _write_step_summary(report_path: Path, top: int) -> None:
-    """Append the markdown summary to `$GITHUB_STEP_SUMMARY` (a CI job's page), when it is set."""
+def _step_summary_target() -> Path | None:
+    """`$GITHUB_STEP_SUMMARY`, checked before any work; `None` (and a warning) if unwritable.
+
+    The summary is a courtesy to the CI page: a file that cannot be written is a warning,
+    never a change to the gate's answer (the exit code and the pick on stdout).
+    """
     target = os.environ.get("GITHUB_STEP_SUMMARY")
     if not target:
+        return None
+    from .files import check_output_file
+
+    try:
+        return check_output_file(target, option="GITHUB_STEP_SUMMARY", overwrite=True)
+    except AopsError as err:
+        _warn_summary(target, err)
+        return None
+
+
+def _warn_summary(target: str | Path, err: BaseException) -> None:
+    typer.echo(
+        f"Warning: the job summary GITHUB_STEP_SUMMARY={str(target)!r} cannot be written "
+        f"({_one_line(err)}); it is skipped, the result stands.",
+        err=True,
+    )
+
+
+def _write_step_summary(target: Path | None, report_path: Path, top: int) -> None:
+    """Append the markdown summary to the CI job's page (`$GITHUB_STEP_SUMMARY`), if any."""
+    if target is None:
         return
     from .report import markdown_summary
 
     text = markdown_summary(json.loads(Path(report_path).read_text()), top=top or 10)
-    with open(target, "a", encoding="utf-8") as f:
-        f.write(text + "\n")
+    try:
+        with open(target, "a", encoding="utf-8") as f:
+            f.write(text + "\n")
+    except OSError as err:  # it changed since the check: still only a warning
+        _warn_summary(target, err)
 
 
 TrustPickles = typer.Option(
@@ -735,7 +789,8 @@ def select(
         deploy=deploy, must_beat=must_beat, confidence=confidence,
     )  # fmt: skip
     record_mcap = _record_path(record_mcap, overwrite)
-    _check_logger_flags(logger, logger_dir, exp_name)
+    logger_dir = _check_logger_flags(logger, logger_dir, exp_name)
+    summary = _step_summary_target()
     result = _run_selection(
         checkpoint_dir,
         settings,
@@ -755,7 +810,7 @@ def select(
         logger_dir=logger_dir,
         exp_name=exp_name,
     )
-    _say_result(result, top, fail_below, must_beat, confidence)
+    _say_result(result, top, fail_below, must_beat, confidence, summary)
 
 
 def _stopped(reason: str | None, claim: dict[str, Any] | None = None) -> str:
@@ -773,7 +828,7 @@ def _stopped(reason: str | None, claim: dict[str, Any] | None = None) -> str:
     return f" (stopped: {reason})"
 
 
-def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
+def _say_result(result, top: int, fail_below, must_beat, confidence, summary=None) -> None:
     """The summary (stderr), the recommended path (stdout), then the gates' exit codes."""
     for line in result.skipped:
         typer.echo(f"skipped: {line}", err=True)
@@ -791,7 +846,7 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
         f"report: {result.report_path}",
         err=True,
     )
-    _write_step_summary(result.report_path, top)
+    _write_step_summary(summary, result.report_path, top)
     if result.recommended is None:  # --must-beat: no candidate clears the bar
         p = max(result.decision["probability_above"])
         typer.echo(
@@ -810,11 +865,21 @@ def _say_result(result, top: int, fail_below, must_beat, confidence) -> None:
         raise typer.Exit(EXIT_GATE)
 
 
-def _check_logger_flags(logger: str | None, logger_dir: Path | None, exp_name: str | None) -> None:
-    """`--logger-dir` and `--exp-name` only with `--logger`."""
+def _check_logger_flags(
+    logger: str | None, logger_dir: Path | None, exp_name: str | None
+) -> Path | None:
+    """`--logger-dir` and `--exp-name` only with `--logger`; the directory checked before work."""
     if logger is None and (logger_dir is not None or exp_name is not None):
         flag = "--logger-dir" if logger_dir is not None else "--exp-name"
         raise typer.BadParameter("needs --logger (the kind to log to)", param_hint=flag)
+    if logger_dir is None:
+        return None
+    from .files import check_output_dir
+
+    try:
+        return check_output_dir(logger_dir, option="--logger-dir")
+    except AopsError as err:
+        raise typer.BadParameter(_one_line(err), param_hint="--logger-dir") from None
 
 
 def _record_path(record_mcap: Path | None, overwrite: bool) -> Path | None:
@@ -1026,7 +1091,7 @@ def suggest(
 
     try:
         slots = operator.suggest(out, n, timeout=timeout)
-    except (*_LIBRARY_ERRORS, OSError) as err:
+    except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
     for slot in slots:
         if as_json:
@@ -1067,7 +1132,7 @@ def observe(
             unplanned=unplanned,
             timeout=timeout,
         )
-    except (*_LIBRARY_ERRORS, OSError) as err:
+    except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
     typer.echo(f"recorded {obs.id}: {obs.candidate} {obs.value:.6g} (seed {obs.seed})", err=True)
 
@@ -1085,7 +1150,7 @@ def status(
 
     try:
         st = operator.status(out, timeout=timeout, tolerance=tolerance)
-    except (*_LIBRARY_ERRORS, OSError) as err:
+    except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
     if as_json:
         typer.echo(json.dumps(st.to_dict()))
@@ -1144,7 +1209,7 @@ def retract(
 
     try:
         obs = operator.retract(out, observation_id, reason=reason, timeout=timeout)
-    except (*_LIBRARY_ERRORS, OSError) as err:
+    except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
     typer.echo(f"retracted {obs.id}: {obs.candidate} {obs.value:.6g} (seed {obs.seed})", err=True)
 
@@ -1165,8 +1230,9 @@ def release(
 ) -> None:
     """Free reserved slots that will never be run: no longer pending, nor counted in the budget.
 
-    Prints one line per released slot (candidate, seed). A slot that has a
-    return cannot be released (retract the return instead).
+    Prints one line per slot released now (candidate, seed); a slot released before is
+    counted apart, unchanged. A slot that has a return cannot be released (retract the
+    return instead).
     """
     from . import operator
 
@@ -1174,11 +1240,14 @@ def release(
         released = operator.release(
             out, list(seeds or ()), all_unreported=all_unreported, timeout=timeout
         )
-    except (*_LIBRARY_ERRORS, OSError) as err:
+    except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
+    before = [r for r in released if r["already_released"]]
     for r in released:
-        typer.echo(f"{r['candidate']}\t{r['seed']}")
-    typer.echo(f"released {len(released)} slot(s)", err=True)
+        if not r["already_released"]:
+            typer.echo(f"{r['candidate']}\t{r['seed']}")
+    again = f"; {len(before)} released before, unchanged" if before else ""
+    typer.echo(f"released {len(released) - len(before)} slot(s){again}", err=True)
 
 
 def main() -> None:

@@ -50,6 +50,8 @@ from typing import Any
 
 import torch
 
+from ..errors import ArgumentTypeError, DataError
+
 __all__ = [
     "DATASET_ENTRY_POINT_GROUP",
     "DatasetSource",
@@ -104,7 +106,7 @@ def _check_data(data: Any, name: str) -> Any:
 
     if isinstance(data, (ReplayBuffer, TensorDictBase)):
         return data
-    raise TypeError(
+    raise ArgumentTypeError(
         f"Expected the dataset {name!r} to give a torchrl ReplayBuffer or a TensorDict of "
         f"transitions, got {type(data).__name__}."
     )
@@ -141,14 +143,14 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
     Examples:
         >>> resolve_dataset("no/such/dir")  # doctest: +IGNORE_EXCEPTION_DETAIL
         Traceback (most recent call last):
-        ValueError: Expected `dataset` ... got 'no/such/dir' ...
+        torchrl_aops.errors.DataError: Expected `dataset` ... got 'no/such/dir' ...
     """
     opts = {k: v for k, v in dict(options or {}).items() if v is not None}
     if isinstance(dataset, DatasetSource):
         return dataset
     if not isinstance(dataset, (str, os.PathLike)):
         if opts:
-            raise ValueError(
+            raise DataError(
                 f"Expected no dataset options for an in-memory dataset, got {sorted(opts)}."
             )
         return _check_data(dataset, type(dataset).__name__)
@@ -159,12 +161,12 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
     if isinstance(dataset, Path) or path.exists() or not sep:
         if not path.exists():
             names = ", ".join(f"'{s}:...'" for s in sorted(schemes)) or "none registered"
-            raise ValueError(
+            raise DataError(
                 f"Expected `dataset` to be an existing `rb.dumps` directory, '<scheme>:<location>' "
                 f"(schemes: {names}) or 'module:function', got {text!r}: no such file or directory."
             )
         if opts:
-            raise ValueError(
+            raise DataError(
                 f"Expected no dataset options (got {sorted(opts)}) for the replay buffer directory "
                 f"{text!r}; options such as --mcap-spec go with 'mcap:PATH'."
             )
@@ -172,7 +174,7 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
     if scheme.strip().lower() in schemes:
         source = schemes[scheme.strip().lower()].load()(rest, **opts)
         if not isinstance(source, DatasetSource):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected the dataset scheme {scheme!r} to return a DatasetSource, got "
                 f"{type(source).__name__}."
             )
@@ -180,7 +182,7 @@ def resolve_dataset(dataset: Any, *, options: Mapping[str, Any] | None = None) -
     if scheme.strip().lower() in torchrl_dataset_prefixes():  # minari:, d4rl:, openx:, ...
         return _torchrl_source(scheme.strip().lower(), rest, opts)
     if opts:
-        raise ValueError(
+        raise DataError(
             f"Expected no dataset options (got {sorted(opts)}) for the loader {text!r}."
         )
     try:
@@ -231,14 +233,14 @@ def load_dataset(dataset: Any, *, trust_pickles: bool = False) -> Any:
     path = Path(dataset).expanduser()
     meta = path / "storage" / "meta.json"
     if not (path / "buffer_metadata.json").is_file() or not meta.is_file():
-        raise ValueError(
+        raise DataError(
             f"Expected `dataset` {str(path)!r} to be a replay buffer directory written by "
             "`rb.dumps(dir)` (with buffer_metadata.json and storage/meta.json); it is not."
         )
     storage_meta_path = path / "storage" / "storage_metadata.json"
     storage_meta = read_json(storage_meta_path) if storage_meta_path.is_file() else {}
     if storage_meta.get("is_pytree"):
-        raise ValueError(
+        raise DataError(
             f"Expected `dataset` {str(path)!r} to hold a TensorDict storage, got a pytree storage "
             f"({storage_meta_path}); convert it to a TensorDict replay buffer."
         )
@@ -250,7 +252,7 @@ def load_dataset(dataset: Any, *, trust_pickles: bool = False) -> Any:
         rb = ReplayBuffer(storage=LazyTensorStorage(max_size))
         rb.loads(path)
         if len(rb) == 0:
-            raise ValueError(
+            raise DataError(
                 f"Expected transitions in `dataset` {str(path)!r}, got an empty buffer."
             )
         return rb
@@ -258,9 +260,9 @@ def load_dataset(dataset: Any, *, trust_pickles: bool = False) -> Any:
     capacity = int((tree["__batch_size__"] or [0])[0])
     length = int(storage_meta.get("len", capacity))
     if length <= 0:
-        raise ValueError(f"Expected transitions in `dataset` {str(path)!r}, got an empty buffer.")
+        raise DataError(f"Expected transitions in `dataset` {str(path)!r}, got an empty buffer.")
     if length > capacity:
-        raise ValueError(
+        raise DataError(
             f"{storage_meta_path} says {length} transitions, more than the {capacity} rows of "
             f"{meta}; the dataset is inconsistent."
         )
@@ -379,7 +381,7 @@ def _convert(action: torch.Tensor, want: _Encoding, what: str) -> torch.Tensor:
     elif _integral(action) and action[0].numel() == 1:
         index = action.reshape(n_rows).round().long()
     else:
-        raise ValueError(
+        raise DataError(
             f"Expected the dataset's {what} to be discrete actions (integers of shape (N,) or "
             f"(N, 1), or one-hot (N, n)) as the env and policies use "
             f"{'one-hot ' if want.one_hot else 'integer '}actions of shape {want.shape}, got "
@@ -387,7 +389,7 @@ def _convert(action: torch.Tensor, want: _Encoding, what: str) -> torch.Tensor:
         )
     n = want.n
     if len(index) and (int(index.min()) < 0 or (n is not None and int(index.max()) >= n)):
-        raise ValueError(
+        raise DataError(
             f"Expected the dataset's {what} in [0, {n}) (the env's {n} actions), got values in "
             f"[{int(index.min())}, {int(index.max())}]; check that --dataset was recorded in "
             "--env."
@@ -526,7 +528,7 @@ def _torchrl_kwargs(prefix: str, name: str, options: dict[str, Any]) -> dict[str
     if "download" in params:
         kwargs["download"] = download
     elif params and not download:
-        raise ValueError(
+        raise DataError(
             f"Expected a dataset that can be read from local data, got '{prefix}:{name}': "
             f"TorchRL's {prefix!r} datasets always download; pass --dataset-download "
             "(dataset_options={'download': True}) to let TorchRL fetch it."
@@ -535,7 +537,7 @@ def _torchrl_kwargs(prefix: str, name: str, options: dict[str, Any]) -> dict[str
     copy = root / name
     pickles = sorted(copy.rglob("*.pickle")) + sorted(copy.rglob("*.pkl")) if copy.is_dir() else []
     if pickles:
-        raise ValueError(
+        raise DataError(
             f"Refusing to read {str(pickles[0])!r} of dataset '{prefix}:{name}': TorchRL would "
             "unpickle it (it can run code). Delete TorchRL's copy to convert it again, or load "
             "the dataset yourself in a 'module:function' loader if you trust the file."
@@ -579,7 +581,7 @@ def _minari_transitions(name: str) -> Any:
     for episode in dataset.iterate_episodes():
         obs = episode.observations
         if not isinstance(obs, np.ndarray):
-            raise ValueError(
+            raise DataError(
                 f"Expected the Minari dataset {name!r} to have array observations, got "
                 f"{type(obs).__name__}; load it with a 'module:function' loader."
             )
@@ -605,7 +607,7 @@ def _minari_transitions(name: str) -> Any:
             )
         )
     if not parts:
-        raise ValueError(f"Expected episodes in the Minari dataset {name!r}, got none.")
+        raise DataError(f"Expected episodes in the Minari dataset {name!r}, got none.")
     return torch.cat(parts)
 
 
@@ -617,7 +619,7 @@ def _torchrl_source(prefix: str, name: str, options: dict[str, Any]) -> DatasetS
     if prefix == "minari" and not options.get("download") and _minari_local(name):
         unknown = sorted(set(options) - {"download"})
         if unknown:
-            raise ValueError(
+            raise DataError(
                 f"Expected no dataset options for {spec!r} (read from the local Minari store, "
                 f"MINARI_DATASETS_PATH), got {unknown}; drop --dataset-option."
             )
@@ -628,7 +630,7 @@ def _torchrl_source(prefix: str, name: str, options: dict[str, Any]) -> DatasetS
         data = torchrl_load_dataset(spec, **kwargs)
     except (ImportError, OSError, ValueError, KeyError, RuntimeError) as err:
         hint = "" if kwargs.get("download") else " (local data only; --dataset-download fetches it)"
-        raise ValueError(
+        raise DataError(
             f"Could not read the TorchRL dataset {spec!r}{hint}: {type(err).__name__}: "
             f"{' '.join(str(err).split())[:400]}"
         ) from err

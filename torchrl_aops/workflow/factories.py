@@ -23,6 +23,8 @@ from typing import Any
 
 from torch import nn
 
+from ..errors import ArgumentError, ArgumentTypeError, UserFunctionError
+
 __all__ = [
     "ENV_ENTRY_POINT_GROUP",
     "UserFunction",
@@ -34,32 +36,6 @@ __all__ = [
 ]
 
 ENV_ENTRY_POINT_GROUP = "torchrl_aops.envs"
-
-
-class UserFunctionError(Exception):
-    """A user's `module:function` (dataset, policy factory, env factory) raised an error.
-
-    Its message names the option, the function and the error it raised; the
-    CLI reports it as a usage or data error (exit code 2), not as a bug of
-    torchrl-aops. The original error is its `__cause__` (and `error`).
-
-    Attributes:
-        option: the CLI option that named the function (`"--dataset"`).
-        spec: the `"module:function"` string.
-        error: the exception the function raised.
-    """
-
-    def __init__(self, option: str, spec: str, error: BaseException) -> None:
-        what = " ".join(str(error).split())[:500]
-        super().__init__(
-            f"{option} {spec!r} raised {type(error).__name__}: {what}. The error comes from "
-            f"that function, not from torchrl-aops: fix it, or call it alone to debug it "
-            "(`torchrl-aops --debug ...` prints its traceback)."
-        )
-        self.option, self.spec, self.error = option, spec, error
-
-    def __reduce__(self):  # picklable (process and Ray workers send it back)
-        return (type(self), (self.option, self.spec, self.error))
 
 
 class UserFunction:
@@ -79,7 +55,7 @@ class UserFunction:
         >>> f(-1.0)
         Traceback (most recent call last):
         ...
-        torchrl_aops.workflow.factories.UserFunctionError: --env 'math:sqrt' raised \
+        torchrl_aops.errors.UserFunctionError: --env 'math:sqrt' raised \
 ValueError: math domain error. The error comes from that function, not from torchrl-aops: \
 fix it, or call it alone to debug it (`torchrl-aops --debug ...` prints its traceback).
     """
@@ -136,7 +112,7 @@ def resolve_factory(spec: str) -> Callable[[], nn.Module]:
         or spec.startswith(":")
         or spec.endswith(":")
     ):
-        raise ValueError(
+        raise ArgumentError(
             "Expected `factory` as 'module:function' (e.g. 'my_pkg.policies:make_policy'), got "
             f"{spec!r}."
         )
@@ -144,7 +120,7 @@ def resolve_factory(spec: str) -> Callable[[], nn.Module]:
     if module_name.endswith(".py"):
         file = Path(module_name)
         if not file.is_file():
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `factory` module file {module_name!r} to exist; no such file."
             )
         mod_name = f"_torchrl_aops_factory_{file.stem}"
@@ -156,7 +132,7 @@ def resolve_factory(spec: str) -> Callable[[], nn.Module]:
         try:
             module = importlib.import_module(module_name)
         except ImportError as err:
-            raise ValueError(
+            raise ArgumentError(
                 f"Could not import module {module_name!r} of `factory` {spec!r}: {err}. "
                 "Check the name and that it is on PYTHONPATH."
             ) from err
@@ -165,11 +141,11 @@ def resolve_factory(spec: str) -> Callable[[], nn.Module]:
         try:
             obj = getattr(obj, part)
         except AttributeError as err:
-            raise ValueError(
+            raise ArgumentError(
                 f"Module {module_name!r} has no attribute {attr_path!r} (from `factory` {spec!r})."
             ) from err
     if not callable(obj):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `factory` {spec!r} to name a callable, got {type(obj).__name__}."
         )
     return obj
@@ -204,7 +180,7 @@ def resolve_env(env: str | Callable[[], Any]) -> Callable[[], Any]:
     if callable(env):
         return env
     if not isinstance(env, str):
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `env` to be a name, 'module:function' or callable, got {type(env).__name__}."
         )
     scheme = env.partition(":")[0].strip().lower()
@@ -215,7 +191,7 @@ def resolve_env(env: str | Callable[[], Any]) -> Callable[[], Any]:
         return user_function(env, option="--env")
     except (ValueError, TypeError) as err:
         names = ", ".join(f"'{s}:...'" for s in sorted(schemes)) or "none registered"
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `env` to be an env name (schemes: {names}) or a 'module:function' "
             f"factory, got {env!r}: {err}"
         ) from err

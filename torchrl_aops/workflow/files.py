@@ -16,7 +16,15 @@ from typing import Any
 
 import torch
 
-__all__ = ["atomic_torch_save", "atomic_write_bytes", "atomic_write_text", "check_output_file"]
+from ..errors import ArgumentError
+
+__all__ = [
+    "atomic_torch_save",
+    "atomic_write_bytes",
+    "atomic_write_text",
+    "check_output_dir",
+    "check_output_file",
+]
 
 
 def _fsync_directory(directory: Path) -> None:
@@ -53,8 +61,9 @@ def check_output_file(
         `path`, expanded and absolute.
 
     Raises:
-        ValueError: `path` is a directory, an existing file without
-            `overwrite`, or under something that is not a writable directory.
+        ArgumentError: `path` is a directory, an existing file without
+            `overwrite`, or under something that is not a writable directory (a
+            `ValueError`).
 
     Examples:
         >>> import tempfile, pathlib
@@ -63,35 +72,86 @@ def check_output_file(
         ...     check_output_file(d, option="--record-mcap")  # doctest: +ELLIPSIS
         Traceback (most recent call last):
         ...
-        ValueError: Expected --record-mcap to name a file, got the directory '...'; ...
+        torchrl_aops.errors.ArgumentError: Expected --record-mcap to name a file, got ...
     """
     path = Path(path).expanduser().absolute()
     if path.is_dir():
-        raise ValueError(
+        raise ArgumentError(
             f"Expected {option} to name a file, got the directory {str(path)!r}; name a file "
             f"inside it (e.g. {str(path / 'run.mcap')!r})."
         )
     if path.exists() or path.is_symlink():
         if not overwrite:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected {option} to name a new file, got {str(path)!r}, which exists; "
                 "choose another path, or pass --overwrite to replace it."
             )
         if not path.is_file():
-            raise ValueError(f"Expected {option} {str(path)!r} to be a regular file to replace.")
-    parent = path.parent
+            raise ArgumentError(f"Expected {option} {str(path)!r} to be a regular file to replace.")
+    _writable_base(path.parent, option, "a path")
+    return path
+
+
+def _writable_base(path: Path, option: str, what: str) -> None:
+    """The first existing directory at or above `path` must be a writable directory."""
+    parent = path
     while not parent.exists() and parent != parent.parent:
         parent = parent.parent  # the writer makes the missing directories below it
     if not parent.is_dir():
-        raise ValueError(
+        raise ArgumentError(
             f"Cannot write {option} {str(path)!r}: {str(parent)!r} is not a directory; "
-            "choose a path under a directory."
+            f"choose {what} under a directory.",
+            argument=option,
+            path=path,
         )
     if not os.access(parent, os.W_OK | os.X_OK):
-        raise ValueError(
+        raise ArgumentError(
             f"Cannot write {option} {str(path)!r}: the directory {str(parent)!r} is not "
-            "writable; choose a path under a writable directory."
+            f"writable; choose {what} under a writable directory.",
+            argument=option,
+            path=path,
         )
+
+
+def check_output_dir(path: str | os.PathLike, *, option: str = "path") -> Path:
+    """Check, before any work, that files can be written in the directory `path`.
+
+    `path` may exist (a writable directory) or not (it is made under the first
+    existing directory above it, which must be writable).
+
+    Args:
+        path: the output directory.
+
+    Keyword Args:
+        option: how the caller names the path in messages (e.g. `"--logger-dir"`).
+
+    Returns:
+        `path`, expanded and absolute.
+
+    Raises:
+        ArgumentError: `path` is a file, lies under a file, or under a directory that
+            is not writable (a `ValueError`).
+
+    Examples:
+        >>> import tempfile, pathlib
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "f").write_text("x")
+        >>> check_output_dir(d / "logs" / "a", option="--logger-dir") == d / "logs" / "a"
+        True
+        >>> check_output_dir(d / "f" / "logs", option="--logger-dir")  # doctest: +ELLIPSIS
+        Traceback (most recent call last):
+        ...
+        torchrl_aops.errors.ArgumentError: Cannot write --logger-dir '...': '...' is not a ...
+    """
+    path = Path(path).expanduser().absolute()
+    if path.exists() and not path.is_dir():
+        raise ArgumentError(
+            f"Expected {option} to name a directory, got the file {str(path)!r}; name a "
+            "directory (it is made if missing).",
+            argument=option,
+            path=path,
+        )
+    _writable_base(path, option, "a directory")
     return path
 
 

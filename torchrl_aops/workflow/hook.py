@@ -23,6 +23,7 @@ import copy
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -30,6 +31,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.trainers import TrainerHookBase
 
+from ..errors import ArgumentError
 from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
 from .loggers import SelectionLogger, trace_entry
@@ -116,7 +118,7 @@ def _default_policy_getter(trainer: Any) -> nn.Module:
         module = getattr(loss, attr, None)
         if isinstance(module, nn.Module):
             return module
-    raise ValueError(
+    raise ArgumentError(
         "Could not find the policy on `trainer.loss_module` (tried actor_network, value_network, "
         "policy); pass `policy_getter=lambda trainer: my_policy` to ActivePolicySelectorHook."
     )
@@ -214,18 +216,20 @@ class ActivePolicySelectorHook(TrainerHookBase):
         model_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ValueError(f"Expected `every` to be a positive int, got {every!r}.")
+            raise ArgumentError(f"Expected `every` to be a positive int, got {every!r}.")
         if (
             isinstance(episodes_per_round, bool)
             or not isinstance(episodes_per_round, int)
             or episodes_per_round < 0
         ):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `episodes_per_round` to be a non-negative int, got "
                 f"{episodes_per_round!r}."
             )
         if dest not in ("post_steps_log", "post_optim"):
-            raise ValueError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
+            raise ArgumentError(
+                f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}."
+            )
         self._settings = _checked_settings(
             selector_config,
             env=env_factory,
@@ -297,7 +301,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
         """Snapshot `policy` (default: the trainer's), add it, run the round; returns the logs."""
         if policy is None:
             if self._trainer is None:
-                raise ValueError("Pass `policy`, or register the hook in a trainer first.")
+                raise ArgumentError("Pass `policy`, or register the hook in a trainer first.")
             policy = self.policy_getter(self._trainer)
         if frames is None:
             frames = int(getattr(self._trainer, "collected_frames", self._calls))
@@ -534,6 +538,7 @@ class ActivePolicySelectorHook(TrainerHookBase):
             ]
         return {
             "version": _STATE_VERSION,
+            "settings": self._settings.record(""),  # checked on load, as --resume does
             "calls": self._calls,
             "next_seed": self._next_seed,
             "frames": list(self._frames),
@@ -549,17 +554,26 @@ class ActivePolicySelectorHook(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: Mapping[str, Any]) -> None:
-        """Restore :meth:`state_dict`; snapshots are rebuilt on the policy of the trainer."""
+        """Restore :meth:`state_dict`; snapshots are rebuilt on the policy of the trainer.
+
+        Raises:
+            StateMismatchError: the state was saved by a hook of other settings (`gamma`,
+                `seed`, `ope`, the selector's, ...), as `select --resume` refuses; the hook
+                is left as it was.
+        """
         if not isinstance(state_dict, Mapping) or state_dict.get("version") != _STATE_VERSION:
             got = (
                 state_dict.get("version")
                 if isinstance(state_dict, Mapping)
                 else type(state_dict).__name__
             )
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected an ActivePolicySelectorHook state_dict of version {_STATE_VERSION}, "
                 f"got {got!r}."
             )
+        recorded = state_dict.get("settings")  # absent from states of before it was saved
+        if recorded is not None:
+            self._settings.check_resume(recorded, "", Path("the hook's state_dict"))
         from ..offline.fingerprint import PolicyFingerprint
 
         self._calls = int(state_dict["calls"])

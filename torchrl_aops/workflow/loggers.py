@@ -40,6 +40,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from ..errors import ArgumentError, ArgumentTypeError
+
 __all__ = [
     "LOGGER_KINDS",
     "LOGGER_PACKAGES",
@@ -96,10 +98,10 @@ def check_logger_kind(kind: str, *, name: str = "logger") -> str:
     """
     kinds = logger_kinds()
     if not isinstance(kind, str) or kind not in kinds:
-        raise ValueError(f"Expected `{name}` to be one of {', '.join(kinds)}, got {kind!r}.")
+        raise ArgumentError(f"Expected `{name}` to be one of {', '.join(kinds)}, got {kind!r}.")
     package = LOGGER_PACKAGES[kind]
     if package is not None and importlib.util.find_spec(package) is None:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected the {package!r} package for `{name}` {kind!r}; it is not installed: "
             f"pip install {package}"
         )
@@ -135,6 +137,7 @@ def trace_entry(
     candidate: str | None = None,
     episode_return: float | None = None,
     decision: Mapping[str, Any] | None = None,
+    budget_used: int | None = None,
 ) -> dict[str, Any]:
     """What the run reports after a return: the recommendation and its posterior.
 
@@ -142,14 +145,17 @@ def trace_entry(
         selector: the selector, with the return observed.
 
     Keyword Args:
-        step: returns observed so far (the logger's step).
-        budget: the run's budget (`budget_used` is `step`); left out when `None`.
+        step: returns recorded so far, retracted ones included (the logger's step: it
+            never repeats).
+        budget: the run's budget; left out when `None`.
         candidate: the candidate whose return it was, and `episode_return` its value.
         decision: the deploy rule's decision now (the pipeline's `deploy_decision`), for
             a run that deploys by another rule than the posterior mean's arg-max: the
             recommendation is then its candidate and the expected regret its own. When
             no candidate clears the bar, `recommended` and `recommended_index` are
             `None` and so are the candidate's posterior numbers.
+        budget_used: the returns that count against the budget (retracted ones do not);
+            `step` when `None`.
 
     Returns:
         `step`, `recommended_index`, `recommended` (its name), `posterior_mean`,
@@ -181,7 +187,7 @@ def trace_entry(
         "posterior_std": None if k is None else float(std[k]),
         "probability_best": None if k is None else float(pbest[k]),
         "expected_regret": float(regret),
-        "budget_used": int(step),
+        "budget_used": int(step if budget_used is None else budget_used),
         **extra,
     }
     if budget is not None:
@@ -214,7 +220,7 @@ class SelectionLogger:
 
     def __init__(self, logger: Any, *, prefix: str = "aops", owns: bool = False) -> None:
         if not callable(getattr(logger, "log_scalar", None)):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `logger` to be a TorchRL Logger (with log_scalar(name, value, step)), "
                 f"got {type(logger).__name__}; build one with torchrl.record.loggers.get_logger "
                 "or pass its kind ('csv', 'tensorboard', ...)."

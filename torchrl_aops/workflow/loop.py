@@ -12,10 +12,9 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from .rollouts import EpisodeResult, RolloutRunner
+from .settings import SEED_STRIDE as _SEED_STRIDE
 
 __all__ = ["episode_seed", "run_episodes"]
-
-_SEED_STRIDE = 100_003  # a prime: runs with different seeds draw apart episode seeds
 
 
 def episode_seed(run_seed: int, n: int) -> int:

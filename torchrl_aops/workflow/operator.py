@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from typing import Any
 
+from ..errors import ArgumentError
 from ..selection.observations import check_return
 from .loop import episode_seed
 from .rundir import RunDir
@@ -172,9 +173,9 @@ def suggest(out: str | os.PathLike, n: int = 1, *, timeout: float = 60.0) -> lis
         StateLockedError: the lock stayed held for `timeout` seconds.
     """
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"Expected `n` to be a positive int, got {n!r}.")
+        raise ArgumentError(f"Expected `n` to be a positive int, got {n!r}.")
     if n > MAX_SLOTS_PER_SUGGEST:  # refused before the lock is taken
-        raise ValueError(_too_many(n))
+        raise ArgumentError(_too_many(n))
     run_dir, store = _open(out, timeout)
     with store:
         selector = run_dir.selector(store, hint=_NO_DISTANCES)
@@ -213,7 +214,7 @@ def _check_budget(store: SelectionStore, n: int, num_pending: int) -> None:
         return
     left = budget - len(store) - num_pending
     if n > left:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `n` (--n) at most the {max(left, 0)} slot(s) left of the run's budget of "
             f"{budget} ({len(store)} returns, {num_pending} pending), got {n}; raise the budget "
             "with `select --resume --budget N`, or free unreported slots with "
@@ -227,7 +228,7 @@ def _value(value: Any) -> float:
         try:
             value = float(value)
         except ValueError:
-            raise ValueError(f"Expected `return` to be a number, got {value!r}.") from None
+            raise ArgumentError(f"Expected `return` to be a number, got {value!r}.") from None
     return check_return(value, name="return")
 
 
@@ -273,14 +274,14 @@ def observe(
     if seed is not None and (
         isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63
     ):
-        raise ValueError(f"Expected `seed` to be a non-negative 64-bit int, got {seed!r}.")
+        raise ArgumentError(f"Expected `seed` to be a non-negative 64-bit int, got {seed!r}.")
     run_dir, store = _open(out, timeout)
     with store:
         ids = store.candidate_ids
         candidate = run_dir.candidate_id(store, candidate)
         if candidate not in ids:
             shown = ", ".join(repr(c) for c in ids[:5]) + (", ..." if len(ids) > 5 else "")
-            raise ValueError(
+            raise ArgumentError(
                 f"Unknown candidate {candidate!r}; this run has {len(ids)} candidates "
                 f"({shown}). Use an id printed by `suggest` or `status`."
             )
@@ -291,29 +292,29 @@ def observe(
             return store.record(candidate, val, seed=seed, observation_id=oid)  # same or raises
         if not unplanned:
             if seed is None:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `--seed` of a slot reserved by `suggest` for {candidate!r}; pass "
                     "it, or --unplanned for an episode that was not suggested."
                 )
             seed_of = _seed_of(store)
             slots = [r for r in store.reservations if seed_of(r["seed"]) == seed]
             if not slots:
-                raise ValueError(
+                raise ArgumentError(
                     f"Seed {seed} was not reserved in this run; use the seed printed by "
                     "`suggest`, or pass --unplanned."
                 )
             if "released" in slots[0]:
-                raise ValueError(
+                raise ArgumentError(
                     f"Seed {seed} was reserved, then released at {slots[0]['released']}; pass "
                     "--unplanned to record its episode anyway."
                 )
             if slots[0]["candidate"] != candidate:
-                raise ValueError(
+                raise ArgumentError(
                     f"Seed {seed} was reserved for candidate {slots[0]['candidate']!r}, not "
                     f"{candidate!r}; check the candidate, or pass --unplanned."
                 )
             if any(o.seed == seed for o in store.observations):
-                raise ValueError(
+                raise ArgumentError(
                     f"Seed {seed} already has a recorded return (under another observation "
                     "id); pass the same --id to retry, or --unplanned for a new episode."
                 )
@@ -403,7 +404,7 @@ def retract(
         KeyError: no observation has this id (nothing changes).
     """
     if not isinstance(observation_id, str) or not observation_id:
-        raise ValueError(f"Expected an observation id (ID), got {observation_id!r}.")
+        raise ArgumentError(f"Expected an observation id (ID), got {observation_id!r}.")
     _, store = _open(out, timeout)
     with store:  # the row only: the next reader rebuilds the selector without the return
         info = {"source": "operator", **({"reason": str(reason)} if reason else {})}
@@ -429,8 +430,9 @@ def release(
         timeout: seconds to wait for the store's lock.
 
     Returns:
-        The released reservations `{"candidate", "seed", "timestamp", "released"}`
-        (`seed`: the episode seed).
+        The released reservations `{"candidate", "seed", "timestamp", "released",
+        "already_released"}` (`seed`: the episode seed; `already_released`: it was
+        released before this call, and nothing changed).
 
     Raises:
         ValueError: no seed and no `all_unreported` (or both), a seed that was
@@ -439,9 +441,9 @@ def release(
     seeds = list(seeds)
     for s in seeds:
         if isinstance(s, bool) or not isinstance(s, int) or s < 0:
-            raise ValueError(f"Expected each seed (SLOT) to be a non-negative int, got {s!r}.")
+            raise ArgumentError(f"Expected each seed (SLOT) to be a non-negative int, got {s!r}.")
     if bool(seeds) == bool(all_unreported):
-        raise ValueError(
+        raise ArgumentError(
             "Expected the seeds of the slots to release (SLOT ...) or --all-unreported, "
             f"got {'both' if seeds else 'neither'}."
         )
@@ -454,7 +456,7 @@ def release(
             by_seed = {seed_of(r["seed"]): r["seed"] for r in store.reservations}
             unknown = [s for s in seeds if s not in by_seed]
             if unknown:
-                raise ValueError(
+                raise ArgumentError(
                     f"Seed {unknown[0]} was not reserved in this run; use a seed listed under "
                     "`pending reservations` by `torchrl-aops status`."
                 )
@@ -466,6 +468,7 @@ def release(
             "seed": seed_of(r["seed"]),
             "timestamp": r["timestamp"],
             "released": r["released"],
+            "already_released": bool(r.get("already_released", False)),
         }
         for r in released
     ]

@@ -54,6 +54,8 @@ from typing import Any
 
 import torch
 
+from ..errors import ArgumentError, OrderError
+from ..offline.support import FEW_TRANSITIONS, check_transitions, count_transitions
 from ..selection.selector import ActivePolicySelector
 from ._cache import compute_fqe, compute_model_based, fingerprint_actions, support_feature
 from .checkpoints import Candidate, CandidateSet, CheckpointSkippedWarning
@@ -153,7 +155,7 @@ def load_candidates(
     """
     directory = Path(checkpoint_dir).expanduser().absolute()
     if not directory.is_dir():
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `checkpoint_dir` {str(directory)!r} to be a directory; it is not."
         )
     with warnings.catch_warnings():
@@ -166,7 +168,7 @@ def load_candidates(
         )
     skipped = tuple(str(s) for s in cands.skipped)
     if not cands.present:
-        raise ValueError(
+        raise ArgumentError(
             f"Found no usable checkpoint in {str(directory)!r}"
             + (f" ({len(skipped)} skipped: {skipped[0]})" if skipped else "")
             + "; check the directory and `policy_factory`."
@@ -277,7 +279,7 @@ class SelectionRun:
         self.settings, self.options = split_overrides(settings, options, overrides)
         self._log_spec = _logger_spec(logger, logger_dir, exp_name)
         if recorder is not None and self.options.backend == "ray":
-            raise ValueError(
+            raise ArgumentError(
                 "Expected a local backend ('thread' or 'process') with `recorder`: Ray workers do "
                 "not send trajectories back; record with --backend thread."
             )
@@ -298,6 +300,8 @@ class SelectionRun:
         self.selector: ActivePolicySelector | None = None
         self.stopped = False
         self.stop_reason: str | None = None  # "confident" / "none_qualifies" once stopped
+        self.data_transitions: int | None = None
+        self.warnings: list[str] = []  # for the report: what the user should know of the run
         self._say = _say if self.options.progress else (lambda _msg: None)
         self._t0 = time.perf_counter()
         self._store: SelectionStore | None = None
@@ -337,7 +341,7 @@ class SelectionRun:
     def store(self) -> SelectionStore:
         """The run's store (open between :meth:`prepare` and :meth:`finish`)."""
         if self._store is None:
-            raise RuntimeError("The run's store is not open: call prepare() first.")
+            raise OrderError("The run's store is not open: call prepare() first.")
         return self._store
 
     # ---------------------------------------------------------------- prepare
@@ -355,7 +359,7 @@ class SelectionRun:
                 candidates differ.
         """
         if self.run_dir.holds_legacy_state_only() and not self.resume:
-            raise ValueError(
+            raise ArgumentError(
                 f"Output directory {str(self.run_dir.path)!r} holds a selection run of "
                 "torchrl_aops 0.1; pass resume=True (--resume) to migrate and continue it, or "
                 "choose another output directory."
@@ -376,6 +380,17 @@ class SelectionRun:
         self.timings["load_s"] = time.perf_counter() - self._t0
         return self
 
+    def _check_data_size(self, data: Any) -> None:
+        """Too few transitions for the estimates: refused; few: a warning in the report."""
+        n = check_transitions(count_transitions(data), "the off-policy estimates (`dataset`)")
+        self.data_transitions = n
+        if n < FEW_TRANSITIONS:
+            self.warnings.append(
+                f"the offline data holds {n} transitions (fewer than {FEW_TRANSITIONS}): the "
+                "off-policy estimates and their error bars rest on little data"
+            )
+            self._say(f"warning: {self.warnings[-1]}")
+
     def _read_inputs(self) -> tuple[dict[str, torch.nn.Module], str]:
         """The env probed, the data read, the checkpoints scanned and their policies checked."""
         env = self.settings.env
@@ -391,6 +406,7 @@ class SelectionRun:
                 data = load_dataset(dataset, trust_pickles=self.trust_pickles)
             data_id = dataset_id(data)
             data = conform_actions(data, action_spec=probe_env.action_spec)  # integer or one-hot
+            self._check_data_size(data)
             self._cache_tag = dataset.cache_key if isinstance(dataset, DatasetSource) else data_id
             self._data = data
             self._say("scanning the checkpoints")
@@ -405,7 +421,7 @@ class SelectionRun:
                 skipped = (*skipped, f"{cands[cid].path}: {reason}")
                 del loaded[cid]
             if not loaded:
-                raise ValueError(
+                raise ArgumentError(
                     f"Found no usable checkpoint in {str(self.checkpoint_dir)!r}; every one was "
                     f"skipped (first: {skipped[0]})."
                 )
@@ -427,7 +443,7 @@ class SelectionRun:
                 "in place"
             )
         elif store.num_logged and not self.resume:
-            raise ValueError(
+            raise ArgumentError(
                 f"Output directory {str(self.run_dir.path)!r} already holds a selection run "
                 f"({len(store)} returns); pass resume=True (--resume) to continue it or choose "
                 "another output directory."
@@ -442,7 +458,7 @@ class SelectionRun:
         old_ids = store.candidate_ids
         absent = [c for c in old_ids if c not in loaded]
         if absent:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected the checkpoints of the resumed run to be present, got {len(absent)} "
                 f"missing (first: {absent[0]!r}); restore them or start a new out_dir."
             )
@@ -454,7 +470,7 @@ class SelectionRun:
 
     def _check_budget(self, budget: int) -> None:
         if len(self.store) > budget:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `budget` of the resumed run to be at least the {len(self.store)} "
                 f"returns already recorded in {str(self.run_dir.state_file)!r}, got {budget}; "
                 "pass a larger budget (or read the run with `report`)."
@@ -512,6 +528,9 @@ class SelectionRun:
                 if j >= n_old
             )
             self.store.set_distances(distances)
+        elif self.store.distances_missing:  # deleted since: the same inputs make them again
+            self._say("the distances file is missing: writing it again from the fingerprints")
+            self.store.set_distances(distances)
         self.selector = self.run_dir.selector(self.store)
         self.run_dir.save_snapshot(self.store, self.selector)
         if self.recorder is not None:
@@ -564,7 +583,7 @@ class SelectionRun:
                 the run's own by default.
         """
         if self.selector is None:
-            raise RuntimeError("Call offline() before online().")
+            raise OrderError("Call offline() before online().")
         if options is not None:
             self._check_budget(options.budget)
             self.store.update_config(budget=options.budget)
@@ -659,7 +678,8 @@ class SelectionRun:
         store, selector = self.store, self.selector
         entry = trace_entry(
             selector,
-            step=len(store),
+            step=store.num_logged,  # never repeats, even after a retraction
+            budget_used=len(store),
             budget=self.options.budget,
             candidate=obs.candidate,
             episode_return=obs.value,
@@ -669,7 +689,7 @@ class SelectionRun:
         if self._log is not None:
             self._log.log_step(entry)
         if self.recorder is not None:
-            _record_posterior(self.recorder, selector, len(store))
+            _record_posterior(self.recorder, selector, store.num_logged)
         return entry
 
     def _recover_trace(self) -> None:
@@ -721,6 +741,9 @@ class SelectionRun:
                 "stopped_early": self.stopped,
                 "stop_reason": self.stop_reason,
                 "skipped": list(self.skipped),
+                "data_transitions": self.data_transitions,
+                "retractions": len(store.retractions),
+                **({"warnings": list(self.warnings)} if self.warnings else {}),
                 "checkpoint_dir": str(self.checkpoint_dir),
                 "stop_when_confident": o.stop_when_confident,
                 **({"stop": o.stop_claim(selector)} if o.stop_when_confident is not None else {}),
@@ -863,7 +886,11 @@ def rewrite_report(out_dir: str | os.PathLike) -> tuple[LoadedRun, dict[str, Any
         run.selector,
         candidates=run.candidates,
         timings=previous.get("timings"),
-        metadata={**metadata, **({"deploy": decision} if rule else {})},
+        metadata={
+            **metadata,
+            "retractions": run.retractions,
+            **({"deploy": decision} if rule else {}),
+        },
         trace=run.trace,
         decision=decision,
     )
@@ -1016,12 +1043,12 @@ def _build_env(env_factory: Callable[[], Any], env: Any) -> Any:
     except UserFunctionError:
         raise  # names --env and the function already
     except Exception as err:
-        raise ValueError(
+        raise ArgumentError(
             f"Could not build the env {name!r} given as `env`: {type(err).__name__}: "
             f"{' '.join(str(err).split())[:300]}"
         ) from err
     if not isinstance(built, EnvBase):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `env` {name!r} to build a TorchRL env (EnvBase), got {type(built).__name__}."
         )
     return built
@@ -1051,20 +1078,20 @@ def _check_policies(
         obs_keys = [k for k in obs_keys if k in read]
     missing = [k for k in obs_keys if k not in sample.keys(True, True)]
     if missing:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected the dataset to hold the observations of env {name!r} ({obs_keys}), "
             f"got no {missing}; check `dataset` and `env`."
         )
     for key in obs_keys:
         want, got = env.observation_spec[key].shape, sample.get(key).shape[1:]
         if got != want:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected the dataset's observation {key!r} to have the shape {tuple(want)} of "
                 f"env {name!r}, got {tuple(got)}; check `dataset` and `env`."
             )
     shape = env.action_spec.shape
     if action_key in sample.keys() and sample.get(action_key).shape[1:] != shape:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected the dataset's actions to have the shape {tuple(shape)} of env {name!r}'s "
             f"action spec, got {tuple(sample.get(action_key).shape[1:])}."
         )
@@ -1087,12 +1114,12 @@ def _check_policies(
             with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
                 act = first_ok(env.reset()).get(action_key)
         except Exception as err:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected the policies to act in env {name!r}; the first one fails on its "
                 f"reset state: {type(err).__name__}: {' '.join(str(err).split())[:300]}"
             ) from err
         if tuple(act.shape[-len(shape) :] if len(shape) else ()) != tuple(shape):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected the policies' actions to have the shape {tuple(shape)} of env "
                 f"{name!r}'s action spec, got {tuple(act.shape)}."
             )
@@ -1103,14 +1130,14 @@ def _logger_spec(logger: Any, logger_dir: Any, exp_name: Any) -> tuple[Any, Any,
     """`(logger, logger_dir, exp_name)` checked before any work; `None` without a logger."""
     if logger is None:
         if logger_dir is not None or exp_name is not None:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `logger` (a kind such as 'tensorboard') with `logger_dir` or "
                 "`exp_name`; pass it, or leave them out."
             )
         return None
     if not isinstance(logger, str):
         if logger_dir is not None or exp_name is not None:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `logger_dir` and `exp_name` only with a logger kind: a logger "
                 "object has its own directory and name."
             )
@@ -1118,10 +1145,10 @@ def _logger_spec(logger: Any, logger_dir: Any, exp_name: Any) -> tuple[Any, Any,
         return logger, None, None
     check_logger_kind(logger)
     if exp_name is not None and (not isinstance(exp_name, str) or not exp_name.strip()):
-        raise ValueError(f"Expected `exp_name` to be a non-empty string, got {exp_name!r}.")
+        raise ArgumentError(f"Expected `exp_name` to be a non-empty string, got {exp_name!r}.")
     directory = None if logger_dir is None else Path(logger_dir).expanduser().absolute()
     if directory is not None and directory.exists() and not directory.is_dir():
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `logger_dir` {str(directory)!r} to be a directory; it is a file."
         )
     return logger, directory, exp_name

@@ -14,6 +14,8 @@ from collections.abc import Sequence
 from importlib.metadata import entry_points
 from typing import Any, Protocol, runtime_checkable
 
+from ..errors import ArgumentError
+
 __all__ = ["RECORDER_ENTRY_POINT_GROUP", "EpisodeRecorder", "SelectionRecorder", "make_recorder"]
 
 RECORDER_ENTRY_POINT_GROUP = "torchrl_aops.recorders"
@@ -63,7 +65,7 @@ def make_recorder(kind: str, path: str | os.PathLike, **options: Any) -> Selecti
     """
     found = {ep.name.lower(): ep for ep in entry_points(group=RECORDER_ENTRY_POINT_GROUP)}
     if kind.lower() not in found:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected a recorder {kind!r} registered under {RECORDER_ENTRY_POINT_GROUP!r}, "
             f"found {sorted(found) or 'none'}; install torchrl_aops[{kind}]."
         )

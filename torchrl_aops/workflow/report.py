@@ -24,6 +24,7 @@ from typing import Any
 
 import torch
 
+from ..errors import ArgumentError
 from ._snapshot import OPE_SOURCES
 from .files import atomic_write_bytes, atomic_write_text
 from .rundir import RunDir
@@ -167,7 +168,7 @@ def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
             f"{sum(r['num_rollouts'] for r in rest)}"
         )
     decided = _decision_line(data, code=False)
-    return "\n".join(lines + _diverged_notes(rows) + ([decided] if decided else []))
+    return "\n".join(lines + _run_notes(data) + ([decided] if decided else []))
 
 
 def _diagnostic(row: Mapping[str, Any], source: str, name: str) -> Any:
@@ -215,6 +216,18 @@ def _diagnostic_columns(rows: Sequence[Mapping[str, Any]]) -> list[tuple[str, An
         ("flags", lambda r, m: _flags(r) or m),
     ]
     return [(head, cell) for head, cell in columns if any(cell(r, None) for r in rows)]
+
+
+def _run_notes(data: Mapping[str, Any]) -> list[str]:
+    """The run's warnings (`metadata.warnings`) and OPE sources that diverged, a line each."""
+    meta = data.get("metadata") or {}
+    lines = [f"warning: {w}" for w in meta.get("warnings") or ()]
+    if meta.get("retractions"):
+        lines.append(
+            f"{meta['retractions']} return(s) retracted: not in the posterior, marked "
+            "`retracted` in the trace"
+        )
+    return lines + _diverged_notes(data["candidates"])
 
 
 def _diverged_notes(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -358,7 +371,7 @@ def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
     rest = len(rows) - len(shown)
     if rest:
         lines += ["", f"… and {rest} other candidates (all in `report.json`)."]
-    notes = _diverged_notes(rows)
+    notes = _run_notes(data)
     if notes:
         lines += ["", *notes]
     return "\n".join(lines) + "\n"
@@ -392,11 +405,11 @@ def report_data(
     """
     k_total = selector.num_policies
     if candidates is not None and len(candidates) != k_total:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected one `candidates` record per policy ({k_total}), got {len(candidates)}."
         )
     if true_values is not None and len(true_values) != k_total:
-        raise ValueError(f"Expected {k_total} `true_values`, got {len(true_values)}.")
+        raise ArgumentError(f"Expected {k_total} `true_values`, got {len(true_values)}.")
     above = _check_decision(decision, k_total)
     obs = selector.observations
     ope = obs.ope  # (M, K)
@@ -484,16 +497,18 @@ def _check_decision(decision: Mapping[str, Any] | None, k_total: int) -> list[fl
         return None
     missing = {"candidate", "qualifies", "probability_above"} - set(decision)
     if missing:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `decision` to hold {sorted(missing)} (see `deploy_decision`), got "
             f"keys {sorted(decision)}."
         )
     k = decision["candidate"]
     if k is not None and not (isinstance(k, int) and 0 <= k < k_total):
-        raise ValueError(f"Expected `decision['candidate']` in [0, {k_total}) or None, got {k!r}.")
+        raise ArgumentError(
+            f"Expected `decision['candidate']` in [0, {k_total}) or None, got {k!r}."
+        )
     above = decision["probability_above"]
     if above is not None and len(above) != k_total:
-        raise ValueError(
+        raise ArgumentError(
             f"Expected one `decision['probability_above']` per policy ({k_total}), got "
             f"{len(above)}."
         )

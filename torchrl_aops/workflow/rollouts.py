@@ -39,6 +39,7 @@ import torch
 from tensordict import TensorDictBase
 from torch import nn
 
+from ..errors import ArgumentError, ArgumentTypeError, ClosedError
 from ..offline.weights import weights_signature
 from .factories import resolve_env
 from .recording import EpisodeRecorder
@@ -111,13 +112,13 @@ def discounted_return(rewards: torch.Tensor, gamma: float) -> float:
 
 def _check_gamma(gamma: float) -> float:
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
-        raise ValueError(f"Expected `gamma` in [0, 1], got {gamma!r}.")
+        raise ArgumentError(f"Expected `gamma` in [0, 1], got {gamma!r}.")
     return float(gamma)
 
 
 def _check_seed(seed: Any) -> int:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
+        raise ArgumentError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
     return seed
 
 
@@ -171,13 +172,13 @@ def _plugin_backend(name: str, runner: RolloutRunner, options: dict[str, Any]) -
     registered = rollout_backends()
     if name.lower() not in registered:
         names = ", ".join(repr(n) for n in ("thread", "process", *sorted(registered)))
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `backend` to be one of {names} or a backend object, got {name!r}."
         )
     try:
         factory = registered[name.lower()].load()
     except ImportError as err:
-        raise ValueError(
+        raise ArgumentError(
             f"Rollout backend {name!r} needs a package that is not installed ({err}); install "
             f"it with `pip install torchrl_aops[{name.lower()}]`."
         ) from err
@@ -406,7 +407,7 @@ class RolloutRunner:
         if isinstance(env_factory, str):
             env_factory = resolve_env(env_factory)
         if not callable(env_factory):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `env_factory` to be a zero-argument callable returning an env, or an "
                 "env name "
                 f"like 'gymnasium:CartPole-v1', got {type(env_factory).__name__}."
@@ -417,7 +418,7 @@ class RolloutRunner:
             backend, evaluator_backend = _BACKEND_NAMES[backend]
         if not isinstance(backend, str):
             if not isinstance(backend, RolloutBackend):
-                raise TypeError(
+                raise ArgumentTypeError(
                     "Expected `backend` to be a name ('thread', 'process', 'ray', ...) or an "
                     f"object with run_many(runner, requests) and close(), got "
                     f"{type(backend).__name__}."
@@ -426,21 +427,23 @@ class RolloutRunner:
         elif backend not in ("rollout", "evaluator"):
             plugin = backend  # resolved below, once the runner's settings are set
         elif backend_options:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected no `backend_options` for backend={given!r}, got "
                 f"{sorted(backend_options)}."
             )
         if evaluator_backend not in ("thread", "process"):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected `evaluator_backend` to be 'thread' or 'process', got "
                 f"{evaluator_backend!r}."
             )
         if isinstance(num_workers, bool) or not isinstance(num_workers, int) or num_workers < 1:
-            raise ValueError(f"Expected `num_workers` to be a positive int, got {num_workers!r}.")
+            raise ArgumentError(
+                f"Expected `num_workers` to be a positive int, got {num_workers!r}."
+            )
         if max_steps is not None and (
             isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1
         ):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `max_steps` to be a positive int or None, got {max_steps!r}."
             )
         self.env_factory = env_factory
@@ -454,7 +457,7 @@ class RolloutRunner:
         )
         self.reward_key = reward_key
         if recorder is not None and not isinstance(recorder, EpisodeRecorder):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `recorder` to have a `record_episode(trajectory, result, *, policy)` "
                 f"method, got {type(recorder).__name__}."
             )
@@ -476,7 +479,7 @@ class RolloutRunner:
         if self.backend == "rollout":
             return _RolloutWorker(self.env_factory, self)
         if not isinstance(policy, nn.Module):
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `policy` to be an nn.Module for backend='evaluator' (its weights are "
                 "sent to the "
                 f"Evaluator), got {type(policy).__name__}."
@@ -485,7 +488,7 @@ class RolloutRunner:
 
     def _acquire(self, policy: Any) -> Any:
         if self._closed:
-            raise ValueError("This RolloutRunner is closed; create a new one.")
+            raise ClosedError("This RolloutRunner is closed; create a new one.")
         try:
             return self._idle.get_nowait()
         except queue.Empty:
@@ -501,7 +504,7 @@ class RolloutRunner:
         worker = self._acquire(policy)
         try:
             if isinstance(worker, _EvaluatorWorker) and worker.signature != _structure(policy):
-                raise ValueError(
+                raise ArgumentError(
                     "Expected every policy run with backend='evaluator' to share one "
                     "architecture (the "
                     "Evaluator receives weights only); got a policy whose state dict differs "
@@ -511,7 +514,7 @@ class RolloutRunner:
         finally:
             self._idle.put(worker)
         if not math.isfinite(result.discounted_return):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected a finite return, got {result.discounted_return} for seed {seed}; "
                 "check the environment's reward."
             )
@@ -527,7 +530,7 @@ class RolloutRunner:
         For `backend="thread"` only (the others build theirs from the first policy).
         """
         if self.backend != "rollout" or self._plugin is not None:
-            raise ValueError(f"Expected backend='thread' for `start`, got {self.backend!r}.")
+            raise ArgumentError(f"Expected backend='thread' for `start`, got {self.backend!r}.")
         with self._create_lock:
             while len(self._workers) < self.num_workers:
                 worker = self._new_worker(None)
@@ -571,12 +574,12 @@ class RolloutRunner:
             the request in `requests`; completion order may differ from it.
         """
         if self._closed:
-            raise ValueError("This RolloutRunner is closed; create a new one.")
+            raise ClosedError("This RolloutRunner is closed; create a new one.")
         if self._plugin is not None:
             checked = ((policy, _check_seed(seed)) for policy, seed in requests)
             for i, result in self._plugin.run_many(self, checked):
                 if not math.isfinite(result.discounted_return):
-                    raise ValueError(
+                    raise ArgumentError(
                         f"Expected a finite return, got {result.discounted_return} for seed "
                         f"{result.seed}; check the environment's reward."
                     )

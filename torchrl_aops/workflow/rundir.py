@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..errors import ArgumentError, ArgumentTypeError
 from ..selection.selector import ActivePolicySelector
 from ._snapshot import open_selector, save_snapshot
 from .store import LEGACY_STATE_FILE, STATE_FILE, SelectionStore, StateLockedError
@@ -72,13 +73,16 @@ class LoadedRun:
         selector: the selector (last snapshot plus the returns recorded after it).
         candidates: the store's candidate records (`id`, `path`, `ope`, ...), in selector order.
         config: the run's recorded settings (`checkpoint_dir`, `gamma`, `seed`, `budget`, ...).
-        trace: the posterior after each return `select` recorded (the store's trace).
+        trace: the posterior after each return `select` recorded (the store's trace; a
+            retracted return's entry is marked `"retracted": True`).
+        retractions: how many returns were retracted.
     """
 
     selector: ActivePolicySelector
     candidates: list[dict[str, Any]]
     config: dict[str, Any]
     trace: list[dict[str, Any]] = field(default_factory=list)
+    retractions: int = 0
 
     def recommended_path(self, index: int | None = None) -> str:
         """The recommended checkpoint's absolute path (its id when the run recorded no path).
@@ -110,7 +114,7 @@ class RunDir:
         if isinstance(path, RunDir):
             path = path.path
         if not isinstance(path, (str, os.PathLike)):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected the output directory to be a path, got {type(path).__name__}."
             )
         self.path = Path(path).expanduser().absolute()
@@ -191,7 +195,7 @@ class RunDir:
     def require_state(self, hint: str = "run `select` first") -> None:
         """Raise `ValueError` unless the directory holds a run's state."""
         if not self.has_state():
-            raise ValueError(f"Expected a selection state at {str(self.state_file)!r}; {hint}.")
+            raise ArgumentError(f"Expected a selection state at {str(self.state_file)!r}; {hint}.")
 
     def check_writable(self) -> bool:
         """Create the directory if needed and check it can be written, before any work.
@@ -205,7 +209,7 @@ class RunDir:
         for parent in (self.path, *self.path.parents):
             if parent.exists():
                 if not parent.is_dir():
-                    raise ValueError(
+                    raise ArgumentError(
                         f"Expected `out_dir` {str(self.path)!r} to be a directory, but "
                         f"{str(parent)!r} is a file."
                     )
@@ -216,7 +220,7 @@ class RunDir:
             probe = tempfile.NamedTemporaryFile(dir=self.path, prefix=".write-test-", delete=True)
             probe.close()
         except OSError as err:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `out_dir` {str(self.path)!r} to be a writable directory; "
                 f"{type(err).__name__}: {err.strerror or err}."
             ) from err
@@ -255,7 +259,7 @@ class RunDir:
             ValueError: the state has no distances yet (it was never prepared).
         """
         if store.distances is None:
-            raise ValueError(
+            raise ArgumentError(
                 f"The selection state in {str(self.path)!r} has no distances yet; {hint}."
             )
         config = store.config
@@ -299,6 +303,17 @@ class RunDir:
             ValueError: the directory holds no selection state, or one without distances yet.
         """
         self.require_state()
+        if self.state_file.is_file():
+            # Read without the lock: a `select` still running holds it (report reads a
+            # run finished or not).
+            store = SelectionStore.read_only(self.state_file)
+            return LoadedRun(
+                selector=self.selector(store),
+                candidates=list(store.candidates),
+                config=store.config,
+                trace=list(store.trace),
+                retractions=len(store.retractions),
+            )
         with self.open_store() as store:
             selector = self.selector(store)
             return LoadedRun(
@@ -306,6 +321,7 @@ class RunDir:
                 candidates=list(store.candidates),
                 config=store.config,
                 trace=list(store.trace),
+                retractions=len(store.retractions),
             )
 
 

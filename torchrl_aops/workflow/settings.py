@@ -23,7 +23,7 @@ Examples:
     >>> RunOptions(budget=-1)
     Traceback (most recent call last):
     ...
-    torchrl_aops.workflow.settings.SettingError: Expected `budget` to be a non-negative int, got -1.
+    torchrl_aops.errors.SettingError: Expected `budget` to be a non-negative int, got -1.
 """
 
 from __future__ import annotations
@@ -36,10 +36,14 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
+from ..errors import ArgumentError, ArgumentTypeError, SettingError, StateMismatchError
+
 __all__ = [
     "BACKENDS",
     "DEPLOY_RULES",
+    "MAX_RUN_SEED",
     "OPE_SOURCES",
+    "SEED_STRIDE",
     "STOP_RULES",
     "TRUST_FEATURES",
     "RunOptions",
@@ -53,18 +57,15 @@ BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
 TrustFeature = Literal["excess", "action", "disagreement"]
 TRUST_FEATURES: tuple[str, ...] = ("excess", "action", "disagreement")
 OPE_SOURCES: tuple[str, ...] = ("fqe", "model")
+# Episode n of a run is seeded `seed * SEED_STRIDE + n` (workflow.loop.episode_seed); a
+# prime, so runs with different seeds draw apart episode seeds. The run seed is bounded so
+# that every episode seed fits the 32 bits simulators take (numpy's RandomState).
+SEED_STRIDE = 100_003
+MAX_RUN_SEED = (2**32 - 1) // SEED_STRIDE - 1
 DeployRule = Literal["mean", "lcb"]
 DEPLOY_RULES: tuple[str, ...] = ("mean", "lcb")
 StopRule = Literal["bayes", "anytime"]
 STOP_RULES: tuple[str, ...] = ("bayes", "anytime")
-
-
-class SettingError(ValueError):
-    """A refused setting; `field` names it (the CLI maps it to its flag)."""
-
-    def __init__(self, field: str, message: str) -> None:
-        super().__init__(message)
-        self.field = field
 
 
 def _positive_int(name: str, value: Any, *, zero: bool = False, none: bool = False) -> None:
@@ -148,10 +149,13 @@ class RunSettings:
         if (
             isinstance(self.seed, bool)
             or not isinstance(self.seed, numbers.Integral)
-            or self.seed < 0
+            or not 0 <= self.seed <= MAX_RUN_SEED
         ):
             raise SettingError(
-                "seed", f"Expected `seed` to be a non-negative int, got {self.seed!r}."
+                "seed",
+                f"Expected `seed` to be an int in [0, {MAX_RUN_SEED}], got {self.seed!r} (episode "
+                f"n is seeded `seed` * {SEED_STRIDE} + n, which must fit the 32 bits "
+                "simulators take).",
             )
         object.__setattr__(self, "seed", int(self.seed))
         _positive_int("num_states", self.num_states)
@@ -197,6 +201,12 @@ class RunSettings:
                 f"Expected `ope` to be distinct names among {OPE_SOURCES}, got {self.ope!r}.",
             )
         object.__setattr__(self, "ope", ope)
+        if self.model and "model" not in ope:
+            raise SettingError(
+                "model",
+                f"Expected `ope` to include 'model' with `model` settings, got ope={ope!r} and "
+                f"model={dict(self.model)!r}: the settings would be ignored.",
+            )
         if self.model:
             from ..offline.model_based import ModelBasedConfig
 
@@ -243,8 +253,9 @@ class RunSettings:
         """Refuse to resume the run `recorded` (its store's config) with other settings.
 
         Raises:
-            ValueError: a setting, or the dataset's content, differs from the recorded run's
-                (or the run is too old to say).
+            StateMismatchError: a setting, or the dataset's content, differs from the
+                recorded run's (a `ValueError`; `argument` names the field).
+            ArgumentError: the run is too old to say.
         """
         if not recorded:
             return
@@ -257,19 +268,26 @@ class RunSettings:
                 recorded = {**recorded, name: _ABSENT_MEANS[name]}
             if name not in recorded:
                 if name in ("max_steps", "dataset_id", "fqe_kwargs"):
-                    raise ValueError(
+                    raise ArgumentError(
                         f"The run in {str(where)!r} was recorded without `{name}` (an older "
                         "version); its returns cannot be checked against this call. Start a new "
                         "out_dir."
                     )
                 continue
             if recorded[name] != json.loads(json.dumps(mine[name])):
-                what = "dataset content" if name == "dataset_id" else f"`{name}`"
-                raise ValueError(
+                field = _FIELD_OF_RECORD.get(name, name)
+                what = "dataset content" if name == "dataset_id" else f"`{field}`"
+                raise StateMismatchError(
                     f"Expected {what} of the resumed run to be {recorded[name]!r} as recorded in "
                     f"{str(where)!r}, got {mine[name]!r}; the recorded returns and OPE values "
-                    "would mean something else. Use the same value or a new out_dir."
+                    "would mean something else. Use the same value or a new out_dir.",
+                    argument="dataset" if name == "dataset_id" else field,
+                    path=where,
                 )
+
+
+# The recorded name (the store's config) of each setting whose field is named otherwise.
+_FIELD_OF_RECORD = {"selector_kwargs": "selector", "fqe_kwargs": "fqe", "model_kwargs": "model"}
 
 
 @dataclass(frozen=True)
@@ -440,7 +458,7 @@ def split_overrides(
     named = {_OLD_NAMES.get(k, k): v for k, v in overrides.items()}
     unknown = sorted(set(named) - _SETTINGS_FIELDS - _OPTIONS_FIELDS)
     if unknown:
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Unexpected run setting(s) {unknown}; expected fields of RunSettings "
             f"{sorted(_SETTINGS_FIELDS)} or RunOptions {sorted(_OPTIONS_FIELDS)}."
         )
@@ -448,13 +466,13 @@ def split_overrides(
     o = {k: v for k, v in named.items() if k in _OPTIONS_FIELDS}
     if settings is None:
         if "env" not in s:
-            raise TypeError("Expected `env` (or `settings=RunSettings(env=...)`).")
+            raise ArgumentTypeError("Expected `env` (or `settings=RunSettings(env=...)`).")
         settings = RunSettings(**s)
     elif s:
         settings = replace(settings, **s)
     if options is None:
         if "budget" not in o:
-            raise TypeError("Expected `budget` (or `options=RunOptions(budget=...)`).")
+            raise ArgumentTypeError("Expected `budget` (or `options=RunOptions(budget=...)`).")
         options = RunOptions(**o)
     elif o:
         options = replace(options, **o)

@@ -68,6 +68,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from ..errors import (
+    ArgumentError,
+    ArgumentTypeError,
+    ClosedError,
+    MissingFileError,
+    NotFoundError,
+    OutOfRangeError,
+    StateCorruptError,
+    StateLockedError,
+    UnsupportedPlatformError,
+)
 from ..selection.observations import MAX_ABS_RETURN, check_return
 from .files import atomic_write_bytes
 
@@ -110,32 +121,6 @@ CREATE TABLE IF NOT EXISTS trace (
     seq INTEGER PRIMARY KEY, observation_id TEXT NOT NULL UNIQUE, record TEXT NOT NULL
 );
 """
-
-
-class StateLockedError(RuntimeError):
-    """Another process holds the state file.
-
-    Attributes:
-        path: the state file.
-        pid: PID recorded by the holder, or `None` if none was recorded.
-    """
-
-    def __init__(self, path: Path, pid: int | None, holder: str = "") -> None:
-        who = (
-            f"process {pid}" + (f" ({holder})" if holder else "")
-            if pid is not None
-            else "another process"
-        )
-        super().__init__(
-            f"Selection state {path} is locked by {who}. Stop that run, or use another state "
-            "file; two runs on one state would record the same episodes twice."
-        )
-        self.path = path
-        self.pid = pid
-
-
-class StateCorruptError(ValueError):
-    """The state file exists but is not a readable selection state."""
 
 
 @dataclass(frozen=True)
@@ -190,7 +175,7 @@ def _encode(value: Any) -> Any:
         return str(value)
     if value is None or isinstance(value, (bool, int, float, str)):
         return value
-    raise TypeError(
+    raise ArgumentTypeError(
         "Expected JSON-compatible state (numbers, strings, lists, dicts, tensors), got "
         f"{type(value).__name__}."
     )
@@ -215,13 +200,13 @@ def _optional_float(value: Any, name: str) -> float | None:
     try:
         out = float(value)
     except (TypeError, ValueError) as err:
-        raise TypeError(
+        raise ArgumentTypeError(
             f"Expected `{name}` to be a number or None, got {type(value).__name__}."
         ) from err
     if not math.isfinite(out):
-        raise ValueError(f"Expected `{name}` to be finite, got {out}.")
+        raise ArgumentError(f"Expected `{name}` to be finite, got {out}.")
     if abs(out) > MAX_ABS_RETURN:  # what a selector built from the store would refuse
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `{name}` with magnitude at most {MAX_ABS_RETURN:g}, got {out:g}."
         )
     return out
@@ -272,7 +257,7 @@ def _fcntl() -> Any:
     try:
         import fcntl
     except ImportError:
-        raise RuntimeError(
+        raise UnsupportedPlatformError(
             "SelectionStore locks its state file with fcntl.flock, which this platform "
             f"({sys.platform}) lacks; run the selection under Linux or macOS (on Windows: WSL). "
             "The selector itself (torchrl_aops.ActivePolicySelector) works without it."
@@ -315,6 +300,35 @@ def _unlock(fd: int) -> None:
         fcntl.flock(fd, fcntl.LOCK_UN)
     finally:
         os.close(fd)
+
+
+def _reservation_rows(conn: sqlite3.Connection) -> list[tuple[str]]:
+    tables = {n for (n,) in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    if "reservations" not in tables:  # a state written before reservations (read-only)
+        return []
+    return conn.execute("SELECT record FROM reservations ORDER BY seed").fetchall()
+
+
+def _read_connection(path: Path) -> sqlite3.Connection:
+    """A connection that only reads (read-only, unless a killed writer's log needs recovery)."""
+    try:
+        conn = sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True, timeout=30.0)
+        conn.execute("SELECT 1 FROM sqlite_master").fetchall()
+        return conn
+    except sqlite3.OperationalError:
+        # A read-only connection cannot recover the write-ahead log left by a
+        # killed writer; a plain one can (and only reads here).
+        return sqlite3.connect(path, timeout=30.0)
+
+
+def _damaged(path: Path, err: sqlite3.DatabaseError) -> StateCorruptError:
+    """SQLite's refusal of a damaged file (truncated, overwritten), naming the file."""
+    return StateCorruptError(
+        f"Selection state {path} cannot be read: SQLite says {str(err)!r} (the file is "
+        "damaged, e.g. truncated or overwritten). Restore it from a copy, or start a new run "
+        "in another output directory; it was left as it is.",
+        path=path,
+    )
 
 
 def _connect(path: Path, *, create: bool) -> sqlite3.Connection:
@@ -422,7 +436,8 @@ def _load_distances(path: Path, info: Mapping[str, Any] | None) -> torch.Tensor 
     except FileNotFoundError:
         raise StateCorruptError(
             f"The distances of selection state {path} should be in {file}, which is missing; "
-            "restore it or compute the distances again (`set_distances`)."
+            "restore it, or compute them again: `torchrl-aops select --resume` with the run's "
+            "inputs does (from its cached fingerprints), or `set_distances` in Python."
         ) from None
     if hashlib.sha256(data).hexdigest() != info["sha256"]:
         raise StateCorruptError(
@@ -464,7 +479,7 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
     """
     path = Path(path).expanduser().absolute()
     if not path.is_file():
-        raise FileNotFoundError(f"Expected a selection state at {str(path)!r}; there is none.")
+        raise MissingFileError(f"Expected a selection state at {str(path)!r}; there is none.")
     if not _is_sqlite(path):
         state = _read_legacy(path)
         d = state.get("distances")
@@ -472,16 +487,13 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
         state.setdefault("trace", [])
         return state
     try:
-        conn = sqlite3.connect(f"{path.as_uri()}?mode=ro", uri=True, timeout=30.0)
-        conn.execute("SELECT 1 FROM sqlite_master").fetchall()
-    except sqlite3.OperationalError:
-        # A read-only connection cannot recover the write-ahead log left by a
-        # killed writer; a plain one can (and only reads here).
-        conn = sqlite3.connect(path, timeout=30.0)
-    try:
-        state = _read_db(conn, path)
-    finally:
-        conn.close()
+        conn = _read_connection(path)
+        try:
+            state = _read_db(conn, path)
+        finally:
+            conn.close()
+    except sqlite3.DatabaseError as err:
+        raise _damaged(path, err) from err
     gone = {r["id"] for r in state["retractions"]}
     state["observations"] = [o.to_dict() for o in state["observations"] if o.id not in gone]
     state["distances"] = _load_distances(path, state.pop("distances_file", None))
@@ -537,6 +549,7 @@ class SelectionStore:
         self._conn: sqlite3.Connection | None = None
         self._in_wal = False
         self._distances: torch.Tensor | None = None
+        self._frozen_reservations: list[dict[str, Any]] | None = None
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock_fd = _flock(self.lock_path, self.path)
         try:
@@ -564,9 +577,55 @@ class SelectionStore:
             self._load()
             if config is not None:
                 self.update_config(**dict(config))
+        except sqlite3.DatabaseError as err:
+            self.close()
+            raise _damaged(self.path, err) from err
         except BaseException:
             self.close()
             raise
+
+    @classmethod
+    def read_only(cls, path: str | os.PathLike) -> SelectionStore:
+        """The state as it is now, read without its lock (a run may be writing it).
+
+        The store comes back closed: every reading method and property works (on
+        what was committed when it was read), every write raises
+        :class:`~torchrl_aops.errors.ClosedError`, and no file is changed (the
+        write-ahead log a live writer keeps is read, not folded). `report` reads a
+        run this way, finished or not.
+
+        Raises:
+            MissingFileError: there is no state at `path`.
+            StateCorruptError: the file is not a readable selection state, or a state
+                of torchrl_aops 0.1 (`select --resume` migrates it).
+        """
+        self = cls.__new__(cls)
+        self.path = Path(path).expanduser().absolute()
+        self.lock_path = self.path.with_name(self.path.name + ".lock")
+        self._mutex = threading.RLock()
+        self._lock_fd, self._conn, self._in_wal, self._distances = None, None, False, None
+        self._frozen_reservations: list[dict[str, Any]] | None = None
+        if not self.path.is_file():
+            raise MissingFileError(
+                f"Expected a selection state at {str(self.path)!r}; there is none.",
+                path=self.path,
+            )
+        if not _is_sqlite(self.path):
+            raise StateCorruptError(
+                f"{self.path} is a selection state of torchrl_aops 0.1; `select --resume` "
+                "migrates it, then it can be read.",
+                path=self.path,
+            )
+        try:
+            conn = _read_connection(self.path)
+            try:
+                self._load(conn, cleanup=False)
+                self._frozen_reservations = [json.loads(r) for (r,) in _reservation_rows(conn)]
+            finally:
+                conn.close()
+        except sqlite3.DatabaseError as err:
+            raise _damaged(self.path, err) from err
+        return self
 
     # ------------------------------------------------------------- lifecycle
 
@@ -684,7 +743,7 @@ class SelectionStore:
 
     def _check_open(self) -> sqlite3.Connection:
         if self._lock_fd is None or self._conn is None:
-            raise ValueError(f"The store for {self.path} is closed; open a new SelectionStore.")
+            raise ClosedError(f"The store for {self.path} is closed; open a new SelectionStore.")
         return self._conn
 
     # -------------------------------------------------------------------- I/O
@@ -694,8 +753,8 @@ class SelectionStore:
         for stale in self.path.parent.glob(f".{self.path.name}.*.tmp"):
             stale.unlink(missing_ok=True)
 
-    def _load(self) -> None:
-        state = _read_db(self._check_open(), self.path)
+    def _load(self, conn: sqlite3.Connection | None = None, *, cleanup: bool = True) -> None:
+        state = _read_db(self._check_open() if conn is None else conn, self.path)
         self._config: dict[str, Any] = state.get("config", {})
         self._next_seed = int(state.get("next_seed", 0))
         self._distances_file: dict[str, Any] | None = state.get("distances_file")
@@ -709,6 +768,8 @@ class SelectionStore:
         ]
         self._cand_index = {c["id"]: i for i, c in enumerate(self._candidates)}
         self._obs_index = {o.id: i for i, o in enumerate(self._observations)}
+        if not cleanup:
+            return
         # Distance files of earlier candidate sets, or of a writer killed before its commit.
         current = None if self._distances_file is None else self._distances_file["file"]
         for old in self.path.parent.glob(f"{self.path.name}.distances.*.npy"):
@@ -759,17 +820,17 @@ class SelectionStore:
         n = len(self._candidates)
         if isinstance(candidate, str):
             if candidate not in self._cand_index:
-                raise KeyError(
+                raise NotFoundError(
                     f"Unknown candidate {candidate!r}; the store has {n} candidates. "
                     "Add it with `add_candidates` first."
                 )
             return self._cand_index[candidate]
         if isinstance(candidate, bool) or not isinstance(candidate, (int, np.integer)):
-            raise TypeError(
+            raise ArgumentTypeError(
                 f"Expected `candidate` to be an id or an index, got {type(candidate).__name__}."
             )
         if not 0 <= candidate < n:
-            raise IndexError(f"Expected `candidate` index in [0, {n}), got {candidate}.")
+            raise OutOfRangeError(f"Expected `candidate` index in [0, {n}), got {candidate}.")
         return int(candidate)
 
     def add_candidates(self, records: Iterable[Mapping[str, Any] | Any]) -> list[str]:
@@ -791,7 +852,7 @@ class SelectionStore:
                 rec = dict(record.to_dict() if hasattr(record, "to_dict") else record)
                 cid = rec.get("id")
                 if not isinstance(cid, str) or not cid:
-                    raise ValueError(
+                    raise ArgumentError(
                         "Expected every candidate record to have a non-empty string 'id', got "
                         f"{cid!r}."
                     )
@@ -840,6 +901,12 @@ class SelectionStore:
             self._candidates[idx] = rec
 
     @property
+    def distances_missing(self) -> bool:
+        """Whether the state records distances whose file is gone (deleted, not copied)."""
+        info = self._distances_file
+        return info is not None and not self.path.with_name(info["file"]).is_file()
+
+    @property
     def distances(self) -> torch.Tensor | None:
         """The stored `(K, K)` float64 distance matrix, or `None`."""
         with self._mutex:
@@ -860,7 +927,7 @@ class SelectionStore:
             d = torch.as_tensor(np.asarray(distances, dtype=np.float64))
             k = len(self._candidates)
             if d.shape != (k, k):
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `distances` of shape ({k}, {k}) for {k} candidates, got "
                     f"{tuple(d.shape)}."
                 )
@@ -882,7 +949,7 @@ class SelectionStore:
         with self._mutex:
             self._check_open()
             if self._observations:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected no returns in {self.path} to clear it, got "
                     f"{len(self._observations)}; returns are never dropped."
                 )
@@ -921,7 +988,7 @@ class SelectionStore:
         the seeds of episodes that were started but never recorded.
         """
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"Expected `n` to be a positive integer, got {n!r}.")
+            raise ArgumentError(f"Expected `n` to be a positive integer, got {n!r}.")
         with self._mutex:
             self._check_open()
             start = self._next_seed
@@ -992,7 +1059,8 @@ class SelectionStore:
                 (identity if `None`), as in :meth:`pending_reservations`.
 
         Returns:
-            The updated reservation records, in the order of `slots`.
+            The updated reservation records, in the order of `slots`; one released
+            before has `"already_released": True` (and its first release time).
 
         Raises:
             KeyError: a slot was never reserved.
@@ -1007,19 +1075,28 @@ class SelectionStore:
             now, out, changed = _now(), [], []
             for slot in slots:
                 if int(slot) not in found:
-                    raise KeyError(
+                    raise NotFoundError(
                         f"Slot {slot} was never reserved in {self.path} ({self._next_seed} "
                         "handed out); use a slot listed by `status`."
                     )
                 record = dict(found[int(slot)])
-                if "released" not in record:
-                    if fn(record["seed"]) in observed:
-                        raise ValueError(
-                            f"Slot {slot} already has a recorded return; retract the return "
-                            "(`torchrl-aops retract`) instead of releasing its slot."
+                if "released" in record:
+                    out.append({**record, "already_released": True})  # a retry: unchanged
+                    continue
+                seed = fn(record["seed"])
+                if seed in observed:
+                    gone = [o.id for o in self._observations if o.seed == seed]
+                    if all(i in self._retracted for i in gone):
+                        raise ArgumentError(
+                            f"Slot {slot}'s return ({', '.join(gone)}) was retracted; the slot "
+                            "stays used and cannot be released: ask for a new one (`suggest`)."
                         )
-                    record["released"] = now
-                    changed.append(record)
+                    raise ArgumentError(
+                        f"Slot {slot} already has a recorded return; retract the return "
+                        "(`torchrl-aops retract`) instead of releasing its slot."
+                    )
+                record["released"] = now
+                changed.append(record)
                 out.append(record)
             if changed:
                 self._commit(
@@ -1076,8 +1153,9 @@ class SelectionStore:
     def reservations(self) -> tuple[dict[str, Any], ...]:
         """Every reservation made by :meth:`reserve`, in order (copies)."""
         with self._mutex:
-            conn = self._check_open()
-            rows = conn.execute("SELECT record FROM reservations ORDER BY seed").fetchall()
+            if self._frozen_reservations is not None:  # a store read by `read_only`
+                return tuple(dict(r) for r in self._frozen_reservations)
+            rows = _reservation_rows(self._check_open())
         return tuple(json.loads(r) for (r,) in rows)
 
     def pending_reservations(self, seed_of: Any = None) -> tuple[dict[str, Any], ...]:
@@ -1127,7 +1205,7 @@ class SelectionStore:
         """
         if observation_id not in self._obs_index:
             shown = ", ".join(repr(o.id) for o in self._live[-3:])
-            raise KeyError(
+            raise NotFoundError(
                 f"No observation {observation_id!r} in {self.path} ({len(self._live)} returns"
                 + (f"; the last: {shown}" if shown else "")
                 + "); use an id printed by `observe` or listed by `report`."
@@ -1204,13 +1282,15 @@ class SelectionStore:
             if seed is not None and (
                 isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
             ):
-                raise TypeError(f"Expected `seed` to be an int or None, got {type(seed).__name__}.")
+                raise ArgumentTypeError(
+                    f"Expected `seed` to be an int or None, got {type(seed).__name__}."
+                )
             seed = None if seed is None else int(seed)
             if seed is not None and not -(2**63) <= seed < 2**63:  # an SQLite INTEGER
-                raise ValueError(f"Expected `seed` to fit in 64 bits, got {seed}.")
+                raise ArgumentError(f"Expected `seed` to fit in 64 bits, got {seed}.")
             oid = uuid.uuid4().hex if observation_id is None else str(observation_id)
             if oid in self._retracted:
-                raise ValueError(
+                raise ArgumentError(
                     f"Observation id {oid!r} was retracted at {self._retracted[oid]['timestamp']}; "
                     "its id stays taken: record the episode again under a new id."
                 )
@@ -1243,7 +1323,7 @@ class SelectionStore:
         existing: Observation, cid: str, val: float, seed: int | None
     ) -> Observation:
         if (existing.candidate, existing.value, existing.seed) != (cid, val, seed):
-            raise ValueError(
+            raise ArgumentError(
                 f"Observation id {existing.id!r} is already recorded for candidate "
                 f"{existing.candidate!r} with value {existing.value} and seed {existing.seed}, "
                 f"got candidate {cid!r}, value {val}, seed {seed}; observation ids must be "
@@ -1255,8 +1335,15 @@ class SelectionStore:
 
     @property
     def trace(self) -> tuple[dict[str, Any], ...]:
-        """The trace entries (:meth:`add_trace`), in the order they were added (copies)."""
-        return tuple(dict(t) for t in self._trace)
+        """The trace entries (:meth:`add_trace`), in the order they were added (copies).
+
+        The entry of a return retracted since has `"retracted": True`.
+        """
+        gone = self._retracted
+        return tuple(
+            {**t, "retracted": True} if str(t["observation_id"]) in gone else dict(t)
+            for t in self._trace
+        )
 
     def traced(self, observation_id: str) -> bool:
         """Whether the observation with this id has a trace entry."""
@@ -1321,7 +1408,7 @@ class SelectionStore:
             try:
                 selector.observe(record.index, record.value)
             except (TypeError, ValueError) as err:
-                raise ValueError(
+                raise ArgumentError(
                     f"The log of {self.path} holds a return the selector refuses (observation "
                     f"{record.id!r}): {err} Retract it with `torchrl-aops retract "
                     f"{self.path.parent} {record.id}` (it stays in the log, unused)."

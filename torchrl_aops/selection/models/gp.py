@@ -41,6 +41,7 @@ from gpytorch.means import ConstantMean
 from gpytorch.priors import NormalPrior
 from scipy.optimize import minimize
 
+from ...errors import ArgumentError, ArgumentTypeError
 from ..distances import as_distance_matrix
 from ..influence import ObservationInfluence, observation_influence
 from ..observations import PolicyObservations
@@ -121,10 +122,10 @@ class GPPriors:
     def from_dict(cls, state: dict) -> GPPriors:
         """The priors of :meth:`to_dict`."""
         if not isinstance(state, dict):
-            raise TypeError(f"Expected `priors` as a dict, got {type(state).__name__}.")
+            raise ArgumentTypeError(f"Expected `priors` as a dict, got {type(state).__name__}.")
         unknown = sorted(set(state) - set(cls.__dataclass_fields__))
         if unknown:
-            raise ValueError(f"Unknown GPPriors fields {unknown}.")
+            raise ArgumentError(f"Unknown GPPriors fields {unknown}.")
         return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in state.items()})
 
 
@@ -140,21 +141,25 @@ def _check_gp_options(fit_policies, trust, mean, noise, variance_bandwidth, prio
     if fit_policies is not None and (
         isinstance(fit_policies, bool) or not isinstance(fit_policies, int) or fit_policies < 2
     ):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `fit_policies` to be an int >= 2 or None, got {fit_policies!r}."
         )
     if trust is not None and not isinstance(trust, OPETrust):
-        raise TypeError(f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}.")
+        raise ArgumentTypeError(
+            f"Expected `trust` to be an OPETrust or None, got {type(trust).__name__}."
+        )
     if mean not in ("pessimistic", "constant"):
-        raise ValueError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
+        raise ArgumentError(f"Expected `mean` in ('pessimistic', 'constant'), got {mean!r}.")
     if noise not in ("heteroscedastic", "homoscedastic", "pooled"):
-        raise ValueError(
+        raise ArgumentError(
             f"Expected `noise` in ('heteroscedastic', 'homoscedastic', 'pooled'), got {noise!r}."
         )
     if isinstance(variance_bandwidth, bool) or not float(variance_bandwidth) > 0:
-        raise ValueError(f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}.")
+        raise ArgumentError(
+            f"Expected a positive `variance_bandwidth`, got {variance_bandwidth!r}."
+        )
     if priors is not None and not isinstance(priors, GPPriors):
-        raise TypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
+        raise ArgumentTypeError(f"Expected `priors` to be a GPPriors, got {type(priors).__name__}.")
 
 
 class PolicyGP(gpytorch.Module):
@@ -310,7 +315,7 @@ class PolicyGP(gpytorch.Module):
                 bias_prior=InverseGammaPrior.from_mode(*p.bias),
             )
         else:
-            raise TypeError(
+            raise ArgumentTypeError(
                 "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
                 f"{type(kernel).__name__}."
             )
@@ -472,7 +477,7 @@ class PolicyGP(gpytorch.Module):
         if self.is_custom_kernel:
             d = as_distance_matrix(distances)
             if d.shape != self.policy_distances.shape:
-                raise ValueError(
+                raise ArgumentError(
                     "Cannot change the number of policies of a model with a custom GPyTorch "
                     f"kernel (from {self.policy_distances.shape[0]} to {d.shape[0]}): its "
                     "kernel's inputs cover the original policies only; build a new selector "

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 
 import torch
 
+from ...errors import ArgumentError
 from ..influence import ObservationInfluence, observation_influence
 from ..observations import PolicyObservations
 from ..posterior import PolicyPosterior
@@ -53,7 +54,7 @@ class IndependentModel:
         prior_std: float = 1000.0,
     ):
         if not alpha > 0 or not beta > 0 or not prior_std > 0:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected positive `alpha`, `beta` and `prior_std`, "
                 f"got {alpha}, {beta} and {prior_std}."
             )
@@ -129,6 +130,6 @@ class IndependentModel:
     def load_state_dict(self, state_dict: Mapping[str, torch.Tensor]) -> None:
         """Accepts only the empty state of :meth:`state_dict`."""
         if state_dict:
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected an empty IndependentModel state, got keys {sorted(state_dict)[:5]}."
             )

@@ -10,6 +10,7 @@ import torch
 from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
 from gpytorch.priors import Prior
 
+from ...errors import ArgumentError
 from ..distances import as_distance_matrix
 from .priors import InverseGammaPrior
 
@@ -164,7 +165,7 @@ class PolicyDistanceKernel(Kernel):
 
     def __init__(self, distances, kernel: KernelName = "matern12+52", **kwargs):
         if kernel not in COMPONENTS:
-            raise ValueError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
+            raise ArgumentError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
         super().__init__(**kwargs)
         self.kernel_name = kernel
         self.components = COMPONENTS[kernel]

@@ -33,6 +33,8 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.special import gammaln
 
+from ...errors import ArgumentError
+
 __all__ = ["VariancePrior", "fit_variance_prior", "pooled_variances", "pooling_weights"]
 
 
@@ -140,9 +142,9 @@ def pooling_weights(distances: np.ndarray, bandwidth: float, cutoff: float = 6.0
             (`inf`: none is).
     """
     if not bandwidth > 0:
-        raise ValueError(f"Expected a positive `bandwidth`, got {bandwidth}.")
+        raise ArgumentError(f"Expected a positive `bandwidth`, got {bandwidth}.")
     if not cutoff > 0:
-        raise ValueError(f"Expected a positive `cutoff`, got {cutoff}.")
+        raise ArgumentError(f"Expected a positive `cutoff`, got {cutoff}.")
     d = np.asarray(distances, dtype=np.float64)
     w = np.where(d > cutoff * bandwidth, 0.0, np.exp(-d / bandwidth))
     np.fill_diagonal(w, 1.0)
@@ -219,7 +221,7 @@ def pooled_variances(
         array([4.  , 2.49,  nan])
     """
     if not max_inflation >= 1.0:
-        raise ValueError(f"Expected `max_inflation` >= 1, got {max_inflation}.")
+        raise ArgumentError(f"Expected `max_inflation` >= 1, got {max_inflation}.")
     dof = np.maximum(np.asarray(count, dtype=np.float64) - 1.0, 0.0)
     s = np.maximum(np.asarray(m2, dtype=np.float64), 0.0)
     k = dof.shape[0]

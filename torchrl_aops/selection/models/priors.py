@@ -12,6 +12,8 @@ from scipy.special import gammaln
 from torch.distributions import InverseGamma
 from torch.nn import Module as TModule
 
+from ...errors import ArgumentError
+
 __all__ = ["InverseGammaPrior", "inverse_gamma_log_density"]
 
 
@@ -73,7 +75,7 @@ class InverseGammaPrior(Prior, InverseGamma):
         concentration = torch.as_tensor(concentration, dtype=torch.get_default_dtype())
         rate = torch.as_tensor(rate, dtype=torch.get_default_dtype())
         if not bool((concentration > 0).all()) or not bool((rate > 0).all()):
-            raise ValueError(
+            raise ArgumentError(
                 "Expected positive `concentration` and `rate` for InverseGammaPrior, "
                 f"got {concentration.tolist()} and {rate.tolist()}."
             )

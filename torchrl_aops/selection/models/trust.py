@@ -39,6 +39,8 @@ from typing import Literal
 import numpy as np
 import torch
 
+from ...errors import ArgumentError
+
 __all__ = ["OPETrust", "TRUST_NAMES", "TrustName", "TrustPriors"]
 
 TrustName = Literal["shared", "support", "outlier", "support+outlier"]
@@ -89,7 +91,7 @@ class OPETrust:
         priors: TrustPriors | None = None,
     ):
         if kind not in ("support", "outlier", "support+outlier"):
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `kind` in ('support', 'outlier', 'support+outlier'), got {kind!r}."
             )
         self.kind = kind
@@ -99,12 +101,12 @@ class OPETrust:
         self.feature: np.ndarray | None = None
         if self.use_support:
             if support is None:
-                raise ValueError(
+                raise ArgumentError(
                     f"Expected `support` (a (K,) feature per policy) with trust {kind!r}, got None."
                 )
             self.set_support(support)
         if not self.priors.outlier_shape > 0:
-            raise ValueError(f"Expected `outlier_shape` > 0, got {self.priors.outlier_shape!r}.")
+            raise ArgumentError(f"Expected `outlier_shape` > 0, got {self.priors.outlier_shape!r}.")
 
     def set_support(self, support) -> None:
         """Replace the `(K,)` support feature (e.g. after a policy was added)."""
@@ -113,7 +115,7 @@ class OPETrust:
             dtype=np.float64,
         ).reshape(-1)
         if not np.isfinite(f).all() or (f < 0).any():
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected `support` to be finite and >= 0, got {f.tolist()[:8]}"
                 f"{'...' if f.size > 8 else ''}."
             )
@@ -145,7 +147,7 @@ class OPETrust:
     def _check(self, k: int) -> None:
         if self.use_support and (self.feature is None or self.feature.size != k):
             got = None if self.feature is None else self.feature.size
-            raise ValueError(
+            raise ArgumentError(
                 f"Expected a support feature for each of the {k} policies, got {got}; "
                 "pass one support value per policy (and one with every added policy)."
             )
@@ -186,7 +188,7 @@ class OPETrust:
             return int(np.asarray(theta).size) - int(self.use_support)
         feature = self.feature
         if feature is None:
-            raise ValueError(
+            raise ArgumentError(
                 "Expected support values for the support-dependent OPE noise; none set."
             )
         self._check(feature.size)
