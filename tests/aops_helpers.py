@@ -36,9 +36,10 @@ def cartpole_run(inputs: Path, out: Path, **overrides) -> dict:
 
 
 def cartpole_cli(inputs: Path, out: Path, budget: int = 5, env: str = "gymnasium:CartPole-v1",
-                 extra=(), fqe=("num_steps=150", "min_steps=50")) -> list[str]:  # fmt: skip
+                 extra=(), fqe=("num_steps=150", "min_steps=50"),
+                 data: str = "data") -> list[str]:  # fmt: skip
     """`torchrl-aops select` arguments of the same tiny CartPole run (`cartpole_run`); `fqe`:
-    its `--fqe-option` values."""
+    its `--fqe-option` values, `data` the dataset's folder in `inputs`."""
     return [
         "select",
         str(inputs / "ckpt"),
@@ -47,7 +48,7 @@ def cartpole_cli(inputs: Path, out: Path, budget: int = 5, env: str = "gymnasium
         "--env",
         env,
         "--dataset",
-        str(inputs / "data"),
+        str(inputs / data),
         "--budget",
         str(budget),
         "--out",
@@ -62,6 +63,9 @@ def cartpole_cli(inputs: Path, out: Path, budget: int = 5, env: str = "gymnasium
         *(arg for option in fqe for arg in ("--fqe-option", option)),
         *extra,
     ]
+
+
+TINY_FQE = ("num_steps=100", "hidden_sizes=[16]", "num_bootstrap=2", "min_steps=50")
 
 
 def make_policy() -> nn.Module:

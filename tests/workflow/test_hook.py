@@ -110,6 +110,39 @@ def test_state_dict_roundtrip_through_trainer_state(rb):
     other.close()
 
 
+@pytest.mark.parametrize(
+    ("changed", "field"),
+    [({"gamma": 0.8}, "gamma"), ({"seed": 3}, "seed"), ({"ope": ("fqe", "model")}, "ope")],
+)
+def test_load_state_dict_refuses_a_state_of_other_settings_and_changes_nothing(rb, changed, field):
+    # Failed before the fix (issue 34, 4): the state was taken, then training failed with
+    # "Expected `ope` with 2 finite value(s)"; `select --resume` refuses it.
+    from torchrl_aops.errors import StateMismatchError
+
+    torch.manual_seed(2)
+    policy = make_policy()
+    hook = _hook(rb, policy)
+    hook.step(copy.deepcopy(policy), frames=10)
+    state = copy.deepcopy(hook.state_dict())
+    args = dict(every=2, policy_getter=lambda trainer: policy, episodes_per_round=2,
+                gamma=0.9, max_steps=25, num_states=50, fqe_kwargs=FAST_FQE)  # fmt: skip
+    other = ActivePolicySelectorHook({"seed": 0}, make_env, rb, **{**args, **changed})
+    before = copy.deepcopy(other.state_dict())
+    with pytest.raises(StateMismatchError, match=f"Expected `{field}` of the resumed run"):
+        other.load_state_dict(state)
+    assert str(other.state_dict()) == str(before)  # refused: nothing changed
+    other.load_state_dict(copy.deepcopy(before))  # its own state still loads
+    hook.close()
+    other.close()
+
+
+def test_hook_refuses_a_seed_whose_episode_seeds_would_not_fit(rb):
+    # Failed before the fix (issue 34, 3): seed=2**64 failed inside trainer.train().
+    with pytest.raises(SettingError, match=r"`seed` to be an int in \[0, 42947\]") as info:
+        _hook(rb, make_policy(), seed=2**64)
+    assert info.value.field == "seed"
+
+
 def test_hook_validates_arguments(rb):
     with pytest.raises(ValueError, match="`every`"):
         ActivePolicySelectorHook({}, make_env, rb, every=0)
