@@ -68,6 +68,29 @@ def cartpole_cli(inputs: Path, out: Path, budget: int = 5, env: str = "gymnasium
 TINY_FQE = ("num_steps=100", "hidden_sizes=[16]", "num_bootstrap=2", "min_steps=50")
 
 
+def dir_bytes(out: Path, *, locks: bool = True) -> dict[str, str]:
+    """SHA-256 of every file below `out` (a run directory), by relative path; `locks=False`
+    leaves out the lock files (their bytes are a holder's PID, not the run)."""
+    import hashlib
+
+    return {
+        str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(out.rglob("*"))
+        if p.is_file() and (locks or not p.name.endswith(".lock"))
+    }
+
+
+def invoke_cli(*args: str):
+    """`torchrl-aops ARGS` in this process (typer's runner); `.returncode` as a process has."""
+    from typer.testing import CliRunner
+
+    from torchrl_aops.workflow.cli import app
+
+    res = CliRunner().invoke(app, list(args))
+    res.returncode = res.exit_code
+    return res
+
+
 def make_policy() -> nn.Module:
     """A small Q-value actor for CartPole-v1 (one-hot actions)."""
     from torchrl.data import OneHot

@@ -129,6 +129,7 @@ def test_the_rule_finds_a_module_without_tests(tmp_path):
     assert expected_test_files("torchrl_aops.selection.models.gp", tmp_path / "tests") == [
         tmp_path / "tests/selection/models/test_gp.py",
         tmp_path / "tests/selection/test_gp.py",
+        tmp_path / "tests/selection/models/test_models_gp.py",
         tmp_path / "tests/selection/test_models.py",
     ]
     assert expected_test_files("torchrl_aops.cli", tmp_path / "tests") == [

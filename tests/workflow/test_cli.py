@@ -89,7 +89,8 @@ def test_return_noise_reaches_the_selector_and_must_match_on_resume(inputs, tmp_
     assert snapshot["state_dict"]["config"]["noise"] == "homoscedastic"
     # The default is not written down (runs of before the flag resume unchanged) ...
     res = _invoke(_select_args(inputs, out, budget=2, extra=["--resume"]))
-    assert res.exit_code == 2 and "selector_kwargs" in res.output
+    assert res.exit_code == 2
+    assert "Expected --ope-trust or --return-noise of the resumed run" in res.output
     # ... and naming it is the same as leaving it out.
     res = _invoke(
         _select_args(inputs, tmp_path / "b", budget=1, extra=["--return-noise", "pooled"])
@@ -486,7 +487,7 @@ def test_report_formats_and_the_github_step_summary(inputs, tmp_path):
 
 def _table(stderr):
     """The summary table's lines, through its decision line."""
-    lines = [x for x in stderr.splitlines() if not x.startswith("skipped: ")]
+    lines = [x for x in stderr.splitlines() if not x.startswith(("skipped: ", "warning: "))]
     return lines[: 1 + next(i for i, x in enumerate(lines) if x.startswith("Decision: "))]
 
 

@@ -11,7 +11,6 @@ copy. Hypothesis draws the values, derandomised so that a failure reproduces.
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import tempfile
 import warnings
@@ -19,7 +18,13 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import TINY_FQE, cartpole_cli, write_checkpoints, write_dataset
+from aops_helpers import (
+    TINY_FQE,
+    cartpole_cli,
+    dir_bytes,
+    write_checkpoints,
+    write_dataset,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from typer.testing import CliRunner
@@ -47,14 +52,6 @@ def run(tmp_path_factory) -> Path:
     return root
 
 
-def _bytes(out: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(out.rglob("*"))
-        if p.is_file() and not p.name.endswith(".lock")
-    }
-
-
 def _copy(run: Path) -> Path:
     dest = Path(tempfile.mkdtemp(dir=run)) / "out"
     shutil.copytree(run / "out", dest)
@@ -63,7 +60,7 @@ def _copy(run: Path) -> Path:
 
 def _check(out: Path, args: list[str], names: tuple[str, ...]) -> int:
     """Run the CLI; a refusal is exit 2 naming one of `names` and leaves OUT as it was."""
-    before = _bytes(out)
+    before = dir_bytes(out, locks=False)
     with warnings.catch_warnings():  # a damaged cache is a warning (it is rebuilt), not an error
         warnings.simplefilter("ignore")
         res = CliRunner().invoke(app, args)
@@ -71,7 +68,7 @@ def _check(out: Path, args: list[str], names: tuple[str, ...]) -> int:
     if res.exit_code == EXIT_DATA:
         assert any(n in res.stderr for n in names), (args, res.stderr)
         assert "Traceback" not in res.stderr
-        assert _bytes(out) == before, args
+        assert dir_bytes(out, locks=False) == before, args
     return res.exit_code
 
 

@@ -15,7 +15,6 @@ and the error tree: a bug of ours (an internal `KeyError`) is exit 3, not 2.
 from __future__ import annotations
 
 import csv
-import hashlib
 import json
 import os
 import shutil
@@ -25,10 +24,16 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import TINY_FQE, cartpole_cli, write_checkpoints, write_dataset
-from typer.testing import CliRunner
+from aops_helpers import (
+    TINY_FQE,
+    cartpole_cli,
+    dir_bytes,
+    invoke_cli,
+    write_checkpoints,
+    write_dataset,
+)
 
-from torchrl_aops.workflow.cli import EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES, app
+from torchrl_aops.workflow.cli import EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES
 from torchrl_aops.workflow.store import SelectionStore, read_state
 
 torch.set_num_threads(1)
@@ -49,30 +54,16 @@ def _cli(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     )
 
 
-def _invoke(*args: str):
-    res = CliRunner().invoke(app, list(args))
-    res.returncode = res.exit_code
-    return res
-
-
-def _bytes(out: Path) -> dict[str, str]:
-    return {
-        str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(out.rglob("*"))
-        if p.is_file() and not p.name.endswith(".lock")
-    }
-
-
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
     """Inputs; `select --budget 0` (zero/) and `--budget 2` (base/) on 3 candidates."""
     root = tmp_path_factory.mktemp("hardening")
     write_checkpoints(root / "ckpt", num=3)
     write_dataset(root / "data", frames=300)
-    res = _invoke(*_select(root, root / "zero", 0))
+    res = invoke_cli(*_select(root, root / "zero", 0))
     assert res.exit_code == 0, res.output
     shutil.copytree(root / "zero", root / "base")  # FQE and fingerprints cached
-    res = _invoke(*_select(root, root / "base", 2, "--resume"))
+    res = invoke_cli(*_select(root, root / "base", 2, "--resume"))
     assert res.exit_code == 0, res.output
     return root
 
@@ -132,7 +123,7 @@ def test_too_few_transitions_are_refused_before_any_work_and_few_are_a_warning(p
     report = json.loads((prepared / "base" / "report.json").read_text())
     assert report["metadata"]["data_transitions"] == 300
     assert "fewer than 1000" in report["metadata"]["warnings"][0]
-    table = _invoke("report", str(prepared / "base"))
+    table = invoke_cli("report", str(prepared / "base"))
     assert "warning: the offline data holds 300 transitions" in table.stderr
 
 
@@ -163,7 +154,7 @@ def test_a_seed_whose_episode_seeds_would_not_fit_is_refused_at_the_door(prepare
     assert "less than or equal to 42947" in res.stderr and not out.exists()
     ckpt, data = str(prepared / "ckpt"), str(prepared / "data")
     factory = f"{HELPERS}:make_policy"
-    res = _invoke("fqe", ckpt, "--policy-factory", factory, "--dataset", data, "--out", str(out),
+    res = invoke_cli("fqe", ckpt, "--policy-factory", factory, "--dataset", data, "--out", str(out),
                   "--seed", "-1")  # fmt: skip
     assert res.returncode == EXIT_DATA and "--seed" in res.stderr
 
@@ -176,7 +167,7 @@ def test_a_truncated_state_is_exit_2_naming_the_file_and_left_as_it_is(prepared,
     state = out / "state.db"
     with open(state, "r+b") as f:
         f.truncate(state.stat().st_size // 2)
-    before = _bytes(out)
+    before = dir_bytes(out, locks=False)
     cid = read_state(prepared / "base" / "state.db")["candidates"][0]["id"]
     for args in (
         ["report", str(out)],
@@ -187,7 +178,7 @@ def test_a_truncated_state_is_exit_2_naming_the_file_and_left_as_it_is(prepared,
         res = _cli(*args)
         assert res.returncode == EXIT_DATA, (args[0], res.stderr)
         assert f"Selection state {state} cannot be read" in res.stderr, res.stderr
-        assert "Traceback" not in res.stderr and _bytes(out) == before, args[0]
+        assert "Traceback" not in res.stderr and dir_bytes(out, locks=False) == before, args[0]
 
 
 # ----------------------------------------------------- 6. retract, resume: steps once
@@ -213,7 +204,7 @@ def test_after_retract_and_resume_each_step_is_logged_once_and_the_retraction_sh
     with open(logs / "e" / "scalars" / "aops" / "posterior_mean.csv") as f:
         logged = [int(row[0]) for row in csv.reader(f)]
     assert logged == sorted(set(logged)), logged
-    assert "1 return(s) retracted" in _invoke("report", str(out)).stderr
+    assert "1 return(s) retracted" in invoke_cli("report", str(out)).stderr
 
 
 # ------------------------------------------------ 7. --logger-dir before any work
@@ -235,27 +226,27 @@ def test_a_logger_dir_under_a_file_is_refused_before_any_work(prepared, tmp_path
 def test_releasing_a_slot_twice_says_it_changed_nothing(prepared, tmp_path):
     out = tmp_path / "zero"
     shutil.copytree(prepared / "zero", out)
-    slot = _invoke("suggest", str(out), "--n", "1").stdout.split("\t")[1]
+    slot = invoke_cli("suggest", str(out), "--n", "1").stdout.split("\t")[1]
     assert "released 1 slot(s)" in _cli("release", str(out), slot).stderr
-    before = _bytes(out)
+    before = dir_bytes(out, locks=False)
     again = _cli("release", str(out), slot)
     assert again.returncode == 0 and again.stdout == ""
     assert "released 0 slot(s); 1 released before, unchanged" in again.stderr
-    assert _bytes(out) == before
+    assert dir_bytes(out, locks=False) == before
 
 
 # --------------------------------------------- 9, 10. settings that would be ignored
 
 
 def test_model_options_without_the_model_and_a_changed_noise_name_their_flags(prepared, out):
-    res = _invoke(*_select(prepared, out.parent / "m", 1, "--model-option", "num_steps=10"))
+    res = invoke_cli(*_select(prepared, out.parent / "m", 1, "--model-option", "num_steps=10"))
     assert res.returncode == EXIT_DATA and "--model-option" in res.stderr, res.stderr
     assert "would be ignored" in res.stderr and not (out.parent / "m").exists()
-    before = _bytes(out)
+    before = dir_bytes(out, locks=False)
     res = _cli(*_select(prepared, out, 3, "--resume", "--return-noise", "homoscedastic"))
     assert res.returncode == EXIT_DATA, res.stderr
     assert "Expected --ope-trust or --return-noise of the resumed run" in res.stderr, res.stderr
-    assert _bytes(out) == before
+    assert dir_bytes(out, locks=False) == before
 
 
 def test_nan_observations_are_refused_naming_the_dataset(prepared, tmp_path):
@@ -267,7 +258,7 @@ def test_nan_observations_are_refused_naming_the_dataset(prepared, tmp_path):
     bad = ReplayBuffer(storage=LazyTensorStorage(300))
     bad.extend(td)
     bad.dumps(prepared / "nan")
-    res = _invoke(*_select(prepared, tmp_path / "nan-out", 1, data="nan"))
+    res = invoke_cli(*_select(prepared, tmp_path / "nan-out", 1, data="nan"))
     assert res.returncode == EXIT_DATA, res.stderr
     assert "Expected finite observations in --dataset" in res.stderr, res.stderr
 
@@ -277,12 +268,12 @@ def test_nan_observations_are_refused_naming_the_dataset(prepared, tmp_path):
 
 def test_report_reads_a_run_that_another_process_holds(out):
     # Failed before the fix: `report` failed at once on the lock of the running `select`.
-    before = _bytes(out)
+    before = dir_bytes(out, locks=False)
     with SelectionStore(out / "state.db"):  # holds the lock, as a running `select` does
         res = _cli("report", str(out))
         assert res.returncode == 0, res.stderr
     assert read_state(out / "state.db") is not None
-    assert {k: v for k, v in _bytes(out).items() if k.startswith("state")} == {
+    assert {k: v for k, v in dir_bytes(out, locks=False).items() if k.startswith("state")} == {
         k: v for k, v in before.items() if k.startswith("state")
     }
 
@@ -292,11 +283,11 @@ def test_a_deleted_distances_file_is_written_again_by_select_resume(prepared, ou
     (lost,) = out.glob("state.db.distances.*.npy")
     content = lost.read_bytes()
     lost.unlink()
-    assert _invoke("status", str(out)).returncode == EXIT_DATA
+    assert invoke_cli("status", str(out)).returncode == EXIT_DATA
     res = _cli(*_select(prepared, out, 3, "--resume"))
     assert res.returncode == 0, res.stderr
     assert lost.read_bytes() == content  # the same fingerprints give the same file
-    assert _invoke("status", str(out)).returncode == 0
+    assert invoke_cli("status", str(out)).returncode == 0
 
 
 # ------------------------------------------------------------------ the error tree
@@ -309,7 +300,7 @@ def test_an_internal_keyerror_is_a_bug_exit_3_not_the_users_mistake(out, monkeyp
         return {}["no such key"]  # a bug of ours: a bare KeyError
 
     monkeypatch.setattr(operator, "status", broken)
-    res = _invoke("status", str(out))
+    res = invoke_cli("status", str(out))
     assert res.returncode == EXIT_INTERNAL, res.output
     assert "Internal error: KeyError" in res.stderr and "This is a bug" in res.stderr
 
@@ -322,5 +313,5 @@ def test_the_error_trees_errors_are_exit_2(out, monkeypatch):
         raise DataError("Expected `x` to be good, got bad.")
 
     monkeypatch.setattr(operator, "status", refused)
-    res = _invoke("status", str(out))
+    res = invoke_cli("status", str(out))
     assert res.returncode == EXIT_DATA and res.stderr.startswith("Error: Expected `x`")

@@ -11,7 +11,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -24,7 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import write_checkpoints, write_dataset
+from aops_helpers import dir_bytes, invoke_cli, write_checkpoints, write_dataset
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow import operator
@@ -56,22 +55,6 @@ def _cli(*args: str, timeout: float = 180) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=timeout, cwd=ROOT)
 
 
-def _invoke(*args: str):
-    """The same CLI in this process (for the checks around each case's real process)."""
-    res = CliRunner().invoke(app, list(args))
-    res.returncode = res.exit_code
-    return res
-
-
-def _bytes(out: Path) -> dict[str, str]:
-    """SHA-256 of every file of the run directory."""
-    return {
-        str(p.relative_to(out)): hashlib.sha256(p.read_bytes()).hexdigest()
-        for p in sorted(out.rglob("*"))
-        if p.is_file()
-    }
-
-
 @pytest.fixture(scope="module")
 def prepared(tmp_path_factory):
     """`select --budget 0` on 3 candidates: the state an operator starts from."""
@@ -99,17 +82,17 @@ def _candidate(out: Path) -> str:
 
 def test_observe_refuses_what_the_selector_would_refuse_and_the_run_lives_on(out):
     # Failed before the fix: exit 0, the return recorded, then `status` exited 2 for good.
-    before = _bytes(out)
+    before = dir_bytes(out)
     res = _cli("observe", str(out), _candidate(out), "1e308", "--unplanned")
     assert res.returncode == 2, res.stderr
     assert "Error: Expected `return` with magnitude at most 1e+100, got 1e+308" in res.stderr
-    assert _bytes(out) == before
+    assert dir_bytes(out) == before
     for value in ("-1e101", "nan", "inf", "12abc"):
-        res = _invoke("observe", str(out), _candidate(out), value, "--unplanned")
+        res = invoke_cli("observe", str(out), _candidate(out), value, "--unplanned")
         assert res.returncode == 2, (value, res.stderr)
         assert res.stderr.startswith("Error: Expected `return`"), res.stderr
-        assert _bytes(out) == before, value
-    res = _invoke("status", str(out), "--json")
+        assert dir_bytes(out) == before, value
+    res = invoke_cli("status", str(out), "--json")
     assert res.returncode == 0, res.stderr
     assert json.loads(res.stdout)["num_rollouts"] == 0
 
@@ -130,16 +113,16 @@ def _poison(out: Path, value: float) -> str:
 def test_a_return_that_landed_is_retracted_in_the_log_and_the_run_lives_on(out):
     # Failed before the fix: no `retract` (exit 2, "No such command"), the run was lost.
     oid = _poison(out, 1e308)
-    res = _invoke("status", str(out))
+    res = invoke_cli("status", str(out))
     assert res.returncode == 2
     assert f"torchrl-aops retract {out} {oid}" in res.stderr, res.stderr
-    before = _bytes(out)
-    res = _invoke("retract", str(out), "no-such-id")
+    before = dir_bytes(out)
+    res = invoke_cli("retract", str(out), "no-such-id")
     assert res.returncode == 2 and "No observation 'no-such-id'" in res.stderr, res.stderr
-    assert _bytes(out) == before
+    assert dir_bytes(out) == before
     res = _cli("retract", str(out), oid, "--reason", "a typo")
     assert res.returncode == 0, res.stderr
-    res = _invoke("status", str(out), "--json")
+    res = invoke_cli("status", str(out), "--json")
     assert res.returncode == 0, res.stderr
     st = json.loads(res.stdout)
     assert st["num_rollouts"] == 0 and st["retracted"] == [oid]
@@ -148,7 +131,7 @@ def test_a_return_that_landed_is_retracted_in_the_log_and_the_run_lives_on(out):
         assert con.execute("SELECT value FROM observations").fetchall() == [(1e308,)]
         ((info,),) = con.execute("SELECT info FROM retractions WHERE id = ?", (oid,)).fetchall()
     assert json.loads(info)["reason"] == "a typo"
-    assert _invoke("retract", str(out), oid).returncode == 0  # a retry is a no-op
+    assert invoke_cli("retract", str(out), oid).returncode == 0  # a retry is a no-op
 
 
 def test_after_a_retraction_the_run_is_the_one_that_never_saw_the_return(out, tmp_path):
@@ -181,13 +164,15 @@ def test_record_mcap_never_replaces_a_file_unless_overwrite(prepared, out, tmp_p
     # Failed before the fix: exit 0 and the user's file replaced without a word.
     mine = tmp_path / "existing.mcap"
     mine.write_text("my own notes\n")
-    before = _bytes(out)
+    before = dir_bytes(out)
     res = _cli(*_select(prepared, out, 1, "--resume", "--record-mcap", str(mine)))
     assert res.returncode == 2, res.stderr
     assert "--record-mcap" in res.stderr and "--overwrite" in res.stderr, res.stderr
-    assert mine.read_text() == "my own notes\n" and _bytes(out) == before
+    assert mine.read_text() == "my own notes\n" and dir_bytes(out) == before
     assert res.stdout == ""
-    res = _invoke(*_select(prepared, out, 1, "--resume", "--record-mcap", str(mine), "--overwrite"))
+    res = invoke_cli(
+        *_select(prepared, out, 1, "--resume", "--record-mcap", str(mine), "--overwrite")
+    )
     assert res.returncode == 0, res.stderr
     assert mine.read_bytes().startswith(b"\x89MCAP")
     assert len(read_state(out / "state.db")["observations"]) == 1
@@ -198,11 +183,11 @@ def test_record_mcap_to_a_directory_is_refused_before_any_work(prepared, out, tm
     # "[Errno 21] Is a directory" at the very end, leaving DIR.partial.
     target = tmp_path / "recordings"
     target.mkdir()
-    before = _bytes(out)
+    before = dir_bytes(out)
     res = _cli(*_select(prepared, out, 1, "--resume", "--record-mcap", str(target)))
     assert res.returncode == 2, res.stderr
     assert "Error: Expected --record-mcap to name a file, got the directory" in res.stderr
-    assert _bytes(out) == before and not (tmp_path / "recordings.partial").exists()
+    assert dir_bytes(out) == before and not (tmp_path / "recordings.partial").exists()
     assert list(target.iterdir()) == []
 
 
@@ -223,23 +208,23 @@ def test_record_mcap_under_a_parent_that_cannot_be_made_is_refused(prepared, tmp
 
 def test_suggest_n_is_capped_without_a_budget_and_by_the_budget_left(out):
     # Failed before the fix: 100,000 slots reserved (112 s under the lock).
-    before = _bytes(out)
+    before = dir_bytes(out)
     t = time.monotonic()
     res = _cli("suggest", str(out), "--n", "100000", timeout=60)
     assert res.returncode == 2, res.stderr
     assert "Expected `n` (--n) at most 1000 slots in one call, got 100000" in res.stderr
-    assert _bytes(out) == before and time.monotonic() - t < 60
+    assert dir_bytes(out) == before and time.monotonic() - t < 60
     with SelectionStore(out / "state.db") as store:
         store.update_config(budget=3)
-    res = _invoke("suggest", str(out), "--n", "4")
+    res = invoke_cli("suggest", str(out), "--n", "4")
     assert res.returncode == 2 and "at most the 3 slot(s) left of the run's budget of 3" in (
         res.stderr
     )
-    assert _invoke("suggest", str(out), "--n", "3").returncode == 0
-    assert _invoke("suggest", str(out)).returncode == 2  # the budget is spent by pending slots
-    res = _invoke("release", str(out), "--all-unreported")
+    assert invoke_cli("suggest", str(out), "--n", "3").returncode == 0
+    assert invoke_cli("suggest", str(out)).returncode == 2  # the budget is spent by pending slots
+    res = invoke_cli("release", str(out), "--all-unreported")
     assert res.returncode == 0 and len(res.stdout.splitlines()) == 3, res.stderr
-    assert _invoke("suggest", str(out)).returncode == 0  # released slots count no more
+    assert invoke_cli("suggest", str(out)).returncode == 0  # released slots count no more
 
 
 def _reserved(out: Path) -> int:
@@ -264,34 +249,36 @@ def test_a_killed_suggest_leaves_its_whole_batch_or_nothing(out):
     while (n := _reserved(out)) < 0:
         time.sleep(0.01)
     assert n in (0, 1000)
-    res = _invoke("status", str(out), "--json")
+    res = invoke_cli("status", str(out), "--json")
     assert res.returncode == 0 and len(json.loads(res.stdout)["pending"]) == n, res.stderr
 
 
 def test_release_frees_slots_and_status_shows_their_age(out):
-    res = _invoke("suggest", str(out), "--n", "2", "--json")
+    res = invoke_cli("suggest", str(out), "--n", "2", "--json")
     assert res.returncode == 0, res.stderr
     slots = [json.loads(line) for line in res.stdout.splitlines()]
     seeds = [slot["seed"] for slot in slots]
     time.sleep(1.1)
-    res = _invoke("status", str(out))
+    res = invoke_cli("status", str(out))
     assert res.returncode == 0 and res.stdout.count(" ago (") == 2, res.stdout
-    ages = [p["age_s"] for p in json.loads(_invoke("status", str(out), "--json").stdout)["pending"]]
+    ages = [
+        p["age_s"] for p in json.loads(invoke_cli("status", str(out), "--json").stdout)["pending"]
+    ]
     assert len(ages) == 2 and all(a >= 1.0 for a in ages)
-    before = _bytes(out)
+    before = dir_bytes(out)
     for bad in (["12345"], ["--all-unreported", str(seeds[0])], []):
-        res = _invoke("release", str(out), *bad)
+        res = invoke_cli("release", str(out), *bad)
         assert res.returncode == 2 and res.stderr.startswith("Error: "), (bad, res.stderr)
-        assert _bytes(out) == before
+        assert dir_bytes(out) == before
     res = _cli("release", str(out), str(seeds[0]))
     assert res.returncode == 0, res.stderr
     assert res.stdout.split() == [slots[0]["candidate"], str(seeds[0])]
-    pending = json.loads(_invoke("status", str(out), "--json").stdout)["pending"]
+    pending = json.loads(invoke_cli("status", str(out), "--json").stdout)["pending"]
     assert [p["seed"] for p in pending] == [seeds[1]]
     # a released slot's return needs --unplanned
-    res = _invoke("observe", str(out), slots[0]["candidate"], "-3.0", "--seed", str(seeds[0]))
+    res = invoke_cli("observe", str(out), slots[0]["candidate"], "-3.0", "--seed", str(seeds[0]))
     assert res.returncode == 2 and "released" in res.stderr, res.stderr
-    res = _invoke(
+    res = invoke_cli(
         "observe", str(out), slots[0]["candidate"], "-3.0", "--seed", str(seeds[0]), "--unplanned"
     )
     assert res.returncode == 0, res.stderr

@@ -334,6 +334,10 @@ SETTING_FLAGS: dict[str, str] = {
 # The flag of each name an error may give as its `argument`: the settings', then the inputs'.
 _FLAG_OF: dict[str, str] = {
     **SETTING_FLAGS,
+    # The recorded names of settings (the store's config, `select_checkpoints`'s arguments).
+    "selector_kwargs": SETTING_FLAGS["selector"],
+    "fqe_kwargs": SETTING_FLAGS["fqe"],
+    "model_kwargs": SETTING_FLAGS["model"],
     "dataset": "--dataset",
     "data": "--dataset",
     "policy_factory": "--policy-factory",

@@ -275,19 +275,14 @@ class RunSettings:
                     )
                 continue
             if recorded[name] != json.loads(json.dumps(mine[name])):
-                field = _FIELD_OF_RECORD.get(name, name)
-                what = "dataset content" if name == "dataset_id" else f"`{field}`"
+                what = "dataset content" if name == "dataset_id" else f"`{name}`"
                 raise StateMismatchError(
                     f"Expected {what} of the resumed run to be {recorded[name]!r} as recorded in "
                     f"{str(where)!r}, got {mine[name]!r}; the recorded returns and OPE values "
                     "would mean something else. Use the same value or a new out_dir.",
-                    argument="dataset" if name == "dataset_id" else field,
+                    argument="dataset" if name == "dataset_id" else name,
                     path=where,
                 )
-
-
-# The recorded name (the store's config) of each setting whose field is named otherwise.
-_FIELD_OF_RECORD = {"selector_kwargs": "selector", "fqe_kwargs": "fqe", "model_kwargs": "model"}
 
 
 @dataclass(frozen=True)
