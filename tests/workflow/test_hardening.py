@@ -78,35 +78,31 @@ def out(prepared, tmp_path):
 # ------------------------------------------------ 1. the summary never changes the answer
 
 
-@pytest.mark.parametrize("where", ["a directory", "a missing parent"])
-def test_an_unwritable_step_summary_is_a_warning_and_the_answer_stands(prepared, out, where):
+def test_an_unwritable_step_summary_is_a_warning_and_the_answer_stands(prepared, out, monkeypatch):
     # Failed before the fix: exit 2 after the whole budget, "[Errno 21] Is a directory",
     # nothing on stdout (and 2 in place of 4 with --must-beat).
-    target = out.parent / "summary-dir" if where == "a directory" else out.parent / "no" / "s.md"
-    if where == "a directory":
-        target.mkdir()
-    else:
-        (out.parent / "no").write_text("a file, not a directory")
-    env = {**ENV, "GITHUB_STEP_SUMMARY": str(target)}
-    res = _cli(*_select(prepared, out, 3, "--resume"), env=env)
+    picks = tuple(f"checkpoint-{n:012d}" for n in (100, 200, 300))
+    folder = out.parent / "summary-dir"
+    folder.mkdir()
+    res = _cli(
+        *_select(prepared, out, 2, "--resume"), env={**ENV, "GITHUB_STEP_SUMMARY": str(folder)}
+    )
     assert res.returncode == 0, res.stderr
-    assert res.stdout.strip().endswith(tuple(f"checkpoint-{n:012d}" for n in (100, 200, 300)))
+    assert res.stdout.strip().endswith(picks)
     assert "Warning: the job summary GITHUB_STEP_SUMMARY=" in res.stderr, res.stderr
     assert "the result stands" in res.stderr
     # the warning comes before the budget is spent: the first line of the run's output
     assert res.stderr.index("GITHUB_STEP_SUMMARY") < res.stderr.index("recommended")
-    gate = _cli(*_select(prepared, out, 3, "--resume", "--must-beat", "1e9"), env=env)
+    (out.parent / "no").write_text("a file, not a directory")
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", str(out.parent / "no" / "s.md"))
+    gate = invoke_cli(*_select(prepared, out, 2, "--resume", "--must-beat", "1e9"))
     assert gate.returncode == EXIT_NONE_QUALIFIES, gate.stderr
     assert "NONE QUALIFIES" in gate.stderr and gate.stdout == ""
-
-
-def test_a_writable_step_summary_gets_the_markdown(prepared, out):
-    target = out.parent / "summary.md"
-    res = _cli(
-        *_select(prepared, out, 3, "--resume"), env={**ENV, "GITHUB_STEP_SUMMARY": str(target)}
-    )
-    assert res.returncode == 0, res.stderr
-    assert "| candidate |" in target.read_text().lower() or "|" in target.read_text()
+    assert "GITHUB_STEP_SUMMARY" in gate.stderr
+    monkeypatch.setenv("GITHUB_STEP_SUMMARY", str(out.parent / "summary.md"))  # writable
+    ok = invoke_cli(*_select(prepared, out, 2, "--resume"))
+    assert ok.returncode == 0 and ok.stdout.strip().endswith(picks), ok.stderr
+    assert "### torchrl-aops" in (out.parent / "summary.md").read_text()
 
 
 # ----------------------------------------------------------- 2. enough data for OPE
@@ -169,13 +165,14 @@ def test_a_truncated_state_is_exit_2_naming_the_file_and_left_as_it_is(prepared,
         f.truncate(state.stat().st_size // 2)
     before = dir_bytes(out, locks=False)
     cid = read_state(prepared / "base" / "state.db")["candidates"][0]["id"]
-    for args in (
-        ["report", str(out)],
-        ["status", str(out)],
-        ["observe", str(out), cid, "1.0", "--unplanned"],
-        _select(prepared, out, 3, "--resume"),
+    for run, args in (
+        (_cli, ["status", str(out)]),
+        (invoke_cli, ["report", str(out)]),
+        (invoke_cli, ["observe", str(out), cid, "1.0", "--unplanned"]),
+        (invoke_cli, ["suggest", str(out)]),
+        (invoke_cli, _select(prepared, out, 2, "--resume")),
     ):
-        res = _cli(*args)
+        res = run(*args)
         assert res.returncode == EXIT_DATA, (args[0], res.stderr)
         assert f"Selection state {state} cannot be read" in res.stderr, res.stderr
         assert "Traceback" not in res.stderr and dir_bytes(out, locks=False) == before, args[0]
@@ -192,7 +189,7 @@ def test_after_retract_and_resume_each_step_is_logged_once_and_the_retraction_sh
     logs = tmp_path / "logs"
     log = ["--logger", "csv", "--logger-dir", str(logs), "--exp-name", "e"]
     first = read_state(out / "state.db")["observations"][0]["id"]
-    assert _cli("retract", str(out), first).returncode == 0
+    assert invoke_cli("retract", str(out), first).returncode == 0
     res = _cli(*_select(prepared, out, 3, "--resume", *log))
     assert res.returncode == 0, res.stderr
     report = json.loads((out / "report.json").read_text())
@@ -227,7 +224,7 @@ def test_releasing_a_slot_twice_says_it_changed_nothing(prepared, tmp_path):
     out = tmp_path / "zero"
     shutil.copytree(prepared / "zero", out)
     slot = invoke_cli("suggest", str(out), "--n", "1").stdout.split("\t")[1]
-    assert "released 1 slot(s)" in _cli("release", str(out), slot).stderr
+    assert "released 1 slot(s)" in invoke_cli("release", str(out), slot).stderr
     before = dir_bytes(out, locks=False)
     again = _cli("release", str(out), slot)
     assert again.returncode == 0 and again.stdout == ""
@@ -239,11 +236,11 @@ def test_releasing_a_slot_twice_says_it_changed_nothing(prepared, tmp_path):
 
 
 def test_model_options_without_the_model_and_a_changed_noise_name_their_flags(prepared, out):
-    res = invoke_cli(*_select(prepared, out.parent / "m", 1, "--model-option", "num_steps=10"))
+    res = _cli(*_select(prepared, out.parent / "m", 1, "--model-option", "num_steps=10"))
     assert res.returncode == EXIT_DATA and "--model-option" in res.stderr, res.stderr
     assert "would be ignored" in res.stderr and not (out.parent / "m").exists()
     before = dir_bytes(out, locks=False)
-    res = _cli(*_select(prepared, out, 3, "--resume", "--return-noise", "homoscedastic"))
+    res = invoke_cli(*_select(prepared, out, 2, "--resume", "--return-noise", "homoscedastic"))
     assert res.returncode == EXIT_DATA, res.stderr
     assert "Expected --ope-trust or --return-noise of the resumed run" in res.stderr, res.stderr
     assert dir_bytes(out, locks=False) == before
@@ -258,7 +255,7 @@ def test_nan_observations_are_refused_naming_the_dataset(prepared, tmp_path):
     bad = ReplayBuffer(storage=LazyTensorStorage(300))
     bad.extend(td)
     bad.dumps(prepared / "nan")
-    res = invoke_cli(*_select(prepared, tmp_path / "nan-out", 1, data="nan"))
+    res = _cli(*_select(prepared, tmp_path / "nan-out", 1, data="nan"))
     assert res.returncode == EXIT_DATA, res.stderr
     assert "Expected finite observations in --dataset" in res.stderr, res.stderr
 
@@ -284,7 +281,7 @@ def test_a_deleted_distances_file_is_written_again_by_select_resume(prepared, ou
     content = lost.read_bytes()
     lost.unlink()
     assert invoke_cli("status", str(out)).returncode == EXIT_DATA
-    res = _cli(*_select(prepared, out, 3, "--resume"))
+    res = _cli(*_select(prepared, out, 2, "--resume"))
     assert res.returncode == 0, res.stderr
     assert lost.read_bytes() == content  # the same fingerprints give the same file
     assert invoke_cli("status", str(out)).returncode == 0
