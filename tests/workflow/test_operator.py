@@ -257,7 +257,7 @@ def test_ask_tell_processes_two_operators_sigkill_then_resume(prepared, out):
     res = CliRunner().invoke(app, ["status", str(out), "--tolerance", "0"])
     assert res.exit_code == 0 and "P(within 0 of the best)" in res.stdout, res.output
     res = CliRunner().invoke(app, ["status", str(out), "--tolerance", "-1"])
-    assert res.exit_code == 2 and "`tolerance` to be a finite number >= 0" in res.stderr
+    assert res.exit_code == 2 and "--tolerance to be a finite number >= 0" in res.stderr
 
     # 4. `select --resume` finishes the budget: every return counted once
     res = CliRunner().invoke(app, _select(prepared, out, 8, "--resume"))
