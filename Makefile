@@ -8,7 +8,7 @@ TORCH  ?= torch==2.13.0
 # The lock: the exact versions of every other package (`make lock` writes it from .venv).
 LOCK   ?= constraints.txt
 
-.PHONY: venv lock demo test bench lint docs clean
+.PHONY: venv lock demo test test-slow bench lint docs clean
 
 $(VENV)/.installed: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
@@ -31,10 +31,16 @@ venv: $(VENV)/.installed
 demo: venv  ## the main job: A-OPS end to end on a dm-control cartpole swingup policy zoo (built and cached on first run)
 	OPENBLAS_NUM_THREADS=1 $(PY) -m torchrl_aops.integrations.main_job
 
-test: venv  ## the whole test suite: on two workers (one thread each), then the `serial` tests alone
-	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist worksteal -m "not serial" --durations=20; \
+test: venv  ## the test suite without the long end-to-end tests: two workers, then the `serial` ones alone
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist worksteal -m "not serial and not slow" --durations=20; \
 	status=$$?; \
-	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m serial --durations=10 || status=1; \
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m "serial and not slow" --durations=10 || status=1; \
+	exit $$status
+
+test-slow: venv  ## the long end-to-end tests (`slow`: installs, examples, kills, Ray faults); .ci/run runs them too
+	OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 $(PY) -m pytest -n 2 --dist worksteal -m "slow and not serial" --durations=10; \
+	status=$$?; \
+	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m "slow and serial" --durations=10 || status=1; \
 	exit $$status
 
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)

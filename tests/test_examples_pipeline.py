@@ -33,6 +33,9 @@ def _example(name: str, cwd: Path, *args: str) -> subprocess.CompletedProcess:
     return out
 
 
+pytestmark = pytest.mark.slow  # the examples' end-to-end scripts (CI runs them)
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory) -> tuple[Path, list[str]]:
     """Run `select_after_training.py` once (shorter training); its run folder and stdout lines."""

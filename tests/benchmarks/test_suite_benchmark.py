@@ -14,6 +14,7 @@ def bench():
     return load_benchmark("suite")
 
 
+@pytest.mark.slow  # builds every fast zoo
 def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
     root, zoos = suite_cache
     out = bench.main(["--fast", "--fqe-steps", "20", "--experiments", "2", "--ope", "fqe",
@@ -59,6 +60,7 @@ def test_the_suite_replays_every_fast_zoo(bench, suite_cache, tmp_path):
         assert max(rows["oracle told the best 2"]) <= (truth[-1] - truth[-2]) / gap + 1e-12
 
 
+@pytest.mark.slow  # builds every fast zoo
 def test_the_suite_fuses_the_model_based_estimate(bench, suite_cache, tmp_path):
     root, zoos = suite_cache
     out = bench.main(["--fast", "--fqe-steps", "20", "--model-steps", "20", "--experiments", "2",

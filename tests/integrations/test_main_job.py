@@ -96,6 +96,7 @@ def test_budget_must_be_positive(tmp_path):
         main_job.run_main_job(budget=0, out=tmp_path, fast=True)
 
 
+@pytest.mark.slow  # a whole main job in a fresh process
 def test_module_runs_from_the_command_line(zoo_dir, tmp_path):
     env = {**os.environ, zoo_mod.CACHE_ENV_VAR: str(zoo_dir.parent.parent)}
     env.setdefault("OPENBLAS_NUM_THREADS", "1")

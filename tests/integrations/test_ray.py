@@ -107,6 +107,7 @@ def _run_all(runner, policies, requests, kill_first=False):
     return got
 
 
+@pytest.mark.slow  # a worker killed, one hung
 @pytest.mark.parametrize("fault", ["killed", "hung"])
 def test_killed_and_hung_workers_rerun_their_episode_with_the_same_seed(cluster, fault):
     policies = [actor(i) for i in range(2)]

@@ -269,6 +269,7 @@ def _comparable(report: dict) -> dict:
     }
 
 
+@pytest.mark.slow  # a kill and a resume
 @pytest.mark.serial  # the kill lands a fixed time into the running episode
 def test_sigkill_mid_episode_then_resume_gives_the_uninterrupted_report(inputs, tmp_path):
     # Failed before the fix: an episode killed before its return was run again with a fresh
@@ -426,6 +427,7 @@ def load():
 """
 
 
+@pytest.mark.slow  # two real selects
 def test_host_info_logs_only_with_verbose_and_never_in_colour_or_on_stdout(inputs, tmp_path):
     # Failed before the fix: torchrl, imported after the CLI set its logging up, replaced the
     # handler; "[torchrl][INFO] Initialized LazyTensorStorage ..." came on stdout, in colour.

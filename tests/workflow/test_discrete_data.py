@@ -86,6 +86,7 @@ def _fqe(inputs: Path, data: str, out: Path) -> list[str]:
     return res.stdout.splitlines()
 
 
+@pytest.mark.slow  # two FQE runs in fresh processes
 def test_fqe_gives_the_same_values_on_integer_and_one_hot_actions(inputs, tmp_path):
     one_hot = _fqe(inputs, "onehot", tmp_path / "a")
     assert len(one_hot) == 3
