@@ -36,8 +36,9 @@ from ..errors import AopsError, ArgumentError
 from .factories import resolve_env
 from .settings import BACKENDS, MAX_RUN_SEED, STOP_RULES, TRUST_FEATURES, RunOptions, RunSettings
 
-# The pipeline and the caches (torchrl, FQE) are imported by the commands that use them, so that
-# `suggest`, `observe` and `status`, which an operator runs once per episode, start in ~2 s.
+# torch, torchrl and GPyTorch are imported only by the commands that use them: `--help`,
+# `--version` and the operator's `observe`, `retract`, `release` import none of them, and
+# `suggest` and `status` only the selector's torch and GPyTorch (benchmarks/cli_startup.py).
 
 __all__ = [
     "EXIT_DATA",
@@ -104,7 +105,7 @@ class _StderrHandler(logging.StreamHandler):
 
 
 # Commands that never import torchrl (an operator runs them once per episode; they start fast).
-_LIGHT_COMMANDS = frozenset({"suggest", "observe", "status"})
+_LIGHT_COMMANDS = frozenset({"suggest", "observe", "status", "retract", "release"})
 
 
 def quiet_host_logs(verbose: bool, *, import_torchrl: bool = True) -> None:

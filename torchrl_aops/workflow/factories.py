@@ -19,9 +19,10 @@ import sys
 from collections.abc import Callable
 from importlib.metadata import entry_points
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from torch import nn
+if TYPE_CHECKING:  # torch only for the annotation: `torchrl-aops --help` does not import it
+    from torch import nn
 
 from ..errors import ArgumentError, ArgumentTypeError, UserFunctionError
 

@@ -14,8 +14,6 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from ..errors import ArgumentError
 
 __all__ = [
@@ -192,6 +190,8 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> None:
     """`torch.save(obj)` into `path` atomically (see :func:`atomic_write_bytes`)."""
+    import torch  # here, not at the top: writing the state's other files needs no torch
+
     buf = io.BytesIO()
     torch.save(obj, buf)
     atomic_write_bytes(path, buf.getvalue())

@@ -9,10 +9,12 @@ picks the next policy (`choose`) and what happens to a finished episode
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from .rollouts import EpisodeResult, RolloutRunner
 from .settings import SEED_STRIDE as _SEED_STRIDE
+
+if TYPE_CHECKING:  # annotations only: `episode_seed` (the operator verbs) needs no torch
+    from .rollouts import EpisodeResult, RolloutRunner
 
 __all__ = ["episode_seed", "run_episodes"]
 

@@ -41,7 +41,7 @@ from datetime import UTC, datetime
 from typing import Any
 
 from ..errors import ArgumentError
-from ..selection.observations import check_return
+from ..selection.returns import check_return
 from .loop import episode_seed
 from .rundir import RunDir
 from .store import Observation, SelectionStore

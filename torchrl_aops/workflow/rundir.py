@@ -33,12 +33,16 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ..errors import ArgumentError, ArgumentTypeError
-from ..selection.selector import ActivePolicySelector
-from ._snapshot import open_selector, save_snapshot
 from .store import LEGACY_STATE_FILE, STATE_FILE, SelectionStore, StateLockedError
+
+if TYPE_CHECKING:
+    from ..selection.selector import ActivePolicySelector
+
+# The selector (torch, GPyTorch) is imported by the methods that build one, so that the
+# operator verbs that only touch the log (`observe`, `retract`, `release`) start without it.
 
 __all__ = [
     "FINGERPRINT_FILE",
@@ -262,6 +266,8 @@ class RunDir:
             raise ArgumentError(
                 f"The selection state in {str(self.path)!r} has no distances yet; {hint}."
             )
+        from ._snapshot import open_selector
+
         config = store.config
         return open_selector(
             self.snapshot_file,
@@ -272,6 +278,8 @@ class RunDir:
 
     def save_snapshot(self, store: SelectionStore, selector: ActivePolicySelector) -> None:
         """Write the selector's snapshot beside the log it reflects."""
+        from ._snapshot import save_snapshot
+
         save_snapshot(self.snapshot_file, store, selector)
 
     def checkpoint_path(self, store: SelectionStore, record: Mapping[str, Any]) -> str | None:

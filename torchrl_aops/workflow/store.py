@@ -63,10 +63,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from ..errors import (
     ArgumentError,
@@ -79,8 +78,14 @@ from ..errors import (
     StateLockedError,
     UnsupportedPlatformError,
 )
-from ..selection.observations import MAX_ABS_RETURN, check_return
+from ..selection.returns import MAX_ABS_RETURN, check_return
 from .files import atomic_write_bytes
+
+if TYPE_CHECKING:
+    import torch
+
+# torch is imported where tensors are made (distances, tensors in a config), not here: the
+# operator's `observe`, `retract` and `release` read and write the log without it.
 
 __all__ = [
     "LEGACY_STATE_FILE",
@@ -154,9 +159,15 @@ def _now() -> str:
     return datetime.now(UTC).isoformat()
 
 
+def _is_tensor(value: Any) -> bool:
+    """Whether `value` is a torch tensor (it can be one only once torch has been imported)."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(value, torch.Tensor)
+
+
 def _encode(value: Any) -> Any:
     """Make tensors, arrays and numpy scalars JSON-compatible (reversible by `_decode`)."""
-    if isinstance(value, torch.Tensor):
+    if _is_tensor(value):
         t = value.detach().cpu()
         return {
             "__tensor__": t.tolist(),
@@ -164,6 +175,8 @@ def _encode(value: Any) -> Any:
             "shape": list(t.shape),
         }
     if isinstance(value, np.ndarray):
+        import torch
+
         return _encode(torch.from_numpy(np.ascontiguousarray(value)))
     if isinstance(value, np.generic):
         return value.item()
@@ -184,6 +197,8 @@ def _encode(value: Any) -> Any:
 def _decode(value: Any) -> Any:
     if isinstance(value, dict):
         if "__tensor__" in value:
+            import torch
+
             dtype = getattr(torch, value["dtype"])
             return torch.tensor(value["__tensor__"], dtype=dtype).reshape(value["shape"])
         return {k: _decode(v) for k, v in value.items()}
@@ -195,7 +210,7 @@ def _decode(value: Any) -> Any:
 def _optional_float(value: Any, name: str) -> float | None:
     if value is None:
         return None
-    if isinstance(value, torch.Tensor):
+    if _is_tensor(value):
         value = value.item()
     try:
         out = float(value)
@@ -210,6 +225,13 @@ def _optional_float(value: Any, name: str) -> float | None:
             f"Expected `{name}` with magnitude at most {MAX_ABS_RETURN:g}, got {out:g}."
         )
     return out
+
+
+def _float64_tensor(values: Any) -> torch.Tensor:
+    """`values` (a tensor, an array or nested lists) as a float64 tensor."""
+    import torch
+
+    return torch.as_tensor(np.asarray(values, dtype=np.float64))
 
 
 def _dumps(value: Any) -> str:
@@ -446,6 +468,8 @@ def _load_distances(path: Path, info: Mapping[str, Any] | None) -> torch.Tensor 
             "the distances again."
         )
     array = np.load(io.BytesIO(data), allow_pickle=False)
+    import torch
+
     return torch.from_numpy(np.ascontiguousarray(array, dtype=np.float64))
 
 
@@ -483,7 +507,7 @@ def read_state(path: str | os.PathLike) -> dict[str, Any]:
     if not _is_sqlite(path):
         state = _read_legacy(path)
         d = state.get("distances")
-        state["distances"] = None if d is None else torch.tensor(d, dtype=torch.float64)
+        state["distances"] = None if d is None else _float64_tensor(d)
         state.setdefault("trace", [])
         return state
     try:
@@ -660,9 +684,7 @@ class SelectionStore:
                 }
                 d = legacy.get("distances")
                 if d is not None:
-                    meta["distances_file"] = self._write_distances(
-                        torch.tensor(d, dtype=torch.float64)
-                    )
+                    meta["distances_file"] = self._write_distances(_float64_tensor(d))
                 self._initialise(conn, meta)
                 conn.execute("BEGIN IMMEDIATE")
                 conn.executemany(
@@ -924,7 +946,7 @@ class SelectionStore:
         """
         with self._mutex:
             self._check_open()
-            d = torch.as_tensor(np.asarray(distances, dtype=np.float64))
+            d = _float64_tensor(distances)
             k = len(self._candidates)
             if d.shape != (k, k):
                 raise ArgumentError(
