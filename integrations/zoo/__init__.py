@@ -6,7 +6,9 @@
 - :mod:`~torchrl_aops.integrations.zoo.offline`: the offline-trained cartpole
   swingup zoos (TD3+BC, IQL, behaviour cloning on one fixed dataset);
 - :mod:`~torchrl_aops.integrations.zoo.suite`: offline-trained zoos on a table of
-  tasks (dm-control and a discrete gymnasium task), the suite of ``benchmarks/suite.py``.
+  tasks (dm-control and a discrete gymnasium task), the suite of ``benchmarks/suite.py``;
+- :mod:`~torchrl_aops.integrations.zoo.versions`: the library versions a cached zoo was
+  built with (a zoo is reused only under them) and the checkout's lock.
 
 Everything public is importable from here (``from torchrl_aops.integrations.zoo
 import get_zoo, get_offline_zoo``). Version 0.2 gathered the zoo modules here;
@@ -42,6 +44,15 @@ from .suite import SuiteTask as SuiteTask
 from .suite import build_suite_zoo as build_suite_zoo
 from .suite import get_suite_zoo as get_suite_zoo
 from .suite import load_suite_zoo as load_suite_zoo
+from .versions import KEYED_LIBRARIES as KEYED_LIBRARIES
+from .versions import LOCK_FILE as LOCK_FILE
+from .versions import RECORDED_LIBRARIES as RECORDED_LIBRARIES
+from .versions import cache_is_current as cache_is_current
+from .versions import check_zoo_versions as check_zoo_versions
+from .versions import installed_versions as installed_versions
+from .versions import locked_versions as locked_versions
+from .versions import normalise as normalise
+from .versions import read_lock as read_lock
 
 __all__ = [
     "ALL_ZOO_NAMES",
@@ -49,11 +60,14 @@ __all__ = [
     "CHOOSING_SET",
     "GAMMA",
     "HELD_OUT",
+    "KEYED_LIBRARIES",
+    "LOCK_FILE",
     "NOISY_OFFLINE_ZOO_NAME",
     "OFFLINE_ZOO_NAME",
     "OfflineZooConfig",
     "OfflineZooVariant",
     "Perturbation",
+    "RECORDED_LIBRARIES",
     "SUITE",
     "SuiteTask",
     "ZOO_NAMES",
@@ -62,14 +76,20 @@ __all__ = [
     "build_offline_zoo",
     "build_suite_zoo",
     "build_zoo",
+    "cache_is_current",
+    "check_zoo_versions",
     "default_zoo_dir",
     "get_offline_zoo",
     "get_suite_zoo",
     "get_zoo",
+    "installed_versions",
     "load_offline_zoo",
     "load_suite_zoo",
     "load_zoo",
+    "locked_versions",
     "make_policy",
     "make_zoo_env",
+    "normalise",
+    "read_lock",
     "read_zoo_meta",
 ]

@@ -77,6 +77,7 @@ from .snapshots import (
     read_zoo_meta,
     write_zoo_dir,
 )
+from .versions import cache_is_current, installed_versions
 
 __all__ = [
     "NOISY_OFFLINE_ZOO_NAME",
@@ -368,6 +369,7 @@ def build_offline_zoo(
         "dataset": {"dir": "dataset", "size": len(dataset)},
         "policies": entries,
         "timings": timings,
+        "versions": installed_versions(),
     }
     seeds = [seed + 10_000 + e for e in range(cfg.eval_episodes)]
     write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
@@ -534,13 +536,15 @@ def get_offline_zoo(
 ) -> Zoo:
     """Load the offline zoo from ``dir`` (default cache), building it first if it is missing.
 
-    A cached zoo built with another seed or other build settings is rebuilt.
-    `variant` as in :func:`build_offline_zoo`.
+    A cached zoo built with another seed or other build settings, or with other versions of
+    the simulator, dm-control, gymnasium or torch, is rebuilt, the reason said through `log`
+    (else warned). `variant` as in :func:`build_offline_zoo`.
     """
     cfg = _config(variant, fast)
     path = Path(dir) if dir is not None else default_zoo_dir(_NAMES[variant])
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_offline_zoo(path, variant=variant)
-        if zoo.info.get("seed") == seed and _same_build(zoo.info.get("build_config"), cfg):
+        same = zoo.info.get("seed") == seed and _same_build(zoo.info.get("build_config"), cfg)
+        if same and cache_is_current(path, zoo.info, what=_NAMES[variant], log=log):
             return zoo
     return build_offline_zoo(path, seed=seed, fast=fast, variant=variant, source=source, log=log)

@@ -61,6 +61,7 @@ from ._training import (
     true_values_dmc,
     true_values_gym,
 )
+from .versions import cache_is_current, installed_versions
 
 ZooName = Literal[
     "cartpole_swingup", "cartpole_v1", "cartpole_swingup_offline", "cartpole_swingup_offline_noisy"
@@ -506,7 +507,7 @@ def build_zoo(
             "dataset": {"dir": "dataset", "size": len(dataset)},
             "policies": entries,
             "timings": timings,
-            "versions": _versions(),
+            "versions": installed_versions(),
         }
         (tmp / "zoo.json").write_text(json.dumps(meta, indent=2))
         tv = {
@@ -595,17 +596,6 @@ def write_zoo_dir(out: Path, fill: Callable[[Path], None]) -> None:
         raise
 
 
-def _versions() -> dict[str, str]:
-    import tensordict
-    import torchrl
-
-    return {
-        "torch": torch.__version__,
-        "torchrl": torchrl.__version__,
-        "tensordict": tensordict.__version__,
-    }
-
-
 def load_zoo(name: str, dir: str | os.PathLike | None = None) -> Zoo:
     """Load a zoo saved by :func:`build_zoo`.
 
@@ -643,14 +633,17 @@ def get_zoo(
     """Load the zoo from ``dir`` (default cache), building it first if it is missing.
 
     A cached zoo built with another seed or other build settings (``fast``, or
-    a newer version of this module's budgets) is rebuilt.
+    a newer version of this module's budgets), or with other versions of the simulator,
+    dm-control, gymnasium or torch, is rebuilt, the reason said through `log` (else warned);
+    see docs/reproducibility.md for a zoo saved before the versions were recorded.
     """
     _check_snapshot_zoo(_check_name(name))
     path = Path(dir) if dir is not None else default_zoo_dir(name)
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_zoo(name, path)
         cfg = json.loads(json.dumps(asdict(_BUILD_CONFIGS[(name, bool(fast))])))
-        if zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg:
+        same = zoo.info.get("seed") == seed and zoo.info.get("train_config") == cfg
+        if same and cache_is_current(path, zoo.info, what=name, log=log):
             return zoo
     return build_zoo(name, path, seed=seed, fast=fast, log=log, progress=progress)
 

@@ -74,6 +74,7 @@ from .snapshots import (
     write_zoo_dir,
     zoo_cache_dir,
 )
+from .versions import cache_is_current, installed_versions
 
 __all__ = [
     "CHOOSING_SET",
@@ -479,6 +480,7 @@ def build_suite_zoo(
         "dataset": {"dir": "dataset", "size": len(dataset)},
         "policies": entries,
         "timings": timings,
+        "versions": installed_versions(),
     }
     seeds = _paired_seeds(seed, returns.shape[1])
     write_zoo_dir(out, lambda tmp: write_offline_zoo(tmp, meta, dataset, policies, returns, seeds,
@@ -586,8 +588,10 @@ def get_suite_zoo(
 ) -> Zoo:
     """Load a suite zoo from ``dir`` (default cache), building it first if it is missing.
 
-    A cached zoo built with another seed or other task settings is rebuilt.
-    ``"cartpole_swingup"`` is the noisy offline zoo (``get_offline_zoo(variant="noisy")``).
+    A cached zoo built with another seed or other task settings, or with other versions of
+    the simulator, dm-control, gymnasium or torch, is rebuilt, the reason said through `log`
+    (else warned). ``"cartpole_swingup"`` is the noisy offline zoo
+    (``get_offline_zoo(variant="noisy")``).
     """
     if name == _OFFLINE_CARTPOLE:
         path = dir if dir is not None else suite_zoo_dir(name, fast=fast)
@@ -598,10 +602,10 @@ def get_suite_zoo(
     path = Path(dir) if dir is not None else suite_zoo_dir(name, fast=fast)
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_suite_zoo(name, path, fast=fast)
-        if zoo.info.get("seed") == seed and zoo.info.get("build_config") == _config(task):
-            return zoo
-        if zoo.info.get("seed") == seed and _only_truth_rule_differs(zoo, task):
-            return resolve_true_values(name, path, fast=fast, log=log)
+        same = zoo.info.get("build_config") == _config(task)
+        usable = zoo.info.get("seed") == seed and (same or _only_truth_rule_differs(zoo, task))
+        if usable and cache_is_current(path, zoo.info, what=f"suite_{name}", log=log):
+            return zoo if same else resolve_true_values(name, path, fast=fast, log=log)
     return build_suite_zoo(name, path, seed=seed, fast=fast, log=log)
 
 
