@@ -8,7 +8,13 @@ TORCH  ?= torch==2.13.0
 # The lock: the exact versions of every other package (`make lock` writes it from .venv).
 LOCK   ?= constraints.txt
 
-.PHONY: venv lock demo test bench lint docs clean
+# `make drift`: the newest releases (no lock) in their own venv. torch stays at TORCH unless
+# DRIFT_TORCH=torch (PyPI's newest Linux torch is the CUDA build, several GB).
+DRIFT_VENV  ?= .venv-drift
+DRIFT_TORCH ?= $(TORCH)
+DRIFT_ARGS  ?=
+
+.PHONY: venv lock demo test bench lint docs drift clean
 
 $(VENV)/.installed: pyproject.toml $(LOCK)
 	$(PYTHON) -m venv $(VENV)
@@ -37,6 +43,14 @@ test: venv  ## the whole test suite: on two workers (one thread each), then the 
 	OPENBLAS_NUM_THREADS=1 $(PY) -m pytest -m serial --durations=10 || status=1; \
 	exit $$status
 
+drift: venv  ## the newest releases (no lock) in .venv-drift: what moved, and the main job's digits beside the locked ones (docs/reproducibility.md)
+	test -x $(DRIFT_VENV)/bin/python || $(PYTHON) -m venv $(DRIFT_VENV)
+	$(DRIFT_VENV)/bin/python -m pip install -q --upgrade pip
+	printf '%s\n' "$(DRIFT_TORCH)" > $(DRIFT_VENV)/torch-constraint.txt
+	$(DRIFT_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager \
+		-c $(DRIFT_VENV)/torch-constraint.txt "$(DRIFT_TORCH)" -e ".[envs,cli]"
+	$(PY) benchmarks/drift.py --locked $(PY) --newest $(DRIFT_VENV)/bin/python $(DRIFT_ARGS)
+
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)
 	$(PY) benchmarks/paper_cartpole.py
 
@@ -49,4 +63,4 @@ docs: $(VENV)/.installed-docs  ## the API reference and notes into site/, warnin
 	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
 
 clean:
-	rm -rf $(VENV) .pytest_cache .mypy_cache site
+	rm -rf $(VENV) $(DRIFT_VENV) .pytest_cache .mypy_cache site
