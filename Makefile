@@ -48,7 +48,7 @@ drift: venv  ## the newest releases (no lock) in .venv-drift: what moved, and th
 	$(DRIFT_VENV)/bin/python -m pip install -q --upgrade pip
 	printf '%s\n' "$(DRIFT_TORCH)" > $(DRIFT_VENV)/torch-constraint.txt
 	$(DRIFT_VENV)/bin/python -m pip install -q --upgrade --upgrade-strategy eager \
-		-c $(DRIFT_VENV)/torch-constraint.txt "$(DRIFT_TORCH)" -e ".[envs,cli]"
+		-c $(DRIFT_VENV)/torch-constraint.txt "$(DRIFT_TORCH)" -e ".[envs,cli,plot]"
 	$(PY) benchmarks/drift.py --locked $(PY) --newest $(DRIFT_VENV)/bin/python $(DRIFT_ARGS)
 
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)

@@ -30,6 +30,8 @@ from pathlib import Path
 from torchrl_aops.integrations.zoo.versions import LOCK_FILE, normalise, read_lock
 
 ROOT = Path(__file__).resolve().parents[1]
+# Not in the lock by design (`pip freeze` leaves out the installers; the package is this one).
+_UNLOCKED = frozenset({"pip", "setuptools", "wheel", "torchrl-aops"})
 _VERSIONS = (
     "import json, importlib.metadata as m; "
     "print(json.dumps({d.metadata['Name']: d.version for d in m.distributions()}))"
@@ -44,17 +46,17 @@ def installed(python: str) -> dict[str, str]:
 
 def moved(lock: dict[str, str], newest: dict[str, str]) -> list[tuple[str, str, str]]:
     """`(package, lock's version, newest)` of each package of `newest` not at the lock's
-    version ("-" where the lock names none); torchrl_aops itself is left out. A local label
-    (`+cpu`) does not count as a move.
+    version ("-" where the lock names none); torchrl_aops itself and the installers (pip,
+    setuptools, wheel) are left out. A local label (`+cpu`) does not count as a move.
 
     Examples:
         >>> moved({"mujoco": "4.2.0", "torch": "2.13.0"},
-        ...       {"mujoco": "4.3.0", "torch": "2.13.0+cpu", "new-dep": "1.0"})
+        ...       {"mujoco": "4.3.0", "torch": "2.13.0+cpu", "new-dep": "1.0", "pip": "26.3"})
         [('mujoco', '4.2.0', '4.3.0'), ('new-dep', '-', '1.0')]
     """
     rows = []
     for name in sorted(newest):
-        if name == "torchrl-aops":
+        if name in _UNLOCKED:
             continue
         pinned = lock.get(name)
         if pinned is None or pinned.split("+")[0] != newest[name].split("+")[0]:
@@ -63,19 +65,28 @@ def moved(lock: dict[str, str], newest: dict[str, str]) -> list[tuple[str, str, 
 
 
 def digits(summary: dict) -> dict[str, str]:
-    """The main job's digits, as it prints them, from its `main_job.json`.
+    """The main job's digits, as it prints them, from its `main_job.json`; and the sums of
+    every candidate's true value and FQE value to 6 digits, which move where 2 decimals
+    would not (the `--fast` zoo's values are small).
 
     Examples:
-        >>> s = {"candidates": [{"true_value": 0.734}, {"true_value": 19.451}],
+        >>> s = {"candidates": [{"true_value": 0.734, "ope": 1.0}, {"true_value": 19.451,
+        ...                                                         "ope": 12.5}],
         ...      "comparison": {"A-OPS": {"name": "seed0_frames002000", "true_value": 19.451,
         ...                               "regret": 0.0}}}
         >>> digits(s)["A-OPS regret"]
         '0.00'
-        >>> digits(s)["true values"]
-        '0.73..19.45'
+        >>> digits(s)["true values"], digits(s)["sum of FQE values"]
+        ('0.73..19.45', '13.5')
     """
     truth = [c["true_value"] for c in summary["candidates"]]
-    out = {"candidates": str(len(truth)), "true values": f"{min(truth):.2f}..{max(truth):.2f}"}
+    fqe = [c["ope"] for c in summary["candidates"] if c.get("ope") is not None]
+    out = {
+        "candidates": str(len(truth)),
+        "true values": f"{min(truth):.2f}..{max(truth):.2f}",
+        "sum of true values": f"{sum(truth):.6g}",
+        "sum of FQE values": f"{sum(fqe):.6g}",
+    }
     for method, row in summary["comparison"].items():
         out[f"{method} pick"] = row["name"]
         out[f"{method} true value"] = f"{row['true_value']:.2f}"

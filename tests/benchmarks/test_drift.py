@@ -18,7 +18,7 @@ def drift():
 
 def _summary(regret: float, top: float) -> dict:
     return {
-        "candidates": [{"true_value": 0.734}, {"true_value": top}],
+        "candidates": [{"true_value": 0.734, "ope": 2.0}, {"true_value": top, "ope": None}],
         "comparison": {
             "A-OPS": {"name": "seed0_frames002000", "true_value": top - regret, "regret": regret},
             "OPE alone (FQE arg-max)": {"name": "seed1_frames000500", "true_value": 0.734,
@@ -33,7 +33,8 @@ def test_the_examples_hold(drift):
 
 def test_the_report_lists_what_moved_and_marks_each_digit_that_changed(drift, monkeypatch, capsys):
     lock = drift.read_lock(drift.ROOT)
-    newest = {**lock, "mujoco": "9.9.9", "torch": lock["torch"] + "+cpu", "shiny-new-dep": "0.1"}
+    newest = {**lock, "mujoco": "9.9.9", "torch": lock["torch"] + "+cpu", "shiny-new-dep": "0.1",
+              "pip": "99.0"}  # fmt: skip
     monkeypatch.setattr(drift, "installed", lambda python: newest if "drift" in python else lock)
     runs = []
 
@@ -52,6 +53,8 @@ def test_the_report_lists_what_moved_and_marks_each_digit_that_changed(drift, mo
                                             "changed"]  # fmt: skip
     assert lines["A-OPS regret"].split()[-1] == "changed"
     assert not lines["A-OPS pick"].endswith("changed")
+    assert lines["sum of true values"].split()[-3:] == ["20.184", "11.454", "changed"]
+    assert lines["sum of FQE values"].split()[-2:] == ["2", "2"]
     assert runs == [("py-locked", False, None), ("py-drift", False, None)]
 
 
