@@ -21,10 +21,10 @@ from importlib.metadata import entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from ..errors import ArgumentError, ArgumentTypeError, UserFunctionError
+
 if TYPE_CHECKING:  # torch only for the annotation: `torchrl-aops --help` does not import it
     from torch import nn
-
-from ..errors import ArgumentError, ArgumentTypeError, UserFunctionError
 
 __all__ = [
     "ENV_ENTRY_POINT_GROUP",
