@@ -11,7 +11,9 @@ and, after the repeats, `release OUT SEED` of slots reserved for it and `retract
 returns recorded by the repeats. Every command is a fresh process of the console script
 (`torchrl-aops`, else `python -m torchrl_aops.workflow.cli`) with one BLAS/OpenMP thread;
 the wall time from start to exit is what an operator waits. For scale, the same is timed for
-`python -c pass`, `import torch` and importing the selector (torch, GPyTorch, SciPy).
+`python -c pass`, `import torch`, importing the selector (torch, GPyTorch, SciPy) and
+importing and building one (its first GPyTorch kernel makes torch import sympy): the floor of
+`suggest` and `status`, which read the GP posterior.
 
 Prints a markdown table: every repeat, the max and the median, and the limit of issue 35
 (0.5 s for `--help` and `--version`, 1 s for the operator verbs).
@@ -47,11 +49,17 @@ LIMITS = {
     "retract": 1.0,
     "release": 1.0,
 }
-# Rows timed for scale (no limit): what any command that needs them pays at least.
+# Rows timed for scale (no limit): what any command that needs them pays at least. The first
+# GPyTorch kernel (and torch's InverseGamma) calls `torch.broadcast_shapes`, which imports
+# sympy in torch 2.13: building a selector costs that on top of importing it.
 FLOORS = {
     "python -c pass": "pass",
     "import torch": "import torch",
     "import the selector": "import torchrl_aops.selection.selector",
+    "import and build a selector": (
+        "import torch; from torchrl_aops.selection.selector import ActivePolicySelector; "
+        "ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])"
+    ),
 }
 
 
