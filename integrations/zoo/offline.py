@@ -328,11 +328,9 @@ def build_offline_zoo(
     )
     timings["dataset_s"] = time.perf_counter() - t
     data = dataset[:]
-    rewards = data.get(("next", "reward"))
-    say(
-        f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
-        f"(mean reward {float(rewards.mean()):.3f})"
-    )
+    reward = float(data.get(("next", "reward")).mean())
+    say(f"{zoo_name}: dataset of {len(dataset)} transitions in {timings['dataset_s']:.1f}s "
+        f"(mean reward {reward:.3f})")  # fmt: skip
 
     t = time.perf_counter()
     runs = _train_runs(data, cfg, seed, say, zoo_name)
