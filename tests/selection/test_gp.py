@@ -417,3 +417,23 @@ def test_precise_ope_estimates_keep_the_posterior_accurate_and_positive():
     torch.testing.assert_close(post.mean, mean, rtol=1e-6, atol=1e-6)
     torch.testing.assert_close(post.variance, cov.diagonal(), rtol=1e-4, atol=1e-12)
     assert bool((post.variance > 0).all())
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        ({"nugget": 0.3}, "nugget"),  # a mode without its alpha: failed deep in the fit before
+        ({"outputscale": (0.0, 2.0)}, "outputscale"),
+        ({"ope_noise": (1.0, float("nan"))}, "ope_noise"),
+        ({"bias": (0.1, 2.0, 3.0)}, "bias"),
+        ({"mean_std": -1.0}, "mean_std"),
+    ],
+)
+def test_priors_refuse_what_is_not_a_pair_of_positive_numbers_naming_it(kwargs, name):
+    from torchrl_aops.errors import ArgumentError
+    from torchrl_aops.selection.models.gp import GPPriors
+
+    with pytest.raises(ArgumentError, match=f"`{name}`") as info:
+        GPPriors(**kwargs)
+    assert info.value.argument == name
+    assert GPPriors(nugget=[0.3, 2.0]).nugget == (0.3, 2.0)  # lists (JSON) are taken

@@ -114,6 +114,29 @@ class GPPriors:
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
+    def __post_init__(self) -> None:
+        for name in ("outputscale", "bias", "lengthscale", "ope_noise", "return_noise",
+                     "nugget", "variance_alpha"):  # fmt: skip
+            value = getattr(self, name)
+            if value is None and name == "nugget":
+                continue
+            if not (
+                isinstance(value, (tuple, list))
+                and len(value) == 2
+                and all(_positive_number(v) for v in value)
+            ):
+                none = " or None" if name == "nugget" else ""
+                raise ArgumentError(
+                    f"Expected `{name}` to be a pair (mode, alpha) of positive finite numbers"
+                    f"{none}, got {value!r}.",
+                    argument=name,
+                )
+            object.__setattr__(self, name, (float(value[0]), float(value[1])))
+        if not _positive_number(self.mean_std):
+            raise ArgumentError(
+                f"Expected `mean_std` to be a positive finite number, got {self.mean_std!r}."
+            )
+
     def to_dict(self) -> dict[str, float | list[float]]:
         """Plain data (floats and lists), e.g. for a `weights_only` snapshot."""
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -127,6 +150,15 @@ class GPPriors:
         if unknown:
             raise ArgumentError(f"Unknown GPPriors fields {unknown}.")
         return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in state.items()})
+
+
+def _positive_number(v: object) -> bool:
+    return (
+        isinstance(v, (int, float, np.floating, np.integer))
+        and not isinstance(v, bool)
+        and math.isfinite(float(v))
+        and float(v) > 0
+    )
 
 
 # Pooling distance of noise="pooled", as a fraction of the mean policy distance.
