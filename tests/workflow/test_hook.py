@@ -406,3 +406,12 @@ def test_hook_fuses_the_model_based_estimate_trained_once(rb):
     assert other.selector.history == hook.selector.history
     hook.close()
     other.close()
+
+
+def test_hook_refuses_a_handful_of_transitions_at_construction(tmp_path):
+    # Issue 34, 2: refused before training, not at the first snapshot's FQE.
+    from torchrl_aops.errors import TooLittleDataError
+
+    tiny = write_dataset(tmp_path / "tiny", frames=5)
+    with pytest.raises(TooLittleDataError, match="at least 32 transitions.*got 5"):
+        _hook(tiny, make_policy())

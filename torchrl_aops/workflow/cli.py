@@ -55,7 +55,8 @@ EXIT_OK, EXIT_GATE, EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES = 0, 1, 2, 3, 
 
 # What is the user's to fix (exit 2, one line): the error tree, and what the system says
 # of a file it names (permissions, a full disk, a missing path). Anything else is a bug of
-# ours or of a library we call (exit 3), even a bare ValueError or KeyError.
+# ours or of a library we call (exit 3), even a bare ValueError or KeyError. Commands that
+# clean up first catch these (`_fail` re-raises an OSError that names no file).
 _LIBRARY_ERRORS = (AopsError, OSError)
 
 
@@ -171,8 +172,7 @@ class _Commands(TyperGroup):
         if debug:
             traceback.print_exc()
         if _is_users(err):
-            typer.echo(f"Error: {_user_message(err)}", err=True)
-            raise typer.Exit(EXIT_DATA) from None
+            raise _fail(err) from None
         typer.echo(
             f"Internal error: {type(err).__name__}: {_one_line(err)[:500]}. This is a bug in "
             "torchrl-aops or a library it uses; rerun with `torchrl-aops --debug ...` for the "

@@ -32,6 +32,7 @@ from torch import nn
 from torchrl.trainers import TrainerHookBase
 
 from ..errors import ArgumentError
+from ..offline.support import check_transitions, count_transitions
 from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
 from .loggers import SelectionLogger, trace_entry
@@ -255,6 +256,8 @@ class ActivePolicySelectorHook(TrainerHookBase):
         )
         self.selector_config = dict(selector_config or {})
         self.env_factory = env_factory
+        # Too few transitions for the estimates: refused now, not at the first snapshot.
+        check_transitions(count_transitions(replay_buffer), "the off-policy estimates")
         self.replay_buffer = replay_buffer
         self.every = every
         self.policy_getter = policy_getter or _default_policy_getter

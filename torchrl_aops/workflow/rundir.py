@@ -314,23 +314,18 @@ class RunDir:
         if self.state_file.is_file():
             # Read without the lock: a `select` still running holds it (report reads a
             # run finished or not).
-            store = SelectionStore.read_only(self.state_file)
-            return LoadedRun(
-                selector=self.selector(store),
-                candidates=list(store.candidates),
-                config=store.config,
-                trace=list(store.trace),
-                retractions=len(store.retractions),
-            )
-        with self.open_store() as store:
-            selector = self.selector(store)
-            return LoadedRun(
-                selector=selector,
-                candidates=list(store.candidates),
-                config=store.config,
-                trace=list(store.trace),
-                retractions=len(store.retractions),
-            )
+            return self._loaded(SelectionStore.read_only(self.state_file))
+        with self.open_store() as store:  # a state of 0.1: migrated first
+            return self._loaded(store)
+
+    def _loaded(self, store: SelectionStore) -> LoadedRun:
+        return LoadedRun(
+            selector=self.selector(store),
+            candidates=list(store.candidates),
+            config=store.config,
+            trace=list(store.trace),
+            retractions=len(store.retractions),
+        )
 
 
 def load_run(out_dir: str | os.PathLike | RunDir) -> LoadedRun:
