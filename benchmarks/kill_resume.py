@@ -90,13 +90,13 @@ def _env() -> dict[str, str]:
 
 
 def has_run_state(out: Path) -> bool:
-    from torchrl_aops.workflow.store import has_run_state as has
+    from torchrl_aops.workflow.state.store import has_run_state as has
 
     return has(out)
 
 
 def _log(out: Path) -> list[dict]:
-    from torchrl_aops.workflow.store import STATE_FILE, StateCorruptError, read_state
+    from torchrl_aops.workflow.state.store import STATE_FILE, StateCorruptError, read_state
 
     try:
         return read_state(out / STATE_FILE)["observations"]

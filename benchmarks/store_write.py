@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from torchrl_aops.workflow.store import SelectionStore
+from torchrl_aops.workflow.state.store import SelectionStore
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -33,7 +33,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import EGreedyModule
 from torchrl.objectives import DQNLoss, SoftUpdate
 
-from torchrl_aops.workflow.pipeline import select_checkpoints
+from torchrl_aops.workflow.run.front import select_checkpoints
 
 
 @dataclass

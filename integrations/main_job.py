@@ -11,7 +11,7 @@ Runs the real pipeline end to end on data that ships with nothing but code:
 2. the snapshots written as ``torchrl.checkpoint.Checkpoint(policy=...)``
    directories, ``OUT/checkpoints/seed<r>/checkpoint-<frames>``, which
    :class:`~torchrl_aops.workflow.checkpoints.CandidateSet` discovers;
-3. :class:`torchrl_aops.workflow.pipeline.SelectionRun`: FQE and fingerprints
+3. :class:`torchrl_aops.workflow.run.steps.SelectionRun`: FQE and fingerprints
    (cached in ``OUT/selection``), then A-OPS with real 1000-step simulator
    episodes, then ``OUT/selection/report.json`` and ``report.png``;
 4. a comparison with the true values: the regret of A-OPS, of OPE alone (the
@@ -196,7 +196,7 @@ def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path,
             env_factory: ZooEnv, cap: int | None, noise: str, budget: int, seed: int,
             workers: int, progress: bool, fast: bool) -> _Selection:  # fmt: skip
     """The pipeline's run, its candidates mapped back to the zoo once they are scanned."""
-    from torchrl_aops.workflow.pipeline import SelectionRun
+    from torchrl_aops.workflow.run.steps import SelectionRun
 
     from .zoo import make_policy
 

@@ -2,13 +2,16 @@
 
 Wings, bottom up: `selection` < `offline` < `workflow` < `integrations`; the
 package's top-level modules (`torchrl_aops/__init__.py`, `_compat.py`) sit
-above them all, except the error tree (`torchrl_aops/errors.py`), the floor below
-every wing, which imports nothing of the package. A module may import its own
+above them all, except the floor below every wing, which imports nothing of the
+package: the error tree (`torchrl_aops/errors.py`) and the one progress bar
+(`torchrl_aops/_progress.py`). A module may import its own
 wing and the wings below it, never one above; `selection` imports no torchrl or tensordict and no
 file-handling module; a private module (`_x.py`) is imported only from its own
-wing; there is no import cycle among the package's modules, nor among the
-benchmark scripts. The checker is run on a planted tree first, so a checker
-that cannot fail would fail this file.
+wing (or is the floor's); there is no import cycle among the package's modules, nor among
+the benchmark scripts. Inside the workflow wing, the run's state (`workflow/state/`)
+stores and never imports the selector or a model (the selector is built from it
+elsewhere), and no module is longer than `MAX_WORKFLOW_LINES`. The checker is run on a
+planted tree first, so a checker that cannot fail would fail this file.
 """
 
 from __future__ import annotations
@@ -22,9 +25,15 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGE = "torchrl_aops"
 WINGS = ("selection", "offline", "workflow", "integrations")
 TOP = len(WINGS)  # rank of the package's own top-level modules
-FLOOR = (f"{PACKAGE}.errors",)  # below every wing: each may raise the error tree
+# Below every wing: each may raise the error tree and show the one progress bar.
+FLOOR = (f"{PACKAGE}.errors", f"{PACKAGE}._progress")
 # What the pure selection wing may not import (third-party and file handling).
 SELECTION_FORBIDDEN = ("torchrl", "tensordict", "pathlib", "shutil", "tempfile", "glob", "pickle")
+# The state stores: it never builds or drives a selector (the model lives in the selection wing).
+STATE = f"{PACKAGE}.workflow.state"
+STATE_FORBIDDEN = (f"{PACKAGE}.selection.selector", f"{PACKAGE}.selection.models")
+# "Split a module before it grows past a few hundred lines": the workflow wing's limit.
+MAX_WORKFLOW_LINES = 600
 
 
 def module_files(package_dir: Path, integrations_dir: Path | None) -> dict[str, Path]:
@@ -91,14 +100,31 @@ def check_layout(package_dir: Path, integrations_dir: Path | None) -> list[str]:
             if rank(t) > rank(name):
                 problems.append(f"upward import: {name} imports {t}")
             leaf = t.rpartition(".")[2]
-            if leaf.startswith("_") and not leaf.startswith("__") and rank(t) != rank(name):
+            private = leaf.startswith("_") and not leaf.startswith("__")
+            if private and rank(t) not in (rank(name), -1):  # the floor's are everyone's
                 problems.append(f"private module of another wing: {name} imports {t}")
         if rank(name) == WINGS.index("selection"):
             for t in sorted(targets):
                 if t.split(".")[0] in SELECTION_FORBIDDEN:
                     problems.append(f"selection wing imports {t}: {name}")
+        if name == STATE or name.startswith(f"{STATE}."):
+            for t in sorted(targets):
+                if any(t == f or t.startswith(f"{f}.") for f in STATE_FORBIDDEN):
+                    problems.append(
+                        f"the state imports the selector or a model: {name} imports {t}"
+                    )
     problems += [f"import cycle: {' -> '.join(c)}" for c in cycles(graph)]
     return problems
+
+
+def long_modules(package_dir: Path, limit: int = MAX_WORKFLOW_LINES) -> list[str]:
+    """`"path (N lines)"` of every module of the workflow wing longer than `limit` lines."""
+    found = []
+    for f in sorted((package_dir / "workflow").rglob("*.py")):
+        n = len(f.read_text().splitlines())
+        if n > limit:
+            found.append(f"{f.relative_to(package_dir.parent)} ({n} lines)")
+    return found
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -162,6 +188,13 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
             f"{PACKAGE}/selection/gp.py": "from tensordict import TensorDict\n",
             f"{PACKAGE}/errors.py": "from .selection import gp\n",
             "integrations/zoo.py": "from torchrl_aops.selection import selector\n",
+            f"{PACKAGE}/workflow/state/__init__.py": "",
+            f"{PACKAGE}/workflow/state/store.py": "from ...selection.selector import S\n",
+            f"{PACKAGE}/workflow/state/_replay.py": "def f():\n"
+            "    from ...selection.models import gp\n",
+            f"{PACKAGE}/workflow/run/__init__.py": "",
+            f"{PACKAGE}/workflow/run/_restore.py": "from ...selection.selector import S\n"
+            "from ..state import store\n",
         },
     )
     problems = check_layout(pkg, integ)
@@ -174,9 +207,14 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
         "selection wing imports tensordict: torchrl_aops.selection.gp",
         "upward import: torchrl_aops.errors imports torchrl_aops.selection.gp",
         "import cycle: torchrl_aops.workflow._cache -> torchrl_aops.workflow.pipeline",
+        "the state imports the selector or a model: torchrl_aops.workflow.state.store imports "
+        "torchrl_aops.selection.selector",
+        "the state imports the selector or a model: torchrl_aops.workflow.state._replay imports "
+        "torchrl_aops.selection.models",
     ]
     for line in expected:
         assert line in problems
+    assert not [p for p in problems if "workflow.run._restore" in p]  # run/ may build one
     # A clean tree passes: the checker does not flag what the rules allow.
     pkg, integ = _plant(
         tmp_path / "clean",
@@ -185,12 +223,31 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
             f"{PACKAGE}/selection/selector.py": "import torch\nfrom .models import gp\n"
             "from ..errors import ArgumentError\n",
             f"{PACKAGE}/errors.py": "import re\n",
+            f"{PACKAGE}/_progress.py": "import contextlib\n",
+            f"{PACKAGE}/workflow/_cache.py": "from .._progress import progress_bar\n",
+            "integrations/snapshots.py": "from torchrl_aops._progress import progress_bar\n",
             f"{PACKAGE}/selection/models/__init__.py": "",
             f"{PACKAGE}/selection/models/gp.py": "import numpy\n",
             "integrations/zoo.py": "from torchrl_aops.workflow import pipeline\n",
         },
     )
     assert check_layout(pkg, integ) == []
+
+
+def test_the_line_limit_sees_a_planted_long_workflow_module(tmp_path):
+    pkg = tmp_path / PACKAGE
+    (pkg / "workflow" / "run").mkdir(parents=True)
+    (pkg / "workflow" / "run" / "steps.py").write_text("x = 1\n" * (MAX_WORKFLOW_LINES + 1))
+    (pkg / "workflow" / "short.py").write_text("x = 1\n" * MAX_WORKFLOW_LINES)
+    (pkg / "selection").mkdir()  # other wings are not the workflow's limit's business
+    (pkg / "selection" / "selector.py").write_text("x = 1\n" * (2 * MAX_WORKFLOW_LINES))
+    assert long_modules(pkg) == [
+        f"{PACKAGE}/workflow/run/steps.py ({MAX_WORKFLOW_LINES + 1} lines)"
+    ]
+
+
+def test_no_workflow_module_is_longer_than_the_limit():
+    assert long_modules(ROOT / PACKAGE) == []
 
 
 def test_the_package_keeps_its_layout():
@@ -206,7 +263,12 @@ def test_each_wing_is_a_folder(wing):
 
 def test_no_flat_modules_left_beside_the_wings():
     flat = sorted(p.name for p in (ROOT / PACKAGE).glob("*.py"))
-    assert flat == ["__init__.py", "_compat.py", "errors.py"]  # errors: the floor
+    assert flat == [
+        "__init__.py",
+        "_compat.py",
+        "_progress.py",
+        "errors.py",
+    ]  # the floor: errors, _progress
 
 
 def test_benchmark_scripts_do_not_import_each_other_in_a_cycle():

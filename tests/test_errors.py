@@ -83,7 +83,7 @@ def test_the_old_import_places_still_work():
     from torchrl_aops import StateCorruptError
     from torchrl_aops.workflow.factories import UserFunctionError as Old
     from torchrl_aops.workflow.settings import SettingError as OldSetting
-    from torchrl_aops.workflow.store import StateLockedError as OldLocked
+    from torchrl_aops.workflow.state.store import StateLockedError as OldLocked
 
     assert Old is UserFunctionError and OldSetting is SettingError
     assert OldLocked is StateLockedError and issubclass(StateCorruptError, AopsError)

@@ -45,9 +45,9 @@ _LAZY: dict[str, str] = {
     "SkippedCheckpoint": "workflow.checkpoints",
     "policy_weights_hash": "workflow.checkpoints",
     "resolve_factory": "workflow.checkpoints",
-    "SelectionResult": "workflow.pipeline",
-    "SelectionRun": "workflow.pipeline",
-    "select_checkpoints": "workflow.pipeline",
+    "SelectionResult": "workflow.run.steps",
+    "SelectionRun": "workflow.run.steps",
+    "select_checkpoints": "workflow.run.front",
     "RunDir": "workflow.rundir",
     "RunOptions": "workflow.settings",
     "RunSettings": "workflow.settings",
@@ -55,8 +55,8 @@ _LAZY: dict[str, str] = {
     "EpisodeResult": "workflow.rollouts",
     "RolloutRunner": "workflow.rollouts",
     "discounted_return": "workflow.rollouts",
-    "Observation": "workflow.store",
-    "SelectionStore": "workflow.store",
+    "Observation": "workflow.state.store",
+    "SelectionStore": "workflow.state.store",
     "StateCorruptError": "errors",
     "StateLockedError": "errors",
     "AopsError": "errors",
@@ -93,18 +93,18 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .workflow.checkpoints import SkippedCheckpoint as SkippedCheckpoint
     from .workflow.checkpoints import policy_weights_hash as policy_weights_hash
     from .workflow.checkpoints import resolve_factory as resolve_factory
-    from .workflow.pipeline import SelectionResult as SelectionResult
-    from .workflow.pipeline import SelectionRun as SelectionRun
-    from .workflow.pipeline import select_checkpoints as select_checkpoints
     from .workflow.report import write_report as write_report
     from .workflow.rollouts import EpisodeResult as EpisodeResult
     from .workflow.rollouts import RolloutRunner as RolloutRunner
     from .workflow.rollouts import discounted_return as discounted_return
+    from .workflow.run.front import select_checkpoints as select_checkpoints
+    from .workflow.run.steps import SelectionResult as SelectionResult
+    from .workflow.run.steps import SelectionRun as SelectionRun
     from .workflow.rundir import RunDir as RunDir
     from .workflow.settings import RunOptions as RunOptions
     from .workflow.settings import RunSettings as RunSettings
-    from .workflow.store import Observation as Observation
-    from .workflow.store import SelectionStore as SelectionStore
+    from .workflow.state.store import Observation as Observation
+    from .workflow.state.store import SelectionStore as SelectionStore
 
 __all__ = sorted(
     [

@@ -38,7 +38,7 @@ MOVED: dict[str, str] = {
     "report": "workflow.report",
     "rollouts": "workflow.rollouts",
     "selector": "selection.selector",
-    "store": "workflow.store",
+    "store": "workflow.state.store",
     "synthetic": "selection.synthetic",
     "workflow.dataset": "workflow.datasets",  # merged in 0.2: one dataset module
     # 0.2 gathered the zoos and their training into one subpackage, integrations/zoo/ (the

@@ -15,7 +15,7 @@ pytest.importorskip("dm_control")
 from torchrl_aops.integrations import main_job  # noqa: E402
 from torchrl_aops.integrations.zoo import snapshots as zoo_mod  # noqa: E402
 
-from torchrl_aops.workflow.store import read_state  # noqa: E402
+from torchrl_aops.workflow.state.store import read_state  # noqa: E402
 
 
 @pytest.fixture(scope="module")

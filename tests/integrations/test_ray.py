@@ -159,7 +159,7 @@ def test_cli_on_ray_driver_killed_then_resumed_loses_nothing(cluster, tmp_path):
     from typer.testing import CliRunner
 
     from torchrl_aops.workflow.cli import app
-    from torchrl_aops.workflow.store import StateCorruptError, read_state
+    from torchrl_aops.workflow.state.store import StateCorruptError, read_state
 
     root = Path(__file__).resolve().parents[2]
     write_checkpoints(tmp_path / "ckpt", num=4)

@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import EXIT_NONE_QUALIFIES, app
 from torchrl_aops.workflow.rundir import SNAPSHOT_FILE
-from torchrl_aops.workflow.store import StateCorruptError, read_state
+from torchrl_aops.workflow.state.store import StateCorruptError, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -401,12 +401,12 @@ def test_fail_below_nan_is_refused(inputs, tmp_path):
 
 
 def test_internal_error_is_exit_3_with_traceback_only_with_debug(inputs, tmp_path, monkeypatch):
-    from torchrl_aops.workflow import pipeline
+    from torchrl_aops.workflow.run import steps
 
     def bug(*args, **kwargs):
         raise ZeroDivisionError("division by zero")
 
-    monkeypatch.setattr(pipeline.SelectionRun, "prepare", bug)
+    monkeypatch.setattr(steps.SelectionRun, "prepare", bug)
     res = _invoke(_select_args(inputs, tmp_path / "out", budget=1))
     assert res.exit_code == 3 and "Internal error: ZeroDivisionError" in res.stderr
     assert "Traceback" not in res.output

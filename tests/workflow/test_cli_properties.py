@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import EXIT_DATA, app
-from torchrl_aops.workflow.store import read_state
+from torchrl_aops.workflow.state.store import read_state
 
 torch.set_num_threads(1)
 SETTINGS = settings(

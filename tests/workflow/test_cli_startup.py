@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from torchrl_aops.workflow import operator
-from torchrl_aops.workflow.store import SelectionStore, read_state
+from torchrl_aops.workflow.state.store import SelectionStore, read_state
 
 # Heavy packages, by their top-level name.
 TORCH_STACK = ("torch", "torchrl", "tensordict", "gpytorch", "linear_operator", "scipy", "sympy")

@@ -34,7 +34,7 @@ from aops_helpers import (
 )
 
 from torchrl_aops.workflow.cli import EXIT_DATA, EXIT_INTERNAL, EXIT_NONE_QUALIFIES
-from torchrl_aops.workflow.store import SelectionStore, read_state
+from torchrl_aops.workflow.state.store import SelectionStore, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]

@@ -20,8 +20,8 @@ from torchrl_aops.workflow.loggers import (
     logger_kinds,
     trace_entry,
 )
-from torchrl_aops.workflow.pipeline import select_checkpoints
-from torchrl_aops.workflow.store import SelectionStore
+from torchrl_aops.workflow.run.front import select_checkpoints
+from torchrl_aops.workflow.state.store import SelectionStore
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -158,7 +158,7 @@ def test_cli_logger_csv_and_refusals(inputs, tmp_path, monkeypatch):
 def test_the_trace_follows_the_deploy_rule_and_says_when_none_qualifies(inputs, tmp_path):
     from torchrl.record.loggers import CSVLogger
 
-    from torchrl_aops.workflow.pipeline import deploy_decision
+    from torchrl_aops.workflow.run.decision import deploy_decision
 
     # Failed before the fix: with --deploy lcb (or a bar) the trace and the logger named
     # the posterior mean's arg-max, not the candidate the run would deploy.

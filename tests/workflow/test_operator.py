@@ -18,7 +18,7 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow import operator
 from torchrl_aops.workflow.cli import app
-from torchrl_aops.workflow.store import SelectionStore, StateLockedError, read_state
+from torchrl_aops.workflow.state.store import SelectionStore, StateLockedError, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]

@@ -17,7 +17,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from torchrl_aops.workflow import operator
-from torchrl_aops.workflow.store import SelectionStore
+from torchrl_aops.workflow.state.store import SelectionStore
 
 torch.set_num_threads(1)
 IDS = ["a", "b", "c", "d"]

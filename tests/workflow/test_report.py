@@ -207,7 +207,7 @@ def test_tables_show_the_diagnostics_by_hand():
 
 
 def test_report_data_follows_the_deploy_decision():
-    from torchrl_aops.workflow.pipeline import deploy_decision
+    from torchrl_aops.workflow.run.decision import deploy_decision
 
     sel = _selector()
     mean, std = sel.posterior()
@@ -312,7 +312,7 @@ def test_tables_show_the_bar_and_the_decision_by_hand():
 def test_plot_shows_every_ope_source():
     from matplotlib.figure import Figure
 
-    from torchrl_aops.workflow.report import _plot_candidates
+    from torchrl_aops.workflow._report_plot import _plot_candidates
 
     records = [
         {"id": "a", "ope": 1.0, "ope_stderr": 0.1, "ope_model": 1.5, "ope_model_stderr": 0.3},

@@ -229,16 +229,16 @@ def test_evaluator_adapter_is_pinned_to_the_torchrl_range_it_was_checked_on():
     from packaging.version import Version
     from torchrl.collectors import Evaluator
 
-    from torchrl_aops.workflow import rollouts
+    from torchrl_aops.workflow import _evaluator
 
-    low, high = rollouts.EVALUATOR_CHECKED_TORCHRL
+    low, high = _evaluator.EVALUATOR_CHECKED_TORCHRL
     assert Version(low) <= Version(torchrl.__version__.split("+")[0]) < Version(high)
     pyproject = tomllib.loads((Path(__file__).parents[2] / "pyproject.toml").read_text())
     assert f"torchrl>={low},<{high}" in pyproject["project"]["dependencies"]
     env = GymEnv("CartPole-v1")
     evaluator = Evaluator(env, RandomPolicyForTest(env), num_trajectories=1, max_steps=5)
     try:
-        collector = rollouts._evaluator_collector(evaluator, build=True)
+        collector = _evaluator._evaluator_collector(evaluator, build=True)
         assert callable(collector.set_seed)
     finally:
         evaluator.shutdown()
@@ -247,7 +247,7 @@ def test_evaluator_adapter_is_pinned_to_the_torchrl_range_it_was_checked_on():
         _backend = object()
 
     with pytest.raises(RuntimeError, match=r"checked on torchrl >=0\.14,<0\.16"):
-        rollouts._evaluator_collector(Moved(), build=True)
+        _evaluator._evaluator_collector(Moved(), build=True)
 
 
 def RandomPolicyForTest(env):

@@ -10,9 +10,9 @@ import torch
 from aops_helpers import FAST_FQE, write_checkpoints, write_dataset
 
 from torchrl_aops.workflow import operator
-from torchrl_aops.workflow.pipeline import SelectionRun
+from torchrl_aops.workflow.run.steps import SelectionRun
 from torchrl_aops.workflow.rundir import RunDir, load_run
-from torchrl_aops.workflow.store import StateLockedError
+from torchrl_aops.workflow.state.store import StateLockedError
 
 torch.set_num_threads(1)
 FACTORY = f"{Path(__file__).parents[1] / 'aops_helpers.py'}:make_policy"

@@ -68,7 +68,7 @@ def test_run_options_refuse_bad_values_naming_the_field(kwargs, field, message):
 def test_defaults_are_the_dataclasses_and_the_entry_points_read_them():
     import inspect
 
-    from torchrl_aops.workflow.pipeline import select_checkpoints
+    from torchrl_aops.workflow.run.front import select_checkpoints
 
     params = inspect.signature(select_checkpoints).parameters
     for name in ("gamma", "seed", "num_states", "max_steps"):

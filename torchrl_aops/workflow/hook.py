@@ -35,10 +35,11 @@ from ..errors import ArgumentError
 from ..offline.support import check_transitions, count_transitions
 from ..selection.distances import action_distances
 from ..selection.selector import ActivePolicySelector
+from ._hook_estimates import SnapshotEstimates
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
-from .pipeline import deploy_decision
 from .rollouts import RolloutRunner
+from .run.decision import deploy_decision
 from .settings import RunOptions, RunSettings, SettingError
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
@@ -125,7 +126,7 @@ def _default_policy_getter(trainer: Any) -> nn.Module:
     )
 
 
-class ActivePolicySelectorHook(TrainerHookBase):
+class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
     """Snapshot the policy during training and select the snapshot to deploy with A-OPS.
 
     Every setting is checked here, with the run's own checks (`select`'s), not at the
@@ -384,50 +385,6 @@ class ActivePolicySelectorHook(TrainerHookBase):
 
     # ---------------------------------------------------------------- rounds
 
-    def _estimates(self, policy: nn.Module) -> tuple[list[float], list[float], float]:
-        """The snapshot's value and stderr by each source of `ope` (nan and 0 for none),
-        and the model's disagreement along its rollouts (nan without the model)."""
-        values, errs, disagreement = [], [], math.nan
-        for source in self._settings.ope:
-            if source == "fqe":
-                value, err = self._fqe(policy)
-            else:
-                value, err, disagreement = self._model(policy)
-            values.append(value)
-            errs.append(err)
-        return values, errs, disagreement
-
-    def _model(self, policy: nn.Module) -> tuple[float, float, float]:
-        from ..offline.model_based import ModelBasedConfig, ModelBasedOPE
-
-        model = {"progress": False, **self._settings.model}
-        config = ModelBasedConfig(**{**model, "gamma": self.gamma, "seed": self.seed})
-        result = ModelBasedOPE([policy], config).fit(self.replay_buffer, ensemble=self._ensemble)
-        if self._ensemble is None:
-            self._ensemble = result.model
-        value, err = float(result.value[0]), float(result.stderr[0])
-        if not math.isfinite(value):
-            return math.nan, 0.0, math.nan
-        return value, err if math.isfinite(err) else 0.0, float(result.disagreement[0])
-
-    def _fqe(self, policy: nn.Module) -> tuple[float, float]:
-        if self.fqe_kwargs is None:
-            return math.nan, 0.0
-        from ..offline.fqe import FQE
-
-        kwargs = {"progress": False, "seed": self.seed, **self.fqe_kwargs}
-        fqe = FQE([policy], gamma=self.gamma, **kwargs)
-        init = (
-            {} if self._fqe_result is None else {"init_from": self._fqe_result, "init_index": [0]}
-        )
-        result = fqe.fit(self.replay_buffer, **init)
-        # Keep only the last critic: the next snapshot warm-starts from it.
-        self._fqe_result = result
-        value, err = float(result.value[0]), float(result.stderr[0])
-        if not math.isfinite(value):
-            return math.nan, 0.0
-        return value, err if math.isfinite(err) else 0.0
-
     def _add(self, policy: nn.Module, frames: int) -> None:
         from ..offline.fingerprint import PolicyFingerprint
 
@@ -457,27 +414,6 @@ class ActivePolicySelectorHook(TrainerHookBase):
         self.snapshots.append(policy)
         self._frames.append(frames)
         self._actions.append(actions)
-
-    def _support(self, value: float, actions: torch.Tensor, disagreement: float) -> float | None:
-        """The snapshot's distance from the data (`trust_feature`; `value` is the first
-        source's), or `None` without a `"support"` kind of `ope_trust`."""
-        if not self._settings.uses_support:
-            return None
-        if self._settings.trust_feature == "disagreement":  # none where the rollout diverged:
-            return disagreement if math.isfinite(disagreement) else 0.0  # and no estimate
-        from ..offline.support import behaviour_actions, support_distances
-        from ._cache import support_feature
-
-        if self._settings.trust_feature == "excess":
-            ope = torch.tensor([value], dtype=torch.float64)
-            return float(support_feature("excess", ope=ope, data=self.replay_buffer,
-                                         gamma=self.gamma)[0])  # fmt: skip
-        fingerprint = self._fingerprint
-        assert fingerprint is not None
-        if self._behaviour is None:  # the buffer may be overwritten later: read them now
-            self._behaviour = behaviour_actions(fingerprint, self.replay_buffer)
-        distance = support_distances(actions[None], self._behaviour, scale=fingerprint.action_scale)
-        return float(distance[0])
 
     def _evaluate(self) -> None:
         self.stop_reason = None

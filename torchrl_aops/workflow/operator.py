@@ -14,14 +14,14 @@ often as the lab's own scheduler wants:
 - :func:`status` reports the recommendation, P(best), the expected regret,
   the rollouts per candidate and the pending reservations.
 
-The state is the :class:`~torchrl_aops.workflow.store.SelectionStore` that
+The state is the :class:`~torchrl_aops.workflow.state.store.SelectionStore` that
 `select` uses, so `select --resume` continues a run that operators started,
 and operators continue one that `select` started. Every call takes the
 store's lock (waiting up to `timeout` seconds for another holder).
 
 Examples:
     >>> import tempfile, torch
-    >>> from torchrl_aops.workflow.store import SelectionStore
+    >>> from torchrl_aops.workflow.state.store import SelectionStore
     >>> d = tempfile.mkdtemp()
     >>> with SelectionStore(f"{d}/state.db", config={"seed": 0}) as s:
     ...     _ = s.add_candidates([{"id": "a", "ope": 1.0}, {"id": "b", "ope": 2.0}])
@@ -44,7 +44,7 @@ from ..errors import ArgumentError
 from ..selection.returns import check_return
 from .loop import episode_seed
 from .rundir import RunDir
-from .store import Observation, SelectionStore
+from .state.store import Observation, SelectionStore
 
 __all__ = [
     "MAX_SLOTS_PER_SUGGEST",
@@ -261,7 +261,7 @@ def observe(
         timeout: seconds to wait for the store's lock.
 
     Returns:
-        The stored :class:`~torchrl_aops.workflow.store.Observation`.
+        The stored :class:`~torchrl_aops.workflow.state.store.Observation`.
 
     Raises:
         ValueError: unknown candidate, a non-finite return or one beyond
@@ -398,7 +398,7 @@ def retract(
         timeout: seconds to wait for the store's lock.
 
     Returns:
-        The retracted :class:`~torchrl_aops.workflow.store.Observation`.
+        The retracted :class:`~torchrl_aops.workflow.state.store.Observation`.
 
     Raises:
         KeyError: no observation has this id (nothing changes).

@@ -24,14 +24,12 @@ object: anything with `run_many(runner, requests)` and `close()` (see
 
 from __future__ import annotations
 
-import copy
 import math
 import queue
 import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
-from dataclasses import dataclass
 from importlib.metadata import entry_points
 from typing import Any, Literal, Protocol, runtime_checkable
 
@@ -40,7 +38,8 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from ..errors import ArgumentError, ArgumentTypeError, ClosedError
-from ..offline.weights import weights_signature
+from ._episodes import _UNBOUNDED_STEPS, EpisodeResult, _episode_stats, discounted_return
+from ._evaluator import _EvaluatorWorker, _structure
 from .factories import resolve_env
 from .recording import EpisodeRecorder
 
@@ -61,54 +60,6 @@ _BACKEND_NAMES = {"thread": ("rollout", "thread"), "process": ("evaluator", "pro
 EvaluatorBackend = Literal["thread", "process"]
 NestedKey = str | tuple[str, ...]
 
-_UNBOUNDED_STEPS = 2**62  # env.rollout needs a bound; episodes end by done
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    """Outcome of one episode.
-
-    Attributes:
-        discounted_return: `sum_t gamma**t * r_t`, what the selector observes.
-        undiscounted_return: `sum_t r_t`.
-        length: number of steps.
-        seed: the episode seed.
-        wall_time: seconds the episode took, policy and environment included.
-        truncated: `True` if the episode was cut by `max_steps` or by the
-            environment's time limit rather than by termination.
-    """
-
-    discounted_return: float
-    undiscounted_return: float
-    length: int
-    seed: int
-    wall_time: float
-    truncated: bool = False
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-compatible record (for `SelectionStore.record(info=...)`)."""
-        return dict(self.__dict__)
-
-
-def discounted_return(rewards: torch.Tensor, gamma: float) -> float:
-    """Discounted sum of one episode's rewards, in float64.
-
-    Args:
-        rewards: `(T,)` or `(T, 1)` rewards in time order.
-        gamma: discount in `[0, 1]`.
-
-    Returns:
-        `sum_t gamma**t * rewards[t]`.
-
-    Examples:
-        >>> import torch
-        >>> discounted_return(torch.tensor([1.0, 1.0, 1.0]), 0.5)
-        1.75
-    """
-    r = rewards.detach().to(torch.float64).reshape(rewards.shape[0], -1).sum(-1)
-    discounts = torch.full_like(r, float(gamma)).pow(torch.arange(r.shape[0], dtype=torch.float64))
-    return float((discounts * r).sum())
-
 
 def _check_gamma(gamma: float) -> float:
     if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0.0 <= gamma <= 1.0:
@@ -120,22 +71,6 @@ def _check_seed(seed: Any) -> int:
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ArgumentError(f"Expected `seed` to be a non-negative int, got {seed!r}.")
     return seed
-
-
-def _episode_stats(
-    traj: TensorDictBase, gamma: float, reward_key: NestedKey
-) -> tuple[float, float, int, bool]:
-    rewards = traj.get(reward_key)
-    length = int(rewards.shape[0])
-    truncated_flags = traj.get(("next", "truncated"), None)
-    terminated_flags = traj.get(("next", "terminated"), None)
-    truncated = True
-    if terminated_flags is not None and length:
-        truncated = not bool(terminated_flags[-1].any())
-    elif truncated_flags is not None and length:
-        truncated = bool(truncated_flags[-1].any())
-    undiscounted = float(rewards.detach().to(torch.float64).sum())
-    return discounted_return(rewards, gamma), undiscounted, length, truncated
 
 
 @runtime_checkable
@@ -212,131 +147,6 @@ class _RolloutWorker:
     def close(self) -> None:
         if not getattr(self.env, "is_closed", True):
             self.env.close()
-
-
-class _ClonePolicy:
-    """Picklable `policy_factory` for `Evaluator`: a deep copy of a template policy."""
-
-    def __init__(self, template: nn.Module) -> None:
-        self.template = template
-
-    def __call__(self, *args: Any, **kwargs: Any) -> nn.Module:
-        return copy.deepcopy(self.template)
-
-
-class _EvaluatorWorker:
-    """One `torchrl.collectors.Evaluator` collecting one trajectory per request.
-
-    Per-episode returns come from `metrics_fn`, which sees the padded
-    `(1, T)` trajectory batch with its `("collector", "mask")`.
-    """
-
-    def __init__(
-        self, env_factory: Callable[[], Any], runner: RolloutRunner, template: nn.Module
-    ) -> None:
-        from torchrl.collectors import Evaluator
-
-        self.runner = runner
-        self.signature = _structure(template)
-        self._episodes: list[tuple[float, float, int, bool]] = []
-        self._trajectories: list[TensorDictBase] = []
-        common = dict(
-            num_trajectories=1,
-            max_steps=runner.max_steps,
-            exploration_type=runner.exploration_type,
-            metrics_fn=self._metrics,
-            reward_keys=runner.reward_key,
-            dump_video=False,
-            # Explicit, to keep the padded layout `_metrics` reads and silence
-            # torchrl 0.14's FutureWarnings about changing defaults.
-            collector_kwargs={"traj_format": "padded", "auto_register_policy_transforms": False},
-        )
-        if runner.evaluator_backend == "process":
-            from torchrl.weight_update import MultiProcessWeightSyncScheme
-
-            self.env = None
-            self.evaluator = Evaluator(
-                env_factory,
-                policy_factory=_ClonePolicy(template),
-                backend="process",
-                weight_sync_schemes={"policy": MultiProcessWeightSyncScheme()},
-                **common,
-            )
-        else:
-            self.env = env_factory()
-            self.evaluator = Evaluator(
-                self.env, copy.deepcopy(template), backend="thread", **common
-            )
-        # The collector resets the env when it is built; build it now so that
-        # the seed set before each episode is not consumed by that reset.
-        _evaluator_collector(self.evaluator, build=True)
-
-    def _metrics(self, batch: TensorDictBase) -> dict[str, float]:
-        mask = batch.get(("collector", "mask"), None)
-        for i in range(batch.shape[0]):
-            traj = batch[i]
-            if mask is not None:
-                m = mask[i].reshape(-1)
-                traj = traj[: int(m.sum())]
-            self._episodes.append(_episode_stats(traj, self.runner.gamma, self.runner.reward_key))
-            if self.runner.recorder is not None:
-                self._trajectories.append(traj.clone())
-        return {}
-
-    def _seed(self, seed: int) -> None:
-        if self.env is not None:
-            self.env.set_seed(seed)
-        else:  # the env lives in the collector's worker process
-            _evaluator_collector(self.evaluator).set_seed(seed, static_seed=True)
-
-    def run(self, policy: nn.Module, seed: int) -> tuple[EpisodeResult, TensorDictBase | None]:
-        start = time.perf_counter()
-        self._episodes.clear()
-        self._trajectories.clear()
-        self._seed(seed)
-        self.evaluator.evaluate(policy)
-        if len(self._episodes) != 1:
-            raise RuntimeError(
-                "Expected the Evaluator to collect exactly one episode, got "
-                f"{len(self._episodes)}; "
-                "check that the environment reports `done`."
-            )
-        disc, undisc, length, truncated = self._episodes[0]
-        result = EpisodeResult(disc, undisc, length, seed, time.perf_counter() - start, truncated)
-        return result, (self._trajectories[0] if self._trajectories else None)
-
-    def close(self) -> None:
-        self.evaluator.shutdown()
-        if self.env is not None and not getattr(self.env, "is_closed", True):
-            self.env.close()
-
-
-# TorchRL's public `Evaluator.evaluate_episodes(seed=)` returns undiscounted
-# returns only and needs the thread backend, so the discounted return of a
-# process worker's episode needs the collector inside the Evaluator: this is
-# the one adapter to those internals, checked on the range below (a test pins it).
-EVALUATOR_CHECKED_TORCHRL = ("0.14", "0.16")  # [low, high)
-
-
-def _evaluator_collector(evaluator: Any, *, build: bool = False) -> Any:
-    backend = getattr(evaluator, "_backend", None)
-    ensure = getattr(backend, "_ensure_collector", None)
-    if ensure is None:
-        import torchrl
-
-        low, high = EVALUATOR_CHECKED_TORCHRL
-        raise RuntimeError(
-            f"torchrl {torchrl.__version__}'s Evaluator has no `_backend._ensure_collector`; "
-            f"backend='evaluator' was checked on torchrl >={low},<{high}. Use "
-            "backend='rollout' or that torchrl."
-        )
-    if build:
-        ensure()
-    return backend._collector
-
-
-def _structure(policy: Any) -> tuple:
-    return weights_signature(policy) if isinstance(policy, nn.Module) else ()
 
 
 class RolloutRunner:

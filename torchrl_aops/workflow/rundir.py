@@ -1,7 +1,7 @@
 """The output directory of a selection run, and the one object that knows its layout.
 
 A run's directory holds the state (:data:`STATE_FILE`, a
-:class:`~torchrl_aops.workflow.store.SelectionStore`), the selector snapshot
+:class:`~torchrl_aops.workflow.state.store.SelectionStore`), the selector snapshot
 (:data:`SNAPSHOT_FILE`), the offline caches (:data:`FQE_FILE`, :data:`MODEL_FILE`,
 :data:`MODEL_ENSEMBLE_FILE`, :data:`FINGERPRINT_FILE`), the report (:data:`REPORT_FILE`,
 `report.png`) and, by default, the logs of a `--logger` (:data:`LOG_DIR`).
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from ..errors import ArgumentError, ArgumentTypeError
-from .store import LEGACY_STATE_FILE, STATE_FILE, SelectionStore, StateLockedError
+from .state.store import LEGACY_STATE_FILE, STATE_FILE, SelectionStore, StateLockedError
 
 if TYPE_CHECKING:
     from ..selection.selector import ActivePolicySelector
@@ -266,7 +266,7 @@ class RunDir:
             raise ArgumentError(
                 f"The selection state in {str(self.path)!r} has no distances yet; {hint}."
             )
-        from ._snapshot import open_selector
+        from .run._restore import open_selector
 
         config = store.config
         return open_selector(
@@ -278,7 +278,7 @@ class RunDir:
 
     def save_snapshot(self, store: SelectionStore, selector: ActivePolicySelector) -> None:
         """Write the selector's snapshot beside the log it reflects."""
-        from ._snapshot import save_snapshot
+        from .state._snapshot import save_snapshot
 
         save_snapshot(self.snapshot_file, store, selector)
 

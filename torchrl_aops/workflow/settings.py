@@ -11,8 +11,8 @@ A run's settings come in two types, and the split is the resume rule:
   any of them.
 
 Each field's default and its check are written here and nowhere else: the Python
-API (:func:`~torchrl_aops.workflow.pipeline.select_checkpoints`,
-:class:`~torchrl_aops.workflow.pipeline.SelectionRun`) and the CLI build these two
+API (:func:`~torchrl_aops.workflow.run.front.select_checkpoints`,
+:class:`~torchrl_aops.workflow.run.steps.SelectionRun`) and the CLI build these two
 objects and pass them around. A refused value raises :class:`SettingError`, a
 `ValueError` that names the field, so the CLI can name its flag.
 

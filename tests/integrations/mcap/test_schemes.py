@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
 from torchrl_aops.workflow.rollouts import RolloutRunner
-from torchrl_aops.workflow.store import STATE_FILE, has_run_state, read_state
+from torchrl_aops.workflow.state.store import STATE_FILE, has_run_state, read_state
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[3]
