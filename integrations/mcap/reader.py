@@ -44,6 +44,7 @@ from typing import Any, Literal, NoReturn
 import numpy as np
 import torch
 
+from torchrl_aops._progress import progress_bar
 from torchrl_aops.errors import DataError
 
 from ._decoders import Decoders, make_getter, stamp_ns
@@ -704,28 +705,6 @@ def _check_topics(data: _FileData, spec: McapSpec) -> None:
 # ------------------------------------------------------------------------ API
 
 
-def _progress(enabled: bool, total: int):
-    if not enabled:
-        return None
-    from rich.console import Console
-    from rich.progress import (
-        BarColumn,
-        DownloadColumn,
-        Progress,
-        TextColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        DownloadColumn(),
-        TimeRemainingColumn(),
-        console=Console(stderr=True),
-        transient=True,
-    )
-
-
 def read_transitions(
     source: str | os.PathLike | Iterable[str | os.PathLike],
     spec: McapSpec | Any,
@@ -761,28 +740,13 @@ def read_transitions(
     paths = expand_paths(source)
     decoders = Decoders()
     files: list[dict[str, np.ndarray]] = []
-    bar = _progress(progress, sum(p.stat().st_size for p in paths))
-    if bar is not None:
-        bar.start()
-        task = bar.add_task("reading MCAP", total=sum(p.stat().st_size for p in paths))
-    try:
+    total = sum(p.stat().st_size for p in paths)
+    with progress_bar(progress, total, "reading MCAP", columns="bytes") as advance:
         for path in paths:
-            if bar is not None:
-                bar.update(task, description=f"reading {path.name}")
-
-                def advance(n: int) -> None:
-                    bar.update(task, advance=n)
-            else:
-
-                def advance(n: int) -> None:
-                    return None
-
+            advance(0, f"reading {path.name}")
             data = _FileScanner(path, spec, decoders, strict=strict, advance=advance).scan()
             _check_topics(data, spec)
             files.append(_align(data, spec, reward_fn))
-    finally:
-        if bar is not None:
-            bar.stop()
     cat = {k: np.concatenate([f[k] for f in files]) for k in files[0]}
     lengths = cat.pop("episode_len")
     episode = np.repeat(np.arange(len(lengths), dtype=np.int64), lengths)

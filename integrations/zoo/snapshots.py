@@ -38,8 +38,7 @@ import os
 import shutil
 import tempfile
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -49,6 +48,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from torchrl_aops._progress import progress_bar
 from torchrl_aops.errors import ArgumentError, MissingFileError
 
 from ._training import (
@@ -410,25 +410,6 @@ def _egreedy_behaviour(policy, eps: float, gen: torch.Generator):
     return act
 
 
-@contextmanager
-def _frames_bar(enabled: bool, total: int, what: str) -> Iterator[Callable[[int], None] | None]:
-    if not enabled:
-        yield None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=Console(stderr=True),
-    ) as bar:
-        task = bar.add_task(what, total=total)
-        yield lambda n: bar.update(task, advance=n)
-
-
 def build_zoo(
     name: str,
     out_dir: str | os.PathLike | None = None,
@@ -527,7 +508,10 @@ def build_zoo(
 def _train_snapshot_runs(name, cfg, env_fn, pconfig, seed, say, progress) -> list:
     """`cfg.seeds` online training runs (TD3 for swingup, DQN for CartPole): their snapshots."""
     runs = []
-    with _frames_bar(progress, cfg.seeds * cfg.total_frames, f"{name}: training") as on_frames:
+    total = cfg.seeds * cfg.total_frames
+    bar = progress_bar(progress, total, f"{name}: training", columns="count", transient=False)
+    with bar as advance:
+        on_frames = advance if progress else None
         for r in range(cfg.seeds):
             t = time.perf_counter()
             if name == "cartpole_swingup":

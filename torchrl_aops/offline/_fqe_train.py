@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import contextlib
 import warnings
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from .._progress import progress_bar
 from ..errors import ArgumentError, ArgumentTypeError
 from ._fqe_config import (
     _BATCHES,
@@ -110,20 +110,6 @@ def _init_params(cfg, in_dim, out_dim, k, level, init_from, init_index, device):
             for n in names:
                 params[n][i] = prev[n][j]
     return [params[n].reshape(k * b, *params[n].shape[2:]).to(device) for n in names], names
-
-
-@contextlib.contextmanager
-def _progress(show: bool, total: int):
-    if not show:
-        yield lambda n, msg="": None
-        return
-    from rich.console import Console
-    from rich.progress import Progress
-
-    # stderr: stdout is for results (`torchrl-aops select` prints the recommended path).
-    with Progress(transient=True, console=Console(stderr=True)) as bar:
-        task = bar.add_task("FQE", total=total)
-        yield lambda n, msg="": bar.update(task, advance=n, description=f"FQE {msg}")
 
 
 class BatchedFit:
@@ -389,12 +375,13 @@ class BatchedFit:
     def run(self) -> FQEResult:
         """Train until every policy stopped or `num_steps` ran; the values and messages."""
         cfg = self.cfg
-        with _progress(self.progress, cfg.num_steps) as advance:
+        # stderr: stdout is for results (`torchrl-aops select` prints the recommended path).
+        with progress_bar(self.progress, cfg.num_steps, "FQE") as advance:
             for step in range(cfg.num_steps):
                 self.train_step(step)
                 if (step + 1) % cfg.eval_every == 0 or step + 1 == cfg.num_steps:
                     self.evaluate(step + 1)
-                    advance(cfg.eval_every, f"{sum(self.active)}/{self.k} policies training")
+                    advance(cfg.eval_every, f"FQE {sum(self.active)}/{self.k} policies training")
                     if not any(self.active):
                         break
         for i in range(self.k):

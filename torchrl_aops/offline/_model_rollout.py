@@ -158,7 +158,7 @@ def _rollout_chunk(
             if not bool(finite[j]) and failure[j] is None:
                 failure[j] = f"model predictions not finite at step {t}"
         obs = torch.nan_to_num(nxt, nan=0.0, posinf=0.0, neginf=0.0)
-        advance(kc, "rolling out")
+        advance(kc, "model-based OPE: rolling out")
     values = ret.mean(-1)  # (kc, E)
     disagreement = dis / wsum.clamp_min(1e-12)
     for j in range(kc):

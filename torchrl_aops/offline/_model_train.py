@@ -14,9 +14,8 @@ termination); the parameters with the lowest held-out error are kept.
 
 from __future__ import annotations
 
-import contextlib
 import math
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -26,7 +25,7 @@ from ._fqe_config import _seed
 from ._fqe_critic import critic_forward, init_member_params
 from ._model_config import EnsembleMismatchError, ModelBasedConfig
 
-__all__ = ["Ensemble", "progress_bar", "train_ensemble"]
+__all__ = ["Ensemble", "train_ensemble"]
 
 # Stream tags for _seed(seed, tag, ...), apart from FQE's.
 SPLIT, BATCHES, BOOT, INIT, SUBSET, NOISE, ACTIONS, TERM_INIT = range(100, 108)
@@ -317,21 +316,7 @@ def train_ensemble(
             best_err = torch.where(better, err, best_err)
             for b, p in zip(best, trainable, strict=True):
                 b[better] = p.detach()[better]
-        advance(1, "training the models")
+        advance(1, "model-based OPE: training the models")
     final = best if n_hold else [p.detach().clone() for p in trainable]
     ens.params, ens.term_params = final[: len(ens.params)], final[len(ens.params) :] or None
     return ens, *_final_stats(ens, x, y, hold)
-
-
-@contextlib.contextmanager
-def progress_bar(show: bool, total: int) -> Iterator[Callable[[int, str], None]]:
-    """A rich progress bar on stderr (stdout is for results), or a no-op."""
-    if not show:
-        yield lambda n, msg="": None
-        return
-    from rich.console import Console
-    from rich.progress import Progress
-
-    with Progress(transient=True, console=Console(stderr=True)) as bar:
-        task = bar.add_task("model-based OPE", total=total)
-        yield lambda n, msg="": bar.update(task, advance=n, description=f"model-based OPE: {msg}")

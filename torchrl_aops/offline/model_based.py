@@ -49,6 +49,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 
+from .._progress import progress_bar
 from ..errors import ArgumentError, ArgumentTypeError
 from ._fqe_config import _seed
 from ._fqe_data import action_index, as_transitions, find_initial_states, infer_action_space
@@ -59,7 +60,7 @@ from ._model_config import (
     ModelRolloutWarning,
 )
 from ._model_rollout import RolloutSpec, rollout_all
-from ._model_train import SUBSET, load_ensemble, progress_bar, train_ensemble
+from ._model_train import SUBSET, load_ensemble, train_ensemble
 
 __all__ = [
     "EnsembleMismatchError",
@@ -224,7 +225,7 @@ class ModelBasedOPE:
         horizon = cfg.resolved_horizon()
         show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
         steps = 0 if ensemble is not None else cfg.num_steps
-        with progress_bar(show, steps + k * horizon) as advance:
+        with progress_bar(show, steps + k * horizon, "model-based OPE") as advance:
             if ensemble is None:
                 ens, model_error, data_dis = train_ensemble(
                     cfg, trans, data_act, kind, n_act, advance
