@@ -71,17 +71,19 @@ def dense(gp: PolicyGP, obs: PolicyObservations, returns):
     centre, scale = gp.units(obs)
     ope_var, ret_var = noise_variances(gp, obs)
     ope = obs.ope
-    idx, val, var = [], [], []
+    idx, val, var, src = [], [], [], []
     for m in range(ope.shape[0]):
         for k in range(ope.shape[1]):
             if not math.isnan(float(ope[m, k])):
                 idx.append(k)
                 val.append((float(ope[m, k]) - centre) / scale)
                 var.append(float(ope_var[m, k]))
+                src.append(m)
     for k, v in returns:
         idx.append(k)
         val.append((v - centre) / scale)
         var.append(float(ret_var[k]))
+        src.append(-1)
     kf = gp.covariance()  # the kernel, the bias and the nugget
     m0 = float(gp.mean_module.constant.detach())
     if not idx:
@@ -89,6 +91,13 @@ def dense(gp: PolicyGP, obs: PolicyObservations, returns):
     idx = torch.tensor(idx)
     val = torch.tensor(val, dtype=torch.float64)
     c = kf[idx][:, idx] + torch.diag(torch.tensor(var, dtype=torch.float64))
+    if gp.priors.ope_bias is not None:  # each source's errors: a GP of r_s times the kernel
+        h = gp.hyperparameters()
+        kern = kf - h["bias"] - h["nugget"] * torch.eye(kf.shape[0], dtype=kf.dtype)
+        s = torch.tensor(src)
+        same = (s[:, None] == s[None, :]) & (s[:, None] >= 0)
+        share = torch.tensor(h["ope_bias"], dtype=kf.dtype)[s.clamp_min(0)]
+        c = c + torch.where(same, share[:, None] * kern[idx][:, idx], 0.0)
     lml = MultivariateNormal(torch.full_like(val, m0), c).log_prob(val)
     ks = kf[:, idx]
     mean = m0 + ks @ torch.linalg.solve(c, val - m0)
@@ -124,6 +133,8 @@ def log_prior(gp: PolicyGP, obs: PolicyObservations) -> float:
                 torch.tensor(h["lengthscale"], dtype=torch.float64)
             )
         m = obs.num_sources
+        if m and p.ope_bias is not None:
+            total = total + _inverse_gamma(torch.tensor(h["ope_bias"][:m]), *p.ope_bias).sum()
         if m and not gp.tie_noise and (obs.ope_stderr is None or gp.learn_ope_noise):
             total = total + _inverse_gamma(torch.tensor(h["ope_noise"][:m]), *p.ope_noise).sum()
         if obs.num_returns or (gp.tie_noise and m):

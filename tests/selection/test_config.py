@@ -217,7 +217,7 @@ def test_a_state_written_before_the_config_loads_and_continues_identically():
         seed=7,
         sqrt_beta=3.0,
         noise="homoscedastic",
-        priors=GPPriors(bias=(0.2, 2.0), nugget=None),  # the model of then had no nugget
+        priors=GPPriors(bias=(0.2, 2.0), nugget=None, ope_bias=None, ope_noise=(1.0, 5.0)),
         ope_trust="outlier",
         trust_priors=TrustPriors(outlier_shape=2.0),
     )

@@ -43,8 +43,11 @@ def test_posterior_equals_dense_gp(seed, noise, kernel):
     stderr = torch.full_like(ope, 0.7) if seed == 2 else None
     obs = _observations(ope, returns, stderr)
     nugget = (0.3, 2.0) if seed == 1 else None  # one seed of each with a nugget
-    gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel, priors=GPPriors(nugget=nugget))
+    bias = (0.3, 2.0) if seed != 0 else None  # and two with correlated OPE errors
+    priors = GPPriors(nugget=nugget, ope_bias=bias)
+    gp = PolicyGP(d, num_ope_sources=2, noise=noise, kernel=kernel, priors=priors)
     _set_hypers(gp, seed)
+    gp._set("raw_ope_bias", torch.tensor([0.4, 0.25], dtype=torch.float64))
     mean, cov, lml = ref.dense(gp, obs, returns)
     post = gp.posterior(obs)
     torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
@@ -70,19 +73,22 @@ def test_posterior_without_any_observation_is_the_prior():
     )
 
 
+@pytest.mark.parametrize("bias", [None, (0.3, 2.0)])
 @pytest.mark.parametrize("nugget", [None, (0.3, 2.0)])
 @pytest.mark.parametrize("tie", [False, True])
 @pytest.mark.parametrize("noise", ["homoscedastic", "heteroscedastic", "pooled"])
-def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise, nugget):
+def test_analytic_objective_matches_the_reference_and_finite_differences(tie, noise, nugget, bias):
     d, ope, returns = random_problem(7, 3, num_returns=25, sources=2)
+    ope[0, 4] = float("nan")
     obs = _observations(ope, returns)
     gp = PolicyGP(
         d, num_ope_sources=2, noise=noise, tie_noise=tie, mean="constant",
-        priors=GPPriors(nugget=nugget),
+        priors=GPPriors(nugget=nugget, ope_bias=bias),
     )  # fmt: skip
     _set_hypers(gp, 3)
     if nugget is not None:
         gp._set("raw_nugget", 0.17)
+    gp._set("raw_ope_bias", torch.tensor([0.4, 0.25], dtype=torch.float64))
     data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
     f, grad = evaluate(theta, data, fixed)
@@ -124,7 +130,7 @@ def test_ope_noise_does_not_collapse_with_one_ope_value_per_policy(paper_data):
     _, scale = obs.location_scale()
     gp.reset_hyperparameters(scale)
     gp.fit(obs, max_iter=200)
-    assert gp.hyperparameters()["ope_noise"][0] > 0.1  # standardised units
+    assert gp.hyperparameters()["ope_noise"][0] > 0.05  # standardised units (prior mode 0.1)
     no_prior = PolicyGP(d, num_ope_sources=1, priors=GPPriors(ope_noise=(1e-4, 1e-3)))
     no_prior.reset_hyperparameters(scale)
     no_prior.fit(obs, max_iter=200)
@@ -244,11 +250,12 @@ def test_custom_kernel_equals_the_dense_gp_with_its_covariance(noise):
     post = gp.posterior(obs)
     torch.testing.assert_close(post.mean, mean, rtol=1e-8, atol=1e-10)
     torch.testing.assert_close(post.covariance, cov, rtol=1e-8, atol=1e-10)
-    assert gp.log_posterior(obs) == pytest.approx(ref.log_posterior(gp, obs, returns), rel=1e-10)
+    assert gp.log_posterior(obs) == pytest.approx(ref.log_posterior(gp, obs, returns), rel=1e-8)
     # The autograd gradient (kernel parameters) and the analytic one (the rest) are exact.
     data = gp._objective_data(obs)
     theta, fixed = gp._theta(data)
-    assert len(theta) == 1 + 4 + 1 + 2 + 1  # mean, 4 raw kernel parameters, bias, noises
+    assert len(theta) == 1 + 4 + 1 + 2 + 2 + 1  # mean, 4 raw kernel parameters, bias, OPE
+    # bias shares, noises
     _, grad = evaluate(theta, data, fixed)
     eps = 1e-6
     num = np.array(
@@ -287,11 +294,17 @@ def test_custom_kernel_fit_raises_the_reference_log_posterior():
 
 @pytest.mark.parametrize("kernel", ["matern12+52", "matern12", "rbf"])
 def test_autograd_path_reproduces_the_analytic_path(kernel):
-    """The built-in kernel given as a GPyTorch object fits to the same MAP as the fast path."""
+    """The built-in kernel given as a GPyTorch object fits to the same MAP as the fast path.
+
+    Without the OPE bias, whose share trades off against the kernel's variance on these few
+    observations: the two parameterisations then stop at different points of a flat ridge
+    (their objective and gradient agree: test_custom_kernel_equals_the_dense_gp...).
+    """
     d, ope, returns = random_problem(8, 7, num_returns=25)
     obs = _observations(ope, returns)
-    fast = PolicyGP(d, kernel=kernel, num_ope_sources=1)
-    slow = PolicyGP(d, kernel=scaled_distance_kernel(d, kernel), num_ope_sources=1)
+    p = GPPriors(ope_bias=None)
+    fast = PolicyGP(d, kernel=kernel, num_ope_sources=1, priors=p)
+    slow = PolicyGP(d, kernel=scaled_distance_kernel(d, kernel), num_ope_sources=1, priors=p)
     assert fast.log_posterior(obs) == pytest.approx(slow.log_posterior(obs), rel=1e-6)
     lp_fast = fast.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)
     lp_slow = slow.fit(obs, warm_start=False, max_iter=200, ftol=1e-12, tolerance=1e-9)

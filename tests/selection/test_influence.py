@@ -9,7 +9,7 @@ import torch
 from conftest import random_problem
 
 from torchrl_aops.selection.influence import ObservationInfluence, observation_influence
-from torchrl_aops.selection.models.gp import PolicyGP
+from torchrl_aops.selection.models.gp import GPPriors, PolicyGP
 from torchrl_aops.selection.models.independent import IndependentModel
 from torchrl_aops.selection.models.trust import OPETrust
 from torchrl_aops.selection.observations import PolicyObservations
@@ -27,7 +27,8 @@ def _dense_weights(gp: PolicyGP, obs: PolicyObservations, returns):
     """`(K, N)` weights of every single observation in the posterior means, and their kinds.
 
     The textbook GP: one row per OPE value and per return, `W = K_:o (K_oo + D)⁻¹`, in
-    standardised units with the model's own noise variances.
+    standardised units with the model's own noise variances (and, with an OPE bias, each
+    source's errors correlated by `r_m` times the kernel).
     """
     centre, scale = gp.units(obs)
     ope_var, ret_var = gp.noise_variances(obs)
@@ -47,19 +48,30 @@ def _dense_weights(gp: PolicyGP, obs: PolicyObservations, returns):
     kf = gp.covariance()
     i = torch.tensor(idx)
     c = kf[i][:, i] + torch.diag(torch.tensor(var, dtype=torch.float64))
+    if gp.priors.ope_bias is not None:
+        h = gp.hyperparameters()
+        kern = kf - h["bias"] - h["nugget"] * torch.eye(kf.shape[0], dtype=kf.dtype)
+        for a, (ta, ma) in enumerate(kind):
+            for b, (tb, mb) in enumerate(kind):
+                if ta == tb == "ope" and ma == mb:
+                    c[a, b] += h["ope_bias"][ma] * kern[idx[a], idx[b]]
     w = torch.linalg.solve(c, kf[i]).T  # (K, N) = K_:o C⁻¹ (C symmetric)
     m0 = float(gp.mean_module.constant.detach())
     mean = centre + scale * (m0 + w @ (torch.tensor(val, dtype=torch.float64) - m0))
     return w, kind, mean
 
 
+@pytest.mark.parametrize("bias", [None, (0.3, 2.0)])
 @pytest.mark.parametrize("trust", [None, "outlier"])
 @pytest.mark.parametrize("seed", [0, 1])
-def test_gp_influence_is_the_dense_weight_mass(seed, trust):
+def test_gp_influence_is_the_dense_weight_mass(seed, trust, bias):
     d, ope, returns = random_problem(6, seed, num_returns=12, sources=2)
     ope[1, 3] = float("nan")
     obs = _observations(ope, returns)
-    gp = PolicyGP(d, num_ope_sources=2, trust=None if trust is None else OPETrust(trust))
+    gp = PolicyGP(
+        d, num_ope_sources=2, trust=None if trust is None else OPETrust(trust),
+        priors=GPPriors(ope_bias=bias),
+    )  # fmt: skip
     gp.fit(obs)
     w, kind, mean = _dense_weights(gp, obs, returns)
     # The dense weights are the model's: they rebuild its posterior mean.

@@ -293,9 +293,14 @@ PINNED = {
 @pytest.mark.parametrize("kernel,noise", list(PINNED))
 def test_builtin_kernels_give_the_numbers_of_before(kernel, noise):
     d, ope, returns = random_problem(7, 3, num_returns=12, sources=1)
-    # The model of then: no nugget (GPPriors.nugget, added later).
+    # The model of then: no nugget, no OPE bias (GPPriors.nugget and .ope_bias, added later).
     sel = ActivePolicySelector(
-        d, ope[0], kernel=kernel, noise=noise, seed=1, priors=GPPriors(nugget=None)
+        d,
+        ope[0],
+        kernel=kernel,
+        noise=noise,
+        seed=1,
+        priors=GPPriors(nugget=None, ope_bias=None, ope_noise=(1.0, 5.0)),
     )
     seq = []
     for i in range(12):
@@ -386,8 +391,10 @@ def _as_version_1(state):
 
 @pytest.mark.parametrize("model", ["gp", "independent"])
 def test_loads_version_1_states(model):
-    # A model 0.1 could write: no nugget.
-    a, _, _ = _selector(k=5, seed=2, model=model, priors=GPPriors(bias=(0.2, 2.0), nugget=None))
+    # A model 0.1 could write: no nugget, no OPE bias.
+    a, _, _ = _selector(
+        k=5, seed=2, model=model, priors=GPPriors(bias=(0.2, 2.0), nugget=None, ope_bias=None)
+    )
     _run(a, 6)
     b, _, _ = _selector(k=5, seed=9, model=model)
     b.load_state_dict(_as_version_1(a.state_dict()))

@@ -60,10 +60,12 @@ def test_likelihood_matches_dense_computation(kind, seed):
     ope[1, 3] = float("nan")
     stderr = torch.full_like(ope, 0.4) if seed == 1 else None
     support = np.random.default_rng(seed).uniform(0.1, 2.0, 6)
-    # The dense computation below has no nugget (test_gp checks it against the reference).
+    # The dense computation below has no nugget and no OPE bias (test_gp checks those against
+    # the reference).
     gp = PolicyGP(
-        d, num_ope_sources=2, trust=OPETrust(kind, support=support), priors=GPPriors(nugget=None)
-    )
+        d, num_ope_sources=2, trust=OPETrust(kind, support=support),
+        priors=GPPriors(nugget=None, ope_bias=None),
+    )  # fmt: skip
     g = np.random.default_rng(seed + 10)
     tau = float(g.uniform(0.3, 3.0)) if "support" in kind else 0.0
     u = g.uniform(0.5, 4.0, 6) if "outlier" in kind else np.ones(6)

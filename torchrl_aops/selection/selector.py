@@ -33,7 +33,8 @@ __all__ = ["ActivePolicySelector"]
 # of 2048 candidates); a larger draw is made again from its seed when read.
 _KEEP_SAMPLES = 4096 * 2048
 # 3: the GP's priors have a nugget; states of 1 and 2 were written by a GP without one.
-_STATE_VERSION = 3
+# 4: ... and an OPE bias (`GPPriors.ope_bias`); states of 1-3 were written without one.
+_STATE_VERSION = 4
 _STATE_KEYS = (
     "version",
     "config",
@@ -226,12 +227,16 @@ def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
         raise ArgumentTypeError(
             f"Expected `priors` as a dict or None, got {type(priors).__name__}."
         )
-    if state.get("version") in (1, 2) and raw.get("model", "gp") == "gp":
-        # Written by a GP without a nugget: it continues as that model did.
+    if state.get("version") in (1, 2, 3) and raw.get("model", "gp") == "gp":
+        # Written by a GP without a nugget (1, 2) or an OPE bias (1-3): it continues as that
+        # model did.
+        old = (
+            {"ope_bias": None} if state.get("version") == 3 else {"nugget": None, "ope_bias": None}
+        )
         if priors is None:
-            priors = GPPriors(nugget=None)
-        elif isinstance(priors, dict) and "nugget" not in priors:
-            priors = {**priors, "nugget": None}
+            priors = GPPriors(**old)
+        elif isinstance(priors, dict):
+            priors = {**old, **priors}
     trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
     if not isinstance(trust, dict):
         raise ArgumentTypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
@@ -943,9 +948,9 @@ class ActivePolicySelector:
                 f"Expected a selector state_dict (a dict), got {type(state).__name__}."
             )
         version = state.get("version")
-        if version not in (1, 2, _STATE_VERSION):
+        if version not in (1, 2, 3, _STATE_VERSION):
             raise ArgumentError(
-                f"Expected a selector state_dict of version 1, 2 or {_STATE_VERSION}, got "
+                f"Expected a selector state_dict of version 1, 2, 3 or {_STATE_VERSION}, got "
                 f"{version!r}."
             )
         missing = [key for key in _STATE_KEYS if key not in state]

@@ -27,7 +27,9 @@ The tests check all of it against a dense GP over every single observation
 (`tests/selection/gp_reference.py`) and against finite differences.
 
 The flat parameter vector is `[mean, kernel parameters..., log bias, log nugget (when
-the model has one), log OPE noise (M, when fitted), log return noise (when fitted)]`;
+the model has one), log OPE bias shares (M, when the OPE errors have a bias process,
+:mod:`~torchrl_aops.selection.models._gp_dense`), log OPE noise (M, when fitted), log return
+noise (when fitted)]`;
 the built-in kernels' parameters are `[log sigma_k^2, log lengthscale]`. The prior
 covariance is the kernel plus the bias (a constant) plus the nugget `tau^2 I`: each
 policy's own part of its value, which its own OPE estimates and returns see and no
@@ -45,6 +47,7 @@ import numpy as np
 import torch
 from scipy.linalg import lapack, solve_triangular
 
+from . import _gp_dense as _dense
 from .kernels import shape, shape_and_derivative
 from .priors import inverse_gamma_log_density
 
@@ -196,6 +199,14 @@ class ObjectiveData:
     trust: Any = None
     # (alpha, beta) of the nugget's inverse-gamma prior; None: the model has no nugget
     p_nugget: tuple[float, float] | None = None
+    # (alpha, beta) of the prior of each OPE source's bias share r_s (models/_gp_dense.py);
+    # None: independent OPE noise (the paper's model)
+    p_ope_bias: tuple[float, float] | None = None
+
+    @property
+    def fit_bias(self) -> bool:
+        """Whether the OPE errors have a bias process (and `theta` its log shares)."""
+        return self.p_ope_bias is not None and self.ope.shape[0] > 0
 
 
 def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
@@ -211,6 +222,10 @@ def unpack(theta: np.ndarray, data: ObjectiveData, fixed: dict) -> dict:
         p["nugget"] = math.exp(theta[i])
         i += 1
     m = data.ope.shape[0]
+    p["ope_bias"] = np.zeros(m)
+    if data.fit_bias:
+        p["ope_bias"] = np.exp(theta[i : i + m])
+        i += m
     if data.fit_ope:
         p["ope_noise"] = np.exp(theta[i : i + m])
         i += m
@@ -296,13 +311,14 @@ class _System:
     y: np.ndarray
     sq: np.ndarray
     w: np.ndarray  # (K,) per-policy OPE-noise multipliers (1: the shared noise)
+    kern: np.ndarray  # the covariance term alone (without the bias and the nugget)
 
 
 def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool) -> _System:
     nz = noise(theta, data, fixed)
     p = nz.p
-    kmat, kernel_lp = data.covariance.matrix(p["kernel"], want_grad)
-    kmat = _with_bias_and_nugget(kmat, p)
+    kern, kernel_lp = data.covariance.matrix(p["kernel"], want_grad)
+    kmat = _with_bias_and_nugget(kern, p)
     n = data.count
     prec_ope = data.mask / nz.ope_var
     prec = prec_ope.sum(0) + n / nz.ret_var
@@ -322,16 +338,14 @@ def _system(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool
         y,
         np.sqrt(prec),
         nz.w,
+        kern,
     )
 
 
-def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
-    """Negative log posterior and its gradient w.r.t. `theta`."""
-    st = _system(theta, data, fixed, want_grad)
-    p = st.p
-    mean, bias = p["mean"], p["bias"]
-    s2r = float(p["return_noise"])
-    kmat, rho, ope_var, ret_var, dv = st.kmat, st.rho, st.ope_var, st.ret_var, st.dv
+def _diagonal_likelihood(st: _System, data: ObjectiveData, want_grad: bool):
+    """The independent-noise likelihood (the pseudo-observations) as a `DenseLikelihood`."""
+    mean = st.p["mean"]
+    kmat, ope_var, ret_var = st.kmat, st.ope_var, st.ret_var
     prec_ope, y, sq = st.prec_ope, st.y, st.sq
     n = data.count
     k_n = n.shape[0]
@@ -341,7 +355,7 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     # factorisation itself at K=50, and this runs about six times per observation.
     chol, info = lapack.dpotrf(b, lower=1, clean=0, overwrite_a=1)
     if info != 0:
-        return math.inf, np.zeros_like(theta)
+        return None
     av = sq * (y - mean)
     c = lapack.dpotrs(chol, av, lower=1)[0]
     q = (prec_ope * (data.ope - y) ** 2).sum(0) + (data.m2 + n * (data.rbar - y) ** 2) / ret_var
@@ -354,6 +368,51 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         - 0.5 * logv
         - 0.5 * float(q.sum())
     )
+    alpha = sq * c
+    if not want_grad:
+        return _dense.DenseLikelihood(lml, float(alpha.sum()), None, None, None, None, None)
+    binv = lapack.dpotri(chol, lower=1)[0]
+    binv = np.tril(binv) + np.tril(binv, -1).T
+    w = sq[:, None] * binv * sq[None, :]
+    g_k = 0.5 * (np.outer(alpha, alpha) - w)
+    post_mean = mean + kmat @ alpha
+    # The posterior variance where there is evidence, without the O(K^3) product K W K:
+    # Λ^½ Σ Λ^½ = I - B⁻¹, so Σ_kk = (1 - B⁻¹_kk) / λ_k (only these are used below).
+    seen = st.prec > 0
+    post_var = np.where(seen, np.maximum(1.0 - np.diag(binv), 0.0), 0.0) / np.where(
+        seen, st.prec, 1.0
+    )
+    g_vope = (
+        0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
+    )
+    scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
+    g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
+    return _dense.DenseLikelihood(lml, float(alpha.sum()), g_k, None, None, g_vope, g_vret)
+
+
+def _likelihood(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool):
+    """`(system, likelihood)` at `theta`: the dense one where the OPE errors have a bias."""
+    st = _system(theta, data, fixed, want_grad)
+    if not data.fit_bias:
+        return st, _diagonal_likelihood(st, data, want_grad)
+    p = st.p
+    lik = _dense.likelihood(
+        st.kmat, st.kern, p["ope_bias"], p["mean"], st.ope_var, st.ret_var, data, want_grad
+    )
+    return st, lik
+
+
+def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: bool = True):
+    """Negative log posterior and its gradient w.r.t. `theta`."""
+    st, lik = _likelihood(theta, data, fixed, want_grad)
+    if lik is None:  # the Cholesky failed
+        return math.inf, np.zeros_like(theta)
+    p = st.p
+    mean, bias = p["mean"], p["bias"]
+    s2r = float(p["return_noise"])
+    rho, ret_var, dv = st.rho, st.ret_var, st.dv
+    n = data.count
+    k_n = n.shape[0]
     lp = -0.5 * (mean / data.mean_std) ** 2 - math.log(data.mean_std) - 0.5 * _LOG_2PI
     lb, g_bias = inverse_gamma_log_density(np.array(bias), *data.p_bias, with_derivative=True)
     lp += float(st.kernel_lp + lb)
@@ -362,6 +421,9 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
             np.array(p["nugget"]), *data.p_nugget, with_derivative=True
         )
         lp += float(ln)
+    if data.fit_bias:
+        lo, g_rb = inverse_gamma_log_density(p["ope_bias"], *data.p_ope_bias, with_derivative=True)
+        lp += float(lo.sum())
     if data.fit_ope:
         lr, g_rho = inverse_gamma_log_density(rho, *data.p_ope, with_derivative=True)
         lp += float(lr.sum())
@@ -376,35 +438,21 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         # The per-policy variances' own prior, IG(alpha, alpha * sigma_r^2).
         a = data.hetero_alpha
         lp += float(inverse_gamma_log_density(ret_var[seen_ret], a, a * s2r).sum())
-    f = -(lml + lp)
+    f = -(lik.lml + lp)
     if not want_grad:
         return f, None
-    alpha = sq * c
-    binv = lapack.dpotri(chol, lower=1)[0]
-    binv = np.tril(binv) + np.tril(binv, -1).T
-    w = sq[:, None] * binv * sq[None, :]
-    g_k = 0.5 * (np.outer(alpha, alpha) - w)
-    post_mean = mean + kmat @ alpha
-    # The posterior variance where there is evidence, without the O(K^3) product K W K:
-    # Λ^½ Σ Λ^½ = I - B⁻¹, so Σ_kk = (1 - B⁻¹_kk) / λ_k (only these are used below).
-    seen = st.prec > 0
-    post_var = np.where(seen, np.maximum(1.0 - np.diag(binv), 0.0), 0.0) / np.where(
-        seen, st.prec, 1.0
-    )
-    grad = [float(alpha.sum()) - mean / data.mean_std**2]
-    grad.extend(data.covariance.gradient(g_k))
+    g_k, g_vope = lik.g_k, lik.g_vope
+    grad = [lik.g_mean - mean / data.mean_std**2]
+    grad.extend(data.covariance.gradient(g_k if lik.g_kernel is None else g_k + lik.g_kernel))
     grad.append(float(g_k.sum()) * bias + float(g_bias))
     if data.p_nugget is not None:  # the nugget adds tau^2 to the diagonal of K
         grad.append(float(np.trace(g_k)) * p["nugget"] + float(g_nugget))
-    g_vope = (
-        0.5 * data.mask * (((data.ope - post_mean) ** 2 + post_var) / ope_var**2 - 1.0 / ope_var)
-    )
+    if data.fit_bias:
+        grad.extend((lik.g_log_rb + g_rb).tolist())
     if data.fit_ope:
         grad.extend((rho * (g_vope * st.w[None, :]).sum(1) + g_rho).tolist())
     if data.fit_ret:
-        scatter = data.m2 + n * (data.rbar - post_mean) ** 2 + n * post_var
-        g_vret = 0.5 * (scatter / ret_var**2 - n / ret_var)
-        d_s2r = float((g_vret * dv).sum())
+        d_s2r = float((lik.g_vret * dv).sum())
         if data.tie:
             d_s2r += float((g_vope * st.w[None, :]).sum())
         if data.hetero_alpha is not None and seen_ret.any():
@@ -585,16 +633,33 @@ def condition(anchor: Anchor, idx: np.ndarray, values: np.ndarray, variances: np
     return mean, var, covariance
 
 
-def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8) -> Anchor:
-    """The OPE-only posterior of `data` at `theta` (see :class:`Anchor`)."""
+def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):
+    """The OPE-only posterior of `data` at `theta` (see :class:`Anchor`).
+
+    A :class:`~torchrl_aops.selection.models._gp_dense.DenseAnchor` where the OPE
+    errors have a bias process.
+    """
     nz = noise(theta, data, fixed)
-    kmat, _ = data.covariance.matrix(nz.p["kernel"], False)
-    kmat = _with_bias_and_nugget(kmat, nz.p)
+    kern, _ = data.covariance.matrix(nz.p["kernel"], False)
+    kmat = _with_bias_and_nugget(kern, nz.p)
+    if data.fit_bias:
+        return _dense.DenseAnchor(
+            kmat, kern, nz.p["ope_bias"], nz.p["mean"], nz.ope_var, data, jitter,
+            _cholesky_with_jitter,
+        )  # fmt: skip
     prec_ope = data.mask / nz.ope_var
     total = prec_ope.sum(0)
     seen = total > 0
     y = np.where(seen, (prec_ope * data.ope).sum(0) / np.where(seen, total, 1.0), 0.0)
     return Anchor(kmat, nz.p["mean"], total, y, jitter)
+
+
+def bias_influence(theta: np.ndarray, data: ObjectiveData, fixed: dict):
+    """`(own, other, ope)` observation weights of a model whose OPE errors have a bias."""
+    nz = noise(theta, data, fixed)
+    kern, _ = data.covariance.matrix(nz.p["kernel"], False)
+    kmat = _with_bias_and_nugget(kern, nz.p)
+    return _dense.influence(kmat, kern, nz.p["ope_bias"], nz.ope_var, nz.ret_var, data)
 
 
 def posterior(

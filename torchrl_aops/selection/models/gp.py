@@ -8,6 +8,11 @@ within-policy scatter pooled over similar policies (``noise="pooled"``), or
 `N(mu_k, v_k)` with a per-policy variance shrunk towards `sigma_r^2`
 (``noise="heteroscedastic"``).
 
+By default each OPE source's error also has a part as smooth as the values
+(`GPPriors.ope_bias`): the model lets similar policies' estimates err alike, and the likelihood
+is then the dense Gaussian of :mod:`~torchrl_aops.selection.models._gp_dense`. Without
+it (the paper's model):
+
 All observations of one policy combine into one Gaussian "pseudo-observation"
 `y_k` of precision `lambda_k` (the paper's equation), so the posterior and the
 log marginal likelihood cost O(K^3) whatever the number of rollouts. With
@@ -52,6 +57,7 @@ from ._gp_objective import (
     KernelCovariance,
     ObjectiveData,
     anchor,
+    bias_influence,
     evaluate,
     noise,
     unpack,
@@ -74,6 +80,9 @@ NoiseModel = Literal["heteroscedastic", "homoscedastic", "pooled"]
 MeanModel = Literal["pessimistic", "constant"]
 
 
+_OPTIONAL_PRIORS = ("nugget", "ope_bias")  # None: the model has no such term
+
+
 @dataclass(frozen=True)
 class GPPriors:
     """Inverse-gamma priors of the hyper-parameters, in standardised units.
@@ -87,13 +96,13 @@ class GPPriors:
         outputscale: (mode, alpha) of the kernel variance `sigma_k^2`.
         bias: (mode, alpha) of the constant (bias) kernel variance.
         lengthscale: (mode relative to the median distance, alpha).
-        ope_noise: (mode, alpha) of each OPE source's noise variance. Mode 1
-            (in units of the spread of the observed values): on the released
-            cartpole_swingup policies FQE's squared error is 0.35 of the OPE
-            variance over all 76 but 0.66 over its top 10, where the choice is
-            made (FQE overestimates the policies it ranks highest); mode 0.5,
-            fitted to about 0.3, gave 3.21 / 3.10 regret at 1 / 5 rollouts
-            against 2.78 / 2.83 (seeds 805-904, K=50).
+        ope_noise: (mode, alpha) of each OPE source's independent noise variance (in units
+            of the spread of the observed values). Mode 0.1 beside the OPE bias: most of an
+            estimator's error is shared with the policies that act alike (`ope_bias`), and
+            what is left per policy is small. Without the bias (the paper's model), mode 1
+            was the choice: on the released cartpole_swingup policies FQE's squared error is
+            0.35 of the OPE variance over all 76 but 0.66 over its top 10, where the choice
+            is made.
         return_noise: (mode, alpha) of the return noise variance `sigma_r^2`.
         nugget: (mode, alpha) of a nugget `tau^2`: the variance of each policy's own part
             of its value, which its own OPE estimates and returns see and similar
@@ -103,29 +112,41 @@ class GPPriors:
             lifts the 90% coverage of the policies not yet rolled out from 0.68 to 0.87,
             but raises the regret at 25 rollouts from 0.63 to 1.58 (docs/design.md,
             "Calibration: what was tried").
+        ope_bias: (mode, alpha) of each OPE source's bias share `r_s`: the source's error
+            is a GP of `r_s` times the value kernel (as smooth over the policies as their
+            values) plus the independent `ope_noise`: similar policies' estimates may err
+            alike, and averaging them does not cancel that part
+            (:mod:`~torchrl_aops.selection.models._gp_dense`). None: independent OPE noise
+            (the paper's model, with `ope_noise=(1.0, 5.0)`). On the released
+            cartpole_swingup policies (K=50) the must-beat gate's claims of
+            P(value > V) >= 0.95 held for 0.969 instead of 0.920 (seeds 5000-5099), and the
+            regret at 5 and 10 rollouts fell from 2.83 and 2.31 to 1.70 and 1.33 while at 1
+            rollout it rose from 2.78 to 3.81 (seeds 805-904; docs/design.md, "The OPE bias
+            share").
     """
 
     outputscale: tuple[float, float] = (0.5, 2.0)
     bias: tuple[float, float] = (0.1, 2.0)
     lengthscale: tuple[float, float] = (1.0, 2.0)
-    ope_noise: tuple[float, float] = (1.0, 5.0)
+    ope_noise: tuple[float, float] = (0.1, 5.0)
     return_noise: tuple[float, float] = (0.1, 0.5)
     nugget: tuple[float, float] | None = None
+    ope_bias: tuple[float, float] | None = (0.3, 2.0)
     mean_std: float = 1.0
     variance_alpha: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         for name in ("outputscale", "bias", "lengthscale", "ope_noise", "return_noise",
-                     "nugget", "variance_alpha"):  # fmt: skip
+                     "nugget", "ope_bias", "variance_alpha"):  # fmt: skip
             value = getattr(self, name)
-            if value is None and name == "nugget":
+            if value is None and name in _OPTIONAL_PRIORS:
                 continue
             if not (
                 isinstance(value, (tuple, list))
                 and len(value) == 2
                 and all(_positive_number(v) for v in value)
             ):
-                none = " or None" if name == "nugget" else ""
+                none = " or None" if name in _OPTIONAL_PRIORS else ""
                 raise ArgumentError(
                     f"Expected `{name}` to be a pair (mode, alpha) of positive finite numbers"
                     f"{none}, got {value!r}.",
@@ -150,6 +171,12 @@ class GPPriors:
         if unknown:
             raise ArgumentError(f"Unknown GPPriors fields {unknown}.")
         return cls(**{k: tuple(v) if isinstance(v, (list, tuple)) else v for k, v in state.items()})
+
+
+def _inverse_gamma(mode_alpha: tuple[float, float]) -> tuple[float, float]:
+    """`(alpha, beta)` of the inverse gamma of this `(mode, alpha)`."""
+    mode, alpha = mode_alpha
+    return alpha, mode * (alpha + 1.0)
 
 
 def _positive_number(v: object) -> bool:
@@ -375,6 +402,9 @@ class PolicyGP(gpytorch.Module):
         # (its prior is read by the objective, from `priors.nugget`).
         self.register_parameter("raw_nugget", torch.nn.Parameter(torch.zeros(1)))
         self.register_constraint("raw_nugget", GreaterThan(1e-6))
+        # Each OPE source's bias share (models/_gp_dense.py), registered alike.
+        self.register_parameter("raw_ope_bias", torch.nn.Parameter(torch.zeros(m)))
+        self.register_constraint("raw_ope_bias", GreaterThan(1e-6))
 
     # ------------------------------------------------------------------ parameters
     @property
@@ -426,6 +456,13 @@ class PolicyGP(gpytorch.Module):
             return torch.zeros(1, dtype=torch.float64)
         return self.raw_nugget_constraint.transform(self.raw_nugget)
 
+    @property
+    def ope_bias(self) -> torch.Tensor:
+        """`(M,)` each OPE source's bias share `r_s` (0 when the priors have no `ope_bias`)."""
+        if self.priors.ope_bias is None:
+            return torch.zeros(max(self.num_ope_sources, 1), dtype=torch.float64)
+        return self.raw_ope_bias_constraint.transform(self.raw_ope_bias)
+
     def _set(self, name: str, value: float | torch.Tensor, module=None) -> None:
         """Set the constrained value of raw parameter `name` of `module` (default: the GP)."""
         module = self if module is None else module
@@ -456,6 +493,8 @@ class PolicyGP(gpytorch.Module):
         self._set("raw_ope_noise", noise)
         self._set("raw_return_noise", noise)
         self._set("raw_nugget", self.priors.nugget[0] if self.priors.nugget is not None else 1e-3)
+        bias_share = self.priors.ope_bias
+        self._set("raw_ope_bias", bias_share[0] if bias_share is not None else 1e-3)
         self._anchor = None
 
     def hyperparameters(self) -> dict[str, float | list[float]]:
@@ -478,6 +517,7 @@ class PolicyGP(gpytorch.Module):
                 {
                     "bias": float(self.covar_module.kernels[1].constant),
                     "nugget": float(self.nugget),
+                    "ope_bias": self.ope_bias.tolist(),
                     "ope_noise": self.ope_noise.tolist(),
                     "return_noise": float(self.return_noise),
                     "variance_alpha": float(self.variance_alpha),
@@ -538,6 +578,9 @@ class PolicyGP(gpytorch.Module):
         state_dict.setdefault("fit_units", torch.full((2,), math.nan, dtype=torch.float64))
         # States saved before the nugget existed had none: the smallest one, until a refit.
         state_dict.setdefault("raw_nugget", torch.full((1,), -20.0, dtype=torch.float64))
+        # ... and before the OPE bias: none either (the smallest share), until a refit.
+        m = max(self.num_ope_sources, 1)
+        state_dict.setdefault("raw_ope_bias", torch.full((m,), -20.0, dtype=torch.float64))
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         if trust_theta is not None:
             self.trust_theta = trust_theta.detach().clone().to(torch.float64)
@@ -660,6 +703,11 @@ class PolicyGP(gpytorch.Module):
         return noise of :meth:`noise_variances`. `posterior`: :meth:`posterior` of `obs`,
         if the caller has it (its covariance is the `O(K^3)` part).
         """
+        data = self._objective_data(obs)
+        if data.fit_bias:  # the observations are correlated: the weights of K_:z C⁻¹
+            theta, fixed = self._theta(data)
+            own, other, ope = (torch.from_numpy(a) for a in bias_influence(theta, data, fixed))
+            return ObservationInfluence(own_returns=own, other_returns=other, ope=ope)
         _, scale = self.units(obs)
         ope_var, ret_var = self.noise_variances(obs)
         ope_prec = torch.where(torch.isnan(obs.ope), 0.0, 1.0 / ope_var)
@@ -738,7 +786,8 @@ class PolicyGP(gpytorch.Module):
             mean_std=p.mean_std,
             pooled_var=pooled,
             trust=self.trust if self.trust is not None and m > 0 else None,
-            p_nugget=None if p.nugget is None else (p.nugget[1], p.nugget[0] * (p.nugget[1] + 1.0)),
+            p_nugget=None if p.nugget is None else _inverse_gamma(p.nugget),
+            p_ope_bias=None if p.ope_bias is None else _inverse_gamma(p.ope_bias),
         )
 
     def _theta(self, data: ObjectiveData) -> tuple[np.ndarray, dict]:
@@ -752,6 +801,8 @@ class PolicyGP(gpytorch.Module):
         if data.p_nugget is not None:
             theta.append(math.log(h["nugget"]))
         m = data.ope.shape[0]
+        if data.fit_bias:
+            theta.extend(np.log(np.asarray(h["ope_bias"][:m])).tolist())
         if data.fit_ope:
             theta.extend(np.log(np.asarray(h["ope_noise"][:m])).tolist())
         if data.fit_ret:
@@ -774,6 +825,10 @@ class PolicyGP(gpytorch.Module):
         self._set("raw_constant", p["bias"], bias_kernel)
         if data.p_nugget is not None:
             self._set("raw_nugget", p["nugget"])
+        if data.fit_bias:
+            full = self.ope_bias.detach().clone()
+            full[: data.ope.shape[0]] = torch.as_tensor(np.asarray(p["ope_bias"]))
+            self._set("raw_ope_bias", full)
         if data.fit_ope:
             rho = torch.as_tensor(np.asarray(p["ope_noise"]), dtype=torch.float64)
             full = self.ope_noise.detach().clone()
