@@ -6,7 +6,7 @@ A run's directory holds the state (:data:`STATE_FILE`, a
 :data:`MODEL_ENSEMBLE_FILE`, :data:`FINGERPRINT_FILE`), the report (:data:`REPORT_FILE`,
 `report.png`) and, by default, the logs of a `--logger` (:data:`LOG_DIR`).
 :class:`RunDir` owns all of it: the path is expanded and made absolute once, in its
-constructor; the pipeline, the operator verbs, the report and the CLI ask it for
+constructor; the run, the operator verbs, the report and the CLI ask it for
 file paths, the store (with the lock and its wait), the selector and a candidate's
 checkpoint path, and nobody else joins paths inside the directory.
 
