@@ -42,68 +42,113 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 
 @dataclass
+class Segment:
+    """Consecutive rows of the dense system (`rows`, a slice) and the policy of each.
+
+    No policy repeats within a segment (one source's estimates, or the returns), so a
+    block between two segments adds into a `(K, K)` matrix with a plain indexed add.
+    """
+
+    rows: slice
+    policies: np.ndarray
+    full: bool  # the policies are 0..K-1 in order: index with `:` (views, no copies)
+
+    def index(self):
+        return slice(None) if self.full else self.policies
+
+
+@dataclass
 class Layout:
     """The rows of the dense system: OPE estimates by source, then the policies' mean returns."""
 
-    policy: np.ndarray  # (N,) the policy of each row
-    ope_rows: list[np.ndarray]  # per source: the rows of its estimates
-    ope_policies: list[np.ndarray]  # per source: the policies it estimates
-    returns: np.ndarray  # the policies with returns (rows at the end, in this order)
+    sources: list[Segment]  # per source: the rows of its estimates
+    returns: Segment  # the policies with returns (the last rows)
+
+    @property
+    def segments(self) -> list[Segment]:
+        return [s for s in (*self.sources, self.returns) if s.policies.size]
 
     @property
     def num_ope_rows(self) -> int:
-        return int(sum(r.size for r in self.ope_rows))
+        return self.returns.rows.start
+
+    @property
+    def size(self) -> int:
+        return self.returns.rows.stop
 
 
 def layout(mask: np.ndarray, count: np.ndarray) -> Layout:
     """The rows of `mask` `(M, K)` (1 where source m estimates policy k) and `count` `(K,)`."""
-    pols = [np.flatnonzero(mask[s] > 0) for s in range(mask.shape[0])]
-    starts = np.cumsum([0] + [p.size for p in pols])
-    rows = [np.arange(starts[s], starts[s + 1]) for s in range(len(pols))]
-    ret = np.flatnonzero(count > 0)
-    return Layout(np.concatenate([*pols, ret]).astype(np.intp), rows, pols, ret)
+    k = mask.shape[1]
+    segs, start = [], 0
+    for pols in [
+        *(np.flatnonzero(mask[s] > 0) for s in range(mask.shape[0])),
+        np.flatnonzero(count > 0),
+    ]:
+        segs.append(Segment(slice(start, start + pols.size), pols, pols.size == k))
+        start += pols.size
+    return Layout(segs[:-1], segs[-1])
 
 
-def ope_covariance(kf, kern, rb, ope_var, lay: Layout) -> np.ndarray:
-    """The OPE rows' covariance: `k_f` plus each source's bias process and noise."""
-    o = lay.policy[: lay.num_ope_rows]
-    c = kf[np.ix_(o, o)]
-    for s, (rows, pols) in enumerate(zip(lay.ope_rows, lay.ope_policies, strict=True)):
-        if rb[s]:
-            c[np.ix_(rows, rows)] += rb[s] * kern[np.ix_(pols, pols)]
-        c[rows, rows] += ope_var[s, pols]
-    return c
+def _block(mat: np.ndarray, a: Segment, b: Segment) -> np.ndarray:
+    """`mat[a.policies][:, b.policies]`, a view where both are every policy."""
+    if a.full and b.full:
+        return mat
+    if a.full:
+        return mat[:, b.policies]
+    if b.full:
+        return mat[a.policies]
+    return mat[np.ix_(a.policies, b.policies)]
+
+
+def _add_block(g: np.ndarray, a: Segment, b: Segment, block: np.ndarray) -> None:
+    """`g[a.policies][:, b.policies] += block` (in place)."""
+    if a.full and b.full:
+        g += block
+    elif a.full:
+        g[:, b.policies] += block
+    elif b.full:
+        g[a.policies] += block
+    else:
+        g[np.ix_(a.policies, b.policies)] += block
+
+
+def _add_diagonal(c: np.ndarray, rows: slice, values: np.ndarray) -> None:
+    i = np.arange(rows.start, rows.stop)
+    c[i, i] += values
 
 
 def system(kf, kern, rb, ope_var, ret_var, data, lay: Layout):
-    """The covariance `(N, N)` and the values `(N,)` of every row."""
-    n_o = lay.num_ope_rows
-    r = lay.returns
-    c = kf[np.ix_(lay.policy, lay.policy)]
-    c[:n_o, :n_o] = ope_covariance(kf, kern, rb, ope_var, lay)
-    c[np.arange(n_o, c.shape[0]), np.arange(n_o, c.shape[0])] += ret_var[r] / data.count[r]
-    z = np.concatenate([*(data.ope[s, p] for s, p in enumerate(lay.ope_policies)), data.rbar[r]])
+    """The covariance `(N, N)` and the values `(N,)` of every row.
+
+    `kf` plus, within each source, its bias process and its noise, and the returns'
+    variance `v_k / n_k` on their diagonal.
+    """
+    c = np.empty((lay.size, lay.size))
+    segs = lay.segments
+    for a in segs:
+        for b in segs:
+            c[a.rows, b.rows] = _block(kf, a, b)
+    for s, seg in enumerate(lay.sources):
+        if seg.policies.size:
+            if rb[s]:
+                c[seg.rows, seg.rows] += rb[s] * _block(kern, seg, seg)
+            _add_diagonal(c, seg.rows, ope_var[s, seg.policies])
+    r = lay.returns.policies
+    _add_diagonal(c, lay.returns.rows, ret_var[r] / data.count[r])
+    z = np.concatenate(
+        [*(data.ope[s, g.policies] for s, g in enumerate(lay.sources)), data.rbar[r]]
+    )
     return c, z
 
 
-def _segments(lay: Layout) -> list[tuple[np.ndarray, np.ndarray]]:
-    """`(rows, policies)` of each source's estimates and of the returns: none repeats a policy."""
-    n_o = lay.num_ope_rows
-    rets = (np.arange(n_o, n_o + lay.returns.size), lay.returns)
-    return [*zip(lay.ope_rows, lay.ope_policies, strict=True), rets]
-
-
 def _scatter(w: np.ndarray, lay: Layout, k: int) -> np.ndarray:
-    """`(k, k)` sums of `w`'s entries by the policies of its rows and columns.
-
-    Block by block, each without a repeated policy, so a plain indexed add is
-    exact (and costs `O(N^2)`, not the `np.add.at` of every entry).
-    """
+    """`(k, k)` sums of `w`'s entries by the policies of its rows and columns."""
     g = np.zeros((k, k))
-    segs = [(r, p) for r, p in _segments(lay) if r.size]
-    for rows_a, pols_a in segs:
-        for rows_b, pols_b in segs:
-            g[np.ix_(pols_a, pols_b)] += w[np.ix_(rows_a, rows_b)]
+    segs = lay.segments
+    for a in segs:
+        for b in segs:
+            _add_block(g, a, b, w[a.rows, b.rows])
     return g
 
 
@@ -124,38 +169,43 @@ def likelihood(kf, kern, rb, mean, ope_var, ret_var, data, want_grad: bool):
     """:class:`DenseLikelihood` at the prior covariance `kf` and the noise of one parameter."""
     lay = layout(data.mask, data.count)
     c, z = system(kf, kern, rb, ope_var, ret_var, data, lay)
-    chol, info = lapack.dpotrf(c, lower=1, clean=0, overwrite_a=0)
+    chol, info = lapack.dpotrf(c, lower=1, clean=0, overwrite_a=1)
     if info != 0:
         return None
     resid = z - mean
     alpha = lapack.dpotrs(chol, resid, lower=1)[0]
-    r = lay.returns
+    r = lay.returns.policies
     n, v, m2 = data.count[r], ret_var[r], data.m2[r]
     lml = (
         -0.5 * float(resid @ alpha)
         - float(np.log(np.diag(chol)).sum())
-        - 0.5 * c.shape[0] * _LOG_2PI
+        - 0.5 * lay.size * _LOG_2PI
         # each policy's returns beyond their mean: N(r_i; mu, v) = N(rbar; mu, v/n) x these
         - float((0.5 * (n - 1.0) * (_LOG_2PI + np.log(v)) + 0.5 * np.log(n) + 0.5 * m2 / v).sum())
     )
     if not want_grad:
         return DenseLikelihood(lml, float(alpha.sum()), None, None, None, None, None)
-    cinv = lapack.dpotri(chol, lower=1)[0]
-    cinv = np.tril(cinv) + np.tril(cinv, -1).T
-    w = 0.5 * (np.outer(alpha, alpha) - cinv)  # ∂ lml / ∂C
+    # ∂ lml / ∂C = ½ (ααᵀ - C⁻¹), from the lower triangle of dpotri's C⁻¹ (in place)
+    w = lapack.dpotri(chol, lower=1, overwrite_c=1)[0]
+    w = np.tril(w)
+    w += np.tril(w, -1).T
+    w -= np.outer(alpha, alpha)
+    w *= -0.5
     k_n = kf.shape[0]
     g_k = _scatter(w, lay, k_n)
     g_kernel = np.zeros((k_n, k_n))
-    g_log_rb = np.zeros(len(lay.ope_rows))
+    g_log_rb = np.zeros(len(lay.sources))
     g_vope = np.zeros_like(data.mask)
     diag = np.diag(w)
-    for s, (rows, pols) in enumerate(zip(lay.ope_rows, lay.ope_policies, strict=True)):
-        w_s = w[np.ix_(rows, rows)]
-        g_kernel[np.ix_(pols, pols)] += rb[s] * w_s
-        g_log_rb[s] = rb[s] * float((w_s * kern[np.ix_(pols, pols)]).sum())
-        g_vope[s, pols] = diag[rows]
+    for s, seg in enumerate(lay.sources):
+        if not seg.policies.size:
+            continue
+        w_s = w[seg.rows, seg.rows]
+        _add_block(g_kernel, seg, seg, rb[s] * w_s)
+        g_log_rb[s] = rb[s] * float(np.vdot(w_s, _block(kern, seg, seg)))
+        g_vope[s, seg.policies] = diag[seg.rows]
     g_vret = np.zeros(k_n)
-    g_vret[r] = diag[lay.num_ope_rows :] / n - 0.5 * (n - 1.0) / v + 0.5 * m2 / v**2
+    g_vret[r] = diag[lay.returns.rows] / n - 0.5 * (n - 1.0) / v + 0.5 * m2 / v**2
     return DenseLikelihood(lml, float(alpha.sum()), g_k, g_kernel, g_log_rb, g_vope, g_vret)
 
 
@@ -172,23 +222,22 @@ class DenseAnchor:
         lay = layout(data.mask, np.zeros_like(data.count))
         k_n = kf.shape[0]
         self.mean = float(mean)
-        o = lay.policy
-        if o.size == 0:
+        if lay.size == 0:
             self.mu, self.cov = np.full(k_n, self.mean), kf.copy()
         else:
-            base = ope_covariance(kf, kern, rb, ope_var, lay)
+            base, y = system(kf, kern, rb, ope_var, np.ones(k_n), data, lay)
             scale = max(float(np.mean(np.diag(base))), 1e-12)
 
             def make(extra: float) -> np.ndarray:
                 out = base.copy()
-                out[np.diag_indices(o.size)] += extra
+                out[np.diag_indices(lay.size)] += extra
                 return out
 
-            chol, _ = cholesky_with_jitter(make, scale, jitter, o.size)
-            y = np.concatenate([data.ope[s, p] for s, p in enumerate(lay.ope_policies)])
+            chol, _ = cholesky_with_jitter(make, scale, jitter, lay.size)
+            kz = _columns(kf, lay)  # (K, N)
             c = lapack.dpotrs(chol, y - self.mean, lower=1)[0]
-            self.mu = self.mean + kf[:, o] @ c
-            a = solve_triangular(chol, kf[o, :], lower=True, check_finite=False)
+            self.mu = self.mean + kz @ c
+            a = solve_triangular(chol, kz.T, lower=True, check_finite=False)
             cov = kf - a.T @ a
             self.cov = 0.5 * (cov + cov.T)
         self.var = np.maximum(np.diag(self.cov).copy(), 0.0)
@@ -206,6 +255,14 @@ class DenseAnchor:
         return self.cov.copy()
 
 
+def _columns(kf: np.ndarray, lay: Layout) -> np.ndarray:
+    """`(K, N)` covariance of the values with every row (`kf` itself for one full source)."""
+    segs = lay.segments
+    if len(segs) == 1 and segs[0].full:
+        return kf
+    return np.concatenate([kf[:, g.index()] for g in segs], axis=1)
+
+
 def influence(kf, kern, rb, ope_var, ret_var, data):
     """`(own, other, ope)` absolute weights of the observations in each posterior mean.
 
@@ -217,14 +274,14 @@ def influence(kf, kern, rb, ope_var, ret_var, data):
     k_n = kf.shape[0]
     own, other = np.zeros(k_n), np.zeros(k_n)
     ope = np.zeros(data.mask.shape)
-    if lay.policy.size == 0:
+    if lay.size == 0:
         return own, other, ope
     c, _ = system(kf, kern, rb, ope_var, ret_var, data, lay)
-    wts = np.abs(np.linalg.solve(c, kf[:, lay.policy].T).T)  # (K, N)
-    ret = wts[:, lay.num_ope_rows :]
-    mine = lay.returns[None, :] == np.arange(k_n)[:, None]
+    wts = np.abs(np.linalg.solve(c, _columns(kf, lay).T).T)  # (K, N)
+    ret = wts[:, lay.returns.rows]
+    mine = lay.returns.policies[None, :] == np.arange(k_n)[:, None]
     own = (ret * mine).sum(1)
     other = (ret * ~mine).sum(1)
-    for s, rows in enumerate(lay.ope_rows):
-        ope[s] = wts[:, rows].sum(1)
+    for s, seg in enumerate(lay.sources):
+        ope[s] = wts[:, seg.rows].sum(1)
     return own, other, ope
