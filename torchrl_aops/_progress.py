@@ -83,7 +83,7 @@ def progress_bar(
     from rich.progress import Progress
 
     with Progress(*_columns(columns), transient=transient, console=Console(stderr=True)) as bar:
-        task = bar.add_task(description, total=total, completed=completed)
+        task = bar.add_task(description, total=total, completed=int(completed))
 
         def advance(n: float = 1, description: str | None = None) -> None:
             if description is None:

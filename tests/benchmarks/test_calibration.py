@@ -23,8 +23,10 @@ def test_tiny_run_checks_each_claim_against_the_truth(paper_data, tmp_path):
     assert above["0.00-0.05"][1] < 0.3 and above["0.95-1.00"][1] > 0.7
     decisions = s["gate_decisions"]
     assert decisions["all"][0] == decisions["with returns"][0] + decisions["without"][0]
-    for value in (*s["coverage"].values(), *s["coverage_by_returns"].values()):
+    for value in s["coverage"].values():
         assert 0.0 <= value <= 1.0
+    for value in s["coverage_by_returns"].values():  # nan: no candidate had that many returns
+        assert value != value or 0.0 <= value <= 1.0
     assert s["coverage"]["0.5"] <= s["coverage"]["0.9"]
     assert sorted(s["regret"]) == [1, 5, 10]
     for claimed, realised, se in s["regret"].values():

@@ -402,6 +402,27 @@ def test_loads_version_1_states(model):
     assert _run(a, 4, seed=1) == _run(b, 4, seed=1)
 
 
+@pytest.mark.parametrize("saved_priors", ["dict", "none"])
+def test_a_version_3_state_continues_as_the_model_without_the_ope_bias(saved_priors):
+    # What 0.2 (state version 3) wrote: priors without `ope_bias`, or none (its defaults then,
+    # whose OPE-noise prior was (1.0, 5.0)), and a model state without `raw_ope_bias`.
+    then = GPPriors(ope_bias=None, ope_noise=(1.0, 5.0))
+    a, _, _ = _selector(k=5, seed=2, priors=then)
+    _run(a, 6)
+    state = copy.deepcopy(a.state_dict())
+    state["version"] = 3
+    if saved_priors == "dict":
+        state["priors"] = {k: v for k, v in state["priors"].items() if k != "ope_bias"}
+    else:
+        state["priors"] = None
+    state["model"] = {k: v for k, v in state["model"].items() if k != "raw_ope_bias"}
+    b, _, _ = _selector(k=5, seed=9)
+    b.load_state_dict(state)
+    assert b.config.priors.ope_bias is None and b.config.priors.ope_noise == (1.0, 5.0)
+    assert _run(a, 4, seed=1) == _run(b, 4, seed=1)
+    torch.testing.assert_close(a.posterior()[0], b.posterior()[0], rtol=1e-10, atol=1e-10)
+
+
 def _history_out_of_range(s):
     s["history"]["policy"][1] = 7
 

@@ -228,15 +228,12 @@ def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
             f"Expected `priors` as a dict or None, got {type(priors).__name__}."
         )
     if state.get("version") in (1, 2, 3) and raw.get("model", "gp") == "gp":
-        # Written by a GP without a nugget (1, 2) or an OPE bias (1-3): it continues as that
-        # model did.
-        old = (
-            {"ope_bias": None} if state.get("version") == 3 else {"nugget": None, "ope_bias": None}
-        )
+        # Written by a GP without a nugget (1, 2; by default none in 3 either) or an OPE bias
+        # (1-3), whose default OPE-noise prior was (1.0, 5.0): it continues as that model did.
         if priors is None:
-            priors = GPPriors(**old)
+            priors = GPPriors(nugget=None, ope_bias=None, ope_noise=(1.0, 5.0))
         elif isinstance(priors, dict):
-            priors = {**old, **priors}
+            priors = {"nugget": None, "ope_bias": None, **priors}
     trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
     if not isinstance(trust, dict):
         raise ArgumentTypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
