@@ -10,8 +10,8 @@ file-handling module; a private module (`_x.py`) is imported only from its own
 wing (or is the floor's); there is no import cycle among the package's modules, nor among
 the benchmark scripts. Inside the workflow wing, the run's state (`workflow/state/`)
 stores and never imports the selector or a model (the selector is built from it
-elsewhere), and no module is longer than `MAX_WORKFLOW_LINES`. The checker is run on a
-planted tree first, so a checker that cannot fail would fail this file.
+elsewhere). No module of the package is longer than `MAX_MODULE_LINES`. The checker is run on
+a planted tree first, so a checker that cannot fail would fail this file.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ SELECTION_FORBIDDEN = ("torchrl", "tensordict", "pathlib", "shutil", "tempfile",
 # The state stores: it never builds or drives a selector (the model lives in the selection wing).
 STATE = f"{PACKAGE}.workflow.state"
 STATE_FORBIDDEN = (f"{PACKAGE}.selection.selector", f"{PACKAGE}.selection.models")
-# "Split a module before it grows past a few hundred lines": the workflow wing's limit.
-MAX_WORKFLOW_LINES = 600
+# "Split a module before it grows past a few hundred lines": the limit of every module.
+MAX_MODULE_LINES = 600
 
 
 def module_files(package_dir: Path, integrations_dir: Path | None) -> dict[str, Path]:
@@ -117,10 +117,10 @@ def check_layout(package_dir: Path, integrations_dir: Path | None) -> list[str]:
     return problems
 
 
-def long_modules(package_dir: Path, limit: int = MAX_WORKFLOW_LINES) -> list[str]:
-    """`"path (N lines)"` of every module of the workflow wing longer than `limit` lines."""
+def long_modules(package_dir: Path, limit: int = MAX_MODULE_LINES) -> list[str]:
+    """`"path (N lines)"` of every module of the package longer than `limit` lines."""
     found = []
-    for f in sorted((package_dir / "workflow").rglob("*.py")):
+    for f in sorted(package_dir.rglob("*.py")):
         n = len(f.read_text().splitlines())
         if n > limit:
             found.append(f"{f.relative_to(package_dir.parent)} ({n} lines)")
@@ -234,19 +234,24 @@ def test_checker_sees_a_planted_upward_import_private_import_and_cycle(tmp_path)
     assert check_layout(pkg, integ) == []
 
 
-def test_the_line_limit_sees_a_planted_long_workflow_module(tmp_path):
+def test_the_line_limit_sees_a_planted_long_module_in_any_wing(tmp_path):
     pkg = tmp_path / PACKAGE
     (pkg / "workflow" / "run").mkdir(parents=True)
-    (pkg / "workflow" / "run" / "steps.py").write_text("x = 1\n" * (MAX_WORKFLOW_LINES + 1))
-    (pkg / "workflow" / "short.py").write_text("x = 1\n" * MAX_WORKFLOW_LINES)
-    (pkg / "selection").mkdir()  # other wings are not the workflow's limit's business
-    (pkg / "selection" / "selector.py").write_text("x = 1\n" * (2 * MAX_WORKFLOW_LINES))
+    (pkg / "workflow" / "run" / "steps.py").write_text("x = 1\n" * (MAX_MODULE_LINES + 1))
+    (pkg / "workflow" / "short.py").write_text("x = 1\n" * MAX_MODULE_LINES)
+    (pkg / "selection" / "models").mkdir(parents=True)
+    (pkg / "selection" / "models" / "_gp.py").write_text("x = 1\n" * (2 * MAX_MODULE_LINES))
+    (pkg / "offline").mkdir()
+    (pkg / "offline" / "fqe.py").write_text("x = 1\n" * MAX_MODULE_LINES)
+    (pkg / "errors.py").write_text("x = 1\n" * (MAX_MODULE_LINES + 2))
     assert long_modules(pkg) == [
-        f"{PACKAGE}/workflow/run/steps.py ({MAX_WORKFLOW_LINES + 1} lines)"
+        f"{PACKAGE}/errors.py ({MAX_MODULE_LINES + 2} lines)",
+        f"{PACKAGE}/selection/models/_gp.py ({2 * MAX_MODULE_LINES} lines)",
+        f"{PACKAGE}/workflow/run/steps.py ({MAX_MODULE_LINES + 1} lines)",
     ]
 
 
-def test_no_workflow_module_is_longer_than_the_limit():
+def test_no_module_is_longer_than_the_limit():
     assert long_modules(ROOT / PACKAGE) == []
 
 

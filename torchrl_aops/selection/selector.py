@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import math
 import numbers
@@ -14,268 +13,27 @@ import torch
 from gpytorch.kernels import Kernel
 
 from ..errors import ArgumentError, ArgumentTypeError
-from . import _checks
+from . import _checks, _coerce
+from . import _selector_state as _state
 from . import acquisition as acq
-from .anytime import anytime_stop_reason, check_bounds, confidence_sequences
-from .config import CUSTOM_KERNEL, SelectorConfig, make_acquisition, make_model
+from ._coerce import MAX_ABS_VALUE as MAX_ABS_VALUE
+from ._selector_stats import SelectorStatistics
 from .config import ModelName as ModelName  # its 0.1 home
+from .config import SelectorConfig, make_acquisition, make_model
 from .distances import action_distances, as_distance_matrix
 from .influence import ObservationInfluence
 from .models.base import PolicyModel
-from .models.gp import GPPriors
-from .models.trust import TrustPriors
-from .observations import MAX_ABS_RETURN, PolicyObservations, check_return
-from .posterior import PolicyPosterior, _regret, _share_best, check_threshold, check_tolerance
+from .observations import PolicyObservations
+from .posterior import PolicyPosterior, _regret, _share_best
 
 __all__ = ["ActivePolicySelector"]
 
 # The joint samples kept between reads of one posterior, at most (64 MB of float64: 4096 samples
 # of 2048 candidates); a larger draw is made again from its seed when read.
 _KEEP_SAMPLES = 4096 * 2048
-# 3: the GP's priors have a nugget; states of 1 and 2 were written by a GP without one.
-# 4: ... and an OPE bias (`GPPriors.ope_bias`); states of 1-3 were written without one.
-_STATE_VERSION = 4
-_STATE_KEYS = (
-    "version",
-    "config",
-    "priors",
-    "distances",
-    "names",
-    "ope",
-    "ope_stderr",
-    "history",
-    "model",
-    "fitted",
-    "dirty",
-    "rng",
-)
-# A state keeps the config's fields in "config", but for these, which it keeps in "priors" and
-# "trust" (the layout of 0.1); "variance_bandwidth" and "fit_policies" are absent in early states.
-_STATE_OUTSIDE_CONFIG = ("priors", "ope_trust", "trust_priors")
-_STATE_CONFIG_FIELDS = frozenset(
-    f.name for f in dataclasses.fields(SelectorConfig) if f.name not in _STATE_OUTSIDE_CONFIG
-)
-_STATE_CONFIG_OPTIONAL = frozenset({"variance_bandwidth", "fit_policies"})
-# The arguments of ActivePolicySelector that are data, not settings.
-_DATA_ARGUMENTS = ("distances", "ope", "ope_stderr", "names", "ope_support")
-# Returns and OPE values are squared inside the models (scatter, standardisation): beyond this
-# magnitude float64 overflows, so larger values are refused instead of poisoning the posterior.
-MAX_ABS_VALUE = MAX_ABS_RETURN
 
 
-def _vector(x, name: str, length: int | None) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        t = x.detach().to("cpu", torch.float64)
-    else:
-        try:
-            t = torch.as_tensor(np.asarray(x, dtype=np.float64))
-        except (TypeError, ValueError) as err:
-            raise ArgumentTypeError(
-                f"Expected `{name}` to be a tensor or array of numbers, got {type(x).__name__}."
-            ) from err
-    return t
-
-
-def _check_magnitude(t: torch.Tensor, name: str) -> None:
-    big = t.abs() > MAX_ABS_VALUE  # nan compares False
-    if bool(big.any()):
-        v = float(t[big].flatten()[0])
-        raise ArgumentError(
-            f"Expected `{name}` with magnitude at most {MAX_ABS_VALUE:g}, got {v:g}: values this "
-            "large cannot be represented once squared; rescale them (e.g. the reward)."
-        )
-
-
-def _ope_matrix(ope, k: int, name: str) -> torch.Tensor:
-    t = _vector(ope, name, k)
-    if t.ndim == 1:
-        t = t.unsqueeze(0)
-    if t.ndim != 2 or t.shape[1] != k:
-        raise ArgumentError(
-            f"Expected `{name}` of shape ({k},) or (M, {k}) for {k} policies, got shape "
-            f"{tuple(t.shape)}."
-        )
-    if bool(torch.isinf(t).any()):
-        raise ArgumentError(
-            f"Expected `{name}` to be finite (nan marks a missing estimate), got inf."
-        )
-    _check_magnitude(t, name)
-    return t.clone()
-
-
-def _stderr_matrix(stderr, ope: torch.Tensor | None, name: str = "ope_stderr") -> torch.Tensor:
-    if ope is None:
-        raise ArgumentError("Got `ope_stderr` without `ope`; pass the OPE estimates too.")
-    t = _ope_matrix(stderr, ope.shape[1], name)
-    if t.shape != ope.shape:
-        raise ArgumentError(
-            f"Expected `{name}` with the shape of `ope` {tuple(ope.shape)}, got {tuple(t.shape)}."
-        )
-    if bool((t < 0).any()):
-        raise ArgumentError(f"Expected `{name}` >= 0, got negative entries.")
-    return t
-
-
-def _check_return(value, k: int) -> float:
-    """A return as a float, or a clear error (nothing recorded): the one rule for returns."""
-    return check_return(value, of=f"policy {k}")
-
-
-def _is_distance_buffer(name: str) -> bool:
-    """Whether a model state entry is a copy of the `(K, K)` policy distances."""
-    return name.rsplit(".", 1)[-1] in ("distances", "policy_distances")
-
-
-def _distance_row(distances, k: int) -> torch.Tensor:
-    """The `(K,)` distances of a new policy to the K others (a `(K + 1,)` row ends with 0)."""
-    row = _vector(distances, "distances", k).flatten()
-    if row.numel() == k + 1:
-        if abs(float(row[-1])) > 1e-8:
-            raise ArgumentError(
-                "Expected the last entry of `distances` (self-distance) to be 0, got "
-                f"{float(row[-1])}."
-            )
-        row = row[:k]
-    if row.numel() != k:
-        raise ArgumentError(f"Expected `distances` of length {k} (or {k + 1}), got {row.numel()}.")
-    if not bool(torch.isfinite(row).all()) or bool((row < 0).any()):
-        raise ArgumentError("Expected `distances` to be finite and non-negative.")
-    return row
-
-
-def _resolve_config(
-    config: SelectorConfig | None, overrides: dict[str, Any]
-) -> tuple[SelectorConfig, Kernel | None]:
-    """The selector's config (`config` with `overrides`) and its GPyTorch kernel, if any."""
-    if config is not None and not isinstance(config, SelectorConfig):
-        raise ArgumentTypeError(
-            f"Expected `config` to be a SelectorConfig or None, got {type(config).__name__}; "
-            "SelectorConfig.from_dict(options) reads a dict."
-        )
-    fields = SelectorConfig.__dataclass_fields__
-    unknown = sorted(set(overrides) - set(fields))
-    if unknown:
-        raise ArgumentTypeError(
-            f"ActivePolicySelector() got unexpected keyword arguments {unknown}; expected the "
-            f"data arguments {list(_DATA_ARGUMENTS)}, `config`, or fields of SelectorConfig "
-            f"{sorted(fields)}."
-        )
-    kernel = overrides.get("kernel")
-    if isinstance(kernel, Kernel):
-        overrides = {**overrides, "kernel": CUSTOM_KERNEL}
-        kernel = copy.deepcopy(kernel)  # a private copy: its parameters are fitted
-    elif kernel is not None and not isinstance(kernel, str):
-        raise ArgumentTypeError(
-            "Expected `kernel` to be a kernel name or a gpytorch.kernels.Kernel, got "
-            f"{type(kernel).__name__}."
-        )
-    elif kernel == CUSTOM_KERNEL:
-        raise ArgumentError("Pass the GPyTorch kernel object itself as `kernel`, not 'custom'.")
-    else:
-        kernel = None
-    config = (
-        SelectorConfig(**overrides) if config is None else dataclasses.replace(config, **overrides)
-    )
-    if config.kernel == CUSTOM_KERNEL and kernel is None:
-        raise ArgumentError(
-            "Expected the GPyTorch kernel object as `kernel=` with a config whose kernel is "
-            "'custom', got none; pass ActivePolicySelector(..., config=config, kernel=my_kernel)."
-        )
-    return config, kernel
-
-
-def _check_support(config: SelectorConfig, support, k: int, has_ope: bool) -> torch.Tensor | None:
-    """The `(K,)` `ope_support` as a tensor (or None), checked against `config.ope_trust`."""
-    kind = config.ope_trust
-    support_t = None
-    if support is not None:
-        support_t = _vector(support, "ope_support", k).flatten()
-        if support_t.numel() != k:
-            raise ArgumentError(
-                f"Expected `ope_support` of shape ({k},) for {k} policies, got shape "
-                f"{tuple(support_t.shape)}."
-            )
-        if not bool(torch.isfinite(support_t).all()) or bool((support_t < 0).any()):
-            raise ArgumentError(
-                f"Expected `ope_support` to be finite and >= 0, got {support_t.tolist()}."
-            )
-    if "support" in kind and support_t is None:
-        raise ArgumentError(
-            f"Expected `ope_support` (one distance from the data per policy) with "
-            f"ope_trust={kind!r}, got None."
-        )
-    if kind != "shared" and not has_ope:
-        raise ArgumentError(
-            f"Expected `ope` with ope_trust={kind!r} (it scales the OPE noise), got None."
-        )
-    return support_t
-
-
-def _config_of_state(state: dict) -> tuple[SelectorConfig, Any]:
-    """The config of a saved state, and its saved `ope_support` (unchecked)."""
-    raw = state["config"]
-    if not isinstance(raw, dict):
-        raise ArgumentTypeError(f"Expected `config` to be a dict, got {type(raw).__name__}.")
-    missing = sorted(_STATE_CONFIG_FIELDS - _STATE_CONFIG_OPTIONAL - set(raw))
-    if missing:
-        raise ArgumentError(f"Expected selector options {missing} in `config`.")
-    unknown = sorted(set(raw) - _STATE_CONFIG_FIELDS)
-    if unknown:
-        raise ArgumentError(f"Unknown selector options {unknown} in `config`.")
-    priors = state["priors"]
-    if priors is not None and not isinstance(priors, (dict, GPPriors)):
-        raise ArgumentTypeError(
-            f"Expected `priors` as a dict or None, got {type(priors).__name__}."
-        )
-    if state.get("version") in (1, 2, 3) and raw.get("model", "gp") == "gp":
-        # Written by a GP without a nugget (1, 2; by default none in 3 either) or an OPE bias
-        # (1-3), whose default OPE-noise prior was (1.0, 5.0): it continues as that model did.
-        if priors is None:
-            priors = GPPriors(nugget=None, ope_bias=None, ope_noise=(1.0, 5.0))
-        elif isinstance(priors, dict):
-            priors = {"nugget": None, "ope_bias": None, **priors}
-    trust = state.get("trust") or {"kind": "shared"}  # absent before 0.2
-    if not isinstance(trust, dict):
-        raise ArgumentTypeError(f"Expected `trust` as a dict or None, got {type(trust).__name__}.")
-    tp = trust.get("priors")
-    options = {
-        **raw,
-        "priors": priors,
-        "ope_trust": trust.get("kind"),
-        "trust_priors": None if tp is None else TrustPriors(tuple(tp[0]), float(tp[1])),
-    }
-    return SelectorConfig.from_dict(options), trust.get("support")
-
-
-def _load_model_state(
-    model: PolicyModel, model_state, config: SelectorConfig, k: int, *, with_distances
-) -> None:
-    """Load a saved model state into the model just made for it (a clear error if it misfits).
-
-    `with_distances` is the state's own distances (None: saved without them, so the model's
-    copies of the distances are those it was just made with).
-    """
-    if model_state is None:  # version 1 of the independent model
-        model_state = {}
-    if not isinstance(model_state, dict) or not all(
-        isinstance(v, torch.Tensor) for v in model_state.values()
-    ):
-        raise ArgumentTypeError("Expected `model` as a dict of tensors in the selector state_dict.")
-    if with_distances is None:
-        model_state = dict(model_state)
-        for name, t in model.state_dict().items():
-            if _is_distance_buffer(name):
-                model_state.setdefault(name, t)
-    try:
-        model.load_state_dict(model_state)
-    except (KeyError, RuntimeError, ValueError) as err:
-        raise ArgumentError(
-            f"The `model` state does not fit a {config.model!r} model of {k} policies "
-            f"with kernel {config.kernel!r}: {err}"
-        ) from None
-
-
-class ActivePolicySelector:
+class ActivePolicySelector(SelectorStatistics):
     """Active offline policy selection over K candidate policies (A-OPS).
 
     A model (a GP over policies whose kernel is a function of policy
@@ -361,11 +119,11 @@ class ActivePolicySelector:
     ):
         d = as_distance_matrix(distances)
         k = d.shape[0]
-        config, kernel = _resolve_config(config, overrides)
-        support = _check_support(config, ope_support, k, ope is not None)
-        ope_t = None if ope is None else _ope_matrix(ope, k, "ope")
-        stderr_t = None if ope_stderr is None else _stderr_matrix(ope_stderr, ope_t)
-        self._names = self._check_names(names, k)
+        config, kernel = _coerce.resolve_config(config, overrides)
+        support = _coerce.check_support(config, ope_support, k, ope is not None)
+        ope_t = None if ope is None else _coerce.ope_matrix(ope, k, "ope")
+        stderr_t = None if ope_stderr is None else _coerce.stderr_matrix(ope_stderr, ope_t)
+        self._names = _coerce.check_names(names, k)
         self._config = config
         self._kernel = kernel
         self._support = support
@@ -394,20 +152,6 @@ class ActivePolicySelector:
         for integer actions), see :func:`torchrl_aops.action_distances`.
         """
         return cls(action_distances(actions, metric=metric, scale=scale), ope, **kwargs)
-
-    @staticmethod
-    def _check_names(names, k: int) -> list[str]:
-        if names is None:
-            return [str(i) for i in range(k)]
-        names = list(names)
-        if len(names) != k:
-            raise ArgumentError(f"Expected {k} `names`, one per policy, got {len(names)}.")
-        if not all(isinstance(n, str) for n in names):
-            raise ArgumentTypeError("Expected `names` to be strings.")
-        if len(set(names)) != k:
-            dup = sorted({n for n in names if names.count(n) > 1})
-            raise ArgumentError(f"Expected distinct `names`, got duplicates {dup}.")
-        return names
 
     # ------------------------------------------------------------------ properties
     @property
@@ -481,7 +225,7 @@ class ActivePolicySelector:
             TypeError: a non-numeric return.
         """
         k = self.index(policy)
-        value = _check_return(value, k)
+        value = _coerce.return_of(value, k)
         self._obs.add_return(k, value)
         self._history.append((k, value))
         self._dirty = True
@@ -498,7 +242,7 @@ class ActivePolicySelector:
         for p, v in zip(policies, values, strict=True):
             k = self.index(p)  # validates without recording
             try:
-                checked.append((k, _check_return(v, k)))
+                checked.append((k, _coerce.return_of(v, k)))
             except (TypeError, ValueError) as err:
                 raise type(err)(f"Bad entry of `values` for policy {p!r}: {err}") from None
         for k, v in checked:
@@ -653,121 +397,6 @@ class ActivePolicySelector:
         # Independent of the suggestion stream, so asking never changes what comes next.
         return torch.Generator().manual_seed(self._config.seed * 1_000_003 + len(self._history))
 
-    def probability_best(self, num_samples: int = 4096) -> torch.Tensor:
-        """`(K,)` posterior probability that each policy is the best, from joint samples."""
-        return self.probability_best_and_regret(num_samples)[0].clone()
-
-    def tolerance(self) -> float:
-        """The stop's default tolerance now, in return units: a share
-        (:data:`~torchrl_aops.selection.posterior.DEFAULT_TOLERANCE_SHARE`, 0.2) of the
-        spread `max - min` of the candidates' posterior means."""
-        return self._current_posterior().default_tolerance()
-
-    def probability_good(
-        self, tolerance: float | None = None, *, policy: int | str | None = None,
-        num_samples: int = 4096,
-    ) -> float:  # fmt: skip
-        """Posterior probability that `policy` (default: the recommendation) is within
-        `tolerance` of the best (None: :meth:`tolerance`; 0: that it is the best), from
-        the same joint samples as :meth:`probability_best_and_regret`."""
-        k = self.recommend() if policy is None else self.index(policy)
-        return self._current_posterior().probability_good(
-            k, tolerance, samples=self._samples(num_samples)
-        )
-
-    def confidence_sequences(
-        self, return_bounds: tuple[float, float], confidence: float = 0.95
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`(K,)` lower and upper ends of each candidate's anytime-valid interval on its mean
-        return, jointly valid with probability `confidence` at every time
-        (:func:`~torchrl_aops.selection.anytime.confidence_sequences`; they read the
-        returns only, not the model). `return_bounds`: `(low, high)` no episode goes beyond."""
-        return confidence_sequences(self._history, self.num_policies, return_bounds, confidence)
-
-    def stop_reason(
-        self,
-        threshold: float,
-        *,
-        tolerance: float | None = None,
-        rule: str = "mean",
-        must_beat: float | None = None,
-        confidence: float = 0.95,
-        num_samples: int = 4096,
-        stop_rule: str = "bayes",
-        return_bounds: tuple[float, float] | None = None,
-    ) -> str | None:
-        """Why rolling out may stop now under a deploy rule (`"confident"`,
-        `"none_qualifies"`), or `None`.
-
-        `stop_rule="bayes"` (default): :meth:`PolicyPosterior.stop_reason`, the pick within
-        `tolerance` of the best with posterior probability `threshold` (None: the default
-        tolerance, :meth:`tolerance`), from the selector's own sample stream (so
-        :meth:`probability_best` agrees with it).
-
-        `stop_rule="anytime"`: the same claims read from anytime-valid confidence
-        sequences on the returns at `threshold` (:meth:`confidence_sequences`, which need
-        `return_bounds`), right with probability at least `threshold` whatever the model:
-        `"confident"` once the pick's lower end plus the tolerance reaches every other
-        candidate's upper end (and, with `must_beat`, its lower end is above the bar);
-        `"none_qualifies"` once every upper end is below `must_beat`.
-        """
-        if stop_rule not in ("bayes", "anytime"):
-            raise ArgumentError(f"Expected `stop_rule` in ('bayes', 'anytime'), got {stop_rule!r}.")
-        post = self._current_posterior()
-        if stop_rule == "anytime":
-            if return_bounds is None:
-                raise ArgumentError(
-                    "Expected `return_bounds` (the least and most an episode can return) with "
-                    "stop_rule='anytime', got None."
-                )
-            bounds, tol = check_bounds(return_bounds), check_tolerance(tolerance)
-            if check_threshold(threshold) == 1.0:
-                return None  # certainty: no finite number of episodes gives it
-            lower, upper = self.confidence_sequences(bounds, float(threshold))
-            pick = post.pick(rule, must_beat=must_beat, confidence=confidence)  # type: ignore[arg-type]
-            if pick is None:  # the deploy rule's own bar: pick the best by the mean to test
-                pick = int(post.mean.argmax())
-            return anytime_stop_reason(
-                pick,
-                lower,
-                upper,
-                post.default_tolerance() if tol is None else tol,
-                must_beat=must_beat,
-            )
-        return post.stop_reason(
-            threshold,
-            tolerance=tolerance,
-            rule=rule,  # type: ignore[arg-type]
-            must_beat=must_beat,
-            confidence=confidence,
-            samples=self._samples(num_samples),
-        )
-
-    def expected_regret(self, num_samples: int = 4096) -> float:
-        """Posterior expected simple regret of the current recommendation.
-
-        A caller can stop rolling out once this falls below what a wrong
-        choice would cost.
-        """
-        return self.probability_best_and_regret(num_samples)[1]
-
-    def probability_best_and_regret(self, num_samples: int = 4096) -> tuple[torch.Tensor, float]:
-        """:meth:`probability_best` and :meth:`expected_regret` from one set of joint samples.
-
-        The same numbers as the two calls: the joint samples are drawn once per posterior
-        (the selector's own stream, seeded by the number of returns) and kept until the
-        posterior changes, so asking again (the trace, the stopping rule, the report) is free.
-
-        Examples:
-            >>> sel = ActivePolicySelector(torch.tensor([[0.0, 1.0], [1.0, 0.0]]), ope=[1.0, 2.0])
-            >>> sel.observe(1, 2.5)
-            >>> p, regret = sel.probability_best_and_regret()
-            >>> bool((p == sel.probability_best()).all()), regret == sel.expected_regret()
-            (True, True)
-        """
-        cached = self._draw(num_samples)
-        return cached[2].clone(), cached[3]
-
     def _samples(self, num_samples: int) -> torch.Tensor:
         """The `(S, K)` joint samples of the current posterior (drawn once, then kept; beyond
         `_KEEP_SAMPLES` values drawn again from the same seed, the same numbers)."""
@@ -812,8 +441,8 @@ class ActivePolicySelector:
                 custom kernel, whose inputs cannot be extended); nothing is changed.
         """
         k = self.num_policies
-        row = _distance_row(distances, k)
-        col, err_col = self._new_ope_column(ope, ope_stderr)
+        row = _coerce.distance_row(distances, k)
+        col, err_col = _coerce.new_ope_column(self._obs, ope, ope_stderr)
         own_support = self._support
         if support is not None and own_support is None:
             raise ArgumentError("This selector has no `ope_support`; pass `support=None`.")
@@ -847,37 +476,6 @@ class ActivePolicySelector:
         self._posterior = None
         return k
 
-    def _new_ope_column(self, ope, ope_stderr) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The `(M,)` OPE estimates (nan: missing) and standard errors of a new policy."""
-        m = self._obs.num_sources
-        if ope is None:
-            col = torch.full((m,), float("nan"), dtype=torch.float64)
-        else:
-            if m == 0:
-                raise ArgumentError(
-                    "This selector was built without OPE; pass `ope=None` for new policies."
-                )
-            col = _vector(ope, "ope", m).flatten()
-            if col.numel() != m or bool(torch.isinf(col).any()):
-                raise ArgumentError(f"Expected `ope` with {m} finite value(s), got {col.tolist()}.")
-            _check_magnitude(col, "ope")
-        err_col = None
-        if ope_stderr is not None:
-            if self._obs.ope_stderr is None:
-                raise ArgumentError("This selector has no `ope_stderr`; pass `ope_stderr=None`.")
-            err_col = _vector(ope_stderr, "ope_stderr", m).flatten()
-            if (
-                err_col.numel() != m
-                or bool((err_col < 0).any())
-                or bool(torch.isinf(err_col).any())
-            ):
-                raise ArgumentError(
-                    f"Expected `ope_stderr` with {m} finite value(s) >= 0 (nan: unknown), got "
-                    f"{err_col.tolist()}."
-                )
-            _check_magnitude(err_col, "ope_stderr")
-        return col, err_col
-
     # ------------------------------------------------------------------ persistence
     def state_dict(self, *, distances: bool = True) -> dict:
         """Everything needed to resume exactly: config, data, hyper-parameters, RNG.
@@ -893,9 +491,9 @@ class ActivePolicySelector:
                 :meth:`load_state_dict` then.
         """
         c = self._config
-        config = {k: v for k, v in c.to_dict().items() if k in _STATE_CONFIG_FIELDS}
+        config = {k: v for k, v in c.to_dict().items() if k in _state.STATE_CONFIG_FIELDS}
         return {
-            "version": _STATE_VERSION,
+            "version": _state.STATE_VERSION,
             "config": config,
             "priors": None if c.priors is None else c.priors.to_dict(),
             "trust": {
@@ -916,7 +514,7 @@ class ActivePolicySelector:
             "model": {
                 n: t.detach().clone()
                 for n, t in self._model.state_dict().items()
-                if distances or not _is_distance_buffer(n)
+                if distances or not _state.is_distance_buffer(n)
             },
             "fitted": self._fitted,
             "dirty": self._dirty,
@@ -940,113 +538,17 @@ class ActivePolicySelector:
                 out of range, names of the wrong length, a nan return, ...
             TypeError: a value of the wrong type.
         """
-        if not isinstance(state, dict):
-            raise ArgumentTypeError(
-                f"Expected a selector state_dict (a dict), got {type(state).__name__}."
-            )
-        version = state.get("version")
-        if version not in (1, 2, 3, _STATE_VERSION):
-            raise ArgumentError(
-                f"Expected a selector state_dict of version 1, 2, 3 or {_STATE_VERSION}, got "
-                f"{version!r}."
-            )
-        missing = [key for key in _STATE_KEYS if key not in state]
-        if missing:
-            raise ArgumentError(f"Expected keys {missing} in the selector state_dict.")
-        config, saved_support = _config_of_state(state)
-        if config.kernel == CUSTOM_KERNEL and self._kernel is None:
-            raise ArgumentError(
-                "This state was saved by a selector with a custom GPyTorch kernel; build the "
-                "selector with a kernel of the same structure (`kernel=`) to load it."
-            )
-        if (state["distances"] is None) == (distances is None):
-            raise ArgumentError(
-                "Expected `distances` exactly when the state was saved without them "
-                f"(state_dict(distances=False)); the state has "
-                f"{'none' if state['distances'] is None else 'its own'} and "
-                f"{'none were' if distances is None else 'distances were'} given."
-            )
-        distances = as_distance_matrix(state["distances"] if distances is None else distances)
-        k = distances.shape[0]
-        names = self._check_names(state["names"], k)
-        if not isinstance(state["ope"], torch.Tensor):
-            raise ArgumentTypeError(
-                f"Expected `ope` as a tensor, got {type(state['ope']).__name__}."
-            )
-        ope = _ope_matrix(state["ope"], k, "ope")
-        stderr = state["ope_stderr"]
-        stderr = None if stderr is None else _stderr_matrix(stderr, ope)
-        history = self._check_history(state["history"], k)
-        for key in ("fitted", "dirty"):
-            if not isinstance(state[key], (bool, np.bool_)):
-                raise ArgumentTypeError(
-                    f"Expected `{key}` to be a bool, got {type(state[key]).__name__}."
-                )
-        generator = torch.Generator()
-        try:
-            generator.set_state(state["rng"])
-        except (TypeError, RuntimeError, ValueError) as err:
-            raise ArgumentError(f"Expected `rng` to be a torch.Generator state: {err}") from None
-        obs = PolicyObservations.empty(k, ope=ope, ope_stderr=stderr)
-        for i, v in history:
-            obs.add_return(i, v)
-        support = _check_support(config, saved_support, k, bool(obs.num_sources))
-        kernel = self._kernel if config.kernel == CUSTOM_KERNEL else None
-        model = make_model(
-            config, distances, num_ope_sources=obs.num_sources, support=support, kernel=kernel
-        )
-        _load_model_state(model, state["model"], config, k, with_distances=state["distances"])
+        restored = _state.restore(state, distances, self._kernel)
         # All checked: assign.
-        self._config = config
-        self._support = support
-        self._distances = distances
-        self._names = names
-        self._obs = obs
-        self._history = history
-        self._model = model
-        self._fitted = bool(state["fitted"])
-        self._dirty = bool(state["dirty"])
-        self._generator = generator
-        self._acquisition = make_acquisition(config, generator)
+        self._config = restored.config
+        self._support = restored.support
+        self._distances = restored.distances
+        self._names = restored.names
+        self._obs = restored.obs
+        self._history = restored.history
+        self._model = restored.model
+        self._fitted = restored.fitted
+        self._dirty = restored.dirty
+        self._generator = restored.generator
+        self._acquisition = make_acquisition(restored.config, restored.generator)
         self._posterior = None
-
-    @staticmethod
-    def _check_history(history, k: int) -> list[tuple[int, float]]:
-        """The observation log of a state (version 2: two tensors; version 1: pairs)."""
-        if isinstance(history, dict):
-            policy, value = history.get("policy"), history.get("value")
-            if not isinstance(policy, torch.Tensor) or not isinstance(value, torch.Tensor):
-                raise ArgumentTypeError("Expected `history` as tensors 'policy' and 'value'.")
-            if policy.ndim != 1 or policy.shape != value.shape or policy.is_floating_point():
-                raise ArgumentError(
-                    "Expected `history` with 1-d integer 'policy' and 'value' of one length, "
-                    f"got shapes {tuple(policy.shape)} and {tuple(value.shape)}."
-                )
-            pairs = list(zip(policy.tolist(), value.double().tolist(), strict=True))
-        elif isinstance(history, (list, tuple)):
-            pairs = []
-            for entry in history:
-                if not isinstance(entry, (list, tuple)) or len(entry) != 2:
-                    raise ArgumentError(
-                        f"Expected `history` entries (policy, return), got {entry!r}."
-                    )
-                pairs.append(tuple(entry))
-        else:
-            raise ArgumentTypeError(
-                f"Expected `history` as a dict of tensors, got {type(history)}."
-            )
-        out = []
-        for j, (i, v) in enumerate(pairs):
-            if isinstance(i, (bool, np.bool_)) or not isinstance(i, numbers.Integral):
-                raise ArgumentTypeError(
-                    f"Expected an int policy in `history` entry {j}, got {i!r}."
-                )
-            if not 0 <= int(i) < k:
-                raise ArgumentError(
-                    f"Expected `history` policies in [0, {k}), got {i} in entry {j}."
-                )
-            try:
-                out.append((int(i), _check_return(v, int(i))))
-            except (TypeError, ValueError) as err:
-                raise type(err)(f"Bad return in `history` entry {j}: {err}") from None
-        return out

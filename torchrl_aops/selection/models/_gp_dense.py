@@ -25,8 +25,8 @@ policy's within-return scatter. With `C` its covariance, `α = C⁻¹ (z - m)` a
 processes and each noise variance through the policy and source of each row.
 
 The OPE-only posterior (:class:`DenseAnchor`) is the same one the diagonal
-model's :class:`~torchrl_aops.selection.models._gp_objective.Anchor` gives, so the
-returns condition it alike (:func:`~torchrl_aops.selection.models._gp_objective.condition`).
+model's :class:`~torchrl_aops.selection.models._gp_anchor.Anchor` gives, so the
+returns condition it alike (:func:`~torchrl_aops.selection.models._gp_anchor.condition`).
 With every `r_s = 0` both are the independent-noise GP (the tests check it).
 """
 
@@ -212,7 +212,7 @@ def likelihood(kf, kern, rb, mean, ope_var, ret_var, data, want_grad: bool):
 class DenseAnchor:
     """The posterior given the OPE estimates alone when their errors are correlated.
 
-    The same interface as :class:`~torchrl_aops.selection.models._gp_objective.Anchor`
+    The same interface as :class:`~torchrl_aops.selection.models._gp_anchor.Anchor`
     (`mu`, `var`, `columns`, `covariance`), from the dense OPE covariance: with
     `C` the OPE rows' covariance and `K_:O` the values' covariance with them,
     `mean = m + K_:O C⁻¹ (y - m)` and `Σ = K - K_:O C⁻¹ K_O:` (`O(K^3)`, kept whole).

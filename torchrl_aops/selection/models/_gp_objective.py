@@ -9,7 +9,7 @@ through ~100 small tensor operations costs ~2 ms per evaluation at K=50, so the
 log posterior and its gradient are written out here in NumPy/SciPy (one
 Cholesky, one inverse, a few matrix products). Everything but the prior
 covariance matrix is the same for every kernel; the matrix and its own log
-prior come from a *covariance term*:
+prior come from a *covariance term* (:mod:`~torchrl_aops.selection.models._gp_covariance`):
 
 - :class:`DistanceCovariance`: the built-in kernels (`sigma_k^2 * shape(d / l)`),
   with analytic derivatives (the fast path);
@@ -17,6 +17,10 @@ prior come from a *covariance term*:
   gradient is `∂/∂θ [sum(G * K(θ)) + log p(θ)]` by torch autograd, with
   `G = ∂ log p(obs) / ∂K` the matrix computed here (one autograd path over the
   same likelihood and priors).
+
+The posterior is an OPE-only :class:`Anchor` conditioned on the returns
+(:mod:`~torchrl_aops.selection.models._gp_anchor`); :func:`anchor` and :func:`posterior`
+here build them from the parameter vector.
 
 Gradients use the identities of a GP with per-observation noise `v_j`:
 `∂ log p / ∂K = ½(ααᵀ - W)` with `W = (K + Λ⁻¹)⁻¹` and `α = W (y - m)`, and
@@ -40,136 +44,21 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
-import gpytorch
 import numpy as np
-import torch
-from scipy.linalg import lapack, solve_triangular
+from scipy.linalg import lapack
 
 from . import _gp_dense as _dense
-from .kernels import shape, shape_and_derivative
+from ._gp_anchor import Anchor as Anchor
+from ._gp_anchor import _cholesky_with_jitter
+from ._gp_anchor import condition as condition
+from ._gp_covariance import CovarianceTerm as CovarianceTerm
+from ._gp_covariance import DistanceCovariance as DistanceCovariance
+from ._gp_covariance import KernelCovariance as KernelCovariance
 from .priors import inverse_gamma_log_density
 
 _LOG_2PI = math.log(2.0 * math.pi)
-
-
-class CovarianceTerm(Protocol):
-    """The prior covariance `(K, K)` (without the bias) as a function of its parameters."""
-
-    num_params: int
-
-    def matrix(self, params: np.ndarray, want_grad: bool) -> tuple[np.ndarray, float]:
-        """The covariance matrix and the log prior of `params`."""
-
-    def gradient(self, g_k: np.ndarray) -> list[float]:
-        """`∂/∂params [sum(g_k * K) + log prior]` at the last :meth:`matrix` call."""
-
-
-class DistanceCovariance:
-    """`sigma_k^2 * sum_c w_c k_c(d / l)` of a distance matrix, with analytic derivatives.
-
-    Args:
-        distances: `(K, K)` policy distances.
-        components: `(smoothness, weight)` pairs of the shape.
-        p_out: `(alpha, beta)` of the inverse-gamma prior of `sigma_k^2`.
-        p_len: `(alpha, beta)` of the inverse-gamma prior of the length-scale.
-    """
-
-    num_params = 2
-
-    def __init__(self, distances: np.ndarray, components, p_out, p_len):
-        self.distances = distances
-        self.components = components
-        self.p_out = p_out
-        self.p_len = p_len
-
-    def matrix(self, params: np.ndarray, want_grad: bool) -> tuple[np.ndarray, float]:
-        s2k, ell = math.exp(params[0]), math.exp(params[1])
-        if want_grad:
-            e, de = shape_and_derivative(self.components, self.distances / ell)
-        else:
-            e, de = shape(self.components, self.distances / ell), None
-        lo, g_out = inverse_gamma_log_density(np.array(s2k), *self.p_out, with_derivative=True)
-        ll, g_len = inverse_gamma_log_density(np.array(ell), *self.p_len, with_derivative=True)
-        self._last = (s2k, e, de, g_out, g_len)
-        return s2k * e, lo + ll
-
-    def gradient(self, g_k: np.ndarray) -> list[float]:
-        s2k, e, de, g_out, g_len = self._last
-        return [
-            float((g_k * e).sum()) * s2k + float(g_out),
-            float((g_k * de).sum()) * s2k + float(g_len),
-        ]
-
-
-class KernelCovariance:
-    """Any GPyTorch kernel over policy indices `(K, 1)`; gradients by torch autograd.
-
-    The parameters are the kernel's raw (unconstrained) parameters, in the
-    order of `kernel.parameters()`; the log prior is the sum of the priors
-    registered on the kernel and its sub-kernels.
-
-    Args:
-        kernel: a float64 :class:`gpytorch.kernels.Kernel` taking policy
-            indices as float inputs of shape `(K, 1)`.
-        num_policies: K.
-        indices: the policies of the matrix (default: all K, in order).
-    """
-
-    def __init__(
-        self,
-        kernel: gpytorch.kernels.Kernel,
-        num_policies: int,
-        indices: np.ndarray | None = None,
-    ):
-        self.kernel = kernel
-        self.params = [p for p in kernel.parameters() if p.requires_grad]
-        self.num_params = sum(p.numel() for p in self.params)
-        idx = np.arange(num_policies) if indices is None else np.asarray(indices)
-        self.x = torch.as_tensor(idx, dtype=torch.float64).unsqueeze(-1)
-        self._graph = None
-
-    def values(self) -> np.ndarray:
-        """The current raw parameter values, flat."""
-        if not self.params:
-            return np.zeros(0)
-        return torch.cat([p.detach().reshape(-1) for p in self.params]).double().numpy().copy()
-
-    def write(self, params: np.ndarray) -> None:
-        """Set the raw parameters from a flat vector."""
-        i = 0
-        with torch.no_grad():
-            for p in self.params:
-                n = p.numel()
-                p.copy_(torch.as_tensor(np.asarray(params[i : i + n])).reshape(p.shape))
-                i += n
-
-    def torch_matrix(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """The `(K, K)` covariance and the kernel's log prior, as (differentiable) tensors."""
-        with gpytorch.settings.lazily_evaluate_kernels(False):
-            k = self.kernel(self.x, self.x).to_dense()
-        lp = torch.zeros((), dtype=torch.float64)
-        for _, module, prior, closure, _ in self.kernel.named_priors():
-            lp = lp + prior.log_prob(closure(module)).sum()
-        return k, lp
-
-    def matrix(self, params: np.ndarray, want_grad: bool) -> tuple[np.ndarray, float]:
-        self.write(params)
-        with torch.set_grad_enabled(want_grad):
-            k, lp = self.torch_matrix()
-        self._graph = (k, lp) if want_grad else None
-        return k.detach().numpy().astype(np.float64, copy=True), float(lp.detach())
-
-    def gradient(self, g_k: np.ndarray) -> list[float]:
-        k, lp = self._graph
-        target = (k * torch.from_numpy(g_k).to(k)).sum() + lp
-        grads = torch.autograd.grad(target, self.params, allow_unused=True)
-        out = [
-            torch.zeros(p.numel(), dtype=torch.float64) if g is None else g.reshape(-1).double()
-            for p, g in zip(self.params, grads, strict=True)
-        ]
-        return torch.cat(out).tolist() if out else []
 
 
 @dataclass
@@ -421,7 +310,7 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
             np.array(p["nugget"]), *data.p_nugget, with_derivative=True
         )
         lp += float(ln)
-    if data.fit_bias:
+    if data.fit_bias and data.p_ope_bias is not None:  # (fit_bias: p_ope_bias is not None)
         lo, g_rb = inverse_gamma_log_density(p["ope_bias"], *data.p_ope_bias, with_derivative=True)
         lp += float(lo.sum())
     if data.fit_ope:
@@ -465,172 +354,6 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
         grad_w = (g_vope * excess[:, None]).sum(0)
         grad.extend((data.trust.gradient(p["trust"], k_n, grad_w) + g_trust).tolist())
     return f, -np.asarray(grad)
-
-
-# Below this relative evidence `lambda_k K_kk` the identity `(1 - B⁻¹_kk) / lambda_k` loses
-# digits to cancellation, and the variance is computed from its definition instead.
-_IDENTITY_MIN_EVIDENCE = 1e-6
-
-
-def _cholesky_with_jitter(make, scale_diag: float, jitter: float, size: int):
-    """`make(extra)` for growing diagonal jitter until its Cholesky succeeds: `(chol, extra)`."""
-    for attempt in range(6):
-        extra = 0.0 if attempt == 0 else jitter * 100.0 ** (attempt - 1) * scale_diag
-        chol, info = lapack.dpotrf(make(extra), lower=1, clean=1, overwrite_a=1)
-        if info == 0:
-            return chol, extra
-    raise np.linalg.LinAlgError(
-        "Cholesky of the GP system failed even with jitter; the distance matrix may be far "
-        "from a valid metric for this kernel (try kernel='matern12')."
-    )
-
-
-class Anchor:
-    """The posterior given the OPE estimates alone, at fixed hyper-parameters.
-
-    The returns of policy `k` enter the model as one more Gaussian observation
-    of `mu_k` (their mean, of variance `v_k / n_k`), so the full posterior is
-    this one conditioned on the `|R|` return means: `O(K |R|^2)` per update
-    instead of a new `O(K^3)` factorisation, and exact. The OPE part depends
-    only on the hyper-parameters, so one anchor serves every step until the
-    next refit (and every "kriging believer" fantasy of a batch).
-
-    With `O` the policies that have an OPE estimate and `S = Λ_O^½` their
-    OPE precisions' square roots, `B = I + S K_OO S = L Lᵀ`:
-    `mean = m + K_:O S B⁻¹ S (y_O - m)`, `Σ = K - K_:O S B⁻¹ S K_O:`.
-
-    Args:
-        kmat: `(K, K)` prior covariance with the bias (jitter is added here if needed).
-        mean: the prior mean.
-        prec_ope: `(K,)` total OPE precision of each policy (0: no estimate).
-        y_ope: `(K,)` precision-weighted mean OPE estimate (any value where 0).
-        jitter: relative diagonal jitter tried first when a Cholesky fails.
-    """
-
-    def __init__(self, kmat, mean: float, prec_ope, y_ope, jitter: float = 1e-8):
-        k_n = kmat.shape[0]
-        self.mean = float(mean)
-        self.obs = np.flatnonzero(prec_ope > 0)
-        o = self.obs
-        self.sq = np.sqrt(prec_ope[o])
-        scale_diag = max(float(np.mean(np.diag(kmat))), 1e-12)
-        every = o.size == k_n  # then no (K, K) copies
-        k_oo = kmat if every else kmat[np.ix_(o, o)]
-
-        def system(extra: float) -> np.ndarray:
-            b = self.sq[:, None] * k_oo * self.sq[None, :]
-            b[np.diag_indices(o.size)] += 1.0 + extra * self.sq**2
-            return b
-
-        if o.size:
-            self.chol, extra = _cholesky_with_jitter(system, scale_diag, jitter, o.size)
-        else:
-            self.chol, extra = np.zeros((0, 0)), 0.0
-        if extra:
-            kmat = kmat + extra * np.eye(k_n)
-        self.kmat = kmat
-        self.k_o = kmat if every else kmat[o]  # (|O|, K)
-        diag = np.diag(kmat).copy()
-        self.mu = np.full(k_n, self.mean)
-        if o.size:
-            c = lapack.dpotrs(self.chol, self.sq * (y_ope[o] - self.mean), lower=1)[0]
-            self.mu += (self.sq * c) @ self.k_o
-        var = diag.copy()
-        if o.size:
-            linv = lapack.dtrtri(self.chol, lower=1)[0]  # lower (chol's upper part is 0)
-            evidence = prec_ope[o] * diag[o]
-            ok = evidence >= _IDENTITY_MIN_EVIDENCE
-            # Position in O of each policy whose columns use the identity (-1: the others).
-            self._at_obs = np.full(k_n, -1)
-            self._at_obs[o[ok]] = np.flatnonzero(ok)
-            binv_diag = np.einsum("ij,ij->j", linv, linv)  # diag(B⁻¹), one pass
-            var[o[ok]] = np.maximum(1.0 - binv_diag[ok], 0.0) / prec_ope[o[ok]]
-            rest = np.setdiff1d(np.arange(k_n), o[ok], assume_unique=True)
-            if rest.size:
-                v = linv @ (self.sq[:, None] * self.k_o[:, rest])
-                var[rest] = diag[rest] - (v * v).sum(0)
-            del linv
-        else:
-            self._at_obs = np.full(k_n, -1)
-        self.var = np.maximum(var, 0.0)
-        # Columns of the covariance computed so far, in a buffer that doubles when full.
-        self._pos: dict[int, int] = {}
-        self._buf = np.empty((k_n, 0))
-
-    @property
-    def num_policies(self) -> int:
-        return self.kmat.shape[0]
-
-    def columns(self, idx: np.ndarray) -> np.ndarray:
-        """`(K, len(idx))` columns of the OPE-only posterior covariance (cached)."""
-        missing = list(dict.fromkeys(int(j) for j in idx if int(j) not in self._pos))
-        if missing:
-            cols = self.kmat[:, missing].copy()
-            if self.obs.size:
-                # Where policy j has OPE evidence, `Σ S = K_:O S B⁻¹` gives its column without
-                # the cancellation of `K - K S B⁻¹ S K` (whose terms nearly cancel when the
-                # OPE estimate is precise); elsewhere the difference is accurate.
-                at = self._at_obs[missing]
-                direct = at >= 0
-                if direct.any():
-                    j_o = at[direct]
-                    rhs = np.zeros((self.obs.size, j_o.size))
-                    rhs[j_o, np.arange(j_o.size)] = 1.0
-                    u = lapack.dpotrs(self.chol, rhs, lower=1)[0]
-                    cols[:, direct] = (self.k_o.T @ (self.sq[:, None] * u)) / self.sq[j_o]
-                if (~direct).any():
-                    m = [j for j, d in zip(missing, direct, strict=True) if not d]
-                    rhs = self.sq[:, None] * self.k_o[:, m]
-                    x = lapack.dpotrs(self.chol, rhs, lower=1)[0]
-                    cols[:, ~direct] -= self.k_o.T @ (self.sq[:, None] * x)
-            used = len(self._pos)
-            if used + len(missing) > self._buf.shape[1]:
-                grown = np.empty(
-                    (self.num_policies, max(2 * self._buf.shape[1], used + len(missing), 8))
-                )
-                grown[:, :used] = self._buf[:, :used]
-                self._buf = grown
-            self._buf[:, used : used + len(missing)] = cols
-            for n, j in enumerate(missing):
-                self._pos[j] = used + n
-        return self._buf[:, [self._pos[int(j)] for j in idx]]
-
-    def covariance(self) -> np.ndarray:
-        """The full `(K, K)` OPE-only posterior covariance (`O(K^3)`)."""
-        if not self.obs.size:
-            return self.kmat.copy()
-        v = solve_triangular(self.chol, self.sq[:, None] * self.k_o, lower=True, check_finite=False)
-        return self.kmat - v.T @ v
-
-
-def condition(anchor: Anchor, idx: np.ndarray, values: np.ndarray, variances: np.ndarray, jitter):
-    """Condition an anchor on observations `values` (variances `variances`) of policies `idx`.
-
-    Returns:
-        posterior mean `(K,)`, variance `(K,)` and a thunk of the covariance `(K, K)`.
-    """
-    if idx.size == 0:
-        return anchor.mu.copy(), anchor.var.copy(), anchor.covariance
-    cols = anchor.columns(idx)  # (K, R)
-    g_base = cols[idx]
-    scale_diag = max(float(np.mean(np.abs(np.diag(g_base)) + variances)), 1e-12)
-
-    def system(extra: float) -> np.ndarray:
-        g = 0.5 * (g_base + g_base.T)
-        g[np.diag_indices(idx.size)] += variances + extra
-        return g
-
-    chol, _ = _cholesky_with_jitter(system, scale_diag, jitter, idx.size)
-    c = lapack.dpotrs(chol, values - anchor.mu[idx], lower=1)[0]
-    mean = anchor.mu + cols @ c
-    q = solve_triangular(chol, cols.T, lower=True, check_finite=False)  # (R, K)
-    var = np.maximum(anchor.var - (q * q).sum(0), 0.0)
-
-    def covariance() -> np.ndarray:
-        cov = anchor.covariance() - q.T @ q
-        return 0.5 * (cov + cov.T)
-
-    return mean, var, covariance
 
 
 def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):

@@ -162,6 +162,7 @@ class PolicyDistanceKernel(Kernel):
     """
 
     has_lengthscale = True
+    distances: torch.Tensor  # `(K, K)`, a registered buffer
 
     def __init__(self, distances, kernel: KernelName = "matern12+52", **kwargs):
         if kernel not in COMPONENTS:
