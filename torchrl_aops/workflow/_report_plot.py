@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from .files import atomic_write_bytes
+from .settings import REPORT_TOP
 
 
-def top_candidates(data: Mapping[str, Any], top: int = 10) -> list[int]:
+def top_candidates(data: Mapping[str, Any], top: int = REPORT_TOP) -> list[int]:
     """Indices of the `top` best candidates by posterior mean and by P(best), merged.
 
     The union, ordered by posterior mean (best first); the recommendation is

@@ -131,6 +131,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
 
     Every setting is checked here, with the run's own checks (`select`'s), not at the
     first snapshot: a bad value raises a `ValueError` naming it before training starts.
+    The run's settings default to :class:`RunSettings`' and :class:`RunOptions`' fields.
 
     Args:
         selector_config: fields of :class:`~torchrl_aops.selection.config.SelectorConfig`
@@ -200,21 +201,21 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         every: int,
         policy_getter: Callable[[Any], nn.Module] | None = None,
         episodes_per_round: int = 2,
-        gamma: float = 0.99,
-        max_steps: int | None = None,
-        num_states: int = 1000,
-        fqe_kwargs: Mapping[str, Any] | None = {},  # noqa: B006 - read only
+        gamma: float = RunSettings.gamma,
+        max_steps: int | None = RunSettings.max_steps,
+        num_states: int = RunSettings.num_states,
+        fqe_kwargs: Mapping[str, Any] | None = {},  # noqa: B006 - read only; None: no FQE
         dest: str = "post_steps_log",
-        seed: int = 0,
-        deploy: str = "mean",
-        must_beat: float | None = None,
-        confidence: float = 0.95,
-        stop_when_confident: float | None = None,
-        tolerance: float | None = None,
-        stop_rule: str = "bayes",
-        return_bounds: tuple[float, float] | None = None,
-        trust_feature: str = "excess",
-        ope: str | Sequence[str] = ("fqe",),
+        seed: int = RunSettings.seed,
+        deploy: str = RunOptions.deploy,
+        must_beat: float | None = RunOptions.must_beat,
+        confidence: float = RunOptions.confidence,
+        stop_when_confident: float | None = RunOptions.stop_when_confident,
+        tolerance: float | None = RunOptions.tolerance,
+        stop_rule: str = RunOptions.stop_rule,
+        return_bounds: tuple[float, float] | None = RunOptions.return_bounds,
+        trust_feature: str = RunSettings.trust_feature,
+        ope: str | Sequence[str] = RunSettings.ope,
         model_kwargs: Mapping[str, Any] | None = None,
     ) -> None:
         if isinstance(every, bool) or not isinstance(every, int) or every < 1:

@@ -27,6 +27,7 @@ from ..errors import ArgumentError
 from ._report_plot import MAX_CANDIDATES_PLOTTED, _decision, _plot, _qualifies, top_candidates
 from .files import atomic_write_text
 from .rundir import RunDir
+from .settings import REPORT_TOP
 from .state._records import OPE_SOURCES
 
 __all__ = [
@@ -99,7 +100,7 @@ def _leaned_on(selector: Any, sources: Sequence[str]) -> list[dict[str, float] |
     ]
 
 
-def summary_table(data: Mapping[str, Any], *, top: int = 10) -> str:
+def summary_table(data: Mapping[str, Any], *, top: int = REPORT_TOP) -> str:
     """A text table of the top candidates (see :func:`top_candidates`) and a line for the rest.
 
     With a deploy rule (`metadata.deploy`) and a bar, a `P(>bar)` column, and a last line
@@ -271,7 +272,7 @@ def _num(value: Any, fmt: str = ".4g") -> str:
     return "–" if not isinstance(value, (int, float)) else format(value, fmt)
 
 
-def markdown_summary(data: Mapping[str, Any], *, top: int = 10) -> str:
+def markdown_summary(data: Mapping[str, Any], *, top: int = REPORT_TOP) -> str:
     """The report as GitHub-flavoured markdown, for a CI job's summary (`$GITHUB_STEP_SUMMARY`).
 
     A heading with the candidate to deploy (or "none qualifies" when none clears the

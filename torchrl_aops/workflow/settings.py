@@ -40,9 +40,11 @@ from ..errors import ArgumentError, ArgumentTypeError, SettingError, StateMismat
 
 __all__ = [
     "BACKENDS",
+    "DEFAULT_BUDGET",
     "DEPLOY_RULES",
     "MAX_RUN_SEED",
     "OPE_SOURCES",
+    "REPORT_TOP",
     "SEED_STRIDE",
     "STOP_RULES",
     "TRUST_FEATURES",
@@ -66,6 +68,13 @@ DeployRule = Literal["mean", "lcb"]
 DEPLOY_RULES: tuple[str, ...] = ("mean", "lcb")
 StopRule = Literal["bayes", "anytime"]
 STOP_RULES: tuple[str, ...] = ("bayes", "anytime")
+# `select --budget` when it is not given. A Python caller says what it spends
+# (`RunOptions.budget`, `select_checkpoints(budget=...)` have no default); the command line
+# has this one, written here once.
+DEFAULT_BUDGET = 100
+# Candidates a report lists by posterior mean and by P(best), the rest in one line
+# (`select --top`, `report --top`, `report.summary_table`, `report.markdown_summary`).
+REPORT_TOP = 10
 
 
 def _positive_int(name: str, value: Any, *, zero: bool = False, none: bool = False) -> None:

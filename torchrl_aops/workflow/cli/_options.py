@@ -3,7 +3,9 @@
 A callback refuses a bad value before any work, with `typer.BadParameter` naming the flag
 (an env or factory that cannot be resolved, a choice that is not one, a logger whose
 package is missing). The choices of the selector's settings are read when a flag is used,
-so that `--help` imports no torch.
+so that `--help` imports no torch. A flag that sets a run setting takes its default from
+the setting's field (:mod:`torchrl_aops.workflow.settings`), never a copy of it
+(`tests/workflow/test_settings_declared_once.py`).
 """
 
 from __future__ import annotations
@@ -16,7 +18,16 @@ from typing import Any
 import typer
 
 from ..factories import resolve_env
-from ..settings import BACKENDS, MAX_RUN_SEED, STOP_RULES, TRUST_FEATURES, RunOptions, RunSettings
+from ..settings import (
+    BACKENDS,
+    DEFAULT_BUDGET,
+    MAX_RUN_SEED,
+    REPORT_TOP,
+    STOP_RULES,
+    TRUST_FEATURES,
+    RunOptions,
+    RunSettings,
+)
 from ._errors import EXIT_NONE_QUALIFIES
 
 
@@ -102,7 +113,7 @@ NumStates = typer.Option(
 )
 ReportOut = typer.Argument(..., help="Output directory of a `select` run.")
 Top = typer.Option(
-    10,
+    REPORT_TOP,
     "--top",
     min=0,
     help="Candidates listed by posterior mean and by P(best) (the rest in one line); 0: none.",
@@ -130,7 +141,7 @@ EnvOption = typer.Option(
     callback=_env,
     help="'gymnasium:CartPole-v1', 'dm_control:cartpole/swingup' or a 'module:function'.",
 )
-Budget = typer.Option(100, "--budget", help="Online episodes to spend in total.")
+Budget = typer.Option(DEFAULT_BUDGET, "--budget", help="Online episodes to spend in total.")
 Resume = typer.Option(False, "--resume", help="Continue the run recorded in --out.")
 StopWhenConfident = typer.Option(
     RunOptions.stop_when_confident,
@@ -154,7 +165,7 @@ StopRuleOption = typer.Option(
     "needs --return-bounds).",
 )
 ReturnBoundsOption = typer.Option(
-    None,
+    None if RunOptions.return_bounds is None else "{:g},{:g}".format(*RunOptions.return_bounds),
     "--return-bounds",
     help="LOW,HIGH: the least and most an episode can return (for --stop-rule anytime).",
 )

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 
 from ...errors import AopsError
+from ..settings import REPORT_TOP
 from ._errors import _one_line
 
 
@@ -51,7 +52,7 @@ def _write_step_summary(target: Path | None, report_path: Path, top: int) -> Non
         return
     from ..report import markdown_summary
 
-    text = markdown_summary(json.loads(Path(report_path).read_text()), top=top or 10)
+    text = markdown_summary(json.loads(Path(report_path).read_text()), top=top or REPORT_TOP)
     try:
         with open(target, "a", encoding="utf-8") as f:
             f.write(text + "\n")
