@@ -158,7 +158,7 @@ def test_cli_logger_csv_and_refusals(inputs, tmp_path, monkeypatch):
 def test_the_trace_follows_the_deploy_rule_and_says_when_none_qualifies(inputs, tmp_path):
     from torchrl.record.loggers import CSVLogger
 
-    from torchrl_aops.workflow.run.decision import deploy_decision
+    from torchrl_aops.selection.posterior import deploy_decision
 
     # Failed before the fix: with --deploy lcb (or a bar) the trace and the logger named
     # the posterior mean's arg-max, not the candidate the run would deploy.

@@ -6,8 +6,9 @@ import importlib
 
 import pytest
 
+from torchrl_aops.selection import posterior
 from torchrl_aops.workflow import rundir, settings
-from torchrl_aops.workflow.run import decision, front, rewrite, steps
+from torchrl_aops.workflow.run import front, rewrite, steps
 
 NEW = {
     "LoadedRun": rundir,
@@ -16,7 +17,7 @@ NEW = {
     "RunSettings": settings,
     "SelectionResult": steps,
     "SelectionRun": steps,
-    "deploy_decision": decision,
+    "deploy_decision": posterior,
     "load_candidates": front,
     "load_run": rundir,
     "load_selector": front,

@@ -207,7 +207,7 @@ def test_tables_show_the_diagnostics_by_hand():
 
 
 def test_report_data_follows_the_deploy_decision():
-    from torchrl_aops.workflow.run.decision import deploy_decision
+    from torchrl_aops.selection.posterior import deploy_decision
 
     sel = _selector()
     mean, std = sel.posterior()

@@ -5,13 +5,19 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal, Protocol
 
 import torch
 
 from ..errors import ArgumentError, ArgumentTypeError
 
-__all__ = ["DEFAULT_TOLERANCE_SHARE", "DeployDecision", "DeployRule", "PolicyPosterior"]
+__all__ = [
+    "DEFAULT_TOLERANCE_SHARE",
+    "DeployDecision",
+    "DeployRule",
+    "PolicyPosterior",
+    "deploy_decision",
+]
 
 DeployRule = Literal["mean", "lcb"]
 
@@ -400,3 +406,81 @@ def _share_best(samples: torch.Tensor) -> torch.Tensor:
 def _regret(samples: torch.Tensor, k: int) -> float:
     """Mean over the `(S, K)` joint samples of the best value minus policy `k`'s."""
     return float((samples.max(-1).values - samples[:, k]).mean())
+
+
+class _Decides(Protocol):
+    """What :func:`deploy_decision` reads of a selector (an `ActivePolicySelector`)."""
+
+    @property
+    def names(self) -> list[str]: ...
+
+    def recommend(self) -> int: ...
+
+    def expected_regret(self) -> float: ...
+
+    def joint_posterior(self) -> PolicyPosterior: ...
+
+
+def deploy_decision(
+    selector: _Decides,
+    *,
+    rule: DeployRule = "mean",
+    must_beat: float | None = None,
+    confidence: float = 0.95,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """What the deploy rule decides on the posterior now (`report.json`'s `metadata.deploy`).
+
+    The run decides with it when it finishes, `report` when it rewrites a report from the
+    saved state, and the Trainer hook at each snapshot: one rule, written once, beside the
+    :class:`DeployDecision` it reads.
+
+    Args:
+        selector: the selector, with its returns observed.
+
+    Keyword Args:
+        rule: `"mean"` (the arg-max of the posterior mean) or `"lcb"` (of the lower bound).
+        must_beat: the bar a deployed candidate must clear with probability `confidence`.
+        confidence: the probability of `"lcb"` and of `must_beat`.
+        seed: seeds the joint samples of the expected regret (the run's seed, so a report
+            rewritten later from the saved state decides the same).
+
+    Returns:
+        `rule`, `must_beat`, `confidence`; `candidate` (its index, `None` when none clears
+        the bar), `name`, `qualifies`, `expected_regret` (of the decision; against the best
+        of the candidates and the bar with `must_beat`) and `probability_above` (per
+        candidate, in selector order; `None` without a bar).
+
+    Examples:
+        >>> from torchrl_aops import ActivePolicySelector
+        >>> sel = ActivePolicySelector([[0.0, 1.0], [1.0, 0.0]], ope=[1.0, 2.0], names=["a", "b"])
+        >>> d = deploy_decision(sel, must_beat=1e6)
+        >>> d["candidate"], d["qualifies"], len(d["probability_above"])
+        (None, False, 2)
+    """
+    out: dict[str, Any] = {"rule": rule, "must_beat": must_beat, "confidence": confidence}
+    gen = torch.Generator().manual_seed(int(seed))  # the selector's stream is left alone
+    if rule == "mean" and must_beat is None:  # the paper's rule
+        k: int | None = selector.recommend()
+        regret, above = selector.expected_regret(), None
+    elif must_beat is None:
+        post = selector.joint_posterior()
+        k = post.deploy(rule, confidence=confidence)
+        regret, above = post.expected_regret(k, generator=gen), None
+    else:
+        d = selector.joint_posterior().must_beat(
+            must_beat,
+            confidence,
+            rule=rule,
+            generator=gen,
+        )
+        k, regret = d.candidate, d.expected_regret
+        above = [float(p) for p in d.probability_above]
+    return {
+        **out,
+        "candidate": k,
+        "name": None if k is None else selector.names[k],
+        "qualifies": k is not None,
+        "expected_regret": float(regret),
+        "probability_above": above,
+    }

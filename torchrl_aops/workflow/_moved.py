@@ -24,7 +24,7 @@ def moved(
     Args:
         old: the old module's `__name__`.
         names: each name it exported -> its new module, relative to the workflow wing
-            (`"state.store"`).
+            (`"state.store"`), or a whole module path (`"torchrl_aops.selection.posterior"`).
 
     Examples:
         >>> getattr_, dir_ = moved("torchrl_aops.workflow.store", {"STATE_FILE": "state.store"})
@@ -40,7 +40,8 @@ def moved(
     def __getattr__(name: str) -> Any:
         if name not in names:
             raise AttributeError(f"module {old!r} has no attribute {name!r}")
-        new = f"{_PACKAGE}.{names[name]}"
+        where = names[name]
+        new = where if where.startswith("torchrl_aops.") else f"{_PACKAGE}.{where}"
         warnings.warn(
             f"`{old}.{name}` moved to `{new}`; the old path goes in torchrl_aops 0.3 "
             f"(import it from `{new}`).",

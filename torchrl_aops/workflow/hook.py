@@ -34,12 +34,12 @@ from torchrl.trainers import TrainerHookBase
 from ..errors import ArgumentError
 from ..offline.support import check_transitions, count_transitions
 from ..selection.distances import action_distances
+from ..selection.posterior import deploy_decision
 from ..selection.selector import ActivePolicySelector
 from ._hook_estimates import SnapshotEstimates
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
-from .run.decision import deploy_decision
 from .settings import RunOptions, RunSettings, SettingError
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]

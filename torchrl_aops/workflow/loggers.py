@@ -149,7 +149,7 @@ def trace_entry(
             never repeats).
         budget: the run's budget; left out when `None`.
         candidate: the candidate whose return it was, and `episode_return` its value.
-        decision: the deploy rule's decision now (`run.decision.deploy_decision`), for
+        decision: the deploy rule's decision now (`selection.posterior.deploy_decision`), for
             a run that deploys by another rule than the posterior mean's arg-max: the
             recommendation is then its candidate and the expected regret its own. When
             no candidate clears the bar, `recommended` and `recommended_index` are

@@ -4,8 +4,8 @@ Every name of this module is read from its new place, with a `DeprecationWarning
 alias goes in 0.3. :class:`~torchrl_aops.workflow.run.steps.SelectionRun` and
 :class:`~torchrl_aops.workflow.run.steps.SelectionResult` are in `workflow.run.steps`,
 :func:`~torchrl_aops.workflow.run.front.select_checkpoints`, `load_candidates` and
-`load_selector` in `workflow.run.front`, :func:`~torchrl_aops.workflow.run.decision.deploy_decision`
-in `workflow.run.decision`, :func:`~torchrl_aops.workflow.run.rewrite.rewrite_report` in
+`load_selector` in `workflow.run.front`, :func:`~torchrl_aops.selection.posterior.deploy_decision`
+in `selection.posterior`, :func:`~torchrl_aops.workflow.run.rewrite.rewrite_report` in
 `workflow.run.rewrite`; `RunDir`, `LoadedRun` and `load_run` in `workflow.rundir`,
 `RunSettings` and `RunOptions` in `workflow.settings` (most also in `torchrl_aops`).
 """
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from ._moved import moved
 
 if TYPE_CHECKING:  # for type checkers and IDEs: the names at their new place
-    from .run.decision import deploy_decision as deploy_decision
+    from ..selection.posterior import deploy_decision as deploy_decision
     from .run.front import load_candidates as load_candidates
     from .run.front import load_selector as load_selector
     from .run.front import select_checkpoints as select_checkpoints
@@ -55,7 +55,7 @@ __getattr__, __dir__ = moved(
         "RunSettings": "settings",
         "SelectionResult": "run.steps",
         "SelectionRun": "run.steps",
-        "deploy_decision": "run.decision",
+        "deploy_decision": "torchrl_aops.selection.posterior",
         "load_candidates": "run.front",
         "load_run": "rundir",
         "load_selector": "run.front",

@@ -360,7 +360,7 @@ def report_data(
 ) -> dict[str, Any]:
     """The JSON-compatible content of `report.json` (see :func:`write_report`).
 
-    With a deploy rule's `decision` (:func:`~torchrl_aops.workflow.run.decision.deploy_decision`)
+    With a deploy rule's `decision` (:func:`~torchrl_aops.selection.posterior.deploy_decision`)
     the recommendation is the candidate it deploys (the posterior mean's arg-max, with
     `qualifies: false`, when none clears its bar) and each row holds its
     `probability_above` the bar (`None` without one).

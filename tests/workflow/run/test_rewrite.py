@@ -6,7 +6,7 @@ import json
 
 import torch
 
-from torchrl_aops.workflow.run.decision import deploy_decision
+from torchrl_aops.selection.posterior import deploy_decision
 from torchrl_aops.workflow.run.rewrite import rewrite_report
 from torchrl_aops.workflow.state.store import SelectionStore
 

@@ -5,8 +5,8 @@
   :class:`SelectionResult`;
 - :mod:`~torchrl_aops.workflow.run.front`: :func:`select_checkpoints`, the same run in
   one call, and :func:`load_selector`;
-- :mod:`~torchrl_aops.workflow.run.decision`: :func:`deploy_decision`, what the deploy
-  rule decides on a posterior;
+- the deploy rule's decision is the selection wing's,
+  :func:`~torchrl_aops.selection.posterior.deploy_decision` (beside `DeployDecision`);
 - :mod:`~torchrl_aops.workflow.run.rewrite`: :func:`rewrite_report`, the report written
   again from a saved state (`torchrl-aops report`);
 - `_inputs.py`: the inputs checked and read once, before any state is written

@@ -6,10 +6,10 @@ import os
 from pathlib import Path
 from typing import Any
 
+from ...selection.posterior import deploy_decision
 from ..rundir import LoadedRun, RunDir, load_run
 from ..settings import RunOptions, RunSettings
 from ._say import say
-from .decision import deploy_decision
 
 __all__ = ["rewrite_report"]
 

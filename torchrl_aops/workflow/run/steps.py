@@ -50,6 +50,7 @@ import torch
 
 from ..._progress import progress_bar
 from ...errors import ArgumentError, OrderError
+from ...selection.posterior import deploy_decision
 from ...selection.selector import ActivePolicySelector
 from .._cache import fingerprint_actions
 from ..checkpoints import Candidate
@@ -65,7 +66,6 @@ from ._offline import ope_estimates, optional, support_values
 from ._online import custom_rule, pending_slots, record_posterior
 from ._result import SelectionResult
 from ._say import say
-from .decision import deploy_decision
 
 __all__ = ["SelectionResult", "SelectionRun"]
 
