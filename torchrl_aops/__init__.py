@@ -62,7 +62,9 @@ _LAZY: dict[str, str] = {
     "AopsError": "errors",
 }
 
-if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
+if (
+    TYPE_CHECKING
+):  # for type checkers and IDEs: the same names, eagerly (a test holds them to _LAZY)
     from .errors import AopsError as AopsError
     from .errors import StateCorruptError as StateCorruptError
     from .errors import StateLockedError as StateLockedError
@@ -106,52 +108,7 @@ if TYPE_CHECKING:  # for type checkers and IDEs: the same names, eagerly
     from .workflow.state.store import Observation as Observation
     from .workflow.state.store import SelectionStore as SelectionStore
 
-__all__ = sorted(
-    [
-        "ActivePolicySelector",
-        "AopsError",
-        "Candidate",
-        "CandidateSet",
-        "CheckpointSkippedWarning",
-        "EpisodeResult",
-        "FQE",
-        "FQEConfig",
-        "FQEDivergenceWarning",
-        "FQEResult",
-        "ModelBasedConfig",
-        "ModelBasedOPE",
-        "ModelBasedResult",
-        "Observation",
-        "RolloutRunner",
-        "ScanResult",
-        "SelectionStore",
-        "SkippedCheckpoint",
-        "StateCorruptError",
-        "StateLockedError",
-        "discounted_return",
-        "policy_weights_hash",
-        "resolve_factory",
-        "GPPriors",
-        "IndependentModel",
-        "InverseGammaPrior",
-        "PolicyDistanceKernel",
-        "PolicyFingerprint",
-        "SelectionResult",
-        "SelectorConfig",
-        "SelectionRun",
-        "RunDir",
-        "RunOptions",
-        "RunSettings",
-        "select_checkpoints",
-        "write_report",
-        "PolicyGP",
-        "PolicyObservations",
-        "PolicyPosterior",
-        "action_distances",
-        "expected_improvement",
-        "upper_confidence_bound",
-    ]
-)
+__all__ = sorted(_LAZY)  # each public name is written in `_LAZY` (and below, for type checkers)
 
 __version__ = "0.2.0.dev0"
 
