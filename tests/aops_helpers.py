@@ -161,6 +161,14 @@ def write_corrupt_checkpoint(directory: Path) -> None:
     (bad / "manifest.json").write_text("{not json")
 
 
+def write_run_inputs(root: Path) -> Path:
+    """`root/ckpt` (4 CartPole checkpoints and a corrupt one) and `root/data` (300 frames)."""
+    write_checkpoints(root / "ckpt", num=4)
+    write_corrupt_checkpoint(root / "ckpt")
+    write_dataset(root / "data", frames=300)
+    return root
+
+
 def env_factory_raising_oserror():
     """An env factory whose simulator cannot start (a missing device or licence file)."""
     raise OSError(2, "No such file or directory", "/dev/simulator0")

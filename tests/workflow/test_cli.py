@@ -13,7 +13,10 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import cartpole_cli, write_checkpoints, write_corrupt_checkpoint, write_dataset
+from aops_helpers import (
+    cartpole_cli,
+    write_run_inputs,
+)
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import EXIT_NONE_QUALIFIES, app
@@ -37,11 +40,7 @@ FQE_OPTS = [
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("inputs")
-    write_checkpoints(root / "ckpt", num=4)
-    write_corrupt_checkpoint(root / "ckpt")
-    write_dataset(root / "data", frames=300)
-    return root
+    return write_run_inputs(tmp_path_factory.mktemp("inputs"))
 
 
 def _select_args(inputs, out, budget=5, env="gymnasium:CartPole-v1", extra=()):

@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import pytest
 import torch
-from aops_helpers import cartpole_run, write_checkpoints, write_corrupt_checkpoint, write_dataset
+from aops_helpers import (
+    cartpole_run,
+    write_run_inputs,
+)
 
 from torchrl_aops.workflow.run.front import load_candidates, load_selector, select_checkpoints
 
@@ -14,11 +17,7 @@ FACTORY = "tests/aops_helpers.py:make_policy"
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("inputs")
-    write_checkpoints(root / "ckpt", num=4)
-    write_corrupt_checkpoint(root / "ckpt")
-    write_dataset(root / "data", frames=300)
-    return root
+    return write_run_inputs(tmp_path_factory.mktemp("inputs"))
 
 
 def _select(inputs, out, **kwargs):

@@ -10,9 +10,8 @@ import torch
 from aops_helpers import (
     FAST_FQE,
     cartpole_run,
-    write_checkpoints,
-    write_corrupt_checkpoint,
     write_dataset,
+    write_run_inputs,
 )
 
 from torchrl_aops.offline import fqe as fqe_module
@@ -25,11 +24,7 @@ FACTORY = "tests/aops_helpers.py:make_policy"
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory):
-    root = tmp_path_factory.mktemp("inputs")
-    write_checkpoints(root / "ckpt", num=4)
-    write_corrupt_checkpoint(root / "ckpt")
-    write_dataset(root / "data", frames=300)
-    return root
+    return write_run_inputs(tmp_path_factory.mktemp("inputs"))
 
 
 def _common(inputs, out):

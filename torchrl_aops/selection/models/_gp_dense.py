@@ -38,6 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack, solve_triangular
 
+from ._gp_anchor import _cholesky_with_jitter
+
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
@@ -218,7 +220,7 @@ class DenseAnchor:
     `mean = m + K_:O C⁻¹ (y - m)` and `Σ = K - K_:O C⁻¹ K_O:` (`O(K^3)`, kept whole).
     """
 
-    def __init__(self, kf, kern, rb, mean, ope_var, data, jitter, cholesky_with_jitter):
+    def __init__(self, kf, kern, rb, mean, ope_var, data, jitter):
         lay = layout(data.mask, np.zeros_like(data.count))
         k_n = kf.shape[0]
         self.mean = float(mean)
@@ -233,7 +235,7 @@ class DenseAnchor:
                 out[np.diag_indices(lay.size)] += extra
                 return out
 
-            chol, _ = cholesky_with_jitter(make, scale, jitter, lay.size)
+            chol, _ = _cholesky_with_jitter(make, scale, jitter, lay.size)
             kz = _columns(kf, lay)  # (K, N)
             c = lapack.dpotrs(chol, y - self.mean, lower=1)[0]
             self.mu = self.mean + kz @ c

@@ -51,7 +51,6 @@ from scipy.linalg import lapack
 
 from . import _gp_dense as _dense
 from ._gp_anchor import Anchor as Anchor
-from ._gp_anchor import _cholesky_with_jitter
 from ._gp_anchor import condition as condition
 from ._gp_covariance import CovarianceTerm as CovarianceTerm
 from ._gp_covariance import DistanceCovariance as DistanceCovariance
@@ -356,20 +355,24 @@ def evaluate(theta: np.ndarray, data: ObjectiveData, fixed: dict, want_grad: boo
     return f, -np.asarray(grad)
 
 
+def _prior(theta: np.ndarray, data: ObjectiveData, fixed: dict):
+    """`(noise, kernel, prior covariance)` at `theta`: the kernel, then with bias and nugget."""
+    nz = noise(theta, data, fixed)
+    kern, _ = data.covariance.matrix(nz.p["kernel"], False)
+    return nz, kern, _with_bias_and_nugget(kern, nz.p)
+
+
 def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 1e-8):
     """The OPE-only posterior of `data` at `theta` (see :class:`Anchor`).
 
     A :class:`~torchrl_aops.selection.models._gp_dense.DenseAnchor` where the OPE
     errors have a bias process.
     """
-    nz = noise(theta, data, fixed)
-    kern, _ = data.covariance.matrix(nz.p["kernel"], False)
-    kmat = _with_bias_and_nugget(kern, nz.p)
+    nz, kern, kmat = _prior(theta, data, fixed)
     if data.fit_bias:
         return _dense.DenseAnchor(
-            kmat, kern, nz.p["ope_bias"], nz.p["mean"], nz.ope_var, data, jitter,
-            _cholesky_with_jitter,
-        )  # fmt: skip
+            kmat, kern, nz.p["ope_bias"], nz.p["mean"], nz.ope_var, data, jitter
+        )
     prec_ope = data.mask / nz.ope_var
     total = prec_ope.sum(0)
     seen = total > 0
@@ -379,9 +382,7 @@ def anchor(theta: np.ndarray, data: ObjectiveData, fixed: dict, jitter: float = 
 
 def bias_influence(theta: np.ndarray, data: ObjectiveData, fixed: dict):
     """`(own, other, ope)` observation weights of a model whose OPE errors have a bias."""
-    nz = noise(theta, data, fixed)
-    kern, _ = data.covariance.matrix(nz.p["kernel"], False)
-    kmat = _with_bias_and_nugget(kern, nz.p)
+    nz, kern, kmat = _prior(theta, data, fixed)
     return _dense.influence(kmat, kern, nz.p["ope_bias"], nz.ope_var, nz.ret_var, data)
 
 
