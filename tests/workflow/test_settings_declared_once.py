@@ -320,9 +320,10 @@ def test_the_hook_takes_the_settings_it_has_with_their_defaults():
     assert argument_mismatches(FIELDS, hook, _HOOK_NAMES, every=False, required=HOOK_REQUIRED) == []
     params = inspect.signature(hook).parameters
     taken = {name for name in FIELDS if _HOOK_NAMES.get(name, name) in params}
-    # The deploy and stop rules, and what gives a return its meaning; not how a run spends.
+    # The deploy and stop rules, and what gives a return its meaning; not how a run spends
+    # (nor `ope_wait`: the hook estimates each snapshot when it is added).
     assert FIELDS.keys() - taken == {"budget", "workers", "backend", "backend_options",
-                                     "progress"}  # fmt: skip
+                                     "progress", "ope_wait"}  # fmt: skip
 
 
 def test_no_entry_point_copies_a_default_it_could_read():

@@ -94,13 +94,15 @@ def compute_fqe(
     progress: bool = False,
     data_id: str | None = None,
     trust_pickles: bool = False,
-) -> OPEValues:
+    cached_only: bool = False,
+) -> OPEValues | None:
     """FQE value, standard error and diagnostics of each candidate, cached in `out_dir/fqe.json`.
 
     Only candidates missing from the cache (for the same dataset, `gamma`,
     `seed` and `fqe_kwargs`) are evaluated. `data_id` identifies the data in
     the cache key (:func:`dataset_id`; the path, or the type and length, when
-    `None`). An unreadable cache is rebuilt.
+    `None`). An unreadable cache is rebuilt. With `cached_only`, nothing is
+    evaluated: `None` when any candidate is missing from the cache.
 
     Returns:
         :class:`OPEValues` in the order of `ids` (nan where FQE diverged), with the
@@ -125,6 +127,8 @@ def compute_fqe(
     cache: dict[str, Any] = {}
     cache.update(_read_values(path, key, {"value", "stderr"}))
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
+    if todo and cached_only:
+        return None
     if todo:
         chosen = [policies[i] for i in todo]
         result = FQE(chosen, config).fit(_materialize(dataset, trust_pickles, chosen))
@@ -257,12 +261,14 @@ def compute_model_based(
     progress: bool = False,
     data_id: str | None = None,
     trust_pickles: bool = False,
-) -> OPEValues:
+    cached_only: bool = False,
+) -> OPEValues | None:
     """Model-based value, standard error and diagnostics of each candidate, cached.
 
     Cached in the run directory's `model_based.json` like FQE's values: only candidates
     missing from the cache (for the same dataset, `gamma`, `seed` and settings) are
-    evaluated, all of them in one ensemble fit.
+    evaluated, all of them in one ensemble fit (with `cached_only`: none, `None` returned
+    when any is missing).
 
     Returns:
         :class:`OPEValues` in the order of `ids` (nan where a rollout diverged), with
@@ -279,6 +285,8 @@ def compute_model_based(
     cache: dict[str, Any] = {}
     cache.update(_read_values(path, key, {"value", "stderr", "disagreement"}))
     todo = [i for i, cid in enumerate(ids) if cid not in cache]
+    if todo and cached_only:
+        return None
     if todo:
         result = _fit_model(
             ModelBasedOPE([policies[i] for i in todo], config),

@@ -328,6 +328,13 @@ class RunOptions:
             is at least `confidence` is recommended; when none is, the run says so (the
             CLI's gate exits with its own code). `None`: no bar.
         confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
+        ope_wait: the share of `budget`, in `[0, 1]`, that may be spent before the
+            off-policy estimates arrive: with more than 0 they train in a background
+            process while the first episodes run (chosen from the fingerprints and the
+            returns alone), and join the posterior when they land; the run waits for them
+            once `floor(ope_wait * budget)` episodes have started. `0`: every estimate
+            before the first episode; `1`: never wait (a run that ends first reports
+            without them). Estimates already in the run's cache are read at once.
     """
 
     budget: int
@@ -342,9 +349,12 @@ class RunOptions:
     tolerance: float | None = None
     stop_rule: StopRule = "bayes"
     return_bounds: tuple[float, float] | None = None
+    ope_wait: float = 0.0
 
     def __post_init__(self) -> None:
         _positive_int("budget", self.budget, zero=True)
+        if not (_number(self.ope_wait) and 0.0 <= self.ope_wait <= 1.0):
+            raise SettingError("ope_wait", f"Expected `ope_wait` in [0, 1], got {self.ope_wait!r}.")
         self._check_stop_rule()
         _positive_int("workers", self.workers)
         if self.stop_when_confident is not None and not (
@@ -421,6 +431,11 @@ class RunOptions:
             stop_rule=self.stop_rule,
             return_bounds=self.return_bounds,
         )
+
+    @property
+    def episodes_before_ope(self) -> int:
+        """How many episodes may start before the run waits for the off-policy estimates."""
+        return math.floor(self.ope_wait * self.budget)
 
     def stop_claim(self, selector: Any) -> dict[str, Any] | None:
         """What the stop reads now, for the report: the rule, the tolerance in return units

@@ -120,14 +120,14 @@ def test_resume_refuses_settings_that_change_what_returns_mean(inputs, tmp_path)
 
 def test_run_that_failed_before_its_first_return_restarts_in_place(inputs, tmp_path, monkeypatch):
     # Failed before the fix: a rerun was refused ("already holds a selection run").
-    from torchrl_aops.workflow.run import steps
+    from torchrl_aops.workflow.rollouts import RolloutRunner
 
     out = tmp_path / "out"
 
     def crash(*args, **kwargs):
         raise RuntimeError("the env went away")
 
-    monkeypatch.setattr(steps.RolloutRunner, "run_many", crash)
+    monkeypatch.setattr(RolloutRunner, "run_many", crash)
     with pytest.raises(RuntimeError, match="went away"):
         _select(inputs, out, budget=2)
     monkeypatch.undo()

@@ -37,6 +37,12 @@ def _finite(value: float | None) -> float | None:
     return value
 
 
+def _share(value: float, name: str) -> float:
+    if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+        raise typer.BadParameter(f"Expected {name} in [0, 1], got {value!r}.")
+    return value
+
+
 def _choice(value: str, choices: tuple[str, ...], name: str) -> str:
     if value not in choices:
         raise typer.BadParameter(f"expected one of {', '.join(choices)}, got {value!r}")
@@ -163,6 +169,14 @@ StopRuleOption = typer.Option(
     help="What --stop-when-confident reads: bayes (the GP posterior) or anytime "
     "(confidence sequences on the returns, right with that probability whatever the model; "
     "needs --return-bounds).",
+)
+OpeWaitOption = typer.Option(
+    RunOptions.ope_wait,
+    "--ope-wait",
+    callback=lambda v: _share(v, "--ope-wait"),
+    help="Share of --budget, in [0, 1], that may run before the off-policy estimates arrive: "
+    "above 0 they train in a background process while the first episodes run (0: wait for "
+    "them before any episode; 1: never wait).",
 )
 ReturnBoundsOption = typer.Option(
     None if RunOptions.return_bounds is None else "{:g},{:g}".format(*RunOptions.return_bounds),

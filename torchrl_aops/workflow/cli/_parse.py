@@ -111,6 +111,7 @@ SETTING_FLAGS: dict[str, str] = {
     "deploy": "--deploy",
     "must_beat": "--must-beat",
     "confidence": "--confidence",
+    "ope_wait": "--ope-wait",
 }
 
 

@@ -38,6 +38,7 @@ from ._options import (
     NumStates,
     OpeSources,
     OpeTrust,
+    OpeWaitOption,
     Out,
     Overwrite,
     PolicyFactory,
@@ -91,6 +92,7 @@ def select(
     tolerance: float | None = ToleranceOption,
     stop_rule: str = StopRuleOption,
     return_bounds: str | None = ReturnBoundsOption,
+    ope_wait: float = OpeWaitOption,
     fail_below: float | None = FailBelow,
     workers: int = Workers,
     backend: str = BackendOption,
@@ -140,7 +142,7 @@ def select(
         backend_options=_backend_options(backend, address, episode_timeout, connect_timeout),
         stop_when_confident=stop_when_confident, tolerance=tolerance, stop_rule=stop_rule,
         return_bounds=_bounds(return_bounds, "--return-bounds"), progress=progress,
-        deploy=deploy, must_beat=must_beat, confidence=confidence,
+        deploy=deploy, must_beat=must_beat, confidence=confidence, ope_wait=ope_wait,
     )  # fmt: skip
     record_mcap = _record_path(record_mcap, overwrite)
     logger_dir = _check_logger_flags(logger, logger_dir, exp_name)
@@ -182,6 +184,25 @@ def _stopped(reason: str | None, claim: dict[str, Any] | None = None) -> str:
     return f" (stopped: {reason})"
 
 
+def _say_arrival(metadata: dict[str, Any]) -> None:
+    """When the background off-policy estimates joined the run (--ope-wait above 0)."""
+    if "ope_arrival" not in metadata:
+        return
+    arrival = metadata["ope_arrival"]
+    if arrival is None:
+        typer.echo(
+            "the off-policy estimates did not arrive before the run ended (--ope-wait 1): "
+            "the pick rests on the fingerprints and the returns",
+            err=True,
+        )
+        return
+    typer.echo(
+        f"the off-policy estimates arrived {arrival['seconds']:.0f} s into the run, after "
+        f"{arrival['returns_before']} return(s) (waited {arrival['waited_s']:.0f} s for them)",
+        err=True,
+    )
+
+
 def _say_result(result, top: int, fail_below, must_beat, confidence, summary=None) -> None:
     """The summary (stderr), the recommended path (stdout), then the gates' exit codes."""
     for line in result.skipped:
@@ -200,6 +221,7 @@ def _say_result(result, top: int, fail_below, must_beat, confidence, summary=Non
         f"report: {result.report_path}",
         err=True,
     )
+    _say_arrival(result.report.get("metadata", {}))
     _write_step_summary(summary, result.report_path, top)
     if result.recommended is None:  # --must-beat: no candidate clears the bar
         p = max(result.decision["probability_above"])

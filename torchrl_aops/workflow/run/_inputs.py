@@ -23,7 +23,7 @@ from ...offline.support import FEW_TRANSITIONS, check_transitions, count_transit
 from ..checkpoints import CandidateSet, CheckpointSkippedWarning
 from ..datasets import DatasetSource, conform_actions, dataset_id, load_dataset, resolve_dataset
 from ..factories import UserFunctionError, resolve_env
-from ..loggers import SelectionLogger, check_logger_kind
+from ..loggers import SelectionLogger, check_logger_kind, make_logger
 
 
 @dataclass
@@ -272,3 +272,15 @@ def logger_spec(logger: Any, logger_dir: Any, exp_name: Any) -> tuple[Any, Any, 
             f"Expected `logger_dir` {str(directory)!r} to be a directory; it is a file."
         )
     return logger, directory, exp_name
+
+
+def open_logger(spec: tuple[Any, Any, Any] | None, default_dir: Path) -> SelectionLogger | None:
+    """The run's logger from its :func:`logger_spec` (a kind is made in `default_dir` unless
+    the spec names a directory); `None` without one."""
+    if spec is None:
+        return None
+    logger, logger_dir, exp_name = spec
+    if isinstance(logger, str):
+        directory = default_dir if logger_dir is None else logger_dir
+        return SelectionLogger(make_logger(logger, directory, exp_name or "select"), owns=True)
+    return SelectionLogger(logger)

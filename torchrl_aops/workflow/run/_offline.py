@@ -29,29 +29,42 @@ def ope_estimates(
     cache_tag: str,
     say: Callable[[str], None],
     timings: dict[str, float],
-) -> tuple[dict[str, torch.Tensor], dict[str, list[Any]]]:
+    cached_only: bool = False,
+) -> tuple[dict[str, torch.Tensor], dict[str, list[Any]]] | None:
     """Each OPE source's values and errors, `(K,)` each, by the candidate record's key.
+
+    With `cached_only`, nothing is estimated: `None` unless every source's cache
+    holds every candidate.
 
     Returns:
         The estimates (`ope`, `ope_stderr`, `ope_model`, ...) and their diagnostics
         (FQE's TD error, divergence and steps, the model's disagreement), by record key
         (`fqe_td_error`, ...). The seconds each source took go to `timings`.
     """
-    common = dict(gamma=s.gamma, seed=s.seed, progress=progress, data_id=cache_tag)
+    common = dict(
+        gamma=s.gamma, seed=s.seed, progress=progress, data_id=cache_tag, cached_only=cached_only
+    )
     out: dict[str, torch.Tensor] = {}
-    computed = []
+    computed, spent = [], {}
     if "fqe" in s.ope:
         t = time.perf_counter()
-        say(f"FQE of {len(ids)} candidates")
+        if not cached_only:
+            say(f"FQE of {len(ids)} candidates")
         fqe = compute_fqe(ids, policies, data, run_dir, fqe_kwargs=s.fqe, **common)
+        if fqe is None:
+            return None
         computed.append(("fqe", "ope", fqe))
-        timings["fqe_s"] = time.perf_counter() - t
+        spent["fqe_s"] = time.perf_counter() - t
     if "model" in s.ope:
         t = time.perf_counter()
-        say(f"model-based OPE of {len(ids)} candidates")
+        if not cached_only:
+            say(f"model-based OPE of {len(ids)} candidates")
         model = compute_model_based(ids, policies, data, run_dir, model_kwargs=s.model, **common)
+        if model is None:
+            return None
         computed.append(("model", "ope_model", model))
-        timings["model_s"] = time.perf_counter() - t
+        spent["model_s"] = time.perf_counter() - t
+    timings.update(spent)
     diagnostics: dict[str, list[Any]] = {}
     for name, key, est in computed:
         out[key], out[f"{key}_stderr"] = est.value, est.stderr

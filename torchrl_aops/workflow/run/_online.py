@@ -1,4 +1,5 @@
-"""The pieces of a run's online step: the pending slots, the recorder's posterior, the rule."""
+"""The pieces of a run's online step: the runner, the pending slots, the recorder's posterior,
+the rule."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from typing import Any
 
 from ..loop import episode_seed
 from ..recording import SelectionRecorder
-from ..settings import RunOptions
+from ..rollouts import RolloutRunner
+from ..settings import RunOptions, RunSettings
 
 
 def pending_slots(store, ids: Sequence[str], seed: int) -> tuple[deque[dict[str, Any]], list[int]]:
@@ -43,3 +45,23 @@ def record_posterior(recorder: SelectionRecorder, selector: Any, n: int) -> None
 def custom_rule(options: RunOptions) -> bool:
     """Whether the run decides by another rule than the posterior mean's arg-max."""
     return options.deploy != "mean" or options.must_beat is not None
+
+
+def make_runner(
+    settings: RunSettings, options: RunOptions, env_factory: Any, recorder: Any
+) -> RolloutRunner:
+    """The rollout runner of a run: its env, workers, backend and recorder."""
+    env = settings.env
+    if options.backend == "ray":  # an env name travels as a string: each worker resolves it
+        env = env if isinstance(env, str) else env_factory
+    else:
+        env = env_factory
+    return RolloutRunner(
+        env,
+        gamma=settings.gamma,
+        max_steps=settings.max_steps,
+        num_workers=options.workers,
+        backend=options.backend,
+        backend_options=dict(options.backend_options) if options.backend_options else None,
+        recorder=recorder,
+    )

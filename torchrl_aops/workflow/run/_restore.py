@@ -28,6 +28,14 @@ def _clean_stderr(ope: torch.Tensor, stderr: torch.Tensor) -> torch.Tensor | Non
     return None if bool(torch.isnan(stderr).any()) else stderr
 
 
+def _sources(state: Mapping[str, Any]) -> int:
+    """How many OPE sources a selector state holds (`-1`: not a tensor, not comparable)."""
+    ope = state.get("ope")
+    if not isinstance(ope, torch.Tensor) or ope.dim() not in (1, 2):
+        return -1
+    return int(ope.shape[0]) if ope.dim() == 2 else 1
+
+
 def open_selector(
     path: Path, store: SelectionStore, selector_kwargs: Mapping[str, Any], seed: int
 ) -> ActivePolicySelector:
@@ -59,9 +67,11 @@ def open_selector(
     k0 = len(records)
     if snap is not None:
         names = list(snap["state_dict"]["names"])
-        if names == ids[: len(names)]:
+        if names == ids[: len(names)] and _sources(snap["state_dict"]) == len(
+            ope_sources(records[: len(names)])
+        ):
             k0 = len(names)
-        else:
+        else:  # other candidates, or estimates that arrived after it: rebuilt from the log
             snap = None
     selector = build_selector(records[:k0], distances[:k0, :k0], selector_kwargs, seed)
     start = 0

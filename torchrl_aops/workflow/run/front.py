@@ -62,6 +62,7 @@ def select_checkpoints(
     tolerance: float | None = RunOptions.tolerance,
     stop_rule: str = RunOptions.stop_rule,
     return_bounds: tuple[float, float] | None = RunOptions.return_bounds,
+    ope_wait: float = RunOptions.ope_wait,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
@@ -72,8 +73,9 @@ def select_checkpoints(
     settings); they must match on resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
     `stop_when_confident`, `tolerance`, `stop_rule`, `return_bounds`, `progress`,
-    `deploy`, `must_beat`, `confidence`; they may change). A run that recorded no return
-    yet is started again in place, with or without `resume`.
+    `deploy`, `must_beat`, `confidence`, `ope_wait` (how much of the budget may run while
+    the off-policy estimates train in the background); they may change). A run that
+    recorded no return yet is started again in place, with or without `resume`.
 
     Returns:
         A :class:`SelectionResult`.
@@ -101,7 +103,7 @@ def select_checkpoints(
         stop_when_confident=stop_when_confident, tolerance=tolerance,
         return_bounds=return_bounds, progress=progress, must_beat=must_beat,
         confidence=confidence, backend=backend, stop_rule=stop_rule,  # type: ignore[arg-type]
-        deploy=deploy,  # type: ignore[arg-type]
+        deploy=deploy, ope_wait=ope_wait,  # type: ignore[arg-type]
     )  # fmt: skip
     with SelectionRun(
         checkpoint_dir,

@@ -9,7 +9,8 @@
 2. :meth:`~SelectionRun.offline`: each policy's value estimated offline (FQE, and the
    model-based estimate with `ope=("fqe", "model")`) and its actions fingerprinted on
    states of the offline dataset, all cached in `out_dir` under the candidate ids, so a
-   rerun or a resumed run does not recompute them; then the selector;
+   rerun or a resumed run does not recompute them; then the selector (with `ope_wait >
+   0` the estimates train in a background process and join it mid-run);
 3. :meth:`~SelectionRun.online`: the active loop: the selector suggests policies, a
    :class:`~torchrl_aops.workflow.rollouts.RolloutRunner` plays their episodes (up to
    `workers` at a time; a worker that finishes gets its next policy at once, chosen with
@@ -54,16 +55,17 @@ from ...selection.posterior import deploy_decision
 from ...selection.selector import ActivePolicySelector
 from .._cache import fingerprint_actions
 from ..checkpoints import Candidate
-from ..loggers import SelectionLogger, make_logger, trace_entry
+from ..loggers import SelectionLogger, trace_entry
 from ..loop import episode_seed, run_episodes
 from ..recording import SelectionRecorder
-from ..rollouts import RolloutRunner
 from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings, split_overrides
+from ..state._records import ope_sources
 from ..state.store import SelectionStore
-from ._inputs import logger_spec, read_inputs
-from ._offline import ope_estimates, optional, support_values
-from ._online import custom_rule, pending_slots, record_posterior
+from ._background import BackgroundEstimates, arrival_note, offline_estimates
+from ._inputs import logger_spec, open_logger, read_inputs
+from ._offline import optional, support_values
+from ._online import custom_rule, make_runner, pending_slots, record_posterior
 from ._result import SelectionResult
 from ._say import say
 
@@ -176,6 +178,8 @@ class SelectionRun:
         self._next_seed: int | None = None
         self._diagnostics: dict[str, list[Any]] = {}  # OPE diagnostics by record key
         self._log: SelectionLogger | None = None
+        self._background: BackgroundEstimates | None = None
+        self._held: list[int] = []
 
     # ------------------------------------------------------------- lifecycle
 
@@ -187,6 +191,9 @@ class SelectionRun:
 
     def close(self) -> None:
         """Release the store (and its lock) and a logger made by kind; the run can be resumed."""
+        if self._background is not None:
+            self._background.close()
+            self._background = None
         self._close_store()
         if self._log is not None:
             self._log.close()
@@ -311,12 +318,22 @@ class SelectionRun:
     # ---------------------------------------------------------------- offline
 
     def offline(self) -> SelectionRun:
-        """The OPE estimates and fingerprints (cached in the run directory); the selector."""
+        """The OPE estimates and fingerprints (cached in the run directory); the selector.
+
+        With `ope_wait > 0` the estimates not yet cached train in the background
+        (:class:`~torchrl_aops.workflow.run._background.BackgroundEstimates`) and the
+        selector starts from the fingerprints alone; they join it in :meth:`online`.
+        """
         ids, s = self.ids, self.settings
-        estimates, self._diagnostics = ope_estimates(
-            ids, self.policies, self._data, self.run_dir, s, progress=self.options.progress,
+        found, self._background = offline_estimates(
+            ids, self.policies, self._data, self.run_dir, s, self.options,
             cache_tag=self._cache_tag, say=self._say, timings=self.timings,
         )  # fmt: skip
+        estimates, self._diagnostics = found if found is not None else ({}, {})
+        if found and self.options.ope_wait > 0 and "ope_arrival" not in self.store.config:
+            when = round(time.perf_counter() - self._t0, 3)  # before any episode of this run
+            arrival = {"seconds": when, "returns_before": len(self.store), "waited_s": when}
+            self.store.update_config(ope_arrival={**arrival, "where": "cache or foreground"})
         t = time.perf_counter()
         self._say(f"fingerprints of {len(ids)} candidates")
         fingerprint, actions = fingerprint_actions(
@@ -338,16 +355,12 @@ class SelectionRun:
         if support is not None:
             estimates["ope_support"] = support
         n_old = self._new_from
+        # Estimates of candidates the store holds without them (they arrived in the cache
+        # after a kill) are written too.
+        first = 0 if estimates and not ope_sources(self.store.candidates) else n_old
+        if len(ids) > first:
+            self._store_estimates(estimates, first)
         if len(ids) > n_old:
-            self.store.add_candidates(
-                {
-                    **c.to_dict(),
-                    **{key: optional(v[j]) for key, v in estimates.items()},
-                    **{key: v[j] for key, v in self._diagnostics.items()},
-                }
-                for j, c in enumerate(self.candidates)
-                if j >= n_old
-            )
             self.store.set_distances(distances)
         elif self.store.distances_missing:  # deleted since: the same inputs make them again
             self._say("the distances file is missing: writing it again from the fingerprints")
@@ -359,6 +372,32 @@ class SelectionRun:
                 path = str(self.checkpoint_dir / c.path)
                 self.recorder.add_candidate(policy, name=c.id, checkpoint=path)
         return self
+
+    def _store_estimates(self, estimates: Mapping[str, Any], first: int) -> None:
+        """Write the candidates from `first` on: new ones whole, the others' estimates."""
+        self.store.add_candidates(
+            {
+                **(c.to_dict() if j >= self._new_from else {"id": c.id}),
+                **{key: optional(v[j]) for key, v in estimates.items()},
+                **{key: v[j] for key, v in self._diagnostics.items()},
+            }
+            for j, c in enumerate(self.candidates)
+            if j >= first
+        )
+
+    def _join_estimates(self, running: int, *, final: bool = False) -> None:
+        """The background estimates into the store and the selector, once they are in (or
+        once `ope_wait`'s share of the budget has started: then waiting for them)."""
+        bg = self._background
+        started = len(self.store) + running + len(self._held)
+        if bg is None or not bg.due(started, self.options, final=final):
+            return
+        estimates, self._diagnostics = bg.result(self.timings)
+        self._background = None
+        self._store_estimates(estimates, 0)
+        self.store.update_config(ope_arrival=bg.arrival(len(self.store), self._t0))
+        self.selector = self.run_dir.selector(self.store)  # rebuilt: a new source
+        self.run_dir.save_snapshot(self.store, self.selector)
 
     # ----------------------------------------------------------------- online
 
@@ -376,7 +415,8 @@ class SelectionRun:
             self.store.update_config(budget=options.budget)
             self.options = options
         opts, t = self.options, time.perf_counter()
-        self._open_logger()
+        if self._log is None:  # made from its kind the first time the budget is spent
+            self._log = open_logger(self._log_spec, self.run_dir.log_dir)
         self._recover_trace()
         self.stop_reason = opts.stop_reason(self.selector) if len(self.store) else None
         self.stopped = self.stop_reason is not None
@@ -387,7 +427,7 @@ class SelectionRun:
                 "count in the budget and every suggestion conditions on them; record their "
                 "returns with `torchrl-aops observe`"
             )
-        runner = self._runner()
+        runner = make_runner(self.settings, opts, self._env_factory, self.recorder)
         try:
             with progress_bar(
                 opts.progress, opts.budget, "rollouts", completed=min(len(self.store), opts.budget),
@@ -409,23 +449,6 @@ class SelectionRun:
         self.timings["rollouts_s"] = time.perf_counter() - t
         return self
 
-    def _runner(self) -> RolloutRunner:
-        s, o = self.settings, self.options
-        env = s.env
-        if o.backend == "ray":  # an env name travels as a string: each worker resolves it
-            env = env if isinstance(env, str) else self._env_factory
-        else:
-            env = self._env_factory
-        return RolloutRunner(
-            env,
-            gamma=s.gamma,
-            max_steps=s.max_steps,
-            num_workers=o.workers,
-            backend=o.backend,
-            backend_options=dict(o.backend_options) if o.backend_options else None,
-            recorder=self.recorder,
-        )
-
     def _choose(self, running: list[int]) -> int:
         """The next candidate to run: a slot of a killed run first, else the selector's pick."""
         seed = self.settings.seed
@@ -433,6 +456,7 @@ class SelectionRun:
             r = self._reissue.popleft()
             self._next_seed = episode_seed(seed, r["seed"])
             return int(r["index"])
+        self._join_estimates(len(running))
         pending = [*running, *self._held]
         k = self.selector.suggest(pending=pending)
         info = {"source": "select", "pending": pending, "observed": len(self.store)}
@@ -492,24 +516,13 @@ class SelectionRun:
             return
         self._trace(obs[-1])
 
-    def _open_logger(self) -> None:
-        """The logger, made from its kind the first time the budget is spent."""
-        if self._log is not None or self._log_spec is None:
-            return
-        logger, logger_dir, exp_name = self._log_spec
-        if isinstance(logger, str):
-            directory = self.run_dir.log_dir if logger_dir is None else logger_dir
-            made = make_logger(logger, directory, exp_name or "select")
-            self._log = SelectionLogger(made, owns=True)
-        else:
-            self._log = SelectionLogger(logger)
-
     # ----------------------------------------------------------------- finish
 
     def finish(self) -> SelectionResult:
         """Write the report, release the store and return the :class:`SelectionResult`."""
         from ..report import report_data, save_report
 
+        self._join_estimates(0, final=True)
         store, selector, o = self.store, self.selector, self.options
         self.timings["episodes_wall_s_all_runs"] = sum(
             float(ob.info.get("wall_time", 0.0)) for ob in store.observations
@@ -517,6 +530,7 @@ class SelectionRun:
         self.timings["total_s"] = time.perf_counter() - self._t0
         self.run_dir.save_snapshot(store, selector)
         records, num_rollouts, trace = list(store.candidates), len(store), list(store.trace)
+        arrival = store.config.get("ope_arrival")
         self._close_store()
         k, decision = self._decide()
         data = report_data(
@@ -537,6 +551,7 @@ class SelectionRun:
                 **({"stop": o.stop_claim(selector)} if o.stop_when_confident is not None else {}),
                 "workers": o.workers,
                 "backend": o.backend,
+                **arrival_note(self.settings, o, arrival),
                 **({"deploy": decision} if custom_rule(o) else {}),
             },
             trace=trace,

@@ -1,0 +1,296 @@
+"""A run's off-policy estimates trained beside its episodes (`RunOptions.ope_wait > 0`).
+
+:class:`BackgroundEstimates` runs :func:`~torchrl_aops.workflow.run._offline.ope_estimates`
+in a child Python process (`python -m torchrl_aops.workflow.run._background`: a fresh
+interpreter that imports neither the parent's `__main__` nor its threads), which reads the
+inputs pickled on its standard input and writes the run directory's caches exactly as the
+foreground would. The parent reads the estimates back from those caches (JSON), so a run
+killed while they train finds what had finished and trains the rest again. The child ends
+itself when its parent dies (Linux: `PR_SET_PDEATHSIG`).
+
+What cannot travel to a child (a policy class defined in an interactive session, data that
+does not pickle) is estimated in a thread of this process instead. A child that fails
+(it cannot unpickle a policy whose class lives in the parent's `__main__`, or the
+estimator raises) is not retried in the background: :meth:`BackgroundEstimates.result`
+estimates in the foreground, with a warning naming the reason, so a real error of the
+estimator is raised there as it would be without `ope_wait`.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from ..rundir import RunDir
+from ..settings import RunOptions, RunSettings
+from ._offline import ope_estimates
+
+__all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates"]
+
+Estimates = tuple[dict[str, torch.Tensor], dict[str, list[Any]]]
+
+
+def _die_with_parent(parent: int) -> None:
+    """End this process when `parent` dies (Linux; elsewhere a no-op), or now if it has."""
+    if sys.platform == "linux":
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # it died before the request: nobody waits for this work
+        os._exit(0)
+
+
+def _quiet(_msg: str) -> None:
+    pass
+
+
+def _work(args: tuple, say: Callable[[str], None], timings: dict[str, float]) -> Estimates:
+    """The estimates of `args` (`ids, policies, data, run_dir, settings, cache_tag`)."""
+    ids, policies, data, run_dir, settings, cache_tag = args
+    out = ope_estimates(
+        ids, policies, data, RunDir(run_dir), settings, progress=False, cache_tag=cache_tag,
+        say=say, timings=timings,
+    )  # fmt: skip
+    assert out is not None  # not cached_only: every source is estimated
+    return out
+
+
+def _child_main() -> None:
+    """The child: its parent's pid in argv, the pickled inputs on stdin, the caches written."""
+    _die_with_parent(int(sys.argv[1]))
+    torch.set_num_threads(max(1, int(sys.argv[2])))
+    _work(pickle.loads(sys.stdin.buffer.read()), _quiet, {})
+
+
+def offline_estimates(
+    ids: Sequence[str],
+    policies: Sequence[torch.nn.Module],
+    data: Any,
+    run_dir: RunDir,
+    settings: RunSettings,
+    options: RunOptions,
+    *,
+    cache_tag: str,
+    say: Callable[[str], None],
+    timings: dict[str, float],
+) -> tuple[Estimates | None, BackgroundEstimates | None]:
+    """The run's estimates now, or `(None, the background training them)`.
+
+    In the background when `options.ope_wait > 0`, the settings estimate something, a
+    support kind of `ope_trust` does not need the estimates before the selector exists,
+    and the caches do not already hold them all.
+    """
+    s = settings
+    kw = dict(progress=options.progress, cache_tag=cache_tag, say=say, timings=timings)
+    if s.ope and options.ope_wait > 0 and not s.uses_support:
+        found = ope_estimates(ids, policies, data, run_dir, s, cached_only=True, **kw)
+        if found is not None:
+            return found, None
+        say(
+            f"off-policy estimates ({', '.join(s.ope)}) of {len(ids)} candidates: training in "
+            f"the background; up to {options.episodes_before_ope} episode(s) may run first"
+        )
+        bg = BackgroundEstimates(ids, policies, data, run_dir, s, cache_tag=cache_tag, say=say)
+        return None, bg
+    return ope_estimates(ids, policies, data, run_dir, s, **kw), None
+
+
+def arrival_note(settings: RunSettings, options: RunOptions, arrival: Any) -> dict[str, Any]:
+    """The report's note of when the background estimates arrived (`None`: they did not)."""
+    if options.ope_wait <= 0 or not settings.ope:
+        return {}
+    return {"ope_wait": options.ope_wait, "ope_arrival": arrival}
+
+
+class BackgroundEstimates:
+    """The OPE estimates of `ids` training in the background; ask :meth:`done`, then :meth:`result`.
+
+    Args:
+        ids, policies, data, run_dir, settings, cache_tag: as
+            :func:`~torchrl_aops.workflow.run._offline.ope_estimates` takes them.
+        say: where the notes go.
+        process: train in a child process (default); `False`: in a thread of this one.
+
+    Attributes:
+        where: `"process"`, `"thread"`, or `"foreground"` after a child that failed.
+        started: when the background work started (`time.perf_counter()`).
+    """
+
+    def __init__(
+        self,
+        ids: Sequence[str],
+        policies: Sequence[torch.nn.Module],
+        data: Any,
+        run_dir: RunDir,
+        settings: RunSettings,
+        *,
+        cache_tag: str,
+        say: Callable[[str], None],
+        process: bool = True,
+    ) -> None:
+        self._args = (list(ids), list(policies), data, run_dir, settings, cache_tag)
+        self._say = say
+        self.started = time.perf_counter()
+        self.waited_from: float | None = None
+        self._proc: subprocess.Popen | None = None
+        self._thread: cf.ThreadPoolExecutor | None = None
+        self._future: cf.Future | None = None
+        payload = self._payload(data) if process else None
+        if payload is None:
+            self.where = "thread"
+            self._thread = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope")
+            self._future = self._thread.submit(_work, self._args, _quiet, {})
+            return
+        self.where = "process"
+        self._stderr = tempfile.TemporaryFile()
+        self._proc = subprocess.Popen(
+            [sys.executable, "-m", __name__, str(os.getpid()), str(torch.get_num_threads())],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            stderr=self._stderr,
+        )
+        self._writer = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope-feed")
+        self._fed = self._writer.submit(self._feed, self._proc, payload)
+
+    @staticmethod
+    def _feed(proc: subprocess.Popen, payload: bytes) -> None:
+        try:
+            assert proc.stdin is not None
+            proc.stdin.write(payload)
+            proc.stdin.close()
+        except (BrokenPipeError, OSError):  # the child died first: its exit code says why
+            pass
+
+    def _payload(self, data: Any) -> bytes | None:
+        """The pickled inputs for a child, or `None` (with a note) when they do not pickle."""
+        from tensordict import TensorDictBase
+
+        ids, policies, _, run_dir, settings, cache_tag = self._args
+        if not isinstance(data, TensorDictBase):  # a replay buffer: its transitions travel
+            data = data[:]
+        try:
+            return pickle.dumps((ids, policies, data, str(run_dir.path), settings, cache_tag))
+        except Exception as err:  # noqa: BLE001 - any reason: the thread does the same work
+            self._say(
+                "the off-policy estimates train in a thread of this process (the policies or "
+                f"data cannot go to a child process: {' '.join(str(err).split())[:120]})"
+            )
+            return None
+
+    def due(self, started: int, options: RunOptions, *, final: bool = False) -> bool:
+        """Whether to take the estimates now (waiting for them if they are not in yet).
+
+        Yes once they are in, or once `started` episodes reach `ope_wait`'s share of the
+        budget, or at the end of the run (`final`); at the end with `ope_wait=1` the run
+        does not wait: the background is stopped and `False` returned.
+        """
+        if self.done():
+            return True
+        if final and options.ope_wait >= 1.0:  # never wait: reported without them
+            self.close()
+            return False
+        if not final and started < options.episodes_before_ope:
+            return False
+        self._say(f"waiting for the off-policy estimates ({started} episode(s) started)")
+        self.waited_from = time.perf_counter()
+        return True
+
+    def arrival(self, returns_before: int, run_start: float) -> dict[str, Any]:
+        """When they arrived, for the store and the report (after :meth:`result`)."""
+        now = time.perf_counter()
+        waited = 0.0 if self.waited_from is None else now - self.waited_from
+        note = {
+            "seconds": round(now - run_start, 3),
+            "returns_before": int(returns_before),
+            "waited_s": round(waited, 3),
+            "where": self.where,
+        }
+        self._say(
+            f"off-policy estimates joined the posterior after {returns_before} return(s), "
+            f"{note['seconds']:.0f} s into the run"
+        )
+        return note
+
+    def done(self) -> bool:
+        """Whether the background work has ended (:meth:`result` says how)."""
+        if self._proc is not None:
+            return self._proc.poll() is not None
+        return self._future is None or self._future.done()
+
+    def result(self, timings: dict[str, float]) -> Estimates:
+        """The estimates, waiting for them; the seconds the background took go to `timings`.
+
+        A child process that failed is followed by the same work in the foreground, with
+        a warning naming the reason (the tail of its standard error).
+        """
+        try:
+            out = self._wait()
+        finally:
+            timings["ope_background_s"] = time.perf_counter() - self.started
+            self.close()
+        return out
+
+    def _wait(self) -> Estimates:
+        ids, policies, data, run_dir, settings, cache_tag = self._args
+        if self._proc is None:
+            assert self._future is not None, "result() after close()"
+            return self._future.result()
+        code = self._proc.wait()
+        self._fed.result()
+        found = None
+        if code == 0:
+            found = ope_estimates(
+                ids, policies, data, run_dir, settings, progress=False, cache_tag=cache_tag,
+                say=_quiet, timings={}, cached_only=True,
+            )  # fmt: skip
+        if found is not None:
+            return found
+        warnings.warn(
+            f"The off-policy estimates failed in their background process (exit {code}: "
+            f"{self._child_error()}); estimating them in this process.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        self.where = "foreground"
+        return _work(self._args, self._say, {})
+
+    def _child_error(self) -> str:
+        self._stderr.seek(0)
+        text = self._stderr.read().decode(errors="replace").strip().splitlines()
+        return " ".join(" ".join(text[-3:]).split())[:300] or "no message"
+
+    def close(self) -> None:
+        """Stop the background work (a child process is killed) and free its resources.
+
+        A thread cannot be stopped: it finishes its estimates, which land in the cache.
+        Calling it again does nothing.
+        """
+        if self._proc is not None:
+            if self._proc.poll() is None:
+                self._proc.kill()
+            self._proc.wait()
+            self._writer.shutdown(wait=True)
+            self._stderr.close()
+            self._proc = None
+        if self._thread is not None:
+            self._thread.shutdown(wait=False, cancel_futures=True)
+            self._thread = None
+
+
+if __name__ == "__main__":
+    _child_main()
