@@ -180,6 +180,14 @@ def _reset_selection_dir(sel_dir: Path) -> None:
             entry.unlink()
 
 
+def _fqe_seconds(timings: dict[str, float]) -> str:
+    """FQE's seconds: in the foreground, or in the background beside the episodes."""
+    background = timings.get("select_ope_background_s", float("nan"))
+    if background == background:  # not nan: it trained beside the episodes
+        return f"{background:.1f}s in the background"
+    return f"{timings['select_fqe_s']:.1f}s"
+
+
 def _fmt(x: float | None, digits: int = 2) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -194,7 +202,8 @@ class _Selection:
 
 def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path, *,
             env_factory: ZooEnv, cap: int | None, noise: str, budget: int, seed: int,
-            workers: int, progress: bool, fast: bool) -> _Selection:  # fmt: skip
+            workers: int, progress: bool, fast: bool,
+            ope_wait: float | None = None) -> _Selection:  # fmt: skip
     """The pipeline's run, its candidates mapped back to the zoo once they are scanned."""
     from torchrl_aops.workflow.run.steps import SelectionRun
 
@@ -220,6 +229,7 @@ def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path,
         # With one shared noise (and the earlier FQE defaults), ten returns of 19.3 on a policy
         # FQE put at 9.2 left the posterior mean at 10.3 (the shared noise grew to explain it).
         selector={"noise": noise},
+        **({} if ope_wait is None else {"ope_wait": ope_wait}),
     ) as run:
         run.prepare()  # the candidates, in the selector's order: map them back to the zoo
         zoo_index = [rel_to_zoo[c.path] for c in run.candidates]
@@ -342,6 +352,7 @@ def run_main_job(
     workers: int = 1,
     progress: bool = True,
     uniform: bool = True,
+    ope_wait: float | None = None,
 ) -> MainJobResult:
     """Build or load the zoo, run the pipeline on its checkpoints, compare with the truth.
 
@@ -356,6 +367,8 @@ def run_main_job(
         workers: parallel episodes of A-OPS.
         progress: show the pipeline's progress bars (rich, on stderr).
         uniform: also run the uniform-rollouts baseline (`budget` more episodes).
+        ope_wait: the run's `ope_wait` (:class:`~torchrl_aops.workflow.settings.RunOptions`;
+            `None`: its default).
 
     Returns:
         A :class:`MainJobResult`.
@@ -393,14 +406,15 @@ def run_main_job(
     t = time.perf_counter()
     sel = _select(zoo, ckpt_dir, rel_to_zoo, sel_dir, env_factory=env_factory, cap=cap,
                   noise=noise, budget=budget, seed=seed, workers=workers, progress=progress,
-                  fast=fast)  # fmt: skip
+                  fast=fast, ope_wait=ope_wait)  # fmt: skip
     timings["select_s"] = time.perf_counter() - t
-    for key in ("fqe_s", "fingerprint_s", "rollouts_s"):
+    for key in ("fqe_s", "fingerprint_s", "rollouts_s", "first_episode_s", "ope_background_s"):
         timings[f"select_{key}"] = float(sel.result.timings.get(key, float("nan")))
     say(
         f"select_checkpoints: done in {timings['select_s']:.1f}s (FQE "
-        f"{timings['select_fqe_s']:.1f}s, fingerprints {timings['select_fingerprint_s']:.1f}s, "
-        f"rollouts {timings['select_rollouts_s']:.1f}s)"
+        f"{_fqe_seconds(timings)}, fingerprints {timings['select_fingerprint_s']:.1f}s, "
+        f"rollouts {timings['select_rollouts_s']:.1f}s, first episode after "
+        f"{timings['select_first_episode_s']:.1f}s)"
     )
 
     uniform_pick: int | None = None
@@ -448,6 +462,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--zoo-dir", default=None, help="zoo directory (default: the cache)")
     p.add_argument("--workers", type=int, default=1, help="parallel A-OPS episodes")
     p.add_argument("--no-uniform", action="store_true", help="skip the uniform baseline")
+    p.add_argument(
+        "--ope-wait",
+        type=float,
+        default=None,
+        help="share of the budget that may run before the off-policy estimates arrive "
+        "(default: select's)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.add_argument(
         "--threads",
@@ -478,6 +499,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         workers=args.workers,
         progress=not args.no_progress,
         uniform=not args.no_uniform,
+        ope_wait=args.ope_wait,
     )
     print(result.text, flush=True)
     return 0

@@ -42,3 +42,24 @@ def test_a_bar_counts_its_steps_and_takes_the_new_description(monkeypatch, colum
 def test_an_unknown_kind_of_columns_is_refused():
     with pytest.raises(ValueError, match="Expected `columns` among"):
         _progress._columns("percent")  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("shown", [False, True])
+def test_a_sink_gets_every_bars_state_shown_or_not(monkeypatch, shown):
+    console = Console(file=io.StringIO(), force_terminal=False, width=120)
+    monkeypatch.setattr("rich.console.Console", lambda **kwargs: console)
+    got: list[dict] = []
+    previous = _progress.set_progress_sink(got.append)
+    try:
+        with progress_bar(shown, 10, "FQE", completed=1) as advance:
+            advance(4, "FQE 3/4 policies training")
+            advance(5)
+    finally:
+        assert _progress.set_progress_sink(previous) == got.append
+    assert [(s["completed"], s["description"]) for s in got] == [
+        (5.0, "FQE 3/4 policies training"), (10.0, "FQE 3/4 policies training")
+    ]  # fmt: skip
+    assert all(s["total"] == 10.0 and s["started"] > 0 for s in got)
+    with progress_bar(shown, 3, "after") as advance:  # no sink: nothing is sent
+        advance()
+    assert len(got) == 2

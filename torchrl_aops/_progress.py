@@ -8,11 +8,29 @@ rich only when a bar is shown, so every wing and adapter may use it.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from typing import Literal
+from typing import Any, Literal
 
 Columns = Literal["time_left", "count", "bytes"]
+
+# Where every bar's state also goes, shown or not (a background process's estimates tell
+# their parent how far they are): `None`, or a callable given a dict per advance.
+_SINK: Callable[[dict[str, Any]], None] | None = None
+
+
+def set_progress_sink(
+    sink: Callable[[dict[str, Any]], None] | None,
+) -> Callable[[dict[str, Any]], None] | None:
+    """Send every bar's state to `sink` from now on (`None`: stop); returns the previous one.
+
+    The sink gets `{"description", "completed", "total", "started"}` (`started`: the bar's
+    `time.time()` at its start) after each advance, shown bar or not.
+    """
+    global _SINK
+    previous, _SINK = _SINK, sink
+    return previous
 
 
 def _columns(kind: Columns) -> tuple:
@@ -76,8 +94,19 @@ def progress_bar(
         >>> with progress_bar(False, 10, "FQE") as advance:
         ...     advance(3, "FQE 3 policies training")
     """
+    sink = _SINK
+    state: dict[str, Any] = {"description": description, "completed": float(completed),
+                             "total": float(total), "started": time.time()}  # fmt: skip
+
+    def report(n: float, description: str | None) -> None:
+        if sink is not None:
+            state["completed"] = float(state["completed"]) + n
+            if description is not None:
+                state["description"] = description
+            sink(dict(state))
+
     if not enabled:
-        yield lambda n=1, description=None: None
+        yield lambda n=1, description=None: report(n, description)
         return
     from rich.console import Console
     from rich.progress import Progress
@@ -90,5 +119,6 @@ def progress_bar(
                 bar.update(task, advance=n)
             else:
                 bar.update(task, advance=n, description=description)
+            report(n, description)
 
         yield advance

@@ -64,6 +64,7 @@ FQE_FILE = "fqe.json"
 MODEL_FILE = "model_based.json"
 MODEL_ENSEMBLE_FILE = "model_ensemble.pt"  # the trained ensemble: later candidates reuse it
 FINGERPRINT_FILE = "fingerprints.pt"
+OPE_PROGRESS_FILE = "ope_progress.json"  # how far the background estimates are (JSON)
 REPORT_FILE = "report.json"
 REPORT_PLOT_FILE = "report.png"
 LOG_DIR = "logs"  # a logger's files when the run names no other directory
@@ -172,6 +173,12 @@ class RunDir:
     def fingerprint_file(self) -> Path:
         """The fingerprint cache."""
         return self.path / FINGERPRINT_FILE
+
+    @property
+    def ope_progress_file(self) -> Path:
+        """How far the off-policy estimates training in the background are (JSON, written
+        by their process about once a second; removed when they join)."""
+        return self.path / OPE_PROGRESS_FILE
 
     @property
     def report_file(self) -> Path:

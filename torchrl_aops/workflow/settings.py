@@ -329,12 +329,12 @@ class RunOptions:
             CLI's gate exits with its own code). `None`: no bar.
         confidence: the probability of `"lcb"` and of `must_beat`, in `(0, 1)`.
         ope_wait: the share of `budget`, in `[0, 1]`, that may be spent before the
-            off-policy estimates arrive: with more than 0 they train in a background
-            process while the first episodes run (chosen from the fingerprints and the
-            returns alone), and join the posterior when they land; the run waits for them
-            once `floor(ope_wait * budget)` episodes have started. `0`: every estimate
-            before the first episode; `1`: never wait (a run that ends first reports
-            without them). Estimates already in the run's cache are read at once.
+            off-policy estimates arrive: when `floor(ope_wait * budget)` is at least 1
+            they train in a background process while the first episodes run (chosen from
+            the fingerprints and the returns alone) and join the posterior when they land;
+            the run waits for them once that many episodes have started. `0`: every
+            estimate before the first episode; `1`: never wait (a run that ends first
+            reports without them). Estimates already in the run's cache are read at once.
     """
 
     budget: int
@@ -349,7 +349,7 @@ class RunOptions:
     tolerance: float | None = None
     stop_rule: StopRule = "bayes"
     return_bounds: tuple[float, float] | None = None
-    ope_wait: float = 0.0
+    ope_wait: float = 0.1
 
     def __post_init__(self) -> None:
         _positive_int("budget", self.budget, zero=True)

@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -20,7 +21,7 @@ from torch import nn
 from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
-from torchrl_aops.workflow.run._background import BackgroundEstimates
+from torchrl_aops.workflow.run._background import BackgroundEstimates, read_progress
 from torchrl_aops.workflow.run._offline import ope_estimates
 from torchrl_aops.workflow.run.front import load_selector, select_checkpoints
 from torchrl_aops.workflow.rundir import RunDir
@@ -97,16 +98,35 @@ def test_never_waiting_reports_without_them_and_a_resume_takes_them(inputs, tmp_
     assert len(obs) == 6 and len({o.seed for o in obs}) == 6
 
 
-def test_estimates_already_cached_are_read_at_once(inputs, tmp_path):
-    out = tmp_path / "out"
-    _select(inputs, out, budget=2)  # FQE in the foreground; its cache stays in `out`
-    (out / "state.db").unlink()
-    for extra in ("-wal", "-shm"):
-        (out / f"state.db{extra}").unlink(missing_ok=True)
-    result = _select(inputs, out, budget=3, ope_wait=1.0)
-    arrival = _report(out)["metadata"]["ope_arrival"]
-    assert arrival["returns_before"] == 0 and arrival["where"] == "cache or foreground"
+def test_cached_estimates_join_where_trained_ones_would(inputs, tmp_path):
+    cold = tmp_path / "cold"
+    _select(inputs, cold, budget=6, ope_wait=0.5)  # trained in the background
+    warm = tmp_path / "warm"
+    warm.mkdir()
+    (warm / "fqe.json").write_bytes((cold / "fqe.json").read_bytes())
+    result = _select(inputs, warm, budget=6, ope_wait=0.5)
+    arrival = _report(warm)["metadata"]["ope_arrival"]
+    # Held back until the same episode: the rerun over a warm cache chooses the same ones.
+    assert arrival["returns_before"] == 3 and arrival["where"] == "cache"
+    with SelectionStore(cold / "state.db") as a, SelectionStore(warm / "state.db") as b:
+        assert [(o.candidate, o.seed, o.value) for o in a.observations] == [
+            (o.candidate, o.seed, o.value) for o in b.observations
+        ]
     assert result.selector.observations.num_sources == 1
+    # ope_wait=1 never holds them: the warm cache's estimates join before the first episode.
+    never = tmp_path / "never"
+    never.mkdir()
+    (never / "fqe.json").write_bytes((cold / "fqe.json").read_bytes())
+    _select(inputs, never, budget=3, ope_wait=1.0)
+    arrival = _report(never)["metadata"]["ope_arrival"]
+    assert arrival["returns_before"] == 0 and arrival["where"] == "cache"
+
+
+def test_a_budget_too_small_to_run_an_episode_first_waits_as_before(inputs, tmp_path):
+    out = tmp_path / "out"
+    _select(inputs, out, budget=6, ope_wait=0.1)  # floor(0.6) = 0: FQE in the foreground
+    assert "ope_arrival" not in _report(out)["metadata"]
+    assert all(v is not None for v in _ope(out))
 
 
 def _small_problem(tmp_path):
@@ -219,7 +239,8 @@ def test_sigkill_while_the_background_estimate_trains_then_resume(inputs, tmp_pa
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline:
             try:
-                if len(read_state(out / "state.db")["observations"]) >= 3:
+                progress = read_progress(out / "ope_progress.json")
+                if len(read_state(out / "state.db")["observations"]) >= 3 and progress:
                     break
             except (FileNotFoundError, sqlite3.Error, StateCorruptError):
                 pass
@@ -227,6 +248,7 @@ def test_sigkill_while_the_background_estimate_trains_then_resume(inputs, tmp_pa
             time.sleep(0.02)
         assert _children({proc.pid}), "the estimates were not training in a child process"
         assert not (out / "fqe.json").exists()  # nothing had landed yet
+        assert progress.startswith("FQE") and progress.endswith("left")
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:
@@ -248,3 +270,29 @@ def test_sigkill_while_the_background_estimate_trains_then_resume(inputs, tmp_pa
     assert len(before) <= arrival["returns_before"] <= budget // 2
     assert all(c["ope"] is not None for c in report["candidates"])
     assert "the off-policy estimates arrived" in res.stderr
+
+
+def test_an_env_factory_the_child_cannot_import_stays_with_the_parent(tmp_path):
+    data, settings, run_dir = _small_problem(tmp_path)
+    run_dir.path.mkdir()
+    settings = replace(settings, env=lambda: None)  # a lambda: pickle cannot send it
+    ids, policies = ["a", "b"], _policies(lambda: nn.Sequential(nn.Linear(3, 1), nn.Tanh()))
+    bg = BackgroundEstimates(ids, policies, data, run_dir, settings, cache_tag="t",
+                             say=lambda m: None)  # fmt: skip
+    assert bg.where == "process"
+    estimates, _ = bg.result({})  # no warning: the child did the work
+    assert bg.where == "process" and torch.isfinite(estimates["ope"]).all()
+
+
+def test_read_progress_says_how_far_and_how_long(tmp_path):
+    path = tmp_path / "ope_progress.json"
+    assert read_progress(path) is None  # none yet
+    state = {"description": "FQE 4/4 policies training", "completed": 250, "total": 1000,
+             "started": 1000.0, "updated": 1060.0}  # fmt: skip
+    path.write_text(json.dumps(state))
+    assert read_progress(path) == "FQE 4/4 policies training: 25%, about 3 min left"
+    assert read_progress(path, since=2000.0) is None  # written before this run's background
+    path.write_text(json.dumps({**state, "completed": 900}))
+    assert read_progress(path).endswith("90%, about 7 s left")
+    path.write_text("{not json")
+    assert read_progress(path) is None

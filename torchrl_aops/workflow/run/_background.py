@@ -19,6 +19,7 @@ estimator is raised there as it would be without `ope_wait`.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import json
 import os
 import pickle
 import signal
@@ -28,17 +29,23 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import torch
 
+from ..._progress import set_progress_sink
+from ..files import atomic_write_bytes
 from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
 
-__all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates"]
+__all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_progress"]
 
 Estimates = tuple[dict[str, torch.Tensor], dict[str, list[Any]]]
+# The fields of RunSettings the estimators read (`ope_estimates`): all a child is sent.
+_ESTIMATOR_SETTINGS = ("gamma", "seed", "ope", "fqe", "model")
 
 
 def _die_with_parent(parent: int) -> None:
@@ -70,11 +77,49 @@ def _work(args: tuple, say: Callable[[str], None], timings: dict[str, float]) ->
     return out
 
 
+class _ProgressFile:
+    """A progress sink writing each bar's state to `path` (atomically, at most once a
+    second, and at each bar's end)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path, self.last = path, 0.0
+
+    def __call__(self, state: dict[str, Any]) -> None:
+        now = time.time()
+        if now - self.last < 1.0 and state["completed"] < state["total"]:
+            return
+        self.last = now
+        atomic_write_bytes(self.path, json.dumps({**state, "updated": now}).encode())
+
+
+def read_progress(path: Path, since: float = 0.0) -> str | None:
+    """`"FQE 4 policies training: 35%, about 2 min left"` from a progress file written after
+    `since` (`time.time()`), or `None` (none, stale or unreadable)."""
+    try:
+        state = json.loads(path.read_text())
+        done, total = float(state["completed"]), float(state["total"])
+        started, updated = float(state["started"]), float(state["updated"])
+        what = str(state["description"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    if updated < since or total <= 0:
+        return None
+    share = min(max(done / total, 0.0), 1.0)
+    if share <= 0:
+        return f"{what}: starting"
+    left = (updated - started) * (1 - share) / share
+    when = f"{left / 60:.0f} min" if left >= 90 else f"{left:.0f} s"
+    return f"{what}: {100 * share:.0f}%, about {when} left"
+
+
 def _child_main() -> None:
     """The child: its parent's pid in argv, the pickled inputs on stdin, the caches written."""
     _die_with_parent(int(sys.argv[1]))
     torch.set_num_threads(max(1, int(sys.argv[2])))
-    _work(pickle.loads(sys.stdin.buffer.read()), _quiet, {})
+    ids, policies, data, run_dir, needed, cache_tag = pickle.loads(sys.stdin.buffer.read())
+    set_progress_sink(_ProgressFile(RunDir(run_dir).ope_progress_file))
+    settings = SimpleNamespace(**needed)  # what `ope_estimates` reads of RunSettings
+    _work((ids, policies, data, run_dir, settings, cache_tag), _quiet, {})
 
 
 def offline_estimates(
@@ -88,33 +133,43 @@ def offline_estimates(
     cache_tag: str,
     say: Callable[[str], None],
     timings: dict[str, float],
+    hold: bool,
 ) -> tuple[Estimates | None, BackgroundEstimates | None]:
-    """The run's estimates now, or `(None, the background training them)`.
+    """The run's estimates now, or `(None, the background that holds or trains them)`.
 
-    In the background when `options.ope_wait > 0`, the settings estimate something, a
-    support kind of `ope_trust` does not need the estimates before the selector exists,
-    and the caches do not already hold them all.
+    Not now when `options.ope_wait` lets at least one episode start before them, the
+    settings estimate something and a support kind of `ope_trust` does not need them
+    before the selector exists: the caches' estimates are then held back while `hold`
+    (the run has not reached `ope_wait`'s share yet, so they join where they would have
+    joined had they been trained now), and the others train in the background.
     """
     s = settings
     kw = dict(progress=options.progress, cache_tag=cache_tag, say=say, timings=timings)
-    if s.ope and options.ope_wait > 0 and not s.uses_support:
+    if s.ope and options.episodes_before_ope > 0 and not s.uses_support:
         found = ope_estimates(ids, policies, data, run_dir, s, cached_only=True, **kw)
+        args = (list(ids), list(policies), data, run_dir, s, cache_tag)
         if found is not None:
-            return found, None
+            return (None, BackgroundEstimates.ready(found, args, say)) if hold else (found, None)
         say(
             f"off-policy estimates ({', '.join(s.ope)}) of {len(ids)} candidates: training in "
-            f"the background; up to {options.episodes_before_ope} episode(s) may run first"
+            f"the background; the first {options.episodes_before_ope} episode(s) run without them"
         )
         bg = BackgroundEstimates(ids, policies, data, run_dir, s, cache_tag=cache_tag, say=say)
         return None, bg
     return ope_estimates(ids, policies, data, run_dir, s, **kw), None
 
 
-def arrival_note(settings: RunSettings, options: RunOptions, arrival: Any) -> dict[str, Any]:
-    """The report's note of when the background estimates arrived (`None`: they did not)."""
-    if options.ope_wait <= 0 or not settings.ope:
-        return {}
-    return {"ope_wait": options.ope_wait, "ope_arrival": arrival}
+def arrival_note(
+    settings: RunSettings, options: RunOptions, arrival: Any, joined: bool
+) -> dict[str, Any]:
+    """The report's note of when the background estimates joined the run: `arrival` (the
+    store's), or `None` when a run that could have waited for them ended without them
+    (`joined`: the candidates hold estimates); nothing for a run that waited for them."""
+    if arrival is not None:
+        return {"ope_wait": options.ope_wait, "ope_arrival": arrival}
+    if settings.ope and not joined and options.episodes_before_ope > 0:
+        return {"ope_wait": options.ope_wait, "ope_arrival": None}
+    return {}
 
 
 class BackgroundEstimates:
@@ -146,6 +201,7 @@ class BackgroundEstimates:
         self._args = (list(ids), list(policies), data, run_dir, settings, cache_tag)
         self._say = say
         self.started = time.perf_counter()
+        self.wall_started = time.time()
         self.waited_from: float | None = None
         self._proc: subprocess.Popen | None = None
         self._thread: cf.ThreadPoolExecutor | None = None
@@ -167,6 +223,24 @@ class BackgroundEstimates:
         self._writer = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope-feed")
         self._fed = self._writer.submit(self._feed, self._proc, payload)
 
+    @classmethod
+    def ready(
+        cls, found: Estimates, args: tuple, say: Callable[[str], None]
+    ) -> BackgroundEstimates:
+        """Estimates already in hand (the caches held them), joining by the same rule."""
+        self = cls.__new__(cls)
+        self._args, self._say = args, say
+        self.started, self.waited_from, self.where = time.perf_counter(), None, "cache"
+        self.wall_started = time.time()
+        self._proc, self._thread = None, None
+        self._future = cf.Future()
+        self._future.set_result(found)
+        return self
+
+    @property
+    def _pool_open(self) -> bool:
+        return self._proc is not None or self._future is not None
+
     @staticmethod
     def _feed(proc: subprocess.Popen, payload: bytes) -> None:
         try:
@@ -183,8 +257,11 @@ class BackgroundEstimates:
         ids, policies, _, run_dir, settings, cache_tag = self._args
         if not isinstance(data, TensorDictBase):  # a replay buffer: its transitions travel
             data = data[:]
+        # What the estimators read of the settings: the env (a factory the child may not be
+        # able to import, and does not need) stays here.
+        needed = {name: getattr(settings, name) for name in _ESTIMATOR_SETTINGS}
         try:
-            return pickle.dumps((ids, policies, data, str(run_dir.path), settings, cache_tag))
+            return pickle.dumps((ids, policies, data, str(run_dir.path), needed, cache_tag))
         except Exception as err:  # noqa: BLE001 - any reason: the thread does the same work
             self._say(
                 "the off-policy estimates train in a thread of this process (the policies or "
@@ -193,21 +270,24 @@ class BackgroundEstimates:
             return None
 
     def due(self, started: int, options: RunOptions, *, final: bool = False) -> bool:
-        """Whether to take the estimates now (waiting for them if they are not in yet).
+        """Whether the estimates join now (waiting for them if they are not in yet).
 
-        Yes once they are in, or once `started` episodes reach `ope_wait`'s share of the
-        budget, or at the end of the run (`final`); at the end with `ope_wait=1` the run
-        does not wait: the background is stopped and `False` returned.
+        With `ope_wait < 1` they join once `started` episodes reach `floor(ope_wait *
+        budget)`, never before, even when they are in sooner (cached, or a fast estimator),
+        so a run, a rerun over warm caches and a resumed run choose the same episodes; at
+        the end of a shorter run (`final`) they join for the report. With `ope_wait=1`
+        they join at the first step after they land and never hold the run: at its end
+        the background is stopped and `False` returned.
         """
-        if self.done():
-            return True
-        if final and options.ope_wait >= 1.0:  # never wait: reported without them
-            self.close()
-            return False
+        if options.ope_wait >= 1.0:
+            if not self.done() and final:  # never wait: reported without them
+                self.close()
+            return self.done() and self._pool_open
         if not final and started < options.episodes_before_ope:
             return False
-        self._say(f"waiting for the off-policy estimates ({started} episode(s) started)")
-        self.waited_from = time.perf_counter()
+        if not self.done():
+            self._say(f"waiting for the off-policy estimates ({started} episode(s) started)")
+            self.waited_from = time.perf_counter()
         return True
 
     def arrival(self, returns_before: int, run_start: float) -> dict[str, Any]:
@@ -225,6 +305,14 @@ class BackgroundEstimates:
             f"{note['seconds']:.0f} s into the run"
         )
         return note
+
+    def note(self) -> str:
+        """`"; FQE ...: 35%, about 2 min left"` while a child trains them, else `""`."""
+        if self._proc is None or self.done():
+            return ""
+        run_dir = self._args[3]
+        said = read_progress(run_dir.ope_progress_file, since=self.wall_started)
+        return "" if said is None else f"; {said}"
 
     def done(self) -> bool:
         """Whether the background work has ended (:meth:`result` says how)."""
@@ -287,9 +375,11 @@ class BackgroundEstimates:
             self._writer.shutdown(wait=True)
             self._stderr.close()
             self._proc = None
+            self._args[3].ope_progress_file.unlink(missing_ok=True)
         if self._thread is not None:
             self._thread.shutdown(wait=False, cancel_futures=True)
             self._thread = None
+        self._future = None
 
 
 if __name__ == "__main__":

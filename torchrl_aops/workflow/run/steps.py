@@ -325,15 +325,12 @@ class SelectionRun:
         selector starts from the fingerprints alone; they join it in :meth:`online`.
         """
         ids, s = self.ids, self.settings
+        hold = not ope_sources(self.store.candidates)  # not joined yet: by the rule
         found, self._background = offline_estimates(
             ids, self.policies, self._data, self.run_dir, s, self.options,
-            cache_tag=self._cache_tag, say=self._say, timings=self.timings,
+            cache_tag=self._cache_tag, say=self._say, timings=self.timings, hold=hold,
         )  # fmt: skip
         estimates, self._diagnostics = found if found is not None else ({}, {})
-        if found and self.options.ope_wait > 0 and "ope_arrival" not in self.store.config:
-            when = round(time.perf_counter() - self._t0, 3)  # before any episode of this run
-            arrival = {"seconds": when, "returns_before": len(self.store), "waited_s": when}
-            self.store.update_config(ope_arrival={**arrival, "where": "cache or foreground"})
         t = time.perf_counter()
         self._say(f"fingerprints of {len(ids)} candidates")
         fingerprint, actions = fingerprint_actions(
@@ -457,6 +454,7 @@ class SelectionRun:
             self._next_seed = episode_seed(seed, r["seed"])
             return int(r["index"])
         self._join_estimates(len(running))
+        self.timings.setdefault("first_episode_s", time.perf_counter() - self._t0)
         pending = [*running, *self._held]
         k = self.selector.suggest(pending=pending)
         info = {"source": "select", "pending": pending, "observed": len(self.store)}
@@ -481,7 +479,8 @@ class SelectionRun:
         selector.observe(k, res.discounted_return)
         self.run_dir.save_snapshot(store, selector)
         entry = self._trace(obs)
-        self._advance(1, f"rollouts (best: {entry['recommended'] or 'none qualifies'})")
+        ope = self._background.note() if self._background is not None else ""  # its progress
+        self._advance(1, f"rollouts (best: {entry['recommended'] or 'none qualifies'}{ope})")
         self.stop_reason = self.options.stop_reason(selector)  # the trace's samples, reused
         self.stopped = self.stop_reason is not None
 
@@ -551,7 +550,7 @@ class SelectionRun:
                 **({"stop": o.stop_claim(selector)} if o.stop_when_confident is not None else {}),
                 "workers": o.workers,
                 "backend": o.backend,
-                **arrival_note(self.settings, o, arrival),
+                **arrival_note(self.settings, o, arrival, bool(ope_sources(records))),
                 **({"deploy": decision} if custom_rule(o) else {}),
             },
             trace=trace,
