@@ -12,6 +12,8 @@ import math
 import torch
 from torch import nn
 
+from .ope_sources import sources_of
+
 
 class SnapshotEstimates:
     """The estimating methods of :class:`~torchrl_aops.workflow.hook.ActivePolicySelectorHook`.
@@ -22,17 +24,15 @@ class SnapshotEstimates:
     def _estimates(self, policy: nn.Module) -> tuple[list[float], list[float], float]:
         """The snapshot's value and stderr by each source of `ope` (nan and 0 for none),
         and the model's disagreement along its rollouts (nan without the model)."""
-        values, errs, disagreement = [], [], math.nan
-        for source in self._settings.ope:
-            if source == "fqe":
-                value, err = self._fqe(policy)
-            else:
-                value, err, disagreement = self._model(policy)
+        values, errs, diagnostics = [], [], {}
+        for source in sources_of(self._settings.ope):
+            value, err, found = getattr(self, source.hook_method)(policy)
             values.append(value)
             errs.append(err)
-        return values, errs, disagreement
+            diagnostics.update(found)
+        return values, errs, diagnostics.get("disagreement", math.nan)
 
-    def _model(self, policy: nn.Module) -> tuple[float, float, float]:
+    def _model(self, policy: nn.Module) -> tuple[float, float, dict[str, float]]:
         from ..offline.model_based import ModelBasedConfig, ModelBasedOPE
 
         model = {"progress": False, **self._settings.model}
@@ -42,12 +42,13 @@ class SnapshotEstimates:
             self._ensemble = result.model
         value, err = float(result.value[0]), float(result.stderr[0])
         if not math.isfinite(value):
-            return math.nan, 0.0, math.nan
-        return value, err if math.isfinite(err) else 0.0, float(result.disagreement[0])
+            return math.nan, 0.0, {"disagreement": math.nan}
+        err = err if math.isfinite(err) else 0.0
+        return value, err, {"disagreement": float(result.disagreement[0])}
 
-    def _fqe(self, policy: nn.Module) -> tuple[float, float]:
+    def _fqe(self, policy: nn.Module) -> tuple[float, float, dict[str, float]]:
         if self.fqe_kwargs is None:
-            return math.nan, 0.0
+            return math.nan, 0.0, {}
         from ..offline.fqe import FQE
 
         kwargs = {"progress": False, "seed": self.seed, **self.fqe_kwargs}
@@ -60,8 +61,8 @@ class SnapshotEstimates:
         self._fqe_result = result
         value, err = float(result.value[0]), float(result.stderr[0])
         if not math.isfinite(value):
-            return math.nan, 0.0
-        return value, err if math.isfinite(err) else 0.0
+            return math.nan, 0.0, {}
+        return value, err if math.isfinite(err) else 0.0, {}
 
     def _support(self, value: float, actions: torch.Tensor, disagreement: float) -> float | None:
         """The snapshot's distance from the data (`trust_feature`; `value` is the first

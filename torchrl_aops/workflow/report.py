@@ -26,9 +26,9 @@ import torch
 from ..errors import ArgumentError
 from ._report_plot import MAX_CANDIDATES_PLOTTED, _decision, _plot, _qualifies, top_candidates
 from .files import atomic_write_text
+from .ope_sources import SOURCES
 from .rundir import RunDir
 from .settings import REPORT_TOP
-from .state._records import OPE_SOURCES
 
 __all__ = [
     "markdown_summary",
@@ -59,7 +59,9 @@ def _record(candidate: Any) -> dict[str, Any]:
 def _source_names(records: Sequence[Mapping[str, Any]] | None, m: int) -> list[str]:
     """The names of the selector's `m` OPE rows: `fqe`, `model` in a run, else `ope`, `ope_0`..."""
     if records is not None:
-        names = [n for n, v, _, _ in OPE_SOURCES if any(r.get(v) is not None for r in records)]
+        names = [
+            s.name for s in SOURCES.values() if any(r.get(s.value_key) is not None for r in records)
+        ]
         if len(names) == m:
             return names
     return ["ope"] if m == 1 else [f"ope_{i}" for i in range(m)]
@@ -77,11 +79,12 @@ def _estimates(
         name: {"value": ope[m], "stderr": None if stderr is None or ope[m] is None else stderr[m]}
         for m, name in enumerate(sources)
     }
-    for name, value_key, _, diagnostics in OPE_SOURCES:
-        if name not in out and value_key in info:
+    for source in SOURCES.values():
+        name = source.name
+        if name not in out and source.value_key in info:
             out[name] = {"value": None, "stderr": None}
         if name in out:
-            out[name].update({d: info.get(f"{name}_{d}") for d in diagnostics})
+            out[name].update({d: info.get(f"{name}_{d}") for d in source.diagnostics})
     return out
 
 

@@ -37,6 +37,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from ..errors import ArgumentError, ArgumentTypeError, SettingError, StateMismatchError
+from .ope_sources import SOURCES
 
 __all__ = [
     "BACKENDS",
@@ -58,7 +59,7 @@ Backend = Literal["thread", "process", "ray"]
 BACKENDS: tuple[str, ...] = ("thread", "process", "ray")
 TrustFeature = Literal["excess", "action", "disagreement"]
 TRUST_FEATURES: tuple[str, ...] = ("excess", "action", "disagreement")
-OPE_SOURCES: tuple[str, ...] = ("fqe", "model")
+OPE_SOURCES: tuple[str, ...] = tuple(SOURCES)  # the names `ope` takes, in the selector's order
 # Episode n of a run is seeded `seed * SEED_STRIDE + n` (workflow.loop.episode_seed); a
 # prime, so runs with different seeds draw apart episode seeds. The run seed is bounded so
 # that every episode seed fits the 32 bits simulators take (numpy's RandomState).

@@ -13,7 +13,8 @@ from typing import Any
 
 import torch
 
-from .._cache import compute_fqe, compute_model_based, support_feature
+from .._cache import support_feature
+from ..ope_sources import sources_of
 from ..rundir import RunDir
 from ..settings import RunSettings
 
@@ -46,30 +47,22 @@ def ope_estimates(
     )
     out: dict[str, torch.Tensor] = {}
     computed, spent = [], {}
-    if "fqe" in s.ope:
+    for source in sources_of(s.ope):
         t = time.perf_counter()
         if not cached_only:
-            say(f"FQE of {len(ids)} candidates")
-        fqe = compute_fqe(ids, policies, data, run_dir, fqe_kwargs=s.fqe, **common)
-        if fqe is None:
+            say(f"{source.says} of {len(ids)} candidates")
+        settings = {source.settings_kwarg: getattr(s, source.settings)}
+        est = source.estimator()(ids, policies, data, run_dir, **settings, **common)
+        if est is None:
             return None
-        computed.append(("fqe", "ope", fqe))
-        spent["fqe_s"] = time.perf_counter() - t
-    if "model" in s.ope:
-        t = time.perf_counter()
-        if not cached_only:
-            say(f"model-based OPE of {len(ids)} candidates")
-        model = compute_model_based(ids, policies, data, run_dir, model_kwargs=s.model, **common)
-        if model is None:
-            return None
-        computed.append(("model", "ope_model", model))
-        spent["model_s"] = time.perf_counter() - t
+        computed.append((source, est))
+        spent[f"{source.name}_s"] = time.perf_counter() - t
     timings.update(spent)
     diagnostics: dict[str, list[Any]] = {}
-    for name, key, est in computed:
-        out[key], out[f"{key}_stderr"] = est.value, est.stderr
+    for source, est in computed:
+        out[source.value_key], out[source.stderr_key] = est.value, est.stderr
         for diag, values in est.diagnostics.items():
-            diagnostics[f"{name}_{diag}"] = values
+            diagnostics[f"{source.name}_{diag}"] = values
     return out, diagnostics
 
 
@@ -89,7 +82,7 @@ def support_values(
             torch.tensor([math.nan if v is None else v for v in disagreement], dtype=torch.float64)
         )
     if s.uses_support:
-        first = estimates["ope"] if "fqe" in s.ope else estimates["ope_model"]
+        first = estimates[sources_of(s.ope)[0].value_key]
         return support_feature(
             s.trust_feature,
             ope=first,

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+from ..ope_sources import ope_record_keys
+
 
 @dataclass(frozen=True)
 class Observation:
@@ -33,15 +35,9 @@ class Observation:
         return asdict(self)
 
 
-# The OPE sources a candidate record may hold, in the selector's order: the source's name (as
-# `--ope` spells it), its value and stderr keys, and the diagnostics the report shows, recorded
-# as `<name>_<diagnostic>` (`fqe_td_error`, ...; the values caches in `_cache.py` keep them).
-OPE_SOURCES = (
-    ("fqe", "ope", "ope_stderr", ("td_error", "diverged", "stopped_early", "steps")),
-    ("model", "ope_model", "ope_model_stderr", ("disagreement", "diverged")),
-)
-# (value key, stderr key) of each source.
-OPE_RECORD_KEYS = tuple((v, e) for _, v, e, _ in OPE_SOURCES)
+# (value key, stderr key) of each OPE source a candidate record may hold, in the selector's
+# order (`workflow/ope_sources.py` declares the sources).
+OPE_RECORD_KEYS = ope_record_keys()
 
 
 def ope_sources(records) -> list[tuple[str, str]]:
