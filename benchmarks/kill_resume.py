@@ -105,11 +105,14 @@ def _log(out: Path) -> list[dict]:
 
 
 def _phase(out: Path) -> str:
+    fqe = (out / "fqe.json").exists()
+    if (out / "fingerprints.pt").exists() and not fqe:  # --ope-wait: FQE beside the episodes
+        return "episodes, FQE in the background" if _log(out) else "fingerprints, FQE started"
     if _log(out):
         return "episodes"
     if (out / "fingerprints.pt").exists():
         return "episodes"  # before the first return, after the offline steps
-    if (out / "fqe.json").exists():
+    if fqe:
         return "fingerprints"
     if has_run_state(out):
         return "fqe"
