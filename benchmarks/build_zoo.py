@@ -4,6 +4,7 @@ Run from the repository root::
 
     python benchmarks/build_zoo.py                       # every zoo into the cache
     python benchmarks/build_zoo.py --zoo cartpole_swingup --out /tmp/zoo --fast
+    python benchmarks/build_zoo.py --zoo cartpole_swingup --ship   # rebuild data/zoo/ too
 
 The cache is ``$TORCHRL_AOPS_CACHE/zoo/<name>`` (default ``~/.cache/torchrl_aops``).
 Prints each stage's time, the spread of the true values and their standard errors.
@@ -23,6 +24,9 @@ from torchrl_aops.integrations.zoo import (
     build_offline_zoo,
     build_zoo,
 )
+from torchrl_aops.integrations.zoo.prebuilt import ship
+
+MAIN_ZOO = "cartpole_swingup"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,6 +40,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of training, data and evaluation")
     parser.add_argument("--fast", action="store_true", help="tiny build for smoke tests (seconds)")
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
+    parser.add_argument(
+        "--ship",
+        action="store_true",
+        help="also write the built zoo as the checkout's prebuilt copy (data/zoo/NAME, with "
+        "its MANIFEST.json; the main job's zoo only)",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     names = ALL_ZOO_NAMES if args.zoo == "all" else (args.zoo,)
@@ -56,6 +66,10 @@ def main(argv: list[str] | None = None) -> None:
         )
         for n, m, s in zip(zoo.policy_names, v.tolist(), se.tolist(), strict=True):
             print(f"  {n:<22} {m:9.3f} ± {s:.3f}")
+        if args.ship:
+            if name != MAIN_ZOO or args.fast:
+                parser.error(f"--ship writes the main job's zoo ({MAIN_ZOO}, not --fast) only")
+            print(f"shipped: {ship(name, zoo.path)}")
 
 
 if __name__ == "__main__":

@@ -61,6 +61,7 @@ from ._training import (
     true_values_dmc,
     true_values_gym,
 )
+from .prebuilt import install_prebuilt
 from .versions import cache_is_current, installed_versions
 
 ZooName = Literal[
@@ -616,6 +617,10 @@ def get_zoo(
 ) -> Zoo:
     """Load the zoo from ``dir`` (default cache), building it first if it is missing.
 
+    A missing zoo that a checkout ships prebuilt (``data/zoo/<name>``, the main job's;
+    :mod:`~torchrl_aops.integrations.zoo.prebuilt`) is copied there instead, every file's
+    hash checked, and then checked as any cached zoo.
+
     A cached zoo built with another seed or other build settings (``fast``, or
     a newer version of this module's budgets), or with other versions of the simulator,
     dm-control, gymnasium or torch, is rebuilt, the reason said through `log` (else warned);
@@ -623,6 +628,8 @@ def get_zoo(
     """
     _check_snapshot_zoo(_check_name(name))
     path = Path(dir) if dir is not None else default_zoo_dir(name)
+    if not rebuild and not fast and seed == 0 and not (path / "zoo.json").is_file():
+        install_prebuilt(name, path, log=log)  # a checkout ships the main job's zoo built
     if not rebuild and (path / "zoo.json").is_file():
         zoo = load_zoo(name, path)
         cfg = json.loads(json.dumps(asdict(_BUILD_CONFIGS[(name, bool(fast))])))
