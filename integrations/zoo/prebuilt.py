@@ -37,11 +37,8 @@ _SHIPPED_SUFFIXES = (".pt", ".memmap", ".json")  # tensors and JSON only
 
 
 def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
     with path.open("rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def prebuilt_dir(name: str, root: Path | None = None) -> Path | None:
