@@ -286,8 +286,9 @@ def infer_action_space(
     return kind, n
 
 
-def action_index(action: torch.Tensor, kind: str, n: int, what: str) -> torch.Tensor:
+def action_index(action: torch.Tensor, kind: str, n: int | None, what: str) -> torch.Tensor:
     """Dataset/policy discrete actions as `(N,)` long indices in `[0, n)`."""
+    assert n is not None  # `infer_action_space` counts the actions of every discrete kind
     if kind == "one-hot":
         action = action.long() if action.dtype == torch.bool else action  # argmax needs numbers
         idx = action.reshape(action.shape[0], -1, n).argmax(-1).reshape(action.shape[0], -1)
@@ -418,6 +419,7 @@ def policy_actions(
                         )
                     chunk_samples.append(act.cpu())
                     continue
+                assert num_actions is not None  # a discrete kind: `infer_action_space` counts it
                 if stochastic:
                     chunk_probs = _probs_of(policy, out, num_actions)
                     if chunk_probs is not None:
@@ -428,6 +430,7 @@ def policy_actions(
                 samples.append(torch.stack(chunk_samples, 1))
             else:
                 if chunk_probs is None:
+                    assert num_actions is not None  # as above
                     exact = exact and not stochastic
                     idx = torch.stack(chunk_samples, 1)  # (n, reps)
                     chunk_probs = torch.nn.functional.one_hot(idx, num_actions).float().mean(1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import warnings
+from typing import cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -136,8 +137,8 @@ class BatchedFit:
         init_index,
         progress: bool,
     ) -> None:
-        if isinstance(init_from, FQEResult):
-            init_from = init_from.state_dict()
+        if isinstance(init_from, FQEResult):  # (the cast: mypy allows a subclass of both)
+            init_from = cast(TensorDictBase, init_from.state_dict())
         if init_from is not None and not isinstance(init_from, TensorDictBase):
             raise ArgumentTypeError(
                 "Expected `init_from` to be an FQEResult or its state_dict(), got "
@@ -151,6 +152,12 @@ class BatchedFit:
         self._draw_streams()
         self._init_critics(init_from, init_index)
         self._init_tracking(trans)
+
+    @property
+    def _num_actions(self) -> int:
+        """The number of discrete actions (`infer_action_space` counts every discrete kind's)."""
+        assert self.n_act is not None
+        return self.n_act
 
     # ------------------------------------------------------------------ setup
     def _prepare_data(self, trans, data_act, acts_next, acts_init, init_obs, init_from) -> None:
@@ -177,7 +184,7 @@ class BatchedFit:
             self.act = data_act.to(self.device)
             self.nxt = torch.stack([a.probs for a in acts_next], 0).to(self.device)  # (K, N, A)
             self.ini = torch.stack([a.probs for a in acts_init], 0).to(self.device)  # (K, S, A)
-            self.in_dim, self.out_dim = self.obs.shape[1], self.n_act
+            self.in_dim, self.out_dim = self.obs.shape[1], self._num_actions
         self.pol_of = torch.arange(self.c_total, device=self.device) // self.b
 
     def _draw_streams(self) -> None:
@@ -325,7 +332,7 @@ class BatchedFit:
             phi2 = self._features(params, self._expand_k(x.reshape(kk, nn_ * m, -1)))
             return phi, phi2.reshape(self.c_total, nn_, m, -1).mean(2)
         hs, hs2 = self._features(params, obs), self._features(params, next_obs)
-        onehot = torch.nn.functional.one_hot(self.act[idx], self.n_act).float()
+        onehot = torch.nn.functional.one_hot(self.act[idx], self._num_actions).float()
         phi = (hs.unsqueeze(-1) * onehot[None, :, None, :]).flatten(-2)
         phi2 = (hs2.unsqueeze(-1) * self._expand_k(self.nxt[:, idx]).unsqueeze(-2)).flatten(-2)
         return phi, phi2
@@ -342,7 +349,7 @@ class BatchedFit:
         lstd_idx, lstd_w = self.lstd_idx, self.lstd_w
         with torch.no_grad():
             dim = ((cfg.hidden_sizes[-1] if cfg.hidden_sizes else self.in_dim) + 1) * (
-                1 if self.kind == "continuous" else self.n_act
+                1 if self.kind == "continuous" else self._num_actions
             )
             a_mat = torch.zeros(c_total, dim, dim, device=device)
             rhs = torch.zeros(c_total, dim, device=device)

@@ -134,13 +134,13 @@ class ModelBasedConfig:
                 f"Expected `hidden_sizes` to be a tuple of integers >= 1, got {hidden!r}."
             )
         object.__setattr__(self, "hidden_sizes", tuple(hidden))
-        for name, lo, hi in (
+        for name, low, high in (
             ("lr", 0.0, math.inf),
             ("horizon_tol", 0.0, 1.0),
         ):
             v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not lo < v < hi:
-                raise ArgumentError(f"Expected `{name}` in ({lo}, {hi}), got {v!r}.")
+            if not isinstance(v, (int, float)) or not low < v < high:
+                raise ArgumentError(f"Expected `{name}` in ({low}, {high}), got {v!r}.")
         for name in ("weight_decay", "obs_margin"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not 0.0 <= v < math.inf:

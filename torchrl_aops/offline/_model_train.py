@@ -72,6 +72,7 @@ class Ensemble:
     def encode_actions(self, act: torch.Tensor) -> torch.Tensor:
         """`(n, A)` continuous actions or `(n,)` indices -> `(n, in_a)` model inputs."""
         if self.discrete:
+            assert self.num_actions is not None  # set with `discrete` (`infer_action_space`)
             return torch.nn.functional.one_hot(act.long(), self.num_actions).float()
         return (act.float() - self.act_loc) / self.act_scale
 

@@ -428,7 +428,7 @@ class PolicyFingerprint(Transform):
                     dist = p.get_dist(states[j : j + self.batch_size].clone())
                     probs = getattr(dist, "probs", None)
                     is_disc = probs is not None and not dist.has_rsample
-                    if is_disc:
+                    if probs is not None and is_disc:
                         chunks.append(probs.reshape(probs.shape[0], -1).double())
                     else:
                         x = dist.sample((self.num_samples,))  # (M, B, *action_shape)

@@ -233,6 +233,7 @@ def support_feature(
     from ..offline.support import behaviour_actions, support_distances, value_excess
 
     if feature == "action":
+        assert actions is not None  # the run passes its fingerprint's actions with this feature
         behaviour = behaviour_actions(fingerprint, data)
         return support_distances(actions, behaviour, scale=fingerprint.action_scale)
     finite = torch.isfinite(ope)

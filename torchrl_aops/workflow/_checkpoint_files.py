@@ -15,7 +15,7 @@ import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch import nn
@@ -64,6 +64,18 @@ class CheckpointReader:
 
     A part of the set, not a set: it uses the set's root, factory and trust settings.
     """
+
+    # The set's settings (set by `CandidateSet.__init__`).
+    directory: Path
+    policy_component: str
+    legacy_prefix: str | None
+    weights_only: bool
+    trust_pickles: bool
+    follow_symlinks: bool
+
+    if TYPE_CHECKING:
+
+        def _fresh_policy(self) -> nn.Module: ...  # `CandidateSet._fresh_policy`
 
     def _load_into_fresh(
         self, path: Path, kind: str

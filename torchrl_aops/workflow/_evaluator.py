@@ -134,6 +134,7 @@ def _evaluator_collector(evaluator: Any, *, build: bool = False) -> Any:
             f"backend='evaluator' was checked on torchrl >={low},<{high}. Use "
             "backend='rollout' or that torchrl."
         )
+    assert backend is not None  # it has `_ensure_collector`
     if build:
         ensure()
     return backend._collector

@@ -8,11 +8,19 @@ snapshot is only rolled out in it.
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import nn
 
 from .ope_sources import sources_of
+
+if TYPE_CHECKING:
+    from tensordict import TensorDictBase
+
+    from ..offline.fingerprint import PolicyFingerprint
+    from ..offline.fqe import FQEResult
+    from .settings import RunSettings
 
 
 class SnapshotEstimates:
@@ -20,6 +28,18 @@ class SnapshotEstimates:
 
     A part of the hook, not a hook: it uses the hook's settings, buffer and fingerprint.
     """
+
+    # The hook's (set by `ActivePolicySelectorHook.__init__`).
+    _settings: RunSettings
+    gamma: float
+    seed: int
+    replay_buffer: Any
+    fqe_kwargs: dict[str, Any] | None
+    _fingerprint: PolicyFingerprint | None  # fitted at the first snapshot
+    _behaviour: torch.Tensor | None  # the data's actions on the fingerprint states
+    # The last critic, to warm-start the next (a TensorDict when read from a state_dict).
+    _fqe_result: FQEResult | TensorDictBase | None
+    _ensemble: TensorDictBase | None  # the model estimate's, once trained
 
     def _estimates(self, policy: nn.Module) -> tuple[list[float], list[float], float]:
         """The snapshot's value and stderr by each source of `ope` (nan and 0 for none),
@@ -53,7 +73,7 @@ class SnapshotEstimates:
 
         kwargs = {"progress": False, "seed": self.seed, **self.fqe_kwargs}
         fqe = FQE([policy], gamma=self.gamma, **kwargs)
-        init = (
+        init: dict[str, Any] = (
             {} if self._fqe_result is None else {"init_from": self._fqe_result, "init_index": [0]}
         )
         result = fqe.fit(self.replay_buffer, **init)

@@ -109,7 +109,8 @@ def read_tensor_file(
         raise TruncatedFileError(path, expected, got)
     out = torch.empty(numel, dtype=dtype)
     if expected:
-        view = memoryview(out.view(torch.uint8).numpy())
+        # numpy's stubs make an ndarray a Buffer only from Python 3.12 on.
+        view = memoryview(out.view(torch.uint8).numpy())  # type: ignore[arg-type]
         with open(path, "rb") as f:  # read-only: the input is never written
             n = f.readinto(view)
         if n != expected:
@@ -213,7 +214,7 @@ def decode_state_schema(value: Any, tensors: Mapping[str, torch.Tensor], where: 
     kind = value["kind"]
     if kind == "tensor":
         key = value.get("key")
-        if key not in tensors:
+        if key is None or key not in tensors:  # (None is never a key: they are str)
             raise DataError(f"{where}: the schema names tensor {key!r}, absent from state/.")
         return tensors[key]
     if kind in ("dict", "ordered_dict"):

@@ -362,7 +362,7 @@ def _torchrl_kwargs(prefix: str, name: str, options: dict[str, Any]) -> dict[str
     download = bool(kwargs.pop("download", False))
     factory = _torchrl_factory(prefix)
     try:
-        target = factory.__init__ if isinstance(factory, type) else factory  # a buffer class
+        target = factory.__init__ if inspect.isclass(factory) else factory  # a buffer class
         params = inspect.signature(target).parameters if factory is not None else {}
     except (TypeError, ValueError):
         params = {}
@@ -451,7 +451,8 @@ def _minari_transitions(name: str) -> Any:
         )
     if not parts:
         raise DataError(f"Expected episodes in the Minari dataset {name!r}, got none.")
-    return torch.cat(parts)
+    # torch.cat takes TensorDicts (`__torch_function__`); its stubs name tensors only.
+    return torch.cat(parts)  # type: ignore[arg-type]
 
 
 def _torchrl_source(prefix: str, name: str, options: dict[str, Any]) -> DatasetSource:

@@ -24,7 +24,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -40,7 +40,7 @@ from ._hook_estimates import SnapshotEstimates
 from .loggers import SelectionLogger, trace_entry
 from .loop import episode_seed, run_episodes
 from .rollouts import RolloutRunner
-from .settings import RunOptions, RunSettings, SettingError
+from .settings import DeployRule, RunOptions, RunSettings, SettingError, StopRule
 
 __all__ = ["ActivePolicySelectorHook", "Recommendation"]
 
@@ -245,15 +245,16 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             ope=(ope,) if isinstance(ope, str) else tuple(ope),
             model=dict(model_kwargs or {}),
         )
-        # The run's own checks of the deploy rule (SettingError is a ValueError naming it).
+        # The run's own checks of the deploy rule (SettingError is a ValueError naming it):
+        # the casts are checked there.
         self._rule = RunOptions(
             budget=0,
-            deploy=deploy,
+            deploy=cast(DeployRule, deploy),
             must_beat=must_beat,
-            confidence=confidence,  # type: ignore[arg-type]
+            confidence=confidence,
             stop_when_confident=stop_when_confident,
             tolerance=tolerance,
-            stop_rule=stop_rule,  # type: ignore[arg-type]
+            stop_rule=cast(StopRule, stop_rule),
             return_bounds=return_bounds,
         )
         self.selector_config = dict(selector_config or {})
@@ -329,12 +330,14 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         if self._rule.stop_when_confident is not None:
             out["aops/stopped"] = float(self.stop_reason is not None)
             claim = self._rule.stop_claim(self.selector)
+            assert claim is not None  # there is one with `stop_when_confident`
             out["aops/tolerance"] = float(claim["tolerance"])
             if "probability_good" in claim:
                 out["aops/probability_good"] = float(claim["probability_good"])
         rec = self._recommend(decision)
-        if rec is None:  # none clears the bar
-            return {"aops/expected_regret": float(decision["expected_regret"]), **out}  # type: ignore[index]
+        if rec is None:  # none clears the bar (there is one only with a decision)
+            assert decision is not None
+            return {"aops/expected_regret": float(decision["expected_regret"]), **out}
         return {
             "aops/recommended": float(rec.index),
             "aops/recommended_frames": float(rec.frames),
@@ -399,13 +402,14 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         if self.selector is not None and name in self.selector.names:
             name = f"{name}-{len(self.snapshots)}"
         if self.selector is None:
+            with_support: dict[str, Any] = {} if support is None else {"ope_support": [support]}
             self.selector = ActivePolicySelector(
                 torch.zeros(1, 1, dtype=torch.float64),
                 # `(M, 1)` for M sources: the selector's `ope` is sources by candidates.
                 ope=[[v] for v in values] if len(values) > 1 else values,
                 ope_stderr=[[e] for e in errs] if len(values) > 1 else errs,
                 names=[name],
-                **({} if support is None else {"ope_support": [support]}),
+                **with_support,
                 **self.selector_config,
             )
         else:
@@ -420,6 +424,8 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         self.stop_reason = None
         if self.episodes_per_round == 0:
             return
+        selector = self.selector
+        assert selector is not None  # `_add` made it
         if self._runner is None:
             self._runner = RolloutRunner(
                 self.env_factory, gamma=self.gamma, max_steps=self.max_steps
@@ -437,7 +443,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             self._runner,
             self.snapshots,
             budget=self.episodes_per_round,
-            choose=lambda pending: self.selector.suggest(pending=pending),
+            choose=lambda pending: selector.suggest(pending=pending),
             next_seed=next_seed,
             record=self._observe,
             stop=stop,
@@ -448,6 +454,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
     def _observe(self, k: int, result: Any) -> None:
         """One evaluation return: observed, then logged through the trainer's logger."""
         selector = self.selector
+        assert selector is not None  # a return is of a snapshot `_add` added
         selector.observe(k, result.discounted_return)
         logger = getattr(self._trainer, "logger", None)
         if logger is None:
@@ -524,7 +531,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         if state_dict["selector"] is not None:
             k = len(self._frames)
             # The state holds the selector's data (its support too); these only build it.
-            support = (
+            support: dict[str, Any] = (
                 {"ope": torch.zeros(k), "ope_support": torch.zeros(k)}
                 if self._settings.uses_support
                 else {}

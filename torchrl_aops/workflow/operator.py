@@ -235,7 +235,7 @@ def _value(value: Any) -> float:
 def observe(
     out: str | os.PathLike,
     candidate: str,
-    value: float,
+    value: float | str,
     *,
     seed: int | None = None,
     observation_id: str | None = None,
@@ -249,7 +249,8 @@ def observe(
         out: output directory of the run.
         candidate: candidate id (as :func:`suggest` gives it), or its checkpoint
             path (relative to the checkpoint directory, or absolute).
-        value: the episode's (discounted) return; negative values are fine.
+        value: the episode's (discounted) return; negative values are fine (a string is
+            read as a number, as the `observe` command passes it).
 
     Keyword Args:
         seed: the seed of the reserved slot (from :func:`suggest`).

@@ -55,9 +55,12 @@ __all__ = [
 BACKEND_ENTRY_POINT_GROUP = "torchrl_aops.rollout_backends"
 
 Backend = Literal["thread", "process", "ray"] | str
-# The run's names (`select --backend`, `RunOptions.backend`) -> (worker kind, Evaluator backend).
-_BACKEND_NAMES = {"thread": ("rollout", "thread"), "process": ("evaluator", "process")}
 EvaluatorBackend = Literal["thread", "process"]
+# The run's names (`select --backend`, `RunOptions.backend`) -> (worker kind, Evaluator backend).
+_BACKEND_NAMES: dict[str, tuple[str, EvaluatorBackend]] = {
+    "thread": ("rollout", "thread"),
+    "process": ("evaluator", "process"),
+}
 NestedKey = str | tuple[str, ...]
 
 
@@ -222,7 +225,7 @@ class RolloutRunner:
                 "env name "
                 f"like 'gymnasium:CartPole-v1', got {type(env_factory).__name__}."
             )
-        plugin = None
+        plugin: RolloutBackend | str | None = None
         given = backend
         if isinstance(backend, str) and backend in _BACKEND_NAMES:
             backend, evaluator_backend = _BACKEND_NAMES[backend]
@@ -402,6 +405,7 @@ class RolloutRunner:
             return
         if self._executor is None:
             self._executor = ThreadPoolExecutor(self.num_workers, thread_name_prefix="aops-rollout")
+        executor = self._executor
         futures: dict[Future, int] = {}
 
         def submit_next() -> Future | None:
@@ -409,7 +413,7 @@ class RolloutRunner:
                 policy, seed = next(source)
             except StopIteration:
                 return None
-            fut = self._executor.submit(self._run_on_worker, policy, _check_seed(seed))
+            fut = executor.submit(self._run_on_worker, policy, _check_seed(seed))
             futures[fut] = len(futures)
             return fut
 

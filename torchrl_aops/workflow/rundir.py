@@ -115,6 +115,8 @@ class RunDir:
         path: the directory (`~` is expanded and the path made absolute here, once).
     """
 
+    path: Path  # absolute
+
     def __init__(self, path: str | os.PathLike | RunDir) -> None:
         if isinstance(path, RunDir):
             path = path.path

@@ -66,7 +66,8 @@ def _is_cli_exception(err: BaseException) -> bool:
 class _Commands(TyperGroup):
     """Every command runs through here: the one place where errors become exit codes."""
 
-    def invoke(self, ctx: typer.Context) -> Any:
+    # typer types `ctx` as its vendored click's Context (typer.Context's base, not exported).
+    def invoke(self, ctx: typer.Context) -> Any:  # type: ignore[override]
         debug = bool(os.environ.get("TORCHRL_AOPS_DEBUG"))
         try:
             return super().invoke(ctx)

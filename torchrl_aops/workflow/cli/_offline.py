@@ -71,7 +71,7 @@ def fqe(
         ids, policies = _policies(checkpoint_dir, policy_factory, trust_pickles, follow_symlinks)
         from .._cache import compute_fqe
 
-        values, errs, _ = compute_fqe(
+        found = compute_fqe(
             ids,
             policies,
             _dataset(dataset, mcap_spec, strict, dataset_option, dataset_download),
@@ -84,6 +84,8 @@ def fqe(
         )
     except _LIBRARY_ERRORS as err:
         raise _fail(err) from None
+    assert found is not None  # `None` is only for `cached_only`
+    values, errs, _ = found
     for cid, v, e in zip(ids, values.tolist(), errs.tolist(), strict=True):
         typer.echo(f"{cid}\t{v:.6g}\t{e:.3g}")
 

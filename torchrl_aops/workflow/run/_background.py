@@ -144,7 +144,9 @@ def offline_estimates(
     joined had they been trained now), and the others train in the background.
     """
     s = settings
-    kw = dict(progress=options.progress, cache_tag=cache_tag, say=say, timings=timings)
+    kw: dict[str, Any] = dict(
+        progress=options.progress, cache_tag=cache_tag, say=say, timings=timings
+    )
     if s.ope and options.episodes_before_ope > 0 and not s.uses_support:
         found = ope_estimates(ids, policies, data, run_dir, s, cached_only=True, **kw)
         args = (list(ids), list(policies), data, run_dir, s, cache_tag)

@@ -7,6 +7,8 @@ from collections import deque
 from collections.abc import Sequence
 from typing import Any
 
+from ...selection.posterior import deploy_decision
+from ...selection.selector import ActivePolicySelector
 from ..loop import episode_seed
 from ..recording import SelectionRecorder
 from ..rollouts import RolloutRunner
@@ -45,6 +47,21 @@ def record_posterior(recorder: SelectionRecorder, selector: Any, n: int) -> None
 def custom_rule(options: RunOptions) -> bool:
     """Whether the run decides by another rule than the posterior mean's arg-max."""
     return options.deploy != "mean" or options.must_beat is not None
+
+
+def decide(
+    selector: ActivePolicySelector, options: RunOptions, seed: int
+) -> tuple[int | None, dict[str, Any]]:
+    """The candidate the deploy rule of `options` picks (`None`: none clears `must_beat`),
+    and why (:func:`~torchrl_aops.selection.posterior.deploy_decision`)."""
+    decision = deploy_decision(
+        selector,
+        rule=options.deploy,
+        must_beat=options.must_beat,
+        confidence=options.confidence,
+        seed=seed,
+    )
+    return decision["candidate"], decision
 
 
 def make_runner(

@@ -50,6 +50,7 @@ def open_selector(
     """
     records = list(store.candidates)
     distances = store.distances
+    assert distances is not None  # `RunDir.selector` refuses a state without them
     ids = [r["id"] for r in records]
     try:
         snap = read_snapshot(path, store)

@@ -51,7 +51,6 @@ import torch
 
 from ..._progress import progress_bar
 from ...errors import ArgumentError, OrderError
-from ...selection.posterior import deploy_decision
 from ...selection.selector import ActivePolicySelector
 from .._cache import fingerprint_actions
 from ..checkpoints import Candidate
@@ -65,7 +64,7 @@ from ..state.store import SelectionStore
 from ._background import BackgroundEstimates, arrival_note, offline_estimates
 from ._inputs import logger_spec, open_logger, read_inputs
 from ._offline import optional, support_values
-from ._online import custom_rule, make_runner, pending_slots, record_posterior
+from ._online import custom_rule, decide, make_runner, pending_slots, record_posterior
 from ._result import SelectionResult
 from ._say import say
 
@@ -215,6 +214,11 @@ class SelectionRun:
         if self._store is None:
             raise OrderError("The run's store is not open: call prepare() first.")
         return self._store
+
+    @property
+    def _selector(self) -> ActivePolicySelector:
+        assert self.selector is not None, "the selector is built by offline(), the step before"
+        return self.selector
 
     # ---------------------------------------------------------------- prepare
 
@@ -456,7 +460,7 @@ class SelectionRun:
         self._join_estimates(len(running))
         self.timings.setdefault("first_episode_s", time.perf_counter() - self._t0)
         pending = [*running, *self._held]
-        k = self.selector.suggest(pending=pending)
+        k = self._selector.suggest(pending=pending)
         info = {"source": "select", "pending": pending, "observed": len(self.store)}
         r = self.store.reserve(k, info=info)
         self._next_seed = episode_seed(seed, r["seed"])
@@ -464,11 +468,12 @@ class SelectionRun:
 
     def _take_seed(self) -> int:
         seed, self._next_seed = self._next_seed, None
+        assert seed is not None  # `_choose` set it for this episode
         return int(seed)
 
     def _record(self, k: int, res: Any) -> None:
         """A finished episode: logged, observed, snapshotted, recorded, then the stopping rule."""
-        store, selector = self.store, self.selector
+        store, selector = self.store, self._selector
         obs = store.record(
             self.ids[k],
             res.discounted_return,
@@ -486,7 +491,7 @@ class SelectionRun:
 
     def _trace(self, obs: Any) -> dict[str, Any]:
         """The trace entry after the return `obs`: stored, then logged and recorded."""
-        store, selector = self.store, self.selector
+        store, selector = self.store, self._selector
         entry = trace_entry(
             selector,
             step=store.num_logged,  # never repeats, even after a retraction
@@ -522,7 +527,7 @@ class SelectionRun:
         from ..report import report_data, save_report
 
         self._join_estimates(0, final=True)
-        store, selector, o = self.store, self.selector, self.options
+        store, selector, o = self.store, self._selector, self.options
         self.timings["episodes_wall_s_all_runs"] = sum(
             float(ob.info.get("wall_time", 0.0)) for ob in store.observations
         )
@@ -586,12 +591,4 @@ class SelectionRun:
 
     def _decide(self) -> tuple[int | None, dict[str, Any]]:
         """The candidate the deploy rule picks (`None`: none clears `must_beat`), and why."""
-        o = self.options
-        decision = deploy_decision(
-            self.selector,
-            rule=o.deploy,
-            must_beat=o.must_beat,
-            confidence=o.confidence,
-            seed=self.settings.seed,
-        )
-        return decision["candidate"], decision
+        return decide(self._selector, self.options, self.settings.seed)

@@ -17,10 +17,11 @@ from ...errors import ArgumentError, ArgumentTypeError, NotFoundError
 from ...selection.returns import check_return
 from ._codec import dumps, encode, utc_now
 from ._db import OBS_COLUMNS, observation_of
+from ._parts import StoreParts
 from ._records import Observation
 
 
-class ObservationLog:
+class ObservationLog(StoreParts):
     """The log's methods of :class:`~torchrl_aops.workflow.state.store.SelectionStore`.
 
     A part of the store, not a store: it uses the store's connection, lock and candidates.
@@ -128,7 +129,7 @@ class ObservationLog:
                 value or seed.
         """
         with self._mutex:
-            self._check_open()
+            conn = self._check_open()
             idx = self.index(candidate)
             cid = self._candidates[idx]["id"]
             val = check_return(value, of=f"candidate {cid!r}")  # what a selector accepts
@@ -161,8 +162,9 @@ class ObservationLog:
                     )
                 ]
             )
+            assert cursor is not None  # one statement was run
             if cursor.rowcount == 0:  # in the file but not in memory: cannot happen to an owner
-                row = self._conn.execute(
+                row = conn.execute(
                     f"SELECT {OBS_COLUMNS} FROM observations WHERE id = ?", (oid,)
                 ).fetchone()
                 return self._same_as_logged(observation_of(row), cid, val, seed)

@@ -15,9 +15,10 @@ from typing import Any
 from ...errors import ArgumentError, NotFoundError
 from ._codec import dumps, encode, utc_now
 from ._db import reservation_rows
+from ._parts import StoreParts
 
 
-class Reservations:
+class Reservations(StoreParts):
     """The reservation methods of :class:`~torchrl_aops.workflow.state.store.SelectionStore`.
 
     A part of the store, not a store: it uses the store's connection, lock and log.

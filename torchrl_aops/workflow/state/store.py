@@ -42,7 +42,8 @@ drops the lock when the holder dies, even by `SIGKILL`.
 The parts live beside this module, in `workflow/state/`: the lock (`_lock.py`), the
 database (`_db.py`), the value codec (`_codec.py`), the distances file
 (`_distances.py`), the 0.1 reader and its migration (`_legacy.py`), the slots
-(`_reservations.py`) and the observation log with its trace (`_log.py`).
+(`_reservations.py`) and the observation log with its trace (`_log.py`), with what these
+two use of the store declared for the type checker (`_parts.py`).
 
 Network file systems: keep the state on a disk local to the process that
 writes it. `flock` is advisory and, on NFS, either emulated with POSIX locks
@@ -271,7 +272,7 @@ class SelectionStore(Reservations, ObservationLog):
         self.lock_path = self.path.with_name(self.path.name + ".lock")
         self._mutex = threading.RLock()
         self._lock_fd, self._conn, self._in_wal, self._distances = None, None, False, None
-        self._frozen_reservations: list[dict[str, Any]] | None = None
+        self._frozen_reservations = None
         if not self.path.is_file():
             raise MissingFileError(
                 f"Expected a selection state at {str(self.path)!r}; there is none.",
@@ -366,8 +367,8 @@ class SelectionStore(Reservations, ObservationLog):
             if old.name != current:
                 old.unlink(missing_ok=True)
 
-    def _commit(self, statements: Sequence[tuple[str, Sequence[Any]]]) -> sqlite3.Cursor:
-        """Run `statements` in one transaction, durable on return; the last cursor."""
+    def _commit(self, statements: Sequence[tuple[str, Sequence[Any]]]) -> sqlite3.Cursor | None:
+        """Run `statements` in one transaction, durable on return; the last cursor (or None)."""
         conn = self._check_open()
         if not self._in_wal:
             self._in_wal = wal(conn)
