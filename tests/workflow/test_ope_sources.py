@@ -4,8 +4,10 @@ records, the run's offline step, the report and the hook."""
 from __future__ import annotations
 
 import inspect
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 from torchrl_aops.workflow import _cache, _hook_estimates
 from torchrl_aops.workflow.ope_sources import SOURCES, ope_record_keys, sources_of
@@ -39,3 +41,36 @@ def test_importing_the_registry_imports_no_torch():
     code = "import sys, torchrl_aops.workflow.ope_sources; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+
+
+# The rule that keeps the registry the one place a source is: no module of the workflow wing
+# branches on a source's name (`if "fqe" in s.ope`, `source == "model"`) but the registry and
+# the settings (whose `fqe` and `model` fields hold the sources' settings).
+ROOT = Path(__file__).resolve().parents[2]
+_NAMES = "|".join(re.escape(n) for n in SOURCES)
+_BRANCH = re.compile(rf"""(==|!=)\s*["']({_NAMES})["']|["']({_NAMES})["']\s+(not\s+)?in\b""")
+_ALLOWED = {"ope_sources.py", "settings.py"}
+
+
+def branches_on_a_source(wing: Path) -> list[str]:
+    """`path:line` of each branch on a source's name in the modules under `wing`."""
+    found = []
+    for path in sorted(wing.rglob("*.py")):
+        if path.name in _ALLOWED:
+            continue
+        for n, line in enumerate(path.read_text().splitlines(), 1):
+            if _BRANCH.search(line.split("#", 1)[0]):
+                found.append(f"{path.relative_to(wing)}:{n}")
+    return found
+
+
+def test_no_module_branches_on_a_source_name():
+    assert branches_on_a_source(ROOT / "torchrl_aops" / "workflow") == []
+
+
+def test_the_rule_finds_a_planted_branch(tmp_path):
+    (tmp_path / "run").mkdir()
+    planted = 'if "model" in s.ope:\n    pass\nok = "fqe"  # a name\nif kind == "fqe": x = 1\n'
+    (tmp_path / "run" / "_offline.py").write_text(planted)
+    (tmp_path / "settings.py").write_text('if "model" not in ope:\n    pass\n')  # allowed there
+    assert branches_on_a_source(tmp_path) == ["run/_offline.py:1", "run/_offline.py:4"]

@@ -119,9 +119,10 @@ class RunSettings:
         max_steps: cap on episode length (`None`: until the env is done).
         fqe: keyword arguments of :class:`~torchrl_aops.offline.fqe.FQE` beyond
             `gamma` and `seed`.
-        selector: keyword arguments of
-            :class:`~torchrl_aops.selection.selector.ActivePolicySelector` (e.g.
-            `{"ope_trust": "support+outlier"}`).
+        selector: fields of :class:`~torchrl_aops.selection.config.SelectorConfig` as
+            plain data (e.g. `{"ope_trust": "support+outlier"}`; the store keeps them as
+            JSON, and `run/_restore.build_selector` makes the `SelectorConfig`; the
+            settings import no torch, so the command line starts without it).
         trust_feature: what a `"support"` kind of `ope_trust` reads for each candidate:
             `"excess"` (how far its FQE value lies above the data's best episode return,
             :func:`~torchrl_aops.offline.support.value_excess`; the data must mark episode

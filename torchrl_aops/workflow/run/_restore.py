@@ -16,6 +16,7 @@ from typing import Any
 import torch
 
 from ...errors import ArgumentError
+from ...selection.config import SelectorConfig
 from ...selection.selector import ActivePolicySelector
 from ..state._records import ope_sources
 from ..state._snapshot import read_snapshot
@@ -108,8 +109,15 @@ def open_selector(
     return selector
 
 
-def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySelector:
-    """A new selector over the candidate `records` (their OPE sources) and `distances`."""
+def build_selector(
+    records: Any, distances: Any, selector_kwargs: Mapping[str, Any], seed: int
+) -> ActivePolicySelector:
+    """A new selector over the candidate `records` (their OPE sources) and `distances`.
+
+    `selector_kwargs` are the run's selector settings as the store keeps them (plain data,
+    `RunSettings.selector`): they become a :class:`SelectorConfig` here, the one place a
+    run's settings meet the selector, so an unknown or bad one is refused by its fields.
+    """
 
     def column(key: str) -> list[float]:
         return [float("nan") if r.get(key) is None else r[key] for r in records]
@@ -120,14 +128,15 @@ def build_selector(records, distances, selector_kwargs, seed) -> ActivePolicySel
     if len(sources) == 1:  # one source: `(K,)`, as the selector takes it
         ope, stderr = ope[0], stderr[0]
     has_ope = bool(sources)
-    kwargs = dict(selector_kwargs)
-    if "support" in str(kwargs.get("ope_trust", "shared")):
-        kwargs["ope_support"] = [float(r.get("ope_support") or 0.0) for r in records]
+    config = SelectorConfig.from_dict({**dict(selector_kwargs), "seed": seed})
+    support = None
+    if "support" in config.ope_trust:
+        support = [float(r.get("ope_support") or 0.0) for r in records]
     return ActivePolicySelector(
         distances,
         ope if has_ope else None,
         ope_stderr=_clean_stderr(ope, stderr) if has_ope else None,
         names=[r["id"] for r in records],
-        seed=seed,
-        **kwargs,
+        ope_support=support,
+        config=config,
     )
