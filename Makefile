@@ -60,7 +60,7 @@ drift: venv  ## the newest releases (no lock) in .venv-drift: what moved, and th
 bench: venv  ## the paper's cartpole_swingup experiment on the released data (~6 min)
 	$(PY) benchmarks/paper_cartpole.py
 
-lint: $(VENV)/.installed-lint  ## ruff check, ruff format --check, mypy (the package but its integrations; see pyproject.toml)
+lint: $(VENV)/.installed-lint  ## ruff check, ruff format --check, mypy (the whole package, integrations included)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/mypy

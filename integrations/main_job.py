@@ -211,6 +211,7 @@ def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path,
 
     policy_factory = functools.partial(make_policy, zoo.info["policies"][0]["config"])
     _reset_selection_dir(sel_dir)
+    overrides: dict[str, Any] = {} if ope_wait is None else {"ope_wait": ope_wait}
     with SelectionRun(
         ckpt_dir,
         policy_factory=policy_factory,
@@ -229,7 +230,7 @@ def _select(zoo: Any, ckpt_dir: Path, rel_to_zoo: dict[str, int], sel_dir: Path,
         # With one shared noise (and the earlier FQE defaults), ten returns of 19.3 on a policy
         # FQE put at 9.2 left the posterior mean at 10.3 (the shared noise grew to explain it).
         selector={"noise": noise},
-        **({} if ope_wait is None else {"ope_wait": ope_wait}),
+        **overrides,
     ) as run:
         run.prepare()  # the candidates, in the selector's order: map them back to the zoo
         zoo_index = [rel_to_zoo[c.path] for c in run.candidates]

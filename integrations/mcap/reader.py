@@ -305,18 +305,17 @@ class _FileScanner:
         done = False
         try:
             for record in reader.records:
-                kind = type(record)
-                if kind is Chunk:
+                if isinstance(record, Chunk):
                     self.on_chunk(record)
-                elif kind is Message:
+                elif isinstance(record, Message):
                     self.on_message(
                         record.channel_id, record.data, record.log_time, record.publish_time
                     )
-                elif kind is Channel:
+                elif isinstance(record, Channel):
                     self.on_channel(record)
-                elif kind is Schema:
+                elif isinstance(record, Schema):
                     self.schemas[record.id] = record
-                elif kind is Footer:
+                elif isinstance(record, Footer):
                     done = True
                 new = f.tell()
                 if new != self.pos:
@@ -823,7 +822,7 @@ def read_mcap(
         rb.extend(td)
         return rb
     made = scratch_dir is None
-    directory = Path(tempfile.mkdtemp(prefix="aops-mcap-")) if made else Path(scratch_dir)
+    directory = Path(tempfile.mkdtemp(prefix="aops-mcap-") if scratch_dir is None else scratch_dir)
     try:
         rb = ReplayBuffer(storage=LazyMemmapStorage(n, scratch_dir=directory))
         rb.extend(td)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from torchrl_aops.errors import DataError
 from torchrl_aops.workflow.datasets import DatasetSource
 from torchrl_aops.workflow.factories import resolve_factory
 
-from .reader import dataset_key, read_mcap
+from .reader import Storage, dataset_key, read_mcap
 from .spec import McapSpec, _as_spec
 
 __all__ = ["dataset_scheme", "register", "torchrl_dataset"]
@@ -23,7 +23,7 @@ def dataset_scheme(
     strict: bool = False,
     reward_fn: Callable | str | None = None,
     progress: bool = False,
-    storage: str = "auto",
+    storage: Storage = "auto",
 ) -> DatasetSource:
     """`"mcap:<path, glob or directory>"` as a dataset (registered under `torchrl_aops.datasets`).
 
@@ -51,7 +51,9 @@ def dataset_scheme(
         )
     spec = _as_spec(spec)
     if isinstance(reward_fn, str):
-        reward_fn = resolve_factory(reward_fn)
+        # A "module:function" reward: resolve_factory checks that it is callable, not its
+        # signature (typed as a policy factory's); read_mcap calls it as a reward.
+        reward_fn = cast("Callable[..., Any]", resolve_factory(reward_fn))
     sources: Any = [s for s in location.split(",") if s.strip()] if "," in location else location
     key = dataset_key(sources, spec, reward_fn=reward_fn, strict=strict)
     return DatasetSource(

@@ -87,7 +87,8 @@ def _merge(results: Sequence[FQEResult]) -> FQEResult:
         member_values=torch.cat([r.member_values for r in results]),
         num_steps=torch.cat([r.num_steps for r in results]),
         td_error=torch.cat([r.td_error for r in results]),
-        critic=torch.cat([r.critic for r in results], 0),
+        # torch.cat takes TensorDicts (`__torch_function__`); its stubs name tensors only.
+        critic=torch.cat([r.critic for r in results], 0),  # type: ignore[arg-type]
         normalization=norm,
     )
 

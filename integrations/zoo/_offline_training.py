@@ -235,7 +235,9 @@ def train_cql(
 
     def loss_of(batch: TensorDictBase) -> torch.Tensor:
         losses = loss(_clamped(batch))
-        return sum(v for k, v in losses.items() if k.startswith("loss_") and v.requires_grad)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_") and v.requires_grad)
+        assert isinstance(total, torch.Tensor), "CQLLoss's actor and Q-value losses have grads"
+        return total
 
     return _descend(
         data, loss_of, opt, loc, steps=steps, batch_size=batch_size, seed=seed, updater=updater

@@ -87,7 +87,11 @@ class GymSim:
     def step(self, action) -> tuple[np.ndarray, float, bool, bool]:
         a = int(action)
         if self.rng is not None and self.rng.random() < self.flip:
-            a = int(self.rng.integers(self.env.action_space.n))
+            from gymnasium.spaces import Discrete
+
+            space = self.env.action_space
+            assert isinstance(space, Discrete), "GymSim drives discrete-action envs (`int(action)`)"
+            a = int(self.rng.integers(space.n))
         obs, reward, term, trunc, _ = self.env.step(a)
         return np.asarray(obs, dtype=np.float32), float(reward), bool(term or trunc), bool(term)
 
@@ -134,7 +138,8 @@ def collect_episodes(
                 if last:
                     break
             chunks.append(_episode_td(obs, acts, rews, terminated, last or len(acts) == max_steps))
-    data = torch.cat(chunks, 0)
+    # torch.cat takes TensorDicts (`__torch_function__`); its stubs name tensors only.
+    data: TensorDictBase = torch.cat(chunks, 0)  # type: ignore[arg-type, assignment]
     if discrete:
         data.set("action", data.get("action").long())
     rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))

@@ -376,7 +376,8 @@ def collect_dataset_dmc(
                     batch_size=[n],
                 )
             )
-    data = torch.cat(chunks, 0)
+    # torch.cat takes TensorDicts (`__torch_function__`); its stubs name tensors only.
+    data = torch.cat(chunks, 0)  # type: ignore[arg-type]
     rb = ReplayBuffer(storage=LazyTensorStorage(data.shape[0]))
     rb.extend(data)
     return rb

@@ -244,7 +244,7 @@ def train_sweep(
     """
     actor_config = {**_POLICY_CONFIG, "obs_dim": obs_dim, "action_dim": action_dim}
     make_actor = lambda: make_policy({**actor_config, "hidden": list(hidden)})  # noqa: E731
-    nets = {"obs_dim": obs_dim, "action_dim": action_dim, "hidden": hidden}
+    nets: dict[str, Any] = {"obs_dim": obs_dim, "action_dim": action_dim, "hidden": hidden}
     plan: list[tuple[str, str, dict[str, Any], Callable[[int], list]]] = []
     if sweep.get("bc"):
         plan.append(("bc", "bc", {}, lambda s: train_bc(data, make_actor, seed=s, **common)))

@@ -255,7 +255,8 @@ def _sim_factory(task: SuiteTask) -> Callable[[int], Any]:
     lib, args = parse_env_name(task.env)
     if lib == "gymnasium":
         return functools.partial(GymSim, args[0], action_flip=task.action_noise)
-    return functools.partial(DmcSim, *args, action_noise=task.action_noise)
+    domain, dmc_task = args  # dm_control: `(domain, task)`
+    return functools.partial(DmcSim, domain, dmc_task, action_noise=task.action_noise)
 
 
 def _policy_config(task: SuiteTask, env) -> dict[str, Any]:
@@ -352,8 +353,8 @@ def _behaviours(task: SuiteTask, pconfig: dict, seed: int, say) -> tuple[list, d
 
 def _discrete_sweep(data, task: SuiteTask, pconfig: dict, seed: int, say, name: str):
     make_qnet = lambda: make_policy(pconfig)  # noqa: E731
-    common = {"steps": task.steps, "batch_size": task.batch_size, "lr": task.lr}
-    plan = []
+    common: dict[str, Any] = {"steps": task.steps, "batch_size": task.batch_size, "lr": task.lr}
+    plan: list[tuple[str, str, dict[str, Any], Callable[[int], list]]] = []
     if task.bc:
         plan.append(
             ("bc", "bc", {}, lambda s: train_bc_discrete(data, make_qnet, seed=s, **common))
@@ -643,6 +644,8 @@ def resolve_true_values(
     zoo_name = f"suite_{name}"
     say = (lambda m: log(f"{zoo_name}: {m}")) if log else (lambda m: None)
     meta = json.loads((path / "zoo.json").read_text())
+    # load_suite_zoo (load_checkpoint_zoo) reads the paired returns of every candidate.
+    assert zoo.episode_returns is not None, "a suite zoo holds its paired episode returns"
     old = zoo.episode_returns.numpy()
     timings = dict(meta["timings"])
     returns = _measure(
