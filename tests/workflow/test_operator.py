@@ -159,8 +159,18 @@ def test_lock_is_waited_for_then_refused(out):
     with SelectionStore(out / "state.db"):
         t = time.perf_counter()
         with pytest.raises(StateLockedError):
-            operator.status(out, timeout=0.3)
+            operator.suggest(out, timeout=0.3)
         assert time.perf_counter() - t >= 0.3
+
+
+def test_status_reads_a_run_another_process_holds(out):
+    before = operator.status(out)
+    with SelectionStore(out / "state.db"):  # a `select` writing it holds the lock
+        t = time.perf_counter()
+        held = operator.status(out, timeout=0.3)
+        assert time.perf_counter() - t < 30  # never waited for the lock
+    assert held.to_dict() | {"pending": []} == before.to_dict() | {"pending": []}
+    assert held.ope_progress is None  # the run's estimates are in
 
 
 def test_unprepared_directory(tmp_path):

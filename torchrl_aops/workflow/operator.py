@@ -43,7 +43,9 @@ from typing import Any
 from ..errors import ArgumentError
 from ..selection.returns import check_return
 from .loop import episode_seed
+from .run._progress_file import read_progress
 from .rundir import RunDir
+from .state._records import ope_sources
 from .state.store import Observation, SelectionStore
 
 __all__ = [
@@ -106,6 +108,8 @@ class OperatorStatus:
             for, else the stop's default: a fifth of the spread of the posterior means).
         probability_good: the posterior probability that the recommendation is within
             `tolerance` of the best (what `select --stop-when-confident` reads).
+        ope_progress: how far the off-policy estimates training beside a running `select`
+            are (`"FQE 24/24 policies training: 35%, about 2 min left"`), or `None`.
     """
 
     recommended: str
@@ -121,6 +125,7 @@ class OperatorStatus:
     retracted: tuple[str, ...] = ()
     tolerance: float = 0.0
     probability_good: float = 0.0
+    ope_progress: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-compatible record (`status --json`)."""
@@ -329,11 +334,21 @@ def status(
     out: str | os.PathLike, *, timeout: float = 60.0, tolerance: float | None = None
 ) -> OperatorStatus:
     """Where the run in `out` stands (see :class:`OperatorStatus`); `tolerance`: that of
-    its `probability_good` (None: the stop's default rule)."""
+    its `probability_good` (None: the stop's default rule).
+
+    The state is read as it is, without its lock (a `select` may be writing it); `timeout`
+    is for a state of torchrl_aops 0.1, which is migrated first under the lock."""
     from ..selection.posterior import check_tolerance
 
     tolerance = check_tolerance(tolerance)
-    run_dir, store = _open(out, timeout)
+    run_dir = RunDir(out)
+    run_dir.require_state(_NOT_PREPARED)
+    # Read without the lock, as `report` does: a `select` still running holds it.
+    store = (
+        SelectionStore.read_only(run_dir.state_file)
+        if run_dir.state_file.is_file()
+        else run_dir.open_store(timeout=timeout)  # a state of 0.1: migrated first
+    )
     with store:
         selector = run_dir.selector(store, hint=_NO_DISTANCES)
         records = store.candidates
@@ -368,6 +383,7 @@ def status(
             retracted=tuple(r["id"] for r in store.retractions),
             tolerance=selector.tolerance() if tolerance is None else tolerance,
             probability_good=selector.probability_good(tolerance),
+            ope_progress=None if ope_sources(records) else read_progress(run_dir.ope_progress_file),
         )
 
 

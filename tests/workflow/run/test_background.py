@@ -249,6 +249,10 @@ def test_sigkill_while_the_background_estimate_trains_then_resume(inputs, tmp_pa
         assert _children({proc.pid}), "the estimates were not training in a child process"
         assert not (out / "fqe.json").exists()  # nothing had landed yet
         assert progress.startswith("FQE") and progress.endswith("left")
+        # An operator's `status` reads the running run (no lock) and says how far FQE is.
+        st = CliRunner().invoke(app, ["status", str(out)])
+        assert st.exit_code == 0, st.output
+        assert "off-policy estimates: FQE" in st.stdout and "left" in st.stdout
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(10)
     finally:

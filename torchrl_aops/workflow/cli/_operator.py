@@ -111,6 +111,8 @@ def status(
         f"{st.expected_regret:.3g}) after {st.num_rollouts} rollouts{budget}"
     )
     typer.echo(f"checkpoint: {st.checkpoint}")
+    if st.ope_progress is not None:  # a `select` trains them beside its first episodes
+        typer.echo(f"off-policy estimates: {st.ope_progress}")
     for cid, count in st.rollouts.items():
         typer.echo(f"  {cid}\t{count} rollouts")
     typer.echo(f"pending reservations: {len(st.pending)}")

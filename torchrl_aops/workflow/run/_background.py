@@ -19,7 +19,6 @@ estimator is raised there as it would be without `ope_wait`.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import json
 import os
 import pickle
 import signal
@@ -29,17 +28,16 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
 import torch
 
 from ..._progress import set_progress_sink
-from ..files import atomic_write_bytes
 from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
+from ._progress_file import ProgressFile, read_progress
 
 __all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_progress"]
 
@@ -77,47 +75,12 @@ def _work(args: tuple, say: Callable[[str], None], timings: dict[str, float]) ->
     return out
 
 
-class _ProgressFile:
-    """A progress sink writing each bar's state to `path` (atomically, at most once a
-    second, and at each bar's end)."""
-
-    def __init__(self, path: Path) -> None:
-        self.path, self.last = path, 0.0
-
-    def __call__(self, state: dict[str, Any]) -> None:
-        now = time.time()
-        if now - self.last < 1.0 and state["completed"] < state["total"]:
-            return
-        self.last = now
-        atomic_write_bytes(self.path, json.dumps({**state, "updated": now}).encode())
-
-
-def read_progress(path: Path, since: float = 0.0) -> str | None:
-    """`"FQE 4 policies training: 35%, about 2 min left"` from a progress file written after
-    `since` (`time.time()`), or `None` (none, stale or unreadable)."""
-    try:
-        state = json.loads(path.read_text())
-        done, total = float(state["completed"]), float(state["total"])
-        started, updated = float(state["started"]), float(state["updated"])
-        what = str(state["description"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
-    if updated < since or total <= 0:
-        return None
-    share = min(max(done / total, 0.0), 1.0)
-    if share <= 0:
-        return f"{what}: starting"
-    left = (updated - started) * (1 - share) / share
-    when = f"{left / 60:.0f} min" if left >= 90 else f"{left:.0f} s"
-    return f"{what}: {100 * share:.0f}%, about {when} left"
-
-
 def _child_main() -> None:
     """The child: its parent's pid in argv, the pickled inputs on stdin, the caches written."""
     _die_with_parent(int(sys.argv[1]))
     torch.set_num_threads(max(1, int(sys.argv[2])))
     ids, policies, data, run_dir, needed, cache_tag = pickle.loads(sys.stdin.buffer.read())
-    set_progress_sink(_ProgressFile(RunDir(run_dir).ope_progress_file))
+    set_progress_sink(ProgressFile(RunDir(run_dir).ope_progress_file))
     settings = SimpleNamespace(**needed)  # what `ope_estimates` reads of RunSettings
     _work((ids, policies, data, run_dir, settings, cache_tag), _quiet, {})
 
