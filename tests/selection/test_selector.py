@@ -568,3 +568,31 @@ def test_probability_good_is_the_same_whether_the_samples_were_kept(monkeypatch)
         )
         assert sel.probability_good(0.0) == float(sel.probability_best()[sel.recommend()])
     assert values[0] == values[1]
+
+
+def test_set_ope_gives_a_policy_its_estimate_after_it_was_added():
+    dist, ope, _ = random_problem(6, seed=3)
+    ope = ope[0]  # one source
+    whole = ActivePolicySelector(dist, ope, seed=0)
+    late = ActivePolicySelector(dist[:5, :5], ope[:5], seed=0)
+    for k, r in [(0, 11.0), (2, 9.5), (4, 8.5)]:
+        whole.observe(k, r)
+        late.observe(k, r)
+    late.add_policy(dist[5, :5], ope=None, name="5")  # its estimate still training
+    assert bool(torch.isnan(late.observations.ope[0, 5]))
+    late.set_ope(5, [float(ope[5])])
+    torch.testing.assert_close(late.observations.ope, whole.observations.ope.reshape(1, -1))
+    # The same posterior as a selector that had the estimate from the start (both fitted to
+    # the same observations; the late one warm-started from its earlier fit).
+    for a, b in zip(late.posterior(), whole.posterior(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0.05, atol=0.05)
+    with pytest.raises(ValueError, match="Expected `ope`"):
+        late.set_ope(5, None)
+    with pytest.raises(ValueError, match="1 finite value"):
+        late.set_ope(5, [1.0, 2.0])
+    with pytest.raises(ValueError):
+        late.set_ope(9, [1.0])
+    before = late.observations.ope.clone()
+    with pytest.raises(ValueError, match="without OPE"):
+        ActivePolicySelector(dist, None, seed=0).set_ope(0, [1.0])
+    torch.testing.assert_close(late.observations.ope, before)  # refused: nothing changed

@@ -415,3 +415,33 @@ def test_hook_refuses_a_handful_of_transitions_at_construction(tmp_path):
     tiny = write_dataset(tmp_path / "tiny", frames=5)
     with pytest.raises(TooLittleDataError, match="at least 32 transitions.*got 5"):
         _hook(tiny, make_policy())
+
+
+def test_estimates_in_background_join_at_the_next_step(rb):
+    torch.manual_seed(4)
+    policy = make_policy()
+    snapshots = []
+    for _ in range(3):
+        snapshots.append(copy.deepcopy(policy))
+        with torch.no_grad():
+            next(policy.parameters()).add_(0.3)
+    waits, later = _hook(rb, policy), _hook(rb, policy, estimate_in_background=True)
+    for i, snap in enumerate(snapshots):
+        waits.step(copy.deepcopy(snap), frames=10 * (i + 1))
+        later.step(copy.deepcopy(snap), frames=10 * (i + 1))
+        ope = later.selector.observations.ope[0]
+        # The first snapshot's estimate starts the selector; a later one's trains while its
+        # round's episodes run (chosen without it), and joins at the next step.
+        assert bool(torch.isnan(ope[i])) == (i > 0)
+        assert bool(torch.isfinite(ope[:i]).all())
+    assert later.recommendation() is not None  # joins the last one first
+    # The same estimates as the hook that waited (the same warm-start chain, in a thread).
+    torch.testing.assert_close(
+        later.selector.observations.ope, waits.selector.observations.ope, rtol=1e-6, atol=1e-6
+    )
+    state = later.state_dict()
+    assert state["selector"]["ope"].isfinite().all()
+    with pytest.raises(ValueError, match="estimate_in_background"):
+        _hook(rb, policy, estimate_in_background="yes")
+    waits.close()
+    later.close()

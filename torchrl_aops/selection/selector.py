@@ -137,6 +137,7 @@ class ActivePolicySelector(SelectorStatistics):
         )
         self._fitted = False
         self._dirty = True
+        self._ope_changed = False  # an estimate set after the last fit: refit at once
         self._posterior = None
         # (posterior, num_samples, P(best), regret of the recommendation): one draw per state
         self._sampled: (
@@ -254,9 +255,10 @@ class ActivePolicySelector(SelectorStatistics):
         every = self._config.refit_every or max(1, self.num_policies // 100)
         if not self._fitted:
             self._model.fit(self._obs, max_iter=200, warm_start=False)
-        elif len(self._history) <= 10 or len(self._history) % every == 0:
+        elif self._ope_changed or len(self._history) <= 10 or len(self._history) % every == 0:
             self._model.fit(self._obs, max_iter=self._config.refit_max_iter)
         self._fitted = True
+        self._ope_changed = False
         self._dirty = False
         self._posterior = None
 
@@ -475,6 +477,29 @@ class ActivePolicySelector(SelectorStatistics):
         self._dirty = True
         self._posterior = None
         return k
+
+    def set_ope(self, policy: int | str, ope, *, ope_stderr=None) -> None:
+        """Give `policy` its OPE estimate(s) after it was added without them (an estimate
+        that trained in the background); the next posterior refits the model with them.
+
+        Args:
+            policy: its index or name.
+            ope: `(M,)` estimates, one per source of the selector (nan: still none).
+            ope_stderr: their known standard errors, if the selector has them.
+
+        Raises:
+            ValueError: unknown policy, a selector without OPE, or bad values; nothing is
+                changed.
+        """
+        k = self.index(policy)
+        if ope is None:
+            raise ArgumentError("Expected `ope` (the policy's estimates), got None.")
+        col, err_col = _coerce.new_ope_column(self._obs, ope, ope_stderr)
+        self._obs.ope[:, k] = col
+        if err_col is not None and self._obs.ope_stderr is not None:
+            self._obs.ope_stderr[:, k] = err_col
+        self._dirty = self._ope_changed = True
+        self._posterior = None
 
     # ------------------------------------------------------------------ persistence
     def state_dict(self, *, distances: bool = True) -> dict:

@@ -16,10 +16,13 @@ from torch import nn
 from .ope_sources import sources_of
 
 if TYPE_CHECKING:
+    from concurrent.futures import Future, ThreadPoolExecutor
+
     from tensordict import TensorDictBase
 
     from ..offline.fingerprint import PolicyFingerprint
     from ..offline.fqe import FQEResult
+    from ..selection.selector import ActivePolicySelector
     from .settings import RunSettings
 
 
@@ -40,6 +43,10 @@ class SnapshotEstimates:
     # The last critic, to warm-start the next (a TensorDict when read from a state_dict).
     _fqe_result: FQEResult | TensorDictBase | None
     _ensemble: TensorDictBase | None  # the model estimate's, once trained
+    selector: ActivePolicySelector | None
+    # A snapshot whose estimates train in `_pool` (`estimate_in_background`), and their future.
+    _pending: tuple[int, Future[tuple[list[float], list[float], float]]] | None
+    _pool: ThreadPoolExecutor | None
 
     def _estimates(self, policy: nn.Module) -> tuple[list[float], list[float], float]:
         """The snapshot's value and stderr by each source of `ope` (nan and 0 for none),
@@ -51,6 +58,24 @@ class SnapshotEstimates:
             errs.append(err)
             diagnostics.update(found)
         return values, errs, diagnostics.get("disagreement", math.nan)
+
+    def _start_estimates(self, k: int, policy: nn.Module) -> None:
+        """Train snapshot `k`'s estimates in a thread of this process (the trainer goes on);
+        they join the selector at the next step (:meth:`_join_estimates`)."""
+        import concurrent.futures as cf
+
+        if self._pool is None:
+            self._pool = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-hook-ope")
+        self._pending = (k, self._pool.submit(self._estimates, policy))
+
+    def _join_estimates(self) -> None:
+        """The pending snapshot's estimates into the selector, waiting for them."""
+        if self._pending is None:
+            return
+        (k, future), self._pending = self._pending, None
+        values, errs, _ = future.result()
+        assert self.selector is not None  # a pending snapshot is in it
+        self.selector.set_ope(k, values, ope_stderr=errs)
 
     def _model(self, policy: nn.Module) -> tuple[float, float, dict[str, float]]:
         from ..offline.model_based import ModelBasedConfig, ModelBasedOPE

@@ -114,6 +114,20 @@ def _checked_settings(selector_config: Any, **run: Any) -> RunSettings:
         raise SettingError(name, str(err).replace(f"`{err.field}`", f"`{name}`")) from None
 
 
+def _check_schedule(every: Any, episodes: Any, dest: Any, background: Any) -> None:
+    """The hook's own arguments (when it runs, how many episodes, where), checked."""
+    if isinstance(every, bool) or not isinstance(every, int) or every < 1:
+        raise ArgumentError(f"Expected `every` to be a positive int, got {every!r}.")
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 0:
+        raise ArgumentError(
+            f"Expected `episodes_per_round` to be a non-negative int, got {episodes!r}."
+        )
+    if dest not in ("post_steps_log", "post_optim"):
+        raise ArgumentError(f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}.")
+    if not isinstance(background, bool):
+        raise ArgumentError(f"Expected `estimate_in_background` to be a bool, got {background!r}.")
+
+
 def _default_policy_getter(trainer: Any) -> nn.Module:
     loss = getattr(trainer, "loss_module", None)
     for attr in ("actor_network", "value_network", "policy"):
@@ -162,6 +176,10 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         model_kwargs: settings of the model-based estimate
             (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
             and `seed`.
+        estimate_in_background: train each snapshot's estimates (but the first's) in a
+            thread while the trainer goes on: its round's episodes are chosen without them,
+            and they join at the next step (or :meth:`recommendation`, :meth:`state_dict`).
+            Not with a `"support"` kind of `ope_trust`, which reads them at once.
         dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
             `"post_optim"`.
         seed: seed of the evaluation episodes and fingerprint states.
@@ -217,22 +235,9 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         trust_feature: str = RunSettings.trust_feature,
         ope: str | Sequence[str] = RunSettings.ope,
         model_kwargs: Mapping[str, Any] | None = None,
+        estimate_in_background: bool = False,
     ) -> None:
-        if isinstance(every, bool) or not isinstance(every, int) or every < 1:
-            raise ArgumentError(f"Expected `every` to be a positive int, got {every!r}.")
-        if (
-            isinstance(episodes_per_round, bool)
-            or not isinstance(episodes_per_round, int)
-            or episodes_per_round < 0
-        ):
-            raise ArgumentError(
-                "Expected `episodes_per_round` to be a non-negative int, got "
-                f"{episodes_per_round!r}."
-            )
-        if dest not in ("post_steps_log", "post_optim"):
-            raise ArgumentError(
-                f"Expected `dest` in ('post_steps_log', 'post_optim'), got {dest!r}."
-            )
+        _check_schedule(every, episodes_per_round, dest, estimate_in_background)
         self._settings = _checked_settings(
             selector_config,
             env=env_factory,
@@ -269,6 +274,8 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         self.max_steps = max_steps
         self.num_states = num_states
         self.fqe_kwargs = None if fqe_kwargs is None else dict(fqe_kwargs)
+        self.estimate_in_background = estimate_in_background and not self._settings.uses_support
+        self._pending, self._pool = None, None  # (snapshot, its estimates' future); the thread
         self.dest = dest
         self.seed = self._settings.seed
         self.selector: ActivePolicySelector | None = None
@@ -311,6 +318,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             policy = self.policy_getter(self._trainer)
         if frames is None:
             frames = int(getattr(self._trainer, "collected_frames", self._calls))
+        self._join_estimates()  # the last snapshot's, if they trained in the background
         self._restore_policies(policy)
         self._add(copy.deepcopy(policy).eval(), frames)
         self._evaluate()
@@ -353,6 +361,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         default), or `None` before the first snapshot and while none clears `must_beat`."""
         if self.selector is None or not self.snapshots:
             return None
+        self._join_estimates()
         return self._recommend(self._decision())
 
     def _decision(self) -> dict[str, Any] | None:
@@ -396,7 +405,11 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             self._fingerprint = PolicyFingerprint(num_states=self.num_states, seed=self.seed)
             self._fingerprint.fit(self.replay_buffer)
         actions = self._fingerprint([policy])[0]
-        values, errs, disagreement = self._estimates(policy)
+        later = self.estimate_in_background and self.selector is not None
+        n = len(self._settings.ope)  # the first snapshot's start the selector; later ones join
+        values, errs, disagreement = (  # at the next step (`estimate_in_background`)
+            ([math.nan] * n, [0.0] * n, math.nan) if later else self._estimates(policy)
+        )
         support = self._support(values[0], actions, disagreement)
         name = f"frames-{frames}"
         if self.selector is not None and name in self.selector.names:
@@ -419,6 +432,8 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         self.snapshots.append(policy)
         self._frames.append(frames)
         self._actions.append(actions)
+        if later:
+            self._start_estimates(len(self.snapshots) - 1, policy)
 
     def _evaluate(self) -> None:
         self.stop_reason = None
@@ -469,7 +484,11 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         SelectionLogger(logger, prefix=PER_RETURN_PREFIX).log_step(entry)
 
     def close(self) -> None:
-        """Close the evaluation environment."""
+        """Close the evaluation environment (after the estimates still training join)."""
+        self._join_estimates()
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
         if self._runner is not None:
             self._runner.close()
             self._runner = None
@@ -477,7 +496,9 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
     # ----------------------------------------------------------------- state
 
     def state_dict(self) -> dict[str, Any]:
-        """Snapshots' weights, selector state, fingerprints and counters."""
+        """Snapshots' weights, selector state, fingerprints and counters (after the
+        estimates still training join: the state is the same whenever it is taken)."""
+        self._join_estimates()
         policies = self._pending_policies
         if policies is None:
             policies = [
