@@ -27,14 +27,15 @@ import sys
 import tempfile
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from types import SimpleNamespace
 from typing import Any
 
 import torch
 
 from ..._progress import set_progress_sink
-from ..rundir import RunDir
+from ..files import atomic_write_bytes
+from ..rundir import FQE_FILE, MODEL_ENSEMBLE_FILE, MODEL_FILE, RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
 from ._progress_file import ProgressFile, read_progress
@@ -44,6 +45,11 @@ __all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_pro
 Estimates = tuple[dict[str, torch.Tensor], dict[str, list[Any]]]
 # The fields of RunSettings the estimators read (`ope_estimates`): all a child is sent.
 _ESTIMATOR_SETTINGS = ("gamma", "seed", "ope", "fqe", "model")
+# The caches an estimate writes in a run directory: what a remote task is sent and sends back.
+CACHE_FILES = (FQE_FILE, MODEL_FILE, MODEL_ENSEMBLE_FILE)
+# Where `select --backend NAME` finds a remote place for the estimates (`ray`, registered by
+# `torchrl_aops.integrations.ray`): a class taking `(payload, caches, **backend_options)`.
+ESTIMATE_BACKEND_GROUP = "torchrl_aops.estimate_backends"
 
 
 def _die_with_parent(parent: int) -> None:
@@ -75,14 +81,31 @@ def _work(args: tuple, say: Callable[[str], None], timings: dict[str, float]) ->
     return out
 
 
+def estimate_payload(payload: bytes, run_dir: str | None = None, *, progress: bool = False) -> None:
+    """Estimate the pickled inputs of a background run (:meth:`BackgroundEstimates._payload`),
+    writing the caches of `run_dir` (default: the run's own); `progress`: report to its
+    progress file."""
+    ids, policies, data, path, needed, cache_tag = pickle.loads(payload)
+    run_dir = path if run_dir is None else run_dir
+    if progress:
+        set_progress_sink(ProgressFile(RunDir(run_dir).ope_progress_file))
+    settings = SimpleNamespace(**needed)  # what `ope_estimates` reads of RunSettings
+    _work((ids, policies, data, run_dir, settings, cache_tag), _quiet, {})
+
+
 def _child_main() -> None:
     """The child: its parent's pid in argv, the pickled inputs on stdin, the caches written."""
     _die_with_parent(int(sys.argv[1]))
     torch.set_num_threads(max(1, int(sys.argv[2])))
-    ids, policies, data, run_dir, needed, cache_tag = pickle.loads(sys.stdin.buffer.read())
-    set_progress_sink(ProgressFile(RunDir(run_dir).ope_progress_file))
-    settings = SimpleNamespace(**needed)  # what `ope_estimates` reads of RunSettings
-    _work((ids, policies, data, run_dir, settings, cache_tag), _quiet, {})
+    estimate_payload(sys.stdin.buffer.read(), progress=True)
+
+
+def _remote_backend(name: str) -> Any:
+    """The class registered for `name` under :data:`ESTIMATE_BACKEND_GROUP`, or `None`."""
+    from importlib.metadata import entry_points
+
+    found = [ep for ep in entry_points(group=ESTIMATE_BACKEND_GROUP) if ep.name == name]
+    return found[0].load() if found else None
 
 
 def offline_estimates(
@@ -119,7 +142,10 @@ def offline_estimates(
             f"off-policy estimates ({', '.join(s.ope)}) of {len(ids)} candidates: training in "
             f"the background; the first {options.episodes_before_ope} episode(s) run without them"
         )
-        bg = BackgroundEstimates(ids, policies, data, run_dir, s, cache_tag=cache_tag, say=say)
+        remote = None if options.backend != "ray" else ("ray", options.backend_options or {})
+        bg = BackgroundEstimates(
+            ids, policies, data, run_dir, s, cache_tag=cache_tag, say=say, remote=remote
+        )
         return None, bg
     return ope_estimates(ids, policies, data, run_dir, s, **kw), None
 
@@ -162,6 +188,7 @@ class BackgroundEstimates:
         cache_tag: str,
         say: Callable[[str], None],
         process: bool = True,
+        remote: tuple[str, Mapping[str, Any]] | None = None,
     ) -> None:
         self._args = (list(ids), list(policies), data, run_dir, settings, cache_tag)
         self._say = say
@@ -171,7 +198,10 @@ class BackgroundEstimates:
         self._proc: subprocess.Popen | None = None
         self._thread: cf.ThreadPoolExecutor | None = None
         self._future: cf.Future | None = None
+        self._remote: Any = None
         payload = self._payload(data) if process else None
+        if payload is not None and remote is not None and self._start_remote(payload, *remote):
+            return
         if payload is None:
             self.where = "thread"
             self._thread = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope")
@@ -188,6 +218,19 @@ class BackgroundEstimates:
         self._writer = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope-feed")
         self._fed = self._writer.submit(self._feed, self._proc, payload)
 
+    def _start_remote(self, payload: bytes, name: str, options: Mapping[str, Any]) -> bool:
+        """The estimates as a task of the `name` backend (`--backend ray`), the run
+        directory's caches sent with them; `False` (a note said) where none is registered."""
+        backend = _remote_backend(name)
+        if backend is None:
+            self._say(f"no remote place for the estimates with --backend {name}: a local child")
+            return False
+        path = self._args[3].path
+        caches = {n: (path / n).read_bytes() for n in CACHE_FILES if (path / n).is_file()}
+        self._remote = backend(payload, caches, **dict(options))
+        self.where = name
+        return True
+
     @classmethod
     def ready(
         cls, found: Estimates, args: tuple, say: Callable[[str], None]
@@ -197,14 +240,14 @@ class BackgroundEstimates:
         self._args, self._say = args, say
         self.started, self.waited_from, self.where = time.perf_counter(), None, "cache"
         self.wall_started = time.time()
-        self._proc, self._thread = None, None
+        self._proc, self._thread, self._remote = None, None, None
         self._future = cf.Future()
         self._future.set_result(found)
         return self
 
     @property
     def _pool_open(self) -> bool:
-        return self._proc is not None or self._future is not None
+        return self._proc is not None or self._future is not None or self._remote is not None
 
     @staticmethod
     def _feed(proc: subprocess.Popen, payload: bytes) -> None:
@@ -283,6 +326,8 @@ class BackgroundEstimates:
         """Whether the background work has ended (:meth:`result` says how)."""
         if self._proc is not None:
             return self._proc.poll() is not None
+        if self._remote is not None:
+            return bool(self._remote.done())
         return self._future is None or self._future.done()
 
     def result(self, timings: dict[str, float]) -> Estimates:
@@ -300,13 +345,12 @@ class BackgroundEstimates:
 
     def _wait(self) -> Estimates:
         ids, policies, data, run_dir, settings, cache_tag = self._args
-        if self._proc is None:
+        if self._proc is None and self._remote is None:
             assert self._future is not None, "result() after close()"
             return self._future.result()
-        code = self._proc.wait()
-        self._fed.result()
+        why = self._wait_child() if self._proc is not None else self._wait_remote()
         found = None
-        if code == 0:
+        if not why:
             found = ope_estimates(
                 ids, policies, data, run_dir, settings, progress=False, cache_tag=cache_tag,
                 say=_quiet, timings={}, cached_only=True,
@@ -314,13 +358,31 @@ class BackgroundEstimates:
         if found is not None:
             return found
         warnings.warn(
-            f"The off-policy estimates failed in their background process (exit {code}: "
-            f"{self._child_error()}); estimating them in this process.",
+            f"The off-policy estimates failed in their background {self.where} "
+            f"({why or 'none in the caches'}); estimating them in this process.",
             RuntimeWarning,
             stacklevel=3,
         )
         self.where = "foreground"
         return _work(self._args, self._say, {})
+
+    def _wait_child(self) -> str:
+        """Wait for the child; `""`, or why it failed."""
+        assert self._proc is not None
+        code = self._proc.wait()
+        self._fed.result()
+        return "" if code == 0 else f"exit {code}: {self._child_error()}"
+
+    def _wait_remote(self) -> str:
+        """Wait for the remote task and write the caches it sends back; `""`, or why not."""
+        try:
+            files = self._remote.result()
+        except Exception as err:  # noqa: BLE001 - any failure: the foreground does the work
+            return f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"
+        for name, content in files.items():
+            if name in CACHE_FILES:  # JSON, and tensors read with weights_only=True
+                atomic_write_bytes(self._args[3].path / name, content)
+        return ""
 
     def _child_error(self) -> str:
         self._stderr.seek(0)
@@ -344,6 +406,9 @@ class BackgroundEstimates:
         if self._thread is not None:
             self._thread.shutdown(wait=False, cancel_futures=True)
             self._thread = None
+        if self._remote is not None:
+            self._remote.cancel()
+            self._remote = None
         self._future = None
 
 
