@@ -16,6 +16,18 @@ from typing import Any
 
 from torchrl_aops.errors import ConnectError
 
+
+def _ray() -> Any:
+    """The `ray` module, or an ImportError saying how to install it."""
+    try:
+        import ray
+    except ImportError as err:  # pragma: no cover - the extra is missing
+        raise ImportError(
+            "The Ray backend needs Ray; install it with `pip install torchrl_aops[ray]`."
+        ) from err
+    return ray
+
+
 DEFAULT_CONNECT_TIMEOUT = 30.0  # seconds; a healthy head answers in well under one
 
 

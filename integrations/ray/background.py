@@ -1,7 +1,7 @@
 """The off-policy estimates of a `select --backend ray` run, trained as one Ray task.
 
 With `--backend ray` and `--ope-wait` above 0, the run's background estimates
-(:class:`~torchrl_aops.workflow.run._background.BackgroundEstimates`) go to the cluster
+(`torchrl_aops.workflow.run.remote` says what such a place is given) go to the cluster
 the episodes go to (`--address`), as one task: it is sent the pickled inputs (the
 policies, the offline data, the estimators' settings) and the run directory's caches,
 estimates in a scratch directory of its worker exactly as a local child would, and sends
@@ -20,25 +20,15 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from ._connect import DEFAULT_CONNECT_TIMEOUT, connect
+from ._connect import DEFAULT_CONNECT_TIMEOUT, _ray, connect
 
 __all__ = ["RayEstimates"]
-
-
-def _ray() -> Any:
-    try:
-        import ray
-    except ImportError as err:  # pragma: no cover - the extra is missing
-        raise ImportError(
-            "The Ray backend needs Ray; install it with `pip install torchrl_aops[ray]`."
-        ) from err
-    return ray
 
 
 def estimate_in_scratch(payload: bytes, caches: dict[str, bytes]) -> dict[str, bytes]:
     """The task's body: the caches `caches` in a scratch run directory, the payload's
     estimates written there, and the caches sent back, by file name."""
-    from torchrl_aops.workflow.run._background import CACHE_FILES, estimate_payload
+    from torchrl_aops.workflow.run.remote import CACHE_FILES, estimate_payload
 
     with tempfile.TemporaryDirectory(prefix="aops-ope-") as tmp:
         scratch = Path(tmp)

@@ -161,7 +161,7 @@ def fit_fqe_sharded(
     parts = [_shard(fqe, sl) for sl in slices]
     if backend == "local":
         return _merge([_fit(p, td, initial_states, torch_threads) for p in parts])
-    from .rollouts import _ray
+    from ._connect import _ray
 
     ray = _ray()
     if not ray.is_initialized():

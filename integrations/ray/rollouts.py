@@ -36,21 +36,11 @@ if TYPE_CHECKING:  # pragma: no cover
 
 from torchrl_aops.errors import ArgumentError, EnvironmentFailedError
 
-from ._connect import DEFAULT_CONNECT_TIMEOUT, connect
+from ._connect import DEFAULT_CONNECT_TIMEOUT, _ray, connect
 
 __all__ = ["RayRolloutBackend"]
 
 _POLICY_CACHE = 256  # candidates an actor keeps deserialized
-
-
-def _ray():
-    try:
-        import ray
-    except ImportError as err:  # pragma: no cover - the extra is missing
-        raise ImportError(
-            "The Ray backend needs Ray; install it with `pip install torchrl_aops[ray]`."
-        ) from err
-    return ray
 
 
 class _EpisodeWorker:

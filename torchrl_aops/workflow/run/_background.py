@@ -28,28 +28,22 @@ import tempfile
 import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from types import SimpleNamespace
 from typing import Any
 
 import torch
 
-from ..._progress import set_progress_sink
 from ..files import atomic_write_bytes
-from ..rundir import FQE_FILE, MODEL_ENSEMBLE_FILE, MODEL_FILE, RunDir
+from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
-from ._progress_file import ProgressFile, read_progress
+from ._progress_file import read_progress
+from .remote import CACHE_FILES, ESTIMATE_BACKEND_GROUP, estimate_payload
 
 __all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_progress"]
 
 Estimates = tuple[dict[str, torch.Tensor], dict[str, list[Any]]]
 # The fields of RunSettings the estimators read (`ope_estimates`): all a child is sent.
 _ESTIMATOR_SETTINGS = ("gamma", "seed", "ope", "fqe", "model")
-# The caches an estimate writes in a run directory: what a remote task is sent and sends back.
-CACHE_FILES = (FQE_FILE, MODEL_FILE, MODEL_ENSEMBLE_FILE)
-# Where `select --backend NAME` finds a remote place for the estimates (`ray`, registered by
-# `torchrl_aops.integrations.ray`): a class taking `(payload, caches, **backend_options)`.
-ESTIMATE_BACKEND_GROUP = "torchrl_aops.estimate_backends"
 
 
 def _die_with_parent(parent: int) -> None:
@@ -79,18 +73,6 @@ def _work(args: tuple, say: Callable[[str], None], timings: dict[str, float]) ->
     )  # fmt: skip
     assert out is not None  # not cached_only: every source is estimated
     return out
-
-
-def estimate_payload(payload: bytes, run_dir: str | None = None, *, progress: bool = False) -> None:
-    """Estimate the pickled inputs of a background run (:meth:`BackgroundEstimates._payload`),
-    writing the caches of `run_dir` (default: the run's own); `progress`: report to its
-    progress file."""
-    ids, policies, data, path, needed, cache_tag = pickle.loads(payload)
-    run_dir = path if run_dir is None else run_dir
-    if progress:
-        set_progress_sink(ProgressFile(RunDir(run_dir).ope_progress_file))
-    settings = SimpleNamespace(**needed)  # what `ope_estimates` reads of RunSettings
-    _work((ids, policies, data, run_dir, settings, cache_tag), _quiet, {})
 
 
 def _child_main() -> None:
