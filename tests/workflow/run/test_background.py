@@ -22,7 +22,6 @@ from typer.testing import CliRunner
 
 from torchrl_aops.workflow.cli import app
 from torchrl_aops.workflow.run._background import BackgroundEstimates, read_progress
-from torchrl_aops.workflow.run._offline import ope_estimates
 from torchrl_aops.workflow.run.front import load_selector, select_checkpoints
 from torchrl_aops.workflow.rundir import RunDir
 from torchrl_aops.workflow.settings import RunOptions, RunSettings, SettingError
@@ -150,7 +149,7 @@ def _small_problem(tmp_path):
     return data, settings, RunDir(tmp_path / "run")
 
 
-class _Local(nn.Module):  # pickled by reference to this test module, which a child cannot import
+class _Local(nn.Module):  # pickled by reference to this test module
     def __init__(self):
         super().__init__()
         self.net = nn.Linear(3, 1)
@@ -166,25 +165,40 @@ def _policies(cls):
     return [TensorDictModule(cls(), ["observation"], ["action"]) for _ in range(2)]
 
 
-def _foreground(ids, policies, data, run_dir, settings):
-    return ope_estimates(ids, policies, data, run_dir, settings, progress=False, cache_tag="t",
-                         say=lambda m: None, timings={})  # fmt: skip
+def test_a_child_that_fails_is_followed_by_the_foreground(tmp_path):
+    from torchrl_aops.errors import DataError
 
-
-def test_a_child_that_cannot_unpickle_falls_back_to_the_foreground(tmp_path):
     data, settings, run_dir = _small_problem(tmp_path)
     run_dir.path.mkdir()
-    ids, policies = ["a", "b"], _policies(_Local)
+    data = data.exclude("is_init")  # no episode starts: FQE refuses the data, here as there
+    ids, policies = ["a", "b"], _policies(lambda: nn.Sequential(nn.Linear(3, 1), nn.Tanh()))
     bg = BackgroundEstimates(ids, policies, data, run_dir, settings, cache_tag="t",
                              say=lambda m: None)  # fmt: skip
     assert bg.where == "process"
     timings: dict[str, float] = {}
-    with pytest.warns(RuntimeWarning, match="failed in their background process"):
-        estimates, _ = bg.result(timings)
+    with pytest.warns(RuntimeWarning, match="failed in their background process.*initial"):
+        with pytest.raises(DataError, match="initial states"):  # the estimator's own error
+            bg.result(timings)
     assert bg.where == "foreground" and timings["ope_background_s"] > 0
-    ref, _ = _foreground(ids, policies, data, run_dir, settings)  # now from the cache
-    torch.testing.assert_close(estimates["ope"], ref["ope"])
     bg.close()  # twice is harmless
+
+
+def test_a_class_a_fresh_interpreter_cannot_import_keeps_the_work_here(tmp_path):
+    from torchrl_aops.workflow.run._background import _unimportable
+
+    data, settings, run_dir = _small_problem(tmp_path)
+    run_dir.path.mkdir()
+    made = type("FromAFile", (_Local,), {"__module__": "_torchrl_aops_factory_mine"})
+    main = type("FromMain", (_Local,), {"__module__": "__main__"})
+    assert _unimportable(_policies(made)) == "_torchrl_aops_factory_mine.FromAFile"
+    assert _unimportable(_policies(main)) == "__main__.FromMain"
+    assert _unimportable(_policies(_Local)) is None  # this module: the child's path has it
+    notes: list[str] = []
+    bg = BackgroundEstimates(["a", "b"], _policies(made), data, run_dir, settings,
+                             cache_tag="t", say=notes.append)  # fmt: skip
+    assert bg.where == "thread" and "lives in no importable module" in notes[0]
+    estimates, _ = bg.result({})  # no child was started, no warning
+    assert torch.isfinite(estimates["ope"]).all()
 
 
 def test_policies_that_do_not_pickle_train_in_a_thread(tmp_path):

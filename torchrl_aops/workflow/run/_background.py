@@ -82,6 +82,27 @@ def _child_main() -> None:
     estimate_payload(sys.stdin.buffer.read(), progress=True)
 
 
+def _unimportable(policies: Sequence[torch.nn.Module]) -> str | None:
+    """The first class among the policies' modules that a fresh interpreter could not import
+    by its module's name (defined in `__main__`, in a `file.py` factory, in a function), or
+    `None`."""
+    import importlib.util
+
+    for policy in policies:
+        for module in policy.modules():
+            cls = type(module)
+            name = cls.__module__
+            if name == "__main__" or "<locals>" in cls.__qualname__:
+                return f"{name}.{cls.__qualname__}"
+            try:
+                found = importlib.util.find_spec(name) is not None
+            except (ImportError, ValueError):  # a module made from a file, not on the path
+                found = False
+            if not found or name.startswith("_torchrl_aops_factory_"):
+                return f"{name}.{cls.__qualname__}"
+    return None
+
+
 def _remote_backend(name: str) -> Any:
     """The class registered for `name` under :data:`ESTIMATE_BACKEND_GROUP`, or `None`."""
     from importlib.metadata import entry_points
@@ -191,11 +212,14 @@ class BackgroundEstimates:
             return
         self.where = "process"
         self._stderr = tempfile.TemporaryFile()
+        # The child imports what this process can: its module search path goes along.
+        path = os.pathsep.join(p for p in [*sys.path, os.environ.get("PYTHONPATH", "")] if p)
         self._proc = subprocess.Popen(
             [sys.executable, "-m", __name__, str(os.getpid()), str(torch.get_num_threads())],
             stdin=subprocess.PIPE,
             stdout=subprocess.DEVNULL,
             stderr=self._stderr,
+            env={**os.environ, "PYTHONPATH": path},
         )
         self._writer = cf.ThreadPoolExecutor(1, thread_name_prefix="aops-ope-feed")
         self._fed = self._writer.submit(self._feed, self._proc, payload)
@@ -250,7 +274,10 @@ class BackgroundEstimates:
         # What the estimators read of the settings: the env (a factory the child may not be
         # able to import, and does not need) stays here.
         needed = {name: getattr(settings, name) for name in _ESTIMATOR_SETTINGS}
+        local = _unimportable(policies)
         try:
+            if local is not None:  # a class a fresh interpreter cannot import
+                raise TypeError(f"the class {local} lives in no importable module")
             return pickle.dumps((ids, policies, data, str(run_dir.path), needed, cache_tag))
         except Exception as err:  # noqa: BLE001 - any reason: the thread does the same work
             self._say(
