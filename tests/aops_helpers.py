@@ -226,3 +226,26 @@ def write_pendulum_run_inputs(root: Path, num: int = 3, wild: int = 1, frames: i
     rb.extend(data.reshape(-1))
     rb.dumps(root / "data")
     env.close()
+
+
+def continuous_transitions(n: int = 200, seed: int = 0):
+    """`n` random transitions of a 3-d observation, 1-d action task with episode starts
+    (`is_init` every 20 steps): enough for a tiny FQE, no simulator needed."""
+    import torch
+    from tensordict import TensorDict
+
+    torch.manual_seed(seed)
+    return TensorDict(
+        {
+            "observation": torch.randn(n, 3),
+            "action": torch.randn(n, 1).clamp(-1, 1),
+            "is_init": (torch.arange(n) % 20 == 0).unsqueeze(-1),
+            "next": {
+                "observation": torch.randn(n, 3),
+                "reward": torch.randn(n, 1),
+                "done": torch.zeros(n, 1, dtype=torch.bool),
+                "terminated": torch.zeros(n, 1, dtype=torch.bool),
+            },
+        },
+        [n],
+    )

@@ -15,8 +15,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from aops_helpers import cartpole_cli, cartpole_run, write_run_inputs
-from tensordict import TensorDict
+from aops_helpers import cartpole_cli, cartpole_run, continuous_transitions, write_run_inputs
 from torch import nn
 from typer.testing import CliRunner
 
@@ -129,22 +128,7 @@ def test_a_budget_too_small_to_run_an_episode_first_waits_as_before(inputs, tmp_
 
 
 def _small_problem(tmp_path):
-    torch.manual_seed(0)
-    n = 200
-    data = TensorDict(
-        {
-            "observation": torch.randn(n, 3),
-            "action": torch.randn(n, 1).clamp(-1, 1),
-            "is_init": (torch.arange(n) % 20 == 0).unsqueeze(-1),
-            "next": {
-                "observation": torch.randn(n, 3),
-                "reward": torch.randn(n, 1),
-                "done": torch.zeros(n, 1, dtype=torch.bool),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
-            },
-        },
-        [n],
-    )
+    data = continuous_transitions()
     settings = RunSettings(env="gymnasium:Pendulum-v1", fqe=SMALL_FQE, gamma=0.9)
     return data, settings, RunDir(tmp_path / "run")
 

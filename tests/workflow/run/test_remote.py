@@ -7,7 +7,7 @@ import json
 import pickle
 
 import torch
-from tensordict import TensorDict
+from aops_helpers import continuous_transitions
 from tensordict.nn import TensorDictModule
 from torch import nn
 
@@ -20,22 +20,7 @@ FQE = {"num_steps": 60, "hidden_sizes": (8,), "num_bootstrap": 2, "min_steps": 2
 
 
 def _payload(run_dir: str) -> bytes:
-    torch.manual_seed(0)
-    n = 200
-    data = TensorDict(
-        {
-            "observation": torch.randn(n, 3),
-            "action": torch.randn(n, 1).clamp(-1, 1),
-            "is_init": (torch.arange(n) % 20 == 0).unsqueeze(-1),
-            "next": {
-                "observation": torch.randn(n, 3),
-                "reward": torch.randn(n, 1),
-                "done": torch.zeros(n, 1, dtype=torch.bool),
-                "terminated": torch.zeros(n, 1, dtype=torch.bool),
-            },
-        },
-        [n],
-    )
+    data = continuous_transitions()
     policies = [
         TensorDictModule(nn.Sequential(nn.Linear(3, 1), nn.Tanh()), ["observation"], ["action"])
         for _ in range(2)

@@ -329,7 +329,7 @@ class SelectionRun:
         selector starts from the fingerprints alone; they join it in :meth:`online`.
         """
         ids, s = self.ids, self.settings
-        hold = not ope_sources(self.store.candidates)  # not joined yet: by the rule
+        hold = not ope_sources(self.store.candidates)  # not joined yet: held back by the rule
         found, self._background = offline_estimates(
             ids, self.policies, self._data, self.run_dir, s, self.options,
             cache_tag=self._cache_tag, say=self._say, timings=self.timings, hold=hold,
@@ -358,7 +358,7 @@ class SelectionRun:
         n_old = self._new_from
         # Estimates of candidates the store holds without them (they arrived in the cache
         # after a kill) are written too.
-        first = 0 if estimates and not ope_sources(self.store.candidates) else n_old
+        first = 0 if estimates and hold else n_old
         if len(ids) > first:
             self._store_estimates(estimates, first)
         if len(ids) > n_old:
