@@ -37,31 +37,31 @@ trust models were chosen; :func:`get_suite_zoo` loads it from there). Requires t
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import torch
-from tensordict import TensorDictBase
 
-from torchrl_aops.errors import ArgumentError
-
-from ._offline_training import train_bc_discrete, train_dqn_offline
-from ._tasks import DmcSim, GymSim, collect_episodes, paired_returns
-from ._training import TrainConfig, summarise, train_dqn, train_td3
+from ._suite_build import _behaviours, _policy_config, _sim_factory, _train
+from ._suite_tasks import (
+    _OFFLINE_CARTPOLE,
+    CHOOSING_SET,
+    HELD_OUT,
+    SUITE,
+    SuiteTask,
+    _config,
+    _task,
+)
+from ._tasks import collect_episodes, paired_returns
+from ._training import summarise
 from .offline import (
     NOISY_OFFLINE_ZOO_NAME,
     get_offline_zoo,
     load_checkpoint_zoo,
     offline_candidates,
-    run_plan,
-    train_sweep,
     true_values_payload,
     write_offline_zoo,
 )
@@ -70,7 +70,6 @@ from .snapshots import (
     Zoo,
     default_zoo_dir,
     make_named_env,
-    make_policy,
     write_zoo_dir,
     zoo_cache_dir,
 )
@@ -91,152 +90,6 @@ __all__ = [
 ]
 
 _FORMAT_VERSION = 1
-_OFFLINE_CARTPOLE = "cartpole_swingup"
-
-
-@dataclass(frozen=True)
-class SuiteTask:
-    """One task of the suite and the budget of its zoo.
-
-    Attributes:
-        env: the task by name (``"dm_control:walker/stand"``,
-            ``"gymnasium:CartPole-v1"``; :func:`torchrl_aops.integrations.envs.build_env`).
-        max_steps: episode cap of the behaviour runs, the dataset and the
-            true-value episodes (shorter than the task's own 1000 steps where
-            the CPU asks for it: ``0.99**250 < 0.1``, little discounted return is lost).
-        online_frames: env steps of the online run that gives the behaviour's snapshots.
-        snapshot_every: frames between its snapshots.
-        dataset_episodes: behaviour episodes in the dataset.
-        good_fraction: probability that a dataset episode is the good policy's.
-        poor_quantile: where the poor snapshot sits between the worst and the best.
-        behaviour_noise: Gaussian action sd (continuous) or epsilon (discrete) of both
-            behaviours.
-        action_noise: the task's own noise, in the dataset and in the true-value
-            episodes alike: actuator noise sd (dm-control) or the probability
-            that the env executes a random action (gymnasium); 0: none.
-        hidden: hidden sizes of every actor, critic and Q-net.
-        steps: gradient steps at which each offline run is checkpointed.
-        td3bc_alphas: one TD3+BC run per weight of its Q term (continuous).
-        iql: one IQL run per `(expectile, temperature)` (continuous).
-        cql: one CQL run per conservative weight (continuous: ``min_q_weight``;
-            discrete: the CQL term's weight, 0 being plain offline DQN).
-        bc: whether to add a behaviour-cloning run.
-        batch_size: transitions per gradient step.
-        lr: Adam learning rate of the offline runs.
-        eval_episodes: paired true-value episodes per candidate, and how many more each
-            round adds while the best is not resolved from the second.
-        max_eval_episodes: the most paired episodes per candidate.
-        resolve_z: the true values are measured until the best minus the second true value
-            is at least this many paired standard errors from 0
-            (:func:`best_minus_second_z`), or `max_eval_episodes` are reached.
-        eval_chunk: episodes per candidate simulated at once (memory: each
-            dm-control simulator holds ~12 MB).
-        fast_overrides: settings of :meth:`fast`'s tiny version that differ from
-            the common tiny budget (not part of this task's own settings).
-    """
-
-    env: str
-    max_steps: int = 250
-    online_frames: int = 20_000
-    snapshot_every: int = 2_500
-    dataset_episodes: int = 40
-    good_fraction: float = 0.5
-    poor_quantile: float = 0.3
-    behaviour_noise: float = 0.3
-    action_noise: float = 0.0
-    hidden: tuple[int, ...] = (64, 64)
-    steps: tuple[int, ...] = (500, 1000, 2000)
-    td3bc_alphas: tuple[float, ...] = (1.0, 2.5, 10.0, 100.0, 1000.0)
-    iql: tuple[tuple[float, float], ...] = ((0.7, 3.0),)
-    cql: tuple[float, ...] = (1.0,)
-    bc: bool = True
-    batch_size: int = 256
-    lr: float = 3e-4
-    eval_episodes: int = 30
-    max_eval_episodes: int = 180
-    resolve_z: float = 2.0
-    eval_chunk: int = 3
-    fast_overrides: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
-
-    @property
-    def discrete(self) -> bool:
-        return self.env.startswith(("gymnasium:", "gym:"))
-
-    def fast(self) -> SuiteTask:
-        """The tiny version of this task (seconds, a handful of candidates) for tests."""
-        tiny = {
-            "max_steps": 30,
-            "online_frames": 200,
-            "snapshot_every": 100,
-            "dataset_episodes": 3,
-            "hidden": (16, 16),
-            "steps": (10, 20),
-            "td3bc_alphas": (2.5,),
-            "iql": (),
-            "cql": (1.0,),
-            "batch_size": 32,
-            "lr": 1e-3,
-            "eval_episodes": 2,
-        }
-        small = replace(self, **{**tiny, **self.fast_overrides})
-        if "max_eval_episodes" in self.fast_overrides:
-            return small
-        return replace(small, max_eval_episodes=small.eval_episodes)  # no rounds: seconds
-
-
-# Budgets for 2 shared CPU cores: 250-step episodes, 24 candidates (CartPole: 15), 30 to 180
-# paired episodes.
-SUITE: dict[str, SuiteTask] = {
-    "reacher_easy": SuiteTask("dm_control:reacher/easy", online_frames=20_000),
-    "finger_spin": SuiteTask("dm_control:finger/spin", online_frames=20_000),
-    "walker_stand": SuiteTask("dm_control:walker/stand", online_frames=20_000),
-    "cheetah_run": SuiteTask("dm_control:cheetah/run", online_frames=20_000),
-    # 200-step CartPole with slippery controls (a random action 10% of the time), so
-    # that a return varies between episodes and the best is not every trained policy.
-    "cartpole_v1": SuiteTask(
-        "gymnasium:CartPole-v1",
-        max_steps=200,
-        online_frames=20_000,
-        snapshot_every=2_000,
-        dataset_episodes=60,
-        behaviour_noise=0.2,
-        action_noise=0.1,
-        td3bc_alphas=(),
-        iql=(),
-        cql=(0.0, 0.5, 2.0, 8.0),
-        # the tiny version: enough steps and step size for its candidates to differ
-        fast_overrides={
-            "cql": (0.0, 1.0),
-            "max_steps": 100,
-            "eval_episodes": 4,
-            "behaviour_noise": 0.5,
-            "dataset_episodes": 6,
-            "steps": (50, 300),
-            "lr": 1e-2,
-            "online_frames": 600,
-        },
-    ),
-}
-# The tasks the defaults are chosen on, fixed before any full zoo was built or looked at:
-# cartpole_swingup (where every default was chosen so far) and walker_stand (6 action
-# dimensions, contacts, a dense reward). Every other task is held out.
-CHOOSING_SET: tuple[str, ...] = (_OFFLINE_CARTPOLE, "walker_stand")
-HELD_OUT: tuple[str, ...] = ("reacher_easy", "finger_spin", "cheetah_run", "cartpole_v1")
-
-
-def _task(name: str, fast: bool) -> SuiteTask:
-    if name not in SUITE:
-        raise ArgumentError(
-            f"Expected a suite task in {(*SUITE, _OFFLINE_CARTPOLE)}, got {name!r}; "
-            "the suite's tasks are listed in torchrl_aops.integrations.zoo.suite.SUITE."
-        )
-    return SUITE[name].fast() if fast else SUITE[name]
-
-
-def _config(task: SuiteTask) -> dict[str, Any]:
-    cfg = asdict(task)
-    cfg.pop("fast_overrides")  # how the tiny version differs: not a setting of this one
-    return json.loads(json.dumps(cfg))
 
 
 def suite_zoo_dir(name: str, *, fast: bool = False) -> Path:
@@ -247,135 +100,6 @@ def suite_zoo_dir(name: str, *, fast: bool = False) -> Path:
     if name != _OFFLINE_CARTPOLE:
         _task(name, fast)
     return zoo_cache_dir() / f"suite_{name}{'_fast' if fast else ''}"
-
-
-def _sim_factory(task: SuiteTask) -> Callable[[int], Any]:
-    from ..envs import parse_env_name
-
-    lib, args = parse_env_name(task.env)
-    if lib == "gymnasium":
-        return functools.partial(GymSim, args[0], action_flip=task.action_noise)
-    domain, dmc_task = args  # dm_control: `(domain, task)`
-    return functools.partial(DmcSim, domain, dmc_task, action_noise=task.action_noise)
-
-
-def _policy_config(task: SuiteTask, env) -> dict[str, Any]:
-    obs_dim = int(env.observation_spec["observation"].shape[-1])
-    if task.discrete:
-        n = int(env.action_spec.space.n)
-        return {"type": "dqn_qvalue", "obs_dim": obs_dim, "n_actions": n, "hidden": [*task.hidden]}
-    a = int(env.action_spec.shape[-1])
-    return {"type": "td3_actor", "obs_dim": obs_dim, "action_dim": a, "hidden": [*task.hidden]}
-
-
-def _online_snapshots(task: SuiteTask, pconfig: dict, seed: int) -> list[tuple[int, dict]]:
-    """The short online run whose snapshots become the behaviour (frame 0 included)."""
-    from torchrl.modules import MLP, ValueOperator
-
-    fpb = min(500 if not task.discrete else 100, task.snapshot_every)
-    cfg = TrainConfig(
-        seeds=1,
-        total_frames=task.online_frames,
-        init_random_frames=max(fpb, task.online_frames // 10),
-        frames_per_batch=fpb,
-        updates_per_batch=fpb // 2,
-        snapshot_every=task.snapshot_every,
-        batch_size=256 if task.online_frames > 1000 else 32,
-        lr=1e-3,
-        hidden=task.hidden,
-        max_steps=task.max_steps,
-        dataset_episodes=0,
-        eval_episodes=0,
-    )
-    env_fn = lambda: make_named_env(task.env, seed=seed, max_steps=task.max_steps)  # noqa: E731
-    actor = lambda: make_policy(pconfig)  # noqa: E731
-    if task.discrete:
-        return train_dqn(env_fn, actor, cfg, seed=seed)
-    d_in = pconfig["obs_dim"] + pconfig["action_dim"]
-    qnet = lambda: ValueOperator(  # noqa: E731
-        MLP(in_features=d_in, out_features=1, num_cells=list(task.hidden)),
-        in_keys=["observation", "action"],
-    )
-    return train_td3(env_fn, actor, qnet, cfg, seed=seed)
-
-
-def _noisy(policy, task: SuiteTask, n_actions: int | None, gen: torch.Generator):
-    sigma = task.behaviour_noise
-
-    def act(td: TensorDictBase) -> TensorDictBase:
-        a = policy(td).get("action")
-        if n_actions is None:
-            return td.set("action", (a + sigma * torch.randn(a.shape, generator=gen)).clamp(-1, 1))
-        flip = torch.rand(a.shape, generator=gen) < sigma
-        return td.set(
-            "action", torch.where(flip, torch.randint(n_actions, a.shape, generator=gen), a)
-        )
-
-    return act
-
-
-def _behaviours(task: SuiteTask, pconfig: dict, seed: int, say) -> tuple[list, dict[str, Any]]:
-    """The good and the poor noisy behaviour from a short online run, and their description."""
-    t = time.perf_counter()
-    snaps = _online_snapshots(task, pconfig, seed)
-    policies = []
-    for _, state in snaps:
-        p = make_policy(pconfig)
-        p.load_state_dict(state)
-        policies.append(p.eval())
-    n_eval = min(3, task.eval_episodes)
-    values = paired_returns(_sim_factory(task), policies, episodes=n_eval,
-                            max_steps=task.max_steps, gamma=GAMMA, seed=seed + 50_000,
-                            chunk=n_eval).mean(1)  # fmt: skip
-    good = int(values.argmax())
-    target = values.min() + task.poor_quantile * (values.max() - values.min())
-    poor = int(np.abs(values - target).argmin())
-    say(
-        f"online run of {task.online_frames} frames and its {len(snaps)} snapshots' values "
-        f"({values.min():.2f}..{values.max():.2f}) in {time.perf_counter() - t:.1f}s"
-    )
-    gen = torch.Generator().manual_seed(seed + 7)
-    n = pconfig.get("n_actions")
-    behaviours = [_noisy(policies[good], task, n, gen), _noisy(policies[poor], task, n, gen)]
-    info = {
-        "online": "dqn" if task.discrete else "td3",
-        "snapshot_frames": [f for f, _ in snaps],
-        "snapshot_values": values.tolist(),
-        "good_frames": snaps[good][0],
-        "good_value": float(values[good]),
-        "poor_frames": snaps[poor][0],
-        "poor_value": float(values[poor]),
-        "good_fraction": task.good_fraction,
-        "noise": task.behaviour_noise,
-    }
-    return behaviours, info
-
-
-def _discrete_sweep(data, task: SuiteTask, pconfig: dict, seed: int, say, name: str):
-    make_qnet = lambda: make_policy(pconfig)  # noqa: E731
-    common: dict[str, Any] = {"steps": task.steps, "batch_size": task.batch_size, "lr": task.lr}
-    plan: list[tuple[str, str, dict[str, Any], Callable[[int], list]]] = []
-    if task.bc:
-        plan.append(
-            ("bc", "bc", {}, lambda s: train_bc_discrete(data, make_qnet, seed=s, **common))
-        )
-    for w in task.cql:
-        run = lambda s, w=w: train_dqn_offline(  # noqa: E731
-            data, make_qnet, cql_weight=w, gamma=GAMMA, seed=s, **common
-        )
-        label = "dqn" if w == 0 else f"cql_weight{w:g}"
-        plan.append((label, "dqn" if w == 0 else "cql", {"cql_weight": w}, run))
-    return run_plan(plan, seed, say, name)
-
-
-def _train(data, task: SuiteTask, pconfig: dict, seed: int, say, name: str) -> list[tuple]:
-    if task.discrete:
-        return _discrete_sweep(data, task, pconfig, seed, say, name)
-    sweep = {"bc": task.bc, "td3bc_alphas": task.td3bc_alphas, "iql": task.iql, "cql": task.cql}
-    common = {"steps": task.steps, "batch_size": task.batch_size, "lr": task.lr}
-    return train_sweep(data, sweep, common, obs_dim=pconfig["obs_dim"],
-                       action_dim=pconfig["action_dim"], hidden=task.hidden, seed=seed, say=say,
-                       name=name)  # fmt: skip
 
 
 def truth_hardness(returns: np.ndarray) -> dict[str, float]:
