@@ -10,8 +10,8 @@ file-handling module; a private module (`_x.py`) is imported only from its own
 wing (or is the floor's); there is no import cycle among the package's modules, nor among
 the benchmark scripts. Inside the workflow wing, the run's state (`workflow/state/`)
 stores and never imports the selector or a model (the selector is built from it
-elsewhere). No module of the package is longer than `MAX_MODULE_LINES`. The checker is run on
-a planted tree first, so a checker that cannot fail would fail this file.
+elsewhere). No module of the package or of its integrations is longer than `MAX_MODULE_LINES`.
+The checker is run on a planted tree first, so a checker that cannot fail would fail this file.
 """
 
 from __future__ import annotations
@@ -117,13 +117,15 @@ def check_layout(package_dir: Path, integrations_dir: Path | None) -> list[str]:
     return problems
 
 
-def long_modules(package_dir: Path, limit: int = MAX_MODULE_LINES) -> list[str]:
-    """`"path (N lines)"` of every module of the package longer than `limit` lines."""
+def long_modules(*folders: Path, limit: int = MAX_MODULE_LINES) -> list[str]:
+    """`"path (N lines)"` of every module under `folders` (the package, its integrations)
+    longer than `limit` lines."""
     found = []
-    for f in sorted(package_dir.rglob("*.py")):
-        n = len(f.read_text().splitlines())
-        if n > limit:
-            found.append(f"{f.relative_to(package_dir.parent)} ({n} lines)")
+    for folder in folders:
+        for f in sorted(folder.rglob("*.py")):
+            n = len(f.read_text().splitlines())
+            if n > limit:
+                found.append(f"{f.relative_to(folder.parent)} ({n} lines)")
     return found
 
 
@@ -244,15 +246,27 @@ def test_the_line_limit_sees_a_planted_long_module_in_any_wing(tmp_path):
     (pkg / "offline").mkdir()
     (pkg / "offline" / "fqe.py").write_text("x = 1\n" * MAX_MODULE_LINES)
     (pkg / "errors.py").write_text("x = 1\n" * (MAX_MODULE_LINES + 2))
+    # The integrations wing lives beside the package, in its own folder.
+    integ = tmp_path / "integrations"
+    (integ / "zoo").mkdir(parents=True)
+    (integ / "zoo" / "suite.py").write_text("x = 1\n" * (MAX_MODULE_LINES + 3))
+    (integ / "zoo" / "_suite_build.py").write_text("x = 1\n" * MAX_MODULE_LINES)
+    (integ / "mcap").mkdir()
+    (integ / "mcap" / "_align.py").write_text("x = 1\n" * (MAX_MODULE_LINES + 4))
     assert long_modules(pkg) == [
         f"{PACKAGE}/errors.py ({MAX_MODULE_LINES + 2} lines)",
         f"{PACKAGE}/selection/models/_gp.py ({2 * MAX_MODULE_LINES} lines)",
         f"{PACKAGE}/workflow/run/steps.py ({MAX_MODULE_LINES + 1} lines)",
     ]
+    assert long_modules(pkg, integ) == [
+        *long_modules(pkg),
+        f"integrations/mcap/_align.py ({MAX_MODULE_LINES + 4} lines)",
+        f"integrations/zoo/suite.py ({MAX_MODULE_LINES + 3} lines)",
+    ]
 
 
 def test_no_module_is_longer_than_the_limit():
-    assert long_modules(ROOT / PACKAGE) == []
+    assert long_modules(ROOT / PACKAGE, ROOT / "integrations") == []
 
 
 def test_the_package_keeps_its_layout():
