@@ -81,13 +81,14 @@ def test_probability_best_by_hand():
 def test_one_registry_of_acquisition_names():
     import typing
 
+    from torchrl_aops.selection._names import ACQUISITION_NAMES
     from torchrl_aops.selection.acquisition import (
         ACQUISITIONS,
         AcquisitionName,
         check_acquisition,
     )
 
-    assert typing.get_args(AcquisitionName) == tuple(ACQUISITIONS)
+    assert typing.get_args(AcquisitionName) == tuple(ACQUISITIONS) == ACQUISITION_NAMES
     for name in ACQUISITIONS:
         assert check_acquisition(name) == name
     with pytest.raises(ValueError, match="Expected `acquisition` in"):

@@ -275,3 +275,50 @@ def test_make_acquisition_binds_the_config_parameters():
     assert make_acquisition(SelectorConfig(acquisition="thompson"), g) == acq.Thompson(g)
     assert make_acquisition(SelectorConfig(acquisition="uniform"), g) == acq.Uniform(g)
     assert make_acquisition(SelectorConfig(acquisition="ei"), g) == acq.EI()
+
+
+def test_the_names_a_config_checks_are_the_models_own():
+    """`_names` (torch-free) holds each setting's names once; the models that implement them
+    take exactly those."""
+    import typing
+
+    from torchrl_aops.selection import _names
+    from torchrl_aops.selection.models.kernels import COMPONENTS
+    from torchrl_aops.selection.models.trust import TRUST_NAMES, TrustName
+
+    assert tuple(COMPONENTS) == _names.KERNEL_NAMES == typing.get_args(_names.KernelName)
+    assert TRUST_NAMES == _names.TRUST_NAMES == typing.get_args(TrustName)
+    for literal, names in ((_names.ModelName, _names.MODEL_NAMES),
+                           (_names.NoiseModel, _names.NOISE_NAMES),
+                           (_names.MeanModel, _names.MEAN_NAMES)):  # fmt: skip
+        assert typing.get_args(literal) == names
+    for kernel in _names.KERNEL_NAMES:  # each name a config takes, a GP takes too
+        d = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
+        make_model(SelectorConfig(kernel=kernel), d)
+
+
+def test_a_config_is_made_and_checked_without_torch():
+    """The command line and the run settings make and check a SelectorConfig before any
+    model exists: neither torch nor GPyTorch is imported for it (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from torchrl_aops.selection.config import SelectorConfig\n"
+        "c = SelectorConfig.from_dict({'noise': 'homoscedastic', 'acquisition': 'ei',\n"
+        "                              'priors': {'nugget': [0.3, 2.0]},\n"
+        "                              'trust_priors': {'outlier_shape': 2.0}})\n"
+        "assert SelectorConfig.from_dict(c.to_dict()) == c\n"
+        "try:\n"
+        "    SelectorConfig(kernel='matern7')\n"
+        "except ValueError as err:\n"
+        "    assert 'kernel' in str(err)\n"
+        "else:\n"
+        "    raise SystemExit('not refused')\n"
+        "loaded = [m for m in ('torch', 'gpytorch') if m in sys.modules]\n"
+        "assert not loaded, loaded\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]

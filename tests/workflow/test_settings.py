@@ -103,7 +103,8 @@ def test_the_split_is_the_resume_rule():
     with pytest.raises(ValueError, match="Expected dataset content of the resumed run"):
         s.check_resume(recorded, "data-b", where)
     for change in ({"gamma": 0.8}, {"seed": 1}, {"num_states": 5}, {"max_steps": 10},
-                   {"selector": {"noise": "pooled"}}, {"env": "gymnasium:Acrobot-v1"}):  # fmt: skip
+                   {"selector": {"noise": "homoscedastic"}},
+                   {"env": "gymnasium:Acrobot-v1"}):  # fmt: skip
         other = RunSettings(**{**s.__dict__, **change})
         name = next(iter(change))
         with pytest.raises(ValueError, match="of the resumed run to be"):
@@ -114,6 +115,34 @@ def test_the_split_is_the_resume_rule():
     old = {k: v for k, v in recorded.items() if k != "fqe_kwargs"}
     with pytest.raises(ValueError, match="recorded without `fqe_kwargs`"):
         s.check_resume(old, "data-a", where)
+
+
+def test_the_selector_settings_are_a_checked_selector_config():
+    """`RunSettings.selector` is a SelectorConfig (a mapping becomes one at the door, checked
+    by its fields); the store records its fields that are not their default, and a resumed
+    run compares configs, not how they were written."""
+    from torchrl_aops.selection.config import SelectorConfig
+
+    where = Path("/run/state.db")
+    s = RunSettings(env="e", selector={"noise": "homoscedastic", "sqrt_beta": 3})
+    assert s.selector == SelectorConfig(noise="homoscedastic", sqrt_beta=3.0)
+    assert RunSettings(env="e").selector == SelectorConfig()
+    recorded = s.record("d")
+    assert recorded["selector_kwargs"] == {"noise": "homoscedastic", "sqrt_beta": 3.0}
+    RunSettings(
+        env="e", selector=SelectorConfig(noise="homoscedastic", sqrt_beta=3.0)
+    ).check_resume(recorded, "d", where)
+    # A run recorded with a default written out (before the config was normalised) resumes.
+    old = {**recorded, "selector_kwargs": {"noise": "homoscedastic", "sqrt_beta": 3, "seed": 0,
+                                           "kernel": "matern12+52"}}  # fmt: skip
+    s.check_resume(old, "d", where)
+    with pytest.raises(ValueError, match="`selector_kwargs` of the resumed run"):
+        RunSettings(env="e", selector={"noise": "homoscedastic"}).check_resume(recorded, "d", where)
+    for bad, match in (({"noise": "loud"}, "noise"), ({"sqrt_bta": 1.0}, "sqrt_bta"),
+                       (["noise"], "SelectorConfig or a mapping")):  # fmt: skip
+        with pytest.raises(SettingError, match=match) as info:
+            RunSettings(env="e", selector=bad)
+        assert info.value.field == "selector"
 
 
 def test_fqe_settings_are_checked_by_fqe_config_at_once():

@@ -60,9 +60,19 @@ def field_defaults(*classes: type) -> dict[str, Any]:
     return out
 
 
+def _nothing(default: Any) -> bool:
+    """An empty mapping, or the default SelectorConfig (`RunSettings.selector`'s default)."""
+    from torchrl_aops.selection.config import SelectorConfig
+
+    return (isinstance(default, Mapping) and not default) or default == SelectorConfig()
+
+
 def _same(expected: Any, given: Any) -> bool:
-    """The same default, type included; `None` stands for an empty mapping (`fqe_kwargs=None`)."""
-    if given is None and isinstance(expected, Mapping) and not expected:
+    """The same default, type included; `None` (or `{}`) stands for nothing given: an empty
+    mapping (`fqe_kwargs=None`) or the default selector config."""
+    if given is None and _nothing(expected):
+        return True
+    if isinstance(given, Mapping) and not given and _nothing(expected):
         return True
     return type(expected) is type(given) and expected == given
 
@@ -117,7 +127,7 @@ def _cli_form(default: Any) -> Any:
         return ",".join(default)
     if isinstance(default, tuple):
         return "{:g},{:g}".format(*default)
-    if isinstance(default, Mapping) and not default:
+    if _nothing(default):
         return None
     return default
 

@@ -15,12 +15,14 @@ import inspect
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar
 
 import torch
 
 from ..errors import ArgumentError, ArgumentTypeError
 from . import _checks
+from ._names import DEFAULT_EPSILON, DEFAULT_SQRT_BETA
+from ._names import AcquisitionName as AcquisitionName  # equal to tuple(ACQUISITIONS), tested
 from .posterior import PolicyPosterior
 
 __all__ = [
@@ -43,11 +45,10 @@ __all__ = [
     "upper_confidence_bound",
 ]
 
-# For type checkers; equal to tuple(ACQUISITIONS) (tested).
-AcquisitionName = Literal["ucb", "uniform", "ei", "thompson", "epsilon_greedy"]
 
-
-def upper_confidence_bound(posterior: PolicyPosterior, sqrt_beta: float = 5.0) -> torch.Tensor:
+def upper_confidence_bound(
+    posterior: PolicyPosterior, sqrt_beta: float = DEFAULT_SQRT_BETA
+) -> torch.Tensor:
     """`mean + sqrt_beta * std` (the paper uses `sqrt_beta = 5`).
 
     Examples:
@@ -90,7 +91,9 @@ def uniform(posterior: PolicyPosterior, generator: torch.Generator | None = None
 
 
 def epsilon_greedy(
-    posterior: PolicyPosterior, epsilon: float = 0.1, generator: torch.Generator | None = None
+    posterior: PolicyPosterior,
+    epsilon: float = DEFAULT_EPSILON,
+    generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """The posterior mean with probability `1 - epsilon`, else uniform scores."""
     if float(torch.rand((), generator=generator)) < epsilon:
@@ -134,8 +137,8 @@ class Acquisition(abc.ABC):
         cls,
         posterior: PolicyPosterior,
         *,
-        sqrt_beta: float = 5.0,
-        epsilon: float = 0.1,
+        sqrt_beta: float = DEFAULT_SQRT_BETA,
+        epsilon: float = DEFAULT_EPSILON,
         generator: torch.Generator | None = None,
     ) -> torch.Tensor:
         """Deprecated: the 0.1 registry entries' call; bind the parameters, then call."""
@@ -166,7 +169,7 @@ class UCB(Acquisition):
         tensor([1., 2.])
     """
 
-    sqrt_beta: float = 5.0
+    sqrt_beta: float = DEFAULT_SQRT_BETA
     conditions_on_pending: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
@@ -241,7 +244,7 @@ class EpsilonGreedy(Acquisition):
         1
     """
 
-    epsilon: float = 0.1
+    epsilon: float = DEFAULT_EPSILON
     generator: torch.Generator | None = None
     conditions_on_pending: ClassVar[bool] = True
 
@@ -296,8 +299,8 @@ def acquisition_scores(
     name: AcquisitionName,
     posterior: PolicyPosterior,
     *,
-    sqrt_beta: float = 5.0,
-    epsilon: float = 0.1,
+    sqrt_beta: float = DEFAULT_SQRT_BETA,
+    epsilon: float = DEFAULT_EPSILON,
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
     """`(K,)` scores of the registered acquisition `name` (built, then called once).

@@ -14,44 +14,45 @@ import copy
 import dataclasses
 import math
 import numbers
+import sys
 import warnings
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import torch
-from gpytorch.kernels import Kernel
 
 from ..errors import ArgumentError, ArgumentTypeError
 from . import _checks
-from .acquisition import (
-    UCB,
-    Acquisition,
-    AcquisitionName,
-    EpsilonGreedy,
-    build_acquisition,
-    check_acquisition,
-)
-from .models.base import PolicyModel
-from .models.gp import (
+from ._names import (
+    ACQUISITION_NAMES,
+    CUSTOM_KERNEL,
+    DEFAULT_EPSILON,
     DEFAULT_FIT_POLICIES,
+    DEFAULT_SQRT_BETA,
     DEFAULT_VARIANCE_BANDWIDTH,
-    GPPriors,
+    KERNEL_NAMES,
+    MEAN_NAMES,
+    MODEL_NAMES,
+    NOISE_NAMES,
+    TRUST_NAMES,
+    AcquisitionName,
+    KernelName,
     MeanModel,
+    ModelName,
     NoiseModel,
-    PolicyGP,
+    TrustName,
 )
-from .models.independent import IndependentModel
-from .models.kernels import COMPONENTS, KernelName
-from .models.trust import TRUST_NAMES, OPETrust, TrustName, TrustPriors
+from .models._gp_priors import GPPriors
+from .models._trust_priors import TrustPriors
+
+if TYPE_CHECKING:  # the model side imports torch and GPyTorch: only where a model is made
+    import torch
+    from gpytorch.kernels import Kernel
+
+    from .acquisition import Acquisition
+    from .models.base import PolicyModel
 
 __all__ = ["ModelName", "SelectorConfig", "make_acquisition", "make_model"]
-
-ModelName = Literal["gp", "independent"]
-MODEL_NAMES: tuple[str, ...] = ("gp", "independent")
-NOISE_NAMES: tuple[str, ...] = ("heteroscedastic", "homoscedastic", "pooled")
-MEAN_NAMES: tuple[str, ...] = ("pessimistic", "constant")
-CUSTOM_KERNEL = "custom"
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -132,8 +133,8 @@ class SelectorConfig:
     noise: NoiseModel = "pooled"
     variance_bandwidth: float = DEFAULT_VARIANCE_BANDWIDTH
     tie_noise: bool = False
-    sqrt_beta: float = UCB.sqrt_beta  # the acquisitions' own defaults: 5 (the paper) and 0.1
-    epsilon: float = EpsilonGreedy.epsilon
+    sqrt_beta: float = DEFAULT_SQRT_BETA  # the acquisitions' own defaults: 5 (the paper)
+    epsilon: float = DEFAULT_EPSILON
     initial_random: int = 5
     refit_max_iter: int = 10
     refit_every: int | None = None
@@ -149,7 +150,7 @@ class SelectorConfig:
             object.__setattr__(self, name, value)
 
         put("model", _checks.choice(self.model, "model", MODEL_NAMES))
-        put("acquisition", check_acquisition(self.acquisition))
+        put("acquisition", _check_acquisition(self.acquisition))
         # Each refit's generator is seeded `seed * 1_000_003 + returns`: within 64 bits.
         put("seed", _checks.integer(self.seed, "seed", lo=-(2**43), hi=2**43))
         put("kernel", _check_kernel_name(self.kernel))
@@ -231,14 +232,28 @@ class SelectorConfig:
         return getattr(self, name)
 
 
+def _check_acquisition(name) -> str:
+    if isinstance(name, str) and name in ACQUISITION_NAMES:
+        return name
+    from .acquisition import check_acquisition  # the registry itself (torch) for the rest
+
+    return check_acquisition(name)
+
+
+def _is_gpytorch_kernel(value) -> bool:
+    """Whether `value` is a GPyTorch kernel (a kernel object means GPyTorch is imported)."""
+    module = sys.modules.get("gpytorch.kernels")
+    return module is not None and isinstance(value, module.Kernel)
+
+
 def _check_kernel_name(kernel) -> str:
-    if isinstance(kernel, Kernel):
+    if _is_gpytorch_kernel(kernel):
         raise ArgumentTypeError(
             "Expected `kernel` to be a kernel name in a SelectorConfig, got a GPyTorch kernel "
             "object; pass the object to ActivePolicySelector(kernel=...) instead."
         )
-    if not isinstance(kernel, str) or (kernel not in COMPONENTS and kernel != CUSTOM_KERNEL):
-        raise ArgumentError(f"Expected `kernel` in {sorted(COMPONENTS)}, got {kernel!r}.")
+    if not isinstance(kernel, str) or (kernel not in KERNEL_NAMES and kernel != CUSTOM_KERNEL):
+        raise ArgumentError(f"Expected `kernel` in {sorted(KERNEL_NAMES)}, got {kernel!r}.")
     return kernel
 
 
@@ -288,10 +303,15 @@ def make_model(
             refused otherwise).
 
     Examples:
+        >>> import torch
         >>> d = torch.tensor([[0.0, 1.0], [1.0, 0.0]], dtype=torch.float64)
         >>> type(make_model(SelectorConfig(model="independent"), d)).__name__
         'IndependentModel'
     """
+    from .models.gp import PolicyGP
+    from .models.independent import IndependentModel
+    from .models.trust import OPETrust
+
     if config.model == "independent":
         alpha, beta = config.independent_prior
         return IndependentModel(alpha=alpha, beta=beta)
@@ -321,9 +341,12 @@ def make_acquisition(config: SelectorConfig, generator: torch.Generator) -> Acqu
     """`config.acquisition` bound to its parameters of `config` and to `generator`.
 
     Examples:
+        >>> import torch
         >>> make_acquisition(SelectorConfig(sqrt_beta=2.0), torch.Generator())
         UCB(sqrt_beta=2.0)
     """
+    from .acquisition import build_acquisition
+
     return build_acquisition(
         config.acquisition, sqrt_beta=config.sqrt_beta, epsilon=config.epsilon, generator=generator
     )

@@ -103,12 +103,12 @@ def _checked_settings(selector_config: Any, **run: Any) -> RunSettings:
             f"{type(selector_config).__name__}.",
         )
     try:
-        SelectorConfig(**dict(selector_config or {}))
+        config = SelectorConfig(**dict(selector_config or {}))
     except (TypeError, ValueError) as err:
         message = f"Expected `selector_config` that ActivePolicySelector takes: {err}"
         raise SettingError("selector_config", message) from None
     try:
-        return RunSettings(selector=dict(selector_config or {}), **run)
+        return RunSettings(selector=config, **run)
     except SettingError as err:  # named as the hook's arguments are
         name = _HOOK_NAMES.get(err.field, err.field)
         raise SettingError(name, str(err).replace(f"`{err.field}`", f"`{name}`")) from None
@@ -177,9 +177,12 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
             and `seed`.
         estimate_in_background: train each snapshot's estimates (but the first's) in a
-            thread while the trainer goes on: its round's episodes are chosen without them,
-            and they join at the next step (or :meth:`recommendation`, :meth:`state_dict`).
-            Not with a `"support"` kind of `ope_trust`, which reads them at once.
+            thread while the trainer goes on (default): its round's episodes are chosen
+            without them, and they join at the next step (or :meth:`recommendation`,
+            :meth:`state_dict`, :meth:`close`), so the logs of a step are the posterior
+            before its snapshot's estimate. False: each step waits for them. Not with a
+            `"support"` kind of `ope_trust`, which reads them at once. What it costs the
+            pick: docs/benchmarks.md, "The hook's estimates in the background".
         dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
             `"post_optim"`.
         seed: seed of the evaluation episodes and fingerprint states.
@@ -235,7 +238,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         trust_feature: str = RunSettings.trust_feature,
         ope: str | Sequence[str] = RunSettings.ope,
         model_kwargs: Mapping[str, Any] | None = None,
-        estimate_in_background: bool = False,
+        estimate_in_background: bool = True,
     ) -> None:
         _check_schedule(every, episodes_per_round, dest, estimate_in_background)
         self._settings = _checked_settings(

@@ -276,14 +276,11 @@ class RunDir:
                 f"The selection state in {str(self.path)!r} has no distances yet; {hint}."
             )
         from .run._restore import open_selector
+        from .settings import recorded_selector
 
         config = store.config
-        return open_selector(
-            self.snapshot_file,
-            store,
-            config.get("selector_kwargs", {}),
-            config.get("seed", 0),
-        )
+        selector = recorded_selector(config.get("selector_kwargs"), config.get("seed", 0))
+        return open_selector(self.snapshot_file, store, selector)
 
     def save_snapshot(self, store: SelectionStore, selector: ActivePolicySelector) -> None:
         """Write the selector's snapshot beside the log it reflects."""

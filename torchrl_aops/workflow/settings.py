@@ -34,10 +34,13 @@ import numbers
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from ..errors import ArgumentError, ArgumentTypeError, SettingError, StateMismatchError
 from .ope_sources import SOURCES
+
+if TYPE_CHECKING:
+    from ..selection.config import SelectorConfig
 
 __all__ = [
     "BACKENDS",
@@ -119,10 +122,12 @@ class RunSettings:
         max_steps: cap on episode length (`None`: until the env is done).
         fqe: keyword arguments of :class:`~torchrl_aops.offline.fqe.FQE` beyond
             `gamma` and `seed`.
-        selector: fields of :class:`~torchrl_aops.selection.config.SelectorConfig` as
-            plain data (e.g. `{"ope_trust": "support+outlier"}`; the store keeps them as
-            JSON, and `run/_restore.build_selector` makes the `SelectorConfig`; the
-            settings import no torch, so the command line starts without it).
+        selector: the selector's settings, a
+            :class:`~torchrl_aops.selection.config.SelectorConfig`, or a mapping of its
+            fields (e.g. `{"ope_trust": "support+outlier"}`), which becomes one here and is
+            checked by its fields (a bad one is refused naming `selector`). Its `seed` is
+            the run's: the selector is seeded with `seed`. The store records the fields that
+            are not their default, and a resumed run must have an equal config.
         trust_feature: what a `"support"` kind of `ope_trust` reads for each candidate:
             `"excess"` (how far its FQE value lies above the data's best episode return,
             :func:`~torchrl_aops.offline.support.value_excess`; the data must mark episode
@@ -145,7 +150,7 @@ class RunSettings:
     num_states: int = 1000
     max_steps: int | None = None
     fqe: Mapping[str, Any] = field(default_factory=dict)
-    selector: Mapping[str, Any] = field(default_factory=dict)
+    selector: SelectorConfig = field(default_factory=lambda: as_selector_config(None))
     trust_feature: TrustFeature = "excess"
     ope: tuple[str, ...] = ("fqe",)
     model: Mapping[str, Any] = field(default_factory=dict)
@@ -177,7 +182,8 @@ class RunSettings:
                 "Expected `env` to be an env name, 'module:function' or a zero-argument factory, "
                 f"got {type(self.env).__name__}.",
             )
-        for name in ("fqe", "selector", "model"):
+        object.__setattr__(self, "selector", as_selector_config(self.selector))
+        for name in ("fqe", "model"):
             value = getattr(self, name)
             if value is None:
                 object.__setattr__(self, name, {})
@@ -236,7 +242,7 @@ class RunSettings:
     @property
     def uses_support(self) -> bool:
         """Whether the selector's `ope_trust` reads a per-candidate support feature."""
-        return "support" in str(self.selector.get("ope_trust", "shared"))
+        return "support" in self.selector.ope_trust
 
     @property
     def env_name(self) -> str:
@@ -250,7 +256,7 @@ class RunSettings:
             "seed": int(self.seed),
             "num_states": int(self.num_states),
             "env": self.env_name,
-            "selector_kwargs": dict(self.selector),
+            "selector_kwargs": selector_record(self.selector),
             "max_steps": self.max_steps,
             "dataset_id": dataset_id,
             "fqe_kwargs": plain_settings(self.fqe),
@@ -285,6 +291,8 @@ class RunSettings:
                         "out_dir."
                     )
                 continue
+            if name == "selector_kwargs" and _same_selector(recorded[name], self.selector):
+                continue  # the same config, however it was written
             if recorded[name] != json.loads(json.dumps(mine[name])):
                 what = "dataset content" if name == "dataset_id" else f"`{name}`"
                 raise StateMismatchError(
@@ -294,6 +302,56 @@ class RunSettings:
                     argument="dataset" if name == "dataset_id" else name,
                     path=where,
                 )
+
+
+def as_selector_config(value: Any) -> SelectorConfig:
+    """`value` (a :class:`SelectorConfig`, a mapping of its fields, or None: the defaults) as a
+    checked `SelectorConfig`, as `RunSettings.selector` takes it.
+
+    Raises:
+        SettingError: not a config or mapping, or a field it refuses (naming `selector`).
+    """
+    from ..selection.config import SelectorConfig  # torch-free; imported where it is used
+
+    if isinstance(value, SelectorConfig):
+        return value
+    if value is None:
+        return SelectorConfig()
+    if not isinstance(value, Mapping):
+        raise SettingError(
+            "selector",
+            "Expected `selector` settings to be a SelectorConfig or a mapping of its fields, got "
+            f"{type(value).__name__}.",
+        )
+    try:
+        return SelectorConfig.from_dict(dict(value))
+    except (TypeError, ValueError) as err:
+        raise SettingError("selector", f"Expected `selector` settings: {err}") from None
+
+
+def selector_record(config: SelectorConfig) -> dict[str, Any]:
+    """The recorded form of a run's selector settings: the fields not at their default, as
+    plain data (JSON), `seed` left out (the run's own `seed` is recorded)."""
+    default = type(config)().to_dict()
+    return {
+        k: v
+        for k, v in config.to_dict().items()
+        if k != "seed" and json.dumps(v) != json.dumps(default[k])
+    }
+
+
+def recorded_selector(recorded: Mapping[str, Any] | None, seed: int) -> SelectorConfig:
+    """The :class:`SelectorConfig` of a run's recorded selector settings, seeded `seed`."""
+    config = as_selector_config(dict(recorded or {}))
+    return replace(config, seed=seed)
+
+
+def _same_selector(recorded: Any, mine: SelectorConfig) -> bool:
+    try:
+        theirs = as_selector_config(recorded)
+    except SettingError:
+        return False
+    return replace(theirs, seed=0) == replace(mine, seed=0)
 
 
 @dataclass(frozen=True)

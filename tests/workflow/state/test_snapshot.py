@@ -6,7 +6,7 @@ import pytest
 import torch
 from conftest import random_problem
 
-from torchrl_aops import ActivePolicySelector, GPPriors
+from torchrl_aops import ActivePolicySelector, GPPriors, SelectorConfig
 from torchrl_aops.workflow.run import _restore
 from torchrl_aops.workflow.rundir import SNAPSHOT_FILE
 from torchrl_aops.workflow.state import _snapshot
@@ -64,7 +64,7 @@ def test_open_selector_replays_the_suggestions_of_select_slots_after_the_snapsho
     # selector's random stream must be where the killed one's was (failed before the fix:
     # the stream was the snapshot's, one suggestion behind, so the next pick could differ).
     with _prepared_store(tmp_path / "state.db") as store:
-        sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
         _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
         for pending in ([], [1]):
             k = sel.suggest(pending=pending)
@@ -72,12 +72,12 @@ def test_open_selector_replays_the_suggestions_of_select_slots_after_the_snapsho
         store.reserve(2, info={"source": "operator"})  # an operator's slot: not replayed
         expected = sel.state_dict()["rng"]
     with _prepared_store(tmp_path / "state.db") as store:
-        resumed = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        resumed = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
         assert torch.equal(resumed.state_dict()["rng"], expected)
         assert [resumed.suggest() for _ in range(5)] == [sel.suggest() for _ in range(5)]
         # once saved, the snapshot reflects those slots: nothing is replayed twice
         _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, resumed)
-        again = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        again = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
         assert torch.equal(again.state_dict()["rng"], resumed.state_dict()["rng"])
 
 
@@ -89,7 +89,7 @@ def test_the_snapshot_holds_no_distances_and_restores_with_the_stores(tmp_path):
     store = SelectionStore(tmp_path / "state.db")
     store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
     store.set_distances(d)
-    sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, seed=0)
+    sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
     for i in range(4):
         p = sel.suggest()
         store.record(f"c{p}", float(i), seed=i, observation_id=f"episode-{i}")
@@ -98,7 +98,7 @@ def test_the_snapshot_holds_no_distances_and_restores_with_the_stores(tmp_path):
     snap = torch.load(tmp_path / SNAPSHOT_FILE, weights_only=True)
     assert snap["state_dict"]["distances"] is None
     assert max(t.numel() for t in snap["state_dict"]["model"].values()) < k * k
-    again = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, seed=0)
+    again = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
     assert again.history == sel.history
     assert [again.suggest() for _ in range(1)] == [sel.suggest()]
     torch.testing.assert_close(again.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
@@ -116,7 +116,7 @@ def test_a_kill_between_a_logged_return_and_its_snapshot_resumes_exactly(tmp_pat
     with SelectionStore(tmp_path / "state.db", config={"seed": 0}) as store:
         store.add_candidates({"id": f"c{i}", "ope": float(ope[0, i])} for i in range(k))
         store.set_distances(d)
-        sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        sel = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
         _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
         for step in range(6):
             p = sel.suggest(pending=[])
@@ -128,7 +128,7 @@ def test_a_kill_between_a_logged_return_and_its_snapshot_resumes_exactly(tmp_pat
                 _snapshot.save_snapshot(tmp_path / SNAPSHOT_FILE, store, sel)
             sel.recommend()  # as `select` does after each return (the lazy refit)
     with SelectionStore(tmp_path / "state.db") as store:
-        resumed = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, {}, 0)
+        resumed = _restore.open_selector(tmp_path / SNAPSHOT_FILE, store, SelectorConfig())
     torch.testing.assert_close(resumed.posterior()[0], sel.posterior()[0], rtol=0, atol=0)
     torch.testing.assert_close(resumed.posterior()[1], sel.posterior()[1], rtol=0, atol=0)
     assert [resumed.suggest() for _ in range(3)] == [sel.suggest() for _ in range(3)]

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import copy
 import math
-from typing import Literal, cast
+from typing import cast
 
 import gpytorch
 import torch
@@ -44,6 +44,10 @@ from gpytorch.means import ConstantMean
 from gpytorch.priors import NormalPrior
 
 from ...errors import ArgumentError, ArgumentTypeError
+from .._names import DEFAULT_FIT_POLICIES as DEFAULT_FIT_POLICIES
+from .._names import DEFAULT_VARIANCE_BANDWIDTH as DEFAULT_VARIANCE_BANDWIDTH
+from .._names import MeanModel as MeanModel
+from .._names import NoiseModel as NoiseModel
 from ..distances import as_distance_matrix
 from ..influence import ObservationInfluence, observation_influence
 from ..observations import PolicyObservations
@@ -57,15 +61,6 @@ from .priors import InverseGammaPrior
 from .trust import OPETrust
 
 __all__ = ["GPPriors", "PolicyGP"]
-
-NoiseModel = Literal["heteroscedastic", "homoscedastic", "pooled"]
-MeanModel = Literal["pessimistic", "constant"]
-
-# Pooling distance of noise="pooled", as a fraction of the mean policy distance.
-DEFAULT_VARIANCE_BANDWIDTH = 0.2
-
-# Policies in the hyper-parameter fit beyond which it uses a subset (docs/scale.md).
-DEFAULT_FIT_POLICIES = 1000
 
 
 def _check_gp_options(fit_policies, trust, mean, noise, variance_bandwidth, priors) -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-from typing import Literal
 
 import numpy as np
 import torch
@@ -11,6 +10,7 @@ from gpytorch.kernels import ConstantKernel, Kernel, ScaleKernel
 from gpytorch.priors import Prior
 
 from ...errors import ArgumentError
+from .._names import KernelName as KernelName
 from ..distances import as_distance_matrix
 from .priors import InverseGammaPrior
 
@@ -26,7 +26,6 @@ __all__ = [
     "shape_and_derivative",
 ]
 
-KernelName = Literal["matern12+52", "matern12", "matern32", "matern52", "rbf"]
 # Each kernel as a weighted sum of Matérn shapes: (smoothness nu, weight) pairs (inf: RBF).
 COMPONENTS: dict[str, tuple[tuple[float, float], ...]] = {
     "matern12+52": ((0.5, 0.2), (2.5, 0.8)),

@@ -33,36 +33,16 @@ respect to `w`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
 
 import numpy as np
 import torch
 
 from ...errors import ArgumentError
+from .._names import TRUST_NAMES as TRUST_NAMES
+from .._names import TrustName as TrustName
+from ._trust_priors import TrustPriors as TrustPriors
 
 __all__ = ["OPETrust", "TRUST_NAMES", "TrustName", "TrustPriors"]
-
-TrustName = Literal["shared", "support", "outlier", "support+outlier"]
-TRUST_NAMES: tuple[str, ...] = ("shared", "support", "outlier", "support+outlier")
-
-
-@dataclass(frozen=True)
-class TrustPriors:
-    """Priors of the trust parameters.
-
-    Attributes:
-        support_growth: (median, log-space standard deviation) of the
-            log-normal prior of the growth `tau` (per unit of the normalised
-            feature). At the median 1, a policy at the mean feature gets twice
-            the OPE noise of one on the data.
-        outlier_shape: shape `a` of each multiplier's `IG(a, a + 1)` prior
-            (mode 1); smaller is heavier-tailed (1: a Student-t with about 2
-            degrees of freedom).
-    """
-
-    support_growth: tuple[float, float] = (1.0, 1.5)
-    outlier_shape: float = 1.0
 
 
 class OPETrust:

@@ -38,9 +38,12 @@ def _sources(state: Mapping[str, Any]) -> int:
 
 
 def open_selector(
-    path: Path, store: SelectionStore, selector_kwargs: Mapping[str, Any], seed: int
+    path: Path, store: SelectionStore, config: SelectorConfig
 ) -> ActivePolicySelector:
     """The selector of the store's candidates and returns, restored from the last snapshot.
+
+    `config` is the run's :class:`SelectorConfig`, seeded with the run's seed
+    (:func:`torchrl_aops.workflow.settings.recorded_selector` of the store's config).
 
     The snapshot (when valid) restores the selector exactly, including its
     warm-started hyper-parameters and its random stream; candidates added to
@@ -75,7 +78,7 @@ def open_selector(
             k0 = len(names)
         else:  # other candidates, or estimates that arrived after it: rebuilt from the log
             snap = None
-    selector = build_selector(records[:k0], distances[:k0, :k0], selector_kwargs, seed)
+    selector = build_selector(records[:k0], distances[:k0, :k0], config)
     start = 0
     if snap is not None:
         sd = snap["state_dict"]
@@ -109,15 +112,9 @@ def open_selector(
     return selector
 
 
-def build_selector(
-    records: Any, distances: Any, selector_kwargs: Mapping[str, Any], seed: int
-) -> ActivePolicySelector:
-    """A new selector over the candidate `records` (their OPE sources) and `distances`.
-
-    `selector_kwargs` are the run's selector settings as the store keeps them (plain data,
-    `RunSettings.selector`): they become a :class:`SelectorConfig` here, the one place a
-    run's settings meet the selector, so an unknown or bad one is refused by its fields.
-    """
+def build_selector(records: Any, distances: Any, config: SelectorConfig) -> ActivePolicySelector:
+    """A new selector over the candidate `records` (their OPE sources) and `distances`,
+    made by `config` (the run's settings, its seed the run's)."""
 
     def column(key: str) -> list[float]:
         return [float("nan") if r.get(key) is None else r[key] for r in records]
@@ -128,7 +125,6 @@ def build_selector(
     if len(sources) == 1:  # one source: `(K,)`, as the selector takes it
         ope, stderr = ope[0], stderr[0]
     has_ope = bool(sources)
-    config = SelectorConfig.from_dict({**dict(selector_kwargs), "seed": seed})
     support = None
     if "support" in config.ope_trust:
         support = [float(r.get("ope_support") or 0.0) for r in records]

@@ -17,7 +17,7 @@ import torch
 from ...selection.selector import ActivePolicySelector
 from ..recording import SelectionRecorder
 from ..rundir import load_run
-from ..settings import RunOptions, RunSettings
+from ..settings import RunOptions, RunSettings, as_selector_config
 from ._inputs import load_candidates
 from ._result import SelectionResult
 from .steps import SelectionRun
@@ -93,7 +93,7 @@ def select_checkpoints(
         num_states=num_states,
         max_steps=max_steps,
         fqe=fqe_kwargs or {},
-        selector=selector_kwargs or {},
+        selector=as_selector_config(selector_kwargs),
         trust_feature=trust_feature,  # type: ignore[arg-type]
         ope=tuple(ope),
         model=model_kwargs or {},
