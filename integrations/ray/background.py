@@ -12,11 +12,19 @@ workflow wing imports Ray.
 
 A task that fails (a worker that cannot import the policies' classes, a lost node) is
 followed by the same work in the run's own process, with a warning naming the reason.
+
+How far the task is travels back too: its progress bars' states go to a small actor (a
+relay), which a thread of the run reads about once a second and hands to the run's
+progress sink (its `ope_progress.json`), so the rollouts bar and `torchrl-aops status` show
+the task's share done and its time left as they do a local child's.
 """
 
 from __future__ import annotations
 
 import tempfile
+import threading
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,11 +33,48 @@ from ._connect import DEFAULT_CONNECT_TIMEOUT, _ray, connect
 __all__ = ["RayEstimates"]
 
 
-def estimate_in_scratch(payload: bytes, caches: dict[str, bytes]) -> dict[str, bytes]:
+RELAY_EVERY = 1.0  # seconds between the task's progress reports, and the run's reads of them
+
+
+class _Relay:
+    """The latest progress state of a task (a Ray actor: the task puts, the run gets)."""
+
+    def __init__(self) -> None:
+        self.state: dict[str, Any] | None = None
+
+    def put(self, state: dict[str, Any]) -> None:
+        self.state = state
+
+    def get(self) -> dict[str, Any] | None:
+        return self.state
+
+
+def _relayed(relay: Any) -> Callable[[dict[str, Any]], None]:
+    """A progress sink sending a bar's state to `relay` at most every `RELAY_EVERY`
+    seconds (and at each bar's end), without waiting for it."""
+    last = [0.0]
+
+    def sink(state: dict[str, Any]) -> None:
+        now = time.time()
+        if now - last[0] < RELAY_EVERY and state["completed"] < state["total"]:
+            return
+        last[0] = now
+        relay.put.remote(dict(state))
+
+    return sink
+
+
+def estimate_in_scratch(
+    payload: bytes, caches: dict[str, bytes], relay: Any = None
+) -> dict[str, bytes]:
     """The task's body: the caches `caches` in a scratch run directory, the payload's
-    estimates written there, and the caches sent back, by file name."""
+    estimates written there, and the caches sent back, by file name; the progress bars'
+    states go to `relay` (a :class:`_Relay` actor) when there is one."""
+    from torchrl_aops._progress import set_progress_sink
     from torchrl_aops.workflow.run.remote import CACHE_FILES, estimate_payload
 
+    if relay is not None:
+        set_progress_sink(_relayed(relay))
     with tempfile.TemporaryDirectory(prefix="aops-ope-") as tmp:
         scratch = Path(tmp)
         for name, content in caches.items():
@@ -47,6 +92,8 @@ class RayEstimates:
         caches: the run directory's cache files, by name.
 
     Keyword Args:
+        progress: called with each progress state the task reports (in a thread of this
+            process, about once a second; `None`: not relayed).
         address: the cluster (as `select --address`): `None` starts a local Ray when none
             is running in this process.
         connect_timeout: seconds to wait for the cluster at `address`.
@@ -60,6 +107,7 @@ class RayEstimates:
         payload: bytes,
         caches: dict[str, bytes],
         *,
+        progress: Callable[[dict[str, Any]], None] | None = None,
         address: str | None = None,
         connect_timeout: float = DEFAULT_CONNECT_TIMEOUT,
         num_cpus: float = 1,
@@ -69,7 +117,32 @@ class RayEstimates:
         if not ray.is_initialized():
             connect(ray, address, timeout=connect_timeout, log_to_driver=False)
         task = ray.remote(num_cpus=num_cpus, max_retries=0)(estimate_in_scratch)
-        self._ref = task.remote(payload, caches)
+        self._relay: Any = None
+        self._reader: threading.Thread | None = None
+        self._stop = threading.Event()
+        if progress is None:
+            self._ref = task.remote(payload, caches)
+            return
+        self._relay = ray.remote(num_cpus=0)(_Relay).remote()
+        self._ref = task.remote(payload, caches, self._relay)
+        self._reader = threading.Thread(
+            target=self._read, args=(progress,), name="aops-ope-relay", daemon=True
+        )
+        self._reader.start()
+
+    def _read(self, progress: Callable[[dict[str, Any]], None]) -> None:
+        """Hand the relay's newest state to `progress` until the task ends."""
+        ray, last = _ray(), None
+        while not self._stop.wait(RELAY_EVERY):
+            try:
+                state = ray.get(self._relay.get.remote(), timeout=10)
+            except Exception:  # noqa: BLE001 - the cluster is gone: the task's end says why
+                return
+            if state is not None and state != last:
+                last = state
+                progress(state)
+            if self.done():
+                return
 
     def done(self) -> bool:
         """Whether the task has ended (:meth:`result` says how)."""
@@ -78,7 +151,10 @@ class RayEstimates:
 
     def result(self) -> dict[str, bytes]:
         """The caches the task wrote, waiting for it (its error, if it failed)."""
-        return _ray().get(self._ref)
+        try:
+            return _ray().get(self._ref)
+        finally:
+            self._end_relay()
 
     def cancel(self) -> None:
         """Stop the task if it still runs (a run that ends without its estimates)."""
@@ -86,3 +162,16 @@ class RayEstimates:
             _ray().cancel(self._ref, force=True)
         except Exception:  # noqa: BLE001 - finished, or the cluster is gone: nothing to stop
             pass
+        self._end_relay()
+
+    def _end_relay(self) -> None:
+        self._stop.set()
+        if self._reader is not None:
+            self._reader.join(timeout=15)
+            self._reader = None
+        if self._relay is not None:
+            try:
+                _ray().kill(self._relay)
+            except Exception:  # noqa: BLE001 - the cluster is gone: so is the actor
+                pass
+            self._relay = None

@@ -34,7 +34,20 @@ def _report(out):
     return json.loads((out / "report.json").read_text())
 
 
-def test_the_estimates_train_as_a_ray_task_and_join_the_run(cluster, inputs, tmp_path):
+def test_the_estimates_train_as_a_ray_task_and_join_the_run(
+    cluster, inputs, tmp_path, monkeypatch
+):
+    from torchrl_aops.workflow.run import _background
+
+    relayed = []
+
+    class Recording(_background.ProgressFile):  # what reaches the run's progress file
+        def __call__(self, state):
+            relayed.append(dict(state))
+            super().__call__(state)
+
+    monkeypatch.setattr(_background, "ProgressFile", Recording)
+    monkeypatch.setattr("torchrl_aops.integrations.ray.background.RELAY_EVERY", 0.05)
     local = tmp_path / "local"
     select_checkpoints(inputs / "ckpt", **cartpole_run(inputs, local, ope_wait=0.5))
     out = tmp_path / "ray"
@@ -49,12 +62,17 @@ def test_the_estimates_train_as_a_ray_task_and_join_the_run(cluster, inputs, tmp
     assert ray_ope == pytest.approx([c["ope"] for c in _report(local)["candidates"]], rel=1e-4)
     assert json.loads((out / "fqe.json").read_text())["values"]
     assert result.num_rollouts == 6 and len(read_state(out / "state.db")["observations"]) == 6
+    # The task's progress came back through its relay while it trained (the local child's
+    # run writes its own file, not through this sink).
+    assert any("FQE" in s["description"] for s in relayed), relayed
+    assert {"description", "completed", "total", "started"} <= set(relayed[-1])
+    assert not (out / "ope_progress.json").exists()  # gone with the task
 
 
 def test_a_failing_task_is_followed_by_the_foreground(cluster, inputs, tmp_path, monkeypatch):
     from torchrl_aops.integrations.ray import background
 
-    def broken(payload, caches):
+    def broken(payload, caches, relay=None):
         raise RuntimeError("the worker cannot import the policies' classes")
 
     monkeypatch.setattr(background, "estimate_in_scratch", broken)

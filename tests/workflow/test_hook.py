@@ -275,7 +275,9 @@ def test_hook_logs_every_return_through_the_trainers_logger(rb, tmp_path):
     torch.manual_seed(0)
     policy = make_policy()
     trainer = _trainer(policy, total_frames=200, logger=CSVLogger("hook", log_dir=str(tmp_path)))
-    hook = _hook(rb, policy)
+    # Waiting for each snapshot's estimate: the last row is then the posterior that the
+    # recommendation reads (in the background, the last estimate joins after that row).
+    hook = _hook(rb, policy, estimate_in_background=False)
     hook.register(trainer)
     trainer.train()
     # 200 frames / 50 per batch = 4 calls: 2 snapshots, 2 returns after each.
@@ -425,7 +427,8 @@ def test_estimates_in_background_join_at_the_next_step(rb):
         snapshots.append(copy.deepcopy(policy))
         with torch.no_grad():
             next(policy.parameters()).add_(0.3)
-    waits, later = _hook(rb, policy), _hook(rb, policy, estimate_in_background=True)
+    waits = _hook(rb, policy, estimate_in_background=False)
+    later = _hook(rb, policy)  # the default: in the background
     for i, snap in enumerate(snapshots):
         waits.step(copy.deepcopy(snap), frames=10 * (i + 1))
         later.step(copy.deepcopy(snap), frames=10 * (i + 1))

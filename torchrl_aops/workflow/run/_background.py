@@ -36,7 +36,7 @@ from ..files import atomic_write_bytes
 from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
-from ._progress_file import read_progress
+from ._progress_file import ProgressFile, read_progress
 from .remote import CACHE_FILES, ESTIMATE_BACKEND_GROUP, estimate_payload
 
 __all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_progress"]
@@ -233,7 +233,8 @@ class BackgroundEstimates:
             return False
         path = self._args[3].path
         caches = {n: (path / n).read_bytes() for n in CACHE_FILES if (path / n).is_file()}
-        self._remote = backend(payload, caches, **dict(options))
+        progress = ProgressFile(self._args[3].ope_progress_file)  # the task's, relayed here
+        self._remote = backend(payload, caches, progress=progress, **dict(options))
         self.where = name
         return True
 
@@ -325,7 +326,7 @@ class BackgroundEstimates:
 
     def note(self) -> str:
         """`"; FQE ...: 35%, about 2 min left"` while a child trains them, else `""`."""
-        if self._proc is None or self.done():
+        if (self._proc is None and self._remote is None) or self.done():
             return ""
         run_dir = self._args[3]
         said = read_progress(run_dir.ope_progress_file, since=self.wall_started)
@@ -418,6 +419,7 @@ class BackgroundEstimates:
         if self._remote is not None:
             self._remote.cancel()
             self._remote = None
+            self._args[3].ope_progress_file.unlink(missing_ok=True)
         self._future = None
 
 

@@ -4,11 +4,14 @@ With `--ope-wait` above 0 a run trains the off-policy estimates it has not cache
 first episodes (`run/_background.py`): in a local child process, or, with `--backend NAME`,
 wherever the plugin registered as `NAME` under :data:`ESTIMATE_BACKEND_GROUP` puts them
 (`ray`: :class:`torchrl_aops.integrations.ray.background.RayEstimates`, one Ray task). Such a
-plugin is a class `(payload, caches, **backend_options)` with `done()`, `result()` (the cache
-files it wrote, by name) and `cancel()`. It is sent the run's pickled inputs (`payload`: the
-candidates' ids and policies, the offline data, the estimators' settings, the run's cache tag)
-and the run directory's :data:`CACHE_FILES`; :func:`estimate_payload` does the work in a run
-directory of its own, and the run writes back what it returns.
+plugin is a class `(payload, caches, *, progress, **backend_options)` with `done()`,
+`result()` (the cache files it wrote, by name) and `cancel()`; `progress` is called with each
+progress state the remote work reports (the dict a progress sink gets; the run writes it to
+its `ope_progress.json`, which its bar and `status` read). It is sent the run's pickled
+inputs (`payload`: the candidates' ids and policies, the offline data, the estimators'
+settings, the run's cache tag) and the run directory's :data:`CACHE_FILES`;
+:func:`estimate_payload` does the work in a run directory of its own, and the run writes back
+what it returns.
 
 Examples:
     >>> CACHE_FILES
