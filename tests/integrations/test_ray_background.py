@@ -34,9 +34,7 @@ def _report(out):
     return json.loads((out / "report.json").read_text())
 
 
-def test_the_estimates_train_as_a_ray_task_and_join_the_run(
-    cluster, inputs, tmp_path, monkeypatch
-):
+def test_the_estimates_train_as_a_ray_task_and_join_the_run(cluster, inputs, tmp_path, monkeypatch):
     from torchrl_aops.workflow.run import _background
 
     relayed = []

@@ -78,6 +78,27 @@ def test_select_writes_report_and_prints_path(inputs, tmp_path):
     assert "others: posterior mean" in rep.stderr  # the rest, in one line
 
 
+def test_selector_options_reach_the_selector_and_bad_ones_are_refused_at_once(inputs, tmp_path):
+    out = tmp_path / "out"
+    extra = ["--selector-option", "sqrt_beta=3", "--selector-option",
+             'priors={"nugget": [0.3, 2.0]}', "--return-noise", "homoscedastic"]  # fmt: skip
+    res = _invoke(_select_args(inputs, out, budget=2, extra=extra))
+    assert res.exit_code == 0, res.output
+    recorded = read_state(out / "state.db")["config"]["selector_kwargs"]
+    assert recorded["sqrt_beta"] == 3.0 and recorded["noise"] == "homoscedastic"
+    assert recorded["priors"]["nugget"] == [0.3, 2.0]
+    config = torch.load(out / SNAPSHOT_FILE, weights_only=True)["state_dict"]["config"]
+    assert config["sqrt_beta"] == 3.0  # the selector that ran
+    for bad, says in ((["sqrt_bta=3"], "sqrt_bta"), (["sqrt_beta=-1"], "sqrt_beta"),
+                      (["seed=4"], "seed set by --seed"), (["noise"], "KEY=VALUE"),
+                      (["noise=pooled"], "noise set by --return-noise")):  # fmt: skip
+        args = [x for b in bad for x in ("--selector-option", b)]
+        res = _invoke(_select_args(inputs, tmp_path / "refused", budget=1, extra=args))
+        assert res.exit_code == 2 and "--selector-option" in res.output, res.output
+        assert says in " ".join(res.output.split()), res.output
+        assert not (tmp_path / "refused").exists()  # refused before any work
+
+
 def test_return_noise_reaches_the_selector_and_must_match_on_resume(inputs, tmp_path):
     out = tmp_path / "out"
     res = _invoke(_select_args(inputs, out, budget=2, extra=["--return-noise", "homoscedastic"]))
@@ -89,7 +110,7 @@ def test_return_noise_reaches_the_selector_and_must_match_on_resume(inputs, tmp_
     # The default is not written down (runs of before the flag resume unchanged) ...
     res = _invoke(_select_args(inputs, out, budget=2, extra=["--resume"]))
     assert res.exit_code == 2
-    assert "Expected --ope-trust or --return-noise of the resumed run" in res.output
+    assert "--ope-trust or --return-noise of the resumed run" in res.output
     # ... and naming it is the same as leaving it out.
     res = _invoke(
         _select_args(inputs, tmp_path / "b", budget=1, extra=["--return-noise", "pooled"])

@@ -286,6 +286,13 @@ ReturnNoise = _selector_choice(
     "where candidates' returns spread alike) or heteroscedastic. See docs/design.md.",
     _noise_names,
 )
+SelectorOption = typer.Option(
+    None,
+    "--selector-option",
+    help="A selector setting KEY=VALUE (a field of SelectorConfig, e.g. sqrt_beta=3 or "
+    "priors='{\"nugget\": [0.3, 2.0]}'; JSON value), repeatable. The seed is --seed's; "
+    "--ope-trust and --return-noise set their own fields.",
+)
 TrustFeature = typer.Option(
     RunSettings.trust_feature,
     "--trust-feature",

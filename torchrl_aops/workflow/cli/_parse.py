@@ -94,7 +94,7 @@ SETTING_FLAGS: dict[str, str] = {
     "num_states": "--num-states",
     "max_steps": "--max-steps",
     "fqe": "--fqe-option",
-    "selector": "--ope-trust or --return-noise",
+    "selector": "--selector-option or --ope-trust or --return-noise",
     "ope": "--ope",
     "model": "--model-option",
     "trust_feature": "--trust-feature",
@@ -171,13 +171,27 @@ def _dataset(
     return resolve_dataset(dataset, options=options)
 
 
-def _selector_settings(**chosen: str | None) -> dict[str, str]:
-    """The selector settings the flags chose. Only those that differ from the default are
-    written down, so runs from before a flag existed resume unchanged."""
+_SELECTOR_FLAGS = {"ope_trust": "--ope-trust", "noise": "--return-noise", "seed": "--seed"}
+
+
+def _selector_settings(options: list[str] | None = None, **chosen: str | None) -> dict[str, Any]:
+    """The selector settings the flags chose: `--selector-option KEY=VALUE` items (fields of
+    SelectorConfig) and the flags of their own (`chosen`: `ope_trust`, `noise`), all checked
+    by SelectorConfig before any work (a refused one names `--selector-option`)."""
     from ...selection.config import SelectorConfig
 
-    return {
-        name: value
-        for name, value in chosen.items()
-        if value is not None and value != getattr(SelectorConfig, name)
-    }
+    items = _key_values(options, "--selector-option", "sqrt_beta=3")
+    for key in items:
+        if key in _SELECTOR_FLAGS:
+            raise typer.BadParameter(
+                f"expected {key} set by {_SELECTOR_FLAGS[key]}, got {key}={items[key]!r} here",
+                param_hint="--selector-option",
+            )
+    items.update({name: value for name, value in chosen.items() if value is not None})
+    try:
+        SelectorConfig.from_dict(items)
+    except (TypeError, ValueError) as err:
+        msg = str(err)
+        hint = "--selector-option"
+        raise typer.BadParameter(msg[:1].lower() + msg[1:], param_hint=hint) from None
+    return items
