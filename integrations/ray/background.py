@@ -71,17 +71,17 @@ def estimate_in_scratch(
     estimates written there, and the caches sent back, by file name; the progress bars'
     states go to `relay` (a :class:`_Relay` actor) when there is one."""
     from torchrl_aops._progress import set_progress_sink
-    from torchrl_aops.workflow.run.remote import CACHE_FILES, estimate_payload
+    from torchrl_aops.workflow.run.remote import cache_files, estimate_payload
 
     if relay is not None:
         set_progress_sink(_relayed(relay))
     with tempfile.TemporaryDirectory(prefix="aops-ope-") as tmp:
         scratch = Path(tmp)
         for name, content in caches.items():
-            if name in CACHE_FILES:
+            if name in cache_files():
                 (scratch / name).write_bytes(content)
         estimate_payload(payload, str(scratch))
-        return {n: (scratch / n).read_bytes() for n in CACHE_FILES if (scratch / n).is_file()}
+        return {n: (scratch / n).read_bytes() for n in cache_files() if (scratch / n).is_file()}
 
 
 class RayEstimates:

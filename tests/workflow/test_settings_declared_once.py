@@ -37,7 +37,7 @@ CLI_PARTS = {"backend_options": ("--episode-timeout", "--connect-timeout")}
 # The hook's arguments without a default though the field has one, and why.
 HOOK_REQUIRED = {"selector": "`selector_config` is the first positional argument; None: defaults"}
 # Mapping settings: a flag or an argument that says "none given" with None (or `{}`), a literal.
-NOTHING_GIVEN = frozenset({"fqe", "selector", "model", "backend_options"})
+NOTHING_GIVEN = frozenset({"fqe", "selector", "model", "backend_options", "ope_options"})
 # Options of `select` that set no run setting: the run's inputs, outputs and gates.
 NOT_SETTINGS = frozenset({
     "--policy-factory", "--dataset", "--dataset-option", "--dataset-download", "--mcap-spec",

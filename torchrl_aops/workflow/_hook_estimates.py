@@ -53,7 +53,7 @@ class SnapshotEstimates:
         and the model's disagreement along its rollouts (nan without the model)."""
         values, errs, diagnostics = [], [], {}
         for source in sources_of(self._settings.ope):
-            value, err, found = getattr(self, source.hook_method)(policy)
+            value, err, found = source.hook_estimate()(self, policy)
             values.append(value)
             errs.append(err)
             diagnostics.update(found)

@@ -176,13 +176,12 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         model_kwargs: settings of the model-based estimate
             (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
             and `seed`.
+        ope_options: the settings of another registered OPE source in `ope`, by its name
+            (:attr:`RunSettings.ope_options`).
         estimate_in_background: train each snapshot's estimates (but the first's) in a
-            thread while the trainer goes on (default): its round's episodes are chosen
-            without them, and they join at the next step (or :meth:`recommendation`,
-            :meth:`state_dict`, :meth:`close`), so the logs of a step are the posterior
-            before its snapshot's estimate. False: each step waits for them. Not with a
-            `"support"` kind of `ope_trust`, which reads them at once. What it costs the
-            pick: docs/benchmarks.md, "The hook's estimates in the background".
+            thread while the trainer goes on (default; False: wait), its round chosen without
+            them; they join at the next step, :meth:`recommendation`, :meth:`state_dict` or
+            :meth:`close`. Not with a `"support"` kind of `ope_trust` (it reads them at once).
         dest: trainer hook point, `"post_steps_log"` (logs the scalars) or
             `"post_optim"`.
         seed: seed of the evaluation episodes and fingerprint states.
@@ -238,6 +237,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
         trust_feature: str = RunSettings.trust_feature,
         ope: str | Sequence[str] = RunSettings.ope,
         model_kwargs: Mapping[str, Any] | None = None,
+        ope_options: Mapping[str, Mapping[str, Any]] | None = None,
         estimate_in_background: bool = True,
     ) -> None:
         _check_schedule(every, episodes_per_round, dest, estimate_in_background)
@@ -252,6 +252,7 @@ class ActivePolicySelectorHook(SnapshotEstimates, TrainerHookBase):
             trust_feature=trust_feature,
             ope=(ope,) if isinstance(ope, str) else tuple(ope),
             model=dict(model_kwargs or {}),
+            ope_options=dict(ope_options or {}),
         )
         # The run's own checks of the deploy rule (SettingError is a ValueError naming it):
         # the casts are checked there.

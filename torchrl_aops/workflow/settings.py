@@ -37,6 +37,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from ..errors import ArgumentError, ArgumentTypeError, SettingError, StateMismatchError
+from ._selector_settings import as_selector_config as as_selector_config
+from ._selector_settings import recorded_selector as recorded_selector
+from ._selector_settings import same_selector, selector_record
 from .ope_sources import SOURCES
 
 if TYPE_CHECKING:
@@ -105,7 +108,12 @@ def plain_settings(mapping: Mapping[str, Any] | None) -> dict[str, Any]:
 
 # Keys of the recorded settings written only when they are not their default, and what their
 # absence means (a run recorded before the setting existed had that default).
-_ABSENT_MEANS: dict[str, Any] = {"ope": ["fqe"], "model_kwargs": {}, "trust_feature": "excess"}
+_ABSENT_MEANS: dict[str, Any] = {
+    "ope": ["fqe"],
+    "model_kwargs": {},
+    "trust_feature": "excess",
+    "ope_options": {},
+}
 
 
 @dataclass(frozen=True)
@@ -142,6 +150,9 @@ class RunSettings:
         model: keyword arguments of the model-based estimate
             (:class:`~torchrl_aops.offline.model_based.ModelBasedConfig`) beyond `gamma`
             and `seed`.
+        ope_options: the settings of each other registered source in `ope`
+            (:mod:`~torchrl_aops.workflow.ope_sources`, an entry without a settings field
+            of its own), by its name: `{"name": {key: value}}`.
     """
 
     env: str | Callable[[], Any]
@@ -154,6 +165,7 @@ class RunSettings:
     trust_feature: TrustFeature = "excess"
     ope: tuple[str, ...] = ("fqe",)
     model: Mapping[str, Any] = field(default_factory=dict)
+    ope_options: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if (
@@ -212,12 +224,14 @@ class RunSettings:
 
     def _check_ope(self) -> None:
         ope = (self.ope,) if isinstance(self.ope, str) else tuple(self.ope)
-        if not ope or len(set(ope)) != len(ope) or any(o not in OPE_SOURCES for o in ope):
+        names = tuple(SOURCES)  # the registry's now: a source registered after import too
+        if not ope or len(set(ope)) != len(ope) or any(o not in names for o in ope):
             raise SettingError(
                 "ope",
-                f"Expected `ope` to be distinct names among {OPE_SOURCES}, got {self.ope!r}.",
+                f"Expected `ope` to be distinct names among {names}, got {self.ope!r}.",
             )
         object.__setattr__(self, "ope", ope)
+        self._check_ope_options()
         if self.model and "model" not in ope:
             raise SettingError(
                 "model",
@@ -238,6 +252,38 @@ class RunSettings:
                 "Expected `ope` to include 'model' with trust_feature='disagreement' (the "
                 f"model's ensemble gives it), got ope={ope!r}.",
             )
+
+    def _check_ope_options(self) -> None:
+        options = {} if self.ope_options is None else self.ope_options
+        if not isinstance(options, Mapping):
+            raise SettingError(
+                "ope_options",
+                "Expected `ope_options` to be a mapping of source names to settings, got "
+                f"{type(options).__name__}.",
+            )
+        own = [n for n, s in SOURCES.items() if s.settings is None]
+        for name, value in options.items():
+            if name not in own:
+                raise SettingError(
+                    "ope_options",
+                    f"Expected `ope_options` keys among the sources without settings of their "
+                    f"own {tuple(own)}, got {name!r}"
+                    + (f" (its settings are `{SOURCES[name].settings}`)" if name in SOURCES else "")
+                    + ".",
+                )
+            if name not in self.ope:
+                raise SettingError(
+                    "ope_options",
+                    f"Expected `ope` to include {name!r} with its `ope_options`, got "
+                    f"ope={self.ope!r}: the settings would be ignored.",
+                )
+            if not isinstance(value, Mapping):
+                raise SettingError(
+                    "ope_options",
+                    f"Expected the `ope_options` of {name!r} to be a mapping, got "
+                    f"{type(value).__name__}.",
+                )
+        object.__setattr__(self, "ope_options", {n: dict(v) for n, v in options.items()})
 
     @property
     def uses_support(self) -> bool:
@@ -264,6 +310,11 @@ class RunSettings:
             **({"trust_feature": self.trust_feature} if self.uses_support else {}),
             **({"ope": list(self.ope)} if self.ope != ("fqe",) else {}),
             **({"model_kwargs": plain_settings(self.model)} if "model" in self.ope else {}),
+            **(
+                {"ope_options": {n: plain_settings(v) for n, v in self.ope_options.items()}}
+                if self.ope_options
+                else {}
+            ),
         }
 
     def check_resume(self, recorded: Mapping[str, Any], dataset_id: str, where: Path) -> None:
@@ -291,7 +342,7 @@ class RunSettings:
                         "out_dir."
                     )
                 continue
-            if name == "selector_kwargs" and _same_selector(recorded[name], self.selector):
+            if name == "selector_kwargs" and same_selector(recorded[name], self.selector):
                 continue  # the same config, however it was written
             if recorded[name] != json.loads(json.dumps(mine[name])):
                 what = "dataset content" if name == "dataset_id" else f"`{name}`"
@@ -302,56 +353,6 @@ class RunSettings:
                     argument="dataset" if name == "dataset_id" else name,
                     path=where,
                 )
-
-
-def as_selector_config(value: Any) -> SelectorConfig:
-    """`value` (a :class:`SelectorConfig`, a mapping of its fields, or None: the defaults) as a
-    checked `SelectorConfig`, as `RunSettings.selector` takes it.
-
-    Raises:
-        SettingError: not a config or mapping, or a field it refuses (naming `selector`).
-    """
-    from ..selection.config import SelectorConfig  # torch-free; imported where it is used
-
-    if isinstance(value, SelectorConfig):
-        return value
-    if value is None:
-        return SelectorConfig()
-    if not isinstance(value, Mapping):
-        raise SettingError(
-            "selector",
-            "Expected `selector` settings to be a SelectorConfig or a mapping of its fields, got "
-            f"{type(value).__name__}.",
-        )
-    try:
-        return SelectorConfig.from_dict(dict(value))
-    except (TypeError, ValueError) as err:
-        raise SettingError("selector", f"Expected `selector` settings: {err}") from None
-
-
-def selector_record(config: SelectorConfig) -> dict[str, Any]:
-    """The recorded form of a run's selector settings: the fields not at their default, as
-    plain data (JSON), `seed` left out (the run's own `seed` is recorded)."""
-    default = type(config)().to_dict()
-    return {
-        k: v
-        for k, v in config.to_dict().items()
-        if k != "seed" and json.dumps(v) != json.dumps(default[k])
-    }
-
-
-def recorded_selector(recorded: Mapping[str, Any] | None, seed: int) -> SelectorConfig:
-    """The :class:`SelectorConfig` of a run's recorded selector settings, seeded `seed`."""
-    config = as_selector_config(dict(recorded or {}))
-    return replace(config, seed=seed)
-
-
-def _same_selector(recorded: Any, mine: SelectorConfig) -> bool:
-    try:
-        theirs = as_selector_config(recorded)
-    except SettingError:
-        return False
-    return replace(theirs, seed=0) == replace(mine, seed=0)
 
 
 @dataclass(frozen=True)

@@ -286,6 +286,12 @@ ReturnNoise = _selector_choice(
     "where candidates' returns spread alike) or heteroscedastic. See docs/design.md.",
     _noise_names,
 )
+OpeOption = typer.Option(
+    None,
+    "--ope-option",
+    help="A setting of another registered OPE source in --ope, NAME.KEY=VALUE (JSON value), "
+    "repeatable (FQE's are --fqe-option, the model's --model-option).",
+)
 SelectorOption = typer.Option(
     None,
     "--selector-option",

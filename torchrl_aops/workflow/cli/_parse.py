@@ -31,6 +31,20 @@ def _key_values(values: list[str] | None, flag: str, example: str | None = None)
     return out
 
 
+def _ope_options(values: list[str] | None) -> dict[str, dict[str, Any]]:
+    """`--ope-option NAME.KEY=VALUE` items, by source name (RunSettings checks the names)."""
+    out: dict[str, dict[str, Any]] = {}
+    for key, value in _key_values(values, "--ope-option", "mysource.alpha=0.5").items():
+        name, dot, setting = key.partition(".")
+        if not dot or not name or not setting:
+            raise typer.BadParameter(
+                f"expected NAME.KEY=VALUE (a source's name, then its setting), got {key!r}",
+                param_hint="--ope-option",
+            )
+        out.setdefault(name, {})[setting] = value
+    return out
+
+
 def _fqe_options(values: list[str] | None, gamma: float, seed: int) -> dict[str, Any]:
     """`--fqe-option KEY=VALUE` items as FQE settings, all checked before any work."""
     from ...offline.fqe import FQEConfig
@@ -97,6 +111,7 @@ SETTING_FLAGS: dict[str, str] = {
     "selector": "--selector-option or --ope-trust or --return-noise",
     "ope": "--ope",
     "model": "--model-option",
+    "ope_options": "--ope-option",
     "trust_feature": "--trust-feature",
     # RunOptions: may change on --resume.
     "budget": "--budget",

@@ -36,6 +36,7 @@ from ._options import (
     ModelOption,
     MustBeat,
     NumStates,
+    OpeOption,
     OpeSources,
     OpeTrust,
     OpeWaitOption,
@@ -65,6 +66,7 @@ from ._parse import (
     _dataset_options,
     _fqe_options,
     _key_values,
+    _ope_options,
     _selector_settings,
     _settings,
 )
@@ -110,6 +112,7 @@ def select(
     ope_trust: str | None = OpeTrust,
     return_noise: str | None = ReturnNoise,
     selector_option: list[str] | None = SelectorOption,
+    ope_option: list[str] | None = OpeOption,
     trust_feature: str = TrustFeature,
     progress: bool = Progress,
     deploy: str = DeployOption,
@@ -137,6 +140,7 @@ def select(
         trust_feature=trust_feature,
         ope=tuple(o.strip() for o in ope.split(",") if o.strip()),
         model=_key_values(model_option, "--model-option"),
+        ope_options=_ope_options(ope_option),
     )
     settings = replace(settings, fqe=_fqe_options(fqe_option, settings.gamma, settings.seed))
     options = _settings(

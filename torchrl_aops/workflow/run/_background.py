@@ -37,13 +37,13 @@ from ..rundir import RunDir
 from ..settings import RunOptions, RunSettings
 from ._offline import ope_estimates
 from ._progress_file import ProgressFile, read_progress
-from .remote import CACHE_FILES, ESTIMATE_BACKEND_GROUP, estimate_payload
+from .remote import ESTIMATE_BACKEND_GROUP, cache_files, estimate_payload
 
 __all__ = ["BackgroundEstimates", "arrival_note", "offline_estimates", "read_progress"]
 
 Estimates = tuple[dict[str, torch.Tensor], dict[str, list[Any]]]
 # The fields of RunSettings the estimators read (`ope_estimates`): all a child is sent.
-_ESTIMATOR_SETTINGS = ("gamma", "seed", "ope", "fqe", "model")
+_ESTIMATOR_SETTINGS = ("gamma", "seed", "ope", "fqe", "model", "ope_options")
 
 
 def _die_with_parent(parent: int) -> None:
@@ -232,7 +232,7 @@ class BackgroundEstimates:
             self._say(f"no remote place for the estimates with --backend {name}: a local child")
             return False
         path = self._args[3].path
-        caches = {n: (path / n).read_bytes() for n in CACHE_FILES if (path / n).is_file()}
+        caches = {n: (path / n).read_bytes() for n in cache_files() if (path / n).is_file()}
         progress = ProgressFile(self._args[3].ope_progress_file)  # the task's, relayed here
         self._remote = backend(payload, caches, progress=progress, **dict(options))
         self.where = name
@@ -390,7 +390,7 @@ class BackgroundEstimates:
         except Exception as err:  # noqa: BLE001 - any failure: the foreground does the work
             return f"{type(err).__name__}: {' '.join(str(err).split())[:200]}"
         for name, content in files.items():
-            if name in CACHE_FILES:  # JSON, and tensors read with weights_only=True
+            if name in cache_files():  # JSON, and tensors read with weights_only=True
                 atomic_write_bytes(self._args[3].path / name, content)
         return ""
 

@@ -51,7 +51,7 @@ def ope_estimates(
         t = time.perf_counter()
         if not cached_only:
             say(f"{source.says} of {len(ids)} candidates")
-        settings = {source.settings_kwarg: getattr(s, source.settings)}
+        settings = {source.settings_kwarg: source.settings_of(s)}
         est = source.estimator()(ids, policies, data, run_dir, **settings, **common)
         if est is None:
             return None

@@ -63,14 +63,15 @@ def select_checkpoints(
     stop_rule: str = RunOptions.stop_rule,
     return_bounds: tuple[float, float] | None = RunOptions.return_bounds,
     ope_wait: float = RunOptions.ope_wait,
+    ope_options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> SelectionResult:
     """Pick the checkpoint to deploy with at most `budget` online episodes.
 
     A :class:`SelectionRun` from start to end: the arguments are those of
     :class:`SelectionRun`, :class:`RunSettings` (`env`, `gamma`, `seed`, `num_states`,
     `max_steps`, `fqe_kwargs`, `selector_kwargs`, `trust_feature`, `ope` (the OPE sources:
-    `("fqe",)`, `("model",)` or both), `model_kwargs` (the model-based estimate's
-    settings); they must match on resume) and
+    `("fqe",)`, `("model",)` or both), `model_kwargs`, `ope_options` (the model's and the
+    other registered sources' settings); they must match on resume) and
     :class:`RunOptions` (`budget`, `workers`, `backend`, `backend_options`,
     `stop_when_confident`, `tolerance`, `stop_rule`, `return_bounds`, `progress`,
     `deploy`, `must_beat`, `confidence`, `ope_wait` (how much of the budget may run while
@@ -97,6 +98,7 @@ def select_checkpoints(
         trust_feature=trust_feature,  # type: ignore[arg-type]
         ope=tuple(ope),
         model=model_kwargs or {},
+        ope_options=ope_options or {},
     )
     options = RunOptions(
         budget=budget, workers=workers, backend_options=backend_options,

@@ -24,12 +24,14 @@ import pickle
 from types import SimpleNamespace
 
 from ..._progress import set_progress_sink
-from ..rundir import FQE_FILE, MODEL_ENSEMBLE_FILE, MODEL_FILE, RunDir
+from ..ope_sources import cache_files
+from ..rundir import RunDir
 
-__all__ = ["CACHE_FILES", "ESTIMATE_BACKEND_GROUP", "estimate_payload"]
+__all__ = ["CACHE_FILES", "ESTIMATE_BACKEND_GROUP", "cache_files", "estimate_payload"]
 
 # The caches an estimate writes in a run directory: what a remote task is sent and sends back.
-CACHE_FILES = (FQE_FILE, MODEL_FILE, MODEL_ENSEMBLE_FILE)
+# (`cache_files()` is the registry's at the time of the call: a source registered later too.)
+CACHE_FILES = cache_files()
 # The entry-point group of the remote places (`select --backend NAME`).
 ESTIMATE_BACKEND_GROUP = "torchrl_aops.estimate_backends"
 

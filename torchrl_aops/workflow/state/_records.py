@@ -42,4 +42,5 @@ OPE_RECORD_KEYS = ope_record_keys()
 
 def ope_sources(records) -> list[tuple[str, str]]:
     """The OPE sources that the candidate records hold (any candidate with a value)."""
-    return [(v, e) for v, e in OPE_RECORD_KEYS if any(r.get(v) is not None for r in records)]
+    keys = ope_record_keys()  # the registry's now (a source registered after this import too)
+    return [(v, e) for v, e in keys if any(r.get(v) is not None for r in records)]
