@@ -242,7 +242,7 @@ def test_model_options_without_the_model_and_a_changed_noise_name_their_flags(pr
     before = dir_bytes(out, locks=False)
     res = invoke_cli(*_select(prepared, out, 2, "--resume", "--return-noise", "homoscedastic"))
     assert res.returncode == EXIT_DATA, res.stderr
-    assert "Expected --ope-trust or --return-noise of the resumed run" in res.stderr, res.stderr
+    assert "--ope-trust or --return-noise of the resumed run" in res.stderr, res.stderr
     assert dir_bytes(out, locks=False) == before
 
 
