@@ -80,6 +80,18 @@ def dir_bytes(out: Path, *, locks: bool = True) -> dict[str, str]:
     }
 
 
+def fresh_python(code: str, timeout: float = 300) -> str:
+    """Run `code` in a fresh interpreter (this one's, nothing imported yet); its stdout,
+    stripped, after asserting that it exited 0 (its stderr's tail says why not)."""
+    import subprocess
+    import sys
+
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=timeout)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip()
+
+
 def invoke_cli(*args: str):
     """`torchrl-aops ARGS` in this process (typer's runner); `.returncode` as a process has."""
     from typer.testing import CliRunner

@@ -306,8 +306,7 @@ def test_benchmark_scripts_do_not_import_each_other_in_a_cycle():
 def test_the_package_and_the_operator_commands_do_not_import_torchrl():
     """`import torchrl_aops` is lazy (PEP 562): an operator's `suggest` / `observe` / `status`
     and the selection wing start without torchrl; every public name still resolves."""
-    import subprocess
-    import sys
+    from aops_helpers import fresh_python
 
     code = (
         "import sys\n"
@@ -320,5 +319,4 @@ def test_the_package_and_the_operator_commands_do_not_import_torchrl():
         "assert set(torchrl_aops.__all__) <= set(dir(torchrl_aops))\n"
         "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+    assert fresh_python(code) == "ok"

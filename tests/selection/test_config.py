@@ -300,8 +300,7 @@ def test_the_names_a_config_checks_are_the_models_own():
 def test_a_config_is_made_and_checked_without_torch():
     """The command line and the run settings make and check a SelectorConfig before any
     model exists: neither torch nor GPyTorch is imported for it (a fresh interpreter)."""
-    import subprocess
-    import sys
+    from aops_helpers import fresh_python
 
     code = (
         "import sys\n"
@@ -320,5 +319,4 @@ def test_a_config_is_made_and_checked_without_torch():
         "assert not loaded, loaded\n"
         "print('ok')\n"
     )
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+    assert fresh_python(code) == "ok"

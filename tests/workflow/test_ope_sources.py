@@ -6,8 +6,6 @@ from __future__ import annotations
 import inspect
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -15,6 +13,7 @@ import torch
 from aops_helpers import (
     cartpole_cli,
     cartpole_run,
+    fresh_python,
     invoke_cli,
     make_policy,
     write_dataset,
@@ -126,8 +125,7 @@ def test_a_new_source_from_the_command_line_and_the_hook(toy_source, inputs, tmp
 
 def test_importing_the_registry_imports_no_torch():
     code = "import sys, torchrl_aops.workflow.ope_sources; print('torch' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+    assert fresh_python(code) == "False"
 
 
 # The rule that keeps the registry the one place a source is: no module of the workflow wing
