@@ -101,7 +101,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     for name in names:
-        tasks = [t for t in suite_tasks([name], args)]
+        tasks = suite_tasks([name], args)
         if not tasks:
             continue
         zoo = get_suite_zoo(name, seed=0, fast=args.fast, log=lambda *a: None)

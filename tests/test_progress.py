@@ -63,3 +63,13 @@ def test_a_sink_gets_every_bars_state_shown_or_not(monkeypatch, shown):
     with progress_bar(shown, 3, "after") as advance:  # no sink: nothing is sent
         advance()
     assert len(got) == 2
+
+
+def test_a_throttled_sink_drops_states_within_its_interval_but_never_the_end():
+    from torchrl_aops._progress import throttled
+
+    got = []
+    sink = throttled(got.append, every=3600.0)
+    for done in range(5):
+        sink({"completed": done, "total": 4})
+    assert [s["completed"] for s in got] == [0, 4]  # the first, then only the bar's end

@@ -33,6 +33,22 @@ def set_progress_sink(
     return previous
 
 
+def throttled(
+    sink: Callable[[dict[str, Any]], None], every: float = 1.0
+) -> Callable[[dict[str, Any]], None]:
+    """`sink`, called at most every `every` seconds, and always at a bar's end."""
+    last = [0.0]
+
+    def call(state: dict[str, Any]) -> None:
+        now = time.time()
+        if now - last[0] < every and state["completed"] < state["total"]:
+            return
+        last[0] = now
+        sink(state)
+
+    return call
+
+
 def _columns(kind: Columns) -> tuple:
     from rich.progress import (
         BarColumn,

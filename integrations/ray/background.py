@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import tempfile
 import threading
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -52,16 +51,9 @@ class _Relay:
 def _relayed(relay: Any) -> Callable[[dict[str, Any]], None]:
     """A progress sink sending a bar's state to `relay` at most every `RELAY_EVERY`
     seconds (and at each bar's end), without waiting for it."""
-    last = [0.0]
+    from torchrl_aops._progress import throttled
 
-    def sink(state: dict[str, Any]) -> None:
-        now = time.time()
-        if now - last[0] < RELAY_EVERY and state["completed"] < state["total"]:
-            return
-        last[0] = now
-        relay.put.remote(dict(state))
-
-    return sink
+    return throttled(lambda state: relay.put.remote(dict(state)), RELAY_EVERY)
 
 
 def estimate_in_scratch(

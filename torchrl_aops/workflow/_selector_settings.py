@@ -56,8 +56,7 @@ def selector_record(config: SelectorConfig) -> dict[str, Any]:
 
 def recorded_selector(recorded: Mapping[str, Any] | None, seed: int) -> SelectorConfig:
     """The :class:`SelectorConfig` of a run's recorded selector settings, seeded `seed`."""
-    config = as_selector_config(dict(recorded or {}))
-    return replace(config, seed=seed)
+    return replace(as_selector_config(recorded), seed=seed)
 
 
 def same_selector(recorded: Any, mine: SelectorConfig) -> bool:

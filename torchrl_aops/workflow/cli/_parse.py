@@ -191,10 +191,8 @@ _SELECTOR_FLAGS = {"ope_trust": "--ope-trust", "noise": "--return-noise", "seed"
 
 def _selector_settings(options: list[str] | None = None, **chosen: str | None) -> dict[str, Any]:
     """The selector settings the flags chose: `--selector-option KEY=VALUE` items (fields of
-    SelectorConfig) and the flags of their own (`chosen`: `ope_trust`, `noise`), all checked
-    by SelectorConfig before any work (a refused one names `--selector-option`)."""
-    from ...selection.config import SelectorConfig
-
+    SelectorConfig) and the flags of their own (`chosen`: `ope_trust`, `noise`); RunSettings
+    checks them before any work (a refused one is reported under the selector's flags)."""
     items = _key_values(options, "--selector-option", "sqrt_beta=3")
     for key in items:
         if key in _SELECTOR_FLAGS:
@@ -203,10 +201,4 @@ def _selector_settings(options: list[str] | None = None, **chosen: str | None) -
                 param_hint="--selector-option",
             )
     items.update({name: value for name, value in chosen.items() if value is not None})
-    try:
-        SelectorConfig.from_dict(items)
-    except (TypeError, ValueError) as err:
-        msg = str(err)
-        hint = "--selector-option"
-        raise typer.BadParameter(msg[:1].lower() + msg[1:], param_hint=hint) from None
     return items

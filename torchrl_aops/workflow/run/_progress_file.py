@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from ..._progress import throttled
 from ..files import atomic_write_bytes
 
 __all__ = ["ProgressFile", "read_progress"]
@@ -23,14 +24,14 @@ class ProgressFile:
     second, and at each bar's end)."""
 
     def __init__(self, path: Path) -> None:
-        self.path, self.last = path, 0.0
+        self.path = path
+        self._write = throttled(self._write_now)
 
     def __call__(self, state: dict[str, Any]) -> None:
-        now = time.time()
-        if now - self.last < 1.0 and state["completed"] < state["total"]:
-            return
-        self.last = now
-        atomic_write_bytes(self.path, json.dumps({**state, "updated": now}).encode())
+        self._write(state)
+
+    def _write_now(self, state: dict[str, Any]) -> None:
+        atomic_write_bytes(self.path, json.dumps({**state, "updated": time.time()}).encode())
 
 
 def read_progress(path: Path, since: float = 0.0) -> str | None:
